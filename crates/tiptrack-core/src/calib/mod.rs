@@ -1,0 +1,1 @@
+//! Calibration maths: pivot, paired-point registration, hand-eye, temporal.

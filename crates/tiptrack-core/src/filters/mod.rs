@@ -1,0 +1,84 @@
+//! Filters: KF (Joseph form), EKF, UKF (scaled sigma points), IMM.
+//!
+//! Every update returns an [`Update`] with what the fusion center and the diagnostics need.
+
+mod ekf;
+mod imm;
+mod kf;
+mod ukf;
+
+pub use ekf::ExtendedKalmanFilter;
+pub use imm::{Imm, ModeTransition};
+pub use kf::{joseph_update, KalmanFilter};
+pub use ukf::{SigmaPoints, UnscentedKalmanFilter};
+
+use crate::error::FilterError;
+use crate::{Matrix, Vector};
+
+/// What one measurement update did: innovation ν, its covariance S, NIS = ν'S⁻¹ν, the Gaussian
+/// log-likelihood of ν, the gain K and the (effective) measurement matrix H.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Update<const N: usize, const M: usize> {
+    pub innovation: Vector<M>,
+    pub innovation_cov: Matrix<M, M>,
+    pub nis: f64,
+    pub log_likelihood: f64,
+    pub gain: Matrix<N, M>,
+    pub h: Matrix<M, N>,
+}
+
+/// A Gaussian state estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gaussian<const N: usize> {
+    pub x: Vector<N>,
+    pub p: Matrix<N, N>,
+}
+
+const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+/// Cholesky of S, ν'S⁻¹ν and ln N(ν; 0, S). Errors (and leaves nothing changed) if S is not PD.
+pub(crate) fn innovation_stats<const M: usize>(
+    nu: &Vector<M>,
+    s: &Matrix<M, M>,
+) -> Result<(nalgebra::Cholesky<f64, nalgebra::Const<M>>, f64, f64), FilterError> {
+    let chol = nalgebra::Cholesky::new(*s).ok_or(FilterError::InnovationNotPositiveDefinite { min_diag: s.diagonal().min() })?;
+    let y = chol.l().solve_lower_triangular(nu).expect("Cholesky factor has a positive diagonal");
+    let nis = y.norm_squared();
+    let log_det: f64 = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
+    let ll = -0.5 * (nis + log_det + M as f64 * LN_2PI);
+    Ok((chol, nis, ll))
+}
+
+/// Checks a covariance the user hands in: finite, symmetric (relative 1e-9), positive definite.
+pub fn check_covariance<const M: usize>(what: &'static str, r: &Matrix<M, M>) -> Result<(), FilterError> {
+    check_finite(what, r.as_slice())?;
+    let scale = r.abs().max().max(f64::MIN_POSITIVE);
+    let asym = (r - r.transpose()).abs().max();
+    if asym > 1e-9 * scale {
+        return Err(FilterError::NotSymmetric { what, asym });
+    }
+    if nalgebra::Cholesky::new(*r).is_none() {
+        return Err(FilterError::NotPositiveDefinite { what });
+    }
+    Ok(())
+}
+
+/// First non-finite entry, as an error naming it.
+pub fn check_finite(what: &'static str, v: &[f64]) -> Result<(), FilterError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(FilterError::NonFinite { what, index, value: v[index] }),
+        None => Ok(()),
+    }
+}
+
+/// (A + A')/2, to remove rounding asymmetry.
+#[inline]
+pub(crate) fn symmetrize<const N: usize>(p: &mut Matrix<N, N>) {
+    for i in 0..N {
+        for j in (i + 1)..N {
+            let m = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = m;
+            p[(j, i)] = m;
+        }
+    }
+}

@@ -1,0 +1,97 @@
+//! Constant velocity with continuous white-noise acceleration (Bar-Shalom, Li & Kirubarajan 2001, §6.2.2).
+
+use super::{kron_i3, MotionModel};
+use crate::time::seconds;
+use crate::{Matrix, Nanos, Vector};
+
+/// CV model; `q` is the acceleration noise spectral density in mm²/s³ (per axis).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConstantVelocity {
+    pub q: f64,
+}
+
+impl ConstantVelocity {
+    pub fn new(q: f64) -> Self {
+        Self { q }
+    }
+}
+
+impl MotionModel<6> for ConstantVelocity {
+    fn transition(&self, dt_ns: Nanos) -> Matrix<6, 6> {
+        let t = seconds(dt_ns);
+        kron_i3::<2, 6>(&[[1.0, t], [0.0, 1.0]])
+    }
+
+    fn process_noise(&self, dt_ns: Nanos) -> Matrix<6, 6> {
+        let t = seconds(dt_ns);
+        let (t2, t3) = (t * t, t * t * t);
+        let q = self.q;
+        kron_i3::<2, 6>(&[[q * t3 / 3.0, q * t2 / 2.0], [q * t2 / 2.0, q * t]])
+    }
+
+    fn predict_state(&self, x: &Vector<6>, dt_ns: Nanos) -> Vector<6> {
+        let t = seconds(dt_ns);
+        let mut y = *x;
+        for a in 0..3 {
+            y[a] += t * x[3 + a];
+        }
+        y
+    }
+
+    /// F P F' + Q with F = [I tI; 0 I], written out per block: P = [A B; B' C] gives
+    /// [A + t(B + B') + t²C + Q11, B + tC + Q12; ·, C + Q22].
+    fn predict_covariance(&self, p: &Matrix<6, 6>, dt_ns: Nanos) -> Matrix<6, 6> {
+        let t = seconds(dt_ns);
+        let (q11, q12, q22) = (self.q * t * t * t / 3.0, self.q * t * t / 2.0, self.q * t);
+        let mut out = Matrix::<6, 6>::zeros();
+        for i in 0..3 {
+            for j in 0..3 {
+                let a = p[(i, j)];
+                let b = p[(i, 3 + j)];
+                let bt = p[(3 + i, j)];
+                let c = p[(3 + i, 3 + j)];
+                let d = if i == j { 1.0 } else { 0.0 };
+                out[(i, j)] = a + t * (b + bt) + t * t * c + d * q11;
+                out[(i, 3 + j)] = b + t * c + d * q12;
+                out[(3 + i, j)] = bt + t * c + d * q12;
+                out[(3 + i, 3 + j)] = c + d * q22;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{composition_error, transition_composes};
+    use super::*;
+
+    #[test]
+    fn q_composes_over_split_intervals() {
+        let m = ConstantVelocity::new(50.0);
+        for (a, b) in [(16_666_667, 25_000_000), (1, 3), (0, 10_000_000), (250, 999_999_750), (7_000_000_000, 13)] {
+            assert!(composition_error(&m, a, b) < 1e-12, "a={a} b={b}");
+            assert!(transition_composes(&m, a, b) < 1e-15);
+        }
+    }
+
+    #[test]
+    fn structured_predict_equals_f_p_ft_plus_q() {
+        let m = ConstantVelocity::new(3.0);
+        let a = Matrix::<6, 6>::from_fn(|i, j| ((i * 7 + j * 3) % 5) as f64 + if i == j { 10.0 } else { 0.0 });
+        let p = a * a.transpose();
+        let f = m.transition(16_666_667);
+        let want = f * p * f.transpose() + m.process_noise(16_666_667);
+        let got = m.predict_covariance(&p, 16_666_667);
+        assert!((want - got).abs().max() < 1e-12);
+        let x = Vector::<6>::from_fn(|i, _| i as f64 - 2.5);
+        assert!((m.predict_state(&x, 16_666_667) - f * x).abs().max() < 1e-15);
+    }
+
+    #[test]
+    fn zero_interval_is_identity_and_no_noise() {
+        let m = ConstantVelocity::new(50.0);
+        assert_eq!(m.transition(0), Matrix::<6, 6>::identity());
+        assert_eq!(m.process_noise(0), Matrix::<6, 6>::zeros());
+    }
+}

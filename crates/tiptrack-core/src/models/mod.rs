@@ -1,0 +1,69 @@
+//! Motion models of the tip, 3-D, for any interval taken from timestamps.
+//!
+//! State layout is per derivative, then per axis: CV is `[px py pz vx vy vz]`, CA and Singer are
+//! `[p(3) v(3) a(3)]`. Positions in mm, time in s inside the matrices (built from integer ns).
+
+mod ca;
+mod cv;
+mod measurement;
+mod singer;
+
+pub use ca::ConstantAcceleration;
+pub use cv::ConstantVelocity;
+pub use measurement::{wrap_angle, MeasurementModel, Pinhole, Position, RangeBearing};
+pub use singer::Singer;
+
+use crate::{Matrix, Nanos, Vector};
+
+/// A linear-Gaussian transition x(t+dt) = F(dt) x(t) + w, w ~ N(0, Q(dt)).
+///
+/// Every model here discretises *continuous* white noise, so Q composes over split intervals:
+/// Q(t1→t3) = F(t2→t3) Q(t1→t2) F(t2→t3)' + Q(t2→t3).
+pub trait MotionModel<const N: usize>: Send + Sync {
+    fn transition(&self, dt_ns: Nanos) -> Matrix<N, N>;
+    fn process_noise(&self, dt_ns: Nanos) -> Matrix<N, N>;
+
+    /// x ← F x. Models override this when F has structure worth using.
+    fn predict_state(&self, x: &Vector<N>, dt_ns: Nanos) -> Vector<N> {
+        self.transition(dt_ns) * x
+    }
+
+    /// P ← F P F' + Q. Models override this when F has structure worth using.
+    fn predict_covariance(&self, p: &Matrix<N, N>, dt_ns: Nanos) -> Matrix<N, N> {
+        let f = self.transition(dt_ns);
+        f * p * f.transpose() + self.process_noise(dt_ns)
+    }
+}
+
+/// Kronecker product of a per-axis K×K block with I₃, laid out per derivative then per axis.
+pub(crate) fn kron_i3<const K: usize, const N: usize>(a: &[[f64; K]; K]) -> Matrix<N, N> {
+    debug_assert_eq!(N, 3 * K);
+    let mut m = Matrix::<N, N>::zeros();
+    for (i, row) in a.iter().enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            for ax in 0..3 {
+                m[(3 * i + ax, 3 * j + ax)] = v;
+            }
+        }
+    }
+    m
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// Q(t1→t3) = F(t2→t3) Q(t1→t2) F(t2→t3)' + Q(t2→t3), relative to |Q(t1→t3)|.
+    pub fn composition_error<const N: usize>(m: &dyn MotionModel<N>, a_ns: Nanos, b_ns: Nanos) -> f64 {
+        let whole = m.process_noise(a_ns + b_ns);
+        let f_b = m.transition(b_ns);
+        let split = f_b * m.process_noise(a_ns) * f_b.transpose() + m.process_noise(b_ns);
+        (whole - split).abs().max() / whole.abs().max()
+    }
+
+    pub fn transition_composes<const N: usize>(m: &dyn MotionModel<N>, a_ns: Nanos, b_ns: Nanos) -> f64 {
+        let whole = m.transition(a_ns + b_ns);
+        let split = m.transition(b_ns) * m.transition(a_ns);
+        (whole - split).abs().max() / whole.abs().max()
+    }
+}
