@@ -7,6 +7,7 @@
 pub mod calib;
 pub mod error;
 pub mod filters;
+pub mod fusion;
 pub mod local_tracker;
 pub mod models;
 pub mod stats;

@@ -1,0 +1,1 @@
+//! Track fusion center (the patent Eq. 5), cross-covariances, late data, CI, centralized reference.
