@@ -1,1 +1,32 @@
-//! placeholder
+//! Python bindings of the tiptrack engine: the module `tiptrack._tiptrack`.
+//!
+//! Thin: conversion at the boundary and dispatch to fixed-size engine types; no algorithm here.
+
+mod bench;
+mod convert;
+mod errors;
+mod imm;
+mod kf;
+mod models;
+mod stats;
+mod tracker;
+mod ukf;
+mod update;
+
+use pyo3::prelude::*;
+
+#[pymodule]
+fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    errors::register(m)?;
+    models::register(m)?;
+    stats::register(m)?;
+    bench::register(m)?;
+    m.add_class::<kf::KalmanFilter>()?;
+    m.add_class::<ukf::UnscentedKalmanFilter>()?;
+    m.add_class::<imm::Imm>()?;
+    m.add_class::<tracker::LocalTracker>()?;
+    m.add_class::<tracker::LocalTrack>()?;
+    m.add_class::<update::UpdateInfo>()?;
+    Ok(())
+}

@@ -1,0 +1,71 @@
+//! The exception hierarchy, declared once, and the mapping from engine errors to it.
+
+use pyo3::create_exception;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use tiptrack_core::{FilterError, TrackerError};
+
+create_exception!(_tiptrack, TiptrackError, PyValueError, "Base class of every tiptrack error.");
+create_exception!(_tiptrack, InvalidInputError, TiptrackError, "An input value was refused (NaN, non-symmetric or non-positive-definite covariance, ...); nothing changed.");
+create_exception!(_tiptrack, DimensionError, InvalidInputError, "An array has the wrong shape for the state or measurement.");
+create_exception!(_tiptrack, TimeOrderError, InvalidInputError, "A timestamp is a duplicate or goes backwards beyond the stated policy.");
+create_exception!(_tiptrack, NumericalError, TiptrackError, "A filter step failed numerically (e.g. innovation covariance not positive definite); nothing changed.");
+create_exception!(_tiptrack, ConfigError, TiptrackError, "A configuration contradicts itself or has a bad value.");
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add("TiptrackError", py.get_type::<TiptrackError>())?;
+    m.add("InvalidInputError", py.get_type::<InvalidInputError>())?;
+    m.add("DimensionError", py.get_type::<DimensionError>())?;
+    m.add("TimeOrderError", py.get_type::<TimeOrderError>())?;
+    m.add("NumericalError", py.get_type::<NumericalError>())?;
+    m.add("ConfigError", py.get_type::<ConfigError>())?;
+    Ok(())
+}
+
+/// Engine error → specific Python exception. A newtype because of the orphan rule.
+pub struct PyEngineErr(pub PyErr);
+
+impl From<PyEngineErr> for PyErr {
+    fn from(e: PyEngineErr) -> PyErr {
+        e.0
+    }
+}
+
+/// The exception class for a filter error, raised with `msg`.
+fn filter_exception(e: &FilterError, msg: String) -> PyErr {
+    match e {
+        FilterError::InnovationNotPositiveDefinite { .. } | FilterError::CovarianceNotPositiveDefinite | FilterError::ModeLikelihoodsVanished => {
+            NumericalError::new_err(msg)
+        }
+        FilterError::BadTransitionRates(_) | FilterError::BadModeProbabilities { .. } | FilterError::BadParameter { .. } => {
+            ConfigError::new_err(msg)
+        }
+        FilterError::NonFinite { .. } | FilterError::NotSymmetric { .. } | FilterError::NotPositiveDefinite { .. } => {
+            InvalidInputError::new_err(msg)
+        }
+    }
+}
+
+impl From<FilterError> for PyEngineErr {
+    fn from(e: FilterError) -> Self {
+        PyEngineErr(filter_exception(&e, e.to_string()))
+    }
+}
+
+impl From<TrackerError> for PyEngineErr {
+    fn from(e: TrackerError) -> Self {
+        let msg = e.to_string();
+        PyEngineErr(match &e {
+            TrackerError::TimeWentBackwards { .. } | TrackerError::DuplicateTimestamp { .. } => TimeOrderError::new_err(msg),
+            TrackerError::Filter { source, .. } => filter_exception(source, msg),
+            TrackerError::Invalid { .. } => InvalidInputError::new_err(msg),
+        })
+    }
+}
+
+pub type EngineResult<T> = Result<T, PyEngineErr>;
+
+pub fn dim_err(what: &str, want: String, got: String) -> PyErr {
+    DimensionError::new_err(format!("{what} must have shape {want}, got {got}"))
+}

@@ -1,0 +1,262 @@
+//! `KalmanFilter` for Python: any state size in {1, 2, 3, 4, 6, 9}, measurement size in {1, 2, 3, 6}.
+//!
+//! The engine filter is fixed-size; this wrapper picks the instantiation from the shapes given.
+
+use crate::convert::{dyn_matrix, fixed_from_rowmajor, matrix, to_py_mat, to_py_vec};
+use crate::errors::{dim_err, EngineResult, NumericalError};
+use crate::models::AnyModel;
+use crate::update::UpdateInfo;
+use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use tiptrack_core::filters::{check_covariance, check_finite, KalmanFilter as Kf};
+use tiptrack_core::models::MotionModel;
+use tiptrack_core::{Matrix, Nanos, Vector};
+
+/// A measurement model stored as (m, n, row-major H) and (m, row-major R).
+#[derive(Clone)]
+pub struct StoredMeasurement {
+    pub m: usize,
+    pub h: Vec<f64>,
+    pub r: Vec<f64>,
+}
+
+pub struct Inner<const N: usize> {
+    pub kf: Kf<N>,
+    pub f: Option<Matrix<N, N>>,
+    pub q: Option<Matrix<N, N>>,
+    pub model: Option<Box<dyn MotionModel<N>>>,
+    pub meas: Option<StoredMeasurement>,
+}
+
+impl<const N: usize> Inner<N> {
+    fn predict(&mut self, dt_ns: Option<Nanos>, f: Option<&Bound<'_, PyAny>>, q: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        if let (Some(dt), Some(model)) = (dt_ns, self.model.as_ref()) {
+            if f.is_some() || q.is_some() {
+                return Err(crate::errors::ConfigError::new_err("give either dt_ns (with the filter's model) or F and Q, not both"));
+            }
+            self.kf.predict_model(model.as_ref(), dt);
+            return Ok(());
+        }
+        let f = match f {
+            Some(f) => matrix::<N, N>("F", f)?,
+            None => self.f.ok_or_else(|| crate::errors::ConfigError::new_err("predict needs dt_ns and a model, or F and Q"))?,
+        };
+        let q = match q {
+            Some(q) => matrix::<N, N>("Q", q)?,
+            None => self.q.ok_or_else(|| crate::errors::ConfigError::new_err("predict needs Q"))?,
+        };
+        check_finite("F", f.as_slice()).map_err(crate::errors::PyEngineErr::from)?;
+        check_finite("Q", q.as_slice()).map_err(crate::errors::PyEngineErr::from)?;
+        self.kf.predict(&f, &q);
+        Ok(())
+    }
+
+    fn update_m<const M: usize>(&mut self, z: &[f64], h: &[f64], r: &[f64]) -> EngineResult<UpdateInfo> {
+        let z = Vector::<M>::from_column_slice(z);
+        check_finite("measurement z", z.as_slice())?;
+        let h = fixed_from_rowmajor::<M, N>(h);
+        check_finite("H", h.as_slice())?;
+        let r = fixed_from_rowmajor::<M, M>(r);
+        check_covariance("measurement covariance R", &r)?;
+        let up = self.kf.update(&z, &h, &r)?;
+        Ok(UpdateInfo::from_update(&up))
+    }
+
+    fn update(&mut self, z: &[f64], h: Option<&Bound<'_, PyAny>>, r: Option<&Bound<'_, PyAny>>) -> PyResult<UpdateInfo> {
+        let m = z.len();
+        let stored = self.meas.clone();
+        let h = match h {
+            Some(h) => {
+                let (rows, cols, d) = dyn_matrix("H", h)?;
+                if rows != m || cols != N {
+                    return Err(dim_err("H", format!("({m}, {N})"), format!("({rows}, {cols})")));
+                }
+                d
+            }
+            None => match &stored {
+                Some(s) if s.m == m => s.h.clone(),
+                Some(s) => return Err(dim_err("z", format!("({},)", s.m), format!("({m},)"))),
+                None => return Err(crate::errors::ConfigError::new_err("update needs H (none stored on the filter)")),
+            },
+        };
+        let r = match r {
+            Some(r) => {
+                let (rows, cols, d) = dyn_matrix("R", r)?;
+                if rows != m || cols != m {
+                    return Err(dim_err("R", format!("({m}, {m})"), format!("({rows}, {cols})")));
+                }
+                d
+            }
+            None => match &stored {
+                Some(s) if s.m == m => s.r.clone(),
+                _ => return Err(crate::errors::ConfigError::new_err("update needs R (none stored on the filter)")),
+            },
+        };
+        let res = match m {
+            1 => self.update_m::<1>(z, &h, &r),
+            2 => self.update_m::<2>(z, &h, &r),
+            3 => self.update_m::<3>(z, &h, &r),
+            6 => self.update_m::<6>(z, &h, &r),
+            _ => return Err(dim_err("z", "(1|2|3|6,)".into(), format!("({m},)"))),
+        };
+        res.map_err(PyErr::from)
+    }
+}
+
+macro_rules! sizes {
+    ($($v:ident = $n:literal),*) => {
+        pub enum AnyKf { $($v(Inner<$n>)),* }
+        macro_rules! with_kf {
+            ($e:expr, $k:ident => $body:expr) => { match $e { $(AnyKf::$v($k) => $body),* } };
+        }
+        fn build(x: &[f64], p: &Bound<'_, PyAny>) -> PyResult<AnyKf> {
+            match x.len() {
+                $($n => {
+                    let p = matrix::<$n, $n>("P", p)?;
+                    check_covariance("P", &p).map_err(crate::errors::PyEngineErr::from)?;
+                    let x = Vector::<$n>::from_column_slice(x);
+                    check_finite("x", x.as_slice()).map_err(crate::errors::PyEngineErr::from)?;
+                    Ok(AnyKf::$v(Inner { kf: Kf::new(x, p), f: None, q: None, model: None, meas: None }))
+                })*
+                n => Err(dim_err("x", "(1|2|3|4|6|9,)".into(), format!("({n},)"))),
+            }
+        }
+    };
+}
+sizes!(K1 = 1, K2 = 2, K3 = 3, K4 = 4, K6 = 6, K9 = 9);
+
+/// Linear Kalman filter with the Joseph-form update.
+///
+/// Either give `model` (then `predict(dt_ns)`), or `F` and `Q` (then `predict()`), or pass F and Q
+/// to each `predict`. `H` and `R` given here are used by `update(z)` unless others are passed.
+#[pyclass(module = "tiptrack._tiptrack")]
+pub struct KalmanFilter {
+    inner: AnyKf,
+}
+
+#[pymethods]
+impl KalmanFilter {
+    #[new]
+    #[pyo3(signature = (x, P, *, model=None, F=None, Q=None, H=None, R=None))]
+    #[allow(non_snake_case)]
+    fn new(
+        x: &Bound<'_, PyAny>,
+        P: &Bound<'_, PyAny>,
+        model: Option<&Bound<'_, PyAny>>,
+        F: Option<&Bound<'_, PyAny>>,
+        Q: Option<&Bound<'_, PyAny>>,
+        H: Option<&Bound<'_, PyAny>>,
+        R: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let xv = crate::convert::dyn_vector("x", x)?;
+        let mut inner = build(&xv, P)?;
+        let model = model.map(AnyModel::extract).transpose()?;
+        let meas = match (H, R) {
+            (Some(h), Some(r)) => {
+                let (m, n, hd) = dyn_matrix("H", h)?;
+                if n != xv.len() {
+                    return Err(dim_err("H", format!("(m, {})", xv.len()), format!("({m}, {n})")));
+                }
+                let (r1, r2, rd) = dyn_matrix("R", r)?;
+                if r1 != m || r2 != m {
+                    return Err(dim_err("R", format!("({m}, {m})"), format!("({r1}, {r2})")));
+                }
+                Some(StoredMeasurement { m, h: hd, r: rd })
+            }
+            (None, None) => None,
+            _ => return Err(crate::errors::ConfigError::new_err("give H and R together")),
+        };
+        with_kf!(&mut inner, k => {
+            if let Some(m) = &model { k.model = Some(m.as_dyn()?); }
+            if let Some(f) = F { k.f = Some(matrix("F", f)?); }
+            if let Some(q) = Q { k.q = Some(matrix("Q", q)?); }
+            k.meas = meas;
+        });
+        Ok(Self { inner })
+    }
+
+    #[getter]
+    fn dim(&self) -> usize {
+        with_kf!(&self.inner, k => k.kf.x.len())
+    }
+
+    /// State estimate x.
+    #[getter]
+    fn x<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        with_kf!(&self.inner, k => to_py_vec(py, &k.kf.x))
+    }
+
+    /// State covariance P.
+    #[getter(P)]
+    fn p<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        with_kf!(&self.inner, k => to_py_mat(py, &k.kf.p))
+    }
+
+    /// Predict over `dt_ns` with the filter's model, or with F and Q (given here or stored).
+    #[pyo3(signature = (dt_ns=None, F=None, Q=None))]
+    #[allow(non_snake_case)]
+    fn predict(&mut self, dt_ns: Option<Nanos>, F: Option<&Bound<'_, PyAny>>, Q: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        with_kf!(&mut self.inner, k => k.predict(dt_ns, F, Q))
+    }
+
+    /// Update with measurement `z` (H and R given here or stored). Returns the update's diagnostics.
+    /// On error the filter is unchanged.
+    #[pyo3(signature = (z, H=None, R=None))]
+    #[allow(non_snake_case)]
+    fn update(&mut self, z: &Bound<'_, PyAny>, H: Option<&Bound<'_, PyAny>>, R: Option<&Bound<'_, PyAny>>) -> PyResult<UpdateInfo> {
+        let z = crate::convert::dyn_vector("z", z)?;
+        with_kf!(&mut self.inner, k => k.update(&z, H, R))
+    }
+
+    /// Runs predict(dt) + update(z) for every row in one call: `t_ns` (n,) int64 increasing,
+    /// `z` (n, m). The first row only updates. Needs a model and stored H, R.
+    /// Returns (x (n, dim), P (n, dim, dim), nis (n,)). Stops with an error at the first bad row,
+    /// naming it; rows before it are applied.
+    fn batch<'py>(
+        &mut self,
+        py: Python<'py>,
+        t_ns: PyReadonlyArray1<'py, i64>,
+        z: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray3<f64>>, Bound<'py, PyArray1<f64>>)> {
+        let t = t_ns.as_array();
+        let zs = z.as_array();
+        if zs.shape()[0] != t.len() {
+            return Err(dim_err("z", format!("({}, m)", t.len()), format!("{:?}", z.shape())));
+        }
+        with_kf!(&mut self.inner, k => {
+            let n = k.kf.x.len();
+            let mut xs = Vec::with_capacity(t.len() * n);
+            let mut ps = Vec::with_capacity(t.len() * n * n);
+            let mut nis = Vec::with_capacity(t.len());
+            for i in 0..t.len() {
+                if i > 0 {
+                    let dt = t[i] - t[i - 1];
+                    if dt < 0 {
+                        return Err(crate::errors::TimeOrderError::new_err(format!("row {i}: t_ns = {} is before row {}'s {}", t[i], i - 1, t[i - 1])));
+                    }
+                    k.predict(Some(dt), None, None)?;
+                }
+                let zi: Vec<f64> = zs.row(i).to_vec();
+                let up = k.update(&zi, None, None).map_err(|e| Python::attach(|py| {
+                    let msg = format!("row {i}: {}", e.value(py));
+                    PyErr::from_type(e.get_type(py), msg)
+                }))?;
+                xs.extend_from_slice(k.kf.x.as_slice());
+                for r in 0..n { for c in 0..n { ps.push(k.kf.p[(r, c)]); } }
+                nis.push(up.nis);
+            }
+            let xa = numpy::ndarray::Array2::from_shape_vec((t.len(), n), xs).expect("shape");
+            let pa = numpy::ndarray::Array3::from_shape_vec((t.len(), n, n), ps).expect("shape");
+            Ok((PyArray2::from_owned_array(py, xa), PyArray3::from_owned_array(py, pa), PyArray1::from_vec(py, nis)))
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!("KalmanFilter(dim={})", self.dim())
+    }
+}
+
+#[allow(dead_code)]
+fn numerical(msg: String) -> PyErr {
+    NumericalError::new_err(msg)
+}

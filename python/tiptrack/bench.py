@@ -1,0 +1,360 @@
+"""Benchmark harness: every case and implementation measured in the same run, same model.
+
+Cases: ``kf_cv3d`` (6-state constant velocity, 3-D position measurement, dt = 1/60 s),
+``ukf_cv3d`` (the same model through the UKF), ``imm2_cv3d`` (two CV models, q = 0.5 and 500).
+A row's ``median_us`` is the median over repeats of the mean cycle time; ``p99_us`` comes from
+timing single cycles (Python rows; includes ~0.05 µs of clock overhead) or blocks of 64 cycles
+(``tiptrack-native`` rows). Later issues register more cases with :func:`case`.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+DT_NS = 16_666_667
+DT = DT_NS * 1e-9
+Q = 0.5
+R_VAR = 0.01
+
+
+@dataclass
+class Row:
+    case: str
+    impl: str
+    median_us: float
+    p99_us: float
+    note: str = ""
+
+
+# (case, impl) -> factory returning a zero-argument function that runs one cycle on the next
+# measurement, or None when the implementation is not installed.
+Factory = Callable[[np.ndarray], "Callable[[], None] | None"]
+_CASES: dict[tuple[str, str], Factory] = {}
+_NATIVE: dict[str, Callable[[int], list[float]]] = {}
+
+
+def case(name: str, impl: str) -> Callable[[Factory], Factory]:
+    def deco(f: Factory) -> Factory:
+        _CASES[(name, impl)] = f
+        return f
+
+    return deco
+
+
+def native_case(name: str) -> Callable[[Callable[[int], list[float]]], Callable[[int], list[float]]]:
+    def deco(f: Callable[[int], list[float]]) -> Callable[[int], list[float]]:
+        _NATIVE[name] = f
+        return f
+
+    return deco
+
+
+def measurements(n: int) -> np.ndarray:
+    rng = np.random.default_rng(7)
+    t = np.arange(n) * DT
+    path = np.stack([50 * np.sin(t), 30 * np.cos(0.7 * t), 10 * t], axis=1)
+    return path + rng.normal(0, 0.1, size=path.shape)
+
+
+def _cycler(zs: np.ndarray, step: Callable[[np.ndarray], None]) -> Callable[[], None]:
+    it: Iterator[np.ndarray] = iter(())
+    rows = list(zs)
+
+    def run() -> None:
+        nonlocal it
+        try:
+            z = next(it)
+        except StopIteration:
+            it = iter(rows)
+            z = next(it)
+        step(z)
+
+    return run
+
+
+def _cv_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    from tiptrack import ConstantVelocity
+
+    m = ConstantVelocity(Q)
+    h = np.zeros((3, 6))
+    h[:, :3] = np.eye(3)
+    return m.transition(DT_NS), m.process_noise(DT_NS), h, np.eye(3) * R_VAR
+
+
+P0 = np.diag([1.0, 1, 1, 100, 100, 100])
+
+
+# --- tiptrack through Python -------------------------------------------------------------------
+@case("kf_cv3d", "tiptrack")
+def _tt_kf(zs: np.ndarray) -> Callable[[], None]:
+    import tiptrack as tt
+
+    _, _, h, r = _cv_matrices()
+    kf = tt.KalmanFilter(np.zeros(6), P0, model=tt.ConstantVelocity(Q), H=h, R=r)
+
+    def step(z: np.ndarray) -> None:
+        kf.predict(DT_NS)
+        kf.update(z)
+
+    return _cycler(zs, step)
+
+
+@case("ukf_cv3d", "tiptrack")
+def _tt_ukf(zs: np.ndarray) -> Callable[[], None]:
+    import tiptrack as tt
+
+    ukf = tt.UnscentedKalmanFilter(
+        np.zeros(6), P0, model=tt.ConstantVelocity(Q), measurement=tt.PositionMeasurement(), R=np.eye(3) * R_VAR
+    )
+
+    def step(z: np.ndarray) -> None:
+        ukf.predict(DT_NS)
+        ukf.update(z)
+
+    return _cycler(zs, step)
+
+
+@case("imm2_cv3d", "tiptrack")
+def _tt_imm(zs: np.ndarray) -> Callable[[], None]:
+    import tiptrack as tt
+
+    imm = tt.Imm(
+        np.zeros(6),
+        P0,
+        models=[tt.ConstantVelocity(Q), tt.ConstantVelocity(500.0)],
+        mu=[0.9, 0.1],
+        R=np.eye(3) * R_VAR,
+        sojourn_times=[2.0, 0.5],
+    )
+
+    def step(z: np.ndarray) -> None:
+        imm.predict(DT_NS)
+        imm.update(z)
+
+    return _cycler(zs, step)
+
+
+# --- tiptrack, native Rust loop ------------------------------------------------------------------
+for _name in ("kf_cv3d", "ukf_cv3d", "imm2_cv3d"):
+
+    def _native(blocks: int, _n: str = _name) -> list[float]:
+        from tiptrack._tiptrack import bench_native
+
+        return bench_native(_n, blocks)
+
+    native_case(_name)(_native)
+
+
+# --- filterpy --------------------------------------------------------------------------------
+def _filterpy_kf(q: float = Q):  # type: ignore[no-untyped-def]
+    from filterpy.kalman import KalmanFilter
+
+    f, qm, h, r = _cv_matrices()
+    if q != Q:
+        from tiptrack import ConstantVelocity
+
+        qm = ConstantVelocity(q).process_noise(DT_NS)
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    kf.x = np.zeros(6)
+    kf.P = P0.copy()
+    kf.F, kf.Q, kf.H, kf.R = f, qm, h, r
+    return kf
+
+
+@case("kf_cv3d", "filterpy")
+def _fp_kf(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        kf = _filterpy_kf()
+    except ImportError:
+        return None
+
+    def step(z: np.ndarray) -> None:
+        kf.predict()
+        kf.update(z)
+
+    return _cycler(zs, step)
+
+
+@case("ukf_cv3d", "filterpy")
+def _fp_ukf(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+    except ImportError:
+        return None
+    f, qm, _, r = _cv_matrices()
+    pts = MerweScaledSigmaPoints(6, alpha=0.5, beta=2.0, kappa=0.0)
+    ukf = UnscentedKalmanFilter(dim_x=6, dim_z=3, dt=DT, fx=lambda x, dt: f @ x, hx=lambda x: x[:3], points=pts)
+    ukf.x, ukf.P, ukf.Q, ukf.R = np.zeros(6), P0.copy(), qm, r
+
+    def step(z: np.ndarray) -> None:
+        ukf.predict()
+        ukf.update(z)
+
+    return _cycler(zs, step)
+
+
+@case("imm2_cv3d", "filterpy")
+def _fp_imm(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        from filterpy.kalman import IMMEstimator
+    except ImportError:
+        return None
+    from tiptrack._tiptrack import Imm  # noqa: F401 - same model as the tiptrack row
+
+    p = _transition_per_step()
+    imm = IMMEstimator([_filterpy_kf(Q), _filterpy_kf(500.0)], np.array([0.9, 0.1]), p)
+
+    def step(z: np.ndarray) -> None:
+        imm.predict()
+        imm.update(z)
+
+    return _cycler(zs, step)
+
+
+def _transition_per_step() -> np.ndarray:
+    # expm(Λ dt) for sojourn times 2 s and 0.5 s (two-state closed form).
+    a, b = 1 / 2.0, 1 / 0.5
+    e = np.exp(-(a + b) * DT)
+    return np.array([[b + a * e, a - a * e], [b - b * e, a + b * e]]) / (a + b)
+
+
+# --- Stone Soup ------------------------------------------------------------------------------
+def _stonesoup(ukf: bool):  # type: ignore[no-untyped-def]
+    from datetime import datetime, timedelta
+
+    from stonesoup.models.measurement.linear import LinearGaussian
+    from stonesoup.models.transition.linear import CombinedLinearGaussianTransitionModel, ConstantVelocity
+    from stonesoup.predictor.kalman import KalmanPredictor, UnscentedKalmanPredictor
+    from stonesoup.types.detection import Detection
+    from stonesoup.types.hypothesis import SingleHypothesis
+    from stonesoup.types.state import GaussianState
+    from stonesoup.updater.kalman import KalmanUpdater, UnscentedKalmanUpdater
+
+    tm = CombinedLinearGaussianTransitionModel([ConstantVelocity(Q)] * 3)
+    mm = LinearGaussian(ndim_state=6, mapping=(0, 2, 4), noise_covar=np.eye(3) * R_VAR)
+    pred = (UnscentedKalmanPredictor if ukf else KalmanPredictor)(tm)
+    upd = (UnscentedKalmanUpdater if ukf else KalmanUpdater)(mm)
+    t0 = datetime(2026, 1, 1)
+    # Stone Soup time is datetime (1 µs resolution): 1/60 s becomes 16 667 µs.
+    step_dt = timedelta(microseconds=16_667)
+    state = {"s": GaussianState(np.zeros((6, 1)), np.diag([1.0, 100, 1, 100, 1, 100]), timestamp=t0), "t": t0}
+
+    def make_step() -> Callable[[np.ndarray], None]:
+        def step(z: np.ndarray) -> None:
+            t = state["t"] + step_dt
+            det = Detection(z.reshape(3, 1), timestamp=t, measurement_model=mm)
+            prediction = pred.predict(state["s"], timestamp=t)
+            state["s"] = upd.update(SingleHypothesis(prediction, det))
+            state["t"] = t
+
+        return step
+
+    return make_step()
+
+
+@case("kf_cv3d", "stonesoup")
+def _ss_kf(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        step = _stonesoup(False)
+    except ImportError:
+        return None
+    return _cycler(zs, step)
+
+
+@case("ukf_cv3d", "stonesoup")
+def _ss_ukf(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        step = _stonesoup(True)
+    except ImportError:
+        return None
+    return _cycler(zs, step)
+
+
+# --- numpy, hand-written ---------------------------------------------------------------------
+@case("kf_cv3d", "numpy")
+def _np_kf(zs: np.ndarray) -> Callable[[], None]:
+    f, qm, h, r = _cv_matrices()
+    st = {"x": np.zeros(6), "P": P0.copy()}
+    eye = np.eye(6)
+
+    def step(z: np.ndarray) -> None:
+        x = f @ st["x"]
+        p = f @ st["P"] @ f.T + qm
+        s = h @ p @ h.T + r
+        k = p @ h.T @ np.linalg.inv(s)
+        x = x + k @ (z - h @ x)
+        a = eye - k @ h
+        st["x"], st["P"] = x, a @ p @ a.T + k @ r @ k.T
+
+    return _cycler(zs, step)
+
+
+# --- the harness -----------------------------------------------------------------------------
+def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tuple[float, float]:
+    for _ in range(200):
+        run()
+    n, t = 1, 0.0
+    while t < budget_s / repeats / 4:
+        n *= 2
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            run()
+        t = (time.perf_counter_ns() - t0) * 1e-9
+    n = max(1, int(n * (budget_s / repeats) / max(t, 1e-9)))
+    means = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            run()
+        means.append((time.perf_counter_ns() - t0) / n / 1e3)
+    singles = []
+    clock = time.perf_counter_ns
+    for _ in range(min(max(n, 500), 5000)):
+        t0 = clock()
+        run()
+        singles.append((clock() - t0) / 1e3)
+    return statistics.median(means), float(np.percentile(singles, 99))
+
+
+def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, budget_s: float = 1.0, repeats: int = 5) -> list[Row]:
+    zs = measurements(600)
+    names = sorted({c for c, _ in _CASES} | set(_NATIVE), key=_order)
+    rows: list[Row] = []
+    for name in names:
+        if cases and name not in cases:
+            continue
+        for (c, impl), factory in _CASES.items():
+            if c != name or (impls and impl not in impls):
+                continue
+            run = factory(zs)
+            if run is None:
+                rows.append(Row(c, impl, float("nan"), float("nan"), "not installed"))
+                continue
+            med, p99 = _time_python(run, budget_s, repeats)
+            rows.append(Row(c, impl, med, p99))
+        if name in _NATIVE and (not impls or "tiptrack-native" in impls):
+            blocks = _NATIVE[name](20_000 if "imm" not in name else 4_000)
+            blocks_us = np.asarray(blocks) / 1e3
+            rows.append(Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), "p99 over 64-cycle blocks"))
+    return rows
+
+
+_ORDER = ["kf_cv3d", "ukf_cv3d", "imm2_cv3d"]
+
+
+def _order(name: str) -> tuple[int, str]:
+    return (_ORDER.index(name) if name in _ORDER else len(_ORDER), name)
+
+
+def format_table(rows: list[Row]) -> str:
+    lines = [f"{'case':<14} {'impl':<16} {'median_us':>10} {'p99_us':>10}  {'vs tiptrack':>11}  note"]
+    base = {r.case: r.median_us for r in rows if r.impl == "tiptrack"}
+    for r in rows:
+        ratio = r.median_us / base[r.case] if r.case in base and base[r.case] > 0 else float("nan")
+        lines.append(f"{r.case:<14} {r.impl:<16} {r.median_us:>10.3f} {r.p99_us:>10.3f}  {ratio:>10.1f}x  {r.note}")
+    return "\n".join(lines)
