@@ -38,6 +38,8 @@ pub enum DecodeError {
     MetaHeaderSize { meta_header_size: u16, index_count: u16, expected: u32 },
     #[error("metadata keys and values sum to {sum} bytes but META_SIZE is {meta_size}")]
     MetaSizeMismatch { meta_size: u32, sum: u64 },
+    #[error("metadata key {index} is empty (KEY_SIZE must be > 0)")]
+    EmptyMetaKey { index: usize },
     #[error("metadata key {index} is not UTF-8")]
     MetaKeyNotUtf8 { index: usize },
     #[error("{type_name} content must be {expected} bytes, got {actual}")]

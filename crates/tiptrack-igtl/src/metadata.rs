@@ -152,6 +152,10 @@ impl Metadata {
         let mut r = Reader::new(body);
         let mut entries = Vec::with_capacity(sizes.len());
         for (index, (k, encoding, v)) in sizes.into_iter().enumerate() {
+            if k == 0 {
+                // Rejected on both sides so that every decoded message re-encodes.
+                return Err(DecodeError::EmptyMetaKey { index });
+            }
             let key = std::str::from_utf8(r.take(k, "metadata key")?)
                 .map_err(|_| DecodeError::MetaKeyNotUtf8 { index })?
                 .to_owned();
