@@ -1,0 +1,149 @@
+//! Joint error covariance of all local tracks, kept over the union of their update times
+//! (fusion-math.md §1.2): between events P_ij ← Φ P_ij Φ' + Q (the process noise is common);
+//! at a sensor-i update P_ij ← (I − K_iH_i) P_ij (j ≠ i), P_ii ← (I − K_iH_i) P_ii (·)' + K_i R_i K_i'.
+//!
+//! Initialisation. A local tracker starts from its first measurement: x = [z; 0], P = diag(R, V).
+//! That is the exact update of a shared prior "position unknown (infinite variance), derivatives
+//! zero with variance V" with gain K = H' (the limit of an infinite position variance), so
+//! (I − KH) = A₀ = I − H'H and K R K' = H'RH. The shared prior is kept as an extra index `S`
+//! (after the sensors): its error is common to every tracker that starts from it, which gives the
+//! exact initial cross-covariances P_ij = A₀ P_0j. Its position block is infinite, but A₀ removes
+//! it from every product, so it is stored as 0 and never read. V is taken from the first
+//! initialising track; the prior then grows with Q while each tracker restarts from V, a mismatch
+//! of q·Δt/V (≈ 1e-4 for the usual start-up spread of a few tens of ms).
+
+use crate::models::{MotionModel, Position};
+use crate::{Matrix, Nanos};
+
+/// Symmetric block matrix over `S` sensors plus the shared prior, packed upper triangle.
+#[derive(Debug, PartialEq, Default)]
+pub struct JointCovariance<const N: usize> {
+    sensors: usize,
+    t_ns: Option<Nanos>,
+    /// Which of the `S + 1` indices hold a track (index `S` is the prior).
+    active: Vec<bool>,
+    blocks: Vec<Matrix<N, N>>,
+}
+
+impl<const N: usize> Clone for JointCovariance<N> {
+    fn clone(&self) -> Self {
+        Self { sensors: self.sensors, t_ns: self.t_ns, active: self.active.clone(), blocks: self.blocks.clone() }
+    }
+    /// Reuses the allocation: checkpoints are copied once per event.
+    fn clone_from(&mut self, o: &Self) {
+        self.sensors = o.sensors;
+        self.t_ns = o.t_ns;
+        self.active.clone_from(&o.active);
+        self.blocks.clone_from(&o.blocks);
+    }
+}
+
+impl<const N: usize> JointCovariance<N> {
+    pub fn new(sensors: usize) -> Self {
+        let k = sensors + 1;
+        Self { sensors, t_ns: None, active: vec![false; k], blocks: vec![Matrix::<N, N>::zeros(); k * (k + 1) / 2] }
+    }
+
+    pub fn sensors(&self) -> usize {
+        self.sensors
+    }
+
+    /// The time all blocks refer to (`None` before the first track).
+    pub fn time(&self) -> Option<Nanos> {
+        self.t_ns
+    }
+
+    pub fn is_initialised(&self, sensor: usize) -> bool {
+        self.active[sensor]
+    }
+
+    fn prior(&self) -> usize {
+        self.sensors
+    }
+
+    fn index(&self, i: usize, j: usize) -> usize {
+        debug_assert!(i <= j);
+        let k = self.sensors + 1;
+        i * (2 * k - i + 1) / 2 + (j - i)
+    }
+
+    /// P_ij = E[e_i e_j'] (sensor index `S` is the shared prior).
+    pub fn block(&self, i: usize, j: usize) -> Matrix<N, N> {
+        if i <= j {
+            self.blocks[self.index(i, j)]
+        } else {
+            self.blocks[self.index(j, i)].transpose()
+        }
+    }
+
+    fn set_block(&mut self, i: usize, j: usize, b: Matrix<N, N>) {
+        if i <= j {
+            let k = self.index(i, j);
+            self.blocks[k] = b;
+        } else {
+            let k = self.index(j, i);
+            self.blocks[k] = b.transpose();
+        }
+    }
+
+    /// P_ij ← Φ P_ij Φ' + Q over [time, t_ns] for every pair of active indices.
+    pub fn predict(&mut self, model: &dyn MotionModel<N>, t_ns: Nanos) {
+        let dt = match self.t_ns {
+            Some(t0) => t_ns - t0,
+            None => 0,
+        };
+        debug_assert!(dt >= 0, "joint covariance predicted backwards by {dt} ns");
+        self.t_ns = Some(t_ns);
+        if dt == 0 {
+            return;
+        }
+        let k = self.sensors + 1;
+        for i in 0..k {
+            if !self.active[i] {
+                continue;
+            }
+            for j in i..k {
+                if self.active[j] {
+                    let idx = self.index(i, j);
+                    self.blocks[idx] = model.predict_covariance(&self.blocks[idx], dt);
+                }
+            }
+        }
+    }
+
+    /// A tracker (re)starts from its measurement, covariance `r`, with derivative prior taken
+    /// from `p_track` the first time: P_ij = A₀ P_0j, P_ii = A₀ P_00 A₀' + H'RH (see module doc).
+    pub fn init_sensor(&mut self, sensor: usize, r: &Matrix<3, 3>, p_track: &Matrix<N, N>) {
+        let h = Position::matrix::<N>();
+        let a0 = Matrix::<N, N>::identity() - h.transpose() * h;
+        let prior = self.prior();
+        if !self.active[prior] {
+            self.set_block(prior, prior, a0 * p_track * a0.transpose());
+            self.active[prior] = true;
+        }
+        self.active[sensor] = false;
+        for j in 0..=self.sensors {
+            if j != sensor && self.active[j] {
+                let b = a0 * self.block(prior, j);
+                self.set_block(sensor, j, b);
+            }
+        }
+        let p00 = self.block(prior, prior);
+        self.set_block(sensor, sensor, a0 * p00 * a0.transpose() + h.transpose() * r * h);
+        self.active[sensor] = true;
+    }
+
+    /// Sensor-i update with A = I − K_iH_i and K_iR_iK_i'.
+    pub fn update_sensor(&mut self, sensor: usize, a: &Matrix<N, N>, krk: &Matrix<N, N>) {
+        for j in 0..=self.sensors {
+            if j != sensor && self.active[j] {
+                let b = a * self.block(sensor, j);
+                self.set_block(sensor, j, b);
+            }
+        }
+        let pii = self.block(sensor, sensor);
+        let mut p = a * pii * a.transpose() + krk;
+        p = 0.5 * (p + p.transpose());
+        self.set_block(sensor, sensor, p);
+    }
+}
