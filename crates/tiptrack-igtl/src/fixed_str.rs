@@ -1,5 +1,5 @@
-//! Fixed-size, NUL-padded character fields (TYPE char[12], DEVICE_NAME char[20], tool NAME
-//! char[20], ERROR_NAME char[20], COORD_NAME char[32]). Spec: header.md "Unused spaces are padded
+//! Fixed-size, NUL-padded character fields (TYPE `char[12]`, DEVICE_NAME `char[20]`, tool NAME
+//! `char[20]`, ERROR_NAME `char[20]`, COORD_NAME `char[32]`). Spec: header.md "Unused spaces are padded
 //! with 0".
 //!
 //! Kept as raw bytes so that a peer's non-UTF-8 name never makes a message undecodable;
@@ -15,15 +15,15 @@ pub struct FixedStr<const N: usize> {
     len: usize,
 }
 
-/// Header TYPE, char[12].
+/// Header TYPE, `char[12]`.
 pub type TypeName = FixedStr<12>;
-/// Header DEVICE_NAME, char[20].
+/// Header DEVICE_NAME, `char[20]`.
 pub type DeviceName = FixedStr<20>;
-/// TDATA/QTDATA element NAME, char[20].
+/// TDATA/QTDATA element NAME, `char[20]`.
 pub type ToolName = FixedStr<20>;
-/// STATUS ERROR_NAME, char[20].
+/// STATUS ERROR_NAME, `char[20]`.
 pub type ErrorName = FixedStr<20>;
-/// STT_TDATA COORD_NAME, char[32].
+/// STT_TDATA COORD_NAME, `char[32]`.
 pub type CoordName = FixedStr<32>;
 
 impl<const N: usize> FixedStr<N> {
@@ -122,10 +122,7 @@ mod tests {
     #[test]
     fn limits_are_errors_not_truncation() {
         let long = "VeryLongStylusTipToReferenceName";
-        assert_eq!(
-            DeviceName::new(long),
-            Err(EncodeError::NameTooLong { name: long.into(), len: 32, max: 20 })
-        );
+        assert_eq!(DeviceName::new(long), Err(EncodeError::NameTooLong { name: long.into(), len: 32, max: 20 }));
         assert!(DeviceName::new("a\0b").is_err());
         let exact = DeviceName::new("StylusTipToReference").unwrap();
         assert_eq!(exact.len(), 20);

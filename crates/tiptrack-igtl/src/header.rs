@@ -1,5 +1,5 @@
 //! The 58-byte message header and the 12-byte extended header of header version 2.
-//! Spec: header.md (V u16, TYPE char[12], DEVICE_NAME char[20], TIME_STAMP u64, BODY_SIZE u64,
+//! Spec: header.md (V u16, TYPE `char[12]`, DEVICE_NAME `char[20]`, TIME_STAMP u64, BODY_SIZE u64,
 //! CRC u64, all big-endian) and v3_proposal.md (EXT_HEADER_SIZE u16, META_HEADER_SIZE u16,
 //! META_SIZE u32, MSG_ID u32).
 

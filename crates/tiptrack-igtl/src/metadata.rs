@@ -92,7 +92,11 @@ impl Metadata {
     pub(crate) fn encode(&self) -> Result<(Vec<u8>, Vec<u8>), EncodeError> {
         let n = self.entries.len();
         if n > MAX_ENTRIES {
-            return Err(EncodeError::TooLarge { field: "metadata entry count", len: n as u64, max: MAX_ENTRIES as u64 });
+            return Err(EncodeError::TooLarge {
+                field: "metadata entry count",
+                len: n as u64,
+                max: MAX_ENTRIES as u64,
+            });
         }
         let mut head = Vec::with_capacity(2 + n * ENTRY_HEADER_SIZE);
         let mut body = Vec::new();
@@ -103,11 +107,19 @@ impl Metadata {
             }
             let klen = e.key.len();
             if klen > u16::MAX as usize {
-                return Err(EncodeError::TooLarge { field: "metadata KEY_SIZE", len: klen as u64, max: u16::MAX as u64 });
+                return Err(EncodeError::TooLarge {
+                    field: "metadata KEY_SIZE",
+                    len: klen as u64,
+                    max: u16::MAX as u64,
+                });
             }
             let vlen = e.value.len();
             if vlen as u64 > u32::MAX as u64 {
-                return Err(EncodeError::TooLarge { field: "metadata VALUE_SIZE", len: vlen as u64, max: u32::MAX as u64 });
+                return Err(EncodeError::TooLarge {
+                    field: "metadata VALUE_SIZE",
+                    len: vlen as u64,
+                    max: u32::MAX as u64,
+                });
             }
             head.extend_from_slice(&(klen as u16).to_be_bytes());
             head.extend_from_slice(&e.encoding.to_be_bytes());
@@ -134,7 +146,11 @@ impl Metadata {
         let count = r.u16("INDEX_COUNT")?;
         let expected = 2 + ENTRY_HEADER_SIZE as u32 * count as u32;
         if head.len() as u32 != expected {
-            return Err(DecodeError::MetaHeaderSize { meta_header_size: head.len() as u16, index_count: count, expected });
+            return Err(DecodeError::MetaHeaderSize {
+                meta_header_size: head.len() as u16,
+                index_count: count,
+                expected,
+            });
         }
         // Check the declared sizes against META_SIZE before slicing anything.
         let mut sizes = Vec::with_capacity(count as usize);

@@ -12,18 +12,35 @@ fn samples() -> Vec<Content> {
     vec![
         Content::Transform(Transform::new(m)),
         Content::Position(Position::new([1.0, -2.0, 3.5], [0.0, 0.6f32 as f64, 0.0, 0.8f32 as f64])),
-        Content::Position(Position { form: PositionForm::PositionOnly, ..Position::new([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0]) }),
+        Content::Position(Position {
+            form: PositionForm::PositionOnly,
+            ..Position::new([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0])
+        }),
         Content::TData(TData::default()),
         Content::TData(TData {
             elements: vec![
                 TDataElement { name: name("Stylus"), tool_type: tool_type::INSTRUMENT_6D, matrix: m },
-                TDataElement { name: name("Reference"), tool_type: tool_type::TRACKER, matrix: Transform::IDENTITY.matrix },
+                TDataElement {
+                    name: name("Reference"),
+                    tool_type: tool_type::TRACKER,
+                    matrix: Transform::IDENTITY.matrix,
+                },
             ],
         }),
         Content::QtData(QtData {
-            elements: vec![QtDataElement { name: name("Needle"), tool_type: 3, position: [4.0, 5.0, 6.0], quaternion: [0.5, 0.5, 0.5, 0.5] }],
+            elements: vec![QtDataElement {
+                name: name("Needle"),
+                tool_type: 3,
+                position: [4.0, 5.0, 6.0],
+                quaternion: [0.5, 0.5, 0.5, 0.5],
+            }],
         }),
-        Content::Status(Status { code: 13, subcode: -42, error_name: ErrorName::new("NotReady").unwrap(), message: "tracker warming up".into() }),
+        Content::Status(Status {
+            code: 13,
+            subcode: -42,
+            error_name: ErrorName::new("NotReady").unwrap(),
+            message: "tracker warming up".into(),
+        }),
         Content::Status(Status::ok()),
         Content::String(StringMessage::text("hello Slicer µ")),
         Content::Sensor(Sensor { status: 0, unit: 0x0001_0000_0000_0000, data: vec![0.1, -3.0, 1e300] }),
@@ -36,7 +53,10 @@ fn samples() -> Vec<Content> {
         Content::Query(Query::StartStatus),
         Content::Query(Query::StopStatus),
         Content::Query(Query::GetTData),
-        Content::Query(Query::StartTData(StartTracking { resolution_ms: 50, coord_name: CoordName::new("CAMERA").unwrap() })),
+        Content::Query(Query::StartTData(StartTracking {
+            resolution_ms: 50,
+            coord_name: CoordName::new("CAMERA").unwrap(),
+        })),
         Content::Query(Query::StopTData),
         Content::Query(Query::RtsTData(0)),
         Content::Query(Query::GetQtData),
@@ -145,7 +165,10 @@ fn oversized_body_is_fatal_before_allocation() {
     // The one-shot path checks the same limit.
     let mut bytes = huge.to_bytes();
     bytes[42..50].copy_from_slice(&(1u64 << 40).to_be_bytes());
-    assert_eq!(Message::from_bytes(&bytes), Err(DecodeError::BodyTooLarge { body_size: 1 << 40, max: DEFAULT_MAX_BODY_SIZE }));
+    assert_eq!(
+        Message::from_bytes(&bytes),
+        Err(DecodeError::BodyTooLarge { body_size: 1 << 40, max: DEFAULT_MAX_BODY_SIZE })
+    );
 }
 
 #[test]
@@ -184,12 +207,30 @@ fn strict_content_sizes() {
         body,
     };
     let err = |f: Frame| Message::decode(&f).unwrap_err();
-    assert_eq!(err(frame("TRANSFORM", 1, vec![0; 52])), DecodeError::ContentSize { type_name: "TRANSFORM", expected: 48, actual: 52 });
-    assert_eq!(err(frame("TDATA", 1, vec![0; 71])), DecodeError::ContentNotMultiple { type_name: "TDATA", element: 70, actual: 71 });
-    assert_eq!(err(frame("QTDATA", 1, vec![0; 49])), DecodeError::ContentNotMultiple { type_name: "QTDATA", element: 50, actual: 49 });
-    assert_eq!(err(frame("GET_TRANS", 1, vec![0])), DecodeError::ContentSize { type_name: "GET_TRANS", expected: 0, actual: 1 });
-    assert_eq!(err(frame("RTS_TDATA", 1, vec![])), DecodeError::ContentSize { type_name: "RTS_TDATA", expected: 1, actual: 0 });
-    assert_eq!(err(frame("STT_TDATA", 1, vec![0; 5])), DecodeError::StartTrackingSize { type_name: "TDATA", actual: 5 });
+    assert_eq!(
+        err(frame("TRANSFORM", 1, vec![0; 52])),
+        DecodeError::ContentSize { type_name: "TRANSFORM", expected: 48, actual: 52 }
+    );
+    assert_eq!(
+        err(frame("TDATA", 1, vec![0; 71])),
+        DecodeError::ContentNotMultiple { type_name: "TDATA", element: 70, actual: 71 }
+    );
+    assert_eq!(
+        err(frame("QTDATA", 1, vec![0; 49])),
+        DecodeError::ContentNotMultiple { type_name: "QTDATA", element: 50, actual: 49 }
+    );
+    assert_eq!(
+        err(frame("GET_TRANS", 1, vec![0])),
+        DecodeError::ContentSize { type_name: "GET_TRANS", expected: 0, actual: 1 }
+    );
+    assert_eq!(
+        err(frame("RTS_TDATA", 1, vec![])),
+        DecodeError::ContentSize { type_name: "RTS_TDATA", expected: 1, actual: 0 }
+    );
+    assert_eq!(
+        err(frame("STT_TDATA", 1, vec![0; 5])),
+        DecodeError::StartTrackingSize { type_name: "TDATA", actual: 5 }
+    );
     assert!(matches!(err(frame("TRANSFORM", 2, vec![0; 11])), DecodeError::Truncated { field: "MSG_ID", .. }));
     // Extended header claims more metadata than the body holds.
     let mut body = vec![0, 12, 0, 2, 0, 0, 1, 0, 0, 0, 0, 0];
@@ -197,17 +238,26 @@ fn strict_content_sizes() {
     assert!(matches!(err(frame("TRANSFORM", 2, body)), DecodeError::SectionsExceedBody { meta_size: 256, .. }));
     // STT_TDATA with RESOL only is accepted.
     let m = Message::decode(&frame("STT_TDATA", 1, vec![0, 0, 0, 20])).unwrap();
-    assert_eq!(m.content, Content::Query(Query::StartTData(StartTracking { resolution_ms: 20, coord_name: CoordName::empty() })));
+    assert_eq!(
+        m.content,
+        Content::Query(Query::StartTData(StartTracking { resolution_ms: 20, coord_name: CoordName::empty() }))
+    );
     // Extension bytes in a longer extended header are skipped.
     let mut body = vec![0, 14, 0, 0, 0, 0, 0, 0, 0, 0, 0, 5, 0xAA, 0xBB];
     body.extend_from_slice(&[0; 48]);
     let m = Message::decode(&frame("TRANSFORM", 2, body)).unwrap();
-    assert_eq!((m.message_id, m.content), (5, Content::Transform(Transform::new([[0.0; 4], [0.0; 4], [0.0; 4], [0.0, 0.0, 0.0, 1.0]]))));
+    assert_eq!(
+        (m.message_id, m.content),
+        (5, Content::Transform(Transform::new([[0.0; 4], [0.0; 4], [0.0; 4], [0.0, 0.0, 0.0, 1.0]])))
+    );
 }
 
 #[test]
 fn encoding_refuses_what_the_wire_cannot_hold() {
-    assert!(matches!(Message::new("VeryLongStylusTipToReferenceName", Content::Query(Query::GetStatus)), Err(EncodeError::NameTooLong { len: 32, max: 20, .. })));
+    assert!(matches!(
+        Message::new("VeryLongStylusTipToReferenceName", Content::Query(Query::GetStatus)),
+        Err(EncodeError::NameTooLong { len: 32, max: 20, .. })
+    ));
     let mut m = Message::new("A", Content::Status(Status::ok())).unwrap();
     m.metadata.push_str("k", "v");
     assert_eq!(m.encode(), Err(EncodeError::NeedsVersion2 { what: "metadata" }));

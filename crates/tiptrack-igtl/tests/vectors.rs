@@ -27,10 +27,18 @@ fn matrix() -> [[f64; 4]; 4] {
 /// 12 float32, column-major: R11 R21 R31 | R12 R22 R32 | R13 R23 R33 | TX TY TZ.
 fn transform_content() -> Vec<u8> {
     let words: [u32; 12] = [
-        0x3F80_0000, 0, 0, // column 1: (1, 0, 0)
-        0, 0, 0x3F80_0000, // column 2: (0, 0, 1)
-        0, 0xBF80_0000, 0, // column 3: (0, -1, 0)
-        0x4128_0000, 0xC1A2_0000, 0x4396_0000, // 10.5, -20.25, 300
+        0x3F80_0000,
+        0,
+        0, // column 1: (1, 0, 0)
+        0,
+        0,
+        0x3F80_0000, // column 2: (0, 0, 1)
+        0,
+        0xBF80_0000,
+        0, // column 3: (0, -1, 0)
+        0x4128_0000,
+        0xC1A2_0000,
+        0x4396_0000, // 10.5, -20.25, 300
     ];
     words.iter().flat_map(|w| w.to_be_bytes()).collect()
 }

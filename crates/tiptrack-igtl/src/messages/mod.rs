@@ -32,7 +32,10 @@ pub enum Content {
     Query(Query),
     /// Any other TYPE, content bytes untouched (for version 2, without extended header and
     /// metadata, which are decoded as usual).
-    Raw { type_name: TypeName, content: Vec<u8> },
+    Raw {
+        type_name: TypeName,
+        content: Vec<u8>,
+    },
 }
 
 impl Content {

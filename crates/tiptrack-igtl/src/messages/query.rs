@@ -1,7 +1,7 @@
 //! Query and control messages: GET_ (request one), STT_ (start streaming), STP_ (stop), RTS_
 //! (reply to a query). Spec: transform.md (GET_TRANS, STT_TRANS, STP_TRANS, RTS_TRANS: TYPE is
-//! char[12], so not "GET_TRANSFORM"), trackingdata.md / qtrackingdata.md (STT_TDATA: RESOL u32 ms,
-//! COORD_NAME char[32]; RTS_: status u8), status.md (GET_STATUS).
+//! `char[12]`, so not "GET_TRANSFORM"), trackingdata.md / qtrackingdata.md (STT_TDATA: RESOL u32 ms,
+//! COORD_NAME `char[32]`; RTS_: status u8), status.md (GET_STATUS).
 
 use crate::error::DecodeError;
 use crate::fixed_str::CoordName;
@@ -118,6 +118,7 @@ fn start(content: &[u8], type_name: &'static str) -> Result<StartTracking, Decod
     }
     let mut r = Reader::new(content);
     let resolution_ms = r.u32("RESOL")?;
-    let coord_name = if r.remaining() == 32 { CoordName::from_wire(&r.array("COORD_NAME")?) } else { CoordName::empty() };
+    let coord_name =
+        if r.remaining() == 32 { CoordName::from_wire(&r.array("COORD_NAME")?) } else { CoordName::empty() };
     Ok(StartTracking { resolution_ms, coord_name })
 }

@@ -1,4 +1,4 @@
-//! SENSOR: LARRAY u8, STATUS u8, UNIT u64 (packed unit, unit.md), DATA float64[LARRAY].
+//! SENSOR: LARRAY u8, STATUS u8, UNIT u64 (packed unit, unit.md), DATA `float64[LARRAY]`.
 //! Spec: sensordata.md. Content = 10 + 8 · LARRAY.
 
 use crate::error::{DecodeError, EncodeError};

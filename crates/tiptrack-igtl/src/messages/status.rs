@@ -1,4 +1,4 @@
-//! STATUS: C u16, SUB_CODE i64, ERROR_NAME char[20], MESSAGE (NUL-terminated, rest of content).
+//! STATUS: C u16, SUB_CODE i64, ERROR_NAME `char[20]`, MESSAGE (NUL-terminated, rest of content).
 //! Spec: status.md. Content = 30 + message length + 1.
 
 use crate::error::{DecodeError, EncodeError};

@@ -1,7 +1,7 @@
 //! TDATA and QTDATA: one element per visible tool. Spec: trackingdata.md, qtrackingdata.md.
-//! TDATA element (70 B): NAME char[20], TYPE u8, reserved u8, MATRIX float32[12] (as TRANSFORM).
-//! QTDATA element (50 B): NAME char[20], TYPE u8, reserved u8, POSITION float32[3],
-//! QUATERNION float32[4] (x, y, z, w).
+//! TDATA element (70 B): NAME `char[20]`, TYPE u8, reserved u8, MATRIX `float32[12]` (as TRANSFORM).
+//! QTDATA element (50 B): NAME `char[20]`, TYPE u8, reserved u8, POSITION `float32[3]`,
+//! QUATERNION `float32[4]` (x, y, z, w).
 
 use super::transform::{put_matrix, read_matrix};
 use crate::error::DecodeError;
@@ -126,15 +126,34 @@ mod tests {
     #[test]
     fn element_sizes() {
         let name = ToolName::new("Stylus").unwrap();
-        let t = TData { elements: vec![TDataElement { name, tool_type: tool_type::INSTRUMENT_6D, matrix: crate::Transform::IDENTITY.matrix }; 2] };
+        let t = TData {
+            elements: vec![
+                TDataElement {
+                    name,
+                    tool_type: tool_type::INSTRUMENT_6D,
+                    matrix: crate::Transform::IDENTITY.matrix
+                };
+                2
+            ],
+        };
         let mut out = Vec::new();
         t.encode(&mut out);
         assert_eq!(out.len(), 140);
         assert_eq!(&out[20..22], &[2, 0]);
         assert_eq!(TData::decode(&out).unwrap(), t);
-        assert!(matches!(TData::decode(&out[..69]), Err(DecodeError::ContentNotMultiple { element: 70, actual: 69, .. })));
+        assert!(matches!(
+            TData::decode(&out[..69]),
+            Err(DecodeError::ContentNotMultiple { element: 70, actual: 69, .. })
+        ));
 
-        let q = QtData { elements: vec![QtDataElement { name, tool_type: 3, position: [1.0, 2.0, 3.0], quaternion: [0.0, 0.0, 0.0, 1.0] }] };
+        let q = QtData {
+            elements: vec![QtDataElement {
+                name,
+                tool_type: 3,
+                position: [1.0, 2.0, 3.0],
+                quaternion: [0.0, 0.0, 0.0, 1.0],
+            }],
+        };
         let mut out = Vec::new();
         q.encode(&mut out);
         assert_eq!(out.len(), 50);

@@ -29,7 +29,11 @@ impl Transform {
 
     pub(crate) fn decode(content: &[u8]) -> Result<Self, DecodeError> {
         if content.len() != TRANSFORM_SIZE {
-            return Err(DecodeError::ContentSize { type_name: "TRANSFORM", expected: TRANSFORM_SIZE, actual: content.len() });
+            return Err(DecodeError::ContentSize {
+                type_name: "TRANSFORM",
+                expected: TRANSFORM_SIZE,
+                actual: content.len(),
+            });
         }
         Ok(Transform { matrix: read_matrix(&mut Reader::new(content))? })
     }
@@ -41,7 +45,8 @@ impl Default for Transform {
     }
 }
 
-const IDENTITY: [[f64; 4]; 4] = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+const IDENTITY: [[f64; 4]; 4] =
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
 
 /// Column-major upper 3×4, shared with TDATA.
 pub(crate) fn put_matrix(out: &mut Vec<u8>, m: &[[f64; 4]; 4]) {
@@ -76,6 +81,9 @@ mod tests {
         let vals: Vec<f32> = out.chunks(4).map(|c| f32::from_be_bytes([c[0], c[1], c[2], c[3]])).collect();
         assert_eq!(vals, [1.0, 2.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 10.0, 0.0, 0.0]);
         assert_eq!(Transform::decode(&out).unwrap().matrix, m);
-        assert!(matches!(Transform::decode(&out[..47]), Err(DecodeError::ContentSize { expected: 48, actual: 47, .. })));
+        assert!(matches!(
+            Transform::decode(&out[..47]),
+            Err(DecodeError::ContentSize { expected: 48, actual: 47, .. })
+        ));
     }
 }

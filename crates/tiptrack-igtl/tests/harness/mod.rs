@@ -34,14 +34,34 @@ pub fn corpus() -> Vec<Vec<u8>> {
     let contents = vec![
         Content::Transform(Transform::IDENTITY),
         Content::Position(Position::new([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0])),
-        Content::Position(Position { form: PositionForm::Quaternion3, ..Position::new([1.0, 2.0, 3.0], [0.5, 0.5, 0.5, 0.5]) }),
-        Content::TData(TData { elements: vec![TDataElement { name: name("Stylus"), tool_type: tool_type::INSTRUMENT_6D, matrix: m }; 2] }),
-        Content::QtData(QtData { elements: vec![QtDataElement { name: name("Ref"), tool_type: 1, position: [1.0; 3], quaternion: [0.0, 0.0, 0.0, 1.0] }] }),
-        Content::Status(Status { code: 1, subcode: 5, error_name: ErrorName::new("E").unwrap(), message: "fine".into() }),
+        Content::Position(Position {
+            form: PositionForm::Quaternion3,
+            ..Position::new([1.0, 2.0, 3.0], [0.5, 0.5, 0.5, 0.5])
+        }),
+        Content::TData(TData {
+            elements: vec![TDataElement { name: name("Stylus"), tool_type: tool_type::INSTRUMENT_6D, matrix: m }; 2],
+        }),
+        Content::QtData(QtData {
+            elements: vec![QtDataElement {
+                name: name("Ref"),
+                tool_type: 1,
+                position: [1.0; 3],
+                quaternion: [0.0, 0.0, 0.0, 1.0],
+            }],
+        }),
+        Content::Status(Status {
+            code: 1,
+            subcode: 5,
+            error_name: ErrorName::new("E").unwrap(),
+            message: "fine".into(),
+        }),
         Content::String(StringMessage::text("hello")),
         Content::Sensor(Sensor { status: 0, unit: 1, data: vec![1.0, 2.0] }),
         Content::Query(Query::GetTransform),
-        Content::Query(Query::StartTData(StartTracking { resolution_ms: 20, coord_name: CoordName::new("CAMERA").unwrap() })),
+        Content::Query(Query::StartTData(StartTracking {
+            resolution_ms: 20,
+            coord_name: CoordName::new("CAMERA").unwrap(),
+        })),
         Content::Query(Query::RtsQtData(0)),
         Content::Raw { type_name: TypeName::new("IMAGE").unwrap(), content: vec![9; 40] },
     ];
@@ -175,7 +195,9 @@ fn check_frame(frame: &Frame, limits: Limits, stats: &mut Stats, input: &[u8]) {
     match Message::decode(frame) {
         Err(DecodeError::CrcMismatch { .. }) => stats.crc_errors += 1,
         // Compared through Debug because decoded floats may be NaN.
-        other => assert_eq!(format!("{other:?}"), format!("{skipped:?}"), "CRC check changed the result for {input:02x?}"),
+        other => {
+            assert_eq!(format!("{other:?}"), format!("{skipped:?}"), "CRC check changed the result for {input:02x?}")
+        }
     }
     match skipped {
         Ok(m) => {
