@@ -124,3 +124,15 @@ fn v2_without_metadata_writes_index_count_zero() {
     assert_eq!(&bytes[118..], &[0, 0]);
     assert_eq!(Message::from_bytes(&bytes).unwrap(), message(2));
 }
+
+const PYIGTL_STRING_V1: &str = "0001535452494e4700000000000054657874000000000000000000000000000000006553f10040000000000000000000001072c6d2b6a1d728aa0003000c68656c6c6f20536c69636572";
+
+#[test]
+fn string_v1_matches_pyigtl() {
+    let mut m = Message::new("Text", Content::String(tiptrack_igtl::StringMessage::text("hello Slicer"))).unwrap();
+    m.timestamp = Timestamp::from_parts(1_700_000_000, 0x4000_0000); // + 0.25 s
+    let bytes = m.encode().unwrap();
+    assert_eq!(bytes, hex(PYIGTL_STRING_V1));
+    assert_eq!(&bytes[58..62], &[0, 3, 0, 12]); // ENCODING 3 (US-ASCII), LENGTH 12
+    assert_eq!(u64::from_be_bytes(bytes[50..58].try_into().unwrap()), crc_bitwise(&bytes[58..]));
+}
