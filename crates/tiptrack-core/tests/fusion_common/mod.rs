@@ -179,3 +179,10 @@ impl Scenario {
         Run { events: evs, ..run }
     }
 }
+
+impl Scenario {
+    /// How many fusion times fall at or after `t0`.
+    pub fn fusion_times_after(&self, t0: Nanos) -> usize {
+        (1..).map(|k| k * self.fusion_period_ns).take_while(|&t| t <= self.duration_ns).filter(|&t| t >= t0).count()
+    }
+}
