@@ -12,6 +12,8 @@ pub enum FilterError {
     CovarianceNotPositiveDefinite,
     #[error("{what} contains a non-finite value {value} at index {index}")]
     NonFinite { what: &'static str, index: usize, value: f64 },
+    #[error("{what} contains a non-finite value {value} at row {row}, column {col}")]
+    NonFiniteEntry { what: &'static str, row: usize, col: usize, value: f64 },
     #[error("{what} is not symmetric: |A - A'| max = {asym:e}")]
     NotSymmetric { what: &'static str, asym: f64 },
     #[error("{what} is not positive definite")]

@@ -41,7 +41,7 @@ fn filter_exception(e: &FilterError, msg: String) -> PyErr {
         FilterError::BadTransitionRates(_) | FilterError::BadModeProbabilities { .. } | FilterError::BadParameter { .. } => {
             ConfigError::new_err(msg)
         }
-        FilterError::NonFinite { .. } | FilterError::NotSymmetric { .. } | FilterError::NotPositiveDefinite { .. } => {
+        FilterError::NonFinite { .. } | FilterError::NonFiniteEntry { .. } | FilterError::NotSymmetric { .. } | FilterError::NotPositiveDefinite { .. } => {
             InvalidInputError::new_err(msg)
         }
     }

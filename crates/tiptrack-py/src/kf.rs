@@ -8,7 +8,7 @@ use crate::models::AnyModel;
 use crate::update::UpdateInfo;
 use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use tiptrack_core::filters::{check_covariance, check_finite, KalmanFilter as Kf};
+use tiptrack_core::filters::{check_covariance, check_finite, check_finite_matrix, KalmanFilter as Kf};
 use tiptrack_core::models::MotionModel;
 use tiptrack_core::{Matrix, Nanos, Vector};
 
@@ -45,62 +45,80 @@ impl<const N: usize> Inner<N> {
             Some(q) => matrix::<N, N>("Q", q)?,
             None => self.q.ok_or_else(|| crate::errors::ConfigError::new_err("predict needs Q"))?,
         };
-        check_finite("F", f.as_slice()).map_err(crate::errors::PyEngineErr::from)?;
-        check_finite("Q", q.as_slice()).map_err(crate::errors::PyEngineErr::from)?;
+        check_finite_matrix("F", &f).map_err(crate::errors::PyEngineErr::from)?;
+        check_finite_matrix("Q", &q).map_err(crate::errors::PyEngineErr::from)?;
         self.kf.predict(&f, &q);
         Ok(())
     }
 
-    fn update_m<const M: usize>(&mut self, z: &[f64], h: &[f64], r: &[f64]) -> EngineResult<UpdateInfo> {
-        let z = Vector::<M>::from_column_slice(z);
-        check_finite("measurement z", z.as_slice())?;
-        let h = fixed_from_rowmajor::<M, N>(h);
-        check_finite("H", h.as_slice())?;
-        let r = fixed_from_rowmajor::<M, M>(r);
-        check_covariance("measurement covariance R", &r)?;
-        let up = self.kf.update(&z, &h, &r)?;
-        Ok(UpdateInfo::from_update(&up))
-    }
-
     fn update(&mut self, z: &[f64], h: Option<&Bound<'_, PyAny>>, r: Option<&Bound<'_, PyAny>>) -> PyResult<UpdateInfo> {
         let m = z.len();
-        let stored = self.meas.clone();
-        let h = match h {
-            Some(h) => {
-                let (rows, cols, d) = dyn_matrix("H", h)?;
-                if rows != m || cols != N {
-                    return Err(dim_err("H", format!("({m}, {N})"), format!("({rows}, {cols})")));
-                }
-                d
-            }
-            None => match &stored {
-                Some(s) if s.m == m => s.h.clone(),
-                Some(s) => return Err(dim_err("z", format!("({},)", s.m), format!("({m},)"))),
-                None => return Err(crate::errors::ConfigError::new_err("update needs H (none stored on the filter)")),
-            },
+        let given_h = h.map(|h| shaped("H", h, m, N)).transpose()?;
+        let given_r = r.map(|r| shaped("R", r, m, m)).transpose()?;
+        let stored = match &self.meas {
+            Some(s) if s.m == m => Some(s),
+            Some(s) if given_h.is_none() || given_r.is_none() => return Err(dim_err("z", format!("({},)", s.m), format!("({m},)"))),
+            _ => None,
         };
-        let r = match r {
-            Some(r) => {
-                let (rows, cols, d) = dyn_matrix("R", r)?;
-                if rows != m || cols != m {
-                    return Err(dim_err("R", format!("({m}, {m})"), format!("({rows}, {cols})")));
-                }
-                d
-            }
-            None => match &stored {
-                Some(s) if s.m == m => s.r.clone(),
-                _ => return Err(crate::errors::ConfigError::new_err("update needs R (none stored on the filter)")),
-            },
+        let h = match (&given_h, stored) {
+            (Some(h), _) => h.as_slice(),
+            (None, Some(s)) => s.h.as_slice(),
+            (None, None) => return Err(crate::errors::ConfigError::new_err("update needs H (none stored on the filter)")),
         };
+        // A stored R was checked when it was stored.
+        let (r, check_r) = match (&given_r, stored) {
+            (Some(r), _) => (r.as_slice(), true),
+            (None, Some(s)) => (s.r.as_slice(), false),
+            (None, None) => return Err(crate::errors::ConfigError::new_err("update needs R (none stored on the filter)")),
+        };
+        let kf = &mut self.kf;
         let res = match m {
-            1 => self.update_m::<1>(z, &h, &r),
-            2 => self.update_m::<2>(z, &h, &r),
-            3 => self.update_m::<3>(z, &h, &r),
-            6 => self.update_m::<6>(z, &h, &r),
+            1 => update_m::<N, 1>(kf, z, h, r, check_r),
+            2 => update_m::<N, 2>(kf, z, h, r, check_r),
+            3 => update_m::<N, 3>(kf, z, h, r, check_r),
+            6 => update_m::<N, 6>(kf, z, h, r, check_r),
             _ => return Err(dim_err("z", "(1|2|3|6,)".into(), format!("({m},)"))),
         };
         res.map_err(PyErr::from)
     }
+}
+
+fn update_m<const N: usize, const M: usize>(kf: &mut Kf<N>, z: &[f64], h: &[f64], r: &[f64], check_r: bool) -> EngineResult<UpdateInfo> {
+    let z = Vector::<M>::from_column_slice(z);
+    check_finite("measurement z", z.as_slice())?;
+    let h = fixed_from_rowmajor::<M, N>(h);
+    check_finite_matrix("H", &h)?;
+    let r = fixed_from_rowmajor::<M, M>(r);
+    if check_r {
+        check_covariance("measurement covariance R", &r)?;
+    }
+    let up = kf.update(&z, &h, &r)?;
+    Ok(UpdateInfo::from_update(&up))
+}
+
+/// A 2-D array of the given shape, row-major.
+fn shaped(what: &str, a: &Bound<'_, PyAny>, rows: usize, cols: usize) -> PyResult<Vec<f64>> {
+    let (r, c, d) = dyn_matrix(what, a)?;
+    if r != rows || c != cols {
+        return Err(dim_err(what, format!("({rows}, {cols})"), format!("({r}, {c})")));
+    }
+    Ok(d)
+}
+
+/// R stored on a filter must be a finite, symmetric, positive-definite m×m matrix.
+fn check_stored_r(m: usize, r: &[f64]) -> PyResult<()> {
+    let rm = nalgebra::DMatrix::from_row_slice(m, m, r);
+    let bad = |msg: &str| crate::errors::InvalidInputError::new_err(format!("measurement covariance R {msg}"));
+    if r.iter().any(|v| !v.is_finite()) {
+        return Err(bad("contains a non-finite value"));
+    }
+    if (&rm - rm.transpose()).abs().max() > 1e-9 * rm.abs().max() {
+        return Err(bad("is not symmetric"));
+    }
+    if nalgebra::Cholesky::new(rm).is_none() {
+        return Err(bad("is not positive definite"));
+    }
+    Ok(())
 }
 
 macro_rules! sizes {
@@ -161,6 +179,7 @@ impl KalmanFilter {
                 if r1 != m || r2 != m {
                     return Err(dim_err("R", format!("({m}, {m})"), format!("({r1}, {r2})")));
                 }
+                check_stored_r(m, &rd)?;
                 Some(StoredMeasurement { m, h: hd, r: rd })
             }
             (None, None) => None,

@@ -126,6 +126,12 @@ impl<const N: usize> Imm<N> {
         let cbar: Vec<f64> = (0..r).map(|j| (0..r).map(|i| p[(i, j)] * self.mu[i]).sum()).collect();
         let mut mixed = Vec::with_capacity(r);
         for j in 0..r {
+            if cbar[j] <= f64::MIN_POSITIVE {
+                // Mode j has no predicted probability (it underflowed): nothing to mix into it,
+                // and μ_{i|j} would be 0/0. Keep its own estimate.
+                mixed.push(Gaussian { x: self.filters[j].x, p: self.filters[j].p });
+                continue;
+            }
             let w: Vec<f64> = (0..r).map(|i| p[(i, j)] * self.mu[i] / cbar[j]).collect();
             mixed.push(moment_match(self.filters.iter().map(|f| (&f.x, &f.p)), &w));
         }
@@ -232,6 +238,19 @@ mod tests {
         let up = f.update(&Vector::<3>::new(8.0, 0.0, 0.0), &h, &r).unwrap();
         assert!(up.mu[1] > 0.9, "{:?}", up.mu);
         assert!((up.mu.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_mode_with_zero_probability_stays_finite() {
+        let mut f = imm();
+        let (h, r) = (Position::matrix::<6>(), Matrix::<3, 3>::identity() * 0.25);
+        f.mu = vec![1.0, 0.0];
+        for _ in 0..5 {
+            f.predict(0);
+            f.update(&Vector::<3>::new(1.0, 0.0, 0.0), &h, &r).unwrap();
+        }
+        assert!(f.estimate().p.iter().all(|v| v.is_finite()));
+        assert!(f.mu.iter().all(|m| m.is_finite()));
     }
 
     #[test]

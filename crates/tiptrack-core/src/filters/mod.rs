@@ -51,7 +51,7 @@ pub(crate) fn innovation_stats<const M: usize>(
 
 /// Checks a covariance the user hands in: finite, symmetric (relative 1e-9), positive definite.
 pub fn check_covariance<const M: usize>(what: &'static str, r: &Matrix<M, M>) -> Result<(), FilterError> {
-    check_finite(what, r.as_slice())?;
+    check_finite_matrix(what, r)?;
     let scale = r.abs().max().max(f64::MIN_POSITIVE);
     let asym = (r - r.transpose()).abs().max();
     if asym > 1e-9 * scale {
@@ -69,6 +69,19 @@ pub fn check_finite(what: &'static str, v: &[f64]) -> Result<(), FilterError> {
         Some(index) => Err(FilterError::NonFinite { what, index, value: v[index] }),
         None => Ok(()),
     }
+}
+
+/// First non-finite entry of a matrix, named by row and column.
+pub fn check_finite_matrix<const R: usize, const C: usize>(what: &'static str, m: &Matrix<R, C>) -> Result<(), FilterError> {
+    for row in 0..R {
+        for col in 0..C {
+            let value = m[(row, col)];
+            if !value.is_finite() {
+                return Err(FilterError::NonFiniteEntry { what, row, col, value });
+            }
+        }
+    }
+    Ok(())
 }
 
 /// (A + A')/2, to remove rounding asymmetry.
