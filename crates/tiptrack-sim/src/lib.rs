@@ -1,0 +1,133 @@
+//! tiptrack-sim: a simulated operating room with ground truth.
+//!
+//! An instrument (rigid shaft, flexible tip, marker body on the handle, EM coils EM0/EM1/EM2,
+//! tip force sensor; the instrument of US 2013/0030286 FIG. 2) moves through a trocar. An
+//! optical tracker, an EM tracker with a distorted field, a tracked ultrasound probe and the
+//! force sensor observe it, each at its own rate, with its own clock and latency. The result is
+//! a [`Recording`]: every message as it would arrive, sorted by arrival, plus the ground truth.
+//!
+//! Everything is a deterministic function of the scenario and the seed:
+//! ```
+//! let scenario = tiptrack_sim::Scenario::builtin("nominal").unwrap();
+//! let a = tiptrack_sim::simulate(&scenario, 7);
+//! let b = tiptrack_sim::simulate(&scenario, 7);
+//! assert_eq!(a, b);
+//! ```
+
+pub mod clock;
+pub mod distortion;
+pub mod error;
+pub mod frame;
+pub mod instrument;
+pub mod motion;
+pub mod recording;
+pub mod rng;
+pub mod scenario;
+pub mod sensors;
+pub mod world;
+
+use std::collections::BTreeMap;
+
+pub use error::{Problem, SimError};
+pub use frame::{Mat4, Pose};
+pub use recording::{Header, Payload, Recording, Sample, Truth};
+pub use scenario::Scenario;
+pub use world::World;
+
+use clock::Tick;
+use recording::{ContactEvent, DeflectionEvent, Events};
+use sensors::{em, force, optical, position, ultrasound};
+
+/// Simulate one run of `scenario` from `seed`. The scenario is assumed valid (as returned by
+/// `Scenario::builtin` / `from_toml_str`); call `Scenario::validate` on one built by hand.
+pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
+    let mut world = World::new(scenario, seed);
+    let s = &scenario.sensors;
+
+    // 1. When every sensor samples (independent of what it sees).
+    let optical_ticks = if s.optical.enabled { optical::ticks(&world, seed) } else { Vec::new() };
+    let em_ticks = if s.em.enabled { em::ticks(&world, seed) } else { Vec::new() };
+    let us_ticks = if world.probe.is_some() { ultrasound::ticks(&world, seed) } else { Vec::new() };
+    let force_ticks = if s.force.enabled { force::ticks(&world, seed) } else { Vec::new() };
+    let position_ticks: Vec<Vec<Tick>> = s.position.iter().map(|p| position::ticks(&world, p, seed)).collect();
+    let truth_times = world.truth_times();
+
+    // 2. The point target is drawn exactly at every instant anyone looks at it.
+    if scenario.motion.model == scenario::MotionModel::Point {
+        let mut times = truth_times.clone();
+        times.extend(position_ticks.iter().flatten().map(|t| t.t_true_ns));
+        world.attach_point(times, seed);
+    }
+
+    // 3. What each sensor reports.
+    let mut samples = Vec::new();
+    samples.extend(optical::measure(&world, &optical_ticks, seed));
+    samples.extend(em::measure(&world, &em_ticks, seed));
+    samples.extend(ultrasound::measure(&world, &us_ticks, seed));
+    samples.extend(force::measure(&world, &force_ticks, seed));
+    for (cfg, ticks) in s.position.iter().zip(&position_ticks) {
+        samples.extend(position::measure(&world, cfg, ticks, seed));
+    }
+    // By arrival; ties keep a fixed device order and then the sensor's own order.
+    samples.sort_by(|a, b| (a.t_arrival_ns, &a.device, a.t_sensor_ns).cmp(&(b.t_arrival_ns, &b.device, b.t_sensor_ns)));
+
+    let truth = truth_times.iter().map(|&t| world.truth(t)).collect();
+    Recording { header: header(&world, seed), samples, truth }
+}
+
+fn header(world: &World, seed: u64) -> Header {
+    let sc = &world.scenario;
+    let mut frames = BTreeMap::new();
+    frames.insert("EmTrackerToReference".to_string(), world.em_tracker_to_reference.to_mat4());
+    frames.insert("OpticalTrackerToReference".to_string(), Pose::identity().to_mat4());
+    if let Some(probe) = &world.probe {
+        frames.insert("ImageToProbe".to_string(), probe.image_to_probe.to_mat4());
+    }
+    let mut events = Events::default();
+    let ns = |s: f64| clock::s_to_ns(s);
+    if let Some(m) = world.instrument() {
+        for (name, pose) in m.geometry.calibrations() {
+            frames.insert(name.to_string(), pose.to_mat4());
+        }
+        events.deflections = m
+            .deflections
+            .iter()
+            .map(|d| DeflectionEvent {
+                start_ns: ns(d.envelope.rise0),
+                end_ns: ns(d.envelope.fall1),
+                angle_deg: d.angle_rad.to_degrees(),
+                plane_deg: d.plane_rad.to_degrees(),
+            })
+            .collect();
+        events.contacts = m
+            .contacts
+            .iter()
+            .map(|c| ContactEvent { start_ns: ns(c.envelope.rise0), end_ns: ns(c.envelope.fall1), force_n: c.force_n })
+            .collect();
+        events.occlusions_ns = world.occlusions.clone();
+        events.metal_ns = sc.distortion.metal.iter().map(|m| [ns(m.appear_s), ns(m.disappear_s)]).collect();
+    }
+    let mut devices = Vec::new();
+    if sc.sensors.optical.enabled && world.instrument().is_some() {
+        devices.extend(optical::devices(world));
+    }
+    if sc.sensors.em.enabled && world.instrument().is_some() {
+        devices.extend(em::devices(world));
+    }
+    if world.probe.is_some() {
+        devices.extend(ultrasound::devices(world));
+    }
+    if sc.sensors.force.enabled && world.instrument().is_some() {
+        devices.extend(force::devices(world));
+    }
+    devices.extend(position::devices(world));
+    Header {
+        format: recording::FORMAT.into(),
+        version: recording::VERSION,
+        scenario: sc.clone(),
+        seed,
+        frames,
+        devices,
+        events,
+    }
+}

@@ -1,0 +1,385 @@
+//! The true motion as a pure function of time, given the seed.
+//!
+//! Instrument: the shaft passes through a trocar (fulcrum). Four degrees of freedom (two pivot
+//! angles, roll, insertion depth) each follow their own sequence of minimum-jerk moves between
+//! random targets, separated by random pauses — the way hands move (Flash & Hogan, 1985). On
+//! top: deflection episodes of the flexible tip and tissue-contact episodes, scripted in the
+//! scenario or drawn from the seed as non-overlapping Poisson processes.
+//!
+//! Point: the linear-Gaussian target of the `async-linear` scenario, a constant-velocity point
+//! driven by continuous white-noise acceleration, sampled exactly at every instant needed.
+
+use nalgebra::{Matrix3, Vector3};
+use tiptrack_core::Nanos;
+
+use crate::frame::{axis_angle, Pose};
+use crate::instrument::{bending_direction, Geometry, InstrumentFrames};
+use crate::rng::Rng;
+use crate::scenario::{Motion, PointMotion, Scenario};
+
+/// Minimum-jerk profile on τ ∈ [0, 1]: zero velocity and acceleration at both ends.
+pub fn min_jerk(tau: f64) -> f64 {
+    let t = tau.clamp(0.0, 1.0);
+    t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+}
+
+/// One minimum-jerk move of a scalar from x0 to x1 over [t0, t1] (seconds).
+#[derive(Debug, Clone, Copy)]
+struct Move {
+    t0: f64,
+    t1: f64,
+    x0: f64,
+    x1: f64,
+}
+
+/// A scalar degree of freedom: hold, move, hold, move, ...
+#[derive(Debug, Clone)]
+pub struct MoveSequence {
+    start: f64,
+    moves: Vec<Move>,
+}
+
+impl MoveSequence {
+    /// Random targets in [lo, hi], move durations in `move_s`, pauses in `pause_s`, covering
+    /// `[0, duration_s]`.
+    pub fn random(rng: &mut Rng, lo: f64, hi: f64, move_s: [f64; 2], pause_s: [f64; 2], duration_s: f64) -> MoveSequence {
+        let start = rng.range(lo, hi);
+        let mut moves = Vec::new();
+        let (mut t, mut x) = (0.0, start);
+        while t <= duration_s {
+            let t0 = t + rng.range(pause_s[0], pause_s[1]);
+            let t1 = t0 + rng.range(move_s[0], move_s[1]);
+            let x1 = rng.range(lo, hi);
+            moves.push(Move { t0, t1, x0: x, x1 });
+            t = t1;
+            x = x1;
+        }
+        MoveSequence { start, moves }
+    }
+
+    pub fn at(&self, t: f64) -> f64 {
+        // The last move that has started by t.
+        let k = self.moves.partition_point(|m| m.t0 <= t);
+        if k == 0 {
+            return self.start;
+        }
+        let m = &self.moves[k - 1];
+        m.x0 + (m.x1 - m.x0) * min_jerk((t - m.t0) / (m.t1 - m.t0))
+    }
+}
+
+/// A smooth window: rises (minimum jerk) over [rise0, rise1], is 1 until fall0, falls by fall1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Envelope {
+    pub rise0: f64,
+    pub rise1: f64,
+    pub fall0: f64,
+    pub fall1: f64,
+}
+
+impl Envelope {
+    pub fn episode(start: f64, ramp: f64, hold: f64) -> Envelope {
+        Envelope { rise0: start, rise1: start + ramp, fall0: start + ramp + hold, fall1: start + 2.0 * ramp + hold }
+    }
+
+    pub fn at(&self, t: f64) -> f64 {
+        if t <= self.rise0 || t >= self.fall1 {
+            0.0
+        } else if t < self.rise1 {
+            min_jerk((t - self.rise0) / (self.rise1 - self.rise0))
+        } else if t <= self.fall0 {
+            1.0
+        } else {
+            1.0 - min_jerk((t - self.fall0) / (self.fall1 - self.fall0))
+        }
+    }
+
+    pub fn overlaps(&self, other: &Envelope) -> bool {
+        self.rise0 < other.fall1 && other.rise0 < self.fall1
+    }
+}
+
+/// A deflection of the flexible tip: angle (rad) in a plane (rad), with its envelope.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Deflection {
+    pub envelope: Envelope,
+    pub angle_rad: f64,
+    pub plane_rad: f64,
+}
+
+/// A tissue contact: axial force (N) with its envelope.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contact {
+    pub envelope: Envelope,
+    pub force_n: f64,
+}
+
+/// Non-overlapping random episodes of a Poisson process with `per_minute` events, avoiding the
+/// scripted ones. `make` turns a start time into an episode's envelope and payload.
+fn random_episodes<T>(
+    rng: &mut Rng,
+    per_minute: f64,
+    duration_s: f64,
+    scripted: &[Envelope],
+    mut make: impl FnMut(&mut Rng, f64) -> (Envelope, T),
+) -> Vec<(Envelope, T)> {
+    let mut out = Vec::new();
+    if per_minute <= 0.0 {
+        return out;
+    }
+    let mean_gap = 60.0 / per_minute;
+    let mut t = rng.exponential(mean_gap);
+    while t < duration_s {
+        let (env, payload) = make(rng, t);
+        if !scripted.iter().any(|s| s.overlaps(&env)) {
+            out.push((env, payload));
+        }
+        t = env.fall1 + rng.exponential(mean_gap);
+    }
+    out
+}
+
+/// A right-handed frame whose z axis is `axis` (the trocar frame).
+pub fn frame_with_z(axis: &Vector3<f64>) -> Matrix3<f64> {
+    let z = axis.normalize();
+    let helper = if z.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let x = (helper - z * helper.dot(&z)).normalize();
+    let y = z.cross(&x);
+    Matrix3::from_columns(&[x, y, z])
+}
+
+/// The instrument's true motion.
+#[derive(Debug, Clone)]
+pub struct InstrumentMotion {
+    pub geometry: Geometry,
+    pub fulcrum: Vector3<f64>,
+    pub trocar: Matrix3<f64>,
+    pivot_a: MoveSequence,
+    pivot_b: MoveSequence,
+    roll: MoveSequence,
+    depth: MoveSequence,
+    pub deflections: Vec<Deflection>,
+    pub contacts: Vec<Contact>,
+    stiffness_n_per_rad: f64,
+    preload_n: f64,
+    preload_lead_s: f64,
+}
+
+/// Everything true about the instrument at one instant.
+#[derive(Debug, Clone, Copy)]
+pub struct InstrumentState {
+    pub frames: InstrumentFrames,
+    pub deflection_rad: f64,
+    pub plane_rad: f64,
+    /// Force on the tip in the tip frame, N.
+    pub force_tip_n: Vector3<f64>,
+}
+
+impl InstrumentMotion {
+    pub fn new(scenario: &Scenario, seed: u64) -> InstrumentMotion {
+        let m: &Motion = &scenario.motion;
+        let run = scenario.duration_s;
+        let pivot = m.pivot_deg.to_radians();
+        let roll = m.roll_deg.to_radians();
+        let seq = |name: &str, lo: f64, hi: f64| MoveSequence::random(&mut Rng::stream(seed, name), lo, hi, m.move_s, m.pause_s, run);
+
+        let scripted_deflections: Vec<Deflection> = m
+            .deflections
+            .iter()
+            .map(|d| Deflection {
+                envelope: Envelope::episode(d.start_s, d.ramp_s, d.hold_s),
+                angle_rad: d.angle_deg.to_radians(),
+                plane_rad: d.plane_deg.to_radians(),
+            })
+            .collect();
+        let taken: Vec<Envelope> = scripted_deflections.iter().map(|d| d.envelope).collect();
+        let rd = &m.random_deflections;
+        let mut deflections = scripted_deflections.clone();
+        deflections.extend(
+            random_episodes(&mut Rng::stream(seed, "motion.deflections"), rd.per_minute, run, &taken, |r, t| {
+                let env = Envelope::episode(t, r.range(rd.ramp_s[0], rd.ramp_s[1]), r.range(rd.hold_s[0], rd.hold_s[1]));
+                let sign = if r.uniform() < 0.5 { -1.0 } else { 1.0 };
+                (env, (sign * r.range(rd.angle_deg[0], rd.angle_deg[1]).to_radians(), r.range(0.0, std::f64::consts::TAU)))
+            })
+            .into_iter()
+            .map(|(envelope, (angle_rad, plane_rad))| Deflection { envelope, angle_rad, plane_rad }),
+        );
+        deflections.sort_by(|a, b| a.envelope.rise0.total_cmp(&b.envelope.rise0));
+
+        let mut contacts: Vec<Contact> =
+            m.contacts.iter().map(|c| Contact { envelope: Envelope::episode(c.start_s, c.ramp_s, c.hold_s), force_n: c.force_n }).collect();
+        let taken: Vec<Envelope> = contacts.iter().map(|c| c.envelope).collect();
+        let rc = &m.random_contacts;
+        contacts.extend(
+            random_episodes(&mut Rng::stream(seed, "motion.contacts"), rc.per_minute, run, &taken, |r, t| {
+                let env = Envelope::episode(t, r.range(rc.ramp_s[0], rc.ramp_s[1]), r.range(rc.hold_s[0], rc.hold_s[1]));
+                (env, r.range(rc.force_n[0], rc.force_n[1]))
+            })
+            .into_iter()
+            .map(|(envelope, force_n)| Contact { envelope, force_n }),
+        );
+
+        InstrumentMotion {
+            geometry: Geometry::new(&scenario.instrument),
+            fulcrum: Vector3::from(m.fulcrum_mm),
+            trocar: frame_with_z(&Vector3::from(m.trocar_axis)),
+            pivot_a: seq("motion.pivot_a", -pivot, pivot),
+            pivot_b: seq("motion.pivot_b", -pivot, pivot),
+            roll: seq("motion.roll", -roll, roll),
+            depth: seq("motion.depth", m.depth_mm[0], m.depth_mm[1]),
+            deflections,
+            contacts,
+            stiffness_n_per_rad: scenario.instrument.bending_stiffness_n_per_rad,
+            preload_n: scenario.instrument.preload_n,
+            preload_lead_s: scenario.instrument.preload_lead_s,
+        }
+    }
+
+    /// Centre of the tip workspace: the tip on the trocar axis at mid depth.
+    pub fn workspace_centre(&self, depth_mm: [f64; 2]) -> Vector3<f64> {
+        let d = 0.5 * (depth_mm[0] + depth_mm[1]) + self.geometry.flexible_length_mm;
+        self.fulcrum + self.trocar * Vector3::new(0.0, 0.0, d)
+    }
+
+    /// ShaftToReference: pivot about the fulcrum, roll about the shaft, insertion along it.
+    pub fn shaft_pose(&self, t: f64) -> Pose {
+        let r = self.trocar
+            * axis_angle(&Vector3::x(), self.pivot_a.at(t))
+            * axis_angle(&Vector3::y(), self.pivot_b.at(t))
+            * axis_angle(&Vector3::z(), self.roll.at(t));
+        let axis = r * Vector3::z();
+        let rigid_end = self.fulcrum + axis * self.depth.at(t);
+        Pose::new(r, rigid_end - axis * self.geometry.rigid_length_mm)
+    }
+
+    /// Deflection angle and plane (rad). Between episodes the plane keeps its last value.
+    pub fn deflection(&self, t: f64) -> (f64, f64) {
+        let k = self.deflections.partition_point(|d| d.envelope.rise0 <= t);
+        if k == 0 {
+            return (0.0, self.deflections.first().map_or(0.0, |d| d.plane_rad));
+        }
+        let d = &self.deflections[k - 1];
+        (d.angle_rad * d.envelope.at(t), d.plane_rad)
+    }
+
+    /// Axial contact force (N): tissue contacts plus the preload that precedes each deflection.
+    pub fn axial_force(&self, t: f64) -> f64 {
+        let contact: f64 = self.contacts.iter().map(|c| c.force_n * c.envelope.at(t)).sum();
+        let preload: f64 = self
+            .deflections
+            .iter()
+            .map(|d| {
+                let e = d.envelope;
+                Envelope { rise0: e.rise0 - self.preload_lead_s, rise1: e.rise0, fall0: e.fall0, fall1: e.fall1 }.at(t)
+            })
+            .fold(0.0, f64::max);
+        contact + self.preload_n * preload
+    }
+
+    pub fn state(&self, t_ns: Nanos) -> InstrumentState {
+        let t = t_ns as f64 * 1e-9;
+        let shaft = self.shaft_pose(t);
+        let (theta, phi) = self.deflection(t);
+        let frames = self.geometry.frames(&shaft, theta, phi);
+        // Force in the tip frame: the tissue pushes back along the tip axis, and pushes the tip
+        // over in its bending plane in proportion to the bend (a linear spring).
+        let bend = axis_angle(&Vector3::new(-phi.sin(), phi.cos(), 0.0), theta);
+        let lateral_tip = bend.transpose() * bending_direction(phi);
+        let force_tip_n = -Vector3::z() * self.axial_force(t) + lateral_tip * (self.stiffness_n_per_rad * theta);
+        InstrumentState { frames, deflection_rad: theta, plane_rad: phi, force_tip_n }
+    }
+}
+
+/// The exactly sampled linear-Gaussian point: state (position, velocity) at a sorted set of times.
+#[derive(Debug, Clone)]
+pub struct PointTrack {
+    times: Vec<Nanos>,
+    states: Vec<(Vector3<f64>, Vector3<f64>)>,
+}
+
+impl PointTrack {
+    /// Sample the CV + white-noise-acceleration process exactly at `times` (any order, repeats
+    /// allowed). Between consecutive instants, per axis,
+    ///   x' = F x + w,  F = [1 dt; 0 1],  Q = q [dt³/3  dt²/2; dt²/2  dt],
+    /// with w drawn through the Cholesky factor of Q (Bar-Shalom, Li & Kirubarajan 2001, §6.2).
+    pub fn new(cfg: &PointMotion, mut times: Vec<Nanos>, rng: &mut Rng) -> PointTrack {
+        times.push(0);
+        times.sort_unstable();
+        times.dedup();
+        let q = cfg.q_mm2_s3;
+        let mut p = Vector3::from(cfg.initial_position_mm);
+        let mut v = Vector3::from(cfg.initial_velocity_mm_s);
+        let mut states = Vec::with_capacity(times.len());
+        let mut last = times[0];
+        for &t in &times {
+            let dt = (t - last) as f64 * 1e-9;
+            if dt > 0.0 {
+                // Cholesky of Q: l11 = √(q dt³/3), l21 = (√3/2)√(q dt), l22 = ½√(q dt).
+                let l11 = (q * dt * dt * dt / 3.0).sqrt();
+                let l21 = 0.5 * 3f64.sqrt() * (q * dt).sqrt();
+                let l22 = 0.5 * (q * dt).sqrt();
+                let z1 = Vector3::new(rng.normal(), rng.normal(), rng.normal());
+                let z2 = Vector3::new(rng.normal(), rng.normal(), rng.normal());
+                p += v * dt + z1 * l11;
+                v += z1 * l21 + z2 * l22;
+            }
+            states.push((p, v));
+            last = t;
+        }
+        PointTrack { times, states }
+    }
+
+    /// Position and velocity at an instant given to `new`.
+    pub fn at(&self, t: Nanos) -> (Vector3<f64>, Vector3<f64>) {
+        match self.times.binary_search(&t) {
+            Ok(k) => self.states[k],
+            Err(_) => panic!("PointTrack asked for t = {t} ns, which was not sampled"),
+        }
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::s_to_ns;
+
+    #[test]
+    fn min_jerk_is_smooth_at_both_ends() {
+        assert_eq!(min_jerk(0.0), 0.0);
+        assert_eq!(min_jerk(1.0), 1.0);
+        assert!((min_jerk(0.5) - 0.5).abs() < 1e-12);
+        let h = 1e-6;
+        assert!((min_jerk(h) - min_jerk(0.0)) / h < 1e-9);
+    }
+
+    #[test]
+    fn envelope_shape() {
+        let e = Envelope::episode(1.0, 0.5, 2.0);
+        assert_eq!(e.at(0.9), 0.0);
+        assert_eq!(e.at(2.0), 1.0);
+        assert_eq!(e.at(4.1), 0.0);
+        assert!((e.at(1.25) - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn tip_speed_is_realistic() {
+        let s = Scenario::builtin("nominal").unwrap();
+        let m = InstrumentMotion::new(&s, 11);
+        let dt = 0.01;
+        let (mut sum, mut peak, mut n) = (0.0f64, 0.0f64, 0);
+        let mut prev = m.state(0).frames.tip.t;
+        for k in 1..(60.0 / dt) as i64 {
+            let p = m.state(s_to_ns(k as f64 * dt)).frames.tip.t;
+            let v = (p - prev).norm() / dt;
+            sum += v;
+            peak = peak.max(v);
+            n += 1;
+            prev = p;
+        }
+        let mean = sum / n as f64;
+        // Table A: mean 1–5 cm/s, peaks 10–30 cm/s (rarely more).
+        assert!((10.0..=50.0).contains(&mean), "mean tip speed {mean} mm/s");
+        assert!((100.0..=450.0).contains(&peak), "peak tip speed {peak} mm/s");
+    }
+}

@@ -1,0 +1,924 @@
+//! Scenarios: the operating room, the instrument, its motion and the sensors, read from TOML.
+//!
+//! Every field has a default; defaults are the recommended simulator parameters of
+//! `shared/notes/sensor-parameters.md`, Table A (cited as "Table A" below). A scenario file
+//! only states what differs. The schema is documented in `SCHEMA.md`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Problem, Problems, SimError};
+
+/// A complete description of one simulated session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub duration_s: f64,
+    /// Rate at which ground truth is written to the recording.
+    pub truth_rate_hz: f64,
+    pub frames: Frames,
+    pub instrument: Instrument,
+    pub motion: Motion,
+    pub point: PointMotion,
+    pub distortion: DistortionConfig,
+    pub sensors: Sensors,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Scenario {
+            name: "custom".into(),
+            description: String::new(),
+            duration_s: 60.0,
+            truth_rate_hz: 100.0,
+            frames: Frames::default(),
+            instrument: Instrument::default(),
+            motion: Motion::default(),
+            point: PointMotion::default(),
+            distortion: DistortionConfig::default(),
+            sensors: Sensors::default(),
+        }
+    }
+}
+
+/// A rigid transform as written in a scenario: translation (mm) and fixed-axis rotation
+/// (degrees, about x then y then z of the target frame: `R = Rz·Ry·Rx`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigidConfig {
+    pub translation_mm: [f64; 3],
+    pub rotation_deg: [f64; 3],
+}
+
+impl Default for RigidConfig {
+    fn default() -> Self {
+        RigidConfig { translation_mm: [0.0; 3], rotation_deg: [0.0; 3] }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Frames {
+    /// Registration of the EM field generator to the optical tracker (= Reference). The default
+    /// puts the field generator about 250 mm from the workspace, under the patient, rotated so
+    /// that the two frames are visibly different.
+    pub em_tracker_to_reference: RigidConfig,
+}
+
+impl Default for Frames {
+    fn default() -> Self {
+        Frames {
+            em_tracker_to_reference: RigidConfig {
+                translation_mm: [30.0, 330.0, -1450.0],
+                rotation_deg: [-90.0, 0.0, 15.0],
+            },
+        }
+    }
+}
+
+/// The instrument of the patent (FIG. 2): a rigid shaft with a flexible distal segment.
+/// Shaft coordinate `s` runs from the handle end (s = 0) to the end of the rigid shaft
+/// (s = rigid_length_mm); the flexible segment continues for flexible_length_mm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Instrument {
+    /// Table A: 330–450 mm working length.
+    pub rigid_length_mm: f64,
+    /// Table A: 20–40 mm flexible segment.
+    pub flexible_length_mm: f64,
+    /// EM0 on the rigid shaft, outside the body (always in the optical view, patent [0029]).
+    pub em0_mm: f64,
+    /// EM1 at the end of the rigid shaft.
+    pub em1_mm: f64,
+    /// EM2 at the flexible tip: arc length back from the tip.
+    pub em2_from_tip_mm: f64,
+    /// Origin of the optical marker body (`Stylus`) in the shaft frame at the handle end.
+    pub marker_offset_mm: [f64; 3],
+    /// Radius of the marker body: sets its orientation noise (position jitter / radius).
+    pub marker_radius_mm: f64,
+    /// Lateral tip force per radian of deflection (tissue pushing the tip over).
+    pub bending_stiffness_n_per_rad: f64,
+    /// Axial contact force that builds up just before a deflection starts (the force sensor sees
+    /// the onset first, patent [0028]).
+    pub preload_n: f64,
+    pub preload_lead_s: f64,
+}
+
+impl Default for Instrument {
+    fn default() -> Self {
+        Instrument {
+            rigid_length_mm: 330.0,
+            flexible_length_mm: 30.0,
+            em0_mm: 120.0,
+            em1_mm: 330.0,
+            em2_from_tip_mm: 0.0,
+            marker_offset_mm: [0.0, 45.0, 20.0],
+            marker_radius_mm: 40.0,
+            bending_stiffness_n_per_rad: 1.0,
+            preload_n: 0.3,
+            preload_lead_s: 0.2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MotionModel {
+    /// The instrument through a trocar: pivoting, insertion, roll, deflection, contact.
+    Instrument,
+    /// A point with constant velocity + continuous white-noise acceleration (linear-Gaussian).
+    Point,
+}
+
+/// Motion of the instrument through the trocar.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Motion {
+    pub model: MotionModel,
+    /// Trocar point (fulcrum) in Reference.
+    pub fulcrum_mm: [f64; 3],
+    /// Direction of the trocar (into the body) in Reference; normalised on use.
+    pub trocar_axis: [f64; 3],
+    /// Range of insertion depth of the end of the rigid shaft past the fulcrum.
+    pub depth_mm: [f64; 2],
+    /// Largest pivot angle from the trocar axis, about each of its two perpendicular axes.
+    pub pivot_deg: f64,
+    /// Largest roll of the shaft about its axis.
+    pub roll_deg: f64,
+    /// Duration range of one minimum-jerk move, and of the pause before it. With the defaults
+    /// the tip moves at 1–5 cm/s on average with peaks near 30 cm/s (Table A, tip speed).
+    pub move_s: [f64; 2],
+    pub pause_s: [f64; 2],
+    pub deflections: Vec<DeflectionEpisode>,
+    pub random_deflections: RandomDeflections,
+    pub contacts: Vec<ContactEpisode>,
+    pub random_contacts: RandomContacts,
+}
+
+impl Default for Motion {
+    fn default() -> Self {
+        Motion {
+            model: MotionModel::Instrument,
+            fulcrum_mm: [0.0, 0.0, -1500.0],
+            trocar_axis: [0.0, 1.0, 0.0],
+            depth_mm: [40.0, 150.0],
+            pivot_deg: 25.0,
+            roll_deg: 30.0,
+            move_s: [0.6, 3.0],
+            pause_s: [0.0, 1.5],
+            deflections: Vec::new(),
+            random_deflections: RandomDeflections::default(),
+            contacts: Vec::new(),
+            random_contacts: RandomContacts::default(),
+        }
+    }
+}
+
+/// One scripted deflection: rises (minimum jerk) over ramp_s, holds, falls over ramp_s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeflectionEpisode {
+    pub start_s: f64,
+    pub ramp_s: f64,
+    pub hold_s: f64,
+    /// Total bend of the flexible segment (tangent turn), Table A: up to ±90°.
+    pub angle_deg: f64,
+    /// Bending plane: angle about the shaft axis from the shaft frame's x axis.
+    pub plane_deg: f64,
+}
+
+impl Default for DeflectionEpisode {
+    fn default() -> Self {
+        DeflectionEpisode { start_s: 0.0, ramp_s: 1.0, hold_s: 3.0, angle_deg: 45.0, plane_deg: 0.0 }
+    }
+}
+
+/// Deflections drawn from the seed (a Poisson process of episodes, never overlapping).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomDeflections {
+    pub per_minute: f64,
+    pub angle_deg: [f64; 2],
+    pub ramp_s: [f64; 2],
+    pub hold_s: [f64; 2],
+}
+
+impl Default for RandomDeflections {
+    fn default() -> Self {
+        RandomDeflections { per_minute: 0.0, angle_deg: [15.0, 90.0], ramp_s: [0.5, 2.0], hold_s: [1.0, 6.0] }
+    }
+}
+
+/// One scripted tissue contact: the axial force rises, holds, falls.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactEpisode {
+    pub start_s: f64,
+    pub ramp_s: f64,
+    pub hold_s: f64,
+    pub force_n: f64,
+}
+
+impl Default for ContactEpisode {
+    fn default() -> Self {
+        ContactEpisode { start_s: 0.0, ramp_s: 0.3, hold_s: 1.0, force_n: 1.0 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomContacts {
+    pub per_minute: f64,
+    pub force_n: [f64; 2],
+    pub ramp_s: [f64; 2],
+    pub hold_s: [f64; 2],
+}
+
+impl Default for RandomContacts {
+    fn default() -> Self {
+        RandomContacts { per_minute: 2.0, force_n: [0.2, 2.0], ramp_s: [0.1, 0.5], hold_s: [0.3, 3.0] }
+    }
+}
+
+/// The linear-Gaussian point target (motion.model = "point"): constant velocity driven by
+/// continuous white-noise acceleration of spectral density q per axis, sampled exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PointMotion {
+    /// Power spectral density of the acceleration, mm²/s³ per axis.
+    pub q_mm2_s3: f64,
+    pub initial_position_mm: [f64; 3],
+    pub initial_velocity_mm_s: [f64; 3],
+}
+
+impl Default for PointMotion {
+    fn default() -> Self {
+        PointMotion { q_mm2_s3: 100.0, initial_position_mm: [0.0, 100.0, -1500.0], initial_velocity_mm_s: [10.0, 0.0, 0.0] }
+    }
+}
+
+/// EM field distortion: a smooth static field of the room plus moving metal objects.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistortionConfig {
+    /// RMS of the static polynomial field over the workspace. Table A: 1–3 mm RMS, up to 5–7 mm
+    /// at the edge (Nakamoto 2008, Feuerstein 2009).
+    pub static_rms_mm: f64,
+    /// Degree of the static polynomial (Table A: 2nd–4th order).
+    pub static_degree: u32,
+    /// Half-size of the workspace cube the RMS refers to (Table A: tip workspace ~15×10×15 cm).
+    pub static_extent_mm: f64,
+    /// Orientation error of a 6-DoF coil per mm of position distortion (phenomenological).
+    pub orientation_deg_per_mm: f64,
+    pub metal: Vec<MetalObject>,
+}
+
+impl Default for DistortionConfig {
+    fn default() -> Self {
+        DistortionConfig {
+            static_rms_mm: 1.0,
+            static_degree: 3,
+            static_extent_mm: 75.0,
+            orientation_deg_per_mm: 0.1,
+            metal: Vec::new(),
+        }
+    }
+}
+
+/// A metal object (instrument, C-arm part) that appears, moves along a path and leaves.
+/// Its distortion is dipole-shaped and falls off as r⁻³ outside a core radius
+/// (Table A: peak 4 mm steel to 11 mm Al disk within about 2 cm; Hummel 2005, Bien 2014).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MetalObject {
+    pub appear_s: f64,
+    pub disappear_s: f64,
+    /// Fade in/out time (Table A: dynamic distorter, slew of seconds).
+    pub fade_s: f64,
+    /// Largest displacement, reached at the object.
+    pub peak_mm: f64,
+    /// Distance at which the displacement has fallen to half the peak.
+    pub core_radius_mm: f64,
+    /// Waypoints `[t_s, dx, dy, dz]`: offset from the workspace centre (fulcrum + trocar axis ·
+    /// mid depth) in Reference axes, mm; minimum-jerk between waypoints, held before/after.
+    pub path: Vec<[f64; 4]>,
+}
+
+impl Default for MetalObject {
+    fn default() -> Self {
+        MetalObject {
+            appear_s: 0.0,
+            disappear_s: 1.0e9,
+            fade_s: 1.0,
+            peak_mm: 8.0,
+            core_radius_mm: 20.0,
+            path: vec![[0.0, 40.0, 0.0, 0.0]],
+        }
+    }
+}
+
+/// A sensor clock relative to the reference clock: `t_sensor = t_ref + offset + drift·t_ref`,
+/// and each timestamp carries jitter (Table A: OT↔EMT offset 0–150 ms, ±1 ms jitter).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClockConfig {
+    pub offset_ms: f64,
+    pub drift_ppm: f64,
+    /// Standard deviation of the timestamp noise.
+    pub jitter_ms: f64,
+}
+
+impl Default for ClockConfig {
+    fn default() -> Self {
+        ClockConfig { offset_ms: 0.0, drift_ppm: 0.0, jitter_ms: 0.5 }
+    }
+}
+
+/// Transport latency from the measurement instant to arrival on the reference clock:
+/// normal(mean, sd) truncated to [min, max].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LatencyConfig {
+    pub mean_ms: f64,
+    pub sd_ms: f64,
+    pub min_ms: f64,
+    pub max_ms: f64,
+}
+
+impl LatencyConfig {
+    pub const fn new(mean_ms: f64, sd_ms: f64, min_ms: f64, max_ms: f64) -> Self {
+        LatencyConfig { mean_ms, sd_ms, min_ms, max_ms }
+    }
+}
+
+impl Default for LatencyConfig {
+    fn default() -> Self {
+        LatencyConfig::new(20.0, 2.0, 10.0, 40.0)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sensors {
+    pub optical: OpticalConfig,
+    pub em: EmConfig,
+    pub ultrasound: UltrasoundConfig,
+    pub force: ForceConfig,
+    /// Generic position sensors measuring the tip in Reference (the async-linear case).
+    pub position: Vec<PositionConfig>,
+}
+
+impl Default for Sensors {
+    fn default() -> Self {
+        Sensors {
+            optical: OpticalConfig::default(),
+            em: EmConfig::default(),
+            ultrasound: UltrasoundConfig::default(),
+            force: ForceConfig::default(),
+            position: Vec::new(),
+        }
+    }
+}
+
+/// An interval of the run, e.g. an occlusion.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Interval {
+    pub start_s: f64,
+    pub duration_s: f64,
+}
+
+impl Default for Interval {
+    fn default() -> Self {
+        Interval { start_s: 0.0, duration_s: 1.0 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomOcclusions {
+    pub per_minute: f64,
+    /// Durations are log-uniform in [min_s, max_s] (Table A: bursts of 0.1–2 s).
+    pub min_s: f64,
+    pub max_s: f64,
+}
+
+impl Default for RandomOcclusions {
+    fn default() -> Self {
+        RandomOcclusions { per_minute: 2.0, min_s: 0.1, max_s: 2.0 }
+    }
+}
+
+/// Optical tracker (NDI Polaris/Vega class) seeing the marker body on the handle and, when
+/// ultrasound is enabled, the probe.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OpticalConfig {
+    pub enabled: bool,
+    /// Table A: 60 Hz (Spectra/Vega ST).
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    /// Table A: 14 ± 2 ms (Vega 2021).
+    pub latency: LatencyConfig,
+    /// Marker-body position jitter, 1σ per axis. Table A: 0.05–0.1 mm.
+    pub noise_mm: f64,
+    /// Spatially smooth systematic error, RMS. Table A: 0.12–0.25 mm.
+    pub systematic_rms_mm: f64,
+    pub occlusions: Vec<Interval>,
+    pub random_occlusions: RandomOcclusions,
+}
+
+impl Default for OpticalConfig {
+    fn default() -> Self {
+        OpticalConfig {
+            enabled: true,
+            rate_hz: 60.0,
+            clock: ClockConfig::default(),
+            latency: LatencyConfig::new(14.0, 2.0, 8.0, 30.0),
+            noise_mm: 0.07,
+            systematic_rms_mm: 0.15,
+            occlusions: Vec::new(),
+            random_occlusions: RandomOcclusions::default(),
+        }
+    }
+}
+
+/// EM tracker (NDI Aurora class) with the three coils EM0, EM1, EM2.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmConfig {
+    pub enabled: bool,
+    /// Table A: 40 Hz (up to 4 sensors).
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    /// Table A: 20–40 ms.
+    pub latency: LatencyConfig,
+    /// Position noise 1σ per axis close to the field generator. Table A: 0.14–0.3 mm,
+    /// growing with distance from the FG (Hummel 2005).
+    pub noise_mm: f64,
+    /// Distance from the FG at which the noise has doubled: σ(r) = noise_mm·(1 + (r/r_n)²).
+    pub noise_doubling_mm: f64,
+    /// Orientation noise, 1σ. Table A / NDI: 6-DoF 0.30°, 5-DoF 0.20°.
+    pub orientation_noise_6dof_deg: f64,
+    pub orientation_noise_5dof_deg: f64,
+    /// Degrees of freedom of each coil (5 or 6). A 5-DoF coil's roll is reported as the
+    /// smallest rotation from z onto its axis.
+    pub em0_dof: u8,
+    pub em1_dof: u8,
+    pub em2_dof: u8,
+}
+
+impl Default for EmConfig {
+    fn default() -> Self {
+        EmConfig {
+            enabled: true,
+            rate_hz: 40.0,
+            clock: ClockConfig { offset_ms: 30.0, drift_ppm: 20.0, jitter_ms: 0.5 },
+            latency: LatencyConfig::new(30.0, 5.0, 15.0, 60.0),
+            noise_mm: 0.15,
+            noise_doubling_mm: 400.0,
+            orientation_noise_6dof_deg: 0.3,
+            orientation_noise_5dof_deg: 0.2,
+            em0_dof: 6,
+            em1_dof: 6,
+            em2_dof: 5,
+        }
+    }
+}
+
+/// Tracked ultrasound: the probe is tracked optically; the tip is detected in the image only
+/// while it lies inside the beam slab.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UltrasoundConfig {
+    pub enabled: bool,
+    /// Table A: 20–30 fps.
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    /// Table A: video lag 80–150 ms (Mercier 82 ms, Polaris–Clarius 104 ms).
+    pub latency: LatencyConfig,
+    pub image_width_mm: f64,
+    pub image_depth_mm: f64,
+    /// Full thickness of the beam slab (elevation): detections happen only within ±half of it.
+    pub slab_thickness_mm: f64,
+    /// Tip detection error in the image plane, 1σ per axis. Table A: 0.5–2 mm.
+    pub in_plane_noise_mm: f64,
+    pub detection_probability: f64,
+    /// The sonographer keeps the image centred on where the tip was this long ago.
+    pub follow_lag_s: f64,
+    /// false: the probe stays still, imaging the workspace centre.
+    pub follow: bool,
+    /// The image-to-probe calibration (known to the estimator, written to the header).
+    pub image_to_probe: RigidConfig,
+}
+
+impl Default for UltrasoundConfig {
+    fn default() -> Self {
+        UltrasoundConfig {
+            enabled: false,
+            rate_hz: 25.0,
+            clock: ClockConfig { offset_ms: -20.0, drift_ppm: 0.0, jitter_ms: 1.0 },
+            latency: LatencyConfig::new(105.0, 15.0, 80.0, 150.0),
+            image_width_mm: 50.0,
+            image_depth_mm: 80.0,
+            slab_thickness_mm: 4.0,
+            in_plane_noise_mm: 0.8,
+            detection_probability: 0.9,
+            follow_lag_s: 0.4,
+            follow: true,
+            image_to_probe: RigidConfig { translation_mm: [-25.0, 0.0, 0.0], rotation_deg: [0.0; 3] },
+        }
+    }
+}
+
+/// Force sensor at the tip (patent claim 14), reporting the force in the tip frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForceConfig {
+    pub enabled: bool,
+    /// Issue 4: ≥ 100 Hz.
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    pub latency: LatencyConfig,
+    pub noise_n: f64,
+    /// Force magnitude above which the truth says "in contact".
+    pub contact_threshold_n: f64,
+}
+
+impl Default for ForceConfig {
+    fn default() -> Self {
+        ForceConfig {
+            enabled: true,
+            rate_hz: 100.0,
+            clock: ClockConfig { offset_ms: -10.0, drift_ppm: 0.0, jitter_ms: 0.2 },
+            latency: LatencyConfig::new(5.0, 1.0, 2.0, 12.0),
+            noise_n: 0.02,
+            contact_threshold_n: 0.05,
+        }
+    }
+}
+
+/// A generic sensor measuring the tip position in Reference with isotropic Gaussian noise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PositionConfig {
+    /// Device name in the recording.
+    pub name: String,
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    pub latency: LatencyConfig,
+    pub noise_mm: f64,
+}
+
+impl Default for PositionConfig {
+    fn default() -> Self {
+        PositionConfig {
+            name: "Position".into(),
+            rate_hz: 60.0,
+            clock: ClockConfig::default(),
+            latency: LatencyConfig::default(),
+            noise_mm: 0.5,
+        }
+    }
+}
+
+const BUILTIN: &[(&str, &str)] = &[
+    ("nominal", include_str!("../scenarios/nominal.toml")),
+    ("async-linear", include_str!("../scenarios/async-linear.toml")),
+    ("distortion", include_str!("../scenarios/distortion.toml")),
+    ("occlusion", include_str!("../scenarios/occlusion.toml")),
+    ("deflection", include_str!("../scenarios/deflection.toml")),
+    ("ultrasound", include_str!("../scenarios/ultrasound.toml")),
+    ("or-hard", include_str!("../scenarios/or-hard.toml")),
+];
+
+const NAMES: &[&str] = &["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard"];
+
+impl Scenario {
+    /// Names of the built-in scenarios.
+    pub fn names() -> &'static [&'static str] {
+        NAMES
+    }
+
+    /// A built-in scenario by name.
+    pub fn builtin(name: &str) -> Result<Scenario, SimError> {
+        let text = BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).ok_or_else(|| SimError::UnknownScenario {
+            name: name.into(),
+            known: NAMES.join(", "),
+        })?;
+        Scenario::from_toml_str(text)
+    }
+
+    /// Parse and validate a scenario. Unknown keys and impossible values are errors that name the key.
+    pub fn from_toml_str(text: &str) -> Result<Scenario, SimError> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| SimError::Toml(e.to_string()))?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// The scenario as TOML (every field, defaults resolved).
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string(self).expect("a scenario always serialises")
+    }
+
+    /// Check that the scenario is physically possible; every problem is named by its key.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let mut c = Checker::default();
+        let run = self.duration_s;
+        c.positive("duration_s", run);
+        c.positive("truth_rate_hz", self.truth_rate_hz);
+        c.finite3("frames.em_tracker_to_reference.translation_mm", &self.frames.em_tracker_to_reference.translation_mm);
+        c.finite3("frames.em_tracker_to_reference.rotation_deg", &self.frames.em_tracker_to_reference.rotation_deg);
+
+        let point_mode = self.motion.model == MotionModel::Point;
+        if point_mode {
+            c.non_negative("point.q_mm2_s3", self.point.q_mm2_s3);
+            for (key, on) in [
+                ("sensors.optical.enabled", self.sensors.optical.enabled),
+                ("sensors.em.enabled", self.sensors.em.enabled),
+                ("sensors.ultrasound.enabled", self.sensors.ultrasound.enabled),
+                ("sensors.force.enabled", self.sensors.force.enabled),
+            ] {
+                c.require(!on, key, "true", "motion.model = \"point\" has no instrument to observe; set it to false");
+            }
+        } else {
+            self.check_instrument(&mut c);
+            self.check_motion(&mut c);
+        }
+        self.check_distortion(&mut c);
+        self.check_sensors(&mut c);
+        c.finish()
+    }
+
+    fn check_instrument(&self, c: &mut Checker) {
+        let i = &self.instrument;
+        c.positive("instrument.rigid_length_mm", i.rigid_length_mm);
+        c.positive("instrument.flexible_length_mm", i.flexible_length_mm);
+        if i.flexible_length_mm >= i.rigid_length_mm {
+            c.push(
+                "instrument.flexible_length_mm",
+                i.flexible_length_mm,
+                format!("flexible segment longer than the rigid shaft (instrument.rigid_length_mm = {})", i.rigid_length_mm),
+            );
+        }
+        c.non_negative("instrument.em0_mm", i.em0_mm);
+        if i.em1_mm > i.rigid_length_mm {
+            c.push("instrument.em1_mm", i.em1_mm, format!("EM1 beyond the rigid shaft (instrument.rigid_length_mm = {})", i.rigid_length_mm));
+        }
+        if i.em0_mm >= i.em1_mm {
+            c.push("instrument.em0_mm", i.em0_mm, format!("EM0 must lie before EM1 on the shaft (instrument.em1_mm = {})", i.em1_mm));
+        }
+        c.non_negative("instrument.em2_from_tip_mm", i.em2_from_tip_mm);
+        if i.em2_from_tip_mm > i.flexible_length_mm {
+            c.push(
+                "instrument.em2_from_tip_mm",
+                i.em2_from_tip_mm,
+                format!("EM2 must lie on the flexible segment (instrument.flexible_length_mm = {})", i.flexible_length_mm),
+            );
+        }
+        c.finite3("instrument.marker_offset_mm", &i.marker_offset_mm);
+        c.positive("instrument.marker_radius_mm", i.marker_radius_mm);
+        c.non_negative("instrument.bending_stiffness_n_per_rad", i.bending_stiffness_n_per_rad);
+        c.non_negative("instrument.preload_n", i.preload_n);
+        c.non_negative("instrument.preload_lead_s", i.preload_lead_s);
+    }
+
+    fn check_motion(&self, c: &mut Checker) {
+        let m = &self.motion;
+        let i = &self.instrument;
+        c.finite3("motion.fulcrum_mm", &m.fulcrum_mm);
+        let axis_norm = m.trocar_axis.iter().map(|v| v * v).sum::<f64>().sqrt();
+        c.require(axis_norm > 1e-9 && axis_norm.is_finite(), "motion.trocar_axis", fmt3(&m.trocar_axis), "must be a non-zero direction");
+        c.range2("motion.depth_mm", m.depth_mm, 0.0);
+        if m.depth_mm[1] >= i.rigid_length_mm {
+            c.push("motion.depth_mm", fmt2(&m.depth_mm), format!("deeper than the rigid shaft (instrument.rigid_length_mm = {})", i.rigid_length_mm));
+        }
+        // EM0 must stay outside the trocar: it is the coil the optical tracker always sees.
+        let em0_outside = i.rigid_length_mm - m.depth_mm[1];
+        if i.em0_mm >= em0_outside && i.em0_mm < i.em1_mm {
+            c.push(
+                "instrument.em0_mm",
+                i.em0_mm,
+                format!("EM0 enters the body at the deepest insertion (must be < rigid_length_mm - motion.depth_mm[1] = {em0_outside})"),
+            );
+        }
+        c.in_range("motion.pivot_deg", m.pivot_deg, 0.0, 80.0);
+        c.in_range("motion.roll_deg", m.roll_deg, 0.0, 180.0);
+        c.range2("motion.move_s", m.move_s, 1e-3);
+        c.range2("motion.pause_s", m.pause_s, 0.0);
+        for (k, d) in m.deflections.iter().enumerate() {
+            let key = format!("motion.deflections[{k}]");
+            c.non_negative(&format!("{key}.start_s"), d.start_s);
+            c.positive(&format!("{key}.ramp_s"), d.ramp_s);
+            c.non_negative(&format!("{key}.hold_s"), d.hold_s);
+            c.in_range(&format!("{key}.angle_deg"), d.angle_deg, -180.0, 180.0);
+            c.finite(&format!("{key}.plane_deg"), d.plane_deg);
+        }
+        let rd = &m.random_deflections;
+        c.non_negative("motion.random_deflections.per_minute", rd.per_minute);
+        c.range2("motion.random_deflections.angle_deg", rd.angle_deg, 0.0);
+        if rd.angle_deg[1] > 180.0 {
+            c.push("motion.random_deflections.angle_deg", fmt2(&rd.angle_deg), "deflection > 180° is impossible for a bending segment".into());
+        }
+        c.range2("motion.random_deflections.ramp_s", rd.ramp_s, 1e-3);
+        c.range2("motion.random_deflections.hold_s", rd.hold_s, 0.0);
+        for (k, e) in m.contacts.iter().enumerate() {
+            let key = format!("motion.contacts[{k}]");
+            c.non_negative(&format!("{key}.start_s"), e.start_s);
+            c.positive(&format!("{key}.ramp_s"), e.ramp_s);
+            c.non_negative(&format!("{key}.hold_s"), e.hold_s);
+            c.non_negative(&format!("{key}.force_n"), e.force_n);
+        }
+        let rc = &m.random_contacts;
+        c.non_negative("motion.random_contacts.per_minute", rc.per_minute);
+        c.range2("motion.random_contacts.force_n", rc.force_n, 0.0);
+        c.range2("motion.random_contacts.ramp_s", rc.ramp_s, 1e-3);
+        c.range2("motion.random_contacts.hold_s", rc.hold_s, 0.0);
+    }
+
+    fn check_distortion(&self, c: &mut Checker) {
+        let d = &self.distortion;
+        c.non_negative("distortion.static_rms_mm", d.static_rms_mm);
+        if !(1..=4).contains(&d.static_degree) {
+            c.push("distortion.static_degree", d.static_degree, "must be 1, 2, 3 or 4".into());
+        }
+        c.positive("distortion.static_extent_mm", d.static_extent_mm);
+        c.non_negative("distortion.orientation_deg_per_mm", d.orientation_deg_per_mm);
+        for (k, m) in d.metal.iter().enumerate() {
+            let key = format!("distortion.metal[{k}]");
+            c.non_negative(&format!("{key}.appear_s"), m.appear_s);
+            if m.disappear_s <= m.appear_s {
+                c.push(&format!("{key}.disappear_s"), m.disappear_s, format!("must be after appear_s = {}", m.appear_s));
+            }
+            c.non_negative(&format!("{key}.fade_s"), m.fade_s);
+            c.non_negative(&format!("{key}.peak_mm"), m.peak_mm);
+            c.positive(&format!("{key}.core_radius_mm"), m.core_radius_mm);
+            if m.path.is_empty() {
+                c.push(&format!("{key}.path"), "[]", "needs at least one waypoint [t_s, dx, dy, dz]".into());
+            }
+            for (w, p) in m.path.iter().enumerate() {
+                if p.iter().any(|v| !v.is_finite()) {
+                    c.push(&format!("{key}.path[{w}]"), format!("{p:?}"), "must be finite".into());
+                }
+                if w > 0 && p[0] < m.path[w - 1][0] {
+                    c.push(&format!("{key}.path[{w}]"), format!("{p:?}"), "waypoint times must not decrease".into());
+                }
+            }
+        }
+    }
+
+    fn check_sensors(&self, c: &mut Checker) {
+        let s = &self.sensors;
+        let run = self.duration_s;
+        if s.optical.enabled {
+            let o = &s.optical;
+            c.positive("sensors.optical.rate_hz", o.rate_hz);
+            c.clock("sensors.optical.clock", &o.clock);
+            c.latency("sensors.optical.latency", &o.latency, run);
+            c.non_negative("sensors.optical.noise_mm", o.noise_mm);
+            c.non_negative("sensors.optical.systematic_rms_mm", o.systematic_rms_mm);
+            for (k, iv) in o.occlusions.iter().enumerate() {
+                c.non_negative(&format!("sensors.optical.occlusions[{k}].start_s"), iv.start_s);
+                c.positive(&format!("sensors.optical.occlusions[{k}].duration_s"), iv.duration_s);
+            }
+            let r = &o.random_occlusions;
+            c.non_negative("sensors.optical.random_occlusions.per_minute", r.per_minute);
+            c.positive("sensors.optical.random_occlusions.min_s", r.min_s);
+            if r.max_s < r.min_s {
+                c.push("sensors.optical.random_occlusions.max_s", r.max_s, format!("must be ≥ min_s = {}", r.min_s));
+            }
+        }
+        if s.em.enabled {
+            let e = &s.em;
+            c.positive("sensors.em.rate_hz", e.rate_hz);
+            c.clock("sensors.em.clock", &e.clock);
+            c.latency("sensors.em.latency", &e.latency, run);
+            c.non_negative("sensors.em.noise_mm", e.noise_mm);
+            c.positive("sensors.em.noise_doubling_mm", e.noise_doubling_mm);
+            c.non_negative("sensors.em.orientation_noise_6dof_deg", e.orientation_noise_6dof_deg);
+            c.non_negative("sensors.em.orientation_noise_5dof_deg", e.orientation_noise_5dof_deg);
+            for (key, dof) in [("sensors.em.em0_dof", e.em0_dof), ("sensors.em.em1_dof", e.em1_dof), ("sensors.em.em2_dof", e.em2_dof)] {
+                c.require(dof == 5 || dof == 6, key, dof, "must be 5 or 6");
+            }
+        }
+        if s.ultrasound.enabled {
+            let u = &s.ultrasound;
+            c.positive("sensors.ultrasound.rate_hz", u.rate_hz);
+            c.clock("sensors.ultrasound.clock", &u.clock);
+            c.latency("sensors.ultrasound.latency", &u.latency, run);
+            c.positive("sensors.ultrasound.image_width_mm", u.image_width_mm);
+            c.positive("sensors.ultrasound.image_depth_mm", u.image_depth_mm);
+            c.positive("sensors.ultrasound.slab_thickness_mm", u.slab_thickness_mm);
+            c.non_negative("sensors.ultrasound.in_plane_noise_mm", u.in_plane_noise_mm);
+            c.in_range("sensors.ultrasound.detection_probability", u.detection_probability, 0.0, 1.0);
+            c.non_negative("sensors.ultrasound.follow_lag_s", u.follow_lag_s);
+            c.finite3("sensors.ultrasound.image_to_probe.translation_mm", &u.image_to_probe.translation_mm);
+            c.finite3("sensors.ultrasound.image_to_probe.rotation_deg", &u.image_to_probe.rotation_deg);
+            c.require(s.optical.enabled, "sensors.optical.enabled", "false", "tracked ultrasound needs the optical tracker for the probe pose");
+        }
+        if s.force.enabled {
+            let f = &s.force;
+            c.positive("sensors.force.rate_hz", f.rate_hz);
+            c.clock("sensors.force.clock", &f.clock);
+            c.latency("sensors.force.latency", &f.latency, run);
+            c.non_negative("sensors.force.noise_n", f.noise_n);
+            c.non_negative("sensors.force.contact_threshold_n", f.contact_threshold_n);
+        }
+        for (k, p) in s.position.iter().enumerate() {
+            let key = format!("sensors.position[{k}]");
+            c.require(!p.name.is_empty(), &format!("{key}.name"), "\"\"", "must not be empty");
+            if s.position[..k].iter().any(|q| q.name == p.name) {
+                c.push(&format!("{key}.name"), format!("{:?}", p.name), "duplicate device name".into());
+            }
+            c.positive(&format!("{key}.rate_hz"), p.rate_hz);
+            c.clock(&format!("{key}.clock"), &p.clock);
+            c.latency(&format!("{key}.latency"), &p.latency, run);
+            c.non_negative(&format!("{key}.noise_mm"), p.noise_mm);
+        }
+    }
+}
+
+fn fmt2(v: &[f64; 2]) -> String {
+    format!("[{}, {}]", v[0], v[1])
+}
+
+fn fmt3(v: &[f64; 3]) -> String {
+    format!("[{}, {}, {}]", v[0], v[1], v[2])
+}
+
+/// Collects the problems of a scenario.
+#[derive(Default)]
+struct Checker {
+    problems: Vec<Problem>,
+}
+
+impl Checker {
+    fn push(&mut self, key: &str, value: impl std::fmt::Display, problem: String) {
+        self.problems.push(Problem { key: key.into(), value: value.to_string(), problem });
+    }
+
+    fn require(&mut self, ok: bool, key: &str, value: impl std::fmt::Display, problem: &str) {
+        if !ok {
+            self.push(key, value, problem.into());
+        }
+    }
+
+    fn finite(&mut self, key: &str, v: f64) {
+        self.require(v.is_finite(), key, v, "must be finite");
+    }
+
+    fn finite3(&mut self, key: &str, v: &[f64; 3]) {
+        self.require(v.iter().all(|x| x.is_finite()), key, fmt3(v), "must be finite");
+    }
+
+    fn positive(&mut self, key: &str, v: f64) {
+        self.require(v > 0.0 && v.is_finite(), key, v, "must be > 0");
+    }
+
+    fn non_negative(&mut self, key: &str, v: f64) {
+        self.require(v >= 0.0 && v.is_finite(), key, v, "must be ≥ 0");
+    }
+
+    fn in_range(&mut self, key: &str, v: f64, lo: f64, hi: f64) {
+        self.require(v >= lo && v <= hi, key, v, &format!("must be in [{lo}, {hi}]"));
+    }
+
+    /// A `[lo, hi]` range with `min ≤ lo ≤ hi`.
+    fn range2(&mut self, key: &str, v: [f64; 2], min: f64) {
+        let ok = v[0].is_finite() && v[1].is_finite() && v[0] >= min && v[1] >= v[0];
+        self.require(ok, key, fmt2(&v), &format!("must be [lo, hi] with {min} ≤ lo ≤ hi"));
+    }
+
+    fn clock(&mut self, key: &str, clock: &ClockConfig) {
+        self.finite(&format!("{key}.offset_ms"), clock.offset_ms);
+        // Beyond 1000 ppm a clock is broken, not drifting.
+        self.in_range(&format!("{key}.drift_ppm"), clock.drift_ppm, -1000.0, 1000.0);
+        self.non_negative(&format!("{key}.jitter_ms"), clock.jitter_ms);
+    }
+
+    fn latency(&mut self, key: &str, l: &LatencyConfig, run_s: f64) {
+        self.non_negative(&format!("{key}.mean_ms"), l.mean_ms);
+        self.non_negative(&format!("{key}.sd_ms"), l.sd_ms);
+        self.non_negative(&format!("{key}.min_ms"), l.min_ms);
+        if l.max_ms < l.min_ms {
+            self.push(&format!("{key}.max_ms"), l.max_ms, format!("must be ≥ min_ms = {}", l.min_ms));
+        }
+        if !(l.mean_ms >= l.min_ms && l.mean_ms <= l.max_ms) {
+            self.push(&format!("{key}.mean_ms"), l.mean_ms, format!("must lie in [min_ms, max_ms] = [{}, {}]", l.min_ms, l.max_ms));
+        }
+        for (field, v) in [("mean_ms", l.mean_ms), ("max_ms", l.max_ms)] {
+            if v * 1e-3 >= run_s {
+                self.push(&format!("{key}.{field}"), v, format!("latency longer than the run (duration_s = {run_s})"));
+            }
+        }
+    }
+
+    fn finish(self) -> Result<(), SimError> {
+        if self.problems.is_empty() {
+            Ok(())
+        } else {
+            Err(SimError::Invalid(Problems(self.problems)))
+        }
+    }
+}

@@ -1,0 +1,38 @@
+//! The sensors: each turns the true world at its sampling instants into the messages it would
+//! send. Every sensor has its own schedule (rate, clock, latency; see `clock.rs`) and its own
+//! random streams.
+
+pub mod em;
+pub mod force;
+pub mod optical;
+pub mod position;
+pub mod ultrasound;
+
+use nalgebra::Vector3;
+
+use crate::clock::Tick;
+use crate::frame::{rotation_vector, Pose};
+use crate::recording::{Payload, Sample};
+use crate::rng::Rng;
+
+/// A pose with isotropic position noise (mm, 1σ per axis) and a small random rotation
+/// (rad, 1σ per axis of the rotation vector), applied in the target frame.
+pub fn perturb_pose(pose: &Pose, sigma_mm: f64, sigma_rad: f64, rng: &mut Rng) -> Pose {
+    let dr = rotation_vector(&rng.normal3(sigma_rad));
+    Pose::new(dr * pose.r, pose.t + rng.normal3(sigma_mm))
+}
+
+pub fn sample(device: &str, sensor: &str, tick: &Tick, payload: Payload) -> Sample {
+    Sample {
+        device: device.to_string(),
+        sensor: sensor.to_string(),
+        t_sensor_ns: tick.t_sensor_ns,
+        t_arrival_ns: tick.t_arrival_ns,
+        t_true_ns: tick.t_true_ns,
+        payload,
+    }
+}
+
+pub fn add(a: [f64; 3], v: &Vector3<f64>) -> [f64; 3] {
+    [a[0] + v.x, a[1] + v.y, a[2] + v.z]
+}

@@ -1,0 +1,105 @@
+//! Tracked ultrasound: a probe, tracked by the optical tracker, images a plane; the tip is
+//! detected in the image only while it lies inside the beam slab (|elevation| ≤ thickness/2)
+//! and within the field of view.
+//!
+//! `Image` frame: x lateral, y depth (away from the transducer), z elevation (across the beam),
+//! mm; the image spans x ∈ [0, width], y ∈ [0, depth]. The image plane contains the trocar axis
+//! (an in-plane approach), looking across it. A sonographer keeps the image centred on where the
+//! tip was `follow_lag_s` ago, so the tip is in the slab while it moves slowly and leaves it when
+//! it moves fast across the plane. The detection error is thin in-plane (Table A: 0.5–2 mm) and
+//! thick across the beam: the elevation is not measured at all, the tip is anywhere in the slab.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::clock::{s_to_ns, schedule, Tick};
+use crate::frame::Pose;
+use crate::motion::InstrumentMotion;
+use crate::recording::{Device, Payload, Sample};
+use crate::rng::Rng;
+use crate::scenario::UltrasoundConfig;
+use crate::sensors::sample;
+use crate::world::World;
+
+pub const SENSOR: &str = "ultrasound";
+pub const DEVICE: &str = "TipInImage";
+
+#[derive(Debug, Clone)]
+pub struct Probe {
+    /// Orientation of the Image frame in Reference.
+    image_axes: Matrix3<f64>,
+    /// Image point kept on the followed target: the centre of the image.
+    image_centre: Vector3<f64>,
+    fixed_target: Vector3<f64>,
+    follow: bool,
+    lag_ns: i64,
+    pub image_to_probe: Pose,
+    probe_to_image: Pose,
+}
+
+impl Probe {
+    pub fn new(cfg: &UltrasoundConfig, motion: &InstrumentMotion, workspace_centre: Vector3<f64>) -> Probe {
+        let a = motion.trocar;
+        let (ax, ay, az) = (a.column(0).into_owned(), a.column(1).into_owned(), a.column(2).into_owned());
+        // x along the trocar axis, y (depth) across it, z = x × y completes a right-handed frame.
+        let image_axes = Matrix3::from_columns(&[az, ay, az.cross(&ay)]);
+        debug_assert!((az.cross(&ay) + ax).norm() < 1e-9);
+        let image_to_probe = Pose::from_translation_euler_deg(cfg.image_to_probe.translation_mm, cfg.image_to_probe.rotation_deg);
+        Probe {
+            image_axes,
+            image_centre: Vector3::new(0.5 * cfg.image_width_mm, 0.5 * cfg.image_depth_mm, 0.0),
+            fixed_target: workspace_centre,
+            follow: cfg.follow,
+            lag_ns: s_to_ns(cfg.follow_lag_s),
+            probe_to_image: image_to_probe.inverse(),
+            image_to_probe,
+        }
+    }
+
+    /// ImageToReference at time t.
+    pub fn image_to_reference(&self, world: &World, t_ns: i64) -> Pose {
+        let target = match (self.follow, world.instrument()) {
+            (true, Some(m)) => m.state((t_ns - self.lag_ns).max(0)).frames.tip.t,
+            _ => self.fixed_target,
+        };
+        Pose::new(self.image_axes, target - self.image_axes * self.image_centre)
+    }
+
+    /// ProbeToReference = ImageToReference ∘ ProbeToImage.
+    pub fn probe_to_reference(&self, image_to_reference: &Pose) -> Pose {
+        image_to_reference.compose(&self.probe_to_image)
+    }
+}
+
+pub fn devices(world: &World) -> Vec<Device> {
+    vec![Device { device: DEVICE.into(), sensor: SENSOR.into(), kind: "us_tip".into(), rate_hz: world.scenario.sensors.ultrasound.rate_hz }]
+}
+
+pub fn ticks(world: &World, seed: u64) -> Vec<Tick> {
+    let u = &world.scenario.sensors.ultrasound;
+    schedule(u.rate_hz, &u.clock, &u.latency, world.duration_ns, &mut Rng::stream(seed, "sensors.ultrasound.clock"))
+}
+
+/// Is the image point `q` inside the beam slab and the field of view?
+pub fn visible(cfg: &UltrasoundConfig, q: &Vector3<f64>) -> bool {
+    q.z.abs() <= 0.5 * cfg.slab_thickness_mm && (0.0..=cfg.image_width_mm).contains(&q.x) && (0.0..=cfg.image_depth_mm).contains(&q.y)
+}
+
+pub fn measure(world: &World, ticks: &[Tick], seed: u64) -> Vec<Sample> {
+    let mut rng = Rng::stream(seed, "sensors.ultrasound.noise");
+    let (Some(probe), Some(motion)) = (&world.probe, world.instrument()) else { return Vec::new() };
+    let cfg = &world.scenario.sensors.ultrasound;
+    let mut out = Vec::new();
+    for tick in ticks {
+        let t = tick.t_true_ns;
+        let tip = motion.state(t).frames.tip.t;
+        let q = probe.image_to_reference(world, t).inverse().apply(&tip);
+        // Draw the detection and the noise every frame so that the stream does not depend on
+        // which frames happened to see the tip.
+        let detected = rng.uniform() < cfg.detection_probability;
+        let (nx, ny) = (rng.normal() * cfg.in_plane_noise_mm, rng.normal() * cfg.in_plane_noise_mm);
+        if detected && visible(cfg, &q) {
+            out.push(sample(DEVICE, SENSOR, tick, Payload::UsTip { position_mm: [q.x + nx, q.y + ny] }));
+        }
+    }
+    out
+}
