@@ -122,10 +122,17 @@ fn bad_joint_covariances_are_specific_errors() {
     let mut rng = Rng::new(5);
     let cov = random_joint::<2>(&mut rng, 2);
     let xs = [Vector::<2>::zeros(), Vector::<2>::zeros()];
-    // Perfectly correlated tracks with equal covariance: Σ is singular.
+    // The same track twice (Σ singular but PSD): the limit is that track, found with the loading.
     let p = rng.spd::<2>(1.0);
     let singular = BlockCov::from_fn(2, |_, _| p);
-    assert_eq!(blue(&xs, &singular).unwrap_err(), FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
+    let x = Vector::<2>::new(1.0, -2.0);
+    let mut s = BlueSolver::<2>::new();
+    let g = s.fuse(2, |i, j| singular.block(i, j), |_| x).unwrap();
+    assert!(s.regularised());
+    assert!((g.p - p).abs().max() < 1e-6 * p.abs().max() && (g.x - x).abs().max() < 1e-9, "{g:?}");
+    // A block with a negative eigenvalue well beyond the loading is an error.
+    let bad = BlockCov::from_fn(2, |i, j| if i == j { p } else { p * 1.5 });
+    assert_eq!(blue(&xs, &bad).unwrap_err(), FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
     let mut d = cov.to_dense();
     d[(0, 0)] = -1.0;
     assert!(matches!(blue(&xs, &BlockCov::from_dense(&d).unwrap()), Err(FusionError::NotPositiveDefinite { .. })));

@@ -106,6 +106,7 @@ pub struct FusionCenter<const N: usize> {
     solver: BlueSolver<N>,
     used: Vec<usize>,
     gains: Vec<Matrix<N, N>>,
+    regularised_fusions: u64,
 }
 
 impl<const N: usize> FusionCenter<N> {
@@ -128,6 +129,7 @@ impl<const N: usize> FusionCenter<N> {
             solver: BlueSolver::new(),
             used: Vec::with_capacity(config.sensors),
             gains: Vec::with_capacity(config.sensors),
+            regularised_fusions: 0,
         })
     }
 
@@ -141,6 +143,12 @@ impl<const N: usize> FusionCenter<N> {
 
     pub fn reorder_stats(&self) -> ReorderStats {
         self.buffer.stats()
+    }
+
+    /// Optimal fusions whose joint covariance was singular (tracks sharing their start-up prior)
+    /// and needed the diagonal loading of `BlueSolver`.
+    pub fn regularised_fusions(&self) -> u64 {
+        self.regularised_fusions
     }
 
     /// The latest arrival time seen.
@@ -203,7 +211,7 @@ impl<const N: usize> FusionCenter<N> {
     /// Fusion at `t_ns` with any method, on the same arrived tracks (so the methods can be compared
     /// on one event stream). `t_ns` may be in the past, down to the oldest time still held.
     pub fn fuse_with(&mut self, t_ns: Nanos, method: Method) -> Result<FusedTrack<N>, FusionError> {
-        let Self { buffer, model, solver, used, gains, .. } = self;
+        let Self { buffer, model, solver, used, gains, regularised_fusions, .. } = self;
         let state = buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         used.clear();
         used.extend((0..state.last.len()).filter(|&i| state.last[i].is_some()));
@@ -221,6 +229,7 @@ impl<const N: usize> FusionCenter<N> {
                 let g = solver.fuse(used.len(), |a, b| model.predict_covariance(&state.joint.block(used[a], used[b]), dt), |a| x_at(used[a]))?;
                 gains.clear();
                 gains.extend_from_slice(solver.gains());
+                *regularised_fusions += u64::from(solver.regularised());
                 g
             }
             Method::Independent | Method::CovarianceIntersection(_) => {

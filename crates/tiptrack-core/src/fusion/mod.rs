@@ -25,4 +25,4 @@ pub use error::{FusionError, Rejection, Rejections};
 pub use joint::JointCovariance;
 pub use reorder::{ReorderBuffer, ReorderStats};
 pub use replay::{run_events, Pipeline, SensorEvent};
-pub use weights::{blue, BlockCov, BlueSolver, PatentTerms};
+pub use weights::{blue, BlockCov, BlueSolver, PatentTerms, REGULARISATION};

@@ -61,11 +61,15 @@ pub struct BlueSolver<const N: usize> {
     sigma: DMatrix<f64>,
     rhs: DMatrix<f64>,
     gains: Vec<Matrix<N, N>>,
+    regularised: bool,
 }
+
+/// Relative diagonal loading used when the joint covariance is singular (see `BlueSolver::fuse`).
+pub const REGULARISATION: f64 = 1e-8;
 
 impl<const N: usize> Default for BlueSolver<N> {
     fn default() -> Self {
-        Self { sigma: DMatrix::zeros(0, 0), rhs: DMatrix::zeros(0, 0), gains: Vec::new() }
+        Self { sigma: DMatrix::zeros(0, 0), rhs: DMatrix::zeros(0, 0), gains: Vec::new(), regularised: false }
     }
 }
 
@@ -90,18 +94,40 @@ impl<const N: usize> BlueSolver<N> {
             self.sigma = DMatrix::zeros(n, n);
             self.rhs = DMatrix::zeros(n, N);
         }
-        for i in 0..m {
-            for j in i..m {
-                let b = block(i, j);
-                self.sigma.fixed_view_mut::<N, N>(i * N, j * N).copy_from(&b);
-                if j != i {
-                    self.sigma.fixed_view_mut::<N, N>(j * N, i * N).copy_from(&b.transpose());
+        // Σ is exactly singular while two tracks still share a pure-prior part (e.g. both velocities
+        // are the common start-up prior): then a relative 1e-8 is added to its diagonal, which changes
+        // the fusion only along those shared directions and by O(1e-8). Not PSD beyond that: error.
+        let mut regularise = false;
+        let chol = loop {
+            for i in 0..m {
+                for j in i..m {
+                    let b = block(i, j);
+                    self.sigma.fixed_view_mut::<N, N>(i * N, j * N).copy_from(&b);
+                    if j != i {
+                        self.sigma.fixed_view_mut::<N, N>(j * N, i * N).copy_from(&b.transpose());
+                    }
+                }
+                self.rhs.fixed_view_mut::<N, N>(i * N, 0).copy_from(&Matrix::<N, N>::identity());
+            }
+            if regularise {
+                for r in 0..n {
+                    self.sigma[(r, r)] *= 1.0 + REGULARISATION;
                 }
             }
-            self.rhs.fixed_view_mut::<N, N>(i * N, 0).copy_from(&Matrix::<N, N>::identity());
-        }
-        let sigma = std::mem::replace(&mut self.sigma, DMatrix::zeros(0, 0));
-        let chol = Cholesky::new(sigma).ok_or(FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" })?;
+            let sigma = std::mem::replace(&mut self.sigma, DMatrix::zeros(0, 0));
+            match Cholesky::new(sigma) {
+                Some(c) => break c,
+                None if !regularise => {
+                    regularise = true;
+                    self.sigma = DMatrix::zeros(n, n);
+                }
+                None => {
+                    self.sigma = DMatrix::zeros(n, n);
+                    return Err(FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
+                }
+            }
+        };
+        self.regularised = regularise;
         chol.solve_mut(&mut self.rhs);
         self.sigma = chol.unpack();
 
@@ -121,6 +147,11 @@ impl<const N: usize> BlueSolver<N> {
             self.gains.push(l);
         }
         Ok(Gaussian { x: xf, p })
+    }
+
+    /// Whether the last successful `fuse` needed the diagonal loading (singular Σ).
+    pub fn regularised(&self) -> bool {
+        self.regularised
     }
 
     /// The gains L_i of the last successful `fuse` (Σ L_i = I).

@@ -166,12 +166,14 @@ impl Scenario {
             states.push(x);
         }
         let run = Run { events: Vec::new(), fusion_times, times, states };
+        // Delays from their own stream, so a delayed and an undelayed run share every measurement.
+        let mut delay_rng = Rng::new(seed ^ 0xDE1A_5EED);
         let mut fifo = vec![Nanos::MIN; self.sensors.len()];
         for e in &mut evs {
             let spec = &self.sensors[e.sensor];
             let p = run.truth(e.t_ref_ns);
             e.z = Vector::<3>::new(p[0], p[1], p[2]) + rng.gaussian(&spec.r);
-            let d = if delays { self.delay_ms.0 + (self.delay_ms.1 - self.delay_ms.0) * rng.uniform() } else { 0.0 };
+            let d = if delays { self.delay_ms.0 + (self.delay_ms.1 - self.delay_ms.0) * delay_rng.uniform() } else { 0.0 };
             e.arrival_ns = (e.t_ref_ns + (d * NS_PER_MS as f64).round() as Nanos).max(fifo[e.sensor]);
             fifo[e.sensor] = e.arrival_ns;
         }
