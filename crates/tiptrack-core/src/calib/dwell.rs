@@ -3,9 +3,10 @@
 //! For landmark recordings (PLUS `…PhantomRegistration.igs.mha`): the operator holds the stylus
 //! tip on each landmark for a moment; each such dwell gives one fiducial position.
 
-use super::{check_poses, rotation_of, translation_of, CalibError};
+use super::pivot::solve_least_squares;
+use super::{check_poses, mean_rotation, principal_rotation_spread, rotation_log, rotation_of, translation_of, CalibError};
 use crate::time::Nanos;
-use nalgebra::{Matrix4, Vector3};
+use nalgebra::{Matrix3, Matrix4, Vector3};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DwellOptions {
@@ -39,6 +40,9 @@ pub struct Dwell {
     pub rms_mm: f64,
     /// Samples averaged into `position`.
     pub samples: usize,
+    /// Peak-to-peak rotation of the tool during the dwell, degrees: large for a landmark touched
+    /// by pivoting, near zero for a tool lying still.
+    pub rotation_deg: f64,
 }
 
 /// Stationary periods of `tool_to_frame` poses (time stamps increasing), in time order.
@@ -77,7 +81,7 @@ pub fn detect_dwells(tool_to_frame: &[(Nanos, Matrix4<f64>)], opts: &DwellOption
             j += 1;
         }
         if ts[j - 1] - ts[i] >= opts.min_duration_ns {
-            dwells.push(summarise(&ts, &q, i, j - 1, opts.radius_mm));
+            dwells.push(summarise(&ts, &q, &poses, i, j - 1, opts.radius_mm));
             i = j;
         } else {
             i += 1;
@@ -86,7 +90,7 @@ pub fn detect_dwells(tool_to_frame: &[(Nanos, Matrix4<f64>)], opts: &DwellOption
     Ok(dwells)
 }
 
-fn summarise(ts: &[Nanos], q: &[Vector3<f64>], first: usize, last: usize, radius: f64) -> Dwell {
+fn summarise(ts: &[Nanos], q: &[Vector3<f64>], poses: &[Matrix4<f64>], first: usize, last: usize, radius: f64) -> Dwell {
     let run = &q[first..=last];
     let median = Vector3::from_fn(|c, _| {
         let mut v: Vec<f64> = run.iter().map(|p| p[c]).collect();
@@ -100,6 +104,7 @@ fn summarise(ts: &[Nanos], q: &[Vector3<f64>], first: usize, last: usize, radius
     let mean = core.iter().copied().sum::<Vector3<f64>>() / core.len() as f64;
     let rms = (core.iter().map(|p| (*p - mean).norm_squared()).sum::<f64>() / core.len() as f64).sqrt();
     Dwell {
+        rotation_deg: rotation_spread(&poses[first..=last]).0,
         start_ns: ts[first],
         end_ns: ts[last],
         first,
@@ -108,4 +113,67 @@ fn summarise(ts: &[Nanos], q: &[Vector3<f64>], first: usize, last: usize, radius
         rms_mm: rms,
         samples: core.len(),
     }
+}
+
+/// Landmarks touched by pivoting (PLUS' landmark protocol): the tip rests on the landmark while
+/// the stylus is rocked, so the tool origin moves and only the tip dwells.
+///
+/// The tip offset is unknown, so it is estimated first: a pivot calibration (least squares, as
+/// [`crate::calib::pivot_calibration`]) on every window of `min_duration_ns` that is rocked by at
+/// least `min_rotation_deg` about two axes; windows whose tip scatter is within radius/2 are pivots,
+/// and the coordinate-wise median of their tip offsets is the tip. Then [`detect_dwells`] runs on
+/// the tip. Returns the tip offset (tool frame, mm) and the dwells; `None` for the offset (and
+/// dwells of the tool origin) when no window pivots.
+pub fn detect_pivot_dwells(
+    tool_to_frame: &[(Nanos, Matrix4<f64>)],
+    opts: &DwellOptions,
+    min_rotation_deg: f64,
+) -> Result<(Option<Vector3<f64>>, Vec<Dwell>), CalibError> {
+    // Validates the input and parameters once.
+    let plain = detect_dwells(tool_to_frame, opts)?;
+    let poses: Vec<Matrix4<f64>> = tool_to_frame.iter().map(|p| p.1).collect();
+    let ts: Vec<Nanos> = tool_to_frame.iter().map(|p| p.0).collect();
+    let mut tips: Vec<Vector3<f64>> = Vec::new();
+    let mut j = 0;
+    for i in 0..poses.len() {
+        while j < poses.len() && ts[j] - ts[i] < opts.min_duration_ns {
+            j += 1;
+        }
+        if j >= poses.len() {
+            break;
+        }
+        let idx: Vec<usize> = (i..=j).collect();
+        if idx.len() < 6 {
+            continue;
+        }
+        if rotation_spread(&poses[i..=j]).1 < min_rotation_deg {
+            continue;
+        }
+        let Some((tip, pivot)) = solve_least_squares(&poses, &idx) else { continue };
+        let worst = idx
+            .iter()
+            .map(|&k| (rotation_of(&poses[k]) * tip + translation_of(&poses[k]) - pivot).norm())
+            .fold(0.0, f64::max);
+        if worst <= opts.radius_mm / 2.0 {
+            tips.push(tip);
+        }
+    }
+    if tips.is_empty() {
+        return Ok((None, plain));
+    }
+    let tip = Vector3::from_fn(|c, _| {
+        let mut v: Vec<f64> = tips.iter().map(|t| t[c]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    });
+    let dwells = detect_dwells(tool_to_frame, &DwellOptions { tip_offset: tip, ..*opts })?;
+    Ok((Some(tip), dwells))
+}
+
+/// Peak-to-peak rotation about the first two principal axes, degrees.
+fn rotation_spread(poses: &[Matrix4<f64>]) -> (f64, f64) {
+    let rs: Vec<Matrix3<f64>> = poses.iter().map(rotation_of).collect();
+    let mean = mean_rotation(&rs);
+    let ws: Vec<Vector3<f64>> = rs.iter().map(|r| rotation_log(&(mean.transpose() * r))).collect();
+    principal_rotation_spread(&ws)
 }

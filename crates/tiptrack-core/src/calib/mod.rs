@@ -12,7 +12,7 @@ pub mod pivot;
 pub mod register;
 pub mod temporal;
 
-pub use dwell::{detect_dwells, Dwell, DwellOptions};
+pub use dwell::{detect_dwells, detect_pivot_dwells, Dwell, DwellOptions};
 pub use error::CalibError;
 pub use handeye::{
     hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, HandEyeResult, PositionHandEyeOptions,
@@ -53,9 +53,22 @@ pub fn rigid_inverse(m: &Matrix4<f64>) -> Matrix4<f64> {
     rigid(&rt, &(-rt * translation_of(m)))
 }
 
-/// Rotation vector (axis · angle, rad) of a rotation matrix: the SO(3) logarithm.
+/// Rotation vector (axis · angle, rad) of a rotation matrix: the SO(3) logarithm,
+/// ω = θ/(2 sin θ) · vee(R − R'), with θ from the clamped trace so that the slightly
+/// non-orthogonal matrices of real recordings give finite answers.
 pub fn rotation_log(r: &Matrix3<f64>) -> Vector3<f64> {
-    Rotation3::from_matrix_unchecked(*r).scaled_axis()
+    let cos = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let theta = cos.acos();
+    let vee = Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]);
+    if theta < 1e-6 {
+        // sin θ ≈ θ: ω ≈ vee / 2.
+        vee * 0.5
+    } else if theta < std::f64::consts::PI - 1e-3 {
+        vee * (theta / (2.0 * theta.sin()))
+    } else {
+        // Near π the antisymmetric part vanishes; take the axis from the orthogonalised matrix.
+        Rotation3::from_matrix_unchecked(nearest_rotation(r)).scaled_axis()
+    }
 }
 
 /// Rotation matrix of a rotation vector: the SO(3) exponential.
@@ -107,7 +120,8 @@ pub(crate) fn principal_rotation_spread(ws: &[Vector3<f64>]) -> (f64, f64) {
     (range(0), range(1))
 }
 
-/// Every pose finite and rigid (R'R = I and det R = +1 to `1e-3`, as trackers round).
+/// Every pose finite and rigid: R'R = I and det R = +1 to 1e-2 (real PLUS recordings are off by
+/// ~1e-3; a scaled or sheared matrix is off by far more).
 pub(crate) fn check_poses(what: &'static str, input: &'static str, poses: &[Matrix4<f64>]) -> Result<(), CalibError> {
     for (index, m) in poses.iter().enumerate() {
         if m.iter().any(|x| !x.is_finite()) {
@@ -115,7 +129,7 @@ pub(crate) fn check_poses(what: &'static str, input: &'static str, poses: &[Matr
         }
         let r = rotation_of(m);
         let err = (r.transpose() * r - Matrix3::identity()).abs().max() + (r.determinant() - 1.0).abs();
-        if err > 1e-3 {
+        if err > 1e-2 {
             return Err(CalibError::NotRigid { what, input, index, err });
         }
     }

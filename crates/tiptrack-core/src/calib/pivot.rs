@@ -175,7 +175,7 @@ fn normal_equations(poses: &[Matrix4<f64>], idx: &[usize]) -> (Matrix6<f64>, Vec
 }
 
 /// Algebraic one-step solution; `None` if A'A is singular (rotation about one axis only).
-fn solve_least_squares(poses: &[Matrix4<f64>], idx: &[usize]) -> Option<(Vector3<f64>, Vector3<f64>)> {
+pub(crate) fn solve_least_squares(poses: &[Matrix4<f64>], idx: &[usize]) -> Option<(Vector3<f64>, Vector3<f64>)> {
     let (ata, atb) = normal_equations(poses, idx);
     let x = ata.cholesky()?.solve(&atb);
     Some((x.fixed_rows::<3>(0).into_owned(), x.fixed_rows::<3>(3).into_owned()))
