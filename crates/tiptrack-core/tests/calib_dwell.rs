@@ -76,8 +76,9 @@ fn calib_dwell_rejects_bad_input() {
 fn read_plus(path: &str, from: &str, to: &str) -> Option<Vec<(Nanos, Matrix4<f64>, bool)>> {
     let bytes = std::fs::read(path).ok()?;
     let text = String::from_utf8_lossy(&bytes);
-    let mut frames: std::collections::BTreeMap<usize, (Option<f64>, Option<Matrix4<f64>>, Option<Matrix4<f64>>, bool)> =
-        Default::default();
+    // Per frame: time stamp, `from` pose, `to` pose, all statuses OK.
+    type Frame = (Option<f64>, Option<Matrix4<f64>>, Option<Matrix4<f64>>, bool);
+    let mut frames: std::collections::BTreeMap<usize, Frame> = Default::default();
     for line in text.lines() {
         let Some(rest) = line.strip_prefix("Seq_Frame") else { continue };
         let Some((key, value)) = rest.split_once(" = ") else { continue };

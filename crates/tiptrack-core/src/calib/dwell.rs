@@ -53,7 +53,7 @@ pub struct Dwell {
 /// departure that the running mean tolerates at the run's ends do not pull it.
 pub fn detect_dwells(tool_to_frame: &[(Nanos, Matrix4<f64>)], opts: &DwellOptions) -> Result<Vec<Dwell>, CalibError> {
     const WHAT: &str = "dwell";
-    if !(opts.radius_mm > 0.0) {
+    if opts.radius_mm.is_nan() || opts.radius_mm <= 0.0 {
         return Err(CalibError::BadParameter { name: "radius_mm", value: opts.radius_mm, why: "must be > 0" });
     }
     if opts.min_duration_ns <= 0 {

@@ -85,7 +85,7 @@ impl PivotResult {
 /// the tip offset along that axis is unobservable.
 pub fn pivot_calibration(tool_to_tracker: &[Matrix4<f64>], opts: &PivotOptions) -> Result<PivotResult, CalibError> {
     const WHAT: &str = "pivot";
-    if !(opts.min_rotation_deg >= 0.0) {
+    if opts.min_rotation_deg.is_nan() || opts.min_rotation_deg < 0.0 {
         return Err(CalibError::BadParameter {
             name: "min_rotation_deg",
             value: opts.min_rotation_deg,
@@ -118,7 +118,7 @@ pub fn pivot_calibration(tool_to_tracker: &[Matrix4<f64>], opts: &PivotOptions) 
             if iterations == 0 {
                 return Err(CalibError::BadParameter { name: "iterations", value: 0.0, why: "must be ≥ 1" });
             }
-            if !(threshold_mm > 0.0) {
+            if threshold_mm.is_nan() || threshold_mm <= 0.0 {
                 return Err(CalibError::BadParameter { name: "threshold_mm", value: threshold_mm, why: "must be > 0" });
             }
             if !(0.0..=1.0).contains(&min_inlier_fraction) {

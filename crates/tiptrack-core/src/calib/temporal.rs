@@ -247,7 +247,7 @@ pub fn temporal_offset(fixed: &GridSignal, moving: &GridSignal, opts: &TemporalO
     let step = opts.step_ns;
     for (stream, s) in [("fixed", fixed), ("moving", moving)] {
         let sd = std_dev(&s.values);
-        if !(sd >= opts.min_signal_std) {
+        if sd.is_nan() || sd < opts.min_signal_std {
             return Err(CalibError::TemporalNoMotion { stream, std: sd, need: opts.min_signal_std, unit: s.unit });
         }
     }
