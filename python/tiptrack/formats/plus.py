@@ -88,7 +88,7 @@ _MET_TO_NRRD = {"MET_CHAR": "int8", "MET_UCHAR": "uint8", "MET_SHORT": "int16", 
 
 # Header fields that describe the data layout: they are derived from the data on write, so they
 # are not kept in `SequenceFile.header` (a copy with other compression must compare equal).
-_MHA_LAYOUT = {"NDims", "DimSize", "ElementType", "ElementNumberOfChannels", "CompressedData", "CompressedDataSize",
+_MHA_LAYOUT = {"ObjectType", "BinaryData", "NDims", "DimSize", "ElementType", "ElementNumberOfChannels", "CompressedData", "CompressedDataSize",
                "ElementDataFile", "BinaryDataByteOrderMSB", "ElementByteOrderMSB"}
 _NRRD_LAYOUT = {"type", "dimension", "sizes", "kinds", "endian", "encoding", "data file", "datafile", "byte skip", "line skip"}
 # The NRRD spec's own field names (written "name: value"); every other key is a "key:=value".
@@ -114,7 +114,7 @@ class SequenceFile:
     ``image`` is (n, H, W) or (n, D, H, W), with a trailing channel axis when there are several
     channels, or None when the file has no pixels. ``pixel_type`` is the MetaIO element type
     (``MET_UCHAR``, …, ``MET_OTHER`` for none). ``header`` holds every header field that is not
-    derived from the data (``ObjectType``, ``Kinds``, ``UltrasoundImageOrientation``, …), as text.
+    derived from the data (``Kinds``, ``AnatomicalOrientation``, ``UltrasoundImageOrientation``, …), as text.
     ``compressed`` and ``path`` say how the file was stored; they are not part of equality.
     """
 
@@ -242,9 +242,9 @@ def read_metaimage(path: str | Path) -> SequenceFile:
     pos, lineno, data_offset = 0, 0, -1
     while pos < len(raw):
         end = raw.find(b"\n", pos)
-        if end < 0:
-            end = len(raw)
         lineno += 1
+        if end < 0:
+            break  # the last line has no end: the header is cut short (reported below)
         text = raw[pos:end].rstrip(b"\r").decode("latin-1")
         pos = end + 1
         if not text.strip():
@@ -583,14 +583,11 @@ def write_metaimage(seq: SequenceFile, path: str | Path, *, compressed: bool | N
     comp = seq.compressed if compressed is None else compressed
     spatial, channels, pixel_type, pixels = _image_layout(seq)
     payload = zlib.compress(pixels, 6) if comp and pixels else pixels
-    lines = [f"ObjectType = {seq.header.get('ObjectType', 'Image')}", f"NDims = {len(spatial) + 1}",
-             f"BinaryData = {seq.header.get('BinaryData', 'True')}", "BinaryDataByteOrderMSB = False",
+    lines = ["ObjectType = Image", f"NDims = {len(spatial) + 1}", "BinaryData = True", "BinaryDataByteOrderMSB = False",
              f"CompressedData = {'True' if comp else 'False'}"]
     if comp:
         lines.append(f"CompressedDataSize = {len(payload)}")
-    for k, v in seq.header.items():
-        if k not in ("ObjectType", "BinaryData"):
-            lines.append(f"{k} = {v}")
+    lines += [f"{k} = {v}" for k, v in seq.header.items() if k not in _MHA_LAYOUT]
     lines += [f"DimSize = {' '.join(str(d) for d in (*spatial, seq.n_frames))}",
               f"ElementNumberOfChannels = {channels}", f"ElementType = {pixel_type}"]
     lines += [f"Seq_Frame{k:04d}_{name} = {value}" for k, name, value in _frame_lines(seq)]
