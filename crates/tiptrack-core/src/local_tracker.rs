@@ -4,7 +4,7 @@
 
 use crate::error::TrackerError;
 use crate::filters::{check_covariance, check_finite, KalmanFilter, Update};
-use crate::models::{MotionModel, Position};
+use crate::models::MotionModel;
 use crate::{Clock, Matrix, Nanos, Vector};
 
 /// One local track: the filtered estimate at reference time `t_ns`, and the update that made it.
@@ -41,14 +41,13 @@ pub struct LocalTracker<const N: usize> {
     model: Box<dyn MotionModel<N>>,
     filter: Option<KalmanFilter<N>>,
     last_t: Option<Nanos>,
-    h: Matrix<3, N>,
 }
 
 impl<const N: usize> LocalTracker<N> {
     pub fn new(config: LocalTrackerConfig, model: Box<dyn MotionModel<N>>) -> Result<Self, TrackerError> {
         check_covariance("default measurement covariance R", &config.r)
             .map_err(|source| TrackerError::Filter { sensor: config.sensor.clone(), source })?;
-        Ok(Self { config, model, filter: None, last_t: None, h: Position::matrix::<N>() })
+        Ok(Self { config, model, filter: None, last_t: None })
     }
 
     pub fn sensor(&self) -> &str {
@@ -94,7 +93,7 @@ impl<const N: usize> LocalTracker<N> {
             (Some(f), Some(last)) => {
                 let mut f = f.clone();
                 f.predict_model(self.model.as_ref(), t - last);
-                let up = f.update(z, &self.h, &r).map_err(|e| self.invalid(e))?;
+                let up = f.update_position(z, &r).map_err(|e| self.invalid(e))?;
                 let track = LocalTrack { t_ns: t, x: f.x, p: f.p, update: Some(up), r };
                 self.filter = Some(f);
                 track
@@ -188,7 +187,7 @@ mod tests {
         assert!(a.update.is_none());
         let b = t.update(1_016_666_667, &Vector::<3>::new(1.1, 2.0, 3.0), None).unwrap();
         let up = b.update.unwrap();
-        assert_eq!(up.h, Position::matrix::<6>());
+        assert_eq!(up.h, crate::models::Position::matrix::<6>());
         assert!(up.nis.is_finite());
     }
 }

@@ -58,7 +58,7 @@ pub fn bench_native(case: &str, blocks: usize) -> PyResult<Vec<f64>> {
             let mut kf = KalmanFilter::new(Vector::<6>::zeros(), p0());
             Ok(timed(blocks, |z| {
                 kf.predict_model(&model, DT_NS);
-                black_box(kf.update(z, &h, &r).ok());
+                black_box(kf.update_position(z, &r).ok());
             }))
         }
         "ukf_cv3d" => {

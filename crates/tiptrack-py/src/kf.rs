@@ -16,6 +16,8 @@ use tiptrack_core::{Matrix, Nanos, Vector};
 #[derive(Clone)]
 pub struct StoredMeasurement {
     pub m: usize,
+    /// H = [I₃ 0]: the structured position update applies.
+    pub is_position: bool,
     pub h: Vec<f64>,
     pub r: Vec<f64>,
 }
@@ -72,6 +74,9 @@ impl<const N: usize> Inner<N> {
             (None, None) => return Err(crate::errors::ConfigError::new_err("update needs R (none stored on the filter)")),
         };
         let kf = &mut self.kf;
+        if given_h.is_none() && stored.is_some_and(|s| s.is_position) {
+            return update_position(kf, z, r, check_r).map_err(PyErr::from);
+        }
         let res = match m {
             1 => update_m::<N, 1>(kf, z, h, r, check_r),
             2 => update_m::<N, 2>(kf, z, h, r, check_r),
@@ -94,6 +99,16 @@ fn update_m<const N: usize, const M: usize>(kf: &mut Kf<N>, z: &[f64], h: &[f64]
     }
     let up = kf.update(&z, &h, &r)?;
     Ok(UpdateInfo::from_update(&up))
+}
+
+fn update_position<const N: usize>(kf: &mut Kf<N>, z: &[f64], r: &[f64], check_r: bool) -> EngineResult<UpdateInfo> {
+    let z = Vector::<3>::from_column_slice(z);
+    check_finite("measurement z", z.as_slice())?;
+    let r = fixed_from_rowmajor::<3, 3>(r);
+    if check_r {
+        check_covariance("measurement covariance R", &r)?;
+    }
+    Ok(UpdateInfo::from_update(&kf.update_position(&z, &r)?))
 }
 
 /// A 2-D array of the given shape, row-major.
@@ -180,7 +195,9 @@ impl KalmanFilter {
                     return Err(dim_err("R", format!("({m}, {m})"), format!("({r1}, {r2})")));
                 }
                 check_stored_r(m, &rd)?;
-                Some(StoredMeasurement { m, h: hd, r: rd })
+                let n = xv.len();
+                let is_position = m == 3 && n >= 3 && (0..3).all(|i| (0..n).all(|j| hd[i * n + j] == if i == j { 1.0 } else { 0.0 }));
+                Some(StoredMeasurement { m, is_position, h: hd, r: rd })
             }
             (None, None) => None,
             _ => return Err(crate::errors::ConfigError::new_err("give H and R together")),

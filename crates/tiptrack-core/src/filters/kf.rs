@@ -2,7 +2,7 @@
 
 use super::{innovation_stats, symmetrize, Update};
 use crate::error::FilterError;
-use crate::models::MotionModel;
+use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos, Vector};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -30,6 +30,15 @@ impl<const N: usize> KalmanFilter<N> {
         symmetrize(&mut self.p);
     }
 
+    /// z = [I₃ 0] x + v: the first three states (the tip position) measured directly.
+    /// On error the filter is unchanged.
+    pub fn update_position(&mut self, z: &Vector<3>, r: &Matrix<3, 3>) -> Result<Update<N, 3>, FilterError> {
+        let (x, p, up) = joseph_update_position(&self.x, &self.p, z, r)?;
+        self.x = x;
+        self.p = p;
+        Ok(up)
+    }
+
     /// z = H x + v, v ~ N(0, R). On error the filter is unchanged.
     pub fn update<const M: usize>(
         &mut self,
@@ -47,6 +56,10 @@ impl<const N: usize> KalmanFilter<N> {
 
 /// One Joseph-form update given the innovation ν = z − h(x̂) and the (linearised) H:
 /// S = H P H' + R,  K = P H' S⁻¹,  x ← x + K ν,  P ← (I − K H) P (I − K H)' + K R K'.
+///
+/// (I − KH) P (I − KH)' is evaluated as AP − (AP H') K' with AP = P − K (H P) and
+/// AP H' = P H' − K (H P H'): the same product, regrouped so that only N×M-wide factors appear
+/// (≈ 40 % fewer flops for a 6-state, 3-measurement update), and H P = (P H')' is reused.
 pub fn joseph_update<const N: usize, const M: usize>(
     x: &Vector<N>,
     p: &Matrix<N, N>,
@@ -55,13 +68,41 @@ pub fn joseph_update<const N: usize, const M: usize>(
     r: &Matrix<M, M>,
 ) -> Result<(Vector<N>, Matrix<N, N>, Update<N, M>), FilterError> {
     let pht = p * h.transpose();
-    let s = h * pht + r;
+    let hpht = h * pht;
+    joseph_from_products(x, p, nu, h, &pht, &hpht, r)
+}
+
+/// The Joseph update for H = [I₃ 0] (the tip position measured directly): P H' and H P H' are
+/// then blocks of P, so the two widest products are skipped. Same result as [`joseph_update`].
+pub fn joseph_update_position<const N: usize>(
+    x: &Vector<N>,
+    p: &Matrix<N, N>,
+    z: &Vector<3>,
+    r: &Matrix<3, 3>,
+) -> Result<(Vector<N>, Matrix<N, N>, Update<N, 3>), FilterError> {
+    let pht: Matrix<N, 3> = p.fixed_columns::<3>(0).into_owned();
+    let hpht: Matrix<3, 3> = p.fixed_view::<3, 3>(0, 0).into_owned();
+    let nu = z - x.fixed_rows::<3>(0);
+    joseph_from_products(x, p, &nu, &Position::matrix::<N>(), &pht, &hpht, r)
+}
+
+fn joseph_from_products<const N: usize, const M: usize>(
+    x: &Vector<N>,
+    p: &Matrix<N, N>,
+    nu: &Vector<M>,
+    h: &Matrix<M, N>,
+    pht: &Matrix<N, M>,
+    hpht: &Matrix<M, M>,
+    r: &Matrix<M, M>,
+) -> Result<(Vector<N>, Matrix<N, N>, Update<N, M>), FilterError> {
+    let s = hpht + r;
     let (chol, nis, ll) = innovation_stats(nu, &s)?;
     // K = P H' S⁻¹  ⇔  S K' = H P'  (S symmetric).
     let k = chol.solve(&pht.transpose()).transpose();
     let x_new = x + k * nu;
-    let a = Matrix::<N, N>::identity() - k * h;
-    let mut p_new = a * p * a.transpose() + k * r * k.transpose();
+    let ap = p - k * pht.transpose();
+    let apht = pht - k * hpht;
+    let mut p_new = ap - apht * k.transpose() + (k * r) * k.transpose();
     symmetrize(&mut p_new);
     Ok((x_new, p_new, Update { innovation: *nu, innovation_cov: s, nis, log_likelihood: ll, gain: k, h: *h }))
 }
@@ -81,6 +122,26 @@ mod tests {
         assert!((up.nis - 4.0 / 5.0).abs() < 1e-15);
         let ll = -0.5 * (0.8 + 5f64.ln() + (2.0 * std::f64::consts::PI).ln());
         assert!((up.log_likelihood - ll).abs() < 1e-14);
+    }
+
+    #[test]
+    fn regrouped_joseph_equals_the_textbook_product() {
+        let a = Matrix::<6, 6>::from_fn(|i, j| ((i * 5 + j * 3) % 7) as f64 - 3.0 + if i == j { 8.0 } else { 0.0 });
+        let p = a * a.transpose();
+        let h = Matrix::<3, 6>::from_fn(|i, j| ((i + 2 * j) % 5) as f64 * 0.3 - 0.4);
+        let r = Matrix::<3, 3>::new(0.5, 0.1, 0.0, 0.1, 0.4, 0.05, 0.0, 0.05, 0.3);
+        let (_, got, up) = joseph_update(&Vector::<6>::zeros(), &p, &Vector::<3>::new(1.0, -2.0, 0.5), &h, &r).unwrap();
+        let ikh = Matrix::<6, 6>::identity() - up.gain * h;
+        let want = ikh * p * ikh.transpose() + up.gain * r * up.gain.transpose();
+        assert!((got - want).abs().max() < 1e-12 * want.abs().max(), "{}", (got - want).abs().max());
+
+        let z = Vector::<3>::new(1.0, -2.0, 0.5);
+        let x = Vector::<6>::from_fn(|i, _| i as f64);
+        let hp = Position::matrix::<6>();
+        let (xa, pa, ua) = joseph_update(&x, &p, &(z - hp * x), &hp, &r).unwrap();
+        let (xb, pb, ub) = joseph_update_position(&x, &p, &z, &r).unwrap();
+        assert!((xa - xb).abs().max() < 1e-12 && (pa - pb).abs().max() < 1e-12 * pa.abs().max());
+        assert!((ua.nis - ub.nis).abs() < 1e-12 && ua.h == ub.h);
     }
 
     #[test]

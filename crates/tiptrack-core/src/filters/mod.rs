@@ -9,7 +9,7 @@ mod ukf;
 
 pub use ekf::ExtendedKalmanFilter;
 pub use imm::{Imm, ModeTransition};
-pub use kf::{joseph_update, KalmanFilter};
+pub use kf::{joseph_update, joseph_update_position, KalmanFilter};
 pub use ukf::{SigmaPoints, UnscentedKalmanFilter};
 
 use crate::error::FilterError;
