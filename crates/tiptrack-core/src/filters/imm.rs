@@ -154,13 +154,15 @@ impl<const N: usize> Imm<N> {
         for f in &self.filters {
             results.push(joseph_update(&f.x, &f.p, &(z - h * f.x), h, r)?);
         }
-        // Normalise in the log domain so that far-off measurements do not underflow to 0/0.
-        let lmax = results.iter().map(|(_, _, u)| u.log_likelihood).fold(f64::NEG_INFINITY, f64::max);
-        let weights: Vec<f64> = results.iter().zip(&self.mu).map(|((_, _, u), c)| c * (u.log_likelihood - lmax).exp()).collect();
-        let total: f64 = weights.iter().sum();
-        if !(total > 0.0 && total.is_finite()) {
+        // μ_j ∝ c̄_j Λ_j, normalised in the log domain (ln c̄_j + ln Λ_j) so that a far-off
+        // measurement or a mode with c̄_j ≈ 0 cannot underflow every weight to 0/0.
+        let logw: Vec<f64> = results.iter().zip(&self.mu).map(|((_, _, u), c)| c.ln() + u.log_likelihood).collect();
+        let lmax = logw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if !lmax.is_finite() {
             return Err(FilterError::ModeLikelihoodsVanished);
         }
+        let weights: Vec<f64> = logw.iter().map(|l| (l - lmax).exp()).collect();
+        let total: f64 = weights.iter().sum();
         let mu: Vec<f64> = weights.iter().map(|w| w / total).collect();
         let mut modes = Vec::with_capacity(results.len());
         for (f, (x, p, u)) in self.filters.iter_mut().zip(results) {
