@@ -24,7 +24,7 @@ pub struct PolyField {
     centre: Vector3<f64>,
     extent: f64,
     degree: usize,
-    /// (exponents of x, y, z; vector coefficient)
+    /// (exponents of x, y, z; vector coefficient), i-major then j then k.
     terms: Vec<([usize; 3], Vector3<f64>)>,
 }
 
@@ -70,14 +70,26 @@ impl PolyField {
     }
 
     pub fn at(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        // Walk the monomials x^i y^j z^k (i + j + k ≤ degree) in the order `random` made them.
         let u = (p - self.centre) / self.extent;
-        let mut pow = [[1.0f64; 5]; 3];
-        for axis in 0..3 {
-            for d in 1..=self.degree {
-                pow[axis][d] = pow[axis][d - 1] * u[axis];
+        let mut terms = self.terms.iter();
+        let mut acc = Vector3::zeros();
+        let mut xi = 1.0;
+        for i in 0..=self.degree {
+            let mut xiyj = xi;
+            for j in 0..=self.degree - i {
+                let mut m = xiyj;
+                for _ in 0..=self.degree - i - j {
+                    if let Some((_, c)) = terms.next() {
+                        acc += c * m;
+                    }
+                    m *= u.z;
+                }
+                xiyj *= u.y;
             }
+            xi *= u.x;
         }
-        self.terms.iter().fold(Vector3::zeros(), |acc, (e, c)| acc + c * (pow[0][e[0]] * pow[1][e[1]] * pow[2][e[2]]))
+        acc
     }
 }
 
@@ -174,6 +186,16 @@ impl Distortion {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn polynomial_evaluates_its_monomials() {
+        let mut rng = Rng::stream(5, "d");
+        let f = PolyField::random(&mut rng, Vector3::new(1.0, 2.0, 3.0), 10.0, 4, 1.0);
+        let p = Vector3::new(7.0, -4.0, 12.0);
+        let u: Vector3<f64> = (p - Vector3::new(1.0, 2.0, 3.0)) / 10.0;
+        let direct = f.terms.iter().fold(Vector3::zeros(), |acc, (e, c)| acc + c * (u.x.powi(e[0] as i32) * u.y.powi(e[1] as i32) * u.z.powi(e[2] as i32)));
+        assert!((f.at(&p) - direct).norm() < 1e-12 * direct.norm().max(1.0));
+    }
 
     #[test]
     fn static_field_has_the_requested_rms() {

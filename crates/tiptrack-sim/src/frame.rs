@@ -67,9 +67,25 @@ impl Pose {
 /// `Rz(c) · Ry(b) · Rx(a)` for angles `[a, b, c]` in degrees.
 pub fn euler_xyz_deg(rot_deg: [f64; 3]) -> Matrix3<f64> {
     let [a, b, c] = rot_deg.map(f64::to_radians);
-    *Rotation3::from_axis_angle(&Vector3::z_axis(), c).matrix()
-        * *Rotation3::from_axis_angle(&Vector3::y_axis(), b).matrix()
-        * *Rotation3::from_axis_angle(&Vector3::x_axis(), a).matrix()
+    rot_z(c) * rot_y(b) * rot_x(a)
+}
+
+/// Rotation about x by `a` radians.
+pub fn rot_x(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+}
+
+/// Rotation about y by `a` radians.
+pub fn rot_y(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+}
+
+/// Rotation about z by `a` radians.
+pub fn rot_z(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
 
 /// Rotation by the vector `w` (axis · angle in radians); small `w` are the noise of a pose.
@@ -117,6 +133,15 @@ mod tests {
         let m = a.to_mat4();
         assert_eq!(m[0][3], 10.0);
         assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn elementary_rotations_agree_with_axis_angle() {
+        for a in [-2.0, 0.3, 1.0] {
+            assert!((rot_x(a) - axis_angle(&Vector3::x(), a)).norm() < 1e-12);
+            assert!((rot_y(a) - axis_angle(&Vector3::y(), a)).norm() < 1e-12);
+            assert!((rot_z(a) - axis_angle(&Vector3::z(), a)).norm() < 1e-12);
+        }
     }
 
     #[test]

@@ -65,6 +65,20 @@ impl Geometry {
         Pose::new(axis_angle(&n, bend), p)
     }
 
+    /// ∂/∂θ of the tip position of `arc_pose(L, θ, φ)`: with z = L sinθ/θ and
+    /// lateral = L(1 − cosθ)/θ,  ∂z/∂θ = L(θ cosθ − sinθ)/θ²,  ∂lat/∂θ = L(θ sinθ − 1 + cosθ)/θ²
+    /// (series near θ = 0: −Lθ/3 and L/2 − Lθ²/8).
+    pub fn arc_tip_d_theta(&self, theta: f64, phi: f64) -> Vector3<f64> {
+        let l = self.flexible_length_mm;
+        let (dz, dlat) = if theta.abs() < 1e-4 {
+            (-l * theta / 3.0, l * (0.5 - theta * theta / 8.0))
+        } else {
+            let (s, c) = theta.sin_cos();
+            (l * (theta * c - s) / (theta * theta), l * (theta * s - 1.0 + c) / (theta * theta))
+        };
+        Vector3::new(0.0, 0.0, dz) + bending_direction(phi) * dlat
+    }
+
     /// Rigid-shaft end in the shaft frame.
     pub fn rigid_end(&self) -> Pose {
         Pose::translation(Vector3::new(0.0, 0.0, self.rigid_length_mm))

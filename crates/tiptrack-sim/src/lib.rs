@@ -60,7 +60,8 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     }
 
     // 3. What each sensor reports.
-    let mut samples = Vec::new();
+    let capacity = 2 * optical_ticks.len() + 3 * em_ticks.len() + us_ticks.len() + force_ticks.len() + position_ticks.iter().map(Vec::len).sum::<usize>();
+    let mut samples = Vec::with_capacity(capacity);
     samples.extend(optical::measure(&world, &optical_ticks, seed));
     samples.extend(em::measure(&world, &em_ticks, seed));
     samples.extend(ultrasound::measure(&world, &us_ticks, seed));
@@ -68,11 +69,19 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     for (cfg, ticks) in s.position.iter().zip(&position_ticks) {
         samples.extend(position::measure(&world, cfg, ticks, seed));
     }
-    // By arrival; ties keep a fixed device order and then the sensor's own order.
-    samples.sort_by(|a, b| (a.t_arrival_ns, &a.device, a.t_sensor_ns).cmp(&(b.t_arrival_ns, &b.device, b.t_sensor_ns)));
+    let samples = sort_by_arrival(samples);
 
     let truth = truth_times.iter().map(|&t| world.truth(t)).collect();
     Recording { header: header(&world, seed), samples, truth }
+}
+
+/// Messages by arrival; ties keep the order in which they were produced (a fixed sensor order,
+/// then each sensor's own sending order). Sorts small integer keys and moves each message once.
+fn sort_by_arrival(samples: Vec<Sample>) -> Vec<Sample> {
+    let mut keys: Vec<(i64, usize)> = samples.iter().enumerate().map(|(k, s)| (s.t_arrival_ns, k)).collect();
+    keys.sort_unstable();
+    let mut slots: Vec<Option<Sample>> = samples.into_iter().map(Some).collect();
+    keys.into_iter().map(|(_, k)| slots[k].take().expect("each message is placed once")).collect()
 }
 
 fn header(world: &World, seed: u64) -> Header {

@@ -12,7 +12,8 @@
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::Nanos;
 
-use crate::frame::{axis_angle, Pose};
+use crate::frame::{axis_angle, rot_x, rot_y, rot_z, Pose};
+
 use crate::instrument::{bending_direction, Geometry, InstrumentFrames};
 use crate::rng::Rng;
 use crate::scenario::{Motion, PointMotion, Scenario};
@@ -21,6 +22,14 @@ use crate::scenario::{Motion, PointMotion, Scenario};
 pub fn min_jerk(tau: f64) -> f64 {
     let t = tau.clamp(0.0, 1.0);
     t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+}
+
+/// d/dτ of the minimum-jerk profile: 30 τ² (1 − τ)².
+pub fn min_jerk_rate(tau: f64) -> f64 {
+    if !(0.0..=1.0).contains(&tau) {
+        return 0.0;
+    }
+    30.0 * tau * tau * (1.0 - tau) * (1.0 - tau)
 }
 
 /// One minimum-jerk move of a scalar from x0 to x1 over [t0, t1] (seconds).
@@ -66,6 +75,17 @@ impl MoveSequence {
         let m = &self.moves[k - 1];
         m.x0 + (m.x1 - m.x0) * min_jerk((t - m.t0) / (m.t1 - m.t0))
     }
+
+    /// Time derivative of `at`.
+    pub fn rate(&self, t: f64) -> f64 {
+        let k = self.moves.partition_point(|m| m.t0 <= t);
+        if k == 0 {
+            return 0.0;
+        }
+        let m = &self.moves[k - 1];
+        let span = m.t1 - m.t0;
+        (m.x1 - m.x0) * min_jerk_rate((t - m.t0) / span) / span
+    }
 }
 
 /// A smooth window: rises (minimum jerk) over [rise0, rise1], is 1 until fall0, falls by fall1.
@@ -91,6 +111,21 @@ impl Envelope {
             1.0
         } else {
             1.0 - min_jerk((t - self.fall0) / (self.fall1 - self.fall0))
+        }
+    }
+
+    /// Time derivative of `at`.
+    pub fn rate(&self, t: f64) -> f64 {
+        if t <= self.rise0 || t >= self.fall1 {
+            0.0
+        } else if t < self.rise1 {
+            let span = self.rise1 - self.rise0;
+            min_jerk_rate((t - self.rise0) / span) / span
+        } else if t <= self.fall0 {
+            0.0
+        } else {
+            let span = self.fall1 - self.fall0;
+            -min_jerk_rate((t - self.fall0) / span) / span
         }
     }
 
@@ -243,10 +278,7 @@ impl InstrumentMotion {
 
     /// ShaftToReference: pivot about the fulcrum, roll about the shaft, insertion along it.
     pub fn shaft_pose(&self, t: f64) -> Pose {
-        let r = self.trocar
-            * axis_angle(&Vector3::x(), self.pivot_a.at(t))
-            * axis_angle(&Vector3::y(), self.pivot_b.at(t))
-            * axis_angle(&Vector3::z(), self.roll.at(t));
+        let r = self.trocar * rot_x(self.pivot_a.at(t)) * rot_y(self.pivot_b.at(t)) * rot_z(self.roll.at(t));
         let axis = r * Vector3::z();
         let rigid_end = self.fulcrum + axis * self.depth.at(t);
         Pose::new(r, rigid_end - axis * self.geometry.rigid_length_mm)
@@ -276,17 +308,69 @@ impl InstrumentMotion {
         contact + self.preload_n * preload
     }
 
+    /// The tip position alone (for velocities by differences and for the following probe).
+    pub fn tip_position(&self, t_ns: Nanos) -> Vector3<f64> {
+        let t = t_ns as f64 * 1e-9;
+        let shaft = self.shaft_pose(t);
+        let (theta, phi) = self.deflection(t);
+        let g = &self.geometry;
+        shaft.compose(&g.rigid_end()).apply(&g.arc_pose(g.flexible_length_mm, theta, phi).t)
+    }
+
+    /// Deflection rate dθ/dt (rad/s); the plane is constant within an episode.
+    pub fn deflection_rate(&self, t: f64) -> f64 {
+        let k = self.deflections.partition_point(|d| d.envelope.rise0 <= t);
+        if k == 0 {
+            return 0.0;
+        }
+        let d = &self.deflections[k - 1];
+        d.angle_rad * d.envelope.rate(t)
+    }
+
+    /// Tip velocity (mm/s), differentiated analytically through the chain
+    /// tip = F + d·u + R·a(θ),  R = T·Rx(α)·Ry(β)·Rz(γ),  u = R·e_z, a = tip relative to the rigid end
+    /// in shaft axes:  v = ḋ u + (d Ṙ e_z) + Ṙ a + R (∂a/∂θ) θ̇.
+    pub fn tip_velocity(&self, t_ns: Nanos) -> Vector3<f64> {
+        let t = t_ns as f64 * 1e-9;
+        let (a, b, c) = (self.pivot_a.at(t), self.pivot_b.at(t), self.roll.at(t));
+        let (da, db, dc) = (self.pivot_a.rate(t), self.pivot_b.rate(t), self.roll.rate(t));
+        let (rx, ry, rz) = (rot_x(a), rot_y(b), rot_z(c));
+        // dR/dα = R(α)·[e]×, so each factor's derivative is the factor times a generator.
+        let gen = |axis: Vector3<f64>| nalgebra::Matrix3::new(0.0, -axis.z, axis.y, axis.z, 0.0, -axis.x, -axis.y, axis.x, 0.0);
+        let r = self.trocar * rx * ry * rz;
+        let r_dot = self.trocar * (rx * gen(Vector3::x()) * da * ry * rz + rx * ry * gen(Vector3::y()) * db * rz + rx * ry * rz * gen(Vector3::z()) * dc);
+        let (theta, phi) = self.deflection(t);
+        let g = &self.geometry;
+        let arc = g.arc_pose(g.flexible_length_mm, theta, phi).t;
+        let d = self.depth.at(t);
+        let dd = self.depth.rate(t);
+        let axis = r * Vector3::z();
+        let axis_dot = r_dot * Vector3::z();
+        axis * dd + axis_dot * d + r_dot * arc + r * (g.arc_tip_d_theta(theta, phi) * self.deflection_rate(t))
+    }
+
+    /// StylusToReference alone (what the optical tracker looks at).
+    pub fn stylus(&self, t_ns: Nanos) -> Pose {
+        self.shaft_pose(t_ns as f64 * 1e-9).compose(&self.geometry.stylus_to_shaft)
+    }
+
+    /// Force on the tip in the tip frame (N): the tissue pushes back along the tip axis, and
+    /// pushes the tip over in its bending plane in proportion to the bend (a linear spring).
+    /// Depends only on the deflection and the contacts, not on where the shaft is.
+    pub fn force_tip(&self, t_ns: Nanos) -> Vector3<f64> {
+        let t = t_ns as f64 * 1e-9;
+        let (theta, phi) = self.deflection(t);
+        let bend = axis_angle(&Vector3::new(-phi.sin(), phi.cos(), 0.0), theta);
+        let lateral_tip = bend.transpose() * bending_direction(phi);
+        -Vector3::z() * self.axial_force(t) + lateral_tip * (self.stiffness_n_per_rad * theta)
+    }
+
     pub fn state(&self, t_ns: Nanos) -> InstrumentState {
         let t = t_ns as f64 * 1e-9;
         let shaft = self.shaft_pose(t);
         let (theta, phi) = self.deflection(t);
         let frames = self.geometry.frames(&shaft, theta, phi);
-        // Force in the tip frame: the tissue pushes back along the tip axis, and pushes the tip
-        // over in its bending plane in proportion to the bend (a linear spring).
-        let bend = axis_angle(&Vector3::new(-phi.sin(), phi.cos(), 0.0), theta);
-        let lateral_tip = bend.transpose() * bending_direction(phi);
-        let force_tip_n = -Vector3::z() * self.axial_force(t) + lateral_tip * (self.stiffness_n_per_rad * theta);
-        InstrumentState { frames, deflection_rad: theta, plane_rad: phi, force_tip_n }
+        InstrumentState { frames, deflection_rad: theta, plane_rad: phi, force_tip_n: self.force_tip(t_ns) }
     }
 }
 
@@ -351,6 +435,20 @@ mod tests {
         assert!((min_jerk(0.5) - 0.5).abs() < 1e-12);
         let h = 1e-6;
         assert!((min_jerk(h) - min_jerk(0.0)) / h < 1e-9);
+    }
+
+    #[test]
+    fn analytic_tip_velocity_matches_differences() {
+        let mut s = Scenario::builtin("deflection").unwrap();
+        s.motion.random_deflections.per_minute = 0.0;
+        let m = InstrumentMotion::new(&s, 3);
+        let h = 1_000; // 1 µs
+        for k in 0..600 {
+            let t = k * 100_000_000 + 12_345;
+            let numeric = (m.tip_position(t + h) - m.tip_position(t - h)) / (2.0 * h as f64 * 1e-9);
+            let analytic = m.tip_velocity(t);
+            assert!((numeric - analytic).norm() < 1e-3 * (1.0 + analytic.norm()), "t = {t}: {numeric} vs {analytic}");
+        }
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! `float_roundtrip` parser, so writing, reading and writing again gives identical bytes and
 //! identical values.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{BufRead, Write};
 
@@ -73,10 +74,11 @@ pub struct ContactEvent {
 /// One message as it arrives from a sensor.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sample {
-    /// Device name as PLUS would send it, e.g. `EM1ToEmTracker`.
-    pub device: String,
+    /// Device name as PLUS would send it, e.g. `EM1ToEmTracker`. (`Cow`: the simulator's fixed
+    /// names cost no allocation per message; names read from a file are owned.)
+    pub device: Cow<'static, str>,
     /// Sensor id (which clock stamped it).
-    pub sensor: String,
+    pub sensor: Cow<'static, str>,
     /// Timestamp on the sensor's own clock.
     pub t_sensor_ns: Nanos,
     /// Arrival on the reference clock.
@@ -155,6 +157,8 @@ enum LineOut<'a> {
     Truth(&'a Truth),
 }
 
+// One line at a time, moved straight into its vector: the size difference does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 enum LineIn {

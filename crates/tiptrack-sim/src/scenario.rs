@@ -358,7 +358,7 @@ impl Default for LatencyConfig {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Sensors {
     pub optical: OpticalConfig,
@@ -367,18 +367,6 @@ pub struct Sensors {
     pub force: ForceConfig,
     /// Generic position sensors measuring the tip in Reference (the async-linear case).
     pub position: Vec<PositionConfig>,
-}
-
-impl Default for Sensors {
-    fn default() -> Self {
-        Sensors {
-            optical: OpticalConfig::default(),
-            em: EmConfig::default(),
-            ultrasound: UltrasoundConfig::default(),
-            force: ForceConfig::default(),
-            position: Vec::new(),
-        }
-    }
 }
 
 /// An interval of the run, e.g. an occlusion.

@@ -119,10 +119,7 @@ impl World {
         match &self.target {
             Target::Instrument(m) => {
                 let s = m.state(t_ns);
-                // Central difference over ±0.5 ms: the motion is smooth at that scale.
-                let h = 500_000;
-                let v = (m.state(t_ns + h).frames.tip.t - m.state(t_ns - h).frames.tip.t) / (2.0 * h as f64 * 1e-9);
-                TipState { position: s.frames.tip.t, velocity: v, instrument: Some(s) }
+                TipState { position: s.frames.tip.t, velocity: m.tip_velocity(t_ns), instrument: Some(s) }
             }
             Target::Point(p) => {
                 let (position, velocity) = p.at(t_ns);

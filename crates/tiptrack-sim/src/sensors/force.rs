@@ -27,7 +27,7 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64) -> Vec<Sample> {
     ticks
         .iter()
         .map(|tick| {
-            let f = motion.state(tick.t_true_ns).force_tip_n;
+            let f = motion.force_tip(tick.t_true_ns);
             sample(DEVICE, SENSOR, tick, Payload::Force { force_n: add(arr3(&f), &rng.normal3(sigma)) })
         })
         .collect()

@@ -8,6 +8,8 @@ pub mod optical;
 pub mod position;
 pub mod ultrasound;
 
+use std::borrow::Cow;
+
 use nalgebra::Vector3;
 
 use crate::clock::Tick;
@@ -22,10 +24,10 @@ pub fn perturb_pose(pose: &Pose, sigma_mm: f64, sigma_rad: f64, rng: &mut Rng) -
     Pose::new(dr * pose.r, pose.t + rng.normal3(sigma_mm))
 }
 
-pub fn sample(device: &str, sensor: &str, tick: &Tick, payload: Payload) -> Sample {
+pub fn sample(device: impl Into<Cow<'static, str>>, sensor: impl Into<Cow<'static, str>>, tick: &Tick, payload: Payload) -> Sample {
     Sample {
-        device: device.to_string(),
-        sensor: sensor.to_string(),
+        device: device.into(),
+        sensor: sensor.into(),
         t_sensor_ns: tick.t_sensor_ns,
         t_arrival_ns: tick.t_arrival_ns,
         t_true_ns: tick.t_true_ns,

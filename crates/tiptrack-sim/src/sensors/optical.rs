@@ -46,7 +46,7 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64) -> Vec<Sample> {
     for tick in ticks {
         let t = tick.t_true_ns;
         if !world.occluded(t) {
-            let truth = motion.state(t).frames.stylus;
+            let truth = motion.stylus(t);
             let m = measure_pose(world, &truth, &mut rng);
             out.push(sample(STYLUS, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
         }

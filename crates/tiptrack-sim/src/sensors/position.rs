@@ -36,7 +36,7 @@ pub fn measure(world: &World, cfg: &PositionConfig, ticks: &[Tick], seed: u64) -
         .iter()
         .map(|tick| {
             let p = world.tip(tick.t_true_ns).position;
-            sample(&device, &cfg.name, tick, Payload::Position { position_mm: add(arr3(&p), &rng.normal3(cfg.noise_mm)) })
+            sample(device.clone(), cfg.name.clone(), tick, Payload::Position { position_mm: add(arr3(&p), &rng.normal3(cfg.noise_mm)) })
         })
         .collect()
 }

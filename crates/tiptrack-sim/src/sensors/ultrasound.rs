@@ -58,7 +58,7 @@ impl Probe {
     /// ImageToReference at time t.
     pub fn image_to_reference(&self, world: &World, t_ns: i64) -> Pose {
         let target = match (self.follow, world.instrument()) {
-            (true, Some(m)) => m.state((t_ns - self.lag_ns).max(0)).frames.tip.t,
+            (true, Some(m)) => m.tip_position((t_ns - self.lag_ns).max(0)),
             _ => self.fixed_target,
         };
         Pose::new(self.image_axes, target - self.image_axes * self.image_centre)
@@ -91,7 +91,7 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64) -> Vec<Sample> {
     let mut out = Vec::new();
     for tick in ticks {
         let t = tick.t_true_ns;
-        let tip = motion.state(t).frames.tip.t;
+        let tip = motion.tip_position(t);
         let q = probe.image_to_reference(world, t).inverse().apply(&tip);
         // Draw the detection and the noise every frame so that the stream does not depend on
         // which frames happened to see the tip.
