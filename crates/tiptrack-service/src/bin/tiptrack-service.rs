@@ -1,0 +1,69 @@
+//! Stand-alone service binary, for tests that must kill a real process (crash safety of the
+//! recording) and for running without Python. Users normally type `tiptrack serve` instead.
+//!
+//! ```text
+//! tiptrack-service serve CONFIG.json [--duration S]
+//! tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]
+//! ```
+//! Both print one line `listening HOST:PORT` on stdout once bound.
+
+use std::io::Write;
+use std::time::Duration;
+
+use tiptrack_service::{spawn, spawn_standin, ServeOptions, ServiceConfig, StandInOptions};
+
+fn usage() -> ! {
+    eprintln!("usage: tiptrack-service serve CONFIG.json [--duration S]\n       tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]");
+    std::process::exit(2)
+}
+
+fn flag(args: &[String], name: &str) -> Option<String> {
+    args.iter().position(|a| a == name).map(|i| args.get(i + 1).cloned().unwrap_or_else(|| usage()))
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.first().map(String::as_str) {
+        Some("serve") => serve(&args[1..]),
+        Some("standin") => standin(&args[1..]),
+        _ => usage(),
+    };
+    if let Err(e) = result {
+        eprintln!("tiptrack-service: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn announce(addr: std::net::SocketAddr) {
+    println!("listening {addr}");
+    let _ = std::io::stdout().flush();
+}
+
+fn serve(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
+    let path = args.first().unwrap_or_else(|| usage());
+    let config = ServiceConfig::from_json(&std::fs::read_to_string(path)?)?;
+    let duration = flag(args, "--duration").map(|s| s.parse::<f64>().map(Duration::from_secs_f64)).transpose()?;
+    let h = spawn(config, ServeOptions { duration, ..Default::default() })?;
+    announce(h.listen_addr());
+    let summary = h.join()?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
+
+fn standin(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
+    let name = args.first().unwrap_or_else(|| usage());
+    let seed = flag(args, "--seed").map(|s| s.parse::<u64>()).transpose()?.unwrap_or(1);
+    let rec = tiptrack_sim::simulate(&tiptrack_sim::Scenario::builtin(name)?, seed);
+    let mut o = StandInOptions {
+        realtime: !args.iter().any(|a| a == "--fast"),
+        truth: args.iter().any(|a| a == "--truth"),
+        ..Default::default()
+    };
+    if let Some(l) = flag(args, "--listen") {
+        o.listen = l;
+    }
+    let h = spawn_standin(&rec, o)?;
+    announce(h.local_addr());
+    h.join()?;
+    Ok(())
+}

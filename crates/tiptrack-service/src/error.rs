@@ -1,0 +1,37 @@
+//! Errors of the service. Transport problems of one peer (a bad frame, a slow client) are not
+//! errors of the service: they are counted, logged and cost only that connection. What remains
+//! here stops a run or a replay, and names the file, address or field involved.
+
+use std::io;
+use thiserror::Error;
+use tiptrack_igtl::EncodeError;
+
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    /// A configuration value is missing, impossible or inconsistent; `field` names it.
+    #[error("configuration: {field}: {message}")]
+    Config { field: String, message: String },
+    #[error("configuration JSON: {0}")]
+    ConfigJson(#[from] serde_json::Error),
+    #[error("cannot resolve or bind {addr}: {source}")]
+    Bind { addr: String, source: io::Error },
+    #[error("cannot start the runtime: {0}")]
+    Runtime(io::Error),
+    #[error("recording {path}: {source}")]
+    RecordIo { path: String, source: io::Error },
+    /// The file is not a tiptrack service recording, or a complete record fails its CRC (a torn
+    /// tail is not an error: it is reported in the replay result).
+    #[error("recording {path}: {message} (at byte {offset})")]
+    RecordFormat { path: String, offset: u64, message: String },
+    #[error("cannot encode {what}: {source}")]
+    Encode { what: String, source: EncodeError },
+    /// The service thread panicked; the panic message is kept.
+    #[error("service thread failed: {0}")]
+    Thread(String),
+}
+
+impl ServiceError {
+    pub(crate) fn config(field: impl Into<String>, message: impl Into<String>) -> Self {
+        ServiceError::Config { field: field.into(), message: message.into() }
+    }
+}

@@ -1,0 +1,97 @@
+//! Replay: feed a recording through a fresh engine in recorded order. Live outputs are a
+//! deterministic function of that order (frames with their arrival times, connection events,
+//! tick times), so replay reproduces them bit for bit.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::config::ServiceConfig;
+use crate::engine::{Engine, SensorReport};
+use crate::error::ServiceError;
+use crate::pipeline::{FusedTip, InterimPipeline, Pipeline};
+use crate::record::{read_recording, Record, TornTail};
+
+#[derive(Debug, Clone)]
+pub struct ReplayResult {
+    pub config: ServiceConfig,
+    /// Pipeline name written by the live run.
+    pub recorded_pipeline: String,
+    pub started_ns: i64,
+    pub outputs: Vec<FusedTip>,
+    pub ticks: u64,
+    pub frames: u64,
+    /// The live run ended cleanly (end record present).
+    pub clean_end: bool,
+    pub torn_tail: Option<TornTail>,
+    pub sensors: Vec<SensorReport>,
+}
+
+#[derive(Deserialize)]
+struct SessionIn {
+    format: String,
+    pipeline: String,
+    started_ns: i64,
+    config: ServiceConfig,
+}
+
+/// Replay with the interim pipeline built from the recorded configuration.
+pub fn replay_file(path: &Path) -> Result<ReplayResult, ServiceError> {
+    replay_with(path, |c| {
+        InterimPipeline::new(c)
+            .map(|p| Box::new(p) as Box<dyn Pipeline>)
+            .map_err(|e| ServiceError::config("sensors", e.to_string()))
+    })
+}
+
+/// Replay with a pipeline made from the recorded configuration by `make`.
+pub fn replay_with(
+    path: &Path,
+    make: impl FnOnce(&ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceError>,
+) -> Result<ReplayResult, ServiceError> {
+    let file = read_recording(path)?;
+    let format_err =
+        |message: String| ServiceError::RecordFormat { path: path.display().to_string(), offset: 16, message };
+    let Some(Record::Session { json }) = file.records.first() else {
+        return Err(format_err("the first record is not the session record".into()));
+    };
+    let session: SessionIn = serde_json::from_str(json).map_err(|e| format_err(format!("session record: {e}")))?;
+    if session.format != "tiptrack-service-recording" {
+        return Err(format_err(format!("session format {:?}", session.format)));
+    }
+    let mut engine = Engine::new(session.config.clone(), make(&session.config)?);
+    let (mut outputs, mut ticks, mut frames, mut clean_end, mut last_t) = (Vec::new(), 0, 0, false, session.started_ns);
+    for r in &file.records[1..] {
+        match r {
+            Record::Session { .. } => return Err(format_err("a second session record".into())),
+            Record::Frame { conn, arrival_ns, raw } => {
+                frames += 1;
+                engine.on_frame(*conn, *arrival_ns, raw);
+            }
+            Record::Tick { t_ns } => {
+                ticks += 1;
+                last_t = *t_ns;
+                if let Some(tip) = engine.on_tick(*t_ns) {
+                    outputs.push(tip);
+                }
+            }
+            Record::Connect { conn, t_ns, peer } => engine.on_connect(*conn, *t_ns, peer),
+            Record::Disconnect { conn, t_ns, reason } => engine.on_disconnect(*conn, *t_ns, reason),
+            Record::End { t_ns } => {
+                clean_end = true;
+                last_t = *t_ns;
+            }
+        }
+    }
+    Ok(ReplayResult {
+        sensors: engine.sensor_reports(last_t),
+        config: session.config,
+        recorded_pipeline: session.pipeline,
+        started_ns: session.started_ns,
+        outputs,
+        ticks,
+        frames,
+        clean_end,
+        torn_tail: file.torn_tail,
+    })
+}

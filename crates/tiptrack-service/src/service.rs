@@ -1,0 +1,382 @@
+//! The live service: upstream clients, the engine loop, the output schedule, recording and the
+//! listening server, on one single-threaded tokio runtime in a thread of its own, so that callers
+//! (Rust tests, the Python face) get a plain blocking handle.
+//!
+//! Determinism: the engine sees connection events, frames and ticks in one sequence, and that
+//! sequence is what the recording stores. Output ticks are on a fixed grid of the reference
+//! clock (multiples of the period), and the tick time written is the scheduled one, not the
+//! moment the timer fired. Before each tick the engine drains every event already queued, so a
+//! tick sees all messages that had arrived by then.
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::atomic::AtomicU32;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, watch};
+
+use crate::client::{upstream_loop, UpEvent};
+use crate::clock::RefClock;
+use crate::config::ServiceConfig;
+use crate::engine::{ConnectionCounters, Engine, SensorReport};
+use crate::error::ServiceError;
+use crate::log::Log;
+use crate::output::{fused_messages, service_status, status_messages};
+use crate::pipeline::{FusedTip, InterimPipeline, Pipeline};
+use crate::record::{Record, RecordWriter};
+use crate::server::{accept_loop, Clients, ClientsSummary};
+
+#[derive(Default)]
+pub struct ServeOptions {
+    /// Keep every fused output in the summary (tests, `--duration` runs from Python).
+    pub keep_outputs: bool,
+    /// Stop by itself after this long.
+    pub duration: Option<Duration>,
+    /// Replace the interim pipeline.
+    pub pipeline: Option<Box<dyn Pipeline>>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordSummary {
+    pub path: String,
+    pub records: u64,
+    pub bytes: u64,
+    /// Recording stopped early because of this I/O error; serving went on.
+    pub error: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ServeSummary {
+    pub pipeline: String,
+    pub listen: String,
+    pub started_ns: i64,
+    pub stopped_ns: i64,
+    pub ticks: u64,
+    /// Ticks skipped because the loop fell more than one period behind.
+    pub ticks_skipped: u64,
+    pub outputs_sent: u64,
+    pub frames: u64,
+    #[serde(skip)]
+    pub outputs: Vec<FusedTip>,
+    pub sensors: Vec<SensorReport>,
+    pub connections: BTreeMap<u32, ConnectionCounters>,
+    pub clients: ClientsSummary,
+    pub record: Option<RecordSummary>,
+}
+
+/// A running service.
+pub struct ServiceHandle {
+    listen_addr: SocketAddr,
+    stop: watch::Sender<bool>,
+    thread: Option<JoinHandle<Result<ServeSummary, ServiceError>>>,
+}
+
+impl ServiceHandle {
+    /// Where clients connect (the actual port when 0 was configured).
+    pub fn listen_addr(&self) -> SocketAddr {
+        self.listen_addr
+    }
+
+    pub fn stop(&self) {
+        let _ = self.stop.send(true);
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Wait for the end (after `stop`, a configured duration, or a fatal error).
+    pub fn join(mut self) -> Result<ServeSummary, ServiceError> {
+        let t = self.thread.take().expect("joined once");
+        t.join().map_err(|p| ServiceError::Thread(panic_text(&p)))?
+    }
+}
+
+impl Drop for ServiceHandle {
+    fn drop(&mut self) {
+        self.stop();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+pub(crate) fn panic_text(p: &Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default()
+}
+
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime, ServiceError> {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(ServiceError::Runtime)
+}
+
+/// Bind, start, return at once. Bind errors and configuration errors are returned here.
+pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHandle, ServiceError> {
+    config.validate()?;
+    let rt = runtime()?;
+    let listener = rt
+        .block_on(TcpListener::bind(&config.listen))
+        .map_err(|source| ServiceError::Bind { addr: config.listen.clone(), source })?;
+    let listen_addr =
+        listener.local_addr().map_err(|source| ServiceError::Bind { addr: config.listen.clone(), source })?;
+    let pipeline: Box<dyn Pipeline> = match options.pipeline {
+        Some(p) => p,
+        None => Box::new(InterimPipeline::new(&config).map_err(|e| ServiceError::config("sensors", e.to_string()))?),
+    };
+    let writer = match &config.record {
+        Some(p) => Some(RecordWriter::create(Path::new(p), Duration::from_millis(config.record_flush_ms.max(1)))?),
+        None => None,
+    };
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let run = Run { config, listen_addr, pipeline, writer, keep: options.keep_outputs, duration: options.duration };
+    let thread = std::thread::Builder::new()
+        .name("tiptrack-serve".into())
+        .spawn(move || rt.block_on(run.run(listener, stop_rx)))
+        .map_err(ServiceError::Runtime)?;
+    Ok(ServiceHandle { listen_addr, stop: stop_tx, thread: Some(thread) })
+}
+
+struct Run {
+    config: ServiceConfig,
+    listen_addr: SocketAddr,
+    pipeline: Box<dyn Pipeline>,
+    writer: Option<RecordWriter>,
+    keep: bool,
+    duration: Option<Duration>,
+}
+
+/// Engine + recorder: every input goes through `feed`, so live and replay see the same calls
+/// and the recording holds exactly that sequence.
+struct Core {
+    engine: Engine,
+    writer: Option<RecordWriter>,
+    record_error: Option<String>,
+    frames: u64,
+    log: Log,
+}
+
+impl Core {
+    fn record(&mut self, r: Record) {
+        if let Some(w) = &mut self.writer {
+            let res = w.append(&r).and_then(|_| w.maybe_flush(Instant::now()));
+            if let Err(e) = res {
+                self.log.warn(&format!("recording stopped: {e}"));
+                self.record_error = Some(e.to_string());
+                self.writer = None;
+            }
+        }
+    }
+
+    fn feed(&mut self, ev: UpEvent) {
+        match ev {
+            UpEvent::Connected { conn, t_ns, peer } => {
+                self.engine.on_connect(conn, t_ns, &peer);
+                self.record(Record::Connect { conn, t_ns, peer });
+            }
+            UpEvent::Frame { conn, arrival_ns, raw } => {
+                self.frames += 1;
+                self.engine.on_frame(conn, arrival_ns, &raw);
+                self.record(Record::Frame { conn, arrival_ns, raw });
+            }
+            UpEvent::Closed { conn, t_ns, reason } => {
+                self.engine.on_disconnect(conn, t_ns, &reason);
+                self.record(Record::Disconnect { conn, t_ns, reason });
+            }
+        }
+    }
+
+    fn flush_due(&mut self) {
+        if let Some(w) = &mut self.writer {
+            if let Err(e) = w.maybe_flush(Instant::now()) {
+                self.log.warn(&format!("recording stopped: {e}"));
+                self.record_error = Some(e.to_string());
+                self.writer = None;
+            }
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct SessionJson<'a> {
+    format: &'static str,
+    pipeline: &'a str,
+    started_ns: i64,
+    config: &'a ServiceConfig,
+}
+
+pub(crate) fn session_json(config: &ServiceConfig, pipeline: &str, started_ns: i64) -> String {
+    serde_json::to_string(&SessionJson { format: "tiptrack-service-recording", pipeline, started_ns, config })
+        .expect("session serialises")
+}
+
+#[derive(Serialize)]
+struct ServiceStatusJson<'a> {
+    t_ns: i64,
+    pipeline: &'a str,
+    clients: usize,
+    client_drops: u64,
+    rejected_peers: u64,
+    connections: &'a BTreeMap<u32, ConnectionCounters>,
+}
+
+impl Run {
+    async fn run(self, listener: TcpListener, mut stop: watch::Receiver<bool>) -> Result<ServeSummary, ServiceError> {
+        let Run { config, listen_addr, pipeline, writer, keep, duration } = self;
+        let log = Log { enabled: config.log };
+        let clock = RefClock::start();
+        let started_ns = clock.now_ns();
+        let config = Arc::new(config);
+        let mut core =
+            Core { engine: Engine::new((*config).clone(), pipeline), writer, record_error: None, frames: 0, log };
+        let session = session_json(&config, core.engine.pipeline_name(), started_ns);
+        core.record(Record::Session { json: session });
+        if let Some(w) = &mut core.writer {
+            // The session record first, on disk before anything else can be lost.
+            let _ = w.flush();
+        }
+        log.info(&format!("listening on {listen_addr}; pipeline {}", core.engine.pipeline_name()));
+
+        let clients = Clients::new();
+        let acceptor = tokio::spawn(accept_loop(listener, clients.clone(), config.clone(), log));
+        let (tx, mut rx) = mpsc::channel::<UpEvent>(4096);
+        let ids = Arc::new(AtomicU32::new(1));
+        // The upstream tasks have their own stop signal: the loop may also end by its duration.
+        let (up_stop, up_stop_rx) = watch::channel(false);
+        let mut upstream = Vec::new();
+        for addr in &config.connect {
+            upstream.push(tokio::spawn(upstream_loop(
+                addr.clone(),
+                ids.clone(),
+                tx.clone(),
+                clock,
+                config.clone(),
+                up_stop_rx.clone(),
+                log,
+            )));
+        }
+        drop(tx);
+
+        let period = config.period_ns();
+        let status_every = config.status_every();
+        let names: Vec<String> = config.sensors.iter().map(|s| s.name.clone()).collect();
+        let mut next_tick = started_ns.div_euclid(period) * period + period;
+        let deadline = duration.map(|d| Instant::now() + d);
+        let (mut ticks, mut skipped, mut sent) = (0u64, 0u64, 0u64);
+        let mut outputs = Vec::new();
+        let mut fatal = None;
+        let mut rx_open = true;
+        loop {
+            let tick_at = clock.instant_of(next_tick);
+            let flush_at = core.writer.as_ref().and_then(|w| w.flush_deadline());
+            let end_at = deadline;
+            tokio::select! {
+                biased;
+                _ = stop.changed() => break,
+                _ = async { tokio::time::sleep_until(end_at.expect("guarded").into()).await }, if end_at.is_some() => break,
+                ev = rx.recv(), if rx_open => match ev {
+                    Some(ev) => core.feed(ev),
+                    // Every upstream task has ended (none configured): keep ticking.
+                    None => rx_open = false,
+                },
+                _ = tokio::time::sleep_until(tick_at.into()) => {
+                    while let Ok(ev) = rx.try_recv() {
+                        core.feed(ev);
+                    }
+                    let t = next_tick;
+                    core.record(Record::Tick { t_ns: t });
+                    ticks += 1;
+                    let mut out = Vec::new();
+                    if let Some(tip) = core.engine.on_tick(t) {
+                        match fused_messages(&config.output_device, &tip, &names) {
+                            Ok(m) => out.extend(m),
+                            Err(e) => { fatal = Some(e); break; }
+                        }
+                        sent += 1;
+                        if keep {
+                            outputs.push(tip);
+                        }
+                    }
+                    if ticks % status_every == 1 || status_every == 1 {
+                        let reports = core.engine.sensor_reports(t);
+                        if let Ok(m) = status_messages(&reports) {
+                            out.extend(m);
+                        }
+                        let cs = clients.summary();
+                        let json = serde_json::to_string(&ServiceStatusJson {
+                            t_ns: t,
+                            pipeline: core.engine.pipeline_name(),
+                            clients: cs.connected.len(),
+                            client_drops: cs.connected.iter().chain(&cs.finished).map(|c| c.dropped).sum(),
+                            rejected_peers: cs.rejected_not_allowed + cs.rejected_full,
+                            connections: core.engine.connections(),
+                        }).expect("status serialises");
+                        if let Ok(m) = service_status(t, &json) {
+                            out.push(m);
+                        }
+                    }
+                    clients.broadcast(&out);
+                    next_tick += period;
+                    // Fell behind (machine stalled): skip to the next future grid point.
+                    let now = clock.now_ns();
+                    if next_tick + period < now {
+                        let behind = (now - next_tick) / period;
+                        skipped += behind as u64;
+                        next_tick += behind * period;
+                    }
+                }
+                _ = async { tokio::time::sleep_until(flush_at.expect("guarded").into()).await }, if flush_at.is_some() => core.flush_due(),
+            }
+        }
+
+        // Orderly end: upstream tasks report their close, then the end marker, then flush.
+        let _ = up_stop.send(true);
+        for u in upstream {
+            let _ = tokio::time::timeout(Duration::from_secs(2), u).await;
+        }
+        while let Ok(ev) = rx.try_recv() {
+            core.feed(ev);
+        }
+        let stopped_ns = clock.now_ns();
+        core.record(Record::End { t_ns: stopped_ns });
+        if let Some(w) = &mut core.writer {
+            let _ = w.flush();
+        }
+        clients.close_all("shutdown");
+        // Give client tasks a moment to send what is queued and close.
+        for _ in 0..20 {
+            if clients.is_empty() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        acceptor.abort();
+        if let Some(e) = fatal {
+            return Err(e);
+        }
+        let record = config.record.as_ref().map(|p| RecordSummary {
+            path: p.clone(),
+            records: core.writer.as_ref().map_or(0, |w| w.records),
+            bytes: core.writer.as_ref().map_or(0, |w| w.bytes),
+            error: core.record_error.clone(),
+        });
+        Ok(ServeSummary {
+            pipeline: core.engine.pipeline_name().to_string(),
+            listen: listen_addr.to_string(),
+            started_ns,
+            stopped_ns,
+            ticks,
+            ticks_skipped: skipped,
+            outputs_sent: sent,
+            frames: core.frames,
+            outputs,
+            sensors: core.engine.sensor_reports(stopped_ns),
+            connections: core.engine.connections().clone(),
+            clients: clients.summary(),
+            record,
+        })
+    }
+}

@@ -1,0 +1,358 @@
+//! A PlusServer stand-in: serves a simulated `Recording` over OpenIGTLink the way PlusServer
+//! would, so the whole chain can be run and tested without hardware.
+//!
+//! Like PlusServer: device names as in the recording (`StylusToOpticalTracker`,
+//! `EM2ToEmTracker`, …), header timestamps from the sensor's own clock (`epoch + t_sensor`), the
+//! `TransformStatus`/`TransformValid` metadata only for clients that have sent a version-2
+//! message, and occluded frames simply not sent (`SendValidTransformsOnly`; the simulator does
+//! not produce them). Poses and positions go out as TRANSFORM; force and ultrasound tip
+//! detections, which PLUS does not produce, are not sent. With `truth`, the true tip also goes
+//! out as `TrueTipToReference` at the truth rate.
+//!
+//! Real time: each message leaves at its simulated arrival time, counted from the moment the
+//! first client connected; later clients join the stream where it is. As fast as possible:
+//! every client gets the whole recording at the speed of its socket, after waiting up to 200 ms
+//! for its first message so that a v2 hello is honoured.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tiptrack_igtl::{Content, Message, Timestamp, Transform};
+use tiptrack_sim::{Payload, Pose, Recording};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::watch;
+
+use crate::clock::RefClock;
+use crate::config::{wire_device_name, SensorConfig, SensorKind, ServiceConfig};
+use crate::error::ServiceError;
+use crate::log::Log;
+use crate::service::{panic_text, runtime};
+
+pub const TRUTH_DEVICE: &str = "TrueTipToReference";
+
+#[derive(Debug, Clone)]
+pub struct StandInOptions {
+    pub listen: String,
+    pub realtime: bool,
+    pub truth: bool,
+    /// UTC ns that simulated time 0 maps to; default: when the first client connects (real
+    /// time) or when the stand-in starts (as fast as possible).
+    pub epoch_ns: Option<i64>,
+    /// Close each client after its last message (default: keep it open, as PlusServer does).
+    pub close_at_end: bool,
+    pub log: bool,
+}
+
+impl Default for StandInOptions {
+    fn default() -> Self {
+        StandInOptions {
+            listen: "127.0.0.1:18944".into(),
+            realtime: true,
+            truth: false,
+            epoch_ns: None,
+            close_at_end: false,
+            log: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StandInSummary {
+    pub clients: u64,
+    pub messages_sent: u64,
+    /// Samples of the recording that have no OpenIGTLink form here (force, ultrasound tip).
+    pub samples_not_sendable: u64,
+    pub epoch_ns: Option<i64>,
+}
+
+pub struct StandInHandle {
+    addr: SocketAddr,
+    stop: watch::Sender<bool>,
+    thread: Option<JoinHandle<Result<StandInSummary, ServiceError>>>,
+}
+
+impl StandInHandle {
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn stop(&self) {
+        let _ = self.stop.send(true);
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    pub fn join(mut self) -> Result<StandInSummary, ServiceError> {
+        let t = self.thread.take().expect("joined once");
+        t.join().map_err(|p| ServiceError::Thread(panic_text(&p)))?
+    }
+}
+
+impl Drop for StandInHandle {
+    fn drop(&mut self) {
+        self.stop();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// One message of the timeline, before its timestamp is fixed.
+#[derive(Debug, Clone)]
+struct Item {
+    /// Send time, simulated reference ns.
+    at_ns: i64,
+    /// Timestamp, simulated ns on the sensor's (or reference) clock.
+    stamp_ns: i64,
+    device: String,
+    matrix: [[f64; 4]; 4],
+}
+
+fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
+    let mut items = Vec::with_capacity(rec.samples.len());
+    let mut skipped = 0;
+    for s in &rec.samples {
+        let matrix = match &s.payload {
+            Payload::Pose { matrix, .. } => *matrix,
+            Payload::Position { position_mm } => {
+                let mut m = Transform::IDENTITY.matrix;
+                for (i, v) in position_mm.iter().enumerate() {
+                    m[i][3] = *v;
+                }
+                m
+            }
+            _ => {
+                skipped += 1;
+                continue;
+            }
+        };
+        items.push(Item { at_ns: s.t_arrival_ns, stamp_ns: s.t_sensor_ns, device: s.device.to_string(), matrix });
+    }
+    if truth {
+        for t in &rec.truth {
+            if let Some(m) = t.tip_to_reference {
+                items.push(Item { at_ns: t.t_ns, stamp_ns: t.t_ns, device: TRUTH_DEVICE.into(), matrix: m });
+            }
+        }
+        // Stable: samples keep their recorded order among equal times.
+        items.sort_by_key(|i| i.at_ns);
+    }
+    (items, skipped)
+}
+
+fn encode(item: &Item, epoch_ns: i64, v2: bool) -> Option<Vec<u8>> {
+    // PlusServer truncates names to the 20-byte field and sends the full one as metadata.
+    let wire = wire_device_name(&item.device);
+    let mut m = Message::new(wire, Content::Transform(Transform::new(item.matrix))).ok()?;
+    m.timestamp = Timestamp::from_nanos(epoch_ns + item.stamp_ns).unwrap_or(Timestamp::UNSET);
+    if v2 {
+        m.version = 2;
+        // As vtkPlusIgtlMessageCommon::PackTransformMessage writes them.
+        m.metadata.push_str("TransformStatus", "OK");
+        m.metadata.push_str("TransformValid", "true");
+        if wire.len() < item.device.len() {
+            m.metadata.push_str("IGTL_DEVICE_NAME", &item.device);
+        }
+    }
+    m.encode().ok()
+}
+
+/// The playback clock shared by the clients of a real-time stand-in.
+#[derive(Clone, Copy)]
+struct Playback {
+    start: Instant,
+    epoch_ns: i64,
+}
+
+struct Shared {
+    items: Vec<Item>,
+    options: StandInOptions,
+    playback: Mutex<Option<Playback>>,
+    clients: AtomicU64,
+    sent: AtomicU64,
+    clock: RefClock,
+}
+
+impl Shared {
+    fn playback(&self) -> Playback {
+        *self.playback.lock().expect("playback lock").get_or_insert_with(|| Playback {
+            start: Instant::now(),
+            epoch_ns: self.options.epoch_ns.unwrap_or_else(|| self.clock.now_ns()),
+        })
+    }
+}
+
+/// Serve `recording` on `options.listen`; returns once bound.
+pub fn spawn_standin(recording: &Recording, options: StandInOptions) -> Result<StandInHandle, ServiceError> {
+    let rt = runtime()?;
+    let listener = rt
+        .block_on(TcpListener::bind(&options.listen))
+        .map_err(|source| ServiceError::Bind { addr: options.listen.clone(), source })?;
+    let addr = listener.local_addr().map_err(|source| ServiceError::Bind { addr: options.listen.clone(), source })?;
+    let (items, skipped) = timeline(recording, options.truth);
+    let clock = RefClock::start();
+    let shared = Arc::new(Shared {
+        items,
+        playback: Mutex::new(None),
+        clients: AtomicU64::new(0),
+        sent: AtomicU64::new(0),
+        clock,
+        options: options.clone(),
+    });
+    if !options.realtime {
+        // Fixed before any client, so every client sees the same timestamps.
+        shared.playback();
+    }
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let thread = std::thread::Builder::new()
+        .name("tiptrack-standin".into())
+        .spawn(move || {
+            rt.block_on(async move {
+                run(listener, shared.clone(), stop_rx).await;
+                let epoch_ns = shared.playback.lock().expect("playback lock").map(|p| p.epoch_ns);
+                Ok(StandInSummary {
+                    clients: shared.clients.load(Ordering::Relaxed),
+                    messages_sent: shared.sent.load(Ordering::Relaxed),
+                    samples_not_sendable: skipped,
+                    epoch_ns,
+                })
+            })
+        })
+        .map_err(ServiceError::Runtime)?;
+    Ok(StandInHandle { addr, stop: stop_tx, thread: Some(thread) })
+}
+
+async fn run(listener: TcpListener, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    let log = Log { enabled: shared.options.log };
+    let mut tasks = Vec::new();
+    loop {
+        tokio::select! {
+            _ = stop.changed() => break,
+            r = listener.accept() => match r {
+                Ok((stream, peer)) => {
+                    shared.clients.fetch_add(1, Ordering::Relaxed);
+                    log.info(&format!("stand-in: client {peer} connected"));
+                    let (shared, stop) = (shared.clone(), stop.clone());
+                    tasks.push(tokio::spawn(async move {
+                        let why = serve_one(stream, &shared, stop).await;
+                        log.info(&format!("stand-in: client {peer} done: {why}"));
+                    }));
+                }
+                Err(e) => {
+                    log.warn(&format!("stand-in: accept failed: {e}"));
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+            },
+        }
+    }
+    for t in tasks {
+        let _ = tokio::time::timeout(Duration::from_secs(1), t).await;
+    }
+}
+
+fn saw_v2(buf: &[u8], seen: &mut Vec<u8>) -> bool {
+    // Only the first header's version matters here; the stand-in ignores what clients send.
+    seen.extend_from_slice(buf);
+    seen.len() >= 2 && seen[0..2] == [0, 2]
+}
+
+async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Receiver<bool>) -> String {
+    let _ = stream.set_nodelay(true);
+    let (mut rd, mut wr) = stream.split();
+    let mut buf = [0u8; 4096];
+    let mut first = Vec::new();
+    let mut v2 = false;
+    if !shared.options.realtime {
+        if let Ok(Ok(n)) = tokio::time::timeout(Duration::from_millis(200), rd.read(&mut buf)).await {
+            v2 = saw_v2(&buf[..n], &mut first);
+        }
+    }
+    let pb = shared.playback();
+    let mut next = if shared.options.realtime {
+        let elapsed = pb.start.elapsed().as_nanos() as i64;
+        shared.items.partition_point(|i| i.at_ns < elapsed)
+    } else {
+        0
+    };
+    let mut peer_open = true;
+    loop {
+        if next >= shared.items.len() {
+            if shared.options.close_at_end {
+                let _ = wr.shutdown().await;
+                return "end of recording".into();
+            }
+            // Keep the connection open, as PlusServer does, until stop or the peer leaves.
+            tokio::select! {
+                _ = stop.changed() => return "stopped".into(),
+                r = rd.read(&mut buf), if peer_open => match r {
+                    Ok(0) | Err(_) => return "peer closed".into(),
+                    Ok(_) => continue,
+                },
+            }
+        }
+        let item = &shared.items[next];
+        let due = pb.start + Duration::from_nanos(item.at_ns.max(0) as u64);
+        if shared.options.realtime && Instant::now() < due {
+            tokio::select! {
+                _ = stop.changed() => return "stopped".into(),
+                _ = tokio::time::sleep_until(due.into()) => {}
+                r = rd.read(&mut buf), if peer_open => match r {
+                    Ok(0) => peer_open = false,
+                    Ok(n) => v2 |= saw_v2(&buf[..n], &mut first),
+                    Err(_) => peer_open = false,
+                },
+            }
+            continue;
+        }
+        if *stop.borrow() {
+            return "stopped".into();
+        }
+        let Some(bytes) = encode(item, pb.epoch_ns, v2) else {
+            next += 1;
+            continue;
+        };
+        if let Err(e) = wr.write_all(&bytes).await {
+            return format!("write error: {e}");
+        }
+        shared.sent.fetch_add(1, Ordering::Relaxed);
+        next += 1;
+    }
+}
+
+/// Sensors for serving a simulated recording with the interim pipeline: the optical marker body
+/// and the tip coil EM2, with the tip offsets and tracker registrations the simulator knows.
+pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
+    let frames = &rec.header.frames;
+    let pose = |name: &str| frames.get(name).map(Pose::from_mat4);
+    let tip_to_stylus = pose("TipToStylus").unwrap_or_else(Pose::identity);
+    let sc = &rec.header.scenario.sensors;
+    let mut sensors = Vec::new();
+    let has = |d: &str| rec.header.devices.iter().any(|x| x.device == d);
+    if has("StylusToOpticalTracker") {
+        let mut s = SensorConfig::new("optical", "StylusToOpticalTracker", SensorKind::Optical);
+        s.tip_offset_mm = tip_to_stylus.t.into();
+        s.to_reference = pose("OpticalTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
+        s.noise_mm = sc.optical.noise_mm.max(0.05);
+        s.stale_timeout_ms = (3000.0 / sc.optical.rate_hz).max(100.0);
+        sensors.push(s);
+    }
+    if has("EM2ToEmTracker") {
+        let em2 = pose("EM2ToStylus").unwrap_or_else(Pose::identity);
+        let mut s = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
+        s.tip_offset_mm = em2.inverse().compose(&tip_to_stylus).t.into();
+        s.to_reference = pose("EmTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
+        s.noise_mm = sc.em.noise_mm.max(0.05);
+        s.stale_timeout_ms = (3000.0 / sc.em.rate_hz).max(100.0);
+        sensors.push(s);
+    }
+    let mut c = ServiceConfig::with_sensors(sensors);
+    c.connect = vec![connect.to_string()];
+    c
+}
