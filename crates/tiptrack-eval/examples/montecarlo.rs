@@ -1,0 +1,36 @@
+//! Monte Carlo from the command line, natively (no Python), with its wall time:
+//! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]`.
+
+use std::time::Instant;
+
+use tiptrack_eval::montecarlo::{run, Config};
+use tiptrack_sim::Scenario;
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let scenario = Scenario::builtin(a.get(1).map_or("nominal", String::as_str)).expect("a built-in scenario");
+    let mut cfg = Config::new(scenario, a.get(2).and_then(|s| s.parse().ok()).unwrap_or(10), a.get(3).and_then(|s| s.parse().ok()).unwrap_or(1));
+    cfg.workers = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(2);
+    let t0 = Instant::now();
+    let mc = run(&cfg, &|_, _| {}).expect("the Monte Carlo runs");
+    let dt = t0.elapsed().as_secs_f64();
+    println!("{} runs of {} (seed {}), {} workers: {dt:.2} s", mc.runs, mc.scenario, mc.seed, cfg.workers);
+    for m in &mc.methods {
+        let s = &m.summary;
+        println!(
+            "{:<18} rmse {:7.3}  p95 {:7.3}  max {:7.3}  anees {:8.3} [{:.3}, {:.3}] inside {:4.0}%  rejected {}",
+            m.method.name(),
+            s.rmse_mm,
+            s.p95_mm,
+            s.max_mm,
+            s.anees,
+            s.anees_band.0,
+            s.anees_band.1,
+            100.0 * s.inside,
+            m.rejected
+        );
+    }
+    if let Some(b) = mc.pcrlb_rmse_mm {
+        println!("{:<18} rmse {b:7.3}", "pcrlb");
+    }
+}

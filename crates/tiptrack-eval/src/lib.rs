@@ -1,0 +1,31 @@
+//! tiptrack-eval: runs every method over a recording and measures it against the ground truth.
+//!
+//! - `measurements`: the tip position each sensor implies (optical through the rigid model, EM2
+//!   registered, ultrasound through the tracked probe), on the reference clock.
+//! - `methods`: a recording → a fused tip track per method (`em_raw`, `optical_rigid`, `fused`,
+//!   `fused_independent`, `fused_ci`, `centralized`), causal, at a fixed output rate.
+//! - `track`: the fused-track file (JSON Lines).
+//! - `metrics`: tip error, NEES/ANEES with χ² bands, NIS, and the PCRLB of the linear case.
+//! - `montecarlo`: N seeds on K threads, results independent of K.
+//!
+//! ```
+//! use tiptrack_eval::{methods, metrics, MethodName, Options};
+//! let mut sc = tiptrack_sim::Scenario::builtin("async-linear").unwrap();
+//! sc.duration_s = 3.0;
+//! let rec = tiptrack_sim::simulate(&sc, 1);
+//! let tracks = methods::run(&rec, &[MethodName::Fused], &Options::default()).unwrap();
+//! let s = metrics::Scored::new(&tracks[0], &rec.truth, metrics::WARMUP_NS).summary();
+//! assert!(s.rmse_mm < 1.0);
+//! ```
+
+pub mod error;
+pub mod measurements;
+pub mod methods;
+pub mod metrics;
+pub mod montecarlo;
+pub mod track;
+
+pub use error::EvalError;
+pub use measurements::{ClockSource, TipMeasurement, TipSensors};
+pub use methods::{MethodName, Options};
+pub use track::TipTrack;

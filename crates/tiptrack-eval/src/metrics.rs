@@ -1,0 +1,187 @@
+//! Tip error against the truth, NEES with its χ² band, NIS, and the PCRLB of the linear-Gaussian
+//! case (Bar-Shalom, Li & Kirubarajan 2001, §5.4; Tichavsky, Muravchik & Nehorai 1998;
+//! fusion-math.md §5).
+//!
+//! NEES here is of the tip position (3 degrees of freedom: every method gives a 3×3 covariance).
+//! Over M runs, the per-time average ε̄_k has M·ε̄_k ~ χ²(3M) for a consistent estimator; the ANEES
+//! reported is the time average of ε̄_k, whose spread is at most that of one ε̄_k, so the M-run
+//! band applies to it.
+
+use nalgebra::{Matrix3, Vector3};
+use tiptrack_core::models::{ConstantVelocity, MotionModel};
+use tiptrack_core::stats::{average_chi2_band, nees};
+use tiptrack_core::{Matrix, Nanos};
+use tiptrack_sim::Truth;
+
+use crate::measurements::TipSensors;
+use crate::track::{SensorNis, TipTrack};
+
+/// Output times before this are the start-up transient and are not scored.
+pub const WARMUP_NS: Nanos = 1_000_000_000;
+pub const CONFIDENCE: f64 = 0.95;
+pub const NEES_DOF: usize = 3;
+
+/// The true tip at `t_ns`: linear between the truth samples around it (10 ms apart by default);
+/// `None` outside the truth's span.
+pub fn truth_at(truth: &[Truth], t_ns: Nanos) -> Option<Vector3<f64>> {
+    let k = truth.partition_point(|s| s.t_ns < t_ns);
+    let b = truth.get(k)?;
+    if b.t_ns == t_ns {
+        return Some(Vector3::from(b.tip_mm));
+    }
+    let a = truth.get(k.checked_sub(1)?)?;
+    let w = (t_ns - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
+    Some(Vector3::from(a.tip_mm) * (1.0 - w) + Vector3::from(b.tip_mm) * w)
+}
+
+/// The `p`-quantile of sorted values, linear between order statistics (numpy's default).
+pub fn quantile_sorted(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let h = p * (sorted.len() - 1) as f64;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
+}
+
+/// One track scored against the truth: error and position NEES at each scored output time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scored {
+    pub t_ns: Vec<Nanos>,
+    /// |estimate − truth|, mm.
+    pub err_mm: Vec<f64>,
+    /// x̃' P⁻¹ x̃ of the position; NaN where P is not positive definite.
+    pub nees: Vec<f64>,
+}
+
+/// The summary of one run (or of pooled runs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    pub n: usize,
+    pub rmse_mm: f64,
+    pub p95_mm: f64,
+    pub max_mm: f64,
+    /// Mean position NEES (over times; over runs per time first, in Monte Carlo).
+    pub anees: f64,
+    pub anees_band: (f64, f64),
+    /// Fraction of times whose (run-averaged) NEES lies inside the band.
+    pub inside: f64,
+}
+
+impl Scored {
+    /// Scores `track` at its output times from `warmup_ns` on that lie within the truth.
+    pub fn new(track: &TipTrack, truth: &[Truth], warmup_ns: Nanos) -> Scored {
+        let mut s = Scored { t_ns: Vec::new(), err_mm: Vec::new(), nees: Vec::new() };
+        for k in 0..track.len() {
+            let t = track.t_ns[k];
+            if t < warmup_ns {
+                continue;
+            }
+            let Some(x) = truth_at(truth, t) else { continue };
+            let e = x - Vector3::from(track.tip_mm[k]);
+            let p = Matrix3::from_fn(|i, j| track.cov_mm2[k][i][j]);
+            s.t_ns.push(t);
+            s.err_mm.push(e.norm());
+            s.nees.push(nees(&e, &p).unwrap_or(f64::NAN));
+        }
+        s
+    }
+
+    /// Single-run summary: the band is that of one NEES value (M = 1).
+    pub fn summary(&self) -> Summary {
+        summarize(std::slice::from_ref(self))
+    }
+}
+
+/// Pools runs (each scored on the same output grid): RMSE, p95 and max over every error; ANEES as
+/// the time average of the per-time average over runs, with the band for M = runs.
+pub fn summarize(runs: &[Scored]) -> Summary {
+    let mut all: Vec<f64> = runs.iter().flat_map(|r| r.err_mm.iter().copied()).collect();
+    let n = all.len();
+    let rmse_mm = (all.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    all.sort_by(f64::total_cmp);
+    let per_time = nees_over_time(runs);
+    let m = runs.len().max(1);
+    let anees_band = average_chi2_band(m, NEES_DOF, CONFIDENCE);
+    let valid: Vec<f64> = per_time.iter().map(|&(_, v)| v).filter(|v| v.is_finite()).collect();
+    let anees = valid.iter().sum::<f64>() / valid.len() as f64;
+    let inside = valid.iter().filter(|&&v| v >= anees_band.0 && v <= anees_band.1).count() as f64 / valid.len() as f64;
+    Summary { n, rmse_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside }
+}
+
+/// Average NEES over runs at each output time any run was scored at, in time order.
+pub fn nees_over_time(runs: &[Scored]) -> Vec<(Nanos, f64)> {
+    let mut acc: std::collections::BTreeMap<Nanos, (f64, usize)> = std::collections::BTreeMap::new();
+    for r in runs {
+        for (&t, &v) in r.t_ns.iter().zip(&r.nees) {
+            let e = acc.entry(t).or_insert((0.0, 0));
+            e.0 += v;
+            e.1 += 1;
+        }
+    }
+    acc.into_iter().map(|(t, (s, c))| (t, s / c as f64)).collect()
+}
+
+/// NIS of a local tracker against its band: the mean of `count` independent χ²(3) values.
+pub fn nis_band(n: &SensorNis) -> (f64, f64) {
+    average_chi2_band(n.count.max(1) as usize, 3, CONFIDENCE)
+}
+
+/// Latency-aware PCRLB of the CV model with position measurements (H = [I 0]) at each of `times`,
+/// over the measurements that have arrived by then (fusion-math.md §5), in information form:
+///
+/// J ← (Q + F J⁻¹ F')⁻¹ + Σ H' R⁻¹ H  at each measurement time, in time order (ties by sensor),
+///
+/// starting, like the filters, from J = diag(R⁻¹, V⁻¹) at the first measurement. Returns J⁻¹
+/// predicted to each output time (`None` before any measurement has arrived). For this
+/// linear-Gaussian model it is the centralized filter's covariance, computed another way.
+pub fn pcrlb(sensors: &TipSensors, times: &[Nanos], q: f64, init_velocity_var: f64) -> Vec<Option<Matrix<6, 6>>> {
+    let model = ConstantVelocity::new(q);
+    let mut order: Vec<usize> = (0..sensors.measurements.len()).collect();
+    let ms = &sensors.measurements;
+    order.sort_by_key(|&i| (ms[i].t_ns, ms[i].sensor));
+    let info = |j: Option<(Nanos, Matrix<6, 6>)>, i: usize| -> (Nanos, Matrix<6, 6>) {
+        let x = &ms[i];
+        let r_inv = x.r.try_inverse().expect("measurement covariances are positive definite");
+        let mut h_r_h = Matrix::<6, 6>::zeros();
+        h_r_h.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_inv);
+        match j {
+            None => {
+                let mut j0 = h_r_h;
+                for k in 3..6 {
+                    j0[(k, k)] = 1.0 / init_velocity_var;
+                }
+                (x.t_ns, j0)
+            }
+            Some((t0, j)) => {
+                let dt = x.t_ns - t0;
+                let prior = model.predict_covariance(&inverse(&j), dt);
+                (x.t_ns, inverse(&prior) + h_r_h)
+            }
+        }
+    };
+    // `committed`: J after the longest time-ordered prefix of measurements that have all arrived.
+    let mut committed: Option<(Nanos, Matrix<6, 6>)> = None;
+    let mut prefix = 0;
+    let mut out = Vec::with_capacity(times.len());
+    for &t in times {
+        while prefix < order.len() && ms[order[prefix]].arrival_ns <= t && ms[order[prefix]].t_ns <= t {
+            committed = Some(info(committed, order[prefix]));
+            prefix += 1;
+        }
+        let mut j = committed;
+        for &i in order[prefix..].iter().take_while(|&&i| ms[i].t_ns <= t) {
+            if ms[i].arrival_ns <= t {
+                j = Some(info(j, i));
+            }
+        }
+        out.push(j.map(|(t0, j)| model.predict_covariance(&inverse(&j), t - t0)));
+    }
+    out
+}
+
+fn inverse(m: &Matrix<6, 6>) -> Matrix<6, 6> {
+    let c = nalgebra::Cholesky::new(*m).expect("an information matrix of this recursion is positive definite");
+    let i = c.inverse();
+    0.5 * (i + i.transpose())
+}

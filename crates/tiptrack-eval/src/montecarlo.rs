@@ -1,0 +1,157 @@
+//! Monte Carlo: runs seeds S, S+1, …, S+N−1 of a scenario (simulation, then every method) on K
+//! worker threads. Each run is a pure function of its seed and the results are combined in seed
+//! order, so the numbers do not depend on K.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use tiptrack_core::Nanos;
+use tiptrack_sim::{simulate, Recording, Scenario};
+
+use crate::error::EvalError;
+use crate::measurements::TipSensors;
+use crate::methods::{self, MethodName, Options, INIT_VELOCITY_VAR};
+use crate::metrics::{self, Scored, Summary};
+use crate::track::TipTrack;
+
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub scenario: Scenario,
+    pub runs: usize,
+    pub seed: u64,
+    pub workers: usize,
+    pub options: Options,
+    /// `None`: every method the scenario has the sensors for.
+    pub methods: Option<Vec<MethodName>>,
+    pub warmup_ns: Nanos,
+    /// Keep the first run's recording and tracks (for plots).
+    pub keep_first: bool,
+}
+
+impl Config {
+    pub fn new(scenario: Scenario, runs: usize, seed: u64) -> Config {
+        Config { scenario, runs, seed, workers: 1, options: Options::default(), methods: None, warmup_ns: metrics::WARMUP_NS, keep_first: false }
+    }
+}
+
+/// One method over all runs.
+#[derive(Debug, Clone)]
+pub struct MethodResult {
+    pub method: MethodName,
+    pub summary: Summary,
+    /// Average position NEES over runs at each output time.
+    pub anees_over_time: Vec<(Nanos, f64)>,
+    /// Every scored error (all runs, in seed then time order), mm.
+    pub errors_mm: Vec<f64>,
+    /// Refused inputs over all runs.
+    pub rejected: u64,
+}
+
+#[derive(Debug)]
+pub struct MonteCarlo {
+    pub scenario: String,
+    pub runs: usize,
+    pub seed: u64,
+    pub methods: Vec<MethodResult>,
+    /// RMS over runs and times of √tr(position PCRLB), the linear-Gaussian scenarios only.
+    pub pcrlb_rmse_mm: Option<f64>,
+    /// The first run's recording and tracks, if asked for.
+    pub first: Option<(Recording, Vec<TipTrack>)>,
+}
+
+struct RunResult {
+    scored: Vec<Scored>,
+    rejected: Vec<u64>,
+    /// Σ tr(P_pcrlb position) and the count of times, when linear.
+    pcrlb: Option<(f64, usize)>,
+    first: Option<(Recording, Vec<TipTrack>)>,
+}
+
+fn is_linear(rec: &Recording) -> bool {
+    rec.header.scenario.motion.model == tiptrack_sim::scenario::MotionModel::Point
+        && rec.header.devices.iter().all(|d| d.kind == "position")
+}
+
+fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, EvalError> {
+    let rec = simulate(&cfg.scenario, cfg.seed.wrapping_add(k as u64));
+    let tracks = methods::run(&rec, methods, &cfg.options)?;
+    let scored = tracks.iter().map(|t| Scored::new(t, &rec.truth, cfg.warmup_ns)).collect::<Vec<_>>();
+    let pcrlb = if is_linear(&rec) {
+        let sensors = TipSensors::from_recording(&rec, &cfg.options.clocks);
+        let times: Vec<Nanos> = scored.first().map(|s| s.t_ns.clone()).unwrap_or_default();
+        let b = metrics::pcrlb(&sensors, &times, cfg.options.q_for(&rec), INIT_VELOCITY_VAR);
+        let traces: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
+        Some((traces.iter().sum(), traces.len()))
+    } else {
+        None
+    };
+    let rejected = tracks.iter().map(|t| t.rejected).collect();
+    let first = (cfg.keep_first && k == 0).then_some((rec, tracks));
+    Ok(RunResult { scored, rejected, pcrlb, first })
+}
+
+/// Runs the Monte Carlo. `progress(done, total)` is called from the workers after each run.
+pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<MonteCarlo, EvalError> {
+    if cfg.runs == 0 {
+        return Err(EvalError::BadOption { name: "runs", value: "0".into(), why: "needs at least one run" });
+    }
+    if cfg.workers == 0 {
+        return Err(EvalError::BadOption { name: "workers", value: "0".into(), why: "needs at least one worker" });
+    }
+    cfg.scenario.validate()?;
+    let methods = match &cfg.methods {
+        Some(m) => m.clone(),
+        // Which devices a recording has depends only on the scenario: a short run tells.
+        None => {
+            let mut probe = cfg.scenario.clone();
+            probe.duration_s = probe.duration_s.min(0.5);
+            MethodName::applicable(&simulate(&probe, cfg.seed))
+        }
+    };
+    let slots: Vec<Mutex<Option<Result<RunResult, EvalError>>>> = (0..cfg.runs).map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        for _ in 0..cfg.workers.min(cfg.runs) {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                if k >= cfg.runs || failed.load(Ordering::Relaxed) {
+                    break;
+                }
+                let r = one_run(cfg, &methods, k);
+                failed.fetch_or(r.is_err(), Ordering::Relaxed);
+                *slots[k].lock().expect("no worker panics holding a slot") = Some(r);
+                progress(done.fetch_add(1, Ordering::Relaxed) + 1, cfg.runs);
+            });
+        }
+    });
+    let mut results = Vec::with_capacity(cfg.runs);
+    for slot in slots {
+        match slot.into_inner().expect("no worker panics holding a slot") {
+            Some(Ok(r)) => results.push(r),
+            Some(Err(e)) => return Err(e),
+            None => {} // not run because another run failed; that error is returned above
+        }
+    }
+    let out_methods = methods
+        .iter()
+        .enumerate()
+        .map(|(m, &method)| {
+            let scored: Vec<Scored> = results.iter().map(|r| r.scored[m].clone()).collect();
+            MethodResult {
+                method,
+                summary: metrics::summarize(&scored),
+                anees_over_time: metrics::nees_over_time(&scored),
+                errors_mm: scored.iter().flat_map(|s| s.err_mm.iter().copied()).collect(),
+                rejected: results.iter().map(|r| r.rejected[m]).sum(),
+            }
+        })
+        .collect();
+    let pcrlb_rmse_mm = results.iter().map(|r| r.pcrlb).collect::<Option<Vec<_>>>().map(|v| {
+        let (s, n) = v.iter().fold((0.0, 0), |(a, b), (s, n)| (a + s, b + n));
+        (s / n as f64).sqrt()
+    });
+    let first = results.first_mut().and_then(|r| r.first.take());
+    Ok(MonteCarlo { scenario: cfg.scenario.name.clone(), runs: cfg.runs, seed: cfg.seed, methods: out_methods, pcrlb_rmse_mm, first })
+}

@@ -1,0 +1,152 @@
+//! A fused tip track and its file: JSON Lines.
+//!
+//! Line 1, the header: `{"format": "tiptrack-fused", "version": 1, "method", "scenario", "seed",
+//! "rate_hz", "q_mm2_s3", "clocks", "nis": [{"sensor", "count", "mean"}], "rejected", "dropped_us"}`.
+//! Every other line, one output time: `{"t_ns": int, "tip_mm": [x, y, z], "cov_mm2": [[3], [3], [3]]}`
+//! (reference clock, Reference frame, mm and mm²). Numbers are written in shortest round-trip form
+//! and read back exactly, so evaluating a written track gives the numbers of the track in memory.
+
+use std::io::{BufRead, Write};
+
+use serde::{Deserialize, Serialize};
+use tiptrack_core::{Matrix, Nanos, Vector};
+
+use crate::error::EvalError;
+
+pub const FORMAT: &str = "tiptrack-fused";
+pub const VERSION: u32 = 1;
+
+/// Mean NIS of one local tracker over a run (`count` updates; 3 degrees of freedom each).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SensorNis {
+    pub sensor: String,
+    pub count: u64,
+    pub mean: f64,
+}
+
+/// One method's tip track.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TipTrack {
+    pub method: String,
+    pub scenario: String,
+    pub seed: u64,
+    pub rate_hz: f64,
+    pub q_mm2_s3: f64,
+    pub clocks: String,
+    /// NIS of the local trackers (fusion methods only).
+    pub nis: Vec<SensorNis>,
+    /// Measurements or tracks refused anywhere in the method (counted, not silent).
+    pub rejected: u64,
+    /// Ultrasound detections without an arrived probe pose.
+    pub dropped_us: u64,
+    pub t_ns: Vec<Nanos>,
+    pub tip_mm: Vec<[f64; 3]>,
+    pub cov_mm2: Vec<[[f64; 3]; 3]>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    format: String,
+    version: u32,
+    method: String,
+    scenario: String,
+    seed: u64,
+    rate_hz: f64,
+    q_mm2_s3: f64,
+    clocks: String,
+    nis: Vec<SensorNis>,
+    rejected: u64,
+    dropped_us: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Row {
+    t_ns: Nanos,
+    tip_mm: [f64; 3],
+    cov_mm2: [[f64; 3]; 3],
+}
+
+impl TipTrack {
+    pub fn new(method: &str, scenario: &str, seed: u64, rate_hz: f64, q_mm2_s3: f64, clocks: &str) -> TipTrack {
+        TipTrack {
+            method: method.into(),
+            scenario: scenario.into(),
+            seed,
+            rate_hz,
+            q_mm2_s3,
+            clocks: clocks.into(),
+            nis: Vec::new(),
+            rejected: 0,
+            dropped_us: 0,
+            t_ns: Vec::new(),
+            tip_mm: Vec::new(),
+            cov_mm2: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.t_ns.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t_ns.is_empty()
+    }
+
+    pub fn push(&mut self, t_ns: Nanos, x: &Vector<3>, p: &Matrix<3, 3>) {
+        self.t_ns.push(t_ns);
+        self.tip_mm.push([x[0], x[1], x[2]]);
+        self.cov_mm2.push(std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])));
+    }
+
+    pub fn write_jsonl(&self, out: &mut impl Write) -> Result<(), EvalError> {
+        let json = |e: serde_json::Error| EvalError::Io(std::io::Error::other(e));
+        let h = Header {
+            format: FORMAT.into(),
+            version: VERSION,
+            method: self.method.clone(),
+            scenario: self.scenario.clone(),
+            seed: self.seed,
+            rate_hz: self.rate_hz,
+            q_mm2_s3: self.q_mm2_s3,
+            clocks: self.clocks.clone(),
+            nis: self.nis.clone(),
+            rejected: self.rejected,
+            dropped_us: self.dropped_us,
+        };
+        serde_json::to_writer(&mut *out, &h).map_err(json)?;
+        out.write_all(b"\n")?;
+        for k in 0..self.len() {
+            serde_json::to_writer(&mut *out, &Row { t_ns: self.t_ns[k], tip_mm: self.tip_mm[k], cov_mm2: self.cov_mm2[k] }).map_err(json)?;
+            out.write_all(b"\n")?;
+        }
+        Ok(())
+    }
+
+    pub fn read_jsonl(input: impl BufRead) -> Result<TipTrack, EvalError> {
+        let mut lines = input.lines();
+        let bad = |line: usize, message: String| EvalError::TrackFile { line, message };
+        let first = lines.next().ok_or_else(|| bad(1, "empty file".into()))??;
+        let h: Header = serde_json::from_str(&first).map_err(|e| bad(1, format!("{e} (is this a fused track written by `tiptrack replay`?)")))?;
+        if h.format != FORMAT || h.version != VERSION {
+            return Err(bad(1, format!("format {:?} version {} (expected {FORMAT:?} version {VERSION})", h.format, h.version)));
+        }
+        let mut t = TipTrack::new(&h.method, &h.scenario, h.seed, h.rate_hz, h.q_mm2_s3, &h.clocks);
+        t.nis = h.nis;
+        t.rejected = h.rejected;
+        t.dropped_us = h.dropped_us;
+        for (k, line) in lines.enumerate() {
+            let line = line?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let r: Row = serde_json::from_str(&line).map_err(|e| bad(k + 2, e.to_string()))?;
+            if t.t_ns.last().is_some_and(|&last| r.t_ns <= last) {
+                return Err(bad(k + 2, format!("t_ns = {} does not increase", r.t_ns)));
+            }
+            t.t_ns.push(r.t_ns);
+            t.tip_mm.push(r.tip_mm);
+            t.cov_mm2.push(r.cov_mm2);
+        }
+        Ok(t)
+    }
+}
