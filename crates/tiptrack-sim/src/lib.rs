@@ -89,10 +89,11 @@ fn header(world: &World, seed: u64) -> Header {
     let mut frames = BTreeMap::new();
     frames.insert("EmTrackerToReference".to_string(), world.em_tracker_to_reference.to_mat4());
     frames.insert("OpticalTrackerToReference".to_string(), Pose::identity().to_mat4());
+    let mut events = Events::default();
     if let Some(probe) = &world.probe {
         frames.insert("ImageToProbe".to_string(), probe.image_to_probe.to_mat4());
+        events.image_to_probe = Some(probe.true_image_to_probe.to_mat4());
     }
-    let mut events = Events::default();
     let ns = |s: f64| clock::s_to_ns(s);
     if let Some(m) = world.instrument() {
         for (name, pose) in m.geometry.calibrations() {

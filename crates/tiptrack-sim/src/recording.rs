@@ -54,6 +54,9 @@ pub struct Events {
     pub contacts: Vec<ContactEvent>,
     /// Presence of each metal object: [appear, disappear] ns.
     pub metal_ns: Vec<[Nanos; 2]>,
+    /// The real ImageToProbe (the header's `frames.ImageToProbe` is off by the calibration error).
+    #[serde(rename = "ImageToProbe", default, skip_serializing_if = "Option::is_none")]
+    pub image_to_probe: Option<Mat4>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -499,6 +499,9 @@ pub struct UltrasoundConfig {
     pub follow: bool,
     /// The image-to-probe calibration (known to the estimator, written to the header).
     pub image_to_probe: RigidConfig,
+    /// Error of that calibration: the true ImageToProbe is the stated one moved by a random
+    /// translation with this RMS per axis (Table A: 1.0 mm, 0.6–2.5 mm; Cogent 2019, Welch 2013).
+    pub calibration_error_mm: f64,
 }
 
 impl Default for UltrasoundConfig {
@@ -516,6 +519,7 @@ impl Default for UltrasoundConfig {
             follow_lag_s: 0.4,
             follow: true,
             image_to_probe: RigidConfig { translation_mm: [-25.0, 0.0, 0.0], rotation_deg: [0.0; 3] },
+            calibration_error_mm: 1.0,
         }
     }
 }
@@ -801,6 +805,7 @@ impl Scenario {
             c.non_negative("sensors.ultrasound.in_plane_noise_mm", u.in_plane_noise_mm);
             c.in_range("sensors.ultrasound.detection_probability", u.detection_probability, 0.0, 1.0);
             c.non_negative("sensors.ultrasound.follow_lag_s", u.follow_lag_s);
+            c.non_negative("sensors.ultrasound.calibration_error_mm", u.calibration_error_mm);
             c.finite3("sensors.ultrasound.image_to_probe.translation_mm", &u.image_to_probe.translation_mm);
             c.finite3("sensors.ultrasound.image_to_probe.rotation_deg", &u.image_to_probe.rotation_deg);
             c.require(s.optical.enabled, "sensors.optical.enabled", "false", "tracked ultrasound needs the optical tracker for the probe pose");

@@ -84,7 +84,9 @@ impl World {
         let optical_systematic = PolyField::random(&mut Rng::stream(seed, "sensors.optical.systematic"), centre, 150.0, 2, o.systematic_rms_mm);
 
         let probe = match (&target, scenario.sensors.ultrasound.enabled) {
-            (Target::Instrument(m), true) => Some(Probe::new(&scenario.sensors.ultrasound, m, centre)),
+            (Target::Instrument(m), true) => {
+                Some(Probe::new(&scenario.sensors.ultrasound, m, centre, &mut Rng::stream(seed, "sensors.ultrasound.calibration")))
+            }
             _ => None,
         };
 

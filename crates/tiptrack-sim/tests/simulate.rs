@@ -285,7 +285,17 @@ fn ultrasound_sees_the_tip_only_inside_the_slab() {
     let outside = r.truth.iter().filter(|t| t.tip_elevation_mm.unwrap().abs() > 0.5 * cfg.slab_thickness_mm).count();
     assert!(outside > 0, "the tip does leave the slab");
     // The probe pose is reported by the optical tracker with the ImageToProbe calibration in the header.
-    assert!(r.header.frames.contains_key("ImageToProbe"));
+    let stated = Pose::from_mat4(&r.header.frames["ImageToProbe"]);
+    let real = Pose::from_mat4(&r.header.events.image_to_probe.expect("the true calibration is recorded"));
+    let off = (stated.t - real.t).norm();
+    assert!(off > 0.0 && off < 5.0 * cfg.calibration_error_mm, "calibration error {off} mm");
+    // Located through the true calibration, a detection lies within noise + slab of the tip.
+    let x = detections[0];
+    let Payload::UsTip { position_mm } = x.payload else { panic!() };
+    let image = probe.image_to_reference(&world, x.t_true_ns);
+    let probe_pose = probe.probe_to_reference(&image);
+    let located = probe_pose.compose(&real).apply(&Vector3::new(position_mm[0], position_mm[1], 0.0));
+    assert!((located - motion.tip_position(x.t_true_ns)).norm() < 0.5 * cfg.slab_thickness_mm + 5.0 * cfg.in_plane_noise_mm);
     assert!(r.samples_of("ProbeToOpticalTracker").count() > 3000);
 }
 

@@ -32,26 +32,31 @@ pub struct Probe {
     fixed_target: Vector3<f64>,
     follow: bool,
     lag_ns: i64,
+    /// The calibration the estimator is given (header `ImageToProbe`).
     pub image_to_probe: Pose,
+    /// The real one, off by the calibration error (ground truth).
+    pub true_image_to_probe: Pose,
     probe_to_image: Pose,
 }
 
 impl Probe {
-    pub fn new(cfg: &UltrasoundConfig, motion: &InstrumentMotion, workspace_centre: Vector3<f64>) -> Probe {
+    pub fn new(cfg: &UltrasoundConfig, motion: &InstrumentMotion, workspace_centre: Vector3<f64>, rng: &mut Rng) -> Probe {
         let a = motion.trocar;
         let (ax, ay, az) = (a.column(0).into_owned(), a.column(1).into_owned(), a.column(2).into_owned());
         // x along the trocar axis, y (depth) across it, z = x × y completes a right-handed frame.
         let image_axes = Matrix3::from_columns(&[az, ay, az.cross(&ay)]);
         debug_assert!((az.cross(&ay) + ax).norm() < 1e-9);
         let image_to_probe = Pose::from_translation_euler_deg(cfg.image_to_probe.translation_mm, cfg.image_to_probe.rotation_deg);
+        let true_image_to_probe = Pose::translation(rng.normal3(cfg.calibration_error_mm)).compose(&image_to_probe);
         Probe {
             image_axes,
             image_centre: Vector3::new(0.5 * cfg.image_width_mm, 0.5 * cfg.image_depth_mm, 0.0),
             fixed_target: workspace_centre,
             follow: cfg.follow,
             lag_ns: s_to_ns(cfg.follow_lag_s),
-            probe_to_image: image_to_probe.inverse(),
+            probe_to_image: true_image_to_probe.inverse(),
             image_to_probe,
+            true_image_to_probe,
         }
     }
 
@@ -64,7 +69,7 @@ impl Probe {
         Pose::new(self.image_axes, target - self.image_axes * self.image_centre)
     }
 
-    /// ProbeToReference = ImageToReference ∘ ProbeToImage.
+    /// ProbeToReference = ImageToReference ∘ ProbeToImage (the true calibration).
     pub fn probe_to_reference(&self, image_to_reference: &Pose) -> Pose {
         image_to_reference.compose(&self.probe_to_image)
     }
