@@ -25,6 +25,9 @@ pub enum ServiceError {
     RecordFormat { path: String, offset: u64, message: String },
     #[error("cannot encode {what}: {source}")]
     Encode { what: String, source: EncodeError },
+    /// An unknown built-in scenario (the message lists the known ones).
+    #[error("scenario: {0}")]
+    Scenario(String),
     /// The service thread panicked; the panic message is kept.
     #[error("service thread failed: {0}")]
     Thread(String),

@@ -31,4 +31,6 @@ pub use error::ServiceError;
 pub use pipeline::{FusedTip, InterimPipeline, Mat4, Pipeline, Sample, SensorStatus};
 pub use replay::{replay_file, ReplayResult};
 pub use service::{spawn, ServeOptions, ServeSummary, ServiceHandle};
-pub use standin::{config_for_recording, spawn_standin, StandInHandle, StandInOptions};
+pub use standin::{
+    config_for_recording, simulate_scenario, spawn_standin, StandInHandle, StandInOptions, StandInSummary,
+};

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::ServiceConfig;
 use crate::engine::{Engine, SensorReport};
@@ -25,6 +25,39 @@ pub struct ReplayResult {
     pub clean_end: bool,
     pub torn_tail: Option<TornTail>,
     pub sensors: Vec<SensorReport>,
+}
+
+#[derive(Serialize)]
+struct ReplaySummary<'a> {
+    recorded_pipeline: &'a str,
+    started_ns: i64,
+    ticks: u64,
+    frames: u64,
+    outputs: usize,
+    clean_end: bool,
+    torn_tail_offset: Option<u64>,
+    torn_tail_bytes: Option<u64>,
+    sensors: &'a [SensorReport],
+    config: &'a ServiceConfig,
+}
+
+impl ReplayResult {
+    /// Everything but the outputs, as JSON.
+    pub fn summary_json(&self) -> String {
+        serde_json::to_string(&ReplaySummary {
+            recorded_pipeline: &self.recorded_pipeline,
+            started_ns: self.started_ns,
+            ticks: self.ticks,
+            frames: self.frames,
+            outputs: self.outputs.len(),
+            clean_end: self.clean_end,
+            torn_tail_offset: self.torn_tail.map(|t| t.offset),
+            torn_tail_bytes: self.torn_tail.map(|t| t.bytes),
+            sensors: &self.sensors,
+            config: &self.config,
+        })
+        .expect("summary serialises")
+    }
 }
 
 #[derive(Deserialize)]

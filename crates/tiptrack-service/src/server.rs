@@ -46,6 +46,23 @@ pub struct ClientSlot {
 }
 
 impl ClientSlot {
+    pub fn new(id: u64, peer: SocketAddr, capacity: usize, policy: OverflowPolicy) -> Self {
+        ClientSlot {
+            id,
+            peer,
+            queue: Mutex::new(VecDeque::new()),
+            capacity,
+            policy,
+            notify: Notify::new(),
+            closed: AtomicBool::new(false),
+            close_reason: Mutex::new(None),
+            v2: AtomicBool::new(false),
+            dropped: AtomicU64::new(0),
+            sent: AtomicU64::new(0),
+            received: AtomicU64::new(0),
+        }
+    }
+
     fn push(&self, m: &Outgoing) {
         if self.closed.load(Ordering::Relaxed) {
             return;
@@ -215,20 +232,8 @@ pub async fn accept_loop(listener: TcpListener, clients: Arc<Clients>, config: A
             continue;
         }
         let _ = stream.set_nodelay(true);
-        let slot = Arc::new(ClientSlot {
-            id: clients.next_id.fetch_add(1, Ordering::Relaxed),
-            peer,
-            queue: Mutex::new(VecDeque::new()),
-            capacity: config.client_queue,
-            policy: config.on_overflow,
-            notify: Notify::new(),
-            closed: AtomicBool::new(false),
-            close_reason: Mutex::new(None),
-            v2: AtomicBool::new(false),
-            dropped: AtomicU64::new(0),
-            sent: AtomicU64::new(0),
-            received: AtomicU64::new(0),
-        });
+        let id = clients.next_id.fetch_add(1, Ordering::Relaxed);
+        let slot = Arc::new(ClientSlot::new(id, peer, config.client_queue, config.on_overflow));
         clients.slots.lock().expect("clients lock").push(slot.clone());
         clients.accepted.fetch_add(1, Ordering::Relaxed);
         log.info(&format!("client {peer} connected"));
@@ -292,5 +297,37 @@ async fn serve_client(stream: TcpStream, slot: &ClientSlot, clients: &Clients, c
                 Err(e) => return format!("read error: {e}"),
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn msg(k: u8) -> Outgoing {
+        Outgoing { v1: Arc::new(vec![k]), v2: Arc::new(vec![k, 2]) }
+    }
+
+    #[test]
+    fn full_queue_drops_oldest_or_disconnects() {
+        let peer: SocketAddr = "127.0.0.1:1".parse().unwrap();
+        let s = ClientSlot::new(1, peer, 2, OverflowPolicy::DropOldest);
+        for k in 0..5 {
+            s.push(&msg(k));
+        }
+        assert_eq!(s.take_all().iter().map(|m| m[0]).collect::<Vec<_>>(), vec![3, 4]);
+        assert_eq!(s.stats().dropped, 3);
+        s.v2.store(true, Ordering::Relaxed);
+        s.push(&msg(9));
+        assert_eq!(*s.take_all()[0], vec![9, 2], "a v2 client gets the v2 encoding");
+
+        let d = ClientSlot::new(2, peer, 2, OverflowPolicy::Disconnect);
+        for k in 0..3 {
+            d.push(&msg(k));
+        }
+        assert!(d.closed.load(Ordering::Relaxed));
+        assert_eq!(d.stats().close_reason.as_deref(), Some("queue overflow"));
+        d.push(&msg(7));
+        assert_eq!(d.take_all().len(), 2, "nothing is queued after the close");
     }
 }

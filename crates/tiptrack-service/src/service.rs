@@ -69,6 +69,12 @@ pub struct ServeSummary {
     pub record: Option<RecordSummary>,
 }
 
+impl ServeSummary {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("summary serialises")
+    }
+}
+
 /// A running service.
 pub struct ServiceHandle {
     listen_addr: SocketAddr,

@@ -326,6 +326,18 @@ async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Rece
     }
 }
 
+/// Simulate built-in scenario `name` from `seed` (what the stand-in serves).
+pub fn simulate_scenario(name: &str, seed: u64) -> Result<Recording, ServiceError> {
+    let sc = tiptrack_sim::Scenario::builtin(name).map_err(|e| ServiceError::Scenario(e.to_string()))?;
+    Ok(tiptrack_sim::simulate(&sc, seed))
+}
+
+impl StandInSummary {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("summary serialises")
+    }
+}
+
 /// Sensors for serving a simulated recording with the interim pipeline: the optical marker body
 /// and the tip coil EM2, with the tip offsets and tracker registrations the simulator knows.
 pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
