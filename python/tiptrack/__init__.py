@@ -29,6 +29,22 @@ from tiptrack._tiptrack import (
     chi2_quantile,
     nees,
 )
+from tiptrack._tiptrack import (  # calibration
+    CalibrationError,
+    Dwell,
+    HandEyeResult,
+    PivotResult,
+    PositionHandEyeResult,
+    Registration,
+    TemporalResult,
+    detect_dwells,
+    detect_pivot_dwells,
+    hand_eye,
+    hand_eye_position_only,
+    pivot_calibration,
+    register_points,
+    temporal_calibration,
+)
 
 __all__ = [
     "ConfigError",
@@ -53,4 +69,19 @@ __all__ = [
     "average_chi2_band",
     "chi2_quantile",
     "nees",
+    # calibration
+    "CalibrationError",
+    "Dwell",
+    "HandEyeResult",
+    "PivotResult",
+    "PositionHandEyeResult",
+    "Registration",
+    "TemporalResult",
+    "detect_dwells",
+    "detect_pivot_dwells",
+    "hand_eye",
+    "hand_eye_position_only",
+    "pivot_calibration",
+    "register_points",
+    "temporal_calibration",
 ]

@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Subcommands, in the order `tiptrack --help` lists them.
-COMMANDS = ["demo", "bench", "convert"]
+COMMANDS = ["demo", "bench", "convert", "calibrate"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -3,6 +3,7 @@
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use tiptrack_core::calib::CalibError;
 use tiptrack_core::{FilterError, TrackerError};
 
 create_exception!(_tiptrack, TiptrackError, PyValueError, "Base class of every tiptrack error.");
@@ -11,6 +12,7 @@ create_exception!(_tiptrack, DimensionError, InvalidInputError, "An array has th
 create_exception!(_tiptrack, TimeOrderError, InvalidInputError, "A timestamp is a duplicate or goes backwards beyond the stated policy.");
 create_exception!(_tiptrack, NumericalError, TiptrackError, "A filter step failed numerically (e.g. innovation covariance not positive definite); nothing changed.");
 create_exception!(_tiptrack, ConfigError, TiptrackError, "A configuration contradicts itself or has a bad value.");
+create_exception!(_tiptrack, CalibrationError, TiptrackError, "A calibration cannot be computed from these data (too little or the wrong motion, too few or collinear points, no convergence); the message says what is missing and how much is needed.");
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
@@ -20,6 +22,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TimeOrderError", py.get_type::<TimeOrderError>())?;
     m.add("NumericalError", py.get_type::<NumericalError>())?;
     m.add("ConfigError", py.get_type::<ConfigError>())?;
+    m.add("CalibrationError", py.get_type::<CalibrationError>())?;
     Ok(())
 }
 
@@ -60,6 +63,20 @@ impl From<TrackerError> for PyEngineErr {
             TrackerError::TimeWentBackwards { .. } | TrackerError::DuplicateTimestamp { .. } => TimeOrderError::new_err(msg),
             TrackerError::Filter { source, .. } => filter_exception(source, msg),
             TrackerError::Invalid { .. } => InvalidInputError::new_err(msg),
+        })
+    }
+}
+
+/// Bad arrays keep their usual classes; what the data cannot support is a CalibrationError.
+impl From<CalibError> for PyEngineErr {
+    fn from(e: CalibError) -> Self {
+        let msg = e.to_string();
+        PyEngineErr(match &e {
+            CalibError::LengthMismatch { .. } => DimensionError::new_err(msg),
+            CalibError::NonFinite { .. } | CalibError::NotRigid { .. } => InvalidInputError::new_err(msg),
+            CalibError::TimeNotIncreasing { .. } => TimeOrderError::new_err(msg),
+            CalibError::BadParameter { .. } => ConfigError::new_err(msg),
+            _ => CalibrationError::new_err(msg),
         })
     }
 }

@@ -3,6 +3,7 @@
 //! Thin: conversion at the boundary and dispatch to fixed-size engine types; no algorithm here.
 
 mod bench;
+mod calib;
 mod convert;
 mod errors;
 mod imm;
@@ -22,6 +23,7 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     models::register(m)?;
     stats::register(m)?;
     bench::register(m)?;
+    calib::register(m)?;
     m.add_class::<kf::KalmanFilter>()?;
     m.add_class::<ukf::UnscentedKalmanFilter>()?;
     m.add_class::<imm::Imm>()?;

@@ -308,8 +308,6 @@ fn bad_scenarios_name_the_key_and_the_problem() {
     let e = err("[sensors.optical]\nrate_hzz = 60.0\n");
     assert!(e.contains("rate_hzz") && e.contains("unknown field"), "{e}");
     let e = err("[sensors.optical]\nrate_hz = -60\n");
-    assert!(e.contains("invalid type") || e.contains("sensors.optical.rate_hz"), "{e}");
-    let e = err("[sensors.optical]\nrate_hz = -60.0\n");
     assert!(e.contains("sensors.optical.rate_hz = -60: must be > 0"), "{e}");
     let e = err("duration_s = 10.0\n[sensors.em]\nlatency = { mean_ms = 20000.0, sd_ms = 1.0, min_ms = 0.0, max_ms = 30000.0 }\n");
     assert!(e.contains("sensors.em.latency.mean_ms = 20000: latency longer than the run"), "{e}");

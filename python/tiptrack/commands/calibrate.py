@@ -1,0 +1,455 @@
+"""``tiptrack calibrate``: pivot, point registration, hand-eye, temporal and dwell detection on files.
+
+    $ tiptrack calibrate pivot --input Pivot.igs.mha --tool StylusToReference
+    $ tiptrack calibrate dwell --input EightLandmarkPoints...igs.mha --tool StylusToReference
+    $ tiptrack calibrate register --fixed phantom.csv --moving landmarks.igs.mha:StylusToReference
+    $ tiptrack calibrate handeye --input session.jsonl --tool StylusToOpticalTracker --reference StylusToEmTracker
+    $ tiptrack calibrate temporal --fixed a.igs.mha:ProbeToTracker --moving b.jsonl:ProbeToEmTracker
+
+Inputs: PLUS sequence files (.mha/.mhd/.nrrd), NDI Track exports (.tsv/.csv; time is the frame
+counter over ``--frame-hz``) and tiptrack recordings (.jsonl). A transform is named as in the
+file (``StylusToTracker``); ``AToB`` not in the file is composed from ``AToC`` and ``BToC``, and a
+bare tool name (``Stylus``) picks the one transform ``StylusTo…``. Frames whose status is not OK
+are dropped and counted. The maths is the engine's (tiptrack._tiptrack); this module only reads,
+pairs and prints. ``--json`` prints one JSON object with the fields listed in docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_PLUS = (".mha", ".mhd", ".nrrd")
+_NDI = (".tsv", ".csv")
+_RECORDING = (".jsonl",)
+
+
+@dataclass
+class Stream:
+    """One pose stream of a file: (n,) int64 ns, (n, 4, 4) poses (NaN where not OK), its DOF."""
+
+    name: str
+    t_ns: np.ndarray
+    poses: np.ndarray
+    dof: int
+    source: Path
+    clock: str  # "file" (ns on the file's clock) or "frame" (NDI frame numbers, no --frame-hz)
+
+    def valid(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Times and poses of the OK frames, and how many were dropped."""
+        ok = np.isfinite(self.poses[:, :3, 3]).all(axis=1)
+        if self.dof == 6:
+            ok &= np.isfinite(self.poses).all(axis=(1, 2))
+        return self.t_ns[ok], self.poses[ok], int(np.count_nonzero(~ok))
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+
+
+def _all_streams(path: Path, frame_hz: float | None) -> dict[str, Stream]:
+    from tiptrack.formats import ndi, plus, recording
+
+    name = path.name.lower()
+    if name.endswith(_PLUS):
+        seq = plus.read(path)
+        t = np.asarray(seq.timestamps_ns, dtype=np.int64)
+        return {n.removesuffix("Transform"): Stream(n.removesuffix("Transform"), t, m, 6, path, "file") for n, m in seq.transforms.items()}
+    if name.endswith(_NDI):
+        exp = ndi.read(path)
+        out = {}
+        for tool in exp.tools.values():
+            if frame_hz is None:
+                t, clock = tool.frames.astype(np.int64), "frame"
+            else:
+                t, clock = np.array([round(int(f) * 1e9 / frame_hz) for f in tool.frames], dtype=np.int64), "file"
+            out[tool.device] = Stream(tool.device, t, tool.matrices, 6, path, clock)
+        return out
+    if name.endswith(_RECORDING):
+        rec = recording.read(path)
+        by: dict[str, list[Any]] = {}
+        for s in rec.samples:
+            if s.type in ("pose", "position"):
+                by.setdefault(s.device, []).append(s)
+        out = {}
+        for dev, ss in by.items():
+            ss.sort(key=lambda s: s.t_sensor_ns)
+            mats = np.full((len(ss), 4, 4), np.nan)
+            for k, s in enumerate(ss):
+                if s.status != recording.OK:
+                    continue
+                if s.type == "pose":
+                    mats[k] = s.matrix
+                else:  # a 3-DoF coil: its position, no orientation
+                    mats[k] = np.eye(4)
+                    mats[k, :3, 3] = s.payload["position_mm"]
+            dof = 6 if all(s.type == "pose" and s.payload.get("dof", 6) == 6 for s in ss if s.status == recording.OK) else 3
+            out[dev] = Stream(dev, np.array([s.t_sensor_ns for s in ss], dtype=np.int64), mats, dof, path, "file")
+        return out
+    raise ValueError(f"cannot tell the format of {path}: expected a PLUS sequence file ({', '.join(_PLUS)}), "
+                     f"an NDI Track export ({', '.join(_NDI)}) or a tiptrack recording (.jsonl)")
+
+
+def relative(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """B⁻¹A for (n, 4, 4) stacks, B inverted as a rigid transform [R' −R't]. Tracker matrices are
+    off SO(3) by ~5e-4 (PLUS files); their general inverse carries that error into every pose,
+    which moves the tip of the PLUS landmark recording by 2 mm and its phantom faces from 133 to
+    136.5 mm apart, while the rigid inverse keeps the phantom's geometry."""
+    rt = np.transpose(b[:, :3, :3], (0, 2, 1))
+    inv = np.repeat(np.eye(4)[None], b.shape[0], axis=0)
+    inv[:, :3, :3] = rt
+    inv[:, :3, 3] = -np.einsum("nij,nj->ni", rt, b[:, :3, 3])
+    return inv @ a
+
+
+def pair(a: Stream, b: Stream, max_dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Valid samples of a and b nearest in time (|Δt| ≤ max_dt_ns): times of a, poses of a, poses of b."""
+    ta, pa, _ = a.valid()
+    tb, pb, _ = b.valid()
+    if tb.size == 0 or ta.size == 0:
+        return ta[:0], pa[:0], pb[:0]
+    j = np.clip(np.searchsorted(tb, ta), 1, tb.size - 1) if tb.size > 1 else np.zeros(ta.size, dtype=int)
+    if tb.size > 1:
+        j = np.where(np.abs(tb[j - 1] - ta) <= np.abs(tb[j] - ta), j - 1, j)
+    keep = np.abs(tb[j] - ta) <= max_dt_ns
+    return ta[keep], pa[keep], pb[j[keep]]
+
+
+def stream(path: Path, name: str, frame_hz: float | None = None, max_dt_ns: int = 0) -> Stream:
+    """The stream ``name`` of a file: as stored, composed (AToB from AToC, BToC), or by tool name."""
+    import tiptrack as tt
+
+    all_ = _all_streams(path, frame_hz)
+    key = name.removesuffix("Transform")
+    if key in all_:
+        return all_[key]
+    a, sep, b = key.partition("To")
+    if sep:
+        for c_name, ac in all_.items():
+            c = c_name.partition("To")[2]
+            if c_name.partition("To")[0] == a and f"{b}To{c}" in all_:
+                bc = all_[f"{b}To{c}"]
+                t, m_ac, m_bc = pair(ac, bc, max_dt_ns)
+                composed = relative(m_bc, m_ac)
+                return Stream(key, t, composed, min(ac.dof, bc.dof), path, ac.clock)
+    starts = [n for n in all_ if n.startswith(f"{key}To")]
+    if len(starts) == 1:
+        return all_[starts[0]]
+    raise tt.InvalidInputError(f"{path.name}: no transform {name!r}; the file has: {', '.join(all_) or 'none'}"
+                               + (f" (several start with {key}To: name one)" if starts else ""))
+
+
+def _file_name(spec: str) -> tuple[Path, str]:
+    """``FILE:NAME`` → (FILE, NAME); the name is after the last colon."""
+    path, sep, name = spec.rpartition(":")
+    if not sep or not path or not name:
+        raise ValueError(f"expected FILE:NAME (e.g. session.igs.mha:StylusToTracker), got {spec!r}")
+    return Path(path), name
+
+
+def _tracked(args: argparse.Namespace, path: Path, tool: str) -> tuple[Stream, np.ndarray, np.ndarray, int]:
+    """The tool's valid poses (relative to --reference when given) with their times and the dropped count."""
+    s = stream(path, tool, args.frame_hz, _ms(args))
+    ref = getattr(args, "reference", None)
+    if ref:
+        r = stream(path, ref, args.frame_hz)
+        t, a, b = pair(s, r, _ms(args))
+        t, p, dropped = t, relative(b, a), s.t_ns.size - t.size
+    else:
+        t, p, dropped = s.valid()
+    # --start-s / --end-s: a time window, in seconds from the stream's first frame.
+    t0 = int(s.t_ns[0]) if s.t_ns.size else 0
+    keep = np.ones(t.size, dtype=bool)
+    if args.start_s is not None:
+        keep &= t - t0 >= round(args.start_s * 1e9)
+    if args.end_s is not None:
+        keep &= t - t0 <= round(args.end_s * 1e9)
+    return s, t[keep], p[keep], dropped
+
+
+def _ms(args: argparse.Namespace) -> int:
+    return int(round(getattr(args, "max_dt_ms", 0.0) * 1e6))
+
+
+def _need_time(s: Stream, what: str) -> None:
+    if s.clock == "frame":
+        raise ValueError(f"{what} needs time: {s.source.name} is an NDI export whose only clock is the frame counter; "
+                         "pass --frame-hz (e.g. 60 for a Polaris)")
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+
+
+def _vec(v: Any) -> list[float]:
+    return [float(x) for x in np.asarray(v).ravel()]
+
+
+def _mat(m: Any) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(m)]
+
+
+def _emit(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> int:
+    if args.json:
+        json.dump(out, sys.stdout, indent=2, allow_nan=True)
+        sys.stdout.write("\n")
+    else:
+        print("\n".join(lines))
+    return 0
+
+
+def _xyz(v: Any, unit: str = "mm", digits: int = 3) -> str:
+    x, y, z = _vec(v)
+    return f"({x:.{digits}f}, {y:.{digits}f}, {z:.{digits}f}) {unit}"
+
+
+def _matrix_lines(m: Any) -> list[str]:
+    return ["    " + " ".join(f"{x:12.6f}" for x in row) for row in np.asarray(m)]
+
+
+# --------------------------------------------------------------------------------------------
+# Subcommands
+
+
+def _pivot(args: argparse.Namespace) -> int:
+    import tiptrack as tt
+
+    s, _, poses, dropped = _tracked(args, args.input, args.tool)
+    r = tt.pivot_calibration(poses, args.method, min_rotation_deg=args.min_rotation_deg,
+                             ransac_threshold_mm=args.ransac_threshold_mm)
+    tip_sd, piv_sd = np.sqrt(np.diag(r.tip_offset_cov)), np.sqrt(np.diag(r.pivot_point_cov))
+    frame = f"{s.name}" + (f" relative to {args.reference}" if args.reference else "")
+    out = {
+        "tip_offset_mm": _vec(r.tip_offset), "pivot_point_mm": _vec(r.pivot_point), "rms_mm": r.rms_mm,
+        "tip_offset_sd_mm": _vec(tip_sd), "pivot_point_sd_mm": _vec(piv_sd),
+        "tip_offset_cov_mm2": _mat(r.tip_offset_cov), "pivot_point_cov_mm2": _mat(r.pivot_point_cov),
+        "rms_component_mm": r.rms_component_mm, "method": args.method, "poses_used": len(r.inliers),
+        "poses_valid": int(poses.shape[0]), "poses_dropped": dropped, "rotation_spread_deg": list(r.rotation_spread_deg),
+    }
+    lines = [
+        f"tiptrack calibrate pivot: {args.input.name}, {frame}, method {args.method}",
+        f"  poses        {len(r.inliers)} used of {poses.shape[0]} valid ({dropped} not OK dropped), "
+        f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°",
+        f"  tip offset   {_xyz(r.tip_offset)}  ± {_xyz(tip_sd)} (1σ), |tip| = {np.linalg.norm(r.tip_offset):.3f} mm",
+        f"  pivot point  {_xyz(r.pivot_point)}  ± {_xyz(piv_sd)} (1σ)",
+        f"  RMS error    {r.rms_mm:.3f} mm (3-D tip scatter; {r.rms_component_mm:.3f} mm per coordinate)",
+    ]
+    return _emit(args, out, lines)
+
+
+def _dwells(args: argparse.Namespace, path: Path, tool: str) -> tuple[Stream, np.ndarray | None, list[Any], int]:
+    import tiptrack as tt
+
+    s, t, poses, dropped = _tracked(args, path, tool)
+    _need_time(s, "dwell detection")
+    kw = {"radius_mm": args.radius_mm, "min_duration_ns": int(round(args.min_duration_s * 1e9))}
+    if args.tip is not None:
+        tip = np.array([float(x) for x in args.tip.split(",")])
+        return s, tip, tt.detect_dwells(t, poses, tip_offset=tip, **kw), dropped
+    tip, d = tt.detect_pivot_dwells(t, poses, min_rotation_deg=args.min_rotation_deg, **kw)
+    return s, tip, d, dropped
+
+
+def _landmarks(args: argparse.Namespace, tip: np.ndarray | None, dwells: list[Any]) -> list[Any]:
+    """The pivoted touches (rocked by ≥ --min-rotation-deg) when there are any: a stylus lying still
+    is not a landmark; every dwell when none pivots (a stylus held still on each landmark)."""
+    pivoted = [d for d in dwells if d.rotation_deg >= args.min_rotation_deg]
+    return pivoted if pivoted else list(dwells)
+
+
+def _dwell(args: argparse.Namespace) -> int:
+    s, tip, dwells, dropped = _dwells(args, args.input, args.tool)
+    marks = _landmarks(args, tip, dwells)
+    t0 = int(s.t_ns[0]) if s.t_ns.size else 0
+    rows = [{
+        "start_s": (d.start_ns - t0) / 1e9, "end_s": (d.end_ns - t0) / 1e9, "position_mm": _vec(d.position),
+        "rms_mm": d.rms_mm, "samples": d.samples, "rotation_deg": d.rotation_deg, "landmark": any(d is m for m in marks),
+    } for d in dwells]
+    out = {"tip_offset_mm": None if tip is None else _vec(tip), "landmarks": sum(r["landmark"] for r in rows),
+           "dwells": rows, "poses_dropped": dropped}
+    frame = s.name + (f" relative to {args.reference}" if args.reference else "")
+    how = ("tip given" if args.tip is not None else
+           "tip from the pivoting windows" if tip is not None else "no pivoting found: tool origin")
+    lines = [f"tiptrack calibrate dwell: {args.input.name}, {frame}, {len(dwells)} dwells, {out['landmarks']} landmarks ({how})"]
+    if tip is not None:
+        lines.append(f"  tip offset {_xyz(tip, digits=2)}, |tip| = {np.linalg.norm(tip):.2f} mm")
+    lines.append(f"  {'#':>2} {'start s':>8} {'end s':>8}  {'x mm':>9} {'y mm':>9} {'z mm':>9}  {'rms mm':>6} {'n':>4} {'rot °':>6}  kind")
+    k = 0
+    for r in rows:
+        k += r["landmark"]
+        x, y, z = r["position_mm"]
+        lines.append(f"  {k if r['landmark'] else '-':>2} {r['start_s']:8.2f} {r['end_s']:8.2f}  {x:9.2f} {y:9.2f} {z:9.2f}  "
+                     f"{r['rms_mm']:6.2f} {r['samples']:4d} {r['rotation_deg']:6.1f}  {'landmark' if r['landmark'] else 'still'}")
+    if args.csv:
+        np.savetxt(args.csv, np.array([r["position_mm"] for r in rows if r["landmark"]]).reshape(-1, 3), fmt="%.4f",
+                   delimiter=",", header="x_mm,y_mm,z_mm", comments="")
+        lines.append(f"  landmarks written to {args.csv}")
+    return _emit(args, out, lines)
+
+
+def read_points(spec: str, args: argparse.Namespace) -> tuple[np.ndarray, str]:
+    """Points from ``FILE`` (CSV or whitespace text, x y z per row; '#' comments and a header
+    row allowed) or ``FILE:NAME`` (a tracked file: the landmark dwells of that transform)."""
+    p = Path(spec)
+    if not p.exists() and ":" in spec:
+        path, name = _file_name(spec)
+        s, tip, dwells, _ = _dwells(args, path, name)
+        marks = _landmarks(args, tip, dwells)
+        return np.array([d.position for d in marks]).reshape(-1, 3), f"{path.name}:{s.name}, {len(marks)} landmark dwells"
+    rows = []
+    for i, line in enumerate(p.read_text().splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cells = line.replace(",", " ").split()
+        try:
+            vals = [float(c) for c in cells]
+        except ValueError:
+            if not rows:  # a header row
+                continue
+            raise ValueError(f"{p}:{i}: expected three numbers x y z, got {line!r}") from None
+        if len(vals) != 3:
+            raise ValueError(f"{p}:{i}: expected three numbers x y z, got {len(vals)}")
+        rows.append(vals)
+    return np.array(rows, dtype=float).reshape(-1, 3), f"{p.name}, {len(rows)} points"
+
+
+def _register(args: argparse.Namespace) -> int:
+    import tiptrack as tt
+
+    fixed, fdesc = read_points(args.fixed, args)
+    moving, mdesc = read_points(args.moving, args)
+    if fixed.shape[0] != moving.shape[0]:
+        raise ValueError(f"fixed has {fixed.shape[0]} points but moving has {moving.shape[0]}; they are paired in order")
+    reg = tt.register_points(fixed, moving, scale=args.scale)
+    out: dict[str, Any] = {"matrix": _mat(reg.matrix), "fre_mm": reg.fre_mm, "n_points": int(fixed.shape[0]), "scale": reg.scale,
+                           "residuals_mm": _vec(np.linalg.norm(reg.apply(moving) - fixed, axis=1))}
+    lines = [f"tiptrack calibrate register: moving {mdesc} -> fixed {fdesc}",
+             "  MovingToFixed =", *_matrix_lines(reg.matrix),
+             f"  FRE {reg.fre_mm:.3f} mm RMS over {fixed.shape[0]} points" + (f", scale {reg.scale:.6f}" if args.scale else ""),
+             "  residuals mm: " + " ".join(f"{e:.2f}" for e in out["residuals_mm"])]
+    if args.fle_mm is not None:
+        centroid = fixed.mean(axis=0)
+        out["expected_fre_mm"] = reg.expected_fre(args.fle_mm)
+        out["expected_tre_at_centroid_mm"] = reg.expected_tre(centroid, args.fle_mm)
+        lines.append(f"  for FLE {args.fle_mm:.3f} mm RMS: expected FRE {out['expected_fre_mm']:.3f} mm, "
+                     f"expected TRE at the fiducial centroid {out['expected_tre_at_centroid_mm']:.3f} mm (Fitzpatrick 1998)")
+    return _emit(args, out, lines)
+
+
+def _handeye(args: argparse.Namespace) -> int:
+    import tiptrack as tt
+
+    a_s = stream(args.input, args.tool, args.frame_hz)
+    b_s = stream(args.em_input or args.input, args.reference, args.frame_hz)
+    t, a, b = pair(a_s, b_s, _ms(args))
+    pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
+    if args.position_only or b_s.dof == 3:
+        r = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        out = {"matrix": _mat(r.em_to_optical), "coil_in_marker_mm": _vec(r.coil_in_marker), "rms_mm": r.rms_mm,
+               "method": "position-only", "pairs": int(t.size), "iterations": r.iterations}
+        lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, coil = {b_s.name}, {pairs}, position-only",
+                 "  EMToOptical (X) =", *_matrix_lines(r.em_to_optical),
+                 f"  coil in marker {_xyz(r.coil_in_marker)}", f"  RMS residual {r.rms_mm:.3f} mm ({r.iterations} iterations)"]
+        return _emit(args, out, lines)
+    r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    out = {"matrix": _mat(r.em_to_optical), "sensor_to_marker": _mat(r.sensor_to_marker), "rms_translation_mm": r.rms_translation_mm,
+           "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size),
+           "rotation_spread_deg": list(r.rotation_spread_deg)}
+    lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, B = {b_s.name}, {pairs}, method {args.method}",
+             "  EMToOptical (X) =", *_matrix_lines(r.em_to_optical),
+             "  SensorToMarker (Y) =", *_matrix_lines(r.sensor_to_marker),
+             f"  RMS residual of A·Y = X·B: {r.rms_translation_mm:.3f} mm, {r.rms_rotation_deg:.3f}°; "
+             f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°"]
+    return _emit(args, out, lines)
+
+
+def _temporal(args: argparse.Namespace) -> int:
+    import tiptrack as tt
+
+    fpath, fname = _file_name(args.fixed)
+    mpath, mname = _file_name(args.moving)
+    f, m = stream(fpath, fname, args.frame_hz), stream(mpath, mname, args.frame_hz)
+    for s in (f, m):
+        _need_time(s, "temporal calibration")
+    (tf, pf, _), (tm, pm, _) = f.valid(), m.valid()
+    r = tt.temporal_calibration(tf, pf, tm, pm, signal=args.signal, max_lag_ns=int(round(args.max_lag_s * 1e9)))
+    out = {"offset_s": r.offset_s, "uncertainty_s": r.uncertainty_s, "offset_ns": r.offset_ns,
+           "peak_correlation": r.peak_correlation, "signal": args.signal}
+    lines = [f"tiptrack calibrate temporal: fixed {fpath.name}:{f.name}, moving {mpath.name}:{m.name}, signal {args.signal}",
+             f"  offset {r.offset_s * 1e3:+.3f} ms ± {r.uncertainty_s * 1e3:.3f} ms (1σ, block jackknife); "
+             f"peak correlation {r.peak_correlation:.3f}",
+             "  moving(t) ≈ fixed(t − offset): subtract the offset from the moving stream's time stamps"]
+    return _emit(args, out, lines)
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("calibrate", help="pivot, point registration, hand-eye, temporal calibration and dwell detection on files")
+    cs = p.add_subparsers(dest="calibration", required=True, metavar="CALIBRATION")
+
+    def common(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+        q.add_argument("--frame-hz", type=float, default=None, help="NDI exports: rate of the tracker frame counter (Polaris 60)")
+        q.add_argument("--max-dt-ms", type=float, default=0.0,
+                       help="pair samples of two streams at most this far apart in time (default 0: same frame)")
+        q.add_argument("--start-s", type=float, default=None, help="use frames from this time on (s from the file's first frame)")
+        q.add_argument("--end-s", type=float, default=None, help="use frames up to this time (s from the file's first frame)")
+
+    def dwell_opts(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--radius-mm", type=float, default=1.5, help="a dwell's samples stay this close to its mean (default 1.5)")
+        q.add_argument("--min-duration-s", type=float, default=1.0, help="shortest dwell (default 1 s)")
+        q.add_argument("--min-rotation-deg", type=float, default=5.0, help="rocking that makes a dwell a pivoted landmark (default 5°)")
+        q.add_argument("--tip", default=None, metavar="X,Y,Z", help="known tip offset in the tool frame, mm (default: from the pivoting)")
+        q.add_argument("--reference", default=None, metavar="NAME", help="express the tool relative to this transform (e.g. ReferenceToTracker)")
+
+    q = cs.add_parser("pivot", help="tip offset of a tool rocked about its tip")
+    q.add_argument("--input", type=Path, required=True)
+    q.add_argument("--tool", required=True, help="the tool's transform, e.g. StylusToTracker (or StylusToReference)")
+    q.add_argument("--reference", default=None, metavar="NAME", help="express the tool relative to this transform")
+    q.add_argument("--method", choices=["lsq", "sphere", "ransac"], default="lsq")
+    q.add_argument("--min-rotation-deg", type=float, default=15.0, help="least rocking about each of two axes (default 15°)")
+    q.add_argument("--ransac-threshold-mm", type=float, default=2.0)
+    common(q)
+    q.set_defaults(run=_pivot)
+
+    q = cs.add_parser("dwell", help="list where a tracked stylus rested (landmark touches)")
+    q.add_argument("--input", type=Path, required=True)
+    q.add_argument("--tool", required=True)
+    q.add_argument("--csv", type=Path, default=None, help="also write the landmark positions to this CSV")
+    dwell_opts(q)
+    common(q)
+    q.set_defaults(run=_dwell)
+
+    q = cs.add_parser("register", help="paired-point registration MovingToFixed")
+    q.add_argument("--fixed", required=True, help="FILE of x y z rows (CSV or whitespace), or TRACKED_FILE:NAME for its landmark dwells")
+    q.add_argument("--moving", required=True, help="as --fixed")
+    q.add_argument("--scale", action="store_true", help="estimate a scale too (Umeyama)")
+    q.add_argument("--fle-mm", type=float, default=None, help="RMS fiducial localisation error: also print the expected FRE and TRE")
+    dwell_opts(q)
+    common(q)
+    q.set_defaults(run=_register)
+
+    q = cs.add_parser("handeye", help="EMToOptical from paired optical-marker and EM-sensor poses (A·Y = X·B)")
+    q.add_argument("--input", type=Path, required=True)
+    q.add_argument("--tool", required=True, help="A: the optical marker pose, MarkerToOptical")
+    q.add_argument("--reference", required=True, help="B: the EM sensor pose, SensorToEM (a 3-DoF coil runs position-only)")
+    q.add_argument("--em-input", type=Path, default=None, help="file holding --reference, if not --input (pair with --max-dt-ms)")
+    q.add_argument("--method", choices=["axxb", "axyb"], default="axxb")
+    q.add_argument("--position-only", action="store_true", help="use only the EM sensor's position")
+    q.add_argument("--min-rotation-deg", type=float, default=10.0)
+    common(q)
+    q.set_defaults(run=_handeye)
+
+    q = cs.add_parser("temporal", help="time offset between two streams from their speeds")
+    q.add_argument("--fixed", required=True, metavar="FILE:NAME")
+    q.add_argument("--moving", required=True, metavar="FILE:NAME")
+    q.add_argument("--signal", choices=["speed", "angular"], default="speed")
+    q.add_argument("--max-lag-s", type=float, default=1.0)
+    common(q)
+    q.set_defaults(run=_temporal)

@@ -1,0 +1,418 @@
+"""Calibration from Python and `tiptrack calibrate`: scikit-surgery oracles, known truth, the PLUS
+landmark recording, and bad input.
+
+Oracles (test-only): scikit-surgerycalibration 1.2.6 (pivot: algebraic one step, sphere fit,
+RANSAC; hand-eye through OpenCV's Park–Martin and Shah solvers) and scikit-surgerycore 0.8.3
+(Arun/Procrustes, FRE, Fitzpatrick's TRE and expected FRE). scikit-surgerycore's own pivot
+functions only raise NotImplementedError since 0.6, so the pivot oracle is scikit-surgerycalibration.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tiptrack as tt
+from tiptrack.cli import main
+from tiptrack.formats import plus, recording
+
+PLUS_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "plus"
+LANDMARKS = PLUS_DIR / "EightLandmarkPointsTrackedForPhantomRegistration.igs.mha"
+
+TIP = np.array([3.0, -2.0, -160.0])
+PIVOT = np.array([100.0, -50.0, 1200.0])
+
+
+def rot(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w)
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def rigid(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, t
+    return m
+
+
+def pivot_poses(rng: np.random.Generator, n: int, amp_deg: float = 25.0, sigma_t: float = 0.0, spin_deg: float = 10.0) -> np.ndarray:
+    """Tool rocked ±amp about x and y (±spin about z) about its tip on PIVOT; isotropic noise σ_t on t."""
+    base = rot([0.3, -1.1, 0.4])
+    out = []
+    for _ in range(n):
+        r = base @ rot(np.radians(rng.uniform(-1, 1, 3) * [amp_deg, amp_deg, spin_deg]))
+        out.append(rigid(r, PIVOT - r @ TIP + rng.normal(0, sigma_t, 3)))
+    return np.array(out)
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    rc = main(["calibrate", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# --------------------------------------------------------------------------------------------
+# Oracles
+
+
+def test_pivot_matches_scikit_surgerycalibration(rng: np.random.Generator) -> None:
+    skp = pytest.importorskip("sksurgerycalibration.algorithms.pivot")
+    poses = pivot_poses(rng, 120, sigma_t=0.3)
+
+    # Algebraic one step: the same linear least squares, so equal to round-off.
+    ours = tt.pivot_calibration(poses, "lsq")
+    tip, piv, resid = skp.pivot_calibration(poses)
+    assert np.abs(ours.tip_offset - tip.ravel()).max() < 1e-9
+    assert np.abs(ours.pivot_point - piv.ravel()).max() < 1e-9
+    assert ours.rms_component_mm == pytest.approx(resid, rel=1e-9)  # their RMS is per coordinate
+
+    # Sphere fit: the same geometric optimum (ours Gauss–Newton, theirs scipy least_squares),
+    # so equal to the optimisers' tolerances; 1e-4 mm is far below the 0.3 mm noise.
+    ours = tt.pivot_calibration(poses, "sphere")
+    tip, piv, _ = skp.pivot_calibration_sphere_fit(poses)
+    assert np.abs(ours.pivot_point - piv.ravel()).max() < 1e-4
+    assert np.abs(ours.tip_offset - tip.ravel()).max() < 1e-4
+
+
+def test_pivot_ransac_matches_scikit_surgerycalibration_on_outliers(rng: np.random.Generator) -> None:
+    skp = pytest.importorskip("sksurgerycalibration.algorithms.pivot")
+    poses = pivot_poses(rng, 100, sigma_t=0.1)
+    bad = rng.choice(100, 20, replace=False)
+    poses[bad, :3, 3] += rng.normal(0, 20.0, (20, 3))  # gross outliers, ≥ mm-scale off the pivot
+    clean = np.setdiff1d(np.arange(100), bad)
+    # Both must pick exactly the clean poses as inliers, so both equal least squares on them.
+    random.seed(7)
+    tip, piv, _ = skp.pivot_calibration_with_ransac(poses, 200, 2.0, 0.6)
+    ours = tt.pivot_calibration(poses, "ransac", ransac_threshold_mm=2.0)
+    ref = tt.pivot_calibration(poses[clean], "lsq")
+    assert sorted(ours.inliers) == list(clean)
+    assert np.abs(ours.tip_offset - ref.tip_offset).max() < 1e-9
+    assert np.abs(ours.tip_offset - tip.ravel()).max() < 1e-9
+    assert np.abs(ours.pivot_point - piv.ravel()).max() < 1e-9
+
+
+def test_register_matches_scikit_surgerycore(rng: np.random.Generator) -> None:
+    from sksurgerycore.algorithms import errors, procrustes
+
+    moving = rng.uniform(-80, 80, (7, 3))
+    truth = rigid(rot([0.4, -0.2, 2.0]), [10.0, -300.0, 55.0])
+    fixed = moving @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 0.4, (7, 3))
+    reg = tt.register_points(fixed, moving)
+    r, t, fre = procrustes.orthogonal_procrustes(fixed, moving)
+    assert np.abs(reg.rotation - r).max() < 1e-12
+    assert np.abs(reg.translation - t.ravel()).max() < 1e-9
+    assert reg.fre_mm == pytest.approx(fre, rel=1e-12)
+    assert reg.fre_mm == pytest.approx(errors.compute_fre(fixed, moving, r, t), rel=1e-12)
+    # Fitzpatrick's predictions: ours returns RMS values, theirs mean squares. compute_tre_from_fle
+    # takes the principal axes as rows of np.linalg.eig's eigenvector matrix, whose columns they
+    # are, so it is right only when that matrix is symmetric, e.g. for fiducials expressed in their
+    # own principal frame. ⟨TRE²⟩ is invariant to a rigid motion of fiducials and target together,
+    # so the oracle is evaluated there.
+    fle = 0.5
+    c = fixed.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov(fixed.T))
+    for target in ([0.0, 0.0, 0.0], [150.0, -20.0, 300.0], c):
+        want = errors.compute_tre_from_fle((fixed - c) @ axes, fle**2, ((np.array(target) - c) @ axes).reshape(1, 3))
+        assert reg.expected_tre(target, fle) ** 2 == pytest.approx(want, rel=1e-9)
+    assert reg.expected_fre(fle) ** 2 == pytest.approx(errors.compute_fre_from_fle(fixed, fle**2), rel=1e-12)
+
+
+def _hand_eye_data(rng: np.random.Generator, n: int, sigma_t: float, sigma_r: float):  # type: ignore[no-untyped-def]
+    """A_i = MarkerToOptical, B_i = SensorToEM with A_i Y = X B_i; noise on both sensors."""
+    x = rigid(rot([0.2, -0.4, 1.0]), [300.0, -20.0, -900.0])
+    y = rigid(rot([0.1, 0.3, -0.2]), [5.0, -12.0, 40.0])
+    a = np.array([rigid(rot(rng.uniform(-0.6, 0.6, 3)), rng.uniform(-100, 100, 3) + [0, 0, -1500]) for _ in range(n)])
+    b = np.array([np.linalg.inv(x) @ ai @ y for ai in a])
+    for m in (a, b):
+        for k in range(n):
+            m[k, :3, :3] = m[k, :3, :3] @ rot(rng.normal(0, sigma_r, 3))
+            m[k, :3, 3] += rng.normal(0, sigma_t, 3)
+    return a, b, x, y
+
+
+def _opencv_hand_eye(a: np.ndarray, b: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """(X, Y) from scikit-surgerycalibration's OpenCV wrappers. Mapping: tracking = A_i,
+    "pattern to camera" = B_i⁻¹ (EMToSensor); both return "hand to eye" = Y⁻¹; the Shah solver
+    also returns "world to base" = X. For Park, X = the chordal mean of A_i Y B_i⁻¹."""
+    cv2 = pytest.importorskip("cv2")
+    he = pytest.importorskip("sksurgerycalibration.video.video_calibration_hand_eye")
+    vu = pytest.importorskip("sksurgerycalibration.video.video_calibration_utils")
+    rv, tv = zip(*[vu.extrinsic_matrix_to_vecs(np.linalg.inv(bi)) for bi in b])
+    if method == "axyb":
+        h2e, x = he.calibrate_hand_eye_and_grid_to_world(list(rv), list(tv), list(a))
+        return x, np.linalg.inv(h2e)
+    y = np.linalg.inv(he.calibrate_hand_eye_using_stationary_pattern(list(rv), list(tv), list(a), method=cv2.CALIB_HAND_EYE_PARK))
+    xs = np.array([ai @ y @ np.linalg.inv(bi) for ai, bi in zip(a, b)])
+    u, _, vt = np.linalg.svd(xs[:, :3, :3].sum(axis=0))
+    return rigid(u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt, xs[:, :3, 3].mean(axis=0)), y
+
+
+def _angle_deg(r: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("method", ["axxb", "axyb"])
+def test_hand_eye_matches_opencv_via_scikit_surgerycalibration(rng: np.random.Generator, method: str) -> None:
+    # Noise-free: every exact solver must return the truth, so ours and OpenCV's agree to round-off.
+    a, b, x, y = _hand_eye_data(rng, 30, 0.0, 0.0)
+    cx, cy = _opencv_hand_eye(a, b, method)
+    r = tt.hand_eye(a, b, method)
+    assert np.abs(r.em_to_optical - cx).max() < 1e-8 and np.abs(r.sensor_to_marker - cy).max() < 1e-8
+    assert np.abs(r.em_to_optical - x).max() < 1e-8
+
+    # Noisy (0.25 mm, 0.1° per sensor, 60 poses): different least-squares criteria, so not equal.
+    # Over 50 seeds of this set-up (1000–1049, measured when this was written) the largest errors: X
+    # translation vs truth 1.4 mm (ours) and 1.6 / 2.2 mm (OpenCV Park / Shah): the 0.1° of
+    # orientation noise acts over the 1.5 m lever to the EM tracker; X rotation vs truth 0.12°;
+    # ours vs OpenCV 1.2 / 2.3 mm and 0.002° / 0.00001°. The bounds are twice those maxima.
+    a, b, x, y = _hand_eye_data(rng, 60, 0.25, np.radians(0.1))
+    cx, cy = _opencv_hand_eye(a, b, method)
+    r = tt.hand_eye(a, b, method)
+    for est in (r.em_to_optical, cx):
+        assert np.linalg.norm(est[:3, 3] - x[:3, 3]) < 4.5
+        assert _angle_deg(est[:3, :3].T @ x[:3, :3]) < 0.25
+    assert np.linalg.norm(r.em_to_optical[:3, 3] - cx[:3, 3]) < {"axxb": 2.5, "axyb": 4.6}[method]
+    assert _angle_deg(r.em_to_optical[:3, :3].T @ cx[:3, :3]) < 0.005
+
+
+# --------------------------------------------------------------------------------------------
+# Known truth, recovered within the stated uncertainty
+
+
+def test_pivot_tip_offset_within_stated_covariance(rng: np.random.Generator) -> None:
+    # ANEES of the tip offset over 200 runs against its own covariance, in the 99 % χ²(3) band.
+    runs, nees = 200, []
+    for _ in range(runs):
+        r = tt.pivot_calibration(pivot_poses(rng, 100, sigma_t=0.25), "lsq")
+        e = r.tip_offset - TIP
+        nees.append(tt.nees(e, r.tip_offset_cov))
+    lo, hi = tt.average_chi2_band(runs, 3, 0.99)
+    assert lo <= np.mean(nees) <= hi, (np.mean(nees), lo, hi)
+
+
+def test_hand_eye_and_registration_recover_truth_exactly(rng: np.random.Generator) -> None:
+    a, b, x, y = _hand_eye_data(rng, 20, 0.0, 0.0)
+    r = tt.hand_eye_position_only(a, b[:, :3, 3])
+    assert np.abs(r.em_to_optical - x).max() < 1e-6
+    assert np.abs(r.coil_in_marker - y[:3, 3]).max() < 1e-6
+    moving = rng.uniform(-50, 50, (5, 3))
+    truth = rigid(rot([1.0, 0.5, -0.3]), [1.0, 2.0, 3.0])
+    reg = tt.register_points(moving @ (2.5 * truth[:3, :3]).T + truth[:3, 3], moving, scale=True)
+    assert reg.scale == pytest.approx(2.5, rel=1e-12) and reg.fre_mm < 1e-9
+
+
+def _path(seed: int):  # type: ignore[no-untyped-def]
+    """A random smooth hand motion: per axis, eight sinusoids of 0.05–1 Hz, 15 mm each."""
+    g = np.random.default_rng(seed)
+    f, ph = g.uniform(0.05, 1.0, (3, 8)), g.uniform(0, 2 * np.pi, (3, 8))
+    return lambda t: 15.0 * np.sin(2 * np.pi * f[None] * t[:, None, None] + ph[None]).sum(axis=2)
+
+
+def _speed_stream(rng: np.random.Generator, t_ns: np.ndarray, lag_s: float, sigma: float, seed: int = 0) -> np.ndarray:
+    """Positions of the tool on path `seed`, seen `lag_s` late, with per-stream noise σ."""
+    p = _path(seed)(t_ns / 1e9 - lag_s)
+    return p + rng.normal(0, sigma, p.shape)
+
+
+def test_temporal_offset_within_stated_uncertainty() -> None:
+    # 20 independent recordings with a 37.4 ms lag; mean (error / uncertainty)² in the 99 % χ²(1)
+    # band: the jackknife uncertainty is neither optimistic nor very pessimistic.
+    rng = np.random.default_rng(11)
+    lag, runs, z2 = 0.0374, 20, []
+    for k in range(runs):
+        tf = np.arange(0, 30_000_000_000, 16_666_667, dtype=np.int64) + rng.integers(0, 1_000_000)
+        tm = np.arange(0, 30_000_000_000, 25_000_000, dtype=np.int64) + rng.integers(0, 1_000_000)
+        r = tt.temporal_calibration(tf, _speed_stream(rng, tf, 0.0, 0.3, k), tm, _speed_stream(rng, tm, lag, 0.5, k))
+        z2.append(((r.offset_s - lag) / r.uncertainty_s) ** 2)
+        assert abs(r.offset_s - lag) < 0.01
+    lo, hi = tt.average_chi2_band(runs, 1, 0.99)
+    assert lo <= np.mean(z2) <= hi, (np.mean(z2), lo, hi)
+
+
+# --------------------------------------------------------------------------------------------
+# The PLUS landmark recording, through the CLI
+
+
+needs_plus = pytest.mark.skipif(not LANDMARKS.exists(), reason=f"shared PLUS data not found at {PLUS_DIR}")
+
+
+@needs_plus
+def test_cli_dwell_finds_the_eight_plus_landmarks(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = run_cli(capsys, "dwell", "--input", LANDMARKS, "--tool", "StylusToReference", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    marks = [x for x in d["dwells"] if x["landmark"]]
+    assert d["landmarks"] == 8 and len(marks) == 8
+    # The phantom: four landmarks on each of two parallel faces 133 mm apart (as the Rust test).
+    z = np.sort([m["position_mm"][2] for m in marks])
+    assert np.ptp(z[:4]) < 1.5 and np.ptp(z[4:]) < 1.5 and abs(z[4] - z[0] - 133.0) < 3.0
+    assert all(m["rms_mm"] < 1.0 and m["samples"] >= 40 for m in marks)
+    assert abs(np.linalg.norm(d["tip_offset_mm"]) - 111.4) < 2.0
+    # Human output: one line per dwell, landmarks numbered, units printed.
+    rc, out, _ = run_cli(capsys, "dwell", "--input", LANDMARKS, "--tool", "Stylus", "--reference", "ReferenceToTracker")
+    assert rc == 0 and "10 dwells, 8 landmarks" in out and out.count("landmark\n") == 8 and "mm" in out
+
+
+@needs_plus
+def test_cli_pivot_and_register_on_the_plus_landmarks(capsys: pytest.CaptureFixture[str]) -> None:
+    # The first touch (5.1–10.7 s) is a pivot about landmark 1: its tip offset agrees with the tip
+    # the dwell detector estimates from all pivoting windows, within 1 mm (the touches' tip scatter).
+    rc, out, _ = run_cli(capsys, "pivot", "--input", LANDMARKS, "--tool", "StylusToReference", "--start-s", "5.11",
+                         "--end-s", "10.69", "--json")
+    p = json.loads(out)
+    assert rc == 0 and p["poses_used"] > 80 and p["rms_mm"] < 1.0
+    assert abs(np.linalg.norm(p["tip_offset_mm"]) - 111.4) < 2.0
+    assert max(p["tip_offset_sd_mm"]) < 0.5
+
+    # The phantom stays put for the first four touches: registering the landmarks seen in the
+    # reference frame onto the same touches in the tracker frame gives ReferenceToTracker, which
+    # the tracker also reports; they must agree at the landmarks to the landmarks' own scatter
+    # (dwell RMS ≤ 0.8 mm). One tip for both frames (the dwell detector's), so that a different
+    # tip estimate per frame does not enter as a bias.
+    rc, out, _ = run_cli(capsys, "dwell", "--input", LANDMARKS, "--tool", "StylusToReference", "--json")
+    tip = ",".join(f"{v:.4f}" for v in json.loads(out)["tip_offset_mm"])
+    rc, out, _ = run_cli(capsys, "register", "--fixed", f"{LANDMARKS}:StylusToTracker", "--moving",
+                         f"{LANDMARKS}:StylusToReference", "--end-s", "31", "--tip", tip, "--radius-mm", "2", "--json")
+    r = json.loads(out)
+    assert rc == 0 and r["n_points"] == 4 and r["fre_mm"] < 1.0
+    seq = plus.read(LANDMARKS)
+    t = (seq.timestamps_ns - seq.timestamps_ns[0]) / 1e9
+    ref = seq.transforms["ReferenceToTrackerTransform"][(t > 5) & (t < 30)].mean(axis=0)
+    rc, out, _ = run_cli(capsys, "dwell", "--input", LANDMARKS, "--tool", "StylusToReference", "--end-s", "31", "--tip", tip,
+                         "--radius-mm", "2", "--json")
+    pts = np.array([x["position_mm"] for x in json.loads(out)["dwells"] if x["landmark"]])
+    reg = np.array(r["matrix"])
+    diff = (pts @ reg[:3, :3].T + reg[:3, 3]) - (pts @ ref[:3, :3].T + ref[:3, 3])
+    assert np.linalg.norm(diff, axis=1).max() < 1.5
+
+
+# --------------------------------------------------------------------------------------------
+# CLI on synthetic files with known truth (PLUS, recording)
+
+
+def _write_plus(path: Path, t_ns: np.ndarray, transforms: dict[str, np.ndarray]) -> Path:
+    statuses = {}
+    for name, m in transforms.items():
+        st = np.where(np.isfinite(m).all(axis=(1, 2)), "OK", "INVALID")
+        statuses[f"{name}Transform"] = st
+    seq = plus.SequenceFile(timestamps_ns=t_ns, transforms={f"{n}Transform": m for n, m in transforms.items()}, statuses=statuses)
+    return plus.write(seq, path)
+
+
+def test_cli_pivot_handeye_on_plus_files(tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]) -> None:
+    poses = pivot_poses(rng, 200, sigma_t=0.2)
+    poses[[3, 50]] = np.nan  # two INVALID frames: dropped and counted
+    t = np.arange(200, dtype=np.int64) * 50_000_000
+    f = _write_plus(tmp_path / "pivot.igs.mha", t, {"StylusToTracker": poses})
+    rc, out, _ = run_cli(capsys, "pivot", "--input", f, "--tool", "Stylus", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["poses_dropped"] == 2 and d["poses_used"] == 198
+    err = np.array(d["tip_offset_mm"]) - TIP
+    assert tt.nees(err, np.array(d["tip_offset_cov_mm2"])) < 16.27  # χ²(3) 99.9 % quantile
+    rc, out, _ = run_cli(capsys, "pivot", "--input", f, "--tool", "StylusToTracker")
+    assert "tip offset" in out and "RMS error" in out and "mm" in out
+
+    a, b, x, _ = _hand_eye_data(rng, 40, 0.0, 0.0)
+    f = _write_plus(tmp_path / "he.igs.mha", np.arange(40, dtype=np.int64) * 50_000_000, {"MarkerToOptical": a, "SensorToEM": b})
+    rc, out, _ = run_cli(capsys, "handeye", "--input", f, "--tool", "MarkerToOptical", "--reference", "SensorToEM", "--json")
+    assert rc == 0 and np.abs(np.array(json.loads(out)["matrix"]) - x).max() < 1e-6
+
+
+def test_cli_temporal_across_a_plus_file_and_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rng = np.random.default_rng(5)
+    lag = -0.052
+    tf = np.arange(0, 30_000_000_000, 16_666_667, dtype=np.int64)
+    tm = np.arange(0, 30_000_000_000, 25_000_000, dtype=np.int64) + 3_000_000
+    pf, pm = _speed_stream(rng, tf, 0.0, 0.3), _speed_stream(rng, tm, lag, 0.5)
+
+    def as_poses(p: np.ndarray) -> np.ndarray:
+        m = np.repeat(np.eye(4)[None], len(p), axis=0)
+        m[:, :3, 3] = p
+        return m
+
+    fa = _write_plus(tmp_path / "optical.igs.mha", tf, {"ToolToTracker": as_poses(pf)})
+    seq = plus.read(_write_plus(tmp_path / "em.igs.mha", tm, {"SensorToEM": as_poses(pm)}))
+    fb = recording.write(recording.from_sequence(seq), tmp_path / "em.jsonl")
+    rc, out, _ = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM", "--json")
+    d = json.loads(out)
+    assert rc == 0 and set(d) >= {"offset_s", "uncertainty_s"}
+    assert abs(d["offset_s"] - lag) < 4 * d["uncertainty_s"] + 1e-4
+    rc, out, _ = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM")
+    assert " ms ± " in out
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_degenerate_motion_says_what_is_missing(rng: np.random.Generator) -> None:
+    # Hand-eye with pure translation: no rotation at all.
+    a = np.array([rigid(np.eye(3), rng.uniform(-100, 100, 3)) for _ in range(20)])
+    with pytest.raises(tt.CalibrationError, match=r"pure translation.*need ≥ 10° about two non-parallel axes"):
+        tt.hand_eye(a, a)
+    with pytest.raises(tt.CalibrationError, match=r"pure translation"):
+        tt.hand_eye(a, a, "axyb")
+    # Pivot rocked 2° only.
+    with pytest.raises(tt.CalibrationError, match=r"pivot: rotation spread \d+\.\d° is too small, need ≥ 15°"):
+        tt.pivot_calibration(pivot_poses(rng, 50, amp_deg=1.0, spin_deg=1.0))
+    # Pivot rocked about one axis only.
+    one = np.array([rigid(rot([np.radians(a), 0, 0]), PIVOT - rot([np.radians(a), 0, 0]) @ TIP) for a in np.linspace(-30, 30, 40)])
+    with pytest.raises(tt.CalibrationError, match=r"one axis only.*need ≥ 15° about a second"):
+        tt.pivot_calibration(one)
+    # Temporal with a tool that never moves in the moving stream.
+    t = np.arange(0, 20_000_000_000, 20_000_000, dtype=np.int64)
+    with pytest.raises(tt.CalibrationError, match=r"no motion in the moving stream, speed std 0\.\d+ mm/s, need ≥ 1\.0 mm/s"):
+        tt.temporal_calibration(t, _speed_stream(rng, t, 0, 0.1), t, np.zeros((t.size, 3)))
+    # Collinear fiducials.
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(tt.CalibrationError, match="collinear"):
+        tt.register_points(line, line)
+
+
+def test_bad_arrays_get_their_specific_errors(rng: np.random.Generator) -> None:
+    poses = pivot_poses(rng, 30)
+    poses[4, 0, 0] = np.nan
+    with pytest.raises(tt.InvalidInputError, match=r"tool_to_tracker\[4\] is not finite"):
+        tt.pivot_calibration(poses)
+    with pytest.raises(tt.DimensionError, match=r"\(n, 4, 4\)"):
+        tt.pivot_calibration(np.zeros((5, 3, 4)))
+    with pytest.raises(tt.DimensionError, match="marker_to_optical has 3 entries but sensor_to_em has 2"):
+        tt.hand_eye(poses[:3], poses[:2])
+    with pytest.raises(tt.TimeOrderError):
+        tt.detect_dwells(np.array([0, 0], dtype=np.int64), poses[:2] * 0 + np.eye(4))
+    with pytest.raises(tt.DimensionError, match="int64 nanoseconds"):
+        tt.detect_dwells(np.array([0.0, 1.0]), np.repeat(np.eye(4)[None], 2, axis=0))
+    with pytest.raises(tt.ConfigError, match="method"):
+        tt.pivot_calibration(poses, "svd")
+    # Every calibration failure is a TiptrackError and so a ValueError.
+    assert issubclass(tt.CalibrationError, tt.TiptrackError) and issubclass(tt.CalibrationError, ValueError)
+
+
+def test_cli_missing_tool_lists_the_names_there(capsys: pytest.CaptureFixture[str]) -> None:
+    ndi = Path(__file__).parent / "data" / "ndi_track_polaris.tsv"
+    rc, _, err = run_cli(capsys, "pivot", "--input", ndi, "--tool", "Needle")
+    assert rc == 2
+    assert "InvalidInputError" in err and "no transform 'Needle'" in err
+    assert "StylusToTracker" in err and "ReferenceToTracker" in err
+
+
+@needs_plus
+def test_cli_degenerate_and_missing_on_the_plus_file(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = run_cli(capsys, "pivot", "--input", LANDMARKS, "--tool", "NeedleToTracker")
+    assert rc == 2 and "ReferenceToTracker, StylusToTracker" in err
+    # The stylus lying still for the first 3 s: no rotation, and the CLI says how much is needed.
+    rc, _, err = run_cli(capsys, "pivot", "--input", LANDMARKS, "--tool", "StylusToReference", "--end-s", "3")
+    assert rc == 2 and "CalibrationError" in err and "need ≥ 15°" in err
+    # An NDI export without --frame-hz has no time for a temporal calibration: said so.
+    ndi = Path(__file__).parent / "data" / "ndi_track_polaris.tsv"
+    rc, _, err = run_cli(capsys, "temporal", "--fixed", f"{ndi}:Stylus", "--moving", f"{LANDMARKS}:StylusToTracker")
+    assert rc == 2 and "--frame-hz" in err
