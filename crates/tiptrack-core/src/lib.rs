@@ -5,6 +5,7 @@
 //! that the compiler checks every state and measurement dimension.
 
 pub mod calib;
+pub mod clock_estimation;
 pub mod error;
 pub mod filters;
 pub mod fusion;

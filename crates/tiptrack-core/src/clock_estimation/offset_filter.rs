@@ -1,0 +1,411 @@
+//! One sensor's clock against the reference sensor: an EKF on [offset, drift] that aligns the
+//! sensor's tip positions with the reference track, with the offset in the state as in
+//! z ≈ h(x(t)) + (∂h/∂x) ẋ t_d (Li & Mourikis, IJRR 33(7) 2014).
+//!
+//! State (14): θ the offset t_sensor − t_ref now (ms), d its drift rate (ms/s; 1 ppm = 1e-3),
+//! b the sensor's spatial bias at the current tip position (mm), J = ∂b/∂p (3×3, row-major).
+//!
+//! ```text
+//! predict (dt s, reference displacement Δp):  θ ← θ + d·dt,   b ← b + J·Δp
+//! measure at t̂ = t_s − θ̂:  ν = z − p_ref(t̂) − b̂,   H = [−v_ref(t̂)·1e-3 | 0 | I₃ | 0]
+//!                            R = R_sensor + P_ref,p(t̂) + v v'·σ_jitter² + P_ref,v·σ_θ² + ¾ a a'·σ_θ⁴
+//! ```
+//!
+//! Why b and J (the EM field is distorted by several mm): a constant bias (registration
+//! residual) is b itself; a smooth field varies with position, b(p) ≈ b + J(p − p₀). A bias
+//! state alone must random-walk to follow it, and a random-walk bias high-passes the innovation:
+//! the high-passed J·Δp of a move has the bell shape of the velocity and is read as an offset
+//! (a 5 % gradient behind a 1 s bias time constant is ~50 ms). With J in the state the
+//! position-shaped part of ν goes to J and only the velocity-shaped part to θ. Speed magnitudes
+//! (frame-free, what calib/temporal correlates offline) compare derivatives, whose noise is
+//! ~10× larger per sample; positions are what converges within seconds.
+//!
+//! Observability needs motion: H_θ = −v. While the reference is still (|v| < `still_speed`),
+//! or its fitted velocity is not significantly non-zero, the update is Schmidt-style: the gain rows of θ and d are zero (Joseph form keeps P exact for
+//! that gain), so the offset variance does not shrink; it grows with the random walk. Without
+//! a reference state (occlusion, start-up) there is no update and the variance grows likewise.
+//! NIS above `gate_nis` is an outlier (counted, not used); after `reset_after_gated` in a row,
+//! b and J restart from their prior (the field changed, e.g. metal moved in) and θ, d are kept.
+
+use super::reference::ReferenceState;
+use super::ClockError;
+use crate::filters::symmetrize;
+use crate::stats::chi2_quantile;
+use crate::time::seconds;
+use crate::{Clock, Matrix, Nanos, Vector};
+
+const NX: usize = 14;
+const TH: usize = 0;
+const DR: usize = 1;
+const B: usize = 2;
+const J: usize = 5;
+
+/// Settings of one sensor's offset filter. Standard deviations (sd) are 1σ; random walks (rw)
+/// are per √s (or per √mm of path for the gradient).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OffsetFilterConfig {
+    /// Prior offset t_sensor − t_ref (ms) and its sd. PLUS: offsets up to a few hundred ms.
+    pub prior_offset_ms: f64,
+    pub prior_offset_sd_ms: f64,
+    /// Prior drift sd (ppm).
+    pub prior_drift_sd_ppm: f64,
+    /// Prior sd of the bias b (mm: registration residual + distortion) and of each J entry.
+    pub prior_bias_sd_mm: f64,
+    pub prior_gradient_sd: f64,
+    /// Random walk of the offset (ms/√s) and of the drift (ppm/√s).
+    pub offset_rw_ms: f64,
+    pub drift_rw_ppm: f64,
+    /// Random walk of b in time (mm/√s): time-varying distortion (moving metal).
+    pub bias_rw_mm: f64,
+    /// Random walk of each J entry per √mm of tip path: curvature of the field.
+    pub gradient_rw_per_sqrt_mm: f64,
+    /// Timestamp jitter of the sensor, 1σ (ms).
+    pub jitter_ms: f64,
+    /// Below this reference speed (mm/s) the sample carries no timing information.
+    pub still_speed_mm_s: f64,
+    /// The fitted reference velocity counts as motion only if v'P_v⁻¹v exceeds this (3 dof).
+    pub motion_nis: f64,
+    /// NIS (3 dof) above which a sample is an outlier.
+    pub gate_nis: f64,
+    /// Consecutive outliers after which b and J restart from their prior.
+    pub reset_after_gated: u32,
+    /// `converged` once the offset sd is at most this (ms).
+    pub converged_sd_ms: f64,
+}
+
+impl Default for OffsetFilterConfig {
+    fn default() -> Self {
+        Self {
+            prior_offset_ms: 0.0,
+            prior_offset_sd_ms: 100.0,
+            prior_drift_sd_ppm: 100.0,
+            prior_bias_sd_mm: 10.0,
+            prior_gradient_sd: 0.05,
+            offset_rw_ms: 0.02,
+            drift_rw_ppm: 0.1,
+            bias_rw_mm: 0.1,
+            gradient_rw_per_sqrt_mm: 0.005,
+            jitter_ms: 0.5,
+            still_speed_mm_s: 2.0,
+            motion_nis: chi2_quantile(1.0 - 1e-6, 3.0),
+            gate_nis: chi2_quantile(0.999, 3.0),
+            reset_after_gated: 20,
+            converged_sd_ms: 2.0,
+        }
+    }
+}
+
+impl OffsetFilterConfig {
+    pub fn validate(&self) -> Result<(), ClockError> {
+        let positive = [
+            ("prior_offset_sd_ms", self.prior_offset_sd_ms),
+            ("prior_drift_sd_ppm", self.prior_drift_sd_ppm),
+            ("prior_bias_sd_mm", self.prior_bias_sd_mm),
+            ("prior_gradient_sd", self.prior_gradient_sd),
+            ("gate_nis", self.gate_nis),
+            ("motion_nis", self.motion_nis),
+            ("converged_sd_ms", self.converged_sd_ms),
+        ];
+        for (name, value) in positive {
+            if !(value > 0.0 && value.is_finite()) {
+                return Err(ClockError::BadParameter { name, value, why: "must be positive and finite" });
+            }
+        }
+        let non_negative = [
+            ("prior_offset_ms", self.prior_offset_ms.abs()),
+            ("offset_rw_ms", self.offset_rw_ms),
+            ("drift_rw_ppm", self.drift_rw_ppm),
+            ("bias_rw_mm", self.bias_rw_mm),
+            ("gradient_rw_per_sqrt_mm", self.gradient_rw_per_sqrt_mm),
+            ("jitter_ms", self.jitter_ms),
+            ("still_speed_mm_s", self.still_speed_mm_s),
+        ];
+        for (name, value) in non_negative {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(ClockError::BadParameter { name, value, why: "must be non-negative and finite" });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What one sample did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outcome {
+    /// Full update (the reference was moving).
+    Updated { nis: f64 },
+    /// Bias-only update: the reference was still, the clock learnt nothing.
+    Still { nis: f64 },
+    /// No reference state at t_sensor − offset (occluded or not started): predicted only.
+    NoReference,
+    /// Outlier (NIS above the gate): predicted only.
+    Gated { nis: f64 },
+    /// The outlier that restarted b and J.
+    Reset { nis: f64 },
+}
+
+/// How many samples went which way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counts {
+    pub updated: u64,
+    pub still: u64,
+    pub no_reference: u64,
+    pub gated: u64,
+    pub resets: u64,
+}
+
+/// The offset filter of one sensor.
+#[derive(Debug, Clone)]
+pub struct OffsetFilter {
+    sensor: String,
+    config: OffsetFilterConfig,
+    x: Vector<NX>,
+    p: Matrix<NX, NX>,
+    last_t_sensor: Option<Nanos>,
+    last_t_ref: Nanos,
+    last_p_ref: Option<Vector<3>>,
+    gated_run: u32,
+    motion_s: f64,
+    counts: Counts,
+}
+
+impl OffsetFilter {
+    pub fn new(sensor: impl Into<String>, config: OffsetFilterConfig) -> Result<Self, ClockError> {
+        config.validate()?;
+        let c = &config;
+        let mut x = Vector::<NX>::zeros();
+        x[TH] = c.prior_offset_ms;
+        let mut p = Matrix::<NX, NX>::zeros();
+        p[(TH, TH)] = c.prior_offset_sd_ms.powi(2);
+        p[(DR, DR)] = (c.prior_drift_sd_ppm * 1e-3).powi(2);
+        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, motion_s: 0.0, counts: Counts::default() };
+        f.reset_nuisance();
+        Ok(f)
+    }
+
+    /// b and J back to their prior, uncorrelated with θ and d.
+    fn reset_nuisance(&mut self) {
+        let c = &self.config;
+        for i in B..NX {
+            self.x[i] = 0.0;
+            for k in 0..NX {
+                self.p[(i, k)] = 0.0;
+                self.p[(k, i)] = 0.0;
+            }
+            self.p[(i, i)] = if i < J { c.prior_bias_sd_mm.powi(2) } else { c.prior_gradient_sd.powi(2) };
+        }
+    }
+
+    /// x ← F x, P ← F P F' + Q over `dt` s with the tip displacement `dp` (mm).
+    fn predict(&mut self, dt: f64, dp: &Vector<3>) {
+        let c = &self.config;
+        let mut f = Matrix::<NX, NX>::identity();
+        f[(TH, DR)] = dt;
+        for i in 0..3 {
+            for j in 0..3 {
+                f[(B + i, J + 3 * i + j)] = dp[j];
+            }
+        }
+        // θ̇ = d + w_θ, ḋ = w_d (continuous white noise, integrated exactly over dt).
+        let (qt, qd) = (c.offset_rw_ms.powi(2), (c.drift_rw_ppm * 1e-3).powi(2));
+        let mut q = Matrix::<NX, NX>::zeros();
+        q[(TH, TH)] = qt * dt + qd * dt.powi(3) / 3.0;
+        q[(TH, DR)] = qd * dt * dt / 2.0;
+        q[(DR, TH)] = q[(TH, DR)];
+        q[(DR, DR)] = qd * dt;
+        let path = dp.norm();
+        for i in 0..3 {
+            q[(B + i, B + i)] = c.bias_rw_mm.powi(2) * dt;
+        }
+        for i in J..NX {
+            q[(i, i)] = c.gradient_rw_per_sqrt_mm.powi(2) * path;
+        }
+        self.x = f * self.x;
+        self.p = f * self.p * f.transpose() + q;
+        symmetrize(&mut self.p);
+    }
+
+    /// One sample of this sensor: time stamp `t_sensor_ns` (its own clock), position `z` (mm, in
+    /// the reference sensor's frame), covariance `r` (mm²). `reference(t)` gives the reference
+    /// state at reference time t, or `None`. On error nothing changes.
+    pub fn step(
+        &mut self,
+        t_sensor_ns: Nanos,
+        z: &Vector<3>,
+        r: &Matrix<3, 3>,
+        reference: impl Fn(Nanos) -> Option<ReferenceState>,
+    ) -> Result<Outcome, ClockError> {
+        if let Some(last) = self.last_t_sensor {
+            if t_sensor_ns <= last {
+                return Err(ClockError::TimeNotIncreasing { sensor: self.sensor.clone(), t_ns: t_sensor_ns, last_ns: last });
+            }
+        }
+        if z.iter().any(|v| !v.is_finite()) {
+            return Err(ClockError::NonFinite { sensor: self.sensor.clone(), what: "measurement z" });
+        }
+        if !super::is_covariance(r) {
+            return Err(ClockError::BadCovariance { sensor: self.sensor.clone() });
+        }
+        let dt = self.last_t_sensor.map_or(0.0, |last| seconds(t_sensor_ns - last));
+        self.last_t_sensor = Some(t_sensor_ns);
+        // Where the sample lies on the reference clock, by the predicted offset.
+        let theta = self.x[TH] + self.x[DR] * dt;
+        let t_ref = t_sensor_ns - (theta * 1e6).round() as Nanos;
+        self.last_t_ref = t_ref;
+        let Some(rs) = reference(t_ref) else {
+            self.predict(dt, &Vector::<3>::zeros());
+            self.counts.no_reference += 1;
+            return Ok(Outcome::NoReference);
+        };
+        // The tip moved by Δp since the last sample with a reference (across a gap too).
+        let dp = self.last_p_ref.map_or(Vector::<3>::zeros(), |p0| rs.p - p0);
+        self.last_p_ref = Some(rs.p);
+        self.predict(dt, &dp);
+
+        // Still: slower than `still_speed`, or a velocity not significantly non-zero (χ²₃ at 1 − 1e-6)
+        // — the fitted velocity's noise alone must not pass for motion.
+        let v_nis = rs.v_cov.cholesky().map_or(f64::INFINITY, |c| rs.v.dot(&c.solve(&rs.v)));
+        let still = rs.v.norm() < self.config.still_speed_mm_s || v_nis < self.config.motion_nis;
+        let mut h = Matrix::<3, NX>::zeros();
+        for i in 0..3 {
+            h[(i, TH)] = -rs.v[i] * 1e-3;
+            h[(i, B + i)] = 1.0;
+        }
+        let b = self.x.fixed_rows::<3>(B).into_owned();
+        let nu = z - rs.p - b;
+        let sj = self.config.jitter_ms * 1e-3;
+        // Second order in the offset error δ ~ N(0, σ²): the reference velocity error times δ,
+        // and the curvature ½aδ² (variance ¾|a|²σ⁴), which keeps a far-off start from locking in.
+        let var_s2 = self.p[(TH, TH)] * 1e-6;
+        let r_tot = r + rs.p_cov + rs.v * rs.v.transpose() * (sj * sj) + rs.v_cov * var_s2 + rs.a * rs.a.transpose() * (0.75 * var_s2 * var_s2);
+        let pht = self.p * h.transpose();
+        let s = h * pht + r_tot;
+        let Some(chol) = s.cholesky() else {
+            self.counts.gated += 1;
+            return Ok(Outcome::Gated { nis: f64::NAN });
+        };
+        let nis = nu.dot(&chol.solve(&nu));
+        if nis > self.config.gate_nis {
+            self.gated_run += 1;
+            if self.gated_run >= self.config.reset_after_gated {
+                self.reset_nuisance();
+                self.gated_run = 0;
+                self.counts.resets += 1;
+                return Ok(Outcome::Reset { nis });
+            }
+            self.counts.gated += 1;
+            return Ok(Outcome::Gated { nis });
+        }
+        self.gated_run = 0;
+        // K = P H' S⁻¹; Schmidt: while still, θ and d are "considered", never updated.
+        let mut k = chol.solve(&pht.transpose()).transpose();
+        if still {
+            k.row_mut(TH).fill(0.0);
+            k.row_mut(DR).fill(0.0);
+        }
+        self.x += k * nu;
+        let a = Matrix::<NX, NX>::identity() - k * h;
+        self.p = a * self.p * a.transpose() + k * r_tot * k.transpose();
+        symmetrize(&mut self.p);
+        if still {
+            self.counts.still += 1;
+            Ok(Outcome::Still { nis })
+        } else {
+            self.motion_s += dt;
+            self.counts.updated += 1;
+            Ok(Outcome::Updated { nis })
+        }
+    }
+
+    pub fn sensor(&self) -> &str {
+        &self.sensor
+    }
+
+    pub fn config(&self) -> &OffsetFilterConfig {
+        &self.config
+    }
+
+    /// Offset t_sensor − t_ref at the last sample, and its 1σ, in ms.
+    pub fn offset_ms(&self) -> f64 {
+        self.x[TH]
+    }
+
+    pub fn offset_sd_ms(&self) -> f64 {
+        self.p[(TH, TH)].sqrt()
+    }
+
+    /// Drift (dimensionless, 1e-6 = 1 ppm) and its 1σ.
+    pub fn drift(&self) -> f64 {
+        self.x[DR] * 1e-3
+    }
+
+    pub fn drift_sd(&self) -> f64 {
+        self.p[(DR, DR)].sqrt() * 1e-3
+    }
+
+    /// Covariance of (offset ms, drift ms/s).
+    pub fn clock_covariance(&self) -> Matrix<2, 2> {
+        self.p.fixed_view::<2, 2>(0, 0).into_owned()
+    }
+
+    /// The estimated bias of the sensor at the current tip position (mm).
+    pub fn bias_mm(&self) -> Vector<3> {
+        self.x.fixed_rows::<3>(B).into_owned()
+    }
+
+    /// Offset sd at most `converged_sd_ms`: possible only after motion.
+    pub fn converged(&self) -> bool {
+        self.offset_sd_ms() <= self.config.converged_sd_ms
+    }
+
+    /// Seconds of sensor time spent in full (moving) updates.
+    pub fn motion_s(&self) -> f64 {
+        self.motion_s
+    }
+
+    pub fn counts(&self) -> Counts {
+        self.counts
+    }
+
+    /// The estimate as a `Clock` with its epoch at the last sample's reference time, so that
+    /// `clock().to_reference(t_sensor)` maps this sensor's next samples.
+    pub fn clock(&self) -> Clock {
+        Clock { offset_ns: (self.x[TH] * 1e6).round() as Nanos, drift: self.drift(), epoch_ns: self.last_t_ref }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Back and forth along x, 40 mm in 1.5 s (minimum jerk), 0.5 s pauses: at one position the
+    /// velocity is +v, −v or 0, so no affine field can mimic an offset (on a circle one can:
+    /// there v is a rotation of p).
+    fn back_and_forth(t: f64) -> (Vector<3>, Vector<3>) {
+        let (k, u) = ((t / 2.0).floor(), (t % 2.0 / 1.5).min(1.0));
+        let (s, ds) = (u * u * u * (10.0 - 15.0 * u + 6.0 * u * u), 30.0 * u * u * (1.0 - u) * (1.0 - u) / 1.5);
+        let dir = if k as i64 % 2 == 0 { 1.0 } else { -1.0 };
+        let x = if dir > 0.0 { 40.0 * s } else { 40.0 * (1.0 - s) };
+        (Vector::<3>::new(x, 5.0, 0.0), Vector::<3>::new(dir * 40.0 * ds, 0.0, 0.0))
+    }
+
+    fn reference(t_ns: Nanos) -> Option<ReferenceState> {
+        let (p, v) = back_and_forth(seconds(t_ns));
+        Some(ReferenceState { p, v, a: Vector::<3>::zeros(), p_cov: Matrix::<3, 3>::identity() * 1e-6, v_cov: Matrix::<3, 3>::identity() * 1e-6 })
+    }
+
+    /// Noise-free, with a constant bias and an affine field: the offset comes out to 0.1 ms.
+    #[test]
+    fn exact_reference_gives_the_offset_despite_an_affine_field() {
+        let mut f = OffsetFilter::new("em", OffsetFilterConfig { jitter_ms: 0.0, ..Default::default() }).unwrap();
+        let r = Matrix::<3, 3>::identity() * 1e-4;
+        let field = Matrix::<3, 3>::new(0.04, 0.0, 0.01, -0.03, 0.0, 0.0, 0.02, 0.0, 0.0);
+        for k in 0..400 {
+            let t_true = 1_000_000_000 + k * 25_000_000;
+            let p = back_and_forth(seconds(t_true)).0;
+            let z = p + Vector::<3>::new(1.0, -2.0, 0.5) + field * p;
+            f.step(t_true + 50_000_000, &z, &r, reference).unwrap();
+        }
+        assert!((f.offset_ms() - 50.0).abs() < 0.1, "{} ± {}", f.offset_ms(), f.offset_sd_ms());
+    }
+}

@@ -1,0 +1,121 @@
+//! The reference sensor's recent raw samples, and its tip position and velocity at any past
+//! reference time by a local quadratic least-squares fit centred there (Savitzky–Golay style).
+//!
+//! Why raw samples and not the reference local track: a causal filter's velocity error is
+//! correlated with its position error (and with the prediction to t), and the offset is read
+//! off exactly that pair (H = −v, ν = z − p): with a CV track the correlation biased the offset
+//! by 10–80 ms in the synthetic tests. A fit centred at t on white samples gives a slope whose
+//! error is uncorrelated with the intercept's (exactly so for a symmetric window). It needs the
+//! samples up to t + `half_window`, so the estimator waits that long before using a sample.
+
+use super::ClockError;
+use crate::time::seconds;
+use crate::{Matrix, Nanos, Vector};
+use std::collections::VecDeque;
+
+/// The reference tip at one instant: position, velocity (mm, mm/s) and their covariances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceState {
+    pub p: Vector<3>,
+    pub v: Vector<3>,
+    /// Acceleration (mm/s²), for the filter's second-order term.
+    pub a: Vector<3>,
+    pub p_cov: Matrix<3, 3>,
+    pub v_cov: Matrix<3, 3>,
+}
+
+/// Settings of the reference history.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceConfig {
+    /// Covariance of one reference sample (mm²).
+    pub r: Matrix<3, 3>,
+    /// The fit uses the samples within ± this of t.
+    pub half_window_ns: Nanos,
+    /// Samples this much older than the newest are dropped.
+    pub history_ns: Nanos,
+    /// A larger spacing of samples inside the window (or from t to the nearest) is a gap: no state.
+    pub max_gap_ns: Nanos,
+}
+
+/// Recent samples of the reference sensor, on the reference clock.
+#[derive(Debug, Clone)]
+pub struct ReferenceHistory {
+    config: ReferenceConfig,
+    samples: VecDeque<(Nanos, Vector<3>)>,
+}
+
+impl ReferenceHistory {
+    pub fn new(config: ReferenceConfig) -> Result<Self, ClockError> {
+        let c = &config;
+        if c.half_window_ns <= 0 || c.history_ns < 2 * c.half_window_ns || c.max_gap_ns <= 0 {
+            let value = c.half_window_ns.min(c.history_ns).min(c.max_gap_ns) as f64;
+            return Err(ClockError::BadParameter { name: "half_window_ns / history_ns / max_gap_ns", value, why: "must be positive, history >= 2 half windows" });
+        }
+        if !super::is_covariance(&c.r) {
+            return Err(ClockError::BadCovariance { sensor: "reference".into() });
+        }
+        Ok(Self { config, samples: VecDeque::new() })
+    }
+
+    pub fn config(&self) -> &ReferenceConfig {
+        &self.config
+    }
+
+    /// A reference sample at reference time `t_ns`; times must increase.
+    pub fn push(&mut self, t_ns: Nanos, z: &Vector<3>) -> Result<(), ClockError> {
+        if let Some(&(last, _)) = self.samples.back() {
+            if t_ns <= last {
+                return Err(ClockError::TimeNotIncreasing { sensor: "reference".into(), t_ns, last_ns: last });
+            }
+        }
+        if z.iter().any(|v| !v.is_finite()) {
+            return Err(ClockError::NonFinite { sensor: "reference".into(), what: "position" });
+        }
+        self.samples.push_back((t_ns, *z));
+        while self.samples.front().is_some_and(|&(t, _)| t < t_ns - self.config.history_ns) {
+            self.samples.pop_front();
+        }
+        Ok(())
+    }
+
+    /// Time of the newest sample.
+    pub fn last_time(&self) -> Option<Nanos> {
+        self.samples.back().map(|s| s.0)
+    }
+
+    /// Position, velocity and acceleration at `t_ns` from p(t + τ) ≈ c₀ + c₁τ + c₂τ² fitted to the samples with
+    /// |τ| ≤ half window; `None` without two samples on each side or across a gap.
+    pub fn at(&self, t_ns: Nanos) -> Option<ReferenceState> {
+        let w = self.config.half_window_ns;
+        let lo = self.samples.partition_point(|&(t, _)| t < t_ns - w);
+        let hi = self.samples.partition_point(|&(t, _)| t <= t_ns + w);
+        let window = self.samples.range(lo..hi);
+        let (before, after) = window.clone().fold((0, 0), |(b, a), &(t, _)| if t <= t_ns { (b + 1, a) } else { (b, a + 1) });
+        if before < 2 || after < 2 {
+            return None;
+        }
+        let times: Vec<Nanos> = window.clone().map(|s| s.0).collect();
+        let gap = times.windows(2).map(|p| p[1] - p[0]).max().unwrap_or(0);
+        if gap > self.config.max_gap_ns {
+            return None;
+        }
+        // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
+        let mut a = Matrix::<3, 3>::zeros();
+        let mut bz = Matrix::<3, 3>::zeros();
+        for &(t, z) in window {
+            let tau = seconds(t - t_ns);
+            let phi = Vector::<3>::new(1.0, tau, tau * tau);
+            a += phi * phi.transpose();
+            bz += phi * z.transpose();
+        }
+        let ainv = a.try_inverse()?;
+        let c = ainv * bz; // rows: c₀', c₁', c₂'
+        Some(ReferenceState {
+            p: c.row(0).transpose(),
+            v: c.row(1).transpose(),
+            a: c.row(2).transpose() * 2.0,
+            p_cov: self.config.r * ainv[(0, 0)],
+            v_cov: self.config.r * ainv[(1, 1)],
+        })
+    }
+}

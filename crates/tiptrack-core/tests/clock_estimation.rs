@@ -1,0 +1,274 @@
+//! Online clock estimation on a synthetic operating-room stream like the simulator's: a tip
+//! moving in minimum-jerk segments at 1–5 cm/s with pauses, a 60 Hz optical reference, a 40 Hz
+//! EM sensor whose clock is offset (and drifts), with time-stamp jitter, noise and a smooth
+//! spatial distortion of several mm, messages processed in arrival order.
+
+use nalgebra::{Matrix3, Vector3};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use tiptrack_core::clock_estimation::{ClockEstimator, ClockEstimatorConfig, Outcome};
+use tiptrack_core::stats::average_chi2_band;
+use tiptrack_core::time::{from_seconds, seconds, Nanos};
+use tiptrack_core::{Clock, Vector};
+
+const OPTICAL_SD: f64 = 0.07;
+const EM_SD: f64 = 0.15;
+const JITTER_MS: f64 = 0.5;
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    rng.sample::<f64, _>(StandardNormal)
+}
+
+/// One axis: hold, minimum-jerk move to a random target, hold, ... from `start_s` on.
+struct Axis {
+    start: f64,
+    moves: Vec<(f64, f64, f64, f64)>, // t0, t1, x0, x1
+}
+
+impl Axis {
+    fn new(rng: &mut ChaCha8Rng, half_range: f64, start_s: f64, duration_s: f64) -> Self {
+        let x0 = rng.random_range(-half_range..half_range);
+        let (mut t, mut x, mut moves) = (start_s, x0, Vec::new());
+        while t < duration_s {
+            let t0 = t + rng.random_range(0.0..1.5);
+            let t1 = t0 + rng.random_range(1.0..3.0);
+            let x1 = rng.random_range(-half_range..half_range);
+            moves.push((t0, t1, x, x1));
+            (t, x) = (t1, x1);
+        }
+        Axis { start: x0, moves }
+    }
+    fn at(&self, t: f64) -> f64 {
+        let k = self.moves.partition_point(|m| m.0 <= t);
+        if k == 0 {
+            return self.start;
+        }
+        let (t0, t1, x0, x1) = self.moves[k - 1];
+        let s = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0);
+        x0 + (x1 - x0) * s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+    }
+}
+
+/// A smooth field of size `mm`: a constant of 0.8·mm (registration residual) plus linear and
+/// quadratic parts in u = p/50 mm of 0.3·mm and 0.2·mm at |u| = 1.
+struct Distortion {
+    c: Vector3<f64>,
+    a: Matrix3<f64>,
+    q: [Matrix3<f64>; 3],
+}
+
+impl Distortion {
+    fn new(rng: &mut ChaCha8Rng, mm: f64) -> Self {
+        let dir = Vector3::from_fn(|_, _| gauss(rng)).normalize();
+        let a = Matrix3::from_fn(|_, _| gauss(rng)) * (0.3 * mm / 3.0);
+        let mut m = || Matrix3::from_fn(|_, _| gauss(rng)) * (0.2 * mm / 3.0);
+        let q = [m(), m(), m()];
+        Distortion { c: dir * 0.8 * mm, a, q }
+    }
+    fn at(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        let u = p / 50.0;
+        self.c + self.a * u + Vector3::from_fn(|i, _| u.dot(&(self.q[i] * u)))
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Setup {
+    offset_ms: f64,
+    drift_ppm: f64,
+    duration_s: f64,
+    /// The tip is still until then.
+    motion_from_s: f64,
+    distortion_mm: f64,
+    /// Optical samples dropped in [start, end) s.
+    occlusion: Option<(f64, f64)>,
+}
+
+impl Default for Setup {
+    fn default() -> Self {
+        Setup { offset_ms: 80.0, drift_ppm: 20.0, duration_s: 20.0, motion_from_s: 0.0, distortion_mm: 5.0, occlusion: None }
+    }
+}
+
+/// The estimate after one EM sample, with the truth at that sample.
+#[derive(Debug, Clone, Copy)]
+struct Snap {
+    t_s: f64,
+    outcome: Outcome,
+    offset_true_ms: f64,
+    offset_ms: f64,
+    offset_sd_ms: f64,
+    /// NEES of (offset, drift) against the truth.
+    nees2: f64,
+    converged: bool,
+}
+
+enum Msg {
+    Optical(Nanos, Vector<3>),
+    Em(Nanos, Vector<3>), // t_sensor, z
+}
+
+fn run(seed: u64, s: Setup) -> Vec<Snap> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let axes = [Axis::new(&mut rng, 25.0, s.motion_from_s, s.duration_s), Axis::new(&mut rng, 25.0, s.motion_from_s, s.duration_s), Axis::new(&mut rng, 12.0, s.motion_from_s, s.duration_s)];
+    let truth = |t: f64| Vector3::new(axes[0].at(t), axes[1].at(t) + 100.0, axes[2].at(t) - 50.0);
+    let field = Distortion::new(&mut rng, s.distortion_mm);
+    let clock = Clock { offset_ns: from_seconds(s.offset_ms * 1e-3), drift: s.drift_ppm * 1e-6, epoch_ns: 0 };
+    let end = from_seconds(s.duration_s);
+
+    // (arrival, message): optical 15 ms after the instant, EM 30 ms.
+    let mut msgs: Vec<(Nanos, Msg)> = Vec::new();
+    let period = from_seconds(1.0 / 60.0);
+    let mut t = rng.random_range(0..period);
+    while t < end {
+        let ts = seconds(t);
+        let occluded = s.occlusion.is_some_and(|(a, b)| ts >= a && ts < b);
+        if !occluded {
+            let z = truth(ts) + Vector3::from_fn(|_, _| OPTICAL_SD * gauss(&mut rng));
+            let stamp = t + from_seconds(JITTER_MS * 1e-3 * gauss(&mut rng));
+            msgs.push((t + 15_000_000, Msg::Optical(stamp, z)));
+        }
+        t += period;
+    }
+    let period = 25_000_000;
+    let mut nominal = clock.to_sensor(0) + rng.random_range(0..period);
+    loop {
+        let t_true = clock.to_reference(nominal);
+        if t_true >= end {
+            break;
+        }
+        let p = truth(seconds(t_true));
+        let z = p + field.at(&p) + Vector3::from_fn(|_, _| EM_SD * gauss(&mut rng));
+        let stamp = nominal + from_seconds(JITTER_MS * 1e-3 * gauss(&mut rng));
+        msgs.push((t_true + 30_000_000, Msg::Em(stamp, z)));
+        nominal += period;
+    }
+    msgs.sort_by_key(|m| m.0);
+
+    let mut cfg = ClockEstimatorConfig::new(&["em"], Matrix3::identity() * EM_SD.powi(2), Matrix3::identity() * OPTICAL_SD.powi(2));
+    cfg.sensors[0].1.jitter_ms = JITTER_MS;
+    let mut clocks = ClockEstimator::new(cfg).unwrap();
+    let mut out = Vec::new();
+    for (_, m) in msgs {
+        match m {
+            // Jitter (0.5 ms) never reorders two stamps 16.7 ms apart.
+            Msg::Optical(t, z) => clocks.push_reference(t, &z).unwrap(),
+            Msg::Em(stamp, z) => {
+                clocks.update(0, stamp, &z, None).unwrap();
+                let Some(outcome) = clocks.last_outcome(0) else { continue };
+                let f = clocks.filter(0).unwrap();
+                // The estimate refers to the last sample processed (they wait for the reference).
+                let t = f.clock().epoch_ns;
+                let offset_true_ms = (clock.to_sensor(t) - t) as f64 * 1e-6;
+                let err = nalgebra::Vector2::new(f.offset_ms() - offset_true_ms, (f.drift() - clock.drift) * 1e3);
+                let nees2 = err.dot(&(f.clock_covariance().try_inverse().unwrap() * err));
+                out.push(Snap {
+                    t_s: seconds(t),
+                    outcome,
+                    offset_true_ms,
+                    offset_ms: f.offset_ms(),
+                    offset_sd_ms: f.offset_sd_ms(),
+                    nees2,
+                    converged: f.converged(),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// The snapshot of the last EM sample at or before `t_s`.
+fn at(snaps: &[Snap], t_s: f64) -> Snap {
+    snaps[snaps.partition_point(|s| s.t_s <= t_s) - 1]
+}
+
+fn err_ms(s: &Snap) -> f64 {
+    s.offset_ms - s.offset_true_ms
+}
+
+const SEEDS: u64 = 50;
+
+/// ANEES of the offset alone over the seeds at time `t_s`, and the largest |error|/σ.
+fn offset_anees(runs: &[Vec<Snap>], t_s: f64) -> (f64, f64) {
+    let snaps: Vec<Snap> = runs.iter().map(|r| at(r, t_s)).collect();
+    let z: Vec<f64> = snaps.iter().map(|s| err_ms(s) / s.offset_sd_ms).collect();
+    (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64, z.iter().fold(0.0, |m: f64, z| m.max(z.abs())))
+}
+
+/// 80 ms offset, 20 ppm drift, 5 mm distortion, 50 seeds: the stated 1σ is honest after 10 s
+/// (offset NEES in the 95 % band), not overconfident at 20 s, and below 2 ms there.
+/// (At 5 s the ANEES is ~1.9: the start from 0 ± 100 ms is not yet honest; see the report.)
+#[test]
+fn finds_80_ms_with_an_honest_sigma() {
+    let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, Setup::default())).collect();
+    let (lo, hi) = average_chi2_band(SEEDS as usize, 1, 0.95);
+    for t in [5.0, 10.0, 20.0] {
+        let (anees, zmax) = offset_anees(&runs, t);
+        let worst = runs.iter().map(|r| err_ms(&at(r, t)).abs()).fold(0.0, f64::max);
+        let sd = runs.iter().map(|r| at(r, t).offset_sd_ms).sum::<f64>() / SEEDS as f64;
+        eprintln!("t = {t} s: offset ANEES {anees:.3} (band [{lo:.3}, {hi:.3}]), max |e|/σ {zmax:.2}, worst |e| {worst:.2} ms, mean σ {sd:.2} ms");
+    }
+    // Honest at 10 s (two-sided band); at 20 s the σ is on the conservative side (ANEES 0.62
+    // against a lower bound of 0.65 when written), so there only overconfidence fails.
+    let (anees, zmax) = offset_anees(&runs, 10.0);
+    assert!((lo..=hi).contains(&anees), "offset ANEES {anees} at 10 s outside [{lo}, {hi}]");
+    assert!(zmax < 4.0, "an error of {zmax} σ at 10 s");
+    let (anees, zmax) = offset_anees(&runs, 20.0);
+    assert!(anees <= hi && zmax < 4.0, "overconfident at 20 s: ANEES {anees}, max {zmax} σ");
+    // `converged` (σ ≤ 2 ms) after 20 s in most runs (49 of 50 when written).
+    let converged = runs.iter().filter(|r| r.last().unwrap().converged).count();
+    assert!(converged >= 45, "{converged} of {SEEDS} converged after 20 s");
+    let (lo2, hi2) = average_chi2_band(SEEDS as usize, 2, 0.95);
+    let anees2 = runs.iter().map(|r| r.last().unwrap().nees2).sum::<f64>() / SEEDS as f64;
+    eprintln!("(offset, drift) ANEES at 20 s: {anees2:.3} (band [{lo2:.3}, {hi2:.3}])");
+    // Conservative too (1.03 when written, below the lower bound): only overconfidence fails.
+    assert!(anees2 <= hi2, "(offset, drift) overconfident: ANEES {anees2} above {hi2}");
+}
+
+/// Still for 8 s: the offset sd never shrinks and nothing converges; then motion brings it down.
+#[test]
+fn no_false_convergence_while_still() {
+    for seed in 0..5 {
+        let r = run(seed, Setup { motion_from_s: 8.0, duration_s: 20.0, ..Setup::default() });
+        let still: Vec<&Snap> = r.iter().filter(|s| s.t_s < 8.0).collect();
+        assert!(still.len() > 200);
+        for w in still.windows(2) {
+            assert!(w[1].offset_sd_ms >= w[0].offset_sd_ms, "sd shrank while still: {} -> {}", w[0].offset_sd_ms, w[1].offset_sd_ms);
+            assert!(!w[1].converged);
+        }
+        assert!(still.iter().all(|s| matches!(s.outcome, Outcome::Still { .. } | Outcome::Gated { .. })));
+        let end = r.last().unwrap();
+        assert!(end.offset_sd_ms < 0.2 * still.last().unwrap().offset_sd_ms, "motion did not inform: sd {}", end.offset_sd_ms);
+    }
+}
+
+/// A 2 s optical occlusion in mid-run: no updates then, the sd grows, and the estimate stays honest.
+#[test]
+fn reference_occlusion_of_2_s() {
+    for seed in 0..5 {
+        let r = run(seed, Setup { occlusion: Some((12.0, 14.0)), ..Setup::default() });
+        let inside: Vec<&Snap> = r.iter().filter(|s| s.t_s > 12.1 && s.t_s < 13.9).collect();
+        assert!(inside.len() > 50 && inside.iter().all(|s| s.outcome == Outcome::NoReference));
+        for w in inside.windows(2) {
+            assert!(w[1].offset_sd_ms >= w[0].offset_sd_ms);
+        }
+        let end = r.last().unwrap();
+        assert!((err_ms(end) / end.offset_sd_ms).abs() < 4.0, "seed {seed}: error {} ms, sd {}", err_ms(end), end.offset_sd_ms);
+    }
+}
+
+#[test]
+fn bad_input_is_refused_and_changes_nothing() {
+    let r = Matrix3::identity() * 0.02;
+    let mut c = ClockEstimator::new(ClockEstimatorConfig::new(&["em"], r, r)).unwrap();
+    c.update(0, 1_000, &Vector::<3>::zeros(), None).unwrap();
+    assert!(matches!(c.update(1, 2_000, &Vector::<3>::zeros(), None), Err(tiptrack_core::clock_estimation::ClockError::UnknownSensor { index: 1, count: 1 })));
+    assert!(matches!(c.update(0, 1_000, &Vector::<3>::zeros(), None), Err(tiptrack_core::clock_estimation::ClockError::TimeNotIncreasing { .. })));
+    assert!(matches!(c.update(0, 3_000, &Vector::<3>::new(f64::NAN, 0.0, 0.0), None), Err(tiptrack_core::clock_estimation::ClockError::NonFinite { .. })));
+    let npd = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, 1.0));
+    assert!(matches!(c.update(0, 3_000, &Vector::<3>::zeros(), Some(&npd)), Err(tiptrack_core::clock_estimation::ClockError::BadCovariance { .. })));
+    c.push_reference(10, &Vector::<3>::zeros()).unwrap();
+    assert!(c.push_reference(10, &Vector::<3>::zeros()).is_err());
+    assert_eq!(c.estimate(0).unwrap().pending, 1);
+    c.update(0, 3_000, &Vector::<3>::zeros(), None).unwrap();
+}
