@@ -11,6 +11,13 @@
 //! it from every product, so it is stored as 0 and never read. V is taken from the first
 //! initialising track; the prior then grows with Q while each tracker restarts from V, a mismatch
 //! of q·Δt/V (≈ 1e-4 for the usual start-up spread of a few tens of ms).
+//!
+//! Once every sensor has started, the prior is retired: it only ever feeds `init_sensor`, and
+//! keeping it would cost 4 of the 10 blocks (3 sensors) on every event. A tracker that restarts
+//! after that (a new tracker for a lost sensor) is taken as independent of the others: its
+//! position is its own measurement and its derivatives a fresh guess of variance V, while the old
+//! prior would by then have grown by q·t and no longer describe that guess. So P_ij = 0 (j ≠ i)
+//! and P_ii = the track's own P.
 
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos};
@@ -22,18 +29,21 @@ pub struct JointCovariance<const N: usize> {
     t_ns: Option<Nanos>,
     /// Which of the `S + 1` indices hold a track (index `S` is the prior).
     active: Vec<bool>,
+    /// Every sensor has started and the prior is no longer kept (see the module doc).
+    prior_retired: bool,
     blocks: Vec<Matrix<N, N>>,
 }
 
 impl<const N: usize> Clone for JointCovariance<N> {
     fn clone(&self) -> Self {
-        Self { sensors: self.sensors, t_ns: self.t_ns, active: self.active.clone(), blocks: self.blocks.clone() }
+        Self { sensors: self.sensors, t_ns: self.t_ns, active: self.active.clone(), prior_retired: self.prior_retired, blocks: self.blocks.clone() }
     }
     /// Reuses the allocation: checkpoints are copied once per event.
     fn clone_from(&mut self, o: &Self) {
         self.sensors = o.sensors;
         self.t_ns = o.t_ns;
         self.active.clone_from(&o.active);
+        self.prior_retired = o.prior_retired;
         self.blocks.clone_from(&o.blocks);
     }
 }
@@ -41,7 +51,7 @@ impl<const N: usize> Clone for JointCovariance<N> {
 impl<const N: usize> JointCovariance<N> {
     pub fn new(sensors: usize) -> Self {
         let k = sensors + 1;
-        Self { sensors, t_ns: None, active: vec![false; k], blocks: vec![Matrix::<N, N>::zeros(); k * (k + 1) / 2] }
+        Self { sensors, t_ns: None, active: vec![false; k], prior_retired: false, blocks: vec![Matrix::<N, N>::zeros(); k * (k + 1) / 2] }
     }
 
     pub fn sensors(&self) -> usize {
@@ -113,10 +123,21 @@ impl<const N: usize> JointCovariance<N> {
 
     /// A tracker (re)starts from its measurement, covariance `r`, with derivative prior taken
     /// from `p_track` the first time: P_ij = A₀ P_0j, P_ii = A₀ P_00 A₀' + H'RH (see module doc).
+    /// After the prior is retired: P_ij = 0, P_ii = `p_track`.
     pub fn init_sensor(&mut self, sensor: usize, r: &Matrix<3, 3>, p_track: &Matrix<N, N>) {
+        let prior = self.prior();
+        if self.prior_retired {
+            for j in 0..self.sensors {
+                if j != sensor {
+                    self.set_block(sensor, j, Matrix::<N, N>::zeros());
+                }
+            }
+            self.set_block(sensor, sensor, *p_track);
+            self.active[sensor] = true;
+            return;
+        }
         let h = Position::matrix::<N>();
         let a0 = Matrix::<N, N>::identity() - h.transpose() * h;
-        let prior = self.prior();
         if !self.active[prior] {
             self.set_block(prior, prior, a0 * p_track * a0.transpose());
             self.active[prior] = true;
@@ -131,6 +152,10 @@ impl<const N: usize> JointCovariance<N> {
         let p00 = self.block(prior, prior);
         self.set_block(sensor, sensor, a0 * p00 * a0.transpose() + h.transpose() * r * h);
         self.active[sensor] = true;
+        if self.active[..self.sensors].iter().all(|&a| a) {
+            self.active[prior] = false;
+            self.prior_retired = true;
+        }
     }
 
     /// Sensor-i update with A = I − K_iH_i and K_iR_iK_i'.

@@ -24,5 +24,5 @@ pub use ci::{covariance_intersection, independent, CiCriterion, CiFused};
 pub use error::{FusionError, Rejection, Rejections};
 pub use joint::JointCovariance;
 pub use reorder::{ReorderBuffer, ReorderStats};
-pub use replay::{run_events, Pipeline, SensorEvent};
+pub use replay::{run_events, FusionSchedule, Pipeline, SensorEvent};
 pub use weights::{blue, BlockCov, BlueSolver, PatentTerms, REGULARISATION};

@@ -59,6 +59,45 @@ impl<const N: usize> Pipeline<N> {
     }
 }
 
+/// Fused output every `period_ns` on the reference clock, for a stream fed in pieces: each
+/// fusion time is fused after the events that arrived by then, before the first one after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FusionSchedule {
+    period_ns: Nanos,
+    next_ns: Option<Nanos>,
+}
+
+impl FusionSchedule {
+    /// Fusion times are the multiples of `period_ns` (at least 1 ns) after the first arrival.
+    pub fn new(period_ns: Nanos) -> Self {
+        Self { period_ns: period_ns.max(1), next_ns: None }
+    }
+
+    /// Feeds `events` (in arrival order) through the pipeline, fusing with `method` when due;
+    /// `on_fused` sees each fused track. Returns the number of events the center accepted.
+    pub fn feed<const N: usize>(
+        &mut self,
+        pipeline: &mut Pipeline<N>,
+        events: &[SensorEvent],
+        method: Method,
+        mut on_fused: impl FnMut(&FusedTrack<N>),
+    ) -> usize {
+        let period = self.period_ns;
+        let mut accepted = 0;
+        for e in events {
+            let next = self.next_ns.get_or_insert(e.arrival_ns.div_euclid(period) * period + period);
+            while *next < e.arrival_ns {
+                if let Ok(f) = pipeline.center.fuse_with(*next, method) {
+                    on_fused(&f);
+                }
+                *next += period;
+            }
+            accepted += usize::from(pipeline.push(e));
+        }
+        accepted
+    }
+}
+
 /// Runs `events` (in arrival order) through the pipeline, fusing with `method` every
 /// `fusion_period_ns` on the reference clock (each fusion time after the events that arrived by
 /// then). `on_fused` sees each fused track. Returns the number of events the center accepted.
@@ -67,20 +106,7 @@ pub fn run_events<const N: usize>(
     events: &[SensorEvent],
     fusion_period_ns: Nanos,
     method: Method,
-    mut on_fused: impl FnMut(&FusedTrack<N>),
+    on_fused: impl FnMut(&FusedTrack<N>),
 ) -> usize {
-    let mut accepted = 0;
-    let Some(first) = events.first() else { return 0 };
-    let period = fusion_period_ns.max(1);
-    let mut next = first.arrival_ns.div_euclid(period) * period + period;
-    for e in events {
-        while next < e.arrival_ns {
-            if let Ok(f) = pipeline.center.fuse_with(next, method) {
-                on_fused(&f);
-            }
-            next += period;
-        }
-        accepted += usize::from(pipeline.push(e));
-    }
-    accepted
+    FusionSchedule::new(fusion_period_ns).feed(pipeline, events, method, on_fused)
 }

@@ -54,12 +54,14 @@ impl<const N: usize> BlockCov<N> {
     }
 }
 
-/// BLUE fusion with reusable work space: after the first call of a given size it does not
-/// allocate (the Cholesky factor is taken out of, and put back into, the same buffer).
+/// BLUE fusion with reusable work space, on N×N blocks (block Cholesky of Σ; no dense matrix,
+/// no allocation after the first call of a given size).
 #[derive(Debug, Clone)]
 pub struct BlueSolver<const N: usize> {
-    sigma: DMatrix<f64>,
-    rhs: DMatrix<f64>,
+    /// Σ's lower blocks (row-major m×m, only i ≥ j used), overwritten by its block Cholesky factor.
+    l: Vec<Matrix<N, N>>,
+    /// X = Σ⁻¹e, block i.
+    x: Vec<Matrix<N, N>>,
     gains: Vec<Matrix<N, N>>,
     regularised: bool,
 }
@@ -69,13 +71,37 @@ pub const REGULARISATION: f64 = 1e-8;
 
 impl<const N: usize> Default for BlueSolver<N> {
     fn default() -> Self {
-        Self { sigma: DMatrix::zeros(0, 0), rhs: DMatrix::zeros(0, 0), gains: Vec::new(), regularised: false }
+        Self { l: Vec::new(), x: Vec::new(), gains: Vec::new(), regularised: false }
     }
 }
 
 impl<const N: usize> BlueSolver<N> {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Σ = LL' by blocks: L_jj = chol(Σ_jj − Σ_k<j L_jk L_jk'), L_ij = (Σ_ij − Σ_k<j L_ik L_jk') L_jj'⁻¹.
+    /// `false` if a pivot block is not positive definite (Σ not PD).
+    fn factor(&mut self, m: usize) -> bool {
+        let l = &mut self.l;
+        for j in 0..m {
+            let mut s = l[j * m + j];
+            for k in 0..j {
+                s -= l[j * m + k] * l[j * m + k].transpose();
+            }
+            let Some(c) = Cholesky::new(s) else { return false };
+            let ljj = c.unpack();
+            l[j * m + j] = ljj;
+            for i in (j + 1)..m {
+                let mut r = l[i * m + j];
+                for k in 0..j {
+                    r -= l[i * m + k] * l[j * m + k].transpose();
+                }
+                // L_ij L_jj' = R  ⇔  L_ij' = L_jj⁻¹ R'.
+                l[i * m + j] = ljj.solve_lower_triangular_unchecked(&r.transpose()).transpose();
+            }
+        }
+        true
     }
 
     /// Fuses m tracks `x(i)` whose joint covariance has blocks `block(i, j)` (asked for i ≤ j only).
@@ -89,52 +115,50 @@ impl<const N: usize> BlueSolver<N> {
         if m == 0 {
             return Err(FusionError::DimensionMismatch { what: "number of tracks to fuse", expected: 1, got: 0 });
         }
-        let n = m * N;
-        if self.sigma.shape() != (n, n) {
-            self.sigma = DMatrix::zeros(n, n);
-            self.rhs = DMatrix::zeros(n, N);
-        }
+        self.l.resize(m * m, Matrix::<N, N>::zeros());
+        self.x.resize(m, Matrix::<N, N>::zeros());
         // Σ is exactly singular while two tracks still share a pure-prior part (e.g. both velocities
         // are the common start-up prior): then a relative 1e-8 is added to its diagonal, which changes
         // the fusion only along those shared directions and by O(1e-8). Not PSD beyond that: error.
         let mut regularise = false;
-        let chol = loop {
-            for i in 0..m {
-                for j in i..m {
-                    let b = block(i, j);
-                    self.sigma.fixed_view_mut::<N, N>(i * N, j * N).copy_from(&b);
-                    if j != i {
-                        self.sigma.fixed_view_mut::<N, N>(j * N, i * N).copy_from(&b.transpose());
+        loop {
+            for j in 0..m {
+                for i in j..m {
+                    self.l[i * m + j] = block(j, i).transpose();
+                }
+                if regularise {
+                    for r in 0..N {
+                        self.l[j * m + j][(r, r)] *= 1.0 + REGULARISATION;
                     }
                 }
-                self.rhs.fixed_view_mut::<N, N>(i * N, 0).copy_from(&Matrix::<N, N>::identity());
+            }
+            if self.factor(m) {
+                break;
             }
             if regularise {
-                for r in 0..n {
-                    self.sigma[(r, r)] *= 1.0 + REGULARISATION;
-                }
+                return Err(FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
             }
-            let sigma = std::mem::replace(&mut self.sigma, DMatrix::zeros(0, 0));
-            match Cholesky::new(sigma) {
-                Some(c) => break c,
-                None if !regularise => {
-                    regularise = true;
-                    self.sigma = DMatrix::zeros(n, n);
-                }
-                None => {
-                    self.sigma = DMatrix::zeros(n, n);
-                    return Err(FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
-                }
-            }
-        };
-        self.regularised = regularise;
-        chol.solve_mut(&mut self.rhs);
-        self.sigma = chol.unpack();
-
-        let mut info = Matrix::<N, N>::zeros();
-        for i in 0..m {
-            info += self.rhs.fixed_view::<N, N>(i * N, 0);
+            regularise = true;
         }
+        self.regularised = regularise;
+        // L Y = e, then L' X = Y.
+        let l = &self.l;
+        for i in 0..m {
+            let mut r = Matrix::<N, N>::identity();
+            for k in 0..i {
+                r -= l[i * m + k] * self.x[k];
+            }
+            self.x[i] = l[i * m + i].solve_lower_triangular_unchecked(&r);
+        }
+        for i in (0..m).rev() {
+            let mut r = self.x[i];
+            for k in (i + 1)..m {
+                r -= l[k * m + i].transpose() * self.x[k];
+            }
+            self.x[i] = l[i * m + i].tr_solve_lower_triangular_unchecked(&r);
+        }
+
+        let info: Matrix<N, N> = self.x.iter().sum();
         let info = 0.5 * (info + info.transpose());
         let p = Cholesky::new(info).ok_or(FusionError::NotPositiveDefinite { what: "fused information e'Σ⁻¹e" })?.inverse();
         let p = 0.5 * (p + p.transpose());
@@ -142,7 +166,7 @@ impl<const N: usize> BlueSolver<N> {
         self.gains.clear();
         let mut xf = Vector::<N>::zeros();
         for i in 0..m {
-            let l = p * self.rhs.fixed_view::<N, N>(i * N, 0).transpose();
+            let l = p * self.x[i].transpose();
             xf += l * x(i);
             self.gains.push(l);
         }
