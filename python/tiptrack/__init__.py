@@ -6,10 +6,13 @@ named ``AToB`` and are 4×4 numpy arrays.
 """
 
 from tiptrack._tiptrack import (
+    CentralizedFilter,
     ConfigError,
     ConstantAcceleration,
     ConstantVelocity,
     DimensionError,
+    FusedTrack,
+    FusionCenter,
     Imm,
     InvalidInputError,
     KalmanFilter,
@@ -47,10 +50,13 @@ from tiptrack._tiptrack import (  # calibration
 )
 
 __all__ = [
+    "CentralizedFilter",
     "ConfigError",
     "ConstantAcceleration",
     "ConstantVelocity",
     "DimensionError",
+    "FusedTrack",
+    "FusionCenter",
     "Imm",
     "InvalidInputError",
     "KalmanFilter",

@@ -294,6 +294,121 @@ def _np_kf(zs: np.ndarray) -> Callable[[], None]:
     return _cycler(zs, step)
 
 
+# --- fusion (issue 3): fuse3 and replay_events ------------------------------------------------
+# fuse3: three asynchronous tracks (optical 60 Hz, EM 40 Hz, ultrasound 20 Hz, own delays) with
+# their exact cross-covariances; one fusion per call. The numpy row is the same BLUE written by
+# hand over the same joint covariance; Stone Soup has no cross-covariance fusion, so its row is
+# its CovarianceIntersection of the three tracks (fixed equal ω: it does not optimise ω).
+FUSION_Q = 200.0
+FUSION_PERIOD_NS = 20_000_000
+
+
+def fusion_stream(seconds: float = 2.0, seed: int = 3) -> dict[str, np.ndarray]:
+    """The issue-3 event stream: arrays sensor, t_sensor_ns, z (k, 3), arrival_ns (arrival order)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s, (period, offset, sigma) in enumerate(_FUSION_SENSORS):
+        t = 1 + int(rng.uniform() * period) + np.arange(int(seconds * 1e9 / period)) * period
+        ts = t * 1e-9
+        z = np.stack([50 * np.sin(ts), 30 * np.cos(0.7 * ts), 10 * ts], axis=1) + rng.normal(0, sigma, (len(t), 3))
+        arrival = np.maximum.accumulate(t + rng.uniform(5e6, 120e6, len(t)).astype(np.int64))
+        rows.append((np.full(len(t), s), t + offset, z, arrival))
+    sensor, t_sensor, z, arrival = (np.concatenate(c) for c in zip(*rows))
+    order = np.lexsort((sensor, arrival))
+    return {"sensor": sensor[order], "t_sensor_ns": t_sensor[order], "z": z[order], "arrival_ns": arrival[order]}
+
+
+# (period, clock offset, σ) per sensor.
+_FUSION_SENSORS = [(16_666_667, 3_000_000, 0.25), (25_000_000, -47_000_123, 0.6), (50_000_000, 1_234_567_891, 0.8)]
+
+
+def fusion_setup():  # type: ignore[no-untyped-def]
+    """Trackers and a fusion center fed with 2 s of the stream; returns (center, t_fuse)."""
+    import tiptrack as tt
+
+    names = ["optical", "em", "us"]
+    trackers = [
+        tt.LocalTracker(n, tt.ConstantVelocity(FUSION_Q), np.eye(3) * s**2, clock_offset_ns=off, init_velocity_var=2500.0)
+        for n, (_, off, s) in zip(names, _FUSION_SENSORS)
+    ]
+    center = tt.FusionCenter(names, tt.ConstantVelocity(FUSION_Q), window_ns=150_000_000)
+    ev = fusion_stream()
+    center.run_events(trackers, ev["sensor"], ev["t_sensor_ns"], ev["z"], ev["arrival_ns"], fusion_period_ns=FUSION_PERIOD_NS)
+    return center, int(ev["arrival_ns"][-1])
+
+
+@case("fuse3", "tiptrack")
+def _tt_fuse3(zs: np.ndarray) -> Callable[[], None]:
+    center, t = fusion_setup()
+
+    def run() -> None:
+        center.fuse(t)
+
+    return run
+
+
+@case("fuse3", "tiptrack-ci")
+def _tt_fuse3_ci(zs: np.ndarray) -> Callable[[], None]:
+    center, t = fusion_setup()
+
+    def run() -> None:
+        center.fuse(t, "ci_trace")
+
+    return run
+
+
+def blue_numpy(xs: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """BLUE of stacked tracks xs (m, n) with joint covariance sigma (mn, mn): P = (e'Σ⁻¹e)⁻¹, x = P e'Σ⁻¹x."""
+    m, n = xs.shape
+    e = np.tile(np.eye(n), (m, 1))
+    c = np.linalg.cholesky(sigma)
+    w = np.linalg.solve(c.T, np.linalg.solve(c, e))  # Σ⁻¹e
+    p = np.linalg.inv(e.T @ w)
+    return p @ (w.T @ xs.reshape(-1)), p
+
+
+@case("fuse3", "numpy")
+def _np_fuse3(zs: np.ndarray) -> Callable[[], None]:
+    center, t = fusion_setup()
+    _, xs, sigma = center.joint(t)
+
+    def run() -> None:
+        blue_numpy(xs, sigma)
+
+    return run
+
+
+@case("fuse3", "stonesoup")
+def _ss_fuse3(zs: np.ndarray) -> Callable[[], None] | None:
+    try:
+        from stonesoup.mixturereducer.gaussianmixture import CovarianceIntersection
+        from stonesoup.types.state import GaussianState
+    except ImportError:
+        return None
+    center, t = fusion_setup()
+    _, xs, sigma = center.joint(t)
+    n = xs.shape[1]
+    states = [GaussianState(xs[i].reshape(n, 1), sigma[i * n : (i + 1) * n, i * n : (i + 1) * n]) for i in range(len(xs))]
+
+    def run() -> None:
+        CovarianceIntersection.merge_components(*states)
+
+    return run
+
+
+# replay_events: native only (one event per cycle through tracker + center, fusion every 20 ms);
+# events/s = 1e6 / median_us.
+for _name in ("fuse3", "replay_events"):
+
+    def _native_fusion(blocks: int, _n: str = _name) -> list[float]:
+        from tiptrack._tiptrack import bench_native
+
+        # replay_events makes its whole stream up front: 2 000 blocks are 128 000 events (18 min).
+        return bench_native(_n, min(blocks, 2_000) if _n == "replay_events" else blocks)
+
+    native_case(_name)(_native_fusion)
+
+
 # --- the harness -----------------------------------------------------------------------------
 def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tuple[float, float]:
     for _ in range(200):
@@ -341,10 +456,14 @@ def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, bu
             blocks = _NATIVE[name](20_000 if "imm" not in name else 4_000)
             blocks_us = np.asarray(blocks) / 1e3
             rows.append(Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), "p99 over 64-cycle blocks"))
+            if name in _PER_EVENT:
+                rows[-1].note += f"; {1e6 / rows[-1].median_us:,.0f} events/s"
     return rows
 
 
 _ORDER = ["kf_cv3d", "ukf_cv3d", "imm2_cv3d"]
+# Cases whose cycle is one sensor event: their native row also says events per second.
+_PER_EVENT = {"replay_events"}
 
 
 def _order(name: str) -> tuple[int, str]:

@@ -6,7 +6,9 @@ use std::hint::black_box;
 use std::time::Instant;
 use tiptrack_core::filters::{Imm, KalmanFilter, ModeTransition, SigmaPoints, UnscentedKalmanFilter};
 use tiptrack_core::models::{ConstantVelocity, MotionModel, Position};
-use tiptrack_core::{Matrix, Vector};
+use tiptrack_core::fusion::{FusionCenter, FusionCenterConfig, FusionSchedule, Method, Pipeline, SensorEvent};
+use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
+use tiptrack_core::{Clock, Matrix, Vector};
 
 const DT_NS: i64 = 16_666_667;
 const BLOCK: usize = 64;
@@ -77,8 +79,80 @@ pub fn bench_native(case: &str, blocks: usize) -> PyResult<Vec<f64>> {
                 black_box(imm.update(z, &h, &r).ok());
             }))
         }
+        "fuse3" => {
+            // One optimal fusion of three asynchronous tracks (exact cross-covariances) per cycle.
+            let (mut pipeline, events) = fusion_pipeline(3_000);
+            let mut schedule = FusionSchedule::new(FUSION_PERIOD_NS);
+            schedule.feed(&mut pipeline, &events, Method::Optimal, |_| {});
+            let t = events.last().map_or(0, |e| e.arrival_ns);
+            Ok(timed(blocks, |_| {
+                black_box(pipeline.center.fuse(black_box(t)).ok());
+            }))
+        }
+        "replay_events" => {
+            // One sensor event per cycle through its local tracker and the fusion center, with the
+            // optimal fusion every 20 ms on the way (about 0.4 fusions per event).
+            let n = BLOCK * (blocks.max(1) + 4);
+            let (mut pipeline, events) = fusion_pipeline(n);
+            let mut schedule = FusionSchedule::new(FUSION_PERIOD_NS);
+            let mut k = 0;
+            Ok(timed(blocks, |_| {
+                black_box(schedule.feed(&mut pipeline, &events[k..k + 1], Method::Optimal, |f| {
+                    black_box(f);
+                }));
+                k += 1;
+            }))
+        }
         other => Err(crate::errors::ConfigError::new_err(format!("unknown native bench case {other:?}"))),
     }
+}
+
+// --- fusion (issue 3) ---------------------------------------------------------------------------
+
+const FUSION_PERIOD_NS: i64 = 20_000_000;
+
+/// The issue-3 stream: optical 60 Hz, EM 40 Hz, ultrasound 20 Hz on their own clocks, arrival
+/// delays 5–120 ms (FIFO per sensor), in arrival order; and the trackers + center for it.
+fn fusion_pipeline(n_events: usize) -> (Pipeline<6>, Vec<SensorEvent>) {
+    let q = 200.0;
+    let sensors: [(i64, i64, f64); 3] = [(16_666_667, 3_000_000, 0.25), (25_000_000, -47_000_123, 0.6), (50_000_000, 1_234_567_891, 0.8)];
+    let mut s: u64 = 0x2545_F491_4F6C_DD1D;
+    let mut uniform = || {
+        s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let duration_ns = (n_events as f64 / 120.0 * 1e9) as i64 + 200_000_000;
+    let mut events = Vec::with_capacity(n_events + 64);
+    for (i, &(period, offset, sigma)) in sensors.iter().enumerate() {
+        let mut fifo = i64::MIN;
+        let mut t = 1 + (uniform() * period as f64) as i64;
+        while t < duration_ns {
+            let ts = t as f64 * 1e-9;
+            let z = Vector::<3>::new(50.0 * ts.sin(), 30.0 * (0.7 * ts).cos(), 10.0 * ts).add_scalar(sigma * (uniform() - 0.5));
+            let arrival = (t + (5.0e6 + 115.0e6 * uniform()) as i64).max(fifo);
+            fifo = arrival;
+            events.push(SensorEvent { sensor: i, t_sensor_ns: t + offset, z, r: None, arrival_ns: arrival });
+            t += period;
+        }
+    }
+    events.sort_by_key(|e| (e.arrival_ns, e.sensor));
+    events.truncate(n_events);
+    let trackers = sensors
+        .iter()
+        .enumerate()
+        .map(|(i, &(_, offset, sigma))| {
+            let cfg = LocalTrackerConfig {
+                sensor: format!("s{i}"),
+                clock: Clock::with_offset(offset),
+                r: Matrix::<3, 3>::identity() * (sigma * sigma),
+                init_derivative_var: [2500.0, 2500.0],
+            };
+            LocalTracker::new(cfg, Box::new(ConstantVelocity::new(q))).expect("valid tracker")
+        })
+        .collect();
+    let cfg = FusionCenterConfig { sensors: 3, window_ns: 150_000_000, future_tolerance_ns: 1_000_000 };
+    let center = FusionCenter::new(cfg, Box::new(ConstantVelocity::new(q))).expect("valid center");
+    (Pipeline::new(trackers, center, None), events)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

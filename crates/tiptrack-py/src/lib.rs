@@ -6,6 +6,7 @@ mod bench;
 mod calib;
 mod convert;
 mod errors;
+mod fusion;
 mod imm;
 mod kf;
 mod models;
@@ -23,6 +24,7 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     models::register(m)?;
     stats::register(m)?;
     bench::register(m)?;
+    fusion::register(m)?;
     calib::register(m)?;
     m.add_class::<kf::KalmanFilter>()?;
     m.add_class::<ukf::UnscentedKalmanFilter>()?;

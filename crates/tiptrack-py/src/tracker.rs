@@ -21,12 +21,43 @@ pub struct LocalTrack {
     p: Vec<f64>,
     n: usize,
     update: Option<Py<UpdateInfo>>,
+    /// The engine track, passed back to a fusion center without conversion (fusion.rs).
+    pub(crate) engine: EngineTrack,
+}
+
+/// An engine track of either state size.
+pub enum EngineTrack {
+    T6(Track<6>),
+    T9(Track<9>),
+}
+
+/// Engine tracks of the sizes the bindings instantiate.
+pub trait IntoEngineTrack {
+    fn engine_track(&self) -> EngineTrack;
+}
+impl IntoEngineTrack for Track<6> {
+    fn engine_track(&self) -> EngineTrack {
+        EngineTrack::T6(self.clone())
+    }
+}
+impl IntoEngineTrack for Track<9> {
+    fn engine_track(&self) -> EngineTrack {
+        EngineTrack::T9(self.clone())
+    }
 }
 
 impl LocalTrack {
-    fn new<const N: usize>(py: Python<'_>, sensor: &str, t: &Track<N>) -> PyResult<Self> {
+    pub(crate) fn sensor_name(&self) -> &str {
+        &self.sensor
+    }
+
+    fn new<const N: usize>(py: Python<'_>, sensor: &str, t: &Track<N>) -> PyResult<Self>
+    where
+        Track<N>: IntoEngineTrack,
+    {
         let update = t.update.as_ref().map(|u| Py::new(py, UpdateInfo::from_update(u))).transpose()?;
         Ok(LocalTrack {
+            engine: t.engine_track(),
             t_ns: t.t_ns,
             sensor: sensor.to_owned(),
             x: t.x.as_slice().to_vec(),
@@ -79,7 +110,7 @@ macro_rules! with_t {
 /// late data).
 #[pyclass(module = "tiptrack._tiptrack")]
 pub struct LocalTracker {
-    inner: AnyTracker,
+    pub(crate) inner: AnyTracker,
 }
 
 fn make<const N: usize>(cfg: LocalTrackerConfig, model: &AnyModel) -> PyResult<Engine<N>> {
