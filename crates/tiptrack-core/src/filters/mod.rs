@@ -49,16 +49,40 @@ pub(crate) fn innovation_stats<const M: usize>(
     Ok((chol, nis, ll))
 }
 
-/// Checks a covariance the user hands in: finite, symmetric (relative 1e-9), positive definite.
+/// Checks a covariance the user hands in: finite, symmetric (to 1e-9 of the largest entry),
+/// positive definite (every Cholesky pivot > 0). One pass over the fixed-size array with no
+/// temporaries: it runs on every arrival at the fusion center.
 pub fn check_covariance<const M: usize>(what: &'static str, r: &Matrix<M, M>) -> Result<(), FilterError> {
     check_finite_matrix(what, r)?;
-    let scale = r.abs().max().max(f64::MIN_POSITIVE);
-    let asym = (r - r.transpose()).abs().max();
+    let (mut scale, mut asym) = (f64::MIN_POSITIVE, 0.0f64);
+    for i in 0..M {
+        scale = scale.max(r[(i, i)].abs());
+        for j in (i + 1)..M {
+            scale = scale.max(r[(i, j)].abs()).max(r[(j, i)].abs());
+            asym = asym.max((r[(i, j)] - r[(j, i)]).abs());
+        }
+    }
     if asym > 1e-9 * scale {
         return Err(FilterError::NotSymmetric { what, asym });
     }
-    if nalgebra::Cholesky::new(*r).is_none() {
-        return Err(FilterError::NotPositiveDefinite { what });
+    let mut l = [[0.0f64; M]; M];
+    for j in 0..M {
+        let mut d = r[(j, j)];
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if !(d > 0.0) {
+            return Err(FilterError::NotPositiveDefinite { what });
+        }
+        let d = d.sqrt();
+        l[j][j] = d;
+        for i in (j + 1)..M {
+            let mut v = r[(i, j)];
+            for k in 0..j {
+                v -= l[i][k] * l[j][k];
+            }
+            l[i][j] = v / d;
+        }
     }
     Ok(())
 }

@@ -10,8 +10,7 @@ use super::error::{FusionError, Rejection, Rejections};
 use super::joint::JointCovariance;
 use super::reorder::{ReorderBuffer, ReorderStats};
 use super::weights::{BlockCov, BlueSolver, PatentTerms};
-use crate::filters::{check_finite, check_finite_matrix, Gaussian};
-use crate::FilterError;
+use crate::filters::{check_covariance, check_finite, Gaussian};
 use crate::local_tracker::LocalTrack;
 use crate::models::MotionModel;
 use crate::{Matrix, Nanos, Vector};
@@ -97,45 +96,6 @@ fn step<const N: usize>(model: &dyn MotionModel<N>, s: &mut State<N>, t_ns: Nano
     s.last[e.sensor] = Some((t_ns, e.x));
 }
 
-/// The checks and errors of `filters::check_covariance` (finite, symmetric to 1e-9 of the largest
-/// entry, Cholesky pivots positive), in one pass over fixed-size arrays: it runs twice per arrival
-/// and the general one, with its temporaries, cost about 10% of the native replay path.
-fn check_covariance_on_arrival<const M: usize>(what: &'static str, r: &Matrix<M, M>) -> Result<(), FilterError> {
-    check_finite_matrix(what, r)?;
-    let (mut scale, mut asym) = (f64::MIN_POSITIVE, 0.0f64);
-    for i in 0..M {
-        scale = scale.max(r[(i, i)].abs());
-        for j in (i + 1)..M {
-            scale = scale.max(r[(i, j)].abs()).max(r[(j, i)].abs());
-            asym = asym.max((r[(i, j)] - r[(j, i)]).abs());
-        }
-    }
-    if asym > 1e-9 * scale {
-        return Err(FilterError::NotSymmetric { what, asym });
-    }
-    // Cholesky of the lower triangle, as nalgebra's: the matrix is PD iff every pivot is > 0.
-    let mut l = [[0.0f64; M]; M];
-    for j in 0..M {
-        let mut d = r[(j, j)];
-        for k in 0..j {
-            d -= l[j][k] * l[j][k];
-        }
-        if !(d > 0.0) {
-            return Err(FilterError::NotPositiveDefinite { what });
-        }
-        let d = d.sqrt();
-        l[j][j] = d;
-        for i in (j + 1)..M {
-            let mut v = r[(i, j)];
-            for k in 0..j {
-                v -= l[i][k] * l[j][k];
-            }
-            l[i][j] = v / d;
-        }
-    }
-    Ok(())
-}
-
 /// The track fusion center.
 pub struct FusionCenter<const N: usize> {
     config: FusionCenterConfig,
@@ -214,8 +174,8 @@ impl<const N: usize> FusionCenter<N> {
         self.buffer.advance(arrival_ns);
         let bad = |source| Rejection::BadInput { sensor, source };
         check_finite("track state x", track.x.as_slice()).map_err(bad)?;
-        check_covariance_on_arrival("track covariance P", &track.p).map_err(bad)?;
-        check_covariance_on_arrival("track measurement covariance R", &track.r).map_err(bad)?;
+        check_covariance("track covariance P", &track.p).map_err(bad)?;
+        check_covariance("track measurement covariance R", &track.r).map_err(bad)?;
         let t = track.t_ns;
         if t - arrival_ns > self.config.future_tolerance_ns {
             return Err(Rejection::FromTheFuture { sensor, t_ns: t, arrival_ns, tolerance_ns: self.config.future_tolerance_ns });
