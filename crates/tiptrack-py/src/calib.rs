@@ -216,6 +216,10 @@ fn register_points(fixed: &Bound<'_, PyAny>, moving: &Bound<'_, PyAny>, scale: b
 // ---------------------------------------------------------------------------------------------
 // Hand-eye
 
+// The signatures spell the engine's default out so that Python's signature (and the stubs) show
+// the number; this keeps the two equal.
+const _: () = assert!(calib::MIN_HAND_EYE_ROTATION_DEG == 10.0);
+
 /// Result of [`hand_eye`]: X = `EMToOptical`, Y = `SensorToMarker` with A_i Y = X B_i.
 #[pyclass(module = "tiptrack._tiptrack", frozen)]
 pub struct HandEyeResult(calib::HandEyeResult);
@@ -250,7 +254,7 @@ impl HandEyeResult {
 /// 6-DoF hand-eye from paired (n, 4, 4) `MarkerToOptical` (A) and `SensorToEM` (B) poses:
 /// "axxb" Park & Martin 1994 on relative motions, "axyb" Shah 2013 on the poses.
 #[pyfunction]
-#[pyo3(signature = (marker_to_optical, sensor_to_em, method="axxb", *, min_rotation_deg=calib::MIN_HAND_EYE_ROTATION_DEG))]
+#[pyo3(signature = (marker_to_optical, sensor_to_em, method="axxb", *, min_rotation_deg=10.0))]
 fn hand_eye(marker_to_optical: &Bound<'_, PyAny>, sensor_to_em: &Bound<'_, PyAny>, method: &str, min_rotation_deg: f64) -> PyResult<HandEyeResult> {
     let (a, b) = (poses("marker_to_optical", marker_to_optical)?, poses("sensor_to_em", sensor_to_em)?);
     let r = match method {
@@ -295,7 +299,7 @@ impl PositionHandEyeResult {
 
 /// Hand-eye for a position-only coil: X p_i = R_i y + t_i, (n, 4, 4) `MarkerToOptical`, (n, 3) coil in EM.
 #[pyfunction]
-#[pyo3(signature = (marker_to_optical, coil_in_em, *, min_rotation_deg=calib::MIN_HAND_EYE_ROTATION_DEG,
+#[pyo3(signature = (marker_to_optical, coil_in_em, *, min_rotation_deg=10.0,
                     max_iterations=500, tolerance_mm=1e-9))]
 fn hand_eye_position_only(
     marker_to_optical: &Bound<'_, PyAny>,
