@@ -101,6 +101,9 @@ struct Snap {
     /// NEES of (offset, drift) against the truth.
     nees2: f64,
     converged: bool,
+    drift_ppm: f64,
+    drift_sd_ppm: f64,
+    motion_s: f64,
 }
 
 enum Msg {
@@ -109,6 +112,10 @@ enum Msg {
 }
 
 fn run(seed: u64, s: Setup) -> Vec<Snap> {
+    run_with(seed, s, |_| {})
+}
+
+fn run_with(seed: u64, s: Setup, tune: impl Fn(&mut tiptrack_core::clock_estimation::OffsetFilterConfig)) -> Vec<Snap> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let axes = [Axis::new(&mut rng, 25.0, s.motion_from_s, s.duration_s), Axis::new(&mut rng, 25.0, s.motion_from_s, s.duration_s), Axis::new(&mut rng, 12.0, s.motion_from_s, s.duration_s)];
     let truth = |t: f64| Vector3::new(axes[0].at(t), axes[1].at(t) + 100.0, axes[2].at(t) - 50.0);
@@ -147,6 +154,7 @@ fn run(seed: u64, s: Setup) -> Vec<Snap> {
 
     let mut cfg = ClockEstimatorConfig::new(&["em"], Matrix3::identity() * EM_SD.powi(2), Matrix3::identity() * OPTICAL_SD.powi(2));
     cfg.sensors[0].1.jitter_ms = JITTER_MS;
+    tune(&mut cfg.sensors[0].1);
     let mut clocks = ClockEstimator::new(cfg).unwrap();
     let mut out = Vec::new();
     for (_, m) in msgs {
@@ -170,6 +178,9 @@ fn run(seed: u64, s: Setup) -> Vec<Snap> {
                     offset_sd_ms: f.offset_sd_ms(),
                     nees2,
                     converged: f.converged(),
+                    drift_ppm: f.drift() * 1e6,
+                    drift_sd_ppm: f.drift_sd() * 1e6,
+                    motion_s: f.motion_s(),
                 });
             }
         }
@@ -195,34 +206,57 @@ fn offset_anees(runs: &[Vec<Snap>], t_s: f64) -> (f64, f64) {
     (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64, z.iter().fold(0.0, |m: f64, z| m.max(z.abs())))
 }
 
-/// 80 ms offset, 20 ppm drift, 5 mm distortion, 50 seeds: the stated 1σ is honest after 10 s
-/// (offset NEES in the 95 % band), not overconfident at 20 s, and below 2 ms there.
-/// (At 5 s the ANEES is ~1.9: the start from 0 ± 100 ms is not yet honest; see the report.)
+/// Offset ANEES, largest |e|/σ, worst |e| (ms), mean σ (ms) and mean motion (s) at `t_s`, printed.
+fn report(runs: &[Vec<Snap>], t_s: f64) -> (f64, f64) {
+    let (lo, hi) = average_chi2_band(runs.len(), 1, 0.95);
+    let (anees, zmax) = offset_anees(runs, t_s);
+    let n = runs.len() as f64;
+    let worst = runs.iter().map(|r| err_ms(&at(r, t_s)).abs()).fold(0.0, f64::max);
+    let sd = runs.iter().map(|r| at(r, t_s).offset_sd_ms).sum::<f64>() / n;
+    let motion = runs.iter().map(|r| at(r, t_s).motion_s).sum::<f64>() / n;
+    eprintln!("t = {t_s} s (motion {motion:.1} s): offset ANEES {anees:.3} (band [{lo:.3}, {hi:.3}]), max |e|/σ {zmax:.2}, worst |e| {worst:.2} ms, mean σ {sd:.2} ms");
+    (anees, zmax)
+}
+
+/// 80 ms offset, 20 ppm drift, 5 mm distortion, 50 seeds, started at 0 ± 100 ms: the stated 1σ
+/// is honest (offset ANEES in the two-sided 95 % band) from 5 s on, and every run has
+/// converged (σ ≤ 2 ms) at 20 s with (offset, drift) honest too.
 #[test]
 fn finds_80_ms_with_an_honest_sigma() {
     let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, Setup::default())).collect();
     let (lo, hi) = average_chi2_band(SEEDS as usize, 1, 0.95);
     for t in [5.0, 10.0, 20.0] {
-        let (anees, zmax) = offset_anees(&runs, t);
-        let worst = runs.iter().map(|r| err_ms(&at(r, t)).abs()).fold(0.0, f64::max);
-        let sd = runs.iter().map(|r| at(r, t).offset_sd_ms).sum::<f64>() / SEEDS as f64;
-        eprintln!("t = {t} s: offset ANEES {anees:.3} (band [{lo:.3}, {hi:.3}]), max |e|/σ {zmax:.2}, worst |e| {worst:.2} ms, mean σ {sd:.2} ms");
+        let (anees, zmax) = report(&runs, t);
+        assert!((lo..=hi).contains(&anees), "offset ANEES {anees} at {t} s outside [{lo}, {hi}]");
+        assert!(zmax < 4.0, "an error of {zmax} σ at {t} s");
     }
-    // Honest at 10 s (two-sided band); at 20 s the σ is on the conservative side (ANEES 0.62
-    // against a lower bound of 0.65 when written), so there only overconfidence fails.
-    let (anees, zmax) = offset_anees(&runs, 10.0);
-    assert!((lo..=hi).contains(&anees), "offset ANEES {anees} at 10 s outside [{lo}, {hi}]");
-    assert!(zmax < 4.0, "an error of {zmax} σ at 10 s");
-    let (anees, zmax) = offset_anees(&runs, 20.0);
-    assert!(anees <= hi && zmax < 4.0, "overconfident at 20 s: ANEES {anees}, max {zmax} σ");
-    // `converged` (σ ≤ 2 ms) after 20 s in most runs (49 of 50 when written).
     let converged = runs.iter().filter(|r| r.last().unwrap().converged).count();
-    assert!(converged >= 45, "{converged} of {SEEDS} converged after 20 s");
+    assert_eq!(converged, SEEDS as usize, "{converged} of {SEEDS} converged after 20 s");
     let (lo2, hi2) = average_chi2_band(SEEDS as usize, 2, 0.95);
     let anees2 = runs.iter().map(|r| r.last().unwrap().nees2).sum::<f64>() / SEEDS as f64;
     eprintln!("(offset, drift) ANEES at 20 s: {anees2:.3} (band [{lo2:.3}, {hi2:.3}])");
-    // Conservative too (1.03 when written, below the lower bound): only overconfidence fails.
-    assert!(anees2 <= hi2, "(offset, drift) overconfident: ANEES {anees2} above {hi2}");
+    assert!((lo2..=hi2).contains(&anees2), "(offset, drift) ANEES {anees2} outside [{lo2}, {hi2}]");
+}
+
+/// A 50 ppm drift over 120 s (over 30 s its σ is still ~50 ppm: 1.5 ms against a σ of 1 ms): the drift is found with an honest σ (drift ANEES in band, every
+/// error within 4σ, and σ small enough to tell 50 ppm from none).
+#[test]
+fn recovers_a_50_ppm_drift() {
+    let setup = Setup { drift_ppm: 50.0, duration_s: 120.0, ..Setup::default() };
+    let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, setup)).collect();
+    let (lo, hi) = average_chi2_band(SEEDS as usize, 1, 0.95);
+    let ends: Vec<Snap> = runs.iter().map(|r| *r.last().unwrap()).collect();
+    let z: Vec<f64> = ends.iter().map(|s| (s.drift_ppm - 50.0) / s.drift_sd_ppm).collect();
+    let anees = z.iter().map(|z| z * z).sum::<f64>() / SEEDS as f64;
+    let zmax = z.iter().fold(0.0, |m: f64, z| m.max(z.abs()));
+    let sd = ends.iter().map(|s| s.drift_sd_ppm).sum::<f64>() / SEEDS as f64;
+    let worst = ends.iter().map(|s| (s.drift_ppm - 50.0).abs()).fold(0.0, f64::max);
+    eprintln!("50 ppm at 120 s: drift ANEES {anees:.3} (band [{lo:.3}, {hi:.3}]), max |e|/σ {zmax:.2}, worst |e| {worst:.1} ppm, mean σ {sd:.1} ppm");
+    assert!((lo..=hi).contains(&anees), "drift ANEES {anees} outside [{lo}, {hi}]");
+    assert!(zmax < 4.0, "a drift error of {zmax} σ");
+    assert!(sd < 50.0 / 4.0, "drift σ {sd} ppm cannot tell 50 ppm from 0");
+    let (anees_offset, zmax_offset) = report(&runs, 120.0);
+    assert!((lo..=hi).contains(&anees_offset) && zmax_offset < 4.0, "offset with 50 ppm: ANEES {anees_offset}, max {zmax_offset} σ");
 }
 
 /// Still for 8 s: the offset sd never shrinks and nothing converges; then motion brings it down.
@@ -272,3 +306,4 @@ fn bad_input_is_refused_and_changes_nothing() {
     assert_eq!(c.estimate(0).unwrap().pending, 1);
     c.update(0, 3_000, &Vector::<3>::zeros(), None).unwrap();
 }
+

@@ -2,7 +2,8 @@
 //! order: reference samples go into the history, each other sensor's samples wait until the
 //! reference covers t_sensor − offset + half window, then go through that sensor's offset filter.
 
-use super::offset_filter::{Counts, OffsetFilter, OffsetFilterConfig, Outcome};
+use super::bank::OffsetBank;
+use super::offset_filter::{Counts, OffsetFilterConfig, Outcome};
 use super::reference::{ReferenceConfig, ReferenceHistory};
 use super::{is_covariance, ClockError};
 use crate::time::NS_PER_MS;
@@ -60,7 +61,7 @@ struct Pending {
 /// Online clock estimator: one reference sensor, any number of others.
 pub struct ClockEstimator {
     reference: ReferenceHistory,
-    filters: Vec<OffsetFilter>,
+    filters: Vec<OffsetBank>,
     r: Vec<Matrix<3, 3>>,
     pending: Vec<VecDeque<Pending>>,
     last: Vec<Option<Nanos>>,
@@ -76,7 +77,7 @@ impl ClockEstimator {
         if config.max_wait_ns < 0 {
             return Err(ClockError::BadParameter { name: "max_wait_ns", value: config.max_wait_ns as f64, why: "must be non-negative" });
         }
-        let filters = config.sensors.iter().map(|(name, c)| OffsetFilter::new(name.clone(), *c)).collect::<Result<Vec<_>, _>>()?;
+        let filters = config.sensors.iter().map(|(name, c)| OffsetBank::new(name.clone(), *c)).collect::<Result<Vec<_>, _>>()?;
         for (f, r) in filters.iter().zip(&config.r) {
             if !is_covariance(r) {
                 return Err(ClockError::BadCovariance { sensor: f.sensor().to_owned() });
@@ -143,8 +144,7 @@ impl ClockEstimator {
         let half = self.reference.config().half_window_ns;
         let newest = self.last[sensor].unwrap_or(Nanos::MIN);
         while let Some(p) = self.pending[sensor].front() {
-            let f = &self.filters[sensor];
-            let t_ref = f.clock().to_reference(p.t_sensor_ns);
+            let t_ref = self.filters[sensor].latest_reference_time(p.t_sensor_ns);
             let ready = t_ref.saturating_add(half) <= newest_ref || newest - p.t_sensor_ns > self.max_wait_ns;
             if !(ready || force) {
                 break;
@@ -160,7 +160,7 @@ impl ClockEstimator {
         self.filters.len()
     }
 
-    pub fn filter(&self, sensor: usize) -> Option<&OffsetFilter> {
+    pub fn filter(&self, sensor: usize) -> Option<&OffsetBank> {
         self.filters.get(sensor)
     }
 

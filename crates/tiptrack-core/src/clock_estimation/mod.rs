@@ -3,6 +3,7 @@
 //!
 //! - `reference`: the reference sensor's recent samples; position and velocity at any past time.
 //! - `offset_filter`: one sensor's EKF on [offset, drift] with its spatial bias as nuisance.
+//! - `bank`: a Gaussian sum of those over the wide offset prior, collapsed once unimodal.
 //! - `estimator`: all sensors, fed sample by sample in arrival order.
 //!
 //! In a pipeline (the optical tracker is the reference clock), every message in arrival order:
@@ -24,11 +25,13 @@
 //! }
 //! ```
 
+pub mod bank;
 pub mod error;
 pub mod estimator;
 pub mod offset_filter;
 pub mod reference;
 
+pub use bank::OffsetBank;
 pub use error::ClockError;
 pub use estimator::{ClockEstimate, ClockEstimator, ClockEstimatorConfig};
 pub use offset_filter::{Counts, OffsetFilter, OffsetFilterConfig, Outcome};

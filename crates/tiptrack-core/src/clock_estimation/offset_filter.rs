@@ -34,7 +34,7 @@ use crate::stats::chi2_quantile;
 use crate::time::seconds;
 use crate::{Clock, Matrix, Nanos, Vector};
 
-const NX: usize = 14;
+pub(crate) const NX: usize = 14;
 const TH: usize = 0;
 const DR: usize = 1;
 const B: usize = 2;
@@ -71,8 +71,17 @@ pub struct OffsetFilterConfig {
     pub reset_after_gated: u32,
     /// `converged` once the offset sd is at most this (ms).
     pub converged_sd_ms: f64,
+    /// The prior is split into hypotheses this far apart (ms) over ± `bank_range_sd` prior sd
+    /// (`OffsetBank`); 0, or a prior sd below the spacing: one filter.
+    pub bank_spacing_ms: f64,
+    pub bank_range_sd: f64,
 }
 
+/// Why these random walks: the distortion varies with position (J), hardly with time, so b
+/// and J walk slowly; 10× larger (0.1 mm/√s, 0.005/√mm) forgot offset information that the
+/// data held and made σ conservative (offset ANEES 0.62 at 20 s in the synthetic test).
+/// The offset walk (0.05 ms/√s) stands for oscillator wander and keeps the drift σ honest
+/// against slowly correlated residuals (drift ANEES 1.5 with 0.02 over 120 s).
 impl Default for OffsetFilterConfig {
     fn default() -> Self {
         Self {
@@ -81,16 +90,18 @@ impl Default for OffsetFilterConfig {
             prior_drift_sd_ppm: 100.0,
             prior_bias_sd_mm: 10.0,
             prior_gradient_sd: 0.05,
-            offset_rw_ms: 0.02,
+            offset_rw_ms: 0.05,
             drift_rw_ppm: 0.1,
-            bias_rw_mm: 0.1,
-            gradient_rw_per_sqrt_mm: 0.005,
+            bias_rw_mm: 0.01,
+            gradient_rw_per_sqrt_mm: 0.0005,
             jitter_ms: 0.5,
             still_speed_mm_s: 2.0,
             motion_nis: chi2_quantile(1.0 - 1e-6, 3.0),
             gate_nis: chi2_quantile(0.999, 3.0),
             reset_after_gated: 20,
             converged_sd_ms: 2.0,
+            bank_spacing_ms: 20.0,
+            bank_range_sd: 3.0,
         }
     }
 }
@@ -119,6 +130,8 @@ impl OffsetFilterConfig {
             ("gradient_rw_per_sqrt_mm", self.gradient_rw_per_sqrt_mm),
             ("jitter_ms", self.jitter_ms),
             ("still_speed_mm_s", self.still_speed_mm_s),
+            ("bank_spacing_ms", self.bank_spacing_ms),
+            ("bank_range_sd", self.bank_range_sd),
         ];
         for (name, value) in non_negative {
             if !(value >= 0.0 && value.is_finite()) {
@@ -167,6 +180,8 @@ pub struct OffsetFilter {
     gated_run: u32,
     motion_s: f64,
     counts: Counts,
+    /// ln N(ν; 0, S) of the last sample, `None` without a reference state.
+    last_log_likelihood: Option<f64>,
 }
 
 impl OffsetFilter {
@@ -178,7 +193,7 @@ impl OffsetFilter {
         let mut p = Matrix::<NX, NX>::zeros();
         p[(TH, TH)] = c.prior_offset_sd_ms.powi(2);
         p[(DR, DR)] = (c.prior_drift_sd_ppm * 1e-3).powi(2);
-        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, motion_s: 0.0, counts: Counts::default() };
+        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
         f.reset_nuisance();
         Ok(f)
     }
@@ -252,6 +267,7 @@ impl OffsetFilter {
         let theta = self.x[TH] + self.x[DR] * dt;
         let t_ref = t_sensor_ns - (theta * 1e6).round() as Nanos;
         self.last_t_ref = t_ref;
+        self.last_log_likelihood = None;
         let Some(rs) = reference(t_ref) else {
             self.predict(dt, &Vector::<3>::zeros());
             self.counts.no_reference += 1;
@@ -285,6 +301,8 @@ impl OffsetFilter {
             return Ok(Outcome::Gated { nis: f64::NAN });
         };
         let nis = nu.dot(&chol.solve(&nu));
+        let ln_det = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
+        self.last_log_likelihood = Some(-0.5 * (nis + ln_det + 3.0 * (2.0 * std::f64::consts::PI).ln()));
         if nis > self.config.gate_nis {
             self.gated_run += 1;
             if self.gated_run >= self.config.reset_after_gated {
@@ -319,6 +337,21 @@ impl OffsetFilter {
 
     pub fn sensor(&self) -> &str {
         &self.sensor
+    }
+
+    /// ln N(ν; 0, S) of the last sample (also when gated); `None` without a reference state.
+    pub fn last_log_likelihood(&self) -> Option<f64> {
+        self.last_log_likelihood
+    }
+
+    /// The full state (θ ms, d ms/s, b mm, J) and its covariance, for mixing filters of a bank.
+    pub(crate) fn state(&self) -> (&Vector<NX>, &Matrix<NX, NX>) {
+        (&self.x, &self.p)
+    }
+
+    pub(crate) fn set_state(&mut self, x: Vector<NX>, p: Matrix<NX, NX>) {
+        self.x = x;
+        self.p = p;
     }
 
     pub fn config(&self) -> &OffsetFilterConfig {

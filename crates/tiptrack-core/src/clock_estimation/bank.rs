@@ -1,0 +1,194 @@
+//! One sensor's clock as a Gaussian sum of offset filters (Alspach & Sorenson, IEEE TAC 17(4)
+//! 1972): the wide offset prior is split into hypotheses θ_k spaced Δ apart, each an
+//! `OffsetFilter` with sd Δ/2, weighted by the prior and then by the likelihood of every sample.
+//!
+//! ```text
+//! prior:    w_k ∝ N(θ_k; θ₀, σ₀² − σ_c²),  θ_k = θ₀ + kΔ, |kΔ| ≤ range,  σ_c = Δ/2
+//! sample:   ln w_k += ln N(ν_k; 0, S_k)      (only while moving, and only if every k saw the reference)
+//! estimate: x̄ = Σ w_k x_k,  P̄ = Σ w_k (P_k + (x_k − x̄)(x_k − x̄)')
+//! collapse: to (x̄, P̄) once the spread of the θ_k is below a tenth of their own variance
+//! ```
+//!
+//! Why: one EKF started 80 ms off reads the curvature of the track and the distortion into b and
+//! J while θ is still wrong, and stays overconfident for ~10 s. Within ±σ_c = 10 ms of the truth
+//! the same EKF is nearly linear; the hypotheses far off lose their weight within the first
+//! moves. While the reference is still, the weights stay (the samples carry no timing), so the
+//! mixture's σ cannot shrink without motion either.
+
+use super::offset_filter::{Counts, OffsetFilter, OffsetFilterConfig, Outcome, NX};
+use super::reference::ReferenceState;
+use super::ClockError;
+use crate::{Clock, Matrix, Nanos, Vector};
+
+/// Hypotheses below this weight relative to the best are dropped (ln 1e-9).
+const PRUNE_LN: f64 = -20.7;
+/// Collapse once the between-hypothesis variance of θ is below this fraction of the within.
+const COLLAPSE_RATIO: f64 = 0.1;
+
+/// A Gaussian sum of offset filters; one filter once collapsed (or if the prior is narrow).
+#[derive(Debug, Clone)]
+pub struct OffsetBank {
+    /// (ln weight, filter), weights normalised so that the largest is 1 (ln 0).
+    components: Vec<(f64, OffsetFilter)>,
+    config: OffsetFilterConfig,
+}
+
+impl OffsetBank {
+    pub fn new(sensor: impl Into<String>, config: OffsetFilterConfig) -> Result<Self, ClockError> {
+        config.validate()?;
+        let sensor = sensor.into();
+        let c = &config;
+        let spacing = c.bank_spacing_ms;
+        let sd_c = 0.5 * spacing;
+        if spacing == 0.0 || c.prior_offset_sd_ms <= spacing {
+            return Ok(Self { components: vec![(0.0, OffsetFilter::new(sensor, config)?)], config });
+        }
+        // Weights from the prior less the hypotheses' own spread, so the sum has the prior's variance.
+        let var_w = c.prior_offset_sd_ms.powi(2) - sd_c * sd_c;
+        let n = (c.bank_range_sd * c.prior_offset_sd_ms / spacing).floor() as i64;
+        let components = (-n..=n)
+            .map(|k| {
+                let theta = c.prior_offset_ms + k as f64 * spacing;
+                let cfg = OffsetFilterConfig { prior_offset_ms: theta, prior_offset_sd_ms: sd_c, ..config };
+                OffsetFilter::new(sensor.clone(), cfg).map(|f| (-0.5 * (k as f64 * spacing).powi(2) / var_w, f))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { components, config })
+    }
+
+    /// One sample through every hypothesis (see `OffsetFilter::step`); the outcome is the most
+    /// likely hypothesis'. On error nothing changes.
+    pub fn step(&mut self, t_sensor_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>, reference: impl Fn(Nanos) -> Option<ReferenceState>) -> Result<Outcome, ClockError> {
+        // Validated by the first filter; the others see the same input.
+        let first = self.components[0].1.step(t_sensor_ns, z, r, &reference)?;
+        let mut outcomes = vec![first];
+        for (_, f) in &mut self.components[1..] {
+            outcomes.push(f.step(t_sensor_ns, z, r, &reference).expect("same input as the first filter"));
+        }
+        let moving = outcomes.iter().all(|o| !matches!(o, Outcome::Still { .. } | Outcome::NoReference));
+        let ll: Option<Vec<f64>> = self.components.iter().map(|(_, f)| f.last_log_likelihood()).collect();
+        if let (true, Some(ll), true) = (moving, ll, self.components.len() > 1) {
+            for ((w, _), l) in self.components.iter_mut().zip(ll) {
+                *w += l;
+            }
+        }
+        let best = self.best_index();
+        let outcome = outcomes[best];
+        self.normalise_and_prune();
+        self.collapse_if_unimodal();
+        Ok(outcome)
+    }
+
+    fn best_index(&self) -> usize {
+        (0..self.components.len()).max_by(|&a, &b| self.components[a].0.total_cmp(&self.components[b].0)).expect("at least one")
+    }
+
+    fn normalise_and_prune(&mut self) {
+        let max = self.components.iter().map(|c| c.0).fold(f64::NEG_INFINITY, f64::max);
+        for c in &mut self.components {
+            c.0 -= max;
+        }
+        self.components.retain(|c| c.0 >= PRUNE_LN);
+    }
+
+    fn weights(&self) -> Vec<f64> {
+        let w: Vec<f64> = self.components.iter().map(|c| c.0.exp()).collect();
+        let sum: f64 = w.iter().sum();
+        w.into_iter().map(|w| w / sum).collect()
+    }
+
+    /// The moment-matched mean and covariance of the mixture.
+    fn moments(&self) -> (Vector<NX>, Matrix<NX, NX>) {
+        let w = self.weights();
+        let mean = self.components.iter().zip(&w).fold(Vector::<NX>::zeros(), |m, ((_, f), w)| m + f.state().0 * *w);
+        let cov = self.components.iter().zip(&w).fold(Matrix::<NX, NX>::zeros(), |c, ((_, f), w)| {
+            let (x, p) = f.state();
+            let d = x - mean;
+            c + (p + d * d.transpose()) * *w
+        });
+        (mean, cov)
+    }
+
+    fn collapse_if_unimodal(&mut self) {
+        if self.components.len() == 1 {
+            return;
+        }
+        let w = self.weights();
+        let (mean, _) = self.moments();
+        let between: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * (f.state().0[0] - mean[0]).powi(2)).sum();
+        let within: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * f.state().1[(0, 0)]).sum();
+        if between <= COLLAPSE_RATIO * within {
+            let (x, p) = self.moments();
+            let best = self.best_index();
+            let mut f = self.components.swap_remove(best).1;
+            f.set_state(x, p);
+            self.components = vec![(0.0, f)];
+        }
+    }
+
+    /// The most likely hypothesis (the filter itself once collapsed): its bookkeeping.
+    fn best(&self) -> &OffsetFilter {
+        &self.components[self.best_index()].1
+    }
+
+    /// Live hypotheses (1 once collapsed).
+    pub fn hypotheses(&self) -> usize {
+        self.components.len()
+    }
+
+    pub fn sensor(&self) -> &str {
+        self.best().sensor()
+    }
+
+    pub fn config(&self) -> &OffsetFilterConfig {
+        &self.config
+    }
+
+    /// Offset t_sensor − t_ref at the last sample and its 1σ (ms), of the whole mixture.
+    pub fn offset_ms(&self) -> f64 {
+        self.moments().0[0]
+    }
+
+    pub fn offset_sd_ms(&self) -> f64 {
+        self.moments().1[(0, 0)].sqrt()
+    }
+
+    /// Drift (dimensionless) and its 1σ.
+    pub fn drift(&self) -> f64 {
+        self.moments().0[1] * 1e-3
+    }
+
+    pub fn drift_sd(&self) -> f64 {
+        self.moments().1[(1, 1)].sqrt() * 1e-3
+    }
+
+    /// Covariance of (offset ms, drift ms/s).
+    pub fn clock_covariance(&self) -> Matrix<2, 2> {
+        self.moments().1.fixed_view::<2, 2>(0, 0).into_owned()
+    }
+
+    /// Offset sd at most `converged_sd_ms` (the mixture's: one hypothesis left in practice).
+    pub fn converged(&self) -> bool {
+        self.offset_sd_ms() <= self.config.converged_sd_ms
+    }
+
+    pub fn motion_s(&self) -> f64 {
+        self.best().motion_s()
+    }
+
+    pub fn counts(&self) -> Counts {
+        self.best().counts()
+    }
+
+    /// The mixture's clock, epoch at the most likely hypothesis' last reference time.
+    pub fn clock(&self) -> Clock {
+        let (x, _) = self.moments();
+        Clock { offset_ns: (x[0] * 1e6).round() as Nanos, drift: x[1] * 1e-3, epoch_ns: self.best().clock().epoch_ns }
+    }
+
+    /// The latest reference time any hypothesis puts `t_sensor_ns` at: when the reference
+    /// covers it, every hypothesis can be evaluated.
+    pub fn latest_reference_time(&self, t_sensor_ns: Nanos) -> Nanos {
+        self.components.iter().map(|(_, f)| f.clock().to_reference(t_sensor_ns)).max().expect("at least one")
+    }
+}
