@@ -10,6 +10,7 @@ mod fusion;
 mod imm;
 mod kf;
 mod models;
+mod service;
 mod stats;
 mod tracker;
 mod ukf;
@@ -24,6 +25,7 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     models::register(m)?;
     stats::register(m)?;
     bench::register(m)?;
+    service::register(m)?;
     fusion::register(m)?;
     calib::register(m)?;
     m.add_class::<kf::KalmanFilter>()?;

@@ -1,0 +1,164 @@
+//! The real-time service (tiptrack-service) for Python: serve, serve a simulated PlusServer,
+//! replay a recording. Everything blocking runs with the GIL released; Ctrl-C is noticed by
+//! checking Python's signals every 50 ms and ends the run cleanly (the summary says
+//! `"interrupted": true`), so a recording always gets its end record.
+
+use std::path::Path;
+use std::time::Duration;
+
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::exceptions::PyOSError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use tiptrack_service::{
+    config_for_recording, replay_file, simulate_scenario, spawn, spawn_standin, FusedTip, ServeOptions, ServiceConfig,
+    ServiceError, StandInOptions,
+};
+
+use crate::errors::{ConfigError, TiptrackError};
+
+fn service_err(e: ServiceError) -> PyErr {
+    match e {
+        ServiceError::Config { .. } | ServiceError::ConfigJson(_) | ServiceError::Scenario(_) => {
+            ConfigError::new_err(e.to_string())
+        }
+        ServiceError::Bind { .. } | ServiceError::RecordIo { .. } | ServiceError::Runtime(_) => {
+            PyOSError::new_err(e.to_string())
+        }
+        _ => TiptrackError::new_err(e.to_string()),
+    }
+}
+
+/// Wait for `finished` with the GIL released, checking for Ctrl-C in between.
+fn wait(py: Python<'_>, finished: impl Fn() -> bool + Sync, stop: impl Fn()) -> bool {
+    loop {
+        if py.detach(|| {
+            for _ in 0..5 {
+                if finished() {
+                    return true;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            false
+        }) {
+            return false;
+        }
+        if py.check_signals().is_err() {
+            stop();
+            return true;
+        }
+    }
+}
+
+/// Fused outputs as numpy: t_ns (n,), TipToReference (n, 4, 4), position covariance (n, 3, 3).
+fn outputs_dict<'py>(py: Python<'py>, outputs: &[FusedTip]) -> PyResult<Bound<'py, PyDict>> {
+    let n = outputs.len();
+    let t: Vec<i64> = outputs.iter().map(|o| o.t_ns).collect();
+    let m: Vec<f64> = outputs.iter().flat_map(|o| o.tip_to_reference.iter().flatten().copied()).collect();
+    let c: Vec<f64> = outputs.iter().flat_map(|o| o.position_cov.iter().flatten().copied()).collect();
+    let d = PyDict::new(py);
+    d.set_item("t_ns", PyArray1::from_vec(py, t))?;
+    d.set_item("tip_to_reference", PyArray1::from_vec(py, m).reshape([n, 4, 4])?)?;
+    d.set_item("position_cov", PyArray1::from_vec(py, c).reshape([n, 3, 3])?)?;
+    Ok(d)
+}
+
+/// The service configuration (JSON) for serving built-in scenario `scenario` with the interim
+/// pipeline: its sensors, tip offsets and registrations.
+#[pyfunction]
+#[pyo3(signature = (scenario, seed=1))]
+fn service_scenario_config(scenario: &str, seed: u64) -> PyResult<String> {
+    let rec = simulate_scenario(scenario, seed).map_err(service_err)?;
+    Ok(config_for_recording(&rec, "127.0.0.1:18944").to_json())
+}
+
+/// Run the service until `duration_s` (None = until Ctrl-C). With `scenario`, a simulated
+/// PlusServer serving that scenario in real time is started first and `connect` is set to it.
+/// Returns (summary JSON, interrupted by Ctrl-C, outputs dict or None).
+#[pyfunction]
+#[pyo3(signature = (config_json, duration_s=None, keep_outputs=false, scenario=None, seed=1, truth=false))]
+fn service_serve<'py>(
+    py: Python<'py>,
+    config_json: &str,
+    duration_s: Option<f64>,
+    keep_outputs: bool,
+    scenario: Option<&str>,
+    seed: u64,
+    truth: bool,
+) -> PyResult<(String, bool, Option<Bound<'py, PyDict>>)> {
+    let mut config = ServiceConfig::from_json(config_json).map_err(service_err)?;
+    let duration = duration_s
+        .map(|s| Duration::try_from_secs_f64(s).map_err(|e| ConfigError::new_err(format!("duration_s: {e}"))))
+        .transpose()?;
+    let standin = match scenario {
+        Some(name) => {
+            let rec = simulate_scenario(name, seed).map_err(service_err)?;
+            let o = StandInOptions {
+                listen: "127.0.0.1:0".into(),
+                realtime: true,
+                truth,
+                log: config.log,
+                ..Default::default()
+            };
+            let h = py.detach(|| spawn_standin(&rec, o)).map_err(service_err)?;
+            config.connect = vec![h.local_addr().to_string()];
+            Some(h)
+        }
+        None => None,
+    };
+    let handle =
+        py.detach(|| spawn(config, ServeOptions { keep_outputs, duration, pipeline: None })).map_err(service_err)?;
+    let interrupted = wait(py, || handle.is_finished(), || handle.stop());
+    let summary = py.detach(|| {
+        let s = handle.join();
+        if let Some(h) = standin {
+            h.stop();
+            let _ = h.join();
+        }
+        s
+    });
+    let summary = summary.map_err(service_err)?;
+    let outputs = if keep_outputs { Some(outputs_dict(py, &summary.outputs)?) } else { None };
+    Ok((summary.to_json(), interrupted, outputs))
+}
+
+/// Serve built-in scenario `scenario` like PlusServer on `listen` until `duration_s` or Ctrl-C
+/// (`realtime=False`: as fast as each client reads). Returns (bound address, summary JSON,
+/// interrupted by Ctrl-C).
+#[pyfunction]
+#[pyo3(signature = (scenario, listen="127.0.0.1:18944", seed=1, realtime=true, truth=false, duration_s=None, log=true))]
+fn service_simulate_serve(
+    py: Python<'_>,
+    scenario: &str,
+    listen: &str,
+    seed: u64,
+    realtime: bool,
+    truth: bool,
+    duration_s: Option<f64>,
+    log: bool,
+) -> PyResult<(String, String, bool)> {
+    let rec = simulate_scenario(scenario, seed).map_err(service_err)?;
+    let o = StandInOptions { listen: listen.into(), realtime, truth, log, ..Default::default() };
+    let h = py.detach(|| spawn_standin(&rec, o)).map_err(service_err)?;
+    let end = duration_s.map(|s| std::time::Instant::now() + Duration::from_secs_f64(s.max(0.0)));
+    let interrupted = wait(py, || end.is_some_and(|e| std::time::Instant::now() >= e), || h.stop());
+    let addr = h.local_addr().to_string();
+    h.stop();
+    let s = py.detach(|| h.join()).map_err(service_err)?;
+    Ok((addr, s.to_json(), interrupted))
+}
+
+/// Replay a recording through the interim pipeline. Returns (summary JSON, outputs dict).
+#[pyfunction]
+fn service_replay<'py>(py: Python<'py>, path: &str) -> PyResult<(String, Bound<'py, PyDict>)> {
+    let r = py.detach(|| replay_file(Path::new(path))).map_err(service_err)?;
+    Ok((r.summary_json(), outputs_dict(py, &r.outputs)?))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(service_scenario_config, m)?)?;
+    m.add_function(wrap_pyfunction!(service_serve, m)?)?;
+    m.add_function(wrap_pyfunction!(service_simulate_serve, m)?)?;
+    m.add_function(wrap_pyfunction!(service_replay, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,153 @@
+"""``tiptrack serve``: the real-time service between PlusServer and 3D Slicer.
+
+Connects to PlusServer (OpenIGTLink client), fuses the tracked tools into one tip track and serves
+``TipToReference`` with its covariance and per-sensor status to any number of OpenIGTLink clients
+(Slicer). See docs/serve.md. The Python functions here are thin over the engine
+(``tiptrack-service``): ``load_config``, ``serve``, ``simulate_serve``, ``replay``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tiptrack import _tiptrack
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """The service configuration from a TOML file (schema in docs/serve.md), as a dict.
+
+    Checked by the engine when the service starts: unknown keys and bad values are ``ConfigError``s
+    that name the field.
+    """
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10: the same parser as the tomli package
+        import tomli as tomllib  # type: ignore[no-redef]
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
+    """Sensors, tip offsets and registrations for serving a built-in simulated scenario."""
+    return json.loads(_tiptrack.service_scenario_config(scenario, seed))
+
+
+def serve(config: dict[str, Any], duration_s: float | None = None, keep_outputs: bool = False,
+          scenario: str | None = None, seed: int = 1, truth: bool = False) -> dict[str, Any]:
+    """Run the service (blocking) until ``duration_s`` or Ctrl-C; return its summary.
+
+    With ``scenario``, a simulated PlusServer serving that scenario in real time is started and
+    ``connect`` points at it. With ``keep_outputs``, ``summary["outputs"]`` holds ``t_ns`` (n,),
+    ``tip_to_reference`` (n, 4, 4) and ``position_cov`` (n, 3, 3).
+    """
+    text, interrupted, outputs = _tiptrack.service_serve(json.dumps(config), duration_s, keep_outputs,
+                                                         scenario, seed, truth)
+    summary: dict[str, Any] = json.loads(text)
+    summary["interrupted"] = interrupted
+    if outputs is not None:
+        summary["outputs"] = outputs
+    return summary
+
+
+def simulate_serve(scenario: str, listen: str = "127.0.0.1:18944", seed: int = 1, realtime: bool = True,
+                   truth: bool = False, duration_s: float | None = None, log: bool = True) -> dict[str, Any]:
+    """Serve a built-in scenario like PlusServer would (blocking) until ``duration_s`` or Ctrl-C."""
+    addr, text, interrupted = _tiptrack.service_simulate_serve(scenario, listen, seed, realtime, truth, duration_s, log)
+    summary: dict[str, Any] = json.loads(text)
+    summary.update(listen=addr, interrupted=interrupted)
+    return summary
+
+
+def replay(path: str | Path) -> dict[str, Any]:
+    """Replay a ``--record`` file through the same pipeline; the outputs are bit-identical to the
+    live run's. Returns the summary with ``outputs`` as in :func:`serve`."""
+    text, outputs = _tiptrack.service_replay(str(path))
+    summary: dict[str, Any] = json.loads(text)
+    summary["outputs"] = outputs
+    return summary
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("serve", help="fuse PlusServer's tools into one tip and serve it to Slicer (OpenIGTLink)",
+                       description="Connect to PlusServer, fuse, serve TipToReference to Slicer. See docs/serve.md.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", metavar="FILE", help="TOML file: sensors, transforms, network (docs/serve.md)")
+    src.add_argument("--scenario", metavar="NAME", help="serve a simulated operating room (built-in scenario) "
+                     "through a PlusServer stand-in")
+    src.add_argument("--replay", metavar="FILE", help="replay a --record file offline and print its summary")
+    p.add_argument("--connect", action="append", metavar="HOST:PORT",
+                   help="OpenIGTLink server to read from (repeatable; default from the config, else 127.0.0.1:18944)")
+    p.add_argument("--listen", metavar="HOST:PORT", help="where Slicer connects (default 127.0.0.1:18945)")
+    p.add_argument("--allow", action="append", metavar="IP", help="accept clients only from this IP (repeatable)")
+    p.add_argument("--rate", type=float, metavar="HZ", help="output rate (default 60)")
+    p.add_argument("--record", metavar="FILE", help="record every received message (crash-safe) for replay")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated scenario (default 1)")
+    p.add_argument("--truth", action="store_true", help="with --scenario: also serve TrueTipToReference")
+    p.add_argument("--out", metavar="FILE.npz", help="with --replay (or --duration): save the fused outputs")
+    p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
+    p.set_defaults(run=run)
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    n_out = len(s["outputs"]["t_ns"]) if "outputs" in s else s.get("outputs_sent", 0)
+    print(f"ticks {s.get('ticks', 0)}, fused outputs {n_out}, frames received {s.get('frames', 0)}")
+    for r in s.get("sensors", []):
+        print(f"  {r['sensor']:<14} {r['device']:<22} received {r['received']:>6}  valid {r['valid']:>6}  "
+              f"invalid-status {r['invalid_status']}  bad-crc {r['bad_crc']}  malformed {r['malformed']}  "
+              f"{'STALE' if r['stale'] else 'live'}")
+    c = s.get("clients")
+    if c:
+        dropped = sum(x["dropped"] for x in c["connected"] + c["finished"])
+        print(f"  clients accepted {c['accepted']}, refused {c['rejected_not_allowed'] + c['rejected_full']}, "
+              f"closed for malformed input {c['closed_malformed']}, messages dropped for slow clients {dropped}")
+    rec = s.get("record")
+    if rec:
+        print(f"  recorded {rec['records']} records ({rec['bytes']} bytes) to {rec['path']}"
+              + (f"; STOPPED: {rec['error']}" if rec.get("error") else ""))
+    if s.get("torn_tail_bytes"):
+        print(f"  torn tail of {s['torn_tail_bytes']} bytes skipped (the live run was killed)")
+
+
+def _save(path: str, outputs: dict[str, np.ndarray]) -> None:
+    np.savez(path, **outputs)
+    print(f"  outputs saved to {path}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.replay:
+        s = replay(args.replay)
+        if args.out:
+            _save(args.out, s["outputs"])
+        if args.json:
+            print(json.dumps({k: v for k, v in s.items() if k != "outputs"}, indent=1))
+        else:
+            _print_summary(s)
+        return 0
+    cfg = load_config(args.config) if args.config else scenario_config(args.scenario, args.seed)
+    if args.connect:
+        cfg["connect"] = args.connect
+    if args.listen:
+        cfg["listen"] = args.listen
+    if args.allow:
+        cfg["allow"] = args.allow
+    if args.rate:
+        cfg["rate_hz"] = args.rate
+    if args.record:
+        cfg["record"] = args.record
+    print(f"tiptrack serve: Slicer connects to {cfg.get('listen', '127.0.0.1:18945')}; Ctrl-C stops", file=sys.stderr)
+    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=args.scenario, seed=args.seed,
+              truth=args.truth)
+    if args.out:
+        _save(args.out, s["outputs"])
+    if args.json:
+        print(json.dumps({k: v for k, v in s.items() if k != "outputs"}, indent=1))
+    else:
+        _print_summary(s)
+    return 0
