@@ -126,10 +126,13 @@ impl TipTrack {
         let mut lines = input.lines();
         let bad = |line: usize, message: String| EvalError::TrackFile { line, message };
         let first = lines.next().ok_or_else(|| bad(1, "empty file".into()))??;
-        let h: Header = serde_json::from_str(&first).map_err(|e| bad(1, format!("{e} (is this a fused track written by `tiptrack replay`?)")))?;
-        if h.format != FORMAT || h.version != VERSION {
-            return Err(bad(1, format!("format {:?} version {} (expected {FORMAT:?} version {VERSION})", h.format, h.version)));
+        let not_fused = || format!("(expected a fused track, format {FORMAT:?} version {VERSION}, as `tiptrack replay` writes)");
+        let v: serde_json::Value = serde_json::from_str(&first).map_err(|e| bad(1, format!("{e} {}", not_fused())))?;
+        let (format, version) = (v.get("format").and_then(|f| f.as_str()), v.get("version").and_then(|f| f.as_u64()));
+        if format != Some(FORMAT) || version != Some(u64::from(VERSION)) {
+            return Err(bad(1, format!("format {format:?} version {version:?} {}", not_fused())));
         }
+        let h: Header = serde_json::from_value(v).map_err(|e| bad(1, e.to_string()))?;
         let mut t = TipTrack::new(&h.method, &h.scenario, h.seed, h.rate_hz, h.q_mm2_s3, &h.clocks);
         t.nis = h.nis;
         t.rejected = h.rejected;

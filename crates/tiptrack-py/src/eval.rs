@@ -1,0 +1,280 @@
+//! Evaluation for Python: replay a recording with a method, evaluate a fused track against the
+//! truth (with the centralized limit and the PCRLB), and Monte Carlo with a progress callback.
+//! The GIL is released while the engine works.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Write};
+use std::sync::Mutex;
+
+use numpy::{PyArray1, PyArray2, PyArray3};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use tiptrack_eval::metrics::{self, Scored, Summary};
+use tiptrack_eval::montecarlo::{self as engine, Config};
+use tiptrack_eval::{methods, ClockSource, EvalError, MethodName, Options, TipSensors, TipTrack};
+use tiptrack_sim::Recording;
+
+use crate::errors::{ConfigError, InvalidInputError};
+use crate::sim::{io_err, load_scenario, read_recording, sim_err};
+
+fn eval_err(e: EvalError) -> PyErr {
+    let msg = e.to_string();
+    match e {
+        EvalError::UnknownMethod { .. } | EvalError::BadOption { .. } => ConfigError::new_err(msg),
+        EvalError::Sim(s) => sim_err(s),
+        EvalError::Io(io) => PyErr::from(io),
+        _ => InvalidInputError::new_err(msg),
+    }
+}
+
+fn clocks(name: &str) -> PyResult<ClockSource> {
+    match name {
+        "truth" => Ok(ClockSource::Truth),
+        "reference" => Ok(ClockSource::Reference),
+        other => Err(ConfigError::new_err(format!("unknown clocks {other:?}; known: truth (the scenario's true clocks), reference (timestamps taken as reference time)"))),
+    }
+}
+
+fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
+    Ok(Options { rate_hz, q_mm2_s3, clocks: clocks(clock_name)? })
+}
+
+/// Names of every method, in the order tables list them.
+#[pyfunction]
+fn method_names() -> Vec<&'static str> {
+    MethodName::ALL.map(MethodName::name).to_vec()
+}
+
+/// The methods a recording file has the devices for.
+#[pyfunction]
+fn applicable_methods(py: Python<'_>, recording: &str) -> PyResult<Vec<&'static str>> {
+    let rec = py.detach(|| read_recording(recording))?;
+    Ok(MethodName::applicable(&rec).into_iter().map(MethodName::name).collect())
+}
+
+fn track_to_dict<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("method", &t.method)?;
+    d.set_item("t_ns", PyArray1::from_slice(py, &t.t_ns))?;
+    let tip: Vec<Vec<f64>> = t.tip_mm.iter().map(|x| x.to_vec()).collect();
+    let cov: Vec<Vec<Vec<f64>>> = t.cov_mm2.iter().map(|c| c.iter().map(|r| r.to_vec()).collect()).collect();
+    d.set_item("tip_mm", if tip.is_empty() { PyArray2::zeros(py, [0, 3], false) } else { PyArray2::from_vec2(py, &tip)? })?;
+    d.set_item("cov_mm2", if cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &cov)? })?;
+    d.set_item("nis", nis_list(py, t)?)?;
+    d.set_item("rejected", t.rejected)?;
+    Ok(d)
+}
+
+fn nis_list<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyList>> {
+    let l = PyList::empty(py);
+    for n in &t.nis {
+        let d = PyDict::new(py);
+        d.set_item("sensor", &n.sensor)?;
+        d.set_item("count", n.count)?;
+        d.set_item("mean", n.mean)?;
+        let (lo, hi) = metrics::nis_band(n);
+        d.set_item("band", vec![lo, hi])?;
+        l.append(d)?;
+    }
+    Ok(l)
+}
+
+/// The per-method numbers of `tiptrack montecarlo --json` (and of `evaluate`).
+fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("tip_rmse_mm", s.rmse_mm)?;
+    d.set_item("tip_p95_mm", s.p95_mm)?;
+    d.set_item("tip_max_mm", s.max_mm)?;
+    d.set_item("anees", s.anees)?;
+    d.set_item("anees_band", vec![s.anees_band.0, s.anees_band.1])?;
+    d.set_item("nees_inside", s.inside)?;
+    d.set_item("n", s.n)?;
+    Ok(d)
+}
+
+/// Runs `method` over the recording file; with `out`, writes the fused track (JSON Lines, see
+/// tiptrack-eval `track.rs`). Returns {"method", "t_ns", "tip_mm", "cov_mm2", "nis", "rejected"}.
+#[pyfunction]
+#[pyo3(signature = (recording, method, out=None, rate_hz=50.0, q_mm2_s3=None, clocks="truth"))]
+fn replay<'py>(
+    py: Python<'py>,
+    recording: &str,
+    method: &str,
+    out: Option<&str>,
+    rate_hz: f64,
+    q_mm2_s3: Option<f64>,
+    clocks: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let m = MethodName::parse(method).map_err(eval_err)?;
+    let opts = options(rate_hz, q_mm2_s3, clocks)?;
+    let track = py.detach(|| -> PyResult<TipTrack> {
+        let rec = read_recording(recording)?;
+        let t = methods::run(&rec, &[m], &opts).map_err(eval_err)?.remove(0);
+        if let Some(path) = out {
+            let f = File::create(path).map_err(|e| io_err(path, e))?;
+            let mut w = BufWriter::new(f);
+            t.write_jsonl(&mut w).map_err(eval_err)?;
+            w.flush().map_err(|e| io_err(path, e))?;
+        }
+        Ok(t)
+    })?;
+    track_to_dict(py, &track)
+}
+
+fn is_linear(rec: &Recording) -> bool {
+    rec.header.scenario.motion.model == tiptrack_sim::scenario::MotionModel::Point && rec.header.devices.iter().all(|d| d.kind == "position")
+}
+
+/// Evaluates the fused-track file against the recording's truth: tip error (RMSE, p95, max, and
+/// over time), position NEES against its single-run band, the local trackers' NIS, and the limit:
+/// the centralized filter on the same recording (same rate, q and clocks) and, where the case is
+/// linear-Gaussian, the PCRLB.
+#[pyfunction]
+#[pyo3(signature = (fused, truth, warmup_s=1.0))]
+fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> PyResult<Bound<'py, PyDict>> {
+    let warmup_ns = (warmup_s * 1e9).round() as i64;
+    let (track, scored, central, pcrlb) = py.detach(|| -> PyResult<_> {
+        let f = File::open(fused).map_err(|e| io_err(fused, e))?;
+        let track = TipTrack::read_jsonl(BufReader::new(f)).map_err(|e| match e {
+            EvalError::Io(io) => io_err(fused, io),
+            e => InvalidInputError::new_err(format!("{fused}: {e}")),
+        })?;
+        let rec = read_recording(truth)?;
+        if rec.truth.is_empty() {
+            return Err(eval_err(EvalError::NoTruth));
+        }
+        let scored = Scored::new(&track, &rec.truth, warmup_ns);
+        if scored.t_ns.is_empty() {
+            return Err(InvalidInputError::new_err(format!("{fused}: no output time lies within the truth of {truth} (after {warmup_s} s)")));
+        }
+        let clocks = if track.clocks == "reference" { ClockSource::Reference } else { ClockSource::Truth };
+        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), clocks };
+        let central = match methods::run(&rec, &[MethodName::Centralized], &opts) {
+            Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
+            Err(_) => None,
+        };
+        let pcrlb = is_linear(&rec).then(|| {
+            let sensors = TipSensors::from_recording(&rec, &opts.clocks);
+            let b = metrics::pcrlb(&sensors, &scored.t_ns, track.q_mm2_s3, methods::INIT_VELOCITY_VAR);
+            let tr: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
+            (tr.iter().sum::<f64>() / tr.len() as f64).sqrt()
+        });
+        Ok((track, scored, central, pcrlb))
+    })?;
+    let d = summary_to_dict(py, &scored.summary())?;
+    d.set_item("method", &track.method)?;
+    d.set_item("scenario", &track.scenario)?;
+    d.set_item("seed", track.seed)?;
+    let over = PyDict::new(py);
+    over.set_item("t_ns", PyArray1::from_slice(py, &scored.t_ns))?;
+    over.set_item("err_mm", PyArray1::from_slice(py, &scored.err_mm))?;
+    over.set_item("nees", PyArray1::from_slice(py, &scored.nees))?;
+    d.set_item("over_time", over)?;
+    d.set_item("nis", nis_list(py, &track)?)?;
+    d.set_item("rejected", track.rejected)?;
+    let limit = PyDict::new(py);
+    limit.set_item("centralized", central.map(|s| summary_to_dict(py, &s)).transpose()?)?;
+    limit.set_item("pcrlb_rmse_mm", pcrlb)?;
+    d.set_item("limit", limit)?;
+    Ok(d)
+}
+
+/// Monte Carlo: `runs` seeds from `seed` on `workers` threads (results independent of it);
+/// `progress(done, total)` is called after each run. Returns {"scenario", "runs", "seed",
+/// "methods": {name: summary}, "pcrlb_rmse_mm"}; with `details`, also "details" (per method:
+/// ANEES over time, every error) and "first" (run 0: truth, events and every track).
+#[pyfunction]
+#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="truth"))]
+fn montecarlo<'py>(
+    py: Python<'py>,
+    scenario: &str,
+    runs: usize,
+    seed: u64,
+    workers: usize,
+    progress: Option<Py<PyAny>>,
+    details: bool,
+    rate_hz: f64,
+    q_mm2_s3: Option<f64>,
+    clocks: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let sc = load_scenario(scenario)?;
+    let mut cfg = Config::new(sc, runs, seed);
+    cfg.workers = workers;
+    cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    cfg.keep_first = details;
+    let callback_error: Mutex<Option<PyErr>> = Mutex::new(None);
+    let report = |done: usize, total: usize| {
+        if let Some(cb) = &progress {
+            Python::attach(|py| {
+                if let Err(e) = cb.call1(py, (done, total)) {
+                    callback_error.lock().expect("not poisoned").get_or_insert(e);
+                }
+            });
+        }
+    };
+    let mc = py.detach(|| engine::run(&cfg, &report)).map_err(eval_err)?;
+    if let Some(e) = callback_error.into_inner().expect("not poisoned") {
+        return Err(e);
+    }
+    let d = PyDict::new(py);
+    d.set_item("scenario", &mc.scenario)?;
+    d.set_item("runs", mc.runs)?;
+    d.set_item("seed", mc.seed)?;
+    let ms = PyDict::new(py);
+    for m in &mc.methods {
+        let s = summary_to_dict(py, &m.summary)?;
+        s.set_item("rejected", m.rejected)?;
+        ms.set_item(m.method.name(), s)?;
+    }
+    d.set_item("methods", ms)?;
+    d.set_item("pcrlb_rmse_mm", mc.pcrlb_rmse_mm)?;
+    if details {
+        let det = PyDict::new(py);
+        for m in &mc.methods {
+            let x = PyDict::new(py);
+            x.set_item("anees_t_ns", PyArray1::from_vec(py, m.anees_over_time.iter().map(|p| p.0).collect()))?;
+            x.set_item("anees", PyArray1::from_vec(py, m.anees_over_time.iter().map(|p| p.1).collect()))?;
+            x.set_item("errors_mm", PyArray1::from_slice(py, &m.errors_mm))?;
+            det.set_item(m.method.name(), x)?;
+        }
+        d.set_item("details", det)?;
+        if let Some((rec, tracks)) = &mc.first {
+            d.set_item("first", first_run(py, rec, tracks)?)?;
+        }
+    }
+    Ok(d)
+}
+
+/// Run 0 for plots: truth, events, and per method its track and errors over time.
+fn first_run<'py>(py: Python<'py>, rec: &Recording, tracks: &[TipTrack]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("seed", rec.header.seed)?;
+    d.set_item("truth_t_ns", PyArray1::from_vec(py, rec.truth.iter().map(|t| t.t_ns).collect()))?;
+    let tip: Vec<Vec<f64>> = rec.truth.iter().map(|t| t.tip_mm.to_vec()).collect();
+    d.set_item("truth_tip_mm", PyArray2::from_vec2(py, &tip)?)?;
+    let ev = &rec.header.events;
+    let e = PyDict::new(py);
+    e.set_item("occlusions_ns", ev.occlusions_ns.iter().map(|x| x.to_vec()).collect::<Vec<_>>())?;
+    e.set_item("deflections_ns", ev.deflections.iter().map(|x| vec![x.start_ns, x.end_ns]).collect::<Vec<_>>())?;
+    e.set_item("metal_ns", ev.metal_ns.iter().map(|x| x.to_vec()).collect::<Vec<_>>())?;
+    d.set_item("events", e)?;
+    let t = PyDict::new(py);
+    for tr in tracks {
+        let x = track_to_dict(py, tr)?;
+        let s = Scored::new(tr, &rec.truth, 0);
+        x.set_item("err_t_ns", PyArray1::from_slice(py, &s.t_ns))?;
+        x.set_item("err_mm", PyArray1::from_slice(py, &s.err_mm))?;
+        t.set_item(&tr.method, x)?;
+    }
+    d.set_item("tracks", t)?;
+    Ok(d)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(method_names, m)?)?;
+    m.add_function(wrap_pyfunction!(applicable_methods, m)?)?;
+    m.add_function(wrap_pyfunction!(replay, m)?)?;
+    m.add_function(wrap_pyfunction!(evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(montecarlo, m)?)?;
+    Ok(())
+}

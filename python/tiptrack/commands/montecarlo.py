@@ -1,0 +1,96 @@
+"""``tiptrack montecarlo``: N seeds of a scenario, every method, one comparison table.
+
+    $ tiptrack montecarlo nominal --runs 100 --seed 1 --workers 2
+    $ tiptrack montecarlo or-hard --runs 20 --json
+    $ tiptrack montecarlo occlusion --runs 20 --report out/    # index.html with plots
+
+Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has the sensors for) on K
+worker threads; the numbers do not depend on K. Per method: tip RMSE, p95 and max over every run
+and scored output time (after 1 s), and the position ANEES (the time average of the per-time
+average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0.975}]/N.
+``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm", "tip_p95_mm",
+"tip_max_mm", "anees", "anees_band"}}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+JSON_KEYS = ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("montecarlo", help="run every method over N simulated runs and compare them")
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (tiptrack simulate --list) or path of a scenario .toml")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1, help="first seed (runs use SEED, SEED+1, ...)")
+    p.add_argument("--workers", type=int, default=2, help="worker threads (results do not depend on it)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--report", type=Path, metavar="DIR", help="write DIR/index.html with plots")
+    p.set_defaults(run=run)
+
+
+def progress_bar(total: int, stream: Any = None) -> Callable[[int, int], None]:
+    """A one-line progress bar on `stream` (default stderr): ``[#####.....]  37/100 runs  3.2 s``."""
+    t0 = time.perf_counter()
+    stream = sys.stderr if stream is None else stream
+
+    def show(done: int, n: int) -> None:
+        filled = round(30 * done / n)
+        stream.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {done:>{len(str(n))}}/{n} runs  {time.perf_counter() - t0:.1f} s")
+        if done == n:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: bool, quiet: bool = False) -> dict[str, Any]:
+    from tiptrack import _tiptrack as native
+
+    return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs), details=details)
+
+
+def as_json(r: dict[str, Any]) -> dict[str, Any]:
+    """Exactly the documented JSON: scenario, runs, and per method the five numbers."""
+    return {"scenario": r["scenario"], "runs": r["runs"], "methods": {m: {k: v[k] for k in JSON_KEYS} for m, v in r["methods"].items()}}
+
+
+def format_table(r: dict[str, Any]) -> str:
+    """The comparison table: one row per method, with the PCRLB row where the case is linear."""
+    lo, hi = next(iter(r["methods"].values()))["anees_band"]
+    lines = [
+        f"{r['scenario']}: {r['runs']} runs from seed {r['seed']}; tip error in mm; position ANEES 95% band [{lo:.2f}, {hi:.2f}]",
+        f"  {'method':<18} {'RMSE':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band",
+    ]
+    for name, m in r["methods"].items():
+        inside = "yes" if lo <= m["anees"] <= hi else ("over" if m["anees"] > hi else "under")
+        lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside}")
+    if r.get("pcrlb_rmse_mm") is not None:
+        lines.append(f"  {'PCRLB':<18} {r['pcrlb_rmse_mm']:7.3f}   (sqrt of the mean trace of the position bound)")
+    absent = [m for m in ("em_raw", "optical_rigid") if m not in r["methods"]]
+    if absent:
+        lines.append(f"  ({', '.join(absent)}: not applicable, the scenario has no such sensor)")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None)
+    elapsed = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps(as_json(r)))
+    else:
+        print(format_table(r))
+        print(f"  {elapsed:.1f} s on {args.workers} worker(s)")
+    if args.report is not None:
+        from tiptrack.report import write_report
+
+        index = write_report(r, args.report)
+        print(f"report: {index}", file=sys.stderr if args.json else sys.stdout)
+    return 0

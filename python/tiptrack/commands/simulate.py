@@ -1,0 +1,48 @@
+"""``tiptrack simulate``: one run of a simulated operating room, written as a JSONL recording.
+
+    $ tiptrack simulate or-hard --seed 3 --out or-hard-3.jsonl
+    $ tiptrack simulate my-room.toml --seed 1 --out room.jsonl   # a scenario file (SCHEMA.md)
+    $ tiptrack simulate --list                                   # the built-in scenarios
+
+The recording holds every sensor message as it would arrive plus the ground truth; its format is
+crates/tiptrack-sim/SCHEMA.md (read it from Python with ``tiptrack.formats.recording.read``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("simulate", help="simulate a built-in or TOML scenario and write the recording (JSONL)")
+    p.add_argument("scenario", nargs="?", metavar="SCENARIO", help="built-in name (see --list) or path of a scenario .toml")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", type=Path, metavar="FILE.jsonl")
+    p.add_argument("--list", action="store_true", help="list the built-in scenarios and exit")
+    p.set_defaults(run=run)
+
+
+def list_scenarios() -> str:
+    from tiptrack import _tiptrack as native
+
+    rows = [native.scenario_info(n) for n in native.scenario_names()]
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"{name:<{width}}  {desc}" for name, desc, _ in rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tiptrack import _tiptrack as native
+
+    if args.list:
+        print(list_scenarios())
+        return 0
+    if args.scenario is None or args.out is None:
+        print("tiptrack simulate: give SCENARIO and --out FILE (or --list)", file=sys.stderr)
+        return 2
+    r = native.simulate(args.scenario, args.seed, str(args.out))
+    n = sum(len(d["t_arrival_ns"]) for d in r["samples"].values())
+    print(f"tiptrack simulate: {r['scenario']} seed {args.seed}: {n} messages from {len(r['samples'])} devices, "
+          f"{len(r['truth_t_ns'])} truth samples -> {args.out}")
+    return 0

@@ -1,0 +1,122 @@
+"""tiptrack simulate → replay → evaluate, and montecarlo: the CLI over the evaluation engine.
+
+Short scenarios (a built-in one with a shorter duration, written as a TOML file) keep each test
+to a few seconds; the statistics that need many runs are checked in crates/tiptrack-eval/tests.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+import tiptrack as tt
+from tiptrack import _tiptrack as native
+from tiptrack.cli import main
+from tiptrack.formats import recording
+
+
+def short_scenario(tmp_path: Path, name: str, duration_s: float) -> Path:
+    """A built-in scenario, every default resolved, with a shorter run, as a TOML file."""
+    _, _, text = native.scenario_info(name)
+    head, sep, tables = text.partition("\n[")  # top-level keys come before the first table
+    head, n = re.subn(r"(?m)^duration_s = .*$", f"duration_s = {duration_s}", head)
+    assert n == 1
+    text = head + sep + tables
+    path = tmp_path / f"{name}-short.toml"
+    path.write_text(text)
+    return path
+
+
+def test_simulate_list_and_toml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", "--list"]) == 0
+    listed = capsys.readouterr().out
+    for name in ("nominal", "async-linear", "occlusion", "or-hard"):
+        assert re.search(rf"(?m)^{re.escape(name)}\s", listed)
+    toml = short_scenario(tmp_path, "nominal", 3.0)
+    out = tmp_path / "rec.jsonl"
+    assert main(["simulate", str(toml), "--seed", "4", "--out", str(out)]) == 0
+    rec = recording.read(out)
+    assert rec.header.seed == 4 and rec.header.scenario["duration_s"] == 3.0
+    assert {d.device for d in rec.header.devices} >= {"StylusToOpticalTracker", "EM2ToEmTracker"}
+    arrays = native.simulate(str(toml), 4)
+    assert len(arrays["truth_t_ns"]) == len(rec.truth)
+    assert arrays["samples"]["EM2ToEmTracker"]["matrix"].shape[1:] == (4, 4)
+
+
+def test_round_trip_gives_the_montecarlo_numbers(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "ultrasound", 8.0)
+    rec, fused = tmp_path / "rec.jsonl", tmp_path / "fused.jsonl"
+    assert main(["simulate", str(toml), "--seed", "9", "--out", str(rec)]) == 0
+    assert main(["montecarlo", str(toml), "--runs", "1", "--seed", "9", "--workers", "1", "--json"]) == 0
+    mc = json.loads(capsys.readouterr().out.splitlines()[-1])
+    for method in mc["methods"]:
+        assert main(["replay", str(rec), "--method", method, "--out", str(fused)]) == 0
+        capsys.readouterr()
+        assert main(["evaluate", str(fused), "--truth", str(rec), "--json"]) == 0
+        ev = json.loads(capsys.readouterr().out)
+        assert ev["method"] == method
+        for key in ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band"):
+            assert ev[key] == mc["methods"][method][key], (method, key)
+    # The limit is the centralized filter on the same recording.
+    assert ev["limit"]["centralized"]["tip_rmse_mm"] == mc["methods"]["centralized"]["tip_rmse_mm"]
+    assert len(ev["over_time"]["err_mm"]) == ev["n"]
+
+
+def test_montecarlo_json_is_exact_and_deterministic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "async-linear", 4.0)
+    outs = []
+    for workers in ("1", "2"):
+        assert main(["montecarlo", str(toml), "--runs", "3", "--seed", "5", "--workers", workers, "--json"]) == 0
+        outs.append(capsys.readouterr().out)
+    assert outs[0] == outs[1]
+    r = json.loads(outs[0])
+    assert set(r) == {"scenario", "runs", "methods"} and r["runs"] == 3
+    # No EM or optical tracker in async-linear: those baselines are not applicable.
+    assert list(r["methods"]) == ["fused", "fused_independent", "fused_ci", "centralized"]
+    for m in r["methods"].values():
+        assert set(m) == {"tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band"}
+        assert m["anees_band"] == pytest.approx(list(tt.average_chi2_band(3, 3)))
+
+
+def test_progress_callback_and_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "async-linear", 3.0)
+    seen: list[tuple[int, int]] = []
+    r = native.montecarlo(str(toml), 4, 1, workers=2, progress=lambda d, n: seen.append((d, n)))
+    assert sorted(seen) == [(k, 4) for k in range(1, 5)]
+    assert r["pcrlb_rmse_mm"] is not None and r["pcrlb_rmse_mm"] <= r["methods"]["centralized"]["tip_rmse_mm"] * 1.2
+    assert main(["montecarlo", str(toml), "--runs", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "PCRLB" in captured.out and "fused_independent" in captured.out
+    assert "2/2 runs" in captured.err  # the progress bar
+
+
+def test_bad_input_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "async-linear", 2.0)
+    rec = tmp_path / "rec.jsonl"
+    native.simulate(str(toml), 1, str(rec))
+    with pytest.raises(tt.ConfigError, match="kalman.*known: em_raw"):
+        native.replay(str(rec), "kalman")
+    with pytest.raises(tt.InvalidInputError, match="em_raw needs device EM2ToEmTracker"):
+        native.replay(str(rec), "em_raw")
+    with pytest.raises(tt.ConfigError, match="unknown built-in scenario"):
+        native.montecarlo("no-such-room", 1, 1)
+    with pytest.raises(FileNotFoundError):
+        native.replay(str(tmp_path / "missing.jsonl"), "fused")
+    with pytest.raises(tt.InvalidInputError, match="tiptrack-fused"):
+        native.evaluate(str(rec), str(rec))  # a recording is not a fused track
+    assert main(["replay", str(rec), "--method", "optical_rigid", "--out", str(tmp_path / "f.jsonl")]) == 2
+    assert "StylusToOpticalTracker" in capsys.readouterr().err
+
+
+def test_report_writes_index_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "occlusion", 6.0)
+    out = tmp_path / "report"
+    assert main(["montecarlo", str(toml), "--runs", "2", "--report", str(out)]) == 0
+    index = (out / "index.html").read_text()
+    for png in ("error_vs_time.png", "error_histogram.png", "anees.png", "path3d.png"):
+        assert png in index
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "optical_rigid" in index
