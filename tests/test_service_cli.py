@@ -1,0 +1,32 @@
+"""`tiptrack serve` as a user runs it: Ctrl-C (SIGINT) ends a recording run cleanly (summary
+printed, end record written), and `--replay` reproduces the run's outputs bit for bit."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    rec, live, again = tmp_path / "run.ttrec", tmp_path / "live.npz", tmp_path / "replay.npz"
+    cmd = [sys.executable, "-m", "tiptrack.cli", "serve", "--scenario", "nominal", "--listen", "127.0.0.1:0",
+           "--record", str(rec), "--out", str(live)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    assert "fused outputs" in out and "recorded" in out, out
+
+    r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--out", str(again),
+                        "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert '"clean_end": true' in r.stdout
+    a, b = np.load(live), np.load(again)
+    assert len(a["t_ns"]) > 30
+    for key in ("t_ns", "tip_to_reference", "position_cov"):
+        assert a[key].tobytes() == b[key].tobytes(), key
