@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,7 @@ def test_cpp_client_receives_tip_to_reference(peer: Path) -> None:
                            timeout=10)
         if "cannot connect" not in r.stderr:
             break
+        time.sleep(0.05)
     t.join(10)
     assert r is not None and r.returncode == 0, r.stderr
     lines = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("RECV TipToReference ")]
