@@ -48,7 +48,7 @@ def plot_error_vs_time(r: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("tip error (mm)")
     ax.set_title(f"{r['scenario']}: tip error, run seed {first['seed']}")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(ncol=3, fontsize=8, loc="upper left")
+    ax.legend(ncol=6, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14))
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -34,7 +34,9 @@ def run(args: argparse.Namespace) -> int:
     print("  EM clock 80 ms ahead, tracked ultrasound; clocks mapped with their true parameters (online estimation: to come)")
     r = run_montecarlo("or-hard", args.runs, args.seed, args.workers, details=True)
     print(format_table(r))
+    print("  No method is consistent here: none corrects the EM distortion or models the deflection yet (the coming")
+    print("  `patent` and `tiptrack` methods); fusion already bridges the occlusion that optical_rigid cannot.")
     index = write_report(r, args.report)
-    print(f"  report: {index.resolve()}")
+    print(f"  report: {index} (open it in a browser)")
     print(f"  time {time.perf_counter() - t0:.1f} s")
     return 0
