@@ -4,6 +4,7 @@
 
 mod bench;
 mod calib;
+mod clock;
 mod convert;
 mod errors;
 mod eval;
@@ -30,6 +31,7 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     service::register(m)?;
     fusion::register(m)?;
     calib::register(m)?;
+    clock::register(m)?;
     sim::register(m)?;
     eval::register(m)?;
     m.add_class::<kf::KalmanFilter>()?;
