@@ -457,8 +457,8 @@ def montecarlo(
 # --- clock estimation ---------------------------------------------------------------------------
 @final
 class ClockEstimator:
-    def __init__(
-        self,
+    def __new__(
+        cls,
         sensors: Sequence[str],
         R: _ArrayLike,
         reference_R: _ArrayLike,
@@ -467,7 +467,7 @@ class ClockEstimator:
         prior_offset_sd_ns: int = 100_000_000,
         jitter_ns: int = 500_000,
         max_wait_ns: int = 500_000_000,
-    ) -> None: ...
+    ) -> ClockEstimator: ...
     def push_reference(self, t_ns: int, z: _ArrayLike) -> None: ...
     def update(self, sensor: str | int, t_sensor_ns: int, z: _ArrayLike, R: _ArrayLike | None = None) -> None: ...
     def flush(self) -> None: ...
