@@ -28,6 +28,18 @@ pub enum SensorKind {
     Force,
 }
 
+/// When fused outputs go out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutputMode {
+    /// On a fixed grid of the reference clock at `rate_hz` (what Slicer wants).
+    #[default]
+    Tick,
+    /// Once per received sample, at its arrival time (lowest latency; also what the latency
+    /// benchmark measures). Status messages still go out at `status_rate_hz`.
+    OnArrival,
+}
+
 /// What a full per-client queue does (see docs/serve.md, "Slow clients").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -65,6 +77,11 @@ pub struct SensorConfig {
     /// Sensor clock minus reference clock, ms (known offset; 0 when PLUS runs on this machine).
     #[serde(default)]
     pub clock_offset_ms: f64,
+    /// Largest expected delay from a sample's time to its arrival here, ms. The fused pipeline's
+    /// reorder window is the largest of these; a sample older than that on arrival is refused
+    /// (counted as `too_late`).
+    #[serde(default = "default_latency_max")]
+    pub latency_max_ms: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,6 +96,9 @@ pub struct ServiceConfig {
     /// Fused output rate on the reference clock.
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
+    /// `tick` (default) or `on-arrival`.
+    #[serde(default)]
+    pub output_mode: OutputMode,
     /// Rate of the per-sensor status STRINGs.
     #[serde(default = "default_status_rate")]
     pub status_rate_hz: f64,
@@ -115,10 +135,15 @@ pub struct ServiceConfig {
     pub record_flush_ms: u64,
     #[serde(default = "default_output_device")]
     pub output_device: String,
-    /// Process noise of the interim pipeline's constant-velocity model (white-acceleration PSD,
+    /// Process noise of the local trackers' (and the fusion center's) constant-velocity model (white-acceleration PSD,
     /// mm²/s³).
     #[serde(default = "default_q")]
     pub process_noise: f64,
+    /// How far a sample's time (mapped to the reference clock) may be after its arrival before the
+    /// fused pipeline refuses it as coming from the future (`from_the_future`): clock mapping
+    /// error allowed, ms.
+    #[serde(default = "default_future_tolerance")]
+    pub future_tolerance_ms: f64,
     /// Log connections and rejections to stderr.
     #[serde(default = "yes")]
     pub log: bool,
@@ -133,6 +158,13 @@ fn default_noise() -> f64 {
 }
 fn default_stale() -> f64 {
     200.0
+}
+fn default_latency_max() -> f64 {
+    // PLUS on the same machine: tens of ms for optical and EM; tracked ultrasound needs ~150.
+    100.0
+}
+fn default_future_tolerance() -> f64 {
+    20.0
 }
 fn default_connect() -> Vec<String> {
     vec![DEFAULT_CONNECT.into()]
@@ -199,6 +231,7 @@ impl SensorConfig {
             noise_mm: default_noise(),
             stale_timeout_ms: default_stale(),
             clock_offset_ms: 0.0,
+            latency_max_ms: default_latency_max(),
         }
     }
 
@@ -208,6 +241,10 @@ impl SensorConfig {
 
     pub fn clock_offset_ns(&self) -> i64 {
         (self.clock_offset_ms * 1e6).round() as i64
+    }
+
+    pub fn latency_max_ns(&self) -> i64 {
+        (self.latency_max_ms * 1e6).round() as i64
     }
 }
 
@@ -230,6 +267,15 @@ impl ServiceConfig {
         serde_json::to_string(self).expect("configuration serialises")
     }
 
+    /// The fused pipeline's reorder window: the largest `latency_max_ms` of any sensor.
+    pub fn reorder_window_ns(&self) -> i64 {
+        self.sensors.iter().map(SensorConfig::latency_max_ns).max().unwrap_or(0)
+    }
+
+    pub fn future_tolerance_ns(&self) -> i64 {
+        (self.future_tolerance_ms * 1e6).round() as i64
+    }
+
     pub fn period_ns(&self) -> i64 {
         (1e9 / self.rate_hz).round().max(1.0) as i64
     }
@@ -250,6 +296,9 @@ impl ServiceConfig {
         positive("rate_hz", self.rate_hz)?;
         positive("status_rate_hz", self.status_rate_hz)?;
         positive("process_noise", self.process_noise)?;
+        if !(self.future_tolerance_ms.is_finite() && self.future_tolerance_ms >= 0.0) {
+            return Err(ServiceError::config("future_tolerance_ms", format!("must be ≥ 0, got {}", self.future_tolerance_ms)));
+        }
         if self.rate_hz > 10_000.0 {
             return Err(ServiceError::config("rate_hz", format!("{} Hz is above the 10 kHz maximum", self.rate_hz)));
         }
@@ -293,6 +342,12 @@ impl ServiceConfig {
             }
             positive(&field("noise_mm"), s.noise_mm)?;
             positive(&field("stale_timeout_ms"), s.stale_timeout_ms)?;
+            if !(s.latency_max_ms.is_finite() && s.latency_max_ms >= 0.0 && s.latency_max_ms <= 10_000.0) {
+                return Err(ServiceError::config(
+                    field("latency_max_ms"),
+                    format!("must be between 0 and 10000 ms, got {}", s.latency_max_ms),
+                ));
+            }
             if !s.clock_offset_ms.is_finite() || s.tip_offset_mm.iter().any(|v| !v.is_finite()) {
                 return Err(ServiceError::config(field("tip_offset_mm"), "tip offset and clock offset must be finite"));
             }

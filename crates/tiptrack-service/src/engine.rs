@@ -121,9 +121,10 @@ impl Engine {
         c.close_reason = Some(reason.into());
     }
 
-    /// One complete message from upstream connection `conn` (raw header + body).
-    pub fn on_frame(&mut self, conn: u32, arrival_ns: i64, raw: &[u8]) {
-        let Some(frame) = frame_of(raw) else { return };
+    /// One complete message from upstream connection `conn` (raw header + body). Returns how
+    /// many valid poses it gave the pipeline (TDATA can carry several).
+    pub fn on_frame(&mut self, conn: u32, arrival_ns: i64, raw: &[u8]) -> usize {
+        let Some(frame) = frame_of(raw) else { return 0 };
         let sensor = self.by_device.get(frame.header.device_name.as_bytes()).copied();
         let c = self.connections.entry(conn).or_default();
         c.frames += 1;
@@ -141,7 +142,7 @@ impl Engine {
                 } else {
                     c.malformed += 1;
                 }
-                return;
+                return 0;
             }
         };
         // PlusServer's full name for a device truncated to 20 bytes in the header.
@@ -150,6 +151,7 @@ impl Engine {
         let stamp = (!msg.timestamp.is_unset()).then(|| msg.timestamp.to_nanos());
         let mut unknown = 0;
         let mut ignored = 0;
+        let mut poses = 0;
         match &msg.content {
             Content::Transform(t) => match sensor {
                 Some(i) => {
@@ -158,7 +160,7 @@ impl Engine {
                         .get_str("TransformStatus")
                         .or_else(|| msg.metadata.get_str("TransformValid"))
                         .map(str::to_string);
-                    self.on_pose(i, stamp, arrival_ns, t, status);
+                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, t, status));
                 }
                 None => unknown += 1,
             },
@@ -170,7 +172,7 @@ impl Engine {
                     };
                     let key = format!("{}Status", el.name);
                     let status = msg.metadata.get_str(&key).map(str::to_string);
-                    self.on_pose(i, stamp, arrival_ns, &Transform::new(el.matrix), status);
+                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, &Transform::new(el.matrix), status));
                 }
             }
             _ => ignored += 1,
@@ -178,9 +180,11 @@ impl Engine {
         let c = self.connections.entry(conn).or_default();
         c.unknown_device += unknown;
         c.ignored += ignored;
+        poses
     }
 
-    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, t: &Transform, status: Option<String>) {
+    /// Whether it was a valid pose (given to the pipeline as a measurement).
+    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, t: &Transform, status: Option<String>) -> bool {
         let cfg = &self.config.sensors[i];
         // Unstamped messages are taken as stamped on arrival, expressed on the sensor clock.
         let t_sensor = stamp.unwrap_or(arrival_ns + cfg.clock_offset_ns());
@@ -198,16 +202,17 @@ impl Engine {
             s.invalid_status += 1;
             let sample = Sample::Invalid { status: status.unwrap_or_default() };
             self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
-            return;
+            return false;
         }
         if !matrix_is_finite(t) {
             s.malformed += 1;
-            return;
+            return false;
         }
         s.valid += 1;
         s.last_valid_arrival_ns = Some(arrival_ns);
         let matrix: Mat4 = t.matrix;
         self.pipeline.on_sample(i, t_sensor, arrival_ns, &Sample::Pose { matrix });
+        true
     }
 
     /// The output at scheduled reference time `t_ns`.

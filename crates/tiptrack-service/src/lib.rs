@@ -3,19 +3,23 @@
 //! - [`client`]: connects to OpenIGTLink servers (PlusServer), sends the v2 hello, reconnects.
 //! - [`engine`]: the deterministic core: device → sensor mapping, status metadata, counts,
 //!   the [`Pipeline`] seam.
-//! - [`pipeline`]: the seam and the interim pipeline (latest local track; to be replaced by the
-//!   fusion center).
+//! - [`pipeline`]: the seam and the interim pipeline (latest local track, kept for comparison).
+//! - [`fused_pipeline`]: the default pipeline: local trackers + the fusion center (exact
+//!   cross-covariances).
 //! - [`server`]: serves the fused tip to any number of clients with per-client bounded queues.
 //! - [`record`] / [`replay`]: crash-safe recording and bit-exact replay.
 //! - [`standin`]: serves a simulated recording like PlusServer would.
 //! - [`service`]: the live loop tying them together ([`spawn`]).
+//! - [`bench`]: latency and throughput over loopback (`tiptrack bench --case igtl_latency`).
 
+pub mod bench;
 pub mod client;
 pub mod clock;
 pub mod config;
 pub mod engine;
 pub mod error;
 pub mod framing;
+pub mod fused_pipeline;
 pub mod log;
 pub mod output;
 pub mod pipeline;
@@ -25,11 +29,12 @@ pub mod server;
 pub mod service;
 pub mod standin;
 
-pub use config::{OverflowPolicy, SensorConfig, SensorKind, ServiceConfig};
+pub use config::{OutputMode, OverflowPolicy, SensorConfig, SensorKind, ServiceConfig};
 pub use engine::{Engine, SensorReport};
 pub use error::ServiceError;
-pub use pipeline::{FusedTip, InterimPipeline, Mat4, Pipeline, Sample, SensorStatus};
-pub use replay::{replay_file, ReplayResult};
+pub use fused_pipeline::{FusedPipeline, FUSED_NAME};
+pub use pipeline::{by_name, CenterRejections, FusedTip, InterimPipeline, Mat4, Pipeline, Sample, SensorStatus, INTERIM_NAME};
+pub use replay::{replay_file, replay_with, ReplayResult};
 pub use service::{spawn, ServeOptions, ServeSummary, ServiceHandle};
 pub use standin::{
     config_for_recording, simulate_scenario, spawn_standin, StandInHandle, StandInOptions, StandInSummary,

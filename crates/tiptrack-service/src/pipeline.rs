@@ -7,7 +7,8 @@
 //!
 //! [`InterimPipeline`] is deliberately simple and is **not the fusion of the patent**: one local
 //! tracker per sensor, and the output is the most recently updated non-stale local track,
-//! predicted to the output time. The fusion center (tiptrack_core::fusion) will replace it.
+//! predicted to the output time. The default pipeline is the fusion center's
+//! ([`crate::fused_pipeline::FusedPipeline`]); the interim one stays selectable for comparison.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
@@ -16,6 +17,8 @@ use tiptrack_core::models::ConstantVelocity;
 use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
 use crate::config::{SensorConfig, ServiceConfig};
+use crate::error::ServiceError;
+use crate::fused_pipeline::{FusedPipeline, FUSED_NAME};
 
 /// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
 pub type Mat4 = [[f64; 4]; 4];
@@ -54,6 +57,99 @@ pub struct SensorStatus {
     pub duplicates: u64,
     /// Reference time of the last update.
     pub last_update_ns: Option<i64>,
+    /// Tracks the fusion center refused, by reason (fused pipeline only); included in `rejected`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub center_rejected: Option<CenterRejections>,
+}
+
+/// The fusion center's refusals of one sensor's tracks (tiptrack_core::fusion::Rejection).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct CenterRejections {
+    /// Older than the reorder window on arrival (`latency_max_ms` too small, or a stall).
+    pub too_late: u64,
+    /// Stamped after its arrival by more than `future_tolerance_ms` (wrong `clock_offset_ms`).
+    pub from_the_future: u64,
+    pub out_of_order: u64,
+    pub duplicate: u64,
+    pub bad_input: u64,
+    pub not_initialised: u64,
+}
+
+/// The pipeline called `name`: `fused` (default of the service) or `interim`; the long names
+/// written into recordings are accepted too, so a recording replays through its own pipeline.
+pub fn by_name(name: &str, config: &ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceError> {
+    let bad = |e: TrackerError| ServiceError::config("sensors", e.to_string());
+    match name {
+        "fused" | FUSED_NAME => Ok(Box::new(FusedPipeline::new(config)?)),
+        "interim" | INTERIM_NAME => Ok(Box::new(InterimPipeline::new(config).map_err(bad)?)),
+        other => Err(ServiceError::config(
+            "pipeline",
+            format!("{other:?} is not a pipeline (known: fused = {FUSED_NAME}, interim = {INTERIM_NAME})"),
+        )),
+    }
+}
+
+/// Where one sensor's tool is: tip offset in the tool frame and TrackerToReference.
+#[derive(Debug, Clone)]
+pub(crate) struct Geometry {
+    tip_offset: Vector3<f64>,
+    to_reference_r: Matrix3<f64>,
+    to_reference_t: Vector3<f64>,
+}
+
+impl Geometry {
+    pub(crate) fn of(s: &SensorConfig) -> Self {
+        let m = &s.to_reference;
+        Geometry {
+            tip_offset: Vector3::from(s.tip_offset_mm),
+            to_reference_r: Matrix3::from_fn(|i, j| m[i][j]),
+            to_reference_t: Vector3::new(m[0][3], m[1][3], m[2][3]),
+        }
+    }
+
+    /// Tip position and tool orientation in Reference from a ToolToTracker pose:
+    /// p = R_ref (R_tool o + t_tool) + t_ref, R = R_ref R_tool.
+    pub(crate) fn tip(&self, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
+        let r_tool = Matrix3::from_fn(|i, j| matrix[i][j]);
+        let t_tool = Vector3::new(matrix[0][3], matrix[1][3], matrix[2][3]);
+        let tip = self.to_reference_r * (r_tool * self.tip_offset + t_tool) + self.to_reference_t;
+        (tip, self.to_reference_r * r_tool)
+    }
+}
+
+/// The local tracker settings of one sensor (shared by both pipelines).
+pub(crate) fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
+    LocalTrackerConfig {
+        sensor: s.name.clone(),
+        clock: Clock::with_offset(s.clock_offset_ns()),
+        r: Matrix::<3, 3>::identity() * (s.noise_mm * s.noise_mm),
+        // Velocity unknown at start: σ = 300 mm/s covers a hand-held instrument.
+        init_derivative_var: [9e4, 1e6],
+    }
+}
+
+/// TipToReference from an orientation and a state whose first three entries are the position.
+pub(crate) fn tip_matrix(rotation: &Matrix3<f64>, x: &Vector<6>) -> Mat4 {
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate().take(3) {
+        for (j, v) in row.iter_mut().enumerate().take(3) {
+            *v = rotation[(i, j)];
+        }
+        row[3] = x[i];
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+/// The position block of a 6-state covariance.
+pub(crate) fn position_block(p: &Matrix<6, 6>) -> [[f64; 3]; 3] {
+    let mut cov = [[0.0; 3]; 3];
+    for (i, row) in cov.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = p[(i, j)];
+        }
+    }
+    cov
 }
 
 pub trait Pipeline: Send {
@@ -69,9 +165,7 @@ pub trait Pipeline: Send {
 
 struct InterimSensor {
     tracker: LocalTracker<6>,
-    tip_offset: Vector3<f64>,
-    to_reference_r: Matrix3<f64>,
-    to_reference_t: Vector3<f64>,
+    geometry: Geometry,
     stale_ns: i64,
     /// Tool orientation in Reference from the last valid pose (the interim output borrows it).
     rotation: Matrix3<f64>,
@@ -95,19 +189,9 @@ impl InterimPipeline {
     }
 
     fn sensor(s: &SensorConfig, q: f64) -> Result<InterimSensor, TrackerError> {
-        let cfg = LocalTrackerConfig {
-            sensor: s.name.clone(),
-            clock: Clock::with_offset(s.clock_offset_ns()),
-            r: Matrix::<3, 3>::identity() * (s.noise_mm * s.noise_mm),
-            // Velocity unknown at start: σ = 300 mm/s covers a hand-held instrument.
-            init_derivative_var: [9e4, 1e6],
-        };
-        let m = &s.to_reference;
         Ok(InterimSensor {
-            tracker: LocalTracker::new(cfg, Box::new(ConstantVelocity::new(q)))?,
-            tip_offset: Vector3::from(s.tip_offset_mm),
-            to_reference_r: Matrix3::from_fn(|i, j| m[i][j]),
-            to_reference_t: Vector3::new(m[0][3], m[1][3], m[2][3]),
+            tracker: LocalTracker::new(tracker_config(s), Box::new(ConstantVelocity::new(q)))?,
+            geometry: Geometry::of(s),
             stale_ns: s.stale_timeout_ns(),
             rotation: Matrix3::identity(),
             last_valid_arrival_ns: None,
@@ -129,13 +213,11 @@ impl Pipeline for InterimPipeline {
             // Line of sight lost: nothing to measure; staleness will take the sensor out.
             return;
         };
-        let r_tool = Matrix3::from_fn(|i, j| matrix[i][j]);
-        let t_tool = Vector3::new(matrix[0][3], matrix[1][3], matrix[2][3]);
-        let tip = s.to_reference_r * (r_tool * s.tip_offset + t_tool) + s.to_reference_t;
+        let (tip, rotation) = s.geometry.tip(matrix);
         match s.tracker.update(t_sensor_ns, &Vector::<3>::from(tip), None) {
             Ok(_) => {
                 s.updates += 1;
-                s.rotation = s.to_reference_r * r_tool;
+                s.rotation = rotation;
                 s.last_valid_arrival_ns = Some(t_arrival_ns);
             }
             Err(TrackerError::DuplicateTimestamp { .. }) => s.duplicates += 1,
@@ -158,21 +240,12 @@ impl Pipeline for InterimPipeline {
             .map(|(i, s, _)| (i, s))?;
         // A track stamped after t (sensor clock ahead) is used as it is, never predicted backwards.
         let (x, p) = s.tracker.predict_to(t_ns).or_else(|| s.tracker.filter().map(|f| (f.x, f.p)))?;
-        let mut m = [[0.0; 4]; 4];
-        for (i, row) in m.iter_mut().enumerate().take(3) {
-            for (j, v) in row.iter_mut().enumerate().take(3) {
-                *v = s.rotation[(i, j)];
-            }
-            row[3] = x[i];
-        }
-        m[3][3] = 1.0;
-        let mut cov = [[0.0; 3]; 3];
-        for (i, row) in cov.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = p[(i, j)];
-            }
-        }
-        Some(FusedTip { t_ns, tip_to_reference: m, position_cov: cov, sources: vec![index] })
+        Some(FusedTip {
+            t_ns,
+            tip_to_reference: tip_matrix(&s.rotation, &x),
+            position_cov: position_block(&p),
+            sources: vec![index],
+        })
     }
 
     fn status(&self) -> Vec<SensorStatus> {
@@ -184,6 +257,7 @@ impl Pipeline for InterimPipeline {
                 rejected: s.rejected,
                 duplicates: s.duplicates,
                 last_update_ns: s.tracker.last_time(),
+                center_rejected: None,
             })
             .collect()
     }

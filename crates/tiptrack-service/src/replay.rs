@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::ServiceConfig;
 use crate::engine::{Engine, SensorReport};
 use crate::error::ServiceError;
-use crate::pipeline::{FusedTip, InterimPipeline, Pipeline};
+use crate::pipeline::{by_name, FusedTip, Pipeline};
 use crate::record::{read_recording, Record, TornTail};
 
 #[derive(Debug, Clone)]
@@ -17,6 +17,8 @@ pub struct ReplayResult {
     pub config: ServiceConfig,
     /// Pipeline name written by the live run.
     pub recorded_pipeline: String,
+    /// The pipeline this replay ran.
+    pub pipeline: String,
     pub started_ns: i64,
     pub outputs: Vec<FusedTip>,
     pub ticks: u64,
@@ -30,6 +32,7 @@ pub struct ReplayResult {
 #[derive(Serialize)]
 struct ReplaySummary<'a> {
     recorded_pipeline: &'a str,
+    pipeline: &'a str,
     started_ns: i64,
     ticks: u64,
     frames: u64,
@@ -46,6 +49,7 @@ impl ReplayResult {
     pub fn summary_json(&self) -> String {
         serde_json::to_string(&ReplaySummary {
             recorded_pipeline: &self.recorded_pipeline,
+            pipeline: &self.pipeline,
             started_ns: self.started_ns,
             ticks: self.ticks,
             frames: self.frames,
@@ -68,19 +72,17 @@ struct SessionIn {
     config: ServiceConfig,
 }
 
-/// Replay with the interim pipeline built from the recorded configuration.
+/// Replay through the pipeline the live run used (named in the session record), built from the
+/// recorded configuration.
 pub fn replay_file(path: &Path) -> Result<ReplayResult, ServiceError> {
-    replay_with(path, |c| {
-        InterimPipeline::new(c)
-            .map(|p| Box::new(p) as Box<dyn Pipeline>)
-            .map_err(|e| ServiceError::config("sensors", e.to_string()))
-    })
+    replay_with(path, by_name)
 }
 
-/// Replay with a pipeline made from the recorded configuration by `make`.
+/// Replay with a pipeline made by `make` from the recorded pipeline name and configuration (e.g.
+/// `|_, c| by_name("interim", c)` to compare pipelines on the same recorded input).
 pub fn replay_with(
     path: &Path,
-    make: impl FnOnce(&ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceError>,
+    make: impl FnOnce(&str, &ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceError>,
 ) -> Result<ReplayResult, ServiceError> {
     let file = read_recording(path)?;
     let format_err =
@@ -92,7 +94,7 @@ pub fn replay_with(
     if session.format != "tiptrack-service-recording" {
         return Err(format_err(format!("session format {:?}", session.format)));
     }
-    let mut engine = Engine::new(session.config.clone(), make(&session.config)?);
+    let mut engine = Engine::new(session.config.clone(), make(&session.pipeline, &session.config)?);
     let (mut outputs, mut ticks, mut frames, mut clean_end, mut last_t) = (Vec::new(), 0, 0, false, session.started_ns);
     for r in &file.records[1..] {
         match r {
@@ -118,6 +120,7 @@ pub fn replay_with(
     }
     Ok(ReplayResult {
         sensors: engine.sensor_reports(last_t),
+        pipeline: engine.pipeline_name().to_string(),
         config: session.config,
         recorded_pipeline: session.pipeline,
         started_ns: session.started_ns,

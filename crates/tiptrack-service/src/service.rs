@@ -6,12 +6,13 @@
 //! sequence is what the recording stores. Output ticks are on a fixed grid of the reference
 //! clock (multiples of the period), and the tick time written is the scheduled one, not the
 //! moment the timer fired. Before each tick the engine drains every event already queued, so a
-//! tick sees all messages that had arrived by then.
+//! tick sees all messages that had arrived by then. In `on-arrival` output mode there is one
+//! output per valid sample instead, at its arrival time, recorded as a tick right after its frame.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
-use std::sync::atomic::AtomicU32;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -22,12 +23,13 @@ use tokio::sync::{mpsc, watch};
 
 use crate::client::{upstream_loop, UpEvent};
 use crate::clock::RefClock;
-use crate::config::ServiceConfig;
+use crate::config::{OutputMode, ServiceConfig};
 use crate::engine::{ConnectionCounters, Engine, SensorReport};
 use crate::error::ServiceError;
 use crate::log::Log;
-use crate::output::{fused_messages, service_status, status_messages};
-use crate::pipeline::{FusedTip, InterimPipeline, Pipeline};
+use crate::fused_pipeline::FusedPipeline;
+use crate::output::{fused_messages, service_status, status_messages, Outgoing};
+use crate::pipeline::{FusedTip, Pipeline};
 use crate::record::{Record, RecordWriter};
 use crate::server::{accept_loop, Clients, ClientsSummary};
 
@@ -37,7 +39,7 @@ pub struct ServeOptions {
     pub keep_outputs: bool,
     /// Stop by itself after this long.
     pub duration: Option<Duration>,
-    /// Replace the interim pipeline.
+    /// Replace the default pipeline (the fused one); see [`crate::pipeline::by_name`].
     pub pipeline: Option<Box<dyn Pipeline>>,
 }
 
@@ -56,6 +58,7 @@ pub struct ServeSummary {
     pub listen: String,
     pub started_ns: i64,
     pub stopped_ns: i64,
+    /// Output requests (tick records): timer ticks, or valid samples in `on-arrival` mode.
     pub ticks: u64,
     /// Ticks skipped because the loop fell more than one period behind.
     pub ticks_skipped: u64,
@@ -78,6 +81,7 @@ impl ServeSummary {
 /// A running service.
 pub struct ServiceHandle {
     listen_addr: SocketAddr,
+    frames: Arc<AtomicU64>,
     stop: watch::Sender<bool>,
     thread: Option<JoinHandle<Result<ServeSummary, ServiceError>>>,
 }
@@ -90,6 +94,11 @@ impl ServiceHandle {
 
     pub fn stop(&self) {
         let _ = self.stop.send(true);
+    }
+
+    /// Frames the engine has processed so far (for throughput measurements).
+    pub fn frames_processed(&self) -> u64 {
+        self.frames.load(Ordering::Relaxed)
     }
 
     pub fn is_finished(&self) -> bool {
@@ -131,19 +140,28 @@ pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHand
         listener.local_addr().map_err(|source| ServiceError::Bind { addr: config.listen.clone(), source })?;
     let pipeline: Box<dyn Pipeline> = match options.pipeline {
         Some(p) => p,
-        None => Box::new(InterimPipeline::new(&config).map_err(|e| ServiceError::config("sensors", e.to_string()))?),
+        None => Box::new(FusedPipeline::new(&config)?),
     };
     let writer = match &config.record {
         Some(p) => Some(RecordWriter::create(Path::new(p), Duration::from_millis(config.record_flush_ms.max(1)))?),
         None => None,
     };
     let (stop_tx, stop_rx) = watch::channel(false);
-    let run = Run { config, listen_addr, pipeline, writer, keep: options.keep_outputs, duration: options.duration };
+    let frames = Arc::new(AtomicU64::new(0));
+    let run = Run {
+        config,
+        listen_addr,
+        pipeline,
+        writer,
+        keep: options.keep_outputs,
+        duration: options.duration,
+        frames: frames.clone(),
+    };
     let thread = std::thread::Builder::new()
         .name("tiptrack-serve".into())
         .spawn(move || rt.block_on(run.run(listener, stop_rx)))
         .map_err(ServiceError::Runtime)?;
-    Ok(ServiceHandle { listen_addr, stop: stop_tx, thread: Some(thread) })
+    Ok(ServiceHandle { listen_addr, frames, stop: stop_tx, thread: Some(thread) })
 }
 
 struct Run {
@@ -153,6 +171,7 @@ struct Run {
     writer: Option<RecordWriter>,
     keep: bool,
     duration: Option<Duration>,
+    frames: Arc<AtomicU64>,
 }
 
 /// Engine + recorder: every input goes through `feed`, so live and replay see the same calls
@@ -162,7 +181,13 @@ struct Core {
     writer: Option<RecordWriter>,
     record_error: Option<String>,
     frames: u64,
+    frames_shared: Arc<AtomicU64>,
     log: Log,
+    /// Output requests so far, outputs sent, outputs kept.
+    ticks: u64,
+    sent: u64,
+    keep: bool,
+    outputs: Vec<FusedTip>,
 }
 
 impl Core {
@@ -177,7 +202,9 @@ impl Core {
         }
     }
 
-    fn feed(&mut self, ev: UpEvent) {
+    /// Returns the arrival time of a frame that gave the pipeline a valid pose.
+    fn feed(&mut self, ev: UpEvent) -> Option<i64> {
+        let mut measured = None;
         match ev {
             UpEvent::Connected { conn, t_ns, peer } => {
                 self.engine.on_connect(conn, t_ns, &peer);
@@ -185,7 +212,10 @@ impl Core {
             }
             UpEvent::Frame { conn, arrival_ns, raw } => {
                 self.frames += 1;
-                self.engine.on_frame(conn, arrival_ns, &raw);
+                self.frames_shared.store(self.frames, Ordering::Relaxed);
+                if self.engine.on_frame(conn, arrival_ns, &raw) > 0 {
+                    measured = Some(arrival_ns);
+                }
                 self.record(Record::Frame { conn, arrival_ns, raw });
             }
             UpEvent::Closed { conn, t_ns, reason } => {
@@ -193,6 +223,21 @@ impl Core {
                 self.record(Record::Disconnect { conn, t_ns, reason });
             }
         }
+        measured
+    }
+
+    /// The output at `t_ns` (recorded as a tick, so replay asks for it too), appended to `out`.
+    fn output(&mut self, t_ns: i64, device: &str, names: &[String], out: &mut Vec<Outgoing>) -> Result<(), ServiceError> {
+        self.record(Record::Tick { t_ns });
+        self.ticks += 1;
+        if let Some(tip) = self.engine.on_tick(t_ns) {
+            out.extend(fused_messages(device, &tip, names)?);
+            self.sent += 1;
+            if self.keep {
+                self.outputs.push(tip);
+            }
+        }
+        Ok(())
     }
 
     fn flush_due(&mut self) {
@@ -231,13 +276,23 @@ struct ServiceStatusJson<'a> {
 
 impl Run {
     async fn run(self, listener: TcpListener, mut stop: watch::Receiver<bool>) -> Result<ServeSummary, ServiceError> {
-        let Run { config, listen_addr, pipeline, writer, keep, duration } = self;
+        let Run { config, listen_addr, pipeline, writer, keep, duration, frames } = self;
         let log = Log { enabled: config.log };
         let clock = RefClock::start();
         let started_ns = clock.now_ns();
         let config = Arc::new(config);
-        let mut core =
-            Core { engine: Engine::new((*config).clone(), pipeline), writer, record_error: None, frames: 0, log };
+        let mut core = Core {
+            engine: Engine::new((*config).clone(), pipeline),
+            writer,
+            record_error: None,
+            frames: 0,
+            frames_shared: frames,
+            log,
+            ticks: 0,
+            sent: 0,
+            keep,
+            outputs: Vec::new(),
+        };
         let session = session_json(&config, core.engine.pipeline_name(), started_ns);
         core.record(Record::Session { json: session });
         if let Some(w) = &mut core.writer {
@@ -271,8 +326,8 @@ impl Run {
         let names: Vec<String> = config.sensors.iter().map(|s| s.name.clone()).collect();
         let mut next_tick = started_ns.div_euclid(period) * period + period;
         let deadline = duration.map(|d| Instant::now() + d);
-        let (mut ticks, mut skipped, mut sent) = (0u64, 0u64, 0u64);
-        let mut outputs = Vec::new();
+        let on_arrival = config.output_mode == OutputMode::OnArrival;
+        let (mut timer_ticks, mut skipped) = (0u64, 0u64);
         let mut fatal = None;
         let mut rx_open = true;
         loop {
@@ -284,29 +339,34 @@ impl Run {
                 _ = stop.changed() => break,
                 _ = async { tokio::time::sleep_until(end_at.expect("guarded").into()).await }, if end_at.is_some() => break,
                 ev = rx.recv(), if rx_open => match ev {
-                    Some(ev) => core.feed(ev),
+                    Some(ev) => {
+                        if let (Some(t), true) = (core.feed(ev), on_arrival) {
+                            let mut out = Vec::new();
+                            if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {
+                                fatal = Some(e);
+                                break;
+                            }
+                            clients.broadcast(&out);
+                        }
+                    }
                     // Every upstream task has ended (none configured): keep ticking.
                     None => rx_open = false,
                 },
                 _ = tokio::time::sleep_until(tick_at.into()) => {
-                    while let Ok(ev) = rx.try_recv() {
-                        core.feed(ev);
-                    }
                     let t = next_tick;
-                    core.record(Record::Tick { t_ns: t });
-                    ticks += 1;
+                    timer_ticks += 1;
                     let mut out = Vec::new();
-                    if let Some(tip) = core.engine.on_tick(t) {
-                        match fused_messages(&config.output_device, &tip, &names) {
-                            Ok(m) => out.extend(m),
-                            Err(e) => { fatal = Some(e); break; }
+                    // On arrival, the outputs went out with their frames; the timer only paces status.
+                    if !on_arrival {
+                        while let Ok(ev) = rx.try_recv() {
+                            core.feed(ev);
                         }
-                        sent += 1;
-                        if keep {
-                            outputs.push(tip);
+                        if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {
+                            fatal = Some(e);
+                            break;
                         }
                     }
-                    if ticks % status_every == 1 || status_every == 1 {
+                    if timer_ticks % status_every == 1 || status_every == 1 {
                         let reports = core.engine.sensor_reports(t);
                         if let Ok(m) = status_messages(&reports) {
                             out.extend(m);
@@ -374,11 +434,11 @@ impl Run {
             listen: listen_addr.to_string(),
             started_ns,
             stopped_ns,
-            ticks,
+            ticks: core.ticks,
             ticks_skipped: skipped,
-            outputs_sent: sent,
+            outputs_sent: core.sent,
             frames: core.frames,
-            outputs,
+            outputs: std::mem::take(&mut core.outputs),
             sensors: core.engine.sensor_reports(stopped_ns),
             connections: core.engine.connections().clone(),
             clients: clients.summary(),

@@ -338,9 +338,12 @@ impl StandInSummary {
     }
 }
 
-/// Sensors for serving a simulated recording with the interim pipeline: the optical marker body
-/// and the tip coil EM2, with the tip offsets and tracker registrations the simulator knows.
+/// Sensors for serving a simulated recording: the optical marker body and the tip coil EM2, with
+/// the tip offsets, tracker registrations and clock offsets the simulator knows, and as
+/// `latency_max_ms` the scenario's largest latency plus 20 ms of scheduling slack on the machine
+/// running the service (arrival is stamped when the socket read returns).
 pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
+    const SLACK_MS: f64 = 20.0;
     let frames = &rec.header.frames;
     let pose = |name: &str| frames.get(name).map(Pose::from_mat4);
     let tip_to_stylus = pose("TipToStylus").unwrap_or_else(Pose::identity);
@@ -353,6 +356,8 @@ pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
         s.to_reference = pose("OpticalTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
         s.noise_mm = sc.optical.noise_mm.max(0.05);
         s.stale_timeout_ms = (3000.0 / sc.optical.rate_hz).max(100.0);
+        s.clock_offset_ms = sc.optical.clock.offset_ms;
+        s.latency_max_ms = sc.optical.latency.max_ms + SLACK_MS;
         sensors.push(s);
     }
     if has("EM2ToEmTracker") {
@@ -362,6 +367,8 @@ pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
         s.to_reference = pose("EmTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
         s.noise_mm = sc.em.noise_mm.max(0.05);
         s.stale_timeout_ms = (3000.0 / sc.em.rate_hz).max(100.0);
+        s.clock_offset_ms = sc.em.clock.offset_ms;
+        s.latency_max_ms = sc.em.latency.max_ms + SLACK_MS;
         sensors.push(s);
     }
     let mut c = ServiceConfig::with_sensors(sensors);
