@@ -1,1 +1,212 @@
-//! placeholder
+//! Latency and throughput of the service over loopback, for `tiptrack bench`.
+//!
+//! A fake PlusServer (a plain TCP listener in this process) sends TRANSFORMs for four tools
+//! (optical 60 Hz, EM 40 Hz ×2, ultrasound 25 Hz), stamped with the reference clock when sent;
+//! the service (fused pipeline) connects to it; a Slicer-like client reads the service's output.
+//!
+//! - `igtl_latency`: the streams at their real rates, service in `on-arrival` output mode (one
+//!   fused TRANSFORM per sample, at its arrival time: with tick output the scheduled wait, up to a
+//!   period, would dominate). Latency = the client-side time from just before the sample's
+//!   `write` on the sender socket to the return of the `read` that completed the corresponding
+//!   TipToReference, both on this process's monotonic clock. It is an upper bound on the time
+//!   inside the service: it includes two loopback hops and the wake-ups of the sender and client
+//!   threads. The k-th output answers the k-th sample (checked: counts equal, none dropped).
+//! - `igtl_throughput`: the four streams interleaved, sent as fast as the service takes them
+//!   (at most `IN_FLIGHT` messages ahead of what it has processed, so arrival stays within the
+//!   reorder window); tick output at 60 Hz. Rate = messages / (last processed − first sent).
+//!   Counted on both ends: sent by the fake server, valid at the service, refused by the pipeline.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::time::{Duration, Instant};
+
+use tiptrack_igtl::{Content, FrameDecoder, Message, Timestamp, Transform};
+
+use crate::clock::RefClock;
+use crate::config::{OutputMode, SensorConfig, SensorKind, ServiceConfig};
+use crate::error::ServiceError;
+use crate::service::{spawn, ServeOptions, ServeSummary};
+
+/// (device, sensor name, kind, rate Hz).
+const STREAMS: [(&str, &str, SensorKind, f64); 4] = [
+    ("StylusToTracker", "optical", SensorKind::Optical, 60.0),
+    ("EM1ToEmTracker", "em1", SensorKind::Em, 40.0),
+    ("EM2ToEmTracker", "em2", SensorKind::Em, 40.0),
+    ("TipToImage", "us", SensorKind::Us, 25.0),
+];
+const IN_FLIGHT: u64 = 512;
+
+#[derive(Debug, Clone)]
+pub struct LatencyReport {
+    /// Per sample after warm-up, µs.
+    pub latencies_us: Vec<f64>,
+    pub sent: u64,
+    pub outputs_received: u64,
+    pub client_dropped: u64,
+}
+
+#[derive(Debug, Clone)]
+pub struct ThroughputReport {
+    /// Messages per second of each repeat.
+    pub rates: Vec<f64>,
+    pub sent: u64,
+    /// Valid samples the service counted.
+    pub received_valid: u64,
+    /// Refused by the trackers or the fusion center.
+    pub rejected: u64,
+}
+
+fn config(upstream: &str, mode: OutputMode) -> ServiceConfig {
+    let sensors = STREAMS.iter().map(|(d, n, k, _)| SensorConfig::new(n, d, *k)).collect();
+    let mut c = ServiceConfig::with_sensors(sensors);
+    c.connect = vec![upstream.into()];
+    c.listen = "127.0.0.1:0".into();
+    c.output_mode = mode;
+    c.log = false;
+    c
+}
+
+/// A pose on a slow circle, so the trackers see motion.
+fn encode(device: &str, t_ns: i64) -> Vec<u8> {
+    let s = t_ns as f64 * 1e-9;
+    let mut m = Transform::IDENTITY.matrix;
+    m[0][3] = 50.0 * s.sin();
+    m[1][3] = 30.0 * s.cos();
+    m[2][3] = 100.0;
+    let mut msg = Message::new(device, Content::Transform(Transform::new(m))).expect("short device name");
+    msg.timestamp = Timestamp::from_nanos(t_ns).expect("after 1970");
+    msg.encode().expect("transform encodes")
+}
+
+/// The service's upstream connection, accepted on `listener`, its hello read.
+fn accept_service(listener: &TcpListener) -> Result<TcpStream, ServiceError> {
+    let io = |source| ServiceError::Bind { addr: "bench upstream".into(), source };
+    let (mut s, _) = listener.accept().map_err(io)?;
+    s.set_nodelay(true).map_err(io)?;
+    let mut hello = [0u8; 256];
+    s.set_read_timeout(Some(Duration::from_millis(200))).map_err(io)?;
+    let _ = s.read(&mut hello);
+    Ok(s)
+}
+
+fn stopped(h: crate::service::ServiceHandle) -> Result<ServeSummary, ServiceError> {
+    h.stop();
+    h.join()
+}
+
+/// `seconds` of the four streams at their real rates; the first `warmup` samples are not counted.
+pub fn igtl_latency(seconds: f64, warmup: usize) -> Result<LatencyReport, ServiceError> {
+    let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
+    let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
+    let up = listener.local_addr().map_err(io)?.to_string();
+    let service = spawn(config(&up, OutputMode::OnArrival), ServeOptions::default())?;
+    let mut client = TcpStream::connect(service.listen_addr()).map_err(io)?;
+    client.set_nodelay(true).map_err(io)?;
+    client.set_read_timeout(Some(Duration::from_millis(100))).map_err(io)?;
+    let mut sender = accept_service(&listener)?;
+    std::thread::sleep(Duration::from_millis(100)); // the client is registered by now
+
+    // The schedule: every stream at its rate from a phase of its own, merged in time order.
+    let n_of = |hz: f64| (seconds * hz) as usize;
+    let mut due: Vec<(Duration, usize)> = STREAMS
+        .iter()
+        .enumerate()
+        .flat_map(|(k, s)| {
+            (0..n_of(s.3)).map(move |i| (Duration::from_secs_f64((i as f64 + 0.1 * k as f64 + 0.05) / s.3), k))
+        })
+        .collect();
+    due.sort();
+    let total = due.len();
+
+    let reader = std::thread::spawn(move || {
+        let mut dec = FrameDecoder::default();
+        let mut buf = [0u8; 16384];
+        let mut got = Vec::with_capacity(total);
+        let end = Instant::now() + Duration::from_secs_f64(seconds + 2.0);
+        while got.len() < total && Instant::now() < end {
+            match client.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => {
+                    let at = Instant::now();
+                    dec.push(&buf[..n]);
+                    while let Ok(Some(f)) = dec.next_frame() {
+                        if f.header.device_name.as_bytes() == b"TipToReference" {
+                            got.push(at);
+                        }
+                    }
+                }
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+                Err(_) => break,
+            }
+        }
+        got
+    });
+
+    let clock = RefClock::start();
+    let start = Instant::now();
+    let mut sent_at = Vec::with_capacity(total);
+    for (at, k) in &due {
+        let when = start + *at;
+        let now = Instant::now();
+        if when > now {
+            std::thread::sleep(when - now);
+        }
+        let bytes = encode(STREAMS[*k].0, clock.now_ns());
+        sent_at.push(Instant::now());
+        sender.write_all(&bytes).map_err(io)?;
+    }
+    let got = reader.join().map_err(|p| ServiceError::Thread(crate::service::panic_text(&p)))?;
+    let summary = stopped(service)?;
+    let latencies_us = sent_at
+        .iter()
+        .zip(&got)
+        .skip(warmup)
+        .map(|(s, r)| r.saturating_duration_since(*s).as_secs_f64() * 1e6)
+        .collect();
+    let dropped = summary.clients.connected.iter().chain(&summary.clients.finished).map(|c| c.dropped).sum();
+    Ok(LatencyReport { latencies_us, sent: total as u64, outputs_received: got.len() as u64, client_dropped: dropped })
+}
+
+/// `repeats` bursts of `messages` each, the four streams interleaved.
+pub fn igtl_throughput(messages: u64, repeats: usize) -> Result<ThroughputReport, ServiceError> {
+    let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
+    let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
+    let up = listener.local_addr().map_err(io)?.to_string();
+    let service = spawn(config(&up, OutputMode::Tick), ServeOptions::default())?;
+    let mut sender = accept_service(&listener)?;
+    let clock = RefClock::start();
+    let mut last = [i64::MIN; 4];
+    let mut rates = Vec::new();
+    let mut sent = 0u64;
+    let mut batch = Vec::new();
+    for _ in 0..repeats {
+        let base = service.frames_processed();
+        let start = Instant::now();
+        let mut i = 0u64;
+        while i < messages {
+            // Keep at most IN_FLIGHT messages ahead of the engine.
+            while sent - service.frames_processed() >= IN_FLIGHT {
+                std::thread::yield_now();
+            }
+            batch.clear();
+            for _ in 0..64.min(messages - i) {
+                let k = (i % 4) as usize;
+                // Strictly increasing per tool, as a tracker's clock is.
+                let t = clock.now_ns().max(last[k] + 1);
+                last[k] = t;
+                batch.extend_from_slice(&encode(STREAMS[k].0, t));
+                i += 1;
+                sent += 1;
+            }
+            sender.write_all(&batch).map_err(io)?;
+        }
+        while service.frames_processed() < base + messages {
+            std::hint::spin_loop();
+        }
+        rates.push(messages as f64 / start.elapsed().as_secs_f64());
+    }
+    let summary = stopped(service)?;
+    let received_valid = summary.sensors.iter().map(|s| s.counters.valid).sum();
+    let rejected = summary.sensors.iter().filter_map(|s| s.estimator.as_ref()).map(|e| e.rejected + e.duplicates).sum();
+    Ok(ThroughputReport { rates, sent, received_valid, rejected })
+}
