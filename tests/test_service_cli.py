@@ -1,5 +1,6 @@
 """`tiptrack serve` as a user runs it: Ctrl-C (SIGINT) ends a recording run cleanly (summary
-printed, end record written), and `--replay` reproduces the run's outputs bit for bit."""
+printed, end record written), the fused pipeline is the default, and `--replay` reproduces the
+run's outputs bit for bit (`--pipeline interim` replays the same input through the other one)."""
 
 from __future__ import annotations
 
@@ -21,12 +22,19 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
     out, err = p.communicate(timeout=20)
     assert p.returncode == 0, err
     assert "fused outputs" in out and "recorded" in out, out
+    assert "pipeline fused-optimal" in out, "the fusion center is the default pipeline"
 
     r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--out", str(again),
                         "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert '"clean_end": true' in r.stdout
+    assert '"recorded_pipeline": "fused-optimal"' in r.stdout and '"pipeline": "fused-optimal"' in r.stdout
     a, b = np.load(live), np.load(again)
     assert len(a["t_ns"]) > 30
     for key in ("t_ns", "tip_to_reference", "position_cov"):
         assert a[key].tobytes() == b[key].tobytes(), key
+
+    r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--pipeline", "interim",
+                        "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert '"pipeline": "interim-latest-local-track"' in r.stdout

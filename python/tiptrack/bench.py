@@ -438,7 +438,7 @@ def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tupl
 
 def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, budget_s: float = 1.0, repeats: int = 5) -> list[Row]:
     zs = measurements(600)
-    names = sorted({c for c, _ in _CASES} | set(_NATIVE), key=_order)
+    names = sorted({c for c, _ in _CASES} | set(_NATIVE) | set(_ROWS), key=_order)
     rows: list[Row] = []
     for name in names:
         if cases and name not in cases:
@@ -458,6 +458,8 @@ def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, bu
             rows.append(Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), "p99 over 64-cycle blocks"))
             if name in _PER_EVENT:
                 rows[-1].note += f"; {1e6 / rows[-1].median_us:,.0f} events/s"
+        if name in _ROWS and (not impls or "tiptrack-native" in impls):
+            rows.append(_ROWS[name]())
     return rows
 
 
@@ -477,3 +479,28 @@ def format_table(rows: list[Row]) -> str:
         ratio = r.median_us / base[r.case] if r.case in base and base[r.case] > 0 else float("nan")
         lines.append(f"{r.case:<14} {r.impl:<16} {r.median_us:>10.3f} {r.p99_us:>10.3f}  {ratio:>10.1f}x  {r.note}")
     return "\n".join(lines)
+
+
+# --- service over loopback (issue 5): igtl_latency and igtl_throughput ------------------------
+# Whole rows measured by the engine (crates/tiptrack-service/src/bench.rs; what each number means
+# is in the row's note). igtl_latency: four streams at their real rates (optical 60 Hz, EM 40 Hz
+# x2, US 25 Hz) through the fused pipeline in on-arrival output mode, timed by a client in the same
+# process from just before the write of a sample to the read that returns its TipToReference (two
+# loopback hops included; goal p99 <= 500 us). igtl_throughput: the four streams sent as fast as
+# the service takes them; median_us = us per message (median of 5 bursts), p99_us = the slowest
+# burst; the note gives messages/s and the counts on both ends (goal >= 50 000 msgs/s, none lost).
+_ROWS: dict[str, Callable[[], Row]] = {}
+
+
+def _service_row(name: str) -> Callable[[], Row]:
+    def run() -> Row:
+        from tiptrack._tiptrack import service_bench
+
+        med, p99, note = service_bench(name)
+        return Row(name, "tiptrack-native", med, p99, note)
+
+    return run
+
+
+for _name in ("igtl_latency", "igtl_throughput"):
+    _ROWS[_name] = _service_row(_name)

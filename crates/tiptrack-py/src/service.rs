@@ -11,8 +11,8 @@ use pyo3::exceptions::PyOSError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use tiptrack_service::{
-    config_for_recording, replay_file, simulate_scenario, spawn, spawn_standin, FusedTip, ServeOptions, ServiceConfig,
-    ServiceError, StandInOptions,
+    by_name, config_for_recording, replay_file, replay_with, simulate_scenario, spawn, spawn_standin, FusedTip,
+    ServeOptions, ServiceConfig, ServiceError, StandInOptions,
 };
 
 use crate::errors::{ConfigError, TiptrackError};
@@ -63,8 +63,8 @@ fn outputs_dict<'py>(py: Python<'py>, outputs: &[FusedTip]) -> PyResult<Bound<'p
     Ok(d)
 }
 
-/// The service configuration (JSON) for serving built-in scenario `scenario` with the interim
-/// pipeline: its sensors, tip offsets and registrations.
+/// The service configuration (JSON) for serving built-in scenario `scenario`: its sensors, tip
+/// offsets, registrations, clock offsets and latencies.
 #[pyfunction]
 #[pyo3(signature = (scenario, seed=1))]
 fn service_scenario_config(scenario: &str, seed: u64) -> PyResult<String> {
@@ -74,9 +74,11 @@ fn service_scenario_config(scenario: &str, seed: u64) -> PyResult<String> {
 
 /// Run the service until `duration_s` (None = until Ctrl-C). With `scenario`, a simulated
 /// PlusServer serving that scenario in real time is started first and `connect` is set to it.
-/// Returns (summary JSON, interrupted by Ctrl-C, outputs dict or None).
+/// `pipeline`: "fused" (default) or "interim". Returns (summary JSON, interrupted by Ctrl-C,
+/// outputs dict or None).
 #[pyfunction]
-#[pyo3(signature = (config_json, duration_s=None, keep_outputs=false, scenario=None, seed=1, truth=false))]
+#[pyo3(signature = (config_json, duration_s=None, keep_outputs=false, scenario=None, seed=1, truth=false, pipeline="fused"))]
+#[allow(clippy::too_many_arguments)]
 fn service_serve<'py>(
     py: Python<'py>,
     config_json: &str,
@@ -85,8 +87,10 @@ fn service_serve<'py>(
     scenario: Option<&str>,
     seed: u64,
     truth: bool,
+    pipeline: &str,
 ) -> PyResult<(String, bool, Option<Bound<'py, PyDict>>)> {
     let mut config = ServiceConfig::from_json(config_json).map_err(service_err)?;
+    let pipeline = by_name(pipeline, &config).map_err(service_err)?;
     let duration = duration_s
         .map(|s| Duration::try_from_secs_f64(s).map_err(|e| ConfigError::new_err(format!("duration_s: {e}"))))
         .transpose()?;
@@ -106,8 +110,9 @@ fn service_serve<'py>(
         }
         None => None,
     };
-    let handle =
-        py.detach(|| spawn(config, ServeOptions { keep_outputs, duration, pipeline: None })).map_err(service_err)?;
+    let handle = py
+        .detach(|| spawn(config, ServeOptions { keep_outputs, duration, pipeline: Some(pipeline) }))
+        .map_err(service_err)?;
     let interrupted = wait(py, || handle.is_finished(), || handle.stop());
     let summary = py.detach(|| {
         let s = handle.join();
@@ -148,11 +153,65 @@ fn service_simulate_serve(
     Ok((addr, s.to_json(), interrupted))
 }
 
-/// Replay a recording through the interim pipeline. Returns (summary JSON, outputs dict).
+/// Replay a recording through the pipeline it was recorded with, or through `pipeline` ("fused",
+/// "interim") to compare on the same input. Returns (summary JSON, outputs dict).
 #[pyfunction]
-fn service_replay<'py>(py: Python<'py>, path: &str) -> PyResult<(String, Bound<'py, PyDict>)> {
-    let r = py.detach(|| replay_file(Path::new(path))).map_err(service_err)?;
+#[pyo3(signature = (path, pipeline=None))]
+fn service_replay<'py>(py: Python<'py>, path: &str, pipeline: Option<&str>) -> PyResult<(String, Bound<'py, PyDict>)> {
+    let r = py
+        .detach(|| match pipeline {
+            None => replay_file(Path::new(path)),
+            Some(p) => replay_with(Path::new(path), |_, c| by_name(p, c)),
+        })
+        .map_err(service_err)?;
     Ok((r.summary_json(), outputs_dict(py, &r.outputs)?))
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// One bench row of the service over loopback (see tiptrack_service::bench):
+/// `igtl_latency` (real rates, `seconds` long) or `igtl_throughput` (5 bursts of `messages`).
+/// Returns (median_us, p99_us, note).
+#[pyfunction]
+#[pyo3(signature = (case, seconds=8.0, messages=200_000))]
+fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyResult<(f64, f64, String)> {
+    match case {
+        "igtl_latency" => {
+            let r = py.detach(|| tiptrack_service::bench::igtl_latency(seconds, 20)).map_err(service_err)?;
+            let mut l = r.latencies_us.clone();
+            l.sort_by(f64::total_cmp);
+            let note = format!(
+                "client-side send→receive on loopback, on-arrival output, fused pipeline, 4 streams 60/40/40/25 Hz; {} samples, {} outputs, {} dropped; max {:.0} µs",
+                r.sent,
+                r.outputs_received,
+                r.client_dropped + r.sent.saturating_sub(r.outputs_received),
+                l.last().copied().unwrap_or(f64::NAN)
+            );
+            Ok((percentile(&l, 0.5), percentile(&l, 0.99), note))
+        }
+        "igtl_throughput" => {
+            let r = py.detach(|| tiptrack_service::bench::igtl_throughput(messages, 5)).map_err(service_err)?;
+            let mut per_msg: Vec<f64> = r.rates.iter().map(|v| 1e6 / v).collect();
+            per_msg.sort_by(f64::total_cmp);
+            let med = percentile(&per_msg, 0.5);
+            let note = format!(
+                "µs per message (median / worst of 5 bursts of {messages}); {:.0} msgs/s; sent {}, valid at the service {}, refused {}",
+                1e6 / med,
+                r.sent,
+                r.received_valid,
+                r.rejected
+            );
+            Ok((med, per_msg.last().copied().unwrap_or(f64::NAN), note))
+        }
+        other => Err(crate::errors::InvalidInputError::new_err(format!(
+            "unknown service bench case {other:?} (igtl_latency, igtl_throughput)"
+        ))),
+    }
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -160,5 +219,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(service_serve, m)?)?;
     m.add_function(wrap_pyfunction!(service_simulate_serve, m)?)?;
     m.add_function(wrap_pyfunction!(service_replay, m)?)?;
+    m.add_function(wrap_pyfunction!(service_bench, m)?)?;
     Ok(())
 }

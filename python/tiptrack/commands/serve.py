@@ -38,16 +38,23 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
     return json.loads(_tiptrack.service_scenario_config(scenario, seed))
 
 
+PIPELINES = ("fused", "interim")
+
+
 def serve(config: dict[str, Any], duration_s: float | None = None, keep_outputs: bool = False,
-          scenario: str | None = None, seed: int = 1, truth: bool = False) -> dict[str, Any]:
+          scenario: str | None = None, seed: int = 1, truth: bool = False,
+          pipeline: str = "fused") -> dict[str, Any]:
     """Run the service (blocking) until ``duration_s`` or Ctrl-C; return its summary.
+
+    ``pipeline``: ``"fused"`` (local trackers + fusion center, the default) or ``"interim"`` (the
+    latest local track, for comparison).
 
     With ``scenario``, a simulated PlusServer serving that scenario in real time is started and
     ``connect`` points at it. With ``keep_outputs``, ``summary["outputs"]`` holds ``t_ns`` (n,),
     ``tip_to_reference`` (n, 4, 4) and ``position_cov`` (n, 3, 3).
     """
     text, interrupted, outputs = _tiptrack.service_serve(json.dumps(config), duration_s, keep_outputs,
-                                                         scenario, seed, truth)
+                                                         scenario, seed, truth, pipeline)
     summary: dict[str, Any] = json.loads(text)
     summary["interrupted"] = interrupted
     if outputs is not None:
@@ -64,10 +71,12 @@ def simulate_serve(scenario: str, listen: str = "127.0.0.1:18944", seed: int = 1
     return summary
 
 
-def replay(path: str | Path) -> dict[str, Any]:
-    """Replay a ``--record`` file through the same pipeline; the outputs are bit-identical to the
-    live run's. Returns the summary with ``outputs`` as in :func:`serve`."""
-    text, outputs = _tiptrack.service_replay(str(path))
+def replay(path: str | Path, pipeline: str | None = None) -> dict[str, Any]:
+    """Replay a ``--record`` file through the pipeline it was recorded with; the outputs are
+    bit-identical to the live run's. With ``pipeline`` (``"fused"``, ``"interim"``), through that
+    one instead, to compare pipelines on the same input. Returns the summary with ``outputs`` as in
+    :func:`serve`."""
+    text, outputs = _tiptrack.service_replay(str(path), pipeline)
     summary: dict[str, Any] = json.loads(text)
     summary["outputs"] = outputs
     return summary
@@ -86,6 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--listen", metavar="HOST:PORT", help="where Slicer connects (default 127.0.0.1:18945)")
     p.add_argument("--allow", action="append", metavar="IP", help="accept clients only from this IP (repeatable)")
     p.add_argument("--rate", type=float, metavar="HZ", help="output rate (default 60)")
+    p.add_argument("--pipeline", choices=PIPELINES, help="estimator: fused (default: local trackers + fusion "
+                   "center) or interim (latest local track); with --replay, default the recorded one")
     p.add_argument("--record", metavar="FILE", help="record every received message (crash-safe) for replay")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--seed", type=int, default=1, help="seed of the simulated scenario (default 1)")
@@ -97,7 +108,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def _print_summary(s: dict[str, Any]) -> None:
     n_out = len(s["outputs"]["t_ns"]) if "outputs" in s else s.get("outputs_sent", 0)
-    print(f"ticks {s.get('ticks', 0)}, fused outputs {n_out}, frames received {s.get('frames', 0)}")
+    print(f"pipeline {s.get('pipeline', '?')}: ticks {s.get('ticks', 0)}, fused outputs {n_out}, "
+          f"frames received {s.get('frames', 0)}")
     for r in s.get("sensors", []):
         print(f"  {r['sensor']:<14} {r['device']:<22} received {r['received']:>6}  valid {r['valid']:>6}  "
               f"invalid-status {r['invalid_status']}  bad-crc {r['bad_crc']}  malformed {r['malformed']}  "
@@ -122,7 +134,7 @@ def _save(path: str, outputs: dict[str, np.ndarray]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.replay:
-        s = replay(args.replay)
+        s = replay(args.replay, args.pipeline)
         if args.out:
             _save(args.out, s["outputs"])
         if args.json:
@@ -143,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         cfg["record"] = args.record
     print(f"tiptrack serve: Slicer connects to {cfg.get('listen', '127.0.0.1:18945')}; Ctrl-C stops", file=sys.stderr)
     s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=args.scenario, seed=args.seed,
-              truth=args.truth)
+              truth=args.truth, pipeline=args.pipeline or "fused")
     if args.out:
         _save(args.out, s["outputs"])
     if args.json:
