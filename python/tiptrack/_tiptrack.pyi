@@ -475,3 +475,26 @@ class ClockEstimator:
     def to_reference(self, sensor: str | int, t_sensor_ns: int) -> int: ...
     @property
     def sensors(self) -> list[str]: ...
+
+# --- service (issue 5) --------------------------------------------------------------------------
+def service_scenario_config(scenario: str, seed: int = 1) -> str: ...
+def service_serve(
+    config_json: str,
+    duration_s: float | None = None,
+    keep_outputs: bool = False,
+    scenario: str | None = None,
+    seed: int = 1,
+    truth: bool = False,
+    pipeline: str = "fused",
+) -> tuple[str, bool, dict[str, npt.NDArray[np.generic]] | None]: ...
+def service_simulate_serve(
+    scenario: str,
+    listen: str = "127.0.0.1:18944",
+    seed: int = 1,
+    realtime: bool = True,
+    truth: bool = False,
+    duration_s: float | None = None,
+    log: bool = True,
+) -> tuple[str, str, bool]: ...
+def service_replay(path: str, pipeline: str | None = None) -> tuple[str, dict[str, npt.NDArray[np.generic]]]: ...
+def service_bench(case: str, seconds: float = 8.0, messages: int = 200_000) -> tuple[float, float, str]: ...
