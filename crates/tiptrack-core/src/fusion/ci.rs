@@ -68,56 +68,67 @@ fn cost<const N: usize>(info: &[(Matrix<N, N>, Vector<N>)], omega: &[f64], crite
     }
 }
 
+/// Improved fast CI weights (Franken & Hüpper, FUSION 2005), with I = Σ I_i:
+/// ω_i = (|I| − |I − I_i| + |I_i|) / (n|I| + Σ_j (|I_j| − |I − I_j|)). Close to the optimum, so
+/// the search below starts there. `None` if a weight comes out non-finite or negative.
+fn fast_ci_weights<const N: usize>(info: &[(Matrix<N, N>, Vector<N>)]) -> Option<Vec<f64>> {
+    let n = info.len() as f64;
+    let total: Matrix<N, N> = info.iter().map(|(i, _)| i).sum();
+    let det_total = det_pd(&total);
+    let parts: Vec<(f64, f64)> = info.iter().map(|(i, _)| (det_pd(i), det_pd(&(total - i)))).collect();
+    let denom = n * det_total + parts.iter().map(|(d, r)| d - r).sum::<f64>();
+    let w: Vec<f64> = parts.iter().map(|(d, r)| (det_total - r + d) / denom).collect();
+    let ok = w.iter().all(|v| v.is_finite() && *v >= 0.0) && (w.iter().sum::<f64>() - 1.0).abs() < 1e-6;
+    ok.then_some(w)
+}
+
+/// det A for a symmetric positive semi-definite A (0 where Cholesky fails: A singular).
+fn det_pd<const N: usize>(a: &Matrix<N, N>) -> f64 {
+    Cholesky::new(*a).map_or(0.0, |c| c.l().diagonal().iter().map(|d| d * d).product())
+}
+
 /// Covariance intersection with ω on the simplex minimising `criterion`, found by pairwise
-/// coordinate descent (move weight between two tracks, golden-section search on that line).
-/// The cost is convex, so this converges to the optimum.
+/// coordinate descent started from the fast-CI weights: move weight t between two tracks a, b
+/// and minimise the convex cost f(t) on [0, s] by safeguarded Newton steps, with A(t) = Σ ω_i I_i,
+/// D = I_a − I_b, P = A⁻¹:
+///   trace: f = tr P,        f' = −tr(P D P),  f'' = 2 tr(P D P D P);
+///   det:   f = −ln det A,   f' = −tr(P D),    f'' = tr(P D P D).
 pub fn covariance_intersection<const N: usize>(tracks: &[Gaussian<N>], criterion: CiCriterion) -> Result<CiFused<N>, FusionError> {
     let info = information(tracks)?;
     let k = info.len();
     let mut omega = vec![1.0 / k as f64; k];
     let mut best = cost(&info, &omega, criterion);
-    const INV_PHI: f64 = 0.618_033_988_749_894_8;
-    for _sweep in 0..50 {
+    if let Some(w) = fast_ci_weights(&info) {
+        let f = cost(&info, &w, criterion);
+        if f < best {
+            best = f;
+            omega = w;
+        }
+    }
+    for _sweep in 0..30 {
         let before = best;
         for a in 0..k {
             for b in (a + 1)..k {
                 let s = omega[a] + omega[b];
-                let at = |t: f64, w: &mut Vec<f64>| {
-                    w[a] = t;
-                    w[b] = s - t;
-                    cost(&info, w, criterion)
-                };
-                let mut w = omega.clone();
-                let (mut lo, mut hi) = (0.0, s);
-                let mut c1 = hi - INV_PHI * (hi - lo);
-                let mut c2 = lo + INV_PHI * (hi - lo);
-                let (mut f1, mut f2) = (at(c1, &mut w), at(c2, &mut w));
-                for _ in 0..60 {
-                    if f1 < f2 {
-                        hi = c2;
-                        c2 = c1;
-                        f2 = f1;
-                        c1 = hi - INV_PHI * (hi - lo);
-                        f1 = at(c1, &mut w);
-                    } else {
-                        lo = c1;
-                        c1 = c2;
-                        f1 = f2;
-                        c2 = lo + INV_PHI * (hi - lo);
-                        f2 = at(c2, &mut w);
-                    }
-                    if hi - lo < 1e-10 * s.max(1e-300) {
-                        break;
+                if s <= 0.0 {
+                    continue;
+                }
+                // A(t) = rest + t I_a + (s − t) I_b = base + t D.
+                let mut base = info[b].0 * s;
+                for (i, (m, _)) in info.iter().enumerate() {
+                    if i != a && i != b {
+                        base += m * omega[i];
                     }
                 }
-                // The ends are candidates too (the optimum is often ω_i = 0 for a poor track).
-                for t in [0.5 * (lo + hi), 0.0, s] {
-                    let f = at(t, &mut w);
-                    if f < best {
-                        best = f;
-                        omega[a] = t;
-                        omega[b] = s - t;
-                    }
+                let d = info[a].0 - info[b].0;
+                let t = line_minimum(&base, &d, s, omega[a], criterion);
+                let mut w = omega.clone();
+                w[a] = t;
+                w[b] = s - t;
+                let f = cost(&info, &w, criterion);
+                if f < best {
+                    best = f;
+                    omega = w;
                 }
             }
         }
@@ -126,4 +137,46 @@ pub fn covariance_intersection<const N: usize>(tracks: &[Gaussian<N>], criterion
         }
     }
     Ok(CiFused { fused: combine(&info, &omega)?, omega })
+}
+
+/// argmin over t ∈ [0, s] of the convex f(base + t D), by Newton steps kept inside a bracket
+/// that the sign of f' shrinks (bisection when a step leaves it).
+fn line_minimum<const N: usize>(base: &Matrix<N, N>, d: &Matrix<N, N>, s: f64, t0: f64, criterion: CiCriterion) -> f64 {
+    let derivs = |t: f64| -> Option<(f64, f64)> {
+        let p = Cholesky::new(base + d * t)?.inverse();
+        let pd = p * d;
+        Some(match criterion {
+            CiCriterion::Trace => {
+                let pdp = pd * p;
+                (-pdp.trace(), 2.0 * (pdp * d * p).trace())
+            }
+            CiCriterion::Determinant => (-pd.trace(), (pd * pd).trace()),
+        })
+    };
+    let (mut lo, mut hi) = (0.0, s);
+    match (derivs(lo), derivs(hi)) {
+        (Some((g0, _)), _) if g0 >= 0.0 => return 0.0,
+        (_, Some((g1, _))) if g1 <= 0.0 => return s,
+        _ => {}
+    }
+    let mut t = t0.clamp(0.0, s);
+    for _ in 0..60 {
+        let Some((g, h)) = derivs(t) else {
+            // Outside the PD region: only possible at an end with a zero weight; step inwards.
+            t = 0.5 * (lo + hi);
+            continue;
+        };
+        if g > 0.0 {
+            hi = t;
+        } else {
+            lo = t;
+        }
+        let newton = if h > 0.0 { t - g / h } else { f64::NAN };
+        let next = if newton > lo && newton < hi { newton } else { 0.5 * (lo + hi) };
+        if (next - t).abs() <= 1e-12 * s || hi - lo <= 1e-12 * s {
+            return next;
+        }
+        t = next;
+    }
+    t
 }
