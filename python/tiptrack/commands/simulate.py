@@ -3,6 +3,7 @@
     $ tiptrack simulate or-hard --seed 3 --out or-hard-3.jsonl
     $ tiptrack simulate my-room.toml --seed 1 --out room.jsonl   # a scenario file (SCHEMA.md)
     $ tiptrack simulate --list                                   # the built-in scenarios
+    $ tiptrack simulate or-hard --igtl-serve 127.0.0.1:18944 --realtime --truth   # a PlusServer stand-in
 
 The recording holds every sensor message as it would arrive plus the ground truth; its format is
 crates/tiptrack-sim/SCHEMA.md (read it from Python with ``tiptrack.formats.recording.read``).
@@ -21,6 +22,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", type=Path, metavar="FILE.jsonl")
     p.add_argument("--list", action="store_true", help="list the built-in scenarios and exit")
+    p.add_argument("--igtl-serve", metavar="HOST:PORT",
+                   help="instead of writing a file, serve the sensors over OpenIGTLink as PlusServer would "
+                        "(device names, timestamps, TransformStatus metadata); `tiptrack serve --scenario "
+                        "SCENARIO --connect HOST:PORT` then fuses them")
+    p.add_argument("--realtime", action="store_true", help="with --igtl-serve: send each message at its arrival "
+                   "time (default: as fast as possible)")
+    p.add_argument("--truth", action="store_true", help="with --igtl-serve: also send TrueTipToReference")
+    p.add_argument("--duration", type=float, metavar="S", help="with --igtl-serve: stop after S seconds")
     p.set_defaults(run=run)
 
 
@@ -37,6 +46,18 @@ def run(args: argparse.Namespace) -> int:
 
     if args.list:
         print(list_scenarios())
+        return 0
+    if args.igtl_serve:
+        if args.scenario is None:
+            print("tiptrack simulate: give SCENARIO with --igtl-serve", file=sys.stderr)
+            return 2
+        from tiptrack.commands.serve import simulate_serve
+
+        print(f"tiptrack simulate: serving {args.scenario} (seed {args.seed}) on {args.igtl_serve}; Ctrl-C stops",
+              file=sys.stderr)
+        s = simulate_serve(args.scenario, args.igtl_serve, args.seed, args.realtime, args.truth, args.duration)
+        print(f"tiptrack simulate: served {s.get('listen')}, interrupted={s.get('interrupted')}: "
+              + ", ".join(f"{k}={v}" for k, v in s.items() if k not in ("listen", "interrupted")))
         return 0
     if args.scenario is None or args.out is None:
         print("tiptrack simulate: give SCENARIO and --out FILE (or --list)", file=sys.stderr)
