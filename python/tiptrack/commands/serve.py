@@ -87,8 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        description="Connect to PlusServer, fuse, serve TipToReference to Slicer. See docs/serve.md.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", metavar="FILE", help="TOML file: sensors, transforms, network (docs/serve.md)")
-    src.add_argument("--scenario", metavar="NAME", help="serve a simulated operating room (built-in scenario) "
-                     "through a PlusServer stand-in")
+    src.add_argument("--scenario", metavar="NAME", help="take the instrument and sensors from a built-in scenario; "
+                     "with --connect, fuse what that server streams (e.g. `tiptrack simulate NAME --igtl-serve`), "
+                     "otherwise start a PlusServer stand-in for it inside this process")
     src.add_argument("--replay", metavar="FILE", help="replay a --record file offline and print its summary")
     p.add_argument("--connect", action="append", metavar="HOST:PORT",
                    help="OpenIGTLink server to read from (repeatable; default from the config, else 127.0.0.1:18944)")
@@ -154,7 +155,9 @@ def run(args: argparse.Namespace) -> int:
     if args.record:
         cfg["record"] = args.record
     print(f"tiptrack serve: Slicer connects to {cfg.get('listen', '127.0.0.1:18945')}; Ctrl-C stops", file=sys.stderr)
-    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=args.scenario, seed=args.seed,
+    # --scenario with --connect: the scenario describes the room, the stream comes from that server.
+    standin = args.scenario if not args.connect else None
+    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=args.seed,
               truth=args.truth, pipeline=args.pipeline or "fused")
     if args.out:
         _save(args.out, s["outputs"])

@@ -1,0 +1,56 @@
+"""simulate → serve → a client, on one machine, as three commands (issue: PlusServer stand-in):
+`tiptrack simulate nominal --igtl-serve` plays PlusServer, `tiptrack serve --scenario nominal
+--connect` fuses its stream, and a pyigtl client (Slicer's place) receives TipToReference.
+Loopback only; every process ends by its --duration."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pyigtl = pytest.importorskip("pyigtl")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_simulate_serve_client_chain() -> None:
+    plus, slicer = free_port(), free_port()
+    cli = [sys.executable, "-m", "tiptrack.cli"]
+    sim = subprocess.Popen(cli + ["simulate", "nominal", "--igtl-serve", f"127.0.0.1:{plus}", "--realtime", "--truth",
+                                  "--duration", "8"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    srv = subprocess.Popen(cli + ["serve", "--scenario", "nominal", "--connect", f"127.0.0.1:{plus}",
+                                  "--listen", f"127.0.0.1:{slicer}", "--duration", "5", "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=slicer)
+        msgs = []
+        deadline = time.monotonic() + 3.0
+        while len(msgs) < 5 and time.monotonic() < deadline:
+            m = client.wait_for_message("TipToReference", timeout=0.5)
+            if m is not None:
+                msgs.append(m)
+        client.stop()
+        out, err = srv.communicate(timeout=30)
+    finally:
+        for p in (srv, sim):
+            if p.poll() is None:
+                p.kill()
+        sim.communicate(timeout=30)
+    assert srv.returncode == 0, err
+    assert len(msgs) >= 5, f"the client got {len(msgs)} TipToReference; serve said: {err[-500:]}"
+    assert np.all(np.isfinite(np.asarray(msgs[-1].matrix)))
+    summary = json.loads(out)
+    assert summary["pipeline"].startswith("fused")
+    assert summary["outputs_sent"] > 50, summary
