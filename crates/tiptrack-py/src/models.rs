@@ -6,6 +6,29 @@ use pyo3::prelude::*;
 use tiptrack_core::models::{self, MotionModel};
 use tiptrack_core::{Matrix, Nanos};
 
+/// The methods every motion-model class has (`dim`, `transition`, `process_noise`), with the
+/// class's own methods in `{ ... }`.
+macro_rules! motion_model_class {
+    ($name:ident, $dim:literal, { $($own:tt)* }) => {
+        #[pymethods]
+        impl $name {
+            $($own)*
+            #[getter]
+            fn dim(&self) -> usize {
+                $dim
+            }
+            /// F over `dt_ns`.
+            fn transition<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
+                to_py_mat(py, &self.inner.transition(dt_ns))
+            }
+            /// Q over `dt_ns`.
+            fn process_noise<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
+                to_py_mat(py, &self.inner.process_noise(dt_ns))
+            }
+        }
+    };
+}
+
 /// Constant velocity, continuous white-noise acceleration; state [p(3), v(3)].
 #[pyclass(module = "tiptrack._tiptrack", frozen)]
 #[derive(Clone)]
@@ -13,8 +36,7 @@ pub struct ConstantVelocity {
     pub inner: models::ConstantVelocity,
 }
 
-#[pymethods]
-impl ConstantVelocity {
+motion_model_class!(ConstantVelocity, 6, {
     #[new]
     fn new(q: f64) -> PyResult<Self> {
         positive("q", q)?;
@@ -24,20 +46,10 @@ impl ConstantVelocity {
     fn q(&self) -> f64 {
         self.inner.q
     }
-    #[getter]
-    fn dim(&self) -> usize {
-        6
-    }
-    fn transition<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.transition(dt_ns))
-    }
-    fn process_noise<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.process_noise(dt_ns))
-    }
     fn __repr__(&self) -> String {
         format!("ConstantVelocity(q={})", self.inner.q)
     }
-}
+});
 
 /// Constant acceleration, continuous white-noise jerk; state [p(3), v(3), a(3)].
 #[pyclass(module = "tiptrack._tiptrack", frozen)]
@@ -46,8 +58,7 @@ pub struct ConstantAcceleration {
     pub inner: models::ConstantAcceleration,
 }
 
-#[pymethods]
-impl ConstantAcceleration {
+motion_model_class!(ConstantAcceleration, 9, {
     #[new]
     fn new(q: f64) -> PyResult<Self> {
         positive("q", q)?;
@@ -57,20 +68,10 @@ impl ConstantAcceleration {
     fn q(&self) -> f64 {
         self.inner.q
     }
-    #[getter]
-    fn dim(&self) -> usize {
-        9
-    }
-    fn transition<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.transition(dt_ns))
-    }
-    fn process_noise<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.process_noise(dt_ns))
-    }
     fn __repr__(&self) -> String {
         format!("ConstantAcceleration(q={})", self.inner.q)
     }
-}
+});
 
 /// Singer model (acceleration as a Gauss–Markov process); state [p(3), v(3), a(3)].
 #[pyclass(module = "tiptrack._tiptrack", frozen)]
@@ -79,8 +80,7 @@ pub struct Singer {
     pub inner: models::Singer,
 }
 
-#[pymethods]
-impl Singer {
+motion_model_class!(Singer, 9, {
     #[new]
     fn new(alpha: f64, sigma_m: f64) -> PyResult<Self> {
         positive("alpha", alpha)?;
@@ -95,20 +95,10 @@ impl Singer {
     fn sigma_m(&self) -> f64 {
         self.inner.sigma_m
     }
-    #[getter]
-    fn dim(&self) -> usize {
-        9
-    }
-    fn transition<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.transition(dt_ns))
-    }
-    fn process_noise<'py>(&self, py: Python<'py>, dt_ns: Nanos) -> Bound<'py, PyArray2<f64>> {
-        to_py_mat(py, &self.inner.process_noise(dt_ns))
-    }
     fn __repr__(&self) -> String {
         format!("Singer(alpha={}, sigma_m={})", self.inner.alpha, self.inner.sigma_m)
     }
-}
+});
 
 fn positive(name: &str, v: f64) -> PyResult<()> {
     if v > 0.0 && v.is_finite() {

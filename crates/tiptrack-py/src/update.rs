@@ -12,14 +12,25 @@ pub struct UpdateInfo {
     log_likelihood: f64,
     m: usize,
     n: usize,
-    innovation: Vec<f64>,
-    innovation_cov: Vec<f64>,
-    gain: Vec<f64>,
-    h: Vec<f64>,
+    // Row-major, in fixed arrays sized for the largest state (9) and measurement (6): one update
+    // per cycle should not cost four heap allocations.
+    innovation: [f64; MAX_M],
+    innovation_cov: [f64; MAX_M * MAX_M],
+    gain: [f64; MAX_N * MAX_M],
+    h: [f64; MAX_M * MAX_N],
 }
 
-fn rowmajor<const R: usize, const C: usize>(m: &tiptrack_core::Matrix<R, C>) -> Vec<f64> {
-    (0..R).flat_map(|i| (0..C).map(move |j| m[(i, j)])).collect()
+const MAX_N: usize = 9;
+const MAX_M: usize = 6;
+
+fn rowmajor<const R: usize, const C: usize, const L: usize>(m: &tiptrack_core::Matrix<R, C>) -> [f64; L] {
+    let mut out = [0.0; L];
+    for i in 0..R {
+        for j in 0..C {
+            out[i * C + j] = m[(i, j)];
+        }
+    }
+    out
 }
 
 impl UpdateInfo {
@@ -29,7 +40,7 @@ impl UpdateInfo {
             log_likelihood: u.log_likelihood,
             m: M,
             n: N,
-            innovation: u.innovation.as_slice().to_vec(),
+            innovation: rowmajor(&u.innovation),
             innovation_cov: rowmajor(&u.innovation_cov),
             gain: rowmajor(&u.gain),
             h: rowmajor(&u.h),
@@ -46,22 +57,22 @@ impl UpdateInfo {
     /// Innovation ν = z − h(x̂⁻).
     #[getter]
     fn innovation<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, &self.innovation)
+        PyArray1::from_slice(py, &self.innovation[..self.m])
     }
     /// Innovation covariance S.
     #[getter(S)]
     fn s<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        arr2(py, self.m, self.m, &self.innovation_cov)
+        arr2(py, self.m, self.m, &self.innovation_cov[..self.m * self.m])
     }
     /// Gain K.
     #[getter(K)]
     fn k<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        arr2(py, self.n, self.m, &self.gain)
+        arr2(py, self.n, self.m, &self.gain[..self.n * self.m])
     }
     /// The (effective) measurement matrix H used.
     #[getter(H)]
     fn h<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        arr2(py, self.m, self.n, &self.h)
+        arr2(py, self.m, self.n, &self.h[..self.m * self.n])
     }
     fn __repr__(&self) -> String {
         format!("UpdateInfo(nis={:.4}, log_likelihood={:.4})", self.nis, self.log_likelihood)
