@@ -12,7 +12,7 @@ use super::reorder::{ReorderBuffer, ReorderStats};
 use super::weights::{BlockCov, BlueSolver, PatentTerms};
 use crate::filters::{check_covariance, check_finite, Gaussian};
 use crate::local_tracker::LocalTrack;
-use crate::models::MotionModel;
+use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos, Vector};
 
 /// Settings of a fusion center.
@@ -68,6 +68,8 @@ enum Kind<const N: usize> {
     Init { p: Matrix<N, N>, r: Matrix<3, 3> },
     /// A = I − KH and K R K', computed once on arrival.
     Update { a: Matrix<N, N>, krk: Matrix<N, N> },
+    /// A position update (H = [I 0]): A = I − KH is applied from K alone (joint.rs).
+    PositionUpdate { k: Matrix<N, 3>, krk: Matrix<N, N> },
 }
 
 /// The center's state after an event: joint covariance and each sensor's latest track (t, x).
@@ -92,6 +94,7 @@ fn step<const N: usize>(model: &dyn MotionModel<N>, s: &mut State<N>, t_ns: Nano
     match &e.kind {
         Kind::Init { p, r } => s.joint.init_sensor(e.sensor, r, p),
         Kind::Update { a, krk } => s.joint.update_sensor(e.sensor, a, krk),
+        Kind::PositionUpdate { k, krk } => s.joint.update_sensor_position(e.sensor, k, krk),
     }
     s.last[e.sensor] = Some((t_ns, e.x));
 }
@@ -192,8 +195,12 @@ impl<const N: usize> FusionCenter<N> {
             Some(u) => {
                 check_finite("track gain K", u.gain.as_slice()).map_err(bad)?;
                 check_finite("track measurement matrix H", u.h.as_slice()).map_err(bad)?;
-                let a = Matrix::<N, N>::identity() - u.gain * u.h;
-                Kind::Update { a, krk: u.gain * track.r * u.gain.transpose() }
+                let krk = u.gain * track.r * u.gain.transpose();
+                if u.h == Position::matrix::<N>() {
+                    Kind::PositionUpdate { k: u.gain, krk }
+                } else {
+                    Kind::Update { a: Matrix::<N, N>::identity() - u.gain * u.h, krk }
+                }
             }
         };
         self.last_accepted[sensor] = Some(t);

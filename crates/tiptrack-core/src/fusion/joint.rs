@@ -158,6 +158,30 @@ impl<const N: usize> JointCovariance<N> {
         }
     }
 
+    /// `update_sensor` for a position measurement (H = [I 0]), with only the gain K (N×3): then
+    /// A B = B − K B_top (B_top = B's first 3 rows) and B A' = B − B_left K' (B_left = its first
+    /// 3 columns), half the multiplications of a general A B.
+    pub fn update_sensor_position(&mut self, sensor: usize, k: &Matrix<N, 3>, krk: &Matrix<N, N>) {
+        let apply = |b: &Matrix<N, N>| b - k * b.fixed_rows::<3>(0);
+        for j in 0..=self.sensors {
+            if j != sensor && self.active[j] {
+                let b = if sensor <= j {
+                    let idx = self.index(sensor, j);
+                    apply(&self.blocks[idx])
+                } else {
+                    let idx = self.index(j, sensor);
+                    apply(&self.blocks[idx].transpose())
+                };
+                self.set_block(sensor, j, b);
+            }
+        }
+        let idx = self.index(sensor, sensor);
+        let ap = apply(&self.blocks[idx]);
+        let mut p = ap - ap.fixed_columns::<3>(0) * k.transpose() + krk;
+        p = 0.5 * (p + p.transpose());
+        self.blocks[idx] = p;
+    }
+
     /// Sensor-i update with A = I − K_iH_i and K_iR_iK_i'.
     pub fn update_sensor(&mut self, sensor: usize, a: &Matrix<N, N>, krk: &Matrix<N, N>) {
         for j in 0..=self.sensors {
