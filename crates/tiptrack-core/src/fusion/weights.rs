@@ -89,8 +89,7 @@ impl<const N: usize> BlueSolver<N> {
             for k in 0..j {
                 s -= l[j * m + k] * l[j * m + k].transpose();
             }
-            let Some(c) = Cholesky::new(s) else { return false };
-            let ljj = c.unpack();
+            let Some(ljj) = chol_lower(&s) else { return false };
             l[j * m + j] = ljj;
             for i in (j + 1)..m {
                 let mut r = l[i * m + j];
@@ -98,7 +97,7 @@ impl<const N: usize> BlueSolver<N> {
                     r -= l[i * m + k] * l[j * m + k].transpose();
                 }
                 // L_ij L_jj' = R  ⇔  L_ij' = L_jj⁻¹ R'.
-                l[i * m + j] = ljj.solve_lower_triangular_unchecked(&r.transpose()).transpose();
+                l[i * m + j] = solve_lower(&ljj, &r.transpose()).transpose();
             }
         }
         true
@@ -148,19 +147,20 @@ impl<const N: usize> BlueSolver<N> {
             for k in 0..i {
                 r -= l[i * m + k] * self.x[k];
             }
-            self.x[i] = l[i * m + i].solve_lower_triangular_unchecked(&r);
+            self.x[i] = solve_lower(&l[i * m + i], &r);
         }
         for i in (0..m).rev() {
             let mut r = self.x[i];
             for k in (i + 1)..m {
                 r -= l[k * m + i].transpose() * self.x[k];
             }
-            self.x[i] = l[i * m + i].tr_solve_lower_triangular_unchecked(&r);
+            self.x[i] = tr_solve_lower(&l[i * m + i], &r);
         }
 
         let info: Matrix<N, N> = self.x.iter().sum();
         let info = 0.5 * (info + info.transpose());
-        let p = Cholesky::new(info).ok_or(FusionError::NotPositiveDefinite { what: "fused information e'Σ⁻¹e" })?.inverse();
+        let c = chol_lower(&info).ok_or(FusionError::NotPositiveDefinite { what: "fused information e'Σ⁻¹e" })?;
+        let p = tr_solve_lower(&c, &solve_lower(&c, &Matrix::<N, N>::identity()));
         let p = 0.5 * (p + p.transpose());
 
         self.gains.clear();
@@ -182,6 +182,68 @@ impl<const N: usize> BlueSolver<N> {
     pub fn gains(&self) -> &[Matrix<N, N>] {
         &self.gains
     }
+}
+
+/// Lower Cholesky factor of a symmetric N×N block (its lower triangle is read), column by column
+/// as nalgebra's `Cholesky::new` but with no views or generic dispatch; `None` if a pivot is not
+/// positive.
+fn chol_lower<const N: usize>(s: &Matrix<N, N>) -> Option<Matrix<N, N>> {
+    // Column-major storage: `l[c][r]` is entry (r, c).
+    let mut l = s.data.0;
+    for j in 0..N {
+        for k in 0..j {
+            let f = l[k][j];
+            let (lk, lj) = (l[k], &mut l[j]);
+            for i in j..N {
+                lj[i] -= f * lk[i];
+            }
+        }
+        let d = l[j][j];
+        if !(d > 0.0) {
+            return None;
+        }
+        let d = d.sqrt();
+        l[j][j] = d;
+        for i in (j + 1)..N {
+            l[j][i] /= d;
+        }
+        for i in 0..j {
+            l[j][i] = 0.0;
+        }
+    }
+    Some(Matrix::<N, N>::from_data(nalgebra::ArrayStorage(l)))
+}
+
+/// X with L X = R, L lower triangular (forward substitution, one column of R at a time).
+fn solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
+    let l = &l.data.0;
+    let mut x = r.data.0;
+    for xc in x.iter_mut() {
+        for i in 0..N {
+            let xi = xc[i] / l[i][i];
+            xc[i] = xi;
+            for k in (i + 1)..N {
+                xc[k] -= xi * l[i][k];
+            }
+        }
+    }
+    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
+}
+
+/// X with L' X = R, L lower triangular (back substitution).
+fn tr_solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
+    let l = &l.data.0;
+    let mut x = r.data.0;
+    for xc in x.iter_mut() {
+        for i in (0..N).rev() {
+            let mut v = xc[i];
+            for k in (i + 1)..N {
+                v -= l[i][k] * xc[k];
+            }
+            xc[i] = v / l[i][i];
+        }
+    }
+    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
 }
 
 /// BLUE of tracks `xs` with joint covariance `cov`: the fused estimate and the gains L_i.
