@@ -23,7 +23,6 @@ fn clock(c: &tiptrack_sim::scenario::ClockConfig) -> Clock {
 }
 
 #[test]
-#[ignore = "fails: seed 3 locks onto +105 ms (186 ms) after its 5 s of motion at t = 54 s; seeds 1 and 3 gate ~40 % of EM0 samples (metal); see the clock2 report"]
 fn or_hard_em_offset_found_live() {
     let scenario = Scenario::builtin("or-hard").unwrap();
     for seed in [1, 2, 3] {
@@ -41,6 +40,13 @@ fn or_hard_em_offset_found_live() {
         let mut cfg = ClockEstimatorConfig::new(&["em0"], Matrix3::identity() * em_sd(250.0).powi(2), Matrix3::identity() * opt_sd.powi(2));
         // Metal moves through the field in or-hard: the bias walks in time as the field does.
         cfg.sensors[0].1.bias_rw_mm = 0.1;
+        // EM0 sits 240 mm behind the tip, outside the cube the simulator's static field is
+        // scaled on: its truth distortion there is 48 mm RMS (EM1 1.2 mm, seed 1), with a mean
+        // |Δd|/|Δp| of 0.25 and strong curvature. The defaults (gradient sd 0.05, walk
+        // 0.0005/√mm) are sized for a real room's few-% gradients; with them, seed 3 ends 10 ms
+        // off at 2.6 ms σ.
+        cfg.sensors[0].1.prior_gradient_sd = 0.3;
+        cfg.sensors[0].1.gradient_rw_per_sqrt_mm = 0.005;
         let mut clocks = ClockEstimator::new(cfg).unwrap();
         let mut checked = None;
         for s in &rec.samples {

@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! prior:    w_k ∝ N(θ_k; θ₀, σ₀² − σ_c²),  θ_k = θ₀ + kΔ, |kΔ| ≤ range,  σ_c = Δ/2
-//! sample:   ln w_k += ln N(ν_k; 0, S_k)      (only while moving, and only if every k saw the reference)
+//! sample:   ln w_k += ln N(ν_k; 0, S_k), NIS capped at the gate  (only while moving, and only if every k saw the reference)
 //! estimate: x̄ = Σ w_k x_k,  P̄ = Σ w_k (P_k + (x_k − x̄)(x_k − x̄)')
 //! collapse: to (x̄, P̄) once the spread of the θ_k is below a tenth of their own variance
 //! ```
@@ -170,6 +170,11 @@ impl OffsetBank {
     /// Offset sd at most `converged_sd_ms` (the mixture's: one hypothesis left in practice).
     pub fn converged(&self) -> bool {
         self.offset_sd_ms() <= self.config.converged_sd_ms
+    }
+
+    /// The most likely hypothesis' spatial bias at the current tip position (mm).
+    pub fn bias_mm(&self) -> Vector<3> {
+        self.best().bias_mm()
     }
 
     pub fn motion_s(&self) -> f64 {

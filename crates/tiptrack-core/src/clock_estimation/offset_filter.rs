@@ -25,7 +25,11 @@
 //! that gain), so the offset variance does not shrink; it grows with the random walk. Without
 //! a reference state (occlusion, start-up) there is no update and the variance grows likewise.
 //! NIS above `gate_nis` is an outlier (counted, not used); after `reset_after_gated` in a row,
-//! b and J restart from their prior (the field changed, e.g. metal moved in) and θ, d are kept.
+//! b and J restart from their prior (the field changed, e.g. metal moved in) and θ, d are kept;
+//! b restarts (as at the start) at the next sample's residual z − p_ref, since a distortion
+//! beyond the prior sd would otherwise gate forever. The b and J walks are scaled by
+//! (NIS̄/3)² (≥ 1), NIS̄ the running mean over `adaptive_nis_s`: a field that moves or bends
+//! faster than the walks allow widens them instead of being gated or read as an offset.
 
 use super::reference::ReferenceState;
 use super::ClockError;
@@ -59,6 +63,11 @@ pub struct OffsetFilterConfig {
     pub bias_rw_mm: f64,
     /// Random walk of each J entry per √mm of tip path: curvature of the field.
     pub gradient_rw_per_sqrt_mm: f64,
+    /// Time constant (s) of the running mean NIS that scales the b and J walks up while the
+    /// field outruns the model (moving metal, strong curvature); 0: fixed walks.
+    pub adaptive_nis_s: f64,
+    /// Largest factor on the b and J walk variances.
+    pub adaptive_max_scale: f64,
     /// Timestamp jitter of the sensor, 1σ (ms).
     pub jitter_ms: f64,
     /// Below this reference speed (mm/s) the sample carries no timing information.
@@ -67,7 +76,7 @@ pub struct OffsetFilterConfig {
     pub motion_nis: f64,
     /// NIS (3 dof) above which a sample is an outlier.
     pub gate_nis: f64,
-    /// Consecutive outliers after which b and J restart from their prior.
+    /// Consecutive outliers after which b and J restart from their prior (b at the residual).
     pub reset_after_gated: u32,
     /// `converged` once the offset sd is at most this (ms).
     pub converged_sd_ms: f64,
@@ -94,6 +103,8 @@ impl Default for OffsetFilterConfig {
             drift_rw_ppm: 0.1,
             bias_rw_mm: 0.01,
             gradient_rw_per_sqrt_mm: 0.0005,
+            adaptive_nis_s: 0.5,
+            adaptive_max_scale: 1e4,
             jitter_ms: 0.5,
             still_speed_mm_s: 2.0,
             motion_nis: chi2_quantile(1.0 - 1e-6, 3.0),
@@ -117,6 +128,9 @@ impl OffsetFilterConfig {
             ("motion_nis", self.motion_nis),
             ("converged_sd_ms", self.converged_sd_ms),
         ];
+        if !(self.adaptive_max_scale >= 1.0 && self.adaptive_max_scale.is_finite()) {
+            return Err(ClockError::BadParameter { name: "adaptive_max_scale", value: self.adaptive_max_scale, why: "must be at least 1 and finite" });
+        }
         for (name, value) in positive {
             if !(value > 0.0 && value.is_finite()) {
                 return Err(ClockError::BadParameter { name, value, why: "must be positive and finite" });
@@ -128,6 +142,7 @@ impl OffsetFilterConfig {
             ("drift_rw_ppm", self.drift_rw_ppm),
             ("bias_rw_mm", self.bias_rw_mm),
             ("gradient_rw_per_sqrt_mm", self.gradient_rw_per_sqrt_mm),
+            ("adaptive_nis_s", self.adaptive_nis_s),
             ("jitter_ms", self.jitter_ms),
             ("still_speed_mm_s", self.still_speed_mm_s),
             ("bank_spacing_ms", self.bank_spacing_ms),
@@ -178,6 +193,10 @@ pub struct OffsetFilter {
     last_t_ref: Nanos,
     last_p_ref: Option<Vector<3>>,
     gated_run: u32,
+    /// b has been started at a sample's residual (false at start and after a reset).
+    anchored: bool,
+    /// Running mean of the NIS (3 dof, capped), expected 3 when the model fits.
+    nis_mean: f64,
     motion_s: f64,
     counts: Counts,
     /// ln N(ν; 0, S) of the last sample, `None` without a reference state.
@@ -193,7 +212,7 @@ impl OffsetFilter {
         let mut p = Matrix::<NX, NX>::zeros();
         p[(TH, TH)] = c.prior_offset_sd_ms.powi(2);
         p[(DR, DR)] = (c.prior_drift_sd_ppm * 1e-3).powi(2);
-        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
+        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, anchored: false, nis_mean: 3.0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
         f.reset_nuisance();
         Ok(f)
     }
@@ -229,11 +248,14 @@ impl OffsetFilter {
         q[(DR, TH)] = q[(TH, DR)];
         q[(DR, DR)] = qd * dt;
         let path = dp.norm();
+        // Innovation-adaptive walk (Mehra, IEEE TAC 17(5) 1972, covariance matching in spirit):
+        // a mean NIS above its expectation 3 says the field moves faster than the walks allow.
+        let scale = if c.adaptive_nis_s > 0.0 { (self.nis_mean / 3.0).powi(2).clamp(1.0, c.adaptive_max_scale) } else { 1.0 };
         for i in 0..3 {
-            q[(B + i, B + i)] = c.bias_rw_mm.powi(2) * dt;
+            q[(B + i, B + i)] = c.bias_rw_mm.powi(2) * dt * scale;
         }
         for i in J..NX {
-            q[(i, i)] = c.gradient_rw_per_sqrt_mm.powi(2) * path;
+            q[(i, i)] = c.gradient_rw_per_sqrt_mm.powi(2) * path * scale;
         }
         self.x = f * self.x;
         self.p = f * self.p * f.transpose() + q;
@@ -277,6 +299,14 @@ impl OffsetFilter {
         let dp = self.last_p_ref.map_or(Vector::<3>::zeros(), |p0| rs.p - p0);
         self.last_p_ref = Some(rs.p);
         self.predict(dt, &dp);
+        // The bias starts at the first residual it sees, not at 0: the distortion can be far
+        // larger than its prior sd (tens of mm away from the field's sweet spot), and a b stuck
+        // at 0 would gate every sample, reset, and gate again.
+        if !self.anchored {
+            let b0 = z - rs.p;
+            self.x.fixed_rows_mut::<3>(B).copy_from(&b0);
+            self.anchored = true;
+        }
 
         // Still: slower than `still_speed`, or a velocity not significantly non-zero (χ²₃ at 1 − 1e-6)
         // — the fitted velocity's noise alone must not pass for motion.
@@ -301,12 +331,20 @@ impl OffsetFilter {
             return Ok(Outcome::Gated { nis: f64::NAN });
         };
         let nis = nu.dot(&chol.solve(&nu));
+        if self.config.adaptive_nis_s > 0.0 {
+            // Capped so one wild sample cannot open the walks by itself.
+            let a = (dt / self.config.adaptive_nis_s).min(1.0);
+            self.nis_mean += a * (nis.min(10.0 * self.config.gate_nis) - self.nis_mean);
+        }
         let ln_det = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
-        self.last_log_likelihood = Some(-0.5 * (nis + ln_det + 3.0 * (2.0 * std::f64::consts::PI).ln()));
+        // NIS capped at the gate (a bounded-influence likelihood): an outlier burst (distortion
+        // the model cannot follow) must not decide between offset hypotheses.
+        self.last_log_likelihood = Some(-0.5 * (nis.min(self.config.gate_nis) + ln_det + 3.0 * (2.0 * std::f64::consts::PI).ln()));
         if nis > self.config.gate_nis {
             self.gated_run += 1;
             if self.gated_run >= self.config.reset_after_gated {
                 self.reset_nuisance();
+                self.anchored = false;
                 self.gated_run = 0;
                 self.counts.resets += 1;
                 return Ok(Outcome::Reset { nis });
@@ -339,7 +377,8 @@ impl OffsetFilter {
         &self.sensor
     }
 
-    /// ln N(ν; 0, S) of the last sample (also when gated); `None` without a reference state.
+    /// ln N(ν; 0, S) of the last sample, NIS capped at `gate_nis` (also when gated); `None`
+    /// without a reference state.
     pub fn last_log_likelihood(&self) -> Option<f64> {
         self.last_log_likelihood
     }
