@@ -18,7 +18,8 @@ use crate::rng::Rng;
 use crate::scenario::MetalObject;
 
 /// A smooth random vector field: a polynomial of degree ≤ `degree` in the coordinates relative
-/// to `centre`, scaled by `extent` (so the workspace cube is [-1, 1]³).
+/// to `centre`, scaled by `extent` (so the workspace cube is [-1, 1]³), held constant along the
+/// outward normal outside the cube.
 #[derive(Debug, Clone)]
 pub struct PolyField {
     centre: Vector3<f64>,
@@ -70,8 +71,11 @@ impl PolyField {
     }
 
     pub fn at(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        // Outside the workspace cube the polynomial would be extrapolated (EM0, 240 mm behind the
+        // tip, saw ~50 mm): hold the field at its value on the cube's surface instead, so it
+        // stays mm-scale everywhere, as measured rooms are (sensor-parameters.md Table A).
+        let u = ((p - self.centre) / self.extent).map(|v| v.clamp(-1.0, 1.0));
         // Walk the monomials x^i y^j z^k (i + j + k ≤ degree) in the order `random` made them.
-        let u = (p - self.centre) / self.extent;
         let mut terms = self.terms.iter();
         let mut acc = Vector3::zeros();
         let mut xi = 1.0;
