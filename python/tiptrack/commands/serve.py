@@ -135,14 +135,7 @@ def _save(path: str, outputs: dict[str, np.ndarray]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.replay:
-        s = replay(args.replay, args.pipeline)
-        if args.out:
-            _save(args.out, s["outputs"])
-        if args.json:
-            print(json.dumps({k: v for k, v in s.items() if k != "outputs"}, indent=1))
-        else:
-            _print_summary(s)
-        return 0
+        return _report(replay(args.replay, args.pipeline), args)
     cfg = load_config(args.config) if args.config else scenario_config(args.scenario, args.seed)
     if args.connect:
         cfg["connect"] = args.connect
@@ -159,6 +152,11 @@ def run(args: argparse.Namespace) -> int:
     standin = args.scenario if not args.connect else None
     s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=args.seed,
               truth=args.truth, pipeline=args.pipeline or "fused")
+    return _report(s, args)
+
+
+def _report(s: dict[str, Any], args: argparse.Namespace) -> int:
+    """Save the outputs if asked (`--out`), then print the summary (as JSON with `--json`)."""
     if args.out:
         _save(args.out, s["outputs"])
     if args.json:
