@@ -89,8 +89,10 @@ impl<const N: usize> Clone for State<N> {
     }
 }
 
-fn step<const N: usize>(model: &dyn MotionModel<N>, s: &mut State<N>, t_ns: Nanos, e: &Arrived<N>) {
-    s.joint.predict(model, t_ns);
+/// The state after event `e` at `t_ns`, written into `s` from the state `before` it.
+fn step<const N: usize>(model: &dyn MotionModel<N>, before: &State<N>, s: &mut State<N>, t_ns: Nanos, e: &Arrived<N>) {
+    s.joint.predict_from(&before.joint, model, t_ns);
+    s.last.clone_from(&before.last);
     match &e.kind {
         Kind::Init { p, r } => s.joint.init_sensor(e.sensor, r, p),
         Kind::Update { a, krk } => s.joint.update_sensor(e.sensor, a, krk),
@@ -107,6 +109,8 @@ pub struct FusionCenter<const N: usize> {
     last_accepted: Vec<Option<Nanos>>,
     rejections: Rejections,
     solver: BlueSolver<N>,
+    /// Work space: the joint covariance predicted to the fusion time.
+    predicted: JointCovariance<N>,
     used: Vec<usize>,
     gains: Vec<Matrix<N, N>>,
     regularised_fusions: u64,
@@ -130,6 +134,7 @@ impl<const N: usize> FusionCenter<N> {
             last_accepted: vec![None; config.sensors],
             rejections: Rejections::default(),
             solver: BlueSolver::new(),
+            predicted: JointCovariance::new(config.sensors),
             used: Vec::with_capacity(config.sensors),
             gains: Vec::with_capacity(config.sensors),
             regularised_fusions: 0,
@@ -205,7 +210,7 @@ impl<const N: usize> FusionCenter<N> {
         };
         self.last_accepted[sensor] = Some(t);
         let model = self.model.as_ref();
-        let replayed = self.buffer.insert(t, sensor, Arrived { sensor, x: track.x, kind }, |s, t, e| step(model, s, t, e));
+        let replayed = self.buffer.insert_from(t, sensor, Arrived { sensor, x: track.x, kind }, |before, s, t, e| step(model, before, s, t, e));
         self.buffer.commit();
         Ok(Accepted { replayed })
     }
@@ -218,7 +223,7 @@ impl<const N: usize> FusionCenter<N> {
     /// Fusion at `t_ns` with any method, on the same arrived tracks (so the methods can be compared
     /// on one event stream). `t_ns` may be in the past, down to the oldest time still held.
     pub fn fuse_with(&mut self, t_ns: Nanos, method: Method) -> Result<FusedTrack<N>, FusionError> {
-        let Self { buffer, model, solver, used, gains, regularised_fusions, .. } = self;
+        let Self { buffer, model, solver, predicted, used, gains, regularised_fusions, .. } = self;
         let state = buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         used.clear();
         used.extend((0..state.last.len()).filter(|&i| state.last[i].is_some()));
@@ -226,14 +231,15 @@ impl<const N: usize> FusionCenter<N> {
             return Err(FusionError::NoTracks { t_ns });
         }
         let model = model.as_ref();
-        let dt = t_ns - state.joint.time().expect("a state with tracks has a time");
+        predicted.predict_from(&state.joint, model, t_ns);
+        let predicted = &*predicted;
         let x_at = |i: usize| {
             let (ti, xi) = state.last[i].expect("used sensors have tracks");
             model.predict_state(&xi, t_ns - ti)
         };
         let g = match method {
             Method::Optimal => {
-                let g = solver.fuse(used.len(), |a, b| model.predict_covariance(&state.joint.block(used[a], used[b]), dt), |a| x_at(used[a]))?;
+                let g = solver.fuse(used.len(), |a, b| predicted.block(used[a], used[b]), |a| x_at(used[a]))?;
                 gains.clear();
                 gains.extend_from_slice(solver.gains());
                 *regularised_fusions += u64::from(solver.regularised());
@@ -241,7 +247,7 @@ impl<const N: usize> FusionCenter<N> {
             }
             Method::Independent | Method::CovarianceIntersection(_) => {
                 let tracks: Vec<Gaussian<N>> =
-                    used.iter().map(|&i| Gaussian { x: x_at(i), p: model.predict_covariance(&state.joint.block(i, i), dt) }).collect();
+                    used.iter().map(|&i| Gaussian { x: x_at(i), p: predicted.block(i, i) }).collect();
                 match method {
                     Method::CovarianceIntersection(c) => covariance_intersection(&tracks, c)?.fused,
                     _ => independent(&tracks)?,

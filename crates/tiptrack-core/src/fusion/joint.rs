@@ -22,7 +22,9 @@
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos};
 
-/// Symmetric block matrix over `S` sensors plus the shared prior, packed upper triangle.
+/// Symmetric block matrix over `S` sensors plus the shared prior, upper triangle packed by
+/// columns: the sensors' blocks come first and the prior's column (S + 1 blocks) last, so that
+/// once the prior is retired the live blocks are one slice.
 #[derive(Debug, PartialEq, Default)]
 pub struct JointCovariance<const N: usize> {
     sensors: usize,
@@ -73,8 +75,13 @@ impl<const N: usize> JointCovariance<N> {
 
     fn index(&self, i: usize, j: usize) -> usize {
         debug_assert!(i <= j);
-        let k = self.sensors + 1;
-        i * (2 * k - i + 1) / 2 + (j - i)
+        j * (j + 1) / 2 + i
+    }
+
+    /// How many leading blocks are live: the sensors' alone once the prior is retired.
+    fn live_blocks(&self) -> usize {
+        let k = if self.prior_retired { self.sensors } else { self.sensors + 1 };
+        k * (k + 1) / 2
     }
 
     /// P_ij = E[e_i e_j'] (sensor index `S` is the shared prior).
@@ -118,6 +125,26 @@ impl<const N: usize> JointCovariance<N> {
                     self.blocks[idx] = model.predict_covariance(&self.blocks[idx], dt);
                 }
             }
+        }
+    }
+
+    /// `prev` predicted to `t_ns` into `self` (the state after the next event, in the reorder
+    /// buffer): the live blocks are written once, with one batched model call, and not copied
+    /// first. Same numbers as `clone_from(prev)` and `predict`.
+    pub fn predict_from(&mut self, prev: &Self, model: &dyn MotionModel<N>, t_ns: Nanos) {
+        let dt = prev.t_ns.map_or(0, |t0| t_ns - t0);
+        debug_assert!(dt >= 0, "joint covariance predicted backwards by {dt} ns");
+        self.sensors = prev.sensors;
+        self.t_ns = Some(t_ns);
+        self.active.clone_from(&prev.active);
+        self.prior_retired = prev.prior_retired;
+        // Sized once per recycled state; the blocks past `live` are never read.
+        self.blocks.resize(prev.blocks.len(), Matrix::<N, N>::zeros());
+        let live = prev.live_blocks();
+        if dt == 0 {
+            self.blocks[..live].copy_from_slice(&prev.blocks[..live]);
+        } else {
+            model.predict_covariances(&prev.blocks[..live], &mut self.blocks[..live], dt);
         }
     }
 

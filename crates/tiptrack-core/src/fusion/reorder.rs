@@ -97,14 +97,22 @@ impl<E, S: Clone + Default> ReorderBuffer<E, S> {
     /// (`state` holds the state before the event on entry). Returns how many later events were replayed.
     /// The caller checks the age first (`check_age`).
     pub fn insert(&mut self, t_ns: Nanos, key: usize, event: E, mut step: impl FnMut(&mut S, Nanos, &E)) -> usize {
+        self.insert_from(t_ns, key, event, |before, s, t, e| {
+            s.clone_from(before);
+            step(s, t, e)
+        })
+    }
+
+    /// `insert` with `step(before, after, t, event)`, which writes the state after the event into
+    /// `after` (a recycled state) from the one before it, so it need not be copied first.
+    pub fn insert_from(&mut self, t_ns: Nanos, key: usize, event: E, mut step: impl FnMut(&S, &mut S, Nanos, &E)) -> usize {
         let pos = self.entries.partition_point(|e| (e.t_ns, e.key) <= (t_ns, key));
         let state = self.spare.pop().unwrap_or_default();
         self.entries.insert(pos, Entry { t_ns, key, event, state });
         for i in pos..self.entries.len() {
             let mut s = std::mem::take(&mut self.entries[i].state);
-            s.clone_from(if i == 0 { &self.base } else { &self.entries[i - 1].state });
             let e = &self.entries[i];
-            step(&mut s, e.t_ns, &e.event);
+            step(if i == 0 { &self.base } else { &self.entries[i - 1].state }, &mut s, e.t_ns, &e.event);
             self.entries[i].state = s;
         }
         let depth = self.entries.len() - pos - 1;

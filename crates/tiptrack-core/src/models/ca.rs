@@ -47,4 +47,15 @@ mod tests {
             assert!(transition_composes(&m, a, b) < 1e-15);
         }
     }
+
+    #[test]
+    fn batched_predict_gives_the_same_numbers() {
+        let m = ConstantAcceleration::new(1e4);
+        let from: Vec<Matrix<9, 9>> = (0..3).map(|s| Matrix::<9, 9>::from_fn(|i, j| ((i * 5 + j * 3 + s) % 7) as f64 - 3.0)).collect();
+        let mut to = vec![Matrix::<9, 9>::zeros(); 3];
+        m.predict_covariances(&from, &mut to, 23_456_789);
+        for (p, got) in from.iter().zip(&to) {
+            assert_eq!(*got, m.predict_covariance(p, 23_456_789));
+        }
+    }
 }

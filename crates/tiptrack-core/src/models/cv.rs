@@ -38,26 +38,51 @@ impl MotionModel<6> for ConstantVelocity {
         y
     }
 
-    /// F P F' + Q with F = [I tI; 0 I], written out per block: P = [A B; B' C] gives
-    /// [A + t(B + B') + t²C + Q11, B + tC + Q12; ·, C + Q22].
+    /// F P F' + Q with F = [I tI; 0 I] (see `predict_block`).
     fn predict_covariance(&self, p: &Matrix<6, 6>, dt_ns: Nanos) -> Matrix<6, 6> {
-        let t = seconds(dt_ns);
-        let (q11, q12, q22) = (self.q * t * t * t / 3.0, self.q * t * t / 2.0, self.q * t);
         let mut out = Matrix::<6, 6>::zeros();
-        for i in 0..3 {
-            for j in 0..3 {
-                let a = p[(i, j)];
-                let b = p[(i, 3 + j)];
-                let bt = p[(3 + i, j)];
-                let c = p[(3 + i, 3 + j)];
-                let d = if i == j { 1.0 } else { 0.0 };
-                out[(i, j)] = a + t * (b + bt) + t * t * c + d * q11;
-                out[(i, 3 + j)] = b + t * c + d * q12;
-                out[(3 + i, j)] = bt + t * c + d * q12;
-                out[(3 + i, 3 + j)] = c + d * q22;
-            }
-        }
+        predict_block(&self.noise(dt_ns), p, &mut out);
         out
+    }
+
+    /// The same per block, with t and the Q terms made once for all of them.
+    fn predict_covariances(&self, from: &[Matrix<6, 6>], to: &mut [Matrix<6, 6>], dt_ns: Nanos) {
+        let k = self.noise(dt_ns);
+        for (p, out) in from.iter().zip(to) {
+            predict_block(&k, p, out);
+        }
+    }
+}
+
+impl ConstantVelocity {
+    /// t and the per-axis Q terms q t³/3, q t²/2, q t.
+    fn noise(&self, dt_ns: Nanos) -> [f64; 4] {
+        let t = seconds(dt_ns);
+        [t, self.q * t * t * t / 3.0, self.q * t * t / 2.0, self.q * t]
+    }
+}
+
+/// F P F' + Q with F = [I tI; 0 I], written out per block: P = [A B; B' C] gives
+/// [A + t(B + B') + t²C + Q11, B + tC + Q12; ·, C + Q22]. Column by column (storage order): column
+/// j < 3 holds A and B' (rows 0–2, 3–5), column 3 + j holds B and C. Q is diagonal per block, so it
+/// is added on the diagonals only.
+#[inline]
+fn predict_block(&[t, q11, q12, q22]: &[f64; 4], p: &Matrix<6, 6>, out: &mut Matrix<6, 6>) {
+    let (p, o) = (&p.data.0, &mut out.data.0);
+    let tt = t * t;
+    for j in 0..3 {
+        let (left, right) = (&p[j], &p[3 + j]);
+        for i in 0..3 {
+            let (a, bt, b, c) = (left[i], left[3 + i], right[i], right[3 + i]);
+            o[j][i] = a + t * (b + bt) + tt * c;
+            o[j][3 + i] = bt + t * c;
+            o[3 + j][i] = b + t * c;
+            o[3 + j][3 + i] = c;
+        }
+        o[j][j] += q11;
+        o[j][3 + j] += q12;
+        o[3 + j][j] += q12;
+        o[3 + j][3 + j] += q22;
     }
 }
 
@@ -86,6 +111,17 @@ mod tests {
         assert!((want - got).abs().max() < 1e-12);
         let x = Vector::<6>::from_fn(|i, _| i as f64 - 2.5);
         assert!((m.predict_state(&x, 16_666_667) - f * x).abs().max() < 1e-15);
+    }
+
+    #[test]
+    fn batched_predict_gives_the_same_numbers() {
+        let m = ConstantVelocity::new(7.0);
+        let from: Vec<Matrix<6, 6>> = (0..4).map(|s| Matrix::<6, 6>::from_fn(|i, j| ((i * 5 + j * 3 + s) % 7) as f64 - 3.0)).collect();
+        let mut to = vec![Matrix::<6, 6>::zeros(); 4];
+        m.predict_covariances(&from, &mut to, 23_456_789);
+        for (p, got) in from.iter().zip(&to) {
+            assert_eq!(*got, m.predict_covariance(p, 23_456_789));
+        }
     }
 
     #[test]

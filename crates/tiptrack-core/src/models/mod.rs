@@ -33,6 +33,15 @@ pub trait MotionModel<const N: usize>: Send + Sync {
         let f = self.transition(dt_ns);
         f * p * f.transpose() + self.process_noise(dt_ns)
     }
+
+    /// `to[k] ← F from[k] F' + Q` for several covariances over one interval (the blocks of a joint
+    /// covariance): F and Q are made once for all of them. Same numbers as `predict_covariance`.
+    fn predict_covariances(&self, from: &[Matrix<N, N>], to: &mut [Matrix<N, N>], dt_ns: Nanos) {
+        let (f, q) = (self.transition(dt_ns), self.process_noise(dt_ns));
+        for (p, out) in from.iter().zip(to) {
+            *out = f * p * f.transpose() + q;
+        }
+    }
 }
 
 /// Kronecker product of a per-axis K×K block with I₃, laid out per derivative then per axis.
