@@ -19,6 +19,8 @@
 //! prior would by then have grown by q·t and no longer describe that guess. So P_ij = 0 (j ≠ i)
 //! and P_ii = the track's own P.
 
+use super::blocks::{sub_gain_cols, sub_gain_rows};
+use crate::filters::symmetrize;
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos};
 
@@ -187,26 +189,26 @@ impl<const N: usize> JointCovariance<N> {
 
     /// `update_sensor` for a position measurement (H = [I 0]), with only the gain K (N×3): then
     /// A B = B − K B_top (B_top = B's first 3 rows) and B A' = B − B_left K' (B_left = its first
-    /// 3 columns), half the multiplications of a general A B.
+    /// 3 columns), half the multiplications of a general A B, applied in place to the stored block.
     pub fn update_sensor_position(&mut self, sensor: usize, k: &Matrix<N, 3>, krk: &Matrix<N, N>) {
-        let apply = |b: &Matrix<N, N>| b - k * b.fixed_rows::<3>(0);
         for j in 0..=self.sensors {
             if j != sensor && self.active[j] {
-                let b = if sensor <= j {
+                // Stored above the diagonal is P_ij (A P_ij), below it P_ji (P_ji A').
+                if sensor <= j {
                     let idx = self.index(sensor, j);
-                    apply(&self.blocks[idx])
+                    sub_gain_rows(&mut self.blocks[idx], k);
                 } else {
                     let idx = self.index(j, sensor);
-                    apply(&self.blocks[idx].transpose())
-                };
-                self.set_block(sensor, j, b);
+                    sub_gain_cols(&mut self.blocks[idx], k);
+                }
             }
         }
         let idx = self.index(sensor, sensor);
-        let ap = apply(&self.blocks[idx]);
-        let mut p = ap - ap.fixed_columns::<3>(0) * k.transpose() + krk;
-        p = 0.5 * (p + p.transpose());
-        self.blocks[idx] = p;
+        let p = &mut self.blocks[idx];
+        sub_gain_rows(p, k);
+        sub_gain_cols(p, k);
+        *p += krk;
+        symmetrize(p);
     }
 
     /// Sensor-i update with A = I − K_iH_i and K_iR_iK_i'.

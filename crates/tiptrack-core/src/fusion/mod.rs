@@ -3,12 +3,14 @@
 //!
 //! - `weights`: BLUE / generalized Millman gains and the patent's M_ij, N_i, M_n form.
 //! - `joint`: joint error covariance of the local tracks over the arrived update times.
+//! - `blocks`: in-place N×N kernels for the two above.
 //! - `reorder`: reorder buffer, buffer-and-replay of late data, late-data counters.
 //! - `center`: the fusion center (arrivals in, fused tracks at requested times out).
 //! - `ci`: covariance intersection and naive independent fusion.
 //! - `centralized`: one filter over all raw measurements (the optimum to compare with).
 //! - `replay`: events through trackers + center + centralized, for benchmarks and Monte Carlo.
 
+mod blocks;
 pub mod center;
 pub mod centralized;
 pub mod ci;
