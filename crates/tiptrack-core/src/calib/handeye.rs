@@ -8,13 +8,17 @@
 //! - [`hand_eye_axyb`]: both unknowns at once, Shah's Kronecker closed form;
 //! - [`hand_eye_position_only`]: 5-DoF / 3-DoF coils, X p_i = R_i y + t_i, alternating Horn and
 //!   linear least squares.
+//!
+//! Each result states the covariance of what it estimated (handeye_cov.rs).
 
-use super::register::{procrustes_rotation, register_points};
+use super::handeye_cov::{axxb_covariance, axyb_covariance, position_only_covariance, pose_sd};
+use super::handeye_sums::{motion, MeanYSums, MotionSums, PoseSums};
+use super::register::register_points;
 use super::{
     check_len, check_points, check_poses, mean_rotation, nearest_rotation, principal_rotation_spread, rigid,
-    rigid_inverse, rotation_angle_deg, rotation_log, rotation_of, translation_of, CalibError,
+    rotation_angle_deg, rotation_log, rotation_of, translation_of, CalibError,
 };
-use nalgebra::{DMatrix, DVector, Matrix3, Matrix4, Matrix6, SMatrix, SVector, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix4, Matrix6, SVector, Vector3};
 
 /// Default least rotation of the instrument about each of two axes (peak to peak, degrees).
 pub const MIN_HAND_EYE_ROTATION_DEG: f64 = 10.0;
@@ -35,6 +39,22 @@ pub struct HandEyeResult {
     pub rms_rotation_deg: f64,
     /// Peak-to-peak rotation of the marker about its first two principal axes, degrees.
     pub rotation_spread_deg: (f64, f64),
+    /// Covariance of X̂ over (δθ rad, δt mm) with R̂_X = R_X Exp(δθ) (δθ about the EM frame's axes)
+    /// and t̂_X = t_X + δt (optical frame): the residuals propagated through the solver (handeye_cov.rs).
+    pub em_to_optical_cov: Matrix6<f64>,
+    /// Covariance of Ŷ likewise (δθ about the sensor frame's axes, δt in the marker frame).
+    pub sensor_to_marker_cov: Matrix6<f64>,
+}
+
+impl HandEyeResult {
+    /// 1σ of X's rotation about each axis (δθ), degrees.
+    pub fn rotation_sd_deg(&self) -> Vector3<f64> {
+        pose_sd(&self.em_to_optical_cov).0
+    }
+    /// 1σ of X's translation along each optical-frame axis, mm.
+    pub fn translation_sd_mm(&self) -> Vector3<f64> {
+        pose_sd(&self.em_to_optical_cov).1
+    }
 }
 
 /// Result of a position-only (3-DoF / 5-DoF coil) hand-eye calibration.
@@ -48,6 +68,19 @@ pub struct PositionHandEyeResult {
     pub rms_mm: f64,
     pub iterations: usize,
     pub rotation_spread_deg: (f64, f64),
+    /// Covariance of X̂ over (δθ rad, δt mm), as [`HandEyeResult::em_to_optical_cov`] (Gauss–Newton).
+    pub em_to_optical_cov: Matrix6<f64>,
+    /// Covariance of ŷ, mm². The coil's orientation in the marker is not observable at all.
+    pub coil_in_marker_cov: Matrix3<f64>,
+}
+
+impl PositionHandEyeResult {
+    pub fn rotation_sd_deg(&self) -> Vector3<f64> {
+        pose_sd(&self.em_to_optical_cov).0
+    }
+    pub fn translation_sd_mm(&self) -> Vector3<f64> {
+        pose_sd(&self.em_to_optical_cov).1
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -94,20 +127,6 @@ fn check_pose_pairs(
     check_rotation(a, need_deg)
 }
 
-/// Least squares of the stacked 3×6 blocks [R_i −I] x = c_i: returns x = [u; v].
-fn solve_r_minus_i(blocks: impl Iterator<Item = (Matrix3<f64>, Vector3<f64>)>) -> Option<(Vector3<f64>, Vector3<f64>)> {
-    let (mut ata, mut atb) = (Matrix6::zeros(), Vector6::zeros());
-    for (r, c) in blocks {
-        let mut a = SMatrix::<f64, 3, 6>::zeros();
-        a.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        a.fixed_view_mut::<3, 3>(0, 3).copy_from(&-Matrix3::identity());
-        ata += a.transpose() * a;
-        atb += a.transpose() * c;
-    }
-    let x = ata.cholesky()?.solve(&atb);
-    Some((x.fixed_rows::<3>(0).into_owned(), x.fixed_rows::<3>(3).into_owned()))
-}
-
 /// Residuals of A_i Y = X B_i.
 fn finish(a: &[Matrix4<f64>], b: &[Matrix4<f64>], x: Matrix4<f64>, y: Matrix4<f64>, spread: (f64, f64)) -> HandEyeResult {
     let (mut st, mut sr) = (0.0, 0.0);
@@ -123,6 +142,8 @@ fn finish(a: &[Matrix4<f64>], b: &[Matrix4<f64>], x: Matrix4<f64>, y: Matrix4<f6
         rms_translation_mm: (st / n).sqrt(),
         rms_rotation_deg: (sr / n).sqrt(),
         rotation_spread_deg: spread,
+        em_to_optical_cov: Matrix6::zeros(),
+        sensor_to_marker_cov: Matrix6::zeros(),
     }
 }
 
@@ -132,6 +153,7 @@ fn finish(a: &[Matrix4<f64>], b: &[Matrix4<f64>], x: Matrix4<f64>, y: Matrix4<f6
 ///
 /// Rotation: log R_Aij = R_X log R_Bij, solved as a Procrustes problem (reflection-safe form of
 /// Park–Martin's (M'M)^(−½)M'). Translation: (R_Aij − I) t_X = R_X t_Bij − t_Aij, least squares.
+/// Both are sums over motions (handeye_sums.rs); the covariances come from handeye_cov.rs.
 pub fn hand_eye_axxb(
     marker_to_optical: &[Matrix4<f64>],
     sensor_to_em: &[Matrix4<f64>],
@@ -143,43 +165,28 @@ pub fn hand_eye_axxb(
     // Evenly spaced subsample; all its pairs, so that big, well-conditioned motions are included.
     let step = a.len().div_ceil(MAX_PAIRED_POSES);
     let idx: Vec<usize> = (0..a.len()).step_by(step).collect();
-    let mut motions = Vec::with_capacity(idx.len() * idx.len() / 2);
+    let mut sums = MotionSums::default();
     for (k, &i) in idx.iter().enumerate() {
         for &j in &idx[k + 1..] {
-            let aij = a[j] * rigid_inverse(&a[i]);
-            let bij = b[j] * rigid_inverse(&b[i]);
-            motions.push((aij, bij));
+            sums.add(&motion((&a[i], &b[i]), (&a[j], &b[j])), 1.0);
         }
     }
-    let h = motions.iter().fold(Matrix3::zeros(), |acc, (aij, bij)| {
-        acc + rotation_log(&rotation_of(bij)) * rotation_log(&rotation_of(aij)).transpose()
-    });
-    let (r_x, _, _) = procrustes_rotation(&h);
-
-    let (mut ata, mut atb) = (Matrix3::zeros(), Vector3::zeros());
-    for (aij, bij) in &motions {
-        let m = rotation_of(aij) - Matrix3::identity();
-        let c = r_x * translation_of(bij) - translation_of(aij);
-        ata += m.transpose() * m;
-        atb += m.transpose() * c;
+    let x = sums.solve().ok_or(CalibError::HandEyeSingleAxis { second_deg: spread.1, need_deg: min_rotation_deg })?;
+    let mut ysums = MeanYSums::default();
+    for (ai, bi) in a.iter().zip(b) {
+        ysums.add(ai, bi, 1.0);
     }
-    let t_x = ata
-        .cholesky()
-        .map(|ch| ch.solve(&atb))
-        .ok_or(CalibError::HandEyeSingleAxis { second_deg: spread.1, need_deg: min_rotation_deg })?;
-    let x = rigid(&r_x, &t_x);
-
-    let ys: Vec<Matrix4<f64>> = a.iter().zip(b).map(|(ai, bi)| rigid_inverse(ai) * x * bi).collect();
-    let r_y = mean_rotation(&ys.iter().map(rotation_of).collect::<Vec<_>>());
-    let t_y = ys.iter().map(translation_of).sum::<Vector3<f64>>() / ys.len() as f64;
-    Ok(finish(a, b, x, rigid(&r_y, &t_y), spread))
+    let y = ysums.solve(&x);
+    let mut r = finish(a, b, x, y, spread);
+    (r.em_to_optical_cov, r.sensor_to_marker_cov) = axxb_covariance(a, b, &idx, &sums, &ysums, &x, &y);
+    Ok(r)
 }
 
 /// Hand-eye AX = YB directly on the poses, A_i Y = X B_i (Shah, J. Mechanisms Robotics 5(3) 2013).
 ///
 /// Rotation: vec(R_X) = (R_Bi ⊗ R_Ai) vec(R_Y) for every i, so vec(R_X), vec(R_Y) are the top
 /// singular pair of K = Σ R_Bi ⊗ R_Ai; each is then projected onto SO(3).
-/// Translation: R_Ai t_Y − t_X = R_X t_Bi − t_Ai, linear least squares.
+/// Translation: R_Ai t_Y − t_X = R_X t_Bi − t_Ai, linear least squares (handeye_sums.rs).
 pub fn hand_eye_axyb(
     marker_to_optical: &[Matrix4<f64>],
     sensor_to_em: &[Matrix4<f64>],
@@ -187,28 +194,14 @@ pub fn hand_eye_axyb(
 ) -> Result<HandEyeResult, CalibError> {
     let (a, b) = (marker_to_optical, sensor_to_em);
     let spread = check_pose_pairs("hand-eye AX=YB", a, b, min_rotation_deg)?;
-
-    let k = a.iter().zip(b).fold(SMatrix::<f64, 9, 9>::zeros(), |acc, (ai, bi)| {
-        acc + rotation_of(bi).kronecker(&rotation_of(ai))
-    });
-    let svd = k.svd(true, true);
-    let top = svd.singular_values.imax();
-    let u = svd.u.unwrap().column(top).into_owned();
-    let v = svd.v_t.unwrap().row(top).transpose();
-    // Column-major vec⁻¹; (u, v) is defined up to a common sign, fixed by det R_Y > 0.
-    let mut m_x = Matrix3::from_column_slice(u.as_slice());
-    let mut m_y = Matrix3::from_column_slice(v.as_slice());
-    if m_y.determinant() < 0.0 {
-        m_x = -m_x;
-        m_y = -m_y;
+    let mut sums = PoseSums::default();
+    for (ai, bi) in a.iter().zip(b) {
+        sums.add(ai, bi, 1.0);
     }
-    let (r_x, r_y) = (nearest_rotation(&m_x), nearest_rotation(&m_y));
-
-    let (t_y, t_x) = solve_r_minus_i(
-        a.iter().zip(b).map(|(ai, bi)| (rotation_of(ai), r_x * translation_of(bi) - translation_of(ai))),
-    )
-    .ok_or(CalibError::HandEyeSingleAxis { second_deg: spread.1, need_deg: min_rotation_deg })?;
-    Ok(finish(a, b, rigid(&r_x, &t_x), rigid(&r_y, &t_y), spread))
+    let (x, y) = sums.solve().ok_or(CalibError::HandEyeSingleAxis { second_deg: spread.1, need_deg: min_rotation_deg })?;
+    let mut r = finish(a, b, x, y, spread);
+    (r.em_to_optical_cov, r.sensor_to_marker_cov) = axyb_covariance(a, b, &sums, &x, &y);
+    Ok(r)
 }
 
 /// Hand-eye for a position-only (3-DoF, or 5-DoF used as 3-DoF) coil: X p_i = R_i y + t_i with
@@ -275,8 +268,16 @@ pub fn hand_eye_position_only(
         x = x_new;
         y = y_new;
         if last_step < opts.tolerance_mm {
-            let rms = reg.fre_mm;
-            return Ok(PositionHandEyeResult { em_to_optical: x, coil_in_marker: y, rms_mm: rms, iterations: it, rotation_spread_deg: spread });
+            let (em_to_optical_cov, coil_in_marker_cov) = position_only_covariance(a, coil_in_em, &x, &y);
+            return Ok(PositionHandEyeResult {
+                em_to_optical: x,
+                coil_in_marker: y,
+                rms_mm: reg.fre_mm,
+                iterations: it,
+                rotation_spread_deg: spread,
+                em_to_optical_cov,
+                coil_in_marker_cov,
+            });
         }
     }
     Err(CalibError::NoConvergence { what: WHAT, iterations: opts.max_iterations, last_step })

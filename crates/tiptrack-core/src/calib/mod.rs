@@ -8,6 +8,8 @@
 pub mod dwell;
 pub mod error;
 pub mod handeye;
+mod handeye_cov;
+mod handeye_sums;
 pub mod pivot;
 pub mod register;
 pub mod temporal;
