@@ -10,7 +10,7 @@ use super::error::{FusionError, Rejection, Rejections};
 use super::joint::JointCovariance;
 use super::reorder::{ReorderBuffer, ReorderStats};
 use super::weights::{BlockCov, BlueSolver, PatentTerms};
-use crate::filters::{check_covariance, check_finite, Gaussian};
+use crate::filters::{check_covariance, check_finite, check_finite_matrix, Gaussian};
 use crate::local_tracker::LocalTrack;
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos, Vector};
@@ -167,14 +167,26 @@ impl<const N: usize> FusionCenter<N> {
     /// A local track of `sensor` arrives at reference time `arrival_ns`. Refused tracks are
     /// counted by reason and change nothing else.
     pub fn on_track(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos) -> Result<Accepted, Rejection> {
-        let r = self.admit(sensor, track, arrival_ns);
+        self.counted(sensor, track, arrival_ns, false)
+    }
+
+    /// `on_track` for a track just made by this crate's `LocalTracker` (the pipeline's): the
+    /// tracker has checked its R and P is the tracker's symmetrized Joseph update with it, so the
+    /// symmetric / positive-definite checks (a third of an in-order arrival's cost) are skipped;
+    /// every entry is still checked to be finite.
+    pub(crate) fn on_tracker_output(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos) -> Result<Accepted, Rejection> {
+        self.counted(sensor, track, arrival_ns, true)
+    }
+
+    fn counted(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos, from_tracker: bool) -> Result<Accepted, Rejection> {
+        let r = self.admit(sensor, track, arrival_ns, from_tracker);
         if let Err(e) = &r {
             self.rejections.count(e);
         }
         r
     }
 
-    fn admit(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos) -> Result<Accepted, Rejection> {
+    fn admit(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos, from_tracker: bool) -> Result<Accepted, Rejection> {
         let sensors = self.config.sensors;
         if sensor >= sensors {
             return Err(Rejection::UnknownSensor { sensor, sensors });
@@ -182,8 +194,13 @@ impl<const N: usize> FusionCenter<N> {
         self.buffer.advance(arrival_ns);
         let bad = |source| Rejection::BadInput { sensor, source };
         check_finite("track state x", track.x.as_slice()).map_err(bad)?;
-        check_covariance("track covariance P", &track.p).map_err(bad)?;
-        check_covariance("track measurement covariance R", &track.r).map_err(bad)?;
+        if from_tracker {
+            check_finite_matrix("track covariance P", &track.p).map_err(bad)?;
+            check_finite_matrix("track measurement covariance R", &track.r).map_err(bad)?;
+        } else {
+            check_covariance("track covariance P", &track.p).map_err(bad)?;
+            check_covariance("track measurement covariance R", &track.r).map_err(bad)?;
+        }
         let t = track.t_ns;
         if t - arrival_ns > self.config.future_tolerance_ns {
             return Err(Rejection::FromTheFuture { sensor, t_ns: t, arrival_ns, tolerance_ns: self.config.future_tolerance_ns });

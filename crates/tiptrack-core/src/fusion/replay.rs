@@ -55,7 +55,7 @@ impl<const N: usize> Pipeline<N> {
             // Counted inside the centralized filter when refused.
             let _ = c.on_measurement(e.sensor, track.t_ns, &e.z, &track.r, e.arrival_ns);
         }
-        self.center.on_track(e.sensor, &track, e.arrival_ns).is_ok()
+        self.center.on_tracker_output(e.sensor, &track, e.arrival_ns).is_ok()
     }
 }
 
