@@ -199,6 +199,49 @@ def test_pivot_tip_offset_within_stated_covariance(rng: np.random.Generator) -> 
     assert lo <= np.mean(nees) <= hi, (np.mean(nees), lo, hi)
 
 
+def _pose_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(rotation vector of R_trueᵀ R̂, t̂ − t_true): the order of the hand-eye covariances."""
+    from scipy.spatial.transform import Rotation
+
+    return np.r_[Rotation.from_matrix(truth[:3, :3].T @ est[:3, :3]).as_rotvec(), est[:3, 3] - truth[:3, 3]]
+
+
+def test_hand_eye_covariance_is_consistent_over_monte_carlo(rng: np.random.Generator) -> None:
+    # ANEES of X over 100 runs of this file's set-up (noise on both trackers, 1.5 m lever) in the
+    # 95 % χ²(6) band, for each solver; crates/tiptrack-core/tests/calib_handeye_uncertainty.rs has
+    # the full Monte Carlo (Y, the coil, near single-axis motion).
+    runs, nees = 100, {"axxb": [], "axyb": [], "position-only": []}
+    for _ in range(runs):
+        a, b, x, _ = _hand_eye_data(rng, 60, 0.25, np.radians(0.1))
+        for method in ("axxb", "axyb"):
+            r = tt.hand_eye(a, b, method)
+            nees[method].append(tt.nees(_pose_error(r.em_to_optical, x), r.em_to_optical_cov))
+        p = tt.hand_eye_position_only(a, b[:, :3, 3])
+        nees["position-only"].append(tt.nees(_pose_error(p.em_to_optical, x), p.em_to_optical_cov))
+    lo, hi = tt.average_chi2_band(runs, 6, 0.95)
+    for method, v in nees.items():
+        assert lo <= np.mean(v) <= hi, (method, np.mean(v), lo, hi)
+
+
+def test_hand_eye_covariance_api(rng: np.random.Generator) -> None:
+    a, b, x, y = _hand_eye_data(rng, 60, 0.25, np.radians(0.1))
+    for method in ("axxb", "axyb"):
+        r = tt.hand_eye(a, b, method)
+        for c in (r.em_to_optical_cov, r.sensor_to_marker_cov):
+            assert c.shape == (6, 6) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
+        sd = np.sqrt(np.diag(r.em_to_optical_cov))
+        assert np.allclose(r.rotation_sd_deg, np.degrees(sd[:3])) and np.allclose(r.translation_sd_mm, sd[3:])
+        # 0.1° over the 1.5 m lever: X translation is known to ~0.5 mm, its rotation to ~0.04°.
+        assert 0.1 < r.translation_sd_mm.max() < 2.0 and 0.01 < r.rotation_sd_deg.max() < 0.2
+    p = tt.hand_eye_position_only(a, b[:, :3, 3])
+    assert p.em_to_optical_cov.shape == (6, 6) and p.coil_in_marker_cov.shape == (3, 3)
+    assert np.allclose(p.translation_sd_mm, np.sqrt(np.diag(p.em_to_optical_cov))[3:])
+    assert p.rotation_sd_deg.shape == (3,)
+    # Noise-free data: nothing is uncertain.
+    a, b, _, _ = _hand_eye_data(rng, 20, 0.0, 0.0)
+    assert tt.hand_eye(a, b).translation_sd_mm.max() < 1e-6
+
+
 def test_hand_eye_and_registration_recover_truth_exactly(rng: np.random.Generator) -> None:
     a, b, x, y = _hand_eye_data(rng, 20, 0.0, 0.0)
     r = tt.hand_eye_position_only(a, b[:, :3, 3])
@@ -325,6 +368,30 @@ def test_cli_pivot_handeye_on_plus_files(tmp_path: Path, rng: np.random.Generato
     f = _write_plus(tmp_path / "he.igs.mha", np.arange(40, dtype=np.int64) * 50_000_000, {"MarkerToOptical": a, "SensorToEM": b})
     rc, out, _ = run_cli(capsys, "handeye", "--input", f, "--tool", "MarkerToOptical", "--reference", "SensorToEM", "--json")
     assert rc == 0 and np.abs(np.array(json.loads(out)["matrix"]) - x).max() < 1e-6
+
+
+def test_cli_handeye_states_its_uncertainty(tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]) -> None:
+    a, b, x, _ = _hand_eye_data(rng, 60, 0.25, np.radians(0.1))
+    f = _write_plus(tmp_path / "he.igs.mha", np.arange(60, dtype=np.int64) * 50_000_000, {"MarkerToOptical": a, "SensorToEM": b})
+    argv = ("handeye", "--input", f, "--tool", "MarkerToOptical", "--reference", "SensorToEM")
+    rc, out, _ = run_cli(capsys, *argv, "--json")
+    d = json.loads(out)
+    old = {"matrix", "sensor_to_marker", "rms_translation_mm", "rms_rotation_deg", "method", "pairs", "rotation_spread_deg"}
+    new = {"em_to_optical_cov", "rotation_sd_deg", "translation_sd_mm", "sensor_to_marker_cov",
+           "sensor_to_marker_rotation_sd_deg", "sensor_to_marker_translation_sd_mm"}
+    assert rc == 0 and old | new <= set(d)
+    r = tt.hand_eye(a, b)
+    assert np.allclose(d["em_to_optical_cov"], r.em_to_optical_cov) and np.allclose(d["translation_sd_mm"], r.translation_sd_mm)
+    assert np.array(d["sensor_to_marker_cov"]).shape == (6, 6) and len(d["sensor_to_marker_rotation_sd_deg"]) == 3
+    assert tt.nees(_pose_error(np.array(d["matrix"]), x), np.array(d["em_to_optical_cov"])) < 22.46  # χ²(6) 99.9 %
+    rc, out, _ = run_cli(capsys, *argv)
+    assert "X ± (1σ): rotation" in out and "Y ± (1σ): rotation" in out
+
+    rc, out, _ = run_cli(capsys, *argv, "--position-only", "--json")
+    d = json.loads(out)
+    old = {"matrix", "coil_in_marker_mm", "rms_mm", "method", "pairs", "iterations"}
+    new = {"em_to_optical_cov", "rotation_sd_deg", "translation_sd_mm", "coil_in_marker_cov_mm2", "coil_in_marker_sd_mm"}
+    assert rc == 0 and old | new <= set(d) and np.array(d["coil_in_marker_cov_mm2"]).shape == (3, 3)
 
 
 def test_cli_temporal_across_a_plus_file_and_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -246,6 +246,26 @@ impl HandEyeResult {
     fn rotation_spread_deg(&self) -> (f64, f64) {
         self.0.rotation_spread_deg
     }
+    /// 6×6 covariance of X over (δθ rad, δt mm): R̂ = R Exp(δθ), δθ about the EM axes; t̂ = t + δt.
+    #[getter]
+    fn em_to_optical_cov<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        to_py_mat(py, &self.0.em_to_optical_cov)
+    }
+    /// 6×6 covariance of Y over (δθ rad, δt mm), δθ about the sensor axes, δt in the marker frame.
+    #[getter]
+    fn sensor_to_marker_cov<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        to_py_mat(py, &self.0.sensor_to_marker_cov)
+    }
+    /// 1σ of X's rotation about each EM axis, degrees.
+    #[getter]
+    fn rotation_sd_deg<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        to_py_vec(py, &self.0.rotation_sd_deg())
+    }
+    /// 1σ of X's translation along each optical axis, mm.
+    #[getter]
+    fn translation_sd_mm<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        to_py_vec(py, &self.0.translation_sd_mm())
+    }
     fn __repr__(&self) -> String {
         format!("HandEyeResult(rms_translation_mm={:.3}, rms_rotation_deg={:.3})", self.0.rms_translation_mm, self.0.rms_rotation_deg)
     }
@@ -291,6 +311,24 @@ impl PositionHandEyeResult {
     #[getter]
     fn rotation_spread_deg(&self) -> (f64, f64) {
         self.0.rotation_spread_deg
+    }
+    /// 6×6 covariance of X over (δθ rad, δt mm), as HandEyeResult.em_to_optical_cov.
+    #[getter]
+    fn em_to_optical_cov<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        to_py_mat(py, &self.0.em_to_optical_cov)
+    }
+    /// 3×3 covariance of coil_in_marker, mm² (the coil's orientation there is not observable).
+    #[getter]
+    fn coil_in_marker_cov<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        to_py_mat(py, &self.0.coil_in_marker_cov)
+    }
+    #[getter]
+    fn rotation_sd_deg<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        to_py_vec(py, &self.0.rotation_sd_deg())
+    }
+    #[getter]
+    fn translation_sd_mm<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        to_py_vec(py, &self.0.translation_sd_mm())
     }
     fn __repr__(&self) -> String {
         format!("PositionHandEyeResult(rms_mm={:.3}, iterations={})", self.0.rms_mm, self.0.iterations)

@@ -252,8 +252,8 @@ def _dwells(args: argparse.Namespace, path: Path, tool: str) -> tuple[Stream, np
     if args.tip is not None:
         tip = np.array([float(x) for x in args.tip.split(",")])
         return s, tip, tt.detect_dwells(t, poses, tip_offset=tip, **kw), dropped
-    tip, d = tt.detect_pivot_dwells(t, poses, min_rotation_deg=args.min_rotation_deg, **kw)
-    return s, tip, d, dropped
+    est_tip, d = tt.detect_pivot_dwells(t, poses, min_rotation_deg=args.min_rotation_deg, **kw)
+    return s, est_tip, d, dropped
 
 
 def _landmarks(args: argparse.Namespace, tip: np.ndarray | None, dwells: list[Any]) -> list[Any]:
@@ -302,7 +302,7 @@ def read_points(spec: str, args: argparse.Namespace) -> tuple[np.ndarray, str]:
         s, tip, dwells, _ = _dwells(args, path, name)
         marks = _landmarks(args, tip, dwells)
         return np.array([d.position for d in marks]).reshape(-1, 3), f"{path.name}:{s.name}, {len(marks)} landmark dwells"
-    rows = []
+    rows: list[list[float]] = []
     for i, line in enumerate(p.read_text().splitlines(), start=1):
         line = line.split("#", 1)[0].strip()
         if not line:
@@ -343,6 +343,10 @@ def _register(args: argparse.Namespace) -> int:
     return _emit(args, out, lines)
 
 
+def _sd_line(name: str, rot_sd_deg: Any, t_sd_mm: Any, axes: str) -> str:
+    return f"  {name} ± (1σ): rotation {_xyz(rot_sd_deg, '°')} about the {axes} axes, translation {_xyz(t_sd_mm)}"
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
@@ -351,20 +355,34 @@ def _handeye(args: argparse.Namespace) -> int:
     t, a, b = pair(a_s, b_s, _ms(args))
     pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
     if args.position_only or b_s.dof == 3:
-        r = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
-        out = {"matrix": _mat(r.em_to_optical), "coil_in_marker_mm": _vec(r.coil_in_marker), "rms_mm": r.rms_mm,
-               "method": "position-only", "pairs": int(t.size), "iterations": r.iterations}
+        p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
+        out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
+               "method": "position-only", "pairs": int(t.size), "iterations": p.iterations,
+               "em_to_optical_cov": _mat(p.em_to_optical_cov), "rotation_sd_deg": _vec(p.rotation_sd_deg),
+               "translation_sd_mm": _vec(p.translation_sd_mm), "coil_in_marker_cov_mm2": _mat(p.coil_in_marker_cov),
+               "coil_in_marker_sd_mm": _vec(coil_sd), "rotation_spread_deg": list(p.rotation_spread_deg)}
         lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, coil = {b_s.name}, {pairs}, position-only",
-                 "  EMToOptical (X) =", *_matrix_lines(r.em_to_optical),
-                 f"  coil in marker {_xyz(r.coil_in_marker)}", f"  RMS residual {r.rms_mm:.3f} mm ({r.iterations} iterations)"]
+                 "  EMToOptical (X) =", *_matrix_lines(p.em_to_optical),
+                 _sd_line("X", p.rotation_sd_deg, p.translation_sd_mm, "EM"),
+                 f"  coil in marker {_xyz(p.coil_in_marker)}  ± {_xyz(coil_sd)} (1σ)",
+                 f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
+                 f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
         return _emit(args, out, lines)
     r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
+    y_rot_sd, y_t_sd = np.degrees(y_sd[:3]), y_sd[3:]
     out = {"matrix": _mat(r.em_to_optical), "sensor_to_marker": _mat(r.sensor_to_marker), "rms_translation_mm": r.rms_translation_mm,
            "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size),
-           "rotation_spread_deg": list(r.rotation_spread_deg)}
+           "rotation_spread_deg": list(r.rotation_spread_deg),
+           "em_to_optical_cov": _mat(r.em_to_optical_cov), "rotation_sd_deg": _vec(r.rotation_sd_deg),
+           "translation_sd_mm": _vec(r.translation_sd_mm), "sensor_to_marker_cov": _mat(r.sensor_to_marker_cov),
+           "sensor_to_marker_rotation_sd_deg": _vec(y_rot_sd), "sensor_to_marker_translation_sd_mm": _vec(y_t_sd)}
     lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, B = {b_s.name}, {pairs}, method {args.method}",
              "  EMToOptical (X) =", *_matrix_lines(r.em_to_optical),
+             _sd_line("X", r.rotation_sd_deg, r.translation_sd_mm, "EM"),
              "  SensorToMarker (Y) =", *_matrix_lines(r.sensor_to_marker),
+             _sd_line("Y", y_rot_sd, y_t_sd, "sensor"),
              f"  RMS residual of A·Y = X·B: {r.rms_translation_mm:.3f} mm, {r.rms_rotation_deg:.3f}°; "
              f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°"]
     return _emit(args, out, lines)
