@@ -120,3 +120,22 @@ def test_report_writes_index_and_plots(tmp_path: Path, capsys: pytest.CaptureFix
         assert png in index
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "optical_rigid" in index
+
+
+def test_replay_finds_the_clocks_live(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # or-hard's EM clock runs 80 ms ahead of the optical tracker's; 20 s hold enough motion.
+    toml = short_scenario(tmp_path, "or-hard", 20.0)
+    rec, out = tmp_path / "rec.jsonl", tmp_path / "fused.jsonl"
+    assert main(["simulate", str(toml), "--seed", "2", "--out", str(rec)]) == 0
+    assert main(["replay", str(rec), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(r"clock of em: offset \+\d+\.\d\d ± \d\.\d\d ms, drift [+-]\d+ ± \d+ ppm \(converged", printed), printed
+    header = json.loads(out.read_text().splitlines()[0])
+    assert header["clocks"] == "online"
+    em = next(c for c in header["clocks_found"] if c["sensor"] == "em")
+    assert em["converged"] and abs(em["offset_ms"] - 80.0) <= 4 * em["offset_sd_ms"] + 20e-6 * 20e3
+    # The same recording with the true clocks, and with none: the header says which.
+    known = native.replay(str(rec), "fused", clocks="truth")
+    assert known["clocks"] == "truth" and known["clocks_found"] == []
+    with pytest.raises(tt.ConfigError, match='unknown clocks "lucky"; known: online'):
+        native.replay(str(rec), "fused", clocks="lucky")

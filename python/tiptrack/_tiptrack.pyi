@@ -455,7 +455,7 @@ def simulate(scenario: str, seed: int, out: str | None = None) -> dict[str, Any]
 def method_names() -> list[str]: ...
 def applicable_methods(recording: str) -> list[str]: ...
 def replay(
-    recording: str, method: str, out: str | None = None, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "truth"
+    recording: str, method: str, out: str | None = None, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online"
 ) -> dict[str, Any]: ...
 def evaluate(fused: str, truth: str, warmup_s: float = 1.0) -> dict[str, Any]: ...
 def montecarlo(
@@ -467,7 +467,7 @@ def montecarlo(
     details: bool = False,
     rate_hz: float = 50.0,
     q_mm2_s3: float | None = None,
-    clocks: str = "truth",
+    clocks: str = "online",
 ) -> dict[str, Any]: ...
 
 # --- clock estimation ---------------------------------------------------------------------------

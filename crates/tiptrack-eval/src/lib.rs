@@ -2,6 +2,7 @@
 //!
 //! - `measurements`: the tip position each sensor implies (optical through the rigid model, EM2
 //!   registered, ultrasound through the tracked probe), on the reference clock.
+//! - `live_clocks`: those clocks found online from the data (`ClockSource::Online`).
 //! - `methods`: a recording → a fused tip track per method (`em_raw`, `optical_rigid`, `fused`,
 //!   `fused_independent`, `fused_ci`, `centralized`), causal, at a fixed output rate.
 //! - `track`: the fused-track file (JSON Lines).
@@ -19,6 +20,7 @@
 //! ```
 
 pub mod error;
+pub mod live_clocks;
 pub mod measurements;
 pub mod methods;
 pub mod metrics;
@@ -28,4 +30,4 @@ pub mod track;
 pub use error::EvalError;
 pub use measurements::{ClockSource, TipMeasurement, TipSensors};
 pub use methods::{MethodName, Options};
-pub use track::TipTrack;
+pub use track::{FoundClock, TipTrack};

@@ -15,14 +15,19 @@
 use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use tiptrack_core::clock_estimation::ClockEstimate;
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 use tiptrack_sim::clock::clock_of;
 use tiptrack_sim::scenario::Scenario;
 use tiptrack_sim::{Payload, Pose, Recording};
 
+use crate::live_clocks::{LiveClocks, SensorSpec};
+
 pub const STYLUS: &str = "StylusToOpticalTracker";
 pub const PROBE: &str = "ProbeToOpticalTracker";
 pub const EM2: &str = "EM2ToEmTracker";
+pub const EM0: &str = "EM0ToEmTracker";
+pub const EM0_TO_STYLUS: &str = "EM0ToStylus";
 pub const US_TIP: &str = "TipInImage";
 pub const TIP_TO_STYLUS: &str = "TipToStylus";
 pub const EM2_TO_STYLUS: &str = "EM2ToStylus";
@@ -36,8 +41,8 @@ const PROBE_POSE_MAX_GAP_NS: Nanos = 50_000_000;
 /// How sensor timestamps are mapped to the reference clock.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub enum ClockSource {
-    /// Each sensor's true clock, from the scenario in the recording header. A stand-in until the
-    /// online clock estimation exists; it will pass its estimates as `Given`.
+    /// Each sensor's true clock, from the scenario in the recording header (what knowing the
+    /// clocks exactly would give; the yardstick for `Online`).
     #[default]
     Truth,
     /// Sensor timestamps taken as reference time (what ignoring the clocks costs).
@@ -45,6 +50,9 @@ pub enum ClockSource {
     /// Clocks by sensor id (`optical`, `em`, `ultrasound`, a position sensor's name); a sensor not
     /// listed is taken to be on the reference clock.
     Given(BTreeMap<String, Clock>),
+    /// Found live from the data, causally (live_clocks.rs): the optical tracker (else the first
+    /// position sensor) is the reference clock.
+    Online,
 }
 
 impl ClockSource {
@@ -53,13 +61,15 @@ impl ClockSource {
             ClockSource::Truth => "truth",
             ClockSource::Reference => "reference",
             ClockSource::Given(_) => "given",
+            ClockSource::Online => "online",
         }
     }
 
     /// The clock of sensor `sensor` (an id as in `Sample::sensor`).
     pub fn clock(&self, scenario: &Scenario, sensor: &str) -> Clock {
         match self {
-            ClockSource::Reference => Clock::REFERENCE,
+            // Online: mapped sample by sample, not by one clock.
+            ClockSource::Reference | ClockSource::Online => Clock::REFERENCE,
             ClockSource::Given(m) => m.get(sensor).copied().unwrap_or(Clock::REFERENCE),
             ClockSource::Truth => {
                 let s = &scenario.sensors;
@@ -90,6 +100,7 @@ pub struct TipSensor {
     pub name: String,
     pub device: String,
     pub kind: TipSensorKind,
+    /// The clock its timestamps are mapped with (`Online`: per sample, this is the reference).
     pub clock: Clock,
 }
 
@@ -113,6 +124,11 @@ pub struct TipSensors {
     pub measurements: Vec<TipMeasurement>,
     /// Ultrasound detections dropped because no probe pose within 50 ms of the image had arrived.
     pub us_without_probe_pose: u64,
+    /// `Online`: samples held back (the estimate placed them before their predecessor), samples
+    /// the clock estimation refused, and every non-reference sensor's clock at the end.
+    pub clock_held: u64,
+    pub clock_refused: u64,
+    pub clocks_found: Vec<(String, ClockEstimate)>,
 }
 
 /// The covariance of δθ × u for δθ ~ N(0, σ² I).
@@ -190,12 +206,48 @@ impl TipSensors {
         let u = &sc.sensors.ultrasound;
         let us_image_var = Vector3::new(u.in_plane_noise_mm.powi(2), u.in_plane_noise_mm.powi(2), u.slab_thickness_mm.powi(2) / 12.0);
 
+        let em_sigma = |coil: &Vector3<f64>| e.noise_mm * (1.0 + (coil.norm() / e.noise_doubling_mm).powi(2));
+        // Online clocks: EM through EM0 when the recording has it (see live_clocks.rs).
+        let em0_in_stylus = frame(EM0_TO_STYLUS).filter(|_| has(EM0) && em.is_some()).map(|p| p.t);
+        let mut live = (*clocks == ClockSource::Online).then(|| {
+            let reference = optical.or_else(|| positions.first().map(|p| p.1));
+            let specs: Vec<SensorSpec> = sensors
+                .iter()
+                .enumerate()
+                .map(|(k, s)| SensorSpec {
+                    name: s.name.clone(),
+                    is_reference: Some(k) == reference,
+                    em_via_em0: s.kind == TipSensorKind::Em && em0_in_stylus.is_some(),
+                    r: Matrix3::identity() * e.noise_mm.max(0.05).powi(2),
+                    em: s.kind == TipSensorKind::Em,
+                })
+                .collect();
+            let isotropic = |lever: f64| Matrix3::identity() * (optical_var + (optical_rot_sigma * lever).powi(2));
+            let reference_r = match reference {
+                Some(k) if sensors[k].kind == TipSensorKind::Position => positions[0].2.powi(2) * Matrix3::identity(),
+                _ => isotropic(tip_in_stylus.map_or(0.0, |l| l.norm())),
+            };
+            LiveClocks::new(&specs, reference_r, isotropic(em0_in_stylus.map_or(0.0, |l| l.norm())))
+        });
+
         let mut probe = ProbeHistory(Vec::new());
         let mut measurements = Vec::with_capacity(rec.samples.len());
         let mut us_without_probe_pose = 0;
+        let mut clock_held = 0;
         for s in &rec.samples {
-            let mut push = |sensor: usize, z: Vector3<f64>, r: Matrix3<f64>| {
-                let t_ns = sensors[sensor].clock.to_reference(s.t_sensor_ns);
+            // Places a measurement on the reference clock: the sensor's clock, or the live one
+            // (which also learns from it).
+            let mut push = |live: &mut Option<LiveClocks>, sensor: usize, z: Vector3<f64>, r: Matrix3<f64>| {
+                let (t_ns, r) = match live.as_mut() {
+                    None => (sensors[sensor].clock.to_reference(s.t_sensor_ns), r),
+                    Some(l) => match l.sample(sensor, s.t_sensor_ns, &z, &r) {
+                        Some((t_ns, timing)) => (t_ns, r + timing),
+                        None => {
+                            clock_held += 1;
+                            return;
+                        }
+                    },
+                };
                 measurements.push(TipMeasurement { sensor, t_sensor_ns: s.t_sensor_ns, t_ns, arrival_ns: s.t_arrival_ns, z, r });
             };
             match (&*s.device, &s.payload) {
@@ -204,32 +256,46 @@ impl TipSensors {
                         let stylus = optical_to_ref.compose(&pose_of(matrix));
                         let z = stylus.apply(&l);
                         let r = Matrix3::identity() * optical_var + lever_cov(&(z - stylus.t), optical_rot_sigma);
-                        push(i, z, r);
+                        if let (Some(lc), Some(p)) = (live.as_mut(), em0_in_stylus) {
+                            lc.reference_at_em0(s.t_sensor_ns, &stylus.apply(&p));
+                        }
+                        push(&mut live, i, z, r);
+                    }
+                }
+                (EM0, Payload::Pose { matrix, .. }) => {
+                    if let (Some(lc), Some(e2r)) = (live.as_mut().filter(|l| l.wants_em0()), em_to_ref) {
+                        let coil = pose_of(matrix);
+                        let sigma = em_sigma(&coil.t);
+                        lc.em0(s.t_sensor_ns, &e2r.apply(&coil.t), &(Matrix3::identity() * sigma * sigma));
                     }
                 }
                 (PROBE, Payload::Pose { matrix, .. }) => {
                     let t = clocks.clock(sc, &s.sensor).to_reference(s.t_sensor_ns);
                     probe.0.push((t, optical_to_ref.compose(&pose_of(matrix))));
+                    // (Online: the probe is on the optical tracker, the reference clock.)
                 }
                 (EM2, Payload::Pose { matrix, dof }) => {
                     if let (Some(i), Some(e2r)) = (em, em_to_ref) {
                         let coil = pose_of(matrix);
-                        let sigma = e.noise_mm * (1.0 + (coil.t.norm() / e.noise_doubling_mm).powi(2));
+                        let sigma = em_sigma(&coil.t);
                         let tip = e2r.compose(&coil);
                         let rot_deg = if *dof == 5 { e.orientation_noise_5dof_deg } else { e.orientation_noise_6dof_deg };
                         let r = Matrix3::identity() * sigma * sigma + lever_cov(&(tip.r * tip_in_em2), rot_deg.to_radians());
-                        push(i, tip.apply(&tip_in_em2), r);
+                        push(&mut live, i, tip.apply(&tip_in_em2), r);
                     }
                 }
                 (US_TIP, Payload::UsTip { position_mm }) => {
                     if let (Some(i), Some(i2p)) = (us, image_to_probe) {
-                        let t = sensors[i].clock.to_reference(s.t_sensor_ns);
+                        let t = match &live {
+                            Some(l) => l.guess(i, s.t_sensor_ns),
+                            None => sensors[i].clock.to_reference(s.t_sensor_ns),
+                        };
                         match probe.at(t) {
                             Some(p) => {
                                 let image = p.compose(&i2p);
                                 let a = image.r;
                                 let r = a * Matrix3::from_diagonal(&us_image_var) * a.transpose() + Matrix3::identity() * optical_var;
-                                push(i, image.apply(&Vector3::new(position_mm[0], position_mm[1], 0.0)), 0.5 * (r + r.transpose()));
+                                push(&mut live, i, image.apply(&Vector3::new(position_mm[0], position_mm[1], 0.0)), 0.5 * (r + r.transpose()));
                             }
                             None => us_without_probe_pose += 1,
                         }
@@ -237,13 +303,14 @@ impl TipSensors {
                 }
                 (device, Payload::Position { position_mm }) => {
                     if let Some(&(_, i, noise)) = positions.iter().find(|(d, _, _)| d == device) {
-                        push(i, Vector3::from(*position_mm), Matrix3::identity() * (noise * noise));
+                        push(&mut live, i, Vector3::from(*position_mm), Matrix3::identity() * (noise * noise));
                     }
                 }
                 _ => {}
             }
         }
-        TipSensors { sensors, measurements, us_without_probe_pose }
+        let (clock_refused, clocks_found) = live.map_or((0, Vec::new()), |l| (l.refused, l.estimates()));
+        TipSensors { sensors, measurements, us_without_probe_pose, clock_held, clock_refused, clocks_found }
     }
 
     pub fn index(&self, kind: TipSensorKind) -> Option<usize> {

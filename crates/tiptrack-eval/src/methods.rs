@@ -15,13 +15,13 @@
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, CiCriterion, FusionCenter, FusionCenterConfig, Method, Pipeline};
 use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
-use tiptrack_core::{Matrix, Nanos};
+use tiptrack_core::{Clock, Matrix, Nanos};
 use tiptrack_sim::scenario::MotionModel;
 use tiptrack_sim::Recording;
 
 use crate::error::EvalError;
 use crate::measurements::{self as m, ClockSource, TipSensorKind, TipSensors};
-use crate::track::{SensorNis, TipTrack};
+use crate::track::{FoundClock, SensorNis, TipTrack};
 
 /// Process noise for the instrument scenarios, mm²/s³ per axis. The hand-guided tip follows
 /// minimum-jerk moves, not a white-noise acceleration; on `nominal` (seed 1, 1 run) q = 1e3 gave
@@ -180,9 +180,10 @@ pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Ve
             .sensors
             .iter()
             .map(|s| {
+                // Measurements come on the reference clock already (TipMeasurement::t_ns).
                 let cfg = LocalTrackerConfig {
                     sensor: s.name.clone(),
-                    clock: s.clock,
+                    clock: Clock::REFERENCE,
                     r: Matrix::<3, 3>::identity(),
                     init_derivative_var: [INIT_VELOCITY_VAR; 2],
                 };
@@ -221,7 +222,7 @@ pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Ve
         while let Some(x) = ms.get(next).filter(|x| x.arrival_ns <= t) {
             latest[x.sensor] = Some(next);
             if let Some(p) = pipeline.as_mut() {
-                match p.trackers[x.sensor].update(x.t_sensor_ns, &x.z, Some(&x.r)) {
+                match p.trackers[x.sensor].update(x.t_ns, &x.z, Some(&x.r)) {
                     Ok(track) => {
                         if let Some(u) = &track.update {
                             nis_sum[x.sensor] += u.nis;
@@ -275,10 +276,12 @@ pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Ve
     });
     for (mth, out) in methods.iter().zip(tracks.iter_mut()) {
         match mth {
-            MethodName::Centralized => out.rejected = refused + central_rejected,
+            MethodName::Centralized => out.rejected = refused + central_rejected + sensors.clock_refused,
             m if m.fusion().is_some() => {
-                out.rejected = refused + center_rejected;
+                out.rejected = refused + center_rejected + sensors.clock_refused;
                 out.nis = nis.clone();
+                out.clocks_found = sensors.clocks_found.iter().map(|(n, e)| FoundClock::new(n, e)).collect();
+                out.clock_held = sensors.clock_held;
             }
             _ => {}
         }

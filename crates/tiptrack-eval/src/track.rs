@@ -1,7 +1,9 @@
 //! A fused tip track and its file: JSON Lines.
 //!
 //! Line 1, the header: `{"format": "tiptrack-fused", "version": 1, "method", "scenario", "seed",
-//! "rate_hz", "q_mm2_s3", "clocks", "nis": [{"sensor", "count", "mean"}], "rejected", "dropped_us"}`.
+//! "rate_hz", "q_mm2_s3", "clocks", "nis": [{"sensor", "count", "mean"}], "rejected", "dropped_us",
+//! "clocks_found": [{"sensor", "offset_ms", "offset_sd_ms", "drift_ppm", "drift_sd_ppm", "converged",
+//! "motion_s", "bias_mm"}], "clock_held"}` (the last two with `clocks` = "online"; optional).
 //! Every other line, one output time: `{"t_ns": int, "tip_mm": [x, y, z], "cov_mm2": [[3], [3], [3]]}`
 //! (reference clock, Reference frame, mm and mm²). Numbers are written in shortest round-trip form
 //! and read back exactly, so evaluating a written track gives the numbers of the track in memory.
@@ -24,6 +26,35 @@ pub struct SensorNis {
     pub mean: f64,
 }
 
+/// A sensor's clock as the online estimation found it at the end of the run (offset t_sensor −
+/// t_ref at the last sample used, and its drift), with the EM-vs-reference bias there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FoundClock {
+    pub sensor: String,
+    pub offset_ms: f64,
+    pub offset_sd_ms: f64,
+    pub drift_ppm: f64,
+    pub drift_sd_ppm: f64,
+    pub converged: bool,
+    pub motion_s: f64,
+    pub bias_mm: [f64; 3],
+}
+
+impl FoundClock {
+    pub fn new(sensor: &str, e: &tiptrack_core::clock_estimation::ClockEstimate) -> FoundClock {
+        FoundClock {
+            sensor: sensor.into(),
+            offset_ms: e.clock.offset_ns as f64 * 1e-6,
+            offset_sd_ms: e.offset_sd_ns * 1e-6,
+            drift_ppm: e.clock.drift * 1e6,
+            drift_sd_ppm: e.drift_sd * 1e6,
+            converged: e.converged,
+            motion_s: e.motion_s,
+            bias_mm: [e.bias_mm[0], e.bias_mm[1], e.bias_mm[2]],
+        }
+    }
+}
+
 /// One method's tip track.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TipTrack {
@@ -39,6 +70,9 @@ pub struct TipTrack {
     pub rejected: u64,
     /// Ultrasound detections without an arrived probe pose.
     pub dropped_us: u64,
+    /// Clocks found online (fusion methods with `clocks` = "online"), and the samples held back.
+    pub clocks_found: Vec<FoundClock>,
+    pub clock_held: u64,
     pub t_ns: Vec<Nanos>,
     pub tip_mm: Vec<[f64; 3]>,
     pub cov_mm2: Vec<[[f64; 3]; 3]>,
@@ -57,6 +91,14 @@ struct Header {
     nis: Vec<SensorNis>,
     rejected: u64,
     dropped_us: u64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    clocks_found: Vec<FoundClock>,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    clock_held: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 #[derive(Serialize, Deserialize)]
@@ -78,6 +120,8 @@ impl TipTrack {
             nis: Vec::new(),
             rejected: 0,
             dropped_us: 0,
+            clocks_found: Vec::new(),
+            clock_held: 0,
             t_ns: Vec::new(),
             tip_mm: Vec::new(),
             cov_mm2: Vec::new(),
@@ -112,6 +156,8 @@ impl TipTrack {
             nis: self.nis.clone(),
             rejected: self.rejected,
             dropped_us: self.dropped_us,
+            clocks_found: self.clocks_found.clone(),
+            clock_held: self.clock_held,
         };
         serde_json::to_writer(&mut *out, &h).map_err(json)?;
         out.write_all(b"\n")?;
@@ -137,6 +183,8 @@ impl TipTrack {
         t.nis = h.nis;
         t.rejected = h.rejected;
         t.dropped_us = h.dropped_us;
+        t.clocks_found = h.clocks_found;
+        t.clock_held = h.clock_held;
         for (k, line) in lines.enumerate() {
             let line = line?;
             if line.trim().is_empty() {

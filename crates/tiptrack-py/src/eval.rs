@@ -31,7 +31,10 @@ fn clocks(name: &str) -> PyResult<ClockSource> {
     match name {
         "truth" => Ok(ClockSource::Truth),
         "reference" => Ok(ClockSource::Reference),
-        other => Err(ConfigError::new_err(format!("unknown clocks {other:?}; known: truth (the scenario's true clocks), reference (timestamps taken as reference time)"))),
+        "online" => Ok(ClockSource::Online),
+        other => Err(ConfigError::new_err(format!(
+            "unknown clocks {other:?}; known: online (found live from the data), truth (the scenario's true clocks), reference (timestamps taken as reference time)"
+        ))),
     }
 }
 
@@ -62,7 +65,29 @@ fn track_to_dict<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyDi
     d.set_item("cov_mm2", if cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &cov)? })?;
     d.set_item("nis", nis_list(py, t)?)?;
     d.set_item("rejected", t.rejected)?;
+    d.set_item("clocks", &t.clocks)?;
+    d.set_item("clocks_found", clocks_found_list(py, t)?)?;
+    d.set_item("clock_held", t.clock_held)?;
     Ok(d)
+}
+
+/// Each clock the online estimation found: {"sensor", "offset_ms", "offset_sd_ms", "drift_ppm",
+/// "drift_sd_ppm", "converged", "motion_s", "bias_mm"}.
+fn clocks_found_list<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyList>> {
+    let l = PyList::empty(py);
+    for c in &t.clocks_found {
+        let d = PyDict::new(py);
+        d.set_item("sensor", &c.sensor)?;
+        d.set_item("offset_ms", c.offset_ms)?;
+        d.set_item("offset_sd_ms", c.offset_sd_ms)?;
+        d.set_item("drift_ppm", c.drift_ppm)?;
+        d.set_item("drift_sd_ppm", c.drift_sd_ppm)?;
+        d.set_item("converged", c.converged)?;
+        d.set_item("motion_s", c.motion_s)?;
+        d.set_item("bias_mm", c.bias_mm.to_vec())?;
+        l.append(d)?;
+    }
+    Ok(l)
 }
 
 fn nis_list<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyList>> {
@@ -93,9 +118,10 @@ fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyD
 }
 
 /// Runs `method` over the recording file; with `out`, writes the fused track (JSON Lines, see
-/// tiptrack-eval `track.rs`). Returns {"method", "t_ns", "tip_mm", "cov_mm2", "nis", "rejected"}.
+/// tiptrack-eval `track.rs`). Returns {"method", "t_ns", "tip_mm", "cov_mm2", "nis", "rejected",
+/// "clocks", "clocks_found", "clock_held"}. `clocks`: "online" (found live), "truth", "reference".
 #[pyfunction]
-#[pyo3(signature = (recording, method, out=None, rate_hz=50.0, q_mm2_s3=None, clocks="truth"))]
+#[pyo3(signature = (recording, method, out=None, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
 fn replay<'py>(
     py: Python<'py>,
     recording: &str,
@@ -147,7 +173,11 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
         if scored.t_ns.is_empty() {
             return Err(InvalidInputError::new_err(format!("{fused}: no output time lies within the truth of {truth} (after {warmup_s} s)")));
         }
-        let clocks = if track.clocks == "reference" { ClockSource::Reference } else { ClockSource::Truth };
+        let clocks = match track.clocks.as_str() {
+            "reference" => ClockSource::Reference,
+            "online" => ClockSource::Online,
+            _ => ClockSource::Truth,
+        };
         let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), clocks };
         let central = match methods::run(&rec, &[MethodName::Centralized], &opts) {
             Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
@@ -172,6 +202,8 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
     d.set_item("over_time", over)?;
     d.set_item("nis", nis_list(py, &track)?)?;
     d.set_item("rejected", track.rejected)?;
+    d.set_item("clocks", &track.clocks)?;
+    d.set_item("clocks_found", clocks_found_list(py, &track)?)?;
     let limit = PyDict::new(py);
     limit.set_item("centralized", central.map(|s| summary_to_dict(py, &s)).transpose()?)?;
     limit.set_item("pcrlb_rmse_mm", pcrlb)?;
@@ -184,7 +216,7 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
 /// "methods": {name: summary}, "pcrlb_rmse_mm"}; with `details`, also "details" (per method:
 /// ANEES over time, every error) and "first" (run 0: truth, events and every track).
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="truth"))]
+#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
 fn montecarlo<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -220,6 +252,7 @@ fn montecarlo<'py>(
     d.set_item("scenario", &mc.scenario)?;
     d.set_item("runs", mc.runs)?;
     d.set_item("seed", mc.seed)?;
+    d.set_item("clocks", clocks)?;
     let ms = PyDict::new(py);
     for m in &mc.methods {
         let s = summary_to_dict(py, &m.summary)?;

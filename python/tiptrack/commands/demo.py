@@ -1,7 +1,8 @@
 """``tiptrack demo``: the hard simulated operating room, every method, the comparison and a report.
 
 Simulates ``or-hard`` (static + moving-metal EM distortion, a 10 s optical occlusion with a 60°
-tip deflection inside it, the EM clock 80 ms ahead, tracked ultrasound) for ``--runs`` seeds, runs
+tip deflection inside it, the EM clock 80 ms ahead, tracked ultrasound) for ``--runs`` seeds, finds
+every sensor's clock live in each run (no calibration step, nothing from the scenario), runs
 every method (em_raw, optical_rigid, fused, fused_independent, fused_ci, centralized), prints the
 comparison table and writes the report (index.html with plots) to ``--report`` (default
 ./tiptrack-demo/). What it shows honestly: fusion bridges the occlusion, but none of these methods
@@ -31,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     print("tiptrack demo: or-hard = static + moving-metal EM distortion, 10 s optical occlusion with a 60 deg deflection,")
-    print("  EM clock 80 ms ahead, tracked ultrasound; clocks mapped with their true parameters (online estimation: to come)")
+    print("  EM clock 80 ms ahead (20 ppm drift), tracked ultrasound; every clock found live from the data, no calibration")
     r = run_montecarlo("or-hard", args.runs, args.seed, args.workers, details=True)
     print(format_table(r))
     print("  No method is consistent here: none corrects the EM distortion or models the deflection yet (the coming")

@@ -5,7 +5,8 @@
     $ tiptrack montecarlo occlusion --runs 20 --report out/    # index.html with plots
 
 Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has the sensors for) on K
-worker threads; the numbers do not depend on K. Per method: tip RMSE, p95 and max over every run
+worker threads; the numbers do not depend on K. The sensor clocks are found live in every run
+(``--clocks online``, the default), or taken from the scenario (``truth``), or ignored. Per method: tip RMSE, p95 and max over every run
 and scored output time (after 1 s), and the position ANEES (the time average of the per-time
 average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0.975}]/N.
 ``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm", "tip_p95_mm",
@@ -32,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--workers", type=int, default=2, help="worker threads (results do not depend on it)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write DIR/index.html with plots")
+    p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
+                   help="sensor clocks: found live from the data (default), the scenario's true clocks, or none")
     p.set_defaults(run=run)
 
 
@@ -50,10 +53,12 @@ def progress_bar(total: int, stream: Any = None) -> Callable[[int, int], None]:
     return show
 
 
-def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: bool, quiet: bool = False) -> dict[str, Any]:
+def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: bool, quiet: bool = False,
+                   clocks: str = "online") -> dict[str, Any]:
     from tiptrack import _tiptrack as native
 
-    return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs), details=details)
+    return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs),
+                             details=details, clocks=clocks)
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
@@ -65,7 +70,8 @@ def format_table(r: dict[str, Any]) -> str:
     """The comparison table: one row per method, with the PCRLB row where the case is linear."""
     lo, hi = next(iter(r["methods"].values()))["anees_band"]
     lines = [
-        f"{r['scenario']}: {r['runs']} runs from seed {r['seed']}; tip error in mm; position ANEES 95% band [{lo:.2f}, {hi:.2f}]",
+        f"{r['scenario']}: {r['runs']} runs from seed {r['seed']}, clocks {r['clocks']}; tip error in mm; "
+        f"position ANEES 95% band [{lo:.2f}, {hi:.2f}]",
         f"  {'method':<18} {'RMSE':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band",
     ]
     for name, m in r["methods"].items():
@@ -81,7 +87,7 @@ def format_table(r: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None)
+    r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks)
     elapsed = time.perf_counter() - t0
     if args.json:
         print(json.dumps(as_json(r)))

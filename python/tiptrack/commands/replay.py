@@ -5,10 +5,14 @@
 Methods: ``em_raw``, ``optical_rigid``, ``fused``, ``fused_independent``, ``fused_ci``,
 ``centralized`` (crates/tiptrack-eval/src/methods.rs says what each one is). Output times are on
 the reference clock at ``--rate-hz`` and each uses only the messages that had arrived by then.
+Sensor clocks are found live from the data (``--clocks online``, the default: the optical tracker
+is the reference clock) or taken from the scenario (``truth``) or ignored (``reference``).
 
 The fused-track file is JSON Lines. Line 1 is a header: ``{"format": "tiptrack-fused",
 "version": 1, "method", "scenario", "seed", "rate_hz", "q_mm2_s3", "clocks", "nis": [{"sensor",
-"count", "mean"}], "rejected", "dropped_us"}``. Every other line is one output time:
+"count", "mean"}], "rejected", "dropped_us"}``, and with ``--clocks online`` (the default) also
+``"clocks_found": [{"sensor", "offset_ms", "offset_sd_ms", "drift_ppm", "drift_sd_ppm", "converged",
+"motion_s", "bias_mm"}]`` and ``"clock_held"``. Every other line is one output time:
 ``{"t_ns": int, "tip_mm": [x, y, z], "cov_mm2": [[..], [..], [..]]}`` (Reference frame, mm, mm²).
 """
 
@@ -26,9 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--rate-hz", type=float, default=50.0, help="output rate on the reference clock (default 50)")
     p.add_argument("--q", type=float, default=None, metavar="MM2_S3",
                    help="process noise of the CV model (default: the true q of a point scenario, else the instrument default)")
-    p.add_argument("--clocks", choices=["truth", "reference"], default="truth",
-                   help="sensor clocks: the scenario's true clocks (until online clock estimation lands) or none")
+    p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
+                   help="sensor clocks: found live from the data (default), the scenario's true clocks, or none")
     p.set_defaults(run=run)
+
+
+def _norm(v: list[float]) -> float:
+    return float(sum(x * x for x in v) ** 0.5)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,4 +45,8 @@ def run(args: argparse.Namespace) -> int:
     r = native.replay(str(args.recording), args.method, str(args.out), rate_hz=args.rate_hz, q_mm2_s3=args.q, clocks=args.clocks)
     print(f"tiptrack replay: {args.method} over {args.recording}: {len(r['t_ns'])} outputs at {args.rate_hz:g} Hz, "
           f"{r['rejected']} inputs refused -> {args.out}")
+    for c in r["clocks_found"]:
+        print(f"  clock of {c['sensor']}: offset {c['offset_ms']:+.2f} ± {c['offset_sd_ms']:.2f} ms, "
+              f"drift {c['drift_ppm']:+.0f} ± {c['drift_sd_ppm']:.0f} ppm ({'converged' if c['converged'] else 'not converged'}, "
+              f"{c['motion_s']:.0f} s of motion); bias there {_norm(c['bias_mm']):.2f} mm")
     return 0

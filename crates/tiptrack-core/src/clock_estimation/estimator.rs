@@ -6,7 +6,8 @@ use super::bank::OffsetBank;
 use super::offset_filter::{Counts, OffsetFilterConfig, Outcome};
 use super::reference::{ReferenceConfig, ReferenceHistory};
 use super::{is_covariance, ClockError};
-use crate::time::NS_PER_MS;
+use super::reference::ReferenceState;
+use crate::time::{seconds, NS_PER_MS};
 use crate::{Clock, Matrix, Nanos, Vector};
 use std::collections::VecDeque;
 
@@ -50,6 +51,26 @@ pub struct ClockEstimate {
     pub counts: Counts,
     /// Samples waiting for reference data.
     pub pending: usize,
+    /// The sensor's spatial bias against the reference at the current tip position (mm): what
+    /// the field distortion (and any calibration error) does there.
+    pub bias_mm: Vector<3>,
+}
+
+/// A sensor time on the reference clock by the current estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MappedTime {
+    pub t_ns: Nanos,
+    /// 1σ of `t_ns` from the offset and drift uncertainty (ns).
+    pub sd_ns: f64,
+    /// The offset's σ is within `converged_sd_ms`.
+    pub converged: bool,
+}
+
+/// What a timing error of 1σ `sd_ns` adds to the covariance of a position moving at `v` (mm/s):
+/// v v' σ², to first order.
+pub fn timing_covariance(v: &Vector<3>, sd_ns: f64) -> Matrix<3, 3> {
+    let s = sd_ns * 1e-9;
+    v * v.transpose() * (s * s)
 }
 
 struct Pending {
@@ -180,6 +201,25 @@ impl ClockEstimator {
             motion_s: f.motion_s(),
             counts: f.counts(),
             pending: self.pending[sensor].len(),
+            bias_mm: f.bias_mm(),
         })
+    }
+
+    /// `t_sensor_ns` of `sensor` on the reference clock by the mixture's mean, with its 1σ (the
+    /// mixture's, so before convergence it spans the hypotheses); `None` for an unknown sensor.
+    pub fn to_reference(&self, sensor: usize, t_sensor_ns: Nanos) -> Option<MappedTime> {
+        let f = self.filters.get(sensor)?;
+        let clock = f.clock();
+        let t_ns = clock.to_reference(t_sensor_ns);
+        // Offset (ms) at the epoch plus drift (ms/s) times the time since: var = j C j', j = [1, Δt].
+        let c = f.clock_covariance();
+        let dt = seconds(t_ns - clock.epoch_ns);
+        let var_ms2 = c[(0, 0)] + 2.0 * dt * c[(0, 1)] + dt * dt * c[(1, 1)];
+        Some(MappedTime { t_ns, sd_ns: var_ms2.max(0.0).sqrt() * 1e6, converged: f.converged() })
+    }
+
+    /// The reference tip at `t_ns` from the samples that have arrived (see `ReferenceHistory::at`).
+    pub fn reference_at(&self, t_ns: Nanos) -> Option<ReferenceState> {
+        self.reference.at(t_ns)
     }
 }

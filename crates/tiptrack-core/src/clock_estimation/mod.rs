@@ -33,7 +33,7 @@ pub mod reference;
 
 pub use bank::OffsetBank;
 pub use error::ClockError;
-pub use estimator::{ClockEstimate, ClockEstimator, ClockEstimatorConfig};
+pub use estimator::{timing_covariance, ClockEstimate, ClockEstimator, ClockEstimatorConfig, MappedTime};
 pub use offset_filter::{Counts, OffsetFilter, OffsetFilterConfig, Outcome};
 pub use reference::{ReferenceConfig, ReferenceHistory, ReferenceState};
 
