@@ -1,8 +1,8 @@
-//! N×N block kernels of the fusion center, on nalgebra's column arrays (`m.data.0[c][r]` is
-//! entry (r, c)), in place and with no views, temporaries or generic dispatch: at N = 6
-//! nalgebra's general small products cost about twice these loops.
+//! N×N block kernels of the fusion center (the BLUE's block Cholesky, the joint covariance's
+//! position updates), on nalgebra's column arrays (`m.data.0[c][r]` is entry (r, c)), with no
+//! views, temporaries or generic dispatch.
 
-use crate::Matrix;
+use crate::{Matrix, Vector};
 
 /// B ← (I − KH) B = B − K B_top for H = [I₃ 0] (B_top: B's first 3 rows).
 pub(crate) fn sub_gain_rows<const N: usize>(b: &mut Matrix<N, N>, k: &Matrix<N, 3>) {
@@ -28,6 +28,137 @@ pub(crate) fn sub_gain_cols<const N: usize>(b: &mut Matrix<N, N>, k: &Matrix<N, 
     }
 }
 
+/// Lower Cholesky factor of a symmetric N×N block (its lower triangle is read), column by column
+/// as nalgebra's `Cholesky::new`; `None` if a pivot is not positive.
+pub(crate) fn chol_lower<const N: usize>(s: &Matrix<N, N>) -> Option<Matrix<N, N>> {
+    let mut l = s.data.0;
+    for j in 0..N {
+        for k in 0..j {
+            let f = l[k][j];
+            let (lk, lj) = (l[k], &mut l[j]);
+            for i in j..N {
+                lj[i] -= f * lk[i];
+            }
+        }
+        let d = l[j][j];
+        if !(d > 0.0) {
+            return None;
+        }
+        let d = d.sqrt();
+        l[j][j] = d;
+        for i in (j + 1)..N {
+            l[j][i] /= d;
+        }
+        for i in 0..j {
+            l[j][i] = 0.0;
+        }
+    }
+    Some(Matrix::<N, N>::from_data(nalgebra::ArrayStorage(l)))
+}
+
+/// X with L X = R, L lower triangular (forward substitution, one column of R at a time).
+pub(crate) fn solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
+    let l = &l.data.0;
+    let mut x = r.data.0;
+    for xc in x.iter_mut() {
+        for i in 0..N {
+            let xi = xc[i] / l[i][i];
+            xc[i] = xi;
+            for k in (i + 1)..N {
+                xc[k] -= xi * l[i][k];
+            }
+        }
+    }
+    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
+}
+
+/// X with L' X = R, L lower triangular (back substitution).
+pub(crate) fn tr_solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
+    let l = &l.data.0;
+    let mut x = r.data.0;
+    for xc in x.iter_mut() {
+        for i in (0..N).rev() {
+            let mut v = xc[i];
+            for k in (i + 1)..N {
+                v -= l[i][k] * xc[k];
+            }
+            xc[i] = v / l[i][i];
+        }
+    }
+    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
+}
+
+/// x with L x = d, L lower triangular.
+pub(crate) fn solve_lower_vec<const N: usize>(l: &Matrix<N, N>, d: &Vector<N>) -> Vector<N> {
+    let l = &l.data.0;
+    let mut x = d.data.0[0];
+    for i in 0..N {
+        let xi = x[i] / l[i][i];
+        x[i] = xi;
+        for k in (i + 1)..N {
+            x[k] -= xi * l[i][k];
+        }
+    }
+    Vector::<N>::from_data(nalgebra::ArrayStorage([x]))
+}
+
+/// acc ← acc − Y'Y, on the lower triangle and mirrored (Y'Y is symmetric).
+pub(crate) fn sub_gram<const N: usize>(acc: &mut Matrix<N, N>, y: &Matrix<N, N>) {
+    let (y, acc) = (&y.data.0, &mut acc.data.0);
+    for c in 0..N {
+        for r in c..N {
+            let mut s = 0.0;
+            for k in 0..N {
+                s += y[r][k] * y[c][k];
+            }
+            acc[c][r] -= s;
+            if r != c {
+                acc[r][c] -= s;
+            }
+        }
+    }
+}
+
+/// acc ← acc − A B' (column c of A B' is Σ_k B[c, k] · A's column k).
+pub(crate) fn sub_mul_tr<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N>, b: &Matrix<N, N>) {
+    let (a, b, acc) = (&a.data.0, &b.data.0, &mut acc.data.0);
+    for (c, out) in acc.iter_mut().enumerate() {
+        for k in 0..N {
+            let f = b[k][c];
+            for r in 0..N {
+                out[r] -= f * a[k][r];
+            }
+        }
+    }
+}
+
+/// acc ← acc − A B (column c of A B is Σ_k B[k, c] · A's column k).
+pub(crate) fn sub_mul<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N>, b: &Matrix<N, N>) {
+    let (a, b, acc) = (&a.data.0, &b.data.0, &mut acc.data.0);
+    for (out, bc) in acc.iter_mut().zip(b) {
+        for k in 0..N {
+            let f = bc[k];
+            for r in 0..N {
+                out[r] -= f * a[k][r];
+            }
+        }
+    }
+}
+
+/// acc ← acc − A' B (entry (r, c) is A's column r · B's column c).
+pub(crate) fn sub_tr_mul<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N>, b: &Matrix<N, N>) {
+    let (a, b, acc) = (&a.data.0, &b.data.0, &mut acc.data.0);
+    for (out, bc) in acc.iter_mut().zip(b) {
+        for (o, ar) in out.iter_mut().zip(a) {
+            let mut s = 0.0;
+            for k in 0..N {
+                s += ar[k] * bc[k];
+            }
+            *o -= s;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -46,5 +177,31 @@ mod tests {
         sub_gain_rows(&mut rows, &k);
         sub_gain_cols(&mut cols, &k);
         assert!((rows - a * b).abs().max() < 1e-12 && (cols - b * a.transpose()).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn kernels_equal_nalgebra() {
+        let (a, b, c) = (m(1), m(2), m(3));
+        let close = |x: Matrix<6, 6>, y: Matrix<6, 6>| (x - y).abs().max() < 1e-12 * y.abs().max();
+        let mut acc = c;
+        sub_mul_tr(&mut acc, &a, &b);
+        assert!(close(acc, c - a * b.transpose()));
+        let mut acc = c;
+        sub_mul(&mut acc, &a, &b);
+        assert!(close(acc, c - a * b));
+        let mut acc = c;
+        sub_tr_mul(&mut acc, &a, &b);
+        assert!(close(acc, c - a.transpose() * b));
+        let mut acc = c;
+        sub_gram(&mut acc, &a);
+        assert!(close(acc, c - a.transpose() * a));
+        let v = Vector::<6>::from_fn(|i, _| i as f64 - 2.0);
+        let s = a * a.transpose();
+        let l = chol_lower(&s).unwrap();
+        assert!(close(l * l.transpose(), s));
+        assert!(close(l * solve_lower(&l, &b), b));
+        assert!(close(l.transpose() * tr_solve_lower(&l, &b), b));
+        assert!((l * solve_lower_vec(&l, &v) - v).abs().max() < 1e-12);
+        assert!(chol_lower(&(-s)).is_none());
     }
 }

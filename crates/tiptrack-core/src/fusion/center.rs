@@ -112,7 +112,6 @@ pub struct FusionCenter<const N: usize> {
     /// Work space: the joint covariance predicted to the fusion time.
     predicted: JointCovariance<N>,
     used: Vec<usize>,
-    gains: Vec<Matrix<N, N>>,
     regularised_fusions: u64,
 }
 
@@ -136,7 +135,6 @@ impl<const N: usize> FusionCenter<N> {
             solver: BlueSolver::new(),
             predicted: JointCovariance::new(config.sensors),
             used: Vec::with_capacity(config.sensors),
-            gains: Vec::with_capacity(config.sensors),
             regularised_fusions: 0,
         })
     }
@@ -240,7 +238,7 @@ impl<const N: usize> FusionCenter<N> {
     /// Fusion at `t_ns` with any method, on the same arrived tracks (so the methods can be compared
     /// on one event stream). `t_ns` may be in the past, down to the oldest time still held.
     pub fn fuse_with(&mut self, t_ns: Nanos, method: Method) -> Result<FusedTrack<N>, FusionError> {
-        let Self { buffer, model, solver, predicted, used, gains, regularised_fusions, .. } = self;
+        let Self { buffer, model, solver, predicted, used, regularised_fusions, .. } = self;
         let state = buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         used.clear();
         used.extend((0..state.last.len()).filter(|&i| state.last[i].is_some()));
@@ -257,8 +255,6 @@ impl<const N: usize> FusionCenter<N> {
         let g = match method {
             Method::Optimal => {
                 let g = solver.fuse(used.len(), |a, b| predicted.block(used[a], used[b]), |a| x_at(used[a]))?;
-                gains.clear();
-                gains.extend_from_slice(solver.gains());
                 *regularised_fusions += u64::from(solver.regularised());
                 g
             }
@@ -276,7 +272,7 @@ impl<const N: usize> FusionCenter<N> {
 
     /// The gains L_i of the last optimal fusion, in the order of `used_sensors`.
     pub fn gains(&self) -> &[Matrix<N, N>] {
-        &self.gains
+        self.solver.gains()
     }
 
     /// The sensors that went into the last fusion.

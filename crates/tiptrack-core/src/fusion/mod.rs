@@ -2,8 +2,9 @@
 //! (covariance intersection, naive independent fusion) and the centralized reference.
 //!
 //! - `weights`: BLUE / generalized Millman gains and the patent's M_ij, N_i, M_n form.
+//! - `blue`: the BLUE solver the center runs (reference-difference form, block Cholesky).
 //! - `joint`: joint error covariance of the local tracks over the arrived update times.
-//! - `blocks`: in-place N×N kernels for the two above.
+//! - `blocks`: N×N Cholesky, triangular solves and products for `blue` and `joint`.
 //! - `reorder`: reorder buffer, buffer-and-replay of late data, late-data counters.
 //! - `center`: the fusion center (arrivals in, fused tracks at requested times out).
 //! - `ci`: covariance intersection and naive independent fusion.
@@ -11,6 +12,7 @@
 //! - `replay`: events through trackers + center + centralized, for benchmarks and Monte Carlo.
 
 mod blocks;
+mod blue;
 pub mod center;
 pub mod centralized;
 pub mod ci;

@@ -6,6 +6,8 @@ use crate::filters::Gaussian;
 use crate::{Matrix, Vector};
 use nalgebra::{Cholesky, DMatrix};
 
+pub use super::blue::{BlueSolver, REGULARISATION};
+
 /// Joint error covariance of m tracks, as m×m blocks P_ij = E[e_i e_j'] (row-major).
 #[derive(Debug, Clone, PartialEq)]
 pub struct BlockCov<const N: usize> {
@@ -54,198 +56,6 @@ impl<const N: usize> BlockCov<N> {
     }
 }
 
-/// BLUE fusion with reusable work space, on N×N blocks (block Cholesky of Σ; no dense matrix,
-/// no allocation after the first call of a given size).
-#[derive(Debug, Clone)]
-pub struct BlueSolver<const N: usize> {
-    /// Σ's lower blocks (row-major m×m, only i ≥ j used), overwritten by its block Cholesky factor.
-    l: Vec<Matrix<N, N>>,
-    /// X = Σ⁻¹e, block i.
-    x: Vec<Matrix<N, N>>,
-    gains: Vec<Matrix<N, N>>,
-    regularised: bool,
-}
-
-/// Relative diagonal loading used when the joint covariance is singular (see `BlueSolver::fuse`).
-pub const REGULARISATION: f64 = 1e-8;
-
-impl<const N: usize> Default for BlueSolver<N> {
-    fn default() -> Self {
-        Self { l: Vec::new(), x: Vec::new(), gains: Vec::new(), regularised: false }
-    }
-}
-
-impl<const N: usize> BlueSolver<N> {
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    /// Σ = LL' by blocks: L_jj = chol(Σ_jj − Σ_k<j L_jk L_jk'), L_ij = (Σ_ij − Σ_k<j L_ik L_jk') L_jj'⁻¹.
-    /// `false` if a pivot block is not positive definite (Σ not PD).
-    fn factor(&mut self, m: usize) -> bool {
-        let l = &mut self.l;
-        for j in 0..m {
-            let mut s = l[j * m + j];
-            for k in 0..j {
-                s -= l[j * m + k] * l[j * m + k].transpose();
-            }
-            let Some(ljj) = chol_lower(&s) else { return false };
-            l[j * m + j] = ljj;
-            for i in (j + 1)..m {
-                let mut r = l[i * m + j];
-                for k in 0..j {
-                    r -= l[i * m + k] * l[j * m + k].transpose();
-                }
-                // L_ij L_jj' = R  ⇔  L_ij' = L_jj⁻¹ R'.
-                l[i * m + j] = solve_lower(&ljj, &r.transpose()).transpose();
-            }
-        }
-        true
-    }
-
-    /// Fuses m tracks `x(i)` whose joint covariance has blocks `block(i, j)` (asked for i ≤ j only).
-    /// Solves Σ X = e (e = [I; …; I]); then P_f = (e'X)⁻¹, L_i = P_f X_i', x_f = Σ L_i x_i.
-    pub fn fuse(
-        &mut self,
-        m: usize,
-        block: impl Fn(usize, usize) -> Matrix<N, N>,
-        x: impl Fn(usize) -> Vector<N>,
-    ) -> Result<Gaussian<N>, FusionError> {
-        if m == 0 {
-            return Err(FusionError::DimensionMismatch { what: "number of tracks to fuse", expected: 1, got: 0 });
-        }
-        self.l.resize(m * m, Matrix::<N, N>::zeros());
-        self.x.resize(m, Matrix::<N, N>::zeros());
-        // Σ is exactly singular while two tracks still share a pure-prior part (e.g. both velocities
-        // are the common start-up prior): then a relative 1e-8 is added to its diagonal, which changes
-        // the fusion only along those shared directions and by O(1e-8). Not PSD beyond that: error.
-        let mut regularise = false;
-        loop {
-            for j in 0..m {
-                for i in j..m {
-                    self.l[i * m + j] = block(j, i).transpose();
-                }
-                if regularise {
-                    for r in 0..N {
-                        self.l[j * m + j][(r, r)] *= 1.0 + REGULARISATION;
-                    }
-                }
-            }
-            if self.factor(m) {
-                break;
-            }
-            if regularise {
-                return Err(FusionError::NotPositiveDefinite { what: "joint covariance of the local tracks" });
-            }
-            regularise = true;
-        }
-        self.regularised = regularise;
-        // L Y = e, then L' X = Y.
-        let l = &self.l;
-        for i in 0..m {
-            let mut r = Matrix::<N, N>::identity();
-            for k in 0..i {
-                r -= l[i * m + k] * self.x[k];
-            }
-            self.x[i] = solve_lower(&l[i * m + i], &r);
-        }
-        for i in (0..m).rev() {
-            let mut r = self.x[i];
-            for k in (i + 1)..m {
-                r -= l[k * m + i].transpose() * self.x[k];
-            }
-            self.x[i] = tr_solve_lower(&l[i * m + i], &r);
-        }
-
-        let info: Matrix<N, N> = self.x.iter().sum();
-        let info = 0.5 * (info + info.transpose());
-        let c = chol_lower(&info).ok_or(FusionError::NotPositiveDefinite { what: "fused information e'Σ⁻¹e" })?;
-        let p = tr_solve_lower(&c, &solve_lower(&c, &Matrix::<N, N>::identity()));
-        let p = 0.5 * (p + p.transpose());
-
-        self.gains.clear();
-        let mut xf = Vector::<N>::zeros();
-        for i in 0..m {
-            let l = p * self.x[i].transpose();
-            xf += l * x(i);
-            self.gains.push(l);
-        }
-        Ok(Gaussian { x: xf, p })
-    }
-
-    /// Whether the last successful `fuse` needed the diagonal loading (singular Σ).
-    pub fn regularised(&self) -> bool {
-        self.regularised
-    }
-
-    /// The gains L_i of the last successful `fuse` (Σ L_i = I).
-    pub fn gains(&self) -> &[Matrix<N, N>] {
-        &self.gains
-    }
-}
-
-/// Lower Cholesky factor of a symmetric N×N block (its lower triangle is read), column by column
-/// as nalgebra's `Cholesky::new` but with no views or generic dispatch; `None` if a pivot is not
-/// positive.
-fn chol_lower<const N: usize>(s: &Matrix<N, N>) -> Option<Matrix<N, N>> {
-    // Column-major storage: `l[c][r]` is entry (r, c).
-    let mut l = s.data.0;
-    for j in 0..N {
-        for k in 0..j {
-            let f = l[k][j];
-            let (lk, lj) = (l[k], &mut l[j]);
-            for i in j..N {
-                lj[i] -= f * lk[i];
-            }
-        }
-        let d = l[j][j];
-        if !(d > 0.0) {
-            return None;
-        }
-        let d = d.sqrt();
-        l[j][j] = d;
-        for i in (j + 1)..N {
-            l[j][i] /= d;
-        }
-        for i in 0..j {
-            l[j][i] = 0.0;
-        }
-    }
-    Some(Matrix::<N, N>::from_data(nalgebra::ArrayStorage(l)))
-}
-
-/// X with L X = R, L lower triangular (forward substitution, one column of R at a time).
-fn solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
-    let l = &l.data.0;
-    let mut x = r.data.0;
-    for xc in x.iter_mut() {
-        for i in 0..N {
-            let xi = xc[i] / l[i][i];
-            xc[i] = xi;
-            for k in (i + 1)..N {
-                xc[k] -= xi * l[i][k];
-            }
-        }
-    }
-    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
-}
-
-/// X with L' X = R, L lower triangular (back substitution).
-fn tr_solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
-    let l = &l.data.0;
-    let mut x = r.data.0;
-    for xc in x.iter_mut() {
-        for i in (0..N).rev() {
-            let mut v = xc[i];
-            for k in (i + 1)..N {
-                v -= l[i][k] * xc[k];
-            }
-            xc[i] = v / l[i][i];
-        }
-    }
-    Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
-}
-
 /// BLUE of tracks `xs` with joint covariance `cov`: the fused estimate and the gains L_i.
 pub fn blue<const N: usize>(xs: &[Vector<N>], cov: &BlockCov<N>) -> Result<(Gaussian<N>, Vec<Matrix<N, N>>), FusionError> {
     if xs.len() != cov.tracks() {
@@ -253,7 +63,7 @@ pub fn blue<const N: usize>(xs: &[Vector<N>], cov: &BlockCov<N>) -> Result<(Gaus
     }
     let mut s = BlueSolver::new();
     let g = s.fuse(xs.len(), |i, j| cov.block(i, j), |i| xs[i])?;
-    Ok((g, s.gains.clone()))
+    Ok((g, s.gains().to_vec()))
 }
 
 /// The patent's form (Eq. 5), with the last track N as reference:
