@@ -21,7 +21,8 @@ use tiptrack_sim::clock::clock_of;
 use tiptrack_sim::scenario::Scenario;
 use tiptrack_sim::{Payload, Pose, Recording};
 
-use crate::live_clocks::{LiveClocks, SensorSpec};
+use crate::live_clocks::{self, EM0_GROUP};
+use tiptrack_core::clock_estimation::LiveClocks;
 
 pub const STYLUS: &str = "StylusToOpticalTracker";
 pub const PROBE: &str = "ProbeToOpticalTracker";
@@ -211,29 +212,19 @@ impl TipSensors {
         let em0_in_stylus = frame(EM0_TO_STYLUS).filter(|_| has(EM0) && em.is_some()).map(|p| p.t);
         let mut live = (*clocks == ClockSource::Online).then(|| {
             let reference = optical.or_else(|| positions.first().map(|p| p.1));
-            let specs: Vec<SensorSpec> = sensors
-                .iter()
-                .enumerate()
-                .map(|(k, s)| SensorSpec {
-                    name: s.name.clone(),
-                    is_reference: Some(k) == reference,
-                    em_via_em0: s.kind == TipSensorKind::Em && em0_in_stylus.is_some(),
-                    r: Matrix3::identity() * e.noise_mm.max(0.05).powi(2),
-                    em: s.kind == TipSensorKind::Em,
-                })
-                .collect();
+            let typical = vec![Matrix3::identity() * e.noise_mm.max(0.05).powi(2); sensors.len()];
             let isotropic = |lever: f64| Matrix3::identity() * (optical_var + (optical_rot_sigma * lever).powi(2));
-            let reference_r = match reference {
+            let tip_reference_r = match reference {
                 Some(k) if sensors[k].kind == TipSensorKind::Position => positions[0].2.powi(2) * Matrix3::identity(),
                 _ => isotropic(tip_in_stylus.map_or(0.0, |l| l.norm())),
             };
-            LiveClocks::new(&specs, reference_r, isotropic(em0_in_stylus.map_or(0.0, |l| l.norm())))
+            let em0_reference_r = isotropic(em0_in_stylus.map_or(0.0, |l| l.norm()));
+            live_clocks::build(&sensors, reference, em0_in_stylus.is_some(), &typical, tip_reference_r, em0_reference_r)
         });
 
         let mut probe = ProbeHistory(Vec::new());
         let mut measurements = Vec::with_capacity(rec.samples.len());
         let mut us_without_probe_pose = 0;
-        let mut clock_held = 0;
         for s in &rec.samples {
             // Places a measurement on the reference clock: the sensor's clock, or the live one
             // (which also learns from it).
@@ -242,10 +233,7 @@ impl TipSensors {
                     None => (sensors[sensor].clock.to_reference(s.t_sensor_ns), r),
                     Some(l) => match l.sample(sensor, s.t_sensor_ns, &z, &r) {
                         Some((t_ns, timing)) => (t_ns, r + timing),
-                        None => {
-                            clock_held += 1;
-                            return;
-                        }
+                        None => return, // held back, counted by the live clocks
                     },
                 };
                 measurements.push(TipMeasurement { sensor, t_sensor_ns: s.t_sensor_ns, t_ns, arrival_ns: s.t_arrival_ns, z, r });
@@ -257,16 +245,16 @@ impl TipSensors {
                         let z = stylus.apply(&l);
                         let r = Matrix3::identity() * optical_var + lever_cov(&(z - stylus.t), optical_rot_sigma);
                         if let (Some(lc), Some(p)) = (live.as_mut(), em0_in_stylus) {
-                            lc.reference_at_em0(s.t_sensor_ns, &stylus.apply(&p));
+                            lc.reference(EM0_GROUP, i, s.t_sensor_ns, &stylus.apply(&p));
                         }
                         push(&mut live, i, z, r);
                     }
                 }
                 (EM0, Payload::Pose { matrix, .. }) => {
-                    if let (Some(lc), Some(e2r)) = (live.as_mut().filter(|l| l.wants_em0()), em_to_ref) {
+                    if let (Some(lc), Some(i), Some(e2r)) = (live.as_mut().filter(|l| l.wants(EM0_GROUP)), em, em_to_ref) {
                         let coil = pose_of(matrix);
                         let sigma = em_sigma(&coil.t);
-                        lc.em0(s.t_sensor_ns, &e2r.apply(&coil.t), &(Matrix3::identity() * sigma * sigma));
+                        lc.observe(i, s.t_sensor_ns, &e2r.apply(&coil.t), &(Matrix3::identity() * sigma * sigma));
                     }
                 }
                 (PROBE, Payload::Pose { matrix, .. }) => {
@@ -309,7 +297,8 @@ impl TipSensors {
                 _ => {}
             }
         }
-        let (clock_refused, clocks_found) = live.map_or((0, Vec::new()), |l| (l.refused, l.estimates()));
+        let (clock_held, clock_refused, clocks_found) =
+            live.map_or((0, 0, Vec::new()), |l| (l.held.iter().sum(), l.refused.iter().sum(), l.estimates()));
         TipSensors { sensors, measurements, us_without_probe_pose, clock_held, clock_refused, clocks_found }
     }
 

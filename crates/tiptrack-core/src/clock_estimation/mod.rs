@@ -5,6 +5,7 @@
 //! - `offset_filter`: one sensor's EKF on [offset, drift] with its spatial bias as nuisance.
 //! - `bank`: a Gaussian sum of those over the wide offset prior, collapsed once unimodal.
 //! - `estimator`: all sensors, fed sample by sample in arrival order.
+//! - `live`: a pipeline's samples placed on the reference clock by the estimate as it stands.
 //!
 //! In a pipeline (the optical tracker is the reference clock), every message in arrival order:
 //! ```
@@ -28,12 +29,14 @@
 pub mod bank;
 pub mod error;
 pub mod estimator;
+pub mod live;
 pub mod offset_filter;
 pub mod reference;
 
 pub use bank::OffsetBank;
 pub use error::ClockError;
 pub use estimator::{timing_covariance, ClockEstimate, ClockEstimator, ClockEstimatorConfig, MappedTime};
+pub use live::{LiveClocks, LiveRole, LiveSensor};
 pub use offset_filter::{Counts, OffsetFilter, OffsetFilterConfig, Outcome};
 pub use reference::{ReferenceConfig, ReferenceHistory, ReferenceState};
 

@@ -1,0 +1,250 @@
+//! Live clocks for a fusion pipeline: every sensor sample placed on the reference clock by the
+//! online estimate as it stands when the sample arrives, with the covariance its timing
+//! uncertainty adds. The pipeline feeds samples in arrival order; nothing is calibrated first.
+//!
+//! Sensors are grouped by the reference stream their clock is read against (one
+//! `ClockEstimator` per group): usually one group, the optical tip; a pipeline may add another
+//! reference point (e.g. the optical marker mapped to a rigid EM coil) and feed it with
+//! `reference` and `observe`.
+//!
+//! A sample is placed by the current estimate (the mixture's mean before the offset has
+//! converged) and its covariance grows by v v' σ_t² (`timing_covariance`, v from the sensor's own
+//! samples ≥ 100 ms apart): a still tip's sample is as good as ever, a moving one's counts for
+//! little until the offset is found. The timing error is common to a sensor's samples and is
+//! treated as white here (first order): before convergence, during motion, that is optimistic.
+//! A sample whose time would not come after its sensor's previous one (the estimate moved back)
+//! is held back and counted.
+
+use super::estimator::{timing_covariance, ClockEstimate, ClockEstimator, ClockEstimatorConfig, MappedTime};
+use super::offset_filter::OffsetFilterConfig;
+use super::ClockError;
+use crate::{Matrix, Nanos, Vector};
+
+/// The tip speed for the timing covariance comes from two samples at least this far apart.
+const VELOCITY_BASELINE_NS: Nanos = 100_000_000;
+
+/// What a sensor is to the live clocks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LiveRole {
+    /// On the reference clock; its samples are the reference stream of group `group`.
+    Reference { group: usize },
+    /// Its clock is estimated in group `group`, from its own samples if `feeds`, else from
+    /// another stream of the same clock given to `observe` (e.g. a rigid coil of the same tracker).
+    Online { group: usize, feeds: bool },
+}
+
+/// A sensor of the live clocks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveSensor {
+    pub name: String,
+    pub role: LiveRole,
+    /// Covariance of a typical sample (mm²), used when a sample brings none.
+    pub r: Matrix<3, 3>,
+    pub filter: OffsetFilterConfig,
+}
+
+/// The live clocks of a pipeline's sensors (index = the pipeline's sensor index).
+pub struct LiveClocks {
+    groups: Vec<Option<ClockEstimator>>,
+    roles: Vec<LiveRole>,
+    /// Per sensor: its index inside its group's estimator (online sensors).
+    index: Vec<usize>,
+    names: Vec<String>,
+    anchor: Vec<Option<(Nanos, Vector<3>)>>,
+    velocity: Vec<Vector<3>>,
+    last_t: Vec<Option<Nanos>>,
+    /// Samples held back (placed before their predecessor), per sensor.
+    pub held: Vec<u64>,
+    /// Samples an estimator refused (times not increasing, non-finite), per sensor.
+    pub refused: Vec<u64>,
+}
+
+impl LiveClocks {
+    /// `reference_r[g]`: the covariance of one sample of group g's reference stream (mm²).
+    pub fn new(sensors: &[LiveSensor], reference_r: &[Matrix<3, 3>]) -> Result<Self, ClockError> {
+        let groups = reference_r.len();
+        let mut members: Vec<Vec<&LiveSensor>> = vec![Vec::new(); groups];
+        let mut index = Vec::with_capacity(sensors.len());
+        for s in sensors {
+            let g = match s.role {
+                LiveRole::Reference { group } | LiveRole::Online { group, .. } => group,
+            };
+            if g >= groups {
+                return Err(ClockError::BadParameter { name: "clock group of a sensor", value: g as f64, why: "must be below the number of reference streams" });
+            }
+            if matches!(s.role, LiveRole::Online { .. }) {
+                members[g].push(s);
+                index.push(members[g].len() - 1);
+            } else {
+                index.push(0);
+            }
+        }
+        let groups = members
+            .iter()
+            .zip(reference_r)
+            .map(|(m, r)| {
+                if m.is_empty() {
+                    return Ok(None);
+                }
+                let names: Vec<&str> = m.iter().map(|s| s.name.as_str()).collect();
+                let mut cfg = ClockEstimatorConfig::new(&names, Matrix::<3, 3>::identity(), *r);
+                for (k, s) in m.iter().enumerate() {
+                    cfg.r[k] = s.r;
+                    cfg.sensors[k].1 = s.filter;
+                }
+                ClockEstimator::new(cfg).map(Some)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let n = sensors.len();
+        Ok(LiveClocks {
+            groups,
+            roles: sensors.iter().map(|s| s.role).collect(),
+            index,
+            names: sensors.iter().map(|s| s.name.clone()).collect(),
+            anchor: vec![None; n],
+            velocity: vec![Vector::<3>::zeros(); n],
+            last_t: vec![None; n],
+            held: vec![0; n],
+            refused: vec![0; n],
+        })
+    }
+
+    /// Whether group `group` estimates any clock (and so wants its reference stream).
+    pub fn wants(&self, group: usize) -> bool {
+        self.groups.get(group).is_some_and(Option::is_some)
+    }
+
+    /// A sample of group `group`'s reference stream beyond the reference sensors' own
+    /// (reference clock, mm). Counted against `sensor` if refused.
+    pub fn reference(&mut self, group: usize, sensor: usize, t_ns: Nanos, z: &Vector<3>) {
+        if let Some(Some(e)) = self.groups.get_mut(group) {
+            self.refused[sensor] += u64::from(e.push_reference(t_ns, z).is_err());
+        }
+    }
+
+    /// A sample of the clock of online sensor `sensor` from another stream (its own clock).
+    pub fn observe(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>) {
+        if let LiveRole::Online { group, .. } = self.roles[sensor] {
+            let e = self.groups[group].as_mut().expect("built for its members");
+            self.refused[sensor] += u64::from(e.update(self.index[sensor], t_sensor_ns, z, Some(r)).is_err());
+        }
+    }
+
+    /// A sample of `sensor` (its own clock, position in Reference): feeds its group (as the
+    /// reference stream, or as its clock's data if it feeds), and returns its reference time
+    /// and the covariance its timing uncertainty adds, or `None` (held back, counted) if that
+    /// time is not after the sensor's previous one.
+    pub fn sample(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>) -> Option<(Nanos, Matrix<3, 3>)> {
+        let mapped = match self.roles[sensor] {
+            LiveRole::Reference { group } => {
+                self.reference(group, sensor, t_sensor_ns, z);
+                MappedTime { t_ns: t_sensor_ns, sd_ns: 0.0, converged: true }
+            }
+            LiveRole::Online { group, feeds } => {
+                let k = self.index[sensor];
+                let e = self.groups[group].as_mut().expect("built for its members");
+                if feeds {
+                    self.refused[sensor] += u64::from(e.update(k, t_sensor_ns, z, Some(r)).is_err());
+                }
+                e.to_reference(k, t_sensor_ns).expect("its own index")
+            }
+        };
+        if self.last_t[sensor].is_some_and(|last| mapped.t_ns <= last) {
+            self.held[sensor] += 1;
+            return None;
+        }
+        self.last_t[sensor] = Some(mapped.t_ns);
+        let v = self.speed(sensor, mapped.t_ns, z);
+        Some((mapped.t_ns, timing_covariance(&v, mapped.sd_ns)))
+    }
+
+    /// The best guess of `t_sensor_ns` on the reference clock, converged or not (to look up a
+    /// pose another sensor took at about that time).
+    pub fn guess(&self, sensor: usize, t_sensor_ns: Nanos) -> Nanos {
+        self.estimate(sensor).map_or(t_sensor_ns, |c| c.clock.to_reference(t_sensor_ns))
+    }
+
+    /// The clock estimate of an online sensor; `None` for a reference sensor.
+    pub fn estimate(&self, sensor: usize) -> Option<ClockEstimate> {
+        match self.roles.get(sensor)? {
+            LiveRole::Reference { .. } => None,
+            LiveRole::Online { group, .. } => self.groups[*group].as_ref()?.estimate(self.index[sensor]),
+        }
+    }
+
+    /// Every online sensor's estimate, by name, in sensor order.
+    pub fn estimates(&self) -> Vec<(String, ClockEstimate)> {
+        (0..self.roles.len()).filter_map(|s| self.estimate(s).map(|e| (self.names[s].clone(), e))).collect()
+    }
+
+    /// The tip velocity of `sensor` from its own samples ≥ 100 ms apart (zero until two).
+    fn speed(&mut self, sensor: usize, t_ns: Nanos, z: &Vector<3>) -> Vector<3> {
+        match self.anchor[sensor] {
+            None => self.anchor[sensor] = Some((t_ns, *z)),
+            Some((t0, z0)) if t_ns - t0 >= VELOCITY_BASELINE_NS => {
+                self.velocity[sensor] = (z - z0) / ((t_ns - t0) as f64 * 1e-9);
+                self.anchor[sensor] = Some((t_ns, *z));
+            }
+            Some(_) => {}
+        }
+        self.velocity[sensor]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sensors() -> Vec<LiveSensor> {
+        let r = Matrix::<3, 3>::identity() * 0.01;
+        vec![
+            LiveSensor { name: "optical".into(), role: LiveRole::Reference { group: 0 }, r, filter: OffsetFilterConfig::default() },
+            LiveSensor { name: "em".into(), role: LiveRole::Online { group: 0, feeds: true }, r, filter: OffsetFilterConfig::default() },
+        ]
+    }
+
+    #[test]
+    fn a_moving_tip_finds_the_offset_and_its_samples_get_reference_times() {
+        let mut live = LiveClocks::new(&sensors(), &[Matrix::<3, 3>::identity() * 0.01]).unwrap();
+        let path = |t: f64| Vector::<3>::new(40.0 * (1.3 * t).sin(), 30.0 * (0.7 * t).cos(), 10.0 * t.sin());
+        let offset_ns = 60_000_000; // EM 60 ms ahead
+        let (mut early, mut late) = (None, None);
+        for k in 0..1200 {
+            let t = k as i64 * 25_000_000;
+            assert_eq!(live.sample(0, t, &path(t as f64 * 1e-9), &(Matrix::<3, 3>::identity() * 0.01)).unwrap().0, t);
+            let em = live.sample(1, t + offset_ns, &path(t as f64 * 1e-9), &(Matrix::<3, 3>::identity() * 0.01));
+            if k == 5 {
+                early = em;
+            }
+            if k == 1199 {
+                late = em.map(|(t_ref, c)| (t_ref - t, c));
+            }
+        }
+        // Before any motion was seen the time is the prior's (offset 0) with σ ~100 ms on a
+        // moving tip: a large timing covariance.
+        let (t_early, c_early) = early.unwrap();
+        assert_eq!(t_early, 5 * 25_000_000 + offset_ns);
+        assert!(c_early.trace() > 1.0, "{c_early}");
+        // After 30 s: within a millisecond, and the timing covariance is small.
+        let (err, c) = late.unwrap();
+        let e = live.estimate(1).unwrap();
+        assert!(e.converged && (err as f64).abs() < 1e6, "error {err} ns, {e:?}");
+        assert!(c.trace() < 0.01 * c_early.trace());
+        assert_eq!(live.estimates().len(), 1);
+        assert!(live.estimate(0).is_none());
+        // Held back: only where the estimate jumped back by more than a sample spacing (when
+        // the hypotheses collapse), a few of 1200.
+        assert!(live.held[1] <= 12 && live.refused[1] == 0, "held {} refused {}", live.held[1], live.refused[1]);
+        // A sample not after its predecessor is held back and counted.
+        assert!(live.sample(0, 0, &path(0.0), &(Matrix::<3, 3>::identity() * 0.01)).is_none());
+        assert_eq!(live.held[0], 1);
+    }
+
+    #[test]
+    fn a_group_without_a_reference_stream_is_refused() {
+        let r = [Matrix::<3, 3>::identity()];
+        let mut s = sensors();
+        s[1].role = LiveRole::Online { group: 1, feeds: true };
+        assert!(matches!(LiveClocks::new(&s, &r), Err(ClockError::BadParameter { .. })));
+    }
+}
