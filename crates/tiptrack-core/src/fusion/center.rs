@@ -49,7 +49,8 @@ pub struct FusedTrack<const N: usize> {
     pub method: Method,
 }
 
-/// An accepted track: how many later events were recomputed to put it in place (0 = in order).
+/// An accepted track: how many later events it was placed before (0 = in order); their states
+/// are recomputed before they are next read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Accepted {
     pub replayed: usize,
@@ -225,8 +226,9 @@ impl<const N: usize> FusionCenter<N> {
         };
         self.last_accepted[sensor] = Some(t);
         let model = self.model.as_ref();
-        let replayed = self.buffer.insert_from(t, sensor, Arrived { sensor, x: track.x, kind }, |before, s, t, e| step(model, before, s, t, e));
-        self.buffer.commit();
+        // Deferred: the replay runs once at the next fusion, for every late track until then.
+        let replayed = self.buffer.insert_deferred(t, sensor, Arrived { sensor, x: track.x, kind });
+        self.buffer.commit_with(|before, s, t, e| step(model, before, s, t, e));
         Ok(Accepted { replayed })
     }
 
@@ -239,13 +241,13 @@ impl<const N: usize> FusionCenter<N> {
     /// on one event stream). `t_ns` may be in the past, down to the oldest time still held.
     pub fn fuse_with(&mut self, t_ns: Nanos, method: Method) -> Result<FusedTrack<N>, FusionError> {
         let Self { buffer, model, solver, predicted, used, regularised_fusions, .. } = self;
-        let state = buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
+        let model = model.as_ref();
+        let state = buffer.settled_state_at(t_ns, |before, s, t, e| step(model, before, s, t, e)).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         used.clear();
         used.extend((0..state.last.len()).filter(|&i| state.last[i].is_some()));
         if used.is_empty() {
             return Err(FusionError::NoTracks { t_ns });
         }
-        let model = model.as_ref();
         predicted.predict_from(&state.joint, model, t_ns);
         let predicted = &*predicted;
         let x_at = |i: usize| {
@@ -283,12 +285,12 @@ impl<const N: usize> FusionCenter<N> {
     /// For inspection: the sensors with a track by `t_ns`, their tracks and their joint error
     /// covariance, all predicted to `t_ns`.
     pub fn joint_at(&self, t_ns: Nanos) -> Result<(Vec<usize>, Vec<Vector<N>>, BlockCov<N>), FusionError> {
-        let state = self.buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
+        let m = self.model.as_ref();
+        let state = self.buffer.state_at_with(t_ns, |before, s, t, e| step(m, before, s, t, e)).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         let sensors: Vec<usize> = (0..state.last.len()).filter(|&i| state.last[i].is_some()).collect();
         if sensors.is_empty() {
             return Err(FusionError::NoTracks { t_ns });
         }
-        let m = self.model.as_ref();
         let dt = t_ns - state.joint.time().expect("a state with tracks has a time");
         let xs = sensors
             .iter()
