@@ -11,6 +11,7 @@ use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, Py
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::collections::VecDeque;
+use std::sync::Arc;
 use tiptrack_core::fusion::{
     self as engine, CentralizedConfig, CiCriterion, FusionCenterConfig, FusionError, Method, Pipeline, Rejection, Rejections, ReorderStats,
     SensorEvent,
@@ -118,33 +119,51 @@ pub struct FusedTrack {
     tracks_used: usize,
     #[pyo3(get)]
     method: &'static str,
-    /// Names of the sensors whose tracks went in.
-    #[pyo3(get)]
-    sensors: Vec<String>,
-    x: Vec<f64>,
-    p: Vec<f64>,
+    // Held inline, and the sensor names as indices into the center's shared list: a fusion
+    // through Python then makes one small allocation besides the object (the arrays and the
+    // names list are made when read).
+    names: Arc<[String]>,
+    used: Vec<usize>,
+    x: [f64; 9],
+    p: [f64; 81],
     n: usize,
 }
 
 impl FusedTrack {
-    fn new<const N: usize>(f: &engine::FusedTrack<N>, sensors: Vec<String>) -> Self {
-        let p = (0..N).flat_map(|i| (0..N).map(move |j| f.p[(i, j)])).collect();
-        Self { t_ns: f.t_ns, tracks_used: f.tracks_used, method: method_name(f.method), sensors, x: f.x.as_slice().to_vec(), p, n: N }
+    fn new<const N: usize>(f: &engine::FusedTrack<N>, names: Arc<[String]>, used: &[usize]) -> Self {
+        let (mut x, mut p) = ([0.0; 9], [0.0; 81]);
+        for i in 0..N {
+            x[i] = f.x[i];
+            for j in 0..N {
+                p[i * N + j] = f.p[(i, j)];
+            }
+        }
+        Self { t_ns: f.t_ns, tracks_used: f.tracks_used, method: method_name(f.method), names, used: used.to_vec(), x, p, n: N }
+    }
+
+    fn sensor_names(&self) -> Vec<&str> {
+        self.used.iter().map(|&i| self.names[i].as_str()).collect()
     }
 }
 
 #[pymethods]
 impl FusedTrack {
+    /// Names of the sensors whose tracks went in.
+    #[getter]
+    fn sensors(&self) -> Vec<&str> {
+        self.sensor_names()
+    }
     #[getter]
     fn x<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, &self.x)
+        PyArray1::from_slice(py, &self.x[..self.n])
     }
     #[getter(P)]
     fn p<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        PyArray2::from_owned_array(py, numpy::ndarray::Array2::from_shape_vec((self.n, self.n), self.p.clone()).expect("shape"))
+        let n = self.n;
+        PyArray2::from_owned_array(py, numpy::ndarray::Array2::from_shape_vec((n, n), self.p[..n * n].to_vec()).expect("shape"))
     }
     fn __repr__(&self) -> String {
-        format!("FusedTrack(t_ns={}, method={:?}, sensors={:?}, x={:?})", self.t_ns, self.method, self.sensors, &self.x[..3])
+        format!("FusedTrack(t_ns={}, method={:?}, sensors={:?}, x={:?})", self.t_ns, self.method, self.sensor_names(), &self.x[..3])
     }
 }
 
@@ -169,7 +188,8 @@ macro_rules! with_c {
 pub struct FusionCenter {
     /// `None` only while `run_events` has lent it to the engine pipeline.
     inner: Option<AnyCenter>,
-    names: Vec<String>,
+    /// Shared with every `FusedTrack` made here.
+    names: Arc<[String]>,
     last: VecDeque<String>,
 }
 
@@ -230,12 +250,12 @@ impl FusionCenter {
             6 => AnyCenter::C6(new_center::<6>(cfg, &model)?),
             _ => AnyCenter::C9(new_center::<9>(cfg, &model)?),
         };
-        Ok(Self { inner: Some(inner), names: sensors, last: VecDeque::new() })
+        Ok(Self { inner: Some(inner), names: sensors.into(), last: VecDeque::new() })
     }
 
     #[getter]
     fn sensors(&self) -> Vec<String> {
-        self.names.clone()
+        self.names.to_vec()
     }
 
     #[getter]
@@ -319,13 +339,11 @@ impl FusionCenter {
     #[pyo3(signature = (t_ns, method="optimal"))]
     fn fuse(&mut self, t_ns: Nanos, method: &str) -> PyResult<FusedTrack> {
         let m = self::method(method)?;
-        let out = with_c!(self.inner.as_mut().expect("not lent"), c => {
+        let names = self.names.clone();
+        with_c!(self.inner.as_mut().expect("not lent"), c => {
             let f = c.fuse_with(t_ns, m).map_err(fusion_err)?;
-            (FusedTrack::new(&f, Vec::new()), c.used_sensors().to_vec())
-        });
-        let (mut f, used) = out;
-        f.sensors = self.names_of(&used);
-        Ok(f)
+            Ok(FusedTrack::new(&f, names, c.used_sensors()))
+        })
     }
 
     /// The gains L_i of the last optimal fusion, (m, n, n), in the order of its `sensors`.
