@@ -139,3 +139,16 @@ def test_replay_finds_the_clocks_live(tmp_path: Path, capsys: pytest.CaptureFixt
     assert known["clocks"] == "truth" and known["clocks_found"] == []
     with pytest.raises(tt.ConfigError, match='unknown clocks "lucky"; known: online'):
         native.replay(str(rec), "fused", clocks="lucky")
+
+
+def test_montecarlo_scores_the_clocks_found(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    toml = short_scenario(tmp_path, "or-hard", 20.0)
+    assert main(["montecarlo", str(toml), "--runs", "2", "--workers", "1"]) == 0
+    table = capsys.readouterr().out
+    assert re.search(r"clock of em: offset error RMS \d+\.\d\d ms \(σ stated \d+\.\d\d\).*converged in \d/2 runs", table), table
+    r = native.montecarlo(str(toml), 2, 1)
+    em = next(c for c in r["clocks_found"] if c["sensor"] == "em")
+    assert set(em) == {"sensor", "runs", "converged_runs", "offset_rmse_ms", "offset_sd_ms", "drift_rmse_ppm", "drift_sd_ppm",
+                       "offset_nees", "drift_nees", "band"}
+    assert em["runs"] == 2 and em["offset_rmse_ms"] < 10.0
+    assert native.montecarlo(str(toml), 1, 1, clocks="truth")["clocks_found"] == []

@@ -7,6 +7,7 @@
 //!   `fused_independent`, `fused_ci`, `centralized`), causal, at a fixed output rate.
 //! - `track`: the fused-track file (JSON Lines).
 //! - `metrics`: tip error, NEES/ANEES with χ² bands, NIS, and the PCRLB of the linear case.
+//! - `clock_scores`: the clocks found online against the true ones (error, NEES).
 //! - `montecarlo`: N seeds on K threads, results independent of K.
 //!
 //! ```
@@ -19,6 +20,7 @@
 //! assert!(s.rmse_mm < 1.0);
 //! ```
 
+pub mod clock_scores;
 pub mod error;
 pub mod live_clocks;
 pub mod measurements;

@@ -130,6 +130,8 @@ pub struct TipSensors {
     pub clock_held: u64,
     pub clock_refused: u64,
     pub clocks_found: Vec<(String, ClockEstimate)>,
+    /// `Online`: the sensor whose clock is the reference.
+    pub clock_reference: Option<String>,
 }
 
 /// The covariance of δθ × u for δθ ~ N(0, σ² I).
@@ -210,8 +212,9 @@ impl TipSensors {
         let em_sigma = |coil: &Vector3<f64>| e.noise_mm * (1.0 + (coil.norm() / e.noise_doubling_mm).powi(2));
         // Online clocks: EM through EM0 when the recording has it (see live_clocks.rs).
         let em0_in_stylus = frame(EM0_TO_STYLUS).filter(|_| has(EM0) && em.is_some()).map(|p| p.t);
+        let reference = optical.or_else(|| positions.first().map(|p| p.1));
+        let clock_reference = (*clocks == ClockSource::Online).then(|| reference.map(|k| sensors[k].name.clone())).flatten();
         let mut live = (*clocks == ClockSource::Online).then(|| {
-            let reference = optical.or_else(|| positions.first().map(|p| p.1));
             let typical = vec![Matrix3::identity() * e.noise_mm.max(0.05).powi(2); sensors.len()];
             let isotropic = |lever: f64| Matrix3::identity() * (optical_var + (optical_rot_sigma * lever).powi(2));
             let tip_reference_r = match reference {
@@ -299,7 +302,7 @@ impl TipSensors {
         }
         let (clock_held, clock_refused, clocks_found) =
             live.map_or((0, 0, Vec::new()), |l| (l.held.iter().sum(), l.refused.iter().sum(), l.estimates()));
-        TipSensors { sensors, measurements, us_without_probe_pose, clock_held, clock_refused, clocks_found }
+        TipSensors { sensors, measurements, us_without_probe_pose, clock_held, clock_refused, clocks_found, clock_reference }
     }
 
     pub fn index(&self, kind: TipSensorKind) -> Option<usize> {

@@ -280,7 +280,8 @@ pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Ve
             m if m.fusion().is_some() => {
                 out.rejected = refused + center_rejected + sensors.clock_refused;
                 out.nis = nis.clone();
-                out.clocks_found = sensors.clocks_found.iter().map(|(n, e)| FoundClock::new(n, e)).collect();
+                let reference = sensors.clock_reference.as_deref().unwrap_or_default();
+                out.clocks_found = sensors.clocks_found.iter().map(|(n, e)| FoundClock::new(n, reference, e)).collect();
                 out.clock_held = sensors.clock_held;
             }
             _ => {}

@@ -8,6 +8,7 @@ use std::sync::Mutex;
 use tiptrack_core::Nanos;
 use tiptrack_sim::{simulate, Recording, Scenario};
 
+use crate::clock_scores::{self, ClockScore, ClockSummary};
 use crate::error::EvalError;
 use crate::measurements::TipSensors;
 use crate::methods::{self, MethodName, Options, INIT_VELOCITY_VAR};
@@ -57,9 +58,12 @@ pub struct MonteCarlo {
     pub pcrlb_rmse_mm: Option<f64>,
     /// The first run's recording and tracks, if asked for.
     pub first: Option<(Recording, Vec<TipTrack>)>,
+    /// With online clocks and a fusion method: each clock found, against the truth, over runs.
+    pub clocks: Vec<ClockSummary>,
 }
 
 struct RunResult {
+    clocks: Vec<ClockScore>,
     scored: Vec<Scored>,
     rejected: Vec<u64>,
     /// Σ tr(P_pcrlb position) and the count of times, when linear.
@@ -86,8 +90,10 @@ fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, 
         None
     };
     let rejected = tracks.iter().map(|t| t.rejected).collect();
+    // Every fusion method sees the same clocks: score the first that reports any.
+    let clocks = tracks.iter().find(|t| !t.clocks_found.is_empty()).map_or_else(Vec::new, |t| clock_scores::score(&rec, &t.clocks_found));
     let first = (cfg.keep_first && k == 0).then_some((rec, tracks));
-    Ok(RunResult { scored, rejected, pcrlb, first })
+    Ok(RunResult { clocks, scored, rejected, pcrlb, first })
 }
 
 /// Runs the Monte Carlo. `progress(done, total)` is called from the workers after each run.
@@ -153,5 +159,6 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
         (s / n as f64).sqrt()
     });
     let first = results.first_mut().and_then(|r| r.first.take());
-    Ok(MonteCarlo { scenario: cfg.scenario.name.clone(), runs: cfg.runs, seed: cfg.seed, methods: out_methods, pcrlb_rmse_mm, first })
+    let clocks = clock_scores::summarize(&results.iter().map(|r| r.clocks.clone()).collect::<Vec<_>>());
+    Ok(MonteCarlo { scenario: cfg.scenario.name.clone(), runs: cfg.runs, seed: cfg.seed, methods: out_methods, pcrlb_rmse_mm, first, clocks })
 }

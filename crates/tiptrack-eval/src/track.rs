@@ -2,8 +2,9 @@
 //!
 //! Line 1, the header: `{"format": "tiptrack-fused", "version": 1, "method", "scenario", "seed",
 //! "rate_hz", "q_mm2_s3", "clocks", "nis": [{"sensor", "count", "mean"}], "rejected", "dropped_us",
-//! "clocks_found": [{"sensor", "offset_ms", "offset_sd_ms", "drift_ppm", "drift_sd_ppm", "converged",
-//! "motion_s", "bias_mm"}], "clock_held"}` (the last two with `clocks` = "online"; optional).
+//! "clocks_found": [{"sensor", "reference", "epoch_ns", "offset_ms", "offset_sd_ms", "drift_ppm",
+//! "drift_sd_ppm", "converged", "motion_s", "bias_mm"}], "clock_held"}` (the last two with `clocks`
+//! = "online"; optional).
 //! Every other line, one output time: `{"t_ns": int, "tip_mm": [x, y, z], "cov_mm2": [[3], [3], [3]]}`
 //! (reference clock, Reference frame, mm and mm²). Numbers are written in shortest round-trip form
 //! and read back exactly, so evaluating a written track gives the numbers of the track in memory.
@@ -26,11 +27,14 @@ pub struct SensorNis {
     pub mean: f64,
 }
 
-/// A sensor's clock as the online estimation found it at the end of the run (offset t_sensor −
-/// t_ref at the last sample used, and its drift), with the EM-vs-reference bias there.
+/// A sensor's clock as the online estimation found it at the end of the run: offset t_sensor −
+/// t_ref at `epoch_ns` (reference time of the last sample used) against the clock of sensor
+/// `reference`, and its drift; with the sensor's bias against the reference there.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FoundClock {
     pub sensor: String,
+    pub reference: String,
+    pub epoch_ns: Nanos,
     pub offset_ms: f64,
     pub offset_sd_ms: f64,
     pub drift_ppm: f64,
@@ -41,9 +45,11 @@ pub struct FoundClock {
 }
 
 impl FoundClock {
-    pub fn new(sensor: &str, e: &tiptrack_core::clock_estimation::ClockEstimate) -> FoundClock {
+    pub fn new(sensor: &str, reference: &str, e: &tiptrack_core::clock_estimation::ClockEstimate) -> FoundClock {
         FoundClock {
             sensor: sensor.into(),
+            reference: reference.into(),
+            epoch_ns: e.clock.epoch_ns,
             offset_ms: e.clock.offset_ns as f64 * 1e-6,
             offset_sd_ms: e.offset_sd_ns * 1e-6,
             drift_ppm: e.clock.drift * 1e6,

@@ -5,9 +5,8 @@
 use tiptrack_core::stats::average_chi2_band;
 use tiptrack_eval::metrics::Summary;
 use tiptrack_eval::montecarlo::{self, Config};
-use tiptrack_eval::{ClockSource, MethodName, Options, TipSensors};
-use tiptrack_sim::clock::clock_of;
-use tiptrack_sim::{simulate, Scenario};
+use tiptrack_eval::{ClockSource, MethodName, Options};
+use tiptrack_sim::Scenario;
 
 const RUNS: usize = 10;
 
@@ -45,49 +44,37 @@ fn linear_case_with_clocks_found_live_stays_optimal_and_consistent() {
     assert!(online.anees >= lo && online.anees <= hi, "ANEES {} outside [{lo}, {hi}]", online.anees);
 }
 
-/// Normalised squared errors of the offset (at the estimate's epoch) and drift of every clock found.
-fn clock_nees(name: &str, seeds: std::ops::RangeInclusive<u64>) -> (Vec<f64>, Vec<f64>) {
-    let (mut off, mut drift) = (Vec::new(), Vec::new());
-    for seed in seeds {
-        let rec = simulate(&Scenario::builtin(name).unwrap(), seed);
-        let sc = &rec.header.scenario.sensors;
-        let found = TipSensors::from_recording(&rec, &ClockSource::Online);
-        assert_eq!(found.clock_refused, 0);
-        let reference = if sc.optical.enabled { clock_of(&sc.optical.clock) } else { clock_of(&sc.position[0].clock) };
-        for (sensor, e) in &found.clocks_found {
-            let truth = match sensor.as_str() {
-                "em" => clock_of(&sc.em.clock),
-                "ultrasound" => continue, // the tip is in the image too rarely to converge in 60 s
-                p => clock_of(&sc.position.iter().find(|s| s.name == p).unwrap().clock),
-            };
-            assert!(e.converged || name == "async-linear", "{name} seed {seed}: {sensor} not converged: {e:?}");
-            let t = e.clock.epoch_ns;
-            let truth_ms = (truth.to_sensor(t) - reference.to_sensor(t)) as f64 * 1e-6;
-            let err_ms = e.clock.offset_ns as f64 * 1e-6 - truth_ms;
-            let d_err = e.clock.drift - (truth.drift - reference.drift);
-            eprintln!("{name} seed {seed} {sensor}: offset error {err_ms:+.2} ± {:.2} ms, drift error {:+.1} ± {:.1} ppm", e.offset_sd_ns * 1e-6, d_err * 1e6, e.drift_sd * 1e6);
-            off.push((err_ms / (e.offset_sd_ns * 1e-6)).powi(2));
-            drift.push((d_err / e.drift_sd).powi(2));
-        }
-    }
-    (off, drift)
-}
-
 #[test]
 fn the_clocks_found_are_within_their_stated_uncertainty() {
     // EM on or-hard and nominal, SensorB and SensorC on async-linear, seeds 1–10 each: at the
     // end of 60 s the offset and drift errors, normalised by the σ reported, average inside
-    // the 95 % χ²(1) band over the clocks.
-    let mut off = Vec::new();
-    let mut drift = Vec::new();
+    // the 95 % χ²(1) band over the 40 clocks. (Ultrasound is left out: the tip is in its image
+    // too rarely to converge in 60 s; its σ says so.)
+    let (mut off, mut drift, mut n) = (0.0, 0.0, 0);
     for name in ["or-hard", "nominal", "async-linear"] {
-        let (o, d) = clock_nees(name, 1..=RUNS as u64);
-        off.extend(o);
-        drift.extend(d);
+        let mut cfg = Config::new(Scenario::builtin(name).unwrap(), RUNS, 1);
+        cfg.workers = 2;
+        cfg.methods = Some(vec![MethodName::Fused]);
+        cfg.options = Options { clocks: ClockSource::Online, ..Options::default() };
+        let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+        for c in mc.clocks.iter().filter(|c| c.sensor != "ultrasound") {
+            eprintln!(
+                "{name} {}: offset error RMS {:.2} ms (σ stated {:.2}), drift {:.1} ppm (σ {:.1}); NEES {:.2} / {:.2} in [{:.2}, {:.2}]; converged {}/{}",
+                c.sensor, c.offset_rmse_ms, c.offset_sd_ms, c.drift_rmse_ppm, c.drift_sd_ppm, c.offset_nees, c.drift_nees, c.band.0, c.band.1, c.converged_runs, c.runs
+            );
+            assert_eq!(c.runs, RUNS);
+            if name != "async-linear" {
+                assert_eq!(c.converged_runs, RUNS, "{name} {}: the EM clock converges in every run", c.sensor);
+            }
+            off += c.offset_nees * c.runs as f64;
+            drift += c.drift_nees * c.runs as f64;
+            n += c.runs;
+        }
     }
-    let (lo, hi) = average_chi2_band(off.len(), 1, 0.95);
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    eprintln!("{} clocks: offset NEES {:.2}, drift NEES {:.2}, band [{lo:.2}, {hi:.2}]", off.len(), mean(&off), mean(&drift));
-    assert!(mean(&off) >= lo && mean(&off) <= hi, "offset NEES {} outside [{lo}, {hi}]", mean(&off));
-    assert!(mean(&drift) >= lo && mean(&drift) <= hi, "drift NEES {} outside [{lo}, {hi}]", mean(&drift));
+    assert_eq!(n, 40);
+    let (lo, hi) = average_chi2_band(n, 1, 0.95);
+    let (off, drift) = (off / n as f64, drift / n as f64);
+    eprintln!("{n} clocks: offset NEES {off:.2}, drift NEES {drift:.2}, band [{lo:.2}, {hi:.2}]");
+    assert!(off >= lo && off <= hi, "offset NEES {off} outside [{lo}, {hi}]");
+    assert!(drift >= lo && drift <= hi, "drift NEES {drift} outside [{lo}, {hi}]");
 }

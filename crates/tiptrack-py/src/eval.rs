@@ -78,6 +78,8 @@ fn clocks_found_list<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, 
     for c in &t.clocks_found {
         let d = PyDict::new(py);
         d.set_item("sensor", &c.sensor)?;
+        d.set_item("reference", &c.reference)?;
+        d.set_item("epoch_ns", c.epoch_ns)?;
         d.set_item("offset_ms", c.offset_ms)?;
         d.set_item("offset_sd_ms", c.offset_sd_ms)?;
         d.set_item("drift_ppm", c.drift_ppm)?;
@@ -212,7 +214,8 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
 }
 
 /// Monte Carlo: `runs` seeds from `seed` on `workers` threads (results independent of it);
-/// `progress(done, total)` is called after each run. Returns {"scenario", "runs", "seed",
+/// `progress(done, total)` is called after each run. Returns {"scenario", "runs", "seed", "clocks",
+/// "clocks_found" (per online clock: error against the truth over runs),
 /// "methods": {name: summary}, "pcrlb_rmse_mm"}; with `details`, also "details" (per method:
 /// ANEES over time, every error) and "first" (run 0: truth, events and every track).
 #[pyfunction]
@@ -261,6 +264,22 @@ fn montecarlo<'py>(
     }
     d.set_item("methods", ms)?;
     d.set_item("pcrlb_rmse_mm", mc.pcrlb_rmse_mm)?;
+    let clocks_list = PyList::empty(py);
+    for c in &mc.clocks {
+        let x = PyDict::new(py);
+        x.set_item("sensor", &c.sensor)?;
+        x.set_item("runs", c.runs)?;
+        x.set_item("converged_runs", c.converged_runs)?;
+        x.set_item("offset_rmse_ms", c.offset_rmse_ms)?;
+        x.set_item("offset_sd_ms", c.offset_sd_ms)?;
+        x.set_item("drift_rmse_ppm", c.drift_rmse_ppm)?;
+        x.set_item("drift_sd_ppm", c.drift_sd_ppm)?;
+        x.set_item("offset_nees", c.offset_nees)?;
+        x.set_item("drift_nees", c.drift_nees)?;
+        x.set_item("band", vec![c.band.0, c.band.1])?;
+        clocks_list.append(x)?;
+    }
+    d.set_item("clocks_found", clocks_list)?;
     if details {
         let det = PyDict::new(py);
         for m in &mc.methods {

@@ -79,6 +79,11 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside}")
     if r.get("pcrlb_rmse_mm") is not None:
         lines.append(f"  {'PCRLB':<18} {r['pcrlb_rmse_mm']:7.3f}   (sqrt of the mean trace of the position bound)")
+    for c in r.get("clocks_found", []):
+        clo, chi = c["band"]
+        lines.append(f"  clock of {c['sensor']}: offset error RMS {c['offset_rmse_ms']:.2f} ms (σ stated {c['offset_sd_ms']:.2f}), "
+                     f"drift {c['drift_rmse_ppm']:.0f} ppm (σ {c['drift_sd_ppm']:.0f}); NEES {c['offset_nees']:.2f} / "
+                     f"{c['drift_nees']:.2f} in [{clo:.2f}, {chi:.2f}]; converged in {c['converged_runs']}/{c['runs']} runs")
     absent = [m for m in ("em_raw", "optical_rigid") if m not in r["methods"]]
     if absent:
         lines.append(f"  ({', '.join(absent)}: not applicable, the scenario has no such sensor)")
