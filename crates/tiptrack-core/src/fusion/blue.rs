@@ -165,10 +165,10 @@ impl<const N: usize> BlueSolver<N> {
         f.reference = (0..m).min_by(|&a, &b| f.diag[a].trace().total_cmp(&f.diag[b].trace())).expect("m ≥ 1");
         f.others.clear();
         f.others.extend((0..m).filter(|&i| i != f.reference));
-        f.cross.resize(k, Matrix::<N, N>::zeros());
-        f.l.resize(k * k, Matrix::<N, N>::zeros());
-        f.y.resize(k, Matrix::<N, N>::zeros());
-        f.v.resize(k, Vector::<N>::zeros());
+        f.cross.resize_with(k, Matrix::<N, N>::zeros);
+        f.l.resize_with(k * k, Matrix::<N, N>::zeros);
+        f.y.resize_with(k, Matrix::<N, N>::zeros);
+        f.v.resize_with(k, Vector::<N>::zeros);
         // Σ is exactly singular while two tracks still share a pure-prior part (e.g. both velocities
         // are the common start-up prior): then a relative 1e-8 is added to its diagonal, which changes
         // the fusion only along those shared directions and by O(1e-8). Not PD beyond that: error.
