@@ -57,7 +57,12 @@ pub struct ThroughputReport {
 }
 
 fn config(upstream: &str, mode: OutputMode) -> ServiceConfig {
-    let sensors = STREAMS.iter().map(|(d, n, k, _)| SensorConfig::new(n, d, *k)).collect();
+    // Every tool is stamped with the reference clock when sent: offset 0 is the truth, so the
+    // clocks are configured (what is measured is the transport and the fusion, not the clocks).
+    let sensors = STREAMS
+        .iter()
+        .map(|(d, n, k, _)| SensorConfig { clock_offset_ms: Some(0.0), ..SensorConfig::new(n, d, *k) })
+        .collect();
     let mut c = ServiceConfig::with_sensors(sensors);
     c.connect = vec![upstream.into()];
     c.listen = "127.0.0.1:0".into();

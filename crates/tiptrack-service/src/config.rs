@@ -71,17 +71,59 @@ pub struct SensorConfig {
     /// Position noise σ of the tip measurement, mm (isotropic).
     #[serde(default = "default_noise")]
     pub noise_mm: f64,
+    /// Orientation noise of the tool, 1σ per axis (degrees): on the lever arm to the tip it adds
+    /// σ²(|u|² I − u u') to the tip's covariance (u = tip offset in Reference), the dominant
+    /// term for an optical marker far from the tip. 0: `noise_mm` alone (isotropic).
+    #[serde(default)]
+    pub orientation_noise_deg: f64,
     /// No valid sample for this long marks the sensor stale.
     #[serde(default = "default_stale")]
     pub stale_timeout_ms: f64,
+    /// `online`: the clock offset and drift against the reference sensor are found live
+    /// (`clock_reference`); `configured`: `clock_offset_ms` (0 if absent). Default: online for
+    /// an `em` or `us` sensor when there is a reference sensor and `clock_offset_ms` is absent,
+    /// otherwise configured (see [`ServiceConfig::clocks`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock: Option<ClockMode>,
     /// Sensor clock minus reference clock, ms (known offset; 0 when PLUS runs on this machine).
-    #[serde(default)]
-    pub clock_offset_ms: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_offset_ms: Option<f64>,
+    /// Online clock: read it from this other tool of the same tracker (same clock, same
+    /// `to_reference`), rigidly fixed to the clock reference's tool, instead of from this
+    /// sensor's tip (e.g. `EM0ToEmTracker`, a coil on the shaft, for the tip coil `EM2ToEmTracker`:
+    /// a flexing tip cannot then pass for a time shift, and the point is nearer the marker).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_via: Option<String>,
+    /// Where `clock_via`'s origin sits in the clock reference's tool frame, mm (e.g. EM0's
+    /// position in Stylus coordinates).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_via_offset_mm: Option<[f64; 3]>,
     /// Largest expected delay from a sample's time to its arrival here, ms. The fused pipeline's
     /// reorder window is the largest of these; a sample older than that on arrival is refused
     /// (counted as `too_late`).
     #[serde(default = "default_latency_max")]
     pub latency_max_ms: f64,
+}
+
+/// How a sensor's clock is known (the `clock` key of a sensor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// Found live against the reference sensor (tiptrack_core::clock_estimation::live).
+    Online,
+    /// `clock_offset_ms`, fixed.
+    Configured,
+}
+
+/// A sensor's clock as the pipelines use it (resolved from `clock`, `clock_offset_ms` and
+/// `clock_reference`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SensorClock {
+    /// Fixed offset (sensor − reference clock, ns); `reference`: the sensor the online clocks
+    /// are found against.
+    Configured { offset_ns: i64, reference: bool },
+    /// Found live against sensor `reference`.
+    Online { reference: usize },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -144,6 +186,11 @@ pub struct ServiceConfig {
     /// error allowed, ms.
     #[serde(default = "default_future_tolerance")]
     pub future_tolerance_ms: f64,
+    /// The sensor (by `name`) whose clock the online clocks are found against; default: the
+    /// first `optical` sensor. Its own clock is configured (`clock_offset_ms` against this
+    /// machine's clock, 0 when PLUS runs here).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_reference: Option<String>,
     /// Log connections and rejections to stderr.
     #[serde(default = "yes")]
     pub log: bool,
@@ -229,8 +276,12 @@ impl SensorConfig {
             tip_offset_mm: [0.0; 3],
             to_reference: identity(),
             noise_mm: default_noise(),
+            orientation_noise_deg: 0.0,
             stale_timeout_ms: default_stale(),
-            clock_offset_ms: 0.0,
+            clock: None,
+            clock_offset_ms: None,
+            clock_via: None,
+            clock_via_offset_mm: None,
             latency_max_ms: default_latency_max(),
         }
     }
@@ -239,8 +290,9 @@ impl SensorConfig {
         (self.stale_timeout_ms * 1e6).round() as i64
     }
 
+    /// The configured offset (0 if none is given; an online sensor's clock is not this).
     pub fn clock_offset_ns(&self) -> i64 {
-        (self.clock_offset_ms * 1e6).round() as i64
+        (self.clock_offset_ms.unwrap_or(0.0) * 1e6).round() as i64
     }
 
     pub fn latency_max_ns(&self) -> i64 {
@@ -328,6 +380,20 @@ impl ServiceConfig {
                     format!("{:?} must be non-empty ASCII without NUL", s.device),
                 ));
             }
+            if let Some(via) = &s.clock_via {
+                if via.is_empty() || !via.is_ascii() || via.contains('\0') {
+                    return Err(ServiceError::config(field("clock_via"), format!("{via:?} must be non-empty ASCII without NUL")));
+                }
+            }
+            if s.clock_via.is_some() != s.clock_via_offset_mm.is_some() {
+                return Err(ServiceError::config(
+                    field(if s.clock_via.is_some() { "clock_via_offset_mm" } else { "clock_via" }),
+                    "clock_via and clock_via_offset_mm go together (the tool, and where it sits on the reference tool)",
+                ));
+            }
+            if s.clock_via_offset_mm.is_some_and(|o| o.iter().any(|v| !v.is_finite())) {
+                return Err(ServiceError::config(field("clock_via_offset_mm"), "must be finite"));
+            }
             if !devices.insert(wire_device_name(&s.device).to_string()) {
                 return Err(ServiceError::config(
                     field("device"),
@@ -341,6 +407,12 @@ impl ServiceConfig {
                 return Err(ServiceError::config(field("name"), format!("{:?} is used twice", s.name)));
             }
             positive(&field("noise_mm"), s.noise_mm)?;
+            if !(s.orientation_noise_deg.is_finite() && (0.0..=45.0).contains(&s.orientation_noise_deg)) {
+                return Err(ServiceError::config(
+                    field("orientation_noise_deg"),
+                    format!("must be between 0 and 45 degrees, got {}", s.orientation_noise_deg),
+                ));
+            }
             positive(&field("stale_timeout_ms"), s.stale_timeout_ms)?;
             if !(s.latency_max_ms.is_finite() && s.latency_max_ms >= 0.0 && s.latency_max_ms <= 10_000.0) {
                 return Err(ServiceError::config(
@@ -348,8 +420,11 @@ impl ServiceConfig {
                     format!("must be between 0 and 10000 ms, got {}", s.latency_max_ms),
                 ));
             }
-            if !s.clock_offset_ms.is_finite() || s.tip_offset_mm.iter().any(|v| !v.is_finite()) {
-                return Err(ServiceError::config(field("tip_offset_mm"), "tip offset and clock offset must be finite"));
+            if s.tip_offset_mm.iter().any(|v| !v.is_finite()) {
+                return Err(ServiceError::config(field("tip_offset_mm"), "must be finite"));
+            }
+            if s.clock_offset_ms.is_some_and(|v| !v.is_finite()) {
+                return Err(ServiceError::config(field("clock_offset_ms"), "must be finite"));
             }
             let m = &s.to_reference;
             if m.iter().flatten().any(|v| !v.is_finite()) || m[3] != [0.0, 0.0, 0.0, 1.0] {
@@ -359,7 +434,104 @@ impl ServiceConfig {
                 ));
             }
         }
+        for (i, s) in self.sensors.iter().enumerate() {
+            if let Some(via) = &s.clock_via {
+                if !devices.insert(wire_device_name(via).to_string()) {
+                    return Err(ServiceError::config(
+                        format!("sensors[{i}].clock_via"),
+                        format!("{via:?} is already a sensor's device or another clock_via (first 20 bytes compared)"),
+                    ));
+                }
+            }
+        }
+        let clocks = self.clocks()?;
+        for (i, (s, c)) in self.sensors.iter().zip(&clocks).enumerate() {
+            if s.clock_via.is_some() && !matches!(c, SensorClock::Online { .. }) {
+                return Err(ServiceError::config(
+                    format!("sensors[{i}].clock_via"),
+                    "only an online clock is read from another tool (this sensor's clock is configured)",
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// The sensor the online clocks are found against: `clock_reference`, else the first
+    /// optical sensor; `None` without either.
+    pub fn clock_reference_index(&self) -> Result<Option<usize>, ServiceError> {
+        match &self.clock_reference {
+            Some(name) => {
+                let i = self.sensors.iter().position(|s| &s.name == name).ok_or_else(|| {
+                    ServiceError::config("clock_reference", format!("{name:?} is not the name of a configured sensor"))
+                })?;
+                if self.sensors[i].kind == SensorKind::Force {
+                    return Err(ServiceError::config(
+                        "clock_reference",
+                        format!("{name:?} is a force sensor: clocks are found from tip positions"),
+                    ));
+                }
+                Ok(Some(i))
+            }
+            None => Ok(self.sensors.iter().position(|s| s.kind == SensorKind::Optical)),
+        }
+    }
+
+    /// Every sensor's clock. Contradictions are errors naming the key: `clock = "online"` with a
+    /// `clock_offset_ms`, on the reference sensor itself, on a force sensor, or without a
+    /// reference sensor.
+    pub fn clocks(&self) -> Result<Vec<SensorClock>, ServiceError> {
+        let reference = self.clock_reference_index()?;
+        self.sensors
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let field = |f: &str| format!("sensors[{i}].{f}");
+                let is_reference = reference == Some(i);
+                let configured = SensorClock::Configured { offset_ns: s.clock_offset_ns(), reference: is_reference };
+                let default_online = matches!(s.kind, SensorKind::Em | SensorKind::Us)
+                    && s.clock_offset_ms.is_none()
+                    && reference.is_some()
+                    && !is_reference;
+                match s.clock {
+                    Some(ClockMode::Configured) => Ok(configured),
+                    None if !default_online => Ok(configured),
+                    None => Ok(SensorClock::Online { reference: reference.expect("checked above") }),
+                    Some(ClockMode::Online) => {
+                        if s.clock_offset_ms.is_some() {
+                            return Err(ServiceError::config(
+                                field("clock_offset_ms"),
+                                "contradicts clock = \"online\" (a fixed offset, or found live: give one)",
+                            ));
+                        }
+                        if s.kind == SensorKind::Force {
+                            return Err(ServiceError::config(
+                                field("clock"),
+                                "a force sensor's clock cannot be found online (no tip position)",
+                            ));
+                        }
+                        match reference {
+                            Some(r) if r == i => Err(ServiceError::config(
+                                field("clock"),
+                                format!(
+                                    "{:?} is the clock reference (clock_reference, default the first optical \
+                                     sensor): its clock is the one the others are found against",
+                                    s.name
+                                ),
+                            )),
+                            Some(r) => Ok(SensorClock::Online { reference: r }),
+                            None => Err(ServiceError::config(
+                                "clock_reference",
+                                format!(
+                                    "sensors[{i}] ({:?}) has clock = \"online\" but there is no sensor to find it \
+                                     against: configure an optical sensor or name one in clock_reference",
+                                    s.name
+                                ),
+                            )),
+                        }
+                    }
+                }
+            })
+            .collect()
     }
 }
 
@@ -396,5 +568,76 @@ mod tests {
         c.sensors[1].device = "EM2ToEmTracker".into();
         c.sensors[1].name = "a-name-longer-than-14".into();
         assert!(c.validate().unwrap_err().to_string().contains("sensors[1].name"));
+    }
+
+    fn optical_em() -> ServiceConfig {
+        ServiceConfig::from_json(
+            r#"{"sensors":[{"name":"optical","device":"StylusToTracker","kind":"optical"},
+                           {"name":"em2","device":"EM2ToEmTracker","kind":"em"}]}"#,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn clocks_default_to_online_against_the_first_optical_sensor() {
+        let mut c = optical_em();
+        let reference = SensorClock::Configured { offset_ns: 0, reference: true };
+        assert_eq!(c.clocks().unwrap(), vec![reference, SensorClock::Online { reference: 0 }]);
+        // A given offset means configured; so does `clock = "configured"`.
+        c.sensors[1].clock_offset_ms = Some(80.0);
+        let fixed = SensorClock::Configured { offset_ns: 80_000_000, reference: false };
+        assert_eq!(c.clocks().unwrap()[1], fixed);
+        c.sensors[1].clock_offset_ms = None;
+        c.sensors[1].clock = Some(ClockMode::Configured);
+        assert_eq!(c.clocks().unwrap()[1], SensorClock::Configured { offset_ns: 0, reference: false });
+        // Without an optical sensor there is nothing to find it against: configured (0).
+        let em_only = ServiceConfig::with_sensors(vec![c.sensors[1].clone()]);
+        assert_eq!(em_only.clocks().unwrap()[0], SensorClock::Configured { offset_ns: 0, reference: false });
+        // A named reference: here the EM sensor, and another EM sensor found against it.
+        let mut c = optical_em();
+        c.sensors.push(SensorConfig::new("em1", "EM1ToEmTracker", SensorKind::Em));
+        c.clock_reference = Some("em2".into());
+        let clocks = c.clocks().unwrap();
+        assert_eq!(clocks[1], SensorClock::Configured { offset_ns: 0, reference: true });
+        assert_eq!(clocks[2], SensorClock::Online { reference: 1 });
+        assert_eq!(clocks[0], SensorClock::Configured { offset_ns: 0, reference: false });
+        let json = r#"{"sensors":[{"name":"o","device":"A","kind":"optical"},{"name":"e","device":"B","kind":"em","clock":"sometimes"}]}"#;
+        assert!(matches!(ServiceConfig::from_json(json), Err(ServiceError::ConfigJson(_))));
+    }
+
+    #[test]
+    fn contradictory_clocks_name_the_key() {
+        let err = |c: &ServiceConfig| c.validate().unwrap_err().to_string();
+        let mut c = optical_em();
+        c.sensors[1].clock = Some(ClockMode::Online);
+        c.sensors[1].clock_offset_ms = Some(80.0);
+        assert!(err(&c).contains("sensors[1].clock_offset_ms"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[0].clock = Some(ClockMode::Online);
+        assert!(err(&c).contains("sensors[0].clock") && err(&c).contains("clock reference"), "{}", err(&c));
+        let mut c = ServiceConfig::with_sensors(vec![SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em)]);
+        c.sensors[0].clock = Some(ClockMode::Online);
+        assert!(err(&c).contains("clock_reference"), "{}", err(&c));
+        let mut c = optical_em();
+        c.clock_reference = Some("polaris".into());
+        assert!(err(&c).contains("clock_reference") && err(&c).contains("polaris"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors.push(SensorConfig::new("force", "ForceSensor", SensorKind::Force));
+        c.sensors[2].clock = Some(ClockMode::Online);
+        assert!(err(&c).contains("sensors[2].clock"), "{}", err(&c));
+        // clock_via: with its offset, on an online clock, not another sensor's device.
+        let mut c = optical_em();
+        c.sensors[1].clock_via = Some("EM0ToEmTracker".into());
+        assert!(err(&c).contains("sensors[1].clock_via_offset_mm"), "{}", err(&c));
+        c.sensors[1].clock_via_offset_mm = Some([0.0, 0.0, 100.0]);
+        c.validate().unwrap();
+        c.sensors[1].clock_via = Some("StylusToTracker".into());
+        assert!(err(&c).contains("sensors[1].clock_via"), "{}", err(&c));
+        c.sensors[1].clock_via = Some("EM0ToEmTracker".into());
+        c.sensors[1].clock_offset_ms = Some(0.0);
+        assert!(err(&c).contains("sensors[1].clock_via") && err(&c).contains("configured"), "{}", err(&c));
+        c.sensors[1].clock_offset_ms = None;
+        c.sensors[1].orientation_noise_deg = -1.0;
+        assert!(err(&c).contains("sensors[1].orientation_noise_deg"), "{}", err(&c));
     }
 }

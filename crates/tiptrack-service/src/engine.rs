@@ -5,11 +5,13 @@
 use std::collections::{BTreeMap, HashMap};
 
 use serde::Serialize;
-use tiptrack_igtl::{Content, CrcCheck, DecodeError, Message, Transform};
+use nalgebra::{Quaternion, UnitQuaternion};
+use tiptrack_igtl::{Content, CrcCheck, DecodeError, Message, PositionForm};
 
 use crate::config::{wire_device_name, ServiceConfig};
 use crate::framing::frame_of;
 use crate::pipeline::{FusedTip, Mat4, Pipeline, Sample, SensorStatus};
+use crate::sensor_clocks::ClockStatus;
 
 /// Transport-side counts of one sensor.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -19,9 +21,13 @@ pub struct SensorCounters {
     /// Marked not OK by the sender (`TransformStatus`/`TransformValid`/`<Tool>Status`).
     pub invalid_status: u64,
     pub bad_crc: u64,
-    /// Frames for this device that did not decode (wrong size, bad metadata, non-finite matrix).
+    /// Frames (or TDATA/QTDATA elements) for this device that did not decode or give no pose:
+    /// wrong size, bad metadata, non-finite matrix, a quaternion that is not unit, a 12-byte
+    /// POSITION (no orientation) for a sensor with a tip offset.
     pub malformed: u64,
     pub last_arrival_ns: Option<i64>,
+    /// Valid stamped poses of its `clock_via` tool, given to its online clock.
+    pub clock_via_samples: u64,
     pub last_valid_arrival_ns: Option<i64>,
     /// The sender's status word on the last sample ("OK" when it carried none).
     pub last_status: Option<String>,
@@ -41,7 +47,7 @@ pub struct ConnectionCounters {
     pub frames: u64,
     pub bad_crc: u64,
     pub malformed: u64,
-    /// TRANSFORM/TDATA for a device no sensor is configured for.
+    /// TRANSFORM/POSITION (or TDATA/QTDATA element) for a device no sensor is configured for.
     pub unknown_device: u64,
     /// STATUS keep-alives and other types the engine does not use.
     pub ignored: u64,
@@ -61,6 +67,14 @@ pub struct SensorReport {
     pub clock_offset_plus_latency_min_ms: Option<f64>,
     #[serde(flatten)]
     pub counters: SensorCounters,
+    /// The sensor's clock: configured, or as found online (offset, drift, their σ, …).
+    pub clock: Option<ClockStatus>,
+    /// Online clock only: the sensor's bias against the clock reference at the current tip
+    /// position (mm), i.e. the local EM field distortion plus registration error, and its norm.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_mm: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_norm_mm: Option<f64>,
     pub estimator: Option<SensorStatus>,
 }
 
@@ -68,6 +82,8 @@ pub struct Engine {
     config: ServiceConfig,
     pipeline: Box<dyn Pipeline>,
     by_device: HashMap<Vec<u8>, usize>,
+    /// `clock_via` devices → the sensor whose clock they inform.
+    via_device: HashMap<Vec<u8>, usize>,
     sensors: Vec<SensorCounters>,
     connections: BTreeMap<u32, ConnectionCounters>,
     crc: CrcCheck,
@@ -78,20 +94,48 @@ fn is_ok_status(s: &str) -> bool {
     matches!(s.trim().to_ascii_lowercase().as_str(), "ok" | "true" | "1" | "valid")
 }
 
-fn matrix_is_finite(t: &Transform) -> bool {
-    t.matrix.iter().flatten().all(|v| v.is_finite())
+fn matrix_is_finite(m: &Mat4) -> bool {
+    m.iter().flatten().all(|v| v.is_finite())
+}
+
+/// A quaternion (x, y, z, w) is taken as a rotation if its norm is within this of 1 (float32
+/// rounding is ~1e-7; a sender that normalised in float32 arithmetic stays far inside).
+const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
+
+/// ToolToTracker from a position and a unit quaternion (x, y, z, w), as POSITION and QTDATA carry
+/// them; `None` if not finite or not unit.
+fn pose_from_quaternion(position: &[f64; 3], q: &[f64; 4]) -> Option<Mat4> {
+    let q = Quaternion::new(q[3], q[0], q[1], q[2]);
+    let finite = position.iter().chain(q.coords.iter()).all(|v| v.is_finite());
+    if !finite || (q.norm() - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+        return None;
+    }
+    let r = UnitQuaternion::new_normalize(q).to_rotation_matrix();
+    let mut m = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    for (i, row) in m.iter_mut().take(3).enumerate() {
+        for (j, v) in row.iter_mut().take(3).enumerate() {
+            *v = r[(i, j)];
+        }
+        row[3] = position[i];
+    }
+    Some(m)
 }
 
 impl Engine {
     pub fn new(config: ServiceConfig, pipeline: Box<dyn Pipeline>) -> Self {
         let mut by_device = HashMap::new();
+        let mut via_device = HashMap::new();
         for (i, s) in config.sensors.iter().enumerate() {
             by_device.insert(s.device.as_bytes().to_vec(), i);
             by_device.insert(wire_device_name(&s.device).as_bytes().to_vec(), i);
+            if let Some(via) = &s.clock_via {
+                via_device.insert(via.as_bytes().to_vec(), i);
+                via_device.insert(wire_device_name(via).as_bytes().to_vec(), i);
+            }
         }
         let sensors = vec![SensorCounters::default(); config.sensors.len()];
         let crc = if config.verify_crc { CrcCheck::Verify } else { CrcCheck::Skip };
-        Engine { config, pipeline, by_device, sensors, connections: BTreeMap::new(), crc }
+        Engine { config, pipeline, by_device, via_device, sensors, connections: BTreeMap::new(), crc }
     }
 
     pub fn config(&self) -> &ServiceConfig {
@@ -146,21 +190,36 @@ impl Engine {
             }
         };
         // PlusServer's full name for a device truncated to 20 bytes in the header.
-        let sensor =
-            msg.metadata.get_str("IGTL_DEVICE_NAME").and_then(|n| self.by_device.get(n.as_bytes()).copied()).or(sensor);
+        let full_name = msg.metadata.get_str("IGTL_DEVICE_NAME");
+        let sensor = full_name.and_then(|n| self.by_device.get(n.as_bytes()).copied()).or(sensor);
+        let via = match sensor {
+            Some(_) => None,
+            None => full_name
+                .and_then(|n| self.via_device.get(n.as_bytes()))
+                .or_else(|| self.via_device.get(frame.header.device_name.as_bytes()))
+                .copied(),
+        };
         let stamp = (!msg.timestamp.is_unset()).then(|| msg.timestamp.to_nanos());
         let mut unknown = 0;
         let mut ignored = 0;
         let mut poses = 0;
+        let transform_status = || {
+            msg.metadata.get_str("TransformStatus").or_else(|| msg.metadata.get_str("TransformValid")).map(str::to_string)
+        };
+        let tool_status = |name: &str| msg.metadata.get_str(&format!("{name}Status")).map(str::to_string);
         match &msg.content {
-            Content::Transform(t) => match sensor {
+            Content::Transform(t) => match (sensor, via) {
+                (Some(i), _) => poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(t.matrix), transform_status())),
+                (None, Some(i)) => self.on_clock_via(i, stamp, arrival_ns, &t.matrix, transform_status()),
+                (None, None) => unknown += 1,
+            },
+            Content::Position(p) => match sensor {
                 Some(i) => {
-                    let status = msg
-                        .metadata
-                        .get_str("TransformStatus")
-                        .or_else(|| msg.metadata.get_str("TransformValid"))
-                        .map(str::to_string);
-                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, t, status));
+                    // The 12-byte form has no orientation: enough only if the tip is the tool's origin.
+                    let has_orientation = p.form != PositionForm::PositionOnly;
+                    let pose = pose_from_quaternion(&p.position, &p.quaternion)
+                        .filter(|_| has_orientation || self.config.sensors[i].tip_offset_mm == [0.0; 3]);
+                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, pose, transform_status()));
                 }
                 None => unknown += 1,
             },
@@ -170,9 +229,17 @@ impl Engine {
                         unknown += 1;
                         continue;
                     };
-                    let key = format!("{}Status", el.name);
-                    let status = msg.metadata.get_str(&key).map(str::to_string);
-                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, &Transform::new(el.matrix), status));
+                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(el.matrix), tool_status(&el.name.to_string())));
+                }
+            }
+            Content::QtData(qt) => {
+                for el in &qt.elements {
+                    let Some(&i) = self.by_device.get(el.name.as_bytes()) else {
+                        unknown += 1;
+                        continue;
+                    };
+                    let pose = pose_from_quaternion(&el.position, &el.quaternion);
+                    poses += usize::from(self.on_pose(i, stamp, arrival_ns, pose, tool_status(&el.name.to_string())));
                 }
             }
             _ => ignored += 1,
@@ -183,8 +250,9 @@ impl Engine {
         poses
     }
 
-    /// Whether it was a valid pose (given to the pipeline as a measurement).
-    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, t: &Transform, status: Option<String>) -> bool {
+    /// Whether it was a valid pose (given to the pipeline as a measurement). `pose`: `None` if
+    /// the message could not give one (a bad quaternion; counted malformed).
+    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, pose: Option<Mat4>, status: Option<String>) -> bool {
         let cfg = &self.config.sensors[i];
         // Unstamped messages are taken as stamped on arrival, expressed on the sensor clock.
         let t_sensor = stamp.unwrap_or(arrival_ns + cfg.clock_offset_ns());
@@ -204,15 +272,24 @@ impl Engine {
             self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
             return false;
         }
-        if !matrix_is_finite(t) {
+        let Some(matrix) = pose.filter(matrix_is_finite) else {
             s.malformed += 1;
             return false;
-        }
+        };
         s.valid += 1;
         s.last_valid_arrival_ns = Some(arrival_ns);
-        let matrix: Mat4 = t.matrix;
         self.pipeline.on_sample(i, t_sensor, arrival_ns, &Sample::Pose { matrix });
         true
+    }
+
+    /// A pose of sensor `i`'s `clock_via` tool: to its online clock if valid and stamped.
+    fn on_clock_via(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
+        let ok = status.as_deref().is_none_or(is_ok_status);
+        // An unstamped pose carries no timing information.
+        if let (true, true, Some(t)) = (ok, matrix_is_finite(m), stamp) {
+            self.sensors[i].clock_via_samples += 1;
+            self.pipeline.on_sample(i, t, arrival_ns, &Sample::ClockVia { matrix: *m });
+        }
     }
 
     /// The output at scheduled reference time `t_ns`.
@@ -222,6 +299,7 @@ impl Engine {
 
     pub fn sensor_reports(&self, t_ns: i64) -> Vec<SensorReport> {
         let est = self.pipeline.status();
+        let clocks = self.pipeline.clocks();
         self.config
             .sensors
             .iter()
@@ -232,6 +310,8 @@ impl Engine {
                 let stale = since.is_none_or(|d| d > cfg.stale_timeout_ns());
                 let last_ok = c.last_status.as_deref().is_none_or(is_ok_status);
                 let ms = |ns: i64| ns as f64 / 1e6;
+                let clock = clocks.get(i).cloned();
+                let bias_mm = clock.as_ref().and_then(|c| c.bias_mm);
                 SensorReport {
                     t_ns,
                     sensor: cfg.name.clone(),
@@ -242,6 +322,9 @@ impl Engine {
                     clock_offset_plus_latency_ms: c.arrival_minus_stamp_last_ns.map(ms),
                     clock_offset_plus_latency_min_ms: c.arrival_minus_stamp_min_ns.map(ms),
                     counters: c.clone(),
+                    clock,
+                    bias_mm,
+                    bias_norm_mm: bias_mm.map(|b| b.iter().map(|v| v * v).sum::<f64>().sqrt()),
                     estimator: est.get(i).cloned(),
                 }
             })
@@ -254,7 +337,7 @@ mod tests {
     use super::*;
     use crate::config::{SensorConfig, SensorKind};
     use crate::pipeline::InterimPipeline;
-    use tiptrack_igtl::Timestamp;
+    use tiptrack_igtl::{Timestamp, Transform};
 
     fn engine() -> Engine {
         let c = ServiceConfig::with_sensors(vec![SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical)]);
@@ -270,6 +353,112 @@ mod tests {
             m.metadata.push_str("TransformStatus", s);
         }
         m.encode().unwrap()
+    }
+
+    /// Records what reaches the pipeline.
+    struct Spy(std::sync::Arc<std::sync::Mutex<Vec<(usize, Sample)>>>);
+
+    impl Pipeline for Spy {
+        fn name(&self) -> &str {
+            "spy"
+        }
+        fn on_sample(&mut self, sensor: usize, _: i64, _: i64, sample: &Sample) {
+            self.0.lock().unwrap().push((sensor, sample.clone()));
+        }
+        fn output(&mut self, _: i64) -> Option<FusedTip> {
+            None
+        }
+        fn status(&self) -> Vec<SensorStatus> {
+            Vec::new()
+        }
+        fn clocks(&self) -> Vec<ClockStatus> {
+            Vec::new()
+        }
+    }
+
+    fn stamped(name: &str, content: Content, t_ns: i64, meta: &[(&str, &str)]) -> Vec<u8> {
+        let mut m = Message::new(name, content).unwrap();
+        m.timestamp = Timestamp::from_nanos(t_ns).unwrap();
+        if !meta.is_empty() {
+            m.version = 2;
+            for (k, v) in meta {
+                m.metadata.push_str(k, v);
+            }
+        }
+        m.encode().unwrap()
+    }
+
+    #[test]
+    fn position_qtdata_and_tdata_map_to_their_sensors() {
+        use tiptrack_igtl::{Position, QtData, QtDataElement, TData, TDataElement, ToolName};
+        let mut stylus = SensorConfig::new("stylus", "StylusToTracker", SensorKind::Optical);
+        stylus.tip_offset_mm = [0.0, 0.0, 100.0];
+        let probe = SensorConfig::new("probe", "ProbeToTracker", SensorKind::Optical);
+        let needle = SensorConfig::new("needle", "NeedleToTracker", SensorKind::Optical);
+        let c = ServiceConfig::with_sensors(vec![stylus, probe, needle]);
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let mut e = Engine::new(c, Box::new(Spy(seen.clone())));
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let quarter_turn_z = [0.0, 0.0, h, h]; // (x, y, z, w): 90° about z
+
+        // POSITION, the spec's 28 bytes: position and orientation.
+        let pos = Position::new([1.0, 2.0, 3.0], quarter_turn_z);
+        assert_eq!(e.on_frame(1, 10, &stamped("StylusToTracker", Content::Position(pos), 5, &[])), 1);
+        let (i, Sample::Pose { matrix: m }) = seen.lock().unwrap()[0].clone() else { panic!("a pose") };
+        assert_eq!(i, 0);
+        let expect = [[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0]];
+        for (row, want) in m.iter().zip(expect) {
+            for (v, w) in row.iter().zip(want) {
+                assert!((v - w).abs() < 1e-6, "{m:?}");
+            }
+        }
+        // The 12-byte form has no orientation: the stylus's tip cannot be placed (malformed);
+        // the probe's origin can.
+        let bare = Position { form: PositionForm::PositionOnly, ..pos };
+        assert_eq!(e.on_frame(1, 20, &stamped("StylusToTracker", Content::Position(bare), 15, &[])), 0);
+        assert_eq!(e.on_frame(1, 30, &stamped("ProbeToTracker", Content::Position(bare), 25, &[])), 1);
+
+        // QTDATA: one element per tool; a non-unit quaternion is that element's malformed input,
+        // an unknown name is counted, a tool marked not OK is an invalid sample, the rest goes on.
+        let el = |name: &str, q: [f64; 4]| QtDataElement {
+            name: ToolName::new(name).unwrap(),
+            tool_type: 2,
+            position: [4.0, 5.0, 6.0],
+            quaternion: q,
+        };
+        let qt = QtData {
+            elements: vec![
+                el("ProbeToTracker", [0.0, 0.0, 0.0, 2.0]),
+                el("Unknown", quarter_turn_z),
+                el("StylusToTracker", quarter_turn_z),
+                el("NeedleToTracker", quarter_turn_z),
+            ],
+        };
+        let meta = [("NeedleToTrackerStatus", "OUT_OF_VIEW")];
+        assert_eq!(e.on_frame(1, 40, &stamped("TrackerData", Content::QtData(qt), 35, &meta)), 1);
+
+        // TDATA likewise: a non-finite matrix is malformed for its tool only.
+        let mut nan = Transform::IDENTITY.matrix;
+        nan[0][3] = f64::NAN;
+        let td = TData {
+            elements: vec![
+                TDataElement { name: ToolName::new("NeedleToTracker").unwrap(), tool_type: 2, matrix: nan },
+                TDataElement { name: ToolName::new("ProbeToTracker").unwrap(), tool_type: 2, matrix: Transform::IDENTITY.matrix },
+            ],
+        };
+        assert_eq!(e.on_frame(1, 50, &stamped("TrackerData", Content::TData(td), 45, &[])), 1);
+
+        let r = e.sensor_reports(60);
+        let counts = |k: usize| {
+            let c = &r[k].counters;
+            (c.received, c.valid, c.invalid_status, c.malformed)
+        };
+        assert_eq!(counts(0), (3, 2, 0, 1), "stylus: POSITION, bare POSITION (malformed), QTDATA");
+        assert_eq!(counts(1), (3, 2, 0, 1), "probe: bare POSITION, bad quaternion, TDATA");
+        assert_eq!(counts(2), (2, 0, 1, 1), "needle: OUT_OF_VIEW in QTDATA, NaN in TDATA");
+        assert_eq!(e.connections()[&1].unknown_device, 1);
+        let poses = seen.lock().unwrap().iter().filter(|(_, s)| matches!(s, Sample::Pose { .. })).count();
+        assert_eq!(poses, 4, "the valid ones, each once");
     }
 
     #[test]

@@ -1,7 +1,9 @@
 //! The fused pipeline: one local tracker per sensor and the track fusion center with exact
 //! cross-covariances (the patent's Eq. 5; tiptrack_core::fusion::center, fusion-math.md §1).
 //!
-//! Each valid pose becomes a tip measurement in Reference; its sensor's local tracker updates and
+//! Each valid pose becomes a tip measurement in Reference, placed on the reference clock by its
+//! sensor's clock (configured, or found online against the reference sensor, with the timing
+//! uncertainty added to its covariance: sensor_clocks.rs); its sensor's local tracker updates and
 //! the local track reaches the center at the sample's arrival time. At an output time t the
 //! output is the center's BLUE (`Method::Optimal`) over the latest track of every sensor that has
 //! **arrived** by then, predicted to t: x̂ = Σ L_i x_i, P = (E'Σ⁻¹E)⁻¹, and the covariance sent is
@@ -21,13 +23,14 @@ use nalgebra::Matrix3;
 use tiptrack_core::fusion::{FusionCenter, FusionCenterConfig, Rejection, Rejections};
 use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
-use tiptrack_core::{TrackerError, Vector};
 
 use crate::config::ServiceConfig;
 use crate::error::ServiceError;
 use crate::pipeline::{
-    position_block, tip_matrix, tracker_config, CenterRejections, FusedTip, Geometry, Pipeline, Sample, SensorStatus,
+    measure, position_block, tip_matrix, tracker_config, CenterRejections, FusedTip, Geometry, Measured, Pipeline,
+    Sample, SensorStatus,
 };
+use crate::sensor_clocks::{ClockStatus, SensorClocks};
 
 pub const FUSED_NAME: &str = "fused-optimal";
 
@@ -51,6 +54,7 @@ pub struct FusedPipeline {
     sensors: Vec<FusedSensor>,
     /// `None` without sensors (a service that only listens).
     center: Option<FusionCenter<6>>,
+    clocks: SensorClocks,
     q: f64,
 }
 
@@ -76,7 +80,7 @@ impl FusedPipeline {
                     center_rejected: Rejections::default(),
                 })
             })
-            .collect::<Result<Vec<_>, TrackerError>>()
+            .collect::<Result<Vec<_>, tiptrack_core::TrackerError>>()
             .map_err(|e| ServiceError::config("sensors", e.to_string()))?;
         let center = if sensors.is_empty() {
             None
@@ -92,7 +96,7 @@ impl FusedPipeline {
                     .map_err(|e| ServiceError::config("sensors", e.to_string()))?,
             )
         };
-        Ok(FusedPipeline { sensors, center, q })
+        Ok(FusedPipeline { sensors, center, clocks: SensorClocks::new(config)?, q })
     }
 
     fn is_live(&self, i: usize, t_ns: i64) -> bool {
@@ -108,18 +112,22 @@ impl Pipeline for FusedPipeline {
 
     fn on_sample(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, sample: &Sample) {
         let (Some(s), Some(center)) = (self.sensors.get_mut(sensor), self.center.as_mut()) else { return };
-        let Sample::Pose { matrix } = sample else {
+        let matrix = match sample {
+            Sample::Pose { matrix } => matrix,
+            Sample::ClockVia { matrix } => return self.clocks.via(sensor, t_sensor_ns, matrix),
             // Line of sight lost: nothing to measure; the center predicts the last track on.
-            return;
+            Sample::Invalid { .. } => return,
         };
         let (tip, rotation) = s.geometry.tip(matrix);
-        let track = match s.tracker.update(t_sensor_ns, &Vector::<3>::from(tip), None) {
-            Ok(track) => track,
-            Err(TrackerError::DuplicateTimestamp { .. }) => {
+        let r = s.geometry.covariance(&rotation);
+        let track = match measure(&mut self.clocks, &mut s.tracker, &s.tracker_config.r, r, sensor, t_sensor_ns, matrix, &tip) {
+            Measured::Track(track) => track,
+            Measured::Duplicate => {
                 s.duplicates += 1;
                 return;
             }
-            Err(_) => {
+            Measured::Held => return, // counted by the clocks
+            Measured::Rejected => {
                 s.tracker_rejected += 1;
                 return;
             }
@@ -174,12 +182,13 @@ impl Pipeline for FusedPipeline {
     fn status(&self) -> Vec<SensorStatus> {
         self.sensors
             .iter()
-            .map(|s| {
+            .enumerate()
+            .map(|(i, s)| {
                 let r = &s.center_rejected;
                 SensorStatus {
                     sensor: s.tracker_config.sensor.clone(),
                     updates: s.updates,
-                    rejected: s.tracker_rejected + r.total(),
+                    rejected: s.tracker_rejected + r.total() + self.clocks.held(i),
                     duplicates: s.duplicates,
                     last_update_ns: s.tracker.last_time(),
                     center_rejected: Some(CenterRejections {
@@ -193,6 +202,10 @@ impl Pipeline for FusedPipeline {
                 }
             })
             .collect()
+    }
+
+    fn clocks(&self) -> Vec<ClockStatus> {
+        (0..self.sensors.len()).map(|i| self.clocks.status(i)).collect()
     }
 }
 
@@ -212,6 +225,8 @@ mod tests {
         let mut b = SensorConfig::new("em", "EM2ToEmTracker", SensorKind::Em);
         b.noise_mm = 0.3;
         b.latency_max_ms = 80.0;
+        // A configured clock: these tests are about the center's refusals, not the clocks.
+        b.clock_offset_ms = Some(0.0);
         ServiceConfig::with_sensors(vec![a, b])
     }
 

@@ -6,6 +6,8 @@
 //! - [`pipeline`]: the seam and the interim pipeline (latest local track, kept for comparison).
 //! - [`fused_pipeline`]: the default pipeline: local trackers + the fusion center (exact
 //!   cross-covariances).
+//! - [`sensor_clocks`]: every sample on the reference clock, by a configured offset or the
+//!   clock found online against the reference sensor.
 //! - [`server`]: serves the fused tip to any number of clients with per-client bounded queues.
 //! - [`record`] / [`replay`]: crash-safe recording and bit-exact replay.
 //! - [`standin`]: serves a simulated recording like PlusServer would.
@@ -26,16 +28,18 @@ pub mod pipeline;
 pub mod record;
 pub mod replay;
 pub mod server;
+pub mod sensor_clocks;
 pub mod service;
 pub mod standin;
 
-pub use config::{OutputMode, OverflowPolicy, SensorConfig, SensorKind, ServiceConfig};
+pub use config::{ClockMode, OutputMode, OverflowPolicy, SensorClock, SensorConfig, SensorKind, ServiceConfig};
 pub use engine::{Engine, SensorReport};
 pub use error::ServiceError;
 pub use fused_pipeline::{FusedPipeline, FUSED_NAME};
 pub use pipeline::{by_name, CenterRejections, FusedTip, InterimPipeline, Mat4, Pipeline, Sample, SensorStatus, INTERIM_NAME};
+pub use sensor_clocks::ClockStatus;
 pub use replay::{replay_file, replay_with, ReplayResult};
 pub use service::{spawn, ServeOptions, ServeSummary, ServiceHandle};
 pub use standin::{
-    config_for_recording, simulate_scenario, spawn_standin, StandInHandle, StandInOptions, StandInSummary,
+    config_for_recording, simulate_scenario, spawn_standin, with_true_clocks, StandInHandle, StandInOptions, StandInSummary,
 };

@@ -12,13 +12,14 @@
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
-use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
+use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
 use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
 use crate::config::{SensorConfig, ServiceConfig};
 use crate::error::ServiceError;
 use crate::fused_pipeline::{FusedPipeline, FUSED_NAME};
+use crate::sensor_clocks::{ClockStatus, Placement, SensorClocks};
 
 /// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
 pub type Mat4 = [[f64; 4]; 4];
@@ -31,6 +32,8 @@ pub enum Sample {
     /// The sender marked the tool not valid (PLUS `TransformStatus` other than OK: out of view,
     /// missing, …); `status` is the sender's word for it.
     Invalid { status: String },
+    /// A pose of the sensor's `clock_via` tool (ToolToTracker): informs its online clock only.
+    ClockVia { matrix: Mat4 },
 }
 
 /// The fused tip at one output time.
@@ -51,7 +54,8 @@ pub struct SensorStatus {
     pub sensor: String,
     /// Measurements the estimator used.
     pub updates: u64,
-    /// Measurements it refused (time going backwards, non-finite, …).
+    /// Measurements it refused (time going backwards, non-finite, held back by an online clock,
+    /// refused by the fusion center).
     pub rejected: u64,
     /// Same timestamp as the previous sample (PLUS resending an unchanged frame).
     pub duplicates: u64,
@@ -78,10 +82,9 @@ pub struct CenterRejections {
 /// The pipeline called `name`: `fused` (default of the service) or `interim`; the long names
 /// written into recordings are accepted too, so a recording replays through its own pipeline.
 pub fn by_name(name: &str, config: &ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceError> {
-    let bad = |e: TrackerError| ServiceError::config("sensors", e.to_string());
     match name {
         "fused" | FUSED_NAME => Ok(Box::new(FusedPipeline::new(config)?)),
-        "interim" | INTERIM_NAME => Ok(Box::new(InterimPipeline::new(config).map_err(bad)?)),
+        "interim" | INTERIM_NAME => Ok(Box::new(InterimPipeline::new(config)?)),
         other => Err(ServiceError::config(
             "pipeline",
             format!("{other:?} is not a pipeline (known: fused = {FUSED_NAME}, interim = {INTERIM_NAME})"),
@@ -89,12 +92,15 @@ pub fn by_name(name: &str, config: &ServiceConfig) -> Result<Box<dyn Pipeline>, 
     }
 }
 
-/// Where one sensor's tool is: tip offset in the tool frame and TrackerToReference.
+/// Where one sensor's tool is: tip offset in the tool frame and TrackerToReference, and what its
+/// noise does at the tip.
 #[derive(Debug, Clone)]
 pub(crate) struct Geometry {
     tip_offset: Vector3<f64>,
     to_reference_r: Matrix3<f64>,
     to_reference_t: Vector3<f64>,
+    noise_var: f64,
+    orientation_var: f64,
 }
 
 impl Geometry {
@@ -104,7 +110,14 @@ impl Geometry {
             tip_offset: Vector3::from(s.tip_offset_mm),
             to_reference_r: Matrix3::from_fn(|i, j| m[i][j]),
             to_reference_t: Vector3::new(m[0][3], m[1][3], m[2][3]),
+            noise_var: s.noise_mm * s.noise_mm,
+            orientation_var: s.orientation_noise_deg.to_radians().powi(2),
         }
+    }
+
+    /// The same tool with the point of interest at `offset` (tool frame) instead of the tip.
+    pub(crate) fn at(&self, offset: [f64; 3]) -> Self {
+        Geometry { tip_offset: Vector3::from(offset), ..self.clone() }
     }
 
     /// Tip position and tool orientation in Reference from a ToolToTracker pose:
@@ -115,16 +128,81 @@ impl Geometry {
         let tip = self.to_reference_r * (r_tool * self.tip_offset + t_tool) + self.to_reference_t;
         (tip, self.to_reference_r * r_tool)
     }
+
+    /// The tip's covariance for a tool at orientation `rotation` (in Reference): σ_n² I plus the
+    /// covariance of δθ × u, σ_θ²(|u|² I − u u'), u = rotation · tip offset; `None` without
+    /// orientation noise (the constant σ_n² I).
+    pub(crate) fn covariance(&self, rotation: &Matrix3<f64>) -> Option<Matrix<3, 3>> {
+        if self.orientation_var == 0.0 {
+            return None;
+        }
+        let u = rotation * self.tip_offset;
+        let c = Matrix3::identity() * (self.noise_var + self.orientation_var * u.norm_squared())
+            - u * u.transpose() * self.orientation_var;
+        Some(Matrix::<3, 3>::from_fn(|i, j| c[(i, j)]))
+    }
+
+    /// An isotropic σ² that covers the tip's covariance in every orientation:
+    /// σ_n² + σ_θ² |o|² (what the online clocks take for a reference stream).
+    pub(crate) fn isotropic_var(&self) -> f64 {
+        self.noise_var + self.orientation_var * self.tip_offset.norm_squared()
+    }
 }
 
-/// The local tracker settings of one sensor (shared by both pipelines).
+/// The local tracker settings of one sensor (shared by both pipelines). Its clock is the
+/// reference: samples reach it already placed on the reference clock (`SensorClocks`).
 pub(crate) fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
     LocalTrackerConfig {
         sensor: s.name.clone(),
-        clock: Clock::with_offset(s.clock_offset_ns()),
+        clock: Clock::REFERENCE,
         r: Matrix::<3, 3>::identity() * (s.noise_mm * s.noise_mm),
         // Velocity unknown at start: σ = 300 mm/s covers a hand-held instrument.
         init_derivative_var: [9e4, 1e6],
+    }
+}
+
+/// What became of one tip sample on its way into a local tracker.
+// Returned once per sample and consumed at once: boxing the track would allocate every time.
+#[allow(clippy::large_enum_variant)]
+pub(crate) enum Measured {
+    Track(LocalTrack<6>),
+    /// Same timestamp as the previous sample.
+    Duplicate,
+    /// Held back by the online clock (counted there).
+    Held,
+    /// Refused by the tracker (time going backwards, non-finite).
+    Rejected,
+}
+
+/// A tip sample placed on the reference clock by the sensor clocks (timing covariance added to
+/// its covariance `r`, or to the tracker's constant one `constant_r` if `None`), then measured
+/// by the sensor's local tracker.
+pub(crate) fn measure(
+    clocks: &mut SensorClocks,
+    tracker: &mut LocalTracker<6>,
+    constant_r: &Matrix<3, 3>,
+    r: Option<Matrix<3, 3>>,
+    sensor: usize,
+    t_sensor_ns: i64,
+    pose: &Mat4,
+    tip: &Vector3<f64>,
+) -> Measured {
+    let z = Vector::<3>::from(*tip);
+    let r_sample = r.unwrap_or(*constant_r);
+    match clocks.place(sensor, t_sensor_ns, pose, &z, &r_sample) {
+        Placement::Duplicate => Measured::Duplicate,
+        Placement::Held => Measured::Held,
+        Placement::At { t_ns, timing } => {
+            let r = match timing {
+                Some(c) => Some(r_sample + c),
+                None => r,
+            };
+            match tracker.update(t_ns, &z, r.as_ref()) {
+                Ok(track) => Measured::Track(track),
+                Err(TrackerError::DuplicateTimestamp { .. }) => Measured::Duplicate,
+                Err(_) => Measured::Rejected,
+            }
+        }
     }
 }
 
@@ -161,10 +239,14 @@ pub trait Pipeline: Send {
     /// The tip at reference time `t_ns`, or `None` when nothing current is known.
     fn output(&mut self, t_ns: i64) -> Option<FusedTip>;
     fn status(&self) -> Vec<SensorStatus>;
+    /// Every sensor's clock (configured, or as found online).
+    fn clocks(&self) -> Vec<ClockStatus>;
 }
 
 struct InterimSensor {
     tracker: LocalTracker<6>,
+    /// The tracker's constant measurement covariance.
+    r: Matrix<3, 3>,
     geometry: Geometry,
     stale_ns: i64,
     /// Tool orientation in Reference from the last valid pose (the interim output borrows it).
@@ -178,19 +260,27 @@ struct InterimSensor {
 /// INTERIM: the latest local track, predicted; replaced by the fusion center. See module docs.
 pub struct InterimPipeline {
     sensors: Vec<InterimSensor>,
+    clocks: SensorClocks,
 }
 
 pub const INTERIM_NAME: &str = "interim-latest-local-track";
 
 impl InterimPipeline {
-    pub fn new(config: &ServiceConfig) -> Result<Self, TrackerError> {
-        let sensors = config.sensors.iter().map(|s| Self::sensor(s, config.process_noise)).collect::<Result<_, _>>()?;
-        Ok(InterimPipeline { sensors })
+    pub fn new(config: &ServiceConfig) -> Result<Self, ServiceError> {
+        let sensors = config
+            .sensors
+            .iter()
+            .map(|s| Self::sensor(s, config.process_noise))
+            .collect::<Result<_, _>>()
+            .map_err(|e| ServiceError::config("sensors", e.to_string()))?;
+        Ok(InterimPipeline { sensors, clocks: SensorClocks::new(config)? })
     }
 
     fn sensor(s: &SensorConfig, q: f64) -> Result<InterimSensor, TrackerError> {
+        let config = tracker_config(s);
         Ok(InterimSensor {
-            tracker: LocalTracker::new(tracker_config(s), Box::new(ConstantVelocity::new(q)))?,
+            r: config.r,
+            tracker: LocalTracker::new(config, Box::new(ConstantVelocity::new(q)))?,
             geometry: Geometry::of(s),
             stale_ns: s.stale_timeout_ns(),
             rotation: Matrix3::identity(),
@@ -209,19 +299,23 @@ impl Pipeline for InterimPipeline {
 
     fn on_sample(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, sample: &Sample) {
         let Some(s) = self.sensors.get_mut(sensor) else { return };
-        let Sample::Pose { matrix } = sample else {
+        let matrix = match sample {
+            Sample::Pose { matrix } => matrix,
+            Sample::ClockVia { matrix } => return self.clocks.via(sensor, t_sensor_ns, matrix),
             // Line of sight lost: nothing to measure; staleness will take the sensor out.
-            return;
+            Sample::Invalid { .. } => return,
         };
         let (tip, rotation) = s.geometry.tip(matrix);
-        match s.tracker.update(t_sensor_ns, &Vector::<3>::from(tip), None) {
-            Ok(_) => {
+        let r = s.geometry.covariance(&rotation);
+        match measure(&mut self.clocks, &mut s.tracker, &s.r, r, sensor, t_sensor_ns, matrix, &tip) {
+            Measured::Track(_) => {
                 s.updates += 1;
                 s.rotation = rotation;
                 s.last_valid_arrival_ns = Some(t_arrival_ns);
             }
-            Err(TrackerError::DuplicateTimestamp { .. }) => s.duplicates += 1,
-            Err(_) => s.rejected += 1,
+            Measured::Duplicate => s.duplicates += 1,
+            Measured::Held => {}
+            Measured::Rejected => s.rejected += 1,
         }
     }
 
@@ -251,15 +345,20 @@ impl Pipeline for InterimPipeline {
     fn status(&self) -> Vec<SensorStatus> {
         self.sensors
             .iter()
-            .map(|s| SensorStatus {
+            .enumerate()
+            .map(|(i, s)| SensorStatus {
                 sensor: s.tracker.sensor().to_string(),
                 updates: s.updates,
-                rejected: s.rejected,
+                rejected: s.rejected + self.clocks.held(i),
                 duplicates: s.duplicates,
                 last_update_ns: s.tracker.last_time(),
                 center_rejected: None,
             })
             .collect()
+    }
+
+    fn clocks(&self) -> Vec<ClockStatus> {
+        (0..self.sensors.len()).map(|i| self.clocks.status(i)).collect()
     }
 }
 
@@ -293,5 +392,24 @@ mod tests {
         assert!(p.output(1_300_000_000).is_none());
         p.on_sample(0, 900_000_000, 1_400_000_000, &pose(1.0));
         assert_eq!(p.status()[0].rejected, 1);
+    }
+
+    #[test]
+    fn orientation_noise_acts_across_the_lever_arm() {
+        let mut s = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+        s.tip_offset_mm = [0.0, 0.0, 100.0];
+        s.noise_mm = 0.2;
+        assert!(Geometry::of(&s).covariance(&Matrix3::identity()).is_none(), "none without orientation noise");
+        s.orientation_noise_deg = 1.0;
+        let g = Geometry::of(&s);
+        let across = 0.04 + (100.0 * 1f64.to_radians()).powi(2);
+        let c = g.covariance(&Matrix3::identity()).unwrap();
+        assert!((c[(0, 0)] - across).abs() < 1e-12 && (c[(1, 1)] - across).abs() < 1e-12);
+        assert!((c[(2, 2)] - 0.04).abs() < 1e-12 && c[(0, 2)].abs() < 1e-12, "none along the lever: {c}");
+        // The tool turned 90° about x: the lever now points along −y.
+        let r = Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let c = g.covariance(&r).unwrap();
+        assert!((c[(1, 1)] - 0.04).abs() < 1e-12 && (c[(2, 2)] - across).abs() < 1e-12);
+        assert!((g.isotropic_var() - across).abs() < 1e-12);
     }
 }

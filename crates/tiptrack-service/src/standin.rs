@@ -339,9 +339,13 @@ impl StandInSummary {
 }
 
 /// Sensors for serving a simulated recording: the optical marker body and the tip coil EM2, with
-/// the tip offsets, tracker registrations and clock offsets the simulator knows, and as
-/// `latency_max_ms` the scenario's largest latency plus 20 ms of scheduling slack on the machine
-/// running the service (arrival is stamped when the socket read returns).
+/// the tip offsets and tracker registrations the simulator knows, and as `latency_max_ms` the
+/// scenario's largest latency plus 20 ms of scheduling slack on the machine running the service
+/// (arrival is stamped when the socket read returns). The EM clock is found online against the
+/// optical one, read from the EM0 coil against the marker mapped to EM0 (finding it is the
+/// point; [`with_true_clocks`] gives the simulator's instead);
+/// the optical clock is the reference, configured with its true offset to the stand-in's clock
+/// (0 in every built-in scenario: PLUS on this machine).
 pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
     const SLACK_MS: f64 = 20.0;
     let frames = &rec.header.frames;
@@ -354,9 +358,12 @@ pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
         let mut s = SensorConfig::new("optical", "StylusToOpticalTracker", SensorKind::Optical);
         s.tip_offset_mm = tip_to_stylus.t.into();
         s.to_reference = pose("OpticalTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
-        s.noise_mm = sc.optical.noise_mm.max(0.05);
+        // Jitter plus the systematic error; the marker's orientation jitter (jitter / body
+        // radius, as the simulator draws it) acts on the lever arm to the tip.
+        s.noise_mm = sc.optical.noise_mm.hypot(sc.optical.systematic_rms_mm).max(0.05);
+        s.orientation_noise_deg = (sc.optical.noise_mm / rec.header.scenario.instrument.marker_radius_mm).to_degrees();
         s.stale_timeout_ms = (3000.0 / sc.optical.rate_hz).max(100.0);
-        s.clock_offset_ms = sc.optical.clock.offset_ms;
+        s.clock_offset_ms = Some(sc.optical.clock.offset_ms);
         s.latency_max_ms = sc.optical.latency.max_ms + SLACK_MS;
         sensors.push(s);
     }
@@ -365,13 +372,40 @@ pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
         let mut s = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
         s.tip_offset_mm = em2.inverse().compose(&tip_to_stylus).t.into();
         s.to_reference = pose("EmTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
-        s.noise_mm = sc.em.noise_mm.max(0.05);
+        // σ grows with the distance r from the field generator, σ₀(1 + (r/r_n)²); the scenario
+        // puts the workspace about 250 mm from it.
+        s.noise_mm = (sc.em.noise_mm * (1.0 + (250.0 / sc.em.noise_doubling_mm).powi(2))).max(0.05);
+        s.orientation_noise_deg =
+            if sc.em.em2_dof == 5 { sc.em.orientation_noise_5dof_deg } else { sc.em.orientation_noise_6dof_deg };
         s.stale_timeout_ms = (3000.0 / sc.em.rate_hz).max(100.0);
-        s.clock_offset_ms = sc.em.clock.offset_ms;
         s.latency_max_ms = sc.em.latency.max_ms + SLACK_MS;
+        // Its clock is read from EM0, the shaft coil rigid with the marker (as tiptrack-eval does).
+        if let (true, Some(em0)) = (has("EM0ToEmTracker") && has("StylusToOpticalTracker"), pose("EM0ToStylus")) {
+            s.clock_via = Some("EM0ToEmTracker".into());
+            s.clock_via_offset_mm = Some(em0.t.into());
+        }
         sensors.push(s);
     }
     let mut c = ServiceConfig::with_sensors(sensors);
     c.connect = vec![connect.to_string()];
     c
+}
+
+/// `config` with every sensor's clock configured to the simulator's true offset (its drift is
+/// not representable in `clock_offset_ms` and is left out): the yardstick for the online clocks.
+pub fn with_true_clocks(mut config: ServiceConfig, rec: &Recording) -> ServiceConfig {
+    let sc = &rec.header.scenario.sensors;
+    for s in &mut config.sensors {
+        let truth = match s.kind {
+            SensorKind::Optical => sc.optical.clock.offset_ms,
+            SensorKind::Em => sc.em.clock.offset_ms,
+            SensorKind::Us => sc.ultrasound.clock.offset_ms,
+            SensorKind::Force => sc.force.clock.offset_ms,
+        };
+        s.clock = None;
+        s.clock_offset_ms = Some(truth);
+        s.clock_via = None;
+        s.clock_via_offset_mm = None;
+    }
+    config
 }

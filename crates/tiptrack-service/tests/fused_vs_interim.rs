@@ -2,11 +2,12 @@
 //! served in real time by the stand-in, through the service (fused, recorded), then the recording
 //! replayed through the interim pipeline. Same messages, same arrival and tick times, same seed.
 //!
-//! Checked always: the fused pipeline is the one in use, replay reproduces it bit for bit, and the
-//! center refuses nothing. The comparison of median tip errors is ignored for now (open): on
-//! nominal both are ~1.5 mm, far above the sensor noise, because neither pipeline models the
-//! random deflections or the static EM distortion, and the difference between them is smaller
-//! than the variation between live runs (fused 1.714 vs 1.769, then 1.502 vs 1.462 mm).
+//! Checked: the fused pipeline is the one in use, replay reproduces it bit for bit, the center
+//! refuses nothing, and the fused median tip error is no worse than the interim one. (Until the
+//! stand-in's sensors carried the optical marker's orientation noise on the lever arm to the tip,
+//! `orientation_noise_deg`, the optical tip was taken as 0.25 mm isotropic where it is ~2 mm
+//! across the shaft, and both pipelines were ~1.5 mm with no clear order; now fused 0.54-0.57 mm
+//! vs interim 0.71-0.74 mm in three live runs.)
 
 mod common;
 
@@ -15,7 +16,7 @@ use std::time::Duration;
 use common::{short_recording, temp_dir};
 use tiptrack_service::{
     by_name, config_for_recording, replay_file, replay_with, spawn, spawn_standin, FusedTip, ServeOptions,
-    StandInOptions, FUSED_NAME, INTERIM_NAME,
+    StandInOptions, FUSED_NAME, INTERIM_NAME, with_true_clocks,
 };
 use tiptrack_sim::Recording;
 
@@ -48,7 +49,9 @@ fn live_run() -> (f64, f64) {
     .unwrap();
     let dir = temp_dir("fused-vs-interim");
     let record = dir.join("nominal.ttrec");
-    let mut config = config_for_recording(&rec, &standin.local_addr().to_string());
+    // The true clock offsets configured: this compares the pipelines, not the clocks (see
+    // tests/online_clocks.rs).
+    let mut config = with_true_clocks(config_for_recording(&rec, &standin.local_addr().to_string()), &rec);
     config.listen = "127.0.0.1:0".into();
     config.record = Some(record.display().to_string());
     config.log = false;
@@ -88,14 +91,7 @@ fn live_run() -> (f64, f64) {
 }
 
 #[test]
-fn fused_pipeline_is_used_replays_exactly_and_refuses_nothing() {
-    let (mf, mi) = live_run();
-    assert!(mf.is_finite() && mi.is_finite());
-}
-
-#[test]
-#[ignore = "open: unmodelled deflection and EM distortion on nominal; the gap is below run-to-run variation"]
-fn fused_is_no_worse_than_interim_on_nominal() {
+fn fused_pipeline_is_used_replays_exactly_refuses_nothing_and_is_no_worse_than_interim() {
     let (mf, mi) = live_run();
     assert!(mf <= mi, "fused median {mf:.3} mm is worse than interim {mi:.3} mm");
 }

@@ -1,0 +1,259 @@
+//! Every sample on the reference clock: a configured sensor's by its fixed offset, an online
+//! sensor's by the live estimate of its clock against the reference sensor
+//! (tiptrack_core::clock_estimation::live), which also learns from it.
+//!
+//! An online sensor's clock is read from its tip against the reference sensor's tip, or, with
+//! `clock_via`, from another tool of its tracker rigid with the reference tool (e.g. the EM0 coil
+//! on the shaft against the optical marker mapped to EM0's origin, as tiptrack-eval does:
+//! crates/tiptrack-eval/src/live_clocks.rs). A sample is placed by the estimate as it stands on arrival, and its covariance
+//! grows by the timing uncertainty v v' σ_t² (σ_t the mapped time's 1σ, v the tip velocity). A
+//! sample the estimate would place before its predecessor is held back (counted, not measured).
+//!
+//! Both pipelines place samples here, so they see the same times (and replay is exact: the
+//! estimator is a deterministic function of the samples in arrival order).
+
+use serde::Serialize;
+use tiptrack_core::clock_estimation::{LiveClocks, LiveRole, LiveSensor, OffsetFilterConfig};
+use tiptrack_core::{Clock, Matrix, Nanos, Vector};
+
+use crate::config::{SensorClock, SensorKind, ServiceConfig};
+use crate::error::ServiceError;
+use crate::pipeline::{Geometry, Mat4};
+
+/// The group of the live clocks where online sensors' tips are read against the reference tip
+/// (a sensor with `clock_via` has a group of its own).
+const TIP_GROUP: usize = 0;
+
+/// Where a sample goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Placement {
+    /// Reference time, and the covariance its timing uncertainty adds (`None`: a configured
+    /// clock, nothing added).
+    At { t_ns: Nanos, timing: Option<Matrix<3, 3>> },
+    /// Same sensor timestamp as the previous sample (PLUS resending a frame).
+    Duplicate,
+    /// The online estimate placed it at or before its predecessor: not measured.
+    Held,
+}
+
+/// What the service knows about one sensor's clock (the `clock` object of its status).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClockStatus {
+    /// `"online"` (found live) or `"configured"` (`clock_offset_ms`).
+    pub source: &'static str,
+    /// Online: the sensor it is found against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<String>,
+    /// Sensor clock − reference clock (ms) at `at_ns`.
+    pub offset_ms: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub offset_sd_ms: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift_ppm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift_sd_ppm: Option<f64>,
+    /// The offset's σ is within 2 ms (the estimator's `converged_sd_ms`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub converged: Option<bool>,
+    /// Seconds of motion that informed the estimate (none: no timing information).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub motion_s: Option<f64>,
+    /// Reference time the offset is given at (the last sample the estimator used).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub at_ns: Option<Nanos>,
+    /// Samples held back (placed before their predecessor) and samples the estimator refused
+    /// (times not increasing, non-finite); refused ones are still measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub held: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refused: Option<u64>,
+    /// The sensor's bias against the reference at the current tip position (mm): the local EM
+    /// field distortion plus the registration error. Online sensors only.
+    #[serde(skip)]
+    pub bias_mm: Option<[f64; 3]>,
+}
+
+/// The clock settings of an online EM sensor's filter: moving metal walks the bias in time and
+/// the field bends over the instrument's reach (the values tiptrack-eval uses on or-hard,
+/// crates/tiptrack-eval/src/live_clocks.rs).
+fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
+    let mut f = OffsetFilterConfig::default();
+    if kind == SensorKind::Em {
+        f.bias_rw_mm = 0.1;
+        f.prior_gradient_sd = 0.3;
+        f.gradient_rw_per_sqrt_mm = 0.005;
+    }
+    f
+}
+
+/// An online sensor's clock read from another tool of its tracker (`clock_via`).
+struct Via {
+    group: usize,
+    /// The via tool's origin in Reference from the clock reference's pose
+    /// (TrackerToReference · ToolToTracker · offset).
+    on_reference: Geometry,
+    /// The via tool's origin in Reference from its own pose (this sensor's TrackerToReference).
+    origin: Geometry,
+    r: Matrix<3, 3>,
+}
+
+pub(crate) struct SensorClocks {
+    clocks: Vec<SensorClock>,
+    names: Vec<String>,
+    /// `None` when no sensor is online (then nothing but fixed offsets is applied).
+    live: Option<LiveClocks>,
+    via: Vec<Option<Via>>,
+    last_t_sensor: Vec<Option<Nanos>>,
+    fixed: Vec<Clock>,
+}
+
+impl SensorClocks {
+    pub(crate) fn new(config: &ServiceConfig) -> Result<Self, ServiceError> {
+        let clocks = config.clocks()?;
+        let n = config.sensors.len();
+        let geometry: Vec<Geometry> = config.sensors.iter().map(Geometry::of).collect();
+        // A sensor's typical tip covariance, and a reference stream's at the point it is read at.
+        let r = |i: usize| Matrix::<3, 3>::identity() * geometry[i].isotropic_var();
+        let reference = clocks.iter().find_map(|c| match c {
+            SensorClock::Online { reference } => Some(*reference),
+            _ => None,
+        });
+        // Group 0: tips against the reference tip; one more group per clock_via, its stream the
+        // reference tool's pose applied to the via tool's offset, with the σ at that point.
+        let mut via: Vec<Option<Via>> = (0..n).map(|_| None).collect();
+        let mut reference_r = Vec::new();
+        if let Some(k) = reference {
+            reference_r.push(r(k));
+            for (i, s) in config.sensors.iter().enumerate() {
+                if let (Some(offset), SensorClock::Online { .. }) = (s.clock_via_offset_mm, clocks[i]) {
+                    let on_reference = geometry[k].at(offset);
+                    let origin = geometry[i].at([0.0; 3]);
+                    via[i] = Some(Via {
+                        group: reference_r.len(),
+                        r: Matrix::<3, 3>::identity() * origin.isotropic_var(),
+                        on_reference: on_reference.clone(),
+                        origin,
+                    });
+                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.isotropic_var());
+                }
+            }
+        }
+        let live = match reference {
+            None => None,
+            Some(_) => {
+                let specs: Vec<LiveSensor> = config
+                    .sensors
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| LiveSensor {
+                        name: s.name.clone(),
+                        role: match (clocks[i], &via[i]) {
+                            (SensorClock::Online { .. }, Some(v)) => LiveRole::Online { group: v.group, feeds: false },
+                            (SensorClock::Online { .. }, None) => LiveRole::Online { group: TIP_GROUP, feeds: true },
+                            // Configured sensors other than the reference never reach the live
+                            // clocks; their role is only a placeholder.
+                            (SensorClock::Configured { .. }, _) => LiveRole::Reference { group: TIP_GROUP },
+                        },
+                        r: r(i),
+                        filter: filter_for(s.kind),
+                    })
+                    .collect();
+                Some(LiveClocks::new(&specs, &reference_r).map_err(|e| ServiceError::config("sensors", e.to_string()))?)
+            }
+        };
+        let fixed = clocks
+            .iter()
+            .map(|c| match c {
+                SensorClock::Configured { offset_ns, .. } => Clock::with_offset(*offset_ns),
+                SensorClock::Online { .. } => Clock::REFERENCE,
+            })
+            .collect();
+        Ok(SensorClocks {
+            names: config.sensors.iter().map(|s| s.name.clone()).collect(),
+            last_t_sensor: vec![None; n],
+            clocks,
+            live,
+            via,
+            fixed,
+        })
+    }
+
+    /// Sample of `sensor` at its own time `t_sensor_ns`: tool pose `pose` (ToolToTracker), tip
+    /// `z` in Reference with covariance `r` (as measured), in arrival order.
+    pub(crate) fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4, z: &Vector<3>, r: &Matrix<3, 3>) -> Placement {
+        if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
+            return Placement::Duplicate;
+        }
+        self.last_t_sensor[sensor] = Some(t_sensor_ns);
+        match (self.clocks[sensor], self.live.as_mut()) {
+            (SensorClock::Online { .. }, Some(live)) => match live.sample(sensor, t_sensor_ns, z, r) {
+                Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },
+                None => Placement::Held,
+            },
+            (SensorClock::Configured { reference, .. }, live) => {
+                let t_ns = self.fixed[sensor].to_reference(t_sensor_ns);
+                if let (true, Some(live)) = (reference, live) {
+                    // The reference streams; a time not after the last one is refused (counted).
+                    live.reference(TIP_GROUP, sensor, t_ns, z);
+                    for v in self.via.iter().flatten() {
+                        let (p, _) = v.on_reference.tip(pose);
+                        live.reference(v.group, sensor, t_ns, &Vector::<3>::from(p));
+                    }
+                }
+                Placement::At { t_ns, timing: None }
+            }
+            (SensorClock::Online { .. }, None) => unreachable!("live clocks exist when a sensor is online"),
+        }
+    }
+
+    /// A pose of `sensor`'s `clock_via` tool (its own clock): informs the clock only.
+    pub(crate) fn via(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4) {
+        if let (Some(v), Some(live)) = (&self.via[sensor], self.live.as_mut()) {
+            let (p, _) = v.origin.tip(pose);
+            live.observe(sensor, t_sensor_ns, &Vector::<3>::from(p), &v.r);
+        }
+    }
+
+    /// Samples of `sensor` held back by the live clocks.
+    pub(crate) fn held(&self, sensor: usize) -> u64 {
+        self.live.as_ref().map_or(0, |l| l.held[sensor])
+    }
+
+    pub(crate) fn status(&self, sensor: usize) -> ClockStatus {
+        let configured = |offset_ns: i64| ClockStatus {
+            source: "configured",
+            reference: None,
+            offset_ms: offset_ns as f64 * 1e-6,
+            offset_sd_ms: None,
+            drift_ppm: None,
+            drift_sd_ppm: None,
+            converged: None,
+            motion_s: None,
+            at_ns: None,
+            held: None,
+            refused: self.live.as_ref().map(|l| l.refused[sensor]).filter(|&n| n > 0),
+            bias_mm: None,
+        };
+        match self.clocks[sensor] {
+            SensorClock::Configured { offset_ns, .. } => configured(offset_ns),
+            SensorClock::Online { reference } => {
+                let live = self.live.as_ref().expect("live clocks exist when a sensor is online");
+                let e = live.estimate(sensor).expect("an online sensor has an estimate");
+                ClockStatus {
+                    source: "online",
+                    reference: Some(self.names[reference].clone()),
+                    offset_ms: e.clock.offset_ns as f64 * 1e-6,
+                    offset_sd_ms: Some(e.offset_sd_ns * 1e-6),
+                    drift_ppm: Some(e.clock.drift * 1e6),
+                    drift_sd_ppm: Some(e.drift_sd * 1e6),
+                    converged: Some(e.converged),
+                    motion_s: Some(e.motion_s),
+                    at_ns: Some(e.clock.epoch_ns),
+                    held: Some(live.held[sensor]),
+                    refused: Some(live.refused[sensor]),
+                    bias_mm: Some([e.bias_mm[0], e.bias_mm[1], e.bias_mm[2]]),
+                }
+            }
+        }
+    }
+}
