@@ -1,6 +1,7 @@
 """simulate → serve → a client, on one machine, as three commands (issue: PlusServer stand-in):
 `tiptrack simulate nominal --igtl-serve` plays PlusServer, `tiptrack serve --scenario nominal
---connect` fuses its stream, and a pyigtl client (Slicer's place) receives TipToReference.
+--connect` fuses its stream, and a pyigtl client (Slicer's place) receives TipToReference and the
+EM sensor's status, whose clock offset (30 ms in the scenario, not given to serve) is found live.
 Loopback only; every process ends by its --duration."""
 
 from __future__ import annotations
@@ -41,6 +42,13 @@ def test_simulate_serve_client_chain() -> None:
             m = client.wait_for_message("TipToReference", timeout=0.5)
             if m is not None:
                 msgs.append(m)
+        # The EM status (2 Hz) until its clock has converged or serve ends (5 s of the stream).
+        em: dict = {}
+        deadline = time.monotonic() + 4.0
+        while not em.get("clock", {}).get("converged") and time.monotonic() < deadline:
+            m = client.wait_for_message("em2Status", timeout=0.6)
+            if m is not None:
+                em = json.loads(m.string)
         client.stop()
         out, err = srv.communicate(timeout=30)
     finally:
@@ -54,3 +62,10 @@ def test_simulate_serve_client_chain() -> None:
     summary = json.loads(out)
     assert summary["pipeline"].startswith("fused")
     assert summary["outputs_sent"] > 50, summary
+    # Found, not configured: nominal's EM clock runs 30 ms ahead with 20 ppm of drift (≤ 0.2 ms
+    # in these seconds); the offset must be within 4σ of that once converged (σ ≤ 2 ms).
+    clock = em["clock"]
+    assert clock["source"] == "online" and clock["reference"] == "optical", em
+    assert clock["converged"], f"EM clock not found within the run: {clock}"
+    assert abs(clock["offset_ms"] - 30.0) <= 4 * clock["offset_sd_ms"] + 0.2, clock
+    assert len(em["bias_mm"]) == 3 and em["bias_norm_mm"] >= 0, em

@@ -64,7 +64,7 @@ fn outputs_dict<'py>(py: Python<'py>, outputs: &[FusedTip]) -> PyResult<Bound<'p
 }
 
 /// The service configuration (JSON) for serving built-in scenario `scenario`: its sensors, tip
-/// offsets, registrations, clock offsets and latencies.
+/// offsets, registrations, noise and latencies; the EM clock is left to be found online.
 #[pyfunction]
 #[pyo3(signature = (scenario, seed=1))]
 fn service_scenario_config(scenario: &str, seed: u64) -> PyResult<String> {

@@ -34,7 +34,10 @@ def load_config(path: str | Path) -> dict[str, Any]:
 
 
 def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
-    """Sensors, tip offsets and registrations for serving a built-in simulated scenario."""
+    """Sensors, tip offsets, registrations and noise for serving a built-in simulated scenario.
+
+    The EM clock is left to be found online (``clock_via`` the EM0 coil), not copied from the
+    scenario; :func:`serve`'s status reports what was found."""
     return json.loads(_tiptrack.service_scenario_config(scenario, seed))
 
 
@@ -115,6 +118,12 @@ def _print_summary(s: dict[str, Any]) -> None:
         print(f"  {r['sensor']:<14} {r['device']:<22} received {r['received']:>6}  valid {r['valid']:>6}  "
               f"invalid-status {r['invalid_status']}  bad-crc {r['bad_crc']}  malformed {r['malformed']}  "
               f"{'STALE' if r['stale'] else 'live'}")
+        c = r.get("clock") or {}
+        if c.get("source") == "online":
+            print(f"  {'':<14} clock found online against {c['reference']}: {c['offset_ms']:.1f} ± "
+                  f"{c['offset_sd_ms']:.1f} ms, drift {c['drift_ppm']:.0f} ± {c['drift_sd_ppm']:.0f} ppm "
+                  f"({'converged' if c['converged'] else 'NOT converged'}, {c['motion_s']:.1f} s of motion); "
+                  f"bias against it {r['bias_norm_mm']:.2f} mm")
     c = s.get("clients")
     if c:
         dropped = sum(x["dropped"] for x in c["connected"] + c["finished"])
