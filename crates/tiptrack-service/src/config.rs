@@ -68,7 +68,8 @@ pub struct SensorConfig {
     /// TrackerToReference: maps the tracker's frame (the `To` side of `device`) to Reference.
     #[serde(default = "identity")]
     pub to_reference: Mat4,
-    /// Position noise σ of the tip measurement, mm (isotropic).
+    /// Position noise σ of the tool, mm (isotropic); with `orientation_noise_deg` the tip's
+    /// covariance also has the lever-arm term.
     #[serde(default = "default_noise")]
     pub noise_mm: f64,
     /// Orientation noise of the tool, 1σ per axis (degrees): on the lever arm to the tip it adds
@@ -500,7 +501,7 @@ impl ServiceConfig {
                         if s.clock_offset_ms.is_some() {
                             return Err(ServiceError::config(
                                 field("clock_offset_ms"),
-                                "contradicts clock = \"online\" (a fixed offset, or found live: give one)",
+                                "contradicts clock = \"online\": give a fixed offset or let it be found live, not both",
                             ));
                         }
                         if s.kind == SensorKind::Force {

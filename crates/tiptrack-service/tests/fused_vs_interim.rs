@@ -5,9 +5,9 @@
 //! Checked: the fused pipeline is the one in use, replay reproduces it bit for bit, the center
 //! refuses nothing, and the fused median tip error is no worse than the interim one. (Until the
 //! stand-in's sensors carried the optical marker's orientation noise on the lever arm to the tip,
-//! `orientation_noise_deg`, the optical tip was taken as 0.25 mm isotropic where it is ~2 mm
-//! across the shaft, and both pipelines were ~1.5 mm with no clear order; now fused 0.54-0.57 mm
-//! vs interim 0.71-0.74 mm in three live runs.)
+//! `orientation_noise_deg`, the optical tip was taken as 0.07 mm isotropic, the marker's jitter,
+//! where it is ~0.6 mm across the shaft, and both pipelines were ~1.5 mm with no clear order; now
+//! fused 0.54-0.57 mm vs interim 0.71-0.74 mm in three live runs.)
 
 mod common;
 

@@ -1,0 +1,82 @@
+"""tiptrack serve's clock and input settings from Python: contradictory clock settings are a
+ConfigError naming the key; pyigtl's PositionMessage (not the spec's POSITION) is counted as
+malformed while the TRANSFORMs of the same tool keep being fused. Loopback only, seconds."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tiptrack import ConfigError
+from tiptrack.commands.serve import serve
+
+OPTICAL = {"name": "optical", "device": "StylusToTracker", "kind": "optical"}
+EM = {"name": "em2", "device": "EM2ToEmTracker", "kind": "em"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def quick(sensors: list[dict], **top: object) -> dict:
+    return serve({"connect": ["127.0.0.1:9"], "listen": "127.0.0.1:0", "log": False, "sensors": sensors, **top},
+                 duration_s=0.2)
+
+
+def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_ms"):
+        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_ms": 80.0}])
+    with pytest.raises(ConfigError, match=r"sensors\[0\]\.clock\b"):
+        quick([{**OPTICAL, "clock": "online"}, EM])
+    with pytest.raises(ConfigError, match="clock_reference"):
+        quick([{**EM, "clock": "online"}])
+    with pytest.raises(ConfigError, match="clock_reference"):
+        quick([OPTICAL, EM], clock_reference="polaris")
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_via_offset_mm"):
+        quick([OPTICAL, {**EM, "clock_via": "EM0ToEmTracker"}])
+    # The defaults: EM online against the optical sensor; a given offset is configured.
+    s = quick([OPTICAL, EM])
+    assert [r["clock"]["source"] for r in s["sensors"]] == ["configured", "online"]
+    assert s["sensors"][1]["clock"]["reference"] == "optical"
+    s = quick([OPTICAL, {**EM, "clock_offset_ms": 80.0}])
+    assert s["sensors"][1]["clock"] == {"source": "configured", "offset_ms": 80.0}
+
+
+def test_pyigtl_position_message_is_counted_malformed_and_transforms_go_on() -> None:
+    pyigtl = pytest.importorskip("pyigtl")
+    up = free_port()
+    server = pyigtl.OpenIGTLinkServer(port=up, local_server=True)
+    cfg = {"connect": [f"127.0.0.1:{up}"], "listen": f"127.0.0.1:{free_port()}", "log": False,
+           "sensors": [{**OPTICAL, "noise_mm": 0.1, "stale_timeout_ms": 300}]}
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(s=serve(cfg, duration_s=2.0, keep_outputs=True)), daemon=True)
+    t.start()
+    try:
+        deadline = time.monotonic() + 3
+        while not server.is_connected() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert server.is_connected()
+        n = 20
+        for k in range(n):
+            mat = np.eye(4)
+            mat[:3, 3] = [10.0 + k, 20.0, 30.0]
+            server.send_message(pyigtl.TransformMessage(mat, device_name="StylusToTracker", timestamp=time.time()),
+                                wait=True)
+            # pyigtl writes POINT-style 152-byte items under the type POSITION (not its 28 bytes).
+            pos = pyigtl.PositionMessage([10.0 + k, 20.0, 30.0], [0.0, 0.0, 0.0, 1.0], device_name="StylusToTracker",
+                                         timestamp=time.time())
+            server.send_message(pos, wait=True)
+            time.sleep(0.02)
+    finally:
+        t.join(10)
+        server.stop()
+    assert not t.is_alive()
+    optical = out["s"]["sensors"][0]
+    assert (optical["valid"], optical["malformed"]) == (n, n), optical
+    assert len(out["s"]["outputs"]["t_ns"]) > 10
