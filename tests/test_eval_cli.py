@@ -134,6 +134,11 @@ def test_replay_finds_the_clocks_live(tmp_path: Path, capsys: pytest.CaptureFixt
     assert header["clocks"] == "online"
     em = next(c for c in header["clocks_found"] if c["sensor"] == "em")
     assert em["converged"] and abs(em["offset_ms"] - 80.0) <= 4 * em["offset_sd_ms"] + 20e-6 * 20e3
+    assert main(["evaluate", str(out), "--truth", str(rec)]) == 0
+    evaluated = capsys.readouterr().out
+    assert re.search(r"clock of em found live: error [+-]\d+\.\d\d ms against σ \d\.\d\d ms \(\d+\.\d σ\)", evaluated), evaluated
+    err = next(c for c in native.evaluate(str(out), str(rec))["clock_errors"] if c["sensor"] == "em")
+    assert abs(err["offset_err_ms"]) <= 4 * err["offset_sd_ms"]
     # The same recording with the true clocks, and with none: the header says which.
     known = native.replay(str(rec), "fused", clocks="truth")
     assert known["clocks"] == "truth" and known["clocks_found"] == []

@@ -33,7 +33,9 @@ pub struct SensorNis {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FoundClock {
     pub sensor: String,
+    #[serde(default)]
     pub reference: String,
+    #[serde(default)]
     pub epoch_ns: Nanos,
     pub offset_ms: f64,
     pub offset_sd_ms: f64,

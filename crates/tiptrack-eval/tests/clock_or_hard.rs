@@ -1,8 +1,9 @@
 //! The online clock estimator on the simulator's or-hard scenario (EM +80 ms, static and moving
 //! metal, a 10 s optical occlusion with a deflection inside): the EM0 coil and the optical
 //! marker mapped to the same physical point, every message in arrival order, no calibration
-//! step. The offset must be found within its stated σ once 5 s of motion (as the estimator
-//! counts it) have informed it, and stay so to the end.
+//! step, seeds 1–10. Once 5 s of motion (as the estimator counts it) have informed it, the
+//! offset's σ is at most 5 ms and its error within 4σ to the end; the errors at 5 s, in units of
+//! their σ, average inside the χ²(1) band (the σ stated then is honest).
 
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use tiptrack_core::clock_estimation::{ClockEstimator, ClockEstimatorConfig};
@@ -25,7 +26,9 @@ fn clock(c: &tiptrack_sim::scenario::ClockConfig) -> Clock {
 #[test]
 fn or_hard_em_offset_found_live() {
     let scenario = Scenario::builtin("or-hard").unwrap();
-    for seed in [1, 2, 3] {
+    // The errors at 5 s of motion, in units of the σ stated then.
+    let mut nees_at_5s = Vec::new();
+    for seed in 1..=10u64 {
         let rec = simulate(&scenario, seed);
         let h = &rec.header;
         let f = |name: &str| mat(&h.frames[name]);
@@ -69,6 +72,7 @@ fn or_hard_em_offset_found_live() {
                     if checked.is_none() {
                         eprintln!("seed {seed}: after {:.1} s of motion (t = {:.1} s): offset {:.2} ms, truth {truth_ms:.2}, error {err:.2} ± {sd:.2} ms", e.motion_s, seconds(t), e.clock.offset_ns as f64 * 1e-6);
                         assert!(sd <= 5.0, "seed {seed}: σ {sd} ms after 5 s of motion");
+                        nees_at_5s.push((err / sd).powi(2));
                     }
                     assert!(err.abs() <= 4.0 * sd, "seed {seed} at {:.1} s: error {err:.2} ms, σ {sd:.2} ms", seconds(t));
                     checked = Some((err, sd, e));
@@ -80,4 +84,8 @@ fn or_hard_em_offset_found_live() {
         eprintln!("seed {seed}: end: error {err:.2} ± {sd:.2} ms, drift {:.1} ± {:.1} ppm (truth {}), motion {:.1} s, {:?}", e.clock.drift * 1e6, e.drift_sd * 1e6, sensors.em.clock.drift_ppm, e.motion_s, e.counts);
         assert!(e.converged, "seed {seed}: not converged after 60 s");
     }
+    let (lo, hi) = tiptrack_core::stats::average_chi2_band(nees_at_5s.len(), 1, 0.95);
+    let mean = nees_at_5s.iter().sum::<f64>() / nees_at_5s.len() as f64;
+    eprintln!("offset NEES at 5 s of motion over {} seeds: {mean:.2}, band [{lo:.2}, {hi:.2}]", nees_at_5s.len());
+    assert!(mean >= lo && mean <= hi, "offset NEES at 5 s of motion {mean} outside [{lo}, {hi}]");
 }

@@ -9,6 +9,7 @@ use std::sync::Mutex;
 use numpy::{PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
+use tiptrack_eval::clock_scores;
 use tiptrack_eval::metrics::{self, Scored, Summary};
 use tiptrack_eval::montecarlo::{self as engine, Config};
 use tiptrack_eval::{methods, ClockSource, EvalError, MethodName, Options, TipSensors, TipTrack};
@@ -161,7 +162,7 @@ fn is_linear(rec: &Recording) -> bool {
 #[pyo3(signature = (fused, truth, warmup_s=1.0))]
 fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> PyResult<Bound<'py, PyDict>> {
     let warmup_ns = (warmup_s * 1e9).round() as i64;
-    let (track, scored, central, pcrlb) = py.detach(|| -> PyResult<_> {
+    let (track, scored, central, pcrlb, clocks) = py.detach(|| -> PyResult<_> {
         let f = File::open(fused).map_err(|e| io_err(fused, e))?;
         let track = TipTrack::read_jsonl(BufReader::new(f)).map_err(|e| match e {
             EvalError::Io(io) => io_err(fused, io),
@@ -191,7 +192,8 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
             let tr: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
             (tr.iter().sum::<f64>() / tr.len() as f64).sqrt()
         });
-        Ok((track, scored, central, pcrlb))
+        let clocks = clock_scores::score(&rec, &track.clocks_found);
+        Ok((track, scored, central, pcrlb, clocks))
     })?;
     let d = summary_to_dict(py, &scored.summary())?;
     d.set_item("method", &track.method)?;
@@ -206,6 +208,18 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
     d.set_item("rejected", track.rejected)?;
     d.set_item("clocks", &track.clocks)?;
     d.set_item("clocks_found", clocks_found_list(py, &track)?)?;
+    let errs = PyList::empty(py);
+    for c in &clocks {
+        let x = PyDict::new(py);
+        x.set_item("sensor", &c.sensor)?;
+        x.set_item("offset_err_ms", c.offset_err_ms)?;
+        x.set_item("offset_sd_ms", c.offset_sd_ms)?;
+        x.set_item("drift_err_ppm", c.drift_err_ppm)?;
+        x.set_item("drift_sd_ppm", c.drift_sd_ppm)?;
+        x.set_item("converged", c.converged)?;
+        errs.append(x)?;
+    }
+    d.set_item("clock_errors", errs)?;
     let limit = PyDict::new(py);
     limit.set_item("centralized", central.map(|s| summary_to_dict(py, &s)).transpose()?)?;
     limit.set_item("pcrlb_rmse_mm", pcrlb)?;

@@ -7,6 +7,8 @@ Reports the tip error (RMSE, p95, max; ``--json`` adds it over time), the positi
 its single-run 95 % χ²(3) band, each local tracker's NIS against the band of its mean, and the
 limit: the centralized filter on the same recording with the same model and, where the case is
 linear-Gaussian (``async-linear``), the PCRLB. Output times before 1 s (start-up) are not scored.
+For a track made with clocks found live, each clock against the scenario's true one (error at
+the end of the run, in ms and in units of the σ the estimator stated).
 """
 
 from __future__ import annotations
@@ -47,6 +49,11 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(f"  limit: centralized filter RMSE {c['tip_rmse_mm']:.3f} mm, NEES mean {c['anees']:.3f}")
     if r["limit"]["pcrlb_rmse_mm"] is not None:
         lines.append(f"  limit: PCRLB (linear-Gaussian) RMSE {r['limit']['pcrlb_rmse_mm']:.3f} mm")
+    for c in r.get("clock_errors", []):
+        state = "converged" if c["converged"] else "not converged"
+        lines.append(f"  clock of {c['sensor']} found live: error {c['offset_err_ms']:+.2f} ms against σ {c['offset_sd_ms']:.2f} ms "
+                     f"({abs(c['offset_err_ms']) / c['offset_sd_ms']:.1f} σ), drift error {c['drift_err_ppm']:+.0f} ppm "
+                     f"against σ {c['drift_sd_ppm']:.0f}; {state}")
     if r["rejected"]:
         lines.append(f"  {r['rejected']} inputs were refused (counted by the engine)")
     return "\n".join(lines)
