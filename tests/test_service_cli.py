@@ -17,9 +17,27 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
     cmd = [sys.executable, "-m", "tiptrack.cli", "serve", "--scenario", "nominal", "--listen", "127.0.0.1:0",
            "--record", str(rec), "--out", str(live)]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.0)
-    p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=20)
+    try:
+        # Interrupt only once the service is up (a loaded machine can take seconds to import
+        # and start it), then let it run a while so that there is something to replay.
+        err_lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()  # type: ignore[union-attr]
+            if not line:
+                break
+            err_lines.append(line)
+            if "listening on" in line:
+                break
+        assert any("listening on" in x for x in err_lines), "".join(err_lines)
+        time.sleep(1.5)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    err = "".join(err_lines) + err
     assert p.returncode == 0, err
     assert "fused outputs" in out and "recorded" in out, out
     assert "pipeline fused-optimal" in out, "the fusion center is the default pipeline"
