@@ -3,7 +3,7 @@
 //! update, which the fusion center needs for the cross-covariances.
 
 use crate::error::TrackerError;
-use crate::filters::{check_covariance, check_finite, KalmanFilter, Update};
+use crate::filters::{check_covariance, check_finite, joseph_update_position, symmetrize, KalmanFilter, Update};
 use crate::models::MotionModel;
 use crate::{Clock, Matrix, Nanos, Vector};
 
@@ -89,14 +89,15 @@ impl<const N: usize> LocalTracker<N> {
                 return Err(TrackerError::TimeWentBackwards { sensor: self.config.sensor.clone(), t_ns: t, last_ns: last, tolerance_ns: 0 });
             }
         }
-        let track = match (&self.filter, self.last_t) {
+        let track = match (&mut self.filter, self.last_t) {
             (Some(f), Some(last)) => {
-                let mut f = f.clone();
-                f.predict_model(self.model.as_ref(), t - last);
-                let up = f.update_position(z, &r).map_err(|e| self.invalid(e))?;
-                let track = LocalTrack { t_ns: t, x: f.x, p: f.p, update: Some(up), r };
-                self.filter = Some(f);
-                track
+                let (dt, model) = (t - last, self.model.as_ref());
+                let mut p = model.predict_covariance(&f.p, dt);
+                symmetrize(&mut p);
+                let (x, p, up) = joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r)
+                    .map_err(|source| TrackerError::Filter { sensor: self.config.sensor.clone(), source })?;
+                (f.x, f.p) = (x, p);
+                LocalTrack { t_ns: t, x, p, update: Some(up), r }
             }
             _ => {
                 let (x, p) = self.initial_state(z, &r);

@@ -57,9 +57,10 @@ impl<const N: usize> KalmanFilter<N> {
 /// One Joseph-form update given the innovation ν = z − h(x̂) and the (linearised) H:
 /// S = H P H' + R,  K = P H' S⁻¹,  x ← x + K ν,  P ← (I − K H) P (I − K H)' + K R K'.
 ///
-/// (I − KH) P (I − KH)' is evaluated as AP − (AP H') K' with AP = P − K (H P) and
-/// AP H' = P H' − K (H P H'): the same product, regrouped so that only N×M-wide factors appear
-/// (≈ 40 % fewer flops for a 6-state, 3-measurement update), and H P = (P H')' is reused.
+/// The Joseph product is expanded exactly, for any gain K, as P − K (P H')' − W K' with
+/// W = P H' − K S (zero for the optimal K up to rounding: the term that keeps the form stable):
+/// only N×M-wide factors appear, H P = (P H')' is reused, and the result is symmetric, so only
+/// its upper triangle is computed (≈ 60 % fewer flops than the textbook product for N = 6, M = 3).
 pub fn joseph_update<const N: usize, const M: usize>(
     x: &Vector<N>,
     p: &Matrix<N, N>,
@@ -100,10 +101,18 @@ fn joseph_from_products<const N: usize, const M: usize>(
     // K = P H' S⁻¹  ⇔  S K' = H P'  (S symmetric).
     let k = chol.solve(&pht.transpose()).transpose();
     let x_new = x + k * nu;
-    let ap = p - k * pht.transpose();
-    let apht = pht - k * hpht;
-    let mut p_new = ap - apht * k.transpose() + (k * r) * k.transpose();
-    symmetrize(&mut p_new);
+    let w = pht - k * s;
+    let mut p_new = *p;
+    for c in 0..N {
+        for row in 0..=c {
+            let mut d = 0.0;
+            for m in 0..M {
+                d += k[(row, m)] * pht[(c, m)] + w[(row, m)] * k[(c, m)];
+            }
+            p_new[(row, c)] -= d;
+            p_new[(c, row)] = p_new[(row, c)];
+        }
+    }
     Ok((x_new, p_new, Update { innovation: *nu, innovation_cov: s, nis, log_likelihood: ll, gain: k, h: *h }))
 }
 

@@ -5,6 +5,7 @@
 mod ekf;
 mod imm;
 mod kf;
+mod small_cholesky;
 mod ukf;
 
 pub use ekf::ExtendedKalmanFilter;
@@ -14,6 +15,7 @@ pub use ukf::{SigmaPoints, UnscentedKalmanFilter};
 
 use crate::error::FilterError;
 use crate::{Matrix, Vector};
+use small_cholesky::SmallCholesky;
 
 /// What one measurement update did: innovation ν, its covariance S, NIS = ν'S⁻¹ν, the Gaussian
 /// log-likelihood of ν, the gain K and the (effective) measurement matrix H.
@@ -37,15 +39,10 @@ pub struct Gaussian<const N: usize> {
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
 /// Cholesky of S, ν'S⁻¹ν and ln N(ν; 0, S). Errors (and leaves nothing changed) if S is not PD.
-pub(crate) fn innovation_stats<const M: usize>(
-    nu: &Vector<M>,
-    s: &Matrix<M, M>,
-) -> Result<(nalgebra::Cholesky<f64, nalgebra::Const<M>>, f64, f64), FilterError> {
-    let chol = nalgebra::Cholesky::new(*s).ok_or(FilterError::InnovationNotPositiveDefinite { min_diag: s.diagonal().min() })?;
-    let y = chol.l().solve_lower_triangular(nu).expect("Cholesky factor has a positive diagonal");
-    let nis = y.norm_squared();
-    let log_det: f64 = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
-    let ll = -0.5 * (nis + log_det + M as f64 * LN_2PI);
+pub(crate) fn innovation_stats<const M: usize>(nu: &Vector<M>, s: &Matrix<M, M>) -> Result<(SmallCholesky<M>, f64, f64), FilterError> {
+    let chol = SmallCholesky::new(s).ok_or(FilterError::InnovationNotPositiveDefinite { min_diag: s.diagonal().min() })?;
+    let nis = chol.solve_lower(nu).norm_squared();
+    let ll = -0.5 * (nis + chol.ln_det() + M as f64 * LN_2PI);
     Ok((chol, nis, ll))
 }
 
