@@ -2,8 +2,8 @@
 //! metal, a 10 s optical occlusion with a deflection inside): the EM0 coil and the optical
 //! marker mapped to the same physical point, every message in arrival order, no calibration
 //! step, seeds 1–10. Once 5 s of motion (as the estimator counts it) have informed it, the
-//! offset's σ is at most 5 ms and its error within 4σ to the end; the errors at 5 s, in units of
-//! their σ, average inside the χ²(1) band (the σ stated then is honest).
+//! offset's σ is at most 5 ms and its error within 4σ to the end; the errors at 1, 2, 3, 4 and
+//! 5 s of motion, in units of their σ, average inside the χ²(1) band (the σ stated is honest).
 
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use tiptrack_core::clock_estimation::{ClockEstimator, ClockEstimatorConfig};
@@ -28,6 +28,7 @@ fn or_hard_em_offset_found_live() {
     let scenario = Scenario::builtin("or-hard").unwrap();
     // The errors at 5 s of motion, in units of the σ stated then.
     let mut nees_at_5s = Vec::new();
+    let mut early: [Vec<f64>; 4] = Default::default();
     for seed in 1..=10u64 {
         let rec = simulate(&scenario, seed);
         let h = &rec.header;
@@ -62,6 +63,14 @@ fn or_hard_em_offset_found_live() {
                     let r = Matrix3::identity() * em_sd(r_fg).powi(2);
                     clocks.update(0, s.t_sensor_ns, &apply(&(em_to_ref * m), &Vector3::zeros()), Some(&r)).unwrap();
                     let e = clocks.estimate(0).unwrap();
+                    // The first time 1, 2, 3, 4 s of motion have informed it: error and σ then.
+                    for (k, m) in [1.0, 2.0, 3.0, 4.0].into_iter().enumerate() {
+                        if e.motion_s >= m && early[k].len() < seed as usize {
+                            let t = e.clock.epoch_ns;
+                            let truth_ms = (em_clock.to_sensor(t) - opt_clock.to_sensor(t)) as f64 * 1e-6;
+                            early[k].push(((e.clock.offset_ns as f64 * 1e-6 - truth_ms) / (e.offset_sd_ns * 1e-6)).powi(2));
+                        }
+                    }
                     if e.motion_s < 5.0 {
                         continue;
                     }
@@ -84,8 +93,12 @@ fn or_hard_em_offset_found_live() {
         eprintln!("seed {seed}: end: error {err:.2} ± {sd:.2} ms, drift {:.1} ± {:.1} ppm (truth {}), motion {:.1} s, {:?}", e.clock.drift * 1e6, e.drift_sd * 1e6, sensors.em.clock.drift_ppm, e.motion_s, e.counts);
         assert!(e.converged, "seed {seed}: not converged after 60 s");
     }
-    let (lo, hi) = tiptrack_core::stats::average_chi2_band(nees_at_5s.len(), 1, 0.95);
-    let mean = nees_at_5s.iter().sum::<f64>() / nees_at_5s.len() as f64;
-    eprintln!("offset NEES at 5 s of motion over {} seeds: {mean:.2}, band [{lo:.2}, {hi:.2}]", nees_at_5s.len());
-    assert!(mean >= lo && mean <= hi, "offset NEES at 5 s of motion {mean} outside [{lo}, {hi}]");
+    // The σ the estimator states is honest from the first second of motion on (the live
+    // pipeline weighs its samples by it), not only once converged.
+    for (k, v) in early.iter().chain([&nees_at_5s]).enumerate() {
+        let (lo, hi) = tiptrack_core::stats::average_chi2_band(v.len(), 1, 0.95);
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        eprintln!("offset NEES at {} s of motion over {} seeds: {mean:.2}, band [{lo:.2}, {hi:.2}]", k + 1, v.len());
+        assert!(v.len() == 10 && mean >= lo && mean <= hi, "offset NEES at {} s of motion {mean} outside [{lo}, {hi}]", k + 1);
+    }
 }
