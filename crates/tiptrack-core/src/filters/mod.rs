@@ -86,6 +86,9 @@ pub fn check_covariance<const M: usize>(what: &'static str, r: &Matrix<M, M>) ->
 
 /// First non-finite entry, as an error naming it.
 pub fn check_finite(what: &'static str, v: &[f64]) -> Result<(), FilterError> {
+    if all_finite(v) {
+        return Ok(());
+    }
     match v.iter().position(|x| !x.is_finite()) {
         Some(index) => Err(FilterError::NonFinite { what, index, value: v[index] }),
         None => Ok(()),
@@ -94,6 +97,9 @@ pub fn check_finite(what: &'static str, v: &[f64]) -> Result<(), FilterError> {
 
 /// First non-finite entry of a matrix, named by row and column.
 pub fn check_finite_matrix<const R: usize, const C: usize>(what: &'static str, m: &Matrix<R, C>) -> Result<(), FilterError> {
+    if all_finite(m.as_slice()) {
+        return Ok(());
+    }
     for row in 0..R {
         for col in 0..C {
             let value = m[(row, col)];
@@ -103,6 +109,12 @@ pub fn check_finite_matrix<const R: usize, const C: usize>(what: &'static str, m
         }
     }
     Ok(())
+}
+
+/// Whether every entry is finite, in one pass with no early exit (it vectorizes; the checks run on
+/// every arrival at the fusion center, and only a failure needs the entry named).
+fn all_finite(v: &[f64]) -> bool {
+    v.iter().fold(true, |ok, x| ok & x.is_finite())
 }
 
 /// (A + A')/2, to remove rounding asymmetry.

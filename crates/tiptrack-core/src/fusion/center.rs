@@ -171,8 +171,8 @@ impl<const N: usize> FusionCenter<N> {
 
     /// `on_track` for a track just made by this crate's `LocalTracker` (the pipeline's): the
     /// tracker has checked its R and P is the tracker's symmetrized Joseph update with it, so the
-    /// symmetric / positive-definite checks (a third of an in-order arrival's cost) are skipped;
-    /// every entry is still checked to be finite.
+    /// symmetric / positive-definite checks (a third of an in-order arrival's cost) are skipped
+    /// and H is its position measurement; every entry is still checked to be finite.
     pub(crate) fn on_tracker_output(&mut self, sensor: usize, track: &LocalTrack<N>, arrival_ns: Nanos) -> Result<Accepted, Rejection> {
         self.counted(sensor, track, arrival_ns, true)
     }
@@ -217,7 +217,8 @@ impl<const N: usize> FusionCenter<N> {
                 check_finite("track gain K", u.gain.as_slice()).map_err(bad)?;
                 check_finite("track measurement matrix H", u.h.as_slice()).map_err(bad)?;
                 let krk = u.gain * track.r * u.gain.transpose();
-                if u.h == Position::matrix::<N>() {
+                // The pipeline's trackers measure the position (LocalTracker::update).
+                if from_tracker || u.h == Position::matrix::<N>() {
                     Kind::PositionUpdate { k: u.gain, krk }
                 } else {
                     Kind::Update { a: Matrix::<N, N>::identity() - u.gain * u.h, krk }

@@ -44,7 +44,9 @@ impl<const N: usize> Pipeline<N> {
             self.unknown_sensor += 1;
             return false;
         };
-        let track = match tracker.update(e.t_sensor_ns, &e.z, e.r.as_ref()) {
+        // Read in place: the track (~0.9 kB) is not moved out of the result.
+        let result = tracker.update(e.t_sensor_ns, &e.z, e.r.as_ref());
+        let track = match &result {
             Ok(t) => t,
             Err(_) => {
                 self.tracker_errors += 1;
@@ -55,7 +57,7 @@ impl<const N: usize> Pipeline<N> {
             // Counted inside the centralized filter when refused.
             let _ = c.on_measurement(e.sensor, track.t_ns, &e.z, &track.r, e.arrival_ns);
         }
-        self.center.on_tracker_output(e.sensor, &track, e.arrival_ns).is_ok()
+        self.center.on_tracker_output(e.sensor, track, e.arrival_ns).is_ok()
     }
 }
 
