@@ -10,10 +10,11 @@ use super::error::{FusionError, Rejection, Rejections};
 use super::joint::JointCovariance;
 use super::reorder::{ReorderBuffer, ReorderStats};
 use super::weights::{BlockCov, BlueSolver, PatentTerms};
-use crate::filters::{check_covariance, check_finite, check_finite_matrix, Gaussian};
+use crate::filters::{check_covariance, check_finite, check_finite_matrix, symmetrize, Gaussian};
 use crate::local_tracker::LocalTrack;
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos, Vector};
+use std::sync::OnceLock;
 
 /// Settings of a fusion center.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -114,6 +115,10 @@ pub struct FusionCenter<const N: usize> {
     predicted: JointCovariance<N>,
     used: Vec<usize>,
     regularised_fusions: u64,
+    /// Interval from the joint covariance's time to the last optimal fusion's time, and the
+    /// gains for tracks at the fusion time, made from the solver's when first asked for.
+    gains_dt: Nanos,
+    gains: OnceLock<Vec<Matrix<N, N>>>,
 }
 
 impl<const N: usize> FusionCenter<N> {
@@ -137,6 +142,8 @@ impl<const N: usize> FusionCenter<N> {
             predicted: JointCovariance::new(config.sensors),
             used: Vec::with_capacity(config.sensors),
             regularised_fusions: 0,
+            gains_dt: 0,
+            gains: OnceLock::new(),
         })
     }
 
@@ -241,7 +248,7 @@ impl<const N: usize> FusionCenter<N> {
     /// Fusion at `t_ns` with any method, on the same arrived tracks (so the methods can be compared
     /// on one event stream). `t_ns` may be in the past, down to the oldest time still held.
     pub fn fuse_with(&mut self, t_ns: Nanos, method: Method) -> Result<FusedTrack<N>, FusionError> {
-        let Self { buffer, model, solver, predicted, used, regularised_fusions, .. } = self;
+        let Self { buffer, model, solver, predicted, used, regularised_fusions, gains_dt, gains, .. } = self;
         let model = model.as_ref();
         let state = buffer.settled_state_at(t_ns, |before, s, t, e| step(model, before, s, t, e)).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         used.clear();
@@ -249,19 +256,29 @@ impl<const N: usize> FusionCenter<N> {
         if used.is_empty() {
             return Err(FusionError::NoTracks { t_ns });
         }
-        predicted.predict_from(&state.joint, model, t_ns);
-        let predicted = &*predicted;
-        let x_at = |i: usize| {
+        let x_at = |i: usize, t: Nanos| {
             let (ti, xi) = state.last[i].expect("used sensors have tracks");
-            model.predict_state(&xi, t_ns - ti)
+            model.predict_state(&xi, t - ti)
         };
         let g = match method {
             Method::Optimal => {
-                let g = solver.fuse(used.len(), |a, b| predicted.block(used[a], used[b]), |a| x_at(used[a]))?;
+                // Fused at the joint covariance's own time t_j (no block predicted), then predicted
+                // to t_ns. Exact: from t_j every track's error gains the same process noise w, so
+                // a fused error Σ L_i (Φ e_i + w) with Σ L_i = I is Φ Σ G_i e_i + w for G_i =
+                // Φ⁻¹ L_i Φ, minimal for the BLUE G at t_j (`gains` returns L = Φ G Φ⁻¹).
+                let tj = state.joint.time().expect("a state with tracks has a time");
+                let joint = &state.joint;
+                let g = solver.fuse(used.len(), |a, b| joint.block(used[a], used[b]), |a| x_at(used[a], tj))?;
                 *regularised_fusions += u64::from(solver.regularised());
-                g
+                (*gains_dt, *gains) = (t_ns - tj, OnceLock::new());
+                let mut p = model.predict_covariance(&g.p, t_ns - tj);
+                symmetrize(&mut p);
+                Gaussian { x: model.predict_state(&g.x, t_ns - tj), p }
             }
             Method::Independent | Method::CovarianceIntersection(_) => {
+                predicted.predict_from(&state.joint, model, t_ns);
+                let predicted = &*predicted;
+                let x_at = |i: usize| x_at(i, t_ns);
                 let tracks: Vec<Gaussian<N>> =
                     used.iter().map(|&i| Gaussian { x: x_at(i), p: predicted.block(i, i) }).collect();
                 match method {
@@ -275,7 +292,15 @@ impl<const N: usize> FusionCenter<N> {
 
     /// The gains L_i of the last optimal fusion, in the order of `used_sensors`.
     pub fn gains(&self) -> &[Matrix<N, N>] {
-        self.solver.gains()
+        let at_tj = self.solver.gains();
+        if self.gains_dt == 0 {
+            return at_tj;
+        }
+        self.gains.get_or_init(|| {
+            let f = self.model.transition(self.gains_dt);
+            let f_inv = f.try_inverse().expect("a motion model's transition is invertible");
+            at_tj.iter().map(|g| f * g * f_inv).collect()
+        })
     }
 
     /// The sensors that went into the last fusion.
