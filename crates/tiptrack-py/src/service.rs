@@ -11,11 +11,12 @@ use pyo3::exceptions::PyOSError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use tiptrack_service::{
-    by_name, config_for_recording, replay_file, replay_with, simulate_scenario, spawn, spawn_standin, FusedTip,
-    ServeOptions, ServiceConfig, ServiceError, StandInOptions,
+    by_name, config_for_recording, replay_file, replay_recording, replay_with, simulate_scenario, spawn, spawn_standin,
+    FusedTip, ServeOptions, ServiceConfig, ServiceError, StandInOptions,
 };
+use tiptrack_sim::Recording;
 
-use crate::errors::{ConfigError, TiptrackError};
+use crate::errors::{ConfigError, InvalidInputError, TiptrackError};
 
 fn service_err(e: ServiceError) -> PyErr {
     match e {
@@ -153,17 +154,42 @@ fn service_simulate_serve(
     Ok((addr, s.to_json(), interrupted))
 }
 
-/// Replay a recording through the pipeline it was recorded with, or through `pipeline` ("fused",
-/// "interim") to compare on the same input. Returns (summary JSON, outputs dict).
+/// Replay a `--record` file through the pipeline it was recorded with, or through `pipeline`
+/// ("fused", "interim") to compare on the same input; or a tiptrack recording (simulator, or a
+/// converted PLUS / NDI file) as PlusServer would have sent it, with the configuration
+/// `config_json` (default: the one `serve --scenario` makes from a simulator recording).
+/// Returns (summary JSON, outputs dict).
 #[pyfunction]
-#[pyo3(signature = (path, pipeline=None))]
-fn service_replay<'py>(py: Python<'py>, path: &str, pipeline: Option<&str>) -> PyResult<(String, Bound<'py, PyDict>)> {
-    let r = py
-        .detach(|| match pipeline {
-            None => replay_file(Path::new(path)),
-            Some(p) => replay_with(Path::new(path), |_, c| by_name(p, c)),
+#[pyo3(signature = (path, pipeline=None, config_json=None))]
+fn service_replay<'py>(py: Python<'py>, path: &str, pipeline: Option<&str>, config_json: Option<&str>) -> PyResult<(String, Bound<'py, PyDict>)> {
+    let is_service_recording = std::fs::File::open(path)
+        .and_then(|mut f| {
+            let mut head = [0u8; 12];
+            std::io::Read::read(&mut f, &mut head).map(|n| n == 12 && &head == tiptrack_service::record::MAGIC)
         })
-        .map_err(service_err)?;
+        .map_err(|e| PyOSError::new_err(format!("{path}: {e}")))?;
+    let r = py
+        .detach(|| -> PyResult<_> {
+            if is_service_recording {
+                if config_json.is_some() {
+                    return Err(ConfigError::new_err(format!("{path} is a --record file: it replays with the configuration it recorded (no --config)")));
+                }
+                return match pipeline {
+                    None => replay_file(Path::new(path)),
+                    Some(p) => replay_with(Path::new(path), |_, c| by_name(p, c)),
+                }
+                .map_err(service_err);
+            }
+            // A tiptrack recording (simulator, or a converted PLUS / NDI file).
+            let file = std::fs::File::open(path).map_err(|e| PyOSError::new_err(format!("{path}: {e}")))?;
+            let rec = Recording::read_jsonl(std::io::BufReader::new(file))
+                .map_err(|e| InvalidInputError::new_err(format!("{path}: neither a --record file nor a tiptrack recording: {e}")))?;
+            let config = match config_json {
+                Some(j) => ServiceConfig::from_json(j).map_err(service_err)?,
+                None => config_for_recording(&rec, tiptrack_service::config::DEFAULT_CONNECT),
+            };
+            replay_recording(&rec, config, pipeline).map_err(service_err)
+        })?;
     Ok((r.summary_json(), outputs_dict(py, &r.outputs)?))
 }
 

@@ -27,6 +27,7 @@ pub mod output;
 pub mod pipeline;
 pub mod record;
 pub mod replay;
+pub mod replay_recording;
 pub mod server;
 pub mod sensor_clocks;
 pub mod service;
@@ -39,6 +40,7 @@ pub use fused_pipeline::{FusedPipeline, FUSED_NAME};
 pub use pipeline::{by_name, CenterRejections, FusedTip, InterimPipeline, Mat4, Pipeline, Sample, SensorStatus, INTERIM_NAME};
 pub use sensor_clocks::ClockStatus;
 pub use replay::{replay_file, replay_with, ReplayResult};
+pub use replay_recording::{replay_recording, REPLAY_EPOCH_NS};
 pub use service::{spawn, ServeOptions, ServeSummary, ServiceHandle};
 pub use standin::{
     config_for_recording, simulate_scenario, spawn_standin, with_true_clocks, StandInHandle, StandInOptions, StandInSummary,

@@ -106,16 +106,18 @@ impl Drop for StandInHandle {
 
 /// One message of the timeline, before its timestamp is fixed.
 #[derive(Debug, Clone)]
-struct Item {
+pub(crate) struct Item {
     /// Send time, simulated reference ns.
-    at_ns: i64,
+    pub(crate) at_ns: i64,
     /// Timestamp, simulated ns on the sensor's (or reference) clock.
-    stamp_ns: i64,
+    pub(crate) stamp_ns: i64,
     device: String,
     matrix: [[f64; 4]; 4],
 }
 
-fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
+/// The recording's poses (and with `truth` the true tip) in send order, and how many samples
+/// had no pose to send.
+pub(crate) fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
     let mut items = Vec::with_capacity(rec.samples.len());
     let mut skipped = 0;
     for s in &rec.samples {
@@ -147,7 +149,8 @@ fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
     (items, skipped)
 }
 
-fn encode(item: &Item, epoch_ns: i64, v2: bool) -> Option<Vec<u8>> {
+/// `item` as PlusServer sends it (v2: with its status metadata), stamped `epoch_ns + stamp_ns`.
+pub(crate) fn encode(item: &Item, epoch_ns: i64, v2: bool) -> Option<Vec<u8>> {
     // PlusServer truncates names to the 20-byte field and sends the full one as metadata.
     let wire = wire_device_name(&item.device);
     let mut m = Message::new(wire, Content::Transform(Transform::new(item.matrix))).ok()?;

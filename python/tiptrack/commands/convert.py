@@ -6,8 +6,9 @@
       ProbeToTracker       Tracker         500       1    10.072
       ...
 
-The recording can then be replayed and evaluated like a live session (it has no truth lines:
-a file has no ground truth).
+The recording can then be replayed through the service like a live session, with the sensors of
+a configuration file (``tiptrack serve --replay session.jsonl --config tiptrack.toml --out
+fused.npz``; docs/serve.md). It has no truth lines: a file has no ground truth.
 """
 
 from __future__ import annotations

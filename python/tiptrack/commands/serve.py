@@ -74,12 +74,18 @@ def simulate_serve(scenario: str, listen: str = "127.0.0.1:18944", seed: int = 1
     return summary
 
 
-def replay(path: str | Path, pipeline: str | None = None) -> dict[str, Any]:
+def replay(path: str | Path, pipeline: str | None = None, config: dict[str, Any] | None = None) -> dict[str, Any]:
     """Replay a ``--record`` file through the pipeline it was recorded with; the outputs are
     bit-identical to the live run's. With ``pipeline`` (``"fused"``, ``"interim"``), through that
-    one instead, to compare pipelines on the same input. Returns the summary with ``outputs`` as in
-    :func:`serve`."""
-    text, outputs = _tiptrack.service_replay(str(path), pipeline)
+    one instead, to compare pipelines on the same input.
+
+    Or replay a tiptrack recording (``tiptrack simulate`` output, or a PLUS / NDI file through
+    ``tiptrack convert``) as PlusServer would have sent it, through the sensors of ``config`` (a
+    configuration as :func:`load_config` returns it; for a simulator recording it may be omitted:
+    the one ``serve --scenario`` makes). Output times are the recording's plus ``started_ns``.
+
+    Returns the summary with ``outputs`` as in :func:`serve`."""
+    text, outputs = _tiptrack.service_replay(str(path), pipeline, None if config is None else json.dumps(config))
     summary: dict[str, Any] = json.loads(text)
     summary["outputs"] = outputs
     return summary
@@ -88,12 +94,13 @@ def replay(path: str | Path, pipeline: str | None = None) -> dict[str, Any]:
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("serve", help="fuse PlusServer's tools into one tip and serve it to Slicer (OpenIGTLink)",
                        description="Connect to PlusServer, fuse, serve TipToReference to Slicer. See docs/serve.md.")
-    src = p.add_mutually_exclusive_group(required=True)
+    src = p.add_mutually_exclusive_group()
     src.add_argument("--config", metavar="FILE", help="TOML file: sensors, transforms, network (docs/serve.md)")
     src.add_argument("--scenario", metavar="NAME", help="take the instrument and sensors from a built-in scenario; "
                      "with --connect, fuse what that server streams (e.g. `tiptrack simulate NAME --igtl-serve`), "
                      "otherwise start a PlusServer stand-in for it inside this process")
-    src.add_argument("--replay", metavar="FILE", help="replay a --record file offline and print its summary")
+    p.add_argument("--replay", metavar="FILE", help="replay a --record file offline and print its summary; or a "
+                   "recording (tiptrack simulate / convert) through the sensors of --config, as PlusServer would send it")
     p.add_argument("--connect", action="append", metavar="HOST:PORT",
                    help="OpenIGTLink server to read from (repeatable; default from the config, else 127.0.0.1:18944)")
     p.add_argument("--listen", metavar="HOST:PORT", help="where Slicer connects (default 127.0.0.1:18945)")
@@ -144,7 +151,11 @@ def _save(path: str, outputs: dict[str, np.ndarray]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.replay:
-        return _report(replay(args.replay, args.pipeline), args)
+        if args.scenario:
+            raise SystemExit("tiptrack serve: --replay takes --config (for a recording), not --scenario")
+        return _report(replay(args.replay, args.pipeline, load_config(args.config) if args.config else None), args)
+    if not (args.config or args.scenario):
+        raise SystemExit("tiptrack serve: one of --config, --scenario or --replay is required")
     cfg = load_config(args.config) if args.config else scenario_config(args.scenario, args.seed)
     if args.connect:
         cfg["connect"] = args.connect

@@ -1,0 +1,46 @@
+//! A tiptrack recording replayed offline through the service engine as PlusServer would have sent
+//! it (`tiptrack serve --replay rec.jsonl`): outputs on the configured grid, deterministic, and
+//! the fused tip where the truth is.
+
+mod common;
+
+use common::short_recording;
+use tiptrack_service::{config_for_recording, replay_recording, REPLAY_EPOCH_NS};
+
+#[test]
+fn a_simulator_recording_replays_through_the_fused_pipeline() {
+    let rec = short_recording(5.0, 3);
+    let config = config_for_recording(&rec, "unused:0");
+    let a = replay_recording(&rec, config.clone(), None).unwrap();
+    let b = replay_recording(&rec, config.clone(), None).unwrap();
+    assert_eq!(a.outputs, b.outputs, "deterministic");
+    assert_eq!(a.pipeline, tiptrack_service::FUSED_NAME);
+    // Ticks at 60 Hz over the 5 s: every one after the first samples gives an output.
+    assert!((295..=301).contains(&a.ticks), "{} ticks", a.ticks);
+    assert!(a.outputs.len() as u64 + 5 >= a.ticks, "{} outputs of {} ticks", a.outputs.len(), a.ticks);
+    let mut err: Vec<f64> = a
+        .outputs
+        .iter()
+        .filter_map(|o| {
+            let t = o.t_ns - REPLAY_EPOCH_NS;
+            let k = rec.truth.partition_point(|x| x.t_ns < t);
+            let x = rec.truth.get(k)?;
+            Some((0..3).map(|i| (o.tip_to_reference[i][3] - x.tip_mm[i]).powi(2)).sum::<f64>().sqrt())
+        })
+        .collect();
+    err.sort_by(f64::total_cmp);
+    let median = err[err.len() / 2];
+    eprintln!("median tip error {median:.3} mm over {} outputs", err.len());
+    // Live runs of the same through simulate -> serve: 0.54-0.57 mm.
+    assert!(median < 1.0, "median {median} mm");
+    assert!(a.sensors.iter().all(|s| s.counters.valid > 0), "{:?}", a.sensors.iter().map(|s| (&s.sensor, s.counters.valid)).collect::<Vec<_>>());
+}
+
+#[test]
+fn no_configured_sensor_is_a_config_error_naming_the_devices() {
+    let rec = short_recording(1.0, 1);
+    let mut config = config_for_recording(&rec, "unused:0");
+    config.sensors.clear();
+    let e = replay_recording(&rec, config, None).unwrap_err().to_string();
+    assert!(e.contains("sensors") && e.contains("StylusToOpticalTracker"), "{e}");
+}
