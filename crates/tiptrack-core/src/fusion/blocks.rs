@@ -102,18 +102,15 @@ pub(crate) fn solve_lower_vec<const N: usize>(l: &Matrix<N, N>, d: &Vector<N>) -
     Vector::<N>::from_data(nalgebra::ArrayStorage([x]))
 }
 
-/// acc ← acc − Y'Y, on the lower triangle and mirrored (Y'Y is symmetric).
+/// acc ← acc − Y'Y = acc − Σ_k t_k t_k' over the rows t_k of Y, taken as the columns of Y' (one
+/// transpose, then contiguous column updates that vectorize). Entries (r, c) and (c, r) are the
+/// same sums in the same order, so a symmetric acc stays exactly symmetric.
 pub(crate) fn sub_gram<const N: usize>(acc: &mut Matrix<N, N>, y: &Matrix<N, N>) {
-    let (y, acc) = (&y.data.0, &mut acc.data.0);
-    for c in 0..N {
-        for r in c..N {
-            let mut s = 0.0;
-            for k in 0..N {
-                s += y[r][k] * y[c][k];
-            }
-            acc[c][r] -= s;
-            if r != c {
-                acc[r][c] -= s;
+    let (t, acc) = (&y.transpose().data.0, &mut acc.data.0);
+    for tk in t {
+        for (out, &f) in acc.iter_mut().zip(tk) {
+            for r in 0..N {
+                out[r] -= f * tk[r];
             }
         }
     }
