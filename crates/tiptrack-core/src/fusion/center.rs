@@ -65,11 +65,14 @@ struct Arrived<const N: usize> {
     kind: Kind<N>,
 }
 
+/// The rare kinds are boxed: every event is moved in and out of the reorder buffer, at the size
+/// of its largest kind.
 #[derive(Debug, Clone)]
 enum Kind<const N: usize> {
-    Init { p: Matrix<N, N>, r: Matrix<3, 3> },
+    /// The track's P and R.
+    Init(Box<(Matrix<N, N>, Matrix<3, 3>)>),
     /// A = I − KH and K R K', computed once on arrival.
-    Update { a: Matrix<N, N>, krk: Matrix<N, N> },
+    Update(Box<(Matrix<N, N>, Matrix<N, N>)>),
     /// A position update (H = [I 0]): A = I − KH is applied from K alone (joint.rs).
     PositionUpdate { k: Matrix<N, 3>, krk: Matrix<N, N> },
 }
@@ -94,10 +97,14 @@ impl<const N: usize> Clone for State<N> {
 /// The state after event `e` at `t_ns`, written into `s` from the state `before` it.
 fn step<const N: usize>(model: &dyn MotionModel<N>, before: &State<N>, s: &mut State<N>, t_ns: Nanos, e: &Arrived<N>) {
     s.joint.predict_from(&before.joint, model, t_ns);
-    s.last.clone_from(&before.last);
+    if s.last.len() == before.last.len() {
+        s.last.copy_from_slice(&before.last); // no per-element clone: recycled states have the length
+    } else {
+        s.last.clone_from(&before.last);
+    }
     match &e.kind {
-        Kind::Init { p, r } => s.joint.init_sensor(e.sensor, r, p),
-        Kind::Update { a, krk } => s.joint.update_sensor(e.sensor, a, krk),
+        Kind::Init(pr) => s.joint.init_sensor(e.sensor, &pr.1, &pr.0),
+        Kind::Update(ak) => s.joint.update_sensor(e.sensor, &ak.0, &ak.1),
         Kind::PositionUpdate { k, krk } => s.joint.update_sensor_position(e.sensor, k, krk),
     }
     s.last[e.sensor] = Some((t_ns, e.x));
@@ -219,7 +226,7 @@ impl<const N: usize> FusionCenter<N> {
         }
         self.buffer.check_age(sensor, t)?;
         let kind = match &track.update {
-            None => Kind::Init { p: track.p, r: track.r },
+            None => Kind::Init(Box::new((track.p, track.r))),
             Some(u) => {
                 check_finite("track gain K", u.gain.as_slice()).map_err(bad)?;
                 check_finite("track measurement matrix H", u.h.as_slice()).map_err(bad)?;
@@ -228,7 +235,7 @@ impl<const N: usize> FusionCenter<N> {
                 if from_tracker || u.h == Position::matrix::<N>() {
                     Kind::PositionUpdate { k: u.gain, krk }
                 } else {
-                    Kind::Update { a: Matrix::<N, N>::identity() - u.gain * u.h, krk }
+                    Kind::Update(Box::new((Matrix::<N, N>::identity() - u.gain * u.h, krk)))
                 }
             }
         };
