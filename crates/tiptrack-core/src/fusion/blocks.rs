@@ -17,15 +17,32 @@ pub(crate) fn sub_gain_rows<const N: usize>(b: &mut Matrix<N, N>, k: &Matrix<N, 
 
 /// B ← B (I − KH)' = B − B_left K' for H = [I₃ 0] (B_left: B's first 3 columns).
 pub(crate) fn sub_gain_cols<const N: usize>(b: &mut Matrix<N, N>, k: &Matrix<N, 3>) {
+    let d = &b.data.0;
+    let left = [d[0], d[1], d[2]];
+    sub_outer_gain(b, &left, k);
+}
+
+/// B ← B − W K' for N×3 W (given by its columns) and K.
+pub(crate) fn sub_outer_gain<const N: usize>(b: &mut Matrix<N, N>, w: &[[f64; N]; 3], k: &Matrix<N, 3>) {
     let k = &k.data.0;
-    let b = &mut b.data.0;
-    let left = [b[0], b[1], b[2]];
-    for (c, col) in b.iter_mut().enumerate() {
+    for (c, col) in b.data.0.iter_mut().enumerate() {
         let kc = [k[0][c], k[1][c], k[2][c]];
         for r in 0..N {
-            col[r] -= left[0][r] * kc[0] + left[1][r] * kc[1] + left[2][r] * kc[2];
+            col[r] -= w[0][r] * kc[0] + w[1][r] * kc[1] + w[2][r] * kc[2];
         }
     }
+}
+
+/// The columns of B_left − K R (N×3), B_left: B's first 3 columns.
+pub(crate) fn left_minus_gain_r<const N: usize>(b: &Matrix<N, N>, k: &Matrix<N, 3>, r: &Matrix<3, 3>) -> [[f64; N]; 3] {
+    let (b, k, r) = (&b.data.0, &k.data.0, &r.data.0);
+    let mut w = [b[0], b[1], b[2]];
+    for (c, wc) in w.iter_mut().enumerate() {
+        for row in 0..N {
+            wc[row] -= k[0][row] * r[c][0] + k[1][row] * r[c][1] + k[2][row] * r[c][2];
+        }
+    }
+    w
 }
 
 /// Lower Cholesky factor of a symmetric N×N block (its lower triangle is read), column by column
@@ -174,6 +191,13 @@ mod tests {
         sub_gain_rows(&mut rows, &k);
         sub_gain_cols(&mut cols, &k);
         assert!((rows - a * b).abs().max() < 1e-12 && (cols - b * a.transpose()).abs().max() < 1e-12);
+        let r = Matrix::<3, 3>::new(0.5, 0.1, 0.0, 0.1, 0.4, 0.05, 0.0, 0.05, 0.3);
+        let w = left_minus_gain_r(&b, &k, &r);
+        let want = b.fixed_columns::<3>(0) - k * r;
+        assert!((Matrix::<6, 3>::from_fn(|i, j| w[j][i]) - want).abs().max() < 1e-12);
+        let mut out = b;
+        sub_outer_gain(&mut out, &w, &k);
+        assert!((out - (b - want * k.transpose())).abs().max() < 1e-12);
     }
 
     #[test]

@@ -73,8 +73,9 @@ enum Kind<const N: usize> {
     Init(Box<(Matrix<N, N>, Matrix<3, 3>)>),
     /// A = I − KH and K R K', computed once on arrival.
     Update(Box<(Matrix<N, N>, Matrix<N, N>)>),
-    /// A position update (H = [I 0]): A = I − KH is applied from K alone (joint.rs).
-    PositionUpdate { k: Matrix<N, 3>, krk: Matrix<N, N> },
+    /// A position update (H = [I 0]): A = I − KH is applied from K alone, and R enters without
+    /// K R K' (joint.rs).
+    PositionUpdate { k: Matrix<N, 3>, r: Matrix<3, 3> },
 }
 
 /// The center's state after an event: joint covariance and each sensor's latest track (t, x).
@@ -105,7 +106,7 @@ fn step<const N: usize>(model: &dyn MotionModel<N>, before: &State<N>, s: &mut S
     match &e.kind {
         Kind::Init(pr) => s.joint.init_sensor(e.sensor, &pr.1, &pr.0),
         Kind::Update(ak) => s.joint.update_sensor(e.sensor, &ak.0, &ak.1),
-        Kind::PositionUpdate { k, krk } => s.joint.update_sensor_position(e.sensor, k, krk),
+        Kind::PositionUpdate { k, r } => s.joint.update_sensor_position_r(e.sensor, k, r),
     }
     s.last[e.sensor] = Some((t_ns, e.x));
 }
@@ -230,11 +231,11 @@ impl<const N: usize> FusionCenter<N> {
             Some(u) => {
                 check_finite("track gain K", u.gain.as_slice()).map_err(bad)?;
                 check_finite("track measurement matrix H", u.h.as_slice()).map_err(bad)?;
-                let krk = u.gain * track.r * u.gain.transpose();
                 // The pipeline's trackers measure the position (LocalTracker::update).
                 if from_tracker || u.h == Position::matrix::<N>() {
-                    Kind::PositionUpdate { k: u.gain, krk }
+                    Kind::PositionUpdate { k: u.gain, r: track.r }
                 } else {
+                    let krk = u.gain * track.r * u.gain.transpose();
                     Kind::Update(Box::new((Matrix::<N, N>::identity() - u.gain * u.h, krk)))
                 }
             }

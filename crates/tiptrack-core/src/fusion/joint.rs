@@ -19,7 +19,7 @@
 //! prior would by then have grown by q·t and no longer describe that guess. So P_ij = 0 (j ≠ i)
 //! and P_ii = the track's own P.
 
-use super::blocks::{sub_gain_cols, sub_gain_rows};
+use super::blocks::{left_minus_gain_r, sub_gain_cols, sub_gain_rows, sub_outer_gain};
 use crate::filters::symmetrize;
 use crate::models::{MotionModel, Position};
 use crate::{Matrix, Nanos};
@@ -191,6 +191,30 @@ impl<const N: usize> JointCovariance<N> {
     /// A B = B − K B_top (B_top = B's first 3 rows) and B A' = B − B_left K' (B_left = its first
     /// 3 columns), half the multiplications of a general A B, applied in place to the stored block.
     pub fn update_sensor_position(&mut self, sensor: usize, k: &Matrix<N, 3>, krk: &Matrix<N, N>) {
+        self.update_position_cross(sensor, k);
+        let idx = self.index(sensor, sensor);
+        let p = &mut self.blocks[idx];
+        sub_gain_rows(p, k);
+        sub_gain_cols(p, k);
+        *p += krk;
+        symmetrize(p);
+    }
+
+    /// `update_sensor_position` from R itself, with no K R K': with X = A P_ii,
+    /// A P_ii A' + K R K' = X − (X_left − K R) K', since X_left = P_left − K P_top,left and the
+    /// K (P_top,left + R) K' terms combine (the Joseph form expanded, as in the local tracker).
+    pub fn update_sensor_position_r(&mut self, sensor: usize, k: &Matrix<N, 3>, r: &Matrix<3, 3>) {
+        self.update_position_cross(sensor, k);
+        let idx = self.index(sensor, sensor);
+        let p = &mut self.blocks[idx];
+        sub_gain_rows(p, k);
+        let w = left_minus_gain_r(p, k, r);
+        sub_outer_gain(p, &w, k);
+        symmetrize(p);
+    }
+
+    /// P_ij ← A P_ij (j ≠ i) for a position update, in place.
+    fn update_position_cross(&mut self, sensor: usize, k: &Matrix<N, 3>) {
         for j in 0..=self.sensors {
             if j != sensor && self.active[j] {
                 // Stored above the diagonal is P_ij (A P_ij), below it P_ji (P_ji A').
@@ -203,12 +227,6 @@ impl<const N: usize> JointCovariance<N> {
                 }
             }
         }
-        let idx = self.index(sensor, sensor);
-        let p = &mut self.blocks[idx];
-        sub_gain_rows(p, k);
-        sub_gain_cols(p, k);
-        *p += krk;
-        symmetrize(p);
     }
 
     /// Sensor-i update with A = I − K_iH_i and K_iR_iK_i'.
