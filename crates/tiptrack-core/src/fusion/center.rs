@@ -1,9 +1,10 @@
 //! Asynchronous track fusion center (the patent's Eq. 5; fusion-math.md §1): local tracks from N
 //! trackers arrive late and in any interleaving; the center keeps their joint error covariance
 //! over the arrived update times (joint.rs) in a reorder buffer (reorder.rs), and at a fusion time
-//! t_k takes the latest arrived track of each sensor, predicts tracks and joint covariance to t_k
-//! and applies the BLUE (weights.rs). An update that has not arrived is not used: the result is the
-//! optimum over what has arrived.
+//! t_k takes the latest arrived track of each sensor, applies the BLUE (weights.rs) at the joint
+//! covariance's own time (the last update at or before t_k) and predicts the fused track to t_k,
+//! which equals the BLUE of the tracks predicted to t_k (see `fuse_with`). An update that has not
+//! arrived is not used: the result is the optimum over what has arrived.
 
 use super::ci::{covariance_intersection, independent, CiCriterion};
 use super::error::{FusionError, Rejection, Rejections};
@@ -119,7 +120,7 @@ pub struct FusionCenter<const N: usize> {
     last_accepted: Vec<Option<Nanos>>,
     rejections: Rejections,
     solver: BlueSolver<N>,
-    /// Work space: the joint covariance predicted to the fusion time.
+    /// Work space: the joint covariance predicted to the fusion time (independent / CI fusion).
     predicted: JointCovariance<N>,
     used: Vec<usize>,
     regularised_fusions: u64,
