@@ -230,16 +230,10 @@ impl OffsetFilter {
         }
     }
 
-    /// x ← F x, P ← F P F' + Q over `dt` s with the tip displacement `dp` (mm).
+    /// x ← F x, P ← F P F' + Q over `dt` s with the tip displacement `dp` (mm), where F = I + E:
+    /// θ += d·dt and b_i += Σ_j J_ij dp_j.
     fn predict(&mut self, dt: f64, dp: &Vector<3>) {
         let c = &self.config;
-        let mut f = Matrix::<NX, NX>::identity();
-        f[(TH, DR)] = dt;
-        for i in 0..3 {
-            for j in 0..3 {
-                f[(B + i, J + 3 * i + j)] = dp[j];
-            }
-        }
         // θ̇ = d + w_θ, ḋ = w_d (continuous white noise, integrated exactly over dt).
         let (qt, qd) = (c.offset_rw_ms.powi(2), (c.drift_rw_ppm * 1e-3).powi(2));
         let mut q = Matrix::<NX, NX>::zeros();
@@ -257,8 +251,14 @@ impl OffsetFilter {
         for i in J..NX {
             q[(i, i)] = c.gradient_rw_per_sqrt_mm.powi(2) * path * scale;
         }
-        self.x = f * self.x;
-        self.p = f * self.p * f.transpose() + q;
+        // F is the identity but for 10 entries: F P F' as row operations on P, then on its
+        // transpose (a 14×14 product each way would be ~30× the work; a bank runs 31 of these).
+        apply_f_rows(&mut self.x, dt, dp);
+        let mut fp = self.p;
+        apply_f_rows(&mut fp, dt, dp);
+        let mut fpf = fp.transpose();
+        apply_f_rows(&mut fpf, dt, dp);
+        self.p = fpf + q;
         symmetrize(&mut self.p);
     }
 
@@ -360,8 +360,10 @@ impl OffsetFilter {
             k.row_mut(DR).fill(0.0);
         }
         self.x += k * nu;
-        let a = Matrix::<NX, NX>::identity() - k * h;
-        self.p = a * self.p * a.transpose() + k * r_tot * k.transpose();
+        // Joseph, (I − KH) P (I − KH)' + K R K', expanded: P − K (PH')' − (PH') K' + K S K'
+        // (exact for any K, so also for the Schmidt gain; 14×3 products instead of 14×14).
+        let kpht = k * pht.transpose();
+        self.p = self.p - kpht - kpht.transpose() + k * s * k.transpose();
         symmetrize(&mut self.p);
         if still {
             self.counts.still += 1;
@@ -443,6 +445,18 @@ impl OffsetFilter {
     /// `clock().to_reference(t_sensor)` maps this sensor's next samples.
     pub fn clock(&self) -> Clock {
         Clock { offset_ns: (self.x[TH] * 1e6).round() as Nanos, drift: self.drift(), epoch_ns: self.last_t_ref }
+    }
+}
+
+/// m ← F m for F = I + E (θ row += dt · d row; b_i rows += Σ_j dp_j · J_ij rows). The rows
+/// read (d, J) are not the rows written (θ, b), so in place is exact.
+fn apply_f_rows<const C: usize>(m: &mut Matrix<NX, C>, dt: f64, dp: &Vector<3>) {
+    for col in 0..C {
+        m[(TH, col)] += dt * m[(DR, col)];
+        for i in 0..3 {
+            let j0 = J + 3 * i;
+            m[(B + i, col)] += dp[0] * m[(j0, col)] + dp[1] * m[(j0 + 1, col)] + dp[2] * m[(j0 + 2, col)];
+        }
     }
 }
 

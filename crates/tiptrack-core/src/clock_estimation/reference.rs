@@ -94,10 +94,13 @@ impl ReferenceHistory {
         if before < 2 || after < 2 {
             return None;
         }
-        let times: Vec<Nanos> = window.clone().map(|s| s.0).collect();
-        let gap = times.windows(2).map(|p| p[1] - p[0]).max().unwrap_or(0);
-        if gap > self.config.max_gap_ns {
-            return None;
+        // Largest spacing inside the window (no allocation: every hypothesis of a bank asks).
+        let mut prev: Option<Nanos> = None;
+        for &(t, _) in window.clone() {
+            if prev.is_some_and(|p| t - p > self.config.max_gap_ns) {
+                return None;
+            }
+            prev = Some(t);
         }
         // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
         let mut a = Matrix::<3, 3>::zeros();
