@@ -62,27 +62,29 @@ impl ConstantVelocity {
     }
 }
 
-/// F P F' + Q with F = [I tI; 0 I], written out per block: P = [A B; B' C] gives
-/// [A + t(B + B') + t²C + Q11, B + tC + Q12; ·, C + Q22]. Column by column (storage order): column
-/// j < 3 holds A and B' (rows 0–2, 3–5), column 3 + j holds B and C. Q is diagonal per block, so it
-/// is added on the diagonals only.
+/// F P F' + Q with F = [I tI; 0 I] as two shears: P F' adds t × columns 3–5 to columns 0–2 (one
+/// contiguous run of 18 in column-major storage), then F (P F') adds t × rows 3–5 to rows 0–2 in
+/// every column. Both are unit-stride loops the compiler vectorizes, unlike the per-block form
+/// [A + t(B + B') + t²C, B + tC; ·, C] (the same numbers up to rounding). Q is diagonal per block,
+/// so it is added on the diagonals only.
 #[inline]
 fn predict_block(&[t, q11, q12, q22]: &[f64; 4], p: &Matrix<6, 6>, out: &mut Matrix<6, 6>) {
-    let (p, o) = (&p.data.0, &mut out.data.0);
-    let tt = t * t;
-    for j in 0..3 {
-        let (left, right) = (&p[j], &p[3 + j]);
+    let p: &[f64; 36] = p.as_slice().try_into().expect("6×6");
+    let o: &mut [f64; 36] = out.as_mut_slice().try_into().expect("6×6");
+    for k in 0..18 {
+        o[k] = p[k] + t * p[18 + k];
+        o[18 + k] = p[18 + k];
+    }
+    for c in 0..6 {
         for i in 0..3 {
-            let (a, bt, b, c) = (left[i], left[3 + i], right[i], right[3 + i]);
-            o[j][i] = a + t * (b + bt) + tt * c;
-            o[j][3 + i] = bt + t * c;
-            o[3 + j][i] = b + t * c;
-            o[3 + j][3 + i] = c;
+            o[6 * c + i] += t * o[6 * c + 3 + i];
         }
-        o[j][j] += q11;
-        o[j][3 + j] += q12;
-        o[3 + j][j] += q12;
-        o[3 + j][3 + j] += q22;
+    }
+    for j in 0..3 {
+        o[7 * j] += q11;
+        o[7 * j + 3] += q12;
+        o[7 * j + 18] += q12;
+        o[7 * j + 21] += q22;
     }
 }
 
