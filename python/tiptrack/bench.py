@@ -486,8 +486,9 @@ def format_table(rows: list[Row]) -> str:
 # is in the row's note). igtl_latency: four streams at their real rates (optical 60 Hz, EM 40 Hz
 # x2, US 25 Hz) through the fused pipeline in on-arrival output mode, timed by a client in the same
 # process from just before the write of a sample to the read that returns its TipToReference (two
-# loopback hops included; goal p99 <= 500 us). igtl_throughput: the four streams sent as fast as
-# the service takes them; median_us = us per message (median of 5 bursts), p99_us = the slowest
+# loopback hops included; goal p99 <= 500 us); igtl_latency_online: the same with the EM and US
+# clocks found online (the default configuration), the clock estimation in the path.
+# igtl_throughput: the four streams sent as fast as the service takes them; median_us = us per message (median of 5 bursts), p99_us = the slowest
 # burst; the note gives messages/s and the counts on both ends (goal >= 50 000 msgs/s, none lost).
 _ROWS: dict[str, Callable[[], Row]] = {}
 
@@ -502,5 +503,5 @@ def _service_row(name: str) -> Callable[[], Row]:
     return run
 
 
-for _name in ("igtl_latency", "igtl_throughput"):
+for _name in ("igtl_latency", "igtl_latency_online", "igtl_throughput"):
     _ROWS[_name] = _service_row(_name)

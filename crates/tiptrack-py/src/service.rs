@@ -201,18 +201,21 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// One bench row of the service over loopback (see tiptrack_service::bench):
-/// `igtl_latency` (real rates, `seconds` long) or `igtl_throughput` (5 bursts of `messages`).
+/// `igtl_latency` (real rates, `seconds` long; `igtl_latency_online`: the EM/US clocks found online)
+/// or `igtl_throughput` (5 bursts of `messages`).
 /// Returns (median_us, p99_us, note).
 #[pyfunction]
 #[pyo3(signature = (case, seconds=8.0, messages=200_000))]
 fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyResult<(f64, f64, String)> {
     match case {
-        "igtl_latency" => {
-            let r = py.detach(|| tiptrack_service::bench::igtl_latency(seconds, 20)).map_err(service_err)?;
+        "igtl_latency" | "igtl_latency_online" => {
+            let online = case == "igtl_latency_online";
+            let r = py.detach(|| tiptrack_service::bench::igtl_latency_with(seconds, 20, online)).map_err(service_err)?;
             let mut l = r.latencies_us.clone();
             l.sort_by(f64::total_cmp);
             let note = format!(
-                "client-side send→receive on loopback, on-arrival output, fused pipeline, 4 streams 60/40/40/25 Hz; {} samples, {} outputs, {} dropped; max {:.0} µs",
+                "client-side send→receive on loopback, on-arrival output, fused pipeline, 4 streams 60/40/40/25 Hz, clocks {}; {} samples, {} outputs, {} dropped; max {:.0} µs",
+                if online { "found online" } else { "configured" },
                 r.sent,
                 r.outputs_received,
                 r.client_dropped + r.sent.saturating_sub(r.outputs_received),

@@ -56,12 +56,21 @@ pub struct ThroughputReport {
     pub rejected: u64,
 }
 
-fn config(upstream: &str, mode: OutputMode) -> ServiceConfig {
+fn config(upstream: &str, mode: OutputMode, online_clocks: bool) -> ServiceConfig {
     // Every tool is stamped with the reference clock when sent: offset 0 is the truth, so the
-    // clocks are configured (what is measured is the transport and the fusion, not the clocks).
+    // clocks can be configured (then what is measured is the transport and the fusion), or left
+    // to the default, found online against the optical tool (the EM and US clocks' estimation
+    // in the path too: its bank of offset hypotheses until enough motion collapses it).
     let sensors = STREAMS
         .iter()
-        .map(|(d, n, k, _)| SensorConfig { clock_offset_ms: Some(0.0), ..SensorConfig::new(n, d, *k) })
+        .map(|(d, n, k, _)| {
+            let s = SensorConfig::new(n, d, *k);
+            if online_clocks {
+                s
+            } else {
+                SensorConfig { clock_offset_ms: Some(0.0), ..s }
+            }
+        })
         .collect();
     let mut c = ServiceConfig::with_sensors(sensors);
     c.connect = vec![upstream.into()];
@@ -99,12 +108,19 @@ fn stopped(h: crate::service::ServiceHandle) -> Result<ServeSummary, ServiceErro
     h.join()
 }
 
-/// `seconds` of the four streams at their real rates; the first `warmup` samples are not counted.
+/// `seconds` of the four streams at their real rates, clocks configured; the first `warmup`
+/// samples are not counted.
 pub fn igtl_latency(seconds: f64, warmup: usize) -> Result<LatencyReport, ServiceError> {
+    igtl_latency_with(seconds, warmup, false)
+}
+
+/// As `igtl_latency`, with the EM and US clocks found online (`online_clocks`, the default of a
+/// configuration that names no offset) or configured.
+pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool) -> Result<LatencyReport, ServiceError> {
     let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
     let up = listener.local_addr().map_err(io)?.to_string();
-    let service = spawn(config(&up, OutputMode::OnArrival), ServeOptions::default())?;
+    let service = spawn(config(&up, OutputMode::OnArrival, online_clocks), ServeOptions::default())?;
     let mut client = TcpStream::connect(service.listen_addr()).map_err(io)?;
     client.set_nodelay(true).map_err(io)?;
     client.set_read_timeout(Some(Duration::from_millis(100))).map_err(io)?;
@@ -177,7 +193,7 @@ pub fn igtl_throughput(messages: u64, repeats: usize) -> Result<ThroughputReport
     let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
     let up = listener.local_addr().map_err(io)?.to_string();
-    let service = spawn(config(&up, OutputMode::Tick), ServeOptions::default())?;
+    let service = spawn(config(&up, OutputMode::Tick, false), ServeOptions::default())?;
     let mut sender = accept_service(&listener)?;
     let clock = RefClock::start();
     let mut last = [i64::MIN; 4];
