@@ -67,7 +67,8 @@ impl ConstantVelocity {
 /// every column. Both are unit-stride loops the compiler vectorizes, unlike the per-block form
 /// [A + t(B + B') + t²C, B + tC; ·, C] (the same numbers up to rounding). Q is diagonal per block,
 /// so it is added on the diagonals only.
-#[inline]
+// Inlined into the batched loop: a call per block costs about as much as the Q additions.
+#[inline(always)]
 fn predict_block(&[t, q11, q12, q22]: &[f64; 4], p: &Matrix<6, 6>, out: &mut Matrix<6, 6>) {
     let p: &[f64; 36] = p.as_slice().try_into().expect("6×6");
     let o: &mut [f64; 36] = out.as_mut_slice().try_into().expect("6×6");
