@@ -39,6 +39,8 @@ pub struct Gaussian<const N: usize> {
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
 /// Cholesky of S, ν'S⁻¹ν and ln N(ν; 0, S). Errors (and leaves nothing changed) if S is not PD.
+// Inlined into the filter update (left to itself, the compiler's choice varies with unrelated edits).
+#[inline]
 pub(crate) fn innovation_stats<const M: usize>(nu: &Vector<M>, s: &Matrix<M, M>) -> Result<(SmallCholesky<M>, f64, f64), FilterError> {
     let chol = SmallCholesky::new(s).ok_or(FilterError::InnovationNotPositiveDefinite { min_diag: s.diagonal().min() })?;
     let nis = chol.solve_lower(nu).norm_squared();

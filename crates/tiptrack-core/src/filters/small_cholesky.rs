@@ -49,6 +49,8 @@ impl<const M: usize> SmallCholesky<M> {
     }
 
     /// X with S X = B (L y = b, then L' x = y, per column of B).
+    // Inlined into the filter update (left to itself, the compiler's choice varies with unrelated edits).
+    #[inline]
     pub fn solve<const C: usize>(&self, b: &Matrix<M, C>) -> Matrix<M, C> {
         let mut x = *b;
         for c in 0..C {

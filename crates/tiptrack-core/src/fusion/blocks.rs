@@ -73,17 +73,21 @@ pub(crate) fn chol_lower<const N: usize>(s: &Matrix<N, N>) -> Option<Matrix<N, N
     Some(Matrix::<N, N>::from_data(nalgebra::ArrayStorage(l)))
 }
 
-/// X with L X = R, L lower triangular (forward substitution, one column of R at a time).
-pub(crate) fn solve_lower<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
+/// X with X L' = R, L lower triangular (X' = L⁻¹R'): column j of X is (R_j − Σ_k<j L_jk X_k) / L_jj,
+/// whole-column updates that vectorize, where a forward substitution on R' would run along rows.
+pub(crate) fn solve_lower_right<const N: usize>(l: &Matrix<N, N>, r: &Matrix<N, N>) -> Matrix<N, N> {
     let l = &l.data.0;
     let mut x = r.data.0;
-    for xc in x.iter_mut() {
-        for i in 0..N {
-            let xi = xc[i] / l[i][i];
-            xc[i] = xi;
-            for k in (i + 1)..N {
-                xc[k] -= xi * l[i][k];
+    for j in 0..N {
+        for k in 0..j {
+            let (f, xk) = (l[k][j], x[k]);
+            for row in 0..N {
+                x[j][row] -= f * xk[row];
             }
+        }
+        let d = l[j][j];
+        for v in x[j].iter_mut() {
+            *v /= d;
         }
     }
     Matrix::<N, N>::from_data(nalgebra::ArrayStorage(x))
@@ -119,15 +123,15 @@ pub(crate) fn solve_lower_vec<const N: usize>(l: &Matrix<N, N>, d: &Vector<N>) -
     Vector::<N>::from_data(nalgebra::ArrayStorage([x]))
 }
 
-/// acc ← acc − Y'Y = acc − Σ_k t_k t_k' over the rows t_k of Y, taken as the columns of Y' (one
-/// transpose, then contiguous column updates that vectorize). Entries (r, c) and (c, r) are the
-/// same sums in the same order, so a symmetric acc stays exactly symmetric.
-pub(crate) fn sub_gram<const N: usize>(acc: &mut Matrix<N, N>, y: &Matrix<N, N>) {
-    let (t, acc) = (&y.transpose().data.0, &mut acc.data.0);
-    for tk in t {
-        for (out, &f) in acc.iter_mut().zip(tk) {
+/// acc ← acc − A A' = acc − Σ_k a_k a_k' over the columns a_k of A (contiguous column updates
+/// that vectorize). Entries (r, c) and (c, r) are the same sums in the same order, so a symmetric
+/// acc stays exactly symmetric.
+pub(crate) fn sub_outer_self<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N>) {
+    let (a, acc) = (&a.data.0, &mut acc.data.0);
+    for ak in a {
+        for (out, &f) in acc.iter_mut().zip(ak) {
             for r in 0..N {
-                out[r] -= f * tk[r];
+                out[r] -= f * ak[r];
             }
         }
     }
@@ -139,19 +143,6 @@ pub(crate) fn sub_mul_tr<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N
     for (c, out) in acc.iter_mut().enumerate() {
         for k in 0..N {
             let f = b[k][c];
-            for r in 0..N {
-                out[r] -= f * a[k][r];
-            }
-        }
-    }
-}
-
-/// acc ← acc − A B (column c of A B is Σ_k B[k, c] · A's column k).
-pub(crate) fn sub_mul<const N: usize>(acc: &mut Matrix<N, N>, a: &Matrix<N, N>, b: &Matrix<N, N>) {
-    let (a, b, acc) = (&a.data.0, &b.data.0, &mut acc.data.0);
-    for (out, bc) in acc.iter_mut().zip(b) {
-        for k in 0..N {
-            let f = bc[k];
             for r in 0..N {
                 out[r] -= f * a[k][r];
             }
@@ -208,19 +199,16 @@ mod tests {
         sub_mul_tr(&mut acc, &a, &b);
         assert!(close(acc, c - a * b.transpose()));
         let mut acc = c;
-        sub_mul(&mut acc, &a, &b);
-        assert!(close(acc, c - a * b));
-        let mut acc = c;
         sub_tr_mul(&mut acc, &a, &b);
         assert!(close(acc, c - a.transpose() * b));
         let mut acc = c;
-        sub_gram(&mut acc, &a);
-        assert!(close(acc, c - a.transpose() * a));
+        sub_outer_self(&mut acc, &a);
+        assert!(close(acc, c - a * a.transpose()));
         let v = Vector::<6>::from_fn(|i, _| i as f64 - 2.0);
         let s = a * a.transpose();
         let l = chol_lower(&s).unwrap();
         assert!(close(l * l.transpose(), s));
-        assert!(close(l * solve_lower(&l, &b), b));
+        assert!(close(solve_lower_right(&l, &b) * l.transpose(), b));
         assert!(close(l.transpose() * tr_solve_lower(&l, &b), b));
         assert!((l * solve_lower_vec(&l, &v) - v).abs().max() < 1e-12);
         assert!(chol_lower(&(-s)).is_none());

@@ -7,9 +7,10 @@
 //! The same optimum as P_f = (e'Σ⁻¹e)⁻¹ on m − 1 block rows instead of m and with no inverse of
 //! the information (about a third of the flops). [M N; N' Σ_rr] = T Σ T' with T invertible and P_f
 //! its Schur complement, so Σ is positive definite exactly when M and P_f are: both are factored.
-//! With M = LL' and Y = L⁻¹N: P_f = Σ_rr − Y'Y and x_f = x_r − Y'(L⁻¹d).
+//! With M = LL' and Y = L⁻¹N: P_f = Σ_rr − Y'Y and x_f = x_r − Y'(L⁻¹d). Y' is what is kept: it comes
+//! from right solves (Y'L' = N'), which run along columns, and Y'Y is the sum of its columns' outer products.
 
-use super::blocks::{chol_lower, solve_lower, solve_lower_vec, sub_gram, sub_mul, sub_mul_tr, sub_tr_mul, tr_solve_lower};
+use super::blocks::{chol_lower, solve_lower_right, solve_lower_vec, sub_mul_tr, sub_outer_self, sub_tr_mul, tr_solve_lower};
 use super::error::FusionError;
 use crate::filters::Gaussian;
 use crate::{Matrix, Vector};
@@ -30,8 +31,8 @@ struct Factors<const N: usize> {
     cross: Vec<Matrix<N, N>>,
     /// M's lower blocks (row-major (m−1)², only a ≥ b used), overwritten by its block Cholesky factor L.
     l: Vec<Matrix<N, N>>,
-    /// Y = L⁻¹N, block a.
-    y: Vec<Matrix<N, N>>,
+    /// Y' (Y = L⁻¹N), block a.
+    yt: Vec<Matrix<N, N>>,
     /// v = L⁻¹d, block a.
     v: Vec<Vector<N>>,
     regularised: bool,
@@ -55,14 +56,13 @@ impl<const N: usize> Factors<N> {
                 for c in 0..b {
                     sub_mul_tr(&mut r, &l[a * k + c], &l[b * k + c]);
                 }
-                // L_ab L_bb' = R  ⇔  L_ab' = L_bb⁻¹ R'.
-                l[a * k + b] = solve_lower(&lbb, &r.transpose()).transpose();
+                l[a * k + b] = solve_lower_right(&lbb, &r);
             }
         }
         true
     }
 
-    /// M and N from the (loaded) Σ, M factored, Y = L⁻¹N and P_f = Σ_rr − Y'Y; `None` if M or
+    /// M and N from the (loaded) Σ, M factored, Y' (Y = L⁻¹N) and P_f = Σ_rr − Y'Y; `None` if M or
     /// P_f is not positive definite.
     fn solve(&mut self, block: &impl Fn(usize, usize) -> Matrix<N, N>) -> Option<Matrix<N, N>> {
         let (k, r) = (self.others.len(), self.reference);
@@ -83,12 +83,13 @@ impl<const N: usize> Factors<N> {
         }
         let mut p = srr;
         for a in 0..k {
-            let mut n = self.cross[a] - srr;
+            // Y_a' L_aa' = N_a' − Σ_b<a Y_b' L_ab'.
+            let mut nt = (self.cross[a] - srr).transpose();
             for b in 0..a {
-                sub_mul(&mut n, &self.l[a * k + b], &self.y[b]);
+                sub_mul_tr(&mut nt, &self.yt[b], &self.l[a * k + b]);
             }
-            self.y[a] = solve_lower(&self.l[a * k + a], &n);
-            sub_gram(&mut p, &self.y[a]);
+            self.yt[a] = solve_lower_right(&self.l[a * k + a], &nt);
+            sub_outer_self(&mut p, &self.yt[a]);
         }
         let p = 0.5 * (p + p.transpose());
         chol_lower(&p).map(|_| p)
@@ -105,7 +106,7 @@ impl<const N: usize> Factors<N> {
                 d -= self.l[a * k + b] * self.v[b];
             }
             self.v[a] = solve_lower_vec(&self.l[a * k + a], &d);
-            xf -= self.y[a].tr_mul(&self.v[a]);
+            xf -= self.yt[a] * self.v[a];
         }
         xf
     }
@@ -114,7 +115,7 @@ impl<const N: usize> Factors<N> {
     fn gains(&self) -> Vec<Matrix<N, N>> {
         let k = self.others.len();
         let l = &self.l;
-        let mut z = self.y.clone();
+        let mut z: Vec<Matrix<N, N>> = self.yt.iter().map(|yt| yt.transpose()).collect();
         for a in (0..k).rev() {
             let mut w = z[a];
             for b in (a + 1)..k {
@@ -167,7 +168,7 @@ impl<const N: usize> BlueSolver<N> {
         f.others.extend((0..m).filter(|&i| i != f.reference));
         f.cross.resize_with(k, Matrix::<N, N>::zeros);
         f.l.resize_with(k * k, Matrix::<N, N>::zeros);
-        f.y.resize_with(k, Matrix::<N, N>::zeros);
+        f.yt.resize_with(k, Matrix::<N, N>::zeros);
         f.v.resize_with(k, Vector::<N>::zeros);
         // Σ is exactly singular while two tracks still share a pure-prior part (e.g. both velocities
         // are the common start-up prior): then a relative 1e-8 is added to its diagonal, which changes
