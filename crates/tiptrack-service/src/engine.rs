@@ -292,6 +292,12 @@ impl Engine {
         }
     }
 
+    /// The pipeline's deferred work (see `Pipeline::idle`): after the outputs have been sent, and
+    /// before a status or summary is read.
+    pub fn idle(&mut self) {
+        self.pipeline.idle();
+    }
+
     /// The output at scheduled reference time `t_ns`.
     pub fn on_tick(&mut self, t_ns: i64) -> Option<FusedTip> {
         self.pipeline.output(t_ns)

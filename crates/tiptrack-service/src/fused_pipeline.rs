@@ -179,6 +179,10 @@ impl Pipeline for FusedPipeline {
         })
     }
 
+    fn idle(&mut self) {
+        self.clocks.flush();
+    }
+
     fn status(&self) -> Vec<SensorStatus> {
         self.sensors
             .iter()

@@ -241,6 +241,10 @@ pub trait Pipeline: Send {
     fn status(&self) -> Vec<SensorStatus>;
     /// Every sensor's clock (configured, or as found online).
     fn clocks(&self) -> Vec<ClockStatus>;
+    /// Work that may wait until the outputs have gone out (the online clocks' learning from the
+    /// samples placed so far). Outputs do not depend on when it is called: it runs anyway before
+    /// the next sample is placed.
+    fn idle(&mut self) {}
 }
 
 struct InterimSensor {
@@ -340,6 +344,10 @@ impl Pipeline for InterimPipeline {
             position_cov: position_block(&p),
             sources: vec![index],
         })
+    }
+
+    fn idle(&mut self) {
+        self.clocks.flush();
     }
 
     fn status(&self) -> Vec<SensorStatus> {

@@ -118,6 +118,7 @@ pub fn replay_with(
             }
         }
     }
+    engine.idle();
     Ok(ReplayResult {
         sensors: engine.sensor_reports(last_t),
         pipeline: engine.pipeline_name().to_string(),

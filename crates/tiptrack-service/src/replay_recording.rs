@@ -52,6 +52,7 @@ pub fn replay_recording(rec: &Recording, config: ServiceConfig, pipeline: Option
     }
     let last = epoch + items.last().map_or(first, |i| i.at_ns);
     engine.on_disconnect(0, last, "end of recording");
+    engine.idle();
     Ok(ReplayResult {
         sensors: engine.sensor_reports(last),
         pipeline: engine.pipeline_name().to_string(),

@@ -97,7 +97,18 @@ struct Via {
     r: Matrix<3, 3>,
 }
 
+/// Estimator input kept until `flush`: what each sample teaches the live clocks.
+#[derive(Debug, Clone, Copy)]
+enum Lesson {
+    Sample { sensor: usize, t_ns: Nanos, z: Vector<3>, r: Matrix<3, 3> },
+    Reference { group: usize, sensor: usize, t_ns: Nanos, z: Vector<3> },
+    Via { sensor: usize, t_ns: Nanos, z: Vector<3>, r: Matrix<3, 3> },
+}
+
 pub(crate) struct SensorClocks {
+    /// Learned at the next `flush` (before the next sample is placed, or when the service is
+    /// idle after sending the outputs): the clock estimation stays off the sample-to-output path.
+    lessons: Vec<Lesson>,
     clocks: Vec<SensorClock>,
     names: Vec<String>,
     /// `None` when no sensor is online (then nothing but fixed offsets is applied).
@@ -169,6 +180,7 @@ impl SensorClocks {
             })
             .collect();
         Ok(SensorClocks {
+            lessons: Vec::new(),
             names: config.sensors.iter().map(|s| s.name.clone()).collect(),
             last_t_sensor: vec![None; n],
             clocks,
@@ -185,19 +197,23 @@ impl SensorClocks {
             return Placement::Duplicate;
         }
         self.last_t_sensor[sensor] = Some(t_sensor_ns);
+        self.flush();
         match (self.clocks[sensor], self.live.as_mut()) {
-            (SensorClock::Online { .. }, Some(live)) => match live.sample(sensor, t_sensor_ns, z, r) {
-                Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },
-                None => Placement::Held,
-            },
+            (SensorClock::Online { .. }, Some(live)) => {
+                self.lessons.push(Lesson::Sample { sensor, t_ns: t_sensor_ns, z: *z, r: *r });
+                match live.place(sensor, t_sensor_ns, z) {
+                    Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },
+                    None => Placement::Held,
+                }
+            }
             (SensorClock::Configured { reference, .. }, live) => {
                 let t_ns = self.fixed[sensor].to_reference(t_sensor_ns);
-                if let (true, Some(live)) = (reference, live) {
+                if let (true, Some(_)) = (reference, live) {
                     // The reference streams; a time not after the last one is refused (counted).
-                    live.reference(TIP_GROUP, sensor, t_ns, z);
+                    self.lessons.push(Lesson::Reference { group: TIP_GROUP, sensor, t_ns, z: *z });
                     for v in self.via.iter().flatten() {
                         let (p, _) = v.on_reference.tip(pose);
-                        live.reference(v.group, sensor, t_ns, &Vector::<3>::from(p));
+                        self.lessons.push(Lesson::Reference { group: v.group, sensor, t_ns, z: Vector::<3>::from(p) });
                     }
                 }
                 Placement::At { t_ns, timing: None }
@@ -208,9 +224,21 @@ impl SensorClocks {
 
     /// A pose of `sensor`'s `clock_via` tool (its own clock): informs the clock only.
     pub(crate) fn via(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4) {
-        if let (Some(v), Some(live)) = (&self.via[sensor], self.live.as_mut()) {
+        if let (Some(v), Some(_)) = (&self.via[sensor], self.live.as_ref()) {
             let (p, _) = v.origin.tip(pose);
-            live.observe(sensor, t_sensor_ns, &Vector::<3>::from(p), &v.r);
+            self.lessons.push(Lesson::Via { sensor, t_ns: t_sensor_ns, z: Vector::<3>::from(p), r: v.r });
+        }
+    }
+
+    /// Teaches the live clocks what the samples placed since the last flush carry, in order.
+    pub(crate) fn flush(&mut self) {
+        let Some(live) = self.live.as_mut() else { return };
+        for l in self.lessons.drain(..) {
+            match l {
+                Lesson::Sample { sensor, t_ns, z, r } => live.learn(sensor, t_ns, &z, &r),
+                Lesson::Reference { group, sensor, t_ns, z } => live.reference(group, sensor, t_ns, &z),
+                Lesson::Via { sensor, t_ns, z, r } => live.observe(sensor, t_ns, &z, &r),
+            }
         }
     }
 

@@ -348,6 +348,8 @@ impl Run {
                             }
                             clients.broadcast(&out);
                         }
+                        // The clocks learn from the sample once its output is out.
+                        core.engine.idle();
                     }
                     // Every upstream task has ended (none configured): keep ticking.
                     None => rx_open = false,
@@ -367,6 +369,7 @@ impl Run {
                         }
                     }
                     if timer_ticks % status_every == 1 || status_every == 1 {
+                        core.engine.idle();
                         let reports = core.engine.sensor_reports(t);
                         if let Ok(m) = status_messages(&reports) {
                             out.extend(m);
@@ -407,6 +410,7 @@ impl Run {
             core.feed(ev);
         }
         let stopped_ns = clock.now_ns();
+        core.engine.idle();
         core.record(Record::End { t_ns: stopped_ns });
         if let Some(w) = &mut core.writer {
             let _ = w.flush();

@@ -109,12 +109,29 @@ impl OffsetBank {
         (mean, cov)
     }
 
+    /// The mixture's moments of (θ, d) only: what the clock readers need, without the 14×14
+    /// covariance of every hypothesis (placing a sample reads them several times).
+    fn clock_moments(&self) -> (Vector<2>, Matrix<2, 2>) {
+        let w = self.weights();
+        let head = |f: &OffsetFilter| {
+            let (x, p) = f.state();
+            (Vector::<2>::new(x[0], x[1]), p.fixed_view::<2, 2>(0, 0).into_owned())
+        };
+        let mean = self.components.iter().zip(&w).fold(Vector::<2>::zeros(), |m, ((_, f), w)| m + head(f).0 * *w);
+        let cov = self.components.iter().zip(&w).fold(Matrix::<2, 2>::zeros(), |c, ((_, f), w)| {
+            let (x, p) = head(f);
+            let d = x - mean;
+            c + (p + d * d.transpose()) * *w
+        });
+        (mean, cov)
+    }
+
     fn collapse_if_unimodal(&mut self) {
         if self.components.len() == 1 {
             return;
         }
         let w = self.weights();
-        let (mean, _) = self.moments();
+        let (mean, _) = self.clock_moments();
         let between: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * (f.state().0[0] - mean[0]).powi(2)).sum();
         let within: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * f.state().1[(0, 0)]).sum();
         if between <= COLLAPSE_RATIO * within {
@@ -146,25 +163,25 @@ impl OffsetBank {
 
     /// Offset t_sensor − t_ref at the last sample and its 1σ (ms), of the whole mixture.
     pub fn offset_ms(&self) -> f64 {
-        self.moments().0[0]
+        self.clock_moments().0[0]
     }
 
     pub fn offset_sd_ms(&self) -> f64 {
-        self.moments().1[(0, 0)].sqrt()
+        self.clock_moments().1[(0, 0)].sqrt()
     }
 
     /// Drift (dimensionless) and its 1σ.
     pub fn drift(&self) -> f64 {
-        self.moments().0[1] * 1e-3
+        self.clock_moments().0[1] * 1e-3
     }
 
     pub fn drift_sd(&self) -> f64 {
-        self.moments().1[(1, 1)].sqrt() * 1e-3
+        self.clock_moments().1[(1, 1)].sqrt() * 1e-3
     }
 
     /// Covariance of (offset ms, drift ms/s).
     pub fn clock_covariance(&self) -> Matrix<2, 2> {
-        self.moments().1.fixed_view::<2, 2>(0, 0).into_owned()
+        self.clock_moments().1
     }
 
     /// Offset sd at most `converged_sd_ms` (the mixture's: one hypothesis left in practice).
@@ -187,7 +204,7 @@ impl OffsetBank {
 
     /// The mixture's clock, epoch at the most likely hypothesis' last reference time.
     pub fn clock(&self) -> Clock {
-        let (x, _) = self.moments();
+        let (x, _) = self.clock_moments();
         Clock { offset_ns: (x[0] * 1e6).round() as Nanos, drift: x[1] * 1e-3, epoch_ns: self.best().clock().epoch_ns }
     }
 

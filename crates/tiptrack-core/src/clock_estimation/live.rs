@@ -130,23 +130,36 @@ impl LiveClocks {
         }
     }
 
-    /// A sample of `sensor` (its own clock, position in Reference): feeds its group (as the
-    /// reference stream, or as its clock's data if it feeds), and returns its reference time
-    /// and the covariance its timing uncertainty adds, or `None` (held back, counted) if that
-    /// time is not after the sensor's previous one.
+    /// A sample of `sensor` (its own clock, position in Reference): `learn` from it, then `place`
+    /// it.
     pub fn sample(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>) -> Option<(Nanos, Matrix<3, 3>)> {
-        let mapped = match self.roles[sensor] {
-            LiveRole::Reference { group } => {
-                self.reference(group, sensor, t_sensor_ns, z);
-                MappedTime { t_ns: t_sensor_ns, sd_ns: 0.0, converged: true }
-            }
-            LiveRole::Online { group, feeds } => {
-                let k = self.index[sensor];
+        self.learn(sensor, t_sensor_ns, z, r);
+        self.place(sensor, t_sensor_ns, z)
+    }
+
+    /// Feeds a sample of `sensor` to its group: as the reference stream, or as its clock's data
+    /// if it feeds. (The costly part, before a bank has collapsed; a service may do it after the
+    /// output that the sample's `place` allowed has gone out.)
+    pub fn learn(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>) {
+        match self.roles[sensor] {
+            LiveRole::Reference { group } => self.reference(group, sensor, t_sensor_ns, z),
+            LiveRole::Online { group, feeds: true } => {
                 let e = self.groups[group].as_mut().expect("built for its members");
-                if feeds {
-                    self.refused[sensor] += u64::from(e.update(k, t_sensor_ns, z, Some(r)).is_err());
-                }
-                e.to_reference(k, t_sensor_ns).expect("its own index")
+                self.refused[sensor] += u64::from(e.update(self.index[sensor], t_sensor_ns, z, Some(r)).is_err());
+            }
+            LiveRole::Online { feeds: false, .. } => {}
+        }
+    }
+
+    /// The reference time of a sample of `sensor` by the estimate as it stands, and the
+    /// covariance its timing uncertainty adds; `None` (held back, counted) if that time is not
+    /// after the sensor's previous one.
+    pub fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>) -> Option<(Nanos, Matrix<3, 3>)> {
+        let mapped = match self.roles[sensor] {
+            LiveRole::Reference { .. } => MappedTime { t_ns: t_sensor_ns, sd_ns: 0.0, converged: true },
+            LiveRole::Online { group, .. } => {
+                let e = self.groups[group].as_ref().expect("built for its members");
+                e.to_reference(self.index[sensor], t_sensor_ns).expect("its own index")
             }
         };
         if self.last_t[sensor].is_some_and(|last| mapped.t_ns <= last) {
