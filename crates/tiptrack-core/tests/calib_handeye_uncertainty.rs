@@ -6,25 +6,15 @@
 use nalgebra::{Matrix1, Matrix3, Matrix4, Vector1, Vector3, Vector6};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use tiptrack_core::calib::{
     hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, rigid, rigid_inverse, rotation_exp, rotation_log,
     rotation_of, translation_of, HandEyeResult, PositionHandEyeOptions, MIN_HAND_EYE_ROTATION_DEG,
 };
 use tiptrack_core::stats::{average_chi2_band, nees};
 
-fn gauss3(rng: &mut ChaCha8Rng, sigma: f64) -> Vector3<f64> {
-    Vector3::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal) * sigma)
-}
+mod handeye_common;
 
-/// X = EMToOptical: the Aurora field generator ~½ m from the Polaris, turned.
-fn em_to_optical() -> Matrix4<f64> {
-    rigid(&rotation_exp(&Vector3::new(1.2, -0.4, 2.1)), &Vector3::new(150.0, -220.0, -1450.0))
-}
-/// Y = SensorToMarker: the EM sensor 4 cm from the marker origin, tilted.
-fn sensor_to_marker() -> Matrix4<f64> {
-    rigid(&rotation_exp(&Vector3::new(-0.3, 0.5, 0.2)), &Vector3::new(12.0, -35.0, 22.0))
-}
+use handeye_common::{em_to_optical, gauss3, sensor_to_marker};
 
 /// Polaris 0.25 mm / 0.1°, Aurora 0.5 mm / 0.3° per pose, isotropic, on both trackers.
 fn perturb(rng: &mut ChaCha8Rng, m: &Matrix4<f64>, mm: f64, deg: f64) -> Matrix4<f64> {
