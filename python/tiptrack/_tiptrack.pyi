@@ -455,8 +455,15 @@ def simulate(scenario: str, seed: int, out: str | None = None) -> dict[str, Any]
 def method_names() -> list[str]: ...
 def applicable_methods(recording: str) -> list[str]: ...
 def replay(
-    recording: str, method: str, out: str | None = None, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online"
+    recording: str,
+    method: str,
+    out: str | None = None,
+    rate_hz: float = 50.0,
+    q_mm2_s3: float | None = None,
+    clocks: str = "online",
+    config_json: str | None = None,
 ) -> dict[str, Any]: ...
+def config_for_recording(recording: str) -> str: ...
 def evaluate(fused: str, truth: str, warmup_s: float = 1.0) -> dict[str, Any]: ...
 def montecarlo(
     scenario: str,
@@ -501,7 +508,7 @@ def service_serve(
     scenario: str | None = None,
     seed: int = 1,
     truth: bool = False,
-    pipeline: str = "fused",
+    pipeline: str | None = None,
 ) -> tuple[str, bool, dict[str, npt.NDArray[np.generic]] | None]: ...
 def service_simulate_serve(
     scenario: str,

@@ -5,7 +5,6 @@
 use tiptrack_core::stats::average_chi2_band;
 use tiptrack_sim::Recording;
 
-use crate::measurements::ClockSource;
 use crate::metrics::CONFIDENCE;
 use crate::track::FoundClock;
 
@@ -22,11 +21,10 @@ pub struct ClockScore {
 
 /// Scores `found` (from a track of `rec`) against the clocks in `rec`'s scenario.
 pub fn score(rec: &Recording, found: &[FoundClock]) -> Vec<ClockScore> {
-    let sc = &rec.header.scenario;
     found
         .iter()
         .map(|f| {
-            let (truth, reference) = (ClockSource::Truth.clock(sc, &f.sensor), ClockSource::Truth.clock(sc, &f.reference));
+            let (truth, reference) = (crate::view::true_clock_of(rec, &f.sensor), crate::view::true_clock_of(rec, &f.reference));
             let t = f.epoch_ns;
             let truth_ms = (truth.to_sensor(t) - reference.to_sensor(t)) as f64 * 1e-6;
             ClockScore {

@@ -19,6 +19,8 @@ pub enum EvalError {
     #[error("fused track line {line}: {message}")]
     TrackFile { line: usize, message: String },
     #[error(transparent)]
+    Estimator(#[from] tiptrack_estimator::EstimatorError),
+    #[error(transparent)]
     Sim(#[from] tiptrack_sim::SimError),
     #[error(transparent)]
     Fusion(#[from] tiptrack_core::fusion::FusionError),

@@ -1,10 +1,11 @@
 //! tiptrack-eval: runs every method over a recording and measures it against the ground truth.
 //!
-//! - `measurements`: the tip position each sensor implies (optical through the rigid model, EM2
-//!   registered, ultrasound through the tracked probe), on the reference clock.
-//! - `live_clocks`: those clocks found online from the data (`ClockSource::Online`).
-//! - `methods`: a recording → a fused tip track per method (`em_raw`, `optical_rigid`, `fused`,
-//!   `fused_independent`, `fused_ci`, `centralized`), causal, at a fixed output rate.
+//! - `view`: a recording split into what the estimator may see (a configuration with datasheet
+//!   noise figures and the calibrations as measured; the samples as the wire delivers them) and
+//!   the truth, which stays here.
+//! - `methods`: recording → tiptrack_estimator::Estimator (the code `tiptrack serve` runs) → a
+//!   tip track per method (`em_raw`, `optical_rigid`, `fused`, `fused_independent`, `fused_ci`,
+//!   `centralized`), causal, at a fixed output rate.
 //! - `track`: the fused-track file (JSON Lines).
 //! - `metrics`: tip error, NEES/ANEES with χ² bands, NIS, and the PCRLB of the linear case.
 //! - `clock_scores`: the clocks found online against the true ones (error, NEES).
@@ -22,14 +23,12 @@
 
 pub mod clock_scores;
 pub mod error;
-pub mod live_clocks;
-pub mod measurements;
 pub mod methods;
 pub mod metrics;
 pub mod montecarlo;
 pub mod track;
+pub mod view;
 
 pub use error::EvalError;
-pub use measurements::{ClockSource, TipMeasurement, TipSensors};
-pub use methods::{MethodName, Options};
+pub use methods::{ClockSource, MethodName, Options, TipMeasurement, TipSensors};
 pub use track::{FoundClock, TipTrack};

@@ -1,112 +1,58 @@
-//! A recording → a tip track (time, position, 3×3 covariance) per method, at a fixed output rate on
-//! the reference clock, causal: the output at t uses only what has arrived by t (arrival ≤ t).
+//! A recording → a tip track (time, position, 3×3 covariance) per method, at a fixed output rate
+//! on the reference clock, causal: the output at t uses only what has arrived by t.
 //!
-//! - `em_raw`: the latest EM2 tip as measured (registered, no correction), covariance R of the EM noise.
-//! - `optical_rigid`: the latest optical tip through the rigid model, held while occluded; the
-//!   covariance is the optical noise of that sample, *also held* (it does not grow during an
-//!   occlusion: this is what a naive system claims, and the NEES shows what it costs).
-//! - `fused`, `fused_independent`, `fused_ci`: one local tracker per tip sensor (measurements.rs),
-//!   the fusion center with exact cross-covariances (the patent's Eq. 5), fused with
-//!   `Method::Optimal`, `Independent` and covariance intersection (trace).
-//! - `centralized`: one filter over every raw tip measurement, late ones placed exactly.
-//!
-//! All Kalman methods share one constant-velocity model (continuous white-noise acceleration, q).
+//! Recording → estimator → tracks: the session is split into the estimator's view (view.rs: a
+//! configuration and the samples as the wire delivers them) and the truth, and the view goes
+//! through tiptrack_estimator::Estimator — the code `tiptrack serve` runs — fed and ticked
+//! exactly as `serve --replay` feeds and ticks it (same times, same epoch), so the two give the
+//! same tip at the same output times, bit for bit. Methods are the estimator's
+//! (tiptrack_estimator::method); one pass serves every method asked for.
 
-use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, CiCriterion, FusionCenter, FusionCenterConfig, Method, Pipeline};
-use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
-use tiptrack_core::models::ConstantVelocity;
-use tiptrack_core::{Clock, Matrix, Nanos};
-use tiptrack_sim::scenario::MotionModel;
+use tiptrack_core::{Matrix, Nanos, Vector};
+use tiptrack_estimator::{ClockStatus, Estimator, EstimatorConfig};
+pub use tiptrack_estimator::Method as MethodName;
 use tiptrack_sim::Recording;
 
 use crate::error::EvalError;
-use crate::measurements::{self as m, ClockSource, TipSensorKind, TipSensors};
 use crate::track::{FoundClock, SensorNis, TipTrack};
+use crate::view;
 
-/// Process noise for the instrument scenarios, mm²/s³ per axis. The hand-guided tip follows
-/// minimum-jerk moves, not a white-noise acceleration; on `nominal` (seed 1, 1 run) q = 1e3 gave
-/// the lowest fused RMSE of {1e3, 3e3, 1e4, 3e4, 2e5} and a position ANEES of 3.2 (consistent).
-pub const INSTRUMENT_Q_MM2_S3: f64 = 1.0e3;
+/// The methods an evaluation compares (`interim` is the service's comparison, not the report's).
+pub const EVALUATED: [MethodName; 6] =
+    [MethodName::EmRaw, MethodName::OpticalRigid, MethodName::Fused, MethodName::FusedIndependent, MethodName::FusedCi, MethodName::Centralized];
 
-/// Prior variance of the velocity at initialisation, (mm/s)².
-pub const INIT_VELOCITY_VAR: f64 = 1.0e4;
+/// 2023-11-14T22:13:20Z: recording time 0 as a wall-clock stamp (OpenIGTLink reads a zero
+/// timestamp as "unset"); the replay of a recording through the service runs on this scale.
+pub const REPLAY_EPOCH_NS: i64 = 1_700_000_000_000_000_000;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum MethodName {
-    EmRaw,
-    OpticalRigid,
-    Fused,
-    FusedIndependent,
-    FusedCi,
-    Centralized,
+/// How sensor timestamps are mapped to the reference clock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClockSource {
+    /// As configured: by default found live from the data (the optical tracker is the reference).
+    #[default]
+    Online,
+    /// Yardstick: each sensor's true clock (reads the truth).
+    Truth,
+    /// Sensor timestamps taken as reference time (what ignoring the clocks costs).
+    Reference,
 }
 
-impl MethodName {
-    pub const ALL: [MethodName; 6] =
-        [MethodName::EmRaw, MethodName::OpticalRigid, MethodName::Fused, MethodName::FusedIndependent, MethodName::FusedCi, MethodName::Centralized];
-
-    pub fn name(self) -> &'static str {
+impl ClockSource {
+    pub fn name(&self) -> &'static str {
         match self {
-            MethodName::EmRaw => "em_raw",
-            MethodName::OpticalRigid => "optical_rigid",
-            MethodName::Fused => "fused",
-            MethodName::FusedIndependent => "fused_independent",
-            MethodName::FusedCi => "fused_ci",
-            MethodName::Centralized => "centralized",
+            ClockSource::Truth => "truth",
+            ClockSource::Reference => "reference",
+            ClockSource::Online => "online",
         }
     }
 
-    pub fn parse(name: &str) -> Result<MethodName, EvalError> {
-        Self::ALL.into_iter().find(|m| m.name() == name).ok_or_else(|| EvalError::UnknownMethod {
-            name: name.into(),
-            known: Self::ALL.map(MethodName::name).join(", "),
-        })
-    }
-
-    fn fusion(self) -> Option<Method> {
-        match self {
-            MethodName::Fused => Some(Method::Optimal),
-            MethodName::FusedIndependent => Some(Method::Independent),
-            MethodName::FusedCi => Some(Method::CovarianceIntersection(CiCriterion::Trace)),
-            _ => None,
+    pub fn parse(name: &str) -> Result<ClockSource, EvalError> {
+        match name {
+            "online" => Ok(ClockSource::Online),
+            "truth" => Ok(ClockSource::Truth),
+            "reference" => Ok(ClockSource::Reference),
+            _ => Err(EvalError::BadOption { name: "clocks", value: name.into(), why: "must be online, truth or reference" }),
         }
-    }
-
-    /// Whether `rec` has what this method needs; the error names the missing device or frame.
-    pub fn check(self, rec: &Recording) -> Result<(), EvalError> {
-        let h = &rec.header;
-        let have_devices = || h.devices.iter().map(|d| d.device.as_str()).collect::<Vec<_>>().join(", ");
-        let have_frames = || h.frames.keys().map(String::as_str).collect::<Vec<_>>().join(", ");
-        let device = |d: &str| {
-            if h.devices.iter().any(|x| x.device == d) {
-                Ok(())
-            } else {
-                Err(EvalError::MissingDevice { method: self.name().into(), device: d.into(), have: have_devices() })
-            }
-        };
-        let frame = |f: &str| {
-            if h.frames.contains_key(f) {
-                Ok(())
-            } else {
-                Err(EvalError::MissingFrame { method: self.name().into(), frame: f.into(), have: have_frames() })
-            }
-        };
-        match self {
-            MethodName::EmRaw => device(m::EM2).and(frame(m::EM_TO_REFERENCE)),
-            MethodName::OpticalRigid => device(m::STYLUS).and(frame(m::TIP_TO_STYLUS)),
-            _ => {
-                if TipSensors::from_recording(&Recording { header: h.clone(), samples: vec![], truth: vec![] }, &ClockSource::Reference).sensors.is_empty() {
-                    Err(EvalError::NoTipSensor { method: self.name().into(), have: have_devices() })
-                } else {
-                    Ok(())
-                }
-            }
-        }
-    }
-
-    /// The methods `rec` has what they need for, in `ALL` order.
-    pub fn applicable(rec: &Recording) -> Vec<MethodName> {
-        Self::ALL.into_iter().filter(|m| m.check(rec).is_ok()).collect()
     }
 }
 
@@ -115,24 +61,21 @@ impl MethodName {
 pub struct Options {
     /// Output rate on the reference clock.
     pub rate_hz: f64,
-    /// Process noise of the CV model. `None`: the true q of a point scenario, else
-    /// `INSTRUMENT_Q_MM2_S3`.
+    /// Process noise of the CV model; `None`: the configuration's.
     pub q_mm2_s3: Option<f64>,
     pub clocks: ClockSource,
+    /// The estimator's configuration; `None`: the one a user would have for the recording
+    /// (view::config_for; for a point-target scenario its exact model, view::matched_config).
+    pub config: Option<EstimatorConfig>,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { rate_hz: 50.0, q_mm2_s3: None, clocks: ClockSource::Truth }
+        Options { rate_hz: 50.0, q_mm2_s3: None, clocks: ClockSource::Online, config: None }
     }
 }
 
 impl Options {
-    pub fn q_for(&self, rec: &Recording) -> f64 {
-        let sc = &rec.header.scenario;
-        self.q_mm2_s3.unwrap_or(if sc.motion.model == MotionModel::Point { sc.point.q_mm2_s3 } else { INSTRUMENT_Q_MM2_S3 })
-    }
-
     pub fn period_ns(&self) -> Result<Nanos, EvalError> {
         if !(self.rate_hz > 0.0 && self.rate_hz <= 1e6) {
             return Err(EvalError::BadOption { name: "rate_hz", value: self.rate_hz.to_string(), why: "must be in (0, 1e6] Hz" });
@@ -149,144 +92,186 @@ impl Options {
         }
         Ok(())
     }
+
+    /// The estimator's configuration for `rec` under these options.
+    pub fn config_for(&self, rec: &Recording) -> EstimatorConfig {
+        let mut c = match &self.config {
+            Some(c) => c.clone(),
+            None => view::matched_config(view::config_for(rec), rec),
+        };
+        c = match self.clocks {
+            ClockSource::Online => c,
+            ClockSource::Truth => view::with_true_clocks(c, rec),
+            ClockSource::Reference => view::with_reference_clocks(c),
+        };
+        if let Some(q) = self.q_mm2_s3 {
+            c.process_noise = q;
+        }
+        c
+    }
 }
 
-/// The reorder window and future tolerance that cover every measurement of `sensors` (buffer
-/// sizing only: a window that is too short would refuse late data, and it is counted).
-pub fn windows(sensors: &TipSensors) -> (Nanos, Nanos) {
-    let ms = 1_000_000;
-    let age = sensors.measurements.iter().map(|x| x.arrival_ns - x.t_ns).max().unwrap_or(0);
-    let ahead = sensors.measurements.iter().map(|x| x.t_ns - x.arrival_ns).max().unwrap_or(0);
-    ((age + 20 * ms).max(50 * ms), ahead.max(0) + ms)
+/// Whether `rec` has what `method` needs; the error names the missing device or frame.
+pub fn check(method: MethodName, rec: &Recording) -> Result<(), EvalError> {
+    let h = &rec.header;
+    let have_devices = || h.devices.iter().map(|d| d.device.as_str()).collect::<Vec<_>>().join(", ");
+    let have_frames = || h.frames.keys().map(String::as_str).collect::<Vec<_>>().join(", ");
+    let name = || method.name().to_string();
+    let device = |d: &str| {
+        if h.devices.iter().any(|x| x.device == d) {
+            Ok(())
+        } else {
+            Err(EvalError::MissingDevice { method: name(), device: d.into(), have: have_devices() })
+        }
+    };
+    let frame = |f: &str| {
+        if h.frames.contains_key(f) {
+            Ok(())
+        } else {
+            Err(EvalError::MissingFrame { method: name(), frame: f.into(), have: have_frames() })
+        }
+    };
+    match method {
+        MethodName::EmRaw => device(view::EM2).and(frame("EmTrackerToReference")),
+        MethodName::OpticalRigid => device(view::STYLUS).and(frame("TipToStylus")),
+        _ if view::config_for(rec).sensors.is_empty() => Err(EvalError::NoTipSensor { method: name(), have: have_devices() }),
+        _ => Ok(()),
+    }
 }
 
-/// Runs `methods` over `rec`. All share one pass over the measurements; each output time sees
-/// exactly the measurements that arrived by then.
-pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Vec<TipTrack>, EvalError> {
+/// The methods `rec` has what they need for, in `EVALUATED` order.
+pub fn applicable(rec: &Recording) -> Vec<MethodName> {
+    EVALUATED.into_iter().filter(|m| check(*m, rec).is_ok()).collect()
+}
+
+/// One tip measurement the estimator formed (reference clock, recording time).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TipMeasurement {
+    pub sensor: usize,
+    pub t_ns: Nanos,
+    pub arrival_ns: Nanos,
+    pub z: Vector<3>,
+    pub r: Matrix<3, 3>,
+}
+
+/// Every tip measurement the estimator made of a recording, in arrival order (for the PCRLB).
+#[derive(Debug, Clone)]
+pub struct TipSensors {
+    pub sensors: Vec<String>,
+    pub measurements: Vec<TipMeasurement>,
+}
+
+/// The estimator after a recording, and what it gave.
+struct Pass {
+    tracks: Vec<TipTrack>,
+    estimator: Estimator,
+}
+
+fn pass(rec: &Recording, methods: &[MethodName], opts: &Options, keep_measurements: bool) -> Result<Pass, EvalError> {
     opts.check()?;
-    for mth in methods {
-        mth.check(rec)?;
+    if opts.config.is_none() {
+        for m in methods {
+            check(*m, rec)?;
+        }
     }
     let period = opts.period_ns()?;
-    let q = opts.q_for(rec);
-    let sensors = TipSensors::from_recording(rec, &opts.clocks);
-    let n = sensors.sensors.len();
-    let (window_ns, future_tolerance_ns) = windows(&sensors);
-
-    let needs_center = methods.iter().any(|m| m.fusion().is_some());
-    let needs_central = methods.contains(&MethodName::Centralized);
-    let mut pipeline = if needs_center || needs_central {
-        let trackers = sensors
-            .sensors
-            .iter()
-            .map(|s| {
-                // Measurements come on the reference clock already (TipMeasurement::t_ns).
-                let cfg = LocalTrackerConfig {
-                    sensor: s.name.clone(),
-                    clock: Clock::REFERENCE,
-                    r: Matrix::<3, 3>::identity(),
-                    init_derivative_var: [INIT_VELOCITY_VAR; 2],
-                };
-                LocalTracker::new(cfg, Box::new(ConstantVelocity::new(q)))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let center = FusionCenter::new(FusionCenterConfig { sensors: n, window_ns, future_tolerance_ns }, Box::new(ConstantVelocity::new(q)))?;
-        let central = if needs_central {
-            let cfg = CentralizedConfig { sensors: n, window_ns, future_tolerance_ns, init_derivative_var: [INIT_VELOCITY_VAR; 2] };
-            Some(CentralizedFilter::new(cfg, Box::new(ConstantVelocity::new(q)))?)
-        } else {
-            None
-        };
-        Some(Pipeline::new(trackers, center, central))
-    } else {
-        None
-    };
-
-    let sc = &rec.header;
-    let mut tracks: Vec<TipTrack> = methods
-        .iter()
-        .map(|mth| TipTrack::new(mth.name(), &sc.scenario.name, sc.seed, opts.rate_hz, q, opts.clocks.name()))
-        .collect();
-    let em = sensors.index(TipSensorKind::Em);
-    let optical = sensors.index(TipSensorKind::Optical);
-    let mut latest: Vec<Option<usize>> = vec![None; n];
-    let mut nis_sum = vec![0.0; n];
-    let mut nis_count = vec![0u64; n];
-    let mut refused = 0u64;
-
-    let ms = &sensors.measurements;
-    let end = rec.samples.last().map_or(0, |s| s.t_arrival_ns);
-    let mut next = 0;
-    let mut t = period;
-    while t <= end {
-        while let Some(x) = ms.get(next).filter(|x| x.arrival_ns <= t) {
-            latest[x.sensor] = Some(next);
-            if let Some(p) = pipeline.as_mut() {
-                match p.trackers[x.sensor].update(x.t_ns, &x.z, Some(&x.r)) {
-                    Ok(track) => {
-                        if let Some(u) = &track.update {
-                            nis_sum[x.sensor] += u.nis;
-                            nis_count[x.sensor] += 1;
-                        }
-                        if let Some(c) = p.centralized.as_mut() {
-                            // A refusal is counted inside the filter.
-                            let _ = c.on_measurement(x.sensor, track.t_ns, &x.z, &x.r, x.arrival_ns);
-                        }
-                        if needs_center {
-                            // Likewise counted inside the center.
-                            let _ = p.center.on_track(x.sensor, &track, x.arrival_ns);
-                        }
-                    }
-                    Err(_) => refused += 1,
-                }
-            }
-            next += 1;
-        }
-        for (mth, out) in methods.iter().zip(tracks.iter_mut()) {
-            let held = |s: Option<usize>| s.and_then(|s| latest[s]).map(|k| (ms[k].z, ms[k].r));
-            let est = match mth {
-                MethodName::EmRaw => held(em),
-                MethodName::OpticalRigid => held(optical),
-                MethodName::Centralized => {
-                    let c = pipeline.as_ref().and_then(|p| p.centralized.as_ref()).expect("built when asked for");
-                    c.estimate(t).ok().map(|g| (g.x.fixed_rows::<3>(0).into_owned(), g.p.fixed_view::<3, 3>(0, 0).into_owned()))
-                }
-                fused => {
-                    let p = pipeline.as_mut().expect("built when asked for");
-                    let f = p.center.fuse_with(t, fused.fusion().expect("a fusion method"));
-                    f.ok().map(|f| (f.x.fixed_rows::<3>(0).into_owned(), f.p.fixed_view::<3, 3>(0, 0).into_owned()))
-                }
-            };
-            if let Some((x, p)) = est {
-                out.push(t, &x, &p);
-            }
-        }
-        t += period;
+    let config = opts.config_for(rec);
+    let mut est = Estimator::for_methods(&config, methods)?;
+    if keep_measurements {
+        est.keep_measurements();
     }
+    let h = &rec.header;
+    let mut tracks: Vec<TipTrack> =
+        methods.iter().map(|m| TipTrack::new(m.name(), &h.scenario.name, h.seed, opts.rate_hz, config.process_noise, opts.clocks.name())).collect();
+    let inputs = view::inputs(rec, &config);
+    // The output grid of `serve --replay`: multiples of the period on the epoch's scale; ticks
+    // due before an arrival go first (a sample arriving at a tick is used by it).
+    let epoch = REPLAY_EPOCH_NS;
+    let first = inputs.first().map_or(0, |i| i.t_arrival_ns);
+    let mut next_tick = (epoch + first).div_euclid(period) * period + period;
+    for x in &inputs {
+        let arrival = epoch + x.t_arrival_ns;
+        while next_tick < arrival {
+            for (m, out) in methods.iter().zip(tracks.iter_mut()) {
+                if let Some(f) = est.output_as(next_tick, *m) {
+                    let p = &f.tip_to_reference;
+                    out.push(next_tick - epoch, &Vector::<3>::new(p[0][3], p[1][3], p[2][3]), &Matrix::<3, 3>::from_fn(|i, j| f.position_cov[i][j]));
+                }
+            }
+            next_tick += period;
+        }
+        est.on_sample(x.sensor, epoch + x.t_sensor_ns, arrival, &x.sample);
+    }
+    est.idle();
 
-    let nis: Vec<SensorNis> = sensors
-        .sensors
+    let status = est.status();
+    let clocks = est.clocks();
+    let nis: Vec<SensorNis> = status
         .iter()
-        .enumerate()
-        .filter(|(i, _)| nis_count[*i] > 0)
-        .map(|(i, s)| SensorNis { sensor: s.name.clone(), count: nis_count[i], mean: nis_sum[i] / nis_count[i] as f64 })
+        .filter(|s| s.nis_count > 0)
+        .map(|s| SensorNis { sensor: s.sensor.clone(), count: s.nis_count, mean: s.nis_sum / s.nis_count as f64 })
         .collect();
-    let (center_rejected, central_rejected) = pipeline.as_ref().map_or((0, 0), |p| {
-        (p.center.rejections().total(), p.centralized.as_ref().map_or(0, |c| c.rejections().total() + c.filter_failures()))
-    });
-    for (mth, out) in methods.iter().zip(tracks.iter_mut()) {
-        match mth {
-            MethodName::Centralized => out.rejected = refused + central_rejected + sensors.clock_refused,
-            m if m.fusion().is_some() => {
-                out.rejected = refused + center_rejected + sensors.clock_refused;
+    let rejected: u64 = status.iter().map(|s| s.rejected).sum::<u64>() + est.clock_refused();
+    let reference = clocks.iter().find_map(|c| c.reference.clone()).unwrap_or_default();
+    let found: Vec<FoundClock> = status
+        .iter()
+        .zip(&clocks)
+        .filter(|(_, c)| c.source == "online")
+        .map(|(s, c)| found_clock(&s.sensor, &reference, c))
+        .collect();
+    let held: u64 = clocks.iter().filter_map(|c| c.held).sum();
+    let dropped_us: u64 = status.iter().map(|s| s.without_probe_pose).sum();
+    for (m, out) in methods.iter().zip(tracks.iter_mut()) {
+        out.dropped_us = dropped_us;
+        match m {
+            MethodName::Centralized => out.rejected = rejected + est.centralized_rejected(),
+            m if m.fusion().is_some() || *m == MethodName::Interim => {
+                out.rejected = rejected;
                 out.nis = nis.clone();
-                let reference = sensors.clock_reference.as_deref().unwrap_or_default();
-                out.clocks_found = sensors.clocks_found.iter().map(|(n, e)| FoundClock::new(n, reference, e)).collect();
-                out.clock_held = sensors.clock_held;
+                out.clocks_found = found.clone();
+                out.clock_held = held;
             }
             _ => {}
         }
-        out.dropped_us = sensors.us_without_probe_pose;
     }
-    Ok(tracks)
+    Ok(Pass { tracks, estimator: est })
+}
+
+fn found_clock(sensor: &str, reference: &str, c: &ClockStatus) -> FoundClock {
+    FoundClock {
+        sensor: sensor.into(),
+        reference: reference.into(),
+        epoch_ns: c.at_ns.map_or(0, |t| t - REPLAY_EPOCH_NS),
+        offset_ms: c.offset_ms,
+        offset_sd_ms: c.offset_sd_ms.unwrap_or(0.0),
+        drift_ppm: c.drift_ppm.unwrap_or(0.0),
+        drift_sd_ppm: c.drift_sd_ppm.unwrap_or(0.0),
+        converged: c.converged.unwrap_or(false),
+        motion_s: c.motion_s.unwrap_or(0.0),
+        bias_mm: c.bias_mm.unwrap_or_default(),
+    }
+}
+
+/// Runs `methods` over `rec` in one pass of the one estimator.
+pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Vec<TipTrack>, EvalError> {
+    Ok(pass(rec, methods, opts, false)?.tracks)
+}
+
+/// The tip measurements the estimator made of `rec` (times on the recording's scale).
+pub fn measurements(rec: &Recording, opts: &Options) -> Result<TipSensors, EvalError> {
+    let config = opts.config_for(rec);
+    let p = pass(rec, &[MethodName::Fused], &Options { config: Some(config.clone()), clocks: ClockSource::Online, ..opts.clone() }, true)?;
+    let measurements = p
+        .estimator
+        .measurements()
+        .iter()
+        .map(|m| TipMeasurement {
+            sensor: m.sensor,
+            t_ns: m.t_ns - REPLAY_EPOCH_NS,
+            arrival_ns: m.arrival_ns - REPLAY_EPOCH_NS,
+            z: Vector::<3>::from(m.z),
+            r: Matrix::<3, 3>::from_fn(|i, j| m.r[i][j]),
+        })
+        .collect();
+    Ok(TipSensors { sensors: config.sensors.iter().map(|s| s.name.clone()).collect(), measurements })
 }

@@ -13,7 +13,7 @@ use tiptrack_core::stats::{average_chi2_band, nees};
 use tiptrack_core::{Matrix, Nanos};
 use tiptrack_sim::Truth;
 
-use crate::measurements::TipSensors;
+use crate::methods::TipSensors;
 use crate::track::{SensorNis, TipTrack};
 
 /// Output times before this are the start-up transient and are not scored.

@@ -10,8 +10,8 @@ use tiptrack_sim::{simulate, Recording, Scenario};
 
 use crate::clock_scores::{self, ClockScore, ClockSummary};
 use crate::error::EvalError;
-use crate::measurements::TipSensors;
-use crate::methods::{self, MethodName, Options, INIT_VELOCITY_VAR};
+use crate::methods::{self, MethodName, Options};
+use tiptrack_estimator::estimator::INIT_VELOCITY_VAR;
 use crate::metrics::{self, Scored, Summary};
 use crate::track::TipTrack;
 
@@ -81,9 +81,9 @@ fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, 
     let tracks = methods::run(&rec, methods, &cfg.options)?;
     let scored = tracks.iter().map(|t| Scored::new(t, &rec.truth, cfg.warmup_ns)).collect::<Vec<_>>();
     let pcrlb = if is_linear(&rec) {
-        let sensors = TipSensors::from_recording(&rec, &cfg.options.clocks);
+        let sensors = methods::measurements(&rec, &cfg.options)?;
         let times: Vec<Nanos> = scored.first().map(|s| s.t_ns.clone()).unwrap_or_default();
-        let b = metrics::pcrlb(&sensors, &times, cfg.options.q_for(&rec), INIT_VELOCITY_VAR);
+        let b = metrics::pcrlb(&sensors, &times, cfg.options.config_for(&rec).process_noise, INIT_VELOCITY_VAR);
         let traces: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
         Some((traces.iter().sum(), traces.len()))
     } else {
@@ -111,7 +111,7 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
         None => {
             let mut probe = cfg.scenario.clone();
             probe.duration_s = probe.duration_s.min(0.5);
-            MethodName::applicable(&simulate(&probe, cfg.seed))
+            methods::applicable(&simulate(&probe, cfg.seed))
         }
     };
     let slots: Vec<Mutex<Option<Result<RunResult, EvalError>>>> = (0..cfg.runs).map(|_| Mutex::new(None)).collect();

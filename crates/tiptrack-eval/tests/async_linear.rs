@@ -4,7 +4,7 @@
 
 use tiptrack_eval::metrics::{pcrlb, Scored, WARMUP_NS};
 use tiptrack_eval::montecarlo::{self, Config};
-use tiptrack_eval::{methods, ClockSource, MethodName, Options, TipSensors};
+use tiptrack_eval::{methods, ClockSource, MethodName, Options};
 use tiptrack_sim::{simulate, Scenario};
 
 fn scenario(duration_s: f64) -> Scenario {
@@ -18,6 +18,7 @@ fn fused_is_near_centralized_consistent_and_independent_is_overconfident() {
     // 40 runs × 15 s: the M = 40 band for 3 degrees of freedom is [2.25, 3.83].
     let mut cfg = Config::new(scenario(15.0), 40, 100);
     cfg.workers = 2;
+    cfg.options.clocks = ClockSource::Truth;
     cfg.methods = Some(vec![MethodName::Fused, MethodName::FusedIndependent, MethodName::Centralized]);
     let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
     let [fused, independent, central] = [0, 1, 2].map(|k| &mc.methods[k].summary);
@@ -38,10 +39,10 @@ fn fused_is_near_centralized_consistent_and_independent_is_overconfident() {
 #[test]
 fn centralized_covariance_is_the_pcrlb() {
     let rec = simulate(&scenario(10.0), 7);
-    let opts = Options::default();
+    let opts = Options { clocks: ClockSource::Truth, ..Options::default() };
     let track = &methods::run(&rec, &[MethodName::Centralized], &opts).unwrap()[0];
-    let sensors = TipSensors::from_recording(&rec, &ClockSource::Truth);
-    let bound = pcrlb(&sensors, &track.t_ns, opts.q_for(&rec), methods::INIT_VELOCITY_VAR);
+    let sensors = methods::measurements(&rec, &opts).unwrap();
+    let bound = pcrlb(&sensors, &track.t_ns, opts.config_for(&rec).process_noise, tiptrack_estimator::estimator::INIT_VELOCITY_VAR);
     let mut worst: f64 = 0.0;
     for (k, b) in bound.iter().enumerate() {
         let b = b.expect("every output time follows a measurement");

@@ -12,7 +12,7 @@ fn short(name: &str) -> tiptrack_sim::Recording {
 #[test]
 fn unknown_method_names_itself_and_the_known_ones() {
     let e = MethodName::parse("kalman").unwrap_err();
-    assert!(matches!(&e, EvalError::UnknownMethod { name, .. } if name == "kalman"));
+    assert!(matches!(&e, tiptrack_estimator::EstimatorError::Config { field, .. } if field == "method"));
     let msg = e.to_string();
     assert!(msg.contains("kalman") && msg.contains("fused_ci") && msg.contains("em_raw"), "{msg}");
     for m in MethodName::ALL {

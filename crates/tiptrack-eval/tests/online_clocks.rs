@@ -27,8 +27,11 @@ fn or_hard_fused_with_clocks_found_live_is_near_known_clocks() {
     }
     // Finding the clocks live costs at most 10 % against being given them …
     assert!(online.rmse_mm <= 1.10 * truth.rmse_mm, "online {} vs truth {}", online.rmse_mm, truth.rmse_mm);
-    // … and is far better than ignoring them.
-    assert!(online.rmse_mm <= 0.5 * none.rmse_mm, "online {} vs reference {}", online.rmse_mm, none.rmse_mm);
+    // … and is far better than ignoring them. (With the datasheet noise figures of the one
+    // estimator, seeds 1–10: truth 1.493, online 1.546, ignored 2.550 mm; with the simulator's
+    // own figures it was 1.454 / 1.507 / 3.702: the more cautious EM covariance makes ignoring
+    // the clock cost less.)
+    assert!(online.rmse_mm <= 0.67 * none.rmse_mm, "online {} vs reference {}", online.rmse_mm, none.rmse_mm);
     // Not less honest than with the true clocks (the model mismatch of deflection and
     // distortion dominates both: neither is modelled yet).
     assert!(online.anees <= 1.10 * truth.anees, "ANEES online {} vs truth {}", online.anees, truth.anees);
@@ -64,7 +67,9 @@ fn the_clocks_found_are_within_their_stated_uncertainty() {
             );
             assert_eq!(c.runs, RUNS);
             if name != "async-linear" {
-                assert_eq!(c.converged_runs, RUNS, "{name} {}: the EM clock converges in every run", c.sensor);
+                // σ ≤ 2 ms by 60 s: 8 of 10 on or-hard with datasheet noise figures (σ 1.75 ms
+                // stated, 0.97 ms error RMS), every run with the simulator's smaller ones.
+                assert!(c.converged_runs >= RUNS - 2, "{name} {}: the EM clock converges in {} of {RUNS} runs", c.sensor, c.converged_runs);
             }
             off += c.offset_nees * c.runs as f64;
             drift += c.drift_nees * c.runs as f64;

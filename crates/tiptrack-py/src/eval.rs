@@ -12,7 +12,8 @@ use pyo3::types::{PyDict, PyList};
 use tiptrack_eval::clock_scores;
 use tiptrack_eval::metrics::{self, Scored, Summary};
 use tiptrack_eval::montecarlo::{self as engine, Config};
-use tiptrack_eval::{methods, ClockSource, EvalError, MethodName, Options, TipSensors, TipTrack};
+use tiptrack_eval::{methods, view, ClockSource, EvalError, MethodName, Options, TipTrack};
+use tiptrack_estimator::EstimatorConfig;
 use tiptrack_sim::Recording;
 
 use crate::errors::{ConfigError, InvalidInputError};
@@ -21,7 +22,7 @@ use crate::sim::{io_err, load_scenario, read_recording, sim_err};
 fn eval_err(e: EvalError) -> PyErr {
     let msg = e.to_string();
     match e {
-        EvalError::UnknownMethod { .. } | EvalError::BadOption { .. } => ConfigError::new_err(msg),
+        EvalError::UnknownMethod { .. } | EvalError::BadOption { .. } | EvalError::Estimator(_) => ConfigError::new_err(msg),
         EvalError::Sim(s) => sim_err(s),
         EvalError::Io(io) => PyErr::from(io),
         _ => InvalidInputError::new_err(msg),
@@ -40,20 +41,33 @@ fn clocks(name: &str) -> PyResult<ClockSource> {
 }
 
 fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
-    Ok(Options { rate_hz, q_mm2_s3, clocks: clocks(clock_name)? })
+    Ok(Options { rate_hz, q_mm2_s3, clocks: clocks(clock_name)?, config: None })
+}
+
+/// An estimator configuration from its JSON form (the `tiptrack.toml` tree); errors name the key.
+pub(crate) fn estimator_config(json: &str) -> PyResult<EstimatorConfig> {
+    EstimatorConfig::from_json(json).map_err(|e| ConfigError::new_err(e.to_string()))
+}
+
+/// The estimator configuration a user would have for a recording (its devices, the calibrations
+/// in its header as measured, datasheet noise figures, clocks found online), as JSON.
+#[pyfunction]
+fn config_for_recording(py: Python<'_>, recording: &str) -> PyResult<String> {
+    let rec = py.detach(|| read_recording(recording))?;
+    Ok(view::config_for(&rec).to_json())
 }
 
 /// Names of every method, in the order tables list them.
 #[pyfunction]
 fn method_names() -> Vec<&'static str> {
-    MethodName::ALL.map(MethodName::name).to_vec()
+    methods::EVALUATED.map(MethodName::name).to_vec()
 }
 
 /// The methods a recording file has the devices for.
 #[pyfunction]
 fn applicable_methods(py: Python<'_>, recording: &str) -> PyResult<Vec<&'static str>> {
     let rec = py.detach(|| read_recording(recording))?;
-    Ok(MethodName::applicable(&rec).into_iter().map(MethodName::name).collect())
+    Ok(methods::applicable(&rec).into_iter().map(MethodName::name).collect())
 }
 
 fn track_to_dict<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyDict>> {
@@ -124,7 +138,7 @@ fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyD
 /// tiptrack-eval `track.rs`). Returns {"method", "t_ns", "tip_mm", "cov_mm2", "nis", "rejected",
 /// "clocks", "clocks_found", "clock_held"}. `clocks`: "online" (found live), "truth", "reference".
 #[pyfunction]
-#[pyo3(signature = (recording, method, out=None, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+#[pyo3(signature = (recording, method, out=None, rate_hz=50.0, q_mm2_s3=None, clocks="online", config_json=None))]
 fn replay<'py>(
     py: Python<'py>,
     recording: &str,
@@ -133,9 +147,11 @@ fn replay<'py>(
     rate_hz: f64,
     q_mm2_s3: Option<f64>,
     clocks: &str,
+    config_json: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let m = MethodName::parse(method).map_err(eval_err)?;
-    let opts = options(rate_hz, q_mm2_s3, clocks)?;
+    let m = MethodName::parse(method).map_err(|e| ConfigError::new_err(e.to_string()))?;
+    let mut opts = options(rate_hz, q_mm2_s3, clocks)?;
+    opts.config = config_json.map(estimator_config).transpose()?;
     let track = py.detach(|| -> PyResult<TipTrack> {
         let rec = read_recording(recording)?;
         let t = methods::run(&rec, &[m], &opts).map_err(eval_err)?.remove(0);
@@ -181,17 +197,17 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
             "online" => ClockSource::Online,
             _ => ClockSource::Truth,
         };
-        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), clocks };
+        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), clocks, config: None };
         let central = match methods::run(&rec, &[MethodName::Centralized], &opts) {
             Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
             Err(_) => None,
         };
-        let pcrlb = is_linear(&rec).then(|| {
-            let sensors = TipSensors::from_recording(&rec, &opts.clocks);
-            let b = metrics::pcrlb(&sensors, &scored.t_ns, track.q_mm2_s3, methods::INIT_VELOCITY_VAR);
+        let pcrlb = is_linear(&rec).then(|| -> Option<f64> {
+            let sensors = methods::measurements(&rec, &opts).ok()?;
+            let b = metrics::pcrlb(&sensors, &scored.t_ns, track.q_mm2_s3, tiptrack_estimator::estimator::INIT_VELOCITY_VAR);
             let tr: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
-            (tr.iter().sum::<f64>() / tr.len() as f64).sqrt()
-        });
+            Some((tr.iter().sum::<f64>() / tr.len() as f64).sqrt())
+        }).flatten();
         let clocks = clock_scores::score(&rec, &track.clocks_found);
         Ok((track, scored, central, pcrlb, clocks))
     })?;
@@ -340,6 +356,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(method_names, m)?)?;
     m.add_function(wrap_pyfunction!(applicable_methods, m)?)?;
     m.add_function(wrap_pyfunction!(replay, m)?)?;
+    m.add_function(wrap_pyfunction!(config_for_recording, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(montecarlo, m)?)?;
     Ok(())

@@ -78,7 +78,7 @@ fn service_scenario_config(scenario: &str, seed: u64) -> PyResult<String> {
 /// `pipeline`: "fused" (default) or "interim". Returns (summary JSON, interrupted by Ctrl-C,
 /// outputs dict or None).
 #[pyfunction]
-#[pyo3(signature = (config_json, duration_s=None, keep_outputs=false, scenario=None, seed=1, truth=false, pipeline="fused"))]
+#[pyo3(signature = (config_json, duration_s=None, keep_outputs=false, scenario=None, seed=1, truth=false, pipeline=None))]
 #[allow(clippy::too_many_arguments)]
 fn service_serve<'py>(
     py: Python<'py>,
@@ -88,10 +88,14 @@ fn service_serve<'py>(
     scenario: Option<&str>,
     seed: u64,
     truth: bool,
-    pipeline: &str,
+    pipeline: Option<&str>,
 ) -> PyResult<(String, bool, Option<Bound<'py, PyDict>>)> {
     let mut config = ServiceConfig::from_json(config_json).map_err(service_err)?;
-    let pipeline = by_name(pipeline, &config).map_err(service_err)?;
+    let pipeline = match pipeline {
+        Some(name) => by_name(name, &config),
+        None => tiptrack_service::configured(&config),
+    }
+    .map_err(service_err)?;
     let duration = duration_s
         .map(|s| Duration::try_from_secs_f64(s).map_err(|e| ConfigError::new_err(format!("duration_s: {e}"))))
         .transpose()?;

@@ -9,24 +9,15 @@ use std::net::IpAddr;
 use serde::{Deserialize, Serialize};
 use tiptrack_igtl::DeviceName;
 
+use tiptrack_estimator::{EstimatorConfig, EstimatorError, Method};
+pub use tiptrack_estimator::{wire_device_name, ClockMode, Mat4, SensorClock, SensorConfig, SensorKind, MAX_SENSOR_NAME};
+
 use crate::error::ServiceError;
-use crate::pipeline::Mat4;
 
 pub const DEFAULT_CONNECT: &str = "127.0.0.1:18944";
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:18945";
 /// Name of the fused output TRANSFORM.
 pub const DEFAULT_OUTPUT_DEVICE: &str = "TipToReference";
-/// Longest sensor name: its status STRING is named `<name>Status`, within the 20-byte DEVICE_NAME.
-pub const MAX_SENSOR_NAME: usize = 20 - "Status".len();
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SensorKind {
-    Optical,
-    Em,
-    Us,
-    Force,
-}
 
 /// When fused outputs go out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -49,82 +40,6 @@ pub enum OverflowPolicy {
     DropOldest,
     /// Close the client: for consumers that must not miss a message.
     Disconnect,
-}
-
-/// One tracked tool as it arrives from PlusServer.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SensorConfig {
-    /// Our name for the sensor (status messages, logs): at most 14 bytes.
-    pub name: String,
-    /// OpenIGTLink device name of its TRANSFORM (or TDATA tool name), e.g. `StylusToTracker`.
-    /// Longer than 20 bytes is allowed: PlusServer truncates the header field to 20 and sends the
-    /// full name as `IGTL_DEVICE_NAME` metadata (v2); either form is matched.
-    pub device: String,
-    pub kind: SensorKind,
-    /// The tip in the tool's own frame, mm (pivot calibration result).
-    #[serde(default)]
-    pub tip_offset_mm: [f64; 3],
-    /// TrackerToReference: maps the tracker's frame (the `To` side of `device`) to Reference.
-    #[serde(default = "identity")]
-    pub to_reference: Mat4,
-    /// Position noise σ of the tool, mm (isotropic); with `orientation_noise_deg` the tip's
-    /// covariance also has the lever-arm term.
-    #[serde(default = "default_noise")]
-    pub noise_mm: f64,
-    /// Orientation noise of the tool, 1σ per axis (degrees): on the lever arm to the tip it adds
-    /// σ²(|u|² I − u u') to the tip's covariance (u = tip offset in Reference), the dominant
-    /// term for an optical marker far from the tip. 0: `noise_mm` alone (isotropic).
-    #[serde(default)]
-    pub orientation_noise_deg: f64,
-    /// No valid sample for this long marks the sensor stale.
-    #[serde(default = "default_stale")]
-    pub stale_timeout_ms: f64,
-    /// `online`: the clock offset and drift against the reference sensor are found live
-    /// (`clock_reference`); `configured`: `clock_offset_ms` (0 if absent). Default: online for
-    /// an `em` or `us` sensor when there is a reference sensor and `clock_offset_ms` is absent,
-    /// otherwise configured (see [`ServiceConfig::clocks`]).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clock: Option<ClockMode>,
-    /// Sensor clock minus reference clock, ms (known offset; 0 when PLUS runs on this machine).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clock_offset_ms: Option<f64>,
-    /// Online clock: read it from this other tool of the same tracker (same clock, same
-    /// `to_reference`), rigidly fixed to the clock reference's tool, instead of from this
-    /// sensor's tip (e.g. `EM0ToEmTracker`, a coil on the shaft, for the tip coil `EM2ToEmTracker`:
-    /// a flexing tip cannot then pass for a time shift, and the point is nearer the marker).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clock_via: Option<String>,
-    /// Where `clock_via`'s origin sits in the clock reference's tool frame, mm (e.g. EM0's
-    /// position in Stylus coordinates).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clock_via_offset_mm: Option<[f64; 3]>,
-    /// Largest expected delay from a sample's time to its arrival here, ms. The fused pipeline's
-    /// reorder window is the largest of these; a sample older than that on arrival is refused
-    /// (counted as `too_late`).
-    #[serde(default = "default_latency_max")]
-    pub latency_max_ms: f64,
-}
-
-/// How a sensor's clock is known (the `clock` key of a sensor).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ClockMode {
-    /// Found live against the reference sensor (tiptrack_core::clock_estimation::live).
-    Online,
-    /// `clock_offset_ms`, fixed.
-    Configured,
-}
-
-/// A sensor's clock as the pipelines use it (resolved from `clock`, `clock_offset_ms` and
-/// `clock_reference`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SensorClock {
-    /// Fixed offset (sensor − reference clock, ns); `reference`: the sensor the online clocks
-    /// are found against.
-    Configured { offset_ns: i64, reference: bool },
-    /// Found live against sensor `reference`.
-    Online { reference: usize },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -178,6 +93,10 @@ pub struct ServiceConfig {
     pub record_flush_ms: u64,
     #[serde(default = "default_output_device")]
     pub output_device: String,
+    /// The estimator's method (tiptrack_estimator::Method): `fused` (default), `fused_independent`,
+    /// `fused_ci`, `centralized`, `em_raw`, `optical_rigid`, `interim`.
+    #[serde(default)]
+    pub method: Method,
     /// Process noise of the local trackers' (and the fusion center's) constant-velocity model (white-acceleration PSD,
     /// mm²/s³).
     #[serde(default = "default_q")]
@@ -198,19 +117,6 @@ pub struct ServiceConfig {
     pub sensors: Vec<SensorConfig>,
 }
 
-fn identity() -> Mat4 {
-    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-}
-fn default_noise() -> f64 {
-    0.25
-}
-fn default_stale() -> f64 {
-    200.0
-}
-fn default_latency_max() -> f64 {
-    // PLUS on the same machine: tens of ms for optical and EM; tracked ultrasound needs ~150.
-    100.0
-}
 fn default_future_tolerance() -> f64 {
     20.0
 }
@@ -263,44 +169,6 @@ fn yes() -> bool {
     true
 }
 
-/// The DEVICE_NAME field as PlusServer sends it: the first 20 bytes (ASCII names only).
-pub fn wire_device_name(device: &str) -> &str {
-    &device[..device.len().min(20)]
-}
-
-impl SensorConfig {
-    pub fn new(name: &str, device: &str, kind: SensorKind) -> Self {
-        SensorConfig {
-            name: name.into(),
-            device: device.into(),
-            kind,
-            tip_offset_mm: [0.0; 3],
-            to_reference: identity(),
-            noise_mm: default_noise(),
-            orientation_noise_deg: 0.0,
-            stale_timeout_ms: default_stale(),
-            clock: None,
-            clock_offset_ms: None,
-            clock_via: None,
-            clock_via_offset_mm: None,
-            latency_max_ms: default_latency_max(),
-        }
-    }
-
-    pub fn stale_timeout_ns(&self) -> i64 {
-        (self.stale_timeout_ms * 1e6).round() as i64
-    }
-
-    /// The configured offset (0 if none is given; an online sensor's clock is not this).
-    pub fn clock_offset_ns(&self) -> i64 {
-        (self.clock_offset_ms.unwrap_or(0.0) * 1e6).round() as i64
-    }
-
-    pub fn latency_max_ns(&self) -> i64 {
-        (self.latency_max_ms * 1e6).round() as i64
-    }
-}
-
 impl ServiceConfig {
     /// Defaults everywhere, these sensors.
     pub fn with_sensors(sensors: Vec<SensorConfig>) -> Self {
@@ -320,13 +188,13 @@ impl ServiceConfig {
         serde_json::to_string(self).expect("configuration serialises")
     }
 
-    /// The fused pipeline's reorder window: the largest `latency_max_ms` of any sensor.
+    /// The reorder window: the largest `latency_max_ms` of any sensor.
     pub fn reorder_window_ns(&self) -> i64 {
-        self.sensors.iter().map(SensorConfig::latency_max_ns).max().unwrap_or(0)
+        self.estimator().reorder_window_ns()
     }
 
     pub fn future_tolerance_ns(&self) -> i64 {
-        (self.future_tolerance_ms * 1e6).round() as i64
+        self.estimator().future_tolerance_ns()
     }
 
     pub fn period_ns(&self) -> i64 {
@@ -365,174 +233,36 @@ impl ServiceConfig {
             return Err(ServiceError::config("reconnect_initial_ms", "must be > 0 and ≤ reconnect_max_ms"));
         }
         DeviceName::new(&self.output_device).map_err(|e| ServiceError::config("output_device", e.to_string()))?;
-        let mut devices = std::collections::BTreeSet::new();
-        let mut names = std::collections::BTreeSet::new();
-        for (i, s) in self.sensors.iter().enumerate() {
-            let field = |f: &str| format!("sensors[{i}].{f}");
-            if s.name.is_empty() || s.name.len() > MAX_SENSOR_NAME || !s.name.is_ascii() {
-                return Err(ServiceError::config(
-                    field("name"),
-                    format!("{:?} must be 1 to {MAX_SENSOR_NAME} ASCII bytes", s.name),
-                ));
-            }
-            if s.device.is_empty() || !s.device.is_ascii() || s.device.contains('\0') {
-                return Err(ServiceError::config(
-                    field("device"),
-                    format!("{:?} must be non-empty ASCII without NUL", s.device),
-                ));
-            }
-            if let Some(via) = &s.clock_via {
-                if via.is_empty() || !via.is_ascii() || via.contains('\0') {
-                    return Err(ServiceError::config(field("clock_via"), format!("{via:?} must be non-empty ASCII without NUL")));
-                }
-            }
-            if s.clock_via.is_some() != s.clock_via_offset_mm.is_some() {
-                return Err(ServiceError::config(
-                    field(if s.clock_via.is_some() { "clock_via_offset_mm" } else { "clock_via" }),
-                    "clock_via and clock_via_offset_mm go together (the tool, and where it sits on the reference tool)",
-                ));
-            }
-            if s.clock_via_offset_mm.is_some_and(|o| o.iter().any(|v| !v.is_finite())) {
-                return Err(ServiceError::config(field("clock_via_offset_mm"), "must be finite"));
-            }
-            if !devices.insert(wire_device_name(&s.device).to_string()) {
-                return Err(ServiceError::config(
-                    field("device"),
-                    format!(
-                        "{:?} is configured twice (names are compared on their first 20 bytes, as on the wire)",
-                        s.device
-                    ),
-                ));
-            }
-            if !names.insert(s.name.clone()) {
-                return Err(ServiceError::config(field("name"), format!("{:?} is used twice", s.name)));
-            }
-            positive(&field("noise_mm"), s.noise_mm)?;
-            if !(s.orientation_noise_deg.is_finite() && (0.0..=45.0).contains(&s.orientation_noise_deg)) {
-                return Err(ServiceError::config(
-                    field("orientation_noise_deg"),
-                    format!("must be between 0 and 45 degrees, got {}", s.orientation_noise_deg),
-                ));
-            }
-            positive(&field("stale_timeout_ms"), s.stale_timeout_ms)?;
-            if !(s.latency_max_ms.is_finite() && s.latency_max_ms >= 0.0 && s.latency_max_ms <= 10_000.0) {
-                return Err(ServiceError::config(
-                    field("latency_max_ms"),
-                    format!("must be between 0 and 10000 ms, got {}", s.latency_max_ms),
-                ));
-            }
-            if s.tip_offset_mm.iter().any(|v| !v.is_finite()) {
-                return Err(ServiceError::config(field("tip_offset_mm"), "must be finite"));
-            }
-            if s.clock_offset_ms.is_some_and(|v| !v.is_finite()) {
-                return Err(ServiceError::config(field("clock_offset_ms"), "must be finite"));
-            }
-            let m = &s.to_reference;
-            if m.iter().flatten().any(|v| !v.is_finite()) || m[3] != [0.0, 0.0, 0.0, 1.0] {
-                return Err(ServiceError::config(
-                    field("to_reference"),
-                    "must be a finite 4×4 with bottom row [0, 0, 0, 1]",
-                ));
-            }
-        }
-        for (i, s) in self.sensors.iter().enumerate() {
-            if let Some(via) = &s.clock_via {
-                if !devices.insert(wire_device_name(via).to_string()) {
-                    return Err(ServiceError::config(
-                        format!("sensors[{i}].clock_via"),
-                        format!("{via:?} is already a sensor's device or another clock_via (first 20 bytes compared)"),
-                    ));
-                }
-            }
-        }
-        let clocks = self.clocks()?;
-        for (i, (s, c)) in self.sensors.iter().zip(&clocks).enumerate() {
-            if s.clock_via.is_some() && !matches!(c, SensorClock::Online { .. }) {
-                return Err(ServiceError::config(
-                    format!("sensors[{i}].clock_via"),
-                    "only an online clock is read from another tool (this sensor's clock is configured)",
-                ));
-            }
-        }
-        Ok(())
+        self.estimator().validate().map_err(ServiceError::from)
     }
 
-    /// The sensor the online clocks are found against: `clock_reference`, else the first
-    /// optical sensor; `None` without either.
+    /// The estimator's part of the configuration.
+    pub fn estimator(&self) -> EstimatorConfig {
+        EstimatorConfig {
+            method: self.method,
+            process_noise: self.process_noise,
+            future_tolerance_ms: self.future_tolerance_ms,
+            clock_reference: self.clock_reference.clone(),
+            sensors: self.sensors.clone(),
+        }
+    }
+
+    /// The sensor the online clocks are found against (EstimatorConfig::clock_reference_index).
     pub fn clock_reference_index(&self) -> Result<Option<usize>, ServiceError> {
-        match &self.clock_reference {
-            Some(name) => {
-                let i = self.sensors.iter().position(|s| &s.name == name).ok_or_else(|| {
-                    ServiceError::config("clock_reference", format!("{name:?} is not the name of a configured sensor"))
-                })?;
-                if self.sensors[i].kind == SensorKind::Force {
-                    return Err(ServiceError::config(
-                        "clock_reference",
-                        format!("{name:?} is a force sensor: clocks are found from tip positions"),
-                    ));
-                }
-                Ok(Some(i))
-            }
-            None => Ok(self.sensors.iter().position(|s| s.kind == SensorKind::Optical)),
-        }
+        self.estimator().clock_reference_index().map_err(ServiceError::from)
     }
 
-    /// Every sensor's clock. Contradictions are errors naming the key: `clock = "online"` with a
-    /// `clock_offset_ms`, on the reference sensor itself, on a force sensor, or without a
-    /// reference sensor.
+    /// Every sensor's clock (EstimatorConfig::clocks).
     pub fn clocks(&self) -> Result<Vec<SensorClock>, ServiceError> {
-        let reference = self.clock_reference_index()?;
-        self.sensors
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                let field = |f: &str| format!("sensors[{i}].{f}");
-                let is_reference = reference == Some(i);
-                let configured = SensorClock::Configured { offset_ns: s.clock_offset_ns(), reference: is_reference };
-                let default_online = matches!(s.kind, SensorKind::Em | SensorKind::Us)
-                    && s.clock_offset_ms.is_none()
-                    && reference.is_some()
-                    && !is_reference;
-                match s.clock {
-                    Some(ClockMode::Configured) => Ok(configured),
-                    None if !default_online => Ok(configured),
-                    None => Ok(SensorClock::Online { reference: reference.expect("checked above") }),
-                    Some(ClockMode::Online) => {
-                        if s.clock_offset_ms.is_some() {
-                            return Err(ServiceError::config(
-                                field("clock_offset_ms"),
-                                "contradicts clock = \"online\": give a fixed offset or let it be found live, not both",
-                            ));
-                        }
-                        if s.kind == SensorKind::Force {
-                            return Err(ServiceError::config(
-                                field("clock"),
-                                "a force sensor's clock cannot be found online (no tip position)",
-                            ));
-                        }
-                        match reference {
-                            Some(r) if r == i => Err(ServiceError::config(
-                                field("clock"),
-                                format!(
-                                    "{:?} is the clock reference (clock_reference, default the first optical \
-                                     sensor): its clock is the one the others are found against",
-                                    s.name
-                                ),
-                            )),
-                            Some(r) => Ok(SensorClock::Online { reference: r }),
-                            None => Err(ServiceError::config(
-                                "clock_reference",
-                                format!(
-                                    "sensors[{i}] ({:?}) has clock = \"online\" but there is no sensor to find it \
-                                     against: configure an optical sensor or name one in clock_reference",
-                                    s.name
-                                ),
-                            )),
-                        }
-                    }
-                }
-            })
-            .collect()
+        self.estimator().clocks().map_err(ServiceError::from)
+    }
+}
+
+impl From<EstimatorError> for ServiceError {
+    fn from(e: EstimatorError) -> Self {
+        match e {
+            EstimatorError::Config { field, message } => ServiceError::Config { field, message },
+        }
     }
 }
 
@@ -556,10 +286,10 @@ mod tests {
     fn bad_values_name_the_field() {
         let mut c =
             ServiceConfig::with_sensors(vec![SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical)]);
-        c.sensors[0].noise_mm = -1.0;
+        c.sensors[0].noise_mm = Some(-1.0);
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("sensors[0].noise_mm"), "{e}");
-        c.sensors[0].noise_mm = 0.1;
+        c.sensors[0].noise_mm = Some(0.1);
         c.sensors.push(SensorConfig::new("em", "StylusToTracker", SensorKind::Em));
         assert!(c.validate().unwrap_err().to_string().contains("configured twice"));
         c.sensors[1].device = "StylusToTrackerWithALongName".into();
@@ -582,26 +312,26 @@ mod tests {
     #[test]
     fn clocks_default_to_online_against_the_first_optical_sensor() {
         let mut c = optical_em();
-        let reference = SensorClock::Configured { offset_ns: 0, reference: true };
+        let reference = SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: true };
         assert_eq!(c.clocks().unwrap(), vec![reference, SensorClock::Online { reference: 0 }]);
         // A given offset means configured; so does `clock = "configured"`.
         c.sensors[1].clock_offset_ms = Some(80.0);
-        let fixed = SensorClock::Configured { offset_ns: 80_000_000, reference: false };
+        let fixed = SensorClock::Configured { offset_ns: 80_000_000, drift: 0.0, reference: false };
         assert_eq!(c.clocks().unwrap()[1], fixed);
         c.sensors[1].clock_offset_ms = None;
         c.sensors[1].clock = Some(ClockMode::Configured);
-        assert_eq!(c.clocks().unwrap()[1], SensorClock::Configured { offset_ns: 0, reference: false });
+        assert_eq!(c.clocks().unwrap()[1], SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: false });
         // Without an optical sensor there is nothing to find it against: configured (0).
         let em_only = ServiceConfig::with_sensors(vec![c.sensors[1].clone()]);
-        assert_eq!(em_only.clocks().unwrap()[0], SensorClock::Configured { offset_ns: 0, reference: false });
+        assert_eq!(em_only.clocks().unwrap()[0], SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: false });
         // A named reference: here the EM sensor, and another EM sensor found against it.
         let mut c = optical_em();
         c.sensors.push(SensorConfig::new("em1", "EM1ToEmTracker", SensorKind::Em));
         c.clock_reference = Some("em2".into());
         let clocks = c.clocks().unwrap();
-        assert_eq!(clocks[1], SensorClock::Configured { offset_ns: 0, reference: true });
+        assert_eq!(clocks[1], SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: true });
         assert_eq!(clocks[2], SensorClock::Online { reference: 1 });
-        assert_eq!(clocks[0], SensorClock::Configured { offset_ns: 0, reference: false });
+        assert_eq!(clocks[0], SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: false });
         let json = r#"{"sensors":[{"name":"o","device":"A","kind":"optical"},{"name":"e","device":"B","kind":"em","clock":"sometimes"}]}"#;
         assert!(matches!(ServiceConfig::from_json(json), Err(ServiceError::ConfigJson(_))));
     }
@@ -638,7 +368,7 @@ mod tests {
         c.sensors[1].clock_offset_ms = Some(0.0);
         assert!(err(&c).contains("sensors[1].clock_via") && err(&c).contains("configured"), "{}", err(&c));
         c.sensors[1].clock_offset_ms = None;
-        c.sensors[1].orientation_noise_deg = -1.0;
+        c.sensors[1].orientation_noise_deg = Some(-1.0);
         assert!(err(&c).contains("sensors[1].orientation_noise_deg"), "{}", err(&c));
     }
 }

@@ -10,8 +10,7 @@ use tiptrack_igtl::{Content, CrcCheck, DecodeError, Message, PositionForm};
 
 use crate::config::{wire_device_name, ServiceConfig};
 use crate::framing::frame_of;
-use crate::pipeline::{FusedTip, Mat4, Pipeline, Sample, SensorStatus};
-use crate::sensor_clocks::ClockStatus;
+use crate::pipeline::{ClockStatus, FusedTip, Mat4, Pipeline, Sample, SensorStatus};
 
 /// Transport-side counts of one sensor.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -82,8 +81,9 @@ pub struct Engine {
     config: ServiceConfig,
     pipeline: Box<dyn Pipeline>,
     by_device: HashMap<Vec<u8>, usize>,
-    /// `clock_via` devices → the sensor whose clock they inform.
-    via_device: HashMap<Vec<u8>, usize>,
+    /// `clock_via` devices → the sensor whose clock they inform; `probe_device`s → the
+    /// ultrasound sensor whose probe they track (`true`).
+    via_device: HashMap<Vec<u8>, (usize, bool)>,
     sensors: Vec<SensorCounters>,
     connections: BTreeMap<u32, ConnectionCounters>,
     crc: CrcCheck,
@@ -128,9 +128,11 @@ impl Engine {
         for (i, s) in config.sensors.iter().enumerate() {
             by_device.insert(s.device.as_bytes().to_vec(), i);
             by_device.insert(wire_device_name(&s.device).as_bytes().to_vec(), i);
-            if let Some(via) = &s.clock_via {
-                via_device.insert(via.as_bytes().to_vec(), i);
-                via_device.insert(wire_device_name(via).as_bytes().to_vec(), i);
+            for (extra, probe) in [(&s.clock_via, false), (&s.probe_device, true)] {
+                if let Some(d) = extra {
+                    via_device.insert(d.as_bytes().to_vec(), (i, probe));
+                    via_device.insert(wire_device_name(d).as_bytes().to_vec(), (i, probe));
+                }
             }
         }
         let sensors = vec![SensorCounters::default(); config.sensors.len()];
@@ -210,7 +212,7 @@ impl Engine {
         match &msg.content {
             Content::Transform(t) => match (sensor, via) {
                 (Some(i), _) => poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(t.matrix), transform_status())),
-                (None, Some(i)) => self.on_clock_via(i, stamp, arrival_ns, &t.matrix, transform_status()),
+                (None, Some((i, probe))) => self.on_clock_via(i, probe, stamp, arrival_ns, &t.matrix, transform_status()),
                 (None, None) => unknown += 1,
             },
             Content::Position(p) => match sensor {
@@ -282,13 +284,15 @@ impl Engine {
         true
     }
 
-    /// A pose of sensor `i`'s `clock_via` tool: to its online clock if valid and stamped.
-    fn on_clock_via(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
+    /// A pose of sensor `i`'s `clock_via` tool (to its online clock) or of its ultrasound probe
+    /// (`probe`), if valid and stamped.
+    fn on_clock_via(&mut self, i: usize, probe: bool, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
         let ok = status.as_deref().is_none_or(is_ok_status);
         // An unstamped pose carries no timing information.
         if let (true, true, Some(t)) = (ok, matrix_is_finite(m), stamp) {
             self.sensors[i].clock_via_samples += 1;
-            self.pipeline.on_sample(i, t, arrival_ns, &Sample::ClockVia { matrix: *m });
+            let sample = if probe { Sample::Probe { matrix: *m } } else { Sample::ClockVia { matrix: *m } };
+            self.pipeline.on_sample(i, t, arrival_ns, &sample);
         }
     }
 
@@ -342,13 +346,12 @@ impl Engine {
 mod tests {
     use super::*;
     use crate::config::{SensorConfig, SensorKind};
-    use crate::pipeline::InterimPipeline;
     use tiptrack_igtl::{Timestamp, Transform};
 
     fn engine() -> Engine {
         let c = ServiceConfig::with_sensors(vec![SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical)]);
-        let p = InterimPipeline::new(&c).unwrap();
-        Engine::new(c, Box::new(p))
+        let p = crate::pipeline::by_name("interim", &c).unwrap();
+        Engine::new(c, p)
     }
 
     fn transform(name: &str, t_ns: i64, status: Option<&str>) -> Vec<u8> {

@@ -13,12 +13,13 @@ use tiptrack_sim::Recording;
 use crate::config::{OutputMode, ServiceConfig};
 use crate::engine::Engine;
 use crate::error::ServiceError;
-use crate::pipeline::by_name;
+use crate::pipeline::{by_name, configured};
 use crate::replay::ReplayResult;
 use crate::standin::{encode, timeline};
 
-/// 2023-11-14T22:13:20Z: recording time 0 as a wall-clock stamp.
-pub const REPLAY_EPOCH_NS: i64 = 1_700_000_000_000_000_000;
+/// 2023-11-14T22:13:20Z: recording time 0 as a wall-clock stamp (the evaluation replays on the
+/// same scale, so both see the same numbers).
+pub use tiptrack_eval::methods::REPLAY_EPOCH_NS;
 
 /// Replays `rec` through the pipeline `pipeline` (default the fused one) built from `config`.
 pub fn replay_recording(rec: &Recording, config: ServiceConfig, pipeline: Option<&str>) -> Result<ReplayResult, ServiceError> {
@@ -26,8 +27,11 @@ pub fn replay_recording(rec: &Recording, config: ServiceConfig, pipeline: Option
         let devices: Vec<&str> = rec.header.devices.iter().map(|d| d.device.as_ref()).collect();
         return Err(ServiceError::config("sensors", format!("no sensor configured; the recording has devices {}", devices.join(", "))));
     }
-    let name = pipeline.unwrap_or(crate::fused_pipeline::FUSED_NAME);
-    let mut engine = Engine::new(config.clone(), by_name(name, &config)?);
+    let p = match pipeline {
+        Some(name) => by_name(name, &config)?,
+        None => configured(&config)?,
+    };
+    let mut engine = Engine::new(config.clone(), p);
     let (items, _) = timeline(rec, false);
     let epoch = REPLAY_EPOCH_NS;
     let period = config.period_ns();

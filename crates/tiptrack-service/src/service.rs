@@ -27,7 +27,6 @@ use crate::config::{OutputMode, ServiceConfig};
 use crate::engine::{ConnectionCounters, Engine, SensorReport};
 use crate::error::ServiceError;
 use crate::log::Log;
-use crate::fused_pipeline::FusedPipeline;
 use crate::output::{fused_messages, service_status, status_messages, Outgoing};
 use crate::pipeline::{FusedTip, Pipeline};
 use crate::record::{Record, RecordWriter};
@@ -140,7 +139,7 @@ pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHand
         listener.local_addr().map_err(|source| ServiceError::Bind { addr: config.listen.clone(), source })?;
     let pipeline: Box<dyn Pipeline> = match options.pipeline {
         Some(p) => p,
-        None => Box::new(FusedPipeline::new(&config)?),
+        None => crate::pipeline::configured(&config)?,
     };
     let writer = match &config.record {
         Some(p) => Some(RecordWriter::create(Path::new(p), Duration::from_millis(config.record_flush_ms.max(1)))?),

@@ -22,13 +22,13 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use tiptrack_igtl::{Content, Message, Timestamp, Transform};
-use tiptrack_sim::{Payload, Pose, Recording};
+use tiptrack_sim::{Payload, Recording};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::watch;
 
 use crate::clock::RefClock;
-use crate::config::{wire_device_name, SensorConfig, SensorKind, ServiceConfig};
+use crate::config::{wire_device_name, ServiceConfig};
 use crate::error::ServiceError;
 use crate::log::Log;
 use crate::service::{panic_text, runtime};
@@ -128,6 +128,13 @@ pub(crate) fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
                 for (i, v) in position_mm.iter().enumerate() {
                     m[i][3] = *v;
                 }
+                m
+            }
+            // The detection in the image as the translation of a TRANSFORM (z = 0: the image plane).
+            Payload::UsTip { position_mm } => {
+                let mut m = Transform::IDENTITY.matrix;
+                m[0][3] = position_mm[0];
+                m[1][3] = position_mm[1];
                 m
             }
             _ => {
@@ -341,74 +348,27 @@ impl StandInSummary {
     }
 }
 
-/// Sensors for serving a simulated recording: the optical marker body and the tip coil EM2, with
-/// the tip offsets and tracker registrations the simulator knows, and as `latency_max_ms` the
-/// scenario's largest latency plus 20 ms of scheduling slack on the machine running the service
-/// (arrival is stamped when the socket read returns). The EM clock is found online against the
-/// optical one, read from the EM0 coil against the marker mapped to EM0 (finding it is the
-/// point; [`with_true_clocks`] gives the simulator's instead);
-/// the optical clock is the reference, configured with its true offset to the stand-in's clock
-/// (0 in every built-in scenario: PLUS on this machine).
+/// The configuration a user would have for serving a simulated recording: the estimator's part
+/// is tiptrack_eval::view::config_for (calibrations as measured, datasheet noise figures, clocks
+/// found online; no truth), the transport's connects to `connect`.
 pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
-    const SLACK_MS: f64 = 20.0;
-    let frames = &rec.header.frames;
-    let pose = |name: &str| frames.get(name).map(Pose::from_mat4);
-    let tip_to_stylus = pose("TipToStylus").unwrap_or_else(Pose::identity);
-    let sc = &rec.header.scenario.sensors;
-    let mut sensors = Vec::new();
-    let has = |d: &str| rec.header.devices.iter().any(|x| x.device == d);
-    if has("StylusToOpticalTracker") {
-        let mut s = SensorConfig::new("optical", "StylusToOpticalTracker", SensorKind::Optical);
-        s.tip_offset_mm = tip_to_stylus.t.into();
-        s.to_reference = pose("OpticalTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
-        // Jitter plus the systematic error; the marker's orientation jitter (jitter / body
-        // radius, as the simulator draws it) acts on the lever arm to the tip.
-        s.noise_mm = sc.optical.noise_mm.hypot(sc.optical.systematic_rms_mm).max(0.05);
-        s.orientation_noise_deg = (sc.optical.noise_mm / rec.header.scenario.instrument.marker_radius_mm).to_degrees();
-        s.stale_timeout_ms = (3000.0 / sc.optical.rate_hz).max(100.0);
-        s.clock_offset_ms = Some(sc.optical.clock.offset_ms);
-        s.latency_max_ms = sc.optical.latency.max_ms + SLACK_MS;
-        sensors.push(s);
-    }
-    if has("EM2ToEmTracker") {
-        let em2 = pose("EM2ToStylus").unwrap_or_else(Pose::identity);
-        let mut s = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
-        s.tip_offset_mm = em2.inverse().compose(&tip_to_stylus).t.into();
-        s.to_reference = pose("EmTrackerToReference").unwrap_or_else(Pose::identity).to_mat4();
-        // σ grows with the distance r from the field generator, σ₀(1 + (r/r_n)²); the scenario
-        // puts the workspace about 250 mm from it.
-        s.noise_mm = (sc.em.noise_mm * (1.0 + (250.0 / sc.em.noise_doubling_mm).powi(2))).max(0.05);
-        s.orientation_noise_deg =
-            if sc.em.em2_dof == 5 { sc.em.orientation_noise_5dof_deg } else { sc.em.orientation_noise_6dof_deg };
-        s.stale_timeout_ms = (3000.0 / sc.em.rate_hz).max(100.0);
-        s.latency_max_ms = sc.em.latency.max_ms + SLACK_MS;
-        // Its clock is read from EM0, the shaft coil rigid with the marker (as tiptrack-eval does).
-        if let (true, Some(em0)) = (has("EM0ToEmTracker") && has("StylusToOpticalTracker"), pose("EM0ToStylus")) {
-            s.clock_via = Some("EM0ToEmTracker".into());
-            s.clock_via_offset_mm = Some(em0.t.into());
-        }
-        sensors.push(s);
-    }
-    let mut c = ServiceConfig::with_sensors(sensors);
+    service_config(tiptrack_eval::view::config_for(rec), connect)
+}
+
+/// A service configuration around an estimator configuration, transport keys at their defaults.
+pub fn service_config(e: tiptrack_estimator::EstimatorConfig, connect: &str) -> ServiceConfig {
+    let mut c = ServiceConfig::with_sensors(e.sensors);
+    c.method = e.method;
+    c.process_noise = e.process_noise;
+    c.future_tolerance_ms = e.future_tolerance_ms;
+    c.clock_reference = e.clock_reference;
     c.connect = vec![connect.to_string()];
     c
 }
 
-/// `config` with every sensor's clock configured to the simulator's true offset (its drift is
-/// not representable in `clock_offset_ms` and is left out): the yardstick for the online clocks.
+/// Yardstick: `config` with every sensor's clock configured to the simulator's true offset and
+/// drift (reads the truth; tiptrack_eval::view::with_true_clocks).
 pub fn with_true_clocks(mut config: ServiceConfig, rec: &Recording) -> ServiceConfig {
-    let sc = &rec.header.scenario.sensors;
-    for s in &mut config.sensors {
-        let truth = match s.kind {
-            SensorKind::Optical => sc.optical.clock.offset_ms,
-            SensorKind::Em => sc.em.clock.offset_ms,
-            SensorKind::Us => sc.ultrasound.clock.offset_ms,
-            SensorKind::Force => sc.force.clock.offset_ms,
-        };
-        s.clock = None;
-        s.clock_offset_ms = Some(truth);
-        s.clock_via = None;
-        s.clock_via_offset_mm = None;
-    }
+    config.sensors = tiptrack_eval::view::with_true_clocks(config.estimator(), rec).sensors;
     config
 }

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("recording", type=Path, metavar="REC.jsonl")
     p.add_argument("--method", default="fused", help="em_raw, optical_rigid, fused, fused_independent, fused_ci, centralized (default fused)")
     p.add_argument("--out", type=Path, required=True, metavar="FUSED.jsonl")
+    p.add_argument("--config", type=Path, metavar="CFG.toml",
+                   help="the sensors and method as in tiptrack.toml (e.g. from `tiptrack simulate --config-out`); "
+                        "default: the configuration a user would have for the recording")
     p.add_argument("--rate-hz", type=float, default=50.0, help="output rate on the reference clock (default 50)")
     p.add_argument("--q", type=float, default=None, metavar="MM2_S3",
                    help="process noise of the CV model (default: the true q of a point scenario, else the instrument default)")
@@ -42,7 +45,15 @@ def _norm(v: list[float]) -> float:
 def run(args: argparse.Namespace) -> int:
     from tiptrack import _tiptrack as native
 
-    r = native.replay(str(args.recording), args.method, str(args.out), rate_hz=args.rate_hz, q_mm2_s3=args.q, clocks=args.clocks)
+    config_json = None
+    if args.config is not None:
+        import json
+
+        from tiptrack.commands.serve import estimator_part, load_config
+
+        config_json = json.dumps(estimator_part(load_config(args.config)))
+    r = native.replay(str(args.recording), args.method, str(args.out), rate_hz=args.rate_hz, q_mm2_s3=args.q,
+                      clocks=args.clocks, config_json=config_json)
     print(f"tiptrack replay: {args.method} over {args.recording}: {len(r['t_ns'])} outputs at {args.rate_hz:g} Hz, "
           f"{r['rejected']} inputs refused -> {args.out}")
     for c in r["clocks_found"]:

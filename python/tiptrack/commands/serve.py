@@ -41,16 +41,25 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
     return json.loads(_tiptrack.service_scenario_config(scenario, seed))
 
 
-PIPELINES = ("fused", "interim")
+PIPELINES = ("fused", "fused_independent", "fused_ci", "centralized", "em_raw", "optical_rigid", "interim")
+
+#: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
+ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "sensors")
+
+
+def estimator_part(config: dict[str, Any]) -> dict[str, Any]:
+    """The estimator's part of a service configuration (``tiptrack replay --config`` takes a
+    whole ``tiptrack.toml``; transport keys are the service's)."""
+    return {k: v for k, v in config.items() if k in ESTIMATOR_KEYS}
 
 
 def serve(config: dict[str, Any], duration_s: float | None = None, keep_outputs: bool = False,
           scenario: str | None = None, seed: int = 1, truth: bool = False,
-          pipeline: str = "fused") -> dict[str, Any]:
+          pipeline: str | None = None) -> dict[str, Any]:
     """Run the service (blocking) until ``duration_s`` or Ctrl-C; return its summary.
 
-    ``pipeline``: ``"fused"`` (local trackers + fusion center, the default) or ``"interim"`` (the
-    latest local track, for comparison).
+    ``pipeline``: a method name overriding the configuration's ``method`` (``"fused"``, the
+    default: local trackers + fusion center; ``"interim"``, ``"centralized"``, ...).
 
     With ``scenario``, a simulated PlusServer serving that scenario in real time is started and
     ``connect`` points at it. With ``keep_outputs``, ``summary["outputs"]`` holds ``t_ns`` (n,),
@@ -171,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
     s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=args.seed,
-              truth=args.truth, pipeline=args.pipeline or "fused")
+              truth=args.truth, pipeline=args.pipeline)
     return _report(s, args)
 
 

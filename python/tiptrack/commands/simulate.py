@@ -21,6 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("scenario", nargs="?", metavar="SCENARIO", help="built-in name (see --list) or path of a scenario .toml")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", type=Path, metavar="FILE.jsonl")
+    p.add_argument("--config-out", type=Path, metavar="CFG.toml",
+                   help="also write the configuration a user would have for this session (its devices, the "
+                        "calibrations as measured, datasheet noise figures, clocks found online): "
+                        "`tiptrack replay --config` and `tiptrack serve --replay --config` read it")
     p.add_argument("--list", action="store_true", help="list the built-in scenarios and exit")
     p.add_argument("--igtl-serve", metavar="HOST:PORT",
                    help="instead of writing a file, serve the sensors over OpenIGTLink as PlusServer would "
@@ -66,4 +70,14 @@ def run(args: argparse.Namespace) -> int:
     n = sum(len(d["t_arrival_ns"]) for d in r["samples"].values())
     print(f"tiptrack simulate: {r['scenario']} seed {args.seed}: {n} messages from {len(r['samples'])} devices, "
           f"{len(r['truth_t_ns'])} truth samples -> {args.out}")
+    if args.config_out is not None:
+        import json
+
+        from tiptrack.formats.toml_out import dumps
+
+        tree = json.loads(native.config_for_recording(str(args.out)))
+        head = (f"tiptrack configuration for {args.out} ({r['scenario']}, seed {args.seed}): what a user of this set-up\n"
+                "would have. Calibrations as measured, noise figures from the datasheets, clocks found online.")
+        args.config_out.write_text(dumps(tree, head))
+        print(f"tiptrack simulate: configuration ({len(tree['sensors'])} sensors) -> {args.config_out}")
     return 0

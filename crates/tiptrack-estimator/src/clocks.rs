@@ -4,21 +4,20 @@
 //!
 //! An online sensor's clock is read from its tip against the reference sensor's tip, or, with
 //! `clock_via`, from another tool of its tracker rigid with the reference tool (e.g. the EM0 coil
-//! on the shaft against the optical marker mapped to EM0's origin, as tiptrack-eval does:
-//! crates/tiptrack-eval/src/live_clocks.rs). A sample is placed by the estimate as it stands on arrival, and its covariance
+//! on the shaft against the optical marker mapped to EM0's origin). A sample is placed by the estimate as it stands on arrival, and its covariance
 //! grows by the timing uncertainty v v' σ_t² (σ_t the mapped time's 1σ, v the tip velocity). A
 //! sample the estimate would place before its predecessor is held back (counted, not measured).
 //!
-//! Both pipelines place samples here, so they see the same times (and replay is exact: the
+//! Every method places samples here, so they see the same times (and replay is exact: the
 //! estimator is a deterministic function of the samples in arrival order).
 
 use serde::Serialize;
 use tiptrack_core::clock_estimation::{LiveClocks, LiveRole, LiveSensor, OffsetFilterConfig};
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 
-use crate::config::{SensorClock, SensorKind, ServiceConfig};
-use crate::error::ServiceError;
-use crate::pipeline::{Geometry, Mat4};
+use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorKind};
+use crate::error::EstimatorError;
+use crate::geometry::Geometry;
 
 /// The group of the live clocks where online sensors' tips are read against the reference tip
 /// (a sensor with `clock_via` has a group of its own).
@@ -74,8 +73,8 @@ pub struct ClockStatus {
 }
 
 /// The clock settings of an online EM sensor's filter: moving metal walks the bias in time and
-/// the field bends over the instrument's reach (the values tiptrack-eval uses on or-hard,
-/// crates/tiptrack-eval/src/live_clocks.rs).
+/// the field bends over the instrument's reach (as tuned on or-hard,
+/// crates/tiptrack-eval/tests/clock_or_hard.rs).
 fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
     let mut f = OffsetFilterConfig::default();
     if kind == SensorKind::Em {
@@ -119,7 +118,7 @@ pub(crate) struct SensorClocks {
 }
 
 impl SensorClocks {
-    pub(crate) fn new(config: &ServiceConfig) -> Result<Self, ServiceError> {
+    pub(crate) fn new(config: &EstimatorConfig) -> Result<Self, EstimatorError> {
         let clocks = config.clocks()?;
         let n = config.sensors.len();
         let geometry: Vec<Geometry> = config.sensors.iter().map(Geometry::of).collect();
@@ -169,13 +168,13 @@ impl SensorClocks {
                         filter: filter_for(s.kind),
                     })
                     .collect();
-                Some(LiveClocks::new(&specs, &reference_r).map_err(|e| ServiceError::config("sensors", e.to_string()))?)
+                Some(LiveClocks::new(&specs, &reference_r).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
             }
         };
         let fixed = clocks
             .iter()
             .map(|c| match c {
-                SensorClock::Configured { offset_ns, .. } => Clock::with_offset(*offset_ns),
+                SensorClock::Configured { offset_ns, drift, .. } => Clock { offset_ns: *offset_ns, drift: *drift, epoch_ns: 0 },
                 SensorClock::Online { .. } => Clock::REFERENCE,
             })
             .collect();
@@ -207,7 +206,12 @@ impl SensorClocks {
                 }
             }
             (SensorClock::Configured { reference, .. }, live) => {
-                let t_ns = self.fixed[sensor].to_reference(t_sensor_ns);
+                let f = &mut self.fixed[sensor];
+                if f.drift != 0.0 && f.epoch_ns == 0 {
+                    // A configured drift runs from the sensor's first sample (clock_drift_ppm).
+                    f.epoch_ns = t_sensor_ns - f.offset_ns;
+                }
+                let t_ns = f.to_reference(t_sensor_ns);
                 if let (true, Some(_)) = (reference, live) {
                     // The reference streams; a time not after the last one is refused (counted).
                     self.lessons.push(Lesson::Reference { group: TIP_GROUP, sensor, t_ns, z: *z });
@@ -242,6 +246,15 @@ impl SensorClocks {
         }
     }
 
+    /// Where a sample of `sensor` stamped `t_sensor_ns` would be placed now, without placing it
+    /// (an ultrasound image's time, to look up the probe pose at).
+    pub(crate) fn guess(&self, sensor: usize, t_sensor_ns: Nanos) -> Nanos {
+        match (self.clocks[sensor], self.live.as_ref()) {
+            (SensorClock::Online { .. }, Some(live)) => live.guess(sensor, t_sensor_ns),
+            _ => self.fixed[sensor].to_reference(t_sensor_ns),
+        }
+    }
+
     /// Samples of `sensor` held back by the live clocks.
     pub(crate) fn held(&self, sensor: usize) -> u64 {
         self.live.as_ref().map_or(0, |l| l.held[sensor])
@@ -263,7 +276,10 @@ impl SensorClocks {
             bias_mm: None,
         };
         match self.clocks[sensor] {
-            SensorClock::Configured { offset_ns, .. } => configured(offset_ns),
+            SensorClock::Configured { offset_ns, drift, .. } => ClockStatus {
+                drift_ppm: (drift != 0.0).then_some(drift * 1e6),
+                ..configured(offset_ns)
+            },
             SensorClock::Online { reference } => {
                 let live = self.live.as_ref().expect("live clocks exist when a sensor is online");
                 let e = live.estimate(sensor).expect("an online sensor has an estimate");

@@ -1,0 +1,535 @@
+//! The estimator's configuration: exactly what `tiptrack.toml` says about the method and the
+//! sensors (`method`, `process_noise`, `future_tolerance_ms`, `clock_reference`, `[[sensors]]`).
+//! The service's configuration carries these keys beside its transport keys; `tiptrack simulate
+//! --config-out` writes them for a simulated session. Unknown keys are errors.
+
+use serde::{Deserialize, Serialize};
+
+use crate::datasheet;
+use crate::error::EstimatorError;
+use crate::method::Method;
+
+/// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
+pub type Mat4 = [[f64; 4]; 4];
+
+/// Longest sensor name: its status STRING is named `<name>Status`, within the 20-byte DEVICE_NAME.
+pub const MAX_SENSOR_NAME: usize = 20 - "Status".len();
+
+pub const IDENTITY: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorKind {
+    /// A tool pose from an optical tracker (the tip through `tip_offset_mm`).
+    Optical,
+    /// A coil pose from an EM tracker.
+    Em,
+    /// Tip detections in a tracked ultrasound image: (x, y) in the `Image` frame, through the
+    /// probe pose (`probe_device`) and `image_to_probe`.
+    Us,
+    /// A position of the tip itself (any point sensor).
+    Position,
+    Force,
+}
+
+/// How a sensor's clock is known (the `clock` key of a sensor).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// Found live against the reference sensor (tiptrack_core::clock_estimation::live).
+    Online,
+    /// `clock_offset_ms` (and `clock_drift_ppm`), fixed.
+    Configured,
+}
+
+/// A sensor's clock as the estimator uses it (resolved from `clock`, `clock_offset_ms` and
+/// `clock_reference`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SensorClock {
+    /// Fixed offset (sensor − reference clock, ns) and drift; `reference`: the sensor the online
+    /// clocks are found against.
+    Configured { offset_ns: i64, drift: f64, reference: bool },
+    /// Found live against sensor `reference`.
+    Online { reference: usize },
+}
+
+/// One tracked tool (or image stream) as it arrives.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Our name for the sensor (status messages, logs): at most 14 bytes.
+    pub name: String,
+    /// OpenIGTLink device name of its TRANSFORM (or TDATA tool name, or POSITION), e.g.
+    /// `StylusToTracker`. Longer than 20 bytes is allowed: PlusServer truncates the header field
+    /// to 20 and sends the full name as `IGTL_DEVICE_NAME` metadata (v2); either form is matched.
+    pub device: String,
+    pub kind: SensorKind,
+    /// The tip in the tool's own frame, mm (pivot calibration result).
+    #[serde(default)]
+    pub tip_offset_mm: [f64; 3],
+    /// TrackerToReference: maps the tracker's frame (the `To` side of `device`) to Reference.
+    #[serde(default = "identity")]
+    pub to_reference: Mat4,
+    /// Position noise σ of the tool per axis, mm. Default: the datasheet figure of the kind
+    /// (datasheet.rs). With `orientation_noise_deg` the tip's covariance also has the lever-arm term.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_mm: Option<f64>,
+    /// Orientation noise of the tool, 1σ per axis (degrees): on the lever arm u to the tip it
+    /// adds σ²(|u|² I − u u') to the tip's covariance. Default: the datasheet figure.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub orientation_noise_deg: Option<f64>,
+    /// EM coil degrees of freedom (5 or 6): picks the datasheet figures. Default 6.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dof: Option<u8>,
+    /// No valid sample for this long marks the sensor stale.
+    #[serde(default = "default_stale")]
+    pub stale_timeout_ms: f64,
+    /// `online`: the clock offset and drift against the reference sensor are found live
+    /// (`clock_reference`); `configured`: `clock_offset_ms` (0 if absent). Default: online for
+    /// an `em` or `us` sensor when there is a reference sensor and `clock_offset_ms` is absent,
+    /// otherwise configured (see [`EstimatorConfig::clocks`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock: Option<ClockMode>,
+    /// Sensor clock minus reference clock, ms (known offset; 0 when PLUS runs on this machine).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_offset_ms: Option<f64>,
+    /// Configured clock only: the sensor clock's rate error, ppm (from a temporal calibration),
+    /// running from the sensor's first sample (where the offset is `clock_offset_ms`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_drift_ppm: Option<f64>,
+    /// Online clock: read it from this other tool of the same tracker (same clock, same
+    /// `to_reference`), rigidly fixed to the clock reference's tool, instead of from this
+    /// sensor's tip (e.g. `EM0ToEmTracker`, a coil on the shaft, for the tip coil `EM2ToEmTracker`:
+    /// a flexing tip cannot then pass for a time shift, and the point is nearer the marker).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_via: Option<String>,
+    /// Where `clock_via`'s origin sits in the clock reference's tool frame, mm (e.g. EM0's
+    /// position in Stylus coordinates).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_via_offset_mm: Option<[f64; 3]>,
+    /// Ultrasound: the probe's pose device (`ProbeToTracker`, on the clock reference's tracker,
+    /// mapped by this sensor's `to_reference`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_device: Option<String>,
+    /// Ultrasound: ImageToProbe, the probe calibration as measured (mm; the image's x, y in mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_to_probe: Option<Mat4>,
+    /// Ultrasound: σ across the beam (elevation), mm. Default datasheet.rs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub elevation_sd_mm: Option<f64>,
+    /// Largest expected delay from a sample's time to its arrival here, ms. The reorder window
+    /// is the largest of these; a sample older than that on arrival is refused (`too_late`).
+    #[serde(default = "default_latency_max")]
+    pub latency_max_ms: f64,
+}
+
+fn identity() -> Mat4 {
+    IDENTITY
+}
+fn default_stale() -> f64 {
+    200.0
+}
+fn default_latency_max() -> f64 {
+    // PLUS on the same machine: tens of ms for optical and EM; tracked ultrasound needs ~150.
+    100.0
+}
+fn default_future_tolerance() -> f64 {
+    20.0
+}
+fn default_q() -> f64 {
+    // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
+    1e4
+}
+
+impl SensorConfig {
+    pub fn new(name: &str, device: &str, kind: SensorKind) -> Self {
+        SensorConfig {
+            name: name.into(),
+            device: device.into(),
+            kind,
+            tip_offset_mm: [0.0; 3],
+            to_reference: identity(),
+            noise_mm: None,
+            orientation_noise_deg: None,
+            dof: None,
+            stale_timeout_ms: default_stale(),
+            clock: None,
+            clock_offset_ms: None,
+            clock_drift_ppm: None,
+            clock_via: None,
+            clock_via_offset_mm: None,
+            probe_device: None,
+            image_to_probe: None,
+            elevation_sd_mm: None,
+            latency_max_ms: default_latency_max(),
+        }
+    }
+
+    /// Position noise σ per axis, mm: configured, else the datasheet figure.
+    pub fn noise(&self) -> f64 {
+        self.noise_mm.unwrap_or_else(|| datasheet::noise_mm(self.kind, self.dof.unwrap_or(6)))
+    }
+
+    /// Orientation noise σ per axis, degrees: configured, else the datasheet figure.
+    pub fn orientation_noise(&self) -> f64 {
+        self.orientation_noise_deg.unwrap_or_else(|| datasheet::orientation_noise_deg(self.kind, self.dof.unwrap_or(6)))
+    }
+
+    pub fn stale_timeout_ns(&self) -> i64 {
+        (self.stale_timeout_ms * 1e6).round() as i64
+    }
+
+    /// The configured offset (0 if none is given; an online sensor's clock is not this).
+    pub fn clock_offset_ns(&self) -> i64 {
+        (self.clock_offset_ms.unwrap_or(0.0) * 1e6).round() as i64
+    }
+
+    pub fn latency_max_ns(&self) -> i64 {
+        (self.latency_max_ms * 1e6).round() as i64
+    }
+}
+
+/// The method and the sensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// The method (method.rs): `fused` (default), `fused_independent`, `fused_ci`,
+    /// `centralized`, `em_raw`, `optical_rigid`, `interim`.
+    #[serde(default)]
+    pub method: Method,
+    /// Process noise of the constant-velocity model (white-acceleration PSD, mm²/s³), shared by
+    /// the local trackers and the fusion center.
+    #[serde(default = "default_q")]
+    pub process_noise: f64,
+    /// How far a sample's time (on the reference clock) may be after its arrival before it is
+    /// refused as coming from the future: clock mapping error allowed, ms.
+    #[serde(default = "default_future_tolerance")]
+    pub future_tolerance_ms: f64,
+    /// The sensor (by `name`) whose clock the online clocks are found against; default: the
+    /// first `optical` sensor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_reference: Option<String>,
+    pub sensors: Vec<SensorConfig>,
+}
+
+impl EstimatorConfig {
+    pub fn with_sensors(sensors: Vec<SensorConfig>) -> Self {
+        EstimatorConfig {
+            method: Method::default(),
+            process_noise: default_q(),
+            future_tolerance_ms: default_future_tolerance(),
+            clock_reference: None,
+            sensors,
+        }
+    }
+
+    pub fn from_json(text: &str) -> Result<Self, EstimatorError> {
+        let c: EstimatorConfig = serde_json::from_str(text).map_err(|e| EstimatorError::config("(json)", e.to_string()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("configuration serialises")
+    }
+
+    /// The reorder window: the largest `latency_max_ms` of any sensor.
+    pub fn reorder_window_ns(&self) -> i64 {
+        self.sensors.iter().map(SensorConfig::latency_max_ns).max().unwrap_or(0)
+    }
+
+    pub fn future_tolerance_ns(&self) -> i64 {
+        (self.future_tolerance_ms * 1e6).round() as i64
+    }
+
+    pub fn validate(&self) -> Result<(), EstimatorError> {
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(EstimatorError::config(field, format!("must be a positive number, got {v}")))
+            }
+        };
+        positive("process_noise", self.process_noise)?;
+        if !(self.future_tolerance_ms.is_finite() && self.future_tolerance_ms >= 0.0) {
+            return Err(EstimatorError::config("future_tolerance_ms", format!("must be ≥ 0, got {}", self.future_tolerance_ms)));
+        }
+        let mut devices = std::collections::BTreeSet::new();
+        let mut names = std::collections::BTreeSet::new();
+        let ascii = |field: String, v: &str| {
+            if v.is_empty() || !v.is_ascii() || v.contains('\0') {
+                Err(EstimatorError::config(field, format!("{v:?} must be non-empty ASCII without NUL")))
+            } else {
+                Ok(())
+            }
+        };
+        for (i, s) in self.sensors.iter().enumerate() {
+            let field = |f: &str| format!("sensors[{i}].{f}");
+            if s.name.is_empty() || s.name.len() > MAX_SENSOR_NAME || !s.name.is_ascii() {
+                return Err(EstimatorError::config(field("name"), format!("{:?} must be 1 to {MAX_SENSOR_NAME} ASCII bytes", s.name)));
+            }
+            ascii(field("device"), &s.device)?;
+            if let Some(via) = &s.clock_via {
+                ascii(field("clock_via"), via)?;
+            }
+            if s.clock_via.is_some() != s.clock_via_offset_mm.is_some() {
+                return Err(EstimatorError::config(
+                    field(if s.clock_via.is_some() { "clock_via_offset_mm" } else { "clock_via" }),
+                    "clock_via and clock_via_offset_mm go together (the tool, and where it sits on the reference tool)",
+                ));
+            }
+            if s.clock_via_offset_mm.is_some_and(|o| o.iter().any(|v| !v.is_finite())) {
+                return Err(EstimatorError::config(field("clock_via_offset_mm"), "must be finite"));
+            }
+            if !devices.insert(wire_device_name(&s.device).to_string()) {
+                return Err(EstimatorError::config(
+                    field("device"),
+                    format!("{:?} is configured twice (names are compared on their first 20 bytes, as on the wire)", s.device),
+                ));
+            }
+            if !names.insert(s.name.clone()) {
+                return Err(EstimatorError::config(field("name"), format!("{:?} is used twice", s.name)));
+            }
+            if let Some(n) = s.noise_mm {
+                positive(&field("noise_mm"), n)?;
+            }
+            if let Some(o) = s.orientation_noise_deg {
+                if !(o.is_finite() && (0.0..=45.0).contains(&o)) {
+                    return Err(EstimatorError::config(field("orientation_noise_deg"), format!("must be between 0 and 45 degrees, got {o}")));
+                }
+            }
+            if let Some(d) = s.dof {
+                if !(d == 5 || d == 6) {
+                    return Err(EstimatorError::config(field("dof"), format!("must be 5 or 6, got {d}")));
+                }
+                if s.kind != SensorKind::Em {
+                    return Err(EstimatorError::config(field("dof"), "applies to an em sensor only"));
+                }
+            }
+            positive(&field("stale_timeout_ms"), s.stale_timeout_ms)?;
+            if !(s.latency_max_ms.is_finite() && s.latency_max_ms >= 0.0 && s.latency_max_ms <= 10_000.0) {
+                return Err(EstimatorError::config(field("latency_max_ms"), format!("must be between 0 and 10000 ms, got {}", s.latency_max_ms)));
+            }
+            if s.tip_offset_mm.iter().any(|v| !v.is_finite()) {
+                return Err(EstimatorError::config(field("tip_offset_mm"), "must be finite"));
+            }
+            if s.clock_offset_ms.is_some_and(|v| !v.is_finite()) {
+                return Err(EstimatorError::config(field("clock_offset_ms"), "must be finite"));
+            }
+            if let Some(d) = s.clock_drift_ppm {
+                if !(d.is_finite() && d.abs() <= 1000.0) {
+                    return Err(EstimatorError::config(field("clock_drift_ppm"), format!("must be within ±1000 ppm, got {d}")));
+                }
+            }
+            rigid(&s.to_reference).map_err(|m| EstimatorError::config(field("to_reference"), m))?;
+            match (s.kind, &s.probe_device, &s.image_to_probe) {
+                (SensorKind::Us, Some(p), Some(m)) => {
+                    ascii(field("probe_device"), p)?;
+                    let m_ok = m.iter().flatten().all(|v| v.is_finite()) && m[3] == [0.0, 0.0, 0.0, 1.0];
+                    if !m_ok {
+                        return Err(EstimatorError::config(field("image_to_probe"), "must be a finite 4×4 with bottom row [0, 0, 0, 1]"));
+                    }
+                }
+                (SensorKind::Us, None, _) => return Err(EstimatorError::config(field("probe_device"), "an us sensor needs the probe's pose device")),
+                (SensorKind::Us, _, None) => return Err(EstimatorError::config(field("image_to_probe"), "an us sensor needs its probe calibration")),
+                (_, Some(_), _) => return Err(EstimatorError::config(field("probe_device"), "applies to an us sensor only")),
+                (_, _, Some(_)) => return Err(EstimatorError::config(field("image_to_probe"), "applies to an us sensor only")),
+                _ => {}
+            }
+            if let Some(e) = s.elevation_sd_mm {
+                positive(&field("elevation_sd_mm"), e)?;
+            }
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            for (key, extra) in [("clock_via", &s.clock_via), ("probe_device", &s.probe_device)] {
+                if let Some(d) = extra {
+                    if !devices.insert(wire_device_name(d).to_string()) {
+                        return Err(EstimatorError::config(
+                            format!("sensors[{i}].{key}"),
+                            format!("{d:?} is already a sensor's device, clock_via or probe_device (first 20 bytes compared)"),
+                        ));
+                    }
+                }
+            }
+        }
+        let clocks = self.clocks()?;
+        for (i, (s, c)) in self.sensors.iter().zip(&clocks).enumerate() {
+            if s.clock_via.is_some() && !matches!(c, SensorClock::Online { .. }) {
+                return Err(EstimatorError::config(
+                    format!("sensors[{i}].clock_via"),
+                    "only an online clock is read from another tool (this sensor's clock is configured)",
+                ));
+            }
+            if s.clock_drift_ppm.is_some() && matches!(c, SensorClock::Online { .. }) {
+                return Err(EstimatorError::config(format!("sensors[{i}].clock_drift_ppm"), "contradicts an online clock (its drift is found live)"));
+            }
+        }
+        self.method.check(self)
+    }
+
+    /// The sensor the online clocks are found against: `clock_reference`, else the first
+    /// optical sensor; `None` without either.
+    pub fn clock_reference_index(&self) -> Result<Option<usize>, EstimatorError> {
+        match &self.clock_reference {
+            Some(name) => {
+                let i = self
+                    .sensors
+                    .iter()
+                    .position(|s| &s.name == name)
+                    .ok_or_else(|| EstimatorError::config("clock_reference", format!("{name:?} is not the name of a configured sensor")))?;
+                if matches!(self.sensors[i].kind, SensorKind::Force | SensorKind::Us) {
+                    return Err(EstimatorError::config(
+                        "clock_reference",
+                        format!("{name:?} is a {:?} sensor: clocks are found against a tracked tool", self.sensors[i].kind),
+                    ));
+                }
+                Ok(Some(i))
+            }
+            None => Ok(self.sensors.iter().position(|s| s.kind == SensorKind::Optical)),
+        }
+    }
+
+    /// Every sensor's clock. Contradictions are errors naming the key: `clock = "online"` with a
+    /// `clock_offset_ms`, on the reference sensor itself, on a force sensor, or without a
+    /// reference sensor.
+    pub fn clocks(&self) -> Result<Vec<SensorClock>, EstimatorError> {
+        let reference = self.clock_reference_index()?;
+        self.sensors
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let field = |f: &str| format!("sensors[{i}].{f}");
+                let is_reference = reference == Some(i);
+                let configured = SensorClock::Configured {
+                    offset_ns: s.clock_offset_ns(),
+                    drift: s.clock_drift_ppm.unwrap_or(0.0) * 1e-6,
+                    reference: is_reference,
+                };
+                let default_online = matches!(s.kind, SensorKind::Em | SensorKind::Us)
+                    && s.clock_offset_ms.is_none()
+                    && s.clock_drift_ppm.is_none()
+                    && reference.is_some()
+                    && !is_reference;
+                match s.clock {
+                    Some(ClockMode::Configured) => Ok(configured),
+                    None if !default_online => Ok(configured),
+                    None => Ok(SensorClock::Online { reference: reference.expect("checked above") }),
+                    Some(ClockMode::Online) => {
+                        if s.clock_offset_ms.is_some() {
+                            return Err(EstimatorError::config(
+                                field("clock_offset_ms"),
+                                "contradicts clock = \"online\": give a fixed offset or let it be found live, not both",
+                            ));
+                        }
+                        if s.kind == SensorKind::Force {
+                            return Err(EstimatorError::config(field("clock"), "a force sensor's clock cannot be found online (no tip position)"));
+                        }
+                        match reference {
+                            Some(r) if r == i => Err(EstimatorError::config(
+                                field("clock"),
+                                format!(
+                                    "{:?} is the clock reference (clock_reference, default the first optical \
+                                     sensor): its clock is the one the others are found against",
+                                    s.name
+                                ),
+                            )),
+                            Some(r) => Ok(SensorClock::Online { reference: r }),
+                            None => Err(EstimatorError::config(
+                                "clock_reference",
+                                format!(
+                                    "sensors[{i}] ({:?}) has clock = \"online\" but there is no sensor to find it \
+                                     against: configure an optical sensor or name one in clock_reference",
+                                    s.name
+                                ),
+                            )),
+                        }
+                    }
+                }
+            })
+            .collect()
+    }
+}
+
+/// The DEVICE_NAME field as PlusServer sends it: the first 20 bytes (ASCII names only).
+pub fn wire_device_name(device: &str) -> &str {
+    &device[..device.len().min(20)]
+}
+
+/// A rigid transform: finite, bottom row [0 0 0 1], rotation orthonormal with det +1 (to 1e-6:
+/// a matrix typed from a file keeps ~7 digits). Wrong units or a scale slipped into the rotation
+/// is refused here rather than silently bending every measurement.
+fn rigid(m: &Mat4) -> Result<(), String> {
+    if m.iter().flatten().any(|v| !v.is_finite()) || m[3] != [0.0, 0.0, 0.0, 1.0] {
+        return Err("must be a finite 4×4 with bottom row [0, 0, 0, 1]".into());
+    }
+    let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+    let err = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
+    if err > 1e-6 || r.determinant() < 0.0 {
+        return Err(format!("its rotation is not a rotation (|R'R − I| = {err:.2e}, det {:.6}): a scale or a reflection?", r.determinant()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn optical_em() -> EstimatorConfig {
+        EstimatorConfig::from_json(
+            r#"{"sensors":[{"name":"optical","device":"StylusToTracker","kind":"optical"},
+                           {"name":"em2","device":"EM2ToEmTracker","kind":"em"}]}"#,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn datasheet_defaults_and_overrides() {
+        let mut c = optical_em();
+        assert!((c.sensors[0].noise() - 0.25 / 3f64.sqrt()).abs() < 1e-12);
+        assert!((c.sensors[1].noise() - 0.48 / 3f64.sqrt()).abs() < 1e-12);
+        c.sensors[1].dof = Some(5);
+        assert!((c.sensors[1].orientation_noise() - 0.2).abs() < 1e-12);
+        c.sensors[1].noise_mm = Some(0.9);
+        assert_eq!(c.sensors[1].noise(), 0.9);
+        c.sensors[0].dof = Some(5);
+        assert!(c.validate().unwrap_err().to_string().contains("sensors[0].dof"));
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
+        let mut c = optical_em();
+        c.sensors[0].noise_mm = Some(-1.0);
+        assert!(err(&c).contains("sensors[0].noise_mm"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[1].to_reference[0][0] = 10.0; // a scale: cm given where mm were meant?
+        assert!(err(&c).contains("sensors[1].to_reference") && err(&c).contains("not a rotation"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[1].clock_drift_ppm = Some(20.0);
+        c.sensors[1].clock = Some(ClockMode::Online);
+        assert!(err(&c).contains("sensors[1].clock_drift_ppm"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors.push(SensorConfig::new("us", "TipInImage", SensorKind::Us));
+        assert!(err(&c).contains("sensors[2].probe_device"), "{}", err(&c));
+        c.sensors[2].probe_device = Some("ProbeToTracker".into());
+        assert!(err(&c).contains("sensors[2].image_to_probe"), "{}", err(&c));
+        c.sensors[2].image_to_probe = Some(IDENTITY);
+        c.validate().unwrap();
+        c.sensors[2].probe_device = Some("StylusToTracker".into());
+        assert!(err(&c).contains("sensors[2].probe_device"), "{}", err(&c));
+        assert!(EstimatorConfig::from_json(r#"{"sensors":[],"metod":"fused"}"#).is_err());
+    }
+
+    #[test]
+    fn clocks_default_to_online_against_the_first_optical_sensor() {
+        let mut c = optical_em();
+        let reference = SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: true };
+        assert_eq!(c.clocks().unwrap(), vec![reference, SensorClock::Online { reference: 0 }]);
+        c.sensors[1].clock_offset_ms = Some(80.0);
+        c.sensors[1].clock_drift_ppm = Some(20.0);
+        assert_eq!(c.clocks().unwrap()[1], SensorClock::Configured { offset_ns: 80_000_000, drift: 20.0 * 1e-6, reference: false });
+        let mut c = optical_em();
+        c.sensors[0].clock = Some(ClockMode::Online);
+        assert!(c.validate().unwrap_err().to_string().contains("clock reference"));
+    }
+}

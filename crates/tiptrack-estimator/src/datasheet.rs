@@ -1,0 +1,46 @@
+//! What a real system knows about its sensors before it has seen any data: the vendors'
+//! published accuracy, used as the default noise figures of each sensor kind. A configured
+//! `noise_mm` / `orientation_noise_deg` replaces them (e.g. with a site's own measurement).
+//!
+//! Figures are 1σ per axis: a datasheet's 3-D RMS r over three axes is r/√3 per axis.
+//! Sources (../shared/notes/sensor-parameters.md):
+//! - optical, NDI Polaris Spectra / Vicra: 0.25 mm RMS volumetric (Vicra User Guide Rev 2, App. A);
+//!   orientation: that noise over a ~40 mm marker-body radius, 0.25/√3/40 rad ≈ 0.2°;
+//! - EM, NDI Aurora 6DOF sensor: 0.48 mm RMS, 0.30° RMS; 5DOF sensor: 0.70 mm RMS, 0.20° RMS
+//!   (NDI Aurora specification);
+//! - tracked ultrasound tip detection: 0.5–2 mm in-plane (2024 needle-detection review), taken as
+//!   1.0 mm; across the beam, a ~3.5 mm slab (σ = 3.5/√12 ≈ 1.0 mm); image-to-probe calibration
+//!   ~1 mm (N-wire, Cogent Eng. 2019: 1.14 mm accuracy);
+//! - a generic position sensor: 0.5 mm.
+
+use crate::config::SensorKind;
+
+const SQRT3: f64 = 1.732_050_807_568_877_2;
+
+/// Position noise, mm, 1σ per axis.
+pub fn noise_mm(kind: SensorKind, dof: u8) -> f64 {
+    match kind {
+        SensorKind::Optical => 0.25 / SQRT3,
+        SensorKind::Em if dof == 5 => 0.70 / SQRT3,
+        SensorKind::Em => 0.48 / SQRT3,
+        SensorKind::Us => 1.0,
+        SensorKind::Position => 0.5,
+        SensorKind::Force => 0.0,
+    }
+}
+
+/// Orientation noise of the tool, degrees, 1σ per axis.
+pub fn orientation_noise_deg(kind: SensorKind, dof: u8) -> f64 {
+    match kind {
+        SensorKind::Optical => 0.2,
+        SensorKind::Em if dof == 5 => 0.20,
+        SensorKind::Em => 0.30,
+        SensorKind::Us => 0.2, // the probe's optical marker
+        SensorKind::Position | SensorKind::Force => 0.0,
+    }
+}
+
+/// Tracked ultrasound: σ across the beam (elevation), mm, and of the image-to-probe
+/// calibration, mm.
+pub const US_ELEVATION_SD_MM: f64 = 1.0;
+pub const US_CALIBRATION_SD_MM: f64 = 1.0;

@@ -1,0 +1,399 @@
+//! The one estimator: sensor samples in arrival order → the tip at any output time, and what it
+//! knows about each sensor. `tiptrack serve` (through its transport) and `tiptrack replay` /
+//! `montecarlo` (through a recording) drive this code and nothing else.
+//!
+//! Data flows one way: sample → measurement (geometry.rs, probe.rs) → reference clock
+//! (clocks.rs) → local tracker → fusion center / centralized filter → output (method.rs).
+//! Deterministic: the outputs are a function of the calls in order (no clocks, no randomness),
+//! so a replay repeats the live outputs bit for bit.
+//!
+//! Each valid sample becomes a tip measurement in Reference with its covariance, placed on the
+//! reference clock by its sensor's clock (configured, or found online with the timing
+//! uncertainty added to its covariance); its sensor's local tracker (constant velocity, the
+//! configured process noise) updates, and the local track reaches the fusion center at the
+//! sample's arrival time. A sample that has not arrived by an output time is not used; a late
+//! one (within the reorder window = the largest `latency_max_ms`) is put in its place.
+//!
+//! A track the center refuses is counted per sensor and reason. If it was a sensor's first
+//! track, that sensor's tracker is restarted so its next sample initialises it again.
+//!
+//! Orientation is not estimated yet: the output borrows the rotation of the freshest valid pose
+//! among the live sensors.
+
+use nalgebra::{Matrix3, Vector3};
+use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
+use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::models::ConstantVelocity;
+use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
+
+use crate::clocks::{ClockStatus, Placement, SensorClocks};
+use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
+use crate::error::EstimatorError;
+use crate::geometry::Geometry;
+use crate::method::Method;
+use crate::probe::Probe;
+use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};
+
+/// Prior variances of the velocity at a local track's start, (mm/s)²: σ = 300 mm/s covers a
+/// hand-held instrument.
+pub const INIT_VELOCITY_VAR: f64 = 9e4;
+const INIT_ACCELERATION_VAR: f64 = 1e6;
+
+struct SensorState {
+    kind: SensorKind,
+    tracker: LocalTracker<6>,
+    tracker_config: LocalTrackerConfig,
+    geometry: Geometry,
+    stale_ns: i64,
+    /// Tool orientation in Reference from the last valid pose (the output borrows it).
+    rotation: Matrix3<f64>,
+    last_valid_arrival_ns: Option<i64>,
+    /// The latest measurement as made (the raw methods hold it).
+    latest: Option<(Vector3<f64>, Matrix<3, 3>)>,
+    /// The center holds an initialising track of this sensor.
+    in_center: bool,
+    updates: u64,
+    /// Refused by the local tracker (time going backwards, non-finite).
+    tracker_rejected: u64,
+    duplicates: u64,
+    without_probe_pose: u64,
+    nis_sum: f64,
+    nis_count: u64,
+    center_rejected: Rejections,
+    central_rejected: u64,
+}
+
+pub struct Estimator {
+    method: Method,
+    sensors: Vec<SensorState>,
+    names: Vec<String>,
+    probes: Vec<Option<Probe>>,
+    /// `None` when no method asked for needs it (or without sensors).
+    center: Option<FusionCenter<6>>,
+    central: Option<CentralizedFilter<6>>,
+    clocks: SensorClocks,
+    q: f64,
+    log: Option<Vec<Measurement>>,
+}
+
+/// The local tracker settings of one sensor. Its clock is the reference: samples reach it
+/// already placed on the reference clock (clocks.rs).
+fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
+    LocalTrackerConfig {
+        sensor: s.name.clone(),
+        clock: Clock::REFERENCE,
+        r: Matrix::<3, 3>::identity() * s.noise().powi(2),
+        init_derivative_var: [INIT_VELOCITY_VAR, INIT_ACCELERATION_VAR],
+    }
+}
+
+/// TipToReference from an orientation and a position.
+fn tip_matrix(rotation: &Matrix3<f64>, x: &Vector<6>) -> Mat4 {
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate().take(3) {
+        for (j, v) in row.iter_mut().enumerate().take(3) {
+            *v = rotation[(i, j)];
+        }
+        row[3] = x[i];
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+fn block3<const N: usize>(p: &Matrix<N, N>) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)]))
+}
+
+impl Estimator {
+    /// The estimator of `config` with its configured method.
+    pub fn new(config: &EstimatorConfig) -> Result<Self, EstimatorError> {
+        Self::for_methods(config, &[config.method])
+    }
+
+    /// One estimator that can give the output of each of `methods` (`output_as`) from one pass
+    /// over the samples; `output` gives the configured method's.
+    pub fn for_methods(config: &EstimatorConfig, methods: &[Method]) -> Result<Self, EstimatorError> {
+        config.validate()?;
+        for m in methods {
+            m.check(config)?;
+        }
+        let q = config.process_noise;
+        let model_error = |e: TrackerError| EstimatorError::config("sensors", e.to_string());
+        let sensors = config
+            .sensors
+            .iter()
+            .map(|s| {
+                let tracker_config = tracker_config(s);
+                Ok(SensorState {
+                    kind: s.kind,
+                    tracker: LocalTracker::new(tracker_config.clone(), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
+                    tracker_config,
+                    geometry: Geometry::of(s),
+                    stale_ns: s.stale_timeout_ns(),
+                    rotation: Matrix3::identity(),
+                    last_valid_arrival_ns: None,
+                    latest: None,
+                    in_center: false,
+                    updates: 0,
+                    tracker_rejected: 0,
+                    duplicates: 0,
+                    without_probe_pose: 0,
+                    nis_sum: 0.0,
+                    nis_count: 0,
+                    center_rejected: Rejections::default(),
+                    central_rejected: 0,
+                })
+            })
+            .collect::<Result<Vec<_>, EstimatorError>>()?;
+        let n = sensors.len();
+        let (window_ns, future_tolerance_ns) = (config.reorder_window_ns(), config.future_tolerance_ns());
+        let wants = |f: fn(&Method) -> bool| n > 0 && (methods.iter().any(f) || f(&config.method));
+        let center = if wants(|m| m.fusion().is_some()) {
+            // The center's model must be the trackers' (their errors share its process noise).
+            let c = FusionCenterConfig { sensors: n, window_ns, future_tolerance_ns };
+            Some(FusionCenter::new(c, Box::new(ConstantVelocity::new(q))).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
+        } else {
+            None
+        };
+        let central = if wants(|m| *m == Method::Centralized) {
+            let c = CentralizedConfig { sensors: n, window_ns, future_tolerance_ns, init_derivative_var: [INIT_VELOCITY_VAR, INIT_ACCELERATION_VAR] };
+            Some(CentralizedFilter::new(c, Box::new(ConstantVelocity::new(q))).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
+        } else {
+            None
+        };
+        Ok(Estimator {
+            method: config.method,
+            names: config.sensors.iter().map(|s| s.name.clone()).collect(),
+            probes: config.sensors.iter().map(Probe::new).collect(),
+            sensors,
+            center,
+            central,
+            clocks: SensorClocks::new(config)?,
+            q,
+            log: None,
+        })
+    }
+
+    /// Keep every measurement made (for the PCRLB of an evaluation).
+    pub fn keep_measurements(&mut self) {
+        self.log.get_or_insert_with(Vec::new);
+    }
+
+    pub fn measurements(&self) -> &[Measurement] {
+        self.log.as_deref().unwrap_or_default()
+    }
+
+    pub fn method(&self) -> Method {
+        self.method
+    }
+
+    /// Short name, written into recordings and status messages.
+    pub fn name(&self) -> &'static str {
+        self.method.name()
+    }
+
+    /// A sample of `sensor`: `t_sensor_ns` on the sensor's clock (the OpenIGTLink timestamp),
+    /// `t_arrival_ns` on the reference clock. Anything wrong with it is counted, never an error.
+    pub fn on_sample(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, sample: &Sample) {
+        let Some(s) = self.sensors.get_mut(sensor) else { return };
+        let (z, r, rotation, pose) = match (sample, s.kind) {
+            (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
+            (Sample::Probe { matrix }, SensorKind::Us) => {
+                // The probe is on the clock reference's tracker.
+                if let Some(p) = self.probes[sensor].as_mut() {
+                    p.pose(t_sensor_ns, matrix);
+                }
+                return;
+            }
+            // Line of sight lost: nothing to measure; the trackers predict on, staleness decides.
+            (Sample::Invalid { .. }, _) | (Sample::Probe { .. }, _) | (_, SensorKind::Force) => return,
+            // A POSITION of an ultrasound sensor's device is the detection in the image.
+            (Sample::ImagePoint { xy }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, *xy),
+            (Sample::Pose { matrix }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, [matrix[0][3], matrix[1][3]]),
+            (Sample::ImagePoint { .. }, _) => return,
+            (Sample::Pose { matrix }, _) => {
+                let (tip, rotation) = s.geometry.tip(matrix);
+                Some((tip, s.geometry.covariance(&rotation), rotation, *matrix))
+            }
+        }
+        .map_or((None, None, None, None), |(z, r, rot, pose)| (Some(z), Some(r), Some(rot), Some(pose)));
+        let (Some(z), Some(r), Some(rotation), Some(pose)) = (z, r, rotation, pose) else { return };
+        let s = &mut self.sensors[sensor];
+        let zv = Vector::<3>::from(z);
+        let (t_ns, r) = match self.clocks.place(sensor, t_sensor_ns, &pose, &zv, &r) {
+            Placement::Duplicate => {
+                s.duplicates += 1;
+                return;
+            }
+            Placement::Held => return, // counted by the clocks
+            Placement::At { t_ns, timing } => (t_ns, timing.map_or(r, |c| r + c)),
+        };
+        let track = match s.tracker.update(t_ns, &zv, Some(&r)) {
+            Ok(track) => track,
+            Err(TrackerError::DuplicateTimestamp { .. }) => {
+                s.duplicates += 1;
+                return;
+            }
+            Err(_) => {
+                s.tracker_rejected += 1;
+                return;
+            }
+        };
+        if let Some(u) = &track.update {
+            s.nis_sum += u.nis;
+            s.nis_count += 1;
+        }
+        s.latest = Some((z, r));
+        s.rotation = rotation;
+        s.last_valid_arrival_ns = Some(t_arrival_ns);
+        if let Some(log) = self.log.as_mut() {
+            log.push(Measurement { sensor, t_ns, arrival_ns: t_arrival_ns, z: z.into(), r: block3(&r) });
+        }
+        if let Some(c) = self.central.as_mut() {
+            if c.on_measurement(sensor, t_ns, &zv, &r, t_arrival_ns).is_err() {
+                s.central_rejected += 1;
+            }
+        }
+        match self.center.as_mut() {
+            None => s.updates += 1,
+            Some(center) => Self::to_center(center, s, sensor, &track, t_arrival_ns, self.q),
+        }
+    }
+
+    fn us_measurement(&mut self, sensor: usize, t_sensor_ns: i64, xy: [f64; 2]) -> Option<(Vector3<f64>, Matrix<3, 3>, Matrix3<f64>, Mat4)> {
+        let t = self.clocks.guess(sensor, t_sensor_ns);
+        match self.probes[sensor].as_ref().and_then(|p| p.tip(t, xy)) {
+            Some((z, r)) => Some((z, r, Matrix3::identity(), crate::config::IDENTITY)),
+            None => {
+                self.sensors[sensor].without_probe_pose += 1;
+                None
+            }
+        }
+    }
+
+    fn to_center(center: &mut FusionCenter<6>, s: &mut SensorState, sensor: usize, track: &LocalTrack<6>, arrival_ns: i64, q: f64) {
+        match center.on_track(sensor, track, arrival_ns) {
+            Ok(_) => {
+                s.updates += 1;
+                s.in_center = true;
+            }
+            Err(r) => {
+                s.center_rejected.count(&r);
+                let first = track.update.is_none() || matches!(r, Rejection::NotInitialised { .. });
+                if first && !s.in_center {
+                    if let Ok(t) = LocalTracker::new(s.tracker_config.clone(), Box::new(ConstantVelocity::new(q))) {
+                        s.tracker = t;
+                    }
+                }
+            }
+        }
+    }
+
+    fn is_live(&self, i: usize, t_ns: i64) -> bool {
+        let s = &self.sensors[i];
+        s.last_valid_arrival_ns.is_some_and(|a| t_ns - a <= s.stale_ns)
+    }
+
+    /// The freshest live sensor (ties: lower index).
+    fn freshest(&self, live: &[bool]) -> Option<usize> {
+        self.sensors
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| live[*i])
+            .filter_map(|(i, s)| s.tracker.last_time().map(|t| (t, i)))
+            .fold(None::<(i64, usize)>, |best, c| match best {
+                Some(b) if b.0 >= c.0 => Some(b),
+                _ => Some(c),
+            })
+            .map(|(_, i)| i)
+    }
+
+    /// The tip at reference time `t_ns` by the configured method, or `None` when nothing current
+    /// is known.
+    pub fn output(&mut self, t_ns: i64) -> Option<FusedTip> {
+        self.output_as(t_ns, self.method)
+    }
+
+    /// The tip at `t_ns` by `method` (one of those the estimator was built for).
+    pub fn output_as(&mut self, t_ns: i64, method: Method) -> Option<FusedTip> {
+        if let Some(kind) = method.raw_kind() {
+            let i = self.sensors.iter().position(|s| s.kind == kind)?;
+            let s = &self.sensors[i];
+            let (z, r) = s.latest?;
+            let x = Vector::<6>::new(z[0], z[1], z[2], 0.0, 0.0, 0.0);
+            return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), sources: vec![i] });
+        }
+        let live: Vec<bool> = (0..self.sensors.len()).map(|i| self.is_live(i, t_ns)).collect();
+        let freshest = self.freshest(&live)?;
+        let rotation = self.sensors[freshest].rotation;
+        let (x, p, sources) = match method {
+            Method::Interim => {
+                let s = &self.sensors[freshest];
+                // A track stamped after t (sensor clock ahead) is used as it is, never predicted backwards.
+                let (x, p) = s.tracker.predict_to(t_ns).or_else(|| s.tracker.filter().map(|f| (f.x, f.p)))?;
+                (x, p, vec![freshest])
+            }
+            Method::Centralized => {
+                let g = self.central.as_ref()?.estimate(t_ns).ok()?;
+                (g.x, g.p, (0..live.len()).filter(|&i| live[i]).collect())
+            }
+            m => {
+                let center = self.center.as_mut()?;
+                let f = center.fuse_with(t_ns, m.fusion()?).ok()?;
+                let sources = center.used_sensors().iter().copied().filter(|&i| live[i]).collect();
+                (f.x, f.p, sources)
+            }
+        };
+        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov: block3(&p), sources })
+    }
+
+    /// Work that may wait until the outputs have gone out (the online clocks' learning from the
+    /// samples placed so far). Outputs do not depend on when it is called: it runs anyway before
+    /// the next sample is placed.
+    pub fn idle(&mut self) {
+        self.clocks.flush();
+    }
+
+    pub fn status(&self) -> Vec<SensorStatus> {
+        self.sensors
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let r = &s.center_rejected;
+                SensorStatus {
+                    sensor: self.names[i].clone(),
+                    updates: s.updates,
+                    rejected: s.tracker_rejected + r.total() + self.clocks.held(i),
+                    duplicates: s.duplicates,
+                    last_update_ns: s.tracker.last_time(),
+                    without_probe_pose: s.without_probe_pose,
+                    nis_sum: s.nis_sum,
+                    nis_count: s.nis_count,
+                    center_rejected: self.center.as_ref().map(|_| CenterRejections {
+                        too_late: r.too_late,
+                        from_the_future: r.from_the_future,
+                        out_of_order: r.out_of_order_within_sensor,
+                        duplicate: r.duplicate,
+                        bad_input: r.bad_input,
+                        not_initialised: r.not_initialised + r.unknown_sensor,
+                    }),
+                }
+            })
+            .collect()
+    }
+
+    /// Measurements the centralized filter refused or failed on (all sensors).
+    pub fn centralized_rejected(&self) -> u64 {
+        self.sensors.iter().map(|s| s.central_rejected).sum::<u64>() + self.central.as_ref().map_or(0, |c| c.filter_failures())
+    }
+
+    /// Every sensor's clock (configured, or as found online).
+    pub fn clocks(&self) -> Vec<ClockStatus> {
+        (0..self.sensors.len()).map(|i| self.clocks.status(i)).collect()
+    }
+
+    /// Samples the online clock estimation refused (all sensors).
+    pub fn clock_refused(&self) -> u64 {
+        (0..self.sensors.len()).map(|i| self.clocks.status(i).refused.unwrap_or(0)).sum()
+    }
+}

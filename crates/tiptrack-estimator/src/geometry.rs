@@ -1,0 +1,105 @@
+//! A sensor's sample → the tip in Reference, with its covariance.
+//!
+//! A pose `ToolToTracker` gives the tip p = R_ref (R_tool o + t_tool) + t_ref (o the tip offset
+//! in the tool frame, `TrackerToReference` = (R_ref, t_ref)); its covariance is σ_n² I plus the
+//! covariance of δθ × u for an orientation error δθ ~ N(0, σ_θ² I) on the lever arm
+//! u = R o: σ_θ²(|u|² I − u u').
+
+use nalgebra::{Matrix3, Vector3};
+use tiptrack_core::Matrix;
+
+use crate::config::{Mat4, SensorConfig};
+
+#[derive(Debug, Clone)]
+pub(crate) struct Geometry {
+    tip_offset: Vector3<f64>,
+    to_reference_r: Matrix3<f64>,
+    to_reference_t: Vector3<f64>,
+    noise_var: f64,
+    orientation_var: f64,
+}
+
+pub(crate) fn rotation_of(m: &Mat4) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| m[i][j])
+}
+
+pub(crate) fn translation_of(m: &Mat4) -> Vector3<f64> {
+    Vector3::new(m[0][3], m[1][3], m[2][3])
+}
+
+impl Geometry {
+    pub(crate) fn of(s: &SensorConfig) -> Self {
+        let m = &s.to_reference;
+        Geometry {
+            tip_offset: Vector3::from(s.tip_offset_mm),
+            to_reference_r: rotation_of(m),
+            to_reference_t: translation_of(m),
+            noise_var: s.noise().powi(2),
+            orientation_var: s.orientation_noise().to_radians().powi(2),
+        }
+    }
+
+    /// The same tool with the point of interest at `offset` (tool frame) instead of the tip.
+    pub(crate) fn at(&self, offset: [f64; 3]) -> Self {
+        Geometry { tip_offset: Vector3::from(offset), ..self.clone() }
+    }
+
+    /// Tip position and tool orientation in Reference from a ToolToTracker pose.
+    pub(crate) fn tip(&self, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
+        let r_tool = rotation_of(matrix);
+        let tip = self.to_reference_r * (r_tool * self.tip_offset + translation_of(matrix)) + self.to_reference_t;
+        (tip, self.to_reference_r * r_tool)
+    }
+
+    /// The tip's covariance for a tool at orientation `rotation` (in Reference).
+    pub(crate) fn covariance(&self, rotation: &Matrix3<f64>) -> Matrix<3, 3> {
+        let u = rotation * self.tip_offset;
+        lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.noise_var
+    }
+
+    /// An isotropic σ² that covers the tip's covariance in every orientation:
+    /// σ_n² + σ_θ² |o|² (what the online clocks take for a reference stream).
+    pub(crate) fn isotropic_var(&self) -> f64 {
+        self.noise_var + self.orientation_var * self.tip_offset.norm_squared()
+    }
+
+    pub(crate) fn orientation_var(&self) -> f64 {
+        self.orientation_var
+    }
+
+    pub(crate) fn to_reference(&self) -> (Matrix3<f64>, Vector3<f64>) {
+        (self.to_reference_r, self.to_reference_t)
+    }
+}
+
+/// The covariance of δθ × u for δθ ~ N(0, var I).
+pub(crate) fn lever_covariance(u: &Vector3<f64>, var: f64) -> Matrix3<f64> {
+    (Matrix3::identity() * u.norm_squared() - u * u.transpose()) * var
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SensorKind;
+
+    #[test]
+    fn orientation_noise_acts_across_the_lever_arm() {
+        let mut s = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+        s.tip_offset_mm = [0.0, 0.0, 100.0];
+        s.noise_mm = Some(0.2);
+        s.orientation_noise_deg = Some(0.0);
+        let c = Geometry::of(&s).covariance(&Matrix3::identity());
+        assert!((c - Matrix3::identity() * 0.04).abs().max() < 1e-15, "σ_n² I alone without orientation noise");
+        s.orientation_noise_deg = Some(1.0);
+        let g = Geometry::of(&s);
+        let across = 0.04 + (100.0 * 1f64.to_radians()).powi(2);
+        let c = g.covariance(&Matrix3::identity());
+        assert!((c[(0, 0)] - across).abs() < 1e-12 && (c[(1, 1)] - across).abs() < 1e-12);
+        assert!((c[(2, 2)] - 0.04).abs() < 1e-12 && c[(0, 2)].abs() < 1e-12, "none along the lever: {c}");
+        // The tool turned 90° about x: the lever now points along −y.
+        let r = Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let c = g.covariance(&r);
+        assert!((c[(1, 1)] - 0.04).abs() < 1e-12 && (c[(2, 2)] - across).abs() < 1e-12);
+        assert!((g.isotropic_var() - across).abs() < 1e-12);
+    }
+}

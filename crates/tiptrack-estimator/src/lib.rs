@@ -1,0 +1,35 @@
+//! tiptrack-estimator: the one place where sensors become a fused tip.
+//!
+//! A sensor configuration (exactly what `tiptrack.toml` says: kind, device, tool calibration,
+//! registration, noise figures, clock) and time-ordered samples with their arrival times in;
+//! the fused tip at any output time and each sensor's status out; deterministic. The service
+//! (`tiptrack serve`) is transport around it; the evaluation (`tiptrack replay`, `montecarlo`)
+//! is recording → estimator → metrics. This crate cannot see a simulator's truth: it does not
+//! depend on the simulator, and a recording reaches it only as samples and a configuration.
+//!
+//! - [`config`]: the configuration and its checks (errors name the key);
+//! - [`datasheet`]: the default noise figures of each sensor kind, with their sources;
+//! - [`method`]: the methods, named configurations of the one estimator;
+//! - [`estimator`]: sample → measurement → clock → local tracker → fusion → output;
+//! - `geometry`, `probe`, `clocks`: the steps of that path.
+//!
+//! A new method goes into [`method::Method`] (its name and what it needs) and into
+//! `Estimator::output_as` (what its output is made of); state it needs is built in
+//! `Estimator::for_methods` and fed in `Estimator::on_sample`.
+
+mod clocks;
+pub mod config;
+pub mod datasheet;
+pub mod error;
+pub mod estimator;
+mod geometry;
+pub mod method;
+mod probe;
+pub mod sample;
+
+pub use clocks::ClockStatus;
+pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, IDENTITY, MAX_SENSOR_NAME};
+pub use error::EstimatorError;
+pub use estimator::Estimator;
+pub use method::Method;
+pub use sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};

@@ -1,0 +1,105 @@
+//! Methods are named configurations of the one estimator (estimator.rs), never second pipelines:
+//! they share the sensors' measurements, clocks and local trackers, and differ only in what the
+//! output is made of.
+//!
+//! - `fused` (default): the fusion center's BLUE over every sensor's latest local track, exact
+//!   cross-covariances (the patent's Eq. 5; fusion-math.md §1);
+//! - `fused_independent`: the same tracks fused as if their errors were independent;
+//! - `fused_ci`: covariance intersection;
+//! - `centralized`: one filter over every raw measurement, late ones placed exactly (the
+//!   reference the decentralized methods are measured against);
+//! - `em_raw`: the latest EM tip as measured (registered, uncorrected), its covariance R;
+//! - `optical_rigid`: the latest optical tip through the rigid model, held through an occlusion
+//!   with the covariance of that sample (what a naive system claims);
+//! - `interim`: the most recently updated live local track, predicted (kept for comparison).
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{EstimatorConfig, SensorKind};
+use crate::error::EstimatorError;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    EmRaw,
+    OpticalRigid,
+    #[default]
+    Fused,
+    FusedIndependent,
+    FusedCi,
+    Centralized,
+    Interim,
+}
+
+impl Method {
+    pub const ALL: [Method; 7] =
+        [Method::EmRaw, Method::OpticalRigid, Method::Fused, Method::FusedIndependent, Method::FusedCi, Method::Centralized, Method::Interim];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::EmRaw => "em_raw",
+            Method::OpticalRigid => "optical_rigid",
+            Method::Fused => "fused",
+            Method::FusedIndependent => "fused_independent",
+            Method::FusedCi => "fused_ci",
+            Method::Centralized => "centralized",
+            Method::Interim => "interim",
+        }
+    }
+
+    /// By name; the long names older service recordings carry are read too.
+    pub fn parse(name: &str) -> Result<Method, EstimatorError> {
+        match name {
+            "fused-optimal" => return Ok(Method::Fused),
+            "interim-latest-local-track" => return Ok(Method::Interim),
+            _ => {}
+        }
+        Self::ALL.into_iter().find(|m| m.name() == name).ok_or_else(|| {
+            EstimatorError::config("method", format!("{name:?} is not a method (known: {})", Self::ALL.map(Method::name).join(", ")))
+        })
+    }
+
+    /// The fusion center's rule, for the methods that use the center.
+    pub fn fusion(self) -> Option<tiptrack_core::fusion::Method> {
+        use tiptrack_core::fusion::{CiCriterion, Method as F};
+        match self {
+            Method::Fused => Some(F::Optimal),
+            Method::FusedIndependent => Some(F::Independent),
+            Method::FusedCi => Some(F::CovarianceIntersection(CiCriterion::Trace)),
+            _ => None,
+        }
+    }
+
+    /// The sensor kind whose latest measurement the raw methods hold.
+    pub fn raw_kind(self) -> Option<SensorKind> {
+        match self {
+            Method::EmRaw => Some(SensorKind::Em),
+            Method::OpticalRigid => Some(SensorKind::Optical),
+            _ => None,
+        }
+    }
+
+    /// Whether `config` has what this method needs; the error names the missing sensor.
+    pub fn check(self, config: &EstimatorConfig) -> Result<(), EstimatorError> {
+        let tip_sensors = || config.sensors.iter().any(|s| s.kind != SensorKind::Force);
+        match self.raw_kind() {
+            Some(kind) if !config.sensors.iter().any(|s| s.kind == kind) => Err(EstimatorError::config(
+                "method",
+                format!("{} needs an {} sensor; configured: {}", self.name(), format!("{kind:?}").to_lowercase(), names(config)),
+            )),
+            None if !config.sensors.is_empty() && !tip_sensors() => {
+                Err(EstimatorError::config("method", format!("{} needs a sensor that sees the tip; configured: {}", self.name(), names(config))))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+fn names(config: &EstimatorConfig) -> String {
+    let v: Vec<String> = config.sensors.iter().map(|s| format!("{} ({:?})", s.name, s.kind).to_lowercase()).collect();
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
+}

@@ -1,0 +1,89 @@
+//! What goes into the estimator and what comes out.
+
+use serde::Serialize;
+
+use crate::config::Mat4;
+
+/// One input of one sensor, as the transport (or a recording) delivered it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sample {
+    /// The tool pose `ToolToTracker` as received (not yet mapped to Reference). A position
+    /// sensor's position is a pose with the identity rotation.
+    Pose { matrix: Mat4 },
+    /// The sender marked the tool not valid (PLUS `TransformStatus` other than OK: out of view,
+    /// missing, …); `status` is the sender's word for it.
+    Invalid { status: String },
+    /// A pose of the sensor's `clock_via` tool (ToolToTracker): informs its online clock only.
+    ClockVia { matrix: Mat4 },
+    /// Ultrasound: the probe pose `ProbeToTracker` (the `probe_device` of the sensor).
+    Probe { matrix: Mat4 },
+    /// Ultrasound: the tip detected in the image, (x, y) mm in the `Image` frame.
+    ImagePoint { xy: [f64; 2] },
+}
+
+/// The tip at one output time.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FusedTip {
+    pub t_ns: i64,
+    /// TipToReference, row-major.
+    pub tip_to_reference: Mat4,
+    /// Covariance of the tip position in Reference, mm².
+    pub position_cov: [[f64; 3]; 3],
+    /// Sensors the estimate rests on (indices into the configuration).
+    pub sources: Vec<usize>,
+}
+
+/// What the estimator knows about one sensor.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SensorStatus {
+    pub sensor: String,
+    /// Measurements the estimator used.
+    pub updates: u64,
+    /// Measurements it refused (time going backwards, non-finite, held back by an online clock,
+    /// refused by the fusion center).
+    pub rejected: u64,
+    /// Same timestamp as the previous sample (PLUS resending an unchanged frame).
+    pub duplicates: u64,
+    /// Reference time of the last update.
+    pub last_update_ns: Option<i64>,
+    /// Ultrasound detections with no probe pose within 50 ms of the image (not measured).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub without_probe_pose: u64,
+    /// Sum and count of the local tracker's NIS (3 dof each), for its mean.
+    #[serde(skip)]
+    pub nis_sum: f64,
+    #[serde(skip)]
+    pub nis_count: u64,
+    /// Tracks the fusion center refused, by reason (methods that fuse tracks); included in
+    /// `rejected`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub center_rejected: Option<CenterRejections>,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
+/// The fusion center's refusals of one sensor's tracks (tiptrack_core::fusion::Rejection).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct CenterRejections {
+    /// Older than the reorder window on arrival (`latency_max_ms` too small, or a stall).
+    pub too_late: u64,
+    /// Stamped after its arrival by more than `future_tolerance_ms` (wrong `clock_offset_ms`).
+    pub from_the_future: u64,
+    pub out_of_order: u64,
+    pub duplicate: u64,
+    pub bad_input: u64,
+    pub not_initialised: u64,
+}
+
+/// One tip measurement as the estimator formed it (kept on request, for the PCRLB).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    pub sensor: usize,
+    /// On the reference clock.
+    pub t_ns: i64,
+    pub arrival_ns: i64,
+    pub z: [f64; 3],
+    pub r: [[f64; 3]; 3],
+}

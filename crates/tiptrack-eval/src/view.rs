@@ -1,0 +1,220 @@
+//! A simulated session split the way a real system meets it: what the estimator may see (a
+//! configuration with datasheet noise figures and the calibrations *as measured*, and the samples
+//! with their sensor timestamps and arrival times) and the truth (truth lines, `t_true_ns`, the
+//! scenario, the seed, the events), which stays here, on the evaluation's side.
+//!
+//! [`config_for`] is the configuration a user would write for the session (`tiptrack simulate
+//! --config-out`); [`inputs`] is what their PlusServer would send, quantised as the wire
+//! quantises it (OpenIGTLink TRANSFORMs carry float32), so that `tiptrack replay --config` and
+//! `tiptrack serve --replay --config` see the same numbers. The functions that read the truth
+//! ([`with_true_clocks`], [`matched_config`]) are named yardsticks, never defaults.
+
+use tiptrack_estimator::{EstimatorConfig, Mat4, Sample, SensorConfig, SensorKind, IDENTITY};
+use tiptrack_sim::clock::clock_of;
+use tiptrack_sim::{Payload, Pose, Recording};
+
+pub const STYLUS: &str = "StylusToOpticalTracker";
+pub const PROBE: &str = "ProbeToOpticalTracker";
+pub const EM2: &str = "EM2ToEmTracker";
+pub const EM0: &str = "EM0ToEmTracker";
+pub const US_TIP: &str = "TipInImage";
+
+/// Process noise for a hand-guided instrument, mm²/s³ per axis (minimum-jerk moves, not white
+/// acceleration; on `nominal` q = 1e3 gave the lowest fused RMSE of {1e3, 3e3, 1e4, 3e4, 2e5}).
+pub const INSTRUMENT_Q_MM2_S3: f64 = 1.0e3;
+
+/// Reorder windows: PLUS on the same machine delivers optical and EM within tens of ms; tracked
+/// ultrasound needs ~150 (sensor-parameters.md: 82 ms temporal offset measured, plus processing).
+const TRACKER_LATENCY_MAX_MS: f64 = 100.0;
+const US_LATENCY_MAX_MS: f64 = 200.0;
+
+/// One sample for the estimator: sensor index, its timestamp, its arrival, what it says.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Input {
+    pub sensor: usize,
+    pub t_sensor_ns: i64,
+    pub t_arrival_ns: i64,
+    pub sample: Sample,
+}
+
+fn f32_matrix(m: &Mat4) -> Mat4 {
+    // As an OpenIGTLink TRANSFORM carries it (12 float32; the bottom row is implied).
+    let mut out = IDENTITY;
+    for i in 0..3 {
+        for j in 0..4 {
+            out[i][j] = m[i][j] as f32 as f64;
+        }
+    }
+    out
+}
+
+fn translation(p: [f64; 3]) -> Mat4 {
+    let mut m = IDENTITY;
+    for (i, v) in p.iter().enumerate() {
+        m[i][3] = *v;
+    }
+    m
+}
+
+/// The configuration a user would have for `rec`: from its devices and its calibration frames
+/// (as measured), datasheet noise figures, clocks found online. Reads no truth.
+pub fn config_for(rec: &Recording) -> EstimatorConfig {
+    let h = &rec.header;
+    let has = |d: &str| h.devices.iter().any(|x| x.device == d);
+    let frame = |f: &str| h.frames.get(f).map(Pose::from_mat4);
+    let rate = |d: &str| h.devices.iter().find(|x| x.device == d).map_or(20.0, |x| x.rate_hz);
+    // Three missed frames mark a sensor stale.
+    let stale = |d: &str| (3000.0 / rate(d)).max(100.0);
+    let optical_to_ref = frame("OpticalTrackerToReference").unwrap_or_else(Pose::identity);
+    let tip_to_stylus = frame("TipToStylus");
+    let mut sensors = Vec::new();
+    if let (true, Some(tip)) = (has(STYLUS), tip_to_stylus) {
+        let mut s = SensorConfig::new("optical", STYLUS, SensorKind::Optical);
+        s.tip_offset_mm = tip.t.into();
+        s.to_reference = optical_to_ref.to_mat4();
+        s.stale_timeout_ms = stale(STYLUS);
+        s.latency_max_ms = TRACKER_LATENCY_MAX_MS;
+        sensors.push(s);
+    }
+    if let (true, Some(em_to_ref)) = (has(EM2), frame("EmTrackerToReference")) {
+        let mut s = SensorConfig::new("em2", EM2, SensorKind::Em);
+        // The tip in the coil's frame with the tip straight (zero without the calibrations).
+        if let (Some(e), Some(t)) = (frame("EM2ToStylus"), tip_to_stylus) {
+            s.tip_offset_mm = e.inverse().compose(&t).t.into();
+        }
+        s.to_reference = em_to_ref.to_mat4();
+        s.dof = rec.samples.iter().find(|x| x.device == EM2).and_then(|x| match x.payload {
+            Payload::Pose { dof, .. } => Some(dof),
+            _ => None,
+        });
+        s.stale_timeout_ms = stale(EM2);
+        s.latency_max_ms = TRACKER_LATENCY_MAX_MS;
+        // Its clock read from EM0, the shaft coil rigid with the marker: a flexing tip cannot
+        // pass for a time shift.
+        let optical = sensors.iter().any(|s: &SensorConfig| s.kind == SensorKind::Optical);
+        if let (true, true, Some(em0)) = (has(EM0), optical, frame("EM0ToStylus")) {
+            s.clock_via = Some(EM0.into());
+            s.clock_via_offset_mm = Some(em0.t.into());
+        }
+        sensors.push(s);
+    }
+    if let (true, true, Some(i2p)) = (has(US_TIP), has(PROBE), frame("ImageToProbe")) {
+        let mut s = SensorConfig::new("us", US_TIP, SensorKind::Us);
+        s.probe_device = Some(PROBE.into());
+        s.image_to_probe = Some(i2p.to_mat4());
+        s.to_reference = optical_to_ref.to_mat4();
+        // Detections come only while the tip is in the image: staleness by the image rate.
+        s.stale_timeout_ms = stale(US_TIP);
+        s.latency_max_ms = US_LATENCY_MAX_MS;
+        sensors.push(s);
+    }
+    for d in h.devices.iter().filter(|d| d.kind == "position") {
+        let mut s = SensorConfig::new(&d.sensor, &d.device, SensorKind::Position);
+        s.stale_timeout_ms = (3000.0 / d.rate_hz).max(100.0);
+        s.latency_max_ms = TRACKER_LATENCY_MAX_MS;
+        sensors.push(s);
+    }
+    let mut c = EstimatorConfig::with_sensors(sensors);
+    c.process_noise = INSTRUMENT_Q_MM2_S3;
+    // A position sensor is the reference clock when there is no optical tracker.
+    if !c.sensors.iter().any(|s| s.kind == SensorKind::Optical) {
+        c.clock_reference = c.sensors.iter().find(|s| s.kind == SensorKind::Position).map(|s| s.name.clone());
+        if let Some(r) = &c.clock_reference {
+            for s in c.sensors.iter_mut().filter(|s| &s.name != r && s.kind == SensorKind::Position) {
+                s.clock = Some(tiptrack_estimator::ClockMode::Online);
+            }
+        }
+    }
+    c
+}
+
+/// The samples of `rec` for the sensors of `config`, in arrival order, as the wire delivers them.
+/// Samples of devices the configuration does not name are not delivered.
+pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
+    let find = |d: &str| config.sensors.iter().position(|s| s.device == d);
+    let via = |d: &str| config.sensors.iter().position(|s| s.clock_via.as_deref() == Some(d));
+    let probe = |d: &str| config.sensors.iter().position(|s| s.probe_device.as_deref() == Some(d));
+    let mut out = Vec::with_capacity(rec.samples.len());
+    for s in &rec.samples {
+        let (sensor, sample) = match (&s.payload, find(&s.device)) {
+            (Payload::Pose { matrix, .. }, Some(i)) => (i, Sample::Pose { matrix: f32_matrix(matrix) }),
+            (Payload::Position { position_mm }, Some(i)) => (i, Sample::Pose { matrix: f32_matrix(&translation(*position_mm)) }),
+            (Payload::UsTip { position_mm }, Some(i)) => {
+                (i, Sample::Pose { matrix: f32_matrix(&translation([position_mm[0], position_mm[1], 0.0])) })
+            }
+            (Payload::Pose { matrix, .. }, None) => match (via(&s.device), probe(&s.device)) {
+                (Some(i), _) => (i, Sample::ClockVia { matrix: f32_matrix(matrix) }),
+                (None, Some(i)) => (i, Sample::Probe { matrix: f32_matrix(matrix) }),
+                _ => continue,
+            },
+            _ => continue,
+        };
+        out.push(Input { sensor, t_sensor_ns: s.t_sensor_ns, t_arrival_ns: s.t_arrival_ns, sample });
+    }
+    out
+}
+
+/// Truth: the simulator's clock of a sensor of the configuration (by kind; a position sensor
+/// by name).
+pub fn true_clock(rec: &Recording, kind: SensorKind, name: &str) -> tiptrack_core::Clock {
+    let sc = &rec.header.scenario.sensors;
+    match kind {
+        SensorKind::Optical => clock_of(&sc.optical.clock),
+        SensorKind::Em => clock_of(&sc.em.clock),
+        SensorKind::Us => clock_of(&sc.ultrasound.clock),
+        SensorKind::Force => clock_of(&sc.force.clock),
+        SensorKind::Position => sc.position.iter().find(|p| p.name == name).map_or(tiptrack_core::Clock::REFERENCE, |p| clock_of(&p.clock)),
+    }
+}
+
+/// Truth: the clock of sensor `name` of `rec`'s own configuration (config_for).
+pub fn true_clock_of(rec: &Recording, name: &str) -> tiptrack_core::Clock {
+    let c = config_for(rec);
+    let kind = c.sensors.iter().find(|s| s.name == name).map_or(SensorKind::Position, |s| s.kind);
+    true_clock(rec, kind, name)
+}
+
+/// Yardstick (reads the truth): every sensor's clock configured to the simulator's true offset
+/// and drift.
+pub fn with_true_clocks(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
+    for s in &mut config.sensors {
+        let clock = true_clock(rec, s.kind, &s.name);
+        s.clock = Some(tiptrack_estimator::ClockMode::Configured);
+        s.clock_offset_ms = Some(clock.offset_ns as f64 * 1e-6);
+        s.clock_drift_ppm = Some(clock.drift * 1e6);
+        s.clock_via = None;
+        s.clock_via_offset_mm = None;
+    }
+    config
+}
+
+/// Every clock taken as the reference clock (what ignoring the clocks costs).
+pub fn with_reference_clocks(mut config: EstimatorConfig) -> EstimatorConfig {
+    for s in &mut config.sensors {
+        s.clock = Some(tiptrack_estimator::ClockMode::Configured);
+        s.clock_offset_ms = None;
+        s.clock_drift_ppm = None;
+        s.clock_via = None;
+        s.clock_via_offset_mm = None;
+    }
+    config
+}
+
+/// The linear-Gaussian check (reads the truth): a point-target scenario's exact model — its
+/// process noise and each position sensor's noise — so that consistency of the filter itself is
+/// what is tested. Used only for the `point` motion model (`async-linear`).
+pub fn matched_config(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
+    let sc = &rec.header.scenario;
+    if sc.motion.model != tiptrack_sim::scenario::MotionModel::Point {
+        return config;
+    }
+    config.process_noise = sc.point.q_mm2_s3;
+    for s in config.sensors.iter_mut().filter(|s| s.kind == SensorKind::Position) {
+        if let Some(p) = sc.sensors.position.iter().find(|p| p.name == s.name) {
+            s.noise_mm = Some(p.noise_mm);
+            // A window that covers every delay: nothing is refused for lateness.
+            s.latency_max_ms = p.latency.max_ms + 20.0;
+        }
+    }
+    config
+}
