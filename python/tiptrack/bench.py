@@ -9,9 +9,15 @@ timing single cycles (Python rows; includes ~0.05 µs of clock overhead) or bloc
 
 from __future__ import annotations
 
+import ctypes
+import os
+import shutil
 import statistics
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
@@ -29,6 +35,10 @@ class Row:
     median_us: float
     p99_us: float
     note: str = ""
+    # median_us over the C loop's median µs per cycle (the C loop run around this row: see
+    # run_bench), and that C median. NaN when there is no C compiler.
+    vs_c: float = float("nan")
+    c_us: float = float("nan")
 
 
 # (case, impl) -> factory returning a zero-argument function that runs one cycle on the next
@@ -409,6 +419,88 @@ for _name in ("fuse3", "replay_events"):
     native_case(_name)(_native_fusion)
 
 
+# --- the C yardstick: a hand-written fixed-size KF (python/tiptrack/bench_c/kf6.c) -------------
+# The model and inputs of the native kf_cv3d loop (crates/tiptrack-py/src/bench.rs): 6-state CV,
+# q = 0.5, dt = 16 666 667 ns, H = [I 0], R = 0.01 I, P0 = diag(1, 1, 1, 100, 100, 100), the
+# same measurement sequence and the same timing (4 warm-up blocks, then blocks of 64 cycles).
+# Built with the system C compiler at -O2 into a temporary directory and loaded with ctypes. Every
+# speed row is also given as a ratio to this loop, run again around that row (``vs_c``).
+C_IMPL = "c-O2"
+C_CASE = "kf_cv3d"
+BLOCK = 64
+C_BLOCKS = 20_000
+C_SOURCE = Path(__file__).with_name("bench_c") / "kf6.c"
+
+
+def c_compiler() -> str | None:
+    """$CC, else cc, else gcc, as found on PATH."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+class CKalman:
+    """kf6.c compiled (``cc -O2 -shared -fPIC``) into a temporary directory and loaded."""
+
+    def __init__(self, compiler: str, source: Path = C_SOURCE) -> None:
+        self._dir = tempfile.TemporaryDirectory(prefix="tiptrack-bench-c-")
+        lib = Path(self._dir.name) / "libkf6.so"
+        cmd = [compiler, "-O2", "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-shared", "-fPIC", str(source), "-o", str(lib), "-lm"]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr}")
+        self.command = " ".join([Path(compiler).name, "-O2"])
+        self._lib = ctypes.CDLL(str(lib))
+        dp = ctypes.POINTER(ctypes.c_double)
+        self._lib.kf6_measurements.restype = None
+        self._lib.kf6_measurements.argtypes = [dp, ctypes.c_long]
+        for f, extra in ((self._lib.kf6_run, []), (self._lib.kf6_bench, [dp])):
+            f.restype = ctypes.c_long
+            f.argtypes = [dp, ctypes.c_long] + ([ctypes.c_long] if extra else []) + [ctypes.c_double, ctypes.c_double, dp, dp, dp] + extra
+        self.zs = self.measurements(BLOCK * C_BLOCKS)
+
+    def measurements(self, n: int) -> np.ndarray:
+        """The native kf_cv3d loop's first n measurements (bench.rs ``measurements``), (n, 3)."""
+        out = np.empty((n, 3))
+        self._lib.kf6_measurements(self._ptr(out), n)
+        return out
+
+    @staticmethod
+    def _ptr(a: np.ndarray):  # type: ignore[no-untyped-def]
+        return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+    def run(self, zs: np.ndarray, x0: np.ndarray | None = None, p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Final (x, P) after one predict + update per row of zs, from x0, P0 (default: the bench's)."""
+        zs = np.ascontiguousarray(zs, dtype=float)
+        x = np.array(np.zeros(6) if x0 is None else x0, dtype=float)
+        p = np.ascontiguousarray(P0 if p0 is None else p0, dtype=float).copy()
+        r = np.eye(3) * R_VAR
+        bad = self._lib.kf6_run(self._ptr(zs), len(zs), DT, Q, self._ptr(r), self._ptr(x), self._ptr(p))
+        if bad:
+            raise RuntimeError(f"{bad} C updates rejected (S not positive definite)")
+        return x, p
+
+    def bench(self, blocks: int = C_BLOCKS) -> list[float]:
+        """Per-cycle ns of each of ``blocks`` blocks of 64 cycles (after 4 warm-up blocks)."""
+        blocks = min(blocks, C_BLOCKS)
+        x, p, r = np.zeros(6), P0.copy(), np.eye(3) * R_VAR
+        ns = np.empty(blocks)
+        self._lib.kf6_bench(self._ptr(self.zs), BLOCK * blocks, BLOCK, DT, Q, self._ptr(r), self._ptr(x), self._ptr(p), self._ptr(ns))
+        return list(ns)
+
+
+def _c_loop() -> "CKalman | str":
+    """The compiled C yardstick, or why there is none."""
+    cc = c_compiler()
+    if cc is None:
+        return "no C compiler (cc, gcc or $CC) on PATH: no C row, no vs_c ratios"
+    try:
+        return CKalman(cc)
+    except (OSError, RuntimeError) as e:
+        return f"C yardstick failed to build: {e}"
+
+
 # --- the harness -----------------------------------------------------------------------------
 def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tuple[float, float]:
     for _ in range(200):
@@ -436,10 +528,30 @@ def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tupl
     return statistics.median(means), float(np.percentile(singles, 99))
 
 
+# Native rows whose loop can be split into rounds (the set-up is cheap and the cycle does not
+# depend on how far the loop has run): each round is timed between two runs of the C loop.
+_ROUNDS = {"kf_cv3d": 5, "ukf_cv3d": 5, "imm2_cv3d": 5, "fuse3": 5}
+
+
 def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, budget_s: float = 1.0, repeats: int = 5) -> list[Row]:
+    """Every selected row, each with its ratio to the C loop (``vs_c``): the C loop is run just
+    before and just after the row (and between the rounds of a native row in ``_ROUNDS``), and the
+    ratio is the row's median over the mean of the two C medians around it (median over rounds)."""
     zs = measurements(600)
     names = sorted({c for c, _ in _CASES} | set(_NATIVE) | set(_ROWS), key=_order)
+    c_loop = _c_loop()
     rows: list[Row] = []
+
+    def c_now(blocks: int = C_BLOCKS) -> float:
+        return float(np.median(c_loop.bench(blocks))) / 1e3 if isinstance(c_loop, CKalman) else float("nan")
+
+    def timed_against_c(measure: Callable[[], Row]) -> Row:
+        before = c_now()
+        row = measure()
+        row.c_us = (before + c_now()) / 2
+        row.vs_c = row.median_us / row.c_us
+        return row
+
     for name in names:
         if cases and name not in cases:
             continue
@@ -450,16 +562,41 @@ def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, bu
             if run is None:
                 rows.append(Row(c, impl, float("nan"), float("nan"), "not installed"))
                 continue
-            med, p99 = _time_python(run, budget_s, repeats)
-            rows.append(Row(c, impl, med, p99))
+            rows.append(timed_against_c(lambda: Row(c, impl, *_time_python(run, budget_s, repeats))))
         if name in _NATIVE and (not impls or "tiptrack-native" in impls):
-            blocks = _NATIVE[name](20_000 if "imm" not in name else 4_000)
-            blocks_us = np.asarray(blocks) / 1e3
-            rows.append(Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), "p99 over 64-cycle blocks"))
+            blocks = 20_000 if "imm" not in name else 4_000
+            note = "p99 over 64-cycle blocks"
+            if name in _ROUNDS:
+                n = _ROUNDS[name]
+                c_around, got, ratios = [c_now(C_BLOCKS // n)], [], []
+                for _ in range(n):
+                    part = np.asarray(_NATIVE[name](blocks // n)) / 1e3
+                    c_around.append(c_now(C_BLOCKS // n))
+                    got.append(part)
+                    ratios.append(float(np.median(part)) / ((c_around[-2] + c_around[-1]) / 2))
+                blocks_us = np.concatenate(got)
+                row = Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), note + f"; {n} rounds between C runs")
+                row.c_us, row.vs_c = float(np.mean(c_around)), float(np.median(ratios))
+            else:
+
+                def whole(name: str = name, blocks: int = blocks) -> Row:
+                    blocks_us = np.asarray(_NATIVE[name](blocks)) / 1e3
+                    return Row(name, "tiptrack-native", float(np.median(blocks_us)), float(np.percentile(blocks_us, 99)), note)
+
+                row = timed_against_c(whole)
             if name in _PER_EVENT:
-                rows[-1].note += f"; {1e6 / rows[-1].median_us:,.0f} events/s"
+                row.note += f"; {1e6 / row.median_us:,.0f} events/s"
+            rows.append(row)
+        if name == C_CASE and (not impls or C_IMPL in impls):
+            if isinstance(c_loop, CKalman):
+                blocks_us = np.asarray(c_loop.bench()) / 1e3
+                med = float(np.median(blocks_us))
+                note = f"hand-written fixed-size C ({c_loop.command}, bench_c/kf6.c); p99 over 64-cycle blocks"
+                rows.append(Row(name, C_IMPL, med, float(np.percentile(blocks_us, 99)), note, vs_c=1.0, c_us=med))
+            else:
+                rows.append(Row(name, C_IMPL, float("nan"), float("nan"), c_loop))
         if name in _ROWS and (not impls or "tiptrack-native" in impls):
-            rows.append(_ROWS[name]())
+            rows.append(timed_against_c(_ROWS[name]))
     return rows
 
 
@@ -473,11 +610,16 @@ def _order(name: str) -> tuple[int, str]:
 
 
 def format_table(rows: list[Row]) -> str:
-    lines = [f"{'case':<14} {'impl':<16} {'median_us':>10} {'p99_us':>10}  {'vs tiptrack':>11}  note"]
+    """The rows; ``vs tiptrack`` is over the case's Python-facing tiptrack row, ``vs C`` over the
+    C loop run around the row (the ratio the machine's load changes least)."""
+    lines = [f"{'case':<14} {'impl':<16} {'median_us':>10} {'p99_us':>10}  {'vs tiptrack':>11}  {'vs C':>7}  note"]
     base = {r.case: r.median_us for r in rows if r.impl == "tiptrack"}
     for r in rows:
         ratio = r.median_us / base[r.case] if r.case in base and base[r.case] > 0 else float("nan")
-        lines.append(f"{r.case:<14} {r.impl:<16} {r.median_us:>10.3f} {r.p99_us:>10.3f}  {ratio:>10.1f}x  {r.note}")
+        lines.append(f"{r.case:<14} {r.impl:<16} {r.median_us:>10.3f} {r.p99_us:>10.3f}  {ratio:>10.1f}x  {r.vs_c:>6.2f}x  {r.note}")
+    c = [r.c_us for r in rows if r.c_us == r.c_us]
+    if c:
+        lines.append(f"(C loop medians around the rows: {min(c):.3f}-{max(c):.3f} µs per cycle)")
     return "\n".join(lines)
 
 

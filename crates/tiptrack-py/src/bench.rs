@@ -49,13 +49,26 @@ fn timed(blocks: usize, mut cycle: impl FnMut(&Vector<3>)) -> Vec<f64> {
         .collect()
 }
 
-/// Runs `case` ("kf_cv3d", "ukf_cv3d", "imm2_cv3d") natively; returns per-cycle ns per block.
+/// Runs `case` ("kf_cv3d", "ukf_cv3d", "imm2_cv3d", "fuse3", "replay_events") natively; returns
+/// per-cycle ns per block. "kf_cv3d_state" is no timing: the kf_cv3d loop run once over the first
+/// `BLOCK * blocks` measurements, returning the final x (6) then P (36, row-major), for checking
+/// the C yardstick (python/tiptrack/bench_c/kf6.c) against it.
 #[pyfunction]
 pub fn bench_native(case: &str, blocks: usize) -> PyResult<Vec<f64>> {
     let model = ConstantVelocity::new(0.5);
     let h = Position::matrix::<6>();
     let r = Matrix::<3, 3>::identity() * 0.01;
     match case {
+        "kf_cv3d_state" => {
+            let mut kf = KalmanFilter::new(Vector::<6>::zeros(), p0());
+            for z in &measurements(BLOCK * blocks) {
+                kf.predict_model(&model, DT_NS);
+                kf.update_position(z, &r).map_err(|e| crate::errors::ConfigError::new_err(e.to_string()))?;
+            }
+            let mut out: Vec<f64> = kf.x.iter().copied().collect();
+            out.extend((0..36).map(|k| kf.p[(k / 6, k % 6)]));
+            Ok(out)
+        }
         "kf_cv3d" => {
             let mut kf = KalmanFilter::new(Vector::<6>::zeros(), p0());
             Ok(timed(blocks, |z| {
