@@ -24,6 +24,7 @@ impl<const N: usize> KalmanFilter<N> {
     }
 
     /// Predict over `dt_ns` with a motion model.
+    #[inline]
     pub fn predict_model(&mut self, model: &dyn MotionModel<N>, dt_ns: Nanos) {
         self.x = model.predict_state(&self.x, dt_ns);
         self.p = model.predict_covariance(&self.p, dt_ns);
@@ -32,11 +33,10 @@ impl<const N: usize> KalmanFilter<N> {
 
     /// z = [I₃ 0] x + v: the first three states (the tip position) measured directly.
     /// On error the filter is unchanged.
+    #[inline]
     pub fn update_position(&mut self, z: &Vector<3>, r: &Matrix<3, 3>) -> Result<Update<N, 3>, FilterError> {
-        let (x, p, up) = joseph_update_position(&self.x, &self.p, z, r)?;
-        self.x = x;
-        self.p = p;
-        Ok(up)
+        let (pht, hpht, nu) = position_products(&self.x, &self.p, z);
+        joseph_in_place(&mut self.x, &mut self.p, &nu, &Position::matrix::<N>(), &pht, &hpht, r)
     }
 
     /// z = H x + v, v ~ N(0, R). On error the filter is unchanged.
@@ -47,10 +47,9 @@ impl<const N: usize> KalmanFilter<N> {
         r: &Matrix<M, M>,
     ) -> Result<Update<N, M>, FilterError> {
         let nu = z - h * self.x;
-        let (x, p, up) = joseph_update(&self.x, &self.p, &nu, h, r)?;
-        self.x = x;
-        self.p = p;
-        Ok(up)
+        let pht = self.p * h.transpose();
+        let hpht = h * pht;
+        joseph_in_place(&mut self.x, &mut self.p, &nu, h, &pht, &hpht, r)
     }
 }
 
@@ -70,7 +69,9 @@ pub fn joseph_update<const N: usize, const M: usize>(
 ) -> Result<(Vector<N>, Matrix<N, N>, Update<N, M>), FilterError> {
     let pht = p * h.transpose();
     let hpht = h * pht;
-    joseph_from_products(x, p, nu, h, &pht, &hpht, r)
+    let (mut x, mut p) = (*x, *p);
+    let up = joseph_in_place(&mut x, &mut p, nu, h, &pht, &hpht, r)?;
+    Ok((x, p, up))
 }
 
 /// The Joseph update for H = [I₃ 0] (the tip position measured directly): P H' and H P H' are
@@ -81,39 +82,82 @@ pub fn joseph_update_position<const N: usize>(
     z: &Vector<3>,
     r: &Matrix<3, 3>,
 ) -> Result<(Vector<N>, Matrix<N, N>, Update<N, 3>), FilterError> {
-    let pht: Matrix<N, 3> = p.fixed_columns::<3>(0).into_owned();
-    let hpht: Matrix<3, 3> = p.fixed_view::<3, 3>(0, 0).into_owned();
-    let nu = z - x.fixed_rows::<3>(0);
-    joseph_from_products(x, p, &nu, &Position::matrix::<N>(), &pht, &hpht, r)
+    let (pht, hpht, nu) = position_products(x, p, z);
+    let (mut x, mut p) = (*x, *p);
+    let up = joseph_in_place(&mut x, &mut p, &nu, &Position::matrix::<N>(), &pht, &hpht, r)?;
+    Ok((x, p, up))
 }
 
-fn joseph_from_products<const N: usize, const M: usize>(
-    x: &Vector<N>,
-    p: &Matrix<N, N>,
+/// P H', H P H' and ν for H = [I₃ 0]: the first three columns of P, its leading 3×3 block, z − x₀..₃.
+#[inline(always)]
+fn position_products<const N: usize>(x: &Vector<N>, p: &Matrix<N, N>, z: &Vector<3>) -> (Matrix<N, 3>, Matrix<3, 3>, Vector<3>) {
+    let pc = &p.data.0;
+    let pht = Matrix::<N, 3>::from_data(nalgebra::ArrayStorage([pc[0], pc[1], pc[2]]));
+    let hpht = Matrix::<3, 3>::from_fn(|i, j| pc[j][i]);
+    (pht, hpht, Vector::<3>::new(z[0] - x[0], z[1] - x[1], z[2] - x[2]))
+}
+
+/// The update of [`joseph_update`] written into `x` and `p`, on the column arrays of the fixed-size
+/// matrices (every loop bound a constant: no index checks, the M = 3 loops unrolled). `x` and `p`
+/// are only written once S has a Cholesky factor, so on error they are unchanged.
+#[inline(always)]
+fn joseph_in_place<const N: usize, const M: usize>(
+    x: &mut Vector<N>,
+    p: &mut Matrix<N, N>,
     nu: &Vector<M>,
     h: &Matrix<M, N>,
     pht: &Matrix<N, M>,
     hpht: &Matrix<M, M>,
     r: &Matrix<M, M>,
-) -> Result<(Vector<N>, Matrix<N, N>, Update<N, M>), FilterError> {
+) -> Result<Update<N, M>, FilterError> {
     let s = hpht + r;
     let (chol, nis, ll) = innovation_stats(nu, &s)?;
-    // K = P H' S⁻¹  ⇔  S K' = H P'  (S symmetric).
-    let k = chol.solve(&pht.transpose()).transpose();
-    let x_new = x + k * nu;
-    let w = pht - k * s;
-    let mut p_new = *p;
-    for c in 0..N {
-        for row in 0..=c {
-            let mut d = 0.0;
-            for m in 0..M {
-                d += k[(row, m)] * pht[(c, m)] + w[(row, m)] * k[(c, m)];
-            }
-            p_new[(row, c)] -= d;
-            p_new[(c, row)] = p_new[(row, c)];
+    // K = P H' S⁻¹  ⇔  S K' = H P'  (S symmetric): row i of K from row i of P H'.
+    let k = chol.solve_rows(pht);
+    let (kc, pc, sc) = (&k.data.0, &pht.data.0, &s.data.0);
+    // x ← x + K ν and W = P H' − K S, by columns (the loops over the N rows vectorize).
+    let mut d = [0.0f64; N];
+    for m in 0..M {
+        for (di, kmi) in d.iter_mut().zip(&kc[m]) {
+            *di += kmi * nu[m];
         }
     }
-    Ok((x_new, p_new, Update { innovation: *nu, innovation_cov: s, nis, log_likelihood: ll, gain: k, h: *h }))
+    for (xi, di) in x.iter_mut().zip(&d) {
+        *xi += di;
+    }
+    let mut w = *pc;
+    for (m, wm) in w.iter_mut().enumerate() {
+        let mut ks = [0.0f64; N];
+        for j in 0..M {
+            for (v, kji) in ks.iter_mut().zip(&kc[j]) {
+                *v += kji * sc[m][j];
+            }
+        }
+        for (v, u) in wm.iter_mut().zip(&ks) {
+            *v -= u;
+        }
+    }
+    // P ← P − K (P H')' − W K', column c from row c of P H' and of K: whole columns (they
+    // vectorize), of which the upper triangle is kept and mirrored (the product is symmetric).
+    let pm = &mut p.data.0;
+    for c in 0..N {
+        let mut col = [0.0f64; N];
+        for m in 0..M {
+            let (a, b) = (pc[m][c], kc[m][c]);
+            for (v, (kr, wr)) in col.iter_mut().zip(kc[m].iter().zip(&w[m])) {
+                *v += kr * a + wr * b;
+            }
+        }
+        for row in 0..c + 1 {
+            pm[c][row] -= col[row];
+        }
+    }
+    for c in 0..N {
+        for row in 0..c {
+            pm[row][c] = pm[c][row];
+        }
+    }
+    Ok(Update { innovation: *nu, innovation_cov: s, nis, log_likelihood: ll, gain: k, h: *h })
 }
 
 #[cfg(test)]

@@ -4,10 +4,12 @@
 
 use crate::{Matrix, Vector};
 
-/// Lower factor L of S = LL' (`l[i][j]`, i ≥ j; the rest is zero).
+/// Lower factor L of S = LL' (`l[i][j]`, i ≥ j; the rest is zero) and the reciprocals of its
+/// diagonal (the solves multiply by them: M divisions per factor, not M per solved column).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct SmallCholesky<const M: usize> {
     l: [[f64; M]; M],
+    inv: [f64; M],
 }
 
 impl<const M: usize> SmallCholesky<M> {
@@ -15,6 +17,7 @@ impl<const M: usize> SmallCholesky<M> {
     /// read). `None` if a pivot is not positive (S not positive definite).
     pub fn new(s: &Matrix<M, M>) -> Option<Self> {
         let mut l = [[0.0f64; M]; M];
+        let mut inv = [0.0f64; M];
         for j in 0..M {
             let mut d = s[(j, j)];
             for k in 0..j {
@@ -25,15 +28,16 @@ impl<const M: usize> SmallCholesky<M> {
             }
             let d = d.sqrt();
             l[j][j] = d;
+            inv[j] = 1.0 / d;
             for i in (j + 1)..M {
                 let mut v = s[(i, j)];
                 for k in 0..j {
                     v -= l[i][k] * l[j][k];
                 }
-                l[i][j] = v / d;
+                l[i][j] = v * inv[j];
             }
         }
-        Some(Self { l })
+        Some(Self { l, inv })
     }
 
     /// y with L y = b.
@@ -43,7 +47,7 @@ impl<const M: usize> SmallCholesky<M> {
             for k in 0..i {
                 y[i] -= self.l[i][k] * y[k];
             }
-            y[i] /= self.l[i][i];
+            y[i] *= self.inv[i];
         }
         y
     }
@@ -53,18 +57,56 @@ impl<const M: usize> SmallCholesky<M> {
     #[inline]
     pub fn solve<const C: usize>(&self, b: &Matrix<M, C>) -> Matrix<M, C> {
         let mut x = *b;
-        for c in 0..C {
-            let y = self.solve_lower(&x.column(c).into_owned());
-            let mut col = y;
-            for i in (0..M).rev() {
-                for k in (i + 1)..M {
-                    col[i] -= self.l[k][i] * col[k];
-                }
-                col[i] /= self.l[i][i];
-            }
-            x.set_column(c, &col);
+        for col in x.data.0.iter_mut() {
+            self.solve_in_place(col);
         }
         x
+    }
+
+    /// X with X S = B, i.e. S X' = B' (S symmetric): each row of B solved as in [`Self::solve`],
+    /// all rows at once (column by column of B, so the loops over its rows vectorize). The gain
+    /// K = P H' S⁻¹ of a filter update, without the two transposes.
+    #[inline(always)]
+    pub fn solve_rows<const R: usize>(&self, b: &Matrix<R, M>) -> Matrix<R, M> {
+        let (l, inv) = (&self.l, &self.inv);
+        let mut x = b.data.0;
+        for i in 0..M {
+            for k in 0..i {
+                let (lik, xk) = (l[i][k], x[k]);
+                for (v, u) in x[i].iter_mut().zip(xk) {
+                    *v -= lik * u;
+                }
+            }
+            x[i] = x[i].map(|v| v * inv[i]);
+        }
+        for i in (0..M).rev() {
+            for k in (i + 1)..M {
+                let (lki, xk) = (l[k][i], x[k]);
+                for (v, u) in x[i].iter_mut().zip(xk) {
+                    *v -= lki * u;
+                }
+            }
+            x[i] = x[i].map(|v| v * inv[i]);
+        }
+        Matrix::<R, M>::from_data(nalgebra::ArrayStorage(x))
+    }
+
+    /// y ← S⁻¹ y: forward (L z = y), then back (L' y = z) substitution.
+    #[inline(always)]
+    fn solve_in_place(&self, y: &mut [f64; M]) {
+        let (l, inv) = (&self.l, &self.inv);
+        for i in 0..M {
+            for k in 0..i {
+                y[i] -= l[i][k] * y[k];
+            }
+            y[i] *= inv[i];
+        }
+        for i in (0..M).rev() {
+            for k in (i + 1)..M {
+                y[i] -= l[k][i] * y[k];
+            }
+            y[i] *= inv[i];
+        }
     }
 
     /// ln det S = 2 Σ ln L_ii, with one logarithm of the product when it is a normal number.
@@ -90,6 +132,8 @@ mod tests {
         let n = nalgebra::Cholesky::new(s).unwrap();
         let b = Matrix::<3, 6>::from_fn(|i, j| (i * 6 + j) as f64 - 7.5);
         assert!((c.solve(&b) - n.solve(&b)).abs().max() < 1e-13);
+        let bt = b.transpose();
+        assert!((c.solve_rows(&bt) - c.solve(&b).transpose()).abs().max() < 1e-15 * b.abs().max());
         let v = Vector::<3>::new(1.0, -2.0, 0.5);
         assert!((c.solve_lower(&v) - n.l().solve_lower_triangular(&v).unwrap()).abs().max() < 1e-14);
         assert!((c.ln_det() - s.determinant().ln()).abs() < 1e-14);

@@ -29,6 +29,7 @@ impl MotionModel<6> for ConstantVelocity {
         kron_i3::<2, 6>(&[[q * t3 / 3.0, q * t2 / 2.0], [q * t2 / 2.0, q * t]])
     }
 
+    #[inline]
     fn predict_state(&self, x: &Vector<6>, dt_ns: Nanos) -> Vector<6> {
         let t = seconds(dt_ns);
         let mut y = *x;
@@ -39,6 +40,7 @@ impl MotionModel<6> for ConstantVelocity {
     }
 
     /// F P F' + Q with F = [I tI; 0 I] (see `predict_block`).
+    #[inline]
     fn predict_covariance(&self, p: &Matrix<6, 6>, dt_ns: Nanos) -> Matrix<6, 6> {
         let mut out = Matrix::<6, 6>::zeros();
         predict_block(&self.noise(dt_ns), p, &mut out);
