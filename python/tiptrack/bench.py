@@ -530,7 +530,8 @@ def _time_python(run: Callable[[], None], budget_s: float, repeats: int) -> tupl
 
 # Native rows whose loop can be split into rounds (the set-up is cheap and the cycle does not
 # depend on how far the loop has run): each round is timed between two runs of the C loop.
-_ROUNDS = {"kf_cv3d": 5, "ukf_cv3d": 5, "imm2_cv3d": 5, "fuse3": 5}
+# replay_events: each round is its own pipeline over its own (shorter) stream, set up untimed.
+_ROUNDS = {"kf_cv3d": 5, "ukf_cv3d": 5, "imm2_cv3d": 5, "fuse3": 5, "replay_events": 5}
 
 
 def run_bench(cases: list[str] | None = None, impls: list[str] | None = None, budget_s: float = 1.0, repeats: int = 5) -> list[Row]:

@@ -9,7 +9,8 @@
  *
  * It does the work tiptrack's update hands back to its callers: innovation nu, its covariance S,
  * the gain K, the NIS nu'S^-1 nu and the log-likelihood of nu (both from the Cholesky factor of
- * S; K from S K' = (P H')'), written to the filter's last-update fields every cycle. Like any
+ * S, whose pivots' reciprocals are kept so that the solves multiply; K from S K' = (P H')'),
+ * written to the filter's last-update fields every cycle. Like any
  * fixed-size filter written for this model, it uses H = [I 0] (P H' and H P H' are blocks of P)
  * and F = [I tI; 0 I] (F P F' as two shears); the Joseph product is formed as
  * M = (I - KH) P = P - K (H P), then M (I - KH)' + K R K' = M - M H' K' + (K R) K', upper
@@ -67,7 +68,7 @@ static void kf6_predict(kf6 *f, double t, double q11, double q12, double q22) {
 /* Returns 0, or -1 (filter unchanged) if S is not positive definite. */
 static int kf6_update(kf6 *f, const double z[3], const double r[3][3]) {
     double (*p)[6] = f->p;
-    double s[3][3], l[3][3] = {{0}}, nu[3], k[6][3];
+    double s[3][3], l[3][3] = {{0}}, inv[3], nu[3], k[6][3];
     for (int i = 0; i < 3; i++) {
         nu[i] = z[i] - f->x[i];
         for (int j = 0; j < 3; j++) s[i][j] = p[i][j] + r[i][j];
@@ -79,10 +80,11 @@ static int kf6_update(kf6 *f, const double z[3], const double r[3][3]) {
         if (!(d > 0.0)) return -1;
         d = sqrt(d);
         l[j][j] = d;
+        inv[j] = 1.0 / d;
         for (int i = j + 1; i < 3; i++) {
             double v = s[i][j];
             for (int m = 0; m < j; m++) v -= l[i][m] * l[j][m];
-            l[i][j] = v / d;
+            l[i][j] = v * inv[j];
         }
     }
     /* NIS = |L^-1 nu|^2, ln N(nu; 0, S) */
@@ -90,7 +92,7 @@ static int kf6_update(kf6 *f, const double z[3], const double r[3][3]) {
     for (int i = 0; i < 3; i++) {
         double v = nu[i];
         for (int m = 0; m < i; m++) v -= l[i][m] * y[m];
-        y[i] = v / l[i][i];
+        y[i] = v * inv[i];
         nis += y[i] * y[i];
     }
     double ll = -0.5 * (nis + 2.0 * log(l[0][0] * l[1][1] * l[2][2]) + 3.0 * LN_2PI);
@@ -100,12 +102,12 @@ static int kf6_update(kf6 *f, const double z[3], const double r[3][3]) {
         for (int i = 0; i < 3; i++) {
             double v = p[c][i];
             for (int m = 0; m < i; m++) v -= l[i][m] * w[m];
-            w[i] = v / l[i][i];
+            w[i] = v * inv[i];
         }
         for (int i = 2; i >= 0; i--) {
             double v = w[i];
             for (int m = i + 1; m < 3; m++) v -= l[m][i] * k[c][m];
-            k[c][i] = v / l[i][i];
+            k[c][i] = v * inv[i];
         }
     }
     for (int i = 0; i < 6; i++) f->x[i] += k[i][0] * nu[0] + k[i][1] * nu[1] + k[i][2] * nu[2];
