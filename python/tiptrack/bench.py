@@ -5,6 +5,10 @@ Cases: ``kf_cv3d`` (6-state constant velocity, 3-D position measurement, dt = 1/
 A row's ``median_us`` is the median over repeats of the mean cycle time; ``p99_us`` comes from
 timing single cycles (Python rows; includes ~0.05 µs of clock overhead) or blocks of 64 cycles
 (``tiptrack-native`` rows). Later issues register more cases with :func:`case`.
+
+Every row also carries ``vs_c``: its median over that of a hand-written fixed-size C Kalman filter
+of the kf_cv3d model (``bench_c/kf6.c``, built with the system compiler at -O2, row ``c-O2``), run
+around the row in the same process, the figure that survives the shared machine's load.
 """
 
 from __future__ import annotations
