@@ -459,9 +459,11 @@ class CKalman:
         dp = ctypes.POINTER(ctypes.c_double)
         self._lib.kf6_measurements.restype = None
         self._lib.kf6_measurements.argtypes = [dp, ctypes.c_long]
-        for f, extra in ((self._lib.kf6_run, []), (self._lib.kf6_bench, [dp])):
-            f.restype = ctypes.c_long
-            f.argtypes = [dp, ctypes.c_long] + ([ctypes.c_long] if extra else []) + [ctypes.c_double, ctypes.c_double, dp, dp, dp] + extra
+        lng, dbl = ctypes.c_long, ctypes.c_double
+        # kf6_run(zs, n, dt_s, q, r9, x, p); kf6_bench(zs, n, block, dt_s, q, r9, x, p, ns_out)
+        self._lib.kf6_run.argtypes = [dp, lng, dbl, dbl, dp, dp, dp]
+        self._lib.kf6_bench.argtypes = [dp, lng, lng, dbl, dbl, dp, dp, dp, dp]
+        self._lib.kf6_run.restype = self._lib.kf6_bench.restype = lng
         self.zs = self.measurements(BLOCK * C_BLOCKS)
 
     def measurements(self, n: int) -> np.ndarray:
