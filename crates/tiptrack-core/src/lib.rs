@@ -6,6 +6,7 @@
 
 pub mod calib;
 pub mod clock_estimation;
+pub mod em_distortion;
 pub mod error;
 pub mod filters;
 pub mod fusion;
