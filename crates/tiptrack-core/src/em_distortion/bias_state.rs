@@ -248,6 +248,7 @@ mod tests {
         let (a6, a3) = (sum6 / m as f64, sum3 / m as f64);
         let (l6, h6) = average_chi2_band(m as usize, 6, 0.95);
         let (l3, h3) = average_chi2_band(m as usize, 3, 0.95);
+        eprintln!("bias_state: joint ANEES {a6:.3} in [{l6:.3}, {h6:.3}], bias ANEES {a3:.3} in [{l3:.3}, {h3:.3}]");
         assert!(a6 > l6 && a6 < h6, "joint ANEES {a6} not in [{l6}, {h6}]");
         assert!(a3 > l3 && a3 < h3, "bias ANEES {a3} not in [{l3}, {h3}]");
     }
