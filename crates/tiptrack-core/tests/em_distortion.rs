@@ -253,3 +253,81 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
     assert!(far > lo && far < hi, "far ANEES {far} not in [{lo}, {hi}]");
     assert!(err < 0.25 * raw, "map does not remove most of the distortion");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Cost (printed, never asserted: no timed tests). Run with
+// `cargo test -p tiptrack-core --release --test em_distortion -- --ignored --nocapture`.
+
+#[test]
+#[ignore = "prints per-call cost; not a pass/fail test"]
+fn cost_report() {
+    use std::hint::black_box;
+    use std::time::Instant;
+    use tiptrack_core::em_distortion::bend::{estimate_bend, tip_kinematics, AxisMeasurement, BendSegment};
+    use tiptrack_core::em_distortion::bias_state::{cross_after_update, BiasState};
+    use tiptrack_core::em_distortion::change::{ChangeConfig, ChangeDetector};
+    use tiptrack_core::em_distortion::outliers::{Gate, GateConfig};
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let reps = 20_000;
+    let time = |name: &str, n: usize, f: &mut dyn FnMut(usize)| {
+        let t0 = Instant::now();
+        for i in 0..n {
+            f(i);
+        }
+        eprintln!("{name}: {:.3} µs/call", t0.elapsed().as_secs_f64() * 1e6 / n as f64);
+    };
+    let c = patent_case(&mut rng, 8, 0.25, 0.4);
+    time("patent_bias (n = 8)", reps, &mut |_| {
+        black_box(patent_bias(&c.prev, &c.now, &c.op_to_em, &c.em, &c.r_em).unwrap());
+    });
+    let mut st = BiasState::new(0, Vector3::zeros(), 2.0, 0.1);
+    let r = Matrix3::identity() * 0.16;
+    let mut p_bx = Matrix3::zeros();
+    time("BiasState predict + update + cross_after_update", reps, &mut |i| {
+        st.predict(i as i64 * 4_000_000);
+        let u = st.update(&Vector3::new(1.0, 0.0, 0.0), &r, &Vector3::zeros(), &r, &p_bx).unwrap();
+        p_bx = cross_after_update(&u.gain, &p_bx, &r);
+    });
+    let mut d = ChangeDetector::new(ChangeConfig::default());
+    time("ChangeDetector::push (W = 10)", reps, &mut |i| {
+        black_box(d.push((i % 7) as f64));
+    });
+    let mut g = Gate::new(GateConfig::default());
+    time("Gate check_sample + check_nis", reps, &mut |i| {
+        let _ = black_box(g.check_sample(i as i64, &Vector3::new(0.0, 0.0, -200.0)));
+        let _ = black_box(g.check_nis(&Vector3::new(0.1, 0.0, 0.0), &r));
+    });
+    let seg = BendSegment { length: 30.0, tip_offset: 4.0 };
+    let base = Pose::new(exp_so3(&Vector3::new(0.1, 0.2, 0.3)), Vector3::new(0.0, 0.0, -200.0));
+    time("tip_kinematics", reps, &mut |i| {
+        black_box(tip_kinematics(&base, &seg, &nalgebra::Vector2::new(0.3 + i as f64 * 1e-9, 0.2)));
+    });
+    let k = tip_kinematics(&base, &seg, &nalgebra::Vector2::new(0.6, -0.4));
+    let am = AxisMeasurement { a: k.a, sigma: 0.01 };
+    let bc = nalgebra::Matrix6::identity() * 1e-4;
+    time("estimate_bend (pos + axis)", reps, &mut |_| {
+        black_box(estimate_bend(&base, &bc, &seg, &k.p, &(Matrix3::identity() * 0.25), Some(&am), None));
+    });
+    // Map: full of anchors, one observe per optical frame (60 Hz), a query after each.
+    for (label, refresh_ns) in [("rebuild at every query", 0), ("rebuild every 100 ms (default)", 100_000_000)] {
+        let mut map = DistortionMap::new(MapConfig { refresh_ns, ..MapConfig::default() });
+        let phase = Vector3::new(0.1, 0.2, 0.3);
+        let z = Vector3::z();
+        for k in 0..2000 {
+            let p = path(k as f64 / 60.0, &phase);
+            map.observe(k * 16_666_667, &p, &z, &Vector3::new(1.0, 0.0, 0.0), &(Matrix3::identity() * 0.09));
+        }
+        let mut t = 2000 * 16_666_667;
+        time(&format!("map observe + predict, {} anchors, {label}", map.len()), 2000, &mut |k| {
+            t += 16_666_667;
+            let p = path(t as f64 * 1e-9, &phase);
+            map.observe(t, &p, &z, &Vector3::new(1.0, 0.0, 0.0), &(Matrix3::identity() * 0.09));
+            black_box(map.predict(t, &(p + Vector3::new(0.0, 0.0, 30.0 + k as f64 * 1e-9)), &z));
+        });
+        if refresh_ns > 0 {
+            time("map predict (cached factor)", reps, &mut |k| {
+                black_box(map.predict(t, &Vector3::new(k as f64 * 1e-6, 0.0, -200.0), &z));
+            });
+        }
+    }
+}

@@ -26,10 +26,13 @@
 //!
 //! so far from data (k* → 0) the prediction is the prior N(0, σ_p² I): honest uncertainty.
 //!
-//! Cost: an observation is O(capacity) (nearest anchor) plus, on the next query, one Cholesky per axis,
-//! O(capacity³/3) (~11 k flops each for 32 anchors); a query is O(capacity²) (one triangular solve per
-//! axis). The factorisation is rebuilt after an observation, or when forgetting since the last build
-//! exceeds `refresh` (fraction of τ), so a query between optical frames is an O(n²) read.
+//! Cost: an observation is O(capacity) (nearest anchor, sums). The GP factorisation (one Cholesky per
+//! axis, O(capacity³/3)) is rebuilt by a query only when it is older than `refresh_ns` of sensor time
+//! (or at once after [`DistortionMap::inflate`] /
+//! [`DistortionMap::forget_near`]); a query is O(capacity²) (one triangular solve per axis). Between
+//! rebuilds a query uses the map as it was at the last rebuild: it ignores at most `refresh_ns` of the
+//! newest data (never overconfident for that) and under-forgets by at most exp(refresh_ns/τ) − 1
+//! (0.3 % for 100 ms and τ = 30 s).
 
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 
@@ -51,8 +54,8 @@ pub struct MapConfig {
     pub tau_s: f64,
     /// Observations nearer than this to an anchor's centroid are merged into it (mm).
     pub merge_radius: f64,
-    /// Rebuild the factorisation when exp(−Δt/τ) since the last build is below 1 − refresh.
-    pub refresh: f64,
+    /// A query rebuilds the factorisation if it is older than this (sensor time, ns) and stale.
+    pub refresh_ns: Nanos,
 }
 
 impl Default for MapConfig {
@@ -64,7 +67,7 @@ impl Default for MapConfig {
             axis_length: f64::INFINITY,
             tau_s: 30.0,
             merge_radius: 8.0,
-            refresh: 0.01,
+            refresh_ns: 100_000_000,
         }
     }
 }
@@ -129,12 +132,20 @@ pub struct DistortionMap {
     cfg: MapConfig,
     anchors: Vec<Anchor>,
     factor: Option<Factor>,
+    kstar: DVector<f64>,
+    v: DVector<f64>,
 }
 
 impl DistortionMap {
     /// An empty map (predicts the prior everywhere).
     pub fn new(cfg: MapConfig) -> Self {
-        DistortionMap { cfg, anchors: Vec::with_capacity(cfg.capacity), factor: None }
+        DistortionMap {
+            cfg,
+            anchors: Vec::with_capacity(cfg.capacity),
+            factor: None,
+            kstar: DVector::zeros(0),
+            v: DVector::zeros(0),
+        }
     }
 
     /// Settings.
@@ -213,7 +224,6 @@ impl DistortionMap {
                 self.anchors[j] = new;
             }
         }
-        self.factor = None;
         true
     }
 
@@ -275,22 +285,37 @@ impl DistortionMap {
         if self.anchors.is_empty() {
             return MapPrediction { b: Vector3::zeros(), cov: Matrix3::identity() * sigma2, support: 0 };
         }
-        let stale = match &self.factor {
+        let rebuild = match &self.factor {
             None => true,
-            Some(f) => t > f.t && (-seconds(t - f.t) / self.cfg.tau_s).exp() < 1.0 - self.cfg.refresh,
+            Some(f) => t - f.t >= self.cfg.refresh_ns,
         };
-        if stale {
+        if rebuild {
             self.build(t);
         }
         let f = self.factor.as_ref().expect("built above");
         let n = f.centroids.len();
-        let kstar = DVector::from_fn(n, |j, _| self.kernel(pos, axis, &f.centroids[j], &f.axes[j]));
+        if self.kstar.len() != n {
+            self.kstar = DVector::zeros(n);
+            self.v = DVector::zeros(n);
+        }
+        let l2 = self.cfg.length * self.cfg.length;
+        for j in 0..n {
+            let ka = if self.cfg.axis_length.is_finite() {
+                (-(1.0 - axis.dot(&f.axes[j])) / (self.cfg.axis_length * self.cfg.axis_length)).exp()
+            } else {
+                1.0
+            };
+            self.kstar[j] = sigma2 * (-(pos - f.centroids[j]).norm_squared() / (2.0 * l2)).exp() * ka;
+        }
         let mut b = Vector3::zeros();
         let mut cov = Matrix3::zeros();
         for ax in 0..3 {
-            b[ax] = kstar.dot(&f.alpha[ax]);
-            let v = f.chol[ax].l().solve_lower_triangular(&kstar).expect("L is non-singular");
-            cov[(ax, ax)] = (sigma2 - v.norm_squared()).max(1e-12 * sigma2);
+            b[ax] = self.kstar.dot(&f.alpha[ax]);
+            self.v.copy_from(&self.kstar);
+            // l_dirty: the factor's storage, lower triangle = L (no copy).
+            let solved = f.chol[ax].l_dirty().solve_lower_triangular_mut(&mut self.v);
+            debug_assert!(solved, "L is non-singular");
+            cov[(ax, ax)] = (sigma2 - self.v.norm_squared()).max(1e-12 * sigma2);
         }
         MapPrediction { b, cov, support: n }
     }
