@@ -85,6 +85,17 @@ impl BiasState {
         }
     }
 
+    /// Prediction to `t` for a coil that also moved by `moved_mm` since the last update through a
+    /// field with prior σ_p (mm) and length scale ℓ (mm) (the map's prior): besides q_b Δt the bias
+    /// gains the variance of a GP increment, Var[b(x') − b(x)] = 2σ_p² (1 − exp(−d²/2ℓ²)) per axis.
+    pub fn predict_moved(&mut self, t: Nanos, moved_mm: f64, prior_sigma: f64, length: f64) {
+        self.predict(t);
+        let inc = 2.0 * prior_sigma * prior_sigma * (1.0 - (-moved_mm * moved_mm / (2.0 * length * length)).exp());
+        if inc.is_finite() {
+            self.p += Matrix3::identity() * inc;
+        }
+    }
+
     /// The innovation ν = d − b̂ and S for residual d = z_EM − p̂_opt (see module docs), without
     /// updating: for gating before [`BiasState::update`].
     pub fn innovation(

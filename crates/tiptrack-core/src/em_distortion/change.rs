@@ -6,7 +6,12 @@
 //! ```
 //!
 //! α is the false-alarm probability of each decision (a decision is made once the window is full).
-//! On alarm the covariance-matching factor λ = ε_W / (W m) is returned: the caller inflates the bias
+//! Robustness: each NIS enters ε_W clipped at `clip` (default the 99.9 % single-sample gate), so one
+//! outlier cannot raise an alarm alone while a sustained shift (every sample at the clip) does within
+//! a few samples; clipping only lowers the false-alarm rate below α. Feed the detector the NIS of
+//! samples the NIS gate rejected too: persistent rejections are a change, not outliers.
+//! On alarm the covariance-matching factor λ = ε_W / (W m), from the unclipped NIS, is returned:
+//! the caller inflates the bias
 //! covariance (and the map) by λ, or resets the bias when λ > `reset_ratio` (a distorter appeared:
 //! the old bias is wrong, not just uncertain). The window is cleared after an alarm so that one change
 //! is reported once, and the inflated state is judged on fresh innovations.
@@ -26,11 +31,13 @@ pub struct ChangeConfig {
     pub dof: usize,
     /// λ above which the decision is `Reset` rather than `Inflate`.
     pub reset_ratio: f64,
+    /// Each NIS is clipped at this value in the test statistic (`f64::INFINITY`: no clipping).
+    pub clip: f64,
 }
 
 impl Default for ChangeConfig {
     fn default() -> Self {
-        ChangeConfig { window: 10, false_alarm: 1e-3, dof: 3, reset_ratio: 4.0 }
+        ChangeConfig { window: 10, false_alarm: 1e-3, dof: 3, reset_ratio: 4.0, clip: 16.27 }
     }
 }
 
@@ -101,13 +108,14 @@ impl ChangeDetector {
             return ChangeDecision::Filling;
         }
         self.decisions += 1;
-        let eps: f64 = self.window.iter().sum();
+        let eps: f64 = self.window.iter().map(|e| e.min(self.cfg.clip)).sum();
         if eps <= self.threshold {
             return ChangeDecision::Consistent;
         }
         self.alarms += 1;
+        let raw: f64 = self.window.iter().sum();
         self.window.clear();
-        let factor = eps / (self.cfg.window * self.cfg.dof) as f64;
+        let factor = raw / (self.cfg.window * self.cfg.dof) as f64;
         if factor > self.cfg.reset_ratio {
             ChangeDecision::Reset { factor }
         } else {
@@ -149,6 +157,24 @@ mod tests {
         eprintln!("change FAR: {alarms} alarms in {m} decisions (alpha = {})", cfg.false_alarm);
         let half = 3.29 * (mean * (1.0 - cfg.false_alarm)).sqrt();
         assert!((alarms as f64 - mean).abs() < half, "{alarms} alarms, expected {mean} ± {half}");
+    }
+
+    #[test]
+    fn one_outlier_does_not_alarm_but_a_sustained_shift_resets() {
+        let mut d = ChangeDetector::new(ChangeConfig::default());
+        for _ in 0..9 {
+            d.push(3.0);
+        }
+        assert_eq!(d.push(1e6), ChangeDecision::Consistent);
+        let mut decision = ChangeDecision::Consistent;
+        for k in 0..10 {
+            decision = d.push(64.0);
+            if decision != ChangeDecision::Consistent {
+                assert!(k <= 3, "sustained shift took {} samples", k + 1);
+                break;
+            }
+        }
+        assert!(matches!(decision, ChangeDecision::Reset { .. }), "{decision:?}");
     }
 
     /// A 3 mm distorter step under a random-walk bias filter: detected within a window, by a reset.

@@ -279,6 +279,13 @@ impl DistortionMap {
         self.factor = Some(Factor { t, centroids, axes, chol: [c0, c1, c2], alpha: [a0, a1, a2] });
     }
 
+    /// NIS of a new observation against the map, (y − μ)' (Σ_map + C)⁻¹ (y − μ) ~ χ²(3), with the
+    /// prediction: for change detection on the map (a distorter appeared where the map has data).
+    pub fn nis(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(f64, MapPrediction)> {
+        let pred = self.predict(t, pos, axis);
+        super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
+    }
+
     /// Predicted bias and covariance at position `pos`, axis `axis`, time `t` (Eq. 2.25–2.26).
     pub fn predict(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> MapPrediction {
         let sigma2 = self.cfg.prior_sigma.powi(2);
