@@ -32,6 +32,19 @@ impl RffField {
             .collect();
         RffField { w, beta, sigma }
     }
+    /// A Matérn-3/2 draw, k(r) = σ²(1 + √3 r/ℓ) e^{−√3 r/ℓ}: ω ~ multivariate t with 3 dof, scale 1/ℓ
+    /// (its spectral density ∝ (3/ℓ² + |ω|²)^{−(3/2 + 3/2)}).
+    fn matern32(rng: &mut ChaCha8Rng, sigma: f64, length: f64, features: usize) -> Self {
+        let t3 = |rng: &mut ChaCha8Rng| {
+            let u: f64 = (0..3).map(|_| rng.sample::<f64, _>(StandardNormal).powi(2)).sum();
+            g3(rng, 1.0) / (u / 3.0).sqrt() / length
+        };
+        let w = (0..features).map(|_| [t3(rng), t3(rng), t3(rng)]).collect();
+        let beta = (0..features)
+            .map(|_| [0, 1, 2].map(|_| rng.random_range(0.0..std::f64::consts::TAU)))
+            .collect();
+        RffField { w, beta, sigma }
+    }
     fn at(&self, x: &Vector3<f64>) -> Vector3<f64> {
         let d = self.w.len() as f64;
         let mut b = Vector3::zeros();
@@ -178,6 +191,8 @@ struct MapRun {
     err_near: f64,
     raw_near: f64,
     sd_near: f64,
+    /// |b(EM2) − b(EM1)|²: the error of [0039] (EM1's bias applied to EM2), with EM1's true bias.
+    em1_near: f64,
 }
 
 /// EM0 and EM1 on a rigid shaft (60 mm apart) move along a smooth path for 20 s; each optical frame
@@ -205,11 +220,10 @@ fn map_run(seed: u64, field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>, cfg: MapCon
         }
         if k == t_query {
             let off = g3(&mut rng, 1.0).normalize() * rng.random_range(25.0..35.0);
-            query = Some((t, em1 + off));
+            query = Some((em1, em1 + off));
         }
     }
-    let (tq, xq) = query.unwrap();
-    let _ = tq;
+    let (x_em1, xq) = query.unwrap();
     let t_end = frames * 16_666_667;
     let near = map.predict(t_end, &xq, &z);
     let far_x = xq + Vector3::new(300.0, 0.0, 0.0);
@@ -221,6 +235,7 @@ fn map_run(seed: u64, field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>, cfg: MapCon
         err_near: e_near.norm_squared(),
         raw_near: field(&xq).norm_squared(),
         sd_near: near.cov.trace(),
+        em1_near: (field(&x_em1) - field(&xq)).norm_squared(),
     }
 }
 
@@ -229,7 +244,7 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
     let m = 100;
     let (lo, hi) = average_chi2_band(m, 3, 0.95);
     let cfg = MapConfig { tau_s: 60.0, ..MapConfig::default() };
-    let (mut near, mut far, mut err, mut raw, mut var) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut near, mut far, mut err, mut raw, mut var, mut em1) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for seed in 0..m {
         let mut rng = ChaCha8Rng::seed_from_u64(20_000 + seed as u64);
         let f = RffField::new(&mut rng, cfg.prior_sigma, cfg.length, 300);
@@ -239,19 +254,245 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
         err += r.err_near;
         raw += r.raw_near;
         var += r.sd_near;
+        em1 += r.em1_near;
     }
     let mf = m as f64;
     let (near, far) = (near / mf, far / mf);
     eprintln!(
         "map (GP-drawn fields, M = {m}): ANEES near {near:.3}, far {far:.3}, band [{lo:.3}, {hi:.3}]; \
-         RMS error at EM2 {:.3} mm (predicted {:.3} mm) vs raw distortion {:.3} mm",
+         RMS error at EM2 {:.3} mm (predicted {:.3} mm) vs raw distortion {:.3} mm, [0039] EM1's true bias {:.3} mm",
         (err / mf).sqrt(),
         (var / mf).sqrt(),
-        (raw / mf).sqrt()
+        (raw / mf).sqrt(),
+        (em1 / mf).sqrt()
     );
     assert!(near > lo && near < hi, "near ANEES {near} not in [{lo}, {hi}]");
     assert!(far > lo && far < hi, "far ANEES {far} not in [{lo}, {hi}]");
     assert!(err < 0.25 * raw, "map does not remove most of the distortion");
+    assert!(err < em1, "map at EM2 not better than EM1's (true) bias applied to EM2");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pipeline: gate → change detection → random-walk bias, one coil moving through a GP-drawn field,
+// a distorter appearing at 6 s, and (in the dirty run) a NaN, a 25 mm cable-pull jump and a sample
+// outside the field generator's volume.
+
+use tiptrack_core::em_distortion::bias_state::{BiasState, SmoothBiasState};
+
+/// The two bias models behind one face for the pipeline.
+enum Model {
+    RandomWalk(BiasState),
+    Smooth(SmoothBiasState),
+}
+
+impl Model {
+    fn predict(&mut self, t: Nanos, ds: f64) {
+        match self {
+            Model::RandomWalk(b) => b.predict_moved(t, ds, 2.0, 40.0),
+            Model::Smooth(b) => {
+                b.predict(t, ds);
+            }
+        }
+    }
+    fn bias(&self) -> (Vector3<f64>, Matrix3<f64>) {
+        match self {
+            Model::RandomWalk(b) => (b.b, b.p),
+            Model::Smooth(b) => b.bias(),
+        }
+    }
+    fn innovation(&self, z: &Vector3<f64>, r: &Matrix3<f64>, p: &Vector3<f64>, c: &Matrix3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+        match self {
+            Model::RandomWalk(b) => b.innovation(z, r, p, c, &Matrix3::zeros()),
+            Model::Smooth(b) => b.innovation(z, r, p, c, &nalgebra::SMatrix::zeros()),
+        }
+    }
+    fn update(&mut self, z: &Vector3<f64>, r: &Matrix3<f64>, p: &Vector3<f64>, c: &Matrix3<f64>) {
+        match self {
+            Model::RandomWalk(b) => {
+                b.update(z, r, p, c, &Matrix3::zeros()).unwrap();
+            }
+            Model::Smooth(b) => {
+                b.update(z, r, p, c, &nalgebra::SMatrix::zeros()).unwrap();
+            }
+        }
+    }
+    fn inflate(&mut self, f: f64) {
+        match self {
+            Model::RandomWalk(b) => b.inflate(f),
+            Model::Smooth(b) => b.inflate(f),
+        }
+    }
+    fn reset(&mut self) {
+        match self {
+            Model::RandomWalk(b) => b.reset(Vector3::zeros(), 2.0),
+            Model::Smooth(b) => b.reset(),
+        }
+    }
+}
+use tiptrack_core::em_distortion::change::{ChangeConfig, ChangeDecision, ChangeDetector};
+use tiptrack_core::em_distortion::outliers::{Gate, GateConfig, RejectionCounts};
+
+struct PipelineOut {
+    b: Vector3<f64>,
+    p: Matrix3<f64>,
+    counts: RejectionCounts,
+    detected: Option<i64>,
+    pre_step_alarms: u32,
+    nees_pre: f64,
+    nees_end: f64,
+}
+
+const STEP_FRAME: i64 = 360;
+const OUTLIER_FRAMES: [i64; 3] = [100, 200, 300];
+
+fn pipeline_run(seed: u64, dirty: bool, smooth: bool, matern: bool) -> PipelineOut {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let field = if matern { RffField::matern32(&mut rng, 2.0, 40.0, 300) } else { RffField::new(&mut rng, 2.0, 40.0, 300) };
+    let phase = g3(&mut rng, 3.0);
+    let step = Vector3::new(4.0, -2.0, 1.0);
+    let (s_op, s_em) = (0.25, 0.4);
+    let (r_op, r_em) = (Matrix3::identity() * s_op * s_op, Matrix3::identity() * s_em * s_em);
+    let mut st = if smooth {
+        Model::Smooth(SmoothBiasState::new(0, 2.0, 40.0, 0.01))
+    } else {
+        Model::RandomWalk(BiasState::new(0, Vector3::zeros(), 2.0, 0.01))
+    };
+    let mut gate = Gate::new(GateConfig::default());
+    let mut change = ChangeDetector::new(ChangeConfig::default());
+    // Path length per frame from the optical fixes over a 10-frame baseline (what a filtered optical
+    // track gives); raw frame-to-frame differences would add |Δnoise| ≈ 0.6 mm to every 0.3 mm step.
+    let mut fixes: std::collections::VecDeque<Vector3<f64>> = std::collections::VecDeque::new();
+    let (mut detected, mut pre, mut nees_pre) = (None, 0, 0.0);
+    let mut b_true = Vector3::zeros();
+    for k in 0..600i64 {
+        let t: Nanos = k * 16_666_667;
+        let x = path(seconds(t), &phase);
+        b_true = field.at(&x) + if k >= STEP_FRAME { step } else { Vector3::zeros() };
+        // Draw every random number in both runs so that they see the same noise.
+        let p_op = x + g3(&mut rng, s_op);
+        let z_good = x + b_true + g3(&mut rng, s_em);
+        fixes.push_back(p_op);
+        if fixes.len() > 11 {
+            fixes.pop_front();
+        }
+        let moved = if fixes.len() > 1 { (fixes[fixes.len() - 1] - fixes[0]).norm() / (fixes.len() - 1) as f64 } else { 0.0 };
+        st.predict(t, moved);
+        if k == STEP_FRAME - 1 {
+            let (b, p) = st.bias();
+            nees_pre = nees(&(b - b_true), &p).unwrap();
+        }
+        let z = if OUTLIER_FRAMES.contains(&k) {
+            if !dirty {
+                continue; // the clean run: the coil is silent at these frames
+            }
+            match k {
+                100 => Vector3::new(f64::NAN, 0.0, 0.0),
+                200 => z_good + Vector3::new(25.0, 0.0, 0.0),
+                _ => Vector3::new(0.0, 0.0, 10.0),
+            }
+        } else {
+            z_good
+        };
+        if gate.check_sample(t, &z).is_err() {
+            continue;
+        }
+        // The optical fix is a fresh measurement, never used before: its error is independent of
+        // the bias error, so the cross-covariance input is 0 (bias_state docs).
+        let (nu, s) = st.innovation(&z, &r_em, &p_op, &r_op);
+        let nis = nees(&nu, &s).unwrap();
+        let decision = change.push(nis);
+        match decision {
+            ChangeDecision::Reset { .. } => st.reset(),
+            ChangeDecision::Inflate { factor } => st.inflate(factor),
+            _ => {}
+        }
+        if matches!(decision, ChangeDecision::Reset { .. } | ChangeDecision::Inflate { .. }) {
+            if k < STEP_FRAME {
+                pre += 1;
+            } else if detected.is_none() {
+                detected = Some(k - STEP_FRAME + 1);
+            }
+        }
+        let (nu, s) = st.innovation(&z, &r_em, &p_op, &r_op);
+        if gate.check_nis(&nu, &s).is_ok() {
+            st.update(&z, &r_em, &p_op, &r_op);
+        }
+    }
+    let (b, p) = st.bias();
+    PipelineOut {
+        b,
+        p,
+        counts: gate.counts(),
+        detected,
+        pre_step_alarms: pre,
+        nees_pre,
+        nees_end: nees(&(b - b_true), &p).unwrap(),
+    }
+}
+
+#[test]
+fn outliers_are_counted_and_never_reach_the_bias() {
+    for seed in 0..10 {
+        let smooth = seed % 2 == 0;
+        let clean = pipeline_run(40_000 + seed, false, smooth, true);
+        let dirty = pipeline_run(40_000 + seed, true, smooth, true);
+        assert_eq!(clean.b, dirty.b, "seed {seed}: an outlier changed the bias");
+        assert_eq!(clean.p, dirty.p);
+        let (c, d) = (clean.counts, dirty.counts);
+        assert_eq!((d.non_finite, d.jump, d.outside_volume), (c.non_finite + 1, c.jump + 1, c.outside_volume + 1), "seed {seed}: {d:?} vs {c:?}");
+        assert_eq!((d.accepted, d.nis), (c.accepted, c.nis));
+    }
+}
+
+/// (ANEES before the step, 4 s after it, worst detection delay, alarms before the step, NIS rejections).
+fn pipeline_stats(m: usize, smooth: bool, matern: bool) -> (f64, f64, i64, u32, u64) {
+    let (mut pre, mut end, mut worst, mut alarms, mut nis_rej) = (0.0, 0.0, 0, 0, 0);
+    for seed in 0..m {
+        let r = pipeline_run(50_000 + seed as u64, true, smooth, matern);
+        pre += r.nees_pre;
+        end += r.nees_end;
+        let d = r.detected.unwrap_or_else(|| panic!("seed {seed}: distorter not detected"));
+        worst = worst.max(d);
+        alarms += r.pre_step_alarms;
+        nis_rej += r.counts.nis;
+    }
+    (pre / m as f64, end / m as f64, worst, alarms, nis_rej)
+}
+
+/// Field drawn from the model's own prior (Matérn-3/2, σ = 2 mm, ℓ = 40 mm): ANEES in band. On an
+/// SE-kernel field (smoother than the model) it must not be overconfident (it is conservative).
+#[test]
+fn pipeline_smooth_bias_detects_a_distorter_and_stays_consistent() {
+    let m = 100;
+    let (lo, hi) = average_chi2_band(m, 3, 0.95);
+    let (pre, end, worst, alarms, nis_rej) = pipeline_stats(m, true, true);
+    eprintln!(
+        "pipeline, smooth bias, Matern-3/2 fields (M = {m}): ANEES before the step {pre:.3}, 4 s after it {end:.3}, \
+         band [{lo:.3}, {hi:.3}]; worst detection delay {worst} samples; {alarms} alarms before the step; {nis_rej} NIS rejections"
+    );
+    assert!(worst <= ChangeConfig::default().window as i64);
+    assert!(pre > lo && pre < hi, "pre-step ANEES {pre} not in [{lo}, {hi}]");
+    assert!(end > lo && end < hi, "post-step ANEES {end} not in [{lo}, {hi}]");
+    let (pre, end, worst, alarms, _) = pipeline_stats(m, true, false);
+    eprintln!(
+        "pipeline, smooth bias, SE fields (M = {m}): ANEES before the step {pre:.3}, 4 s after it {end:.3}; \
+         worst detection delay {worst} samples; {alarms} alarms before the step"
+    );
+    assert!(pre < hi && end < hi, "overconfident on SE fields: {pre}, {end}");
+}
+
+/// The random-walk bias on a moving coil is overconfident (its increments are independent, the
+/// field's are not): this records the finding that motivates `SmoothBiasState`.
+#[test]
+fn pipeline_random_walk_bias_is_overconfident_on_a_moving_coil() {
+    let m = 100;
+    let (_, hi) = average_chi2_band(m, 3, 0.95);
+    let (pre, end, worst, alarms, nis_rej) = pipeline_stats(m, false, false);
+    eprintln!(
+        "pipeline, random-walk bias, SE fields (M = {m}): ANEES before the step {pre:.3}, 4 s after it {end:.3} (band top {hi:.3}); \
+         worst detection delay {worst} samples; {alarms} alarms before the step; {nis_rej} NIS rejections"
+    );
+    assert!(pre > hi, "random-walk ANEES {pre} no longer above the band: revisit the bias_state docs");
 }
 
 // ---------------------------------------------------------------------------------------------

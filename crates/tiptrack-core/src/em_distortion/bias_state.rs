@@ -31,7 +31,7 @@
 //! e_x ← Φ e_x − w_x, so E[e_b e_x'] ← E[e_b e_x'] Φ'. An equivalent alternative is a full augmented
 //! state [x; b] in the fusion center; that costs a 9–12-D KF per coil instead of a 3-D one.
 
-use nalgebra::{Matrix3, SMatrix, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use super::mahalanobis3;
 use crate::time::seconds;
@@ -86,7 +86,8 @@ impl BiasState {
     }
 
     /// Prediction to `t` for a coil that also moved by `moved_mm` since the last update through a
-    /// field with prior σ_p (mm) and length scale ℓ (mm) (the map's prior): besides q_b Δt the bias
+    /// field (caution: a random walk is overconfident on a moving coil, see [`SmoothBiasState`]) with
+    /// prior σ_p (mm) and length scale ℓ (mm) (the map's prior): besides q_b Δt the bias
     /// gains the variance of a GP increment, Var[b(x') − b(x)] = 2σ_p² (1 − exp(−d²/2ℓ²)) per axis.
     pub fn predict_moved(&mut self, t: Nanos, moved_mm: f64, prior_sigma: f64, length: f64) {
         self.predict(t);
@@ -164,6 +165,173 @@ pub fn cross_after_update<const N: usize>(
     p_oj: &SMatrix<f64, 3, N>,
 ) -> SMatrix<f64, 3, N> {
     (Matrix3::identity() - k) * p_bj - k * p_oj
+}
+
+/// Smooth bias for a coil that moves through a spatially smooth field: per axis a Matérn-3/2 GP
+/// in path length s (state-space form, Hartikainen & Särkkä, MLSP 2010; Särkkä, Solin & Hartikainen,
+/// IEEE SPM 30(4) 2013), state a = [b (3); ∂b/∂s (3)], plus the time random walk of [`BiasState`].
+///
+/// ```text
+/// λ = √3/ℓ,  Φ(Δs) = e^{−λΔs} [1 + λΔs, Δs; −λ²Δs, 1 − λΔs],   P∞ = diag(σ², λ²σ²)
+/// Q(Δs) = P∞ − Φ P∞ Φ'   (+ q_b Δt on b)                     H = [I 0]
+/// ```
+///
+/// Why: a 3-D random walk has independent increments, a smooth field does not (the gradient persists
+/// along the path, so the bias drifts linearly), and a random walk with the field's small-scale
+/// increment variance is overconfident on a moving coil (the pipeline test measures ANEES ≈ 21
+/// against [2.54, 3.50]; this state: ≈ 3.0 on fields from its prior, ≈ 2.3–2.6, conservative, on
+/// smoother SE fields). Feed Δs from a filtered optical track (speed × Δt): differences of raw
+/// fixes add |Δnoise| to every step and make the filter conservative. The update, gain and cross-covariance rules are those of [`BiasState`]
+/// with H = [I 0] (module docs): K = (P H' + C_ao) S⁻¹, E[e_a⁺ e_j'] = (I − KH) E[e_a e_j'] − K E[e_o e_j'].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SmoothBiasState {
+    /// Time of the estimate (ns).
+    pub t: Nanos,
+    /// [b̂ (mm); ∂b/∂s (mm/mm)].
+    pub a: SVector<f64, 6>,
+    /// Cov(a).
+    pub p: SMatrix<f64, 6, 6>,
+    /// Field prior σ per axis (mm).
+    pub sigma: f64,
+    /// Field length scale ℓ (mm).
+    pub length: f64,
+    /// Time random walk intensity q_b (mm²/s) on b.
+    pub q_b: f64,
+}
+
+/// What one [`SmoothBiasState::update`] did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SmoothBiasUpdate {
+    /// K (6×3).
+    pub gain: SMatrix<f64, 6, 3>,
+    /// ν = z_EM − p̂_opt − b̂.
+    pub innovation: Vector3<f64>,
+    /// S = Cov(ν).
+    pub s: Matrix3<f64>,
+    /// ν' S⁻¹ ν ~ χ²(3).
+    pub nis: f64,
+}
+
+impl SmoothBiasState {
+    /// Prior: b ~ N(0, σ² I), ∂b/∂s ~ N(0, λ²σ² I) (the stationary Matérn-3/2 state).
+    pub fn new(t: Nanos, sigma: f64, length: f64, q_b: f64) -> Self {
+        let lam = 3f64.sqrt() / length;
+        let mut p = SMatrix::<f64, 6, 6>::zeros();
+        for i in 0..3 {
+            p[(i, i)] = sigma * sigma;
+            p[(i + 3, i + 3)] = lam * lam * sigma * sigma;
+        }
+        SmoothBiasState { t, a: SVector::zeros(), p, sigma, length, q_b }
+    }
+
+    /// b̂ and its covariance.
+    pub fn bias(&self) -> (Vector3<f64>, Matrix3<f64>) {
+        (self.a.fixed_rows::<3>(0).into_owned(), self.p.fixed_view::<3, 3>(0, 0).into_owned())
+    }
+
+    /// Transition Φ(Δs) (6×6), ordered [b; ∂b/∂s].
+    pub fn transition(&self, ds: f64) -> SMatrix<f64, 6, 6> {
+        let lam = 3f64.sqrt() / self.length;
+        let e = (-lam * ds).exp();
+        let (f11, f12, f21, f22) = (e * (1.0 + lam * ds), e * ds, -e * lam * lam * ds, e * (1.0 - lam * ds));
+        let mut f = SMatrix::<f64, 6, 6>::zeros();
+        for i in 0..3 {
+            f[(i, i)] = f11;
+            f[(i, i + 3)] = f12;
+            f[(i + 3, i)] = f21;
+            f[(i + 3, i + 3)] = f22;
+        }
+        f
+    }
+
+    /// Predict to `t` after the coil moved a path length `ds` (mm) (≥ 0; e.g. |Δ optical position|).
+    /// Returns Φ so that the caller can propagate cross-covariances, E[e_a e_j'] ← Φ E[e_a e_j'] Φ_j'.
+    pub fn predict(&mut self, t: Nanos, ds: f64) -> SMatrix<f64, 6, 6> {
+        let ds = if ds.is_finite() { ds.max(0.0) } else { 0.0 };
+        let f = self.transition(ds);
+        let lam = 3f64.sqrt() / self.length;
+        let mut p_inf = SMatrix::<f64, 6, 6>::zeros();
+        for i in 0..3 {
+            p_inf[(i, i)] = self.sigma * self.sigma;
+            p_inf[(i + 3, i + 3)] = lam * lam * self.sigma * self.sigma;
+        }
+        let q = p_inf - f * p_inf * f.transpose();
+        self.a = f * self.a;
+        self.p = f * self.p * f.transpose() + q;
+        if t > self.t {
+            let dq = self.q_b * seconds(t - self.t);
+            for i in 0..3 {
+                self.p[(i, i)] += dq;
+            }
+            self.t = t;
+        }
+        self.p = 0.5 * (self.p + self.p.transpose());
+        f
+    }
+
+    /// ν and S for residual z_EM − p̂_opt; `cross_ao` = E[e_a e_o'] (6×3).
+    pub fn innovation(
+        &self,
+        z_em: &Vector3<f64>,
+        r_em: &Matrix3<f64>,
+        p_opt: &Vector3<f64>,
+        cov_opt: &Matrix3<f64>,
+        cross_ao: &SMatrix<f64, 6, 3>,
+    ) -> (Vector3<f64>, Matrix3<f64>) {
+        let (b, p_bb) = self.bias();
+        let c_bo = cross_ao.fixed_view::<3, 3>(0, 0).into_owned();
+        let s = p_bb + cov_opt + c_bo + c_bo.transpose() + r_em;
+        (z_em - p_opt - b, 0.5 * (s + s.transpose()))
+    }
+
+    /// Consider-KF update (as [`BiasState::update`], H = [I 0]).
+    pub fn update(
+        &mut self,
+        z_em: &Vector3<f64>,
+        r_em: &Matrix3<f64>,
+        p_opt: &Vector3<f64>,
+        cov_opt: &Matrix3<f64>,
+        cross_ao: &SMatrix<f64, 6, 3>,
+    ) -> Result<SmoothBiasUpdate, BiasError> {
+        let (nu, s) = self.innovation(z_em, r_em, p_opt, cov_opt, cross_ao);
+        let chol = nalgebra::Cholesky::new(s).ok_or(BiasError::Degenerate)?;
+        let nis = mahalanobis3(&nu, &s).ok_or(BiasError::Degenerate)?;
+        let pht: SMatrix<f64, 6, 3> = self.p.fixed_view::<6, 3>(0, 0).into_owned() + cross_ao;
+        let k: SMatrix<f64, 6, 3> = chol.solve(&pht.transpose()).transpose();
+        let mut kh = SMatrix::<f64, 6, 6>::zeros();
+        kh.fixed_view_mut::<6, 3>(0, 0).copy_from(&k);
+        let i_kh = SMatrix::<f64, 6, 6>::identity() - kh;
+        let p = i_kh * self.p * i_kh.transpose() + k * (cov_opt + r_em) * k.transpose()
+            - i_kh * cross_ao * k.transpose()
+            - k * cross_ao.transpose() * i_kh.transpose();
+        let a = self.a + k * nu;
+        if !a.iter().chain(p.iter()).all(|x| x.is_finite()) {
+            return Err(BiasError::Degenerate);
+        }
+        self.a = a;
+        self.p = 0.5 * (p + p.transpose());
+        Ok(SmoothBiasUpdate { gain: k, innovation: nu, s, nis })
+    }
+
+    /// Inflate the covariance by `factor` ≥ 1.
+    pub fn inflate(&mut self, factor: f64) {
+        self.p *= factor.max(1.0);
+    }
+
+    /// Reset to the stationary prior (cross-covariances become 0).
+    pub fn reset(&mut self) {
+        *self = SmoothBiasState::new(self.t, self.sigma, self.length, self.q_b);
+    }
+}
+
+/// Cross-covariance of the smooth bias state with any track j after an update with gain `k`:
+/// E[e_a⁺ e_j'] = (I − K H) E[e_a e_j'] − K E[e_o e_j'], H = [I 0].
+pub fn smooth_cross_after_update<const N: usize>(
+    k: &SMatrix<f64, 6, 3>,
+    p_aj: &SMatrix<f64, 6, N>,
+    p_oj: &SMatrix<f64, 3, N>,
+) -> SMatrix<f64, 6, N> {
+    p_aj - k * p_aj.fixed_rows::<3>(0) - k * p_oj
 }
 
 #[cfg(test)]
@@ -262,6 +430,36 @@ mod tests {
         eprintln!("bias_state: joint ANEES {a6:.3} in [{l6:.3}, {h6:.3}], bias ANEES {a3:.3} in [{l3:.3}, {h3:.3}]");
         assert!(a6 > l6 && a6 < h6, "joint ANEES {a6} not in [{l6}, {h6}]");
         assert!(a3 > l3 && a3 < h3, "bias ANEES {a3} not in [{l3}, {h3}]");
+    }
+
+    #[test]
+    fn smooth_bias_transition_composes_and_update_matches_augmented_joseph() {
+        let mut a = SmoothBiasState::new(0, 2.0, 40.0, 0.0);
+        let mut b = a;
+        a.predict(0, 3.0);
+        a.predict(0, 5.0);
+        b.predict(0, 8.0);
+        // Starting from the stationary prior, P stays stationary whatever the split.
+        assert!((a.p - b.p).norm() < 1e-12 && (a.p - SmoothBiasState::new(0, 2.0, 40.0, 0.0).p).norm() < 1e-12);
+        assert!((a.transition(3.0) * a.transition(5.0) - a.transition(8.0)).norm() < 1e-12);
+        // Joint [x (3); a (6)] with H = [I, I, 0], gain [0; K]: Joseph = consider update + cross rule.
+        let m = SMatrix::<f64, 9, 9>::from_fn(|i, j| ((i * 5 + j * 3) % 7) as f64 * 0.05 + if i == j { 1.0 } else { 0.0 });
+        let pj = m * m.transpose() * 0.2;
+        let p_xx = pj.fixed_view::<3, 3>(0, 0).into_owned();
+        let p_ax = pj.fixed_view::<6, 3>(3, 0).into_owned();
+        let mut st = SmoothBiasState { p: pj.fixed_view::<6, 6>(3, 3).into_owned(), ..a };
+        let r = Matrix3::identity() * 0.2;
+        let u = st.update(&Vector3::new(1.0, -1.0, 0.5), &r, &Vector3::zeros(), &p_xx, &p_ax).unwrap();
+        let h = SMatrix::<f64, 3, 9>::from_fn(|i, j| if j == i || j == i + 3 { 1.0 } else { 0.0 });
+        let mut k9 = SMatrix::<f64, 9, 3>::zeros();
+        k9.fixed_view_mut::<6, 3>(3, 0).copy_from(&u.gain);
+        let i_kh = SMatrix::<f64, 9, 9>::identity() - k9 * h;
+        let joseph = i_kh * pj * i_kh.transpose() + k9 * r * k9.transpose();
+        assert!((joseph.fixed_view::<6, 6>(3, 3) - st.p).norm() < 1e-12);
+        let cross = smooth_cross_after_update(&u.gain, &p_ax, &p_xx);
+        assert!((joseph.fixed_view::<6, 3>(3, 0) - cross).norm() < 1e-12);
+        let k_opt = pj * h.transpose() * (h * pj * h.transpose() + r).try_inverse().unwrap();
+        assert!((k_opt.fixed_view::<6, 3>(3, 0) - u.gain).norm() < 1e-12);
     }
 
     #[test]
