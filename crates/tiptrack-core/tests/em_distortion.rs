@@ -279,7 +279,8 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
 
 use tiptrack_core::em_distortion::bias_state::{BiasState, SmoothBiasState};
 
-/// The two bias models behind one face for the pipeline.
+/// The two bias models behind one face for the pipeline (one per run: size does not matter).
+#[allow(clippy::large_enum_variant)]
 enum Model {
     RandomWalk(BiasState),
     Smooth(SmoothBiasState),

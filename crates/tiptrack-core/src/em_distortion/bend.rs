@@ -138,6 +138,12 @@ pub fn theta_phi(u: &Vector2<f64>, cov_u: &Matrix2<f64>) -> Option<(f64, f64, Ma
     Some((theta, u.y.atan2(u.x), j * cov_u * j.transpose()))
 }
 
+/// Deflection test ([0039] "deflection detected"): û' Cov(û)⁻¹ û ~ χ²(2) while the tip is straight;
+/// compare with `outliers::nis_threshold(2, p)`. `None` if Cov(û) is singular.
+pub fn straight_nis(est: &BendEstimate) -> Option<f64> {
+    est.cov_u.try_inverse().map(|i| est.u.dot(&(i * est.u)))
+}
+
 /// Result of [`estimate_bend`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BendEstimate {
@@ -322,7 +328,11 @@ mod tests {
                 let a = AxisMeasurement { a: k.a + Vector3::new(g(), g(), g()) * sig_a, sigma: sig_a };
                 let e = estimate_bend(&est_base, &base_cov, &SEG, &z, &r_pos, Some(&a), None).unwrap();
                 let err = e.u - u_true;
-                sum += err.dot(&(e.cov_u.try_inverse().unwrap() * err));
+                let n = err.dot(&(e.cov_u.try_inverse().unwrap() * err));
+                if straight {
+                    assert!((straight_nis(&e).unwrap() - n).abs() < 1e-9 * (1.0 + n));
+                }
+                sum += n;
             }
             let anees = sum / m as f64;
             eprintln!("bend: straight={straight} ANEES {anees:.3} in [{lo:.3}, {hi:.3}]");

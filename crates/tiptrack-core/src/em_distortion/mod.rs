@@ -4,7 +4,9 @@
 //! - [`patent`]: the patent's per-optical-frame WLS bias (Eq. 6–26) with the velocity compensation of
 //!   Eq. 9–10; the covariance as Eq. 26 writes it and the corrected one (shared optical error).
 //! - [`bias_state`]: the bias as a random-walk state, a 3-D Schmidt-consider KF that returns the gain
-//!   the fusion center needs to keep the cross-covariance with the optical track exact.
+//!   the fusion center needs to keep the cross-covariance with the optical track exact; and
+//!   [`bias_state::SmoothBiasState`], the same with a Matérn-3/2 state [b; ∂b/∂s] in path length,
+//!   which stays consistent on a coil moving through a smooth field (the random walk does not).
 //! - [`map`]: a bounded sparse GP map of the distortion over position (and coil axis), with
 //!   exponential forgetting; predicts the bias and its covariance at a query point.
 //! - [`change`]: windowed χ² test on bias NIS with a configurable false-alarm rate → inflate / reset.
@@ -23,6 +25,13 @@ pub mod change;
 pub mod map;
 pub mod outliers;
 pub mod patent;
+
+pub use bend::{estimate_bend, tip_kinematics, AxisMeasurement, BendEstimate, BendKinematics, BendSegment};
+pub use bias_state::{BiasState, BiasUpdate, SmoothBiasState, SmoothBiasUpdate};
+pub use change::{ChangeConfig, ChangeDecision, ChangeDetector};
+pub use map::{DistortionMap, MapConfig, MapPrediction};
+pub use outliers::{Gate, GateConfig, Rejection, RejectionCounts};
+pub use patent::{patent_bias, EmSample, OpticalFix, PatentBias, PatentError};
 
 use nalgebra::{Matrix3, Vector3};
 
