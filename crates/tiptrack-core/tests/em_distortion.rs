@@ -272,6 +272,49 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
     assert!(err < em1, "map at EM2 not better than EM1's (true) bias applied to EM2");
 }
 
+/// Fields like sensor-parameters.md Table B (not drawn from the map's prior): a static quadratic
+/// field (≈ 2 mm RMS over the work region) plus a local metal distorter, a softened r⁻³ bump of
+/// 6 mm peak and 20 mm radius near the path. Figures printed; asserted: the map removes most of the
+/// distortion at EM2 and beats [0039] (EM1's true bias applied to EM2).
+#[test]
+fn map_on_polynomial_plus_dipole_fields() {
+    let m = 100;
+    let (lo, hi) = average_chi2_band(m, 3, 0.95);
+    let cfg = MapConfig { tau_s: 60.0, ..MapConfig::default() };
+    let (mut near, mut err, mut raw, mut em1) = (0.0, 0.0, 0.0, 0.0);
+    for seed in 0..m {
+        let mut rng = ChaCha8Rng::seed_from_u64(60_000 + seed as u64);
+        let c0 = g3(&mut rng, 1.0);
+        let lin = Matrix3::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal)) * (1.2 / 50.0);
+        let quad: Vec<Matrix3<f64>> = (0..3).map(|_| Matrix3::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal)) * (0.6 / 2500.0)).collect();
+        let centre = Vector3::new(0.0, 0.0, -200.0);
+        let metal = centre + g3(&mut rng, 30.0);
+        let moment = g3(&mut rng, 1.0).normalize() * 6.0;
+        let field = move |x: &Vector3<f64>| {
+            let d = x - centre;
+            let q = Vector3::new(d.dot(&(quad[0] * d)), d.dot(&(quad[1] * d)), d.dot(&(quad[2] * d)));
+            let r = (x - metal).norm() / 20.0;
+            c0 + lin * d + q + moment / (1.0 + r * r * r)
+        };
+        let r = map_run(70_000 + seed as u64, &field, cfg);
+        near += r.nees_near;
+        err += r.err_near;
+        raw += r.raw_near;
+        em1 += r.em1_near;
+    }
+    let mf = m as f64;
+    let near = near / mf;
+    eprintln!(
+        "map (quadratic + dipole fields, M = {m}): ANEES near {near:.3} (band [{lo:.3}, {hi:.3}]); RMS error at EM2 {:.3} mm \
+         vs raw distortion {:.3} mm, [0039] EM1's true bias {:.3} mm",
+        (err / mf).sqrt(),
+        (raw / mf).sqrt(),
+        (em1 / mf).sqrt()
+    );
+    assert!(err < 0.25 * raw, "map does not remove most of the distortion");
+    assert!(err < em1, "map at EM2 not better than EM1's (true) bias applied to EM2");
+}
+
 // ---------------------------------------------------------------------------------------------
 // Pipeline: gate → change detection → random-walk bias, one coil moving through a GP-drawn field,
 // a distorter appearing at 6 s, and (in the dirty run) a NaN, a 25 mm cable-pull jump and a sample
