@@ -553,13 +553,20 @@ fn cost_report() {
     use tiptrack_core::em_distortion::change::{ChangeConfig, ChangeDetector};
     use tiptrack_core::em_distortion::outliers::{Gate, GateConfig};
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let reps = 20_000;
+    let reps = 400_000;
+    // This thread's CPU time (ns) from /proc/thread-self/schedstat (Linux), so that the figures do
+    // not depend on how many other jobs share the cores; wall time is printed beside it.
+    let cpu_ns = || -> Option<f64> {
+        std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+    };
     let time = |name: &str, n: usize, f: &mut dyn FnMut(usize)| {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), cpu_ns());
         for i in 0..n {
             f(i);
         }
-        eprintln!("{name}: {:.3} µs/call", t0.elapsed().as_secs_f64() * 1e6 / n as f64);
+        let wall = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
+        let cpu = cpu_ns().zip(c0).map(|(c1, c0)| (c1 - c0) * 1e-3 / n as f64);
+        eprintln!("{name}: {:.3} µs/call CPU ({wall:.3} µs wall)", cpu.unwrap_or(f64::NAN));
     };
     let c = patent_case(&mut rng, 8, 0.25, 0.4);
     time("patent_bias (n = 8)", reps, &mut |_| {
@@ -572,6 +579,14 @@ fn cost_report() {
         st.predict(i as i64 * 4_000_000);
         let u = st.update(&Vector3::new(1.0, 0.0, 0.0), &r, &Vector3::zeros(), &r, &p_bx).unwrap();
         p_bx = cross_after_update(&u.gain, &p_bx, &r);
+    });
+    let mut sm = SmoothBiasState::new(0, 2.0, 40.0, 0.01);
+    let mut p_ax = nalgebra::SMatrix::<f64, 6, 3>::zeros();
+    time("SmoothBiasState predict + update + smooth_cross_after_update", reps, &mut |i| {
+        let f = sm.predict(i as i64 * 4_000_000, 0.3);
+        p_ax = f * p_ax;
+        let u = sm.update(&Vector3::new(1.0, 0.0, 0.0), &r, &Vector3::zeros(), &r, &p_ax).unwrap();
+        p_ax = tiptrack_core::em_distortion::bias_state::smooth_cross_after_update(&u.gain, &p_ax, &r);
     });
     let mut d = ChangeDetector::new(ChangeConfig::default());
     time("ChangeDetector::push (W = 10)", reps, &mut |i| {
@@ -590,7 +605,7 @@ fn cost_report() {
     let k = tip_kinematics(&base, &seg, &nalgebra::Vector2::new(0.6, -0.4));
     let am = AxisMeasurement { a: k.a, sigma: 0.01 };
     let bc = nalgebra::Matrix6::identity() * 1e-4;
-    time("estimate_bend (pos + axis)", reps, &mut |_| {
+    time("estimate_bend (pos + axis)", reps / 10, &mut |_| {
         black_box(estimate_bend(&base, &bc, &seg, &k.p, &(Matrix3::identity() * 0.25), Some(&am), None));
     });
     // Map: full of anchors, one observe per optical frame (60 Hz), a query after each.
@@ -610,7 +625,7 @@ fn cost_report() {
             black_box(map.predict(t, &(p + Vector3::new(0.0, 0.0, 30.0 + k as f64 * 1e-9)), &z));
         });
         if refresh_ns > 0 {
-            time("map predict (cached factor)", reps, &mut |k| {
+            time("map predict (cached factor)", reps / 10, &mut |k| {
                 black_box(map.predict(t, &Vector3::new(k as f64 * 1e-6, 0.0, -200.0), &z));
             });
         }
