@@ -248,6 +248,10 @@ impl DistortionMap {
         for a in &mut self.anchors {
             a.decay(t, tau);
         }
+        // Anchors forgotten to nothing (D > 10⁶ σ_p²: no information left) are dropped, so that
+        // 1/info never overflows.
+        let floor = 1e-6 / self.cfg.prior_sigma.powi(2);
+        self.anchors.retain(|a| a.info.min() > floor && a.w > 0.0);
         let n = self.anchors.len();
         let sigma2 = self.cfg.prior_sigma.powi(2);
         let l2 = self.cfg.length * self.cfg.length;
@@ -269,9 +273,20 @@ impl DistortionMap {
                 m[(j, j)] += 1.0 / a.info[ax] + jitter;
                 ybar[j] = a.info_y[ax] / a.info[ax];
             }
-            let c = Cholesky::new(m).expect("K + D with D > 0 is positive definite");
-            let alpha = c.solve(&ybar);
-            (c, alpha)
+            // K + D is positive definite for D > 0; against round-off when two anchors' centroids
+            // have drifted together with very small D, add a growing nugget (never needed in tests).
+            let mut nugget = 0.0;
+            loop {
+                let mut mm = m.clone();
+                for j in 0..n {
+                    mm[(j, j)] += nugget;
+                }
+                if let Some(c) = Cholesky::new(mm) {
+                    let alpha = c.solve(&ybar);
+                    return (c, alpha);
+                }
+                nugget = if nugget == 0.0 { 1e-9 * sigma2 } else { nugget * 10.0 };
+            }
         };
         let (c0, a0) = mk(0);
         let (c1, a1) = mk(1);
@@ -301,6 +316,9 @@ impl DistortionMap {
         }
         let f = self.factor.as_ref().expect("built above");
         let n = f.centroids.len();
+        if n == 0 {
+            return MapPrediction { b: Vector3::zeros(), cov: Matrix3::identity() * sigma2, support: 0 };
+        }
         if self.kstar.len() != n {
             self.kstar = DVector::zeros(n);
             self.v = DVector::zeros(n);
@@ -366,6 +384,9 @@ mod tests {
         // No data for 20τ: back to the prior.
         let later = m.predict(600 * s + 20_000_000_000, &Vector3::zeros(), &Z);
         assert!(later.cov[(0, 0)] > 0.99 * 4.0, "{later:?}");
+        // Forgotten to nothing (1000τ): anchors dropped, the prior, no overflow.
+        let gone = m.predict(600 * s + 1_000_000_000_000, &Vector3::zeros(), &Z);
+        assert!(m.is_empty() && gone.b == Vector3::zeros() && gone.cov == Matrix3::identity() * 4.0, "{gone:?}");
         assert!(!m.observe(0, &Vector3::new(f64::NAN, 0.0, 0.0), &Z, &Vector3::zeros(), &r));
     }
 
