@@ -138,7 +138,7 @@ pub fn theta_phi(u: &Vector2<f64>, cov_u: &Matrix2<f64>) -> Option<(f64, f64, Ma
     Some((theta, u.y.atan2(u.x), j * cov_u * j.transpose()))
 }
 
-/// Deflection test ([0039] "deflection detected"): û' Cov(û)⁻¹ û ~ χ²(2) while the tip is straight;
+/// Deflection test (\[0039\] "deflection detected"): û' Cov(û)⁻¹ û ~ χ²(2) while the tip is straight;
 /// compare with `outliers::nis_threshold(2, p)`. `None` if Cov(û) is singular.
 pub fn straight_nis(est: &BendEstimate) -> Option<f64> {
     est.cov_u.try_inverse().map(|i| est.u.dot(&(i * est.u)))

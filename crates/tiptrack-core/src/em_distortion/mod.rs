@@ -1,4 +1,4 @@
-//! Online EM distortion correction and deflection handling (issue 12; US 2013/0030286 [0028]–[0039]).
+//! Online EM distortion correction and deflection handling (issue 12; US 2013/0030286 \[0028\]–\[0039\]).
 //!
 //! Pure building blocks, no I/O and no knowledge of sensors' transport or of any truth:
 //! - [`patent`]: the patent's per-optical-frame WLS bias (Eq. 6–26) with the velocity compensation of
@@ -14,6 +14,38 @@
 //!   pose and the bend vector u = θ(cos φ, sin φ), analytic Jacobians, a small (θ, φ) estimator.
 //! - [`outliers`]: gates (non-finite, outside the field generator volume, 20 mm jump, NIS) with
 //!   counted rejection reasons.
+//!
+//! # Wiring (for the estimator)
+//!
+//! Per EM sample of EM0/EM1 (coil `c`, EM frame, reference-clock time):
+//! 1. `Gate::check_sample` (non-finite / outside the volume / 20 mm jump): on `Err` count it and stop;
+//!    the sample reaches nothing else.
+//! 2. Optically predicted coil position p̂_o and its covariance P_o = H_o P_x H_o' from the optical
+//!    track at the same time (H_o includes the lever arm: ∂(R y + t)/∂[δθ; t] = [−R skew(y), I]).
+//! 3. `SmoothBiasState::predict(t, Δs)` (Δs from the optical track's speed × Δt), or
+//!    `BiasState::predict` if the coil is still; `innovation(...)` with C_ao = E[e_a e_o'] =
+//!    P_ax H_o' from the fusion center's joint covariance; NIS → `ChangeDetector::push` *before* the
+//!    NIS gate (persistent rejections are a change) → on `Inflate`/`Reset` apply it to the bias (and
+//!    `DistortionMap::inflate` / `forget_near`); then `Gate::check_nis` and `update`.
+//! 4. With the returned gain K, update the bias rows of the joint covariance for every track j:
+//!    P_aj ← (I − K H) P_aj − K H_o P_xj (`smooth_cross_after_update` / `cross_after_update`), and
+//!    the bias block is the state's own `p`. Between events: P_aj ← Φ_a P_aj Φ_j' (Φ from `predict`).
+//!
+//! Per optical frame k (method `patent`): for each coil, `patent_bias(prev, now, T_OPEM, em, R_EM)`
+//! over the EM samples in (t_{k−1}, t_k]; correct the coil's next samples by b̂; report `cov_eq26`
+//! and `cov_corrected`. EM2 is corrected by EM1's b̂ once `bend::straight_nis` says deflected (\[0039\]).
+//!
+//! Map (method `tiptrack`): on each optical frame, for EM0/EM1, `DistortionMap::observe` with the
+//! *per-frame* residual (z_EM − p̂_o, covariance R_EM + P_o, or the patent's b̂ with
+//! `cov_corrected`), not the filtered bias. At each EM2 sample, `predict(t, EM2 position, axis)`
+//! gives b̂ and Cov at EM2: correct EM2 and add Cov to its R. The map's error is correlated with the
+//! optical track only through the frames it learned from, each with weight ~1/(frames in memory);
+//! the fusion center may neglect that term or carry it by feeding the map only frames older than the
+//! optical track's memory.
+//!
+//! Deflection: `estimate_bend(base pose, its 6×6 covariance, segment, EM2 corrected position,
+//! R_EM2 + Cov(map), EM2 axis, IMM prior)` → û, Cov(û); `tip_kinematics` gives the tip and its
+//! Jacobians for an EKF with u in the state (u = 0 is an ordinary point).
 //!
 //! Conventions: mm, integer nanoseconds ([`crate::Nanos`]), poses as rotation + translation
 //! ([`Pose`], `p_B = r · p_A + t` for a pose `AToB`), covariances in the frame of the vector they

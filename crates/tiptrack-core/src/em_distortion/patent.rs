@@ -1,4 +1,4 @@
-//! US 2013/0030286 [0030]–[0038], Eq. 6–26: per-optical-frame weighted least-squares EM bias.
+//! US 2013/0030286 \[0030\]–\[0038\], Eq. 6–26: per-optical-frame weighted least-squares EM bias.
 //!
 //! Between optical frames k−1 and k (period `T_OP`) a coil gives n EM samples. Each is carried to
 //! t_k with the optical velocity (Eq. 9–10), compared with the optical position mapped into the EM
