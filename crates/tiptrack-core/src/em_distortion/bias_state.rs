@@ -375,13 +375,11 @@ mod tests {
     }
 
     /// Optical local track (position random walk, KF) + bias consider filter + exact cross-cov:
-    /// the joint [e_x; e_b] NEES over M runs is inside its χ²(6) band.
-    #[test]
-    fn joint_nees_with_exact_cross_covariance_is_consistent() {
-        let m = 200;
+    /// the joint [e_x; e_b] NEES over M runs is inside its χ²(6) band. The same runs with the
+    /// cross-covariance ignored (C_bo = 0, P_bx = 0) are not.
+    fn joint_runs(m: u64, exact: bool) -> (f64, f64) {
         let (q_x, q_b) = (400.0, 0.5); // mm²/s
         let (r_op, r_em) = (Matrix3::identity() * 0.04, Matrix3::identity() * 0.16);
-        let dt_op = 16_666_667;
         let dt_em = 4_166_667;
         let (mut sum6, mut sum3) = (0.0, 0.0);
         for seed in 0..m {
@@ -394,15 +392,13 @@ mod tests {
             let mut p_bx = Matrix3::zeros();
             let mut t = 0;
             for step in 1..=240 {
-                let dt = dt_em;
-                t += dt;
-                let s = seconds(dt);
+                t += dt_em;
+                let s = seconds(dt_em);
                 p += g3(&mut rng, (q_x * s).sqrt());
                 b += g3(&mut rng, (q_b * s).sqrt());
                 p_x += Matrix3::identity() * q_x * s;
                 st.predict(t);
                 if step % 4 == 0 {
-                    let _ = dt_op;
                     // Optical update of the optical local track: P_bx ← P_bx (I − K_o)'.
                     let z = p + g3(&mut rng, 0.2);
                     let k_o = p_x * (p_x + r_op).try_inverse().unwrap();
@@ -410,10 +406,12 @@ mod tests {
                     p_x = (Matrix3::identity() - k_o) * p_x * (Matrix3::identity() - k_o).transpose() + k_o * r_op * k_o.transpose();
                     p_bx *= (Matrix3::identity() - k_o).transpose();
                 }
-                // EM sample against the optical prediction x (error e_o = x − p, cov P_x).
+                // EM sample against the optical track's estimate x (error e_o = x − p, cov P_x).
                 let z_em = p + b + g3(&mut rng, 0.4);
                 let u = st.update(&z_em, &r_em, &x, &p_x, &p_bx).unwrap();
-                p_bx = cross_after_update(&u.gain, &p_bx, &p_x);
+                if exact {
+                    p_bx = cross_after_update(&u.gain, &p_bx, &p_x);
+                }
             }
             let e = Vector6::new(x.x - p.x, x.y - p.y, x.z - p.z, st.b.x - b.x, st.b.y - b.y, st.b.z - b.z);
             let mut pj = Matrix6::zeros();
@@ -424,12 +422,24 @@ mod tests {
             sum6 += crate::stats::nees(&e, &pj).unwrap();
             sum3 += mahalanobis3(&(st.b - b), &st.p).unwrap();
         }
-        let (a6, a3) = (sum6 / m as f64, sum3 / m as f64);
+        (sum6 / m as f64, sum3 / m as f64)
+    }
+
+    #[test]
+    fn joint_nees_with_exact_cross_covariance_is_consistent() {
+        let m = 200;
         let (l6, h6) = average_chi2_band(m as usize, 6, 0.95);
         let (l3, h3) = average_chi2_band(m as usize, 3, 0.95);
-        eprintln!("bias_state: joint ANEES {a6:.3} in [{l6:.3}, {h6:.3}], bias ANEES {a3:.3} in [{l3:.3}, {h3:.3}]");
+        let (a6, a3) = joint_runs(m, true);
+        let (i6, i3) = joint_runs(m, false);
+        eprintln!(
+            "bias_state: exact cross-cov: joint ANEES {a6:.3} in [{l6:.3}, {h6:.3}], bias ANEES {a3:.3} in [{l3:.3}, {h3:.3}]; \
+             cross-cov ignored: joint {i6:.3}, bias {i3:.3}"
+        );
         assert!(a6 > l6 && a6 < h6, "joint ANEES {a6} not in [{l6}, {h6}]");
         assert!(a3 > l3 && a3 < h3, "bias ANEES {a3} not in [{l3}, {h3}]");
+        // Ignoring it makes the bias overconfident (the joint ANEES, 6.52 here, is just above its band).
+        assert!(i3 > h3, "ignoring the cross-covariance no longer shows: bias ANEES {i3}");
     }
 
     #[test]
