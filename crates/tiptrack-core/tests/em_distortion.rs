@@ -198,7 +198,9 @@ struct MapRun {
 /// EM0 and EM1 on a rigid shaft (60 mm apart) move along a smooth path for 20 s; each optical frame
 /// (60 Hz) gives both coils' bias observation (noise 0.3 mm per axis). Query: a held-out point
 /// 25–35 mm beyond EM1 (where EM2 is) at a random time, and a point 300 mm away.
-fn map_run(seed: u64, field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>, cfg: MapConfig) -> MapRun {
+fn map_run(seed: u64, field_t: &dyn Fn(f64, &Vector3<f64>) -> Vector3<f64>, cfg: MapConfig) -> MapRun {
+    let t_end_s = seconds(1200 * 16_666_667);
+    let field = |x: &Vector3<f64>| field_t(t_end_s, x);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let phase = g3(&mut rng, 3.0);
     let mut map = DistortionMap::new(cfg);
@@ -215,7 +217,7 @@ fn map_run(seed: u64, field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>, cfg: MapCon
         let dir = (path(ts + 0.05, &phase) - em1).normalize().cross(&Vector3::new(0.3, 0.4, 0.86)).normalize();
         let em0 = em1 - dir * 60.0;
         for p in [em0, em1] {
-            let y = field(&p) + g3(&mut rng, s_obs);
+            let y = field_t(ts, &p) + g3(&mut rng, s_obs);
             map.observe(t, &p, &z, &y, &r);
         }
         if k == t_query {
@@ -243,12 +245,13 @@ fn map_run(seed: u64, field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>, cfg: MapCon
 fn map_prediction_at_held_out_point_has_nees_in_band() {
     let m = 100;
     let (lo, hi) = average_chi2_band(m, 3, 0.95);
-    let cfg = MapConfig { tau_s: 60.0, ..MapConfig::default() };
+    // Static fields: the matched model is all static (nothing to forget).
+    let cfg = MapConfig { static_fraction: 1.0, ..MapConfig::default() };
     let (mut near, mut far, mut err, mut raw, mut var, mut em1) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for seed in 0..m {
         let mut rng = ChaCha8Rng::seed_from_u64(20_000 + seed as u64);
         let f = RffField::new(&mut rng, cfg.prior_sigma, cfg.length, 300);
-        let r = map_run(30_000 + seed as u64, &|x| f.at(x), cfg);
+        let r = map_run(30_000 + seed as u64, &|_, x| f.at(x), cfg);
         near += r.nees_near;
         far += r.nees_far;
         err += r.err_near;
@@ -280,7 +283,8 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
 fn map_on_polynomial_plus_dipole_fields() {
     let m = 100;
     let (lo, hi) = average_chi2_band(m, 3, 0.95);
-    let cfg = MapConfig { tau_s: 60.0, ..MapConfig::default() };
+    // Static fields: the matched model is a correlation time τ far beyond the 20 s run.
+    let cfg = MapConfig { static_fraction: 1.0, ..MapConfig::default() };
     let (mut near, mut err, mut raw, mut em1) = (0.0, 0.0, 0.0, 0.0);
     for seed in 0..m {
         let mut rng = ChaCha8Rng::seed_from_u64(60_000 + seed as u64);
@@ -296,7 +300,7 @@ fn map_on_polynomial_plus_dipole_fields() {
             let r = (x - metal).norm() / 20.0;
             c0 + lin * d + q + moment / (1.0 + r * r * r)
         };
-        let r = map_run(70_000 + seed as u64, &field, cfg);
+        let r = map_run(70_000 + seed as u64, &|_, x| field(x), cfg);
         near += r.nees_near;
         err += r.err_near;
         raw += r.raw_near;
@@ -313,6 +317,56 @@ fn map_on_polynomial_plus_dipole_fields() {
     );
     assert!(err < 0.25 * raw, "map does not remove most of the distortion");
     assert!(err < em1, "map at EM2 not better than EM1's (true) bias applied to EM2");
+}
+
+/// Metal objects that move: the field is a static draw (σ_s² = σ_p²/2) plus a dynamic draw
+/// (σ_d² = σ_p²/2) replaced by a new independent draw at Poisson times of mean interval τ = 2 s
+/// (its time correlation is then exactly e^{−Δt/τ}: the map's model), and a single switch at 10 s.
+/// **Known limitation, recorded here:** the map is not consistent under such fast dynamics (ANEES
+/// 5.6 with forgetting against [2.54, 3.50]): each anchor's temporal posterior is exact alone, but
+/// the GP treats the anchors' pseudo-observation errors as independent while the unknown present
+/// dynamic field they share is spatially correlated (the cure is a spatio-temporal KF on the
+/// anchors, state [b_s(C); b_d(C)], see the report). Asserted: forgetting removes most of the
+/// overconfidence of the same map without it (ANEES 32), and its RMS error is lower.
+#[test]
+fn map_forgets_moved_distorters() {
+    let m = 100;
+    let (lo, hi) = average_chi2_band(m, 3, 0.95);
+    let mut res = Vec::new();
+    for (poisson, static_fraction) in [(true, 0.5), (true, 1.0), (false, 0.5)] {
+        let cfg = MapConfig { tau_s: 2.0, static_fraction, ..MapConfig::default() };
+        let (mut near, mut err) = (0.0, 0.0);
+        for seed in 0..m {
+            let mut rng = ChaCha8Rng::seed_from_u64(80_000 + seed as u64);
+            let s = cfg.prior_sigma / 2f64.sqrt();
+            let fixed = RffField::new(&mut rng, s, cfg.length, 300);
+            // (start time, dynamic field) pieces.
+            let mut pieces = vec![(f64::NEG_INFINITY, RffField::new(&mut rng, s, cfg.length, 300))];
+            let mut t = 0.0;
+            loop {
+                t += if poisson { -cfg.tau_s * (1.0 - rng.random_range(0.0..1.0f64)).ln() } else if t == 0.0 { 10.0 } else { f64::INFINITY };
+                if t > 20.0 {
+                    break;
+                }
+                pieces.push((t, RffField::new(&mut rng, s, cfg.length, 300)));
+            }
+            let field = |t: f64, x: &Vector3<f64>| {
+                let d = &pieces.iter().rev().find(|(t0, _)| *t0 <= t).expect("first piece starts at −∞").1;
+                fixed.at(x) + d.at(x)
+            };
+            let r = map_run(90_000 + seed as u64, &field, cfg);
+            near += r.nees_near;
+            err += r.err_near;
+        }
+        res.push((near / m as f64, (err / m as f64).sqrt()));
+    }
+    eprintln!(
+        "map with moving distorters (M = {m}, band [{lo:.3}, {hi:.3}]): Poisson switches, forgetting: ANEES {:.3} (RMS {:.3} mm); \
+         no forgetting: {:.3} (RMS {:.3} mm); one switch at 10 s, forgetting: {:.3} (RMS {:.3} mm)",
+        res[0].0, res[0].1, res[1].0, res[1].1, res[2].0, res[2].1
+    );
+    assert!(res[1].0 > hi, "no-forgetting map ANEES {} not above the band", res[1].0);
+    assert!(res[0].0 < 0.25 * res[1].0 && res[0].1 < res[1].1, "forgetting no longer helps: {res:?}");
 }
 
 // ---------------------------------------------------------------------------------------------

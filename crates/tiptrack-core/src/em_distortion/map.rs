@@ -6,19 +6,28 @@
 //! y = b(x, a) + e, e ~ N(0, C) (the patent's per-frame WLS with its corrected covariance, or a raw
 //! EM − optical residual; not a filtered bias, whose successive values are correlated).
 //!
-//! Bounded memory: at most `capacity` anchors. An observation within `merge_radius` of an anchor (and
-//! with a close axis) is merged into it by information-weighted sums, all decayed by
-//! exp(−Δt/τ) (exponential forgetting: a metal object that moved is unlearned in a few τ). The anchor
-//! sits at the weighted centroid c̄ of its observations and reports the pseudo-observation
+//! Forgetting: the field is a static part plus a part that varies in time as an Ornstein–Uhlenbeck
+//! process of correlation time τ (a metal object that moves), with the same spatial kernel:
+//! b = b_s + b_d, Cov = k(x, a) (σ_s² + σ_d² e^{−|Δt|/τ}), σ_s² + σ_d² = σ_p², σ_s² = f_s σ_p²
+//! (`static_fraction`). Old data lose their *correlation* with the present dynamic part, not only
+//! weight, so a moved distorter is unlearned while the static OR distortion is kept. Bounded memory:
+//! at most `capacity` anchors. Each anchor j keeps, per axis, the posterior of [b_s; b_d] at its
+//! centroid from its own observations only (prior diag(σ_s², σ_d²)), by a 2-state KF in time:
 //!
 //! ```text
-//! ȳ_j = (Σ w_i y_i)/(Σ w_i),   D_j = 1/(Σ w_i) + σ_p² s_j²/ℓ² + 2σ_p²(1 − k_a)      (per axis)
+//! ρ = e^{−Δt/τ}:   m_d ← ρ m_d,   P ← diag(1, ρ) P diag(1, ρ) + diag(0, σ_d² (1 − ρ²))   (OU prediction)
+//! observation y = b_s + b_d + e (variance r):   H = [1 1], standard KF update
+//! marginal of b now: m = m_s + m_d,   v = H P H'
+//! pseudo-observation:   D_j = v σ_p²/(σ_p² − v) + σ_p² s_j²/ℓ² + 2σ_p²(1 − k_a),   ȳ_j = m σ_p²/(σ_p² − v)
 //! ```
 //!
-//! where s_j² is the weighted spread of the merged positions about c̄: the second term is the
-//! variance of b(x_i) − b(c̄) to first order, counted as if fully shared (conservative, never averaged
-//! away). When full, the anchor with the least remaining information is replaced. The GP over the
-//! anchors (Eq. 2.25–2.26):
+//! (D, ȳ: the likelihood that, with the prior N(0, σ_p²), gives N(m, v)); exact for one anchor under
+//! the separable kernel. An observation within `merge_radius`
+//! of an anchor's centroid c̄ (and with a close axis) is merged into it; s_j² is the
+//! (exponentially weighted) spread of its positions about c̄, and σ_p² s_j²/ℓ² the variance of
+//! b(x_i) − b(c̄) to first order, counted as if fully shared (conservative, never averaged away).
+//! When full, the anchor with the least information (largest v) is replaced; anchors forgotten to
+//! nothing are dropped. The GP over the anchors (Eq. 2.25–2.26):
 //!
 //! ```text
 //! μ(x*) = k*' (K + D)⁻¹ ȳ,    σ²(x*) = σ_p² − k*' (K + D)⁻¹ k*
@@ -50,8 +59,10 @@ pub struct MapConfig {
     pub length: f64,
     /// Axis length scale ℓ_a (dimensionless); `f64::INFINITY` ignores the coil axis.
     pub axis_length: f64,
-    /// Forgetting time constant τ (s).
+    /// Correlation time τ (s) of the dynamic part of the field.
     pub tau_s: f64,
+    /// σ_s²/σ_p²: the fraction of the prior variance that is static (never forgotten).
+    pub static_fraction: f64,
     /// Observations nearer than this to an anchor's centroid are merged into it (mm).
     pub merge_radius: f64,
     /// A query rebuilds the factorisation if it is older than this (sensor time, ns) and stale.
@@ -66,6 +77,7 @@ impl Default for MapConfig {
             length: 40.0,
             axis_length: f64::INFINITY,
             tau_s: 30.0,
+            static_fraction: 0.5,
             merge_radius: 8.0,
             refresh_ns: 100_000_000,
         }
@@ -91,31 +103,85 @@ struct Anchor {
     w: f64,
     wx: Vector3<f64>,
     wxx: f64,
-    /// Per-axis information Σ 1/C_ii and Σ y_i/C_ii.
-    info: Vector3<f64>,
-    info_y: Vector3<f64>,
+    /// Per-axis posterior of [b_s; b_d] at the centroid from this anchor's data.
+    tm: [Temporal; 3],
     /// Σ w · (axis jitter variance) (for the weighted mean jitter).
     w_jit: f64,
 }
 
 impl Anchor {
-    fn decay(&mut self, t: Nanos, tau: f64) {
+    fn decay(&mut self, t: Nanos, tau: f64, sd2: f64) {
         if t > self.t {
-            let f = (-seconds(t - self.t) / tau).exp();
-            self.w *= f;
-            self.wx *= f;
-            self.wxx *= f;
-            self.info *= f;
-            self.info_y *= f;
-            self.w_jit *= f;
+            let rho = (-seconds(t - self.t) / tau).exp();
+            self.w *= rho;
+            self.wx *= rho;
+            self.wxx *= rho;
+            self.w_jit *= rho;
+            for tm in &mut self.tm {
+                tm.decay(rho, sd2);
+            }
             self.t = t;
         }
+    }
+    /// Per-axis pseudo-observation (ȳ, D without the jitter terms).
+    fn pseudo(&self, ax: usize, sigma2: f64) -> (f64, f64) {
+        let (m, v) = self.tm[ax].marginal();
+        let gap = sigma2 - v;
+        (m * sigma2 / gap, v * sigma2 / gap)
     }
     fn centroid(&self) -> Vector3<f64> {
         self.wx / self.w
     }
     fn spread2(&self) -> f64 {
         (self.wxx / self.w - self.centroid().norm_squared()).max(0.0)
+    }
+    fn v_sum(&self) -> f64 {
+        self.tm.iter().map(|t| t.marginal().1).sum()
+    }
+    fn v_max(&self) -> f64 {
+        self.tm.iter().map(|t| t.marginal().1).fold(0.0, f64::max)
+    }
+}
+
+/// Posterior of [b_s; b_d] for one axis of one anchor: means and the 2×2 covariance [[a, c], [c, e]].
+#[derive(Clone, Copy, Debug)]
+struct Temporal {
+    ms: f64,
+    md: f64,
+    a: f64,
+    c: f64,
+    e: f64,
+}
+
+impl Temporal {
+    fn prior(ss2: f64, sd2: f64) -> Self {
+        Temporal { ms: 0.0, md: 0.0, a: ss2, c: 0.0, e: sd2 }
+    }
+    fn decay(&mut self, rho: f64, sd2: f64) {
+        self.md *= rho;
+        self.c *= rho;
+        self.e = rho * rho * self.e + sd2 * (1.0 - rho * rho);
+    }
+    fn update(&mut self, y: f64, r: f64) {
+        let s = self.a + 2.0 * self.c + self.e + r;
+        let (ks, kd) = ((self.a + self.c) / s, (self.c + self.e) / s);
+        let nu = y - self.ms - self.md;
+        self.ms += ks * nu;
+        self.md += kd * nu;
+        self.a -= ks * ks * s;
+        self.c -= ks * kd * s;
+        self.e -= kd * kd * s;
+    }
+    fn marginal(&self) -> (f64, f64) {
+        (self.ms + self.md, self.a + 2.0 * self.c + self.e)
+    }
+    /// Keep 1/f of what was learned (conservative form of tempering the likelihood by 1/f).
+    fn inflate(&mut self, f: f64, ss2: f64, sd2: f64) {
+        self.ms /= f;
+        self.md /= f;
+        self.a = ss2 - (ss2 - self.a) / f;
+        self.c /= f;
+        self.e = sd2 - (sd2 - self.e) / f;
     }
 }
 
@@ -184,11 +250,12 @@ impl DistortionMap {
             return false;
         }
         let tau = self.cfg.tau_s;
+        let sigma2 = self.cfg.prior_sigma.powi(2);
+        let (ss2, sd2) = self.split();
         for a in &mut self.anchors {
-            a.decay(t, tau);
+            a.decay(t, tau, sd2);
         }
-        let info = d.map(|v| 1.0 / v);
-        let w = info.mean();
+        let w = d.map(|v| 1.0 / v).mean();
         // Nearest anchor with a close axis.
         let mut best: Option<(usize, f64)> = None;
         for (j, a) in self.anchors.iter().enumerate() {
@@ -197,15 +264,18 @@ impl DistortionMap {
                 best = Some((j, dist));
             }
         }
-        let sigma2 = self.cfg.prior_sigma.powi(2);
+        let kf = |tm: &mut [Temporal; 3]| {
+            for ax in 0..3 {
+                tm[ax].update(y[ax], d[ax]);
+            }
+        };
         if let Some((j, _)) = best {
             let ka = self.k_axis(&self.anchors[j].axis, axis);
             let a = &mut self.anchors[j];
             a.w += w;
             a.wx += pos * w;
             a.wxx += pos.norm_squared() * w;
-            a.info += info;
-            a.info_y += y.component_mul(&info);
+            kf(&mut a.tm);
             a.w_jit += w * 2.0 * sigma2 * (1.0 - ka);
         } else {
             let new = Anchor {
@@ -214,25 +284,36 @@ impl DistortionMap {
                 w,
                 wx: pos * w,
                 wxx: pos.norm_squared() * w,
-                info,
-                info_y: y.component_mul(&info),
+                tm: [Temporal::prior(ss2, sd2); 3],
                 w_jit: 0.0,
             };
+            let mut new = new;
+            kf(&mut new.tm);
             if self.anchors.len() < self.cfg.capacity {
                 self.anchors.push(new);
-            } else if let Some(j) = (0..self.anchors.len()).min_by(|&i, &k| self.anchors[i].info.sum().total_cmp(&self.anchors[k].info.sum())) {
+            } else if let Some(j) = (0..self.anchors.len()).max_by(|&i, &k| self.anchors[i].v_sum().total_cmp(&self.anchors[k].v_sum())) {
                 self.anchors[j] = new;
             }
         }
         true
     }
 
-    /// Scale all information by 1/`factor` (≥ 1): what a change detector's "inflate" asks for.
+    /// (σ_s², σ_d²) of the prior.
+    fn split(&self) -> (f64, f64) {
+        let s2 = self.cfg.prior_sigma.powi(2);
+        let fs = self.cfg.static_fraction.clamp(0.0, 1.0);
+        (fs * s2, (1.0 - fs) * s2)
+    }
+
+    /// Keep 1/`factor` (≥ 1) of what every anchor learned (means and variance reductions): what a
+    /// change detector's "inflate" asks for.
     pub fn inflate(&mut self, factor: f64) {
-        let f = 1.0 / factor.max(1.0);
+        let f = factor.max(1.0);
+        let (ss2, sd2) = self.split();
         for a in &mut self.anchors {
-            a.info *= f;
-            a.info_y *= f;
+            for tm in &mut a.tm {
+                tm.inflate(f, ss2, sd2);
+            }
         }
         self.factor = None;
     }
@@ -245,15 +326,15 @@ impl DistortionMap {
 
     fn build(&mut self, t: Nanos) {
         let tau = self.cfg.tau_s;
-        for a in &mut self.anchors {
-            a.decay(t, tau);
-        }
-        // Anchors forgotten to nothing (D > 10⁶ σ_p²: no information left) are dropped, so that
-        // 1/info never overflows.
-        let floor = 1e-6 / self.cfg.prior_sigma.powi(2);
-        self.anchors.retain(|a| a.info.min() > floor && a.w > 0.0);
-        let n = self.anchors.len();
         let sigma2 = self.cfg.prior_sigma.powi(2);
+        let (_, sd2) = self.split();
+        for a in &mut self.anchors {
+            a.decay(t, tau, sd2);
+        }
+        // Anchors forgotten to nothing (σ_p² − v < 10⁻⁶ σ_p², i.e. D > 10⁶ σ_p²) are dropped, so
+        // that D never overflows.
+        self.anchors.retain(|a| a.v_max() < sigma2 * (1.0 - 1e-6) && a.w > 0.0);
+        let n = self.anchors.len();
         let l2 = self.cfg.length * self.cfg.length;
         let centroids: Vec<Vector3<f64>> = self.anchors.iter().map(Anchor::centroid).collect();
         let axes: Vec<Vector3<f64>> = self.anchors.iter().map(|a| a.axis).collect();
@@ -270,8 +351,9 @@ impl DistortionMap {
             let mut ybar = DVector::zeros(n);
             for (j, a) in self.anchors.iter().enumerate() {
                 let jitter = sigma2 * a.spread2() / l2 + a.w_jit / a.w;
-                m[(j, j)] += 1.0 / a.info[ax] + jitter;
-                ybar[j] = a.info_y[ax] / a.info[ax];
+                let (yb, d) = a.pseudo(ax, sigma2);
+                m[(j, j)] += d + jitter;
+                ybar[j] = yb;
             }
             // K + D is positive definite for D > 0; against round-off when two anchors' centroids
             // have drifted together with very small D, add a growing nugget (never needed in tests).
@@ -367,7 +449,8 @@ mod tests {
 
     #[test]
     fn forgetting_unlearns_a_moved_distorter_and_memory_is_bounded() {
-        let cfg = MapConfig { tau_s: 1.0, capacity: 8, ..MapConfig::default() };
+        // All of the field dynamic (static_fraction 0): everything is forgotten.
+        let cfg = MapConfig { tau_s: 1.0, capacity: 8, static_fraction: 0.0, ..MapConfig::default() };
         let mut m = DistortionMap::new(cfg);
         let r = Matrix3::identity() * 0.04;
         let s = 16_666_667;
@@ -388,6 +471,25 @@ mod tests {
         let gone = m.predict(600 * s + 1_000_000_000_000, &Vector3::zeros(), &Z);
         assert!(m.is_empty() && gone.b == Vector3::zeros() && gone.cov == Matrix3::identity() * 4.0, "{gone:?}");
         assert!(!m.observe(0, &Vector3::new(f64::NAN, 0.0, 0.0), &Z, &Vector3::zeros(), &r));
+    }
+
+    #[test]
+    fn the_static_part_is_kept_and_the_dynamic_part_forgotten() {
+        let r = Matrix3::identity() * 0.01;
+        let mut var = Vec::new();
+        for fs in [1.0, 0.5, 0.0] {
+            let mut m = DistortionMap::new(MapConfig { tau_s: 1.0, static_fraction: fs, ..MapConfig::default() });
+            for k in 0..100 {
+                m.observe(k * 10_000_000, &Vector3::zeros(), &Z, &Vector3::new(1.0, 0.0, 0.0), &r);
+            }
+            var.push(m.predict(100_000_000_000, &Vector3::zeros(), &Z).cov[(0, 0)]);
+        }
+        // 100τ later: all static → the data's variance; half static → σ_d² + Var(b_s | data): the
+        // data (1 s = τ at one place) give the sum b_s + b_d, not the split, so Var(b_s | data) is
+        // between 0 and σ_s²/2 = 1 (the split of a known sum of two equal priors); all dynamic → the prior.
+        assert!(var[0] < 1e-3, "{var:?}");
+        assert!(var[1] > 2.0 && var[1] < 3.0, "{var:?}");
+        assert!((var[2] - 4.0).abs() < 1e-9, "{var:?}");
     }
 
     #[test]
