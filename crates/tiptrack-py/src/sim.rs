@@ -72,7 +72,8 @@ fn scenario_info(scenario: &str) -> PyResult<(String, String, String)> {
 fn samples_to_dict<'py>(py: Python<'py>, rec: &Recording) -> PyResult<Bound<'py, PyDict>> {
     let out = PyDict::new(py);
     for d in &rec.header.devices {
-        let s: Vec<_> = rec.samples_of(&d.device).collect();
+        // Invalid samples (status only, no value) are left out so the arrays stay aligned.
+        let s: Vec<_> = rec.samples_of(&d.device).filter(|x| !matches!(x.payload, Payload::Invalid { .. })).collect();
         let dd = PyDict::new(py);
         dd.set_item("sensor", &d.sensor)?;
         dd.set_item("type", &d.kind)?;
@@ -87,6 +88,7 @@ fn samples_to_dict<'py>(py: Python<'py>, rec: &Recording) -> PyResult<Bound<'py,
                 Payload::Position { position_mm } => rows.push(position_mm.to_vec()),
                 Payload::Force { force_n } => rows.push(force_n.to_vec()),
                 Payload::UsTip { position_mm } => rows.push(position_mm.to_vec()),
+                Payload::Invalid { .. } => {}
             }
         }
         if d.kind == "pose" {

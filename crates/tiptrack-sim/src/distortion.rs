@@ -1,9 +1,11 @@
 //! EM field distortion: what the EM tracker reports minus where the coil really is.
 //!
 //! Two parts, after Table A of the sensor notes:
-//! * a smooth static field of the room (table, walls, fixed equipment), a random polynomial of
-//!   degree 2–4 over the workspace scaled to a given RMS (Nakamoto 2008; Kindratenko 2000), tied
-//!   to the field generator and so defined in `EmTracker` coordinates;
+//! * a static field of the room (table, C-arm, tray), tied to the field generator and so defined
+//!   in `EmTracker` coordinates: by default from physics (`field.rs`: the tracker's own solve of
+//!   its emitters' fields plus the distorters' secondary fields, depending on the coil's position
+//!   and axis); or, as kind "polynomial", a random polynomial of degree 2–4 over a cube scaled to a
+//!   given RMS (Nakamoto 2008; Kindratenko 2000), the field before issue 11;
 //! * moving metal objects, each a dipole-like distorter whose effect falls off as r⁻³ outside a
 //!   core radius (Hummel 2005; Bien 2014; Nixon 1998), excited by the field generator (its
 //!   dipole axis points at the FG), fading in and out over seconds as it is brought in and out.
@@ -12,6 +14,9 @@
 
 use nalgebra::Vector3;
 
+use nalgebra::Matrix3;
+
+use crate::field::FieldModel;
 use crate::frame::rotation_vector;
 use crate::motion::{min_jerk, Envelope};
 use crate::rng::Rng;
@@ -157,22 +162,43 @@ impl Metal {
     }
 }
 
+/// The static field of the room, in EmTracker coordinates.
+#[derive(Debug, Clone)]
+pub enum StaticField {
+    /// Position error from a polynomial of position; orientation error coupled to it.
+    Polynomial(PolyField),
+    /// Position and axis error from the FG's fields and the distorters' (`field.rs`).
+    Physics(FieldModel),
+}
+
 /// The whole distortion of the room.
 #[derive(Debug, Clone)]
 pub struct Distortion {
-    /// Static field, in EmTracker coordinates (mm in, mm out).
-    pub static_field: PolyField,
+    pub static_field: StaticField,
     pub metal: Vec<Metal>,
-    /// Orientation error per mm of displacement, rad/mm.
+    /// Orientation error per mm of displacement, rad/mm (polynomial field and metal objects).
     pub orientation_rad_per_mm: f64,
 }
 
 impl Distortion {
-    /// Displacement of a coil, in Reference axes. `p_em` is its true position in EmTracker,
-    /// `em_to_ref` the rotation EmTracker → Reference, `fg` the FG origin in Reference.
-    pub fn displacement(&self, p_ref: &Vector3<f64>, p_em: &Vector3<f64>, em_to_ref: &nalgebra::Matrix3<f64>, fg: &Vector3<f64>, t: f64) -> Vector3<f64> {
-        let metal: Vector3<f64> = self.metal.iter().map(|m| m.displacement(p_ref, fg, t)).sum();
-        em_to_ref * self.static_field.at(p_em) + metal
+    /// Error of a coil, EmTracker axes: position shift (mm) and the rotation error that
+    /// multiplies its true orientation. `p_ref` is its true position in Reference, `p_em` and
+    /// `axis_em` its position and coil axis in EmTracker, `ref_to_em` the rotation Reference →
+    /// EmTracker, `fg` the FG origin in Reference.
+    #[allow(clippy::too_many_arguments)]
+    pub fn error(&self, p_ref: &Vector3<f64>, p_em: &Vector3<f64>, axis_em: &Vector3<f64>, ref_to_em: &Matrix3<f64>, fg: &Vector3<f64>, t: f64) -> (Vector3<f64>, Matrix3<f64>) {
+        let metal_ref: Vector3<f64> = self.metal.iter().map(|m| m.displacement(p_ref, fg, t)).sum();
+        let metal = ref_to_em * metal_ref;
+        match &self.static_field {
+            StaticField::Polynomial(f) => {
+                let shift = f.at(p_em) + metal;
+                (shift, self.rotation_error(&shift))
+            }
+            StaticField::Physics(f) => {
+                let (dx, w) = f.error(p_em, axis_em);
+                (dx + metal, rotation_vector(&(w + metal * self.orientation_rad_per_mm)))
+            }
+        }
     }
 
     /// Is any metal object present at time t?

@@ -14,9 +14,11 @@
 //! assert_eq!(a, b);
 //! ```
 
+pub mod calibration;
 pub mod clock;
 pub mod distortion;
 pub mod error;
+pub mod field;
 pub mod frame;
 pub mod instrument;
 pub mod motion;
@@ -24,6 +26,7 @@ pub mod recording;
 pub mod rng;
 pub mod scenario;
 pub mod sensors;
+pub mod smooth_field;
 pub mod world;
 
 use std::collections::BTreeMap;
@@ -62,9 +65,11 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     // 3. What each sensor reports.
     let capacity = 2 * optical_ticks.len() + 3 * em_ticks.len() + us_ticks.len() + force_ticks.len() + position_ticks.iter().map(Vec::len).sum::<usize>();
     let mut samples = Vec::with_capacity(capacity);
-    samples.extend(optical::measure(&world, &optical_ticks, seed));
-    samples.extend(em::measure(&world, &em_ticks, seed));
-    samples.extend(ultrasound::measure(&world, &us_ticks, seed));
+    let mut outliers = Vec::new();
+    samples.extend(optical::measure(&world, &optical_ticks, seed, &mut outliers));
+    samples.extend(em::measure(&world, &em_ticks, seed, &mut outliers));
+    let mut false_detections = Vec::new();
+    samples.extend(ultrasound::measure(&world, &us_ticks, seed, &mut false_detections));
     samples.extend(force::measure(&world, &force_ticks, seed));
     for (cfg, ticks) in s.position.iter().zip(&position_ticks) {
         samples.extend(position::measure(&world, cfg, ticks, seed));
@@ -72,7 +77,10 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     let samples = sort_by_arrival(samples);
 
     let truth = truth_times.iter().map(|&t| world.truth(t)).collect();
-    Recording { header: header(&world, seed), samples, truth }
+    let mut header = header(&world, seed);
+    header.events.outliers = outliers;
+    header.events.us_false_detections_ns = false_detections;
+    Recording { header, samples, truth }
 }
 
 /// Messages by arrival; ties keep the order in which they were produced (a fixed sensor order,
@@ -86,19 +94,31 @@ fn sort_by_arrival(samples: Vec<Sample>) -> Vec<Sample> {
 
 fn header(world: &World, seed: u64) -> Header {
     let sc = &world.scenario;
+    // True frames; the header gets them as measured (calibration.rs), the truth keeps them.
+    let mut true_frames: Vec<(String, Pose)> =
+        vec![("EmTrackerToReference".into(), world.em_tracker_to_reference), ("OpticalTrackerToReference".into(), Pose::identity())];
     let mut frames = BTreeMap::new();
-    frames.insert("EmTrackerToReference".to_string(), world.em_tracker_to_reference.to_mat4());
-    frames.insert("OpticalTrackerToReference".to_string(), Pose::identity().to_mat4());
     let mut events = Events::default();
     if let Some(probe) = &world.probe {
+        // The ultrasound calibration keeps its convention: the stated one is the measurement.
         frames.insert("ImageToProbe".to_string(), probe.image_to_probe.to_mat4());
         events.image_to_probe = Some(probe.true_image_to_probe.to_mat4());
+        events.true_frames.insert("ImageToProbe".to_string(), probe.true_image_to_probe.to_mat4());
     }
     let ns = |s: f64| clock::s_to_ns(s);
     if let Some(m) = world.instrument() {
-        for (name, pose) in m.geometry.calibrations() {
-            frames.insert(name.to_string(), pose.to_mat4());
+        true_frames.extend(m.geometry.calibrations().into_iter().map(|(n, p)| (n.to_string(), p)));
+    }
+    // Point scenarios have nothing to calibrate: their frames stay exact (async-linear unchanged).
+    let calibrated = world.instrument().is_some();
+    for (name, truth) in &true_frames {
+        let given = if calibrated { calibration::measured(&sc.calibration, name, truth, seed) } else { *truth };
+        frames.insert(name.clone(), given.to_mat4());
+        if calibrated {
+            events.true_frames.insert(name.clone(), truth.to_mat4());
         }
+    }
+    if let Some(m) = world.instrument() {
         events.deflections = m
             .deflections
             .iter()
@@ -107,6 +127,7 @@ fn header(world: &World, seed: u64) -> Header {
                 end_ns: ns(d.envelope.fall1),
                 angle_deg: d.angle_rad.to_degrees(),
                 plane_deg: d.plane_rad.to_degrees(),
+                cause: if d.steer { "steer" } else { "contact" }.into(),
             })
             .collect();
         events.contacts = m
@@ -116,6 +137,23 @@ fn header(world: &World, seed: u64) -> Header {
             .collect();
         events.occlusions_ns = world.occlusions.clone();
         events.metal_ns = sc.distortion.metal.iter().map(|m| [ns(m.appear_s), ns(m.disappear_s)]).collect();
+        events.em_bursts_ns = world.em_bursts.clone();
+        events.probe_occlusions_ns = world.probe_occlusions.clone();
+        events.patient_shifts = m
+            .shifts
+            .iter()
+            .map(|s| recording::ShiftEvent { start_ns: ns(s.t0), end_ns: ns(s.t1), shift_mm: [s.by.x, s.by.y, s.by.z] })
+            .collect();
+        events.coil_slips = world
+            .slips
+            .iter()
+            .map(|sl| recording::SlipEvent {
+                coil: format!("EM{}", sl.coil),
+                start_ns: ns(sl.at_s),
+                end_ns: ns(sl.at_s + sl.duration_s),
+                shift_mm: sl.shift_mm,
+            })
+            .collect();
     }
     let mut devices = Vec::new();
     if sc.sensors.optical.enabled && world.instrument().is_some() {

@@ -6,6 +6,13 @@
 //! top: deflection episodes of the flexible tip and tissue-contact episodes, scripted in the
 //! scenario or drawn from the seed as non-overlapping Poisson processes.
 //!
+//! The fulcrum is not fixed: it moves with the patient's breathing (a sinusoid) and with patient
+//! shifts (minimum-jerk steps). A contact pushes the tissue in by F/k (the tip advances with it)
+//! and its force, not square to the tip, bends the shaft past the fulcrum as a cantilever,
+//! w = F·a²(3d − a)/(6EI) at distance a past the fulcrum (d: insertion depth). A deflection is
+//! either steered (no force at the tip) or caused by tissue pushing the tip over (force
+//! bending_stiffness·θ in the bending plane).
+//!
 //! Point: the linear-Gaussian target of the `async-linear` scenario, a constant-velocity point
 //! driven by continuous white-noise acceleration, sampled exactly at every instant needed.
 
@@ -16,7 +23,7 @@ use crate::frame::{axis_angle, rot_x, rot_y, rot_z, Pose};
 
 use crate::instrument::{bending_direction, Geometry, InstrumentFrames};
 use crate::rng::Rng;
-use crate::scenario::{Motion, PointMotion, Scenario};
+use crate::scenario::{DeflectionCause, Motion, PointMotion, Scenario};
 
 /// Minimum-jerk profile on τ ∈ [0, 1]: zero velocity and acceleration at both ends.
 pub fn min_jerk(tau: f64) -> f64 {
@@ -140,13 +147,32 @@ pub struct Deflection {
     pub envelope: Envelope,
     pub angle_rad: f64,
     pub plane_rad: f64,
+    /// Steered by the surgeon: no force at the tip.
+    pub steer: bool,
 }
 
-/// A tissue contact: axial force (N) with its envelope.
+/// A tissue contact: force (N) with its envelope, pushing on the tip along `direction` (unit,
+/// tip frame; −z tilted by up to `contact_cone_deg`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Contact {
     pub envelope: Envelope,
     pub force_n: f64,
+    pub direction: Vector3<f64>,
+}
+
+/// A patient shift: the fulcrum moves by `by` (mm, Reference) with minimum jerk over [t0, t1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shift {
+    pub t0: f64,
+    pub t1: f64,
+    pub by: Vector3<f64>,
+}
+
+/// A direction within `cone` (rad) of −z: the surface normal the tip pushes against.
+fn contact_direction(rng: &mut Rng, cone: f64) -> Vector3<f64> {
+    let tilt = cone * rng.uniform().sqrt();
+    let azimuth = rng.range(0.0, std::f64::consts::TAU);
+    Vector3::new(tilt.sin() * azimuth.cos(), tilt.sin() * azimuth.sin(), -tilt.cos())
 }
 
 /// Non-overlapping random episodes of a Poisson process with `per_minute` events, avoiding the
@@ -195,9 +221,15 @@ pub struct InstrumentMotion {
     depth: MoveSequence,
     pub deflections: Vec<Deflection>,
     pub contacts: Vec<Contact>,
+    pub shifts: Vec<Shift>,
     stiffness_n_per_rad: f64,
     preload_n: f64,
     preload_lead_s: f64,
+    tissue_n_per_mm: f64,
+    rigidity_n_mm2: f64,
+    breathing_mm: Vector3<f64>,
+    breathing_rad_s: f64,
+    breathing_phase: f64,
 }
 
 /// Everything true about the instrument at one instant.
@@ -225,6 +257,7 @@ impl InstrumentMotion {
                 envelope: Envelope::episode(d.start_s, d.ramp_s, d.hold_s),
                 angle_rad: d.angle_deg.to_radians(),
                 plane_rad: d.plane_deg.to_radians(),
+                steer: d.cause == DeflectionCause::Steer,
             })
             .collect();
         let taken: Vec<Envelope> = scripted_deflections.iter().map(|d| d.envelope).collect();
@@ -234,15 +267,22 @@ impl InstrumentMotion {
             random_episodes(&mut Rng::stream(seed, "motion.deflections"), rd.per_minute, run, &taken, |r, t| {
                 let env = Envelope::episode(t, r.range(rd.ramp_s[0], rd.ramp_s[1]), r.range(rd.hold_s[0], rd.hold_s[1]));
                 let sign = if r.uniform() < 0.5 { -1.0 } else { 1.0 };
-                (env, (sign * r.range(rd.angle_deg[0], rd.angle_deg[1]).to_radians(), r.range(0.0, std::f64::consts::TAU)))
+                let angle = sign * r.range(rd.angle_deg[0], rd.angle_deg[1]).to_radians();
+                let plane = r.range(0.0, std::f64::consts::TAU);
+                (env, (angle, plane, r.uniform() < rd.steer_fraction))
             })
             .into_iter()
-            .map(|(envelope, (angle_rad, plane_rad))| Deflection { envelope, angle_rad, plane_rad }),
+            .map(|(envelope, (angle_rad, plane_rad, steer))| Deflection { envelope, angle_rad, plane_rad, steer }),
         );
         deflections.sort_by(|a, b| a.envelope.rise0.total_cmp(&b.envelope.rise0));
 
-        let mut contacts: Vec<Contact> =
-            m.contacts.iter().map(|c| Contact { envelope: Envelope::episode(c.start_s, c.ramp_s, c.hold_s), force_n: c.force_n }).collect();
+        let cone = m.contact_cone_deg.to_radians();
+        let mut directions = Rng::stream(seed, "motion.contact_directions");
+        let mut contacts: Vec<Contact> = m
+            .contacts
+            .iter()
+            .map(|c| Contact { envelope: Envelope::episode(c.start_s, c.ramp_s, c.hold_s), force_n: c.force_n, direction: contact_direction(&mut directions, cone) })
+            .collect();
         let taken: Vec<Envelope> = contacts.iter().map(|c| c.envelope).collect();
         let rc = &m.random_contacts;
         contacts.extend(
@@ -251,8 +291,20 @@ impl InstrumentMotion {
                 (env, r.range(rc.force_n[0], rc.force_n[1]))
             })
             .into_iter()
-            .map(|(envelope, force_n)| Contact { envelope, force_n }),
+            .map(|(envelope, force_n)| Contact { envelope, force_n, direction: contact_direction(&mut directions, cone) }),
         );
+
+        let ps = &m.patient_shifts;
+        let shifts = random_episodes(&mut Rng::stream(seed, "motion.patient_shifts"), ps.per_minute, run, &[], |r, t| {
+            let span = r.range(ps.duration_s[0], ps.duration_s[1]);
+            let by = r.normal3(1.0).normalize() * r.range(ps.size_mm[0], ps.size_mm[1]);
+            (Envelope { rise0: t, rise1: t + span, fall0: t + span, fall1: t + span }, by)
+        })
+        .into_iter()
+        .map(|(e, by)| Shift { t0: e.rise0, t1: e.rise1, by })
+        .collect();
+        let b = &m.breathing;
+        let breathing_phase = Rng::stream(seed, "motion.breathing").range(0.0, std::f64::consts::TAU);
 
         InstrumentMotion {
             geometry: Geometry::new(&scenario.instrument),
@@ -264,10 +316,40 @@ impl InstrumentMotion {
             depth: seq("motion.depth", m.depth_mm[0], m.depth_mm[1]),
             deflections,
             contacts,
+            shifts,
             stiffness_n_per_rad: scenario.instrument.bending_stiffness_n_per_rad,
             preload_n: scenario.instrument.preload_n,
             preload_lead_s: scenario.instrument.preload_lead_s,
+            tissue_n_per_mm: scenario.instrument.tissue_stiffness_n_per_mm,
+            rigidity_n_mm2: scenario.instrument.shaft_rigidity_n_mm2,
+            breathing_mm: Vector3::from(b.direction).normalize() * b.amplitude_mm,
+            breathing_rad_s: std::f64::consts::TAU * b.frequency_hz,
+            breathing_phase,
         }
+    }
+
+    /// The fulcrum at t: rest position + breathing + the patient shifts so far.
+    pub fn fulcrum_at(&self, t: f64) -> Vector3<f64> {
+        let breathing = self.breathing_mm * (self.breathing_rad_s * t + self.breathing_phase).sin();
+        let shifts: Vector3<f64> = self.shifts.iter().filter(|s| t > s.t0).map(|s| s.by * min_jerk((t - s.t0) / (s.t1 - s.t0))).sum();
+        self.fulcrum + breathing + shifts
+    }
+
+    /// d/dt of `fulcrum_at`.
+    pub fn fulcrum_velocity(&self, t: f64) -> Vector3<f64> {
+        let breathing = self.breathing_mm * (self.breathing_rad_s * (self.breathing_rad_s * t + self.breathing_phase).cos());
+        let shifts: Vector3<f64> =
+            self.shifts.iter().filter(|s| t > s.t0 && t < s.t1).map(|s| s.by * (min_jerk_rate((t - s.t0) / (s.t1 - s.t0)) / (s.t1 - s.t0))).sum();
+        breathing + shifts
+    }
+
+    /// Insertion depth: the hand's, plus the push F/k of the contacts into the tissue.
+    fn depth_at(&self, t: f64) -> f64 {
+        self.depth.at(t) + self.contacts.iter().map(|c| c.force_n * c.envelope.at(t)).sum::<f64>() / self.tissue_n_per_mm
+    }
+
+    fn depth_rate(&self, t: f64) -> f64 {
+        self.depth.rate(t) + self.contacts.iter().map(|c| c.force_n * c.envelope.rate(t)).sum::<f64>() / self.tissue_n_per_mm
     }
 
     /// Centre of the tip workspace: the tip on the trocar axis at mid depth.
@@ -280,7 +362,7 @@ impl InstrumentMotion {
     pub fn shaft_pose(&self, t: f64) -> Pose {
         let r = self.trocar * rot_x(self.pivot_a.at(t)) * rot_y(self.pivot_b.at(t)) * rot_z(self.roll.at(t));
         let axis = r * Vector3::z();
-        let rigid_end = self.fulcrum + axis * self.depth.at(t);
+        let rigid_end = self.fulcrum_at(t) + axis * self.depth_at(t);
         Pose::new(r, rigid_end - axis * self.geometry.rigid_length_mm)
     }
 
@@ -294,9 +376,11 @@ impl InstrumentMotion {
         (d.angle_rad * d.envelope.at(t), d.plane_rad)
     }
 
-    /// Axial contact force (N): tissue contacts plus the preload that precedes each deflection.
-    pub fn axial_force(&self, t: f64) -> f64 {
-        let contact: f64 = self.contacts.iter().map(|c| c.force_n * c.envelope.at(t)).sum();
+    /// Preload force (N) before each deflection (only when the scenario asks for it: an oracle).
+    pub fn preload_force(&self, t: f64) -> f64 {
+        if self.preload_n == 0.0 {
+            return 0.0;
+        }
         let preload: f64 = self
             .deflections
             .iter()
@@ -305,12 +389,16 @@ impl InstrumentMotion {
                 Envelope { rise0: e.rise0 - self.preload_lead_s, rise1: e.rise0, fall0: e.fall0, fall1: e.fall1 }.at(t)
             })
             .fold(0.0, f64::max);
-        contact + self.preload_n * preload
+        self.preload_n * preload
     }
 
     /// The tip position alone (for velocities by differences and for the following probe).
     pub fn tip_position(&self, t_ns: Nanos) -> Vector3<f64> {
-        let t = t_ns as f64 * 1e-9;
+        self.state(t_ns).frames.tip.t
+    }
+
+    /// The tip without the shaft's elastic bend.
+    fn rigid_tip_position(&self, t: f64) -> Vector3<f64> {
         let shaft = self.shaft_pose(t);
         let (theta, phi) = self.deflection(t);
         let g = &self.geometry;
@@ -342,11 +430,15 @@ impl InstrumentMotion {
         let (theta, phi) = self.deflection(t);
         let g = &self.geometry;
         let arc = g.arc_pose(g.flexible_length_mm, theta, phi).t;
-        let d = self.depth.at(t);
-        let dd = self.depth.rate(t);
+        let d = self.depth_at(t);
+        let dd = self.depth_rate(t);
         let axis = r * Vector3::z();
         let axis_dot = r_dot * Vector3::z();
-        axis * dd + axis_dot * d + r_dot * arc + r * (g.arc_tip_d_theta(theta, phi) * self.deflection_rate(t))
+        let rigid = self.fulcrum_velocity(t) + axis * dd + axis_dot * d + r_dot * arc + r * (g.arc_tip_d_theta(theta, phi) * self.deflection_rate(t));
+        // The elastic bend of the shaft is sub-mm and slow: its rate by a central difference.
+        let h = 500_000; // 0.5 ms
+        let bend = |tn: Nanos| self.tip_position(tn) - self.rigid_tip_position(tn as f64 * 1e-9);
+        rigid + (bend(t_ns + h) - bend(t_ns - h)) / (2.0 * h as f64 * 1e-9)
     }
 
     /// StylusToReference alone (what the optical tracker looks at).
@@ -354,23 +446,63 @@ impl InstrumentMotion {
         self.shaft_pose(t_ns as f64 * 1e-9).compose(&self.geometry.stylus_to_shaft)
     }
 
-    /// Force on the tip in the tip frame (N): the tissue pushes back along the tip axis, and
-    /// pushes the tip over in its bending plane in proportion to the bend (a linear spring).
-    /// Depends only on the deflection and the contacts, not on where the shaft is.
+    /// Force on the tip in the tip frame (N): each contact pushes along its surface normal; a
+    /// deflection caused by tissue pushes the tip over in its bending plane in proportion to the
+    /// bend (a linear spring); a steered deflection feels nothing. Depends only on the episodes,
+    /// not on where the shaft is.
     pub fn force_tip(&self, t_ns: Nanos) -> Vector3<f64> {
         let t = t_ns as f64 * 1e-9;
         let (theta, phi) = self.deflection(t);
-        let bend = axis_angle(&Vector3::new(-phi.sin(), phi.cos(), 0.0), theta);
-        let lateral_tip = bend.transpose() * bending_direction(phi);
-        -Vector3::z() * self.axial_force(t) + lateral_tip * (self.stiffness_n_per_rad * theta)
+        let contacts: Vector3<f64> = self.contacts.iter().map(|c| c.direction * (c.force_n * c.envelope.at(t))).sum();
+        let mut f = contacts - Vector3::z() * self.preload_force(t);
+        if !self.steered(t) {
+            let bend = axis_angle(&Vector3::new(-phi.sin(), phi.cos(), 0.0), theta);
+            f += bend.transpose() * bending_direction(phi) * (self.stiffness_n_per_rad * theta);
+        }
+        f
+    }
+
+    /// Is the deflection under way at t a steered one?
+    fn steered(&self, t: f64) -> bool {
+        let k = self.deflections.partition_point(|d| d.envelope.rise0 <= t);
+        k > 0 && self.deflections[k - 1].steer
     }
 
     pub fn state(&self, t_ns: Nanos) -> InstrumentState {
         let t = t_ns as f64 * 1e-9;
         let shaft = self.shaft_pose(t);
         let (theta, phi) = self.deflection(t);
-        let frames = self.geometry.frames(&shaft, theta, phi);
-        InstrumentState { frames, deflection_rad: theta, plane_rad: phi, force_tip_n: self.force_tip(t_ns) }
+        let mut frames = self.geometry.frames(&shaft, theta, phi);
+        let force_tip_n = self.force_tip(t_ns);
+        let force_ref = frames.tip.r * force_tip_n;
+        self.bend_shaft(&mut frames, self.depth_at(t), &force_ref);
+        InstrumentState { frames, deflection_rad: theta, plane_rad: phi, force_tip_n }
+    }
+
+    /// The part of the rigid shaft past the fulcrum is a cantilever of length d under the lateral
+    /// part of the tip force F: at a past the fulcrum it moves by F a²(3d − a)/(6EI) and turns by
+    /// F a(2d − a)/(2EI) (Euler–Bernoulli); what is beyond the rigid end moves with it.
+    fn bend_shaft(&self, f: &mut InstrumentFrames, depth: f64, force_ref: &Vector3<f64>) {
+        let axis = f.shaft.r * Vector3::z();
+        let lateral = force_ref - axis * axis.dot(force_ref);
+        if lateral.norm_squared() == 0.0 {
+            return;
+        }
+        let ei = self.rigidity_n_mm2;
+        let deflect = |a: f64| lateral * (a * a * (3.0 * depth - a) / (6.0 * ei));
+        let turn = |a: f64| axis.cross(&lateral) * (a * (2.0 * depth - a) / (2.0 * ei));
+        let fulcrum_s = self.geometry.rigid_length_mm - depth;
+        let em1_a = self.geometry.em1_mm - fulcrum_s;
+        if em1_a > 0.0 {
+            let (w, phi) = (deflect(em1_a), turn(em1_a));
+            f.em1 = Pose::new(crate::frame::rotation_vector(&phi) * f.em1.r, f.em1.t + w);
+        }
+        let (w, phi) = (deflect(depth), turn(depth));
+        let r = crate::frame::rotation_vector(&phi);
+        let end = f.shaft.apply(&Vector3::new(0.0, 0.0, self.geometry.rigid_length_mm));
+        for p in [&mut f.em2, &mut f.tip] {
+            *p = Pose::new(r * p.r, end + w + r * (p.t - end));
+        }
     }
 }
 

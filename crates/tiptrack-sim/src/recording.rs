@@ -27,8 +27,10 @@ pub struct Header {
     /// The resolved scenario (every default filled in).
     pub scenario: Scenario,
     pub seed: u64,
-    /// Fixed transforms known to the estimator: `EmTrackerToReference`, `ImageToProbe`, and the
-    /// instrument calibrations `EM0ToStylus`, `EM1ToStylus`, `TipToStylus`, … (4×4 row-major).
+    /// Fixed transforms known to the estimator, as measured (true value + this session's
+    /// calibration error): `EmTrackerToReference`, `ImageToProbe`, and the instrument
+    /// calibrations `EM0ToStylus`, `EM1ToStylus`, `TipToStylus`, … (4×4 row-major). The true
+    /// ones are in `events.true_frames`.
     pub frames: BTreeMap<String, Mat4>,
     /// Every device in the recording, with the sensor (and so the clock) it belongs to.
     pub devices: Vec<Device>,
@@ -57,6 +59,50 @@ pub struct Events {
     /// The real ImageToProbe (the header's `frames.ImageToProbe` is off by the calibration error).
     #[serde(rename = "ImageToProbe", default, skip_serializing_if = "Option::is_none")]
     pub image_to_probe: Option<Mat4>,
+    /// The true value of every transform in the header's `frames` (same names).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub true_frames: BTreeMap<String, Mat4>,
+    /// Samples that are wrong poses (optical marker mismatch, EM disturbance), by device.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub outliers: Vec<OutlierEvent>,
+    /// EM noise bursts (cautery), [start, end) ns.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub em_bursts_ns: Vec<[Nanos; 2]>,
+    /// Cable jerks: a coil slipped along the shaft.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub coil_slips: Vec<SlipEvent>,
+    /// Occlusions of the ultrasound probe's markers, [start, end) ns.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub probe_occlusions_ns: Vec<[Nanos; 2]>,
+    /// Ultrasound detections that are clutter, not the tip (their `t_true_ns`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub us_false_detections_ns: Vec<Nanos>,
+    /// Patient shifts (fulcrum steps): start, end, displacement mm (Reference).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub patient_shifts: Vec<ShiftEvent>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OutlierEvent {
+    pub device: String,
+    pub t_true_ns: Nanos,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SlipEvent {
+    /// `EM0`, `EM1` or `EM2`.
+    pub coil: String,
+    pub start_ns: Nanos,
+    pub end_ns: Nanos,
+    /// Along the coil's z (the shaft / arc tangent), mm.
+    pub shift_mm: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShiftEvent {
+    pub start_ns: Nanos,
+    pub end_ns: Nanos,
+    pub shift_mm: [f64; 3],
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,6 +111,13 @@ pub struct DeflectionEvent {
     pub end_ns: Nanos,
     pub angle_deg: f64,
     pub plane_deg: f64,
+    /// `contact` (the force sensor feels it) or `steer` (no force).
+    #[serde(default = "contact_word")]
+    pub cause: String,
+}
+
+fn contact_word() -> String {
+    "contact".into()
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,6 +159,9 @@ pub enum Payload {
     /// Tip detected in the ultrasound image plane: (lateral x, depth y) in mm of the `Image` frame
     /// (elevation is not measured: the tip is somewhere inside the beam slab).
     UsTip { position_mm: [f64; 2] },
+    /// The device sent no valid value: `status` is PLUS's TransformStatus word (`MISSING`: too
+    /// few markers / signal too small; `OUT_OF_VIEW`; `OUT_OF_VOLUME`: the coil left the EM volume).
+    Invalid { status: String },
 }
 
 /// Ground truth at one instant (reference clock). Instrument-only fields are absent in the

@@ -23,6 +23,8 @@ pub struct Scenario {
     pub point: PointMotion,
     pub distortion: DistortionConfig,
     pub sensors: Sensors,
+    /// Calibration and registration errors drawn per session (the header holds the measured values).
+    pub calibration: CalibrationConfig,
 }
 
 impl Default for Scenario {
@@ -38,6 +40,7 @@ impl Default for Scenario {
             point: PointMotion::default(),
             distortion: DistortionConfig::default(),
             sensors: Sensors::default(),
+            calibration: CalibrationConfig::default(),
         }
     }
 }
@@ -103,6 +106,12 @@ pub struct Instrument {
     /// the onset first, patent [0028]).
     pub preload_n: f64,
     pub preload_lead_s: f64,
+    /// Tissue stiffness at the tip: a contact of force F indents the tissue by F/k, and the tip
+    /// advances that far (Table C: liver ≈ 1.8 N/mm for a 5 mm probe, Carter 2001 [D]).
+    pub tissue_stiffness_n_per_mm: f64,
+    /// Flexural rigidity EI of the rigid shaft: a lateral tip load F bends the part past the
+    /// fulcrum as a cantilever, w = F·d³/(3EI) (5 mm steel tube, 4 mm bore: 3.6e6 N·mm² [D]).
+    pub shaft_rigidity_n_mm2: f64,
 }
 
 impl Default for Instrument {
@@ -116,8 +125,11 @@ impl Default for Instrument {
             marker_offset_mm: [0.0, 45.0, 20.0],
             marker_radius_mm: 40.0,
             bending_stiffness_n_per_rad: 1.0,
-            preload_n: 0.3,
+            // A preload announcing each deflection is an oracle (issue 11): off unless asked for.
+            preload_n: 0.0,
             preload_lead_s: 0.2,
+            tissue_stiffness_n_per_mm: 1.8,
+            shaft_rigidity_n_mm2: 3.6e6,
         }
     }
 }
@@ -154,6 +166,46 @@ pub struct Motion {
     pub random_deflections: RandomDeflections,
     pub contacts: Vec<ContactEpisode>,
     pub random_contacts: RandomContacts,
+    /// Largest angle between a contact force and the tip axis (the tissue surface is not square
+    /// to the tip, so contacts push sideways too).
+    pub contact_cone_deg: f64,
+    /// The fulcrum moves with the patient's breathing (Table C: abdominal wall 3–5 mm tidal).
+    pub breathing: Breathing,
+    /// The patient (and so the fulcrum) shifts now and then.
+    pub patient_shifts: PatientShifts,
+}
+
+/// Sinusoidal fulcrum motion: `fulcrum + amplitude · sin(2π f t + phase) · direction`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Breathing {
+    /// Issue 11: ±1–3 mm; Table C: rib-cage wall 3–5 mm peak to peak (De Groote 1997).
+    pub amplitude_mm: f64,
+    /// Issue 11: 0.2–0.3 Hz (12–18 breaths per minute).
+    pub frequency_hz: f64,
+    /// Direction in Reference; normalised on use.
+    pub direction: [f64; 3],
+}
+
+impl Default for Breathing {
+    fn default() -> Self {
+        Breathing { amplitude_mm: 2.0, frequency_hz: 0.25, direction: [0.0, 1.0, 0.2] }
+    }
+}
+
+/// Patient shifts: a Poisson process of minimum-jerk steps of the fulcrum in a random direction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PatientShifts {
+    pub per_minute: f64,
+    pub size_mm: [f64; 2],
+    pub duration_s: [f64; 2],
+}
+
+impl Default for PatientShifts {
+    fn default() -> Self {
+        PatientShifts { per_minute: 0.0, size_mm: [1.0, 5.0], duration_s: [0.5, 2.0] }
+    }
 }
 
 impl Default for Motion {
@@ -171,6 +223,9 @@ impl Default for Motion {
             random_deflections: RandomDeflections::default(),
             contacts: Vec::new(),
             random_contacts: RandomContacts::default(),
+            contact_cone_deg: 30.0,
+            breathing: Breathing::default(),
+            patient_shifts: PatientShifts::default(),
         }
     }
 }
@@ -186,11 +241,21 @@ pub struct DeflectionEpisode {
     pub angle_deg: f64,
     /// Bending plane: angle about the shaft axis from the shaft frame's x axis.
     pub plane_deg: f64,
+    /// `"contact"`: tissue pushes the tip over (the force sensor feels bending_stiffness·θ);
+    /// `"steer"`: the surgeon steers it (no force at the tip).
+    pub cause: DeflectionCause,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeflectionCause {
+    Contact,
+    Steer,
 }
 
 impl Default for DeflectionEpisode {
     fn default() -> Self {
-        DeflectionEpisode { start_s: 0.0, ramp_s: 1.0, hold_s: 3.0, angle_deg: 45.0, plane_deg: 0.0 }
+        DeflectionEpisode { start_s: 0.0, ramp_s: 1.0, hold_s: 3.0, angle_deg: 45.0, plane_deg: 0.0, cause: DeflectionCause::Contact }
     }
 }
 
@@ -202,11 +267,13 @@ pub struct RandomDeflections {
     pub angle_deg: [f64; 2],
     pub ramp_s: [f64; 2],
     pub hold_s: [f64; 2],
+    /// Share of the random deflections that are steered (no tip force); the rest are contacts.
+    pub steer_fraction: f64,
 }
 
 impl Default for RandomDeflections {
     fn default() -> Self {
-        RandomDeflections { per_minute: 0.0, angle_deg: [15.0, 90.0], ramp_s: [0.5, 2.0], hold_s: [1.0, 6.0] }
+        RandomDeflections { per_minute: 0.0, angle_deg: [15.0, 90.0], ramp_s: [0.5, 2.0], hold_s: [1.0, 6.0], steer_fraction: 0.5 }
     }
 }
 
@@ -272,6 +339,60 @@ pub struct DistortionConfig {
     /// Orientation error of a 6-DoF coil per mm of position distortion (phenomenological).
     pub orientation_deg_per_mm: f64,
     pub metal: Vec<MetalObject>,
+    /// `"physics"` (default): the field generator's emitters, their images and induced dipoles,
+    /// as the tracker would solve them (`field.rs`); `"polynomial"`: the random polynomial of
+    /// degree `static_degree` over the cube of half-size `static_extent_mm` (before issue 11).
+    pub kind: DistortionKind,
+    /// Physics kind: the distorters of the room, each scaled to unit RMS over the tip's path,
+    /// weighted, summed, and the sum scaled to `static_rms_mm` over the tip's path.
+    pub sources: Vec<DistortionSource>,
+    /// Each session moves every source by N(0, σ²) per axis: no two rooms are alike.
+    pub source_jitter_mm: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DistortionKind {
+    Physics,
+    Polynomial,
+}
+
+/// A distorter of the physics kind.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistortionSource {
+    pub name: String,
+    /// `"plane"`: a conducting plane (table top), the image of the field generator in it; its
+    /// point nearest the FG is `offset_mm` in EmTracker. `"dipole"`: a compact body (C-arm,
+    /// instrument tray) at `offset_mm` from the workspace centre in Reference axes, a dipole
+    /// induced by the FG's field (Nixon 1998; US8228028B2).
+    pub kind: SourceKind,
+    pub offset_mm: [f64; 3],
+    /// Relative share of the static RMS (sources are normalised before weighting).
+    pub weight: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceKind {
+    Plane,
+    Dipole,
+}
+
+impl Default for DistortionSource {
+    fn default() -> Self {
+        DistortionSource { name: "source".into(), kind: SourceKind::Dipole, offset_mm: [400.0, 0.0, 0.0], weight: 1.0 }
+    }
+}
+
+/// The default room: the table top 40 mm behind the field generator, a C-arm parked beside the
+/// patient, an instrument tray on the other side.
+pub fn default_sources() -> Vec<DistortionSource> {
+    vec![
+        DistortionSource { name: "table".into(), kind: SourceKind::Plane, offset_mm: [0.0, 0.0, 40.0], weight: 1.0 },
+        DistortionSource { name: "c-arm".into(), kind: SourceKind::Dipole, offset_mm: [450.0, 100.0, 150.0], weight: 0.8 },
+        DistortionSource { name: "tray".into(), kind: SourceKind::Dipole, offset_mm: [-400.0, -150.0, 100.0], weight: 0.5 },
+    ]
 }
 
 impl Default for DistortionConfig {
@@ -282,6 +403,9 @@ impl Default for DistortionConfig {
             static_extent_mm: 75.0,
             orientation_deg_per_mm: 0.1,
             metal: Vec::new(),
+            kind: DistortionKind::Physics,
+            sources: default_sources(),
+            source_jitter_mm: 30.0,
         }
     }
 }
@@ -415,6 +539,16 @@ pub struct OpticalConfig {
     pub systematic_rms_mm: f64,
     pub occlusions: Vec<Interval>,
     pub random_occlusions: RandomOcclusions,
+    /// Depth : lateral ratio of the marker noise, depth along the camera's line of sight
+    /// (Table C: 3 : 1, range 3–6; Wiles 2008, Krumpek 2025). `noise_mm` is the lateral σ.
+    pub depth_ratio: f64,
+    /// Partial occlusion of the marker body: a frame is reported `MISSING` with this probability
+    /// (fewer than 3 markers seen; Vicra manual pp. 46, 61). Rate nf: a documented choice.
+    pub dropout_probability: f64,
+    /// A frame is a wrong pose (marker mismatch, phantom markers; Vicra p. 50) with this
+    /// probability; the pose turns by `outlier_deg` about one of the markers. Rate nf.
+    pub outlier_probability: f64,
+    pub outlier_deg: [f64; 2],
 }
 
 impl Default for OpticalConfig {
@@ -428,6 +562,10 @@ impl Default for OpticalConfig {
             systematic_rms_mm: 0.15,
             occlusions: Vec::new(),
             random_occlusions: RandomOcclusions::default(),
+            depth_ratio: 3.0,
+            dropout_probability: 0.0,
+            outlier_probability: 0.0,
+            outlier_deg: [5.0, 30.0],
         }
     }
 }
@@ -455,6 +593,56 @@ pub struct EmConfig {
     pub em0_dof: u8,
     pub em1_dof: u8,
     pub em2_dof: u8,
+    /// A sample is a wrong pose (a transient disturbance flag NDI does not raise) with this
+    /// probability, off by `outlier_mm` in a random direction. Rate nf: a documented choice.
+    pub outlier_probability: f64,
+    pub outlier_mm: [f64; 2],
+    /// A sample is reported `MISSING` with this probability (signal too small; ndicapi.h). Rate nf.
+    pub dropout_probability: f64,
+    /// Noise bursts (e.g. electrocautery): scripted and random episodes during which the noise σ
+    /// is `burst_noise_factor` times larger. Size nf (Table C); 10× is a documented choice.
+    pub bursts: Vec<Interval>,
+    pub random_bursts: RandomOcclusions,
+    pub burst_noise_factor: f64,
+    /// The measurement volume; outside it a coil is reported `OUT_OF_VOLUME`.
+    pub volume: EmVolume,
+    /// Cable jerks: a coil slips along the shaft (its calibration silently changes).
+    pub slips: Vec<CoilSlip>,
+}
+
+/// Aurora planar field generator "cube" volume: 500 × 500 mm across, from 50 to 550 mm in front
+/// of the generator (NDI Aurora spec [M]); EmTracker z points away from the patient, so the
+/// volume lies at z ∈ [−550, −50]. Within `edge_mm` of its boundary the noise grows linearly to
+/// (1 + edge_noise_gain)× (IJCARS 2017: jitter grows towards the edge [V]; size nf).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmVolume {
+    pub half_width_mm: [f64; 2],
+    pub depth_mm: [f64; 2],
+    pub edge_mm: f64,
+    pub edge_noise_gain: f64,
+}
+
+impl Default for EmVolume {
+    fn default() -> Self {
+        EmVolume { half_width_mm: [250.0, 250.0], depth_mm: [50.0, 550.0], edge_mm: 50.0, edge_noise_gain: 2.0 }
+    }
+}
+
+/// A coil (0, 1 or 2) slips along the shaft by `shift_mm` over `duration_s`, starting at `at_s`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoilSlip {
+    pub coil: u8,
+    pub at_s: f64,
+    pub shift_mm: f64,
+    pub duration_s: f64,
+}
+
+impl Default for CoilSlip {
+    fn default() -> Self {
+        CoilSlip { coil: 2, at_s: 30.0, shift_mm: 3.0, duration_s: 0.05 }
+    }
 }
 
 impl Default for EmConfig {
@@ -471,6 +659,14 @@ impl Default for EmConfig {
             em0_dof: 6,
             em1_dof: 6,
             em2_dof: 5,
+            outlier_probability: 0.0,
+            outlier_mm: [5.0, 30.0],
+            dropout_probability: 0.0,
+            bursts: Vec::new(),
+            random_bursts: RandomOcclusions { per_minute: 0.0, min_s: 1.0, max_s: 5.0 },
+            burst_noise_factor: 10.0,
+            volume: EmVolume::default(),
+            slips: Vec::new(),
         }
     }
 }
@@ -493,10 +689,26 @@ pub struct UltrasoundConfig {
     /// Tip detection error in the image plane, 1σ per axis. Table A: 0.5–2 mm.
     pub in_plane_noise_mm: f64,
     pub detection_probability: f64,
-    /// The sonographer keeps the image centred on where the tip was this long ago.
+    /// With `probe_motion = "follow"`: the image stays centred on where the tip was this long ago.
     pub follow_lag_s: f64,
-    /// false: the probe stays still, imaging the workspace centre.
-    pub follow: bool,
+    /// How the probe moves: `"sweep"` (default: its own minimum-jerk sweeps across the beam and
+    /// tilts, with dwells), `"follow"` (centred on the true tip: an oracle, kept for old
+    /// scenarios) or `"fixed"` (still, imaging the workspace centre).
+    pub probe_motion: ProbeMotion,
+    /// Old spelling of `probe_motion` (true = "follow", false = "fixed"); read with a warning.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub follow: Option<bool>,
+    /// Sweep: largest elevation offset of the image from the trocar axis, and largest fan tilt.
+    pub sweep_mm: f64,
+    pub tilt_deg: f64,
+    /// Sweep: duration range of one probe move, and of the dwell before it.
+    pub sweep_move_s: [f64; 2],
+    pub dwell_s: [f64; 2],
+    /// Occlusions of the probe's markers (no `ProbeToOpticalTracker` while occluded).
+    pub probe_occlusions: RandomOcclusions,
+    /// Per frame, a clutter detection (reverberation, a bright reflector) is reported instead of
+    /// the tip, uniformly over the image (Table C: F1 0.77 clinically; Ultrason Imaging 2021).
+    pub false_positive_probability: f64,
     /// The image-to-probe calibration (known to the estimator, written to the header).
     pub image_to_probe: RigidConfig,
     /// Error of that calibration: the true ImageToProbe is the stated one moved by a random
@@ -517,10 +729,50 @@ impl Default for UltrasoundConfig {
             in_plane_noise_mm: 0.8,
             detection_probability: 0.9,
             follow_lag_s: 0.4,
-            follow: true,
+            probe_motion: ProbeMotion::Sweep,
+            follow: None,
+            sweep_mm: 6.0,
+            tilt_deg: 8.0,
+            sweep_move_s: [0.5, 2.5],
+            dwell_s: [0.5, 4.0],
+            probe_occlusions: RandomOcclusions { per_minute: 1.0, min_s: 0.1, max_s: 2.0 },
+            false_positive_probability: 0.03,
             image_to_probe: RigidConfig { translation_mm: [-25.0, 0.0, 0.0], rotation_deg: [0.0; 3] },
             calibration_error_mm: 1.0,
         }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProbeMotion {
+    Sweep,
+    Follow,
+    Fixed,
+}
+
+/// Registration and tool-calibration errors of one session. The true transforms are the ones the
+/// scenario states (`events.true_frames`); the header's `frames` hold them moved by a random
+/// error whose 3-D RMS is the given figure (translation N(0, σ²/3) per axis, rotation vector
+/// N(0, σ²/3) per axis).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationConfig {
+    /// EmTrackerToReference (EM↔optical registration). Issue 11: 0.5–1 mm; Table C: paired-point
+    /// TRE 1.69 ± 0.74 mm on a phantom (Perwög 2018); nf for OT↔EM specifically.
+    pub registration_mm: f64,
+    pub registration_deg: f64,
+    /// EM0/EM1/EM2ToStylus (hand-eye). Issue 11: 0.5 mm / 0.3°; Table C: 0.85 mm (Thompson 2016).
+    pub hand_eye_mm: f64,
+    pub hand_eye_deg: f64,
+    /// TipToStylus, ShaftToStylus, RigidEndToStylus (pivot / tool model). Table C: pivot precision
+    /// 0.25 mm, 0.35 mm sphere fit (Yaniv 2015); issue 11: 0.2–0.5 mm.
+    pub pivot_mm: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        CalibrationConfig { registration_mm: 0.7, registration_deg: 0.2, hand_eye_mm: 0.5, hand_eye_deg: 0.3, pivot_mm: 0.3 }
     }
 }
 
@@ -602,11 +854,35 @@ impl Scenario {
         Scenario::from_toml_str(text)
     }
 
-    /// Parse and validate a scenario. Unknown keys and impossible values are errors that name the key.
+    /// Parse and validate a scenario. Unknown keys and impossible values are errors that name the
+    /// key; old spellings are read and each prints a warning naming the new one (on stderr).
     pub fn from_toml_str(text: &str) -> Result<Scenario, SimError> {
-        let scenario: Scenario = toml::from_str(text).map_err(|e| SimError::Toml(e.to_string()))?;
-        scenario.validate()?;
+        let (scenario, warnings) = Scenario::from_toml_str_with_warnings(text)?;
+        for w in warnings {
+            eprintln!("warning: {w}");
+        }
         Ok(scenario)
+    }
+
+    /// `from_toml_str`, returning the warnings about old spellings instead of printing them.
+    pub fn from_toml_str_with_warnings(text: &str) -> Result<(Scenario, Vec<String>), SimError> {
+        let mut scenario: Scenario = toml::from_str(text).map_err(|e| SimError::Toml(e.to_string()))?;
+        let warnings = scenario.upgrade();
+        scenario.validate()?;
+        Ok((scenario, warnings))
+    }
+
+    /// Move old spellings to their new keys (same meaning), one warning each.
+    fn upgrade(&mut self) -> Vec<String> {
+        let mut warnings = Vec::new();
+        let u = &mut self.sensors.ultrasound;
+        if let Some(follow) = u.follow.take() {
+            let new = if follow { ProbeMotion::Follow } else { ProbeMotion::Fixed };
+            u.probe_motion = new;
+            let word = if follow { "follow" } else { "fixed" };
+            warnings.push(format!("sensors.ultrasound.follow = {follow} is the old spelling of sensors.ultrasound.probe_motion = \"{word}\""));
+        }
+        warnings
     }
 
     /// The scenario as TOML (every field, defaults resolved).
@@ -640,6 +916,7 @@ impl Scenario {
         }
         self.check_distortion(&mut c);
         self.check_sensors(&mut c);
+        self.check_calibration(&mut c);
         c.finish()
     }
 
@@ -674,6 +951,25 @@ impl Scenario {
         c.non_negative("instrument.bending_stiffness_n_per_rad", i.bending_stiffness_n_per_rad);
         c.non_negative("instrument.preload_n", i.preload_n);
         c.non_negative("instrument.preload_lead_s", i.preload_lead_s);
+        c.positive("instrument.tissue_stiffness_n_per_mm", i.tissue_stiffness_n_per_mm);
+        c.positive("instrument.shaft_rigidity_n_mm2", i.shaft_rigidity_n_mm2);
+    }
+
+    fn check_calibration(&self, c: &mut Checker) {
+        let k = &self.calibration;
+        for (key, v) in [
+            ("calibration.registration_mm", k.registration_mm),
+            ("calibration.registration_deg", k.registration_deg),
+            ("calibration.hand_eye_mm", k.hand_eye_mm),
+            ("calibration.hand_eye_deg", k.hand_eye_deg),
+            ("calibration.pivot_mm", k.pivot_mm),
+        ] {
+            c.non_negative(key, v);
+        }
+        // Beyond a few degrees a registration is wrong, not inaccurate.
+        for (key, v) in [("calibration.registration_deg", k.registration_deg), ("calibration.hand_eye_deg", k.hand_eye_deg)] {
+            c.in_range(key, v, 0.0, 10.0);
+        }
     }
 
     fn check_motion(&self, c: &mut Checker) {
@@ -727,6 +1023,17 @@ impl Scenario {
         c.range2("motion.random_contacts.force_n", rc.force_n, 0.0);
         c.range2("motion.random_contacts.ramp_s", rc.ramp_s, 1e-3);
         c.range2("motion.random_contacts.hold_s", rc.hold_s, 0.0);
+        c.in_range("motion.random_deflections.steer_fraction", rd.steer_fraction, 0.0, 1.0);
+        c.in_range("motion.contact_cone_deg", m.contact_cone_deg, 0.0, 90.0);
+        let b = &m.breathing;
+        c.non_negative("motion.breathing.amplitude_mm", b.amplitude_mm);
+        c.non_negative("motion.breathing.frequency_hz", b.frequency_hz);
+        let n = b.direction.iter().map(|v| v * v).sum::<f64>().sqrt();
+        c.require(n > 1e-9 && n.is_finite(), "motion.breathing.direction", fmt3(&b.direction), "must be a non-zero direction");
+        let ps = &m.patient_shifts;
+        c.non_negative("motion.patient_shifts.per_minute", ps.per_minute);
+        c.range2("motion.patient_shifts.size_mm", ps.size_mm, 0.0);
+        c.range2("motion.patient_shifts.duration_s", ps.duration_s, 1e-3);
     }
 
     fn check_distortion(&self, c: &mut Checker) {
@@ -758,6 +1065,21 @@ impl Scenario {
                 }
             }
         }
+        c.non_negative("distortion.source_jitter_mm", d.source_jitter_mm);
+        let mut total = 0.0;
+        for (k, src) in d.sources.iter().enumerate() {
+            let key = format!("distortion.sources[{k}]");
+            c.finite3(&format!("{key}.offset_mm"), &src.offset_mm);
+            c.non_negative(&format!("{key}.weight"), src.weight);
+            total += src.weight.max(0.0);
+            let r = src.offset_mm.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if src.kind == SourceKind::Plane && r < 1.0 {
+                c.push(&format!("{key}.offset_mm"), fmt3(&src.offset_mm), "a plane through the field generator has no image: give its offset".into());
+            }
+        }
+        if d.kind == DistortionKind::Physics && d.static_rms_mm > 0.0 && total <= 0.0 {
+            c.push("distortion.sources", d.sources.len(), format!("static_rms_mm = {} needs at least one source of weight > 0", d.static_rms_mm));
+        }
     }
 
     fn check_sensors(&self, c: &mut Checker) {
@@ -780,6 +1102,13 @@ impl Scenario {
             if r.max_s < r.min_s {
                 c.push("sensors.optical.random_occlusions.max_s", r.max_s, format!("must be ≥ min_s = {}", r.min_s));
             }
+            c.in_range("sensors.optical.depth_ratio", o.depth_ratio, 1.0, 20.0);
+            c.in_range("sensors.optical.dropout_probability", o.dropout_probability, 0.0, 1.0);
+            c.in_range("sensors.optical.outlier_probability", o.outlier_probability, 0.0, 1.0);
+            if o.dropout_probability + o.outlier_probability > 1.0 {
+                c.push("sensors.optical.outlier_probability", o.outlier_probability, format!("dropout_probability + outlier_probability must be ≤ 1 (dropout_probability = {})", o.dropout_probability));
+            }
+            c.range2("sensors.optical.outlier_deg", o.outlier_deg, 0.0);
         }
         if s.em.enabled {
             let e = &s.em;
@@ -792,6 +1121,44 @@ impl Scenario {
             c.non_negative("sensors.em.orientation_noise_5dof_deg", e.orientation_noise_5dof_deg);
             for (key, dof) in [("sensors.em.em0_dof", e.em0_dof), ("sensors.em.em1_dof", e.em1_dof), ("sensors.em.em2_dof", e.em2_dof)] {
                 c.require(dof == 5 || dof == 6, key, dof, "must be 5 or 6");
+            }
+            c.in_range("sensors.em.outlier_probability", e.outlier_probability, 0.0, 1.0);
+            c.in_range("sensors.em.dropout_probability", e.dropout_probability, 0.0, 1.0);
+            if e.dropout_probability + e.outlier_probability > 1.0 {
+                c.push("sensors.em.outlier_probability", e.outlier_probability, format!("dropout_probability + outlier_probability must be ≤ 1 (dropout_probability = {})", e.dropout_probability));
+            }
+            c.range2("sensors.em.outlier_mm", e.outlier_mm, 0.0);
+            for (k, iv) in e.bursts.iter().enumerate() {
+                c.non_negative(&format!("sensors.em.bursts[{k}].start_s"), iv.start_s);
+                c.positive(&format!("sensors.em.bursts[{k}].duration_s"), iv.duration_s);
+            }
+            let r = &e.random_bursts;
+            c.non_negative("sensors.em.random_bursts.per_minute", r.per_minute);
+            c.positive("sensors.em.random_bursts.min_s", r.min_s);
+            if r.max_s < r.min_s {
+                c.push("sensors.em.random_bursts.max_s", r.max_s, format!("must be ≥ min_s = {}", r.min_s));
+            }
+            c.in_range("sensors.em.burst_noise_factor", e.burst_noise_factor, 1.0, 1000.0);
+            let v = &e.volume;
+            for (i, w) in v.half_width_mm.iter().enumerate() {
+                c.positive(&format!("sensors.em.volume.half_width_mm[{i}]"), *w);
+            }
+            c.range2("sensors.em.volume.depth_mm", v.depth_mm, 0.0);
+            if v.depth_mm[1] <= v.depth_mm[0] {
+                c.push("sensors.em.volume.depth_mm", fmt2(&v.depth_mm), "an empty volume: depth_mm[1] must exceed depth_mm[0]".into());
+            }
+            let thinnest = v.half_width_mm[0].min(v.half_width_mm[1]).min(0.5 * (v.depth_mm[1] - v.depth_mm[0]));
+            c.non_negative("sensors.em.volume.edge_mm", v.edge_mm);
+            if v.edge_mm >= thinnest {
+                c.push("sensors.em.volume.edge_mm", v.edge_mm, format!("the edge band fills the volume (must be < {thinnest})"));
+            }
+            c.non_negative("sensors.em.volume.edge_noise_gain", v.edge_noise_gain);
+            for (k, sl) in e.slips.iter().enumerate() {
+                let key = format!("sensors.em.slips[{k}]");
+                c.require(sl.coil <= 2, &format!("{key}.coil"), sl.coil, "must be 0, 1 or 2 (EM0, EM1, EM2)");
+                c.non_negative(&format!("{key}.at_s"), sl.at_s);
+                c.finite(&format!("{key}.shift_mm"), sl.shift_mm);
+                c.positive(&format!("{key}.duration_s"), sl.duration_s);
             }
         }
         if s.ultrasound.enabled {
@@ -809,6 +1176,17 @@ impl Scenario {
             c.finite3("sensors.ultrasound.image_to_probe.translation_mm", &u.image_to_probe.translation_mm);
             c.finite3("sensors.ultrasound.image_to_probe.rotation_deg", &u.image_to_probe.rotation_deg);
             c.require(s.optical.enabled, "sensors.optical.enabled", "false", "tracked ultrasound needs the optical tracker for the probe pose");
+            c.non_negative("sensors.ultrasound.sweep_mm", u.sweep_mm);
+            c.in_range("sensors.ultrasound.tilt_deg", u.tilt_deg, 0.0, 60.0);
+            c.range2("sensors.ultrasound.sweep_move_s", u.sweep_move_s, 1e-3);
+            c.range2("sensors.ultrasound.dwell_s", u.dwell_s, 0.0);
+            let r = &u.probe_occlusions;
+            c.non_negative("sensors.ultrasound.probe_occlusions.per_minute", r.per_minute);
+            c.positive("sensors.ultrasound.probe_occlusions.min_s", r.min_s);
+            if r.max_s < r.min_s {
+                c.push("sensors.ultrasound.probe_occlusions.max_s", r.max_s, format!("must be ≥ min_s = {}", r.min_s));
+            }
+            c.in_range("sensors.ultrasound.false_positive_probability", u.false_positive_probability, 0.0, 1.0);
         }
         if s.force.enabled {
             let f = &s.force;

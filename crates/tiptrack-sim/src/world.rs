@@ -6,11 +6,14 @@ use nalgebra::Vector3;
 use tiptrack_core::Nanos;
 
 use crate::clock::s_to_ns;
-use crate::distortion::{Distortion, Metal, PolyField};
+use crate::distortion::{Distortion, Metal, PolyField, StaticField};
+use crate::field::FieldModel;
+use crate::smooth_field::SmoothField;
 use crate::frame::{arr3, Pose};
-use crate::motion::{InstrumentMotion, InstrumentState, PointTrack};
+use crate::instrument::InstrumentFrames;
+use crate::motion::{min_jerk, InstrumentMotion, InstrumentState, PointTrack};
 use crate::rng::Rng;
-use crate::scenario::{MotionModel, Scenario};
+use crate::scenario::{CoilSlip, DistortionKind, Interval, MotionModel, RandomOcclusions, Scenario, SourceKind};
 use crate::sensors::ultrasound::Probe;
 
 /// What moves: the instrument, or the linear-Gaussian point.
@@ -40,7 +43,13 @@ pub struct World {
     pub occlusions: Vec<[Nanos; 2]>,
     pub probe: Option<Probe>,
     /// The optical tracker's smooth systematic error, in Reference.
-    pub optical_systematic: PolyField,
+    pub optical_systematic: SmoothField,
+    /// Occlusions of the ultrasound probe's markers, sorted disjoint [start, end) ns.
+    pub probe_occlusions: Vec<[Nanos; 2]>,
+    /// EM noise bursts (cautery), sorted disjoint [start, end) ns.
+    pub em_bursts: Vec<[Nanos; 2]>,
+    /// Cable jerks: coils slipping along the shaft.
+    pub slips: Vec<CoilSlip>,
 }
 
 impl World {
@@ -64,13 +73,16 @@ impl World {
         };
 
         let d = &scenario.distortion;
-        let static_field = PolyField::random(
-            &mut Rng::stream(seed, "distortion.static"),
-            reference_to_em_tracker.apply(&centre),
-            d.static_extent_mm,
-            d.static_degree,
-            d.static_rms_mm,
-        );
+        let static_field = match d.kind {
+            DistortionKind::Polynomial => StaticField::Polynomial(PolyField::random(
+                &mut Rng::stream(seed, "distortion.static"),
+                reference_to_em_tracker.apply(&centre),
+                d.static_extent_mm,
+                d.static_degree,
+                d.static_rms_mm,
+            )),
+            DistortionKind::Physics => StaticField::Physics(physics_field(scenario, seed, &target, &centre, &reference_to_em_tracker)),
+        };
         let distortion = Distortion {
             static_field,
             metal: d.metal.iter().map(|m| Metal::new(m, &centre)).collect(),
@@ -78,18 +90,34 @@ impl World {
         };
 
         let o = &scenario.sensors.optical;
-        let occlusions = if o.enabled { occlusion_intervals(scenario, seed, duration_ns) } else { Vec::new() };
-        // Table A: OT systematic error is smooth over the volume (Wiles 2004); degree 2 over a
-        // 300 mm cube is gentle enough to look like a calibration residual.
-        let optical_systematic = PolyField::random(&mut Rng::stream(seed, "sensors.optical.systematic"), centre, 150.0, 2, o.systematic_rms_mm);
+        let occlusions = if o.enabled { intervals(&o.occlusions, &o.random_occlusions, seed, "sensors.optical.occlusions", duration_ns) } else { Vec::new() };
+        let e = &scenario.sensors.em;
+        let em_bursts = if e.enabled { intervals(&e.bursts, &e.random_bursts, seed, "sensors.em.bursts", duration_ns) } else { Vec::new() };
+        // Table A: OT systematic error is smooth over the volume (Wiles 2004), RMS over where the
+        // markers go.
+        let markers: Vec<Vector3<f64>> = match &target {
+            Target::Instrument(m) => (0..60)
+                .flat_map(|k| {
+                    let stylus = m.stylus(s_to_ns((k as f64 + 0.5) / 60.0 * scenario.duration_s));
+                    crate::sensors::optical::marker_layout(scenario.instrument.marker_radius_mm).map(|q| stylus.apply(&q))
+                })
+                .collect(),
+            Target::Point(_) => vec![centre],
+        };
+        let optical_systematic = SmoothField::random(&mut Rng::stream(seed, "sensors.optical.systematic"), &markers, o.systematic_rms_mm);
 
         let probe = match (&target, scenario.sensors.ultrasound.enabled) {
             (Target::Instrument(m), true) => {
-                Some(Probe::new(&scenario.sensors.ultrasound, m, centre, &mut Rng::stream(seed, "sensors.ultrasound.calibration")))
+                Some(Probe::new(&scenario.sensors.ultrasound, m, centre, scenario.duration_s, seed))
             }
             _ => None,
         };
 
+        let probe_occlusions = if probe.is_some() {
+            intervals(&[], &scenario.sensors.ultrasound.probe_occlusions, seed, "sensors.ultrasound.probe_occlusions", duration_ns)
+        } else {
+            Vec::new()
+        };
         World {
             scenario: scenario.clone(),
             duration_ns,
@@ -100,7 +128,30 @@ impl World {
             occlusions,
             probe,
             optical_systematic,
+            probe_occlusions,
+            em_bursts,
+            slips: e.slips.clone(),
         }
+    }
+
+    /// Is the EM tracker inside a noise burst at t?
+    pub fn em_burst(&self, t_ns: Nanos) -> bool {
+        inside(&self.em_bursts, t_ns)
+    }
+
+    /// True poses of EM0, EM1, EM2 at t: the instrument's, each slipped along its own z by the
+    /// cable jerks that have happened (minimum jerk over the slip's duration).
+    pub fn coil_poses(&self, f: &InstrumentFrames, t_ns: Nanos) -> [Pose; 3] {
+        let mut coils = [f.em0, f.em1, f.em2];
+        let t = t_ns as f64 * 1e-9;
+        for sl in &self.slips {
+            if t > sl.at_s {
+                let s = sl.shift_mm * min_jerk((t - sl.at_s) / sl.duration_s);
+                let c = &mut coils[sl.coil as usize];
+                c.t += c.r * Vector3::new(0.0, 0.0, s);
+            }
+        }
+        coils
     }
 
     /// Sample the point target exactly at `times` (point scenarios only).
@@ -131,9 +182,7 @@ impl World {
     }
 
     pub fn occluded(&self, t_ns: Nanos) -> bool {
-        // Disjoint sorted intervals: only the last one starting at or before t can contain it.
-        let k = self.occlusions.partition_point(|iv| iv[0] <= t_ns);
-        k > 0 && t_ns < self.occlusions[k - 1][1]
+        inside(&self.occlusions, t_ns)
     }
 
     /// Field generator origin in Reference.
@@ -141,10 +190,17 @@ impl World {
         self.em_tracker_to_reference.t
     }
 
-    /// True distortion (Reference axes) at a point in Reference at time t.
-    pub fn em_displacement(&self, p_ref: &Vector3<f64>, t_ns: Nanos) -> Vector3<f64> {
-        let p_em = self.reference_to_em_tracker.apply(p_ref);
-        self.distortion.displacement(p_ref, &p_em, &self.em_tracker_to_reference.r, &self.field_generator(), t_ns as f64 * 1e-9)
+    /// True EM error of a coil with true pose `coil` (CoilToReference) at time t, EmTracker axes:
+    /// the position shift (mm) and the rotation error that multiplies its orientation.
+    pub fn em_error(&self, coil: &Pose, t_ns: Nanos) -> (Vector3<f64>, nalgebra::Matrix3<f64>) {
+        let to_em = &self.reference_to_em_tracker;
+        let axis_em = to_em.r * (coil.r * Vector3::z());
+        self.distortion.error(&coil.t, &to_em.apply(&coil.t), &axis_em, &to_em.r, &self.field_generator(), t_ns as f64 * 1e-9)
+    }
+
+    /// True distortion of a coil's position (reported − true, noise excluded), Reference axes.
+    pub fn em_displacement(&self, coil: &Pose, t_ns: Nanos) -> Vector3<f64> {
+        self.em_tracker_to_reference.r * self.em_error(coil, t_ns).0
     }
 
     /// Ground truth at the instants of the truth grid.
@@ -173,7 +229,7 @@ impl World {
         };
         if let Some(s) = tip.instrument {
             let f = &s.frames;
-            let coils = [f.em0.t, f.em1.t, f.em2.t];
+            let coils = self.coil_poses(f, t_ns);
             truth.tip_to_reference = Some(f.tip.to_mat4());
             truth.deflection_deg = Some(s.deflection_rad.to_degrees());
             truth.plane_deg = Some(s.plane_rad.to_degrees());
@@ -181,7 +237,7 @@ impl World {
             truth.force_n = Some(arr3(&s.force_tip_n));
             truth.optical_occluded = Some(self.occluded(t_ns));
             truth.metal_present = Some(self.distortion.metal_present(t_ns as f64 * 1e-9));
-            truth.em_mm = Some(coils.map(|c| arr3(&c)));
+            truth.em_mm = Some(coils.map(|c| arr3(&c.t)));
             truth.em_distortion_mm = Some(coils.map(|c| arr3(&self.em_displacement(&c, t_ns))));
             if let Some(probe) = &self.probe {
                 let image = probe.image_to_reference(self, t_ns);
@@ -193,13 +249,49 @@ impl World {
     }
 }
 
-/// Scripted occlusions plus random bursts (Table A: 0.1–2 s), merged and sorted.
-fn occlusion_intervals(scenario: &Scenario, seed: u64, duration_ns: Nanos) -> Vec<[Nanos; 2]> {
-    let o = &scenario.sensors.optical;
-    let mut out: Vec<[Nanos; 2]> = o.occlusions.iter().map(|iv| [s_to_ns(iv.start_s), s_to_ns(iv.start_s + iv.duration_s)]).collect();
-    let r = &o.random_occlusions;
+/// The physics static field: the scenario's sources, each moved by this session's jitter, scaled
+/// over the tip's path (the tip coil's pose at 120 instants of the run).
+fn physics_field(scenario: &Scenario, seed: u64, target: &Target, centre: &Vector3<f64>, ref_to_em: &Pose) -> FieldModel {
+    let d = &scenario.distortion;
+    let mut field = FieldModel::new();
+    let Target::Instrument(motion) = target else { return field };
+    if d.static_rms_mm == 0.0 {
+        return field;
+    }
+    let mut rng = Rng::stream(seed, "distortion.sources");
+    let mut shares = Vec::new();
+    for src in &d.sources {
+        let jitter = rng.normal3(d.source_jitter_mm);
+        match src.kind {
+            SourceKind::Plane => field.add_plane(&src.name, &(Vector3::from(src.offset_mm) + jitter)),
+            SourceKind::Dipole => field.add_dipole(&src.name, &ref_to_em.apply(&(centre + Vector3::from(src.offset_mm) + jitter))),
+        }
+        shares.push(src.weight);
+    }
+    let n = 120;
+    let path: Vec<(Vector3<f64>, Vector3<f64>)> = (0..n)
+        .map(|k| {
+            let tip = motion.state(s_to_ns((k as f64 + 0.5) / n as f64 * scenario.duration_s)).frames.tip;
+            (ref_to_em.apply(&tip.t), ref_to_em.r * (tip.r * Vector3::z()))
+        })
+        .collect();
+    field.scale_to(&path, &shares, d.static_rms_mm);
+    field
+}
+
+/// Is t inside one of the sorted disjoint intervals? Only the last one starting at or before t
+/// can contain it.
+pub fn inside(intervals: &[[Nanos; 2]], t_ns: Nanos) -> bool {
+    let k = intervals.partition_point(|iv| iv[0] <= t_ns);
+    k > 0 && t_ns < intervals[k - 1][1]
+}
+
+/// Scripted episodes plus random ones (a Poisson process with log-uniform durations; Table A:
+/// occlusion bursts 0.1–2 s), merged and sorted.
+pub fn intervals(scripted: &[Interval], r: &RandomOcclusions, seed: u64, stream: &str, duration_ns: Nanos) -> Vec<[Nanos; 2]> {
+    let mut out: Vec<[Nanos; 2]> = scripted.iter().map(|iv| [s_to_ns(iv.start_s), s_to_ns(iv.start_s + iv.duration_s)]).collect();
     if r.per_minute > 0.0 {
-        let mut rng = Rng::stream(seed, "sensors.optical.occlusions");
+        let mut rng = Rng::stream(seed, stream);
         let mean_gap = 60.0 / r.per_minute;
         let mut t = rng.exponential(mean_gap);
         while s_to_ns(t) < duration_ns {

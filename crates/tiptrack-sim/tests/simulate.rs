@@ -222,8 +222,8 @@ fn em_samples_are_truth_plus_distortion_plus_noise() {
         let Payload::Pose { matrix, dof } = x.payload else { panic!() };
         assert_eq!(dof, 6);
         let measured = em_to_ref.compose(&Pose::from_mat4(&matrix)).t;
-        let truth = motion.state(x.t_true_ns).frames.em1.t;
-        let expected = truth + world.em_displacement(&truth, x.t_true_ns);
+        let coil = world.coil_poses(&motion.state(x.t_true_ns).frames, x.t_true_ns)[1];
+        let expected = coil.t + world.em_displacement(&coil, x.t_true_ns);
         residuals.extend((measured - expected).iter().copied());
     }
     let (m, sd) = stats(&residuals);
@@ -253,11 +253,21 @@ fn deflection_follows_the_script_and_the_force_announces_it() {
     if t.deflection_deg.unwrap() == 0.0 {
         assert!(((Vector3::from(t.tip_mm) - Vector3::from(t.em_mm.unwrap()[1])).norm() - 30.0).abs() < 1e-9);
     }
-    // The force sensor sees the preload before the deflection starts at 22 s.
-    let f = |t: &tiptrack_sim::Truth| Vector3::from(t.force_n.unwrap()).norm();
-    assert!(f(at(22.0)) > 0.9 * s.instrument.preload_n);
-    assert!(at(22.0).in_contact == Some(true));
     assert!(r.header.events.deflections.len() >= 3);
+    // No preload announces a deflection; a contact deflection is felt (bending_stiffness·θ),
+    // a steered one is not.
+    let mut quiet = s.clone();
+    quiet.motion.random_contacts.per_minute = 0.0;
+    quiet.motion.random_deflections.per_minute = 0.0;
+    let r = simulate(&quiet, 1);
+    let at = |t_s: f64| &r.truth[(t_s * 100.0).round() as usize];
+    let f = |t: &tiptrack_sim::Truth| Vector3::from(t.force_n.unwrap()).norm();
+    assert!(f(at(21.9)) < 1e-9, "nothing before the 60° deflection at 22 s");
+    assert!(f(at(25.0)) < 1e-9, "the 60° deflection is steered: {}", f(at(25.0)));
+    let k = s.instrument.bending_stiffness_n_per_rad;
+    assert!((f(at(42.0)) - k * std::f64::consts::FRAC_PI_2).abs() < 1e-9, "the 90° one is tissue: {}", f(at(42.0)));
+    let causes: Vec<&str> = r.header.events.deflections.iter().map(|d| d.cause.as_str()).collect();
+    assert_eq!(causes, ["contact", "steer", "contact"]);
 }
 
 #[test]
@@ -268,9 +278,14 @@ fn ultrasound_sees_the_tip_only_inside_the_slab() {
     let probe = world.probe.as_ref().unwrap();
     let motion = world.instrument().unwrap();
     let cfg = &s.sensors.ultrasound;
-    let detections: Vec<_> = r.samples_of("TipInImage").collect();
+    // Clutter (reported in the truth) is not the tip; the probe sweeps on its own, so the tip is
+    // in the slab only part of the time.
+    let clutter = &r.header.events.us_false_detections_ns;
+    let all = r.samples_of("TipInImage").count();
+    let detections: Vec<_> = r.samples_of("TipInImage").filter(|x| !clutter.contains(&x.t_true_ns)).collect();
     let frames = (60.0 * cfg.rate_hz) as usize;
-    assert!(detections.len() > frames / 10 && detections.len() < frames, "{} detections of {frames} frames", detections.len());
+    eprintln!("ultrasound: {} tip detections and {} clutter of {frames} frames", detections.len(), all - detections.len());
+    assert!(detections.len() > frames / 50 && detections.len() < frames, "{} detections of {frames} frames", detections.len());
     let mut in_plane = Vec::new();
     for x in &detections {
         let q = probe.image_to_reference(&world, x.t_true_ns).inverse().apply(&motion.state(x.t_true_ns).frames.tip.t);

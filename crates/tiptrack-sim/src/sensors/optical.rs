@@ -2,15 +2,21 @@
 //! (`StylusToOpticalTracker`) and, with tracked ultrasound, the probe (`ProbeToOpticalTracker`).
 //!
 //! Both are measured in the same camera frame, so they share the timestamp and the latency.
-//! Position jitter is Table A's 0.05–0.1 mm; the orientation jitter of a marker body follows
-//! from it as jitter / body radius. A smooth systematic error (Table A: 0.12–0.25 mm RMS) is
-//! added to every position. While the marker body is occluded it is simply not reported.
+//! A body is four markers; the tracker sees each marker with noise that is `depth_ratio` times
+//! larger along the line of sight (the camera sits at the Reference origin; Table C: 3 : 1) and
+//! with the volume's smooth systematic error (`smooth_field.rs`; Table A: 0.12–0.25 mm RMS), and
+//! fits the body pose to them. So the pose error depends on where the body is and how it is
+//! turned, and has an orientation part. The body's lateral position jitter is `noise_mm`
+//! (Table A: 0.05–0.1 mm). While the marker body is fully occluded it is not reported; partial
+//! occlusion drops frames (`MISSING`) and now and then yields a wrong pose (marker mismatch).
+
+use nalgebra::{Matrix3, Vector3};
 
 use crate::clock::{schedule, Tick};
-use crate::frame::Pose;
-use crate::recording::{Device, Payload, Sample};
+use crate::frame::{rotation_vector, Pose};
+use crate::recording::{Device, OutlierEvent, Payload, Sample};
 use crate::rng::Rng;
-use crate::sensors::{perturb_pose, sample};
+use crate::sensors::sample;
 use crate::world::World;
 
 pub const SENSOR: &str = "optical";
@@ -31,29 +37,83 @@ pub fn ticks(world: &World, seed: u64) -> Vec<Tick> {
     schedule(o.rate_hz, &o.clock, &o.latency, world.duration_ns, &mut Rng::stream(seed, "sensors.optical.clock"))
 }
 
-fn measure_pose(world: &World, truth: &Pose, rng: &mut Rng) -> Pose {
-    let o = &world.scenario.sensors.optical;
-    let sigma_rad = o.noise_mm / world.scenario.instrument.marker_radius_mm;
-    let mut p = perturb_pose(truth, o.noise_mm, sigma_rad, rng);
-    p.t += world.optical_systematic.at(&truth.t);
-    p
+/// Four coplanar markers of a body of radius r, in the body frame (an irregular layout, as
+/// marker bodies must be for the tracker to tell them apart).
+pub fn marker_layout(r: f64) -> [Vector3<f64>; 4] {
+    [Vector3::new(r, 0.0, 0.0), Vector3::new(-0.3 * r, 0.95 * r, 0.0), Vector3::new(-0.8 * r, -0.6 * r, 0.0), Vector3::new(0.25 * r, -0.97 * r, 0.0)]
 }
 
-pub fn measure(world: &World, ticks: &[Tick], seed: u64) -> Vec<Sample> {
+/// The body pose fitted to its markers as the tracker sees them. To first order the fit is the
+/// mean marker error e̅ for the centroid and, with q_i the markers about the centroid, the
+/// rotation δθ solving Σ(|q|²I − qqᵀ) δθ = Σ q × (e_i − e̅).
+fn measure_pose(world: &World, truth: &Pose, rng: &mut Rng) -> Pose {
+    let o = &world.scenario.sensors.optical;
+    let layout = marker_layout(world.scenario.instrument.marker_radius_mm);
+    let centroid_body: Vector3<f64> = layout.iter().sum::<Vector3<f64>>() / 4.0;
+    // Per-marker σ: twice the body's, so that the mean of four has σ = noise_mm.
+    let sigma = 2.0 * o.noise_mm;
+    let mut errors = [Vector3::zeros(); 4];
+    let mut arms = [Vector3::zeros(); 4];
+    for (k, m) in layout.iter().enumerate() {
+        let p = truth.apply(m);
+        let sight = p.normalize();
+        let z = rng.normal3(1.0);
+        let along = sight.dot(&z);
+        errors[k] = world.optical_systematic.at(&p) + (z - sight * along) * sigma + sight * (along * sigma * o.depth_ratio);
+        arms[k] = truth.r * (m - centroid_body);
+    }
+    let mean: Vector3<f64> = errors.iter().sum::<Vector3<f64>>() / 4.0;
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for (q, e) in arms.iter().zip(&errors) {
+        a += Matrix3::identity() * q.norm_squared() - q * q.transpose();
+        b += q.cross(&(e - mean));
+    }
+    let turn = rotation_vector(&a.try_inverse().map_or(Vector3::zeros(), |inv| inv * b));
+    let centroid = truth.apply(&centroid_body) + mean;
+    let r = turn * truth.r;
+    Pose::new(r, centroid - r * centroid_body)
+}
+
+/// A wrong pose: the body turned by an angle in `outlier_deg` about one of its markers (a
+/// mismatched or phantom marker pulls the fit round the others).
+fn wrong_pose(world: &World, truth: &Pose, rng: &mut Rng) -> Pose {
+    let o = &world.scenario.sensors.optical;
+    let layout = marker_layout(world.scenario.instrument.marker_radius_mm);
+    let pivot = truth.apply(&layout[(rng.uniform() * 4.0) as usize % 4]);
+    let turn = rotation_vector(&(rng.normal3(1.0).normalize() * rng.range(o.outlier_deg[0], o.outlier_deg[1]).to_radians()));
+    Pose::new(turn * truth.r, pivot + turn * (truth.t - pivot))
+}
+
+pub fn measure(world: &World, ticks: &[Tick], seed: u64, outliers: &mut Vec<OutlierEvent>) -> Vec<Sample> {
     let mut rng = Rng::stream(seed, "sensors.optical.noise");
+    let mut faults = Rng::stream(seed, "sensors.optical.faults");
     let Some(motion) = world.instrument() else { return Vec::new() };
+    let o = &world.scenario.sensors.optical;
     let mut out = Vec::with_capacity(2 * ticks.len());
     for tick in ticks {
         let t = tick.t_true_ns;
         if !world.occluded(t) {
             let truth = motion.stylus(t);
-            let m = measure_pose(world, &truth, &mut rng);
-            out.push(sample(STYLUS, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
+            let u = faults.uniform();
+            if u < o.dropout_probability {
+                out.push(sample(STYLUS, SENSOR, tick, Payload::Invalid { status: "MISSING".into() }));
+            } else {
+                let m = if u < o.dropout_probability + o.outlier_probability {
+                    outliers.push(OutlierEvent { device: STYLUS.into(), t_true_ns: t });
+                    wrong_pose(world, &truth, &mut faults)
+                } else {
+                    measure_pose(world, &truth, &mut rng)
+                };
+                out.push(sample(STYLUS, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
+            }
         }
         if let Some(probe) = &world.probe {
-            let truth = probe.probe_to_reference(&probe.image_to_reference(world, t));
-            let m = measure_pose(world, &truth, &mut rng);
-            out.push(sample(PROBE, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
+            if !crate::world::inside(&world.probe_occlusions, t) {
+                let truth = probe.probe_to_reference(&probe.image_to_reference(world, t));
+                let m = measure_pose(world, &truth, &mut rng);
+                out.push(sample(PROBE, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
+            }
         }
     }
     out
