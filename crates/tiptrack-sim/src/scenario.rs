@@ -385,13 +385,14 @@ impl Default for DistortionSource {
     }
 }
 
-/// The default room: the table top 40 mm behind the field generator, a C-arm parked beside the
-/// patient, an instrument tray on the other side.
+/// The default room: the table top 40 mm behind the field generator, a C-arm's base behind and
+/// below it, an instrument tray to the side (offsets in Reference axes from the workspace
+/// centre; the FG is about 210 mm from the workspace along the trocar axis, Reference +y).
 pub fn default_sources() -> Vec<DistortionSource> {
     vec![
         DistortionSource { name: "table".into(), kind: SourceKind::Plane, offset_mm: [0.0, 0.0, 40.0], weight: 1.0 },
-        DistortionSource { name: "c-arm".into(), kind: SourceKind::Dipole, offset_mm: [450.0, 100.0, 150.0], weight: 0.8 },
-        DistortionSource { name: "tray".into(), kind: SourceKind::Dipole, offset_mm: [-400.0, -150.0, 100.0], weight: 0.5 },
+        DistortionSource { name: "c-arm".into(), kind: SourceKind::Dipole, offset_mm: [0.0, 480.0, -200.0], weight: 0.3 },
+        DistortionSource { name: "tray".into(), kind: SourceKind::Dipole, offset_mm: [-380.0, 320.0, -100.0], weight: 0.2 },
     ]
 }
 
@@ -835,9 +836,11 @@ const BUILTIN: &[(&str, &str)] = &[
     ("deflection", include_str!("../scenarios/deflection.toml")),
     ("ultrasound", include_str!("../scenarios/ultrasound.toml")),
     ("or-hard", include_str!("../scenarios/or-hard.toml")),
+    ("or-realistic", include_str!("../scenarios/or-realistic.toml")),
+    ("or-ndi-rates", include_str!("../scenarios/or-ndi-rates.toml")),
 ];
 
-const NAMES: &[&str] = &["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard"];
+const NAMES: &[&str] = &["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates"];
 
 impl Scenario {
     /// Names of the built-in scenarios.

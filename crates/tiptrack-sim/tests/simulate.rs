@@ -23,7 +23,7 @@ fn jsonl(r: &Recording) -> Vec<u8> {
 
 #[test]
 fn every_builtin_parses_and_runs() {
-    assert_eq!(Scenario::names(), ["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard"]);
+    assert_eq!(Scenario::names(), ["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates"]);
     for name in Scenario::names() {
         let s = builtin(name);
         assert_eq!(s.name, *name);
