@@ -42,14 +42,15 @@ impl Dipole {
         (d * (3.0 * d.dot(&self.moment)) - self.moment * r2) * inv5
     }
 
-    /// nᵀ ∂B/∂x of an unsoftened dipole:
-    /// [3 n (d·μ) + 3 μ (n·d) − 2 d (n·μ)]/r⁵ − 5 d [3 (n·d)(d·μ) − (n·μ) r²]/r⁷.
-    fn gradient_along(&self, x: &Vector3<f64>, n: &Vector3<f64>) -> Vector3<f64> {
+    /// B at x and nᵀ ∂B/∂x of an unsoftened dipole, sharing d and r (see `gradient_along`).
+    fn field_and_gradient(&self, x: &Vector3<f64>, n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
         let d = x - self.at;
         let r2 = d.norm_squared();
         let inv5 = 1.0 / (r2 * r2 * r2.sqrt());
         let (dm, nd, nm) = (d.dot(&self.moment), n.dot(&d), n.dot(&self.moment));
-        (n * (3.0 * dm) + self.moment * (3.0 * nd) - d * (2.0 * nm)) * inv5 - d * (5.0 * (3.0 * nd * dm - nm * r2) * inv5 / r2)
+        let field = (d * (3.0 * dm) - self.moment * r2) * inv5;
+        let gradient = (n * (3.0 * dm) + self.moment * (3.0 * nd) - d * (2.0 * nm)) * inv5 - d * (5.0 * (3.0 * nd * dm - nm * r2) * inv5 / r2);
+        (field, gradient)
     }
 }
 
@@ -83,11 +84,13 @@ pub struct FieldModel {
     emitters: Vec<Dipole>,
     pub sources: Vec<Source>,
     pub weights: Vec<f64>,
+    /// Per emitter, every source's secondary dipole with its weight folded into the moment.
+    weighted: Vec<Vec<Dipole>>,
 }
 
 impl FieldModel {
     pub fn new() -> FieldModel {
-        FieldModel { emitters: emitters(), sources: Vec::new(), weights: Vec::new() }
+        FieldModel { emitters: emitters(), sources: Vec::new(), weights: Vec::new(), weighted: Vec::new() }
     }
 
     /// A conducting plane through `point` (EmTracker mm) with normal along `point` (the FG side).
@@ -101,6 +104,21 @@ impl FieldModel {
             .collect();
         self.sources.push(Source { name: name.into(), secondary });
         self.weights.push(1.0);
+        self.fold();
+    }
+
+    /// Fold the weights into the secondary dipoles (what `error` evaluates).
+    fn fold(&mut self) {
+        self.weighted = (0..self.emitters.len())
+            .map(|j| {
+                self.sources
+                    .iter()
+                    .zip(&self.weights)
+                    .filter(|(_, &w)| w != 0.0)
+                    .map(|(s, &w)| Dipole { moment: s.secondary[j].moment * w, ..s.secondary[j] })
+                    .collect()
+            })
+            .collect();
     }
 
     /// A compact body at `at` (EmTracker mm): the dipole each emitter induces in it.
@@ -109,11 +127,17 @@ impl FieldModel {
         let secondary = self.emitters.iter().map(|e| Dipole { at: m, moment: e.field(&m), core2: CORE2 }).collect();
         self.sources.push(Source { name: name.into(), secondary });
         self.weights.push(1.0);
+        self.fold();
     }
 
     /// Position error (mm) and axis-rotation vector (rad) of a coil at `x_mm` with unit axis `n`,
     /// EmTracker axes, with the sources weighted by `weights`.
     pub fn error_weighted(&self, x_mm: &Vector3<f64>, n: &Vector3<f64>, weights: &[f64]) -> (Vector3<f64>, Vector3<f64>) {
+        self.solve(x_mm, n, |j, x| self.sources.iter().zip(weights).filter(|(_, &wt)| wt != 0.0).map(|(s, &wt)| wt * n.dot(&s.secondary[j].field(x))).sum())
+    }
+
+    /// The least-squares step for the measurement perturbation `dv(j, x)` of emitter j.
+    fn solve(&self, x_mm: &Vector3<f64>, n: &Vector3<f64>, dv: impl Fn(usize, &Vector3<f64>) -> f64) -> (Vector3<f64>, Vector3<f64>) {
         if self.sources.is_empty() {
             return (Vector3::zeros(), Vector3::zeros());
         }
@@ -125,12 +149,10 @@ impl FieldModel {
         let mut a = Matrix5::zeros();
         let mut b = Vector5::zeros();
         for (j, e) in self.emitters.iter().enumerate() {
-            let field = e.field(&x);
-            let g = e.gradient_along(&x, n);
+            let (field, g) = e.field_and_gradient(&x, n);
             let row = Vector5::new(g.x, g.y, g.z, u.dot(&field), w.dot(&field));
-            let dv: f64 = self.sources.iter().zip(weights).filter(|(_, &wt)| wt != 0.0).map(|(s, &wt)| wt * n.dot(&s.secondary[j].field(&x))).sum();
             a += row * row.transpose();
-            b += row * dv;
+            b += row * dv(j, &x);
         }
         let Some(chol) = a.cholesky() else { return (Vector3::zeros(), Vector3::zeros()) };
         let step = chol.solve(&b);
@@ -139,7 +161,7 @@ impl FieldModel {
     }
 
     pub fn error(&self, x_mm: &Vector3<f64>, n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-        self.error_weighted(x_mm, n, &self.weights)
+        self.solve(x_mm, n, |j, x| self.weighted[j].iter().map(|s| n.dot(&s.field(x))).sum())
     }
 
     /// Weights so that each source alone has unit RMS over `coils` (position mm, axis), times
@@ -160,6 +182,7 @@ impl FieldModel {
         let total = rms(self, &weights);
         let scale = if total > 0.0 { rms_mm / total } else { 0.0 };
         self.weights = weights.iter().map(|w| w * scale).collect();
+        self.fold();
     }
 }
 
@@ -183,7 +206,9 @@ mod tests {
             let e = Vector3::from_fn(|i, _| if i == k { h } else { 0.0 });
             n.dot(&(d.field(&(x + e)) - d.field(&(x - e)))) / (2.0 * h)
         });
-        assert!((numeric - d.gradient_along(&x, &n)).norm() < 1e-6 * numeric.norm(), "{numeric} vs {}", d.gradient_along(&x, &n));
+        let (field, analytic) = d.field_and_gradient(&x, &n);
+        assert!((numeric - analytic).norm() < 1e-6 * numeric.norm(), "{numeric} vs {analytic}");
+        assert_eq!(field, d.field(&x));
     }
 
     #[test]

@@ -435,8 +435,12 @@ impl InstrumentMotion {
         let axis = r * Vector3::z();
         let axis_dot = r_dot * Vector3::z();
         let rigid = self.fulcrum_velocity(t) + axis * dd + axis_dot * d + r_dot * arc + r * (g.arc_tip_d_theta(theta, phi) * self.deflection_rate(t));
-        // The elastic bend of the shaft is sub-mm and slow: its rate by a central difference.
+        // The elastic bend of the shaft is sub-mm and slow: its rate by a central difference,
+        // only while a force acts (most of the time none does).
         let h = 500_000; // 0.5 ms
+        if self.force_tip(t_ns - h) == Vector3::zeros() && self.force_tip(t_ns + h) == Vector3::zeros() {
+            return rigid;
+        }
         let bend = |tn: Nanos| self.tip_position(tn) - self.rigid_tip_position(tn as f64 * 1e-9);
         rigid + (bend(t_ns + h) - bend(t_ns - h)) / (2.0 * h as f64 * 1e-9)
     }
