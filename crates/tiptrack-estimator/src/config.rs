@@ -78,6 +78,10 @@ pub struct SensorConfig {
     /// adds σ²(|u|² I − u u') to the tip's covariance. Default: the datasheet figure.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub orientation_noise_deg: Option<f64>,
+    /// EM: the field distortion not yet corrected, 1σ per axis, mm, added to the noise. Default
+    /// datasheet::EM_DISTORTION_SD_MM (an OR's 1–3 mm RMS); 0 in a clean, verified field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distortion_sd_mm: Option<f64>,
     /// EM coil degrees of freedom (5 or 6): picks the datasheet figures. Default 6.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dof: Option<u8>,
@@ -151,6 +155,7 @@ impl SensorConfig {
             to_reference: identity(),
             noise_mm: None,
             orientation_noise_deg: None,
+            distortion_sd_mm: None,
             dof: None,
             stale_timeout_ms: default_stale(),
             clock: None,
@@ -168,6 +173,14 @@ impl SensorConfig {
     /// Position noise σ per axis, mm: configured, else the datasheet figure.
     pub fn noise(&self) -> f64 {
         self.noise_mm.unwrap_or_else(|| datasheet::noise_mm(self.kind, self.dof.unwrap_or(6)))
+    }
+
+    /// The uncorrected distortion's σ per axis, mm (EM only; configured, else the datasheet's).
+    pub fn distortion_sd(&self) -> f64 {
+        match self.kind {
+            SensorKind::Em => self.distortion_sd_mm.unwrap_or(datasheet::EM_DISTORTION_SD_MM),
+            _ => 0.0,
+        }
     }
 
     /// Orientation noise σ per axis, degrees: configured, else the datasheet figure.
@@ -296,6 +309,14 @@ impl EstimatorConfig {
             if let Some(o) = s.orientation_noise_deg {
                 if !(o.is_finite() && (0.0..=45.0).contains(&o)) {
                     return Err(EstimatorError::config(field("orientation_noise_deg"), format!("must be between 0 and 45 degrees, got {o}")));
+                }
+            }
+            if let Some(d) = s.distortion_sd_mm {
+                if !(d.is_finite() && d >= 0.0) {
+                    return Err(EstimatorError::config(field("distortion_sd_mm"), format!("must be ≥ 0 mm, got {d}")));
+                }
+                if s.kind != SensorKind::Em {
+                    return Err(EstimatorError::config(field("distortion_sd_mm"), "applies to an em sensor only"));
                 }
             }
             if let Some(d) = s.dof {

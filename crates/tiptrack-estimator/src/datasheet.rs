@@ -40,6 +40,12 @@ pub fn orientation_noise_deg(kind: SensorKind, dof: u8) -> f64 {
     }
 }
 
+/// EM in an operating room, until the distortion is estimated: static OR distortion is 1–3 mm
+/// RMS (Nakamoto 2008, Feuerstein 2009; sensor-parameters.md), taken as 1.7 mm RMS, 1.0 mm per
+/// axis. It is a bias, not noise: carried as noise it keeps a fused track from trusting the
+/// clean-field figure in a distorted field.
+pub const EM_DISTORTION_SD_MM: f64 = 1.0;
+
 /// Tracked ultrasound: σ across the beam (elevation), mm, and of the image-to-probe
 /// calibration, mm.
 pub const US_ELEVATION_SD_MM: f64 = 1.0;

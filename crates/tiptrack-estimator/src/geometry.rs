@@ -34,7 +34,7 @@ impl Geometry {
             tip_offset: Vector3::from(s.tip_offset_mm),
             to_reference_r: rotation_of(m),
             to_reference_t: translation_of(m),
-            noise_var: s.noise().powi(2),
+            noise_var: s.noise().powi(2) + s.distortion_sd().powi(2),
             orientation_var: s.orientation_noise().to_radians().powi(2),
         }
     }

@@ -60,7 +60,7 @@ fn the_clocks_found_are_within_their_stated_uncertainty() {
         cfg.methods = Some(vec![MethodName::Fused]);
         cfg.options = Options { clocks: ClockSource::Online, ..Options::default() };
         let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
-        for c in mc.clocks.iter().filter(|c| c.sensor != "ultrasound") {
+        for c in mc.clocks.iter().filter(|c| c.sensor != "us") {
             eprintln!(
                 "{name} {}: offset error RMS {:.2} ms (σ stated {:.2}), drift {:.1} ppm (σ {:.1}); NEES {:.2} / {:.2} in [{:.2}, {:.2}]; converged {}/{}",
                 c.sensor, c.offset_rmse_ms, c.offset_sd_ms, c.drift_rmse_ppm, c.drift_sd_ppm, c.offset_nees, c.drift_nees, c.band.0, c.band.1, c.converged_runs, c.runs

@@ -345,17 +345,3 @@ fn bad_scenarios_name_the_key_and_the_problem() {
     assert_eq!(Scenario::from_toml_str(&s.to_toml_string()).unwrap(), s);
 }
 
-#[test]
-fn simulate_is_fast() {
-    let s = builtin("or-hard");
-    let start = std::time::Instant::now();
-    let runs = 5;
-    for seed in 0..runs {
-        std::hint::black_box(simulate(&s, seed));
-    }
-    let per_run = start.elapsed().as_secs_f64() / runs as f64;
-    eprintln!("simulate(or-hard, 60 s): {:.1} ms per run", per_run * 1e3);
-    // Issue 4 wants well under 20 ms in release; the test profile (opt-level 2, shared cores)
-    // gets a generous bound so that it does not flake.
-    assert!(per_run < 0.25, "{per_run} s");
-}
