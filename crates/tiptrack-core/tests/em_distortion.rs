@@ -6,6 +6,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use tiptrack_core::em_distortion::map::{DistortionMap, MapConfig};
+use tiptrack_core::em_distortion::map_kf::SpatioTemporalMap;
 use tiptrack_core::em_distortion::patent::{patent_bias, EmSample, OpticalFix};
 use tiptrack_core::em_distortion::{exp_so3, Pose};
 use tiptrack_core::stats::{average_chi2_band, nees};
@@ -198,12 +199,39 @@ struct MapRun {
 /// EM0 and EM1 on a rigid shaft (60 mm apart) move along a smooth path for 20 s; each optical frame
 /// (60 Hz) gives both coils' bias observation (noise 0.3 mm per axis). Query: a held-out point
 /// 25–35 mm beyond EM1 (where EM2 is) at a random time, and a point 300 mm away.
+/// Both maps behind one face.
+trait MapLike {
+    fn observe(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> bool;
+    fn predict(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> tiptrack_core::em_distortion::MapPrediction;
+}
+
+impl MapLike for DistortionMap {
+    fn observe(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> bool {
+        DistortionMap::observe(self, t, pos, axis, y, cov)
+    }
+    fn predict(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> tiptrack_core::em_distortion::MapPrediction {
+        DistortionMap::predict(self, t, pos, axis)
+    }
+}
+
+impl MapLike for SpatioTemporalMap {
+    fn observe(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> bool {
+        SpatioTemporalMap::observe(self, t, pos, axis, y, cov)
+    }
+    fn predict(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> tiptrack_core::em_distortion::MapPrediction {
+        SpatioTemporalMap::predict(self, t, pos, axis)
+    }
+}
+
 fn map_run(seed: u64, field_t: &dyn Fn(f64, &Vector3<f64>) -> Vector3<f64>, cfg: MapConfig) -> MapRun {
+    map_run_with(seed, field_t, DistortionMap::new(cfg))
+}
+
+fn map_run_with<M: MapLike>(seed: u64, field_t: &dyn Fn(f64, &Vector3<f64>) -> Vector3<f64>, mut map: M) -> MapRun {
     let t_end_s = seconds(1200 * 16_666_667);
     let field = |x: &Vector3<f64>| field_t(t_end_s, x);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let phase = g3(&mut rng, 3.0);
-    let mut map = DistortionMap::new(cfg);
     let s_obs = 0.3;
     let r = Matrix3::identity() * s_obs * s_obs;
     let z = Vector3::z();
@@ -248,10 +276,14 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
     // Static fields: the matched model is all static (nothing to forget).
     let cfg = MapConfig { static_fraction: 1.0, ..MapConfig::default() };
     let (mut near, mut far, mut err, mut raw, mut var, mut em1) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut kf_near, mut kf_err) = (0.0, 0.0);
     for seed in 0..m {
         let mut rng = ChaCha8Rng::seed_from_u64(20_000 + seed as u64);
         let f = RffField::new(&mut rng, cfg.prior_sigma, cfg.length, 300);
         let r = map_run(30_000 + seed as u64, &|_, x| f.at(x), cfg);
+        let rk = map_run_with(30_000 + seed as u64, &|_, x| f.at(x), SpatioTemporalMap::new(cfg));
+        kf_near += rk.nees_near;
+        kf_err += rk.err_near;
         near += r.nees_near;
         far += r.nees_far;
         err += r.err_near;
@@ -269,6 +301,9 @@ fn map_prediction_at_held_out_point_has_nees_in_band() {
         (raw / mf).sqrt(),
         (em1 / mf).sqrt()
     );
+    let kf_near = kf_near / mf;
+    eprintln!("spatio-temporal KF map, same runs: ANEES near {kf_near:.3}, RMS error at EM2 {:.3} mm", (kf_err / mf).sqrt());
+    assert!(kf_near > lo && kf_near < hi, "KF map near ANEES {kf_near} not in [{lo}, {hi}]");
     assert!(near > lo && near < hi, "near ANEES {near} not in [{lo}, {hi}]");
     assert!(far > lo && far < hi, "far ANEES {far} not in [{lo}, {hi}]");
     assert!(err < 0.25 * raw, "map does not remove most of the distortion");
@@ -321,19 +356,19 @@ fn map_on_polynomial_plus_dipole_fields() {
 
 /// Metal objects that move: the field is a static draw (σ_s² = σ_p²/2) plus a dynamic draw
 /// (σ_d² = σ_p²/2) replaced by a new independent draw at Poisson times of mean interval τ = 2 s
-/// (its time correlation is then exactly e^{−Δt/τ}: the map's model), and a single switch at 10 s.
-/// **Known limitation, recorded here:** the map is not consistent under such fast dynamics (ANEES
-/// 5.6 with forgetting against [2.54, 3.50]): each anchor's temporal posterior is exact alone, but
-/// the GP treats the anchors' pseudo-observation errors as independent while the unknown present
-/// dynamic field they share is spatially correlated (the cure is a spatio-temporal KF on the
-/// anchors, state [b_s(C); b_d(C)], see the report). Asserted: forgetting removes most of the
-/// overconfidence of the same map without it (ANEES 32), and its RMS error is lower.
+/// (its time correlation is then exactly e^{−Δt/τ}: the maps' model), and a single switch at 10 s.
+/// Asserted: the spatio-temporal KF map (`map_kf`) is consistent (ANEES in band) on the Poisson
+/// fields; the anchor map without forgetting is overconfident, and with forgetting much less so.
+/// **Known limitation of the anchor map, recorded here:** it is not consistent under such fast
+/// dynamics (ANEES 5.6): each anchor's temporal posterior is exact alone, but its GP treats the
+/// anchors' errors as independent while the unknown present dynamic field they share is spatially
+/// correlated; `map_kf` carries that correlation in its state covariance.
 #[test]
 fn map_forgets_moved_distorters() {
     let m = 100;
     let (lo, hi) = average_chi2_band(m, 3, 0.95);
     let mut res = Vec::new();
-    for (poisson, static_fraction) in [(true, 0.5), (true, 1.0), (false, 0.5)] {
+    for (poisson, static_fraction, kf) in [(true, 0.5, false), (true, 1.0, false), (false, 0.5, false), (true, 0.5, true), (false, 0.5, true)] {
         let cfg = MapConfig { tau_s: 2.0, static_fraction, ..MapConfig::default() };
         let (mut near, mut err) = (0.0, 0.0);
         for seed in 0..m {
@@ -354,7 +389,7 @@ fn map_forgets_moved_distorters() {
                 let d = &pieces.iter().rev().find(|(t0, _)| *t0 <= t).expect("first piece starts at −∞").1;
                 fixed.at(x) + d.at(x)
             };
-            let r = map_run(90_000 + seed as u64, &field, cfg);
+            let r = if kf { map_run_with(90_000 + seed as u64, &field, SpatioTemporalMap::new(cfg)) } else { map_run(90_000 + seed as u64, &field, cfg) };
             near += r.nees_near;
             err += r.err_near;
         }
@@ -362,9 +397,11 @@ fn map_forgets_moved_distorters() {
     }
     eprintln!(
         "map with moving distorters (M = {m}, band [{lo:.3}, {hi:.3}]): Poisson switches, forgetting: ANEES {:.3} (RMS {:.3} mm); \
-         no forgetting: {:.3} (RMS {:.3} mm); one switch at 10 s, forgetting: {:.3} (RMS {:.3} mm)",
-        res[0].0, res[0].1, res[1].0, res[1].1, res[2].0, res[2].1
+         no forgetting: {:.3} (RMS {:.3} mm); one switch at 10 s, forgetting: {:.3} (RMS {:.3} mm); \
+         spatio-temporal KF map: Poisson {:.3} (RMS {:.3} mm), one switch {:.3} (RMS {:.3} mm)",
+        res[0].0, res[0].1, res[1].0, res[1].1, res[2].0, res[2].1, res[3].0, res[3].1, res[4].0, res[4].1
     );
+    assert!(res[3].0 > lo && res[3].0 < hi, "spatio-temporal KF map ANEES {} not in [{lo}, {hi}]", res[3].0);
     assert!(res[1].0 > hi, "no-forgetting map ANEES {} not above the band", res[1].0);
     assert!(res[0].0 < 0.25 * res[1].0 && res[0].1 < res[1].1, "forgetting no longer helps: {res:?}");
 }
@@ -662,6 +699,25 @@ fn cost_report() {
     time("estimate_bend (pos + axis)", reps / 10, &mut |_| {
         black_box(estimate_bend(&base, &bc, &seg, &k.p, &(Matrix3::identity() * 0.25), Some(&am), None));
     });
+    // Spatio-temporal KF map, full (32 inducing points), one observe per optical frame, a query each.
+    {
+        let mut map = SpatioTemporalMap::new(MapConfig::default());
+        let phase = Vector3::new(0.1, 0.2, 0.3);
+        let z = Vector3::z();
+        for k in 0..2000 {
+            let p = path(k as f64 / 60.0, &phase);
+            map.observe(k * 16_666_667, &p, &z, &Vector3::new(1.0, 0.0, 0.0), &(Matrix3::identity() * 0.09));
+        }
+        let mut t = 2000 * 16_666_667;
+        time(&format!("SpatioTemporalMap observe, {} inducing points", map.len()), 2000, &mut |_| {
+            t += 16_666_667;
+            let p = path(t as f64 * 1e-9, &phase);
+            map.observe(t, &p, &z, &Vector3::new(1.0, 0.0, 0.0), &(Matrix3::identity() * 0.09));
+        });
+        time("SpatioTemporalMap predict", 20_000, &mut |k| {
+            black_box(map.predict(t + k as i64, &Vector3::new(k as f64 * 1e-6, 0.0, -200.0), &z));
+        });
+    }
     // Map: full of anchors, one observe per optical frame (60 Hz), a query after each.
     for (label, refresh_ns) in [("rebuild at every query", 0), ("rebuild every 100 ms (default)", 100_000_000)] {
         let mut map = DistortionMap::new(MapConfig { refresh_ns, ..MapConfig::default() });

@@ -9,6 +9,9 @@
 //!   which stays consistent on a coil moving through a smooth field (the random walk does not).
 //! - [`map`]: a bounded sparse GP map of the distortion over position (and coil axis), with
 //!   exponential forgetting; predicts the bias and its covariance at a query point.
+//! - [`map_kf`]: the same prior as a spatio-temporal KF on the field at ≤ `capacity` inducing points
+//!   (state [b_s(C); b_d(C)]): consistent also when distorters move (the anchor map is not); the
+//!   one to use for method `tiptrack` (O(M²) per observation and query).
 //! - [`change`]: windowed χ² test on bias NIS with a configurable false-alarm rate → inflate / reset.
 //! - [`bend`]: constant-curvature flexible segment: tip position and axis as functions of the base
 //!   pose and the bend vector u = θ(cos φ, sin φ), analytic Jacobians, a small (θ, φ) estimator.
@@ -35,7 +38,8 @@
 //! over the EM samples in (t_{k−1}, t_k]; correct the coil's next samples by b̂; report `cov_eq26`
 //! and `cov_corrected`. EM2 is corrected by EM1's b̂ once `bend::straight_nis` says deflected (\[0039\]).
 //!
-//! Map (method `tiptrack`): on each optical frame, for EM0/EM1, `DistortionMap::observe` with the
+//! Map (method `tiptrack`): on each optical frame, for EM0/EM1, `SpatioTemporalMap::observe` (or
+//! `DistortionMap::observe`, cheaper, consistent only for a static field) with the
 //! *per-frame* residual (z_EM − p̂_o, covariance R_EM + P_o, or the patent's b̂ with
 //! `cov_corrected`), not the filtered bias. At each EM2 sample, `predict(t, EM2 position, axis)`
 //! gives b̂ and Cov at EM2: correct EM2 and add Cov to its R. The map's error is correlated with the
@@ -55,6 +59,7 @@ pub mod bend;
 pub mod bias_state;
 pub mod change;
 pub mod map;
+pub mod map_kf;
 pub mod outliers;
 pub mod patent;
 
@@ -62,6 +67,7 @@ pub use bend::{estimate_bend, tip_kinematics, AxisMeasurement, BendEstimate, Ben
 pub use bias_state::{BiasState, BiasUpdate, SmoothBiasState, SmoothBiasUpdate};
 pub use change::{ChangeConfig, ChangeDecision, ChangeDetector};
 pub use map::{DistortionMap, MapConfig, MapPrediction};
+pub use map_kf::SpatioTemporalMap;
 pub use outliers::{Gate, GateConfig, Rejection, RejectionCounts};
 pub use patent::{patent_bias, EmSample, OpticalFix, PatentBias, PatentError};
 

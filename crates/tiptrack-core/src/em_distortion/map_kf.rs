@@ -1,0 +1,268 @@
+//! Spatio-temporal distortion map: a Kalman filter on the field values at a bounded set of inducing
+//! points (Särkkä, Solin & Hartikainen, IEEE SPM 30(4) 2013, spatio-temporal GP as state space;
+//! DTC/FITC projection, Quiñonero-Candela & Rasmussen, JMLR 6 2005).
+//!
+//! Same prior as [`super::map`]: per axis b = b_s + b_d, Cov = σ_p² κ(x, x') (f_s + (1 − f_s) e^{−|Δt|/τ}),
+//! κ the unit spatial kernel. State at the inducing points C: f = [b_s(C); b_d(C)] (2M), prior
+//! blkdiag(σ_s² K, σ_d² K), K = κ(C, C). Between times (ρ = e^{−Δt/τ}):
+//!
+//! ```text
+//! μ_d ← ρ μ_d,   P_sd ← ρ P_sd,   P_dd ← ρ² P_dd + (1 − ρ²) σ_d² K
+//! ```
+//!
+//! An observation y of b at x: w = K⁻¹ κ(C, x), y = [w' w'] f + e + ε, Var ε = σ_p² (1 − κ(x, C) w)
+//! (the part of b(x) the inducing points do not carry), scalar KF update; the prediction at x* is
+//! w*'(μ_s + μ_d) with variance [w*' w*'] P [w*; w*] + σ_p² (1 − κ(x*, C) w*). Unlike the anchor map,
+//! the anchors' shared, spatially correlated uncertainty about the present field is carried in P,
+//! so forgetting a dynamic field stays consistent. An observation farther than `merge_radius` from
+//! every inducing point adds one (its prior given the others, exactly); when full, the point
+//! farthest from the new one is marginalised out (its row and column dropped).
+//!
+//! Cost: O(M²) per observation and per query (one solve with the cached Cholesky of K and one
+//! 2M-vector product), O(M³) when the inducing set changes. One covariance P serves the three
+//! axes (the observation variance used is the largest diagonal element: conservative on the others).
+
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
+
+use super::map::{MapConfig, MapPrediction};
+use crate::time::seconds;
+use crate::Nanos;
+
+/// Spatio-temporal map (see module docs). Configured by [`MapConfig`] (`capacity` = M,
+/// `merge_radius` = inducing-point spacing, `refresh_ns` unused).
+pub struct SpatioTemporalMap {
+    cfg: MapConfig,
+    t: Option<Nanos>,
+    c: Vec<Vector3<f64>>,
+    axes: Vec<Vector3<f64>>,
+    kchol: Option<Cholesky<f64, Dyn>>,
+    /// K = κ(C, C) (cached; rebuilt when the inducing set changes).
+    k: DMatrix<f64>,
+    mu: [DVector<f64>; 3],
+    p: DMatrix<f64>,
+}
+
+impl SpatioTemporalMap {
+    /// An empty map (the prior everywhere).
+    pub fn new(cfg: MapConfig) -> Self {
+        SpatioTemporalMap { cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0) }
+    }
+
+    /// Number of inducing points.
+    pub fn len(&self) -> usize {
+        self.c.len()
+    }
+
+    /// True if there are no inducing points.
+    pub fn is_empty(&self) -> bool {
+        self.c.is_empty()
+    }
+
+    fn kappa(&self, x: &Vector3<f64>, a: &Vector3<f64>, y: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+        let l2 = self.cfg.length * self.cfg.length;
+        let ka = if self.cfg.axis_length.is_finite() { (-(1.0 - a.dot(b)) / (self.cfg.axis_length * self.cfg.axis_length)).exp() } else { 1.0 };
+        (-(x - y).norm_squared() / (2.0 * l2)).exp() * ka
+    }
+
+    fn split(&self) -> (f64, f64) {
+        let s2 = self.cfg.prior_sigma.powi(2);
+        let fs = self.cfg.static_fraction.clamp(0.0, 1.0);
+        (fs * s2, (1.0 - fs) * s2)
+    }
+
+    fn kmat(&self) -> DMatrix<f64> {
+        let m = self.c.len();
+        DMatrix::from_fn(m, m, |i, j| self.kappa(&self.c[i], &self.axes[i], &self.c[j], &self.axes[j]) + if i == j { 1e-8 } else { 0.0 })
+    }
+
+    /// Time update to `t` (module docs).
+    fn advance(&mut self, t: Nanos) {
+        let Some(t0) = self.t else {
+            self.t = Some(t);
+            return;
+        };
+        if t <= t0 || self.c.is_empty() {
+            self.t = Some(t.max(t0));
+            return;
+        }
+        let m = self.c.len();
+        let rho = (-seconds(t - t0) / self.cfg.tau_s).exp();
+        let (_, sd2) = self.split();
+        for mu in &mut self.mu {
+            for i in m..2 * m {
+                mu[i] *= rho;
+            }
+        }
+        let k = &self.k;
+        for i in 0..2 * m {
+            for j in 0..2 * m {
+                let (di, dj) = (i >= m, j >= m);
+                let f = match (di, dj) {
+                    (false, false) => 1.0,
+                    (true, true) => rho * rho,
+                    _ => rho,
+                };
+                self.p[(i, j)] *= f;
+                if di && dj {
+                    self.p[(i, j)] += (1.0 - rho * rho) * sd2 * k[(i - m, j - m)];
+                }
+            }
+        }
+        self.t = Some(t);
+    }
+
+    /// w = K⁻¹ κ(C, x) and the projected fraction q = κ(x, C) w.
+    fn weights(&self, x: &Vector3<f64>, a: &Vector3<f64>) -> (DVector<f64>, f64) {
+        let kx = DVector::from_fn(self.c.len(), |j, _| self.kappa(x, a, &self.c[j], &self.axes[j]));
+        let w = self.kchol.as_ref().expect("inducing set non-empty").solve(&kx);
+        let q = kx.dot(&w);
+        (w, q.clamp(0.0, 1.0))
+    }
+
+    fn add_point(&mut self, x: &Vector3<f64>, a: &Vector3<f64>) {
+        if self.c.len() >= self.cfg.capacity {
+            // Marginalise the point farthest from x.
+            let (j, _) = self.c.iter().enumerate().map(|(j, c)| (j, (c - x).norm())).fold((0, -1.0), |b, v| if v.1 > b.1 { v } else { b });
+            let m = self.c.len();
+            let keep: Vec<usize> = (0..2 * m).filter(|&i| i != j && i != j + m).collect();
+            self.p = DMatrix::from_fn(keep.len(), keep.len(), |r, c| self.p[(keep[r], keep[c])]);
+            for mu in &mut self.mu {
+                *mu = DVector::from_fn(keep.len(), |r, _| mu[keep[r]]);
+            }
+            self.c.remove(j);
+            self.axes.remove(j);
+            self.k = self.kmat();
+            self.kchol = if self.c.is_empty() { None } else { Cholesky::new(self.k.clone()) };
+        }
+        let (ss2, sd2) = self.split();
+        let m = self.c.len();
+        // New value given the old ones under the prior: f_new = A f_C + ξ, A = κ(x, C) K⁻¹.
+        let (a_row, q) = if m > 0 { self.weights(x, a) } else { (DVector::zeros(0), 0.0) };
+        let n = 2 * (m + 1);
+        // Old index i (0..2m) → new index: s block 0..m, new s at m, d block m+1..2m+1, new d at 2m+1.
+        let map_old = |i: usize| if i < m { i } else { i + 1 };
+        let mut p = DMatrix::zeros(n, n);
+        for i in 0..2 * m {
+            for j in 0..2 * m {
+                p[(map_old(i), map_old(j))] = self.p[(i, j)];
+            }
+        }
+        // Rows of A acting on the s block (for the new s) and on the d block (for the new d).
+        let mut h_s = DVector::zeros(2 * m);
+        let mut h_d = DVector::zeros(2 * m);
+        for j in 0..m {
+            h_s[j] = a_row[j];
+            h_d[m + j] = a_row[j];
+        }
+        let p_hs = &self.p * &h_s;
+        let p_hd = &self.p * &h_d;
+        let (ns, nd) = (m, 2 * m + 1);
+        for i in 0..2 * m {
+            p[(map_old(i), ns)] = p_hs[i];
+            p[(ns, map_old(i))] = p_hs[i];
+            p[(map_old(i), nd)] = p_hd[i];
+            p[(nd, map_old(i))] = p_hd[i];
+        }
+        p[(ns, ns)] = h_s.dot(&p_hs) + ss2 * (1.0 - q);
+        p[(nd, nd)] = h_d.dot(&p_hd) + sd2 * (1.0 - q);
+        p[(ns, nd)] = h_s.dot(&p_hd);
+        p[(nd, ns)] = p[(ns, nd)];
+        for mu in &mut self.mu {
+            let mut nm = DVector::zeros(n);
+            for i in 0..2 * m {
+                nm[map_old(i)] = mu[i];
+            }
+            nm[ns] = h_s.dot(mu);
+            nm[nd] = h_d.dot(mu);
+            *mu = nm;
+        }
+        self.p = p;
+        self.c.push(*x);
+        self.axes.push(*a);
+        self.k = self.kmat();
+        self.kchol = Cholesky::new(self.k.clone());
+    }
+
+    /// Add one bias observation `y` (covariance `cov`; its largest diagonal element is used) at
+    /// `pos`, coil axis `axis`, time `t`. Non-finite input is ignored (returns false).
+    pub fn observe(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> bool {
+        let r = cov.diagonal().max();
+        if !(pos.iter().chain(axis.iter()).chain(y.iter()).all(|v| v.is_finite()) && r > 0.0 && r.is_finite()) {
+            return false;
+        }
+        self.advance(t);
+        let near = self.c.iter().zip(&self.axes).any(|(c, a)| (c - pos).norm() < self.cfg.merge_radius && self.kappa(pos, axis, c, a) > 0.5);
+        if !near {
+            self.add_point(pos, axis);
+        }
+        let m = self.c.len();
+        let (w, q) = self.weights(pos, axis);
+        let mut h = DVector::zeros(2 * m);
+        for j in 0..m {
+            h[j] = w[j];
+            h[m + j] = w[j];
+        }
+        let ph = &self.p * &h;
+        let s = h.dot(&ph) + r + self.cfg.prior_sigma.powi(2) * (1.0 - q);
+        let k = &ph / s;
+        for (ax, mu) in self.mu.iter_mut().enumerate() {
+            let nu = y[ax] - h.dot(mu);
+            *mu += &k * nu;
+        }
+        // P ← P − k (Ph)' (rank one, in place; P stays symmetric since k ∝ Ph).
+        self.p.ger(-1.0, &k, &ph, 1.0);
+        true
+    }
+
+    /// Predicted bias and covariance at `pos`, `axis`, time `t` ≥ the last observation (the map is
+    /// not modified: the time update is applied inside the quadratic form,
+    /// h'P(t)h = w'P_ss w + 2ρ w'P_sd w + ρ² w'P_dd w + (1 − ρ²) σ_d² w'Kw).
+    pub fn predict(&self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> MapPrediction {
+        let sigma2 = self.cfg.prior_sigma.powi(2);
+        if self.c.is_empty() {
+            return MapPrediction { b: Vector3::zeros(), cov: Matrix3::identity() * sigma2, support: 0 };
+        }
+        let m = self.c.len();
+        let rho = self.t.map_or(1.0, |t0| if t > t0 { (-seconds(t - t0) / self.cfg.tau_s).exp() } else { 1.0 });
+        let (_, sd2) = self.split();
+        let (w, q) = self.weights(pos, axis);
+        let quad = |r0: usize, c0: usize| w.dot(&(self.p.view((r0, c0), (m, m)) * &w));
+        let wkw = w.dot(&(&self.k * &w));
+        let hph = quad(0, 0) + 2.0 * rho * quad(0, m) + rho * rho * quad(m, m) + (1.0 - rho * rho) * sd2 * wkw;
+        let var = (hph + sigma2 * (1.0 - q)).clamp(1e-12 * sigma2, sigma2);
+        let mean = |mu: &DVector<f64>| w.dot(&mu.rows(0, m)) + rho * w.dot(&mu.rows(m, m));
+        MapPrediction { b: Vector3::new(mean(&self.mu[0]), mean(&self.mu[1]), mean(&self.mu[2])), cov: Matrix3::identity() * var, support: m }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const Z: Vector3<f64> = Vector3::new(0.0, 0.0, 1.0);
+
+    #[test]
+    fn prior_far_away_and_learns_near_data() {
+        let mut m = SpatioTemporalMap::new(MapConfig::default());
+        assert_eq!(m.predict(0, &Vector3::zeros(), &Z).cov, Matrix3::identity() * 4.0);
+        for k in 0..50 {
+            m.observe(k * 10_000_000, &Vector3::new(k as f64 * 0.1, 0.0, 0.0), &Z, &Vector3::new(1.0, 2.0, 3.0), &(Matrix3::identity() * 0.01));
+        }
+        let near = m.predict(500_000_000, &Vector3::zeros(), &Z);
+        assert!((near.b - Vector3::new(1.0, 2.0, 3.0)).norm() < 0.05 && near.cov[(0, 0)] < 0.01, "{near:?}");
+        let far = m.predict(500_000_000, &Vector3::new(500.0, 0.0, 0.0), &Z);
+        assert!(far.b.norm() < 1e-6 && (far.cov[(0, 0)] - 4.0).abs() < 1e-6, "{far:?}");
+    }
+
+    #[test]
+    fn bounded_and_forgets_the_dynamic_part() {
+        let cfg = MapConfig { capacity: 6, tau_s: 1.0, static_fraction: 0.0, ..MapConfig::default() };
+        let mut m = SpatioTemporalMap::new(cfg);
+        for k in 0..300 {
+            m.observe(k * 16_666_667, &Vector3::new((k % 100) as f64 * 3.0, 0.0, 0.0), &Z, &Vector3::new(2.0, 0.0, 0.0), &(Matrix3::identity() * 0.04));
+        }
+        assert!(m.len() <= 6);
+        let later = m.predict(300 * 16_666_667 + 30_000_000_000, &Vector3::new(297.0, 0.0, 0.0), &Z);
+        assert!(later.cov[(0, 0)] > 0.999 * 4.0 && later.b.norm() < 1e-3, "{later:?}");
+    }
+}
