@@ -321,6 +321,7 @@ fn map_on_polynomial_plus_dipole_fields() {
     // Static fields: the matched model is a correlation time τ far beyond the 20 s run.
     let cfg = MapConfig { static_fraction: 1.0, ..MapConfig::default() };
     let (mut near, mut err, mut raw, mut em1) = (0.0, 0.0, 0.0, 0.0);
+    let (mut kf_near, mut kf_err) = (0.0, 0.0);
     for seed in 0..m {
         let mut rng = ChaCha8Rng::seed_from_u64(60_000 + seed as u64);
         let c0 = g3(&mut rng, 1.0);
@@ -336,6 +337,9 @@ fn map_on_polynomial_plus_dipole_fields() {
             c0 + lin * d + q + moment / (1.0 + r * r * r)
         };
         let r = map_run(70_000 + seed as u64, &|_, x| field(x), cfg);
+        let rk = map_run_with(70_000 + seed as u64, &|_, x| field(x), SpatioTemporalMap::new(cfg));
+        kf_near += rk.nees_near;
+        kf_err += rk.err_near;
         near += r.nees_near;
         err += r.err_near;
         raw += r.raw_near;
@@ -350,8 +354,10 @@ fn map_on_polynomial_plus_dipole_fields() {
         (raw / mf).sqrt(),
         (em1 / mf).sqrt()
     );
+    eprintln!("spatio-temporal KF map, same runs: ANEES near {:.3}, RMS error at EM2 {:.3} mm", kf_near / mf, (kf_err / mf).sqrt());
     assert!(err < 0.25 * raw, "map does not remove most of the distortion");
     assert!(err < em1, "map at EM2 not better than EM1's (true) bias applied to EM2");
+    assert!(kf_err < 0.25 * raw && kf_err < em1, "KF map: {} vs raw {raw}, [0039] {em1}", kf_err);
 }
 
 /// Metal objects that move: the field is a static draw (σ_s² = σ_p²/2) plus a dynamic draw

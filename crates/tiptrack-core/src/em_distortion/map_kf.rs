@@ -214,6 +214,30 @@ impl SpatioTemporalMap {
         true
     }
 
+    /// A change detector's "reset": the dynamic part has changed completely (a distorter appeared or
+    /// moved): μ_d = 0, P_dd = σ_d² K, P_sd = 0; the static part is kept.
+    pub fn reset_dynamic(&mut self) {
+        let m = self.c.len();
+        let (_, sd2) = self.split();
+        for mu in &mut self.mu {
+            for i in m..2 * m {
+                mu[i] = 0.0;
+            }
+        }
+        for i in 0..2 * m {
+            for j in 0..2 * m {
+                if i >= m || j >= m {
+                    self.p[(i, j)] = if i >= m && j >= m { sd2 * self.k[(i - m, j - m)] } else { 0.0 };
+                }
+            }
+        }
+    }
+
+    /// A change detector's "inflate": P ← factor · P (factor ≥ 1; predictions stay ≤ the prior).
+    pub fn inflate(&mut self, factor: f64) {
+        self.p *= factor.max(1.0);
+    }
+
     /// Predicted bias and covariance at `pos`, `axis`, time `t` ≥ the last observation (the map is
     /// not modified: the time update is applied inside the quadratic form,
     /// h'P(t)h = w'P_ss w + 2ρ w'P_sd w + ρ² w'P_dd w + (1 − ρ²) σ_d² w'Kw).
@@ -252,6 +276,21 @@ mod tests {
         assert!((near.b - Vector3::new(1.0, 2.0, 3.0)).norm() < 0.05 && near.cov[(0, 0)] < 0.01, "{near:?}");
         let far = m.predict(500_000_000, &Vector3::new(500.0, 0.0, 0.0), &Z);
         assert!(far.b.norm() < 1e-6 && (far.cov[(0, 0)] - 4.0).abs() < 1e-6, "{far:?}");
+    }
+
+    #[test]
+    fn reset_dynamic_keeps_the_static_part() {
+        let cfg = MapConfig { static_fraction: 0.5, tau_s: 1e6, ..MapConfig::default() };
+        let mut m = SpatioTemporalMap::new(cfg);
+        for k in 0..50 {
+            m.observe(k * 10_000_000, &Vector3::zeros(), &Z, &Vector3::new(1.0, 0.0, 0.0), &(Matrix3::identity() * 0.01));
+        }
+        let before = m.predict(500_000_000, &Vector3::zeros(), &Z);
+        m.reset_dynamic();
+        let after = m.predict(500_000_000, &Vector3::zeros(), &Z);
+        // Known sum, unknown split (equal priors): b_s | data ≈ N(0.5, 1); plus the fresh σ_d² = 2.
+        assert!(before.cov[(0, 0)] < 0.01, "{before:?}");
+        assert!((after.b.x - 0.5).abs() < 0.01 && (after.cov[(0, 0)] - 3.0).abs() < 0.01, "{after:?}");
     }
 
     #[test]
