@@ -214,6 +214,13 @@ impl SpatioTemporalMap {
         true
     }
 
+    /// NIS of a new observation against the map, (y − μ)' (Σ_map + C)⁻¹ (y − μ) ~ χ²(3), with the
+    /// prediction (for change detection on the map).
+    pub fn nis(&self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(f64, MapPrediction)> {
+        let pred = self.predict(t, pos, axis);
+        super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
+    }
+
     /// A change detector's "reset": the dynamic part has changed completely (a distorter appeared or
     /// moved): μ_d = 0, P_dd = σ_d² K, P_sd = 0; the static part is kept.
     pub fn reset_dynamic(&mut self) {
