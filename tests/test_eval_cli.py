@@ -129,15 +129,15 @@ def test_replay_finds_the_clocks_live(tmp_path: Path, capsys: pytest.CaptureFixt
     assert main(["simulate", str(toml), "--seed", "2", "--out", str(rec)]) == 0
     assert main(["replay", str(rec), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert re.search(r"clock of em: offset \+\d+\.\d\d ± \d\.\d\d ms, drift [+-]\d+ ± \d+ ppm \(converged", printed), printed
+    assert re.search(r"clock of em2: offset \+\d+\.\d\d ± \d\.\d\d ms, drift [+-]\d+ ± \d+ ppm \(converged", printed), printed
     header = json.loads(out.read_text().splitlines()[0])
     assert header["clocks"] == "online"
-    em = next(c for c in header["clocks_found"] if c["sensor"] == "em")
+    em = next(c for c in header["clocks_found"] if c["sensor"] == "em2")
     assert em["converged"] and abs(em["offset_ms"] - 80.0) <= 4 * em["offset_sd_ms"] + 20e-6 * 20e3
     assert main(["evaluate", str(out), "--truth", str(rec)]) == 0
     evaluated = capsys.readouterr().out
-    assert re.search(r"clock of em found live: error [+-]\d+\.\d\d ms against σ \d\.\d\d ms \(\d+\.\d σ\)", evaluated), evaluated
-    err = next(c for c in native.evaluate(str(out), str(rec))["clock_errors"] if c["sensor"] == "em")
+    assert re.search(r"clock of em2 found live: error [+-]\d+\.\d\d ms against σ \d\.\d\d ms \(\d+\.\d σ\)", evaluated), evaluated
+    err = next(c for c in native.evaluate(str(out), str(rec))["clock_errors"] if c["sensor"] == "em2")
     assert abs(err["offset_err_ms"]) <= 4 * err["offset_sd_ms"]
     # The same recording with the true clocks, and with none: the header says which.
     known = native.replay(str(rec), "fused", clocks="truth")
@@ -150,9 +150,9 @@ def test_montecarlo_scores_the_clocks_found(tmp_path: Path, capsys: pytest.Captu
     toml = short_scenario(tmp_path, "or-hard", 20.0)
     assert main(["montecarlo", str(toml), "--runs", "2", "--workers", "1"]) == 0
     table = capsys.readouterr().out
-    assert re.search(r"clock of em: offset error RMS \d+\.\d\d ms \(σ stated \d+\.\d\d\).*converged in \d/2 runs", table), table
+    assert re.search(r"clock of em2: offset error RMS \d+\.\d\d ms \(σ stated \d+\.\d\d\).*converged in \d/2 runs", table), table
     r = native.montecarlo(str(toml), 2, 1)
-    em = next(c for c in r["clocks_found"] if c["sensor"] == "em")
+    em = next(c for c in r["clocks_found"] if c["sensor"] == "em2")
     assert set(em) == {"sensor", "runs", "converged_runs", "offset_rmse_ms", "offset_sd_ms", "drift_rmse_ppm", "drift_sd_ppm",
                        "offset_nees", "drift_nees", "band"}
     assert em["runs"] == 2 and em["offset_rmse_ms"] < 10.0

@@ -31,7 +31,7 @@ def test_a_converted_plus_file_replays_through_the_fused_pipeline(tmp_path: Path
     assert main(["convert", str(PLUS), "--out", str(rec_path)]) == 0
     assert main(["serve", "--replay", str(rec_path), "--config", str(cfg_path), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "pipeline fused-optimal" in printed and "probe" in printed, printed
+    assert "pipeline fused" in printed and "probe" in printed, printed
 
     s = replay(rec_path, config=load_config(cfg_path))
     o = s["outputs"]

@@ -40,13 +40,13 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
     err = "".join(err_lines) + err
     assert p.returncode == 0, err
     assert "fused outputs" in out and "recorded" in out, out
-    assert "pipeline fused-optimal" in out, "the fusion center is the default pipeline"
+    assert "pipeline fused" in out, "the fusion center is the default pipeline"
 
     r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--out", str(again),
                         "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert '"clean_end": true' in r.stdout
-    assert '"recorded_pipeline": "fused-optimal"' in r.stdout and '"pipeline": "fused-optimal"' in r.stdout
+    assert '"recorded_pipeline": "fused"' in r.stdout and '"pipeline": "fused"' in r.stdout
     a, b = np.load(live), np.load(again)
     assert len(a["t_ns"]) > 30
     for key in ("t_ns", "tip_to_reference", "position_cov"):

@@ -123,7 +123,7 @@ impl SensorClocks {
         let n = config.sensors.len();
         let geometry: Vec<Geometry> = config.sensors.iter().map(Geometry::of).collect();
         // A sensor's typical tip covariance, and a reference stream's at the point it is read at.
-        let r = |i: usize| Matrix::<3, 3>::identity() * geometry[i].isotropic_var();
+        let r = |i: usize| Matrix::<3, 3>::identity() * geometry[i].clock_var();
         let reference = clocks.iter().find_map(|c| match c {
             SensorClock::Online { reference } => Some(*reference),
             _ => None,
@@ -140,11 +140,11 @@ impl SensorClocks {
                     let origin = geometry[i].at([0.0; 3]);
                     via[i] = Some(Via {
                         group: reference_r.len(),
-                        r: Matrix::<3, 3>::identity() * origin.isotropic_var(),
+                        r: Matrix::<3, 3>::identity() * origin.clock_var(),
                         on_reference: on_reference.clone(),
                         origin,
                     });
-                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.isotropic_var());
+                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
                 }
             }
         }

@@ -16,6 +16,9 @@ pub(crate) struct Geometry {
     to_reference_r: Matrix3<f64>,
     to_reference_t: Vector3<f64>,
     noise_var: f64,
+    /// The noise without the uncorrected-distortion allowance (the online clocks carry the
+    /// sensor's bias against the reference as states of their own).
+    clean_var: f64,
     orientation_var: f64,
 }
 
@@ -35,6 +38,7 @@ impl Geometry {
             to_reference_r: rotation_of(m),
             to_reference_t: translation_of(m),
             noise_var: s.noise().powi(2) + s.distortion_sd().powi(2),
+            clean_var: s.noise().powi(2),
             orientation_var: s.orientation_noise().to_radians().powi(2),
         }
     }
@@ -58,9 +62,16 @@ impl Geometry {
     }
 
     /// An isotropic σ² that covers the tip's covariance in every orientation:
-    /// σ_n² + σ_θ² |o|² (what the online clocks take for a reference stream).
+    /// σ_n² + σ_θ² |o|².
+    #[cfg(test)]
     pub(crate) fn isotropic_var(&self) -> f64 {
         self.noise_var + self.orientation_var * self.tip_offset.norm_squared()
+    }
+
+    /// The same without the distortion allowance: what the online clocks take for a stream (they
+    /// estimate the sensor's bias against the reference themselves).
+    pub(crate) fn clock_var(&self) -> f64 {
+        self.clean_var + self.orientation_var * self.tip_offset.norm_squared()
     }
 
     pub(crate) fn orientation_var(&self) -> f64 {
