@@ -58,7 +58,7 @@ proptest! {
             let z = Vector::<3>::from(z);
             ukf.predict_model(&m, dt).unwrap();
             ukf.update(&z, &Position, &r).unwrap();
-            imm.predict(dt);
+            imm.predict(dt).unwrap();
             imm.update(&z, &Position::matrix::<6>(), &r).unwrap();
             prop_assert!(spd(&ukf.p) && spd(&imm.estimate().p));
             prop_assert!((imm.mu.iter().sum::<f64>() - 1.0).abs() < 1e-12);

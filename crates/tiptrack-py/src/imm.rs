@@ -114,8 +114,10 @@ impl Imm {
         with_imm!(&self.inner, f, _r => f.filters.iter().map(|k| (to_py_vec(py, &k.x), to_py_mat(py, &k.p))).collect())
     }
 
-    fn predict(&mut self, dt_ns: Nanos) {
-        with_imm!(&mut self.inner, f, _r => f.predict(dt_ns))
+    /// Mixing with p(dt) and each mode's prediction. Non-finite mode probabilities raise
+    /// NumericalError and change nothing.
+    fn predict(&mut self, dt_ns: Nanos) -> PyResult<()> {
+        with_imm!(&mut self.inner, f, _r => f.predict(dt_ns).map_err(|e| PyEngineErr::from(e).into()))
     }
 
     /// Update every mode with position `z`; returns (per-mode updates, mixture log-likelihood).

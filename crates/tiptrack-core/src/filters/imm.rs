@@ -1,5 +1,11 @@
 //! Interacting multiple model estimator (Bar-Shalom, Li & Kirubarajan 2001, §11.6.6), with mode
 //! transition probabilities p(Δt) = expm(Λ Δt) for asynchronous sampling.
+//!
+//! Numerical traps: expm(ΛΔt) is computed by scaling-and-squaring, which can leave entries a few
+//! ulps below 0 where the exact value is ~0 (a mode reachable only through another, a long Δt);
+//! they are clamped to 0 and each row renormalised to sum 1 (`stochastic`). Mode probabilities
+//! that come out non-finite (a NaN set from outside, an infinite measurement, a non-finite p(Δt))
+//! are an error (`FilterError::NonFiniteModeProbabilities`) and change nothing.
 
 use super::kf::{joseph_update, KalmanFilter};
 use super::{Gaussian, Update};
@@ -60,12 +66,42 @@ impl ModeTransition {
         Ok(())
     }
 
-    /// p(Δt).
+    /// p(Δt), a row-stochastic matrix (entries clamped to ≥ 0, rows renormalised to sum 1).
+    /// Non-finite entries are passed on (and refused by `Imm::predict`).
     pub fn probabilities(&self, dt_ns: Nanos) -> DMatrix<f64> {
         match self {
             ModeTransition::PerStep(p) => p.clone(),
-            ModeTransition::Rates(l) => (l * crate::time::seconds(dt_ns)).exp(),
+            ModeTransition::Rates(l) => {
+                let a = l * crate::time::seconds(dt_ns);
+                if a.iter().any(|v| !v.is_finite()) {
+                    return a; // refused by `Imm::predict` (expm of it would not terminate usefully)
+                }
+                stochastic(a.exp())
+            }
         }
+    }
+}
+
+/// Clamps entries to ≥ 0 and renormalises each row to sum 1 (a row whose sum is not positive
+/// and finite is left as it is).
+pub fn stochastic(mut p: DMatrix<f64>) -> DMatrix<f64> {
+    for i in 0..p.nrows() {
+        let mut row = p.row_mut(i);
+        row.iter_mut().for_each(|v| *v = v.max(0.0));
+        let s: f64 = row.iter().sum();
+        if s > 0.0 && s.is_finite() {
+            row /= s;
+        }
+    }
+    p
+}
+
+fn check_mu(what: &'static str, mu: &[f64]) -> Result<(), FilterError> {
+    let sum: f64 = mu.iter().sum();
+    if mu.iter().all(|m| m.is_finite() && *m >= 0.0) && sum > 0.0 && sum.is_finite() {
+        Ok(())
+    } else {
+        Err(FilterError::NonFiniteModeProbabilities { what, values: mu.to_vec() })
     }
 }
 
@@ -120,10 +156,17 @@ impl<const N: usize> Imm<N> {
     }
 
     /// Interaction (mixing) with p(Δt), then each mode-matched filter predicts with its model.
-    pub fn predict(&mut self, dt_ns: Nanos) {
+    /// Non-finite (or all-zero) mode probabilities, before or after mixing, are an error
+    /// (`NonFiniteModeProbabilities`) and change nothing.
+    pub fn predict(&mut self, dt_ns: Nanos) -> Result<(), FilterError> {
+        check_mu("mode probabilities before prediction", &self.mu)?;
         let p = self.transition_probabilities(dt_ns);
+        if p.iter().any(|v| !v.is_finite()) {
+            return Err(FilterError::NonFiniteModeProbabilities { what: "transition matrix p(dt)", values: p.iter().copied().collect() });
+        }
         let r = self.filters.len();
         let cbar: Vec<f64> = (0..r).map(|j| (0..r).map(|i| p[(i, j)] * self.mu[i]).sum()).collect();
+        check_mu("predicted mode probabilities", &cbar)?;
         let mut mixed = Vec::with_capacity(r);
         for j in 0..r {
             if cbar[j] <= f64::MIN_POSITIVE {
@@ -141,6 +184,7 @@ impl<const N: usize> Imm<N> {
             f.predict_model(m.as_ref(), dt_ns);
         }
         self.mu = cbar;
+        Ok(())
     }
 
     /// Each mode-matched filter updates; μ_j ∝ Λ_j c̄_j. On error nothing changes.
@@ -150,6 +194,7 @@ impl<const N: usize> Imm<N> {
         h: &Matrix<M, N>,
         r: &Matrix<M, M>,
     ) -> Result<ImmUpdate<N, M>, FilterError> {
+        check_mu("mode probabilities before the update", &self.mu)?;
         let mut results = Vec::with_capacity(self.filters.len());
         for f in &self.filters {
             results.push(joseph_update(&f.x, &f.p, &(z - h * f.x), h, r)?);
@@ -164,6 +209,8 @@ impl<const N: usize> Imm<N> {
         let weights: Vec<f64> = logw.iter().map(|l| (l - lmax).exp()).collect();
         let total: f64 = weights.iter().sum();
         let mu: Vec<f64> = weights.iter().map(|w| w / total).collect();
+        // A NaN log-likelihood (an infinite measurement) is skipped by `max` above but not here.
+        check_mu("posterior mode probabilities", &mu)?;
         let mut modes = Vec::with_capacity(results.len());
         for (f, (x, p, u)) in self.filters.iter_mut().zip(results) {
             f.x = x;
@@ -232,11 +279,11 @@ mod tests {
         let mut f = imm();
         let (h, r) = (Position::matrix::<6>(), Matrix::<3, 3>::identity() * 0.25);
         for _ in 0..30 {
-            f.predict(16_666_667);
+            f.predict(16_666_667).unwrap();
             f.update(&Vector::<3>::zeros(), &h, &r).unwrap();
         }
         assert!(f.mu[0] > 0.8, "{:?}", f.mu);
-        f.predict(16_666_667);
+        f.predict(16_666_667).unwrap();
         let up = f.update(&Vector::<3>::new(8.0, 0.0, 0.0), &h, &r).unwrap();
         assert!(up.mu[1] > 0.9, "{:?}", up.mu);
         assert!((up.mu.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -248,11 +295,59 @@ mod tests {
         let (h, r) = (Position::matrix::<6>(), Matrix::<3, 3>::identity() * 0.25);
         f.mu = vec![1.0, 0.0];
         for _ in 0..5 {
-            f.predict(0);
+            f.predict(0).unwrap();
             f.update(&Vector::<3>::new(1.0, 0.0, 0.0), &h, &r).unwrap();
         }
         assert!(f.estimate().p.iter().all(|v| v.is_finite()));
         assert!(f.mu.iter().all(|m| m.is_finite()));
+    }
+
+    #[test]
+    fn transition_matrices_are_stochastic_for_a_stiff_generator() {
+        // A chain 0 → 1 → 2 → 0 with rates from 1e-3 to 1e4 per s: p_02 is ~0 for short Δt.
+        let l = DMatrix::from_row_slice(3, 3, &[-1e4, 1e4, 0.0, 0.0, -1e-3, 1e-3, 5.0, 0.0, -5.0]);
+        let t = ModeTransition::Rates(l);
+        for dt_ns in [1, 1_000, 1_000_000, 16_666_667, 1_000_000_000, 1_000_000_000_000] {
+            let p = t.probabilities(dt_ns);
+            for i in 0..3 {
+                assert!(p.row(i).iter().all(|v| *v >= 0.0), "dt {dt_ns}: {p}");
+                assert!((p.row(i).sum() - 1.0).abs() < 1e-14, "dt {dt_ns}: {p}");
+            }
+        }
+        // The clamp itself: a −1e-17 entry becomes 0 and the row sums to 1.
+        let m = stochastic(DMatrix::from_row_slice(2, 2, &[1.0 + 1e-17, -1e-17, 0.3, 0.7]));
+        assert_eq!(m[(0, 1)], 0.0);
+        assert_eq!(m.row(0).sum(), 1.0);
+    }
+
+    #[test]
+    fn non_finite_mode_probabilities_are_an_error_and_change_nothing() {
+        let (h, r) = (Position::matrix::<6>(), Matrix::<3, 3>::identity() * 0.25);
+        let mut f = imm();
+        f.predict(16_666_667).unwrap();
+        f.update(&Vector::<3>::zeros(), &h, &r).unwrap();
+        let before = (f.estimate(), f.mu.clone());
+        let before_filters = f.filters.clone();
+        // An infinite measurement: NaN likelihoods.
+        let e = f.update(&Vector::<3>::new(f64::INFINITY, 0.0, 0.0), &h, &r).unwrap_err();
+        assert!(matches!(e, FilterError::NonFiniteModeProbabilities { .. } | FilterError::ModeLikelihoodsVanished), "{e}");
+        assert_eq!((f.estimate(), f.mu.clone()), before);
+        // A NaN mode probability set from outside is refused by predict and update.
+        f.mu = vec![f64::NAN, 0.5];
+        assert!(matches!(f.predict(16_666_667), Err(FilterError::NonFiniteModeProbabilities { .. })));
+        assert!(matches!(f.update(&Vector::<3>::zeros(), &h, &r), Err(FilterError::NonFiniteModeProbabilities { .. })));
+        assert_eq!(f.filters[0].x, before_filters[0].x);
+        // A non-finite p(Δt) (set from outside, past the constructor's checks).
+        for t in [
+            ModeTransition::PerStep(DMatrix::from_row_slice(2, 2, &[f64::NAN, 1.0, 0.0, 1.0])),
+            ModeTransition::Rates(DMatrix::from_row_slice(2, 2, &[-f64::INFINITY, f64::INFINITY, 1.0, -1.0])),
+        ] {
+            let mut g = imm();
+            g.transition = t;
+            let x0 = g.estimate();
+            assert!(matches!(g.predict(16_666_667), Err(FilterError::NonFiniteModeProbabilities { what: "transition matrix p(dt)", .. })));
+            assert_eq!(g.estimate(), x0);
+        }
     }
 
     #[test]
