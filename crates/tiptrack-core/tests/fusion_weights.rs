@@ -174,3 +174,38 @@ fn ci_weights_minimise_the_criterion_and_ci_is_never_overconfident_for_a_copy() 
     assert!((ci.fused.p - a.p).abs().max() < 1e-9 && (ci.fused.x - a.x).abs().max() < 1e-9);
     assert!((independent(&[a, a]).unwrap().p - a.p * 0.5).abs().max() < 1e-12);
 }
+
+#[test]
+fn ci_chooses_omega_on_the_position_block_unless_asked_for_the_whole_state() {
+    // Two 6-state tracks [position (mm); velocity (mm/s)]: A is the better in position, B has a
+    // velocity variance 10⁴ times smaller. A whole-state trace lets the (mm/s)² choose ω.
+    let diag = |p: f64, v: f64| Matrix::<6, 6>::from_diagonal(&Vector::<6>::new(p, p, p, v, v, v));
+    let a = Gaussian { x: Vector::<6>::zeros(), p: diag(0.05, 400.0) };
+    let b = Gaussian { x: Vector::<6>::repeat(0.1), p: diag(0.5, 0.04) };
+    let pos_trace = |p: &Matrix<6, 6>| p.fixed_view::<3, 3>(0, 0).trace();
+    let pos_det = |p: &Matrix<6, 6>| p.fixed_view::<3, 3>(0, 0).determinant();
+    let on = |w: f64| (a.p.try_inverse().unwrap() * w + b.p.try_inverse().unwrap() * (1.0 - w)).try_inverse().unwrap();
+    for (crit, f) in [(CiCriterion::Trace, &pos_trace as &dyn Fn(&Matrix<6, 6>) -> f64), (CiCriterion::Determinant, &pos_det)] {
+        let ci = covariance_intersection(&[a, b], crit).unwrap();
+        // The minimum of the position criterion over a fine grid of ω.
+        for k in 0..=2000 {
+            let w = k as f64 / 2000.0;
+            assert!(f(&ci.fused.p) <= f(&on(w)) * (1.0 + 1e-9), "{crit:?} at ω = {w}: {} > {}", f(&ci.fused.p), f(&on(w)));
+        }
+        // Diagonal blocks: the position block alone decides, and A is the better there.
+        assert!(ci.omega[0] > 0.9, "{crit:?}: ω = {:?}", ci.omega);
+    }
+    let full = covariance_intersection(&[a, b], CiCriterion::FullTrace).unwrap();
+    let pos = covariance_intersection(&[a, b], CiCriterion::Trace).unwrap();
+    eprintln!("ω on the position block {:?}, on the whole state {:?}", pos.omega, full.omega);
+    // The whole-state trace trades A's position for B's velocity (ω ≈ ½): its position
+    // variance is 1.8× the position criterion's.
+    assert!(full.omega[0] < 0.6, "the whole-state trace follows the velocity: ω = {:?}", full.omega);
+    assert!(pos_trace(&pos.fused.p) < 0.6 * pos_trace(&full.fused.p));
+    for k in 0..=200 {
+        let w = k as f64 / 200.0;
+        assert!(full.fused.p.trace() <= on(w).trace() * (1.0 + 1e-9));
+        let fd = covariance_intersection(&[a, b], CiCriterion::FullDeterminant).unwrap();
+        assert!(fd.fused.p.determinant() <= on(w).determinant() * (1.0 + 1e-9));
+    }
+}

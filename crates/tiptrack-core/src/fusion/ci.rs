@@ -1,6 +1,8 @@
 //! Fusion when the cross-covariances are unknown or ignored (fusion-math.md §3): covariance
 //! intersection (Julier & Uhlmann, ACC 1997), P⁻¹ = Σ ω_i P_i⁻¹, x = P Σ ω_i P_i⁻¹ x_i, Σ ω_i = 1,
-//! with ω minimising tr P or det P; and the naive "independent" fusion (ω_i = 1), which is
+//! with ω minimising tr or det of P's position block (default: a state [position; velocity; …]
+//! mixes mm² with (mm/s)², so a whole-state trace lets the velocity variances choose ω for the
+//! position) or of the whole P (`FullTrace`, `FullDeterminant`); and the naive "independent" fusion (ω_i = 1), which is
 //! overconfident for tracks that share process noise and is kept only for comparison.
 
 use super::error::FusionError;
@@ -8,11 +10,35 @@ use crate::filters::Gaussian;
 use crate::{Matrix, Vector};
 use nalgebra::Cholesky;
 
-/// What covariance intersection minimises.
+/// What covariance intersection minimises. The position block is the first `min(3, N)`
+/// coordinates of the state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CiCriterion {
+    /// tr of the fused covariance's position block (mm²).
     Trace,
+    /// det of the fused covariance's position block.
     Determinant,
+    /// tr of the whole fused covariance (mixes units across the state's derivatives).
+    FullTrace,
+    /// det of the whole fused covariance.
+    FullDeterminant,
+}
+
+impl CiCriterion {
+    /// (how many leading coordinates the cost reads, determinant?).
+    fn block<const N: usize>(self) -> (usize, bool) {
+        match self {
+            CiCriterion::Trace => (N.min(3), false),
+            CiCriterion::Determinant => (N.min(3), true),
+            CiCriterion::FullTrace => (N, false),
+            CiCriterion::FullDeterminant => (N, true),
+        }
+    }
+}
+
+/// The leading k×k block of a fixed-size matrix.
+fn lead<const N: usize>(m: &Matrix<N, N>, k: usize) -> nalgebra::DMatrix<f64> {
+    nalgebra::DMatrix::from_fn(k, k, |i, j| m[(i, j)])
 }
 
 /// Result of covariance intersection: the fused estimate and the weights ω.
@@ -55,17 +81,24 @@ pub fn independent<const N: usize>(tracks: &[Gaussian<N>]) -> Result<Gaussian<N>
     combine(&info, &vec![1.0; info.len()])
 }
 
-/// The cost of ω: tr P or ln det P = −ln det Σ ω_i I_i (both convex in ω). +∞ where Σ ω_i I_i is not PD.
+/// The cost of ω: tr or ln det of the leading k×k block of P = (Σ ω_i I_i)⁻¹; both convex in ω
+/// (the block of the inverse is the inverse of a Schur complement, which is concave in ω).
+/// +∞ where Σ ω_i I_i is not PD.
 fn cost<const N: usize>(info: &[(Matrix<N, N>, Vector<N>)], omega: &[f64], criterion: CiCriterion) -> f64 {
     let mut i_sum = Matrix::<N, N>::zeros();
     for ((i, _), &w) in info.iter().zip(omega) {
         i_sum += i * w;
     }
     let Some(c) = Cholesky::new(i_sum) else { return f64::INFINITY };
-    match criterion {
-        CiCriterion::Trace => c.inverse().trace(),
-        CiCriterion::Determinant => -2.0 * c.l().diagonal().iter().map(|d| d.ln()).sum::<f64>(),
+    let (k, det) = criterion.block::<N>();
+    if k == N && det {
+        return -2.0 * c.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
     }
+    let p = c.inverse();
+    if !det {
+        return (0..k).map(|i| p[(i, i)]).sum();
+    }
+    nalgebra::Cholesky::new(lead(&p, k)).map_or(f64::INFINITY, |b| 2.0 * b.l().diagonal().iter().map(|d| d.ln()).sum::<f64>())
 }
 
 /// Improved fast CI weights (Franken & Hüpper, FUSION 2005), with I = Σ I_i:
@@ -90,9 +123,11 @@ fn det_pd<const N: usize>(a: &Matrix<N, N>) -> f64 {
 /// Covariance intersection with ω on the simplex minimising `criterion`, found by pairwise
 /// coordinate descent started from the fast-CI weights: move weight t between two tracks a, b
 /// and minimise the convex cost f(t) on [0, s] by safeguarded Newton steps, with A(t) = Σ ω_i I_i,
-/// D = I_a − I_b, P = A⁻¹:
-///   trace: f = tr P,        f' = −tr(P D P),  f'' = 2 tr(P D P D P);
-///   det:   f = −ln det A,   f' = −tr(P D),    f'' = tr(P D P D).
+/// D = I_a − I_b, P = A⁻¹ (so P' = −P D P, P'' = 2 P D P D P) and [·]_k its leading k×k block
+/// (k = 3 for the position, N for the whole state), B = [P]_k, G₁ = [P D P]_k, G₂ = [P D P D P]_k:
+///   trace: f = tr B,        f' = −tr G₁,       f'' = 2 tr G₂;
+///   det:   f = ln det B,    f' = −tr(B⁻¹G₁),   f'' = 2 tr(B⁻¹G₂) − tr(B⁻¹G₁B⁻¹G₁)
+///   (for k = N: f' = −tr(P D), f'' = tr(P D P D)).
 pub fn covariance_intersection<const N: usize>(tracks: &[Gaussian<N>], criterion: CiCriterion) -> Result<CiFused<N>, FusionError> {
     let info = information(tracks)?;
     let k = info.len();
@@ -142,16 +177,22 @@ pub fn covariance_intersection<const N: usize>(tracks: &[Gaussian<N>], criterion
 /// argmin over t ∈ [0, s] of the convex f(base + t D), by Newton steps kept inside a bracket
 /// that the sign of f' shrinks (bisection when a step leaves it).
 fn line_minimum<const N: usize>(base: &Matrix<N, N>, d: &Matrix<N, N>, s: f64, t0: f64, criterion: CiCriterion) -> f64 {
+    let (k, det) = criterion.block::<N>();
     let derivs = |t: f64| -> Option<(f64, f64)> {
         let p = Cholesky::new(base + d * t)?.inverse();
         let pd = p * d;
-        Some(match criterion {
-            CiCriterion::Trace => {
-                let pdp = pd * p;
-                (-pdp.trace(), 2.0 * (pdp * d * p).trace())
-            }
-            CiCriterion::Determinant => (-pd.trace(), (pd * pd).trace()),
-        })
+        if det && k == N {
+            return Some((-pd.trace(), (pd * pd).trace()));
+        }
+        let pdp = pd * p;
+        let pdpdp = pdp * d * p;
+        if !det {
+            return Some(((0..k).map(|i| -pdp[(i, i)]).sum(), (0..k).map(|i| 2.0 * pdpdp[(i, i)]).sum()));
+        }
+        let b_inv = nalgebra::Cholesky::new(lead(&p, k))?.inverse();
+        let (g1, g2) = (lead(&pdp, k), lead(&pdpdp, k));
+        let bg1 = &b_inv * g1;
+        Some((-bg1.trace(), 2.0 * (&b_inv * g2).trace() - (&bg1 * &bg1).trace()))
     };
     let (mut lo, mut hi) = (0.0, s);
     match (derivs(lo), derivs(hi)) {
