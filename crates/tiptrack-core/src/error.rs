@@ -22,6 +22,8 @@ pub enum FilterError {
     BadModeProbabilities { sum: f64 },
     #[error("transition-rate matrix: {0}")]
     BadTransitionRates(String),
+    #[error("mode probabilities became non-finite ({what}: {values:?})")]
+    NonFiniteModeProbabilities { what: &'static str, values: Vec<f64> },
     #[error("all mode likelihoods vanished (measurement is incompatible with every model)")]
     ModeLikelihoodsVanished,
     #[error("bad parameter {name} = {value}: {why}")]
@@ -35,6 +37,8 @@ pub enum TrackerError {
     TimeWentBackwards { sensor: String, t_ns: Nanos, last_ns: Nanos, tolerance_ns: Nanos },
     #[error("sensor '{sensor}': duplicate measurement at t = {t_ns} ns")]
     DuplicateTimestamp { sensor: String, t_ns: Nanos },
+    #[error("sensor '{sensor}': measurement at t = {t_ns} ns gated: NIS {nis:.3} above the gate {threshold:.3}")]
+    Gated { sensor: String, t_ns: Nanos, nis: f64, threshold: f64 },
     #[error("sensor '{sensor}': {source}")]
     Filter { sensor: String, source: FilterError },
     #[error("sensor '{sensor}': {what}")]

@@ -1,10 +1,23 @@
 //! Local tracker: one per sensor. Turns that sensor's timestamped 3-D position measurements into
 //! local tracks (the patent's Eq. 2–4): state estimate, covariance, and the gain, H and R of the
 //! update, which the fusion center needs for the cross-covariances.
+//!
+//! Each emitted track carries a per-tracker sequence number (`seq`, 0, 1, 2, … over the tracker's
+//! life, re-initialisations included): the fusion center uses it to place a sensor's tracks that
+//! arrive out of order and to notice one that never arrives (fusion/center.rs).
+//!
+//! Gating (`GateConfig`): a measurement whose NIS ν'S⁻¹ν exceeds the χ²(3) quantile of the gate
+//! probability (default 0.9999: 21.11) is refused (`TrackerError::Gated`) and changes nothing, like
+//! every other refusal; no track, no sequence number. After `reinit_after` consecutive gated
+//! measurements (default 3: a false run has probability 1e-12) the tracker re-initialises from the
+//! measurement that completed the run (a sensor that jumped: a moved marker, a bumped field
+//! generator) and emits an initialising track (`update: None`). Refusals are counted by reason
+//! (`rejections()`).
 
 use crate::error::TrackerError;
 use crate::filters::{check_covariance, check_finite, joseph_update_position, symmetrize, KalmanFilter, Update};
 use crate::models::MotionModel;
+use crate::stats::chi2_quantile;
 use crate::{Clock, Matrix, Nanos, Vector};
 
 /// One local track: the filtered estimate at reference time `t_ns`, and the update that made it.
@@ -16,6 +29,56 @@ pub struct LocalTrack<const N: usize> {
     /// `None` for the initialising measurement (the track is then the measurement itself).
     pub update: Option<Update<N, 3>>,
     pub r: Matrix<3, 3>,
+    /// The tracker's sequence number of this track: 0 for its first, then +1 per emitted track.
+    pub seq: u64,
+}
+
+/// NIS gating of a local tracker (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateConfig {
+    /// Gate probability: measurements with NIS above the χ²(3) quantile of it are refused.
+    /// `None`: no gating.
+    pub probability: Option<f64>,
+    /// Re-initialise after this many consecutive gated measurements (`None`: never).
+    pub reinit_after: Option<u32>,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self { probability: Some(0.9999), reinit_after: Some(3) }
+    }
+}
+
+impl GateConfig {
+    /// No gating at all (every finite measurement is used).
+    pub fn off() -> Self {
+        Self { probability: None, reinit_after: None }
+    }
+}
+
+/// Measurements a local tracker refused, per reason, and its re-initialisations.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TrackerRejections {
+    /// NIS above the gate.
+    pub gated: u64,
+    /// Re-initialisations after a run of `reinit_after` gated measurements (the measurement that
+    /// completed the run is used, so it is not counted in `gated`).
+    pub reinitialised: u64,
+    /// Non-finite z or R entries.
+    pub non_finite: u64,
+    /// R not symmetric or not positive definite.
+    pub bad_covariance: u64,
+    pub duplicate: u64,
+    pub time_went_backwards: u64,
+    /// The update itself failed (S not positive definite).
+    pub numerical: u64,
+}
+
+impl TrackerRejections {
+    /// Every refused measurement (re-initialisations are not refusals).
+    pub fn total(&self) -> u64 {
+        self.gated + self.non_finite + self.bad_covariance + self.duplicate + self.time_went_backwards + self.numerical
+    }
 }
 
 /// Settings of a local tracker.
@@ -41,13 +104,54 @@ pub struct LocalTracker<const N: usize> {
     model: Box<dyn MotionModel<N>>,
     filter: Option<KalmanFilter<N>>,
     last_t: Option<Nanos>,
+    gate: GateConfig,
+    /// χ²(3) quantile of `gate.probability` (∞ without gating).
+    gate_threshold: f64,
+    /// Consecutive gated measurements so far.
+    gated_run: u32,
+    next_seq: u64,
+    rejections: TrackerRejections,
 }
 
 impl<const N: usize> LocalTracker<N> {
+    /// A tracker with the default gate (`GateConfig::default()`).
     pub fn new(config: LocalTrackerConfig, model: Box<dyn MotionModel<N>>) -> Result<Self, TrackerError> {
+        Self::with_gate(config, GateConfig::default(), model)
+    }
+
+    /// A tracker with gate `gate` (`GateConfig::off()` for none).
+    pub fn with_gate(config: LocalTrackerConfig, gate: GateConfig, model: Box<dyn MotionModel<N>>) -> Result<Self, TrackerError> {
         check_covariance("default measurement covariance R", &config.r)
             .map_err(|source| TrackerError::Filter { sensor: config.sensor.clone(), source })?;
-        Ok(Self { config, model, filter: None, last_t: None })
+        let bad = |name, value: f64, why| TrackerError::Filter { sensor: config.sensor.clone(), source: crate::FilterError::BadParameter { name, value, why } };
+        let gate_threshold = match gate.probability {
+            None => f64::INFINITY,
+            Some(p) if p > 0.0 && p < 1.0 => chi2_quantile(p, 3.0),
+            Some(p) => return Err(bad("gate probability", p, "must be in (0, 1)")),
+        };
+        if gate.reinit_after == Some(0) {
+            return Err(bad("reinit_after", 0.0, "must be at least 1 (or None)"));
+        }
+        Ok(Self { config, model, filter: None, last_t: None, gate, gate_threshold, gated_run: 0, next_seq: 0, rejections: TrackerRejections::default() })
+    }
+
+    pub fn gate(&self) -> GateConfig {
+        self.gate
+    }
+
+    /// The NIS above which a measurement is gated (∞ without gating).
+    pub fn gate_threshold(&self) -> f64 {
+        self.gate_threshold
+    }
+
+    /// Refused measurements by reason, and re-initialisations.
+    pub fn rejections(&self) -> TrackerRejections {
+        self.rejections
+    }
+
+    /// The sequence number the next track will carry (= tracks emitted so far).
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
     }
 
     pub fn sensor(&self) -> &str {
@@ -71,7 +175,28 @@ impl<const N: usize> LocalTracker<N> {
     }
 
     /// Process one measurement taken at sensor time `t_sensor_ns`, with optional covariance.
+    /// A refused measurement (any error, `Gated` included) is counted by reason and changes
+    /// nothing else.
     pub fn update(&mut self, t_sensor_ns: Nanos, z: &Vector<3>, r: Option<&Matrix<3, 3>>) -> Result<LocalTrack<N>, TrackerError> {
+        let res = self.admit(t_sensor_ns, z, r);
+        match &res {
+            Ok(_) => self.next_seq += 1,
+            Err(e) => {
+                let c = &mut self.rejections;
+                *match e {
+                    TrackerError::Gated { .. } => &mut c.gated,
+                    TrackerError::DuplicateTimestamp { .. } => &mut c.duplicate,
+                    TrackerError::TimeWentBackwards { .. } => &mut c.time_went_backwards,
+                    TrackerError::Filter { source: crate::FilterError::NonFinite { .. } | crate::FilterError::NonFiniteEntry { .. }, .. } => &mut c.non_finite,
+                    TrackerError::Filter { source: crate::FilterError::NotSymmetric { .. } | crate::FilterError::NotPositiveDefinite { .. }, .. } => &mut c.bad_covariance,
+                    TrackerError::Filter { .. } | TrackerError::Invalid { .. } => &mut c.numerical,
+                } += 1;
+            }
+        }
+        res
+    }
+
+    fn admit(&mut self, t_sensor_ns: Nanos, z: &Vector<3>, r: Option<&Matrix<3, 3>>) -> Result<LocalTrack<N>, TrackerError> {
         check_finite("measurement z", z.as_slice()).map_err(|e| self.invalid(e))?;
         let r = match r {
             Some(r) => {
@@ -89,22 +214,36 @@ impl<const N: usize> LocalTracker<N> {
                 return Err(TrackerError::TimeWentBackwards { sensor: self.config.sensor.clone(), t_ns: t, last_ns: last, tolerance_ns: 0 });
             }
         }
-        let track = match (&mut self.filter, self.last_t) {
-            (Some(f), Some(last)) => {
-                let (dt, model) = (t - last, self.model.as_ref());
-                let mut p = model.predict_covariance(&f.p, dt);
-                symmetrize(&mut p);
-                let (x, p, up) = joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r)
-                    .map_err(|source| TrackerError::Filter { sensor: self.config.sensor.clone(), source })?;
+        let seq = self.next_seq;
+        let mut reinit = false;
+        if let (Some(f), Some(last)) = (&mut self.filter, self.last_t) {
+            let (dt, model) = (t - last, self.model.as_ref());
+            let mut p = model.predict_covariance(&f.p, dt);
+            symmetrize(&mut p);
+            let (x, p, up) = joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r)
+                .map_err(|source| TrackerError::Filter { sensor: self.config.sensor.clone(), source })?;
+            // `!(≤)`: a NaN NIS is gated too.
+            if !(up.nis <= self.gate_threshold) {
+                let run = self.gated_run + 1;
+                if self.gate.reinit_after.is_none_or(|k| run < k) {
+                    self.gated_run = run;
+                    return Err(TrackerError::Gated { sensor: self.config.sensor.clone(), t_ns: t, nis: up.nis, threshold: self.gate_threshold });
+                }
+                reinit = true;
+            } else {
+                self.gated_run = 0;
                 (f.x, f.p) = (x, p);
-                LocalTrack { t_ns: t, x, p, update: Some(up), r }
+                self.last_t = Some(t);
+                return Ok(LocalTrack { t_ns: t, x, p, update: Some(up), r, seq });
             }
-            _ => {
-                let (x, p) = self.initial_state(z, &r);
-                self.filter = Some(KalmanFilter::new(x, p));
-                LocalTrack { t_ns: t, x, p, update: None, r }
-            }
-        };
+        }
+        let (x, p) = self.initial_state(z, &r);
+        self.filter = Some(KalmanFilter::new(x, p));
+        if reinit {
+            self.rejections.reinitialised += 1;
+        }
+        self.gated_run = 0;
+        let track = LocalTrack { t_ns: t, x, p, update: None, r, seq };
         self.last_t = Some(t);
         Ok(track)
     }
@@ -190,5 +329,94 @@ mod tests {
         let up = b.update.unwrap();
         assert_eq!(up.h, crate::models::Position::matrix::<6>());
         assert!(up.nis.is_finite());
+    }
+
+    #[test]
+    fn sequence_numbers_count_emitted_tracks_only() {
+        let mut t = tracker();
+        let a = t.update(1_000_000_000, &Vector::<3>::new(1.0, 2.0, 3.0), None).unwrap();
+        assert!(t.update(1_000_000_000, &Vector::<3>::zeros(), None).is_err());
+        let b = t.update(1_016_666_667, &Vector::<3>::new(1.1, 2.0, 3.0), None).unwrap();
+        assert_eq!((a.seq, b.seq, t.next_seq()), (0, 1, 2));
+        assert_eq!(t.rejections().duplicate, 1);
+    }
+
+    /// A tracker fed a still tip at 60 Hz (σ = 0.2 mm) for 1 s, from `seed`.
+    fn settled(gate: GateConfig) -> (LocalTracker<6>, Nanos) {
+        let cfg = LocalTrackerConfig { sensor: "em".into(), clock: Clock::with_offset(0), r: Matrix::<3, 3>::identity() * 0.04, init_derivative_var: [1e4, 1e6] };
+        let mut t = LocalTracker::with_gate(cfg, gate, Box::new(ConstantVelocity::new(100.0))).unwrap();
+        let mut s = 12345u64;
+        let mut noise = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.2 * 12f64.sqrt()
+        };
+        let mut ts = 0;
+        for k in 0..60 {
+            ts = k * 16_666_667;
+            t.update(ts, &Vector::<3>::new(noise(), noise(), noise()), None).unwrap();
+        }
+        (t, ts)
+    }
+
+    #[test]
+    fn a_gated_measurement_changes_nothing_and_a_jump_reinitialises() {
+        let (mut t, mut ts) = settled(GateConfig::default());
+        assert!((t.gate_threshold() - 21.107).abs() < 1e-3, "χ²(3) at 0.9999: {}", t.gate_threshold());
+        let before = (t.filter().cloned(), t.last_time(), t.next_seq());
+        // The sensor jumps by 20 mm (a bumped field generator) and stays there.
+        let jumped = Vector::<3>::new(20.0, 0.0, 0.0);
+        for k in 1..=2 {
+            ts += 16_666_667;
+            let e = t.update(ts, &jumped, None).unwrap_err();
+            assert!(matches!(&e, TrackerError::Gated { nis, threshold, .. } if nis > threshold), "{e}");
+            assert!(e.to_string().contains("em") && e.to_string().contains("gated"));
+            assert_eq!((t.filter().cloned(), t.last_time(), t.next_seq()), before, "gated #{k} changed the tracker");
+        }
+        // The third in a row re-initialises from it.
+        ts += 16_666_667;
+        let r = t.update(ts, &jumped, None).unwrap();
+        assert!(r.update.is_none() && r.x.fixed_rows::<3>(0) == jumped && r.seq == before.2);
+        assert_eq!(t.rejections(), TrackerRejections { gated: 2, reinitialised: 1, ..Default::default() });
+        // And tracks from there.
+        ts += 16_666_667;
+        assert!(t.update(ts, &jumped, None).unwrap().update.is_some());
+    }
+
+    #[test]
+    fn an_outlier_between_good_measurements_is_gated_alone() {
+        let (mut t, mut ts) = settled(GateConfig::default());
+        ts += 16_666_667;
+        assert!(t.update(ts, &Vector::<3>::new(20.0, 0.0, 0.0), None).is_err());
+        for _ in 0..5 {
+            ts += 16_666_667;
+            assert!(t.update(ts, &Vector::<3>::zeros(), None).unwrap().update.is_some());
+        }
+        assert_eq!((t.rejections().gated, t.rejections().reinitialised), (1, 0));
+    }
+
+    #[test]
+    fn gating_is_configurable_and_can_be_off() {
+        let (mut off, mut ts) = settled(GateConfig::off());
+        ts += 16_666_667;
+        let tr = off.update(ts, &Vector::<3>::new(20.0, 0.0, 0.0), None).unwrap();
+        assert!(tr.update.unwrap().nis > 1000.0);
+        // A wider gate (1 − 1e-12) takes a 2 mm step that the default refuses.
+        let (mut wide, ts) = settled(GateConfig { probability: Some(1.0 - 1e-12), reinit_after: None });
+        let (mut default, _) = settled(GateConfig::default());
+        let step = Vector::<3>::new(1.4, 0.0, 0.0);
+        let nis = wide.update(ts + 16_666_667, &step, None).unwrap().update.unwrap().nis;
+        assert!(nis > default.gate_threshold() && nis < wide.gate_threshold(), "NIS {nis}");
+        assert!(matches!(default.update(ts + 16_666_667, &step, None), Err(TrackerError::Gated { .. })));
+        // Never re-initialised without reinit_after.
+        let (mut never, mut ts) = settled(GateConfig { probability: Some(0.9999), reinit_after: None });
+        for _ in 0..10 {
+            ts += 16_666_667;
+            assert!(never.update(ts, &Vector::<3>::new(20.0, 0.0, 0.0), None).is_err());
+        }
+        assert_eq!(never.rejections().gated, 10);
+        let cfg = tracker().config.clone();
+        for bad in [GateConfig { probability: Some(1.0), reinit_after: None }, GateConfig { probability: Some(0.99), reinit_after: Some(0) }] {
+            assert!(LocalTracker::<6>::with_gate(cfg.clone(), bad, Box::new(ConstantVelocity::new(1.0))).is_err());
+        }
     }
 }

@@ -4,7 +4,7 @@
 
 mod fusion_common;
 
-use fusion_common::{issue3, Run, Scenario};
+use fusion_common::{issue3, ungated, Run, Scenario};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, CiCriterion, FusionCenter, FusionCenterConfig, Method};
 use tiptrack_core::models::ConstantVelocity;
 use tiptrack_core::stats::{average_chi2_band, nees};
@@ -35,7 +35,7 @@ fn one_run(sc: &Scenario, run: &Run, tally: &mut Tally) {
     for &tk in &run.fusion_times {
         // Everything that arrived by t_k, then the fusion at t_k.
         while let Some(e) = ev.next_if(|e| e.arrival_ns <= tk) {
-            let track = trackers[e.sensor].update(e.t_sensor_ns, &e.z, None).unwrap();
+            let Some(track) = ungated(trackers[e.sensor].update(e.t_sensor_ns, &e.z, None)) else { continue };
             center.on_track(e.sensor, &track, e.arrival_ns).unwrap();
             central.on_measurement(e.sensor, track.t_ns, &e.z, &sc.sensors[e.sensor].r, e.arrival_ns).unwrap();
         }

@@ -38,7 +38,8 @@ impl From<PyEngineErr> for PyErr {
 /// The exception class for a filter error, raised with `msg`.
 fn filter_exception(e: &FilterError, msg: String) -> PyErr {
     match e {
-        FilterError::InnovationNotPositiveDefinite { .. } | FilterError::CovarianceNotPositiveDefinite | FilterError::ModeLikelihoodsVanished => {
+        FilterError::InnovationNotPositiveDefinite { .. } | FilterError::CovarianceNotPositiveDefinite | FilterError::ModeLikelihoodsVanished
+        | FilterError::NonFiniteModeProbabilities { .. } => {
             NumericalError::new_err(msg)
         }
         FilterError::BadTransitionRates(_) | FilterError::BadModeProbabilities { .. } | FilterError::BadParameter { .. } => {
@@ -62,7 +63,7 @@ impl From<TrackerError> for PyEngineErr {
         PyEngineErr(match &e {
             TrackerError::TimeWentBackwards { .. } | TrackerError::DuplicateTimestamp { .. } => TimeOrderError::new_err(msg),
             TrackerError::Filter { source, .. } => filter_exception(source, msg),
-            TrackerError::Invalid { .. } => InvalidInputError::new_err(msg),
+            TrackerError::Invalid { .. } | TrackerError::Gated { .. } => InvalidInputError::new_err(msg),
         })
     }
 }

@@ -2,7 +2,8 @@
 //! (three sensors at 60 / 40 / 20 Hz, own clocks, arrival delays 5–120 ms, FIFO per sensor).
 #![allow(dead_code)]
 
-use tiptrack_core::local_tracker::{LocalTracker, LocalTrackerConfig};
+use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::TrackerError;
 use tiptrack_core::models::{ConstantVelocity, MotionModel};
 use tiptrack_core::time::NS_PER_MS;
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
@@ -186,5 +187,15 @@ impl Scenario {
     /// How many fusion times fall at or after `t0`.
     pub fn fusion_times_after(&self, t0: Nanos) -> usize {
         (1..).map(|k| k * self.fusion_period_ns).take_while(|&t| t <= self.duration_ns).filter(|&t| t >= t0).count()
+    }
+}
+
+/// A tracker's output with its gate's refusals left out (the default gate, χ²(3) at 0.9999,
+/// refuses about one true measurement in 10⁴): `None` for `Gated`, panics on any other error.
+pub fn ungated(r: Result<LocalTrack<6>, TrackerError>) -> Option<LocalTrack<6>> {
+    match r {
+        Ok(t) => Some(t),
+        Err(TrackerError::Gated { .. }) => None,
+        Err(e) => panic!("{e}"),
     }
 }
