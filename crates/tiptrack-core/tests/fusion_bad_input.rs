@@ -4,7 +4,7 @@
 
 mod fusion_common;
 
-use fusion_common::issue3;
+use fusion_common::{issue3, ungated};
 use tiptrack_core::fusion::{
     run_events, CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, FusionError, Method, Pipeline, Rejection, SensorEvent,
 };
@@ -24,7 +24,7 @@ fn each_bad_track_is_a_specific_counted_rejection_and_changes_nothing() {
     let run = sc.run(21, true);
     let mut tr = sc.trackers();
     let tracks: Vec<(usize, LocalTrack<6>, Nanos)> =
-        run.events.iter().take(60).map(|e| (e.sensor, tr[e.sensor].update(e.t_sensor_ns, &e.z, None).unwrap(), e.arrival_ns)).collect();
+        run.events.iter().take(60).filter_map(|e| Some((e.sensor, ungated(tr[e.sensor].update(e.t_sensor_ns, &e.z, None))?, e.arrival_ns))).collect();
     let mut clean = center(150 * NS_PER_MS);
     let mut dirty = center(150 * NS_PER_MS);
     let (mut seen_update, mut n_bad) = (None, 0u64);
@@ -73,11 +73,25 @@ fn each_bad_track_is_a_specific_counted_rejection_and_changes_nothing() {
         assert_eq!(dirty.fuse_with(t_end, method).unwrap(), clean.fuse_with(t_end, method).unwrap());
     }
 
-    // An update from a sensor whose initialising track was never seen has no known cross-covariance.
+    // An update from a sensor whose initialising track has not been seen waits for it (its
+    // sequence number says that earlier tracks exist): not used, no known cross-covariance.
     let (s, upd, a) = seen_update.unwrap();
+    assert!(upd.seq > 0);
     let mut fresh = center(150 * NS_PER_MS);
-    assert_eq!(fresh.on_track(s, &upd, a).unwrap_err(), Rejection::NotInitialised { sensor: s, t_ns: upd.t_ns });
+    assert_eq!(fresh.on_track(s, &upd, a).unwrap(), tiptrack_core::fusion::Accepted { replayed: 0, held: true });
     assert_eq!(fresh.fuse(upd.t_ns).unwrap_err(), FusionError::NoTracks { t_ns: upd.t_ns });
+    assert_eq!(fresh.sensor_status()[s].held, 1);
+    // When they can no longer arrive in time (the window has passed), it re-initialises the
+    // sensor from its own P, as a fallback: counted, inexact until resynchronised.
+    let other = (s + 1) % 3;
+    let mut late = tracks.iter().find(|(si, t, _)| *si == other && t.update.is_none()).unwrap().1.clone();
+    late.t_ns = upd.t_ns + 200 * NS_PER_MS;
+    fresh.on_track(other, &late, late.t_ns).unwrap();
+    let st = fresh.sensor_status()[s];
+    assert!(!st.exact && st.held == 0 && st.gaps == upd.seq && st.fallbacks == 1, "{st:?}");
+    let f = fresh.fuse(late.t_ns).unwrap();
+    assert_eq!(f.tracks_used, 2);
+    assert_eq!(fresh.rejections().total(), 0);
 }
 
 #[test]
@@ -89,7 +103,9 @@ fn fusion_requests_outside_what_is_held_are_errors() {
     assert!(FusionCenter::<6>::new(FusionCenterConfig { sensors: 0, window_ns: 0, future_tolerance_ns: 0 }, Box::new(ConstantVelocity::new(1.0))).is_err());
     assert_eq!(c.fuse(0).unwrap_err(), FusionError::NoTracks { t_ns: 0 });
     for e in run.events.iter().filter(|e| e.t_ref_ns < 500 * NS_PER_MS) {
-        c.on_track(e.sensor, &tr[e.sensor].update(e.t_sensor_ns, &e.z, None).unwrap(), e.arrival_ns).unwrap();
+        if let Some(t) = ungated(tr[e.sensor].update(e.t_sensor_ns, &e.z, None)) {
+            c.on_track(e.sensor, &t, e.arrival_ns).unwrap();
+        }
     }
     assert!(matches!(c.fuse(100 * NS_PER_MS), Err(FusionError::TooOld { t_ns, oldest_ns }) if t_ns == 100 * NS_PER_MS && oldest_ns > t_ns));
     assert!(c.fuse(480 * NS_PER_MS).is_ok());

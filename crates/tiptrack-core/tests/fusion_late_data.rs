@@ -4,7 +4,7 @@
 
 mod fusion_common;
 
-use fusion_common::{issue3, Run, Scenario};
+use fusion_common::{issue3, ungated, Run, Scenario};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusedTrack, FusionCenter, FusionCenterConfig, Rejection};
 use tiptrack_core::local_tracker::LocalTrack;
 use tiptrack_core::models::ConstantVelocity;
@@ -27,7 +27,7 @@ fn central(sc: &Scenario) -> CentralizedFilter<6> {
 fn tracks(sc: &Scenario, run: &Run) -> Vec<(usize, LocalTrack<6>, Nanos)> {
     let mut tr = sc.trackers();
     // Each sensor's tracker runs at the sensor, in its own time order (arrival is FIFO per sensor).
-    run.events.iter().map(|e| (e.sensor, tr[e.sensor].update(e.t_sensor_ns, &e.z, None).unwrap(), e.arrival_ns)).collect()
+    run.events.iter().filter_map(|e| Some((e.sensor, ungated(tr[e.sensor].update(e.t_sensor_ns, &e.z, None))?, e.arrival_ns))).collect()
 }
 
 /// Fused tracks at every fusion time, each computed once everything that arrived by
@@ -143,18 +143,27 @@ fn beyond_the_window_is_rejected_and_counted_never_used() {
     assert_eq!(before.tracks_used, 2);
     let now = c.now_ns().unwrap();
     let mut too_late = 0;
-    for (s, t, _) in &held {
+    for (s, t, _) in held.iter().filter(|(_, t, _)| now - t.t_ns > WINDOW) {
         match c.on_track(*s, t, now) {
             Err(Rejection::TooLate { age_ns, window_ns, .. }) => {
                 assert!(age_ns > window_ns);
                 too_late += 1;
             }
-            Err(Rejection::NotInitialised { .. }) => {} // its initialising track was the one refused
-            other => assert!(now - t.t_ns <= WINDOW, "{other:?}"),
+            other => panic!("{other:?}"),
         }
     }
     assert!(too_late > 0);
     assert_eq!(c.rejections().too_late, too_late);
     // What was refused changed nothing.
     assert_eq!(c.fuse(400 * NS_PER_MS).unwrap(), before);
+    // The ones still inside the window are used: the first as a fallback re-initialisation (its
+    // sensor's earlier tracks, its initialising one too, are gone), inexact until resynchronised.
+    let st = c.sensor_status()[2];
+    assert_eq!((st.gaps, st.fallbacks), (too_late, 0));
+    for (s, t, _) in held.iter().filter(|(_, t, _)| now - t.t_ns <= WINDOW) {
+        c.on_track(*s, t, now).unwrap();
+    }
+    let st = c.sensor_status()[2];
+    assert!(!st.exact && st.fallbacks == 1, "{st:?}");
+    assert_eq!(c.fuse(400 * NS_PER_MS).unwrap().tracks_used, 3);
 }

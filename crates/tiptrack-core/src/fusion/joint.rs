@@ -187,6 +187,26 @@ impl<const N: usize> JointCovariance<N> {
         }
     }
 
+    /// The fusion center's fallback after a gap in a sensor's track sequence (center.rs): the
+    /// sensor's block becomes its track's own covariance `p_track` and its cross-covariances with
+    /// every other index (the prior included) 0. P_ii is then exact from here on (it depends only
+    /// on the sensor's own updates); the cross blocks are not, until the error of the 0 guess has
+    /// decayed through the sensor's updates (the center tracks that bound and fuses the sensor by
+    /// covariance intersection meanwhile).
+    pub fn reset_sensor(&mut self, sensor: usize, p_track: &Matrix<N, N>) {
+        for j in 0..=self.sensors {
+            if j != sensor && self.active[j] {
+                self.set_block(sensor, j, Matrix::<N, N>::zeros());
+            }
+        }
+        self.set_block(sensor, sensor, *p_track);
+        self.active[sensor] = true;
+        if !self.prior_retired && self.active[..self.sensors].iter().all(|&a| a) {
+            self.active[self.sensors] = false;
+            self.prior_retired = true;
+        }
+    }
+
     /// `update_sensor` for a position measurement (H = [I 0]), with only the gain K (N×3): then
     /// A B = B − K B_top (B_top = B's first 3 rows) and B A' = B − B_left K' (B_left = its first
     /// 3 columns), half the multiplications of a general A B, applied in place to the stored block.

@@ -22,7 +22,7 @@ pub mod reorder;
 pub mod replay;
 pub mod weights;
 
-pub use center::{Accepted, FusedTrack, FusionCenter, FusionCenterConfig, Method};
+pub use center::{Accepted, FusedTrack, FusionCenter, FusionCenterConfig, Method, SensorStatus, RESYNC_TOLERANCE};
 pub use centralized::{CentralizedConfig, CentralizedFilter};
 pub use ci::{covariance_intersection, independent, CiCriterion, CiFused};
 pub use error::{FusionError, Rejection, Rejections};
