@@ -178,29 +178,14 @@ impl<const N: usize> LocalTracker<N> {
     /// A refused measurement (any error, `Gated` included) is counted by reason and changes
     /// nothing else.
     pub fn update(&mut self, t_sensor_ns: Nanos, z: &Vector<3>, r: Option<&Matrix<3, 3>>) -> Result<LocalTrack<N>, TrackerError> {
-        let res = self.admit(t_sensor_ns, z, r);
-        match &res {
-            Ok(_) => self.next_seq += 1,
-            Err(e) => {
-                let c = &mut self.rejections;
-                *match e {
-                    TrackerError::Gated { .. } => &mut c.gated,
-                    TrackerError::DuplicateTimestamp { .. } => &mut c.duplicate,
-                    TrackerError::TimeWentBackwards { .. } => &mut c.time_went_backwards,
-                    TrackerError::Filter { source: crate::FilterError::NonFinite { .. } | crate::FilterError::NonFiniteEntry { .. }, .. } => &mut c.non_finite,
-                    TrackerError::Filter { source: crate::FilterError::NotSymmetric { .. } | crate::FilterError::NotPositiveDefinite { .. }, .. } => &mut c.bad_covariance,
-                    TrackerError::Filter { .. } | TrackerError::Invalid { .. } => &mut c.numerical,
-                } += 1;
-            }
+        if let Err(e) = check_finite("measurement z", z.as_slice()) {
+            return Err(self.refuse(self.invalid(e)));
         }
-        res
-    }
-
-    fn admit(&mut self, t_sensor_ns: Nanos, z: &Vector<3>, r: Option<&Matrix<3, 3>>) -> Result<LocalTrack<N>, TrackerError> {
-        check_finite("measurement z", z.as_slice()).map_err(|e| self.invalid(e))?;
         let r = match r {
             Some(r) => {
-                check_covariance("measurement covariance R", r).map_err(|e| self.invalid(e))?;
+                if let Err(e) = check_covariance("measurement covariance R", r) {
+                    return Err(self.refuse(self.invalid(e)));
+                }
                 *r
             }
             None => self.config.r,
@@ -208,44 +193,66 @@ impl<const N: usize> LocalTracker<N> {
         let t = self.config.clock.to_reference(t_sensor_ns);
         if let Some(last) = self.last_t {
             if t == last {
-                return Err(TrackerError::DuplicateTimestamp { sensor: self.config.sensor.clone(), t_ns: t });
+                return Err(self.refuse(TrackerError::DuplicateTimestamp { sensor: self.config.sensor.clone(), t_ns: t }));
             }
             if t < last {
-                return Err(TrackerError::TimeWentBackwards { sensor: self.config.sensor.clone(), t_ns: t, last_ns: last, tolerance_ns: 0 });
+                return Err(self.refuse(TrackerError::TimeWentBackwards { sensor: self.config.sensor.clone(), t_ns: t, last_ns: last, tolerance_ns: 0 }));
             }
         }
         let seq = self.next_seq;
-        let mut reinit = false;
-        if let (Some(f), Some(last)) = (&mut self.filter, self.last_t) {
-            let (dt, model) = (t - last, self.model.as_ref());
-            let mut p = model.predict_covariance(&f.p, dt);
-            symmetrize(&mut p);
-            let (x, p, up) = joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r)
-                .map_err(|source| TrackerError::Filter { sensor: self.config.sensor.clone(), source })?;
-            // `!(≤)`: a NaN NIS is gated too.
-            if !(up.nis <= self.gate_threshold) {
-                let run = self.gated_run + 1;
-                if self.gate.reinit_after.is_none_or(|k| run < k) {
-                    self.gated_run = run;
-                    return Err(TrackerError::Gated { sensor: self.config.sensor.clone(), t_ns: t, nis: up.nis, threshold: self.gate_threshold });
+        let track = match (&mut self.filter, self.last_t) {
+            (Some(f), Some(last)) => {
+                let (dt, model) = (t - last, self.model.as_ref());
+                let mut p = model.predict_covariance(&f.p, dt);
+                symmetrize(&mut p);
+                let (x, p, up) = match joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r) {
+                    Ok(u) => u,
+                    Err(source) => return Err(self.refuse(TrackerError::Filter { sensor: self.config.sensor.clone(), source })),
+                };
+                // `!(≤)`: a NaN NIS is gated too.
+                if up.nis <= self.gate_threshold {
+                    (f.x, f.p) = (x, p);
+                    self.gated_run = 0;
+                    LocalTrack { t_ns: t, x, p, update: Some(up), r, seq }
+                } else {
+                    self.gated_run += 1;
+                    if self.gate.reinit_after.is_none_or(|k| self.gated_run < k) {
+                        let (nis, threshold) = (up.nis, self.gate_threshold);
+                        return Err(self.refuse(TrackerError::Gated { sensor: self.config.sensor.clone(), t_ns: t, nis, threshold }));
+                    }
+                    // A run of `reinit_after`: the sensor jumped; restart from this measurement.
+                    self.gated_run = 0;
+                    self.rejections.reinitialised += 1;
+                    self.restart(t, z, &r, seq)
                 }
-                reinit = true;
-            } else {
-                self.gated_run = 0;
-                (f.x, f.p) = (x, p);
-                self.last_t = Some(t);
-                return Ok(LocalTrack { t_ns: t, x, p, update: Some(up), r, seq });
             }
-        }
-        let (x, p) = self.initial_state(z, &r);
-        self.filter = Some(KalmanFilter::new(x, p));
-        if reinit {
-            self.rejections.reinitialised += 1;
-        }
-        self.gated_run = 0;
-        let track = LocalTrack { t_ns: t, x, p, update: None, r, seq };
+            _ => self.restart(t, z, &r, seq),
+        };
         self.last_t = Some(t);
+        self.next_seq += 1;
         Ok(track)
+    }
+
+    /// The initialising track from measurement `z` (the filter restarts from it).
+    fn restart(&mut self, t: Nanos, z: &Vector<3>, r: &Matrix<3, 3>, seq: u64) -> LocalTrack<N> {
+        let (x, p) = self.initial_state(z, r);
+        self.filter = Some(KalmanFilter::new(x, p));
+        LocalTrack { t_ns: t, x, p, update: None, r: *r, seq }
+    }
+
+    /// Counts a refusal by reason (the tracker is otherwise untouched).
+    #[cold]
+    fn refuse(&mut self, e: TrackerError) -> TrackerError {
+        let c = &mut self.rejections;
+        *match &e {
+            TrackerError::Gated { .. } => &mut c.gated,
+            TrackerError::DuplicateTimestamp { .. } => &mut c.duplicate,
+            TrackerError::TimeWentBackwards { .. } => &mut c.time_went_backwards,
+            TrackerError::Filter { source: crate::FilterError::NonFinite { .. } | crate::FilterError::NonFiniteEntry { .. }, .. } => &mut c.non_finite,
+            TrackerError::Filter { source: crate::FilterError::NotSymmetric { .. } | crate::FilterError::NotPositiveDefinite { .. }, .. } => &mut c.bad_covariance,
+            TrackerError::Filter { .. } | TrackerError::Invalid { .. } => &mut c.numerical,
+        } += 1;
+        e
     }
 
     fn initial_state(&self, z: &Vector<3>, r: &Matrix<3, 3>) -> (Vector<N>, Matrix<N, N>) {

@@ -23,6 +23,9 @@ pub(crate) fn sub_gain_cols<const N: usize>(b: &mut Matrix<N, N>, k: &Matrix<N, 
 }
 
 /// B ← B − W K' for N×3 W (given by its columns) and K.
+// Not inlined: inlined into the joint covariance's update it compiled to 40 % more instructions
+// (replay_events 60: update_sensor_position_r 8.1M against 2.1M + 2.4M + 1.2M).
+#[inline(never)]
 pub(crate) fn sub_outer_gain<const N: usize>(b: &mut Matrix<N, N>, w: &[[f64; N]; 3], k: &Matrix<N, 3>) {
     let k = &k.data.0;
     for (c, col) in b.data.0.iter_mut().enumerate() {
@@ -34,6 +37,7 @@ pub(crate) fn sub_outer_gain<const N: usize>(b: &mut Matrix<N, N>, w: &[[f64; N]
 }
 
 /// The columns of B_left − K R (N×3), B_left: B's first 3 columns.
+#[inline(never)]
 pub(crate) fn left_minus_gain_r<const N: usize>(b: &Matrix<N, N>, k: &Matrix<N, 3>, r: &Matrix<3, 3>) -> [[f64; N]; 3] {
     let (b, k, r) = (&b.data.0, &k.data.0, &r.data.0);
     let mut w = [b[0], b[1], b[2]];

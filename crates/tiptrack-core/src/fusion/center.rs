@@ -200,56 +200,63 @@ fn step<const N: usize>(model: &dyn MotionModel<N>, tol: f64, before: &State<N>,
     } else {
         s.last.clone_from(&before.last);
     }
-    // All `None` in both (the usual case): nothing to copy.
-    if before.inexact > 0 || s.inexact > 0 || s.resync.len() != before.resync.len() {
-        s.resync.clone_from(&before.resync);
-        if before.inexact > 0 {
-            let dt = before.joint.time().map_or(0, |t0| t_ns - t0);
-            if dt != 0 {
-                let f = model.transition(dt);
-                for b in s.resync.iter_mut().flatten() {
-                    **b = f * **b * f.transpose();
-                }
-            }
-        }
-    }
-    s.inexact = before.inexact;
     match &e.kind {
         Kind::Init(pr) => s.joint.init_sensor(e.sensor, &pr.1, &pr.0),
         Kind::Update(ak) => s.joint.update_sensor(e.sensor, &ak.0, &ak.1),
         Kind::PositionUpdate { k, r } => s.joint.update_sensor_position_r(e.sensor, k, r),
         Kind::Reinit(p) => s.joint.reset_sensor(e.sensor, p),
     }
-    if s.inexact > 0 || matches!(e.kind, Kind::Reinit(_)) {
-        let i = e.sensor;
-        let slot = &mut s.resync[i];
-        match (&e.kind, slot.as_mut()) {
-            (Kind::Reinit(p), Some(b)) => **b = **p,
-            (Kind::Reinit(p), None) => {
-                *slot = Some(p.clone());
-                s.inexact += 1;
-            }
-            (Kind::Init(_), Some(_)) => {
-                *slot = None;
-                s.inexact -= 1;
-            }
-            (Kind::Update(ak), Some(b)) => **b = ak.0 * **b * ak.0.transpose(),
-            (Kind::PositionUpdate { k, .. }, Some(b)) => {
-                sub_gain_rows(b, k);
-                sub_gain_cols(b, k);
-            }
-            _ => {}
-        }
-        if !matches!(e.kind, Kind::Reinit(_)) {
-            if let Some(b) = &s.resync[i] {
-                if residual(b, &s.joint.block(i, i)) <= tol {
-                    s.resync[i] = None;
-                    s.inexact -= 1;
-                }
+    s.last[e.sensor] = Some((t_ns, e.x));
+    // All `None` in both (the usual case): nothing to copy or update.
+    if before.inexact > 0 || s.inexact > 0 || s.resync.len() != before.resync.len() || matches!(e.kind, Kind::Reinit(_)) {
+        step_resync(model, tol, before, s, t_ns, e);
+    }
+}
+
+/// `step` for the resynchronisation bounds B (module doc): B ← Φ B Φ' between events,
+/// B ← A B A' at the sensor's updates, B = P at a fallback, gone at an initialisation or once
+/// ρ ≤ `tol`.
+#[cold]
+#[inline(never)]
+fn step_resync<const N: usize>(model: &dyn MotionModel<N>, tol: f64, before: &State<N>, s: &mut State<N>, t_ns: Nanos, e: &Arrived<N>) {
+    s.resync.clone_from(&before.resync);
+    s.inexact = before.inexact;
+    if before.inexact > 0 {
+        let dt = before.joint.time().map_or(0, |t0| t_ns - t0);
+        if dt != 0 {
+            let f = model.transition(dt);
+            for b in s.resync.iter_mut().flatten() {
+                **b = f * **b * f.transpose();
             }
         }
     }
-    s.last[e.sensor] = Some((t_ns, e.x));
+    let i = e.sensor;
+    let slot = &mut s.resync[i];
+    match (&e.kind, slot.as_mut()) {
+        (Kind::Reinit(p), Some(b)) => **b = **p,
+        (Kind::Reinit(p), None) => {
+            *slot = Some(p.clone());
+            s.inexact += 1;
+        }
+        (Kind::Init(_), Some(_)) => {
+            *slot = None;
+            s.inexact -= 1;
+        }
+        (Kind::Update(ak), Some(b)) => **b = ak.0 * **b * ak.0.transpose(),
+        (Kind::PositionUpdate { k, .. }, Some(b)) => {
+            sub_gain_rows(b, k);
+            sub_gain_cols(b, k);
+        }
+        _ => {}
+    }
+    if !matches!(e.kind, Kind::Reinit(_)) {
+        if let Some(b) = &s.resync[i] {
+            if residual(b, &s.joint.block(i, i)) <= tol {
+                s.resync[i] = None;
+                s.inexact -= 1;
+            }
+        }
+    }
 }
 
 /// The track fusion center.
@@ -260,6 +267,8 @@ pub struct FusionCenter<const N: usize> {
     /// Per sensor: the newest applied track's time.
     last_accepted: Vec<Option<Nanos>>,
     chains: Vec<Chain<N>>,
+    /// Tracks held over all chains.
+    held: usize,
     resync_tolerance: f64,
     /// The last optimal fusion's gains at the joint covariance's time when it fell back to CI
     /// for an inexact sensor (else the solver's are used).
@@ -293,6 +302,7 @@ impl<const N: usize> FusionCenter<N> {
             buffer: ReorderBuffer::new(config.window_ns, base),
             last_accepted: vec![None; config.sensors],
             chains: vec![Chain::default(); config.sensors],
+            held: 0,
             resync_tolerance: RESYNC_TOLERANCE,
             fallback_gains: None,
             rejections: Rejections::default(),
@@ -421,14 +431,18 @@ impl<const N: usize> FusionCenter<N> {
                 return Err(e);
             }
         };
-        let c = &mut self.chains[sensor];
         if restart {
+            let c = &mut self.chains[sensor];
             // Given up: the numbers skipped, or (a new tracker) the old chain's held tracks.
             c.gaps += if seq > c.next { seq - c.next } else { c.held.len() as u64 };
+            let before = c.held.len();
             c.held.retain(|h| h.seq > seq && h.t_ns > t);
+            let dropped = before - c.held.len();
             c.lost.retain(|&l| l > seq);
             (c.next, c.reinit_next) = (seq, false);
+            self.held -= dropped;
         }
+        let c = &mut self.chains[sensor];
         let arrived = Arrived { sensor, x: track.x, kind };
         let accepted = if seq == c.next {
             let reinit = std::mem::take(&mut c.reinit_next);
@@ -441,6 +455,7 @@ impl<const N: usize> FusionCenter<N> {
         } else {
             let at = c.held.partition_point(|h| h.seq < seq);
             c.held.insert(at, Held { seq, t_ns: t, arrived, p: track.p });
+            self.held += 1;
             Accepted { replayed: 0, held: true }
         };
         self.resolve_overdue();
@@ -524,6 +539,8 @@ impl<const N: usize> FusionCenter<N> {
             }
             if c.held.first().is_some_and(|h| h.seq == next) {
                 let h = c.held.remove(0);
+                self.held -= 1;
+                let c = &mut self.chains[sensor];
                 c.reordered += 1;
                 let reinit = std::mem::take(&mut c.reinit_next);
                 c.next += 1;
@@ -536,7 +553,11 @@ impl<const N: usize> FusionCenter<N> {
 
     /// Gives up the missing tracks before a held track older than the window (they would be
     /// too late now): a gap, then the held track re-initialises its sensor.
+    #[inline]
     fn resolve_overdue(&mut self) {
+        if self.held == 0 {
+            return;
+        }
         let Some(now) = self.buffer.now_ns() else { return };
         let window = self.config.window_ns;
         for sensor in 0..self.chains.len() {
