@@ -29,6 +29,7 @@ from tiptrack._tiptrack import (
     UpdateInfo,
     __version__,
     average_chi2_band,
+    batch_nees_test,
     chi2_quantile,
     nees,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "UpdateInfo",
     "__version__",
     "average_chi2_band",
+    "batch_nees_test",
     "chi2_quantile",
     "nees",
     # calibration

@@ -115,15 +115,24 @@ def plot_path(r: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def _batch_cells(m: dict[str, Any]) -> str:
+    """Batch-means NEES test cells: mean, band, verdict (empty where the series is too short)."""
+    if m.get("nees_batch") is None:
+        return "<td></td><td></td><td>too short</td>"
+    a, b = m["nees_batch_band"]
+    return f"<td>{m['nees_batch']:.2f}</td><td>[{a:.2f}, {b:.2f}]</td><td>{'yes' if m['nees_consistent'] else 'no'}</td>"
+
+
 def _table(r: dict[str, Any]) -> str:
     rows = "".join(
         f"<tr><td>{html.escape(n)}</td><td>{m['tip_rmse_mm']:.3f}</td><td>{m['tip_p95_mm']:.3f}</td><td>{m['tip_max_mm']:.3f}</td>"
-        f"<td>{m['anees']:.2f}</td><td>[{m['anees_band'][0]:.2f}, {m['anees_band'][1]:.2f}]</td></tr>"
+        f"<td>{m['anees']:.2f}</td><td>[{m['anees_band'][0]:.2f}, {m['anees_band'][1]:.2f}]</td>{_batch_cells(m)}</tr>"
         for n, m in r["methods"].items()
     )
     if r.get("pcrlb_rmse_mm") is not None:
-        rows += f"<tr><td>PCRLB</td><td>{r['pcrlb_rmse_mm']:.3f}</td><td></td><td></td><td></td><td></td></tr>"
-    return ("<table><tr><th>method</th><th>RMSE (mm)</th><th>p95 (mm)</th><th>max (mm)</th><th>ANEES</th><th>95% band</th></tr>"
+        rows += f"<tr><td>PCRLB</td><td>{r['pcrlb_rmse_mm']:.3f}</td>" + "<td></td>" * 8 + "</tr>"
+    return ("<table><tr><th>method</th><th>RMSE (mm)</th><th>p95 (mm)</th><th>max (mm)</th><th>ANEES</th><th>95% band</th>"
+            "<th>NEES batch means</th><th>batch 95% band</th><th>consistent</th></tr>"
             f"{rows}</table>")
 
 

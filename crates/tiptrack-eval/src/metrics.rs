@@ -5,11 +5,15 @@
 //! NEES here is of the tip position (3 degrees of freedom: every method gives a 3×3 covariance).
 //! Over M runs, the per-time average ε̄_k has M·ε̄_k ~ χ²(3M) for a consistent estimator; the ANEES
 //! reported is the time average of ε̄_k, whose spread is at most that of one ε̄_k, so the M-run
-//! band applies to it.
+//! band applies to it — but leniently: over a long run the time average varies far less than one
+//! ε̄_k, so that band accepts covariances that are off by tens of per cent. The summary therefore
+//! also gives the batch-means test of the same series (tiptrack-core `stats::batch_nees_test`:
+//! blocks of ≥ 5 correlation times estimated from ε̄'s autocorrelation, a Student-t band for
+//! their mean), `nees_batch`, whose verdict `nees_consistent` is the one to read.
 
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::models::{ConstantVelocity, MotionModel};
-use tiptrack_core::stats::{average_chi2_band, nees};
+use tiptrack_core::stats::{average_chi2_band, batch_nees_test, nees, BatchNees};
 use tiptrack_core::{Matrix, Nanos};
 use tiptrack_sim::Truth;
 
@@ -66,6 +70,16 @@ pub struct Summary {
     pub anees_band: (f64, f64),
     /// Fraction of times whose (run-averaged) NEES lies inside the band.
     pub inside: f64,
+    /// Batch-means test of the per-time (run-averaged) NEES series at `CONFIDENCE`: its mean,
+    /// band, p-value, correlation time and verdict. `None` for fewer than 20 scored times.
+    pub nees_batch: Option<BatchNees>,
+}
+
+impl Summary {
+    /// The batch-means verdict (`None` when the series was too short to test).
+    pub fn nees_consistent(&self) -> Option<bool> {
+        self.nees_batch.map(|b| b.consistent)
+    }
 }
 
 impl Scored {
@@ -106,7 +120,8 @@ pub fn summarize(runs: &[Scored]) -> Summary {
     let valid: Vec<f64> = per_time.iter().map(|&(_, v)| v).filter(|v| v.is_finite()).collect();
     let anees = valid.iter().sum::<f64>() / valid.len() as f64;
     let inside = valid.iter().filter(|&&v| v >= anees_band.0 && v <= anees_band.1).count() as f64 / valid.len() as f64;
-    Summary { n, rmse_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside }
+    let nees_batch = batch_nees_test(&valid, NEES_DOF, CONFIDENCE);
+    Summary { n, rmse_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside, nees_batch }
 }
 
 /// Average NEES over runs at each output time any run was scored at, in time order.

@@ -75,7 +75,7 @@ pub fn bench_native(case: &str, blocks: usize) -> PyResult<Vec<f64>> {
             let t = ModeTransition::from_sojourn_times(&[2.0, 0.5]).expect("valid");
             let mut imm = Imm::new(Vector::<6>::zeros(), p0(), models, vec![0.9, 0.1], t).expect("valid");
             Ok(timed(blocks, |z| {
-                imm.predict(DT_NS);
+                black_box(imm.predict(DT_NS).ok());
                 black_box(imm.update(z, &h, &r).ok());
             }))
         }

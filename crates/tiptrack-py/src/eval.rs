@@ -116,6 +116,13 @@ fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyD
     d.set_item("anees", s.anees)?;
     d.set_item("anees_band", vec![s.anees_band.0, s.anees_band.1])?;
     d.set_item("nees_inside", s.inside)?;
+    // The batch-means test (tiptrack-core stats::batch_nees_test); None where too short.
+    let b = s.nees_batch.as_ref();
+    d.set_item("nees_batch", b.map(|b| b.mean))?;
+    d.set_item("nees_batch_band", b.map(|b| vec![b.band.0, b.band.1]))?;
+    d.set_item("nees_batch_p", b.map(|b| b.p_value))?;
+    d.set_item("nees_corr_time", b.map(|b| b.corr_time))?;
+    d.set_item("nees_consistent", b.map(|b| b.consistent))?;
     d.set_item("n", s.n)?;
     Ok(d)
 }

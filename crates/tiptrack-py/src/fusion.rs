@@ -40,7 +40,13 @@ fn method(name: &str) -> PyResult<Method> {
         "independent" => Method::Independent,
         "ci_trace" => Method::CovarianceIntersection(CiCriterion::Trace),
         "ci_det" => Method::CovarianceIntersection(CiCriterion::Determinant),
-        _ => return Err(ConfigError::new_err(format!("method {name:?}: must be 'optimal', 'independent', 'ci_trace' or 'ci_det'"))),
+        "ci_full_trace" => Method::CovarianceIntersection(CiCriterion::FullTrace),
+        "ci_full_det" => Method::CovarianceIntersection(CiCriterion::FullDeterminant),
+        _ => {
+            return Err(ConfigError::new_err(format!(
+                "method {name:?}: must be 'optimal', 'independent', 'ci_trace', 'ci_det', 'ci_full_trace' or 'ci_full_det'"
+            )))
+        }
     })
 }
 
@@ -50,6 +56,8 @@ fn method_name(m: Method) -> &'static str {
         Method::Independent => "independent",
         Method::CovarianceIntersection(CiCriterion::Trace) => "ci_trace",
         Method::CovarianceIntersection(CiCriterion::Determinant) => "ci_det",
+        Method::CovarianceIntersection(CiCriterion::FullTrace) => "ci_full_trace",
+        Method::CovarianceIntersection(CiCriterion::FullDeterminant) => "ci_full_det",
     }
 }
 
@@ -327,6 +335,29 @@ impl FusionCenter {
         with_c!(self.center(), c => reorder_dict(py, &c.reorder_stats()))
     }
 
+    /// Per sensor (in the center's order): a dict with "sensor", "exact" (the joint covariance
+    /// describes its latest applied track exactly: no fallback in progress), "next_seq", "held"
+    /// (tracks waiting for an earlier one), "reordered", "gaps" (sequence numbers given up),
+    /// "fallbacks" (re-initialisations after a gap) and "resync_residual" (None when exact).
+    fn sensor_status<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, PyDict>>> {
+        let st = with_c!(self.center(), c => c.sensor_status());
+        st.iter()
+            .zip(self.names.iter())
+            .map(|(s, name)| {
+                let d = PyDict::new(py);
+                d.set_item("sensor", name)?;
+                d.set_item("exact", s.exact)?;
+                d.set_item("next_seq", s.next_seq)?;
+                d.set_item("held", s.held)?;
+                d.set_item("reordered", s.reordered)?;
+                d.set_item("gaps", s.gaps)?;
+                d.set_item("fallbacks", s.fallbacks)?;
+                d.set_item("resync_residual", s.resync_residual)?;
+                Ok(d)
+            })
+            .collect()
+    }
+
     /// Optimal fusions whose joint covariance was singular (start-up) and needed diagonal loading.
     #[getter]
     fn regularised_fusions(&self) -> u64 {
@@ -334,8 +365,10 @@ impl FusionCenter {
     }
 
     /// Fusion at reference time `t_ns` over the tracks arrived so far. `method`: "optimal" (BLUE
-    /// with the exact cross-covariances), "independent" (ignores them; overconfident, for
-    /// comparison), "ci_trace" / "ci_det" (covariance intersection minimising tr P / det P).
+    /// with the exact cross-covariances; a sensor resynchronising after a gap is combined by
+    /// covariance intersection), "independent" (ignores them; overconfident, for comparison),
+    /// "ci_trace" / "ci_det" (covariance intersection minimising tr / det of the position block),
+    /// "ci_full_trace" / "ci_full_det" (of the whole covariance).
     #[pyo3(signature = (t_ns, method="optimal"))]
     fn fuse(&mut self, t_ns: Nanos, method: &str) -> PyResult<FusedTrack> {
         let m = self::method(method)?;

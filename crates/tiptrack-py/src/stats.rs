@@ -39,7 +39,31 @@ fn nees(err: &Bound<'_, PyAny>, P: &Bound<'_, PyAny>) -> PyResult<f64> {
     Ok(ev.dot(&ch.solve(&ev)))
 }
 
+/// Batch-means test that the mean of a NEES series (in time order: per time, the NEES averaged
+/// over runs) is `dof`, respecting its correlation in time. Returns a dict ("mean", "band",
+/// "p_value", "consistent", "batches", "batch_len", "corr_time", "short_blocks"), or None for a
+/// series too short (fewer than 20 finite values) or constant.
+#[pyfunction]
+#[pyo3(signature = (nees, dof, confidence=0.95))]
+fn batch_nees_test<'py>(py: Python<'py>, nees: Vec<f64>, dof: usize, confidence: f64) -> PyResult<Option<Bound<'py, pyo3::types::PyDict>>> {
+    if dof == 0 || !(confidence > 0.0 && confidence < 1.0) {
+        return Err(crate::errors::ConfigError::new_err("need dof ≥ 1 and 0 < confidence < 1"));
+    }
+    let Some(b) = stats::batch_nees_test(&nees, dof, confidence) else { return Ok(None) };
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("mean", b.mean)?;
+    d.set_item("band", (b.band.0, b.band.1))?;
+    d.set_item("p_value", b.p_value)?;
+    d.set_item("consistent", b.consistent)?;
+    d.set_item("batches", b.batches)?;
+    d.set_item("batch_len", b.batch_len)?;
+    d.set_item("corr_time", b.corr_time)?;
+    d.set_item("short_blocks", b.short_blocks)?;
+    Ok(Some(d))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(batch_nees_test, m)?)?;
     m.add_function(wrap_pyfunction!(average_chi2_band, m)?)?;
     m.add_function(wrap_pyfunction!(chi2_quantile, m)?)?;
     m.add_function(wrap_pyfunction!(nees, m)?)?;

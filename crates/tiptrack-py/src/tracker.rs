@@ -7,7 +7,7 @@ use crate::update::UpdateInfo;
 use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use tiptrack_core::local_tracker::{LocalTrack as Track, LocalTracker as Engine, LocalTrackerConfig};
+use tiptrack_core::local_tracker::{GateConfig, LocalTrack as Track, LocalTracker as Engine, LocalTrackerConfig};
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 
 /// A local track: filtered estimate at reference time `t_ns` and the update that produced it.
@@ -15,6 +15,10 @@ use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 pub struct LocalTrack {
     #[pyo3(get)]
     t_ns: Nanos,
+    /// The tracker's sequence number of this track (0, 1, 2, …): the fusion center places a
+    /// sensor's tracks in this order and counts the ones that never come.
+    #[pyo3(get)]
+    seq: u64,
     #[pyo3(get)]
     sensor: String,
     x: Vec<f64>,
@@ -59,6 +63,7 @@ impl LocalTrack {
         Ok(LocalTrack {
             engine: t.engine_track(),
             t_ns: t.t_ns,
+            seq: t.seq,
             sensor: sensor.to_owned(),
             x: t.x.as_slice().to_vec(),
             p: (0..N).flat_map(|i| (0..N).map(move |j| t.p[(i, j)])).collect(),
@@ -107,21 +112,24 @@ macro_rules! with_t {
 /// Measurements carry the sensor's clock; tracks carry the reference clock
 /// (t_ref = t_sensor − offset, with drift). Timestamps must increase strictly: a duplicate or an
 /// older one raises TimeOrderError and leaves the tracker untouched (the fusion center reorders
-/// late data).
+/// late data). A measurement whose NIS is above the χ²(3) quantile of `gate_probability` (None:
+/// no gate) raises InvalidInputError and changes nothing; `reinit_after` such in a row
+/// (None: never) re-initialise the tracker from the last one (a sensor that jumped).
+/// `rejections()` counts refusals by reason.
 #[pyclass(module = "tiptrack._tiptrack")]
 pub struct LocalTracker {
     pub(crate) inner: AnyTracker,
 }
 
-fn make<const N: usize>(cfg: LocalTrackerConfig, model: &AnyModel) -> PyResult<Engine<N>> {
-    Engine::new(cfg, model.as_dyn::<N>()?).map_err(|e| PyEngineErr::from(e).into())
+fn make<const N: usize>(cfg: LocalTrackerConfig, gate: GateConfig, model: &AnyModel) -> PyResult<Engine<N>> {
+    Engine::with_gate(cfg, gate, model.as_dyn::<N>()?).map_err(|e| PyEngineErr::from(e).into())
 }
 
 #[pymethods]
 impl LocalTracker {
     #[new]
-    #[pyo3(signature = (sensor, model, R, *, clock_offset_ns=0, clock_drift=0.0, init_velocity_var=1e4, init_acceleration_var=1e6))]
-    #[allow(non_snake_case)]
+    #[pyo3(signature = (sensor, model, R, *, clock_offset_ns=0, clock_drift=0.0, init_velocity_var=1e4, init_acceleration_var=1e6, gate_probability=Some(0.9999), reinit_after=Some(3)))]
+    #[allow(non_snake_case, clippy::too_many_arguments)]
     fn new(
         sensor: String,
         model: &Bound<'_, PyAny>,
@@ -130,7 +138,18 @@ impl LocalTracker {
         clock_drift: f64,
         init_velocity_var: f64,
         init_acceleration_var: f64,
+        gate_probability: Option<f64>,
+        reinit_after: Option<u32>,
     ) -> PyResult<Self> {
+        if let Some(p) = gate_probability {
+            if !(p > 0.0 && p < 1.0) {
+                return Err(ConfigError::new_err(format!("sensor '{sensor}': gate_probability = {p}: must be in (0, 1) or None")));
+            }
+        }
+        if reinit_after == Some(0) {
+            return Err(ConfigError::new_err(format!("sensor '{sensor}': reinit_after = 0: must be at least 1 or None")));
+        }
+        let gate = GateConfig { probability: gate_probability, reinit_after };
         let model = AnyModel::extract(model)?;
         for (k, v) in [("init_velocity_var", init_velocity_var), ("init_acceleration_var", init_acceleration_var)] {
             if !(v > 0.0 && v.is_finite()) {
@@ -147,8 +166,8 @@ impl LocalTracker {
             init_derivative_var: [init_velocity_var, init_acceleration_var],
         };
         let inner = match model.dim() {
-            6 => AnyTracker::T6(make::<6>(cfg, &model)?),
-            _ => AnyTracker::T9(make::<9>(cfg, &model)?),
+            6 => AnyTracker::T6(make::<6>(cfg, gate, &model)?),
+            _ => AnyTracker::T9(make::<9>(cfg, gate, &model)?),
         };
         Ok(Self { inner })
     }
@@ -161,6 +180,31 @@ impl LocalTracker {
     #[getter]
     fn dim(&self) -> usize {
         with_t!(&self.inner, _t => match &self.inner { AnyTracker::T6(_) => 6, AnyTracker::T9(_) => 9 })
+    }
+
+    /// Refused measurements by reason ("gated", "non_finite", "bad_covariance", "duplicate",
+    /// "time_went_backwards", "numerical") and "reinitialised" (after a run of gated ones).
+    fn rejections<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let r = with_t!(&self.inner, t => t.rejections());
+        let d = PyDict::new(py);
+        for (k, v) in [
+            ("gated", r.gated),
+            ("reinitialised", r.reinitialised),
+            ("non_finite", r.non_finite),
+            ("bad_covariance", r.bad_covariance),
+            ("duplicate", r.duplicate),
+            ("time_went_backwards", r.time_went_backwards),
+            ("numerical", r.numerical),
+        ] {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    /// The χ²(3) NIS gate (inf without gating).
+    #[getter]
+    fn gate_threshold(&self) -> f64 {
+        with_t!(&self.inner, t => t.gate_threshold())
     }
 
     /// Reference time of the last accepted measurement.

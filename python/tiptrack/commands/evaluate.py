@@ -4,7 +4,9 @@
     $ tiptrack evaluate fused.jsonl --truth or-hard-3.jsonl --json
 
 Reports the tip error (RMSE, p95, max; ``--json`` adds it over time), the position NEES against
-its single-run 95 % χ²(3) band, each local tracker's NIS against the band of its mean, and the
+its single-run 95 % χ²(3) band, and beside it the batch-means test of the NEES series (blocks of
+≥ 5 correlation times, a Student-t band for their mean: the verdict that respects the errors'
+correlation in time), each local tracker's NIS against the band of its mean, and the
 limit: the centralized filter on the same recording with the same model and, where the case is
 linear-Gaussian (``async-linear``), the PCRLB. Output times before 1 s (start-up) are not scored.
 For a track made with clocks found live, each clock against the scenario's true one (error at
@@ -34,12 +36,23 @@ def as_json(r: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def format_batch(r: dict[str, Any]) -> str:
+    """The batch-means consistency line of a summary dict (tiptrack-core ``batch_nees_test``)."""
+    if r.get("nees_batch") is None:
+        return "NEES batch-means test: too few scored times"
+    a, b = r["nees_batch_band"]
+    verdict = "consistent" if r["nees_consistent"] else "NOT consistent"
+    return (f"NEES batch means {r['nees_batch']:.3f} in 95% band [{a:.3f}, {b:.3f}] (p = {r['nees_batch_p']:.3g}, "
+            f"correlation time {r['nees_corr_time']:.1f} samples): {verdict}")
+
+
 def format_text(r: dict[str, Any]) -> str:
     lo, hi = r["anees_band"]
     lines = [
         f"tiptrack evaluate: {r['method']} on {r['scenario']} seed {r['seed']} ({r['n']} output times scored)",
         f"  tip RMSE {r['tip_rmse_mm']:.3f} mm   p95 {r['tip_p95_mm']:.3f} mm   max {r['tip_max_mm']:.3f} mm",
         f"  position NEES mean {r['anees']:.3f}   inside the single-run 95% band [{lo:.3f}, {hi:.3f}] at {100 * r['nees_inside']:.1f}% of times",
+        f"  {format_batch(r)}",
     ]
     for n in r["nis"]:
         a, b = n["band"]

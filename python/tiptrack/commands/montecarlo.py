@@ -8,9 +8,13 @@ Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has t
 worker threads; the numbers do not depend on K. The sensor clocks are found live in every run
 (``--clocks online``, the default), or taken from the scenario (``truth``), or ignored. Per method: tip RMSE, p95 and max over every run
 and scored output time (after 1 s), and the position ANEES (the time average of the per-time
-average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0.975}]/N.
+average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0.975}]/N, and beside
+it the batch-means test of the same per-time series ("batch": blocks of ≥ 5 correlation times, a
+Student-t band for their mean), which respects the errors' correlation in time where the N-run
+band is lenient; "consistent" is its verdict.
 ``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm", "tip_p95_mm",
-"tip_max_mm", "anees", "anees_band"}}}``.
+"tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"}}}``
+(the last three null where the series is too short to test).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-JSON_KEYS = ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band")
+JSON_KEYS = ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -62,7 +66,7 @@ def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: b
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
-    """Exactly the documented JSON: scenario, runs, and per method the five numbers."""
+    """Exactly the documented JSON: scenario, runs, and per method the numbers of JSON_KEYS."""
     return {"scenario": r["scenario"], "runs": r["runs"], "methods": {m: {k: v[k] for k in JSON_KEYS} for m, v in r["methods"].items()}}
 
 
@@ -72,11 +76,16 @@ def format_table(r: dict[str, Any]) -> str:
     lines = [
         f"{r['scenario']}: {r['runs']} runs from seed {r['seed']}, clocks {r['clocks']}; tip error in mm; "
         f"position ANEES 95% band [{lo:.2f}, {hi:.2f}]",
-        f"  {'method':<18} {'RMSE':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band",
+        f"  {'method':<18} {'RMSE':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band   {'batch':>6} {'batch band':>15}  consistent",
     ]
     for name, m in r["methods"].items():
         inside = "yes" if lo <= m["anees"] <= hi else ("over" if m["anees"] > hi else "under")
-        lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside}")
+        if m.get("nees_batch") is None:
+            batch = f"{'-':>6} {'':>15}  too short"
+        else:
+            a, b = m["nees_batch_band"]
+            batch = f"{m['nees_batch']:6.2f} {f'[{a:.2f}, {b:.2f}]':>15}  {'yes' if m['nees_consistent'] else 'no'}"
+        lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside:<7}   {batch}")
     if r.get("pcrlb_rmse_mm") is not None:
         lines.append(f"  {'PCRLB':<18} {r['pcrlb_rmse_mm']:7.3f}   (sqrt of the mean trace of the position bound)")
     for c in r.get("clocks_found", []):
