@@ -60,16 +60,21 @@ def test_independent_is_the_inverse_sum_and_ci_minimises_the_trace():
     p_ind = np.linalg.inv(sum(infos))
     assert np.allclose(ind.P, p_ind, rtol=0, atol=1e-9 * np.abs(p_ind).max())
     assert np.allclose(ind.x, p_ind @ sum(i @ x for i, x in zip(infos, xs)), atol=1e-8)
-    ci = c.fuse(t, "ci_trace")
-    # No ω on a grid of the simplex gives a smaller trace.
-    best = min(
-        np.trace(np.linalg.inv(a * infos[0] + b * infos[1] + (1 - a - b) * infos[2]))
+    ci = c.fuse(t, "ci_full_trace")
+    grid = [
+        np.linalg.inv(a * infos[0] + b * infos[1] + (1 - a - b) * infos[2])
         for a in np.linspace(0, 1, 41)
         for b in np.linspace(0, 1 - a, max(2, int(41 * (1 - a))))
-    )
-    assert np.trace(ci.P) <= best * (1 + 1e-9)
-    ci_det = c.fuse(t, "ci_det")
-    assert ci_det.method == "ci_det" and np.linalg.det(ci_det.P) <= np.linalg.det(ci.P) * (1 + 1e-9)
+    ]
+    # No ω on a grid of the simplex gives a smaller trace (of the whole P, or of its position block).
+    assert np.trace(ci.P) <= min(np.trace(g) for g in grid) * (1 + 1e-9)
+    ci_pos = c.fuse(t, "ci_trace")
+    assert ci_pos.method == "ci_trace" and np.trace(ci_pos.P[:3, :3]) <= min(np.trace(g[:3, :3]) for g in grid) * (1 + 1e-9)
+    assert np.trace(ci_pos.P[:3, :3]) <= np.trace(ci.P[:3, :3]) * (1 + 1e-9)
+    ci_det = c.fuse(t, "ci_full_det")
+    assert ci_det.method == "ci_full_det" and np.linalg.det(ci_det.P) <= np.linalg.det(ci.P) * (1 + 1e-9)
+    ci_pdet = c.fuse(t, "ci_det")
+    assert np.linalg.det(ci_pdet.P[:3, :3]) <= min(np.linalg.det(g[:3, :3]) for g in grid) * (1 + 1e-9)
     # The naive fusion claims less uncertainty than the optimum; CI more.
     opt = c.fuse(t)
     assert np.trace(ind.P) < np.trace(opt.P) < np.trace(ci.P)
@@ -217,3 +222,74 @@ def test_monte_carlo_fused_is_consistent_and_independent_is_overconfident():
     opt = anees["optimal"]
     assert np.sum((opt >= lo) & (opt <= hi)) >= 4 and lo <= opt.mean() <= hi, (opt, lo, hi)
     assert anees["independent"].mean() > hi, anees["independent"]
+
+
+def test_sequence_numbers_and_per_sensor_status():
+    """A sensor's tracks carry sequence numbers; one arriving ahead of an earlier one is held and
+    placed exactly; one that never comes is a counted gap and a visible fallback."""
+    ev = fusion_stream(1.0)
+    trackers = _trackers()
+    tracks = [(int(s), trackers[s].update(int(t), z), int(a)) for s, t, z, a in zip(ev["sensor"], ev["t_sensor_ns"], ev["z"], ev["arrival_ns"])]
+    assert [tr.seq for s, tr, _ in tracks if s == 0][:4] == [0, 1, 2, 3]
+    # Swap two consecutive optical tracks: the later one is held, then both are placed.
+    i, j = [k for k, (s, _, _) in enumerate(tracks) if s == 0][10:12]
+    swapped = list(tracks)
+    swapped[i], swapped[j] = (tracks[j][0], tracks[j][1], tracks[i][2]), (tracks[i][0], tracks[i][1], tracks[j][2])
+    c, c2 = _center(), _center()
+    for (s, tr, a), (s2, tr2, a2) in zip(tracks, swapped):
+        assert c.on_track(s, tr, a) and c2.on_track(s2, tr2, a2)
+    t = tracks[-1][2]
+    assert np.array_equal(c.fuse(t).x, c2.fuse(t).x) and np.array_equal(c.fuse(t).P, c2.fuse(t).P)
+    st = c2.sensor_status()
+    assert [d["sensor"] for d in st] == NAMES and st[0]["reordered"] == 1 and all(d["exact"] and d["gaps"] == 0 for d in st)
+    # Drop one EM track: counted, and the EM sensor is inexact (fused by CI) for a while.
+    c3 = _center()
+    drop = [k for k, (s, _, _) in enumerate(tracks) if s == 1][20]
+    for k, (s, tr, a) in enumerate(tracks):
+        if k == drop:
+            continue
+        assert c3.on_track(s, tr, a)
+    em = c3.sensor_status()[1]
+    assert em["gaps"] == 1 and em["fallbacks"] == 1, em
+    assert c3.fuse(t).tracks_used == 3
+
+
+def test_tracker_gate_refuses_a_jump_and_reinitialises():
+    tr = tt.LocalTracker("em", tt.ConstantVelocity(100.0), np.eye(3) * 0.04, gate_probability=0.9999, reinit_after=3)
+    assert tr.gate_threshold == pytest.approx(tt.chi2_quantile(0.9999, 3))
+    rng = np.random.default_rng(3)
+    for k in range(60):
+        tr.update(k * 16_666_667, rng.normal(0, 0.2, 3))
+    t = 60 * 16_666_667
+    before = tr.predict_to(t)
+    for k in range(2):
+        with pytest.raises(tt.InvalidInputError, match="gated"):
+            tr.update(t + k, [20.0, 0.0, 0.0])
+    after = tr.predict_to(t)
+    assert before is not None and after is not None and np.array_equal(before[0], after[0])
+    track = tr.update(t + 2, [20.0, 0.0, 0.0])
+    assert track.update is None and track.x[0] == 20.0
+    r = tr.rejections()
+    assert (r["gated"], r["reinitialised"]) == (2, 1) and sum(r.values()) == 3
+    off = tt.LocalTracker("em", tt.ConstantVelocity(100.0), np.eye(3) * 0.04, gate_probability=None)
+    off.update(0, [0.0, 0.0, 0.0])
+    off.update(16_666_667, [0.0, 0.0, 0.0])
+    assert off.update(33_333_333, [20.0, 0.0, 0.0]).update is not None and off.gate_threshold == float("inf")
+    with pytest.raises(tt.ConfigError):
+        tt.LocalTracker("em", tt.ConstantVelocity(100.0), np.eye(3), gate_probability=1.5)
+
+
+def test_batch_nees_test_binding():
+    rng = np.random.default_rng(11)
+    x = np.zeros(3)
+    series = []
+    for _ in range(4000):
+        x = 0.9 * x + np.sqrt(1 - 0.81) * rng.normal(size=3)
+        series.append(float(x @ x))
+    r = tt.batch_nees_test(series, 3)
+    assert r is not None and set(r) == {"mean", "band", "p_value", "consistent", "batches", "batch_len", "corr_time", "short_blocks"}
+    lo, hi = r["band"]
+    assert lo < 3.0 < hi and r["consistent"] == (lo <= r["mean"] <= hi) and r["corr_time"] > 2.0
+    # Doubled NEES (covariance halved): refused.
+    assert not tt.batch_nees_test([2 * v for v in series], 3)["consistent"]
+    assert tt.batch_nees_test([3.0] * 5, 3) is None

@@ -183,8 +183,8 @@ class LocalTracker:
         clock_drift: float = 0.0,
         init_velocity_var: float = 1e4,
         init_acceleration_var: float = 1e6,
-        gate_probability: float | None = 0.9999,
-        reinit_after: int | None = 3,
+        gate_probability: float | None = ...,  # 0.9999
+        reinit_after: int | None = ...,  # 3
     ) -> LocalTracker: ...
     @property
     def sensor(self) -> str: ...

@@ -128,6 +128,7 @@ fn make<const N: usize>(cfg: LocalTrackerConfig, gate: GateConfig, model: &AnyMo
 #[pymethods]
 impl LocalTracker {
     #[new]
+    // Defaults: gate_probability = 0.9999, reinit_after = 3 (shown as `...` in the signature).
     #[pyo3(signature = (sensor, model, R, *, clock_offset_ns=0, clock_drift=0.0, init_velocity_var=1e4, init_acceleration_var=1e6, gate_probability=Some(0.9999), reinit_after=Some(3)))]
     #[allow(non_snake_case, clippy::too_many_arguments)]
     fn new(
