@@ -78,6 +78,7 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
 
     let truth = truth_times.iter().map(|&t| world.truth(t)).collect();
     let mut header = header(&world, seed);
+    outliers.sort_by(|a, b| (a.t_true_ns, &a.device).cmp(&(b.t_true_ns, &b.device)));
     header.events.outliers = outliers;
     header.events.us_false_detections_ns = false_detections;
     Recording { header, samples, truth }

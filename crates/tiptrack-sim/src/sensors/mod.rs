@@ -13,16 +13,7 @@ use std::borrow::Cow;
 use nalgebra::Vector3;
 
 use crate::clock::Tick;
-use crate::frame::{rotation_vector, Pose};
 use crate::recording::{Payload, Sample};
-use crate::rng::Rng;
-
-/// A pose with isotropic position noise (mm, 1σ per axis) and a small random rotation
-/// (rad, 1σ per axis of the rotation vector), applied in the target frame.
-pub fn perturb_pose(pose: &Pose, sigma_mm: f64, sigma_rad: f64, rng: &mut Rng) -> Pose {
-    let dr = rotation_vector(&rng.normal3(sigma_rad));
-    Pose::new(dr * pose.r, pose.t + rng.normal3(sigma_mm))
-}
 
 pub fn sample(device: impl Into<Cow<'static, str>>, sensor: impl Into<Cow<'static, str>>, tick: &Tick, payload: Payload) -> Sample {
     Sample {
