@@ -73,6 +73,7 @@ pub struct Estimator {
     central: Option<CentralizedFilter<6>>,
     clocks: SensorClocks,
     q: f64,
+    future_tolerance_ns: i64,
     log: Option<Vec<Measurement>>,
 }
 
@@ -170,6 +171,7 @@ impl Estimator {
             central,
             clocks: SensorClocks::new(config)?,
             q,
+            future_tolerance_ns,
             log: None,
         })
     }
@@ -228,6 +230,12 @@ impl Estimator {
             Placement::Held => return, // counted by the clocks
             Placement::At { t_ns, timing } => (t_ns, timing.map_or(r, |c| r + c)),
         };
+        // From the future (a wrong clock offset, or one not found yet): refused before the local
+        // tracker sees it, or every later sample would be older than it and refused too.
+        if t_ns > t_arrival_ns + self.future_tolerance_ns {
+            s.center_rejected.from_the_future += 1;
+            return;
+        }
         let track = match s.tracker.update(t_ns, &zv, Some(&r)) {
             Ok(track) => track,
             Err(TrackerError::DuplicateTimestamp { .. }) => {

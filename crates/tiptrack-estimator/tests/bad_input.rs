@@ -1,0 +1,98 @@
+//! Bad input through the one estimator: each kind gets a counted rejection for its sensor, and
+//! everything else keeps working (the other sensor's outputs, later good samples).
+
+use tiptrack_estimator::{Estimator, EstimatorConfig, Sample, SensorConfig, SensorKind};
+
+const MS: i64 = 1_000_000;
+
+fn at(x: f64) -> Sample {
+    Sample::Pose { matrix: [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]] }
+}
+
+fn two_sensors() -> Estimator {
+    let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    let mut b = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
+    b.clock_offset_ms = Some(0.0); // these tests are about refusals, not clocks
+    Estimator::new(&EstimatorConfig::with_sensors(vec![a, b])).unwrap()
+}
+
+/// Both sensors at x (mm) every 20 ms from `from` for `n` steps, arriving 5 ms later.
+fn feed(e: &mut Estimator, from: i64, n: i64, x: f64) -> i64 {
+    let mut t = from;
+    for _ in 0..n {
+        e.on_sample(0, t, t + 5 * MS, &at(x));
+        e.on_sample(1, t, t + 5 * MS, &at(x));
+        t += 20 * MS;
+    }
+    t
+}
+
+fn tip_x(e: &mut Estimator, t: i64) -> f64 {
+    e.output(t).expect("an output").tip_to_reference[0][3]
+}
+
+#[test]
+fn each_kind_of_bad_input_is_counted_and_the_rest_keeps_working() {
+    let mut e = two_sensors();
+    let t = feed(&mut e, 1_000 * MS, 20, 10.0);
+    let before = e.status();
+
+    // NaN: refused by the local tracker, counted.
+    let mut m = at(10.0);
+    if let Sample::Pose { matrix } = &mut m {
+        matrix[1][3] = f64::NAN;
+    }
+    e.on_sample(1, t, t + 5 * MS, &m);
+    // Time going backwards, and a duplicate timestamp.
+    e.on_sample(0, t - 100 * MS, t + 5 * MS, &at(10.0));
+    e.on_sample(0, t - 20 * MS, t + 5 * MS, &at(10.0));
+    let s = e.status();
+    assert_eq!(s[1].rejected, before[1].rejected + 1, "NaN counted for em2: {:?}", s[1]);
+    assert_eq!(s[0].rejected, before[0].rejected + 1, "backwards counted for optical: {:?}", s[0]);
+    assert_eq!(s[0].duplicates, before[0].duplicates + 1, "duplicate counted: {:?}", s[0]);
+    // From the future (stamped a second after its arrival: a wrong clock offset).
+    e.on_sample(1, t + 1_000 * MS, t + 5 * MS, &at(10.0));
+    let s = e.status();
+    assert_eq!(s[1].center_rejected.unwrap().from_the_future, 1, "{:?}", s[1]);
+    // The estimate is untouched by all of that.
+    assert!((tip_x(&mut e, t) - 10.0).abs() < 0.05);
+
+    // A 20 mm jump of one sensor (a cable pulled): gated, counted, not averaged in ...
+    let mut t = t + 20 * MS;
+    for _ in 0..2 {
+        e.on_sample(0, t, t + 5 * MS, &at(10.0));
+        e.on_sample(1, t, t + 5 * MS, &at(30.0));
+        t += 20 * MS;
+    }
+    assert!((tip_x(&mut e, t) - 10.0).abs() < 0.1, "the jump is not absorbed: {}", tip_x(&mut e, t));
+    let gated = e.status()[1].rejected;
+    assert!(gated >= s[1].rejected + 2, "the jumped samples are refused and counted ({gated})");
+
+    // A sensor that vanishes: after its stale timeout the output rests on the other one alone;
+    // when it returns it is used again.
+    let t_gone = t;
+    for k in 0..30 {
+        e.on_sample(0, t_gone + k * 20 * MS, t_gone + k * 20 * MS + 5 * MS, &at(10.0));
+    }
+    let t = t_gone + 30 * 20 * MS;
+    assert_eq!(e.output(t).unwrap().sources, vec![0], "em2 stale after 200 ms");
+    let t = feed(&mut e, t, 10, 10.0);
+    let out = e.output(t).unwrap();
+    assert_eq!(out.sources, vec![0, 1], "em2 back: {:?}", e.status()[1]);
+    assert!((out.tip_to_reference[0][3] - 10.0).abs() < 0.1);
+}
+
+#[test]
+fn a_non_positive_definite_or_contradictory_configuration_is_refused_naming_the_key() {
+    let mut a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    a.noise_mm = Some(0.0);
+    let e = Estimator::new(&EstimatorConfig::with_sensors(vec![a])).err().unwrap().to_string();
+    assert!(e.contains("sensors[0].noise_mm"), "{e}");
+    let mut c = EstimatorConfig::with_sensors(vec![SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical)]);
+    c.method = tiptrack_estimator::Method::EmRaw;
+    let e = Estimator::new(&c).err().unwrap().to_string();
+    assert!(e.contains("method") && e.contains("em_raw needs an em sensor"), "{e}");
+    c.method = tiptrack_estimator::Method::Fused;
+    c.process_noise = -1.0;
+    assert!(Estimator::new(&c).err().unwrap().to_string().contains("process_noise"));
+}
