@@ -31,7 +31,7 @@ def test_kf_covariance_stays_spd(steps, seed, r_var, q):  # type: ignore[no-unty
 def test_nine_state_models_stay_spd(steps, seed, kind):  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(seed)
     model = tt.ConstantAcceleration(1e5) if kind == "ca" else tt.Singer(2.0, 500.0)
-    trk = tt.LocalTracker("em", model, np.eye(3) * 0.5)
+    trk = tt.LocalTracker("em", model, np.eye(3) * 0.5, gate_probability=None)  # 50 mm noise: no gate
     t = 0
     for dt in steps:
         t += max(dt, 1)

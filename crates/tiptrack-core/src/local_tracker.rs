@@ -114,9 +114,10 @@ pub struct LocalTracker<const N: usize> {
 }
 
 impl<const N: usize> LocalTracker<N> {
-    /// A tracker with the default gate (`GateConfig::default()`).
+    /// A tracker without a gate (as before gating existed: every caller of `new` keeps its
+    /// numbers); `with_gate(config, GateConfig::default(), model)` for the default gate.
     pub fn new(config: LocalTrackerConfig, model: Box<dyn MotionModel<N>>) -> Result<Self, TrackerError> {
-        Self::with_gate(config, GateConfig::default(), model)
+        Self::with_gate(config, GateConfig::off(), model)
     }
 
     /// A tracker with gate `gate` (`GateConfig::off()` for none).
@@ -296,7 +297,7 @@ mod tests {
             r: Matrix::<3, 3>::identity() * 0.04,
             init_derivative_var: [1e4, 1e6],
         };
-        LocalTracker::new(cfg, Box::new(ConstantVelocity::new(100.0))).unwrap()
+        LocalTracker::with_gate(cfg, GateConfig::default(), Box::new(ConstantVelocity::new(100.0))).unwrap()
     }
 
     #[test]
