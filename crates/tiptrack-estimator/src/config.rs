@@ -140,6 +140,13 @@ fn default_latency_max() -> f64 {
 fn default_future_tolerance() -> f64 {
     20.0
 }
+fn default_gate() -> f64 {
+    // χ²(3) 21.1: a consistent sensor loses 1 sample in 10⁴.
+    0.9999
+}
+fn default_reinit() -> u32 {
+    3
+}
 fn default_q() -> f64 {
     // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
     1e4
@@ -222,6 +229,13 @@ pub struct EstimatorConfig {
     /// first `optical` sensor.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_reference: Option<String>,
+    /// Local trackers refuse a measurement whose NIS is above the χ²(3) quantile of this
+    /// probability (counted per sensor) and re-initialise after `gate_reinit_after` in a row (a
+    /// sensor that jumped); 0: no gate.
+    #[serde(default = "default_gate")]
+    pub gate_probability: f64,
+    #[serde(default = "default_reinit")]
+    pub gate_reinit_after: u32,
     pub sensors: Vec<SensorConfig>,
 }
 
@@ -232,6 +246,8 @@ impl EstimatorConfig {
             process_noise: default_q(),
             future_tolerance_ms: default_future_tolerance(),
             clock_reference: None,
+            gate_probability: default_gate(),
+            gate_reinit_after: default_reinit(),
             sensors,
         }
     }
@@ -244,6 +260,14 @@ impl EstimatorConfig {
 
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("configuration serialises")
+    }
+
+    /// The local trackers' gate.
+    pub fn gate(&self) -> tiptrack_core::local_tracker::GateConfig {
+        match self.gate_probability {
+            p if p > 0.0 => tiptrack_core::local_tracker::GateConfig { probability: Some(p), reinit_after: Some(self.gate_reinit_after) },
+            _ => tiptrack_core::local_tracker::GateConfig::off(),
+        }
     }
 
     /// The reorder window: the largest `latency_max_ms` of any sensor.
@@ -264,6 +288,12 @@ impl EstimatorConfig {
             }
         };
         positive("process_noise", self.process_noise)?;
+        if !(self.gate_probability.is_finite() && (0.0..1.0).contains(&self.gate_probability)) {
+            return Err(EstimatorError::config("gate_probability", format!("must be in [0, 1) (0: no gate), got {}", self.gate_probability)));
+        }
+        if self.gate_reinit_after == 0 {
+            return Err(EstimatorError::config("gate_reinit_after", "must be at least 1"));
+        }
         if !(self.future_tolerance_ms.is_finite() && self.future_tolerance_ms >= 0.0) {
             return Err(EstimatorError::config("future_tolerance_ms", format!("must be ≥ 0, got {}", self.future_tolerance_ms)));
         }

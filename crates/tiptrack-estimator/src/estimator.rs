@@ -22,7 +22,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
-use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
 use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
@@ -41,6 +41,7 @@ const INIT_ACCELERATION_VAR: f64 = 1e6;
 
 struct SensorState {
     kind: SensorKind,
+    gate: GateConfig,
     tracker: LocalTracker<6>,
     tracker_config: LocalTrackerConfig,
     geometry: Geometry,
@@ -127,7 +128,8 @@ impl Estimator {
                 let tracker_config = tracker_config(s);
                 Ok(SensorState {
                     kind: s.kind,
-                    tracker: LocalTracker::new(tracker_config.clone(), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
+                    gate: config.gate(),
+                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
                     tracker_config,
                     geometry: Geometry::of(s),
                     stale_ns: s.stale_timeout_ns(),
@@ -289,7 +291,7 @@ impl Estimator {
                 s.center_rejected.count(&r);
                 let first = track.update.is_none() || matches!(r, Rejection::NotInitialised { .. });
                 if first && !s.in_center {
-                    if let Ok(t) = LocalTracker::new(s.tracker_config.clone(), Box::new(ConstantVelocity::new(q))) {
+                    if let Ok(t) = LocalTracker::with_gate(s.tracker_config.clone(), s.gate, Box::new(ConstantVelocity::new(q))) {
                         s.tracker = t;
                     }
                 }

@@ -93,6 +93,11 @@ pub struct ServiceConfig {
     pub record_flush_ms: u64,
     #[serde(default = "default_output_device")]
     pub output_device: String,
+    /// Local trackers' NIS gate (tiptrack_estimator::EstimatorConfig::gate_probability); 0: none.
+    #[serde(default = "default_gate")]
+    pub gate_probability: f64,
+    #[serde(default = "default_reinit")]
+    pub gate_reinit_after: u32,
     /// The estimator's method (tiptrack_estimator::Method): `fused` (default), `fused_independent`,
     /// `fused_ci`, `centralized`, `em_raw`, `optical_rigid`, `interim`.
     #[serde(default)]
@@ -164,6 +169,12 @@ fn default_output_device() -> String {
 fn default_q() -> f64 {
     // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
     1e4
+}
+fn default_gate() -> f64 {
+    0.9999
+}
+fn default_reinit() -> u32 {
+    3
 }
 fn yes() -> bool {
     true
@@ -243,6 +254,8 @@ impl ServiceConfig {
             process_noise: self.process_noise,
             future_tolerance_ms: self.future_tolerance_ms,
             clock_reference: self.clock_reference.clone(),
+            gate_probability: self.gate_probability,
+            gate_reinit_after: self.gate_reinit_after,
             sensors: self.sensors.clone(),
         }
     }

@@ -362,6 +362,8 @@ pub fn service_config(e: tiptrack_estimator::EstimatorConfig, connect: &str) -> 
     c.process_noise = e.process_noise;
     c.future_tolerance_ms = e.future_tolerance_ms;
     c.clock_reference = e.clock_reference;
+    c.gate_probability = e.gate_probability;
+    c.gate_reinit_after = e.gate_reinit_after;
     c.connect = vec![connect.to_string()];
     c
 }

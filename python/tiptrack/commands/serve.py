@@ -44,7 +44,8 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
 PIPELINES = ("fused", "fused_independent", "fused_ci", "centralized", "em_raw", "optical_rigid", "interim")
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
-ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "sensors")
+ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
+                  "gate_reinit_after", "sensors")
 
 
 def estimator_part(config: dict[str, Any]) -> dict[str, Any]:
