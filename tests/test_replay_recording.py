@@ -56,6 +56,9 @@ def test_a_recording_without_a_configured_sensor_is_a_config_error(tmp_path: Pat
 
     rec_path = tmp_path / "rec.jsonl"
     assert main(["simulate", "async-linear", "--seed", "1", "--out", str(rec_path)]) == 0
-    # async-linear's position sensors are not what `serve --scenario` configures by itself.
+    # async-linear's position sensors are configured from its devices (kind "position") ...
+    r = replay(rec_path)
+    assert len(r["outputs"]["t_ns"]) > 100
+    # ... and a configuration naming none of the recording's devices is refused, naming them.
     with pytest.raises(tt.ConfigError, match="no sensor configured; the recording has devices"):
-        replay(rec_path)
+        replay(rec_path, config={"sensors": []})

@@ -55,4 +55,4 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
     r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--pipeline", "interim",
                         "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert '"pipeline": "interim-latest-local-track"' in r.stdout
+    assert '"pipeline": "interim"' in r.stdout

@@ -1,6 +1,8 @@
-//! Monte Carlo table of every method on the named scenarios, through the one estimator:
+//! Monte Carlo table of every method on the named scenarios, through the one estimator, as the
+//! markdown rows of docs/results.md:
 //! `cargo run --release -p tiptrack-eval --example table -- RUNS SEED SCENARIO...`
-//! (what `tiptrack montecarlo` prints, for one run of the engine without Python).
+//! (what `tiptrack montecarlo` computes, without Python). Columns: tip RMSE, p95, max (mm),
+//! position ANEES with its band, and the batch-means test (mean, band; `ok` when consistent).
 
 use tiptrack_eval::montecarlo::{self, Config};
 use tiptrack_sim::Scenario;
@@ -9,16 +11,27 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let runs: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(10);
     let seed: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(1);
+    println!("| scenario | method | RMSE | p95 | max | ANEES | band | batch-means NEES | refused |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for name in &args[2.min(args.len())..] {
         let mut cfg = Config::new(Scenario::builtin(name).expect("a built-in scenario"), runs, seed);
         cfg.workers = 2;
         let mc = montecarlo::run(&cfg, &|_, _| {}).expect("runs");
-        println!("{name}: {runs} runs from seed {seed}");
         for m in &mc.methods {
             let s = &m.summary;
+            let batch = s.nees_batch.as_ref().map_or("–".to_string(), |b| {
+                format!("{:.2} [{:.2}, {:.2}] {}", b.mean, b.band.0, b.band.1, if b.consistent { "ok" } else { "out" })
+            });
             println!(
-                "  {:<18} RMSE {:>7.3}  p95 {:>7.3}  ANEES {:>9.2} [{:.2}, {:.2}]  rejected {}",
-                m.method.name(), s.rmse_mm, s.p95_mm, s.anees, s.anees_band.0, s.anees_band.1, m.rejected
+                "| {name} | {} | {:.3} | {:.3} | {:.2} | {:.2} | [{:.2}, {:.2}] | {batch} | {} |",
+                m.method.name(),
+                s.rmse_mm,
+                s.p95_mm,
+                s.max_mm,
+                s.anees,
+                s.anees_band.0,
+                s.anees_band.1,
+                m.rejected
             );
         }
     }

@@ -139,6 +139,9 @@ fn or_hard_em_clock_found_live_and_fused_about_as_well_as_with_the_true_offset()
         eprintln!("seed {seed}: from 10 s on: online {ra10:.3} mm, true offset {rb10:.3} mm");
         assert!(ra10 <= 1.10 * rb10, "seed {seed}: RMSE from 10 s {ra10:.3} mm online vs {rb10:.3} mm with the true offset");
         let _ = (ra, rb);
-        assert_eq!(b.status[1].rejected, 0, "the true offset: nothing refused");
+        // With the true offset the center refuses nothing for timing (the NIS gate may refuse
+        // a few samples of the deflection or the moving metal: counted, and not timing).
+        let c = b.status[1].center_rejected.unwrap();
+        assert_eq!((c.too_late, c.from_the_future, c.out_of_order), (0, 0, 0), "the true offset: nothing refused for timing: {c:?}");
     }
 }
