@@ -1,5 +1,27 @@
+import os
+
 import numpy as np
 import pytest
+
+# Under CI=true a test whose data or library is missing fails; it never skips.
+_CI = os.environ.get("CI") == "true"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):  # type: ignore[no-untyped-def]
+    outcome = yield
+    rep = outcome.get_result()
+    if _CI and rep.skipped and not hasattr(rep, "wasxfail"):
+        rep.outcome = "failed"
+        rep.longrepr = f"skipped under CI=true (its data or library is missing): {rep.longrepr}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_collectreport(report):  # type: ignore[no-untyped-def]
+    yield
+    if _CI and report.skipped:
+        report.outcome = "failed"
+        report.longrepr = f"module skipped under CI=true (its data or library is missing): {report.longrepr}"
 
 
 @pytest.fixture
