@@ -254,7 +254,7 @@ pub struct BatchNees {
     pub band: (f64, f64),
     /// Two-sided p-value of mean = dof.
     pub p_value: f64,
-    /// `mean` lies inside `band`.
+    /// `mean` lies inside `band`, and the band is narrower than ±dof (a wider one decides nothing).
     pub consistent: bool,
     pub batches: usize,
     pub batch_len: usize,
@@ -295,9 +295,12 @@ pub fn batch_nees_test(nees: &[f64], dof: usize, conf: f64) -> Option<BatchNees>
     let p_value = 2.0 * (1.0 - student_t_cdf(t.abs(), nu));
     Some(BatchNees {
         mean,
-        band: (n - h, n + h),
+        band: ((n - h).max(0.0), n + h),
         p_value,
-        consistent: (mean - n).abs() <= h,
+        // A band wider than dof itself cannot tell a consistent estimator from one twice as
+        // confident as it should be (batch means that vary wildly: an estimator consistent in some
+        // stretches and far off in others): the test has decided nothing, which is not a pass.
+        consistent: (mean - n).abs() <= h && h < n,
         batches,
         batch_len,
         corr_time: tau,
