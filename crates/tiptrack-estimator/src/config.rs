@@ -125,6 +125,22 @@ pub struct SensorConfig {
     /// is the largest of these; a sample older than that on arrival is refused (`too_late`).
     #[serde(default = "default_latency_max")]
     pub latency_max_ms: f64,
+    /// EM: coils on the rigid shaft of the same tracker (same clock, same `to_reference`), each
+    /// where it sits in the clock reference's (optical) tool frame: the optical pose predicts
+    /// them, so their EM error is the field's distortion there (methods `patent`, `tiptrack`).
+    /// May name this sensor's own `clock_via` (its samples then inform the clock too).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shaft_coils: Vec<ShaftCoil>,
+}
+
+/// A coil on the rigid shaft (the `shaft_coils` of an em sensor).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShaftCoil {
+    /// Its pose device, e.g. `EM1ToEmTracker`.
+    pub device: String,
+    /// The coil's origin in the optical tool's frame, mm (e.g. EM1's position in Stylus coordinates).
+    pub offset_mm: [f64; 3],
 }
 
 fn identity() -> Mat4 {
@@ -167,6 +183,7 @@ impl SensorConfig {
             image_to_probe: None,
             elevation_sd_mm: None,
             latency_max_ms: default_latency_max(),
+            shaft_coils: Vec::new(),
         }
     }
 
@@ -360,6 +377,15 @@ impl EstimatorConfig {
             if let Some(e) = s.elevation_sd_mm {
                 positive(&field("elevation_sd_mm"), e)?;
             }
+            if !s.shaft_coils.is_empty() && s.kind != SensorKind::Em {
+                return Err(EstimatorError::config(field("shaft_coils"), "applies to an em sensor only"));
+            }
+            for (j, c) in s.shaft_coils.iter().enumerate() {
+                ascii(field(&format!("shaft_coils[{j}].device")), &c.device)?;
+                if c.offset_mm.iter().any(|v| !v.is_finite()) {
+                    return Err(EstimatorError::config(field(&format!("shaft_coils[{j}].offset_mm")), "must be finite"));
+                }
+            }
         }
         for (i, s) in self.sensors.iter().enumerate() {
             for (key, extra) in [("clock_via", &s.clock_via), ("probe_device", &s.probe_device)] {
@@ -370,6 +396,17 @@ impl EstimatorConfig {
                             format!("{d:?} is already a sensor's device, clock_via or probe_device (first 20 bytes compared)"),
                         ));
                     }
+                }
+            }
+            let via = s.clock_via.as_deref().map(wire_device_name);
+            for (j, c) in s.shaft_coils.iter().enumerate() {
+                let d = wire_device_name(&c.device);
+                // A shaft coil may be this sensor's own clock_via (EM0 serves both).
+                if Some(d) != via && !devices.insert(d.to_string()) {
+                    return Err(EstimatorError::config(
+                        format!("sensors[{i}].shaft_coils[{j}].device"),
+                        format!("{:?} is already a sensor's device, clock_via, probe_device or shaft coil (first 20 bytes compared)", c.device),
+                    ));
                 }
             }
         }

@@ -28,6 +28,7 @@ use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
 use crate::clocks::{ClockStatus, Placement, SensorClocks};
 use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
+use crate::em_correction::{EmCorrection, EmCorrectionStatus};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
@@ -61,6 +62,8 @@ struct SensorState {
     nis_count: u64,
     center_rejected: Rejections,
     central_rejected: u64,
+    /// The shaft coil (index into `shaft_coils`) that is also this sensor's `clock_via`.
+    via_coil: Option<usize>,
 }
 
 pub struct Estimator {
@@ -74,6 +77,9 @@ pub struct Estimator {
     clocks: SensorClocks,
     q: f64,
     log: Option<Vec<Measurement>>,
+    /// The EM-correcting methods asked for (`patent`, `tiptrack`), each with its corrected EM track
+    /// and its own fusion center.
+    corrections: Vec<EmCorrection>,
 }
 
 /// The local tracker settings of one sensor. Its clock is the reference: samples reach it
@@ -142,13 +148,15 @@ impl Estimator {
                     nis_count: 0,
                     center_rejected: Rejections::default(),
                     central_rejected: 0,
+                    via_coil: s.shaft_coils.iter().position(|c| Some(&c.device) == s.clock_via.as_ref()),
                 })
             })
             .collect::<Result<Vec<_>, EstimatorError>>()?;
         let n = sensors.len();
         let (window_ns, future_tolerance_ns) = (config.reorder_window_ns(), config.future_tolerance_ns());
         let wants = |f: fn(&Method) -> bool| n > 0 && (methods.iter().any(f) || f(&config.method));
-        let center = if wants(|m| m.fusion().is_some()) {
+        // The EM-correcting methods share the center's restart of a refused first track.
+        let center = if wants(|m| m.fusion().is_some() || m.corrects_em()) {
             // The center's model must be the trackers' (their errors share its process noise).
             let c = FusionCenterConfig { sensors: n, window_ns, future_tolerance_ns };
             Some(FusionCenter::new(c, Box::new(ConstantVelocity::new(q))).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
@@ -161,7 +169,19 @@ impl Estimator {
         } else {
             None
         };
+        let geometries: Vec<Geometry> = sensors.iter().map(|s| s.geometry.clone()).collect();
+        let mut corrections = Vec::new();
+        let mut correcting: Vec<Method> = methods.iter().copied().chain([config.method]).filter(|m| m.corrects_em()).collect();
+        correcting.sort();
+        correcting.dedup();
+        for m in correcting {
+            let em = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty());
+            if let Some(c) = EmCorrection::new(m, config, tracker_config(&config.sensors[em.unwrap_or(0)]), &geometries)? {
+                corrections.push(c);
+            }
+        }
         Ok(Estimator {
+            corrections,
             method: config.method,
             names: config.sensors.iter().map(|s| s.name.clone()).collect(),
             probes: config.sensors.iter().map(Probe::new).collect(),
@@ -198,6 +218,8 @@ impl Estimator {
         let Some(s) = self.sensors.get_mut(sensor) else { return };
         let (z, r, rotation, pose) = match (sample, s.kind) {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
+            (Sample::ShaftCoil { index, matrix }, SensorKind::Em) => return self.on_shaft_coil(sensor, *index, t_sensor_ns, matrix),
+            (Sample::ShaftCoil { .. }, _) => return,
             (Sample::Probe { matrix }, SensorKind::Us) => {
                 // The probe is on the clock reference's tracker.
                 if let Some(p) = self.probes[sensor].as_mut() {
@@ -249,6 +271,9 @@ impl Estimator {
         if let Some(log) = self.log.as_mut() {
             log.push(Measurement { sensor, t_ns, arrival_ns: t_arrival_ns, z: z.into(), r: block3(&r) });
         }
+        for c in &mut self.corrections {
+            c.on_measurement(sensor, t_ns, t_arrival_ns, &pose, &z, &r, &track);
+        }
         if let Some(c) = self.central.as_mut() {
             if c.on_measurement(sensor, t_ns, &zv, &r, t_arrival_ns).is_err() {
                 s.central_rejected += 1;
@@ -257,6 +282,21 @@ impl Estimator {
         match self.center.as_mut() {
             None => s.updates += 1,
             Some(center) => Self::to_center(center, s, sensor, &track, t_arrival_ns, self.q),
+        }
+    }
+
+    /// A shaft coil's pose: to the online clock if it is the sensor's `clock_via`, and, once the
+    /// sensor's clock is known, to the EM-correcting methods on the reference clock.
+    fn on_shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: i64, matrix: &Mat4) {
+        if self.sensors[sensor].via_coil == Some(index) {
+            self.clocks.via(sensor, t_sensor_ns, matrix);
+        }
+        if self.corrections.is_empty() || self.clocks.status(sensor).converged == Some(false) {
+            return;
+        }
+        let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
+            c.on_coil(index, t_ns, matrix);
         }
     }
 
@@ -337,6 +377,10 @@ impl Estimator {
                 let g = self.central.as_ref()?.estimate(t_ns).ok()?;
                 (g.x, g.p, (0..live.len()).filter(|&i| live[i]).collect())
             }
+            m if m.corrects_em() => {
+                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns)?;
+                (x, p, used.into_iter().filter(|&i| live[i]).collect())
+            }
             m => {
                 let center = self.center.as_mut()?;
                 let f = center.fuse_with(t_ns, m.fusion()?).ok()?;
@@ -380,6 +424,11 @@ impl Estimator {
                 }
             })
             .collect()
+    }
+
+    /// What each EM-correcting method asked for knows (bias, its covariances, gates, changes).
+    pub fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
+        self.corrections.iter().map(EmCorrection::status).collect()
     }
 
     /// Measurements the centralized filter refused or failed on (all sensors).

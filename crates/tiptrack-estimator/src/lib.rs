@@ -11,7 +11,8 @@
 //! - [`datasheet`]: the default noise figures of each sensor kind, with their sources;
 //! - [`method`]: the methods, named configurations of the one estimator;
 //! - [`estimator`]: sample → measurement → clock → local tracker → fusion → output;
-//! - `geometry`, `probe`, `clocks`: the steps of that path.
+//! - `geometry`, `probe`, `clocks`: the steps of that path;
+//! - `em_correction`: methods `patent` and `tiptrack` (the EM tip corrected by its shaft coils).
 //!
 //! A new method goes into [`method::Method`] (its name and what it needs) and into
 //! `Estimator::output_as` (what its output is made of); state it needs is built in
@@ -20,6 +21,7 @@
 mod clocks;
 pub mod config;
 pub mod datasheet;
+mod em_correction;
 pub mod error;
 pub mod estimator;
 mod geometry;
@@ -28,7 +30,8 @@ mod probe;
 pub mod sample;
 
 pub use clocks::ClockStatus;
-pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, IDENTITY, MAX_SENSOR_NAME};
+pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
+pub use em_correction::{EmCorrectionStatus, GateCounts};
 pub use error::EstimatorError;
 pub use estimator::Estimator;
 pub use method::Method;

@@ -12,6 +12,11 @@
 //! - `optical_rigid`: the latest optical tip through the rigid model, held through an occlusion
 //!   with the covariance of that sample (what a naive system claims);
 //! - `interim`: the most recently updated live local track, predicted (kept for comparison).
+//! - `patent`: US 2013/0030286 \[0030\]–\[0039\]: per optical frame the WLS bias (Eq. 26) of the
+//!   shaft coil nearest the tip against the optical pose corrects the EM tip, then `fused`;
+//! - `tiptrack`: the distortion as a spatio-temporal map learned from the shaft coil, predicted at
+//!   the tip coil with its uncertainty, gated and watched for changes, then `fused`
+//!   (em_correction.rs).
 
 use serde::{Deserialize, Serialize};
 
@@ -29,11 +34,22 @@ pub enum Method {
     FusedCi,
     Centralized,
     Interim,
+    Patent,
+    Tiptrack,
 }
 
 impl Method {
-    pub const ALL: [Method; 7] =
-        [Method::EmRaw, Method::OpticalRigid, Method::Fused, Method::FusedIndependent, Method::FusedCi, Method::Centralized, Method::Interim];
+    pub const ALL: [Method; 9] = [
+        Method::EmRaw,
+        Method::OpticalRigid,
+        Method::Fused,
+        Method::FusedIndependent,
+        Method::FusedCi,
+        Method::Centralized,
+        Method::Interim,
+        Method::Patent,
+        Method::Tiptrack,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -44,6 +60,8 @@ impl Method {
             Method::FusedCi => "fused_ci",
             Method::Centralized => "centralized",
             Method::Interim => "interim",
+            Method::Patent => "patent",
+            Method::Tiptrack => "tiptrack",
         }
     }
 
@@ -70,6 +88,11 @@ impl Method {
         }
     }
 
+    /// Whether the method corrects the EM tip by its shaft coils (then fuses as `fused`).
+    pub fn corrects_em(self) -> bool {
+        matches!(self, Method::Patent | Method::Tiptrack)
+    }
+
     /// The sensor kind whose latest measurement the raw methods hold.
     pub fn raw_kind(self) -> Option<SensorKind> {
         match self {
@@ -89,6 +112,12 @@ impl Method {
             )),
             None if !config.sensors.is_empty() && !tip_sensors() => {
                 Err(EstimatorError::config("method", format!("{} needs a sensor that sees the tip; configured: {}", self.name(), names(config))))
+            }
+            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()) => {
+                Err(EstimatorError::config("method", format!("{} needs an em sensor with shaft_coils; configured: {}", self.name(), names(config))))
+            }
+            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Optical) => {
+                Err(EstimatorError::config("method", format!("{} needs an optical sensor (it predicts the shaft coils); configured: {}", self.name(), names(config))))
             }
             _ => Ok(()),
         }

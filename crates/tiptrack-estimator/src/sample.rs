@@ -19,6 +19,8 @@ pub enum Sample {
     Probe { matrix: Mat4 },
     /// Ultrasound: the tip detected in the image, (x, y) mm in the `Image` frame.
     ImagePoint { xy: [f64; 2] },
+    /// EM: a pose (CoilToTracker) of the sensor's shaft coil `index` (its `shaft_coils[index]`).
+    ShaftCoil { index: usize, matrix: Mat4 },
 }
 
 /// The tip at one output time.

@@ -9,7 +9,7 @@
 //! (tiptrack_estimator::method); one pass serves every method asked for.
 
 use tiptrack_core::{Matrix, Nanos, Vector};
-use tiptrack_estimator::{ClockStatus, Estimator, EstimatorConfig};
+use tiptrack_estimator::{ClockStatus, EmCorrectionStatus, Estimator, EstimatorConfig};
 pub use tiptrack_estimator::Method as MethodName;
 use tiptrack_sim::Recording;
 
@@ -18,8 +18,16 @@ use crate::track::{FoundClock, SensorNis, TipTrack};
 use crate::view;
 
 /// The methods an evaluation compares (`interim` is the service's comparison, not the report's).
-pub const EVALUATED: [MethodName; 6] =
-    [MethodName::EmRaw, MethodName::OpticalRigid, MethodName::Fused, MethodName::FusedIndependent, MethodName::FusedCi, MethodName::Centralized];
+pub const EVALUATED: [MethodName; 8] = [
+    MethodName::EmRaw,
+    MethodName::OpticalRigid,
+    MethodName::Fused,
+    MethodName::FusedIndependent,
+    MethodName::FusedCi,
+    MethodName::Centralized,
+    MethodName::Patent,
+    MethodName::Tiptrack,
+];
 
 /// 2023-11-14T22:13:20Z: recording time 0 as a wall-clock stamp (OpenIGTLink reads a zero
 /// timestamp as "unset"); the replay of a recording through the service runs on this scale.
@@ -134,6 +142,12 @@ pub fn check(method: MethodName, rec: &Recording) -> Result<(), EvalError> {
     match method {
         MethodName::EmRaw => device(view::EM2).and(frame("EmTrackerToReference")),
         MethodName::OpticalRigid => device(view::STYLUS).and(frame("TipToStylus")),
+        // The shaft coil nearest the tip, its calibration and the optical tool that predicts it.
+        MethodName::Patent | MethodName::Tiptrack => device(view::STYLUS)
+            .and(frame("TipToStylus"))
+            .and(device(view::EM2))
+            .and(frame("EmTrackerToReference"))
+            .and(device(view::EM1).and(frame("EM1ToStylus")).or_else(|_| device(view::EM0).and(frame("EM0ToStylus")))),
         _ if view::config_for(rec).sensors.is_empty() => Err(EvalError::NoTipSensor { method: name(), have: have_devices() }),
         _ => Ok(()),
     }
@@ -221,10 +235,20 @@ fn pass(rec: &Recording, methods: &[MethodName], opts: &Options, keep_measuremen
         .collect();
     let held: u64 = clocks.iter().filter_map(|c| c.held).sum();
     let dropped_us: u64 = status.iter().map(|s| s.without_probe_pose).sum();
+    let corrections = est.em_corrections();
     for (m, out) in methods.iter().zip(tracks.iter_mut()) {
         out.dropped_us = dropped_us;
         match m {
             MethodName::Centralized => out.rejected = rejected + est.centralized_rejected(),
+            m if m.corrects_em() => {
+                // The gates' rejections (shaft coil, tip coil) are the method's too.
+                let gated: u64 =
+                    corrections.iter().filter(|c| c.method == m.name()).map(|c| c.coil_gate.rejected() + c.tip_gate.rejected()).sum();
+                out.rejected = rejected + gated;
+                out.nis = nis.clone();
+                out.clocks_found = found.clone();
+                out.clock_held = held;
+            }
             m if m.fusion().is_some() || *m == MethodName::Interim => {
                 out.rejected = rejected;
                 out.nis = nis.clone();
@@ -255,6 +279,13 @@ fn found_clock(sensor: &str, reference: &str, c: &ClockStatus) -> FoundClock {
 /// Runs `methods` over `rec` in one pass of the one estimator.
 pub fn run(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<Vec<TipTrack>, EvalError> {
     Ok(pass(rec, methods, opts, false)?.tracks)
+}
+
+/// Runs `methods` over `rec` and returns, with the tracks, what each EM-correcting method among
+/// them knew at the end (bias, covariances, gates, changes).
+pub fn run_with_corrections(rec: &Recording, methods: &[MethodName], opts: &Options) -> Result<(Vec<TipTrack>, Vec<EmCorrectionStatus>), EvalError> {
+    let p = pass(rec, methods, opts, false)?;
+    Ok((p.tracks, p.estimator.em_corrections()))
 }
 
 /// The tip measurements the estimator made of `rec` (times on the recording's scale).

@@ -17,6 +17,7 @@ pub const STYLUS: &str = "StylusToOpticalTracker";
 pub const PROBE: &str = "ProbeToOpticalTracker";
 pub const EM2: &str = "EM2ToEmTracker";
 pub const EM0: &str = "EM0ToEmTracker";
+pub const EM1: &str = "EM1ToEmTracker";
 pub const US_TIP: &str = "TipInImage";
 
 /// Process noise for a hand-guided instrument, mm²/s³ per axis (minimum-jerk moves, not white
@@ -96,6 +97,15 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
             s.clock_via = Some(EM0.into());
             s.clock_via_offset_mm = Some(em0.t.into());
         }
+        // The shaft coils where the calibrations put them on the optical tool (methods patent,
+        // tiptrack learn the field from them).
+        if optical {
+            for (device, calibration) in [(EM0, "EM0ToStylus"), (EM1, "EM1ToStylus")] {
+                if let (true, Some(c)) = (has(device), frame(calibration)) {
+                    s.shaft_coils.push(tiptrack_estimator::ShaftCoil { device: device.into(), offset_mm: c.t.into() });
+                }
+            }
+        }
         sensors.push(s);
     }
     if let (true, true, Some(i2p)) = (has(US_TIP), has(PROBE), frame("ImageToProbe")) {
@@ -134,6 +144,7 @@ pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
     let find = |d: &str| config.sensors.iter().position(|s| s.device == d);
     let via = |d: &str| config.sensors.iter().position(|s| s.clock_via.as_deref() == Some(d));
     let probe = |d: &str| config.sensors.iter().position(|s| s.probe_device.as_deref() == Some(d));
+    let coil = |d: &str| config.sensors.iter().enumerate().find_map(|(i, s)| s.shaft_coils.iter().position(|c| c.device == d).map(|j| (i, j)));
     let mut out = Vec::with_capacity(rec.samples.len());
     for s in &rec.samples {
         let (sensor, sample) = match (&s.payload, find(&s.device)) {
@@ -142,9 +153,11 @@ pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
             (Payload::UsTip { position_mm }, Some(i)) => {
                 (i, Sample::Pose { matrix: f32_matrix(&translation([position_mm[0], position_mm[1], 0.0])) })
             }
-            (Payload::Pose { matrix, .. }, None) => match (via(&s.device), probe(&s.device)) {
-                (Some(i), _) => (i, Sample::ClockVia { matrix: f32_matrix(matrix) }),
-                (None, Some(i)) => (i, Sample::Probe { matrix: f32_matrix(matrix) }),
+            (Payload::Pose { matrix, .. }, None) => match (coil(&s.device), via(&s.device), probe(&s.device)) {
+                // A shaft coil that is also the clock_via informs the clock through the estimator.
+                (Some((i, index)), _, _) => (i, Sample::ShaftCoil { index, matrix: f32_matrix(matrix) }),
+                (None, Some(i), _) => (i, Sample::ClockVia { matrix: f32_matrix(matrix) }),
+                (None, None, Some(i)) => (i, Sample::Probe { matrix: f32_matrix(matrix) }),
                 _ => continue,
             },
             _ => continue,

@@ -82,11 +82,19 @@ pub struct Engine {
     pipeline: Box<dyn Pipeline>,
     by_device: HashMap<Vec<u8>, usize>,
     /// `clock_via` devices → the sensor whose clock they inform; `probe_device`s → the
-    /// ultrasound sensor whose probe they track (`true`).
-    via_device: HashMap<Vec<u8>, (usize, bool)>,
+    /// ultrasound sensor whose probe they track; `shaft_coils` → the em sensor they belong to.
+    via_device: HashMap<Vec<u8>, (usize, Extra)>,
     sensors: Vec<SensorCounters>,
     connections: BTreeMap<u32, ConnectionCounters>,
     crc: CrcCheck,
+}
+
+/// What a device other than a sensor's own is to that sensor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Extra {
+    ClockVia,
+    Probe,
+    ShaftCoil(usize),
 }
 
 fn is_ok_status(s: &str) -> bool {
@@ -128,10 +136,12 @@ impl Engine {
         for (i, s) in config.sensors.iter().enumerate() {
             by_device.insert(s.device.as_bytes().to_vec(), i);
             by_device.insert(wire_device_name(&s.device).as_bytes().to_vec(), i);
-            for (extra, probe) in [(&s.clock_via, false), (&s.probe_device, true)] {
+            let coils = s.shaft_coils.iter().enumerate().map(|(j, c)| (Some(&c.device), Extra::ShaftCoil(j)));
+            // Shaft coils last: one that is also the clock_via informs the clock through the estimator.
+            for (extra, kind) in [(s.clock_via.as_ref(), Extra::ClockVia), (s.probe_device.as_ref(), Extra::Probe)].into_iter().chain(coils) {
                 if let Some(d) = extra {
-                    via_device.insert(d.as_bytes().to_vec(), (i, probe));
-                    via_device.insert(wire_device_name(d).as_bytes().to_vec(), (i, probe));
+                    via_device.insert(d.as_bytes().to_vec(), (i, kind));
+                    via_device.insert(wire_device_name(d).as_bytes().to_vec(), (i, kind));
                 }
             }
         }
@@ -212,7 +222,7 @@ impl Engine {
         match &msg.content {
             Content::Transform(t) => match (sensor, via) {
                 (Some(i), _) => poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(t.matrix), transform_status())),
-                (None, Some((i, probe))) => self.on_clock_via(i, probe, stamp, arrival_ns, &t.matrix, transform_status()),
+                (None, Some((i, extra))) => self.on_clock_via(i, extra, stamp, arrival_ns, &t.matrix, transform_status()),
                 (None, None) => unknown += 1,
             },
             Content::Position(p) => match sensor {
@@ -284,14 +294,18 @@ impl Engine {
         true
     }
 
-    /// A pose of sensor `i`'s `clock_via` tool (to its online clock) or of its ultrasound probe
-    /// (`probe`), if valid and stamped.
-    fn on_clock_via(&mut self, i: usize, probe: bool, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
+    /// A pose of sensor `i`'s `clock_via` tool (to its online clock), of its ultrasound probe or
+    /// of one of its shaft coils, if valid and stamped.
+    fn on_clock_via(&mut self, i: usize, extra: Extra, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
         let ok = status.as_deref().is_none_or(is_ok_status);
         // An unstamped pose carries no timing information.
         if let (true, true, Some(t)) = (ok, matrix_is_finite(m), stamp) {
             self.sensors[i].clock_via_samples += 1;
-            let sample = if probe { Sample::Probe { matrix: *m } } else { Sample::ClockVia { matrix: *m } };
+            let sample = match extra {
+                Extra::ClockVia => Sample::ClockVia { matrix: *m },
+                Extra::Probe => Sample::Probe { matrix: *m },
+                Extra::ShaftCoil(index) => Sample::ShaftCoil { index, matrix: *m },
+            };
             self.pipeline.on_sample(i, t, arrival_ns, &sample);
         }
     }

@@ -34,6 +34,9 @@ fn replay_and_serve_replay_give_the_same_tip_bit_for_bit() {
     same_through_both("or-hard", 2, 8.0, MethodName::Fused);
     same_through_both("or-hard", 2, 6.0, MethodName::Centralized);
     same_through_both("nominal", 5, 4.0, MethodName::EmRaw);
+    // The shaft coils routed by the engine as by the evaluation (EM1 and EM0, which is also the clock_via).
+    same_through_both("or-hard", 2, 8.0, MethodName::Tiptrack);
+    same_through_both("nominal", 5, 4.0, MethodName::Patent);
 }
 
 #[test]

@@ -1,0 +1,356 @@
+//! Methods `patent` and `tiptrack`: the EM tip corrected by what a shaft coil shows of the field,
+//! then fused as `fused` (issue 12; US 2013/0030286 \[0030\]–\[0039\]; em_distortion/mod.rs "Wiring").
+//!
+//! Both form, per optical frame k, the patent's WLS bias b̂_k (Eq. 26) of the shaft coil nearest
+//! the tip against where the optical pose puts it. Both trackers are mapped into Reference first,
+//! so T_OPEM = I and b̂ is in Reference axes.
+//! - `patent`: EM2 ← EM2 − b̂ (the latest frame), R ← R_EM + Cov_corrected(b̂) (\[0039\]: the tip
+//!   coil takes the shaft coil's bias); Eq. 26's covariance is reported beside it.
+//! - `tiptrack`: b̂_k with Cov_corrected → NIS against the map → change detector (inflate / reset
+//!   the map's dynamic part) → NIS gate → `SpatioTemporalMap::observe` at the coil's position and
+//!   axis. At each EM2 sample the map predicts b and Cov at EM2 (forgetting included): EM2 ← EM2 − b,
+//!   R ← R_EM + Cov. EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
+//!   own corrected track), every rejection counted.
+//!
+//! The uncorrected distortion figure the EM covariance carries (`distortion_sd_mm`) is replaced by
+//! the correction's covariance. Not exact: the bias learned from optical frames is correlated with
+//! the optical track (fusion-math.md §1.2); the map spreads each frame's weight over its memory
+//! (~1/frames), so the center here fuses the corrected EM track as independent of the optical one.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::Serialize;
+use tiptrack_core::em_distortion::{
+    patent_bias, ChangeConfig, ChangeDecision, ChangeDetector, EmSample, Gate, GateConfig, MapConfig, OpticalFix, PatentBias, Pose,
+    RejectionCounts, SpatioTemporalMap,
+};
+use tiptrack_core::fusion::{FusionCenter, FusionCenterConfig, Method as Fusion, Rejection};
+use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::models::ConstantVelocity;
+use tiptrack_core::{Matrix, Nanos, Vector};
+
+use crate::config::{EstimatorConfig, Mat4, SensorKind};
+use crate::datasheet;
+use crate::error::EstimatorError;
+use crate::geometry::{translation_of, Geometry};
+use crate::method::Method;
+
+/// Longest optical interval the patent's velocity compensation (Eq. 9–10) is used over: beyond
+/// ~0.1 s a hand-held instrument's motion is no longer linear (and a gap is an occlusion).
+const MAX_OPTICAL_GAP_NS: Nanos = 100_000_000;
+/// Optical fixes kept per coil while its EM samples are on their way (EM arrives later).
+const MAX_FIXES: usize = 16;
+/// EM samples kept while there is no optical interval to put them in.
+const MAX_PENDING: usize = 64;
+/// NIS rejections of the tip coil in a row after which it is taken anyway: the instrument
+/// really moved (a coil slip, a deflection), ~0.1 s at 40 Hz.
+const REACQUIRE_AFTER: u32 = 4;
+
+/// What one correcting method knows (reported in the status).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct EmCorrectionStatus {
+    pub method: &'static str,
+    /// The shaft coil used (its device).
+    pub coil: String,
+    /// Optical frames that gave a bias (Eq. 26).
+    pub frames: u64,
+    /// The latest per-frame bias, mm (Reference axes), with Eq. 26's covariance and the corrected one.
+    pub bias_mm: Option<[f64; 3]>,
+    pub cov_eq26: Option<[[f64; 3]; 3]>,
+    pub cov_corrected: Option<[[f64; 3]; 3]>,
+    /// `tiptrack`: the shaft coil's gate and the tip coil's gate (accepted, then rejections by reason).
+    pub coil_gate: GateCounts,
+    pub tip_gate: GateCounts,
+    /// `tiptrack`: change alarms (inflate, reset) of the detector on the map's innovations.
+    pub inflations: u64,
+    pub resets: u64,
+    pub map_points: usize,
+    /// Tip coil samples corrected and given to its track.
+    pub corrected: u64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct GateCounts {
+    pub accepted: u64,
+    pub non_finite: u64,
+    pub outside_volume: u64,
+    pub jump: u64,
+    pub nis: u64,
+}
+
+impl GateCounts {
+    pub fn rejected(&self) -> u64 {
+        self.non_finite + self.outside_volume + self.jump + self.nis
+    }
+}
+
+impl From<RejectionCounts> for GateCounts {
+    fn from(c: RejectionCounts) -> Self {
+        GateCounts { accepted: c.accepted, non_finite: c.non_finite, outside_volume: c.outside_volume, jump: c.jump, nis: c.nis }
+    }
+}
+
+/// The shaft coil a method learns from.
+struct Coil {
+    index: usize,
+    device: String,
+    /// The optical tool with its point of interest at the coil: p̂_o and R_OP (lever arm included).
+    optical: Geometry,
+    fixes: VecDeque<OpticalFix>,
+    /// EM samples (Reference) not yet in a processed optical interval, with the coil axis.
+    pending: Vec<(EmSample, Vector3<f64>)>,
+    gate: Gate,
+}
+
+pub(crate) struct EmCorrection {
+    pub(crate) method: Method,
+    pub(crate) em: usize,
+    pub(crate) optical: usize,
+    coil: Coil,
+    /// The EM sensor's tool with its point at the coil origin (a coil's position in Reference).
+    em_origin: Geometry,
+    /// R_EM of a shaft coil (6-DoF, datasheet).
+    r_coil: Matrix3<f64>,
+    /// σ² of the uncorrected distortion the EM covariance carries (replaced by the correction's).
+    distortion_var: f64,
+    latest: Option<PatentBias>,
+    frames: u64,
+    map: SpatioTemporalMap,
+    change: ChangeDetector,
+    inflations: u64,
+    resets: u64,
+    tip_gate: Gate,
+    corrected: u64,
+    tracker_config: LocalTrackerConfig,
+    tracker: LocalTracker<6>,
+    in_center: bool,
+    center: FusionCenter<6>,
+    q: f64,
+}
+
+fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+impl EmCorrection {
+    /// The correction of `method` (`patent` or `tiptrack`) for the first em sensor with shaft coils,
+    /// learning from its coil nearest the optical tool's tip; `None` if the configuration has none.
+    pub(crate) fn new(
+        method: Method,
+        config: &EstimatorConfig,
+        tracker_config: LocalTrackerConfig,
+        geometries: &[Geometry],
+    ) -> Result<Option<Self>, EstimatorError> {
+        let Some(em) = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()) else { return Ok(None) };
+        let optical = match config.clock_reference_index()? {
+            Some(r) if config.sensors[r].kind == SensorKind::Optical => r,
+            _ => match config.sensors.iter().position(|s| s.kind == SensorKind::Optical) {
+                Some(o) => o,
+                None => return Ok(None),
+            },
+        };
+        let tip = Vector3::from(config.sensors[optical].tip_offset_mm);
+        let s = &config.sensors[em];
+        let (index, c) = s
+            .shaft_coils
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (Vector3::from(a.1.offset_mm) - tip).norm().total_cmp(&(Vector3::from(b.1.offset_mm) - tip).norm()))
+            .expect("non-empty");
+        let q = config.process_noise;
+        let err = |e: String| EstimatorError::config("sensors", e);
+        let n = config.sensors.len();
+        let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
+        let gate = || Gate::new(GateConfig::default());
+        Ok(Some(EmCorrection {
+            method,
+            em,
+            optical,
+            coil: Coil {
+                index,
+                device: c.device.clone(),
+                optical: geometries[optical].at(c.offset_mm),
+                fixes: VecDeque::new(),
+                pending: Vec::new(),
+                gate: gate(),
+            },
+            em_origin: geometries[em].at([0.0; 3]),
+            // Shaft coils are 6-DoF sensors (the tip coil may be a 5-DoF one).
+            r_coil: Matrix3::identity() * datasheet::noise_mm(SensorKind::Em, 6).powi(2),
+            distortion_var: s.distortion_sd().powi(2),
+            latest: None,
+            frames: 0,
+            // The map's prior σ_p is the configured uncorrected distortion (datasheet: OR 1–3 mm RMS).
+            map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
+            change: ChangeDetector::new(ChangeConfig::default()),
+            inflations: 0,
+            resets: 0,
+            tip_gate: gate(),
+            corrected: 0,
+            tracker: LocalTracker::new(tracker_config.clone(), Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
+            tracker_config,
+            in_center: false,
+            center: FusionCenter::new(fc, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
+            q,
+        }))
+    }
+
+    /// A pose of the optical tool on the reference clock: where it puts the coil (Eq. 6).
+    fn on_optical(&mut self, t_ns: Nanos, matrix: &Mat4) {
+        let (p, rotation) = self.coil.optical.tip(matrix);
+        let fixes = &mut self.coil.fixes;
+        if fixes.back().is_some_and(|f| f.t >= t_ns) {
+            return;
+        }
+        fixes.push_back(OpticalFix { t: t_ns, p, cov: self.coil.optical.covariance(&rotation) });
+        if fixes.len() > MAX_FIXES {
+            fixes.pop_front();
+        }
+    }
+
+    /// A pose of shaft coil `index` (CoilToEmTracker), `t_ns` on the reference clock.
+    pub(crate) fn on_coil(&mut self, index: usize, t_ns: Nanos, matrix: &Mat4) {
+        if index != self.coil.index {
+            return;
+        }
+        if self.method == Method::Tiptrack && self.coil.gate.check_sample(t_ns, &translation_of(matrix)).is_err() {
+            return; // counted; reaches nothing else
+        }
+        // Every optical interval that ended before this sample is complete (EM arrives in order).
+        while self.coil.fixes.len() >= 2 && self.coil.fixes[1].t < t_ns {
+            let (prev, now) = (self.coil.fixes[0], self.coil.fixes[1]);
+            self.coil.fixes.pop_front();
+            let inside: Vec<(EmSample, Vector3<f64>)> = self.coil.pending.iter().filter(|(s, _)| s.t > prev.t && s.t <= now.t).copied().collect();
+            self.coil.pending.retain(|(s, _)| s.t > now.t);
+            if inside.is_empty() || now.t - prev.t > MAX_OPTICAL_GAP_NS {
+                continue;
+            }
+            let samples: Vec<EmSample> = inside.iter().map(|(s, _)| *s).collect();
+            if let Ok(b) = patent_bias(&prev, &now, &Pose::identity(), &samples, &self.r_coil) {
+                let (s, axis) = inside[inside.len() - 1];
+                self.on_bias(b, &s.z, &axis);
+            }
+        }
+        let (z, rotation) = self.em_origin.tip(matrix);
+        let axis: Vector3<f64> = rotation.column(2).into();
+        self.coil.pending.push((EmSample { t: t_ns, z }, axis));
+        if self.coil.pending.len() > MAX_PENDING {
+            self.coil.pending.remove(0);
+        }
+    }
+
+    /// One frame's bias b̂_k (Eq. 26) of the coil, seen at `pos` with axis `axis`.
+    fn on_bias(&mut self, b: PatentBias, pos: &Vector3<f64>, axis: &Vector3<f64>) {
+        self.frames += 1;
+        self.latest = Some(b);
+        if self.method != Method::Tiptrack {
+            return;
+        }
+        let Some((nis, _)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
+        // Before the NIS gate: persistent rejections are a change of the field, not outliers.
+        match self.change.push(nis) {
+            ChangeDecision::Inflate { factor } => {
+                self.inflations += 1;
+                self.map.inflate(factor);
+            }
+            ChangeDecision::Reset { .. } => {
+                self.resets += 1;
+                self.map.reset_dynamic();
+            }
+            _ => {}
+        }
+        let pred = self.map.predict(b.t, pos, axis);
+        if self.coil.gate.check_nis(&(b.b - pred.b), &(pred.cov + b.cov_corrected)).is_ok() {
+            self.map.observe(b.t, pos, axis, &b.b, &b.cov_corrected);
+        }
+    }
+
+    /// A measurement the estimator made of `sensor` (placed at `t_ns`, covariance `r` with any
+    /// timing term), with the shared local track it gave; `matrix` the pose as received.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn on_measurement(
+        &mut self,
+        sensor: usize,
+        t_ns: Nanos,
+        arrival_ns: Nanos,
+        matrix: &Mat4,
+        z: &Vector3<f64>,
+        r: &Matrix<3, 3>,
+        track: &LocalTrack<6>,
+    ) {
+        if sensor == self.optical {
+            self.on_optical(t_ns, matrix);
+        }
+        if sensor != self.em {
+            let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
+            return;
+        }
+        let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
+        let zc = Vector::<3>::from(z - b);
+        let rc = r - Matrix3::identity() * self.distortion_var + cov;
+        if self.method == Method::Tiptrack {
+            if let Some((x, p)) = self.tracker.predict_to(t_ns) {
+                let nu: Vector3<f64> = zc - x.fixed_rows::<3>(0);
+                let s = p.fixed_view::<3, 3>(0, 0) + rc;
+                if self.tip_gate.consecutive_rejections() >= REACQUIRE_AFTER {
+                    self.tip_gate.accept();
+                } else if self.tip_gate.check_nis(&nu, &s).is_err() {
+                    return;
+                }
+            } else {
+                self.tip_gate.accept();
+            }
+        }
+        let Ok(track) = self.tracker.update(t_ns, &zc, Some(&rc)) else { return };
+        self.corrected += 1;
+        match self.center.on_track(sensor, &track, arrival_ns) {
+            Ok(_) => self.in_center = true,
+            Err(e) => {
+                let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
+                if first && !self.in_center {
+                    if let Ok(t) = LocalTracker::new(self.tracker_config.clone(), Box::new(ConstantVelocity::new(self.q))) {
+                        self.tracker = t;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The bias at the tip coil and its covariance (Reference), or `None` if the sample is rejected.
+    fn bias_at(&mut self, t_ns: Nanos, matrix: &Mat4) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        match self.method {
+            Method::Tiptrack => {
+                self.tip_gate.check_sample(t_ns, &translation_of(matrix)).ok()?;
+                let (pos, rotation) = self.em_origin.tip(matrix);
+                let pred = self.map.predict(t_ns, &pos, &rotation.column(2).into());
+                Some((pred.b, pred.cov))
+            }
+            // The patent: the latest frame's bias as it is; before the first, uncorrected.
+            _ => Some(self.latest.map_or((Vector3::zeros(), Matrix3::identity() * self.distortion_var), |b| (b.b, b.cov_corrected))),
+        }
+    }
+
+    /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others).
+    pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
+        let f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
+        Some((f.x, f.p, self.center.used_sensors().to_vec()))
+    }
+
+    pub(crate) fn status(&self) -> EmCorrectionStatus {
+        EmCorrectionStatus {
+            method: self.method.name(),
+            coil: self.coil.device.clone(),
+            frames: self.frames,
+            bias_mm: self.latest.map(|b| b.b.into()),
+            cov_eq26: self.latest.map(|b| arr3(&b.cov_eq26)),
+            cov_corrected: self.latest.map(|b| arr3(&b.cov_corrected)),
+            coil_gate: self.coil.gate.counts().into(),
+            tip_gate: self.tip_gate.counts().into(),
+            inflations: self.inflations,
+            resets: self.resets,
+            map_points: self.map.len(),
+            corrected: self.corrected,
+        }
+    }
+}
