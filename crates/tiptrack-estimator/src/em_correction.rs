@@ -28,6 +28,7 @@ use tiptrack_core::em_distortion::{
 use tiptrack_core::fusion::{FusionCenter, FusionCenterConfig, Method as Fusion, Rejection};
 use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
+use tiptrack_core::time::seconds;
 use tiptrack_core::{Matrix, Nanos, Vector};
 
 use crate::config::{EstimatorConfig, Mat4, SensorKind};
@@ -46,6 +47,8 @@ const MAX_PENDING: usize = 64;
 /// NIS rejections of the tip coil in a row after which it is taken anyway: the instrument
 /// really moved (a coil slip, a deflection), ~0.1 s at 40 Hz.
 const REACQUIRE_AFTER: u32 = 4;
+/// Frames whose biases set the map's prior σ_p (~2 s at 60 Hz).
+const PRIOR_FRAMES: u64 = 120;
 
 /// What one correcting method knows (reported in the status).
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -117,6 +120,8 @@ pub(crate) struct EmCorrection {
     latest: Option<PatentBias>,
     frames: u64,
     map: SpatioTemporalMap,
+    prior_frames: u64,
+    prior_sum: f64,
     change: ChangeDetector,
     inflations: u64,
     resets: u64,
@@ -183,6 +188,8 @@ impl EmCorrection {
             frames: 0,
             // The map's prior σ_p is the configured uncorrected distortion (datasheet: OR 1–3 mm RMS).
             map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
+            prior_frames: 0,
+            prior_sum: 0.0,
             change: ChangeDetector::new(ChangeConfig::default()),
             inflations: 0,
             resets: 0,
@@ -209,8 +216,9 @@ impl EmCorrection {
         }
     }
 
-    /// A pose of shaft coil `index` (CoilToEmTracker), `t_ns` on the reference clock.
-    pub(crate) fn on_coil(&mut self, index: usize, t_ns: Nanos, matrix: &Mat4) {
+    /// A pose of shaft coil `index` (CoilToEmTracker), `t_ns` on the reference clock with σ
+    /// `timing_sd_s` (an online clock's).
+    pub(crate) fn on_coil(&mut self, index: usize, t_ns: Nanos, timing_sd_s: f64, matrix: &Mat4) {
         if index != self.coil.index {
             return;
         }
@@ -227,7 +235,10 @@ impl EmCorrection {
                 continue;
             }
             let samples: Vec<EmSample> = inside.iter().map(|(s, _)| *s).collect();
-            if let Ok(b) = patent_bias(&prev, &now, &Pose::identity(), &samples, &self.r_coil) {
+            // A time error δt of the EM samples moves them by v δt (v: Eq. 9): R_EM + v v' σ_t².
+            let v = (now.p - prev.p) / seconds(now.t - prev.t);
+            let r_em = self.r_coil + v * v.transpose() * timing_sd_s.powi(2);
+            if let Ok(b) = patent_bias(&prev, &now, &Pose::identity(), &samples, &r_em) {
                 let (s, axis) = inside[inside.len() - 1];
                 self.on_bias(b, &s.z, &axis);
             }
@@ -246,6 +257,16 @@ impl EmCorrection {
         self.latest = Some(b);
         if self.method != Method::Tiptrack {
             return;
+        }
+        // Empirical Bayes: the map's prior σ_p is the larger of the configured figure and the RMS
+        // per axis of the first frames' biases (their own noise taken out), the map built then.
+        if self.prior_frames < PRIOR_FRAMES {
+            self.prior_frames += 1;
+            self.prior_sum += b.b.norm_squared() - b.cov_corrected.trace();
+            if self.prior_frames == PRIOR_FRAMES {
+                let sigma = (self.prior_sum / (3.0 * PRIOR_FRAMES as f64)).max(self.distortion_var).sqrt();
+                self.map = SpatioTemporalMap::new(MapConfig { prior_sigma: sigma.max(1e-3), ..MapConfig::default() });
+            }
         }
         let Some((nis, _)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
         // Before the NIS gate: persistent rejections are a change of the field, not outliers.

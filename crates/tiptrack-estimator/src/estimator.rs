@@ -285,18 +285,20 @@ impl Estimator {
         }
     }
 
-    /// A shaft coil's pose: to the online clock if it is the sensor's `clock_via`, and, once the
-    /// sensor's clock is known, to the EM-correcting methods on the reference clock.
+    /// A shaft coil's pose: to the online clock if it is the sensor's `clock_via`, and to the
+    /// EM-correcting methods on the reference clock as the sensor's clock is known now.
     fn on_shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: i64, matrix: &Mat4) {
         if self.sensors[sensor].via_coil == Some(index) {
             self.clocks.via(sensor, t_sensor_ns, matrix);
         }
-        if self.corrections.is_empty() || self.clocks.status(sensor).converged == Some(false) {
+        if self.corrections.is_empty() {
             return;
         }
+        // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
         let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
         for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
-            c.on_coil(index, t_ns, matrix);
+            c.on_coil(index, t_ns, timing_sd_s, matrix);
         }
     }
 

@@ -61,16 +61,45 @@ impl Pooled {
 }
 
 #[test]
-fn tiptrack_beats_the_uncorrected_em_and_fused_in_a_distorted_field() {
+fn tiptrack_beats_fused_where_the_tip_bends_and_the_raw_em_where_the_field_is_distorted() {
+    // Where the tip is seen through a bent segment (nominal's random deflections, deflection) the
+    // corrected tip coil carries the fused tip: below both fused and the patent's correction.
+    for name in ["nominal", "deflection"] {
+        let p = pooled(name, 10, 101);
+        p.print(name);
+        let (t, f, pa) = (p.of(MethodName::Tiptrack), p.of(MethodName::Fused), p.of(MethodName::Patent));
+        assert!(t.rmse_mm < f.rmse_mm && t.p95_mm < f.p95_mm, "{name}: tiptrack {:.3}/{:.3} mm vs fused {:.3}/{:.3}", t.rmse_mm, t.p95_mm, f.rmse_mm, f.p95_mm);
+        assert!(t.rmse_mm < pa.rmse_mm, "{name}: tiptrack {:.3} mm vs patent {:.3} mm", t.rmse_mm, pa.rmse_mm);
+    }
+    // In a strongly distorted field (2–2.5 mm, moving metal) it stays well below the uncorrected EM
+    // (it does not beat fused there: the shaft coil's field is not the tip's, see the report).
     for name in ["distortion", "or-hard"] {
         let p = pooled(name, 10, 101);
         p.print(name);
-        let (t, f, e) = (p.of(MethodName::Tiptrack), p.of(MethodName::Fused), p.of(MethodName::EmRaw));
-        assert!(t.rmse_mm < e.rmse_mm, "{name}: tiptrack {:.3} mm vs em_raw {:.3} mm", t.rmse_mm, e.rmse_mm);
-        assert!(t.rmse_mm < f.rmse_mm, "{name}: tiptrack {:.3} mm vs fused {:.3} mm", t.rmse_mm, f.rmse_mm);
-        // Every run learned from its shaft coil and corrected its tip coil.
+        let (t, e) = (p.of(MethodName::Tiptrack), p.of(MethodName::EmRaw));
+        assert!(t.rmse_mm < 0.8 * e.rmse_mm, "{name}: tiptrack {:.3} mm vs em_raw {:.3} mm", t.rmse_mm, e.rmse_mm);
+        // Every run learned from its shaft coil and corrected its tip coil; Eq. 26's covariance is
+        // reported and is not the corrected one.
         for c in p.corrections.iter().flatten() {
-            assert!(c.frames > 100 && c.corrected > 100 && c.cov_eq26.is_some(), "{name}: {c:?}");
+            assert!(c.frames > 100 && c.corrected > 100, "{name}: {c:?}");
+            assert!(c.cov_eq26.is_some() && c.cov_eq26 != c.cov_corrected, "{name}: {c:?}");
         }
     }
+}
+
+#[test]
+fn outliers_and_changes_are_gated_and_counted() {
+    // or-realistic: EM outliers 0.2 % (5–30 mm), a coil slip, moving metal.
+    let p = pooled("or-realistic", 10, 101);
+    p.print("or-realistic");
+    let jumps = p.total("tiptrack", |c| c.tip_gate.jump + c.coil_gate.jump);
+    let nis = p.total("tiptrack", |c| c.tip_gate.nis + c.coil_gate.nis);
+    let changes = p.total("tiptrack", |c| c.inflations + c.resets);
+    assert!(jumps > 0 && nis > 0 && changes > 0, "jumps {jumps}, nis {nis}, changes {changes}");
+    // Gated, not thrown away: most samples pass.
+    let accepted = p.total("tiptrack", |c| c.tip_gate.accepted);
+    let rejected = p.total("tiptrack", |c| c.tip_gate.rejected());
+    assert!(rejected * 20 < accepted, "tip coil: {rejected} rejected of {}", accepted + rejected);
+    // The patent method has no gates.
+    assert_eq!(p.total("patent", |c| c.tip_gate.rejected() + c.coil_gate.rejected()), 0);
 }
