@@ -579,6 +579,29 @@ mod tests {
     }
 
     #[test]
+    fn shaft_coils_are_checked_and_name_the_key() {
+        let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
+        let coil = |d: &str| ShaftCoil { device: d.into(), offset_mm: [0.0, 0.0, 330.0] };
+        let mut c = optical_em();
+        c.sensors[1].clock_via = Some("EM0ToEmTracker".into());
+        c.sensors[1].clock_via_offset_mm = Some([0.0, 0.0, 120.0]);
+        // EM0 may be both the clock_via and a shaft coil of the same sensor.
+        c.sensors[1].shaft_coils = vec![coil("EM0ToEmTracker"), coil("EM1ToEmTracker")];
+        c.validate().unwrap();
+        c.method = Method::Tiptrack;
+        c.validate().unwrap();
+        c.sensors[1].shaft_coils[1].offset_mm[2] = f64::NAN;
+        assert!(err(&c).contains("sensors[1].shaft_coils[1].offset_mm"), "{}", err(&c));
+        c.sensors[1].shaft_coils[1] = coil("StylusToTracker");
+        assert!(err(&c).contains("sensors[1].shaft_coils[1].device"), "{}", err(&c));
+        c.sensors[1].shaft_coils.clear();
+        assert!(err(&c).contains("method") && err(&c).contains("shaft_coils"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[0].shaft_coils = vec![coil("EM1ToEmTracker")];
+        assert!(err(&c).contains("sensors[0].shaft_coils"), "{}", err(&c));
+    }
+
+    #[test]
     fn clocks_default_to_online_against_the_first_optical_sensor() {
         let mut c = optical_em();
         let reference = SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: true };
