@@ -125,6 +125,22 @@ pub struct SensorConfig {
     /// is the largest of these; a sample older than that on arrival is refused (`too_late`).
     #[serde(default = "default_latency_max")]
     pub latency_max_ms: f64,
+    /// EM: coils on the rigid shaft of the same tracker (same clock, same `to_reference`), each
+    /// where it sits in the clock reference's (optical) tool frame: the optical pose predicts
+    /// them, so their EM error is the field's distortion there (methods `patent`, `tiptrack`).
+    /// May name this sensor's own `clock_via` (its samples then inform the clock too).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shaft_coils: Vec<ShaftCoil>,
+}
+
+/// A coil on the rigid shaft (the `shaft_coils` of an em sensor).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShaftCoil {
+    /// Its pose device, e.g. `EM1ToEmTracker`.
+    pub device: String,
+    /// The coil's origin in the optical tool's frame, mm (e.g. EM1's position in Stylus coordinates).
+    pub offset_mm: [f64; 3],
 }
 
 fn identity() -> Mat4 {
@@ -174,6 +190,7 @@ impl SensorConfig {
             image_to_probe: None,
             elevation_sd_mm: None,
             latency_max_ms: default_latency_max(),
+            shaft_coils: Vec::new(),
         }
     }
 
@@ -390,6 +407,15 @@ impl EstimatorConfig {
             if let Some(e) = s.elevation_sd_mm {
                 positive(&field("elevation_sd_mm"), e)?;
             }
+            if !s.shaft_coils.is_empty() && s.kind != SensorKind::Em {
+                return Err(EstimatorError::config(field("shaft_coils"), "applies to an em sensor only"));
+            }
+            for (j, c) in s.shaft_coils.iter().enumerate() {
+                ascii(field(&format!("shaft_coils[{j}].device")), &c.device)?;
+                if c.offset_mm.iter().any(|v| !v.is_finite()) {
+                    return Err(EstimatorError::config(field(&format!("shaft_coils[{j}].offset_mm")), "must be finite"));
+                }
+            }
         }
         for (i, s) in self.sensors.iter().enumerate() {
             for (key, extra) in [("clock_via", &s.clock_via), ("probe_device", &s.probe_device)] {
@@ -400,6 +426,17 @@ impl EstimatorConfig {
                             format!("{d:?} is already a sensor's device, clock_via or probe_device (first 20 bytes compared)"),
                         ));
                     }
+                }
+            }
+            let via = s.clock_via.as_deref().map(wire_device_name);
+            for (j, c) in s.shaft_coils.iter().enumerate() {
+                let d = wire_device_name(&c.device);
+                // A shaft coil may be this sensor's own clock_via (EM0 serves both).
+                if Some(d) != via && !devices.insert(d.to_string()) {
+                    return Err(EstimatorError::config(
+                        format!("sensors[{i}].shaft_coils[{j}].device"),
+                        format!("{:?} is already a sensor's device, clock_via, probe_device or shaft coil (first 20 bytes compared)", c.device),
+                    ));
                 }
             }
         }
@@ -569,6 +606,29 @@ mod tests {
         c.sensors[2].probe_device = Some("StylusToTracker".into());
         assert!(err(&c).contains("sensors[2].probe_device"), "{}", err(&c));
         assert!(EstimatorConfig::from_json(r#"{"sensors":[],"metod":"fused"}"#).is_err());
+    }
+
+    #[test]
+    fn shaft_coils_are_checked_and_name_the_key() {
+        let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
+        let coil = |d: &str| ShaftCoil { device: d.into(), offset_mm: [0.0, 0.0, 330.0] };
+        let mut c = optical_em();
+        c.sensors[1].clock_via = Some("EM0ToEmTracker".into());
+        c.sensors[1].clock_via_offset_mm = Some([0.0, 0.0, 120.0]);
+        // EM0 may be both the clock_via and a shaft coil of the same sensor.
+        c.sensors[1].shaft_coils = vec![coil("EM0ToEmTracker"), coil("EM1ToEmTracker")];
+        c.validate().unwrap();
+        c.method = Method::Tiptrack;
+        c.validate().unwrap();
+        c.sensors[1].shaft_coils[1].offset_mm[2] = f64::NAN;
+        assert!(err(&c).contains("sensors[1].shaft_coils[1].offset_mm"), "{}", err(&c));
+        c.sensors[1].shaft_coils[1] = coil("StylusToTracker");
+        assert!(err(&c).contains("sensors[1].shaft_coils[1].device"), "{}", err(&c));
+        c.sensors[1].shaft_coils.clear();
+        assert!(err(&c).contains("method") && err(&c).contains("shaft_coils"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[0].shaft_coils = vec![coil("EM1ToEmTracker")];
+        assert!(err(&c).contains("sensors[0].shaft_coils"), "{}", err(&c));
     }
 
     #[test]

@@ -1,0 +1,105 @@
+//! Issue 12: the EM tip corrected by its shaft coils (methods `patent`, `tiptrack`), measured
+//! against the truth on fixed seeds (101+, never looked at while building): what a user needs is a
+//! tip nearer the truth than the uncorrected EM and than `fused` where the field is distorted, its
+//! outliers caught and counted, and a covariance that says how good it is.
+
+use tiptrack_eval::metrics::{summarize, Scored, Summary, WARMUP_NS};
+use tiptrack_eval::methods::{run_with_corrections, Options};
+use tiptrack_eval::MethodName;
+use tiptrack_estimator::EmCorrectionStatus;
+use tiptrack_sim::{simulate, Scenario};
+
+const METHODS: [MethodName; 4] = [MethodName::EmRaw, MethodName::Fused, MethodName::Patent, MethodName::Tiptrack];
+
+struct Pooled {
+    summaries: Vec<(MethodName, Summary)>,
+    /// Per run: each correcting method's status at the end.
+    corrections: Vec<Vec<EmCorrectionStatus>>,
+}
+
+fn pooled(name: &str, runs: u64, seed: u64) -> Pooled {
+    let sc = Scenario::builtin(name).unwrap();
+    let mut scored: Vec<Vec<Scored>> = vec![Vec::new(); METHODS.len()];
+    let mut corrections = Vec::new();
+    for k in 0..runs {
+        let rec = simulate(&sc, seed + k);
+        let (tracks, c) = run_with_corrections(&rec, &METHODS, &Options::default()).unwrap();
+        for (i, t) in tracks.iter().enumerate() {
+            scored[i].push(Scored::new(t, &rec.truth, WARMUP_NS));
+        }
+        corrections.push(c);
+    }
+    let summaries = METHODS.iter().zip(&scored).map(|(m, s)| (*m, summarize(s))).collect();
+    Pooled { summaries, corrections }
+}
+
+impl Pooled {
+    fn of(&self, m: MethodName) -> &Summary {
+        &self.summaries.iter().find(|(n, _)| *n == m).unwrap().1
+    }
+
+    fn print(&self, name: &str) {
+        for (m, s) in &self.summaries {
+            println!(
+                "{name:<12} {:<9} RMSE {:>6.3}  p95 {:>6.3}  ANEES {:>7.2} [{:.2}, {:.2}]",
+                m.name(),
+                s.rmse_mm,
+                s.p95_mm,
+                s.anees,
+                s.anees_band.0,
+                s.anees_band.1
+            );
+        }
+        for c in self.corrections.iter().flatten().take(2) {
+            println!("{name:<12} {c:?}");
+        }
+    }
+
+    fn total(&self, method: &str, f: impl Fn(&EmCorrectionStatus) -> u64) -> u64 {
+        self.corrections.iter().flatten().filter(|c| c.method == method).map(f).sum()
+    }
+}
+
+#[test]
+fn tiptrack_beats_fused_where_the_tip_bends_and_the_raw_em_where_the_field_is_distorted() {
+    // Where the tip is seen through a bent segment (nominal's random deflections, deflection) the
+    // corrected tip coil carries the fused tip: below both fused and the patent's correction.
+    for name in ["nominal", "deflection"] {
+        let p = pooled(name, 10, 101);
+        p.print(name);
+        let (t, f, pa) = (p.of(MethodName::Tiptrack), p.of(MethodName::Fused), p.of(MethodName::Patent));
+        assert!(t.rmse_mm < f.rmse_mm && t.p95_mm < f.p95_mm, "{name}: tiptrack {:.3}/{:.3} mm vs fused {:.3}/{:.3}", t.rmse_mm, t.p95_mm, f.rmse_mm, f.p95_mm);
+        assert!(t.rmse_mm < pa.rmse_mm, "{name}: tiptrack {:.3} mm vs patent {:.3} mm", t.rmse_mm, pa.rmse_mm);
+    }
+    // In a strongly distorted field (2–2.5 mm, moving metal) it stays well below the uncorrected EM
+    // (it does not beat fused there: the shaft coil's field is not the tip's, see the report).
+    for name in ["distortion", "or-hard"] {
+        let p = pooled(name, 10, 101);
+        p.print(name);
+        let (t, e) = (p.of(MethodName::Tiptrack), p.of(MethodName::EmRaw));
+        assert!(t.rmse_mm < 0.8 * e.rmse_mm, "{name}: tiptrack {:.3} mm vs em_raw {:.3} mm", t.rmse_mm, e.rmse_mm);
+        // Every run learned from its shaft coil and corrected its tip coil; Eq. 26's covariance is
+        // reported and is not the corrected one.
+        for c in p.corrections.iter().flatten() {
+            assert!(c.frames > 100 && c.corrected > 100, "{name}: {c:?}");
+            assert!(c.cov_eq26.is_some() && c.cov_eq26 != c.cov_corrected, "{name}: {c:?}");
+        }
+    }
+}
+
+#[test]
+fn outliers_and_changes_are_gated_and_counted() {
+    // or-realistic: EM outliers 0.2 % (5–30 mm), a coil slip, moving metal.
+    let p = pooled("or-realistic", 10, 101);
+    p.print("or-realistic");
+    let jumps = p.total("tiptrack", |c| c.tip_gate.jump + c.coil_gate.jump);
+    let nis = p.total("tiptrack", |c| c.tip_gate.nis + c.coil_gate.nis);
+    let changes = p.total("tiptrack", |c| c.inflations + c.resets);
+    assert!(jumps > 0 && nis > 0 && changes > 0, "jumps {jumps}, nis {nis}, changes {changes}");
+    // Gated, not thrown away: most samples pass.
+    let accepted = p.total("tiptrack", |c| c.tip_gate.accepted);
+    let rejected = p.total("tiptrack", |c| c.tip_gate.rejected());
+    assert!(rejected * 20 < accepted, "tip coil: {rejected} rejected of {}", accepted + rejected);
+    // The patent method has no gates.
+    assert_eq!(p.total("patent", |c| c.tip_gate.rejected() + c.coil_gate.rejected()), 0);
+}
