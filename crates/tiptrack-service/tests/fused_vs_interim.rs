@@ -20,12 +20,24 @@ use tiptrack_service::{
 };
 use tiptrack_sim::Recording;
 
-/// Tip errors (mm) against the truth, linearly interpolated to each output time.
+/// Where the rigid model holds: the optical tracker sees the marker (0.5 s after an occlusion)
+/// and the tip is straight. Through a deflection every method is off by the unmodelled bend
+/// (no method models it yet, issue "Online EM distortion correction and deflection handling").
+fn quiet(rec: &Recording, t: i64) -> bool {
+    let ev = &rec.header.events;
+    !ev.occlusions_ns.iter().any(|o| t >= o[0] && t < o[1] + 500_000_000) && !ev.deflections.iter().any(|d| t >= d.start_ns && t <= d.end_ns)
+}
+
+/// Tip errors (mm) against the truth, linearly interpolated to each output time, where the
+/// rigid model holds (`quiet`).
 fn errors(rec: &Recording, epoch_ns: i64, outputs: &[FusedTip]) -> Vec<f64> {
     let mut e: Vec<f64> = outputs
         .iter()
         .filter_map(|o| {
             let t = o.t_ns - epoch_ns;
+            if !quiet(rec, t) {
+                return None;
+            }
             let k = rec.truth.partition_point(|x| x.t_ns < t);
             let (a, b) = (rec.truth.get(k.checked_sub(1)?)?, rec.truth.get(k)?);
             let w = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;

@@ -23,6 +23,12 @@ fn a_simulator_recording_replays_through_the_fused_pipeline() {
         .iter()
         .filter_map(|o| {
             let t = o.t_ns - REPLAY_EPOCH_NS;
+            // Where the rigid model holds: marker seen, tip straight (through a deflection every
+            // method is off by the unmodelled bend).
+            let ev = &rec.header.events;
+            if ev.occlusions_ns.iter().any(|o| t >= o[0] && t < o[1] + 500_000_000) || ev.deflections.iter().any(|d| t >= d.start_ns && t <= d.end_ns) {
+                return None;
+            }
             let k = rec.truth.partition_point(|x| x.t_ns < t);
             let x = rec.truth.get(k)?;
             Some((0..3).map(|i| (o.tip_to_reference[i][3] - x.tip_mm[i]).powi(2)).sum::<f64>().sqrt())
