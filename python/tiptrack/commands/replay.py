@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", type=Path, metavar="CFG.toml",
                    help="the sensors and method as in tiptrack.toml (e.g. from `tiptrack simulate --config-out`); "
                         "default: the configuration a user would have for the recording")
-    p.add_argument("--rate-hz", type=float, default=50.0, help="output rate on the reference clock (default 50)")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="output rate on the reference clock (default 50; with --config its rate_hz, else 60 as serve)")
     p.add_argument("--q", type=float, default=None, metavar="MM2_S3",
                    help="process noise of the CV model (default: the true q of a point scenario, else the instrument default)")
     p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
@@ -46,12 +47,17 @@ def run(args: argparse.Namespace) -> int:
     from tiptrack import _tiptrack as native
 
     config_json = None
+    cfg = None
     if args.config is not None:
         import json
 
         from tiptrack.commands.serve import estimator_part, load_config
 
-        config_json = json.dumps(estimator_part(load_config(args.config)))
+        cfg = load_config(args.config)
+        config_json = json.dumps(estimator_part(cfg))
+    # With a configuration, its output rate (as `serve --replay --config` uses it).
+    if args.rate_hz is None:
+        args.rate_hz = float(cfg.get("rate_hz", 60.0)) if cfg is not None else 50.0
     r = native.replay(str(args.recording), args.method, str(args.out), rate_hz=args.rate_hz, q_mm2_s3=args.q,
                       clocks=args.clocks, config_json=config_json)
     print(f"tiptrack replay: {args.method} over {args.recording}: {len(r['t_ns'])} outputs at {args.rate_hz:g} Hz, "

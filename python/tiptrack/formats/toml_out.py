@@ -1,7 +1,7 @@
 """Writes the configuration trees tiptrack reads (`tiptrack.toml`) as TOML.
 
-Only what those trees hold: tables of scalars, arrays of numbers (and of arrays: 4×4 matrices)
-and arrays of tables (`[[sensors]]`). Floats are written in Python's shortest round-trip form,
+Only what those trees hold: tables of scalars, arrays of numbers (and of arrays: 4×4 matrices),
+inline tables and arrays of tables (`[[sensors]]`). Floats are written in Python's shortest round-trip form,
 so a written configuration reads back to the same values.
 """
 
@@ -26,6 +26,8 @@ def _scalar(v: Any) -> str:
         return json.dumps(v)  # a JSON string is a valid TOML basic string
     if isinstance(v, list):
         return "[" + ", ".join(_scalar(x) for x in v) + "]"
+    if isinstance(v, dict):  # an inline table (e.g. a sensor's shaft_coils)
+        return "{ " + ", ".join(f"{k} = {_scalar(x)}" for k, x in v.items() if x is not None) + " }"
     raise TypeError(f"cannot write {type(v).__name__} as TOML")
 
 

@@ -1,0 +1,33 @@
+"""`tiptrack simulate --config-out`, then `tiptrack replay --config` and `tiptrack serve --replay
+--config`: the same tip at the same output times, bit for bit (the one estimator, fed from the
+recording directly and through the OpenIGTLink engine)."""
+
+from pathlib import Path
+
+import numpy as np
+
+from tiptrack.cli import main
+from tiptrack.commands.serve import load_config
+
+
+def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path) -> None:
+    toml = tmp_path / "nominal.toml"
+    toml.write_text('name = "nominal"\nduration_s = 10.0\n[motion.random_deflections]\nper_minute = 2.0\n')
+    rec, cfg, fused, npz = (tmp_path / n for n in ("rec.jsonl", "cfg.toml", "f.jsonl", "f.npz"))
+    assert main(["simulate", str(toml), "--seed", "5", "--out", str(rec), "--config-out", str(cfg)]) == 0
+    config = load_config(cfg)
+    assert [s["kind"] for s in config["sensors"]] == ["optical", "em"]
+    assert "noise_mm" not in config["sensors"][0], "datasheet figures, not the simulator's"
+    assert main(["replay", str(rec), "--config", str(cfg), "--method", "fused", "--out", str(fused)]) == 0
+    assert main(["serve", "--replay", str(rec), "--config", str(cfg), "--out", str(npz)]) == 0
+    import json
+
+    lines = fused.read_text().splitlines()[1:]
+    offline = [json.loads(x) for x in lines]
+    live = np.load(npz)
+    t0 = int(live["started_ns"]) if "started_ns" in live else 1_700_000_000_000_000_000
+    assert len(offline) == len(live["t_ns"]) > 400
+    for k, o in enumerate(offline):
+        assert o["t_ns"] == int(live["t_ns"][k]) - t0
+        assert o["tip_mm"] == [float(v) for v in live["tip_to_reference"][k, :3, 3]], k
+        assert o["cov_mm2"] == [[float(v) for v in row] for row in live["position_cov"][k]], k
