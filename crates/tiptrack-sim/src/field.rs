@@ -15,8 +15,10 @@
 //!     J [δx; a; b] = ΔV,   J_j = [nᵀ ∂B_j/∂x,  u·B_j,  w·B_j],   δn = a u + b w  (u, w ⊥ n),
 //! so the error depends on where the coil is, which way it points, and where the FG and the
 //! distorters are; it is smooth everywhere and grows away from the FG as the primary field
-//! weakens. Every source is first scaled to unit RMS over the tip's path, then weighted, and the
-//! sum scaled to the stated RMS (`World::new`).
+//! weakens (a coil 450 mm from the FG sees 3–4× the error of one at 220 mm). Every source is first
+//! scaled to unit RMS over the instrument's coils (EM0, EM1, EM2 over the session, not only the
+//! tip's path), then weighted, the sum scaled to the stated RMS, and scaled down if a coil's 95th
+//! percentile would pass the edge figure (`World::new`).
 
 use nalgebra::{Matrix5, Vector3, Vector5};
 
@@ -162,6 +164,12 @@ impl FieldModel {
 
     pub fn error(&self, x_mm: &Vector3<f64>, n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
         self.solve(x_mm, n, |j, x| self.weighted[j].iter().map(|s| n.dot(&s.field(x))).sum())
+    }
+
+    /// Multiply every weight by `factor` (the whole field scales with it).
+    pub fn rescale(&mut self, factor: f64) {
+        self.weights.iter_mut().for_each(|w| *w *= factor);
+        self.fold();
     }
 
     /// Weights so that each source alone has unit RMS over `coils` (position mm, axis), times

@@ -329,9 +329,14 @@ impl Default for PointMotion {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DistortionConfig {
-    /// RMS of the static polynomial field over the workspace. Table A: 1–3 mm RMS, up to 5–7 mm
+    /// RMS of the static field (physics kind: over the instrument's coils; polynomial kind: over
+    /// the workspace cube). Table A: 1–3 mm RMS, up to 5–7 mm
     /// at the edge (Nakamoto 2008, Feuerstein 2009).
     pub static_rms_mm: f64,
+    /// Physics kind: no coil's 95th percentile of the static distortion over the session may pass
+    /// this (Table A: up to 5–7 mm at the edge of the volume); if one would, the whole field is
+    /// scaled down. 0: no bound.
+    pub static_edge_mm: f64,
     /// Degree of the static polynomial (Table A: 2nd–4th order).
     pub static_degree: u32,
     /// Half-size of the workspace cube the RMS refers to (Table A: tip workspace ~15×10×15 cm).
@@ -343,8 +348,9 @@ pub struct DistortionConfig {
     /// as the tracker would solve them (`field.rs`); `"polynomial"`: the random polynomial of
     /// degree `static_degree` over the cube of half-size `static_extent_mm` (before issue 11).
     pub kind: DistortionKind,
-    /// Physics kind: the distorters of the room, each scaled to unit RMS over the tip's path,
-    /// weighted, summed, and the sum scaled to `static_rms_mm` over the tip's path.
+    /// Physics kind: the distorters of the room, each scaled to unit RMS over the instrument's
+    /// coils (EM0, EM1, EM2 at 120 instants), weighted, summed, and the sum scaled to
+    /// `static_rms_mm` over them (bounded by `static_edge_mm`).
     pub sources: Vec<DistortionSource>,
     /// Each session moves every source by N(0, σ²) per axis: no two rooms are alike.
     pub source_jitter_mm: f64,
@@ -400,6 +406,7 @@ impl Default for DistortionConfig {
     fn default() -> Self {
         DistortionConfig {
             static_rms_mm: 1.0,
+            static_edge_mm: 6.0,
             static_degree: 3,
             static_extent_mm: 75.0,
             orientation_deg_per_mm: 0.1,
@@ -1042,6 +1049,7 @@ impl Scenario {
     fn check_distortion(&self, c: &mut Checker) {
         let d = &self.distortion;
         c.non_negative("distortion.static_rms_mm", d.static_rms_mm);
+        c.non_negative("distortion.static_edge_mm", d.static_edge_mm);
         if !(1..=4).contains(&d.static_degree) {
             c.push("distortion.static_degree", d.static_degree, "must be 1, 2, 3 or 4".into());
         }

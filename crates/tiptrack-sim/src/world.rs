@@ -250,7 +250,7 @@ impl World {
 }
 
 /// The physics static field: the scenario's sources, each moved by this session's jitter, scaled
-/// over the tip's path (the tip coil's pose at 120 instants of the run).
+/// over the instrument's coils (EM0, EM1 and EM2 at 120 instants of the run).
 fn physics_field(scenario: &Scenario, seed: u64, target: &Target, centre: &Vector3<f64>, ref_to_em: &Pose) -> FieldModel {
     let d = &scenario.distortion;
     let mut field = FieldModel::new();
@@ -268,14 +268,30 @@ fn physics_field(scenario: &Scenario, seed: u64, target: &Target, centre: &Vecto
         }
         shares.push(src.weight);
     }
+    // Every coil the instrument carries (EM0 near the handle, EM1, EM2 at the tip) at 120
+    // instants: the volume the instrument reaches, not only the tip's path, so that the coils far
+    // from the FG, where its field is weakest, are part of the RMS they are held to.
     let n = 120;
-    let path: Vec<(Vector3<f64>, Vector3<f64>)> = (0..n)
-        .map(|k| {
-            let tip = motion.state(s_to_ns((k as f64 + 0.5) / n as f64 * scenario.duration_s)).frames.tip;
-            (ref_to_em.apply(&tip.t), ref_to_em.r * (tip.r * Vector3::z()))
+    let coils: Vec<(Vector3<f64>, Vector3<f64>)> = (0..n)
+        .flat_map(|k| {
+            let f = motion.state(s_to_ns((k as f64 + 0.5) / n as f64 * scenario.duration_s)).frames;
+            [f.em0, f.em1, f.em2].map(|c| (ref_to_em.apply(&c.t), ref_to_em.r * (c.r * Vector3::z())))
         })
         .collect();
-    field.scale_to(&path, &shares, d.static_rms_mm);
+    field.scale_to(&coils, &shares, d.static_rms_mm);
+    // Table A's edge figure as a bound: where a coil's 95th percentile over those instants would
+    // pass `static_edge_mm` (EM0, far from the FG, is the one that can), the whole field is
+    // scaled down (one factor, so it stays a field of the room: continuous, no clamp).
+    let worst = (0..3)
+        .map(|c| {
+            let mut e: Vec<f64> = coils.iter().skip(c).step_by(3).map(|(x, a)| field.error(x, a).0.norm()).collect();
+            e.sort_by(f64::total_cmp);
+            e[((e.len() - 1) as f64 * 0.95).round() as usize]
+        })
+        .fold(0.0, f64::max);
+    if d.static_edge_mm > 0.0 && worst > d.static_edge_mm {
+        field.rescale(d.static_edge_mm / worst);
+    }
     field
 }
 

@@ -26,9 +26,10 @@ fn tip_distortion(t: &Truth) -> f64 {
 }
 
 /// Table A: static OR distortion 1–3 mm RMS, up to 5–7 mm at the edge; issue 11: RMS over the
-/// tip's workspace, not over a cube.
+/// workspace, not over a cube. The workspace is the instrument's (all three coils over the
+/// session): scaled over the tip's path alone, EM0 saw 11–13 mm RMS.
 #[test]
-fn static_em_distortion_over_the_tip_path_is_the_rooms() {
+fn static_em_distortion_over_the_instrument_is_the_rooms() {
     let mut all_rms = Vec::new();
     let mut all_p99 = Vec::new();
     for seed in 0..8 {
@@ -38,14 +39,48 @@ fn static_em_distortion_over_the_tip_path_is_the_rooms() {
         let d: Vec<f64> = r.truth.iter().map(tip_distortion).collect();
         let (m, p99, max) = (rms(&d), percentile(&d, 0.99), d.iter().cloned().fold(0.0, f64::max));
         let em0: Vec<f64> = r.truth.iter().map(|t| Vector3::from(t.em_distortion_mm.unwrap()[0]).norm()).collect();
-        eprintln!("seed {seed}: tip RMS {m:.2} mm, p99 {p99:.2}, max {max:.2}; EM0 RMS {:.2} max {:.2}", rms(&em0), em0.iter().cloned().fold(0.0, f64::max));
-        all_rms.push(m);
-        all_p99.push(p99);
-        // Stated 2.5 mm over the tip's path (scaled on 120 instants of it; the truth grid has 6000).
-        assert!((1.0..=3.0).contains(&m), "seed {seed}: RMS {m} mm outside Table A's 1–3 mm");
-        assert!((3.5..=9.0).contains(&p99), "seed {seed}: 99th percentile {p99} mm (Table A: up to 5–7 mm at the edge)");
+        let every: Vec<f64> = r.truth.iter().flat_map(|t| t.em_distortion_mm.unwrap().map(|c| Vector3::from(c).norm())).collect();
+        let (im, ip99) = (rms(&every), percentile(&every, 0.99));
+        eprintln!("seed {seed}: tip RMS {m:.2} mm, p99 {p99:.2}, max {max:.2}; EM0 RMS {:.2} max {:.2}; all coils RMS {im:.2} p99 {ip99:.2}", rms(&em0), em0.iter().cloned().fold(0.0, f64::max));
+        all_rms.push(im);
+        all_p99.push(ip99);
+        // Stated 2.5 mm over the instrument's coils (scaled on 120 instants; the truth grid has
+        // 6000), less where the edge bound scales the field down.
+        assert!((1.0..=3.0).contains(&im), "seed {seed}: RMS {im} mm outside Table A's 1–3 mm");
+        assert!((0.3..=3.0).contains(&m), "seed {seed}: tip RMS {m} mm");
+        assert!((3.5..=9.0).contains(&ip99), "seed {seed}: 99th percentile {ip99} mm (Table A: up to 5–7 mm at the edge)");
     }
-    eprintln!("static distortion: RMS {all_rms:.2?}, p99 {all_p99:.2?}");
+    eprintln!("static distortion over the instrument's coils: RMS {all_rms:.2?}, p99 {all_p99:.2?}");
+}
+
+/// Table A (Nakamoto 2008; Feuerstein 2009; sensor-parameters.md): 1–3 mm RMS over the workspace,
+/// up to 5–7 mm at the edge of the volume. Held at every coil the instrument carries, not only at
+/// the tip: EM1 and EM2 (in the workspace) RMS ≤ 3 mm; EM0 (near the handle, 390–505 mm from the
+/// FG, at the far end of the 550 mm deep volume) RMS ≤ 5 mm; every coil's 95th percentile ≤ 7 mm.
+/// Before the fix EM0 saw 11–13 mm RMS in or-hard, distortion and or-realistic, 5.4 mm in nominal.
+#[test]
+fn static_em_distortion_is_the_rooms_at_every_coil() {
+    for name in ["nominal", "distortion", "or-hard", "or-realistic"] {
+        for seed in 0..4 {
+            let mut s = builtin(name);
+            s.distortion.metal.clear();
+            let stated = s.distortion.static_rms_mm;
+            let r = simulate(&s, seed);
+            let coil = |c: usize| -> Vec<f64> { r.truth.iter().map(|t| Vector3::from(t.em_distortion_mm.unwrap()[c]).norm()).collect() };
+            let d = [coil(0), coil(1), coil(2)];
+            let every: Vec<f64> = d.concat();
+            let figures: Vec<String> = (0..3).map(|c| format!("EM{c} RMS {:.2} p95 {:.2}", rms(&d[c]), percentile(&d[c], 0.95))).collect();
+            eprintln!("{name:12} seed {seed}: {}; all coils RMS {:.2} (stated {stated})", figures.join(", "), rms(&every));
+            for (c, v) in d.iter().enumerate() {
+                let (m, p95) = (rms(v), percentile(v, 0.95));
+                let rms_bound = if c == 0 { 5.0 } else { 3.0 };
+                assert!(m <= rms_bound, "{name} seed {seed}: EM{c} RMS {m:.2} mm > {rms_bound} mm");
+                assert!(p95 <= 7.0, "{name} seed {seed}: EM{c} p95 {p95:.2} mm > 7 mm (edge of the volume)");
+            }
+            let all = rms(&every);
+            assert!(all >= 0.6 * stated && all <= 3.0, "{name} seed {seed}: RMS over the instrument {all:.2} mm (stated {stated})");
+        }
+    }
 }
 
 /// The field depends on the coil's axis, not only its position, and is smooth everywhere: no
