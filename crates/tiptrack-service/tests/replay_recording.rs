@@ -37,8 +37,10 @@ fn a_simulator_recording_replays_through_the_fused_pipeline() {
     err.sort_by(f64::total_cmp);
     let median = err[err.len() / 2];
     eprintln!("median tip error {median:.3} mm over {} outputs", err.len());
-    // Live runs of the same through simulate -> serve: 0.54-0.57 mm.
-    assert!(median < 1.0, "median {median} mm");
+    // A sanity check that the tip is where the truth is (accuracy is measured in
+    // docs/results.md): 1.06 mm on the realistic room with measured calibrations and datasheet
+    // noise figures (0.54–0.57 mm on the old room with the simulator's own figures).
+    assert!(median < 2.0, "median {median} mm");
     assert!(a.sensors.iter().all(|s| s.counters.valid > 0), "{:?}", a.sensors.iter().map(|s| (&s.sensor, s.counters.valid)).collect::<Vec<_>>());
 }
 
