@@ -35,7 +35,7 @@ fn nominal_fused_beats_em_raw_and_optical_rigid_is_fine_while_visible_and_straig
          over the whole run em_raw {em_all:.3}, fused {fused_all:.3}"
     );
     // Where its models hold, fusion beats the distorted EM. (Over the whole run, deflections
-    // included, it does not on the realistic room: seed 11, em_raw 1.72 vs fused 2.16 mm — the
+    // included, it does not on the realistic room: seed 11, em_raw 1.72 vs fused 2.15 mm — the
     // rigid optical model is wrong while the tip bends, and nothing models the bend yet.)
     assert!(fused < em, "fused {fused} should beat em_raw {em} while visible and straight");
     // Marker jitter through a ~370 mm lever arm, plus up to one frame period and 14 ms latency held.
