@@ -153,17 +153,17 @@ fn default_latency_max() -> f64 {
     // PLUS on the same machine: tens of ms for optical and EM; tracked ultrasound needs ~150.
     100.0
 }
-fn default_future_tolerance() -> f64 {
+pub fn default_future_tolerance() -> f64 {
     20.0
 }
-fn default_gate() -> f64 {
+pub fn default_gate() -> f64 {
     // χ²(3) 21.1: a consistent sensor loses 1 sample in 10⁴.
     0.9999
 }
-fn default_reinit() -> u32 {
+pub fn default_reinit() -> u32 {
     3
 }
-fn default_q() -> f64 {
+pub fn default_q() -> f64 {
     // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
     1e4
 }

@@ -94,9 +94,9 @@ pub struct ServiceConfig {
     #[serde(default = "default_output_device")]
     pub output_device: String,
     /// Local trackers' NIS gate (tiptrack_estimator::EstimatorConfig::gate_probability); 0: none.
-    #[serde(default = "default_gate")]
+    #[serde(default = "tiptrack_estimator::config::default_gate")]
     pub gate_probability: f64,
-    #[serde(default = "default_reinit")]
+    #[serde(default = "tiptrack_estimator::config::default_reinit")]
     pub gate_reinit_after: u32,
     /// The estimator's method (tiptrack_estimator::Method): `fused` (default), `fused_independent`,
     /// `fused_ci`, `centralized`, `em_raw`, `optical_rigid`, `interim`.
@@ -104,12 +104,12 @@ pub struct ServiceConfig {
     pub method: Method,
     /// Process noise of the local trackers' (and the fusion center's) constant-velocity model (white-acceleration PSD,
     /// mm²/s³).
-    #[serde(default = "default_q")]
+    #[serde(default = "tiptrack_estimator::config::default_q")]
     pub process_noise: f64,
     /// How far a sample's time (mapped to the reference clock) may be after its arrival before the
     /// fused pipeline refuses it as coming from the future (`from_the_future`): clock mapping
     /// error allowed, ms.
-    #[serde(default = "default_future_tolerance")]
+    #[serde(default = "tiptrack_estimator::config::default_future_tolerance")]
     pub future_tolerance_ms: f64,
     /// The sensor (by `name`) whose clock the online clocks are found against; default: the
     /// first `optical` sensor. Its own clock is configured (`clock_offset_ms` against this
@@ -122,9 +122,6 @@ pub struct ServiceConfig {
     pub sensors: Vec<SensorConfig>,
 }
 
-fn default_future_tolerance() -> f64 {
-    20.0
-}
 fn default_connect() -> Vec<String> {
     vec![DEFAULT_CONNECT.into()]
 }
@@ -165,16 +162,6 @@ fn default_flush() -> u64 {
 }
 fn default_output_device() -> String {
     DEFAULT_OUTPUT_DEVICE.into()
-}
-fn default_q() -> f64 {
-    // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
-    1e4
-}
-fn default_gate() -> f64 {
-    0.9999
-}
-fn default_reinit() -> u32 {
-    3
 }
 fn yes() -> bool {
     true
