@@ -28,10 +28,10 @@ def test_simulate_serve_client_chain() -> None:
     plus, slicer = free_port(), free_port()
     cli = [sys.executable, "-m", "tiptrack.cli"]
     sim = subprocess.Popen(cli + ["simulate", "nominal", "--igtl-serve", f"127.0.0.1:{plus}", "--realtime", "--truth",
-                                  "--duration", "14"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                  "--duration", "26"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)
     srv = subprocess.Popen(cli + ["serve", "--scenario", "nominal", "--connect", f"127.0.0.1:{plus}",
-                                  "--listen", f"127.0.0.1:{slicer}", "--duration", "11", "--json"],
+                                  "--listen", f"127.0.0.1:{slicer}", "--duration", "22", "--json"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(1.0)
@@ -42,10 +42,11 @@ def test_simulate_serve_client_chain() -> None:
             m = client.wait_for_message("TipToReference", timeout=0.5)
             if m is not None:
                 msgs.append(m)
-        # The EM status (2 Hz) until its clock has converged or serve ends (11 s of the stream:
-        # with the datasheet noise figures the clock takes a few seconds of motion).
+        # The EM status (2 Hz) until its clock has converged or serve ends (22 s of the stream:
+        # with the datasheet noise figures the clock needs ~5 s of motion; 11 s of nominal held
+        # 3.5 s of it, σ 2.18 ms, not yet converged).
         em: dict = {}
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + 21.0
         while not em.get("clock", {}).get("converged") and time.monotonic() < deadline:
             m = client.wait_for_message("em2Status", timeout=0.6)
             if m is not None:
