@@ -57,6 +57,9 @@ pub struct ClockStatus {
     /// Seconds of motion that informed the estimate (none: no timing information).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub motion_s: Option<f64>,
+    /// Seconds of motion after which the offset σ first came within the 2 ms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub converged_after_motion_s: Option<f64>,
     /// Reference time the offset is given at (the last sample the estimator used).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub at_ns: Option<Nanos>,
@@ -270,6 +273,7 @@ impl SensorClocks {
             drift_sd_ppm: None,
             converged: None,
             motion_s: None,
+            converged_after_motion_s: None,
             at_ns: None,
             held: None,
             refused: self.live.as_ref().map(|l| l.refused[sensor]).filter(|&n| n > 0),
@@ -292,6 +296,7 @@ impl SensorClocks {
                     drift_sd_ppm: Some(e.drift_sd * 1e6),
                     converged: Some(e.converged),
                     motion_s: Some(e.motion_s),
+                    converged_after_motion_s: e.converged_after_motion_s,
                     at_ns: Some(e.clock.epoch_ns),
                     held: Some(live.held[sensor]),
                     refused: Some(live.refused[sensor]),

@@ -30,6 +30,12 @@ fn main() {
             m.rejected
         );
     }
+    for c in &mc.clocks {
+        println!(
+            "clock {:<12} converged {}/{} (within {} s of motion: {}); offset error RMS {:.2} ms (σ {:.2}); NEES {:.2} in [{:.2}, {:.2}]; drift {:.1} ppm (σ {:.1}) NEES {:.2}",
+            c.sensor, c.converged_runs, c.runs, tiptrack_eval::clock_scores::QUICK_MOTION_S, c.converged_quickly_runs, c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band.0, c.band.1, c.drift_rmse_ppm, c.drift_sd_ppm, c.drift_nees
+        );
+    }
     if let Some(b) = mc.pcrlb_rmse_mm {
         println!("{:<18} rmse {b:7.3}", "pcrlb");
     }

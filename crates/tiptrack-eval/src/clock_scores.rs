@@ -8,6 +8,9 @@ use tiptrack_sim::Recording;
 use crate::metrics::CONFIDENCE;
 use crate::track::FoundClock;
 
+/// Seconds of motion within which a clock should have converged (issue 13: 10 s).
+pub const QUICK_MOTION_S: f64 = 10.0;
+
 /// One found clock against the truth.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ClockScore {
@@ -17,6 +20,8 @@ pub struct ClockScore {
     pub drift_err_ppm: f64,
     pub drift_sd_ppm: f64,
     pub converged: bool,
+    /// Seconds of motion the offset σ took to reach 2 ms (`None`: never).
+    pub converged_after_motion_s: Option<f64>,
 }
 
 /// Scores `found` (from a track of `rec`) against the clocks in `rec`'s scenario.
@@ -34,6 +39,7 @@ pub fn score(rec: &Recording, found: &[FoundClock]) -> Vec<ClockScore> {
                 drift_err_ppm: f.drift_ppm - (truth.drift - reference.drift) * 1e6,
                 drift_sd_ppm: f.drift_sd_ppm,
                 converged: f.converged,
+                converged_after_motion_s: f.converged_after_motion_s,
             }
         })
         .collect()
@@ -45,6 +51,8 @@ pub struct ClockSummary {
     pub sensor: String,
     pub runs: usize,
     pub converged_runs: usize,
+    /// Runs whose offset σ reached 2 ms within `QUICK_MOTION_S` of motion (issue 13's goal).
+    pub converged_quickly_runs: usize,
     /// RMS over runs of the offset error and of the σ stated, ms.
     pub offset_rmse_ms: f64,
     pub offset_sd_ms: f64,
@@ -75,6 +83,7 @@ pub fn summarize(runs: &[Vec<ClockScore>]) -> Vec<ClockSummary> {
                 sensor: name.into(),
                 runs: s.len(),
                 converged_runs: s.iter().filter(|x| x.converged).count(),
+                converged_quickly_runs: s.iter().filter(|x| x.converged_after_motion_s.is_some_and(|m| m <= QUICK_MOTION_S)).count(),
                 offset_rmse_ms: rms(&|x| x.offset_err_ms),
                 offset_sd_ms: rms(&|x| x.offset_sd_ms),
                 drift_rmse_ppm: rms(&|x| x.drift_err_ppm),

@@ -272,6 +272,7 @@ fn found_clock(sensor: &str, reference: &str, c: &ClockStatus) -> FoundClock {
         drift_sd_ppm: c.drift_sd_ppm.unwrap_or(0.0),
         converged: c.converged.unwrap_or(false),
         motion_s: c.motion_s.unwrap_or(0.0),
+        converged_after_motion_s: c.converged_after_motion_s,
         bias_mm: c.bias_mm.unwrap_or_default(),
     }
 }

@@ -43,6 +43,8 @@ pub struct FoundClock {
     pub drift_sd_ppm: f64,
     pub converged: bool,
     pub motion_s: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub converged_after_motion_s: Option<f64>,
     pub bias_mm: [f64; 3],
 }
 
@@ -58,6 +60,7 @@ impl FoundClock {
             drift_sd_ppm: e.drift_sd * 1e6,
             converged: e.converged,
             motion_s: e.motion_s,
+            converged_after_motion_s: e.converged_after_motion_s,
             bias_mm: [e.bias_mm[0], e.bias_mm[1], e.bias_mm[2]],
         }
     }

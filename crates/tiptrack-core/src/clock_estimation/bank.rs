@@ -31,6 +31,8 @@ pub struct OffsetBank {
     /// (ln weight, filter), weights normalised so that the largest is 1 (ln 0).
     components: Vec<(f64, OffsetFilter)>,
     config: OffsetFilterConfig,
+    /// Seconds of motion it took the offset σ to first reach `converged_sd_ms`.
+    converged_after_motion_s: Option<f64>,
 }
 
 impl OffsetBank {
@@ -41,7 +43,7 @@ impl OffsetBank {
         let spacing = c.bank_spacing_ms;
         let sd_c = 0.5 * spacing;
         if spacing == 0.0 || c.prior_offset_sd_ms <= spacing {
-            return Ok(Self { components: vec![(0.0, OffsetFilter::new(sensor, config)?)], config });
+            return Ok(Self { components: vec![(0.0, OffsetFilter::new(sensor, config)?)], config, converged_after_motion_s: None });
         }
         // Weights from the prior less the hypotheses' own spread, so the sum has the prior's variance.
         let var_w = c.prior_offset_sd_ms.powi(2) - sd_c * sd_c;
@@ -53,7 +55,7 @@ impl OffsetBank {
                 OffsetFilter::new(sensor.clone(), cfg).map(|f| (-0.5 * (k as f64 * spacing).powi(2) / var_w, f))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { components, config })
+        Ok(Self { components, config, converged_after_motion_s: None })
     }
 
     /// One sample through every hypothesis (see `OffsetFilter::step`); the outcome is the most
@@ -76,6 +78,9 @@ impl OffsetBank {
         let outcome = outcomes[best];
         self.normalise_and_prune();
         self.collapse_if_unimodal();
+        if self.converged_after_motion_s.is_none() && self.converged() {
+            self.converged_after_motion_s = Some(self.motion_s());
+        }
         Ok(outcome)
     }
 
@@ -196,6 +201,11 @@ impl OffsetBank {
 
     pub fn motion_s(&self) -> f64 {
         self.best().motion_s()
+    }
+
+    /// Seconds of motion after which the offset σ first reached `converged_sd_ms` (`None`: not yet).
+    pub fn converged_after_motion_s(&self) -> Option<f64> {
+        self.converged_after_motion_s
     }
 
     pub fn counts(&self) -> Counts {

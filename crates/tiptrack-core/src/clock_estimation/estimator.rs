@@ -48,6 +48,8 @@ pub struct ClockEstimate {
     pub converged: bool,
     /// Seconds of motion that informed the estimate.
     pub motion_s: f64,
+    /// Seconds of motion after which the offset σ first reached the convergence bound.
+    pub converged_after_motion_s: Option<f64>,
     pub counts: Counts,
     /// Samples waiting for reference data.
     pub pending: usize,
@@ -162,7 +164,7 @@ impl ClockEstimator {
     /// too long, or all if `force`).
     fn process(&mut self, sensor: usize, force: bool) {
         let newest_ref = self.reference.last_time().unwrap_or(Nanos::MIN);
-        let half = self.reference.config().half_window_ns;
+        let half = self.reference.half_window_ns();
         let newest = self.last[sensor].unwrap_or(Nanos::MIN);
         while let Some(p) = self.pending[sensor].front() {
             let t_ref = self.filters[sensor].latest_reference_time(p.t_sensor_ns);
@@ -199,6 +201,7 @@ impl ClockEstimator {
             drift_sd: f.drift_sd(),
             converged: f.converged(),
             motion_s: f.motion_s(),
+            converged_after_motion_s: f.converged_after_motion_s(),
             counts: f.counts(),
             pending: self.pending[sensor].len(),
             bias_mm: f.bias_mm(),

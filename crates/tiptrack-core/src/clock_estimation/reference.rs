@@ -7,11 +7,22 @@
 //! by 10–80 ms in the synthetic tests. A fit centred at t on white samples gives a slope whose
 //! error is uncorrelated with the intercept's (exactly so for a symmetric window). It needs the
 //! samples up to t + `half_window`, so the estimator waits that long before using a sample.
+//!
+//! Why the window follows the reference rate: the fit needs two samples on each side of t, so
+//! a fixed ±50 ms window (right at 60 Hz) held no state at all at 20 Hz (a Polaris Vicra or a
+//! PLUS recording at its default rate) — the clock then saw "0 s of motion" forever (issue 13).
+//! The window and the gap are at least `SPACINGS` times the median sample spacing.
 
 use super::ClockError;
 use crate::time::seconds;
 use crate::{Matrix, Nanos, Vector};
 use std::collections::VecDeque;
+
+/// The half window and the gap are at least this many median reference spacings: two samples
+/// on each side of t with one frame's jitter to spare; one dropped frame is not a gap.
+const SPACINGS: f64 = 2.5;
+/// Recent spacings the median is taken over.
+const SPACING_MEMORY: usize = 15;
 
 /// The reference tip at one instant: position, velocity (mm, mm/s) and their covariances.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -42,6 +53,10 @@ pub struct ReferenceConfig {
 pub struct ReferenceHistory {
     config: ReferenceConfig,
     samples: VecDeque<(Nanos, Vector<3>)>,
+    /// The last `SPACING_MEMORY` sample spacings, and the window and gap they give.
+    spacings: VecDeque<Nanos>,
+    half_window_ns: Nanos,
+    max_gap_ns: Nanos,
 }
 
 impl ReferenceHistory {
@@ -54,7 +69,28 @@ impl ReferenceHistory {
         if !super::is_covariance(&c.r) {
             return Err(ClockError::BadCovariance { sensor: "reference".into() });
         }
-        Ok(Self { config, samples: VecDeque::new() })
+        Ok(Self { half_window_ns: c.half_window_ns, max_gap_ns: c.max_gap_ns, config, samples: VecDeque::new(), spacings: VecDeque::new() })
+    }
+
+    /// The half window the fit uses now: the configured one, or more at a slow reference.
+    pub fn half_window_ns(&self) -> Nanos {
+        self.half_window_ns
+    }
+
+    /// The largest spacing that is not a gap now.
+    pub fn max_gap_ns(&self) -> Nanos {
+        self.max_gap_ns
+    }
+
+    /// Window and gap from the median recent spacing (history bounds both: the fit must fit in it).
+    fn adapt(&mut self) {
+        let mut s: Vec<Nanos> = self.spacings.iter().copied().collect();
+        s.sort_unstable();
+        let median = s[s.len() / 2] as f64;
+        let c = &self.config;
+        let wide = (SPACINGS * median).round() as Nanos;
+        self.half_window_ns = c.half_window_ns.max(wide).min(c.history_ns / 2);
+        self.max_gap_ns = c.max_gap_ns.max(wide).min(c.history_ns / 2);
     }
 
     pub fn config(&self) -> &ReferenceConfig {
@@ -71,6 +107,13 @@ impl ReferenceHistory {
         if z.iter().any(|v| !v.is_finite()) {
             return Err(ClockError::NonFinite { sensor: "reference".into(), what: "position" });
         }
+        if let Some(&(last, _)) = self.samples.back() {
+            if self.spacings.len() == SPACING_MEMORY {
+                self.spacings.pop_front();
+            }
+            self.spacings.push_back(t_ns - last);
+            self.adapt();
+        }
         self.samples.push_back((t_ns, *z));
         while self.samples.front().is_some_and(|&(t, _)| t < t_ns - self.config.history_ns) {
             self.samples.pop_front();
@@ -86,7 +129,7 @@ impl ReferenceHistory {
     /// Position, velocity and acceleration at `t_ns` from p(t + τ) ≈ c₀ + c₁τ + c₂τ² fitted to the samples with
     /// |τ| ≤ half window; `None` without two samples on each side or across a gap.
     pub fn at(&self, t_ns: Nanos) -> Option<ReferenceState> {
-        let w = self.config.half_window_ns;
+        let w = self.half_window_ns;
         let lo = self.samples.partition_point(|&(t, _)| t < t_ns - w);
         let hi = self.samples.partition_point(|&(t, _)| t <= t_ns + w);
         let window = self.samples.range(lo..hi);
@@ -97,7 +140,7 @@ impl ReferenceHistory {
         // Largest spacing inside the window (no allocation: every hypothesis of a bank asks).
         let mut prev: Option<Nanos> = None;
         for &(t, _) in window.clone() {
-            if prev.is_some_and(|p| t - p > self.config.max_gap_ns) {
+            if prev.is_some_and(|p| t - p > self.max_gap_ns) {
                 return None;
             }
             prev = Some(t);
