@@ -260,14 +260,16 @@ fn recovers_a_50_ppm_drift() {
 }
 
 /// Still for 8 s: the offset sd never shrinks and nothing converges; then motion brings it down.
+/// "Still" ends where the reference's velocity fit (±100 ms at 60 Hz, reference.rs) first
+/// reaches the motion: from there on the reference is seen moving.
 #[test]
 fn no_false_convergence_while_still() {
     for seed in 0..5 {
         let r = run(seed, Setup { motion_from_s: 8.0, duration_s: 20.0, ..Setup::default() });
-        let still: Vec<&Snap> = r.iter().filter(|s| s.t_s < 8.0).collect();
+        let still: Vec<&Snap> = r.iter().filter(|s| s.t_s < 8.0 - 0.1).collect();
         assert!(still.len() > 200);
         for w in still.windows(2) {
-            assert!(w[1].offset_sd_ms >= w[0].offset_sd_ms, "sd shrank while still: {} -> {}", w[0].offset_sd_ms, w[1].offset_sd_ms);
+            assert!(w[1].offset_sd_ms >= w[0].offset_sd_ms, "sd shrank while still at {:.3} s: {} -> {}", w[1].t_s, w[0].offset_sd_ms, w[1].offset_sd_ms);
             assert!(!w[1].converged);
         }
         assert!(still.iter().all(|s| matches!(s.outcome, Outcome::Still { .. } | Outcome::Gated { .. })));

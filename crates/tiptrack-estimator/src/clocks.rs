@@ -69,10 +69,28 @@ pub struct ClockStatus {
     pub held: Option<u64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub refused: Option<u64>,
+    /// What the clock's samples did: why a clock has not converged ("0 s of motion": all still,
+    /// without a reference, or gated). Online sensors only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub samples: Option<ClockSamples>,
     /// The sensor's bias against the reference at the current tip position (mm): the local EM
     /// field distortion plus the registration error. Online sensors only.
     #[serde(skip)]
     pub bias_mm: Option<[f64; 3]>,
+}
+
+/// How an online clock's samples went (tiptrack_core::clock_estimation::Counts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct ClockSamples {
+    /// Moving: the offset learned from it.
+    pub moving: u64,
+    /// The reference was still: only the bias learned.
+    pub still: u64,
+    /// No reference state at its time (reference occluded, too sparse, or not yet started).
+    pub no_reference: u64,
+    /// Outliers (NIS above the gate), and restarts of the bias after a run of them.
+    pub gated: u64,
+    pub resets: u64,
 }
 
 /// The clock settings of an online EM sensor's filter: moving metal walks the bias in time and
@@ -278,6 +296,7 @@ impl SensorClocks {
             held: None,
             refused: self.live.as_ref().map(|l| l.refused[sensor]).filter(|&n| n > 0),
             bias_mm: None,
+            samples: None,
         };
         match self.clocks[sensor] {
             SensorClock::Configured { offset_ns, drift, .. } => ClockStatus {
@@ -301,6 +320,13 @@ impl SensorClocks {
                     held: Some(live.held[sensor]),
                     refused: Some(live.refused[sensor]),
                     bias_mm: Some([e.bias_mm[0], e.bias_mm[1], e.bias_mm[2]]),
+                    samples: Some(ClockSamples {
+                        moving: e.counts.updated,
+                        still: e.counts.still,
+                        no_reference: e.counts.no_reference,
+                        gated: e.counts.gated,
+                        resets: e.counts.resets,
+                    }),
                 }
             }
         }

@@ -624,8 +624,12 @@ mod tests {
         assert!(err(&c).contains("sensors[1].shaft_coils[1].offset_mm"), "{}", err(&c));
         c.sensors[1].shaft_coils[1] = coil("StylusToTracker");
         assert!(err(&c).contains("sensors[1].shaft_coils[1].device"), "{}", err(&c));
+        // Without shaft coils the EM sensor is its own (a rigid tool); without an EM sensor, nothing.
         c.sensors[1].shaft_coils.clear();
-        assert!(err(&c).contains("method") && err(&c).contains("shaft_coils"), "{}", err(&c));
+        c.validate().unwrap();
+        let mut no_em = c.clone();
+        no_em.sensors.truncate(1);
+        assert!(err(&no_em).contains("method") && err(&no_em).contains("em sensor"), "{}", err(&no_em));
         let mut c = optical_em();
         c.sensors[0].shaft_coils = vec![coil("EM1ToEmTracker")];
         assert!(err(&c).contains("sensors[0].shaft_coils"), "{}", err(&c));

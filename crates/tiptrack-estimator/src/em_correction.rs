@@ -12,6 +12,10 @@
 //!   R ← R_EM + Cov. EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
 //!   own corrected track), every rejection counted.
 //!
+//! A rigid tool with one EM sensor and no shaft coils (most real recordings: a Polaris marker and
+//! one Aurora coil on the same tool) is its own shaft coil: the bias is learned at the EM tip
+//! against the optical tip, and applied to the same sensor where the optical is not seen.
+//!
 //! The uncorrected distortion figure the EM covariance carries (`distortion_sd_mm`) is replaced by
 //! the correction's covariance. Not exact: the bias learned from optical frames is correlated with
 //! the optical track (fusion-math.md §1.2); the map spreads each frame's weight over its memory
@@ -49,6 +53,8 @@ const MAX_PENDING: usize = 64;
 const REACQUIRE_AFTER: u32 = 4;
 /// Frames whose biases set the map's prior σ_p (~2 s at 60 Hz).
 const PRIOR_FRAMES: u64 = 120;
+/// The coil index of a rigid tool's own EM sensor (no shaft coils): its samples are the coil's.
+pub(crate) const SELF_COIL: usize = usize::MAX;
 
 /// What one correcting method knows (reported in the status).
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -140,14 +146,16 @@ fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
 
 impl EmCorrection {
     /// The correction of `method` (`patent` or `tiptrack`) for the first em sensor with shaft coils,
-    /// learning from its coil nearest the optical tool's tip; `None` if the configuration has none.
+    /// learning from its coil nearest the optical tool's tip; without shaft coils, for the first
+    /// em sensor, learning from its own tip (`SELF_COIL`); `None` without an em or optical sensor.
     pub(crate) fn new(
         method: Method,
         config: &EstimatorConfig,
         tracker_config: LocalTrackerConfig,
         geometries: &[Geometry],
     ) -> Result<Option<Self>, EstimatorError> {
-        let Some(em) = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()) else { return Ok(None) };
+        let with_coils = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty());
+        let Some(em) = with_coils.or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em)) else { return Ok(None) };
         let optical = match config.clock_reference_index()? {
             Some(r) if config.sensors[r].kind == SensorKind::Optical => r,
             _ => match config.sensors.iter().position(|s| s.kind == SensorKind::Optical) {
@@ -157,12 +165,17 @@ impl EmCorrection {
         };
         let tip = Vector3::from(config.sensors[optical].tip_offset_mm);
         let s = &config.sensors[em];
-        let (index, c) = s
+        // (index, device, the coil's point on the optical tool and on its own pose, its noise σ)
+        let (index, device, on_optical, em_origin, noise_sd) = match s
             .shaft_coils
             .iter()
             .enumerate()
             .min_by(|a, b| (Vector3::from(a.1.offset_mm) - tip).norm().total_cmp(&(Vector3::from(b.1.offset_mm) - tip).norm()))
-            .expect("non-empty");
+        {
+            // Shaft coils are 6-DoF sensors (the tip coil may be a 5-DoF one).
+            Some((index, c)) => (index, c.device.clone(), geometries[optical].at(c.offset_mm), geometries[em].at([0.0; 3]), datasheet::noise_mm(SensorKind::Em, 6)),
+            None => (SELF_COIL, s.device.clone(), geometries[optical].clone(), geometries[em].clone(), s.noise()),
+        };
         let q = config.process_noise;
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
@@ -174,15 +187,14 @@ impl EmCorrection {
             optical,
             coil: Coil {
                 index,
-                device: c.device.clone(),
-                optical: geometries[optical].at(c.offset_mm),
+                device,
+                optical: on_optical,
                 fixes: VecDeque::new(),
                 pending: Vec::new(),
                 gate: gate(),
             },
-            em_origin: geometries[em].at([0.0; 3]),
-            // Shaft coils are 6-DoF sensors (the tip coil may be a 5-DoF one).
-            r_coil: Matrix3::identity() * datasheet::noise_mm(SensorKind::Em, 6).powi(2),
+            em_origin,
+            r_coil: Matrix3::identity() * noise_sd.powi(2),
             distortion_var: s.distortion_sd().powi(2),
             latest: None,
             frames: 0,
@@ -201,6 +213,11 @@ impl EmCorrection {
             center: FusionCenter::new(fc, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
             q,
         }))
+    }
+
+    /// Whether the EM sensor is its own shaft coil (a rigid tool without shaft coils).
+    pub(crate) fn learns_from_itself(&self) -> bool {
+        self.coil.index == SELF_COIL
     }
 
     /// A pose of the optical tool on the reference clock: where it puts the coil (Eq. 6).

@@ -28,7 +28,7 @@ use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
 use crate::clocks::{ClockStatus, Placement, SensorClocks};
 use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
-use crate::em_correction::{EmCorrection, EmCorrectionStatus};
+use crate::em_correction::{EmCorrection, EmCorrectionStatus, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
@@ -178,7 +178,7 @@ impl Estimator {
         correcting.sort();
         correcting.dedup();
         for m in correcting {
-            let em = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty());
+            let em = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()).or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em));
             if let Some(c) = EmCorrection::new(m, config, tracker_config(&config.sensors[em.unwrap_or(0)]), &geometries)? {
                 corrections.push(c);
             }
@@ -280,6 +280,13 @@ impl Estimator {
         s.last_valid_arrival_ns = Some(t_arrival_ns);
         if let Some(log) = self.log.as_mut() {
             log.push(Measurement { sensor, t_ns, arrival_ns: t_arrival_ns, z: z.into(), r: block3(&r) });
+        }
+        if self.corrections.iter().any(|c| c.em == sensor && c.learns_from_itself()) {
+            // A rigid tool's one EM sensor is its own shaft coil (em_correction.rs).
+            let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
+            for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
+                c.on_coil(SELF_COIL, t_ns, timing_sd_s, &pose);
+            }
         }
         for c in &mut self.corrections {
             c.on_measurement(sensor, t_ns, t_arrival_ns, &pose, &z, &r, &track);

@@ -29,7 +29,7 @@ pub mod method;
 mod probe;
 pub mod sample;
 
-pub use clocks::ClockStatus;
+pub use clocks::{ClockSamples, ClockStatus};
 pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
 pub use em_correction::{EmCorrectionStatus, GateCounts};
 pub use error::EstimatorError;

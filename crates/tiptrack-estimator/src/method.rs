@@ -113,11 +113,12 @@ impl Method {
             None if !config.sensors.is_empty() && !tip_sensors() => {
                 Err(EstimatorError::config("method", format!("{} needs a sensor that sees the tip; configured: {}", self.name(), names(config))))
             }
-            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()) => {
-                Err(EstimatorError::config("method", format!("{} needs an em sensor with shaft_coils; configured: {}", self.name(), names(config))))
+            // A rigid tool's EM sensor without shaft_coils is its own coil (em_correction.rs).
+            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Em) => {
+                Err(EstimatorError::config("method", format!("{} needs an em sensor; configured: {}", self.name(), names(config))))
             }
             _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Optical) => {
-                Err(EstimatorError::config("method", format!("{} needs an optical sensor (it predicts the shaft coils); configured: {}", self.name(), names(config))))
+                Err(EstimatorError::config("method", format!("{} needs an optical sensor (it learns the EM bias against it); configured: {}", self.name(), names(config))))
             }
             _ => Ok(()),
         }

@@ -1,5 +1,6 @@
 //! Monte Carlo from the command line, natively (no Python), with its wall time:
-//! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]`.
+//! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]`
+//! (`METHODS=fused,tiptrack` runs only those).
 
 use std::time::Instant;
 
@@ -11,6 +12,11 @@ fn main() {
     let scenario = Scenario::builtin(a.get(1).map_or("nominal", String::as_str)).expect("a built-in scenario");
     let mut cfg = Config::new(scenario, a.get(2).and_then(|s| s.parse().ok()).unwrap_or(10), a.get(3).and_then(|s| s.parse().ok()).unwrap_or(1));
     cfg.workers = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(2);
+    if let Ok(list) = std::env::var("METHODS") {
+        cfg.methods = Some(list.split(',').map(|m| tiptrack_eval::MethodName::parse(m).expect("a method name")).collect());
+    }
+    // RIGID=1: the session as a rigid tool with one EM coil (view::rigid).
+    cfg.options.rigid = std::env::var("RIGID").is_ok_and(|v| v == "1");
     let t0 = Instant::now();
     let mc = run(&cfg, &|_, _| {}).expect("the Monte Carlo runs");
     let dt = t0.elapsed().as_secs_f64();
@@ -18,9 +24,10 @@ fn main() {
     for m in &mc.methods {
         let s = &m.summary;
         println!(
-            "{:<18} rmse {:7.3}  p95 {:7.3}  max {:7.3}  anees {:8.3} [{:.3}, {:.3}] inside {:4.0}%  rejected {}",
+            "{:<18} rmse {:7.3} (occluded {:>7})  p95 {:7.3}  max {:7.3}  anees {:8.3} [{:.3}, {:.3}] inside {:4.0}%  rejected {}",
             m.method.name(),
             s.rmse_mm,
+            s.rmse_occluded_mm.map_or("–".into(), |r| format!("{r:.3}")),
             s.p95_mm,
             s.max_mm,
             s.anees,

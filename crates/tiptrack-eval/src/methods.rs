@@ -75,11 +75,13 @@ pub struct Options {
     /// The estimator's configuration; `None`: the one a user would have for the recording
     /// (view::config_for; for a point-target scenario its exact model, view::matched_config).
     pub config: Option<EstimatorConfig>,
+    /// The session as a rigid tool with one EM coil (view::rigid): what most real recordings are.
+    pub rigid: bool,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { rate_hz: 50.0, q_mm2_s3: None, clocks: ClockSource::Online, config: None }
+        Options { rate_hz: 50.0, q_mm2_s3: None, clocks: ClockSource::Online, config: None, rigid: false }
     }
 }
 
@@ -107,6 +109,9 @@ impl Options {
             Some(c) => c.clone(),
             None => view::matched_config(view::config_for(rec), rec),
         };
+        if self.rigid {
+            c = view::rigid(c, rec);
+        }
         c = match self.clocks {
             ClockSource::Online => c,
             ClockSource::Truth => view::with_true_clocks(c, rec),

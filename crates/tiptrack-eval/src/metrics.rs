@@ -38,6 +38,12 @@ pub fn truth_at(truth: &[Truth], t_ns: Nanos) -> Option<Vector3<f64>> {
     Some(Vector3::from(a.tip_mm) * (1.0 - w) + Vector3::from(b.tip_mm) * w)
 }
 
+/// Whether the marker was occluded at `t_ns` (the truth sample at or after it).
+fn occluded_at(truth: &[Truth], t_ns: Nanos) -> bool {
+    let k = truth.partition_point(|s| s.t_ns < t_ns);
+    truth.get(k).and_then(|s| s.optical_occluded).unwrap_or(false)
+}
+
 /// The `p`-quantile of sorted values, linear between order statistics (numpy's default).
 pub fn quantile_sorted(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
@@ -56,6 +62,8 @@ pub struct Scored {
     pub err_mm: Vec<f64>,
     /// x̃' P⁻¹ x̃ of the position; NaN where P is not positive definite.
     pub nees: Vec<f64>,
+    /// The instrument's optical marker was occluded then (truth).
+    pub occluded: Vec<bool>,
 }
 
 /// The summary of one run (or of pooled runs).
@@ -63,6 +71,8 @@ pub struct Scored {
 pub struct Summary {
     pub n: usize,
     pub rmse_mm: f64,
+    /// RMSE over the output times while the marker was occluded (`None`: never occluded).
+    pub rmse_occluded_mm: Option<f64>,
     pub p95_mm: f64,
     pub max_mm: f64,
     /// Mean position NEES (over times; over runs per time first, in Monte Carlo).
@@ -85,7 +95,7 @@ impl Summary {
 impl Scored {
     /// Scores `track` at its output times from `warmup_ns` on that lie within the truth.
     pub fn new(track: &TipTrack, truth: &[Truth], warmup_ns: Nanos) -> Scored {
-        let mut s = Scored { t_ns: Vec::new(), err_mm: Vec::new(), nees: Vec::new() };
+        let mut s = Scored { t_ns: Vec::new(), err_mm: Vec::new(), nees: Vec::new(), occluded: Vec::new() };
         for k in 0..track.len() {
             let t = track.t_ns[k];
             if t < warmup_ns {
@@ -97,6 +107,7 @@ impl Scored {
             s.t_ns.push(t);
             s.err_mm.push(e.norm());
             s.nees.push(nees(&e, &p).unwrap_or(f64::NAN));
+            s.occluded.push(occluded_at(truth, t));
         }
         s
     }
@@ -113,6 +124,8 @@ pub fn summarize(runs: &[Scored]) -> Summary {
     let mut all: Vec<f64> = runs.iter().flat_map(|r| r.err_mm.iter().copied()).collect();
     let n = all.len();
     let rmse_mm = (all.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let hidden: Vec<f64> = runs.iter().flat_map(|r| r.err_mm.iter().zip(&r.occluded).filter(|(_, &o)| o).map(|(e, _)| e * e)).collect();
+    let rmse_occluded_mm = (!hidden.is_empty()).then(|| (hidden.iter().sum::<f64>() / hidden.len() as f64).sqrt());
     all.sort_by(f64::total_cmp);
     let per_time = nees_over_time(runs);
     let m = runs.len().max(1);
@@ -121,7 +134,7 @@ pub fn summarize(runs: &[Scored]) -> Summary {
     let anees = valid.iter().sum::<f64>() / valid.len() as f64;
     let inside = valid.iter().filter(|&&v| v >= anees_band.0 && v <= anees_band.1).count() as f64 / valid.len() as f64;
     let nees_batch = batch_nees_test(&valid, NEES_DOF, CONFIDENCE);
-    Summary { n, rmse_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside, nees_batch }
+    Summary { n, rmse_mm, rmse_occluded_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside, nees_batch }
 }
 
 /// Average NEES over runs at each output time any run was scored at, in time order.

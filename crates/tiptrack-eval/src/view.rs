@@ -167,6 +167,31 @@ pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
     out
 }
 
+/// The session as a rigid tool carrying one EM coil — a Polaris marker and one Aurora sensor on
+/// the same tool, as most real recordings are: the EM sensor is EM1 (on the rigid shaft), its tip
+/// offset the measured calibrations' (EM1ToStylus⁻¹ · TipToStylus), no shaft coils, its clock read
+/// from its own tip. Reads no truth. Unchanged without EM1 or its calibration.
+pub fn rigid(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
+    let frame = |f: &str| rec.header.frames.get(f).map(Pose::from_mat4);
+    let (Some(e1), Some(tip)) = (frame("EM1ToStylus"), frame("TipToStylus")) else { return config };
+    if !rec.header.devices.iter().any(|d| d.device == EM1) {
+        return config;
+    }
+    for s in config.sensors.iter_mut().filter(|s| s.kind == SensorKind::Em) {
+        s.name = "em1".into();
+        s.device = EM1.into();
+        s.tip_offset_mm = e1.inverse().compose(&tip).t.into();
+        s.shaft_coils.clear();
+        s.clock_via = None;
+        s.clock_via_offset_mm = None;
+        s.dof = rec.samples.iter().find(|x| x.device == EM1).and_then(|x| match x.payload {
+            Payload::Pose { dof, .. } => Some(dof),
+            _ => None,
+        });
+    }
+    config
+}
+
 /// Truth: the simulator's clock of a sensor of the configuration (by kind; a position sensor
 /// by name).
 pub fn true_clock(rec: &Recording, kind: SensorKind, name: &str) -> tiptrack_core::Clock {
@@ -183,7 +208,8 @@ pub fn true_clock(rec: &Recording, kind: SensorKind, name: &str) -> tiptrack_cor
 /// Truth: the clock of sensor `name` of `rec`'s own configuration (config_for).
 pub fn true_clock_of(rec: &Recording, name: &str) -> tiptrack_core::Clock {
     let c = config_for(rec);
-    let kind = c.sensors.iter().find(|s| s.name == name).map_or(SensorKind::Position, |s| s.kind);
+    let r = rigid(c.clone(), rec);
+    let kind = c.sensors.iter().chain(&r.sensors).find(|s| s.name == name).map_or(SensorKind::Position, |s| s.kind);
     true_clock(rec, kind, name)
 }
 

@@ -125,6 +125,7 @@ fn nis_list<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyList>> 
 fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("tip_rmse_mm", s.rmse_mm)?;
+    d.set_item("tip_rmse_occluded_mm", s.rmse_occluded_mm)?;
     d.set_item("tip_p95_mm", s.p95_mm)?;
     d.set_item("tip_max_mm", s.max_mm)?;
     d.set_item("anees", s.anees)?;

@@ -164,7 +164,7 @@ impl ClockEstimator {
     /// too long, or all if `force`).
     fn process(&mut self, sensor: usize, force: bool) {
         let newest_ref = self.reference.last_time().unwrap_or(Nanos::MIN);
-        let half = self.reference.half_window_ns();
+        let half = self.reference.reach_ns();
         let newest = self.last[sensor].unwrap_or(Nanos::MIN);
         while let Some(p) = self.pending[sensor].front() {
             let t_ref = self.filters[sensor].latest_reference_time(p.t_sensor_ns);

@@ -21,6 +21,11 @@ use std::collections::VecDeque;
 /// The half window and the gap are at least this many median reference spacings: two samples
 /// on each side of t with one frame's jitter to spare; one dropped frame is not a gap.
 const SPACINGS: f64 = 2.5;
+/// The velocity is fitted over this many half windows: its σ falls as the window^1.5, and at
+/// the tip of a tool (the optical orientation noise over a ~300 mm lever, ~1 mm) a ±50 ms fit
+/// left |v| < ~60 mm/s indistinguishable from still: the clock saw 2 s of motion in 60.
+/// The slope of a symmetric window is uncorrelated with the intercept of another.
+const VELOCITY_WINDOWS: Nanos = 2;
 /// Recent spacings the median is taken over.
 const SPACING_MEMORY: usize = 15;
 
@@ -126,10 +131,29 @@ impl ReferenceHistory {
         self.samples.back().map(|s| s.0)
     }
 
-    /// Position, velocity and acceleration at `t_ns` from p(t + τ) ≈ c₀ + c₁τ + c₂τ² fitted to the samples with
-    /// |τ| ≤ half window; `None` without two samples on each side or across a gap.
+    /// How far past t the samples must reach before `at(t)` has its whole velocity window.
+    pub fn reach_ns(&self) -> Nanos {
+        VELOCITY_WINDOWS * self.half_window_ns
+    }
+
+    /// Position at `t_ns` from p(t + τ) ≈ c₀ + c₁τ + c₂τ² fitted to the samples with |τ| ≤ half
+    /// window; velocity and acceleration from the same fit over `VELOCITY_WINDOWS` half windows
+    /// where the samples cover it (else from the short fit); `None` without two samples on each
+    /// side or across a gap.
     pub fn at(&self, t_ns: Nanos) -> Option<ReferenceState> {
-        let w = self.half_window_ns;
+        let (c, ainv) = self.fit(t_ns, self.half_window_ns)?;
+        let (cv, ainv_v) = self.fit(t_ns, self.reach_ns()).unwrap_or((c, ainv));
+        Some(ReferenceState {
+            p: c.row(0).transpose(),
+            v: cv.row(1).transpose(),
+            a: cv.row(2).transpose() * 2.0,
+            p_cov: self.config.r * ainv[(0, 0)],
+            v_cov: self.config.r * ainv_v[(1, 1)],
+        })
+    }
+
+    /// The quadratic fit over |τ| ≤ `w`: coefficients (rows c₀', c₁', c₂') and (Σ φφ')⁻¹.
+    fn fit(&self, t_ns: Nanos, w: Nanos) -> Option<(Matrix<3, 3>, Matrix<3, 3>)> {
         let lo = self.samples.partition_point(|&(t, _)| t < t_ns - w);
         let hi = self.samples.partition_point(|&(t, _)| t <= t_ns + w);
         let window = self.samples.range(lo..hi);
@@ -155,13 +179,6 @@ impl ReferenceHistory {
             bz += phi * z.transpose();
         }
         let ainv = a.try_inverse()?;
-        let c = ainv * bz; // rows: c₀', c₁', c₂'
-        Some(ReferenceState {
-            p: c.row(0).transpose(),
-            v: c.row(1).transpose(),
-            a: c.row(2).transpose() * 2.0,
-            p_cov: self.config.r * ainv[(0, 0)],
-            v_cov: self.config.r * ainv[(1, 1)],
-        })
+        Some((ainv * bz, ainv))
     }
 }
