@@ -72,28 +72,34 @@ def _all_streams(path: Path, frame_hz: float | None) -> dict[str, Stream]:
             out[tool.device] = Stream(tool.device, t, tool.matrices, 6, path, clock)
         return out
     if name.endswith(_RECORDING):
-        rec = recording.read(path)
-        by: dict[str, list[Any]] = {}
-        for s in rec.samples:
-            if s.type in ("pose", "position"):
-                by.setdefault(s.device, []).append(s)
-        out = {}
-        for dev, ss in by.items():
-            ss.sort(key=lambda s: s.t_sensor_ns)
-            mats = np.full((len(ss), 4, 4), np.nan)
-            for k, s in enumerate(ss):
-                if s.status != recording.OK:
-                    continue
-                if s.type == "pose":
-                    mats[k] = s.matrix
-                else:  # a 3-DoF coil: its position, no orientation
-                    mats[k] = np.eye(4)
-                    mats[k, :3, 3] = s.payload["position_mm"]
-            dof = 6 if all(s.type == "pose" and s.payload.get("dof", 6) == 6 for s in ss if s.status == recording.OK) else 3
-            out[dev] = Stream(dev, np.array([s.t_sensor_ns for s in ss], dtype=np.int64), mats, dof, path, "file")
-        return out
+        return recording_streams(recording.read(path), path)
     raise ValueError(f"cannot tell the format of {path}: expected a PLUS sequence file ({', '.join(_PLUS)}), "
                      f"an NDI Track export ({', '.join(_NDI)}) or a tiptrack recording (.jsonl)")
+
+
+def recording_streams(rec: Any, path: Path) -> dict[str, Stream]:
+    """The pose and position streams of a tiptrack recording (each device's samples by sensor time)."""
+    from tiptrack.formats import recording
+
+    by: dict[str, list[Any]] = {}
+    for s in rec.samples:
+        if s.type in ("pose", "position"):
+            by.setdefault(s.device, []).append(s)
+    out = {}
+    for dev, ss in by.items():
+        ss.sort(key=lambda s: s.t_sensor_ns)
+        mats = np.full((len(ss), 4, 4), np.nan)
+        for k, s in enumerate(ss):
+            if s.status != recording.OK:
+                continue
+            if s.type == "pose":
+                mats[k] = s.matrix
+            else:  # a 3-DoF coil: its position, no orientation
+                mats[k] = np.eye(4)
+                mats[k, :3, 3] = s.payload["position_mm"]
+        dof = 6 if all(s.type == "pose" and s.payload.get("dof", 6) == 6 for s in ss if s.status == recording.OK) else 3
+        out[dev] = Stream(dev, np.array([s.t_sensor_ns for s in ss], dtype=np.int64), mats, dof, path, "file")
+    return out
 
 
 def relative(b: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -119,6 +125,51 @@ def pair(a: Stream, b: Stream, max_dt_ns: int) -> tuple[np.ndarray, np.ndarray, 
         j = np.where(np.abs(tb[j - 1] - ta) <= np.abs(tb[j] - ta), j - 1, j)
     keep = np.abs(tb[j] - ta) <= max_dt_ns
     return ta[keep], pa[keep], pb[j[keep]]
+
+
+def _log_so3(r: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (n, 3) rotation vectors."""
+    c = np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
+    s = np.where(th > 1e-9, th / (2 * np.sin(np.maximum(th, 1e-12))), 0.5)
+    return v * s[:, None]
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w, axis=1)
+    k = np.where(th[:, None] > 1e-12, w / np.maximum(th, 1e-12)[:, None], 0.0)
+    kx = np.zeros((w.shape[0], 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3)[None] + s * kx + (1 - c) * (kx @ kx)
+
+
+def pair_interpolated(a: Stream, b: Stream, offset_ns: int, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Valid samples of a, and b's pose at each of their times: b's stamps minus ``offset_ns``
+    (b's clock − a's, as ``calibrate temporal`` finds it), b interpolated between its two valid
+    neighbours (position linear, rotation along the geodesic) when they are at most
+    ``max_gap_ns`` apart. Returns times of a, poses of a, poses of b."""
+    ta, pa, _ = a.valid()
+    tb, pb, _ = b.valid()
+    tb = tb - offset_ns
+    if tb.size < 2 or ta.size == 0:
+        return ta[:0], pa[:0], pb[:0]
+    j = np.searchsorted(tb, ta)
+    keep = (j > 0) & (j < tb.size)
+    j = np.clip(j, 1, tb.size - 1)
+    gap = tb[j] - tb[j - 1]
+    keep &= (gap > 0) & (gap <= max_gap_ns)
+    ta, pa, j, gap = ta[keep], pa[keep], j[keep], gap[keep]
+    w = (ta - tb[j - 1]) / gap
+    b0, b1 = pb[j - 1], pb[j]
+    out = np.repeat(np.eye(4)[None], ta.size, axis=0)
+    out[:, :3, 3] = b0[:, :3, 3] + (b1[:, :3, 3] - b0[:, :3, 3]) * w[:, None]
+    r0 = b0[:, :3, :3]
+    d = _log_so3(np.transpose(r0, (0, 2, 1)) @ b1[:, :3, :3])
+    out[:, :3, :3] = r0 @ _exp_so3(d * w[:, None])
+    return ta, pa, out
 
 
 def stream(path: Path, name: str, frame_hz: float | None = None, max_dt_ns: int = 0) -> Stream:

@@ -9,24 +9,43 @@
 The recording can then be replayed through the service like a live session, with the sensors of
 a configuration file (``tiptrack serve --replay session.jsonl --config tiptrack.toml --out
 fused.npz``; docs/serve.md). It has no truth lines: a file has no ground truth.
+
+Several files (one per tracker: a PLUS file from the Polaris, one from the Aurora) are merged onto
+one time axis, each file's clock named by ``--clock`` (in the order of the files; default: from the
+file, the PLUS pose's target frame such as ``OpticalTracker``)::
+
+    $ tiptrack convert optical.igs.mha em.igs.mha --clock optical --clock em --out rec.jsonl
+
+And back: ``--out X.igs.mha`` (or .mhd / .nrrd) writes the pose devices ``--device`` of one
+tiptrack recording as one PLUS sequence file, on their own clock (``t_sensor_ns``)::
+
+    $ tiptrack convert sim.jsonl --device StylusToOpticalTracker --out optical.igs.mha
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 _PLUS_SUFFIXES = (".mha", ".mhd", ".nrrd")
 _NDI_SUFFIXES = (".tsv", ".csv")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("convert", help="convert a PLUS sequence file (.mha/.mhd/.nrrd) or an NDI Track export (.tsv/.csv) to a recording")
-    p.add_argument("input", type=Path, metavar="INPUT")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.jsonl")
+    p = sub.add_parser("convert", help="PLUS sequence files / NDI Track exports (one or several, merged) to a recording, "
+                       "or a recording's devices to a PLUS file")
+    p.add_argument("input", type=Path, nargs="+", metavar="INPUT",
+                   help="PLUS (.mha/.mhd/.nrrd), NDI Track (.tsv/.csv) or tiptrack recording (.jsonl) files")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE",
+                   help="FILE.jsonl: the recording (several inputs merged); FILE.igs.mha|.mhd|.nrrd: a PLUS file of --device")
     p.add_argument("--format", choices=["auto", "plus", "ndi"], default="auto", help="input format (default: by content and name)")
     p.add_argument("--frame-hz", type=float, default=None,
                    help="NDI only: rate of the tracker's frame counter, the export's only clock (Polaris 60; required for ndi)")
+    p.add_argument("--clock", action="append", default=None, metavar="NAME",
+                   help="the clock of each input, in order (repeatable; default: from the file's header)")
+    p.add_argument("--device", action="append", default=None, metavar="NAME",
+                   help="with --out X.igs.mha: the recording's pose devices to write (repeatable; default all poses)")
     p.set_defaults(run=run)
 
 
@@ -46,27 +65,63 @@ def detect(path: Path) -> str:
     raise ValueError(f"cannot tell the format of {path}; pass --format plus or --format ndi")
 
 
-def run(args: argparse.Namespace) -> int:
+def load(path: Path, fmt: str = "auto", frame_hz: float | None = None) -> tuple[Any, str]:
+    """One input file as a recording, and a description of what it was."""
     from tiptrack.formats import ndi, plus, recording
 
-    fmt = detect(args.input) if args.format == "auto" else args.format
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    if fmt == "auto" and path.name.lower().endswith(".jsonl"):
+        rec = recording.read(path)
+        return rec, f"recording, {len(rec.samples)} samples"
+    fmt = detect(path) if fmt == "auto" else fmt
     if fmt == "plus":
-        seq = plus.read(args.input)
+        seq = plus.read(path)
         rec = recording.from_sequence(seq)
         what = f"plus, {seq.n_frames} frames"
         bad = seq.non_monotone()
         if bad.size:
             what += f", timestamps not increasing at {bad.size} frames (first: {int(bad[0])})"
-    else:
-        if args.frame_hz is None:
-            raise ValueError("an NDI export has no time but the tracker frame counter: pass --frame-hz "
-                             "(the counter's rate, e.g. 60 for a Polaris whose counter advances 3 per 20 Hz sample)")
-        exp = ndi.read(args.input)
-        rec = recording.from_ndi(exp, frame_hz=args.frame_hz)
-        what = f"ndi, {exp.n_rows} rows, {len(exp.tools)} tools, frame counter {args.frame_hz:g} Hz"
+        return rec, what
+    if frame_hz is None:
+        raise ValueError(f"{path}: an NDI export has no time but the tracker frame counter: pass --frame-hz "
+                         "(the counter's rate, e.g. 60 for a Polaris whose counter advances 3 per 20 Hz sample)")
+    exp = ndi.read(path)
+    rec = recording.from_ndi(exp, frame_hz=frame_hz)
+    return rec, f"ndi, {exp.n_rows} rows, {len(exp.tools)} tools, frame counter {frame_hz:g} Hz"
+
+
+def load_many(paths: list[Path], clocks: list[str] | None = None, fmt: str = "auto",
+              frame_hz: float | None = None) -> tuple[Any, list[str]]:
+    """Several inputs merged onto one time axis (recording.merge), each file's clock named."""
+    from tiptrack.formats import recording
+
+    if clocks is not None and len(clocks) != len(paths):
+        raise ValueError(f"--clock given {len(clocks)} times for {len(paths)} inputs: name every file's clock, in order")
+    loaded = [load(p, fmt, frame_hz) for p in paths]
+    whats = [w for _, w in loaded]
+    if len(loaded) == 1 and clocks is None:
+        return loaded[0][0], whats
+    return recording.merge([r for r, _ in loaded], clocks), whats
+
+
+def run(args: argparse.Namespace) -> int:
+    from tiptrack.formats import plus, recording
+
+    if args.out.name.lower().endswith(_PLUS_SUFFIXES):
+        if len(args.input) != 1:
+            raise ValueError("--out to a PLUS file takes one input recording (.jsonl)")
+        rec, _ = load(args.input[0], args.format, args.frame_hz)
+        devices = args.device or [d.device for d in rec.header.devices if d.type == "pose"]
+        seq = recording.to_sequence(rec, devices)
+        plus.write(seq, args.out)
+        print(f"tiptrack convert: {args.input[0].name} ({', '.join(devices)}) -> {args.out} (plus, {seq.n_frames} frames)")
+        return 0
+    rec, whats = load_many(args.input, args.clock, args.format, args.frame_hz)
     recording.write(rec, args.out)
 
-    print(f"tiptrack convert: {args.input.name} ({what}) -> {args.out}")
+    names = " + ".join(f"{p.name} ({w})" for p, w in zip(args.input, whats))
+    print(f"tiptrack convert: {names} -> {args.out}")
     print(f"  {'device':<28} {'sensor':<10} {'samples':>8} {'not OK':>7} {'rate Hz':>8} {'span (s)':>10}")
     sensors = {d.device: d for d in rec.header.devices}
     total, total_bad = 0, 0

@@ -38,7 +38,7 @@ from tiptrack.formats import FormatError
 
 __all__ = [
     "FORMAT", "VERSION", "OK", "Device", "Header", "Sample", "Recording", "DeviceSummary", "read", "write",
-    "from_sequence", "from_ndi",
+    "from_sequence", "from_ndi", "merge", "to_sequence",
 ]
 
 FORMAT = "tiptrack-recording"
@@ -372,3 +372,103 @@ def from_ndi(export: Any, *, frame_hz: float, sensor: str = "Tracker") -> Record
          "note": "t_sensor_ns = t_arrival_ns = t_true_ns = (frame - first_frame) / frame_hz (the export has no host time)"},
     )
     return Recording(header=header, samples=samples, truth=[])
+
+
+# --------------------------------------------------------------------------------------------
+# Several files onto one time axis, and back out to PLUS
+
+
+def merge(recs: list[Recording], clocks: list[str | None] | None = None) -> Recording:
+    """Several recordings (e.g. one PLUS file per tracker, converted) as one, on one time axis.
+
+    >>> rec = merge([from_sequence(plus.read("optical.igs.mha")), from_sequence(plus.read("em.igs.mha"))],
+    ...             clocks=["optical", "em"])
+
+    Every file's samples keep their times (``t_sensor_ns`` on that file's clock, ``t_arrival_ns``
+    as the file says); ``clocks[i]``, when given, names the clock of file i (the ``sensor`` of its
+    samples and devices; default: as in the file, e.g. the PLUS pose's target frame). Two files may
+    not hold the same device, and their valid samples must share some time span (else the clocks
+    are not one axis: a :class:`FormatError` naming both files and their spans). The header is the
+    first file's with the devices of all; ``source`` lists each file's; truth lines are kept from
+    the one file that has them."""
+    if not recs:
+        raise ValueError("merge: no recording")
+    clocks = list(clocks) if clocks is not None else [None] * len(recs)
+    if len(clocks) != len(recs):
+        raise ValueError(f"merge: {len(clocks)} clock names for {len(recs)} files")
+
+    def name_of(r: Recording) -> str:
+        src = r.header.extra.get("source")
+        path = src.get("path") if isinstance(src, dict) else None
+        return str(path or r.header.scenario.get("name", "recording"))
+
+    seen: dict[str, str] = {}
+    devices: list[Device] = []
+    samples: list[Sample] = []
+    spans: list[tuple[str, int, int]] = []
+    for r, clock in zip(recs, clocks):
+        nm = name_of(r)
+        for d in r.header.devices:
+            if d.device in seen:
+                raise FormatError(f"device {d.device!r} is in both {seen[d.device]} and this file: merge needs distinct "
+                                  "device names (one file per tracker)", path=nm, field="devices")
+            seen[d.device] = nm
+            devices.append(Device(d.device, clock or d.sensor, d.type, d.rate_hz))
+        ok = [s.t_sensor_ns for s in r.samples if s.status == OK]
+        if not ok:
+            raise FormatError("no valid sample (every frame's status is not OK)", path=nm)
+        spans.append((nm, min(ok), max(ok)))
+        for s in r.samples:
+            samples.append(Sample(s.device, clock or s.sensor, s.t_sensor_ns, s.t_arrival_ns, s.t_true_ns, s.type,
+                                  s.payload, s.status))
+    lo, hi = max(s[1] for s in spans), min(s[2] for s in spans)
+    if lo >= hi:
+        raise FormatError("no common time span: " + "; ".join(f"{n} covers {a / 1e9:.3f} .. {b / 1e9:.3f} s" for n, a, b in spans)
+                          + " (files on different clocks? PLUS files of one session share the host's clock)",
+                          path=spans[0][0])
+    samples.sort(key=_order)
+    truths = [r.truth for r in recs if r.truth]
+    if len(truths) > 1:
+        raise ValueError("merge: more than one file has truth lines")
+    h0 = recs[0].header
+    extra = dict(h0.extra)
+    extra["source"] = [r.header.extra.get("source", {"scenario": r.header.scenario.get("name")}) for r in recs]
+    ts = [s.t_sensor_ns for s in samples]
+    scenario = dict(h0.scenario)
+    if "duration_s" in scenario and ts:
+        scenario["duration_s"] = (max(ts) - min(ts)) / 1e9
+    header = Header(scenario=scenario, seed=h0.seed, frames=dict(h0.frames), devices=devices, events=h0.events, extra=extra)
+    return Recording(header=header, samples=samples, truth=truths[0] if truths else [])
+
+
+def to_sequence(rec: Recording, devices: list[str]) -> Any:
+    """The pose ``devices`` of a recording as one PLUS :class:`~tiptrack.formats.plus.SequenceFile`
+    (one tracker's file): a frame per distinct ``t_sensor_ns`` of those devices, each device's pose
+    there (status ``MISSING`` when it has no sample at that time), timestamps on the sensors' clock.
+
+    >>> plus.write(to_sequence(read("sim.jsonl"), ["EM0ToEmTracker", "EM2ToEmTracker"]), "em.igs.mha")
+    """
+    from tiptrack.formats import plus
+
+    have = {d.device: d for d in rec.header.devices}
+    for d in devices:
+        if d not in have:
+            raise FormatError(f"no device {d!r}; the recording has: {', '.join(have) or 'none'}", field="devices")
+        if have[d].type != "pose":
+            raise FormatError(f"device {d!r} is of type {have[d].type!r}: a PLUS file holds poses only", field="devices")
+    by = {d: [s for s in rec.samples if s.device == d] for d in devices}
+    t = np.array(sorted({s.t_sensor_ns for ss in by.values() for s in ss}), dtype=np.int64)
+    index = {int(v): k for k, v in enumerate(t)}
+    transforms, statuses = {}, {}
+    for d, ss in by.items():
+        mats = np.full((t.size, 4, 4), np.nan)
+        st = np.full(t.size, "MISSING", dtype=object)
+        for s in ss:
+            k = index[s.t_sensor_ns]
+            st[k] = s.status
+            if s.status == OK:
+                mats[k] = s.matrix
+        transforms[f"{d}Transform"] = mats
+        statuses[f"{d}Transform"] = st.astype(str)
+    return plus.SequenceFile(timestamps_ns=t, transforms=transforms, statuses=statuses,
+                             frame_numbers=np.arange(t.size, dtype=np.int64))

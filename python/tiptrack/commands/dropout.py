@@ -1,0 +1,625 @@
+"""``tiptrack dropout-test``: calibrate on the first part of a hybrid recording, hide the optical in
+windows of the rest, and score the EM-bridged tip against the hidden optical (Feuerstein 2009;
+Vaccarella 2013).
+
+    $ tiptrack dropout-test session.igs.mha                       # one PLUS file, both trackers
+    $ tiptrack dropout-test optical.igs.mha em.igs.mha --json     # one file per tracker
+    $ tiptrack dropout-test rec.jsonl --html report/              # a tiptrack recording (simulate / convert)
+
+What it does, in order (docs/real-data.md):
+
+1. Reads the files onto one time axis (``tiptrack convert``'s merge) and picks the optical tool
+   (``--optical``) and the EM coils on it (``--em``: the coil whose origin is the tip scored;
+   ``--shaft-coil``: the others, for ``tiptrack``'s distortion correction). Without names: the
+   devices whose name or clock says optical / EM; among several optical tools the one whose speed
+   correlates best with the EM coils'; the tip coil is the coil farthest from the marker.
+2. Calibrates on the first ``--calibrate-s`` seconds (default a third of the common span, at least
+   10 s): the EM clock's offset against the optical from the speeds of the marker and of the
+   best-correlated coil (``calibrate temporal``), then hand-eye of every coil
+   (``calibrate handeye --method axyb``, or position-only for a 5-DoF or 3-DoF coil or a
+   recording that rotates about one axis) with that offset applied: the EM pose at each optical
+   time, interpolated between its neighbours.
+3. Hides the optical in windows of ``--window-s`` every ``--every-s`` after the calibration part
+   (each window preceded by ``every − window`` seconds of optical), writes that recording and runs
+   each ``--method`` over it through the service engine exactly as ``tiptrack serve --replay
+   REC --config CFG`` does (the configuration it writes: ``--keep DIR``). The EM clock is the
+   calibrated offset (``--clock calibrated``, the default) or found online by the estimator
+   (``--clock online``); the clock the estimator used or found is reported.
+4. Scores the tip in the hidden windows against the hidden optical (the coil's origin through the
+   marker pose and the hand-eye), beside the calibrated raw EM coil (same calibration, same offset,
+   interpolated to the optical times), with the NEES of the covariance the estimator states. On a
+   simulator recording also against the truth (the coil's true position).
+
+A file carries no arrival times (its only time is each tracker's stamp): for file inputs each
+sample arrives at its stamp placed on the optical clock with the calibrated offset (zero latency).
+A simulator recording keeps its arrival times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_OPTICAL = re.compile(r"optical|polaris|vega|vicra|spectra|camera", re.I)
+_EM = re.compile(r"(^|[^a-z])em(?![a-z])|^em|emtracker|aurora|ascension|3dg|trakstar|driveBay", re.I)
+METHODS_DEFAULT = ["fused", "tiptrack"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("dropout-test", help="calibrate on the first part, hide the optical in windows, score the EM-bridged tip",
+                       description="The optical-dropout protocol on a hybrid optical + EM recording (docs/real-data.md).")
+    p.add_argument("inputs", type=Path, nargs="+", metavar="FILE",
+                   help="PLUS sequence files (.mha/.mhd/.nrrd), NDI Track exports (.tsv/.csv) or a tiptrack recording (.jsonl)")
+    p.add_argument("--optical", metavar="DEVICE", help="the optical tool's pose, e.g. StylusToOpticalTracker (default: found)")
+    p.add_argument("--em", metavar="DEVICE", help="the EM coil whose origin is the tip scored (default: the coil farthest from the marker)")
+    p.add_argument("--shaft-coil", action="append", metavar="DEVICE",
+                   help="another EM coil on the same rigid tool (repeatable; default: every other EM coil)")
+    p.add_argument("--file-clock", action="append", metavar="NAME",
+                   help="the clock of each input file, in order (as `convert --clock`; e.g. optical, em)")
+    p.add_argument("--frame-hz", type=float, default=None, help="NDI exports: rate of the tracker frame counter (Polaris 60)")
+    p.add_argument("--calibrate-s", type=float, default=None,
+                   help="calibrate on this first part, s (default: a third of the common span, at least 10 s)")
+    p.add_argument("--window-s", type=float, default=2.0, help="length of each optical dropout, s (default 2)")
+    p.add_argument("--every-s", type=float, default=4.0, help="a dropout every this many s after the calibration part (default 4)")
+    p.add_argument("--method", action="append", metavar="NAME",
+                   help="method of the estimator to score (repeatable; default fused and tiptrack)")
+    p.add_argument("--clock", choices=["calibrated", "online"], default="calibrated",
+                   help="the EM clock in the estimator: the offset found by the temporal calibration (default), or "
+                        "found online by the estimator from the data (as `serve` does without clock_offset_ms)")
+    p.add_argument("--max-gap-ms", type=float, default=100.0,
+                   help="hand-eye: the EM pose at each optical time, interpolated between EM samples at most this far "
+                        "apart, after the offset (default 100)")
+    p.add_argument("--min-rotation-deg", type=float, default=10.0, help="hand-eye: least rotation about two axes (default 10)")
+    p.add_argument("--rate-hz", type=float, default=60.0, help="output rate of the estimator (default 60, as serve)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--html", type=Path, default=None, metavar="DIR", help="also write DIR/index.html with plots")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="keep the recording with the optical hidden and the configuration (`serve --replay` them)")
+    p.set_defaults(run=run)
+
+
+class DropoutError(ValueError):
+    """The recording cannot be put through the protocol (it names the file and the problem)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Reading and choosing the tools
+
+
+@dataclass
+class Tool:
+    device: str
+    clock: str
+    t_ns: np.ndarray  # valid samples only, own clock
+    poses: np.ndarray  # (n, 4, 4); 3-DoF coils: identity rotation
+    dof: int
+
+
+def _tools(rec: Any, where: str) -> dict[str, Tool]:
+    from tiptrack.commands.calibrate import recording_streams
+
+    sensor_of = {d.device: d.sensor for d in rec.header.devices}
+    out = {}
+    for name, s in recording_streams(rec, Path(where)).items():
+        t, p, _ = s.valid()
+        order = np.argsort(t, kind="stable")
+        dof = s.dof
+        if dof == 6:
+            dofs = {x.payload.get("dof", 6) for x in rec.samples if x.device == name and x.status == "OK"}
+            dof = min(dofs) if dofs else 6
+        out[name] = Tool(name, sensor_of.get(name, "?"), t[order], p[order], dof)
+    return out
+
+
+def _kind(tool: Tool) -> str | None:
+    to = tool.device.rpartition("To")[2]
+    for text in (tool.clock, to, tool.device):
+        if _OPTICAL.search(text):
+            return "optical"
+        if _EM.search(text):
+            return "em"
+    return None
+
+
+def _temporal(opt: Tool, em: Tool, t_end: int, opt_pts: np.ndarray | None = None, em_pts: np.ndarray | None = None) -> Any:
+    import tiptrack as tt
+
+    fo = opt.t_ns < t_end
+    fe = em.t_ns < t_end + 1_000_000_000
+    po = opt.poses[fo] if opt_pts is None else opt_pts[fo]
+    pe = em.poses[fe] if em_pts is None else em_pts[fe]
+    return tt.temporal_calibration(opt.t_ns[fo], po, em.t_ns[fe], pe, signal="speed")
+
+
+def _pair(opt: Tool, em: Tool, offset_ns: int, t_end: int, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Optical samples of the calibration part and the EM pose at each of their times, the offset
+    applied (EM interpolated between its two neighbours at most max_gap_ns apart)."""
+    from tiptrack.commands.calibrate import Stream, pair_interpolated
+
+    keep_o = opt.t_ns < t_end
+    a = Stream(opt.device, opt.t_ns[keep_o], opt.poses[keep_o], 6, Path(opt.device), "file")
+    b = Stream(em.device, em.t_ns, em.poses, em.dof, Path(em.device), "file")
+    return pair_interpolated(a, b, offset_ns, max_gap_ns)
+
+
+@dataclass
+class HandEye:
+    method: str
+    x: np.ndarray  # EMToOptical
+    y: np.ndarray  # coil origin in the marker frame, mm
+    out: dict[str, Any]
+
+
+def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Namespace) -> HandEye:
+    import tiptrack as tt
+
+    t, a, b = _pair(opt, em, offset_ns, t_end, int(round(args.max_gap_ms * 1e6)))
+    if t.size < 10:
+        raise DropoutError(f"{em.device}: only {t.size} optical samples of the calibration part have EM samples around them "
+                           f"within {args.max_gap_ms:g} ms (offset {offset_ns / 1e6:+.1f} ms applied); raise --max-gap-ms or --calibrate-s")
+    base = {"pairs": int(t.size), "offset_applied_ms": offset_ns / 1e6, "em_interpolated_max_gap_ms": args.max_gap_ms}
+    if em.dof == 6:
+        try:
+            r = tt.hand_eye(a, b, "axyb", min_rotation_deg=args.min_rotation_deg)
+        except tt.CalibrationError as e:
+            base["axyb_refused"] = str(e)
+        else:
+            y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
+            return HandEye("axyb", np.asarray(r.em_to_optical), np.asarray(r.sensor_to_marker)[:3, 3], {
+                **base, "method": "axyb", "em_to_optical": r.em_to_optical.tolist(), "sensor_to_marker": r.sensor_to_marker.tolist(),
+                "rotation_sd_deg": list(map(float, r.rotation_sd_deg)), "translation_sd_mm": list(map(float, r.translation_sd_mm)),
+                "coil_in_marker_mm": list(map(float, np.asarray(r.sensor_to_marker)[:3, 3])),
+                "coil_in_marker_sd_mm": list(map(float, y_sd[3:])),
+                "rms_translation_mm": r.rms_translation_mm, "rms_rotation_deg": r.rms_rotation_deg,
+                "rotation_spread_deg": list(r.rotation_spread_deg)})
+    # The alternation creeps at the end (steps of 1e-6 mm after 500 iterations): 1 nm is plenty.
+    p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg, max_iterations=5000, tolerance_mm=1e-6)
+    return HandEye("position-only", np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker), {
+        **base, "method": "position-only", "em_to_optical": p.em_to_optical.tolist(),
+        "rotation_sd_deg": list(map(float, p.rotation_sd_deg)), "translation_sd_mm": list(map(float, p.translation_sd_mm)),
+        "coil_in_marker_mm": list(map(float, p.coil_in_marker)),
+        "coil_in_marker_sd_mm": list(map(float, np.sqrt(np.diag(p.coil_in_marker_cov)))),
+        "rms_mm": p.rms_mm, "rotation_spread_deg": list(p.rotation_spread_deg)})
+
+
+def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ m[:3, :3].T + m[:3, 3]
+
+
+def _through_marker(poses: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("nij,j->ni", poses[:, :3, :3], y) + poses[:, :3, 3]
+
+
+def _interp(t_src: np.ndarray, x: np.ndarray, t: np.ndarray, max_gap_ns: int) -> np.ndarray:
+    """x (n, d) at times t by linear interpolation; NaN outside or across a gap longer than max_gap_ns."""
+    out = np.full((t.size, x.shape[1]), np.nan)
+    if t_src.size < 2:
+        return out
+    j = np.searchsorted(t_src, t)
+    ok = (j > 0) & (j < t_src.size)
+    jj = np.clip(j, 1, t_src.size - 1)
+    gap = t_src[jj] - t_src[jj - 1]
+    ok &= gap <= max_gap_ns
+    w = np.where(gap > 0, (t - t_src[jj - 1]) / np.maximum(gap, 1), 0.0)
+    v = x[jj - 1] + (x[jj] - x[jj - 1]) * w[:, None]
+    out[ok] = v[ok]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The protocol
+
+
+def run(args: argparse.Namespace) -> int:
+    result, series = dropout_test(args)
+    if args.html is not None:
+        write_html(result, series, args.html)
+        result["html"] = str(args.html / "index.html")
+    if args.json:
+        json.dump(result, sys.stdout, indent=1, allow_nan=True)
+        sys.stdout.write("\n")
+    else:
+        print("\n".join(table(result)))
+    return 0
+
+
+def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    from tiptrack.commands.convert import load_many
+    from tiptrack.commands.serve import replay
+    from tiptrack.formats import recording
+
+    for x, name in ((args.window_s, "--window-s"), (args.every_s, "--every-s")):
+        if not (x > 0):
+            raise ValueError(f"{name} must be positive, got {x}")
+    if args.window_s >= args.every_s:
+        raise ValueError(f"--window-s {args.window_s:g} must be shorter than --every-s {args.every_s:g} (the optical must be seen between dropouts)")
+    where = " + ".join(str(p) for p in args.inputs)
+    rec, _ = load_many(list(args.inputs), args.file_clock, "auto", args.frame_hz)
+    tools = _tools(rec, where)
+
+    # The tools.
+    def named(name: str | None, what: str) -> Tool | None:
+        if name is None:
+            return None
+        if name not in tools:
+            raise DropoutError(f"{where}: no pose device {name!r} ({what}); the recording has: {', '.join(tools) or 'none'}")
+        return tools[name]
+
+    kinds = {n: _kind(t) for n, t in tools.items()}
+    opt_named, em_named = named(args.optical, "--optical"), named(args.em, "--em")
+    shaft_named = [named(n, "--shaft-coil") for n in (args.shaft_coil or [])]
+    opticals = [opt_named] if opt_named else [t for n, t in tools.items() if kinds[n] == "optical"]
+    ems = [t for n, t in tools.items() if kinds[n] == "em"]
+    if em_named is not None and em_named not in ems:
+        ems.append(em_named)
+    for t in shaft_named:
+        if t is not None and t not in ems:
+            ems.append(t)
+    if not opticals or not ems:
+        listing = ", ".join(f"{n} (clock {t.clock})" for n, t in tools.items()) or "none"
+        raise DropoutError(f"{where}: needs an optical tool and an EM coil on it, found {len(opticals)} optical and {len(ems)} EM "
+                           f"pose devices among: {listing}; name them with --optical and --em (or each file's clock with --file-clock)")
+    for t in [*opticals, *ems]:
+        if t.t_ns.size < 10:
+            raise DropoutError(f"{where}: {t.device} has {t.t_ns.size} valid samples (a tool never valid?)")
+
+    # The common time span, on each tool's own clock (the offset is at most a second).
+    t0 = max(int(t.t_ns[0]) for t in [*opticals, *ems])
+    t1 = min(int(t.t_ns[-1]) for t in [*opticals, *ems])
+    if t1 - t0 < 10_000_000_000:
+        spans = "; ".join(f"{t.device} {t.t_ns[0] / 1e9:.3f} .. {t.t_ns[-1] / 1e9:.3f} s" for t in [*opticals, *ems])
+        raise DropoutError(f"{where}: the optical and EM tools share {max(t1 - t0, 0) / 1e9:.1f} s (need 10 s): {spans}")
+    cal_s = args.calibrate_s if args.calibrate_s is not None else max(10.0, (t1 - t0) / 3e9)
+    t_cal = t0 + int(round(cal_s * 1e9))
+    if t_cal + int(args.every_s * 1e9) > t1:
+        raise DropoutError(f"{where}: {(t1 - t0) / 1e9:.1f} s of common span leave no dropout window after {cal_s:g} s of calibration")
+
+    # 1. The EM clock against the optical, from the tools' speeds (the best-correlated pair).
+    import tiptrack as tt
+
+    cands = []
+    for o in opticals:
+        for e in ems:
+            try:
+                r = _temporal(o, e, t_cal)
+            except tt.TiptrackError as err:
+                cands.append((-1.0, o, e, None, str(err)))
+            else:
+                cands.append((r.peak_correlation, o, e, r, ""))
+    best = max(cands, key=lambda c: c[0])
+    if best[3] is None:
+        raise DropoutError(f"{where}: no temporal calibration between the optical and EM tools in the first {cal_s:g} s: "
+                           + "; ".join(f"{c[1].device}/{c[2].device}: {c[4]}" for c in cands))
+    opt = best[1]
+    coils = [e for e in ems if e.clock == best[2].clock or e is em_named]
+    temporal1 = best[3]
+    off_ns = temporal1.offset_ns
+
+    # 2. Hand-eye of every coil with that offset applied.
+    he = {}
+    refused: dict[str, str] = {}
+    for e in coils:
+        try:
+            he[e.device] = _hand_eye(opt, e, off_ns, t_cal, args)
+        except (tt.TiptrackError, DropoutError) as err:
+            refused[e.device] = f"{type(err).__name__}: {err}"
+            if e is em_named:
+                raise DropoutError(f"{where}: hand-eye of {e.device} against {opt.device}: {err}") from None
+    if not he:
+        raise DropoutError(f"{where}: no EM coil could be calibrated against {opt.device} in the first {cal_s:g} s")
+    tip = em_named or max((e for e in coils if e.device in he), key=lambda e: float(np.linalg.norm(he[e.device].y)))
+    if tip.device not in he:
+        raise DropoutError(f"{where}: {tip.device} could not be calibrated against {opt.device}")
+
+    temporal = temporal1
+    # (The offset is not re-estimated from the coil's origin seen through the marker: on a tool
+    # pivoting about a trocar a coil near the fulcrum barely moves, and its speed is mostly the
+    # marker's orientation noise on the lever arm; the tool's own origins correlate better.)
+    if args.shaft_coil is not None:
+        shaft = [t.device for t in shaft_named if t is not None and t.device in he and t.device != tip.device]
+    else:
+        shaft = [d for d in he if d != tip.device]
+    hx, hy = he[tip.device].x, he[tip.device].y
+
+    # 4. The windows (reference = optical clock).
+    windows = []
+    w0 = t_cal + int(round((args.every_s - args.window_s) * 1e9))
+    while w0 + int(round(args.window_s * 1e9)) <= t1:
+        windows.append((w0, w0 + int(round(args.window_s * 1e9))))
+        w0 += int(round(args.every_s * 1e9))
+    win = np.array(windows, dtype=np.int64)
+
+    def in_windows(t: np.ndarray) -> np.ndarray:
+        k = np.searchsorted(win[:, 0], t, side="right") - 1
+        return (k >= 0) & (t < win[np.clip(k, 0, None), 1])
+
+    def since_start(t: np.ndarray) -> np.ndarray:
+        k = np.clip(np.searchsorted(win[:, 0], t, side="right") - 1, 0, None)
+        return (t - win[k, 0]) / 1e9
+
+    # The recording the estimator sees: the optical tool silent in the windows (PlusServer sends
+    # nothing for an occluded tool). Files have no arrival times: EM samples arrive at their stamp
+    # on the optical clock (calibrated offset), every sample with zero latency.
+    from_files = all(s.t_arrival_ns == s.t_sensor_ns for s in rec.samples)
+    coil_clock = tip.clock
+    kept = []
+    for s in rec.samples:
+        if s.device == opt.device and in_windows(np.array([s.t_sensor_ns]))[0]:
+            continue
+        if from_files and s.sensor == coil_clock:
+            t_ref = s.t_sensor_ns - off_ns
+            s = recording.Sample(s.device, s.sensor, s.t_sensor_ns, t_ref, t_ref, s.type, s.payload, s.status)
+        kept.append(s)
+    kept.sort(key=lambda s: (s.t_arrival_ns, s.device, s.t_sensor_ns))
+    hidden = recording.Recording(rec.header, kept, rec.truth)
+
+    config = build_config(opt, tip, he, shaft, off_ns, args)
+    work = Path(tempfile.mkdtemp(prefix="tiptrack-dropout-")) if args.keep is None else args.keep
+    work.mkdir(parents=True, exist_ok=True)
+    hidden_path = recording.write(hidden, work / "hidden.jsonl")
+
+    # The reference: the coil's origin through the optical marker (hidden), and the raw EM coil.
+    ref_t = opt.t_ns
+    ref_p = _through_marker(opt.poses, hy)
+    hid = in_windows(ref_t)
+    em_t = tip.t_ns - off_ns
+    em_p = _apply(hx, tip.poses[:, :3, 3])
+    em_gap = int(3 * np.median(np.diff(em_t))) if em_t.size > 2 else 0
+    raw_at = _interp(em_t, em_p, ref_t[hid], em_gap)
+    raw_err = np.linalg.norm(raw_at - ref_p[hid], axis=1)
+
+    truth = _truth(rec, tip.device)
+    methods = args.method or METHODS_DEFAULT
+    result: dict[str, Any] = {
+        "inputs": [str(p) for p in args.inputs], "optical": opt.device, "em": tip.device, "shaft_coils": shaft,
+        "calibrate_s": cal_s, "window_s": args.window_s, "every_s": args.every_s, "n_windows": len(windows),
+        "windows_s": [[(a - t0) / 1e9, (b - t0) / 1e9] for a, b in windows], "t0_ns": t0,
+        "hidden_optical_samples": int(hid.sum()),
+        "calibration": {
+            "temporal": {"offset_ms": temporal.offset_s * 1e3, "sd_ms": temporal.uncertainty_s * 1e3,
+                         "peak_correlation": temporal.peak_correlation,
+                         "signal": f"speed of {opt.device} and {best[2].device}",
+                         "em_coil": best[2].device},
+            "handeye": {d: h.out for d, h in he.items()},
+            "handeye_refused": refused,
+        },
+        "clock_mode": args.clock,
+        "config": config,
+        "methods": {},
+    }
+    if args.keep is not None:
+        from tiptrack.formats.toml_out import dumps
+
+        (work / "config.toml").write_text(dumps(config, f"tiptrack dropout-test configuration for {hidden_path}"))
+        result["kept"] = {"recording": str(hidden_path), "config": str(work / "config.toml")}
+    series: dict[str, Any] = {"t0_ns": t0, "windows": windows, "ref_t": ref_t[hid], "raw_err": raw_err,
+                              "since": since_start(ref_t[hid]), "methods": {}}
+
+    for m in methods:
+        cfg = dict(config, method=m)
+        try:
+            s = replay(hidden_path, config=cfg)
+        except tt.TiptrackError as err:
+            result["methods"][m] = {"error": f"{type(err).__name__}: {err}"}
+            continue
+        o = s["outputs"]
+        t_out = np.asarray(o["t_ns"], dtype=np.int64) - int(s["started_ns"])
+        tip_out = np.asarray(o["tip_to_reference"])[:, :3, 3]
+        cov_out = np.asarray(o["position_cov"])
+        gap = int(3e9 / args.rate_hz)
+        at = _interp(t_out, tip_out, ref_t[hid], gap)
+        kcov = np.clip(np.searchsorted(t_out, ref_t[hid]), 0, max(t_out.size - 1, 0))
+        err = at - ref_p[hid]
+        good = np.isfinite(err).all(axis=1) & np.isfinite(raw_at).all(axis=1)
+        e = np.linalg.norm(err, axis=1)
+        nees = np.full(e.size, np.nan)
+        if t_out.size:
+            for i in np.flatnonzero(good):
+                try:
+                    nees[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
+                except np.linalg.LinAlgError:
+                    pass
+        em_rep = next((r for r in s.get("sensors", []) if r["sensor"] == "em"), {})
+        mres: dict[str, Any] = {
+            "hidden_rmse_mm": _rms(e[good]), "hidden_p95_mm": _pct(e[good], 95), "hidden_max_mm": _pct(e[good], 100),
+            "raw_em_hidden_rmse_mm": _rms(raw_err[good]), "raw_em_hidden_p95_mm": _pct(raw_err[good], 95),
+            "ratio_to_raw_em": _rms(e[good]) / _rms(raw_err[good]) if good.any() and _rms(raw_err[good]) > 0 else float("nan"),
+            "hidden_nees": float(np.nanmean(nees[good])) if np.isfinite(nees[good]).any() else float("nan"),
+            "nees_expected": 3.0, "scored_samples": int(good.sum()),
+            "clock": em_rep.get("clock", {}), "bias_norm_mm": em_rep.get("bias_norm_mm"),
+            "pipeline": s.get("pipeline"), "outputs": int(t_out.size),
+        }
+        if truth is not None:
+            mres["truth"] = _truth_scores(truth, windows, t_out, tip_out, em_t, em_p, ref_t, ref_p, gap, em_gap)
+        result["methods"][m] = mres
+        series["methods"][m] = {"err": e, "good": good, "nees": nees}
+    if truth is not None:
+        result["truth_note"] = ("simulator recording: 'truth' scores the same outputs against the coil's true position "
+                                "(truth line EM_mm), at the truth times inside the windows")
+        result["true_em_clock_offset_ms"] = _true_offset_ms(rec, tip.device)
+    return result, series
+
+
+def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], off_ns: int,
+                 args: argparse.Namespace) -> dict[str, Any]:
+    """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
+    tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
+    eye = np.eye(4).tolist()
+    em: dict[str, Any] = {"name": "em", "device": tip.device, "kind": "em", "tip_offset_mm": [0.0, 0.0, 0.0],
+                          "to_reference": he[tip.device].x.tolist(), "dof": 6 if tip.dof == 6 else 5}
+    if args.clock == "calibrated":
+        em.update(clock="configured", clock_offset_ms=off_ns / 1e6)
+    else:
+        em["clock"] = "online"
+        if shaft:
+            em.update(clock_via=shaft[0], clock_via_offset_mm=[float(v) for v in he[shaft[0]].y])
+    if shaft:
+        em["shaft_coils"] = [{"device": d, "offset_mm": [float(v) for v in he[d].y]} for d in shaft]
+    return {"rate_hz": args.rate_hz, "method": "fused", "clock_reference": "optical", "sensors": [
+        {"name": "optical", "device": opt.device, "kind": "optical", "tip_offset_mm": [float(v) for v in he[tip.device].y],
+         "to_reference": eye},
+        em]}
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+
+
+def _pct(e: np.ndarray, q: float) -> float:
+    return float(np.percentile(e, q)) if e.size else float("nan")
+
+
+def _coil_index(device: str) -> int | None:
+    m = re.match(r"EM(\d+)To", device)
+    return int(m.group(1)) if m else None
+
+
+def _truth(rec: Any, device: str) -> tuple[np.ndarray, np.ndarray] | None:
+    k = _coil_index(device)
+    if not rec.truth or k is None or "EM_mm" not in rec.truth[0]:
+        return None
+    t = np.array([x["t_ns"] for x in rec.truth], dtype=np.int64)
+    p = np.array([x["EM_mm"][k] for x in rec.truth], dtype=np.float64)
+    return t, p
+
+
+def _true_offset_ms(rec: Any, device: str) -> float | None:
+    ss = [s for s in rec.samples if s.device == device and s.status == "OK"]
+    if not ss:
+        return None
+    return float(np.median([s.t_sensor_ns - s.t_true_ns for s in ss]) / 1e6)
+
+
+def _truth_scores(truth: tuple[np.ndarray, np.ndarray], windows: list[tuple[int, int]], t_out: np.ndarray, tip_out: np.ndarray,
+                  em_t: np.ndarray, em_p: np.ndarray, ref_t: np.ndarray, ref_p: np.ndarray, gap: int, em_gap: int) -> dict[str, Any]:
+    t, p = truth
+    inside = np.zeros(t.size, dtype=bool)
+    for a, b in windows:
+        inside |= (t >= a) & (t < b)
+    tt_, pp = t[inside], p[inside]
+    fused = np.linalg.norm(_interp(t_out, tip_out, tt_, gap) - pp, axis=1)
+    raw = np.linalg.norm(_interp(em_t, em_p, tt_, em_gap) - pp, axis=1)
+    opt = np.linalg.norm(_interp(ref_t, ref_p, tt_, 3 * int(np.median(np.diff(ref_t)))) - pp, axis=1)
+    ok = np.isfinite(fused) & np.isfinite(raw)
+    return {"hidden_rmse_mm": _rms(fused[ok]), "hidden_p95_mm": _pct(fused[ok], 95), "raw_em_hidden_rmse_mm": _rms(raw[ok]),
+            "hidden_optical_rmse_mm": _rms(opt[ok & np.isfinite(opt)]), "samples": int(ok.sum())}
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+
+
+def table(r: dict[str, Any]) -> list[str]:
+    c = r["calibration"]
+    tmp = c["temporal"]
+    h = c["handeye"][r["em"]]
+    sd = h.get("coil_in_marker_sd_mm", [float("nan")] * 3)
+    lines = [
+        f"tiptrack dropout-test: {' + '.join(Path(p).name for p in r['inputs'])}: optical {r['optical']}, tip = origin of {r['em']}"
+        + (f", shaft coils {', '.join(r['shaft_coils'])}" if r["shaft_coils"] else ""),
+        f"  calibration on the first {r['calibrate_s']:.1f} s: EM clock offset {tmp['offset_ms']:+.2f} ± {tmp['sd_ms']:.2f} ms "
+        f"(peak correlation {tmp['peak_correlation']:.3f}); hand-eye {h['method']} over {h['pairs']} pairs "
+        f"(offset applied, EM interpolated): coil in marker ({', '.join(f'{v:.1f}' for v in h['coil_in_marker_mm'])}) "
+        f"± ({', '.join(f'{v:.2f}' for v in sd)}) mm, EMToOptical ± rotation "
+        f"({', '.join(f'{v:.3f}' for v in h['rotation_sd_deg'])})°, translation ({', '.join(f'{v:.2f}' for v in h['translation_sd_mm'])}) mm",
+        f"  {r['n_windows']} optical dropouts of {r['window_s']:g} s every {r['every_s']:g} s after it "
+        f"({r['hidden_optical_samples']} optical samples hidden); EM clock in the estimator: {r['clock_mode']}",
+    ]
+    if r.get("true_em_clock_offset_ms") is not None:
+        lines.append(f"  (simulator: the EM clock's true offset is {r['true_em_clock_offset_ms']:+.2f} ms)")
+    lines.append(f"  {'method':<12} {'RMSE':>7} {'p95':>7} {'raw EM':>7} {'ratio':>6} {'NEES':>7}   clock in the estimator"
+                 + ("   | truth: RMSE  raw EM" if any("truth" in m for m in r["methods"].values()) else ""))
+    for name, m in r["methods"].items():
+        if "error" in m:
+            lines.append(f"  {name:<12} not run: {m['error']}")
+            continue
+        ck = m["clock"]
+        if ck.get("source") == "online":
+            clock = (f"online {ck['offset_ms']:+.1f} ± {ck['offset_sd_ms']:.1f} ms "
+                     f"({'converged' if ck['converged'] else 'NOT converged'}, {ck['motion_s']:.1f} s of motion)")
+        else:
+            clock = f"configured {ck.get('offset_ms', float('nan')):+.2f} ms"
+        line = (f"  {name:<12} {m['hidden_rmse_mm']:7.3f} {m['hidden_p95_mm']:7.3f} {m['raw_em_hidden_rmse_mm']:7.3f} "
+                f"{m['ratio_to_raw_em']:6.2f} {m['hidden_nees']:7.2f}   {clock}")
+        if "truth" in m:
+            line += f"   | {m['truth']['hidden_rmse_mm']:6.3f} {m['truth']['raw_em_hidden_rmse_mm']:7.3f}"
+        lines.append(line)
+    lines.append("  mm in the hidden windows against the hidden optical (the coil's origin through the marker); raw EM = the "
+                 "calibrated coil at the same times; ratio = RMSE / raw EM; NEES of the stated covariance (3 if honest)")
+    if r.get("html"):
+        lines.append(f"  report: {r['html']}")
+    return lines
+
+
+def write_html(r: dict[str, Any], series: dict[str, Any], out: Path) -> Path:
+    import html
+
+    from tiptrack.report import _plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _plt()
+    t0 = series["t0_ns"]
+    ts = (series["ref_t"] - t0) / 1e9
+    fig, ax = plt.subplots(figsize=(11, 4.5), dpi=100)
+    for k, (a, b) in enumerate(series["windows"]):
+        ax.axvspan((a - t0) / 1e9, (b - t0) / 1e9, color="0.55", alpha=0.2, lw=0, label="optical hidden" if k == 0 else None)
+    ax.plot(ts, series["raw_err"], ".", ms=3, label="raw EM (calibrated)")
+    for name, m in series["methods"].items():
+        ax.plot(ts[m["good"]], m["err"][m["good"]], ".", ms=3, label=name)
+    ax.set_xlabel(f"time (s from the first common sample; calibration until {r['calibrate_s']:.1f} s)")
+    ax.set_ylabel("error against the hidden optical (mm)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "error_vs_time.png")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    since = series["since"]
+    bins = np.linspace(0, r["window_s"], 11)
+    centre = 0.5 * (bins[1:] + bins[:-1])
+
+    def binned(e: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        k = np.digitize(since[keep], bins) - 1
+        return np.array([_rms(e[keep][k == i]) for i in range(len(centre))])
+
+    allk = np.isfinite(series["raw_err"])
+    ax.plot(since[allk], series["raw_err"][allk], ".", ms=2, alpha=0.3, color="C0")
+    ax.plot(centre, binned(series["raw_err"], allk), "-o", color="C0", label="raw EM (calibrated), RMS per bin")
+    for i, (name, m) in enumerate(series["methods"].items(), start=1):
+        ax.plot(since[m["good"]], m["err"][m["good"]], ".", ms=2, alpha=0.3, color=f"C{i}")
+        ax.plot(centre, binned(m["err"], m["good"]), "-o", color=f"C{i}", label=f"{name}, RMS per bin")
+    ax.set_xlabel("time since the dropout began (s)")
+    ax.set_ylabel("error against the hidden optical (mm)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "error_since_dropout.png")
+    plt.close(fig)
+
+    rows = "".join(
+        f"<tr><td>{html.escape(n)}</td>" + ("<td colspan=5>" + html.escape(m["error"]) + "</td></tr>" if "error" in m else
+        f"<td>{m['hidden_rmse_mm']:.3f}</td><td>{m['hidden_p95_mm']:.3f}</td><td>{m['raw_em_hidden_rmse_mm']:.3f}</td>"
+        f"<td>{m['ratio_to_raw_em']:.2f}</td><td>{m['hidden_nees']:.2f}</td></tr>")
+        for n, m in r["methods"].items())
+    text = "\n".join(table(r))
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>tiptrack dropout-test</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:auto}} td,th{{padding:2px 10px;text-align:right}}</style></head><body>
+<h1>tiptrack dropout-test</h1>
+<p>{html.escape(' + '.join(r['inputs']))}</p>
+<table><tr><th>method</th><th>RMSE mm</th><th>p95 mm</th><th>raw EM RMSE mm</th><th>ratio</th><th>NEES</th></tr>{rows}</table>
+<pre>{html.escape(text)}</pre>
+<h2>Error against time, the hidden windows shaded</h2><img src="error_vs_time.png">
+<h2>Error against time since the dropout began</h2><img src="error_since_dropout.png">
+<h2>Everything (JSON)</h2><pre>{html.escape(json.dumps(r, indent=1))}</pre>
+</body></html>"""
+    (out / "index.html").write_text(page, encoding="utf-8")
+    return out / "index.html"
