@@ -398,18 +398,51 @@ def _sd_line(name: str, rot_sd_deg: Any, t_sd_mm: Any, axes: str) -> str:
     return f"  {name} ± (1σ): rotation {_xyz(rot_sd_deg, '°')} about the {axes} axes, translation {_xyz(t_sd_mm)}"
 
 
+def _offset_ns(args: argparse.Namespace) -> int:
+    """B's clock − A's clock in ns: ``--offset-ms``, or the ``offset_s`` of a ``calibrate temporal
+    --json`` result (``--temporal FILE``, run with ``--fixed`` the optical and ``--moving`` the EM)."""
+    if args.offset_ms is not None and args.temporal is not None:
+        raise ValueError("give --offset-ms or --temporal, not both")
+    if args.temporal is not None:
+        try:
+            obj = json.loads(Path(args.temporal).read_text())
+            return int(round(float(obj["offset_s"]) * 1e9))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{args.temporal}: not a `calibrate temporal --json` result ({type(e).__name__}: {e})") from None
+    return int(round((args.offset_ms or 0.0) * 1e6))
+
+
+def _start_end(args: argparse.Namespace, s: Stream) -> tuple[int, int]:
+    """--start-s / --end-s as ns bounds on A's clock (from A's first frame)."""
+    t0 = int(s.t_ns[0]) if s.t_ns.size else 0
+    lo = t0 + round(args.start_s * 1e9) if args.start_s is not None else np.iinfo(np.int64).min
+    hi = t0 + round(args.end_s * 1e9) if args.end_s is not None else np.iinfo(np.int64).max
+    return int(lo), int(hi)
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
     a_s = stream(args.input, args.tool, args.frame_hz)
     b_s = stream(args.em_input or args.input, args.reference, args.frame_hz)
-    t, a, b = pair(a_s, b_s, _ms(args))
-    pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
+    offset_ns = _offset_ns(args)
+    start = _start_end(args, a_s)
+    if args.interpolate_ms is not None:
+        t, a, b = pair_interpolated(a_s, b_s, offset_ns, int(round(args.interpolate_ms * 1e6)))
+        pairs = f"{t.size} poses of A with B interpolated at their times (B's neighbours ≤ {args.interpolate_ms:g} ms apart)"
+    else:
+        b_shift = Stream(b_s.name, b_s.t_ns - offset_ns, b_s.poses, b_s.dof, b_s.source, b_s.clock)
+        t, a, b = pair(a_s, b_shift, _ms(args))
+        pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
+    if offset_ns:
+        pairs += f", B's time stamps minus the offset {offset_ns / 1e6:+.3f} ms"
+    keep = (t >= start[0]) & (t <= start[1])
+    t, a, b = t[keep], a[keep], b[keep]
     if args.position_only or b_s.dof == 3:
         p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
         coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
         out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
-               "method": "position-only", "pairs": int(t.size), "iterations": p.iterations,
+               "method": "position-only", "pairs": int(t.size), "iterations": p.iterations, "offset_ms": offset_ns / 1e6,
                "em_to_optical_cov": _mat(p.em_to_optical_cov), "rotation_sd_deg": _vec(p.rotation_sd_deg),
                "translation_sd_mm": _vec(p.translation_sd_mm), "coil_in_marker_cov_mm2": _mat(p.coil_in_marker_cov),
                "coil_in_marker_sd_mm": _vec(coil_sd), "rotation_spread_deg": list(p.rotation_spread_deg)}
@@ -424,7 +457,7 @@ def _handeye(args: argparse.Namespace) -> int:
     y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
     y_rot_sd, y_t_sd = np.degrees(y_sd[:3]), y_sd[3:]
     out = {"matrix": _mat(r.em_to_optical), "sensor_to_marker": _mat(r.sensor_to_marker), "rms_translation_mm": r.rms_translation_mm,
-           "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size),
+           "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size), "offset_ms": offset_ns / 1e6,
            "rotation_spread_deg": list(r.rotation_spread_deg),
            "em_to_optical_cov": _mat(r.em_to_optical_cov), "rotation_sd_deg": _vec(r.rotation_sd_deg),
            "translation_sd_mm": _vec(r.translation_sd_mm), "sensor_to_marker_cov": _mat(r.sensor_to_marker_cov),
@@ -512,6 +545,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--method", choices=["axxb", "axyb"], default="axxb")
     q.add_argument("--position-only", action="store_true", help="use only the EM sensor's position")
     q.add_argument("--min-rotation-deg", type=float, default=10.0)
+    q.add_argument("--offset-ms", type=float, default=None,
+                   help="B's clock − A's clock (what `calibrate temporal --fixed A --moving B` prints): subtracted from "
+                        "B's time stamps before pairing")
+    q.add_argument("--temporal", type=Path, default=None, metavar="FILE.json",
+                   help="read that offset from a `calibrate temporal --json` result")
+    q.add_argument("--interpolate-ms", type=float, default=None, metavar="GAP_MS",
+                   help="instead of pairing nearest samples, interpolate B at each time of A between B's neighbours at most "
+                        "GAP_MS apart (position linear, rotation geodesic)")
     common(q)
     q.set_defaults(run=_handeye)
 

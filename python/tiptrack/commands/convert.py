@@ -122,12 +122,12 @@ def run(args: argparse.Namespace) -> int:
 
     names = " + ".join(f"{p.name} ({w})" for p, w in zip(args.input, whats))
     print(f"tiptrack convert: {names} -> {args.out}")
-    print(f"  {'device':<28} {'sensor':<10} {'samples':>8} {'not OK':>7} {'rate Hz':>8} {'span (s)':>10}")
+    print(f"  {'device':<28} {'sensor':<14} {'samples':>8} {'not OK':>7} {'rate Hz':>8} {'span (s)':>10}")
     sensors = {d.device: d for d in rec.header.devices}
     total, total_bad = 0, 0
     for name, s in rec.summary().items():
         d = sensors.get(name)
-        print(f"  {name:<28} {d.sensor if d else '?':<10} {s.samples:>8} {s.not_ok:>7} {d.rate_hz if d else 0:>8.2f} "
+        print(f"  {name:<28} {d.sensor if d else '?':<14} {s.samples:>8} {s.not_ok:>7} {d.rate_hz if d else 0:>8.2f} "
               f"{(s.t_last_ns - s.t_first_ns) / 1e9:>10.3f}")
         total, total_bad = total + s.samples, total_bad + s.not_ok
     ts = [x.t_sensor_ns for x in rec.samples]

@@ -155,6 +155,10 @@ def _blocks(header: list[str], p: Path, line: int) -> list[_Block]:
         raise FormatError("no 'Port N: <name>' column: not an NDI Track export", path=p, line=line)
     for b in blocks:
         for need in ("frame", "state", *_POSE_COLUMNS):
+            if need not in b.columns and need in ("q0", "qx", "qy", "qz"):
+                raise FormatError(f"tool block {b.name!r} has no {need.capitalize()} column: unknown quaternion convention "
+                                  "(NDI Track writes Q0 Qx Qy Qz, scalar first; rename the columns if yours are e.g. "
+                                  "Qw or scalar-last X Y Z W)", path=p, field=need.capitalize(), line=line)
             if need not in b.columns:
                 raise FormatError(f"tool block {b.name!r} has no {need.capitalize()} column", path=p,
                                   field=need.capitalize(), line=line)

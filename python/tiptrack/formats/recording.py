@@ -465,8 +465,9 @@ def to_sequence(rec: Recording, devices: list[str]) -> Any:
         st = np.full(t.size, "MISSING", dtype=object)
         for s in ss:
             k = index[s.t_sensor_ns]
-            st[k] = s.status
-            if s.status == OK:
+            # A simulator's lost frame is a sample of type "invalid" with its status in the payload.
+            st[k] = str(s.payload.get("status", "INVALID")) if s.type == "invalid" else s.status
+            if st[k] == OK:
                 mats[k] = s.matrix
         transforms[f"{d}Transform"] = mats
         statuses[f"{d}Transform"] = st.astype(str)

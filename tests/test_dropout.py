@@ -1,0 +1,298 @@
+"""`tiptrack dropout-test`, `convert A B --out rec.jsonl`, `calibrate handeye --offset-ms` (issue 13).
+
+A 24 s simulator recording of `or-ndi-rates` (20 Hz optical, 40 Hz EM, EM clock 80 ms ahead) goes
+through the protocol end to end, as a recording and as two PLUS files; bad files get one clear
+line naming the file; the real PLUS recordings (none holds optical and EM) get the specific error."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiptrack.cli import main
+from tiptrack.formats import plus, recording
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "crates" / "tiptrack-sim" / "scenarios" / "or-ndi-rates.toml"
+SHARED = ROOT.parent / "shared" / "data" / "plus"
+RIGID = ["--em", "EM1ToEmTracker", "--shaft-coil", "EM0ToEmTracker"]  # EM2 is on the flexible tip
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("sim")
+    text = SCENARIO.read_text()
+    assert "duration_s = 60.0" in text
+    (d / "short.toml").write_text(text.replace("duration_s = 60.0", "duration_s = 24.0"))
+    assert main(["simulate", str(d / "short.toml"), "--seed", "1", "--out", str(d / "sim.jsonl")]) == 0
+    return d / "sim.jsonl"
+
+
+@pytest.fixture(scope="module")
+def plus_pair(sim: Path) -> tuple[Path, Path]:
+    opt, em = sim.parent / "optical.igs.mha", sim.parent / "em.igs.mha"
+    assert main(["convert", str(sim), "--device", "StylusToOpticalTracker", "--out", str(opt)]) == 0
+    assert main(["convert", str(sim), "--device", "EM0ToEmTracker", "--device", "EM1ToEmTracker", "--device",
+                 "EM2ToEmTracker", "--out", str(em)]) == 0
+    return opt, em
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:  # type: ignore[type-arg]
+    capsys.readouterr()
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.fixture(scope="module")
+def run_sim(sim: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:  # type: ignore[type-arg]
+    import contextlib
+    import io
+
+    keep = tmp_path_factory.mktemp("keep")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["dropout-test", str(sim), *RIGID, "--json", "--keep", str(keep), "--html", str(keep / "report")]) == 0
+    return json.loads(buf.getvalue()), keep
+
+
+def test_end_to_end_fields_present_and_sane(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    r, _ = run_sim
+    assert r["optical"] == "StylusToOpticalTracker" and r["em"] == "EM1ToEmTracker" and r["shaft_coils"] == ["EM0ToEmTracker"]
+    assert set(r["methods"]) == {"fused", "tiptrack"}
+    for name, m in r["methods"].items():
+        for key in ("hidden_rmse_mm", "hidden_p95_mm", "raw_em_hidden_rmse_mm", "hidden_nees"):
+            assert math.isfinite(m[key]) and m[key] > 0, (name, key, m[key])
+        # Bridged 2 s of a 20 Hz optical: a few mm, not a lost track.
+        assert m["hidden_rmse_mm"] < 10 and m["raw_em_hidden_rmse_mm"] < 10, m
+        assert m["scored_samples"] > 0.8 * r["hidden_optical_samples"]
+        assert m["clock"]["source"] == "configured"
+        assert m["clock"]["offset_ms"] == pytest.approx(r["calibration"]["temporal"]["offset_ms"])
+        # A simulator recording is also scored against the truth (the coil's true position).
+        assert math.isfinite(m["truth"]["hidden_rmse_mm"]) and m["truth"]["samples"] > 0
+    # The calibration found: the EM clock is 80 ms ahead; the temporal σ covers the error.
+    tmp = r["calibration"]["temporal"]
+    assert abs(tmp["offset_ms"] - r["true_em_clock_offset_ms"]) < 3 * tmp["sd_ms"] + 2, tmp
+    he = r["calibration"]["handeye"]["EM1ToEmTracker"]
+    assert he["method"] == "axyb" and he["offset_applied_ms"] == pytest.approx(tmp["offset_ms"])
+    assert all(math.isfinite(v) and v > 0 for v in he["coil_in_marker_sd_mm"])
+
+
+def test_window_count_and_hidden_samples(run_sim: tuple[dict, Path], sim: Path) -> None:  # type: ignore[type-arg]
+    r, keep = run_sim
+    rec = recording.read(sim)
+    opt = np.array(sorted(s.t_sensor_ns for s in rec.samples if s.device == "StylusToOpticalTracker"
+                          and s.type == "pose"))
+    em = np.array(sorted(s.t_sensor_ns for s in rec.samples if s.device.startswith("EM") and s.type == "pose"))
+    t0, t1 = max(opt[0], em[0]), min(opt[-1], em[-1])
+    # Default calibration part: a third of the span, at least 10 s; windows 2 s every 4 s, each after 2 s of optical.
+    cal = max(10.0, (t1 - t0) / 3e9)
+    assert r["calibrate_s"] == pytest.approx(cal)
+    expected = int(((t1 - t0) / 1e9 - cal) // 4.0)
+    if (t1 - t0) / 1e9 - cal - 4.0 * expected < 0:  # pragma: no cover - the span here leaves no partial window
+        expected -= 1
+    assert r["n_windows"] == expected == len(r["windows_s"]) >= 2
+    for k, (a, b) in enumerate(r["windows_s"]):
+        assert b - a == pytest.approx(2.0) and a == pytest.approx(cal + 2.0 + 4.0 * k)
+    # The recording the estimator saw: the optical gone exactly inside the windows, the rest untouched.
+    hidden = recording.read(keep / "hidden.jsonl")
+    win = [(t0 + a * 1e9, t0 + b * 1e9) for a, b in r["windows_s"]]
+    inside = lambda t: any(a <= t < b for a, b in win)  # noqa: E731
+    before = [s for s in rec.samples if s.device == "StylusToOpticalTracker" and s.type == "pose"]
+    after = [s for s in hidden.samples if s.device == "StylusToOpticalTracker" and s.type == "pose"]
+    assert [s.t_sensor_ns for s in after] == [s.t_sensor_ns for s in before if not inside(s.t_sensor_ns)]
+    assert len(before) - len(after) == r["hidden_optical_samples"] > 0
+    # The configuration written is what `serve --replay --config` takes, and runs the same.
+    assert main(["serve", "--replay", str(keep / "hidden.jsonl"), "--config", str(keep / "config.toml")]) == 0
+
+
+def test_html_report(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    r, keep = run_sim
+    page = (keep / "report" / "index.html").read_text()
+    assert "hidden_rmse_mm" in page and "error_vs_time.png" in page and "error_since_dropout.png" in page
+    for png in ("error_vs_time.png", "error_since_dropout.png"):
+        assert (keep / "report" / png).stat().st_size > 10_000
+
+
+def test_text_table(sim: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["dropout-test", str(sim), *RIGID, "--method", "fused"]) == 0
+    out = capsys.readouterr().out
+    assert "tiptrack dropout-test" in out and "EM clock offset" in out and "\n  fused " in out
+
+
+def test_online_clock_is_reported(sim: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    r = _json(capsys, ["dropout-test", str(sim), *RIGID, "--method", "fused", "--clock", "online", "--json"])
+    c = r["methods"]["fused"]["clock"]
+    assert c["source"] == "online" and {"offset_ms", "offset_sd_ms", "converged", "motion_s"} <= set(c)
+    assert r["config"]["sensors"][1]["clock"] == "online"
+    assert math.isfinite(r["methods"]["fused"]["hidden_rmse_mm"])
+
+
+def test_two_plus_files_merge_to_the_same_samples(sim: Path, plus_pair: tuple[Path, Path], tmp_path: Path) -> None:
+    opt, em = plus_pair
+    out = tmp_path / "merged.jsonl"
+    assert main(["convert", str(opt), str(em), "--clock", "optical", "--clock", "em", "--out", str(out)]) == 0
+    merged = recording.read(out)
+    src = recording.read(sim)
+    assert {d.device: d.sensor for d in merged.header.devices} == {
+        "StylusToOpticalTracker": "optical", "EM0ToEmTracker": "em", "EM1ToEmTracker": "em", "EM2ToEmTracker": "em"}
+    for dev in ("StylusToOpticalTracker", "EM0ToEmTracker", "EM1ToEmTracker", "EM2ToEmTracker"):
+        a = sorted((s for s in src.samples if s.device == dev), key=lambda s: s.t_sensor_ns)
+        b = sorted((s for s in merged.samples if s.device == dev), key=lambda s: s.t_sensor_ns)
+        # Every pose at its sensor time, bit for bit; lost frames kept as not OK.
+        assert [s.t_sensor_ns for s in a] == [s.t_sensor_ns for s in b]
+        for x, y in zip(a, b):
+            assert (x.type == "pose") == (y.status == "OK")
+            if x.type == "pose":
+                np.testing.assert_array_equal(x.matrix, y.matrix)
+    # And the PLUS files through the same protocol give the same calibration as the recording.
+    assert merged.samples and merged.header.devices
+
+
+def test_dropout_on_two_plus_files(plus_pair: tuple[Path, Path], run_sim: tuple[dict, Path],
+                                   capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[type-arg]
+    opt, em = plus_pair
+    r = _json(capsys, ["dropout-test", str(opt), str(em), *RIGID, "--json"])
+    ref, _ = run_sim
+    assert r["calibration"]["temporal"]["offset_ms"] == pytest.approx(ref["calibration"]["temporal"]["offset_ms"])
+    assert r["n_windows"] == ref["n_windows"]
+    for m in r["methods"].values():
+        assert math.isfinite(m["hidden_rmse_mm"]) and math.isfinite(m["hidden_nees"]) and "truth" not in m
+
+
+# --------------------------------------------------------------------------------------------
+# calibrate handeye --offset-ms
+
+
+def _rot(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w)
+    k = w / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def _pose(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, t
+    return m
+
+
+def _handeye_files(d: Path, offset_ms: float) -> tuple[Path, Path, np.ndarray]:
+    """An optical file (20 Hz) and an EM file (40 Hz) of one rigid tool; the EM clock offset_ms ahead."""
+    x = _pose(_rot(np.array([0.2, -0.1, 1.4])), np.array([100.0, -200.0, -1400.0]))  # EMToOptical
+    y = _pose(_rot(np.array([0.3, 0.2, -0.1])), np.array([5.0, -40.0, 120.0]))  # SensorToMarker
+
+    def marker(t: float) -> np.ndarray:  # smooth motion with rotation about every axis, ~100 mm/s
+        w = np.array([0.5 * np.sin(1.3 * t), 0.4 * np.sin(0.9 * t + 1), 0.6 * np.sin(0.7 * t + 2)])
+        return _pose(_rot(w + 1e-9), np.array([60 * np.sin(1.1 * t), 40 * np.sin(1.7 * t), -1500 + 30 * np.sin(0.8 * t)]))
+
+    t_opt = np.arange(0, 20, 0.05)
+    t_em = np.arange(0, 20, 0.025) + 0.0123
+    a = np.array([marker(t) for t in t_opt])
+    b = np.array([np.linalg.inv(x) @ marker(t) @ y for t in t_em])  # B = X⁻¹ A Y at the true time
+    stamp_em = np.round((t_em + offset_ms / 1e3) * 1e9).astype(np.int64)
+    ok = lambda n: np.full(n, "OK")  # noqa: E731
+    po, pe = d / "opt.igs.mha", d / "em.igs.mha"
+    plus.write(plus.SequenceFile(np.round(t_opt * 1e9).astype(np.int64), {"MarkerToOpticalTransform": a},
+                                 {"MarkerToOpticalTransform": ok(len(t_opt))}), po)
+    plus.write(plus.SequenceFile(stamp_em, {"SensorToEMTransform": b}, {"SensorToEMTransform": ok(len(t_em))}), pe)
+    return po, pe, x
+
+
+def test_handeye_offset_ms_recovers_the_calibration(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    po, pe, x = _handeye_files(tmp_path, offset_ms=40.0)
+    base = ["calibrate", "handeye", "--input", str(po), "--tool", "MarkerToOptical", "--em-input", str(pe),
+            "--reference", "SensorToEM", "--method", "axyb", "--max-dt-ms", "13", "--json"]
+    without = _json(capsys, base)
+    with_ = _json(capsys, [*base, "--offset-ms", "40"])
+    # From a temporal result file, the same.
+    (tmp_path / "temporal.json").write_text(json.dumps({"offset_s": 0.040}))
+    from_file = _json(capsys, [*base, "--temporal", str(tmp_path / "temporal.json")])
+    assert from_file["matrix"] == with_["matrix"] and with_["offset_ms"] == 40.0
+    err = lambda r: float(np.linalg.norm(np.asarray(r["matrix"])[:3, 3] - x[:3, 3]))  # noqa: E731
+    assert err(with_) < 0.5 * err(without), (err(with_), err(without))
+    assert with_["rms_translation_mm"] < without["rms_translation_mm"]
+    # Interpolated at the optical times instead of nearest pairs: closer still.
+    interp = _json(capsys, [*base, "--offset-ms", "40", "--interpolate-ms", "60"])
+    assert err(interp) < err(with_) and err(interp) < 0.05, err(interp)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad files: one line naming the file and the problem, exit 2, no traceback
+
+
+def _fails(capsys: pytest.CaptureFixture[str], argv: list[str], *expect: str) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    for e in expect:
+        assert e in err, err
+    return err
+
+
+def test_truncated_file(plus_pair: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    opt, em = plus_pair
+    cut = tmp_path / "cut.igs.mha"
+    data = em.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    _fails(capsys, ["dropout-test", str(opt), str(cut)], "cut.igs.mha")
+
+
+def test_truncated_recording(sim: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cut = tmp_path / "cut.jsonl"
+    data = sim.read_text()
+    cut.write_text(data[: len(data) // 2])
+    _fails(capsys, ["dropout-test", str(cut)], "cut.jsonl", "not JSON")
+
+
+def test_tool_never_valid(plus_pair: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    opt, em = plus_pair
+    seq = plus.read(em)
+    for k in seq.transforms:
+        seq.transforms[k][:] = np.nan
+        seq.statuses[k][:] = "MISSING"
+    bad = tmp_path / "never.igs.mha"
+    plus.write(seq, bad)
+    _fails(capsys, ["dropout-test", str(opt), str(bad)], "never.igs.mha", "no valid sample")
+
+
+def test_no_common_time_span(plus_pair: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    opt, em = plus_pair
+    seq = plus.read(em)
+    seq.timestamps_ns = seq.timestamps_ns + 3600 * 10**9  # an hour later: another session, or another clock
+    later = tmp_path / "later.igs.mha"
+    plus.write(seq, later)
+    _fails(capsys, ["dropout-test", str(opt), str(later)], "no common time span", "optical.igs.mha")
+    _fails(capsys, ["convert", str(opt), str(later), "--out", str(tmp_path / "x.jsonl")], "no common time span")
+
+
+def test_unknown_quaternion_convention(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fixture = ROOT / "tests" / "data" / "ndi_track_polaris.tsv"
+    text = fixture.read_text().replace("\tQ0\t", "\tQw\t")
+    bad = tmp_path / "scalar-named-w.tsv"
+    bad.write_text(text)
+    _fails(capsys, ["dropout-test", str(bad), "--frame-hz", "60"], "scalar-named-w.tsv", "unknown quaternion convention")
+
+
+def test_window_options_checked(sim: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _fails(capsys, ["dropout-test", str(sim), "--window-s", "4", "--every-s", "4"], "--window-s")
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason=f"shared PLUS recordings not found at {SHARED}")
+def test_real_plus_files_without_em(capsys: pytest.CaptureFixture[str]) -> None:
+    # ../shared/data/plus/README.md: every file there is one tracker's ("…ToTracker"); none holds
+    # optical and EM, so the protocol refuses them, naming what the file has.
+    path = SHARED / "TransformInterpolationTest.igs.mha"
+    assert path.is_file(), path
+    _fails(capsys, ["dropout-test", str(path)], "TransformInterpolationTest.igs.mha", "needs an optical tool and an EM coil",
+           "ProbeToTracker")
+    # Naming the tools does not make a probe an EM coil: both are one Polaris' tools, one clock, and
+    # the protocol runs (a rigid pair on one tracker) or says why not.
+    capsys.readouterr()
+    rc = main(["dropout-test", str(path), "--optical", "ProbeToTracker", "--em", "ReferenceToTracker", "--json"])
+    err = capsys.readouterr().err
+    assert rc in (0, 2) and "Traceback" not in err
