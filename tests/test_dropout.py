@@ -220,6 +220,45 @@ def test_handeye_offset_ms_recovers_the_calibration(tmp_path: Path, capsys: pyte
     assert err(interp) < err(with_) and err(interp) < 0.05, err(interp)
 
 
+def test_handeye_single_axis_falls_back_to_a_stated_prior(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A tool rolled about its own z only (and moved): A·Y = X·B cannot see the coil along z.
+    x = _pose(_rot(np.array([0.2, -0.1, 1.4])), np.array([100.0, -200.0, -1400.0]))
+    y = _pose(_rot(np.array([0.3, 0.2, -0.1])), np.array([5.0, -40.0, 120.0]))
+    r0 = _rot(np.array([0.3, -0.2, 0.1]))
+    t = np.arange(0, 20, 0.05)
+    a = np.array([_pose(r0 @ _rot(np.array([0.0, 0.0, 1.0 * np.sin(0.9 * s) + 1e-9])),
+                        np.array([60 * np.sin(1.1 * s), 40 * np.sin(1.7 * s), -1500 + 30 * np.sin(0.8 * s)])) for s in t])
+    b = np.array([np.linalg.inv(x) @ ai @ y for ai in a])
+    rng = np.random.default_rng(13)
+    b[:, :3, 3] += rng.normal(0, 0.1, (len(t), 3))  # 0.1 mm EM noise
+    ns = np.round(t * 1e9).astype(np.int64)
+    f = tmp_path / "rolled.igs.mha"
+    plus.write(plus.SequenceFile(ns, {"MarkerToOpticalTransform": a, "SensorToEMTransform": b},
+                                 {"MarkerToOpticalTransform": np.full(len(t), "OK"), "SensorToEMTransform": np.full(len(t), "OK")}), f)
+    base = ["calibrate", "handeye", "--input", str(f), "--tool", "MarkerToOptical", "--reference", "SensorToEM", "--method", "axyb"]
+    # Refused when asked to refuse, naming the missing motion ...
+    _fails(capsys, [*base, "--no-fallback"], "rotation about one axis only")
+    # ... else position-only with the stated prior, and the unseen direction reported with its σ.
+    r = _json(capsys, [*base, "--coil-prior", "5,-40,100", "--coil-prior-sd-mm", "30", "--json"])
+    assert r["method"] == "position-only-prior" and r["prior_sd_mm"] == 30.0
+    (d,) = r["degenerate"]
+    assert abs(abs(d["axis_in_marker"][2]) - 1) < 1e-3, d  # the marker's z, the axis it was rolled about
+    assert d["sd_mm"] == pytest.approx(30.0, rel=0.05)
+    # Off the axis the coil is found from the data (5, -40); along it, the prior's 100 stands.
+    c = np.asarray(r["coil_in_marker_mm"])
+    assert np.allclose(c[:2], [5.0, -40.0], atol=0.1) and abs(c[2] - 100.0) < 1.0, c
+    # The X it gives maps the coil onto the marker's view of it (what fusion needs), within the noise.
+    xx = np.asarray(r["matrix"])
+    pred = np.einsum("ij,nj->ni", xx[:3, :3], b[:, :3, 3]) + xx[:3, 3]
+    seen = np.einsum("nij,j->ni", a[:, :3, :3], c) + a[:, :3, 3]
+    assert np.sqrt(np.mean(np.sum((pred - seen) ** 2, axis=1))) < 0.3
+    # Without --coil-prior the fallback runs with the wide prior 0 ± 1000 mm and says so.
+    capsys.readouterr()
+    assert main(base) == 0
+    out = capsys.readouterr().out
+    assert "DEGENERATE" in out and "instead of axyb" in out and "± 1000 mm" in out, out
+
+
 # --------------------------------------------------------------------------------------------
 # Bad files: one line naming the file and the problem, exit 2, no traceback
 

@@ -342,6 +342,8 @@ def hand_eye_position_only(
     min_rotation_deg: float = 10.0,
     max_iterations: int = 500,
     tolerance_mm: float = 1e-9,
+    coil_prior_mm: Sequence[float] | None = None,
+    coil_prior_sd_mm: float | None = None,
 ) -> PositionHandEyeResult: ...
 def temporal_calibration(
     fixed_t_ns: npt.NDArray[np.int64] | Sequence[int],

@@ -336,19 +336,37 @@ impl PositionHandEyeResult {
 }
 
 /// Hand-eye for a position-only coil: X p_i = R_i y + t_i, (n, 4, 4) `MarkerToOptical`, (n, 3) coil in EM.
+/// With `coil_prior_mm` (y's prior mean, marker frame) and `coil_prior_sd_mm` (its σ per axis):
+/// the prior-regularised solver for motion that does not determine y (no least rotation needed;
+/// `coil_in_marker_cov` shows which directions the prior set).
 #[pyfunction]
 #[pyo3(signature = (marker_to_optical, coil_in_em, *, min_rotation_deg=10.0,
-                    max_iterations=500, tolerance_mm=1e-9))]
+                    max_iterations=500, tolerance_mm=1e-9, coil_prior_mm=None, coil_prior_sd_mm=None))]
+#[allow(clippy::too_many_arguments)]
 fn hand_eye_position_only(
     marker_to_optical: &Bound<'_, PyAny>,
     coil_in_em: &Bound<'_, PyAny>,
     min_rotation_deg: f64,
     max_iterations: usize,
     tolerance_mm: f64,
+    coil_prior_mm: Option<Vec<f64>>,
+    coil_prior_sd_mm: Option<f64>,
 ) -> PyResult<PositionHandEyeResult> {
     let (a, p) = (poses("marker_to_optical", marker_to_optical)?, points("coil_in_em", coil_in_em)?);
-    let opts = PositionHandEyeOptions { min_rotation_deg, max_iterations, tolerance_mm };
-    calib::hand_eye_position_only(&a, &p, &opts).map(PositionHandEyeResult).map_err(engine)
+    match (coil_prior_mm, coil_prior_sd_mm) {
+        (None, None) => {
+            let opts = PositionHandEyeOptions { min_rotation_deg, max_iterations, tolerance_mm };
+            calib::hand_eye_position_only(&a, &p, &opts).map(PositionHandEyeResult).map_err(engine)
+        }
+        (Some(y0), Some(sd)) => {
+            if y0.len() != 3 {
+                return Err(dim_err("coil_prior_mm", "3 numbers".into(), format!("{}", y0.len())));
+            }
+            let y0 = Vector3::new(y0[0], y0[1], y0[2]);
+            calib::hand_eye_position_only_with_prior(&a, &p, &y0, sd, max_iterations).map(PositionHandEyeResult).map_err(engine)
+        }
+        _ => Err(crate::errors::ConfigError::new_err("give coil_prior_mm and coil_prior_sd_mm together")),
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -420,6 +420,69 @@ def _start_end(args: argparse.Namespace, s: Stream) -> tuple[int, int]:
     return int(lo), int(hi)
 
 
+POORLY_ROTATED = ("rotation about one axis only", "pure translation")
+DEFAULT_PRIOR_SD_MM = 1000.0
+
+
+def poorly_rotated(e: Exception) -> bool:
+    """Whether a hand-eye refusal is for lack of rotation (the prior-regularised fallback applies)."""
+    return any(k in str(e) for k in POORLY_ROTATED)
+
+
+def position_only_with_prior(a: np.ndarray, coil_in_em: np.ndarray, prior_mm: Any, prior_sd_mm: float) -> tuple[Any, list[dict[str, Any]]]:
+    """Position-only hand-eye with the prior y ~ N(prior_mm, prior_sd_mm² I) on the coil in the
+    marker (the engine's), and the directions of y the data did not see: eigenvectors of y's
+    covariance whose σ is over half the prior's (there the prior, not the recording, sets y)."""
+    import tiptrack as tt
+
+    r = tt.hand_eye_position_only(a, coil_in_em, coil_prior_mm=[float(v) for v in prior_mm], coil_prior_sd_mm=prior_sd_mm,
+                                  max_iterations=200)
+    w, v = np.linalg.eigh(np.asarray(r.coil_in_marker_cov))
+    degenerate = [{"axis_in_marker": _vec(v[:, k]), "sd_mm": float(np.sqrt(max(w[k], 0.0)))}
+                  for k in range(3) if np.sqrt(max(w[k], 0.0)) > 0.5 * prior_sd_mm]
+    return r, degenerate
+
+
+def _prior(args: argparse.Namespace) -> tuple[list[float], float]:
+    if args.coil_prior is None:
+        return [0.0, 0.0, 0.0], args.coil_prior_sd_mm or DEFAULT_PRIOR_SD_MM
+    try:
+        v = [float(x) for x in args.coil_prior.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3:
+        raise ValueError(f"--coil-prior takes X,Y,Z in mm (the coil in the marker frame), got {args.coil_prior!r}")
+    return v, args.coil_prior_sd_mm or 10.0
+
+
+def _handeye_prior(args: argparse.Namespace, a_s: Stream, b_s: Stream, t: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   pairs: str, offset_ns: int, refused: str | None) -> int:
+    prior, sd = _prior(args)
+    p, degenerate = position_only_with_prior(a, b[:, :3, 3], prior, sd)
+    coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
+    out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
+           "method": "position-only-prior", "pairs": int(t.size), "iterations": p.iterations, "offset_ms": offset_ns / 1e6,
+           "prior_mm": prior, "prior_sd_mm": sd, "refused": refused, "degenerate": degenerate,
+           "em_to_optical_cov": _mat(p.em_to_optical_cov), "rotation_sd_deg": _vec(p.rotation_sd_deg),
+           "translation_sd_mm": _vec(p.translation_sd_mm), "coil_in_marker_cov_mm2": _mat(p.coil_in_marker_cov),
+           "coil_in_marker_sd_mm": _vec(coil_sd), "rotation_spread_deg": list(p.rotation_spread_deg)}
+    lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, coil = {b_s.name}, {pairs}, "
+             f"position-only with the prior coil in marker {_xyz(prior)} ± {sd:g} mm"]
+    if refused:
+        lines.append(f"  (instead of {args.method}, which refused: {refused})")
+    lines += ["  EMToOptical (X) =", *_matrix_lines(p.em_to_optical),
+              _sd_line("X", p.rotation_sd_deg, p.translation_sd_mm, "EM"),
+              f"  coil in marker {_xyz(p.coil_in_marker)}  ± {_xyz(coil_sd)} (1σ)",
+              f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
+              f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
+    for d in degenerate:
+        lines.append(f"  DEGENERATE: the motion does not see the coil along {_xyz(d['axis_in_marker'], '', 3)} (marker frame): "
+                     f"there it is the prior's, ± {d['sd_mm']:.1f} mm, and X's translation moves with it")
+    if not degenerate:
+        lines.append("  every direction of the coil is seen by the motion (the prior barely matters)")
+    return _emit(args, out, lines)
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
@@ -438,8 +501,15 @@ def _handeye(args: argparse.Namespace) -> int:
         pairs += f", B's time stamps minus the offset {offset_ns / 1e6:+.3f} ms"
     keep = (t >= start[0]) & (t <= start[1])
     t, a, b = t[keep], a[keep], b[keep]
+    if args.coil_prior is not None:
+        return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, None)
     if args.position_only or b_s.dof == 3:
-        p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        try:
+            p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        except tt.CalibrationError as e:
+            if args.no_fallback or not poorly_rotated(e):
+                raise
+            return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, str(e))
         coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
         out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
                "method": "position-only", "pairs": int(t.size), "iterations": p.iterations, "offset_ms": offset_ns / 1e6,
@@ -453,7 +523,12 @@ def _handeye(args: argparse.Namespace) -> int:
                  f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
                  f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
         return _emit(args, out, lines)
-    r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    try:
+        r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    except tt.CalibrationError as e:
+        if args.no_fallback or not poorly_rotated(e):
+            raise
+        return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, str(e))
     y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
     y_rot_sd, y_t_sd = np.degrees(y_sd[:3]), y_sd[3:]
     out = {"matrix": _mat(r.em_to_optical), "sensor_to_marker": _mat(r.sensor_to_marker), "rms_translation_mm": r.rms_translation_mm,
@@ -553,6 +628,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--interpolate-ms", type=float, default=None, metavar="GAP_MS",
                    help="instead of pairing nearest samples, interpolate B at each time of A between B's neighbours at most "
                         "GAP_MS apart (position linear, rotation geodesic)")
+    q.add_argument("--coil-prior", default=None, metavar="X,Y,Z",
+                   help="position-only with this prior on the coil's origin in the marker frame, mm (e.g. from the tool's "
+                        "drawing); the fallback when the motion rotates about one axis only")
+    q.add_argument("--coil-prior-sd-mm", type=float, default=None,
+                   help=f"σ of that prior per axis (default 10 with --coil-prior; {DEFAULT_PRIOR_SD_MM:g} for the fallback's 0,0,0)")
+    q.add_argument("--no-fallback", action="store_true",
+                   help="refuse a recording that rotates too little instead of falling back to position-only with a prior")
     common(q)
     q.set_defaults(run=_handeye)
 

@@ -78,6 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="hand-eye: the EM pose at each optical time, interpolated between EM samples at most this far "
                         "apart, after the offset (default 100)")
     p.add_argument("--min-rotation-deg", type=float, default=10.0, help="hand-eye: least rotation about two axes (default 10)")
+    p.add_argument("--coil-prior", default=None, metavar="X,Y,Z",
+                   help="hand-eye position-only with this prior on the tip coil's origin in the marker frame, mm; without it "
+                        "a recording that rotates about one axis only falls back to the prior 0,0,0 ± 1000 mm, reported")
+    p.add_argument("--coil-prior-sd-mm", type=float, default=None, help="σ of that prior per axis (default 10 mm)")
     p.add_argument("--rate-hz", type=float, default=60.0, help="output rate of the estimator (default 60, as serve)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--html", type=Path, default=None, metavar="DIR", help="also write DIR/index.html with plots")
@@ -180,10 +184,25 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
                 "coil_in_marker_sd_mm": list(map(float, y_sd[3:])),
                 "rms_translation_mm": r.rms_translation_mm, "rms_rotation_deg": r.rms_rotation_deg,
                 "rotation_spread_deg": list(r.rotation_spread_deg)})
-    # The alternation creeps at the end (steps of 1e-6 mm after 500 iterations): 1 nm is plenty.
-    p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg, max_iterations=5000, tolerance_mm=1e-6)
-    return HandEye("position-only", np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker), {
-        **base, "method": "position-only", "em_to_optical": p.em_to_optical.tolist(),
+    from tiptrack.commands.calibrate import _prior, poorly_rotated, position_only_with_prior
+
+    method, extra = "position-only", {}
+    try:
+        # The alternation creeps at the end (steps of 1e-6 mm after 500 iterations): 1 nm is plenty.
+        if args.coil_prior is not None:
+            raise tt.CalibrationError("hand-eye: rotation about one axis only (a --coil-prior was given)")
+        p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg, max_iterations=5000,
+                                      tolerance_mm=1e-6)
+    except tt.CalibrationError as e:
+        if not poorly_rotated(e):
+            raise
+        # Too little rotation: position-only with a stated prior on the coil in the marker; the
+        # directions the motion does not see are reported with the prior's σ.
+        prior, sd = _prior(args)
+        p, degenerate = position_only_with_prior(a, b[:, :3, 3], prior, sd)
+        method, extra = "position-only-prior", {"refused": str(e), "prior_mm": prior, "prior_sd_mm": sd, "degenerate": degenerate}
+    return HandEye(method, np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker), {
+        **base, **extra, "method": method, "em_to_optical": p.em_to_optical.tolist(),
         "rotation_sd_deg": list(map(float, p.rotation_sd_deg)), "translation_sd_mm": list(map(float, p.translation_sd_mm)),
         "coil_in_marker_mm": list(map(float, p.coil_in_marker)),
         "coil_in_marker_sd_mm": list(map(float, np.sqrt(np.diag(p.coil_in_marker_cov)))),

@@ -7,7 +7,10 @@
 //! - [`hand_eye_axxb`]: eliminate Y, (A_j A_i⁻¹) X = X (B_j B_i⁻¹), Park & Martin;
 //! - [`hand_eye_axyb`]: both unknowns at once, Shah's Kronecker closed form;
 //! - [`hand_eye_position_only`]: 5-DoF / 3-DoF coils, X p_i = R_i y + t_i, alternating Horn and
-//!   linear least squares.
+//!   linear least squares;
+//! - [`hand_eye_position_only_with_prior`]: the same with a Gaussian prior on y, for motion that
+//!   does not determine it (rotation about one axis only, or none): Gauss–Newton, and the
+//!   covariance says which directions of y the prior set.
 //!
 //! Each result states the covariance of what it estimated (handeye_cov.rs).
 
@@ -16,9 +19,9 @@ use super::handeye_sums::{motion, MeanYSums, MotionSums, PoseSums};
 use super::register::register_points;
 use super::{
     check_len, check_points, check_poses, mean_rotation, nearest_rotation, principal_rotation_spread, rigid,
-    rotation_angle_deg, rotation_log, rotation_of, translation_of, CalibError,
+    rotation_angle_deg, rotation_exp, rotation_log, rotation_of, translation_of, CalibError,
 };
-use nalgebra::{DMatrix, DVector, Matrix3, Matrix4, Matrix6, SVector, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix4, Matrix6, SMatrix, SVector, Vector3};
 
 /// Default least rotation of the instrument about each of two axes (peak to peak, degrees).
 pub const MIN_HAND_EYE_ROTATION_DEG: f64 = 10.0;
@@ -281,4 +284,190 @@ pub fn hand_eye_position_only(
         }
     }
     Err(CalibError::NoConvergence { what: WHAT, iterations: opts.max_iterations, last_step })
+}
+
+/// Position-only hand-eye (X p_i = R_i y + t_i, as [`hand_eye_position_only`]) with a Gaussian
+/// prior y ~ N(`prior_mm`, `prior_sd_mm`² I) on the coil's position in the marker frame.
+///
+/// For a recording whose marker rotated about one axis u only, the component of y along u (in
+/// the marker frame) and X's translation along u trade off exactly: the data cannot see them, and
+/// without rotation none of y is seen. The prior sets what the data do not; the stated covariance
+/// of y is then ≈ `prior_sd_mm`² along the unobserved directions (the degeneracy, reported, not
+/// hidden) and the data's along the others. No least rotation is required; X's rotation still
+/// needs the coil positions to span 3-D.
+///
+/// Minimises Σ|X p_i − R_i y − t_i|²/σ² + |y − y₀|²/s² by Gauss–Newton over (δθ, δt, δy) with
+/// R̂_X = R_X Exp(δθ), σ² the residual variance per axis (re-estimated each step, 3n − 9 degrees
+/// of freedom), started from y₀ and Horn/Arun for X. Covariance: the inverse of that normal matrix.
+pub fn hand_eye_position_only_with_prior(
+    marker_to_optical: &[Matrix4<f64>],
+    coil_in_em: &[Vector3<f64>],
+    prior_mm: &Vector3<f64>,
+    prior_sd_mm: f64,
+    max_iterations: usize,
+) -> Result<PositionHandEyeResult, CalibError> {
+    const WHAT: &str = "hand-eye (position-only, coil prior)";
+    let a = marker_to_optical;
+    check_len(WHAT, "marker_to_optical", a.len(), "coil_in_em", coil_in_em.len())?;
+    if a.len() < 5 {
+        return Err(CalibError::TooFew { what: WHAT, items: "poses", need: 5, got: a.len() });
+    }
+    check_poses(WHAT, "marker_to_optical", a)?;
+    check_points(WHAT, "coil_in_em", coil_in_em)?;
+    if !(prior_sd_mm.is_finite() && prior_sd_mm > 0.0) {
+        return Err(CalibError::BadParameter { name: "prior_sd_mm", value: prior_sd_mm, why: "must be finite and > 0" });
+    }
+    if let Some(k) = (0..3).find(|&k| !prior_mm[k].is_finite()) {
+        return Err(CalibError::BadParameter { name: "prior_mm", value: prior_mm[k], why: "must be finite" });
+    }
+    let spread = {
+        let rs: Vec<Matrix3<f64>> = a.iter().map(rotation_of).collect();
+        let mean = mean_rotation(&rs);
+        let ws: Vec<Vector3<f64>> = rs.iter().map(|r| rotation_log(&(mean.transpose() * r))).collect();
+        principal_rotation_spread(&ws)
+    };
+    let n = a.len();
+    // Start: the linear relaxation of hand_eye_position_only with three weak prior rows (1e-3 of
+    // a pose's weight per mm), so that an unobserved y is taken from the prior, not made up.
+    let mut lhs = DMatrix::<f64>::zeros(3 * n + 3, 15);
+    let mut rhs = DVector::<f64>::zeros(3 * n + 3);
+    for (i, (ai, p)) in a.iter().zip(coil_in_em).enumerate() {
+        for c in 0..3 {
+            lhs.view_mut((3 * i, 3 * c), (3, 3)).copy_from(&(Matrix3::identity() * p[c]));
+        }
+        lhs.view_mut((3 * i, 9), (3, 3)).copy_from(&Matrix3::identity());
+        lhs.view_mut((3 * i, 12), (3, 3)).copy_from(&-rotation_of(ai));
+        rhs.rows_mut(3 * i, 3).copy_from(&translation_of(ai));
+    }
+    lhs.view_mut((3 * n, 12), (3, 3)).copy_from(&(Matrix3::identity() * 1e-3));
+    rhs.rows_mut(3 * n, 3).copy_from(&(prior_mm * 1e-3));
+    let sol = lhs.svd(true, true).solve(&rhs, 1e-12).map_err(|_| CalibError::NoConvergence { what: WHAT, iterations: 0, last_step: f64::NAN })?;
+    let mut x = rigid(
+        &nearest_rotation(&Matrix3::from_iterator(sol.rows(0, 9).iter().copied())),
+        &Vector3::new(sol[9], sol[10], sol[11]),
+    );
+    let mut y = Vector3::new(sol[12], sol[13], sol[14]);
+    let dof = (3 * n).saturating_sub(9).max(1) as f64;
+    let mut last_step = f64::INFINITY;
+    for it in 1..=max_iterations {
+        let (mut jtj, mut jtr, mut ssr) = (SMatrix::<f64, 9, 9>::zeros(), SVector::<f64, 9>::zeros(), 0.0);
+        for (ai, p) in a.iter().zip(coil_in_em) {
+            let r = (x * p.push(1.0)).xyz() - rotation_of(ai) * y - translation_of(ai);
+            let mut j = SMatrix::<f64, 3, 9>::zeros();
+            j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rotation_of(&x) * p.cross_matrix()));
+            j.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+            j.fixed_view_mut::<3, 3>(0, 6).copy_from(&-rotation_of(ai));
+            jtj += j.transpose() * j;
+            jtr += j.transpose() * r;
+            ssr += r.norm_squared();
+        }
+        // σ² per axis, floored at (1 µm)², far below any tracker, so that exact data keep the prior's weight.
+        let sigma2 = (ssr / dof).max(1e-6);
+        let w = sigma2 / (prior_sd_mm * prior_sd_mm);
+        let mut h = jtj;
+        for k in 6..9 {
+            h[(k, k)] += w;
+        }
+        let mut g = jtr;
+        g.fixed_rows_mut::<3>(6).axpy(w, &(y - prior_mm), 1.0);
+        let Some(h_inv) = h.try_inverse() else {
+            return Err(CalibError::NoConvergence { what: WHAT, iterations: it, last_step: f64::NAN });
+        };
+        let d = -(h_inv * g);
+        let (dw, dt, dy) = (d.fixed_rows::<3>(0).into_owned(), d.fixed_rows::<3>(3).into_owned(), d.fixed_rows::<3>(6).into_owned());
+        x = rigid(&(rotation_of(&x) * rotation_exp(&dw)), &(translation_of(&x) + dt));
+        y += dy;
+        last_step = dt.norm().max(dy.norm()).max(dw.norm() * 1e3);
+        if last_step < 1e-9 {
+            // Covariance at the solution, with the σ² of its residuals.
+            let (mut jtj, mut ssr) = (SMatrix::<f64, 9, 9>::zeros(), 0.0);
+            for (ai, p) in a.iter().zip(coil_in_em) {
+                let r = (x * p.push(1.0)).xyz() - rotation_of(ai) * y - translation_of(ai);
+                let mut j = SMatrix::<f64, 3, 9>::zeros();
+                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rotation_of(&x) * p.cross_matrix()));
+                j.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+                j.fixed_view_mut::<3, 3>(0, 6).copy_from(&-rotation_of(ai));
+                jtj += j.transpose() * j;
+                ssr += r.norm_squared();
+            }
+            let sigma2 = (ssr / dof).max(1e-6);
+            let mut info = jtj / sigma2;
+            for k in 6..9 {
+                info[(k, k)] += 1.0 / (prior_sd_mm * prior_sd_mm);
+            }
+            let cov = info.try_inverse().unwrap_or_else(|| SMatrix::from_element(f64::INFINITY));
+            return Ok(PositionHandEyeResult {
+                em_to_optical: x,
+                coil_in_marker: y,
+                rms_mm: (ssr / n as f64).sqrt(),
+                iterations: it,
+                rotation_spread_deg: spread,
+                em_to_optical_cov: cov.fixed_view::<6, 6>(0, 0).into_owned(),
+                coil_in_marker_cov: cov.fixed_view::<3, 3>(6, 6).into_owned(),
+            });
+        }
+    }
+    Err(CalibError::NoConvergence { what: WHAT, iterations: max_iterations, last_step })
+}
+
+#[cfg(test)]
+mod prior_tests {
+    use super::*;
+    use crate::calib::{rigid, rotation_exp};
+
+    /// A marker turning about its own z only (a tool rolled in the hand) and translating.
+    fn single_axis(n: usize, x: &Matrix4<f64>, y: &Vector3<f64>) -> (Vec<Matrix4<f64>>, Vec<Vector3<f64>>) {
+        let r0 = rotation_exp(&Vector3::new(0.3, -0.2, 0.1));
+        let (mut a, mut p) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            let s = i as f64 / n as f64;
+            let r = r0 * rotation_exp(&Vector3::new(0.0, 0.0, 1.2 * (7.0 * s).sin()));
+            let t = Vector3::new(80.0 * (3.0 * s).sin(), 60.0 * (5.0 * s).cos(), -1500.0 + 40.0 * (2.0 * s).sin());
+            let ai = rigid(&r, &t);
+            let coil = rotation_of(&ai) * y + t;
+            let xi = crate::calib::rigid_inverse(x);
+            a.push(ai);
+            p.push((xi * coil.push(1.0)).xyz());
+        }
+        (a, p)
+    }
+
+    #[test]
+    fn single_axis_rotation_is_refused_without_prior_and_solved_with_it() {
+        let x = rigid(&rotation_exp(&Vector3::new(0.1, 1.3, -0.2)), &Vector3::new(120.0, -250.0, -1400.0));
+        let y = Vector3::new(4.0, -40.0, 150.0);
+        let (a, p) = single_axis(200, &x, &y);
+        assert!(matches!(hand_eye_position_only(&a, &p, &PositionHandEyeOptions::default()), Err(CalibError::HandEyeSingleAxis { .. })));
+        // A prior 20 mm off along the rotation axis (marker z), σ 30 mm.
+        let prior = y + Vector3::new(0.0, 0.0, 20.0);
+        let r = hand_eye_position_only_with_prior(&a, &p, &prior, 30.0, 100).unwrap();
+        // Off the axis y is found exactly; along it the prior's value stands, with the prior's σ.
+        assert!((r.coil_in_marker.xy() - y.xy()).norm() < 1e-6, "{}", r.coil_in_marker);
+        let sd = r.coil_in_marker_cov.diagonal().map(f64::sqrt);
+        assert!((sd[2] - 30.0).abs() < 0.5, "σ along the axis {sd}");
+        assert!(sd[0] < 1e-3 && sd[1] < 1e-3, "σ off the axis {sd}");
+        // X maps the coil to where the marker says it is (the pair is consistent), its rotation exact.
+        for (ai, pi) in a.iter().zip(&p) {
+            let d = (r.em_to_optical * pi.push(1.0)).xyz() - (rotation_of(ai) * r.coil_in_marker + translation_of(ai));
+            assert!(d.norm() < 1e-6);
+        }
+        assert!(rotation_angle_deg(&(rotation_of(&x).transpose() * rotation_of(&r.em_to_optical))) < 1e-6);
+    }
+
+    #[test]
+    fn well_rotated_data_do_not_need_the_prior() {
+        let x = rigid(&rotation_exp(&Vector3::new(0.1, 1.3, -0.2)), &Vector3::new(120.0, -250.0, -1400.0));
+        let y = Vector3::new(4.0, -40.0, 150.0);
+        let mut a = Vec::new();
+        let mut p = Vec::new();
+        for i in 0..100 {
+            let s = i as f64 / 100.0;
+            let ai = rigid(&rotation_exp(&Vector3::new(0.5 * (5.0 * s).sin(), 0.4 * (3.0 * s).cos(), 0.6 * (7.0 * s).sin())),
+                           &Vector3::new(50.0 * s, -30.0 * (4.0 * s).sin(), -1500.0 + 20.0 * (9.0 * s).cos()));
+            p.push((crate::calib::rigid_inverse(&x) * (rotation_of(&ai) * y + translation_of(&ai)).push(1.0)).xyz());
+            a.push(ai);
+        }
+        let r = hand_eye_position_only_with_prior(&a, &p, &Vector3::zeros(), 1000.0, 100).unwrap();
+        assert!((r.coil_in_marker - y).norm() < 1e-6 && (translation_of(&r.em_to_optical) - translation_of(&x)).norm() < 1e-6);
+    }
 }

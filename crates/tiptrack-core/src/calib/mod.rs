@@ -17,7 +17,7 @@ pub mod temporal;
 pub use dwell::{detect_dwells, detect_pivot_dwells, Dwell, DwellOptions};
 pub use error::CalibError;
 pub use handeye::{
-    hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, HandEyeResult, PositionHandEyeOptions,
+    hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, hand_eye_position_only_with_prior, HandEyeResult, PositionHandEyeOptions,
     PositionHandEyeResult, MIN_HAND_EYE_ROTATION_DEG,
 };
 pub use pivot::{pivot_calibration, PivotMethod, PivotOptions, PivotResult};
