@@ -104,7 +104,7 @@ def test_window_count_and_hidden_samples(run_sim: tuple[dict, Path], sim: Path) 
     before = [s for s in rec.samples if s.device == "StylusToOpticalTracker" and s.type == "pose"]
     after = [s for s in hidden.samples if s.device == "StylusToOpticalTracker" and s.type == "pose"]
     assert [s.t_sensor_ns for s in after] == [s.t_sensor_ns for s in before if not inside(s.t_sensor_ns)]
-    assert len(before) - len(after) == r["hidden_optical_samples"] > 0
+    assert len(before) - len(after) == r["hidden_optical_samples"] + r["hidden_optical_jumps_excluded"] > 0
     # The configuration written is what `serve --replay --config` takes, and runs the same.
     assert main(["serve", "--replay", str(keep / "hidden.jsonl"), "--config", str(keep / "config.toml")]) == 0
 

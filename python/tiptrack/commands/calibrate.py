@@ -492,15 +492,17 @@ def _handeye(args: argparse.Namespace) -> int:
     start = _start_end(args, a_s)
     if args.interpolate_ms is not None:
         t, a, b = pair_interpolated(a_s, b_s, offset_ns, int(round(args.interpolate_ms * 1e6)))
-        pairs = f"{t.size} poses of A with B interpolated at their times (B's neighbours ≤ {args.interpolate_ms:g} ms apart)"
     else:
         b_shift = Stream(b_s.name, b_s.t_ns - offset_ns, b_s.poses, b_s.dof, b_s.source, b_s.clock)
         t, a, b = pair(a_s, b_shift, _ms(args))
+    keep = (t >= start[0]) & (t <= start[1])
+    t, a, b = t[keep], a[keep], b[keep]
+    if args.interpolate_ms is not None:
+        pairs = f"{t.size} poses of A with B interpolated at their times (B's neighbours ≤ {args.interpolate_ms:g} ms apart)"
+    else:
         pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
     if offset_ns:
         pairs += f", B's time stamps minus the offset {offset_ns / 1e6:+.3f} ms"
-    keep = (t >= start[0]) & (t <= start[1])
-    t, a, b = t[keep], a[keep], b[keep]
     if args.coil_prior is not None:
         return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, None)
     if args.position_only or b_s.dof == 3:
@@ -556,6 +558,10 @@ def _temporal(args: argparse.Namespace) -> int:
     for s in (f, m):
         _need_time(s, "temporal calibration")
     (tf, pf, _), (tm, pm, _) = f.valid(), m.valid()
+    # --start-s / --end-s: seconds from the fixed stream's first frame, on both streams' stamps.
+    lo, hi = _start_end(args, f)
+    kf, km = (tf >= lo) & (tf <= hi), (tm >= lo) & (tm <= hi)
+    tf, pf, tm, pm = tf[kf], pf[kf], tm[km], pm[km]
     r = tt.temporal_calibration(tf, pf, tm, pm, signal=args.signal, max_lag_ns=int(round(args.max_lag_s * 1e9)))
     out = {"offset_s": r.offset_s, "uncertainty_s": r.uncertainty_s, "offset_ns": r.offset_ns,
            "peak_correlation": r.peak_correlation, "signal": args.signal}

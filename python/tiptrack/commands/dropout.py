@@ -209,6 +209,22 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
         "rms_mm": p.rms_mm, "rotation_spread_deg": list(p.rotation_spread_deg)})
 
 
+def _optical_jumps(t: np.ndarray, p: np.ndarray, floor_mm: float = 3.0, k_mad: float = 8.0) -> np.ndarray:
+    """Optical frames off the line through their two neighbours by more than max(floor_mm,
+    k_mad robust σ) and more than either neighbour is (so a wrong frame, not the two beside it)."""
+    bad = np.zeros(t.size, dtype=bool)
+    if t.size < 3:
+        return bad
+    w = ((t[1:-1] - t[:-2]) / np.maximum(t[2:] - t[:-2], 1))[:, None]
+    d = np.full(t.size, 0.0)
+    d[1:-1] = np.linalg.norm(p[1:-1] - (p[:-2] + (p[2:] - p[:-2]) * w), axis=1)
+    sigma = 1.4826 * float(np.median(d[1:-1]))
+    thr = max(floor_mm, k_mad * sigma)
+    loc = np.zeros(t.size, dtype=bool)
+    loc[1:-1] = (d[1:-1] >= d[:-2]) & (d[1:-1] >= d[2:])
+    return (d > thr) & loc
+
+
 def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ m[:3, :3].T + m[:3, 3]
 
@@ -386,9 +402,14 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     hidden_path = recording.write(hidden, work / "hidden.jsonl")
 
     # The reference: the coil's origin through the optical marker (hidden), and the raw EM coil.
+    # Optical frames that jump off their two neighbours (a wrong pose: a phantom or mismatched
+    # marker) are not a reference; found from the optical alone, counted and reported.
     ref_t = opt.t_ns
     ref_p = _through_marker(opt.poses, hy)
+    jumps = _optical_jumps(ref_t, ref_p)
     hid = in_windows(ref_t)
+    n_jumps = int((hid & jumps).sum())
+    hid &= ~jumps
     em_t = tip.t_ns - off_ns
     em_p = _apply(hx, tip.poses[:, :3, 3])
     em_gap = int(3 * np.median(np.diff(em_t))) if em_t.size > 2 else 0
@@ -401,7 +422,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
         "inputs": [str(p) for p in args.inputs], "optical": opt.device, "em": tip.device, "shaft_coils": shaft,
         "calibrate_s": cal_s, "window_s": args.window_s, "every_s": args.every_s, "n_windows": len(windows),
         "windows_s": [[(a - t0) / 1e9, (b - t0) / 1e9] for a, b in windows], "t0_ns": t0,
-        "hidden_optical_samples": int(hid.sum()),
+        "hidden_optical_samples": int(hid.sum()), "hidden_optical_jumps_excluded": n_jumps,
         "calibration": {
             "temporal": {"offset_ms": temporal.offset_s * 1e3, "sd_ms": temporal.uncertainty_s * 1e3,
                          "peak_correlation": temporal.peak_correlation,
@@ -550,7 +571,8 @@ def table(r: dict[str, Any]) -> list[str]:
         f"± ({', '.join(f'{v:.2f}' for v in sd)}) mm, EMToOptical ± rotation "
         f"({', '.join(f'{v:.3f}' for v in h['rotation_sd_deg'])})°, translation ({', '.join(f'{v:.2f}' for v in h['translation_sd_mm'])}) mm",
         f"  {r['n_windows']} optical dropouts of {r['window_s']:g} s every {r['every_s']:g} s after it "
-        f"({r['hidden_optical_samples']} optical samples hidden); EM clock in the estimator: {r['clock_mode']}",
+        f"({r['hidden_optical_samples']} optical samples hidden and scored, {r['hidden_optical_jumps_excluded']} more that jump "
+        f"off their neighbours not used as reference); EM clock in the estimator: {r['clock_mode']}",
     ]
     if r.get("true_em_clock_offset_ms") is not None:
         lines.append(f"  (simulator: the EM clock's true offset is {r['true_em_clock_offset_ms']:+.2f} ms)")
