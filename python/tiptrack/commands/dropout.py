@@ -90,7 +90,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(run=run)
 
 
-class DropoutError(ValueError):
+from tiptrack import InvalidInputError  # noqa: E402
+
+
+class DropoutError(InvalidInputError):  # type: ignore[misc]  # from the extension module
     """The recording cannot be put through the protocol (it names the file and the problem)."""
 
 
