@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -446,44 +447,48 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     series: dict[str, Any] = {"t0_ns": t0, "windows": windows, "ref_t": ref_t[hid], "raw_err": raw_err,
                               "since": since_start(ref_t[hid]), "methods": {}}
 
-    for m in methods:
-        cfg = dict(config, method=m)
-        try:
-            s = replay(hidden_path, config=cfg)
-        except tt.TiptrackError as err:
-            result["methods"][m] = {"error": f"{type(err).__name__}: {err}"}
-            continue
-        o = s["outputs"]
-        t_out = np.asarray(o["t_ns"], dtype=np.int64) - int(s["started_ns"])
-        tip_out = np.asarray(o["tip_to_reference"])[:, :3, 3]
-        cov_out = np.asarray(o["position_cov"])
-        gap = int(3e9 / args.rate_hz)
-        at = _interp(t_out, tip_out, ref_t[hid], gap)
-        kcov = np.clip(np.searchsorted(t_out, ref_t[hid]), 0, max(t_out.size - 1, 0))
-        err = at - ref_p[hid]
-        good = np.isfinite(err).all(axis=1) & np.isfinite(raw_at).all(axis=1)
-        e = np.linalg.norm(err, axis=1)
-        nees = np.full(e.size, np.nan)
-        if t_out.size:
-            for i in np.flatnonzero(good):
-                try:
-                    nees[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
-                except np.linalg.LinAlgError:
-                    pass
-        em_rep = next((r for r in s.get("sensors", []) if r["sensor"] == "em"), {})
-        mres: dict[str, Any] = {
-            "hidden_rmse_mm": _rms(e[good]), "hidden_p95_mm": _pct(e[good], 95), "hidden_max_mm": _pct(e[good], 100),
-            "raw_em_hidden_rmse_mm": _rms(raw_err[good]), "raw_em_hidden_p95_mm": _pct(raw_err[good], 95),
-            "ratio_to_raw_em": _rms(e[good]) / _rms(raw_err[good]) if good.any() and _rms(raw_err[good]) > 0 else float("nan"),
-            "hidden_nees": float(np.nanmean(nees[good])) if np.isfinite(nees[good]).any() else float("nan"),
-            "nees_expected": 3.0, "scored_samples": int(good.sum()),
-            "clock": em_rep.get("clock", {}), "bias_norm_mm": em_rep.get("bias_norm_mm"),
-            "pipeline": s.get("pipeline"), "outputs": int(t_out.size),
-        }
-        if truth is not None:
-            mres["truth"] = _truth_scores(truth, windows, t_out, tip_out, em_t, em_p, ref_t, ref_p, gap, em_gap)
-        result["methods"][m] = mres
-        series["methods"][m] = {"err": e, "good": good, "nees": nees}
+    try:
+        for m in methods:
+            cfg = dict(config, method=m)
+            try:
+                s = replay(hidden_path, config=cfg)
+            except tt.TiptrackError as err:
+                result["methods"][m] = {"error": f"{type(err).__name__}: {err}"}
+                continue
+            o = s["outputs"]
+            t_out = np.asarray(o["t_ns"], dtype=np.int64) - int(s["started_ns"])
+            tip_out = np.asarray(o["tip_to_reference"])[:, :3, 3]
+            cov_out = np.asarray(o["position_cov"])
+            gap = int(3e9 / args.rate_hz)
+            at = _interp(t_out, tip_out, ref_t[hid], gap)
+            kcov = np.clip(np.searchsorted(t_out, ref_t[hid]), 0, max(t_out.size - 1, 0))
+            err = at - ref_p[hid]
+            good = np.isfinite(err).all(axis=1) & np.isfinite(raw_at).all(axis=1)
+            e = np.linalg.norm(err, axis=1)
+            nees = np.full(e.size, np.nan)
+            if t_out.size:
+                for i in np.flatnonzero(good):
+                    try:
+                        nees[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
+                    except np.linalg.LinAlgError:
+                        pass
+            em_rep = next((r for r in s.get("sensors", []) if r["sensor"] == "em"), {})
+            mres: dict[str, Any] = {
+                "hidden_rmse_mm": _rms(e[good]), "hidden_p95_mm": _pct(e[good], 95), "hidden_max_mm": _pct(e[good], 100),
+                "raw_em_hidden_rmse_mm": _rms(raw_err[good]), "raw_em_hidden_p95_mm": _pct(raw_err[good], 95),
+                "ratio_to_raw_em": _rms(e[good]) / _rms(raw_err[good]) if good.any() and _rms(raw_err[good]) > 0 else float("nan"),
+                "hidden_nees": float(np.nanmean(nees[good])) if np.isfinite(nees[good]).any() else float("nan"),
+                "nees_expected": 3.0, "scored_samples": int(good.sum()),
+                "clock": em_rep.get("clock", {}), "bias_norm_mm": em_rep.get("bias_norm_mm"),
+                "pipeline": s.get("pipeline"), "outputs": int(t_out.size),
+            }
+            if truth is not None:
+                mres["truth"] = _truth_scores(truth, windows, t_out, tip_out, cov_out, em_t, em_p, ref_t, ref_p, gap, em_gap)
+            result["methods"][m] = mres
+            series["methods"][m] = {"err": e, "good": good, "nees": nees}
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
     if truth is not None:
         result["truth_note"] = ("simulator recording: 'truth' scores the same outputs against the coil's true position "
                                 "(truth line EM_mm), at the truth times inside the windows")
@@ -542,17 +547,28 @@ def _true_offset_ms(rec: Any, device: str) -> float | None:
 
 
 def _truth_scores(truth: tuple[np.ndarray, np.ndarray], windows: list[tuple[int, int]], t_out: np.ndarray, tip_out: np.ndarray,
-                  em_t: np.ndarray, em_p: np.ndarray, ref_t: np.ndarray, ref_p: np.ndarray, gap: int, em_gap: int) -> dict[str, Any]:
+                  cov_out: np.ndarray, em_t: np.ndarray, em_p: np.ndarray, ref_t: np.ndarray, ref_p: np.ndarray, gap: int,
+                  em_gap: int) -> dict[str, Any]:
     t, p = truth
     inside = np.zeros(t.size, dtype=bool)
     for a, b in windows:
         inside |= (t >= a) & (t < b)
     tt_, pp = t[inside], p[inside]
-    fused = np.linalg.norm(_interp(t_out, tip_out, tt_, gap) - pp, axis=1)
+    err = _interp(t_out, tip_out, tt_, gap) - pp
+    fused = np.linalg.norm(err, axis=1)
     raw = np.linalg.norm(_interp(em_t, em_p, tt_, em_gap) - pp, axis=1)
     opt = np.linalg.norm(_interp(ref_t, ref_p, tt_, 3 * int(np.median(np.diff(ref_t)))) - pp, axis=1)
     ok = np.isfinite(fused) & np.isfinite(raw)
+    nees = []
+    if t_out.size:
+        k = np.clip(np.searchsorted(t_out, tt_), 0, t_out.size - 1)
+        for i in np.flatnonzero(ok):
+            try:
+                nees.append(float(err[i] @ np.linalg.solve(cov_out[k[i]], err[i])))
+            except np.linalg.LinAlgError:
+                pass
     return {"hidden_rmse_mm": _rms(fused[ok]), "hidden_p95_mm": _pct(fused[ok], 95), "raw_em_hidden_rmse_mm": _rms(raw[ok]),
+            "hidden_nees": float(np.mean(nees)) if nees else float("nan"),
             "hidden_optical_rmse_mm": _rms(opt[ok & np.isfinite(opt)]), "samples": int(ok.sum())}
 
 
@@ -580,7 +596,7 @@ def table(r: dict[str, Any]) -> list[str]:
     if r.get("true_em_clock_offset_ms") is not None:
         lines.append(f"  (simulator: the EM clock's true offset is {r['true_em_clock_offset_ms']:+.2f} ms)")
     lines.append(f"  {'method':<12} {'RMSE':>7} {'p95':>7} {'raw EM':>7} {'ratio':>6} {'NEES':>7}   clock in the estimator"
-                 + ("   | truth: RMSE  raw EM" if any("truth" in m for m in r["methods"].values()) else ""))
+                 + ("   | truth: RMSE  raw EM   NEES" if any("truth" in m for m in r["methods"].values()) else ""))
     for name, m in r["methods"].items():
         if "error" in m:
             lines.append(f"  {name:<12} not run: {m['error']}")
@@ -594,7 +610,7 @@ def table(r: dict[str, Any]) -> list[str]:
         line = (f"  {name:<12} {m['hidden_rmse_mm']:7.3f} {m['hidden_p95_mm']:7.3f} {m['raw_em_hidden_rmse_mm']:7.3f} "
                 f"{m['ratio_to_raw_em']:6.2f} {m['hidden_nees']:7.2f}   {clock}")
         if "truth" in m:
-            line += f"   | {m['truth']['hidden_rmse_mm']:6.3f} {m['truth']['raw_em_hidden_rmse_mm']:7.3f}"
+            line += f"   | {m['truth']['hidden_rmse_mm']:6.3f} {m['truth']['raw_em_hidden_rmse_mm']:7.3f} {m['truth']['hidden_nees']:6.2f}"
         lines.append(line)
     lines.append("  mm in the hidden windows against the hidden optical (the coil's origin through the marker); raw EM = the "
                  "calibrated coil at the same times; ratio = RMSE / raw EM; NEES of the stated covariance (3 if honest)")
