@@ -163,6 +163,18 @@ def test_dropout_on_two_plus_files(plus_pair: tuple[Path, Path], run_sim: tuple[
         assert math.isfinite(m["hidden_rmse_mm"]) and math.isfinite(m["hidden_nees"]) and "truth" not in m
 
 
+def test_dropout_on_one_plus_file_with_both_trackers(sim: Path, run_sim: tuple[dict, Path], tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[type-arg]
+    both = tmp_path / "both.igs.mha"  # as a PLUS VirtualMixer would write it: every tool, one file
+    assert main(["convert", str(sim), "--device", "StylusToOpticalTracker", "--device", "EM0ToEmTracker", "--device",
+                 "EM1ToEmTracker", "--out", str(both)]) == 0
+    r = _json(capsys, ["dropout-test", str(both), *RIGID, "--json", "--method", "fused"])
+    ref, _ = run_sim
+    assert r["optical"] == "StylusToOpticalTracker" and r["em"] == "EM1ToEmTracker"
+    assert r["calibration"]["temporal"]["offset_ms"] == pytest.approx(ref["calibration"]["temporal"]["offset_ms"])
+    assert r["n_windows"] == ref["n_windows"] and math.isfinite(r["methods"]["fused"]["hidden_rmse_mm"])
+
+
 # --------------------------------------------------------------------------------------------
 # calibrate handeye --offset-ms
 

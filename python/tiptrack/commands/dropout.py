@@ -79,6 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="hand-eye: the EM pose at each optical time, interpolated between EM samples at most this far "
                         "apart, after the offset (default 100)")
     p.add_argument("--min-rotation-deg", type=float, default=10.0, help="hand-eye: least rotation about two axes (default 10)")
+    p.add_argument("--position-only", action="store_true",
+                   help="hand-eye from the coils' positions only (5-DoF Aurora coils exported as 4x4 poses whose roll is arbitrary)")
     p.add_argument("--coil-prior", default=None, metavar="X,Y,Z",
                    help="hand-eye position-only with this prior on the tip coil's origin in the marker frame, mm; without it "
                         "a recording that rotates about one axis only falls back to the prior 0,0,0 ± 1000 mm, reported")
@@ -174,7 +176,7 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
         raise DropoutError(f"{em.device}: only {t.size} optical samples of the calibration part have EM samples around them "
                            f"within {args.max_gap_ms:g} ms (offset {offset_ns / 1e6:+.1f} ms applied); raise --max-gap-ms or --calibrate-s")
     base = {"pairs": int(t.size), "offset_applied_ms": offset_ns / 1e6, "em_interpolated_max_gap_ms": args.max_gap_ms}
-    if em.dof == 6:
+    if em.dof == 6 and not args.position_only:
         try:
             r = tt.hand_eye(a, b, "axyb", min_rotation_deg=args.min_rotation_deg)
         except tt.CalibrationError as e:
@@ -338,7 +340,11 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
         raise DropoutError(f"{where}: no temporal calibration between the optical and EM tools in the first {cal_s:g} s: "
                            + "; ".join(f"{c[1].device}/{c[2].device}: {c[4]}" for c in cands))
     opt = best[1]
-    coils = [e for e in ems if e.clock == best[2].clock or e is em_named]
+    # The coils on the tool: those whose speed follows the marker's (a patient reference coil does
+    # not), on the clock of the best one, and any named.
+    moving = {c[2].device for c in cands if c[1] is opt and c[3] is not None}
+    named_devs = {t.device for t in [em_named, *shaft_named] if t is not None}
+    coils = [e for e in ems if (e.clock == best[2].clock and e.device in moving) or e.device in named_devs]
     temporal1 = best[3]
     off_ns = temporal1.offset_ns
 
@@ -502,7 +508,7 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
     tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
     eye = np.eye(4).tolist()
     em: dict[str, Any] = {"name": "em", "device": tip.device, "kind": "em", "tip_offset_mm": [0.0, 0.0, 0.0],
-                          "to_reference": he[tip.device].x.tolist(), "dof": 6 if tip.dof == 6 else 5}
+                          "to_reference": he[tip.device].x.tolist(), "dof": 6 if tip.dof == 6 and not args.position_only else 5}
     if args.clock == "calibrated":
         em.update(clock="configured", clock_offset_ms=off_ns / 1e6)
     else:
