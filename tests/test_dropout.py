@@ -109,6 +109,18 @@ def test_window_count_and_hidden_samples(run_sim: tuple[dict, Path], sim: Path) 
     assert main(["serve", "--replay", str(keep / "hidden.jsonl"), "--config", str(keep / "config.toml")]) == 0
 
 
+def test_window_options(sim: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    r = _json(capsys, ["dropout-test", str(sim), *RIGID, "--method", "fused", "--calibrate-s", "8", "--window-s", "1",
+                       "--every-s", "3", "--json"])
+    assert r["calibrate_s"] == 8.0
+    starts = [a for a, _ in r["windows_s"]]
+    assert starts == pytest.approx([8.0 + 2.0 + 3.0 * k for k in range(len(starts))])
+    assert all(b - a == pytest.approx(1.0) for a, b in r["windows_s"])
+    # As many as fit before the optical or the EM ends (the common span), and no more.
+    assert r["windows_s"][-1][1] <= r["common_span_s"] < r["windows_s"][-1][1] + 3.0
+    assert r["n_windows"] == len(starts) >= 3
+
+
 def test_html_report(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
     r, keep = run_sim
     page = (keep / "report" / "index.html").read_text()

@@ -431,7 +431,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     result: dict[str, Any] = {
         "inputs": [str(p) for p in args.inputs], "optical": opt.device, "em": tip.device, "shaft_coils": shaft,
         "calibrate_s": cal_s, "window_s": args.window_s, "every_s": args.every_s, "n_windows": len(windows),
-        "windows_s": [[(a - t0) / 1e9, (b - t0) / 1e9] for a, b in windows], "t0_ns": t0,
+        "windows_s": [[(a - t0) / 1e9, (b - t0) / 1e9] for a, b in windows], "t0_ns": t0, "common_span_s": (t1 - t0) / 1e9,
         "hidden_optical_samples": int(hid.sum()), "hidden_optical_jumps_excluded": n_jumps,
         "calibration": {
             "temporal": {"offset_ms": temporal.offset_s * 1e3, "sd_ms": temporal.uncertainty_s * 1e3,
