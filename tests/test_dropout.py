@@ -91,9 +91,9 @@ def test_window_count_and_hidden_samples(run_sim: tuple[dict, Path], sim: Path) 
     # Default calibration part: a third of the span, at least 10 s; windows 2 s every 4 s, each after 2 s of optical.
     cal = max(10.0, (t1 - t0) / 3e9)
     assert r["calibrate_s"] == pytest.approx(cal)
-    expected = int(((t1 - t0) / 1e9 - cal) // 4.0)
-    if (t1 - t0) / 1e9 - cal - 4.0 * expected < 0:  # pragma: no cover - the span here leaves no partial window
-        expected -= 1
+    span = (t1 - t0) / 1e9
+    expected = sum(1 for k in range(100) if cal + 2.0 + 4.0 * k + 2.0 <= span)  # window k ends in the span
+    assert r["common_span_s"] == pytest.approx(span)
     assert r["n_windows"] == expected == len(r["windows_s"]) >= 2
     for k, (a, b) in enumerate(r["windows_s"]):
         assert b - a == pytest.approx(2.0) and a == pytest.approx(cal + 2.0 + 4.0 * k)
