@@ -374,7 +374,8 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
         shaft = [d for d in he if d != tip.device]
     hx, hy = he[tip.device].x, he[tip.device].y
 
-    # 4. The windows (reference = optical clock).
+    # 4. The windows (reference = optical clock), inside the span of the tools chosen.
+    t1 = min(int(opt.t_ns[-1]), int(tip.t_ns[-1]) - off_ns)
     windows = []
     w0 = t_cal + int(round((args.every_s - args.window_s) * 1e9))
     while w0 + int(round(args.window_s * 1e9)) <= t1:
