@@ -75,6 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--clock", choices=["calibrated", "online"], default="calibrated",
                    help="the EM clock in the estimator: the offset found by the temporal calibration (default), or "
                         "found online by the estimator from the data (as `serve` does without clock_offset_ms)")
+    p.add_argument("--max-lag-s", type=float, default=1.0,
+                   help="temporal calibration: largest clock offset searched, s (default 1; two NDI Track exports each "
+                        "start their clock at their first frame: raise it)")
     p.add_argument("--max-gap-ms", type=float, default=100.0,
                    help="hand-eye: the EM pose at each optical time, interpolated between EM samples at most this far "
                         "apart, after the offset (default 100)")
@@ -139,14 +142,13 @@ def _kind(tool: Tool) -> str | None:
     return None
 
 
-def _temporal(opt: Tool, em: Tool, t_end: int, opt_pts: np.ndarray | None = None, em_pts: np.ndarray | None = None) -> Any:
+def _temporal(opt: Tool, em: Tool, t_end: int, max_lag_s: float) -> Any:
     import tiptrack as tt
 
+    lag = int(round(max_lag_s * 1e9))
     fo = opt.t_ns < t_end
-    fe = em.t_ns < t_end + 1_000_000_000
-    po = opt.poses[fo] if opt_pts is None else opt_pts[fo]
-    pe = em.poses[fe] if em_pts is None else em_pts[fe]
-    return tt.temporal_calibration(opt.t_ns[fo], po, em.t_ns[fe], pe, signal="speed")
+    fe = em.t_ns < t_end + lag
+    return tt.temporal_calibration(opt.t_ns[fo], opt.poses[fo], em.t_ns[fe], em.poses[fe], signal="speed", max_lag_ns=lag)
 
 
 def _pair(opt: Tool, em: Tool, offset_ns: int, t_end: int, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -330,7 +332,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     for o in opticals:
         for e in ems:
             try:
-                r = _temporal(o, e, t_cal)
+                r = _temporal(o, e, t_cal, args.max_lag_s)
             except tt.TiptrackError as err:
                 cands.append((-1.0, o, e, None, str(err)))
             else:
