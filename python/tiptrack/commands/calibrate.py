@@ -72,28 +72,34 @@ def _all_streams(path: Path, frame_hz: float | None) -> dict[str, Stream]:
             out[tool.device] = Stream(tool.device, t, tool.matrices, 6, path, clock)
         return out
     if name.endswith(_RECORDING):
-        rec = recording.read(path)
-        by: dict[str, list[Any]] = {}
-        for s in rec.samples:
-            if s.type in ("pose", "position"):
-                by.setdefault(s.device, []).append(s)
-        out = {}
-        for dev, ss in by.items():
-            ss.sort(key=lambda s: s.t_sensor_ns)
-            mats = np.full((len(ss), 4, 4), np.nan)
-            for k, s in enumerate(ss):
-                if s.status != recording.OK:
-                    continue
-                if s.type == "pose":
-                    mats[k] = s.matrix
-                else:  # a 3-DoF coil: its position, no orientation
-                    mats[k] = np.eye(4)
-                    mats[k, :3, 3] = s.payload["position_mm"]
-            dof = 6 if all(s.type == "pose" and s.payload.get("dof", 6) == 6 for s in ss if s.status == recording.OK) else 3
-            out[dev] = Stream(dev, np.array([s.t_sensor_ns for s in ss], dtype=np.int64), mats, dof, path, "file")
-        return out
+        return recording_streams(recording.read(path), path)
     raise ValueError(f"cannot tell the format of {path}: expected a PLUS sequence file ({', '.join(_PLUS)}), "
                      f"an NDI Track export ({', '.join(_NDI)}) or a tiptrack recording (.jsonl)")
+
+
+def recording_streams(rec: Any, path: Path) -> dict[str, Stream]:
+    """The pose and position streams of a tiptrack recording (each device's samples by sensor time)."""
+    from tiptrack.formats import recording
+
+    by: dict[str, list[Any]] = {}
+    for s in rec.samples:
+        if s.type in ("pose", "position"):
+            by.setdefault(s.device, []).append(s)
+    out = {}
+    for dev, ss in by.items():
+        ss.sort(key=lambda s: s.t_sensor_ns)
+        mats = np.full((len(ss), 4, 4), np.nan)
+        for k, s in enumerate(ss):
+            if s.status != recording.OK:
+                continue
+            if s.type == "pose":
+                mats[k] = s.matrix
+            else:  # a 3-DoF coil: its position, no orientation
+                mats[k] = np.eye(4)
+                mats[k, :3, 3] = s.payload["position_mm"]
+        dof = 6 if all(s.type == "pose" and s.payload.get("dof", 6) == 6 for s in ss if s.status == recording.OK) else 3
+        out[dev] = Stream(dev, np.array([s.t_sensor_ns for s in ss], dtype=np.int64), mats, dof, path, "file")
+    return out
 
 
 def relative(b: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -119,6 +125,51 @@ def pair(a: Stream, b: Stream, max_dt_ns: int) -> tuple[np.ndarray, np.ndarray, 
         j = np.where(np.abs(tb[j - 1] - ta) <= np.abs(tb[j] - ta), j - 1, j)
     keep = np.abs(tb[j] - ta) <= max_dt_ns
     return ta[keep], pa[keep], pb[j[keep]]
+
+
+def _log_so3(r: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (n, 3) rotation vectors."""
+    c = np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
+    s = np.where(th > 1e-9, th / (2 * np.sin(np.maximum(th, 1e-12))), 0.5)
+    return v * s[:, None]
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w, axis=1)
+    k = np.where(th[:, None] > 1e-12, w / np.maximum(th, 1e-12)[:, None], 0.0)
+    kx = np.zeros((w.shape[0], 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3)[None] + s * kx + (1 - c) * (kx @ kx)
+
+
+def pair_interpolated(a: Stream, b: Stream, offset_ns: int, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Valid samples of a, and b's pose at each of their times: b's stamps minus ``offset_ns``
+    (b's clock − a's, as ``calibrate temporal`` finds it), b interpolated between its two valid
+    neighbours (position linear, rotation along the geodesic) when they are at most
+    ``max_gap_ns`` apart. Returns times of a, poses of a, poses of b."""
+    ta, pa, _ = a.valid()
+    tb, pb, _ = b.valid()
+    tb = tb - offset_ns
+    if tb.size < 2 or ta.size == 0:
+        return ta[:0], pa[:0], pb[:0]
+    j = np.searchsorted(tb, ta)
+    keep = (j > 0) & (j < tb.size)
+    j = np.clip(j, 1, tb.size - 1)
+    gap = tb[j] - tb[j - 1]
+    keep &= (gap > 0) & (gap <= max_gap_ns)
+    ta, pa, j, gap = ta[keep], pa[keep], j[keep], gap[keep]
+    w = (ta - tb[j - 1]) / gap
+    b0, b1 = pb[j - 1], pb[j]
+    out = np.repeat(np.eye(4)[None], ta.size, axis=0)
+    out[:, :3, 3] = b0[:, :3, 3] + (b1[:, :3, 3] - b0[:, :3, 3]) * w[:, None]
+    r0 = b0[:, :3, :3]
+    d = _log_so3(np.transpose(r0, (0, 2, 1)) @ b1[:, :3, :3])
+    out[:, :3, :3] = r0 @ _exp_so3(d * w[:, None])
+    return ta, pa, out
 
 
 def stream(path: Path, name: str, frame_hz: float | None = None, max_dt_ns: int = 0) -> Stream:
@@ -347,18 +398,123 @@ def _sd_line(name: str, rot_sd_deg: Any, t_sd_mm: Any, axes: str) -> str:
     return f"  {name} ± (1σ): rotation {_xyz(rot_sd_deg, '°')} about the {axes} axes, translation {_xyz(t_sd_mm)}"
 
 
+def _offset_ns(args: argparse.Namespace) -> int:
+    """B's clock − A's clock in ns: ``--offset-ms``, or the ``offset_s`` of a ``calibrate temporal
+    --json`` result (``--temporal FILE``, run with ``--fixed`` the optical and ``--moving`` the EM)."""
+    if args.offset_ms is not None and args.temporal is not None:
+        raise ValueError("give --offset-ms or --temporal, not both")
+    if args.temporal is not None:
+        try:
+            obj = json.loads(Path(args.temporal).read_text())
+            return int(round(float(obj["offset_s"]) * 1e9))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{args.temporal}: not a `calibrate temporal --json` result ({type(e).__name__}: {e})") from None
+    return int(round((args.offset_ms or 0.0) * 1e6))
+
+
+def _start_end(args: argparse.Namespace, s: Stream) -> tuple[int, int]:
+    """--start-s / --end-s as ns bounds on A's clock (from A's first frame)."""
+    t0 = int(s.t_ns[0]) if s.t_ns.size else 0
+    lo = t0 + round(args.start_s * 1e9) if args.start_s is not None else np.iinfo(np.int64).min
+    hi = t0 + round(args.end_s * 1e9) if args.end_s is not None else np.iinfo(np.int64).max
+    return int(lo), int(hi)
+
+
+POORLY_ROTATED = ("rotation about one axis only", "pure translation")
+DEFAULT_PRIOR_SD_MM = 1000.0
+
+
+def poorly_rotated(e: Exception) -> bool:
+    """Whether a hand-eye refusal is for lack of rotation (the prior-regularised fallback applies)."""
+    return any(k in str(e) for k in POORLY_ROTATED)
+
+
+def position_only_with_prior(a: np.ndarray, coil_in_em: np.ndarray, prior_mm: Any, prior_sd_mm: float) -> tuple[Any, list[dict[str, Any]]]:
+    """Position-only hand-eye with the prior y ~ N(prior_mm, prior_sd_mm² I) on the coil in the
+    marker (the engine's), and the directions of y the data did not see: eigenvectors of y's
+    covariance whose σ is over half the prior's (there the prior, not the recording, sets y)."""
+    import tiptrack as tt
+
+    r = tt.hand_eye_position_only(a, coil_in_em, coil_prior_mm=[float(v) for v in prior_mm], coil_prior_sd_mm=prior_sd_mm,
+                                  max_iterations=200)
+    w, v = np.linalg.eigh(np.asarray(r.coil_in_marker_cov))
+    degenerate = [{"axis_in_marker": _vec(v[:, k]), "sd_mm": float(np.sqrt(max(w[k], 0.0)))}
+                  for k in range(3) if np.sqrt(max(w[k], 0.0)) > 0.5 * prior_sd_mm]
+    return r, degenerate
+
+
+def _prior(args: argparse.Namespace) -> tuple[list[float], float]:
+    if args.coil_prior is None:
+        return [0.0, 0.0, 0.0], args.coil_prior_sd_mm or DEFAULT_PRIOR_SD_MM
+    try:
+        v = [float(x) for x in args.coil_prior.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3:
+        raise ValueError(f"--coil-prior takes X,Y,Z in mm (the coil in the marker frame), got {args.coil_prior!r}")
+    return v, args.coil_prior_sd_mm or 10.0
+
+
+def _handeye_prior(args: argparse.Namespace, a_s: Stream, b_s: Stream, t: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   pairs: str, offset_ns: int, refused: str | None) -> int:
+    prior, sd = _prior(args)
+    p, degenerate = position_only_with_prior(a, b[:, :3, 3], prior, sd)
+    coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
+    out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
+           "method": "position-only-prior", "pairs": int(t.size), "iterations": p.iterations, "offset_ms": offset_ns / 1e6,
+           "prior_mm": prior, "prior_sd_mm": sd, "refused": refused, "degenerate": degenerate,
+           "em_to_optical_cov": _mat(p.em_to_optical_cov), "rotation_sd_deg": _vec(p.rotation_sd_deg),
+           "translation_sd_mm": _vec(p.translation_sd_mm), "coil_in_marker_cov_mm2": _mat(p.coil_in_marker_cov),
+           "coil_in_marker_sd_mm": _vec(coil_sd), "rotation_spread_deg": list(p.rotation_spread_deg)}
+    lines = [f"tiptrack calibrate handeye: {args.input.name}, A = {a_s.name}, coil = {b_s.name}, {pairs}, "
+             f"position-only with the prior coil in marker {_xyz(prior)} ± {sd:g} mm"]
+    if refused:
+        lines.append(f"  (instead of {args.method}, which refused: {refused})")
+    lines += ["  EMToOptical (X) =", *_matrix_lines(p.em_to_optical),
+              _sd_line("X", p.rotation_sd_deg, p.translation_sd_mm, "EM"),
+              f"  coil in marker {_xyz(p.coil_in_marker)}  ± {_xyz(coil_sd)} (1σ)",
+              f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
+              f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
+    for d in degenerate:
+        lines.append(f"  DEGENERATE: the motion does not see the coil along {_xyz(d['axis_in_marker'], '', 3)} (marker frame): "
+                     f"there it is the prior's, ± {d['sd_mm']:.1f} mm, and X's translation moves with it")
+    if not degenerate:
+        lines.append("  every direction of the coil is seen by the motion (the prior barely matters)")
+    return _emit(args, out, lines)
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
     a_s = stream(args.input, args.tool, args.frame_hz)
     b_s = stream(args.em_input or args.input, args.reference, args.frame_hz)
-    t, a, b = pair(a_s, b_s, _ms(args))
-    pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
+    offset_ns = _offset_ns(args)
+    start = _start_end(args, a_s)
+    if args.interpolate_ms is not None:
+        t, a, b = pair_interpolated(a_s, b_s, offset_ns, int(round(args.interpolate_ms * 1e6)))
+    else:
+        b_shift = Stream(b_s.name, b_s.t_ns - offset_ns, b_s.poses, b_s.dof, b_s.source, b_s.clock)
+        t, a, b = pair(a_s, b_shift, _ms(args))
+    keep = (t >= start[0]) & (t <= start[1])
+    t, a, b = t[keep], a[keep], b[keep]
+    if args.interpolate_ms is not None:
+        pairs = f"{t.size} poses of A with B interpolated at their times (B's neighbours ≤ {args.interpolate_ms:g} ms apart)"
+    else:
+        pairs = f"{t.size} pose pairs (|Δt| ≤ {args.max_dt_ms:g} ms)"
+    if offset_ns:
+        pairs += f", B's time stamps minus the offset {offset_ns / 1e6:+.3f} ms"
+    if args.coil_prior is not None:
+        return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, None)
     if args.position_only or b_s.dof == 3:
-        p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        try:
+            p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        except tt.CalibrationError as e:
+            if args.no_fallback or not poorly_rotated(e):
+                raise
+            return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, str(e))
         coil_sd = np.sqrt(np.diag(p.coil_in_marker_cov))
         out = {"matrix": _mat(p.em_to_optical), "coil_in_marker_mm": _vec(p.coil_in_marker), "rms_mm": p.rms_mm,
-               "method": "position-only", "pairs": int(t.size), "iterations": p.iterations,
+               "method": "position-only", "pairs": int(t.size), "iterations": p.iterations, "offset_ms": offset_ns / 1e6,
                "em_to_optical_cov": _mat(p.em_to_optical_cov), "rotation_sd_deg": _vec(p.rotation_sd_deg),
                "translation_sd_mm": _vec(p.translation_sd_mm), "coil_in_marker_cov_mm2": _mat(p.coil_in_marker_cov),
                "coil_in_marker_sd_mm": _vec(coil_sd), "rotation_spread_deg": list(p.rotation_spread_deg)}
@@ -369,11 +525,16 @@ def _handeye(args: argparse.Namespace) -> int:
                  f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
                  f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
         return _emit(args, out, lines)
-    r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    try:
+        r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
+    except tt.CalibrationError as e:
+        if args.no_fallback or not poorly_rotated(e):
+            raise
+        return _handeye_prior(args, a_s, b_s, t, a, b, pairs, offset_ns, str(e))
     y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
     y_rot_sd, y_t_sd = np.degrees(y_sd[:3]), y_sd[3:]
     out = {"matrix": _mat(r.em_to_optical), "sensor_to_marker": _mat(r.sensor_to_marker), "rms_translation_mm": r.rms_translation_mm,
-           "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size),
+           "rms_rotation_deg": r.rms_rotation_deg, "method": args.method, "pairs": int(t.size), "offset_ms": offset_ns / 1e6,
            "rotation_spread_deg": list(r.rotation_spread_deg),
            "em_to_optical_cov": _mat(r.em_to_optical_cov), "rotation_sd_deg": _vec(r.rotation_sd_deg),
            "translation_sd_mm": _vec(r.translation_sd_mm), "sensor_to_marker_cov": _mat(r.sensor_to_marker_cov),
@@ -397,6 +558,10 @@ def _temporal(args: argparse.Namespace) -> int:
     for s in (f, m):
         _need_time(s, "temporal calibration")
     (tf, pf, _), (tm, pm, _) = f.valid(), m.valid()
+    # --start-s / --end-s: seconds from the fixed stream's first frame, on both streams' stamps.
+    lo, hi = _start_end(args, f)
+    kf, km = (tf >= lo) & (tf <= hi), (tm >= lo) & (tm <= hi)
+    tf, pf, tm, pm = tf[kf], pf[kf], tm[km], pm[km]
     r = tt.temporal_calibration(tf, pf, tm, pm, signal=args.signal, max_lag_ns=int(round(args.max_lag_s * 1e9)))
     out = {"offset_s": r.offset_s, "uncertainty_s": r.uncertainty_s, "offset_ns": r.offset_ns,
            "peak_correlation": r.peak_correlation, "signal": args.signal}
@@ -461,6 +626,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--method", choices=["axxb", "axyb"], default="axxb")
     q.add_argument("--position-only", action="store_true", help="use only the EM sensor's position")
     q.add_argument("--min-rotation-deg", type=float, default=10.0)
+    q.add_argument("--offset-ms", type=float, default=None,
+                   help="B's clock − A's clock (what `calibrate temporal --fixed A --moving B` prints): subtracted from "
+                        "B's time stamps before pairing")
+    q.add_argument("--temporal", type=Path, default=None, metavar="FILE.json",
+                   help="read that offset from a `calibrate temporal --json` result")
+    q.add_argument("--interpolate-ms", type=float, default=None, metavar="GAP_MS",
+                   help="instead of pairing nearest samples, interpolate B at each time of A between B's neighbours at most "
+                        "GAP_MS apart (position linear, rotation geodesic)")
+    q.add_argument("--coil-prior", default=None, metavar="X,Y,Z",
+                   help="position-only with this prior on the coil's origin in the marker frame, mm (e.g. from the tool's "
+                        "drawing); the fallback when the motion rotates about one axis only")
+    q.add_argument("--coil-prior-sd-mm", type=float, default=None,
+                   help=f"σ of that prior per axis (default 10 with --coil-prior; {DEFAULT_PRIOR_SD_MM:g} for the fallback's 0,0,0)")
+    q.add_argument("--no-fallback", action="store_true",
+                   help="refuse a recording that rotates too little instead of falling back to position-only with a prior")
     common(q)
     q.set_defaults(run=_handeye)
 
