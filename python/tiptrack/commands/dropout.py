@@ -10,7 +10,8 @@ What it does, in order (docs/real-data.md):
 
 1. Reads the files onto one time axis (``tiptrack convert``'s merge) and picks the optical tool
    (``--optical``) and the EM coils on it (``--em``: the coil whose origin is the tip scored;
-   ``--shaft-coil``: the others, for ``tiptrack``'s distortion correction). Without names: the
+   ``--shaft-coil``: coils whose bias is carried to the tip coil, the patent's flexible-tip layout;
+   by default none: on one rigid tool the tip coil learns its own bias). Without names: the
    devices whose name or clock says optical / EM; among several optical tools the one whose speed
    correlates best with the EM coils'; the tip coil is the coil farthest from the marker.
 2. Calibrates on the first ``--calibrate-s`` seconds (default a third of the common span, at least
@@ -62,7 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--optical", metavar="DEVICE", help="the optical tool's pose, e.g. StylusToOpticalTracker (default: found)")
     p.add_argument("--em", metavar="DEVICE", help="the EM coil whose origin is the tip scored (default: the coil farthest from the marker)")
     p.add_argument("--shaft-coil", action="append", metavar="DEVICE",
-                   help="another EM coil on the same rigid tool (repeatable; default: every other EM coil)")
+                   help="a shaft coil whose bias tiptrack/patent carry to the tip coil (repeatable; a flexible "
+                        "tip's layout; default: none, the tip coil learns its own bias against the optical)")
     p.add_argument("--file-clock", action="append", metavar="NAME",
                    help="the clock of each input file, in order (as `convert --clock`; e.g. optical, em)")
     p.add_argument("--frame-hz", type=float, default=None, help="NDI exports: rate of the tracker frame counter (Polaris 60)")
@@ -370,10 +372,13 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     # (The offset is not re-estimated from the coil's origin seen through the marker: on a tool
     # pivoting about a trocar a coil near the fulcrum barely moves, and its speed is mostly the
     # marker's orientation noise on the lever arm; the tool's own origins correlate better.)
-    if args.shaft_coil is not None:
-        shaft = [t.device for t in shaft_named if t is not None and t.device in he and t.device != tip.device]
-    else:
-        shaft = [d for d in he if d != tip.device]
+    # On one rigid tool the tip coil learns its own bias against the optical (the estimator's
+    # rigid-tool mode); shaft coils (a flexible tip's, the patent's layout) only when named.
+    shaft = [t.device for t in shaft_named if t is not None and t.device in he and t.device != tip.device]
+    # The online clock is read from the other coil nearest the marker if there is one (the
+    # shortest lever arm: the least orientation noise on the reference point).
+    others = sorted((d for d in he if d != tip.device), key=lambda d: float(np.linalg.norm(he[d].y)))
+    via = others[0] if others else None
     hx, hy = he[tip.device].x, he[tip.device].y
 
     # 4. The windows (reference = optical clock), inside the span of the tools chosen.
@@ -409,7 +414,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     kept.sort(key=lambda s: (s.t_arrival_ns, s.device, s.t_sensor_ns))
     hidden = recording.Recording(rec.header, kept, rec.truth)
 
-    config = build_config(opt, tip, he, shaft, off_ns, args)
+    config = build_config(opt, tip, he, shaft, via, off_ns, args)
     work = Path(tempfile.mkdtemp(prefix="tiptrack-dropout-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     hidden_path = recording.write(hidden, work / "hidden.jsonl")
@@ -505,7 +510,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     return result, series
 
 
-def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], off_ns: int,
+def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], via: str | None, off_ns: int,
                  args: argparse.Namespace) -> dict[str, Any]:
     """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
     tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
@@ -516,8 +521,8 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
         em.update(clock="configured", clock_offset_ms=off_ns / 1e6)
     else:
         em["clock"] = "online"
-        if shaft:
-            em.update(clock_via=shaft[0], clock_via_offset_mm=[float(v) for v in he[shaft[0]].y])
+        if via is not None:
+            em.update(clock_via=via, clock_via_offset_mm=[float(v) for v in he[via].y])
     if shaft:
         em["shaft_coils"] = [{"device": d, "offset_mm": [float(v) for v in he[d].y]} for d in shaft]
     return {"rate_hz": args.rate_hz, "method": "fused", "clock_reference": "optical", "sensors": [
