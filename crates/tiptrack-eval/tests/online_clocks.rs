@@ -84,3 +84,28 @@ fn the_clocks_found_are_within_their_stated_uncertainty() {
     assert!(off >= lo && off <= hi, "offset NEES {off} outside [{lo}, {hi}]");
     assert!(drift >= lo && drift <= hi, "drift NEES {drift} outside [{lo}, {hi}]");
 }
+
+#[test]
+fn twenty_hz_optical_clock_found_at_the_tip_of_a_rigid_tool_is_honest() {
+    // Issue 13's conditions: or-ndi-rates (optical 20 Hz, EM 40 Hz, EM +80 ms, 20 ppm), one
+    // rigid tool with one EM coil (view::rigid: EM1, no shaft coils, no clock_via), so the
+    // clock is read tip against tip. Before the reference fit followed the rate it saw "0 s of
+    // motion" in every run; before the velocity was fitted over twice the window, ~2 s in 60.
+    let mut cfg = Config::new(Scenario::builtin("or-ndi-rates").unwrap(), RUNS, 1);
+    cfg.workers = 2;
+    cfg.methods = Some(vec![MethodName::Fused]);
+    cfg.options = Options { rigid: true, ..Options::default() };
+    let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+    let c = mc.clocks.iter().find(|c| c.sensor == "em1").expect("the EM clock found online");
+    eprintln!(
+        "or-ndi-rates rigid em1: offset error RMS {:.2} ms (σ {:.2}), NEES {:.2} in [{:.2}, {:.2}], converged {}/{}",
+        c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band.0, c.band.1, c.converged_runs, c.runs
+    );
+    // Found within a few ms (seeds 1–10: 2.64 ms RMS at a stated σ of 2.47, NEES 1.09; seeds
+    // 201–250: 2.72 at 2.48, NEES 1.15), and its σ honest: the pooled offset NEES inside the
+    // 95 % band of 10 runs. Not yet within the 2 ms of `converged` (1 of 10): the reference
+    // point is the tip, 300 mm from the marker, where its orientation noise is ~1 mm.
+    assert_eq!(c.runs, RUNS);
+    assert!(c.offset_rmse_ms < 5.0 && c.offset_sd_ms < 5.0, "{c:?}");
+    assert!(c.offset_nees >= c.band.0 && c.offset_nees <= c.band.1, "offset NEES {} outside [{}, {}]", c.offset_nees, c.band.0, c.band.1);
+}
