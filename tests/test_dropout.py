@@ -19,7 +19,7 @@ from tiptrack.formats import plus, recording
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "crates" / "tiptrack-sim" / "scenarios" / "or-ndi-rates.toml"
 SHARED = ROOT.parent / "shared" / "data" / "plus"
-RIGID = ["--em", "EM1ToEmTracker", "--shaft-coil", "EM0ToEmTracker"]  # EM2 is on the flexible tip
+RIGID = ["--em", "EM1ToEmTracker"]  # EM2 is on the flexible tip; EM1 learns its own bias
 
 
 @pytest.fixture(scope="module")
@@ -55,13 +55,13 @@ def run_sim(sim: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, 
     keep = tmp_path_factory.mktemp("keep")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert main(["dropout-test", str(sim), *RIGID, "--json", "--keep", str(keep), "--html", str(keep / "report")]) == 0
+        assert main(["dropout-test", str(sim), *RIGID, "--clock", "calibrated", "--json", "--keep", str(keep), "--html", str(keep / "report")]) == 0
     return json.loads(buf.getvalue()), keep
 
 
 def test_end_to_end_fields_present_and_sane(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
     r, _ = run_sim
-    assert r["optical"] == "StylusToOpticalTracker" and r["em"] == "EM1ToEmTracker" and r["shaft_coils"] == ["EM0ToEmTracker"]
+    assert r["optical"] == "StylusToOpticalTracker" and r["em"] == "EM1ToEmTracker" and r["shaft_coils"] == []
     assert set(r["methods"]) == {"fused", "tiptrack"}
     for name, m in r["methods"].items():
         for key in ("hidden_rmse_mm", "hidden_p95_mm", "raw_em_hidden_rmse_mm", "hidden_nees"):
@@ -140,6 +140,11 @@ def test_online_clock_is_reported(sim: Path, capsys: pytest.CaptureFixture[str])
     c = r["methods"]["fused"]["clock"]
     assert c["source"] == "online" and {"offset_ms", "offset_sd_ms", "converged", "motion_s"} <= set(c)
     assert r["config"]["sensors"][1]["clock"] == "online"
+    # Found from the 20 Hz optical within its σ (issue 13: it used to end "0.0 ± 99.1 ms, 0.0 s of
+    # motion"); read through EM0, the coil nearest the marker.
+    assert r["config"]["sensors"][1]["clock_via"] == "EM0ToEmTracker"
+    assert c["motion_s"] > 5 and c["offset_sd_ms"] < 5, c
+    assert abs(c["offset_ms"] - r["true_em_clock_offset_ms"]) < 3 * c["offset_sd_ms"], (c, r["true_em_clock_offset_ms"])
     assert math.isfinite(r["methods"]["fused"]["hidden_rmse_mm"])
 
 

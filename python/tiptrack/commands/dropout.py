@@ -23,9 +23,9 @@ What it does, in order (docs/real-data.md):
 3. Hides the optical in windows of ``--window-s`` every ``--every-s`` after the calibration part
    (each window preceded by ``every − window`` seconds of optical), writes that recording and runs
    each ``--method`` over it through the service engine exactly as ``tiptrack serve --replay
-   REC --config CFG`` does (the configuration it writes: ``--keep DIR``). The EM clock is the
-   calibrated offset (``--clock calibrated``, the default) or found online by the estimator
-   (``--clock online``); the clock the estimator used or found is reported.
+   REC --config CFG`` does (the configuration it writes: ``--keep DIR``). The EM clock is found
+   online by the estimator (``--clock online``, the default) or the calibrated offset
+   (``--clock calibrated``); the clock the estimator used or found is reported.
 4. Scores the tip in the hidden windows against the hidden optical (the coil's origin through the
    marker pose and the hand-eye), beside the calibrated raw EM coil (same calibration, same offset,
    interpolated to the optical times), with the NEES of the covariance the estimator states. On a
@@ -74,9 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--every-s", type=float, default=4.0, help="a dropout every this many s after the calibration part (default 4)")
     p.add_argument("--method", action="append", metavar="NAME",
                    help="method of the estimator to score (repeatable; default fused and tiptrack)")
-    p.add_argument("--clock", choices=["calibrated", "online"], default="calibrated",
-                   help="the EM clock in the estimator: the offset found by the temporal calibration (default), or "
-                        "found online by the estimator from the data (as `serve` does without clock_offset_ms)")
+    p.add_argument("--clock", choices=["calibrated", "online"], default="online",
+                   help="the EM clock in the estimator: found online by the estimator from the data (default; as "
+                        "`serve` does without clock_offset_ms), or the offset found by the temporal calibration")
     p.add_argument("--max-lag-s", type=float, default=1.0,
                    help="temporal calibration: largest clock offset searched, s (default 1; two NDI Track exports each "
                         "start their clock at their first frame: raise it)")
