@@ -31,3 +31,26 @@ def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path) -> None:
         assert o["t_ns"] == int(live["t_ns"][k]) - t0
         assert o["tip_mm"] == [float(v) for v in live["tip_to_reference"][k, :3, 3]], k
         assert o["cov_mm2"] == [[float(v) for v in row] for row in live["position_cov"][k]], k
+
+
+def test_serve_streams_the_em_correction_in_the_em_sensors_status(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """`method = "tiptrack"`: the em sensor's status carries the bias learned at its shaft coil and
+    the correction applied at the tip coil with its covariance (issue 12, "Live")."""
+    import json
+
+    toml = tmp_path / "distortion.toml"
+    toml.write_text('name = "d"\nduration_s = 10.0\n[distortion]\nstatic_rms_mm = 2.0\n')
+    rec, cfg = tmp_path / "rec.jsonl", tmp_path / "cfg.toml"
+    assert main(["simulate", str(toml), "--seed", "3", "--out", str(rec), "--config-out", str(cfg)]) == 0
+    cfg.write_text(cfg.read_text().replace('method = "fused"', 'method = "tiptrack"'))
+    assert 'method = "tiptrack"' in cfg.read_text()
+    capsys.readouterr()
+    assert main(["serve", "--replay", str(rec), "--config", str(cfg), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["pipeline"] == "tiptrack"
+    em = [r for r in s["sensors"] if r["sensor"] == "em2"][0]
+    e = em["em_correction"]
+    assert e["method"] == "tiptrack" and e["sensor"] == "em2" and e["frames"] > 100, e
+    cov = np.asarray(e["tip_bias_cov"])
+    assert np.all(np.isfinite(e["tip_bias_mm"])) and np.all(np.linalg.eigvalsh(cov) > 0), e
+    assert "em_correction" not in [r for r in s["sensors"] if r["sensor"] == "optical"][0]

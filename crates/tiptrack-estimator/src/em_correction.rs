@@ -60,6 +60,8 @@ pub(crate) const SELF_COIL: usize = usize::MAX;
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct EmCorrectionStatus {
     pub method: &'static str,
+    /// The em sensor it corrects (its name).
+    pub sensor: String,
     /// The shaft coil used (its device).
     pub coil: String,
     /// Optical frames that gave a bias (Eq. 26).
@@ -77,6 +79,12 @@ pub struct EmCorrectionStatus {
     pub map_points: usize,
     /// Tip coil samples corrected and given to its track.
     pub corrected: u64,
+    /// The correction applied to the tip coil's latest sample (mm, Reference axes) and its
+    /// covariance: the bias estimate there and how sure of it the method is.
+    pub tip_bias_mm: Option<[f64; 3]>,
+    pub tip_bias_cov: Option<[[f64; 3]; 3]>,
+    /// Reference time of the latest change alarm (a distorter appeared or moved).
+    pub last_change_ns: Option<Nanos>,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -114,6 +122,9 @@ struct Coil {
 
 pub(crate) struct EmCorrection {
     pub(crate) method: Method,
+    sensor_name: String,
+    last_tip_bias: Option<(Vector3<f64>, Matrix3<f64>)>,
+    last_change_ns: Option<Nanos>,
     pub(crate) em: usize,
     pub(crate) optical: usize,
     coil: Coil,
@@ -183,6 +194,9 @@ impl EmCorrection {
         let gate = || Gate::new(GateConfig::default());
         Ok(Some(EmCorrection {
             method,
+            sensor_name: s.name.clone(),
+            last_tip_bias: None,
+            last_change_ns: None,
             em,
             optical,
             coil: Coil {
@@ -290,10 +304,12 @@ impl EmCorrection {
         match self.change.push(nis) {
             ChangeDecision::Inflate { factor } => {
                 self.inflations += 1;
+                self.last_change_ns = Some(b.t);
                 self.map.inflate(factor);
             }
             ChangeDecision::Reset { .. } => {
                 self.resets += 1;
+                self.last_change_ns = Some(b.t);
                 self.map.reset_dynamic();
             }
             _ => {}
@@ -325,6 +341,7 @@ impl EmCorrection {
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
+        self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
         if self.method == Method::Tiptrack {
@@ -378,6 +395,7 @@ impl EmCorrection {
     pub(crate) fn status(&self) -> EmCorrectionStatus {
         EmCorrectionStatus {
             method: self.method.name(),
+            sensor: self.sensor_name.clone(),
             coil: self.coil.device.clone(),
             frames: self.frames,
             bias_mm: self.latest.map(|b| b.b.into()),
@@ -389,6 +407,9 @@ impl EmCorrection {
             resets: self.resets,
             map_points: self.map.len(),
             corrected: self.corrected,
+            tip_bias_mm: self.last_tip_bias.map(|(b, _)| b.into()),
+            tip_bias_cov: self.last_tip_bias.map(|(_, c)| arr3(&c)),
+            last_change_ns: self.last_change_ns,
         }
     }
 }

@@ -10,7 +10,7 @@ use tiptrack_igtl::{Content, CrcCheck, DecodeError, Message, PositionForm};
 
 use crate::config::{wire_device_name, ServiceConfig};
 use crate::framing::frame_of;
-use crate::pipeline::{ClockStatus, FusedTip, Mat4, Pipeline, Sample, SensorStatus};
+use crate::pipeline::{ClockStatus, EmCorrectionStatus, FusedTip, Mat4, Pipeline, Sample, SensorStatus};
 
 /// Transport-side counts of one sensor.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -75,6 +75,11 @@ pub struct SensorReport {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bias_norm_mm: Option<f64>,
     pub estimator: Option<SensorStatus>,
+    /// Methods patent / tiptrack, on the em sensor they correct: the shaft coil's latest bias and
+    /// the correction applied at the tip coil, each with its covariance, the change alarms (a new
+    /// distorter) and the gates' counts.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub em_correction: Option<EmCorrectionStatus>,
 }
 
 pub struct Engine {
@@ -324,6 +329,7 @@ impl Engine {
     pub fn sensor_reports(&self, t_ns: i64) -> Vec<SensorReport> {
         let est = self.pipeline.status();
         let clocks = self.pipeline.clocks();
+        let corrections = self.pipeline.em_corrections();
         self.config
             .sensors
             .iter()
@@ -350,6 +356,7 @@ impl Engine {
                     bias_mm,
                     bias_norm_mm: bias_mm.map(|b| b.iter().map(|v| v * v).sum::<f64>().sqrt()),
                     estimator: est.get(i).cloned(),
+                    em_correction: corrections.iter().find(|c| c.sensor == cfg.name).cloned(),
                 }
             })
             .collect()

@@ -5,7 +5,7 @@
 //! (tiptrack_estimator::Estimator) with the configured `method`; the trait stays so the engine
 //! can be tested with a stand-in.
 
-pub use tiptrack_estimator::{CenterRejections, ClockStatus, FusedTip, Mat4, Sample, SensorStatus};
+pub use tiptrack_estimator::{CenterRejections, ClockStatus, EmCorrectionStatus, FusedTip, Mat4, Sample, SensorStatus};
 use tiptrack_estimator::{Estimator, Method};
 
 use crate::config::ServiceConfig;
@@ -24,6 +24,10 @@ pub trait Pipeline: Send {
     fn clocks(&self) -> Vec<ClockStatus>;
     /// Work that may wait until the outputs have gone out (see Estimator::idle).
     fn idle(&mut self) {}
+    /// What the EM-correcting methods (patent, tiptrack) know: the bias at the coils.
+    fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
+        Vec::new()
+    }
 }
 
 impl Pipeline for Estimator {
@@ -44,6 +48,10 @@ impl Pipeline for Estimator {
     }
     fn idle(&mut self) {
         Estimator::idle(self)
+    }
+    fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
+        // Only the configured method's: the others run for evaluation, not for the stream.
+        Estimator::em_corrections(self).into_iter().filter(|c| c.method == self.method().name()).collect()
     }
 }
 

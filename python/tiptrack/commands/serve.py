@@ -127,6 +127,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(run=run)
 
 
+def _why(c: dict[str, Any]) -> str:
+    """Where an unconverged clock's samples went (moving ones are what it learns from)."""
+    n = c.get("samples")
+    if c.get("converged") or not n:
+        return ""
+    return (f": {n['moving']} samples moving, {n['still']} still, {n['no_reference']} without a reference, "
+            f"{n['gated']} gated")
+
+
 def _print_summary(s: dict[str, Any]) -> None:
     n_out = len(s["outputs"]["t_ns"]) if "outputs" in s else s.get("outputs_sent", 0)
     print(f"pipeline {s.get('pipeline', '?')}: ticks {s.get('ticks', 0)}, fused outputs {n_out}, "
@@ -139,8 +148,16 @@ def _print_summary(s: dict[str, Any]) -> None:
         if c.get("source") == "online":
             print(f"  {'':<14} clock found online against {c['reference']}: {c['offset_ms']:.1f} ± "
                   f"{c['offset_sd_ms']:.1f} ms, drift {c['drift_ppm']:.0f} ± {c['drift_sd_ppm']:.0f} ppm "
-                  f"({'converged' if c['converged'] else 'NOT converged'}, {c['motion_s']:.1f} s of motion); "
+                  f"({'converged' if c['converged'] else 'NOT converged'}, {c['motion_s']:.1f} s of motion{_why(c)}); "
                   f"bias against it {r['bias_norm_mm']:.2f} mm")
+        e = r.get("em_correction")
+        if e:
+            tip = e.get("tip_bias_mm")
+            sd = np.sqrt(np.trace(np.asarray(e["tip_bias_cov"])) / 3) if e.get("tip_bias_cov") else float("nan")
+            print(f"  {'':<14} EM correction ({e['method']}, learned at {e['coil']}): {e['frames']} optical frames, "
+                  f"{e['map_points']} map points; at the tip {np.linalg.norm(tip) if tip else float('nan'):.2f} ± {sd:.2f} mm; "
+                  f"change alarms {e['inflations']} inflate / {e['resets']} reset; "
+                  f"tip samples rejected {sum(v for k, v in e['tip_gate'].items() if k != 'accepted')}")
     c = s.get("clients")
     if c:
         dropped = sum(x["dropped"] for x in c["connected"] + c["finished"])
