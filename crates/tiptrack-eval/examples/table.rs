@@ -1,7 +1,8 @@
 //! Monte Carlo table of every method on the named scenarios, through the one estimator, as the
 //! markdown rows of docs/results.md:
 //! `cargo run --release -p tiptrack-eval --example table -- RUNS SEED SCENARIO...`
-//! (what `tiptrack montecarlo` computes, without Python). Columns: tip RMSE, p95, max (mm),
+//! (what `tiptrack montecarlo` computes, without Python). Columns: tip RMSE, RMSE while the
+//! stylus is occluded, p95, max (mm),
 //! position ANEES with its band, and the batch-means test (mean, band; `ok` when consistent).
 
 use tiptrack_eval::montecarlo::{self, Config};
@@ -11,8 +12,8 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let runs: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(10);
     let seed: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(1);
-    println!("| scenario | method | RMSE | p95 | max | ANEES | band | batch-means NEES | refused |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| scenario | method | RMSE | occluded | p95 | max | ANEES | band | batch-means NEES | refused |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for name in &args[2.min(args.len())..] {
         let mut cfg = Config::new(Scenario::builtin(name).expect("a built-in scenario"), runs, seed);
         cfg.workers = 2;
@@ -23,9 +24,10 @@ fn main() {
                 format!("{:.2} [{:.2}, {:.2}] {}", b.mean, b.band.0, b.band.1, if b.consistent { "ok" } else { "out" })
             });
             println!(
-                "| {name} | {} | {:.3} | {:.3} | {:.2} | {:.2} | [{:.2}, {:.2}] | {batch} | {} |",
+                "| {name} | {} | {:.3} | {} | {:.3} | {:.2} | {:.2} | [{:.2}, {:.2}] | {batch} | {} |",
                 m.method.name(),
                 s.rmse_mm,
+                s.rmse_occluded_mm.map_or("–".into(), |r| format!("{r:.3}")),
                 s.p95_mm,
                 s.max_mm,
                 s.anees,
