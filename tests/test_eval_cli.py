@@ -58,7 +58,7 @@ def test_round_trip_gives_the_montecarlo_numbers(tmp_path: Path, capsys: pytest.
         assert main(["evaluate", str(fused), "--truth", str(rec), "--json"]) == 0
         ev = json.loads(capsys.readouterr().out)
         assert ev["method"] == method
-        for key in ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"):
+        for key in ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"):
             assert ev[key] == mc["methods"][method][key], (method, key)
     # The limit is the centralized filter on the same recording.
     assert ev["limit"]["centralized"]["tip_rmse_mm"] == mc["methods"]["centralized"]["tip_rmse_mm"]
@@ -77,7 +77,7 @@ def test_montecarlo_json_is_exact_and_deterministic(tmp_path: Path, capsys: pyte
     # No EM or optical tracker in async-linear: those baselines are not applicable.
     assert list(r["methods"]) == ["fused", "fused_independent", "fused_ci", "centralized"]
     for m in r["methods"].values():
-        assert set(m) == {"tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"}
+        assert set(m) == {"tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"}
         assert m["anees_band"] == pytest.approx(list(tt.average_chi2_band(3, 3)))
         # The batch-means band is around the 3 degrees of freedom, and its verdict matches it.
         lo, hi = m["nees_batch_band"]
@@ -156,7 +156,7 @@ def test_montecarlo_scores_the_clocks_found(tmp_path: Path, capsys: pytest.Captu
     assert re.search(r"clock of em2: offset error RMS \d+\.\d\d ms \(σ stated \d+\.\d\d\).*converged in \d/2 runs", table), table
     r = native.montecarlo(str(toml), 2, 1)
     em = next(c for c in r["clocks_found"] if c["sensor"] == "em2")
-    assert set(em) == {"sensor", "runs", "converged_runs", "offset_rmse_ms", "offset_sd_ms", "drift_rmse_ppm", "drift_sd_ppm",
+    assert set(em) == {"sensor", "runs", "converged_runs", "converged_quickly_runs", "offset_rmse_ms", "offset_sd_ms", "drift_rmse_ppm", "drift_sd_ppm",
                        "offset_nees", "drift_nees", "band"}
     assert em["runs"] == 2 and em["offset_rmse_ms"] < 10.0
     assert native.montecarlo(str(toml), 1, 1, clocks="truth")["clocks_found"] == []

@@ -308,6 +308,7 @@ fn montecarlo<'py>(
         x.set_item("sensor", &c.sensor)?;
         x.set_item("runs", c.runs)?;
         x.set_item("converged_runs", c.converged_runs)?;
+        x.set_item("converged_quickly_runs", c.converged_quickly_runs)?;
         x.set_item("offset_rmse_ms", c.offset_rmse_ms)?;
         x.set_item("offset_sd_ms", c.offset_sd_ms)?;
         x.set_item("drift_rmse_ppm", c.drift_rmse_ppm)?;

@@ -12,9 +12,11 @@ average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0
 it the batch-means test of the same per-time series ("batch": blocks of ≥ 5 correlation times, a
 Student-t band for their mean), which respects the errors' correlation in time where the N-run
 band is lenient; "consistent" is its verdict.
-``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm", "tip_p95_mm",
-"tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"}}}``
-(the last three null where the series is too short to test).
+``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm",
+"tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch",
+"nees_batch_band", "nees_consistent"}}}`` (``tip_rmse_occluded_mm``: the RMSE over the output times
+while the stylus is occluded, null if it never is; the last three null where the series is too
+short to test).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-JSON_KEYS = ("tip_rmse_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent")
+JSON_KEYS = ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -76,7 +78,7 @@ def format_table(r: dict[str, Any]) -> str:
     lines = [
         f"{r['scenario']}: {r['runs']} runs from seed {r['seed']}, clocks {r['clocks']}; tip error in mm; "
         f"position ANEES 95% band [{lo:.2f}, {hi:.2f}]",
-        f"  {'method':<18} {'RMSE':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band   {'batch':>6} {'batch band':>15}  consistent",
+        f"  {'method':<18} {'RMSE':>7} {'occl.':>7} {'p95':>7} {'max':>8} {'ANEES':>9}  in band   {'batch':>6} {'batch band':>15}  consistent",
     ]
     for name, m in r["methods"].items():
         inside = "yes" if lo <= m["anees"] <= hi else ("over" if m["anees"] > hi else "under")
@@ -85,14 +87,17 @@ def format_table(r: dict[str, Any]) -> str:
         else:
             a, b = m["nees_batch_band"]
             batch = f"{m['nees_batch']:6.2f} {f'[{a:.2f}, {b:.2f}]':>15}  {'yes' if m['nees_consistent'] else 'no'}"
-        lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside:<7}   {batch}")
+        occ = m.get("tip_rmse_occluded_mm")
+        occ_s = f"{occ:7.3f}" if occ is not None else f"{'-':>7}"
+        lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {occ_s} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside:<7}   {batch}")
     if r.get("pcrlb_rmse_mm") is not None:
         lines.append(f"  {'PCRLB':<18} {r['pcrlb_rmse_mm']:7.3f}   (sqrt of the mean trace of the position bound)")
     for c in r.get("clocks_found", []):
         clo, chi = c["band"]
         lines.append(f"  clock of {c['sensor']}: offset error RMS {c['offset_rmse_ms']:.2f} ms (σ stated {c['offset_sd_ms']:.2f}), "
                      f"drift {c['drift_rmse_ppm']:.0f} ppm (σ {c['drift_sd_ppm']:.0f}); NEES {c['offset_nees']:.2f} / "
-                     f"{c['drift_nees']:.2f} in [{clo:.2f}, {chi:.2f}]; converged in {c['converged_runs']}/{c['runs']} runs")
+                     f"{c['drift_nees']:.2f} in [{clo:.2f}, {chi:.2f}]; converged in {c['converged_runs']}/{c['runs']} runs "
+                     f"({c.get('converged_quickly_runs', 0)} within 10 s of motion)")
     absent = [m for m in ("em_raw", "optical_rigid") if m not in r["methods"]]
     if absent:
         lines.append(f"  ({', '.join(absent)}: not applicable, the scenario has no such sensor)")
