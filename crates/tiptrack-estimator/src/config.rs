@@ -131,7 +131,41 @@ pub struct SensorConfig {
     /// May name this sensor's own `clock_via` (its samples then inform the clock too).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub shaft_coils: Vec<ShaftCoil>,
+    /// EM: the flexible segment between the rigid shaft and this sensor's (tip) coil, as the tool's
+    /// calibration gives it (method `tiptrack` then carries its bend as state, deflection.rs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flexible: Option<FlexibleSegment>,
 }
+
+/// The flexible distal segment of an instrument (the `flexible` of an em sensor): a constant-
+/// curvature arc from the end of the rigid shaft, with the tip coil on it. Tool geometry, measured
+/// (pivot calibration of the shaft's end; the segment's length from the tool's calibration).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlexibleSegment {
+    /// The end of the rigid shaft (the segment's base) in the optical tool's frame, mm. The
+    /// segment leaves it towards the optical sensor's tip (the tip with the segment straight).
+    pub base_mm: [f64; 3],
+    /// Arc length of the flexible segment, base to its distal end, mm.
+    pub length_mm: f64,
+    /// The tip beyond the segment's end along the tip axis, mm (0: the tip is the segment's end).
+    #[serde(default)]
+    pub tip_beyond_mm: f64,
+    /// Arc length from the base to the tip coil, mm (default `length_mm`: the coil at the segment's end).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coil_arc_mm: Option<f64>,
+}
+
+impl FlexibleSegment {
+    pub fn coil_arc(&self) -> f64 {
+        self.coil_arc_mm.unwrap_or(self.length_mm)
+    }
+}
+
+/// How far the straight tool's tip (the optical sensor's `tip_offset_mm`) may be from the base +
+/// length + tip_beyond of a `flexible` segment: calibration errors are tenths of a mm; more is a
+/// wrong figure (or the wrong tool).
+pub const FLEXIBLE_TIP_TOLERANCE_MM: f64 = 3.0;
 
 /// A coil on the rigid shaft (the `shaft_coils` of an em sensor).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -191,6 +225,7 @@ impl SensorConfig {
             elevation_sd_mm: None,
             latency_max_ms: default_latency_max(),
             shaft_coils: Vec::new(),
+            flexible: None,
         }
     }
 
@@ -416,6 +451,9 @@ impl EstimatorConfig {
                     return Err(EstimatorError::config(field(&format!("shaft_coils[{j}].offset_mm")), "must be finite"));
                 }
             }
+            if let Some(f) = &s.flexible {
+                self.check_flexible(f, s, &field)?;
+            }
         }
         for (i, s) in self.sensors.iter().enumerate() {
             for (key, extra) in [("clock_via", &s.clock_via), ("probe_device", &s.probe_device)] {
@@ -453,6 +491,46 @@ impl EstimatorConfig {
             }
         }
         self.method.check(self)
+    }
+
+    /// A `flexible` segment: finite, positive, the coil on it, and the straight tip where the
+    /// optical sensor's calibration puts it (within [`FLEXIBLE_TIP_TOLERANCE_MM`]).
+    fn check_flexible(&self, f: &FlexibleSegment, s: &SensorConfig, field: &dyn Fn(&str) -> String) -> Result<(), EstimatorError> {
+        let key = |k: &str| field(&format!("flexible.{k}"));
+        if s.kind != SensorKind::Em {
+            return Err(EstimatorError::config(field("flexible"), "applies to an em sensor only (the tip coil's)"));
+        }
+        if s.shaft_coils.is_empty() {
+            return Err(EstimatorError::config(field("flexible"), "needs the shaft_coils of the same sensor (the bend is found against the shaft)"));
+        }
+        if f.base_mm.iter().any(|v| !v.is_finite()) {
+            return Err(EstimatorError::config(key("base_mm"), "must be finite"));
+        }
+        if !(f.length_mm.is_finite() && f.length_mm > 0.0) {
+            return Err(EstimatorError::config(key("length_mm"), format!("must be a positive number, got {}", f.length_mm)));
+        }
+        if !(f.tip_beyond_mm.is_finite() && f.tip_beyond_mm >= 0.0) {
+            return Err(EstimatorError::config(key("tip_beyond_mm"), format!("must be ≥ 0 mm, got {}", f.tip_beyond_mm)));
+        }
+        let arc = f.coil_arc();
+        if !(arc.is_finite() && arc > 0.0 && arc <= f.length_mm) {
+            return Err(EstimatorError::config(key("coil_arc_mm"), format!("must be in (0, length_mm = {}] mm, got {arc}", f.length_mm)));
+        }
+        let Some(optical) = self.sensors.iter().find(|o| o.kind == SensorKind::Optical) else {
+            return Err(EstimatorError::config(field("flexible"), "needs an optical sensor (its tool carries the segment's base)"));
+        };
+        let straight = (nalgebra::Vector3::from(optical.tip_offset_mm) - nalgebra::Vector3::from(f.base_mm)).norm();
+        let expected = f.length_mm + f.tip_beyond_mm;
+        if (straight - expected).abs() > FLEXIBLE_TIP_TOLERANCE_MM {
+            return Err(EstimatorError::config(
+                key("length_mm"),
+                format!(
+                    "length_mm + tip_beyond_mm = {expected:.2} mm, but the optical sensor's tip_offset_mm is {straight:.2} mm from base_mm \
+                     (more than {FLEXIBLE_TIP_TOLERANCE_MM} mm apart: a wrong figure or another tool?)"
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// The sensor the online clocks are found against: `clock_reference`, else the first

@@ -33,6 +33,7 @@ use tiptrack_core::{Matrix, Nanos, Vector};
 
 use crate::config::{EstimatorConfig, Mat4, SensorKind};
 use crate::datasheet;
+use crate::deflection::{Deflection, DeflectionStatus};
 use crate::error::EstimatorError;
 use crate::geometry::{translation_of, Geometry};
 use crate::method::Method;
@@ -71,6 +72,9 @@ pub struct EmCorrectionStatus {
     pub map_points: usize,
     /// Tip coil samples corrected and given to its track.
     pub corrected: u64,
+    /// `tiptrack` with a `flexible` segment configured: the bend of the segment (deflection.rs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deflection: Option<DeflectionStatus>,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -132,6 +136,17 @@ pub(crate) struct EmCorrection {
     in_center: bool,
     center: FusionCenter<6>,
     q: f64,
+    /// `tiptrack` with a `flexible` segment: the bend as state, and the optical tool's own track of
+    /// the tip through the bend (it replaces the rigid optical track in this method's center).
+    bend: Option<Bend>,
+}
+
+struct Bend {
+    state: Deflection,
+    tracker: LocalTracker<6>,
+    tracker_config: LocalTrackerConfig,
+    gate: tiptrack_core::local_tracker::GateConfig,
+    in_center: bool,
 }
 
 fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -168,7 +183,23 @@ impl EmCorrection {
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
         let gate = || Gate::new(GateConfig::default());
+        let bend = match (&s.flexible, method) {
+            (Some(f), Method::Tiptrack) => {
+                let o = &config.sensors[optical];
+                let tracker_config = crate::estimator::tracker_config(o);
+                let model = Box::new(ConstantVelocity::new(q));
+                Some(Bend {
+                    state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()),
+                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate(), model).map_err(|e| err(e.to_string()))?,
+                    tracker_config,
+                    gate: config.gate(),
+                    in_center: false,
+                })
+            }
+            _ => None,
+        };
         Ok(Some(EmCorrection {
+            bend,
             method,
             em,
             optical,
@@ -302,6 +333,24 @@ impl EmCorrection {
     ) {
         if sensor == self.optical {
             self.on_optical(t_ns, matrix);
+            if let Some(b) = self.bend.as_mut() {
+                // The tip through the bend, from this frame's pose and the bend known now.
+                b.state.on_optical(t_ns, matrix);
+                let (z, r) = b.state.tip(t_ns, matrix);
+                let Ok(track) = b.tracker.update(t_ns, &Vector::<3>::from(z), Some(&r)) else { return };
+                match self.center.on_track(sensor, &track, arrival_ns) {
+                    Ok(_) => b.in_center = true,
+                    Err(e) => {
+                        let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
+                        if first && !b.in_center {
+                            if let Ok(t) = LocalTracker::with_gate(b.tracker_config.clone(), b.gate, Box::new(ConstantVelocity::new(self.q))) {
+                                b.tracker = t;
+                            }
+                        }
+                    }
+                }
+                return;
+            }
         }
         if sensor != self.em {
             let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
@@ -310,6 +359,12 @@ impl EmCorrection {
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
+        if let Some(bend) = self.bend.as_mut() {
+            // The coil itself (its origin, where the map's bias is), against the shaft at its time.
+            let (coil, rotation) = self.em_origin.tip(matrix);
+            let base = bend.state.base_at(t_ns);
+            bend.state.on_coil(t_ns, base, &(coil - b), &rc, Some(&rotation.column(2).into()));
+        }
         if self.method == Method::Tiptrack {
             if let Some((x, p)) = self.tracker.predict_to(t_ns) {
                 let nu: Vector3<f64> = zc - x.fixed_rows::<3>(0);
@@ -372,6 +427,7 @@ impl EmCorrection {
             resets: self.resets,
             map_points: self.map.len(),
             corrected: self.corrected,
+            deflection: self.bend.as_ref().map(|b| b.state.status()),
         }
     }
 }

@@ -86,7 +86,7 @@ pub struct Estimator {
 
 /// The local tracker settings of one sensor. Its clock is the reference: samples reach it
 /// already placed on the reference clock (clocks.rs).
-fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
+pub(crate) fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
     LocalTrackerConfig {
         sensor: s.name.clone(),
         clock: Clock::REFERENCE,

@@ -74,6 +74,11 @@ impl Geometry {
         self.clean_var + self.orientation_var * self.tip_offset.norm_squared()
     }
 
+    /// σ² of the position per axis (the distortion allowance included).
+    pub(crate) fn noise_var(&self) -> f64 {
+        self.noise_var
+    }
+
     pub(crate) fn orientation_var(&self) -> f64 {
         self.orientation_var
     }

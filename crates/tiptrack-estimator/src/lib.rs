@@ -12,13 +12,15 @@
 //! - [`method`]: the methods, named configurations of the one estimator;
 //! - [`estimator`]: sample → measurement → clock → local tracker → fusion → output;
 //! - `geometry`, `probe`, `clocks`: the steps of that path;
-//! - `em_correction`: methods `patent` and `tiptrack` (the EM tip corrected by its shaft coils).
+//! - `em_correction`: methods `patent` and `tiptrack` (the EM tip corrected by its shaft coils);
+//! - `deflection`: method `tiptrack`'s bend of the flexible segment as state (IMM straight / bending).
 //!
 //! A new method goes into [`method::Method`] (its name and what it needs) and into
 //! `Estimator::output_as` (what its output is made of); state it needs is built in
 //! `Estimator::for_methods` and fed in `Estimator::on_sample`.
 
 mod clocks;
+mod deflection;
 pub mod config;
 pub mod datasheet;
 mod em_correction;
@@ -30,7 +32,8 @@ mod probe;
 pub mod sample;
 
 pub use clocks::ClockStatus;
-pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
+pub use config::{wire_device_name, ClockMode, EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, FlexibleSegment, IDENTITY, MAX_SENSOR_NAME};
+pub use deflection::DeflectionStatus;
 pub use em_correction::{EmCorrectionStatus, GateCounts};
 pub use error::EstimatorError;
 pub use estimator::Estimator;

@@ -9,7 +9,7 @@
 //! `tiptrack serve --replay --config` see the same numbers. The functions that read the truth
 //! ([`with_true_clocks`], [`matched_config`]) are named yardsticks, never defaults.
 
-use tiptrack_estimator::{EstimatorConfig, Mat4, Sample, SensorConfig, SensorKind, IDENTITY};
+use tiptrack_estimator::{EstimatorConfig, FlexibleSegment, Mat4, Sample, SensorConfig, SensorKind, IDENTITY};
 use tiptrack_sim::clock::clock_of;
 use tiptrack_sim::{Payload, Pose, Recording};
 
@@ -105,6 +105,15 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
                     s.shaft_coils.push(tiptrack_estimator::ShaftCoil { device: device.into(), offset_mm: c.t.into() });
                 }
             }
+        }
+        // The flexible segment from the tool's calibrations as measured: its base is the end of
+        // the rigid shaft (pivot-calibrated), it reaches the straight tip, and EM2 sits on it at
+        // its straight distance from the base (at most the segment: EM2 at the tip measures a
+        // hair longer or shorter than the tip by the calibrations' errors).
+        if let (true, Some(end), Some(tip), Some(em2)) = (optical, frame("RigidEndToStylus"), tip_to_stylus, frame("EM2ToStylus")) {
+            let length = (tip.t - end.t).norm();
+            let coil = (em2.t - end.t).norm().min(length);
+            s.flexible = Some(FlexibleSegment { base_mm: end.t.into(), length_mm: length, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil) });
         }
         sensors.push(s);
     }

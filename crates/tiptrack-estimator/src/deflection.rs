@@ -1,0 +1,422 @@
+//! Deflection as state (method `tiptrack`, issue 12): the bend vector u = θ (cos φ, sin φ) of the
+//! flexible segment, found from the tip coil (EM2, position and axis) against the rigid shaft's
+//! pose, in a two-mode IMM (Bar-Shalom, Li & Kirubarajan 2001, §11.6.6; kinematics and Jacobians:
+//! `tiptrack_core::em_distortion::bend`, Webster & Jones 2010).
+//!
+//! State per mode x = [u; u̇] (rad, rad/s), the segment's base frame at the end of the rigid shaft
+//! (z along the shaft towards the straight tip). Modes:
+//! - straight: u is Gauss–Markov towards 0 (τ_s, stationary σ_s: what calibration leaves of a
+//!   straight tip), u̇ = 0;
+//! - bending: u, u̇ constant velocity with white acceleration (PSD q_b) — a steered or pushed bend.
+//!
+//! p(Δt) = expm(ΛΔt) from the modes' mean sojourn times. The measurement is the coil's position
+//! (corrected by the distortion map, its covariance added) and axis, h(u) = bend kinematics of the
+//! coil at arc s_c (bend (s_c/L) u), against the base pose, whose 6×6 covariance enters
+//! R_eff = R + J_pose Σ_pose J_pose' (estimate_bend's model). Each mode updates by an iterated EKF;
+//! μ_j ∝ Λ_j c̄_j. Between coil samples the base pose is the optical tool's, interpolated to the
+//! coil's time; while the optical tool is not seen, the shaft coil nearest the tip (corrected by
+//! the map) carries the base.
+//!
+//! What it gives the method: at an optical frame, the tip through the bend, p = f(base, û), with
+//! Cov = J_pose Σ_pose J_pose' + J_u P_u J_u' (shaft pose and bend; the bend's error is treated as
+//! independent of that frame's, which it nearly is: û rests on the coil's axis). With u = 0 and
+//! P_u → 0 this is the rigid tip and its covariance exactly (test).
+//!
+//! A force sensor's reading would be evidence on the mode only when it reads contact (a steered
+//! bend has no force); the estimator has no force input yet, so the mode rests on the coil alone.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix2, Matrix3, Matrix4, Matrix6, Rotation3, SMatrix, Vector2, Vector3, Vector4, Vector6};
+use serde::Serialize;
+use tiptrack_core::em_distortion::bend::theta_phi;
+use tiptrack_core::em_distortion::outliers::nis_threshold;
+use tiptrack_core::em_distortion::{skew, tip_kinematics, BendSegment, Pose};
+use tiptrack_core::filters::ModeTransition;
+use tiptrack_core::time::seconds;
+use tiptrack_core::Nanos;
+
+use crate::config::{FlexibleSegment, Mat4};
+use crate::geometry::{lever_covariance, rotation_of, translation_of, Geometry};
+
+/// Straight mode: u relaxes to 0 over τ_s with stationary σ_s (what calibration leaves of a
+/// straight tip: the base axis from two pivot points ~0.3 mm apart over 30 mm, the coil's axis
+/// registration ~0.2°: ≈ 0.02 rad).
+const STRAIGHT_SD_RAD: f64 = 0.03;
+const STRAIGHT_TAU_S: f64 = 0.5;
+/// Bending mode: white angular acceleration PSD, rad²/s³ (a 90° bend over 0.5–2 s peaks at
+/// 2–36 rad/s² for a minimum-jerk ramp: σ_a ≈ 3 rad/s² over ~1 s).
+const BENDING_Q: f64 = 10.0;
+/// Mean sojourn times (s): a tip straight for tens of seconds, a bend held for seconds.
+const SOJOURN_S: [f64; 2] = [20.0, 5.0];
+const PRIOR_BENDING: f64 = 0.05;
+/// The coil's axis beyond its datasheet noise: a distorted field turns the measured axis too
+/// (~0.1° per mm of displacement), and the EM registration's rotation (~0.2°).
+const AXIS_ALLOWANCE_DEG: f64 = 0.3;
+/// Gate on the bending mode's innovation (χ²(6) at this probability), and the rejections in a
+/// row after which the coil is taken anyway (the segment really moved).
+const GATE_PROBABILITY: f64 = 0.9999;
+const REACQUIRE_AFTER: u32 = 3;
+/// Optical poses kept to interpolate the base to a coil's time (EM arrives later than optical).
+const MAX_POSES: usize = 32;
+/// Longest optical gap interpolated over, and how far past the last pose the base is extrapolated.
+const MAX_GAP_NS: Nanos = 100_000_000;
+const MAX_EXTRAPOLATE_NS: Nanos = 60_000_000;
+/// Unmodelled hand acceleration over an extrapolation (mm/s², rad/s²).
+const HAND_ACCEL: f64 = 2000.0;
+const HAND_ANGULAR_ACCEL: f64 = 20.0;
+/// Iterations of the iterated EKF (the kinematics are mildly nonlinear over one step).
+const ITERATIONS: usize = 3;
+
+/// What the deflection state knows (in the method's status).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct DeflectionStatus {
+    /// Total bend θ and its plane φ (degrees, base frame), with σ_θ.
+    pub theta_deg: f64,
+    pub phi_deg: f64,
+    pub theta_sd_deg: f64,
+    /// Probability of the bending mode.
+    pub p_bending: f64,
+    /// Coil samples that updated the bend, gated out, or had no shaft pose to be compared with.
+    pub updates: u64,
+    pub rejected: u64,
+    pub without_base: u64,
+}
+
+#[derive(Clone, Copy)]
+struct Mode {
+    x: Vector4<f64>,
+    p: Matrix4<f64>,
+}
+
+/// A shaft pose (BaseToReference) with its 6×6 covariance on [δ (body rotation); t].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Base {
+    pub pose: Pose,
+    pub cov: Matrix6<f64>,
+}
+
+pub(crate) struct Deflection {
+    tip: BendSegment,
+    /// Arc length of the coil and s_c / L.
+    coil: BendSegment,
+    coil_ratio: f64,
+    /// BaseToTool: the base frame in the optical tool's frame.
+    base_in_tool: Pose,
+    optical: Geometry,
+    /// σ² of the coil's axis per component (rad²).
+    axis_var: f64,
+    transition: ModeTransition,
+    modes: [Mode; 2],
+    mu: [f64; 2],
+    t: Option<Nanos>,
+    /// Optical tool poses (ToolToReference) on the reference clock.
+    poses: VecDeque<(Nanos, Pose)>,
+    gate: f64,
+    consecutive_rejections: u32,
+    updates: u64,
+    rejected: u64,
+    without_base: u64,
+}
+
+fn mat_pose(m: &Mat4) -> Pose {
+    Pose::new(rotation_of(m), translation_of(m))
+}
+
+/// A frame whose z is `z` (any x, y completing it).
+fn frame_with_z(z: &Vector3<f64>) -> nalgebra::Matrix3<f64> {
+    let z = z.normalize();
+    let helper = if z.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let x = (helper - z * z.dot(&helper)).normalize();
+    nalgebra::Matrix3::from_columns(&[x, z.cross(&x), z])
+}
+
+fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
+    Rotation3::from_matrix_unchecked(*r).scaled_axis()
+}
+
+impl Deflection {
+    /// `tip_in_tool`: the straight tip in the optical tool's frame (the optical sensor's
+    /// tip_offset_mm), which sets the base frame's z; `optical`: the optical sensor's geometry
+    /// (its to_reference and noise figures); `coil_orientation_deg`: the coil's datasheet σ.
+    pub(crate) fn new(f: &FlexibleSegment, tip_in_tool: [f64; 3], optical: &Geometry, coil_orientation_deg: f64) -> Self {
+        let base = Vector3::from(f.base_mm);
+        let r_b = frame_with_z(&(Vector3::from(tip_in_tool) - base));
+        let straight = Mode { x: Vector4::zeros(), p: Matrix4::from_diagonal(&Vector4::new(1.0, 1.0, 0.0, 0.0)) * STRAIGHT_SD_RAD.powi(2) };
+        let bending = Mode { x: Vector4::zeros(), p: Matrix4::from_diagonal(&Vector4::new(1.0, 1.0, 1.0, 1.0)) * STRAIGHT_SD_RAD.powi(2) };
+        Deflection {
+            tip: BendSegment { length: f.length_mm, tip_offset: f.tip_beyond_mm },
+            coil: BendSegment { length: f.coil_arc(), tip_offset: 0.0 },
+            coil_ratio: f.coil_arc() / f.length_mm,
+            base_in_tool: Pose::new(r_b, base),
+            optical: optical.clone(),
+            axis_var: (coil_orientation_deg.powi(2) + AXIS_ALLOWANCE_DEG.powi(2)) * 1f64.to_radians().powi(2),
+            transition: ModeTransition::from_sojourn_times(&SOJOURN_S).expect("positive sojourn times"),
+            modes: [straight, bending],
+            mu: [1.0 - PRIOR_BENDING, PRIOR_BENDING],
+            t: None,
+            poses: VecDeque::new(),
+            gate: nis_threshold(6, GATE_PROBABILITY),
+            consecutive_rejections: 0,
+            updates: 0,
+            rejected: 0,
+            without_base: 0,
+        }
+    }
+
+    /// The shaft's base (BaseToReference) from an optical tool pose (ToolToTracker as received),
+    /// with the covariance of the tool's noise figures: an orientation error δθ (σ_θ² I, world)
+    /// about the tool's origin moves the base by δθ × l (l the lever to it) and turns it by
+    /// δ = R_base' δθ; a position error σ_n² I. So Σ_δδ = σ_θ² I, Σ_tt = σ_n² I + σ_θ²(|l|² I − l l'),
+    /// Σ_δt = σ_θ² R_base' [l]×.
+    pub(crate) fn optical_base(&self, matrix: &Mat4) -> Base {
+        let (r_ref, t_ref) = self.optical.to_reference();
+        let tool = mat_pose(matrix);
+        let tool_ref = Pose::new(r_ref * tool.r, r_ref * tool.t + t_ref);
+        self.base_of_tool(&tool_ref)
+    }
+
+    fn base_of_tool(&self, tool_ref: &Pose) -> Base {
+        let pose = Pose::new(tool_ref.r * self.base_in_tool.r, tool_ref.apply(&self.base_in_tool.t));
+        let l = tool_ref.r * self.base_in_tool.t;
+        let (var_t, var_n) = (self.optical.orientation_var(), self.optical.noise_var());
+        let mut cov = Matrix6::zeros();
+        cov.fixed_view_mut::<3, 3>(0, 0).copy_from(&(Matrix3::identity() * var_t));
+        cov.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * var_n + lever_covariance(&l, var_t)));
+        let cross = pose.r.transpose() * skew(&l) * var_t;
+        cov.fixed_view_mut::<3, 3>(0, 3).copy_from(&cross);
+        cov.fixed_view_mut::<3, 3>(3, 0).copy_from(&cross.transpose());
+        Base { pose, cov }
+    }
+
+    /// An optical tool pose at `t_ns` (reference clock), kept to place the base at a coil's time.
+    pub(crate) fn on_optical(&mut self, t_ns: Nanos, matrix: &Mat4) {
+        if self.poses.back().is_some_and(|(t, _)| *t >= t_ns) {
+            return;
+        }
+        let (r_ref, t_ref) = self.optical.to_reference();
+        let tool = mat_pose(matrix);
+        self.poses.push_back((t_ns, Pose::new(r_ref * tool.r, r_ref * tool.t + t_ref)));
+        if self.poses.len() > MAX_POSES {
+            self.poses.pop_front();
+        }
+    }
+
+    /// The base at `t_ns` from the optical poses around it (interpolated; extrapolated a little
+    /// past the last one, with the hand's unmodelled acceleration added), or `None` (not seen).
+    pub(crate) fn base_at(&self, t_ns: Nanos) -> Option<Base> {
+        let k = self.poses.partition_point(|(t, _)| *t <= t_ns);
+        let (a, b, extra) = match (k.checked_sub(1).map(|i| self.poses[i]), self.poses.get(k).copied()) {
+            (Some(a), Some(b)) if b.0 - a.0 <= MAX_GAP_NS => (a, b, 0.0),
+            (Some(a), None) if t_ns - a.0 <= MAX_EXTRAPOLATE_NS => match k.checked_sub(2).map(|i| self.poses[i]) {
+                Some(p) if a.0 - p.0 <= MAX_GAP_NS => (p, a, seconds(t_ns - a.0)),
+                _ => (a, a, seconds(t_ns - a.0)),
+            },
+            _ => return None,
+        };
+        let w = if b.0 > a.0 { (t_ns - a.0) as f64 / (b.0 - a.0) as f64 } else { 0.0 };
+        let dr = log_so3(&(a.1.r.transpose() * b.1.r));
+        let tool = Pose::new(a.1.r * Rotation3::new(dr * w).into_inner(), a.1.t + (b.1.t - a.1.t) * w);
+        let mut base = self.base_of_tool(&tool);
+        if extra > 0.0 {
+            let dp = 0.5 * HAND_ACCEL * extra * extra;
+            let dth = 0.5 * HAND_ANGULAR_ACCEL * extra * extra;
+            for i in 0..3 {
+                base.cov[(i, i)] += dth * dth;
+                base.cov[(i + 3, i + 3)] += dp * dp;
+            }
+        }
+        Some(base)
+    }
+
+    fn predicted_modes(&self, t_ns: Nanos) -> ([Mode; 2], [f64; 2]) {
+        let dt_ns = self.t.map_or(0, |t| t_ns - t);
+        if dt_ns <= 0 {
+            return (self.modes, self.mu);
+        }
+        let dt = seconds(dt_ns);
+        let p = self.transition.probabilities(dt_ns);
+        let cbar = [p[(0, 0)] * self.mu[0] + p[(1, 0)] * self.mu[1], p[(0, 1)] * self.mu[0] + p[(1, 1)] * self.mu[1]];
+        let mut out = self.modes;
+        for j in 0..2 {
+            // Mixing: x^{0j} = Σ_i μ_{i|j} x^i, P^{0j} = Σ_i μ_{i|j} [P^i + (x^i − x^{0j})(·)'].
+            let w = [p[(0, j)] * self.mu[0] / cbar[j].max(f64::MIN_POSITIVE), p[(1, j)] * self.mu[1] / cbar[j].max(f64::MIN_POSITIVE)];
+            let x0 = self.modes[0].x * w[0] + self.modes[1].x * w[1];
+            let mut p0 = Matrix4::zeros();
+            for i in 0..2 {
+                let d = self.modes[i].x - x0;
+                p0 += (self.modes[i].p + d * d.transpose()) * w[i];
+            }
+            let (f, q) = model(j, dt);
+            out[j] = Mode { x: f * x0, p: f * p0 * f.transpose() + q };
+        }
+        let s = cbar[0] + cbar[1];
+        (out, [cbar[0] / s, cbar[1] / s])
+    }
+
+    /// û and Cov(û) at `t_ns` (predicted, moment-matched over the modes; not stored).
+    pub(crate) fn bend_at(&self, t_ns: Nanos) -> (Vector2<f64>, Matrix2<f64>, f64) {
+        let (modes, mu) = self.predicted_modes(t_ns);
+        let u = modes[0].x.xy() * mu[0] + modes[1].x.xy() * mu[1];
+        let mut p = Matrix2::zeros();
+        for (m, w) in modes.iter().zip(mu) {
+            let d = m.x.xy() - u;
+            p += (m.p.fixed_view::<2, 2>(0, 0) + d * d.transpose()) * w;
+        }
+        (u, p, mu[1])
+    }
+
+    /// The tip through the bend at an optical frame (`matrix`, ToolToTracker, at `t_ns`):
+    /// p = f(base, û), Cov = J_pose Σ_pose J_pose' + J_u P_u J_u'.
+    pub(crate) fn tip(&self, t_ns: Nanos, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
+        let base = self.optical_base(matrix);
+        let (u, pu, _) = self.bend_at(t_ns);
+        let k = tip_kinematics(&base.pose, &self.tip, &u);
+        let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose() + k.dp_du * pu * k.dp_du.transpose();
+        (k.p, 0.5 * (cov + cov.transpose()))
+    }
+
+    /// A tip-coil sample at `t_ns`: its position `z` (corrected for the distortion, covariance
+    /// `r_pos` with the correction's) and axis (unit, Reference), against the shaft `base` at that
+    /// time (`None`: not seen; the bend is then only predicted). Returns whether it updated.
+    pub(crate) fn on_coil(&mut self, t_ns: Nanos, base: Option<Base>, z: &Vector3<f64>, r_pos: &Matrix3<f64>, axis: Option<&Vector3<f64>>) -> bool {
+        if self.t.is_some_and(|t| t_ns <= t) || !z.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let Some(base) = base else {
+            self.without_base += 1;
+            return false;
+        };
+        let (modes, cbar) = self.predicted_modes(t_ns);
+        let mut r = Matrix6::identity();
+        r.fixed_view_mut::<3, 3>(0, 0).copy_from(r_pos);
+        let zz = match axis {
+            Some(a) => {
+                r.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * self.axis_var));
+                Vector6::new(z.x, z.y, z.z, a.x, a.y, a.z)
+            }
+            None => Vector6::new(z.x, z.y, z.z, 0.0, 0.0, 0.0),
+        };
+        let mut post = modes;
+        let mut loglik = [0.0; 2];
+        let mut nis = [0.0; 2];
+        for j in 0..2 {
+            let Some((m, ll, n)) = self.iekf(&modes[j], &base, &zz, &r, axis.is_some()) else { return false };
+            post[j] = m;
+            loglik[j] = ll;
+            nis[j] = n;
+        }
+        if nis[0].min(nis[1]) > self.gate && self.consecutive_rejections < REACQUIRE_AFTER {
+            self.consecutive_rejections += 1;
+            self.rejected += 1;
+            return false;
+        }
+        self.consecutive_rejections = 0;
+        // μ_j ∝ Λ_j c̄_j, in the log domain.
+        let lw = [cbar[0].ln() + loglik[0], cbar[1].ln() + loglik[1]];
+        let lmax = lw[0].max(lw[1]);
+        if !lmax.is_finite() {
+            return false;
+        }
+        let w = [(lw[0] - lmax).exp(), (lw[1] - lmax).exp()];
+        self.mu = [w[0] / (w[0] + w[1]), w[1] / (w[0] + w[1])];
+        self.modes = post;
+        self.t = Some(t_ns);
+        self.updates += 1;
+        true
+    }
+
+    /// The coil's predicted measurement h(u), its Jacobian on the state and R_eff.
+    fn measure(&self, x: &Vector4<f64>, base: &Base, r: &Matrix6<f64>, with_axis: bool) -> (Vector6<f64>, SMatrix<f64, 6, 4>, Matrix6<f64>) {
+        let k = tip_kinematics(&base.pose, &self.coil, &(x.xy() * self.coil_ratio));
+        let mut h = Vector6::zeros();
+        let mut jh = SMatrix::<f64, 6, 4>::zeros();
+        let mut jpose = SMatrix::<f64, 6, 6>::zeros();
+        h.fixed_rows_mut::<3>(0).copy_from(&k.p);
+        jh.fixed_view_mut::<3, 2>(0, 0).copy_from(&(k.dp_du * self.coil_ratio));
+        jpose.fixed_view_mut::<3, 6>(0, 0).copy_from(&k.dp_dpose);
+        if with_axis {
+            h.fixed_rows_mut::<3>(3).copy_from(&k.a);
+            jh.fixed_view_mut::<3, 2>(3, 0).copy_from(&(k.da_du * self.coil_ratio));
+            jpose.fixed_view_mut::<3, 6>(3, 0).copy_from(&k.da_dpose);
+        }
+        (h, jh, r + jpose * base.cov * jpose.transpose())
+    }
+
+    /// One mode's iterated EKF update: the posterior, the log-likelihood and NIS of the innovation
+    /// at the prediction.
+    fn iekf(&self, prior: &Mode, base: &Base, z: &Vector6<f64>, r: &Matrix6<f64>, with_axis: bool) -> Option<(Mode, f64, f64)> {
+        let mut x = prior.x;
+        let mut first = None;
+        let mut gain = SMatrix::<f64, 4, 6>::zeros();
+        let mut jh = SMatrix::<f64, 6, 4>::zeros();
+        let mut r_eff = *r;
+        for _ in 0..ITERATIONS {
+            let (h, j, re) = self.measure(&x, base, r, with_axis);
+            let s = j * prior.p * j.transpose() + re;
+            let s = 0.5 * (s + s.transpose());
+            let chol = nalgebra::Cholesky::new(s)?;
+            // Gauss–Newton step of the MAP problem: ν_i = z − h(x_i) − H_i (x⁻ − x_i).
+            let nu = z - h - j * (prior.x - x);
+            if first.is_none() {
+                let nis = nu.dot(&chol.solve(&nu));
+                let m = if with_axis { 6.0 } else { 3.0 };
+                let logdet: f64 = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
+                // The three unused rows (no axis) are identical for both modes: their terms cancel.
+                first = Some((-0.5 * (nis + logdet + m * (2.0 * std::f64::consts::PI).ln()), nis));
+            }
+            gain = prior.p * j.transpose() * chol.inverse();
+            x = prior.x + gain * nu;
+            jh = j;
+            r_eff = re;
+        }
+        let ikh = Matrix4::identity() - gain * jh;
+        let p = ikh * prior.p * ikh.transpose() + gain * r_eff * gain.transpose();
+        let (ll, nis) = first?;
+        Some((Mode { x, p: 0.5 * (p + p.transpose()) }, ll, nis))
+    }
+
+    pub(crate) fn status(&self) -> DeflectionStatus {
+        let t = self.t.unwrap_or(0);
+        let (u, p, p_bending) = self.bend_at(t);
+        let (theta, phi, sd) = match theta_phi(&u, &p) {
+            Some((th, ph, c)) => (th, ph, c[(0, 0)].max(0.0).sqrt()),
+            None => (0.0, 0.0, p.trace().max(0.0).sqrt()),
+        };
+        DeflectionStatus {
+            theta_deg: theta.to_degrees(),
+            phi_deg: phi.to_degrees(),
+            theta_sd_deg: sd.to_degrees(),
+            p_bending,
+            updates: self.updates,
+            rejected: self.rejected,
+            without_base: self.without_base,
+        }
+    }
+}
+
+/// F and Q of mode j over dt (module docs).
+fn model(j: usize, dt: f64) -> (Matrix4<f64>, Matrix4<f64>) {
+    let mut f = Matrix4::zeros();
+    let mut q = Matrix4::zeros();
+    if j == 0 {
+        let a = (-dt / STRAIGHT_TAU_S).exp();
+        for i in 0..2 {
+            f[(i, i)] = a;
+            q[(i, i)] = STRAIGHT_SD_RAD.powi(2) * (1.0 - a * a);
+            // u̇ is 0 in this mode (a tiny variance keeps the mixing well conditioned).
+            q[(i + 2, i + 2)] = 1e-8;
+        }
+    } else {
+        for i in 0..2 {
+            f[(i, i)] = 1.0;
+            f[(i, i + 2)] = dt;
+            f[(i + 2, i + 2)] = 1.0;
+            q[(i, i)] = BENDING_Q * dt.powi(3) / 3.0;
+            q[(i, i + 2)] = BENDING_Q * dt.powi(2) / 2.0;
+            q[(i + 2, i)] = BENDING_Q * dt.powi(2) / 2.0;
+            q[(i + 2, i + 2)] = BENDING_Q * dt;
+        }
+    }
+    (f, q)
+}
