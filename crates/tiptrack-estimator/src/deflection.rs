@@ -31,7 +31,7 @@ use nalgebra::{Matrix2, Matrix3, Matrix4, Matrix6, Rotation3, SMatrix, Vector2, 
 use serde::Serialize;
 use tiptrack_core::em_distortion::bend::theta_phi;
 use tiptrack_core::em_distortion::outliers::nis_threshold;
-use tiptrack_core::em_distortion::{skew, tip_kinematics, BendSegment, Pose};
+use tiptrack_core::em_distortion::{estimate_bend, skew, tip_kinematics, AxisMeasurement, BendSegment, Pose};
 use tiptrack_core::filters::ModeTransition;
 use tiptrack_core::time::seconds;
 use tiptrack_core::Nanos;
@@ -45,8 +45,18 @@ use crate::geometry::{lever_covariance, rotation_of, translation_of, Geometry};
 const STRAIGHT_SD_RAD: f64 = 0.03;
 const STRAIGHT_TAU_S: f64 = 0.5;
 /// Bending mode: white angular acceleration PSD, rad²/s³ (a 90° bend over 0.5–2 s peaks at
-/// 2–36 rad/s² for a minimum-jerk ramp: σ_a ≈ 3 rad/s² over ~1 s).
+/// 2–36 rad/s² for a minimum-jerk ramp: σ_a ≈ 3 rad/s² over ~1 s). The bend rate's mean decays
+/// over τ_v (a bend is a ramp, not a spin): what is extrapolated over a gap stays bounded.
 const BENDING_Q: f64 = 10.0;
+const BENDING_RATE_TAU_S: f64 = 0.5;
+/// Beyond this σ of u (rad) the bend is not known: the optical tip is not given through it, and
+/// the next coil sample against the shaft finds u afresh (estimate_bend from the chord).
+const LOST_SD_RAD: f64 = 0.3;
+/// What is known of a bend not seen: 0 ± this per component (rad; bends of up to 90°, most of the
+/// time none). The optical tip through an unknown bend is the rigid one with this uncertainty.
+const UNKNOWN_SD_RAD: f64 = 0.6;
+/// A bend past 180° is not one of this segment's: the state is found afresh.
+const MAX_THETA_RAD: f64 = std::f64::consts::PI;
 /// Mean sojourn times (s): a tip straight for tens of seconds, a bend held for seconds.
 const SOJOURN_S: [f64; 2] = [20.0, 5.0];
 const PRIOR_BENDING: f64 = 0.05;
@@ -268,9 +278,16 @@ impl Deflection {
 
     /// The tip through the bend at an optical frame (`matrix`, ToolToTracker, at `t_ns`):
     /// p = f(base, û), Cov = J_pose Σ_pose J_pose' + J_u P_u J_u'.
+    /// While the bend is not known (lost in a gap: σ_u > LOST_SD_RAD, e.g. no tip coil sample
+    /// reaches the estimator), the rigid tip with the uncertainty of an unknown bend
+    /// (UNKNOWN_SD_RAD). Before the first coil sample the prior holds: the tool is taken up straight.
     pub(crate) fn tip(&self, t_ns: Nanos, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
         let base = self.optical_base(matrix);
-        let (u, pu, _) = self.bend_at(t_ns);
+        let (mut u, mut pu, _) = self.bend_at(t_ns);
+        if lost(&pu) {
+            u = Vector2::zeros();
+            pu = Matrix2::identity() * UNKNOWN_SD_RAD.powi(2);
+        }
         let k = tip_kinematics(&base.pose, &self.tip, &u);
         let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose() + k.dp_du * pu * k.dp_du.transpose();
         (k.p, 0.5 * (cov + cov.transpose()))
@@ -287,7 +304,25 @@ impl Deflection {
             self.without_base += 1;
             return false;
         };
-        let (modes, cbar) = self.predicted_modes(t_ns);
+        let (mut modes, cbar) = self.predicted_modes(t_ns);
+        let (_, pu, _) = self.bend_at(t_ns);
+        let fresh = self.t.is_none() || lost(&pu);
+        if fresh {
+            // Found afresh from this sample alone (Gauss–Newton from the chord), rate unknown.
+            let axis_m = axis.map(|a| AxisMeasurement { a: *a, sigma: self.axis_var.sqrt() });
+            let coil = BendSegment { length: self.coil.length, tip_offset: 0.0 };
+            let Some(e) = estimate_bend(&base.pose, &base.cov, &coil, z, r_pos, axis_m.as_ref(), None) else { return false };
+            let u = e.u / self.coil_ratio;
+            if !(u.norm() < MAX_THETA_RAD) {
+                return false;
+            }
+            let mut p = Matrix4::zeros();
+            p.fixed_view_mut::<2, 2>(0, 0).copy_from(&(e.cov_u / self.coil_ratio.powi(2) + Matrix2::identity() * 1e-6));
+            p[(2, 2)] = 1.0;
+            p[(3, 3)] = 1.0;
+            let m = Mode { x: Vector4::new(u.x, u.y, 0.0, 0.0), p };
+            modes = [m, m];
+        }
         let mut r = Matrix6::identity();
         r.fixed_view_mut::<3, 3>(0, 0).copy_from(r_pos);
         let zz = match axis {
@@ -306,7 +341,11 @@ impl Deflection {
             loglik[j] = ll;
             nis[j] = n;
         }
-        if nis[0].min(nis[1]) > self.gate && self.consecutive_rejections < REACQUIRE_AFTER {
+        if post.iter().any(|m| !(m.x.xy().norm() < MAX_THETA_RAD)) {
+            self.rejected += 1;
+            return false;
+        }
+        if !fresh && nis[0].min(nis[1]) > self.gate && self.consecutive_rejections < REACQUIRE_AFTER {
             self.consecutive_rejections += 1;
             self.rejected += 1;
             return false;
@@ -395,6 +434,10 @@ impl Deflection {
     }
 }
 
+fn lost(pu: &Matrix2<f64>) -> bool {
+    !(pu.trace() < 2.0 * LOST_SD_RAD * LOST_SD_RAD)
+}
+
 /// F and Q of mode j over dt (module docs).
 fn model(j: usize, dt: f64) -> (Matrix4<f64>, Matrix4<f64>) {
     let mut f = Matrix4::zeros();
@@ -408,10 +451,11 @@ fn model(j: usize, dt: f64) -> (Matrix4<f64>, Matrix4<f64>) {
             q[(i + 2, i + 2)] = 1e-8;
         }
     } else {
+        let decay = (-dt / BENDING_RATE_TAU_S).exp();
         for i in 0..2 {
             f[(i, i)] = 1.0;
-            f[(i, i + 2)] = dt;
-            f[(i + 2, i + 2)] = 1.0;
+            f[(i, i + 2)] = BENDING_RATE_TAU_S * (1.0 - decay);
+            f[(i + 2, i + 2)] = decay;
             q[(i, i)] = BENDING_Q * dt.powi(3) / 3.0;
             q[(i, i + 2)] = BENDING_Q * dt.powi(2) / 2.0;
             q[(i + 2, i)] = BENDING_Q * dt.powi(2) / 2.0;
