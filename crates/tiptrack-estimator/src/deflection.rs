@@ -434,6 +434,14 @@ impl Deflection {
     }
 }
 
+/// The bend's share of the tip's white-acceleration PSD (mm²/s³ per axis): the tip moves with the
+/// segment by ∂p/∂u u̇, |∂p/∂u| = L/2 + d at u = 0 (bend.rs: A = L f + d g, f(0) = ½, g(0) = 1),
+/// and the bending mode's u has PSD q_b. The fusion center has one motion model, so this is
+/// carried at all times (the patent's "maneuvering model" once deflected, \[0039\], always on).
+pub(crate) fn tip_process_noise(f: &FlexibleSegment) -> f64 {
+    (0.5 * f.length_mm + f.tip_beyond_mm).powi(2) * BENDING_Q
+}
+
 fn lost(pu: &Matrix2<f64>) -> bool {
     !(pu.trace() < 2.0 * LOST_SD_RAD * LOST_SD_RAD)
 }

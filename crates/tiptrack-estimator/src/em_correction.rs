@@ -33,7 +33,7 @@ use tiptrack_core::{Matrix, Nanos, Vector};
 
 use crate::config::{EstimatorConfig, Mat4, SensorKind};
 use crate::datasheet;
-use crate::deflection::{Deflection, DeflectionStatus};
+use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus};
 use crate::error::EstimatorError;
 use crate::geometry::{translation_of, Geometry};
 use crate::method::Method;
@@ -141,12 +141,35 @@ pub(crate) struct EmCorrection {
     bend: Option<Bend>,
 }
 
+/// The bend, and this method's own local tracks of the other sensors: their process noise is the
+/// method's (the bend's added), which the center's model must share.
 struct Bend {
     state: Deflection,
-    tracker: LocalTracker<6>,
-    tracker_config: LocalTrackerConfig,
+    /// Per sensor (not the tip coil's, which has `tracker`): its tracker, and whether the center
+    /// holds its track.
+    tracks: Vec<Option<(LocalTracker<6>, bool)>>,
+    configs: Vec<LocalTrackerConfig>,
     gate: tiptrack_core::local_tracker::GateConfig,
-    in_center: bool,
+}
+
+impl Bend {
+    /// A measurement of `sensor` to its own tracker, the track to the center; a refused first
+    /// track restarts the tracker (as the shared trackers are).
+    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, q: f64) {
+        let Some((tracker, in_center)) = self.tracks.get_mut(sensor).and_then(Option::as_mut) else { return };
+        let Ok(track) = tracker.update(t_ns, &Vector::<3>::from(*z), Some(r)) else { return };
+        match center.on_track(sensor, &track, arrival_ns) {
+            Ok(_) => *in_center = true,
+            Err(e) => {
+                let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
+                if first && !*in_center {
+                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gate, Box::new(ConstantVelocity::new(q))) {
+                        *tracker = t;
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -178,25 +201,29 @@ impl EmCorrection {
             .enumerate()
             .min_by(|a, b| (Vector3::from(a.1.offset_mm) - tip).norm().total_cmp(&(Vector3::from(b.1.offset_mm) - tip).norm()))
             .expect("non-empty");
-        let q = config.process_noise;
+        let flexible = s.flexible.as_ref().filter(|_| method == Method::Tiptrack);
+        // With the bend as state the tip also moves with the segment: its white-acceleration PSD
+        // adds the bend's through ∂p/∂u (deflection.rs).
+        let q = config.process_noise + flexible.map_or(0.0, tip_process_noise);
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
         let gate = || Gate::new(GateConfig::default());
-        let bend = match (&s.flexible, method) {
-            (Some(f), Method::Tiptrack) => {
+        let bend = match flexible {
+            Some(f) => {
                 let o = &config.sensors[optical];
-                let tracker_config = crate::estimator::tracker_config(o);
-                let model = Box::new(ConstantVelocity::new(q));
-                Some(Bend {
-                    state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()),
-                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate(), model).map_err(|e| err(e.to_string()))?,
-                    tracker_config,
-                    gate: config.gate(),
-                    in_center: false,
-                })
+                let configs: Vec<LocalTrackerConfig> = config.sensors.iter().map(crate::estimator::tracker_config).collect();
+                let tracks = (0..n)
+                    .map(|i| {
+                        (i != em && config.sensors[i].kind != SensorKind::Force)
+                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
+                            .transpose()
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| err(e.to_string()))?;
+                Some(Bend { state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()), tracks, configs, gate: config.gate() })
             }
-            _ => None,
+            None => None,
         };
         Ok(Some(EmCorrection {
             bend,
@@ -333,27 +360,20 @@ impl EmCorrection {
     ) {
         if sensor == self.optical {
             self.on_optical(t_ns, matrix);
-            if let Some(b) = self.bend.as_mut() {
-                // The tip through the bend, from this frame's pose and the bend known now.
-                b.state.on_optical(t_ns, matrix);
-                let (z, r) = b.state.tip(t_ns, matrix);
-                let Ok(track) = b.tracker.update(t_ns, &Vector::<3>::from(z), Some(&r)) else { return };
-                match self.center.on_track(sensor, &track, arrival_ns) {
-                    Ok(_) => b.in_center = true,
-                    Err(e) => {
-                        let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
-                        if first && !b.in_center {
-                            if let Ok(t) = LocalTracker::with_gate(b.tracker_config.clone(), b.gate, Box::new(ConstantVelocity::new(self.q))) {
-                                b.tracker = t;
-                            }
-                        }
-                    }
-                }
-                return;
-            }
         }
         if sensor != self.em {
-            let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
+            match self.bend.as_mut() {
+                None => {
+                    let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
+                }
+                Some(b) if sensor == self.optical => {
+                    // The tip through the bend, from this frame's pose and the bend known now.
+                    b.state.on_optical(t_ns, matrix);
+                    let (z, r) = b.state.tip(t_ns, matrix);
+                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, self.q);
+                }
+                Some(b) => b.feed(sensor, t_ns, arrival_ns, z, r, &mut self.center, self.q),
+            }
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
