@@ -75,6 +75,9 @@ const MAX_EXTRAPOLATE_NS: Nanos = 60_000_000;
 /// Unmodelled hand acceleration over an extrapolation (mm/s², rad/s²).
 const HAND_ACCEL: f64 = 2000.0;
 const HAND_ANGULAR_ACCEL: f64 = 20.0;
+/// Frames over which BaseToCoil is averaged, and the fewest before the coil may stand in.
+const COIL_FRAMES: u32 = 400;
+const COIL_FRAMES_MIN: u32 = 40;
 /// Iterations of the iterated EKF (the kinematics are mildly nonlinear over one step).
 const ITERATIONS: usize = 3;
 
@@ -122,6 +125,10 @@ pub(crate) struct Deflection {
     t: Option<Nanos>,
     /// Optical tool poses (ToolToReference) on the reference clock.
     poses: VecDeque<(Nanos, Pose)>,
+    /// The shaft coil's pose (CoilToReference, corrected) → the base: BaseToCoil learned while the
+    /// optical tool is seen (mean over the first frames), and the latest coil base.
+    coil_to_base: Option<(Pose, u32)>,
+    coil_base: Option<(Nanos, Base)>,
     gate: f64,
     consecutive_rejections: u32,
     updates: u64,
@@ -160,12 +167,14 @@ impl Deflection {
             coil_ratio: f.coil_arc() / f.length_mm,
             base_in_tool: Pose::new(r_b, base),
             optical: optical.clone(),
-            axis_var: (coil_orientation_deg.powi(2) + AXIS_ALLOWANCE_DEG.powi(2)) * 1f64.to_radians().powi(2),
+            axis_var: axis_var(coil_orientation_deg),
             transition: ModeTransition::from_sojourn_times(&SOJOURN_S).expect("positive sojourn times"),
             modes: [straight, bending],
             mu: [1.0 - PRIOR_BENDING, PRIOR_BENDING],
             t: None,
             poses: VecDeque::new(),
+            coil_to_base: None,
+            coil_base: None,
             gate: nis_threshold(6, GATE_PROBABILITY),
             consecutive_rejections: 0,
             updates: 0,
@@ -212,9 +221,57 @@ impl Deflection {
         }
     }
 
+    /// A pose of the shaft coil nearest the tip at `t_ns`: `p` its position corrected for the
+    /// distortion with covariance `r_pos`, `r` its orientation (Reference), `orientation_var` its σ²
+    /// (rad²). While the optical tool is seen, BaseToCoil is learned (a running mean of
+    /// R_c' R_b and R_c'(t_b − p) over the first COIL_FRAMES); once learned, the coil gives the
+    /// base whenever the optical tool is not seen: R_b = R_c R_cb, t_b = p + R_c o, with
+    /// Σ_δδ = σ_θ² I, Σ_tt = r_pos + σ_θ²(|R_c o|² I − ·), Σ_δt as for the optical tool.
+    pub(crate) fn on_shaft_coil(&mut self, t_ns: Nanos, p: &Vector3<f64>, r: &Matrix3<f64>, r_pos: &Matrix3<f64>, orientation_var: f64) {
+        if let Some(opt) = self.optical_base_at(t_ns) {
+            let rel = Pose::new(r.transpose() * opt.pose.r, r.transpose() * (opt.pose.t - p));
+            self.coil_to_base = match self.coil_to_base {
+                None => Some((rel, 1)),
+                Some((m, n)) if n < COIL_FRAMES => {
+                    let w = 1.0 / (n + 1) as f64;
+                    let dr = log_so3(&(m.r.transpose() * rel.r)) * w;
+                    Some((Pose::new(m.r * Rotation3::new(dr).into_inner(), m.t + (rel.t - m.t) * w), n + 1))
+                }
+                keep => keep,
+            };
+        }
+        let Some((cb, n)) = self.coil_to_base else { return };
+        if n < COIL_FRAMES_MIN {
+            return;
+        }
+        let pose = Pose::new(r * cb.r, p + r * cb.t);
+        let l = r * cb.t;
+        let mut cov = Matrix6::zeros();
+        cov.fixed_view_mut::<3, 3>(0, 0).copy_from(&(Matrix3::identity() * orientation_var));
+        cov.fixed_view_mut::<3, 3>(3, 3).copy_from(&(r_pos + lever_covariance(&l, orientation_var)));
+        let cross = pose.r.transpose() * skew(&l) * orientation_var;
+        cov.fixed_view_mut::<3, 3>(0, 3).copy_from(&cross);
+        cov.fixed_view_mut::<3, 3>(3, 0).copy_from(&cross.transpose());
+        self.coil_base = Some((t_ns, Base { pose, cov }));
+    }
+
+    /// The base at `t_ns`: the optical tool's ([`Self::optical_base_at`]), else the shaft coil's
+    /// (within MAX_EXTRAPOLATE_NS, the hand's acceleration added), else `None`.
+    pub(crate) fn base_at(&self, t_ns: Nanos) -> Option<Base> {
+        self.optical_base_at(t_ns).or_else(|| {
+            let (t, mut b) = self.coil_base?;
+            let dt = seconds((t_ns - t).abs());
+            if (t_ns - t).abs() > MAX_EXTRAPOLATE_NS {
+                return None;
+            }
+            inflate(&mut b, dt);
+            Some(b)
+        })
+    }
+
     /// The base at `t_ns` from the optical poses around it (interpolated; extrapolated a little
     /// past the last one, with the hand's unmodelled acceleration added), or `None` (not seen).
-    pub(crate) fn base_at(&self, t_ns: Nanos) -> Option<Base> {
+    fn optical_base_at(&self, t_ns: Nanos) -> Option<Base> {
         let k = self.poses.partition_point(|(t, _)| *t <= t_ns);
         let (a, b, extra) = match (k.checked_sub(1).map(|i| self.poses[i]), self.poses.get(k).copied()) {
             (Some(a), Some(b)) if b.0 - a.0 <= MAX_GAP_NS => (a, b, 0.0),
@@ -228,14 +285,7 @@ impl Deflection {
         let dr = log_so3(&(a.1.r.transpose() * b.1.r));
         let tool = Pose::new(a.1.r * Rotation3::new(dr * w).into_inner(), a.1.t + (b.1.t - a.1.t) * w);
         let mut base = self.base_of_tool(&tool);
-        if extra > 0.0 {
-            let dp = 0.5 * HAND_ACCEL * extra * extra;
-            let dth = 0.5 * HAND_ANGULAR_ACCEL * extra * extra;
-            for i in 0..3 {
-                base.cov[(i, i)] += dth * dth;
-                base.cov[(i + 3, i + 3)] += dp * dp;
-            }
-        }
+        inflate(&mut base, extra);
         Some(base)
     }
 
@@ -279,14 +329,20 @@ impl Deflection {
     /// The tip through the bend at an optical frame (`matrix`, ToolToTracker, at `t_ns`):
     /// p = f(base, û), Cov = J_pose Σ_pose J_pose' + J_u P_u J_u'.
     /// While the bend is not known (lost in a gap: σ_u > LOST_SD_RAD, e.g. no tip coil sample
-    /// reaches the estimator), the rigid tip with the uncertainty of an unknown bend
+    /// reaches the estimator), the bend last seen with at most the uncertainty of an unknown bend
     /// (UNKNOWN_SD_RAD). Before the first coil sample the prior holds: the tool is taken up straight.
     pub(crate) fn tip(&self, t_ns: Nanos, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
         let base = self.optical_base(matrix);
         let (mut u, mut pu, _) = self.bend_at(t_ns);
         if lost(&pu) {
-            u = Vector2::zeros();
-            pu = Matrix2::identity() * UNKNOWN_SD_RAD.powi(2);
+            // The bend last seen is still the best guess; its uncertainty is at most an unknown bend's.
+            if !(u.norm() < MAX_THETA_RAD) {
+                u = Vector2::zeros();
+            }
+            let largest = pu.symmetric_eigenvalues().max();
+            if largest > UNKNOWN_SD_RAD.powi(2) {
+                pu *= UNKNOWN_SD_RAD.powi(2) / largest;
+            }
         }
         let k = tip_kinematics(&base.pose, &self.tip, &u);
         let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose() + k.dp_du * pu * k.dp_du.transpose();
@@ -431,6 +487,21 @@ impl Deflection {
             rejected: self.rejected,
             without_base: self.without_base,
         }
+    }
+}
+
+/// σ² (rad²) of an EM coil's axis per component: its datasheet σ and the allowance.
+pub(crate) fn axis_var(datasheet_deg: f64) -> f64 {
+    (datasheet_deg.powi(2) + AXIS_ALLOWANCE_DEG.powi(2)) * 1f64.to_radians().powi(2)
+}
+
+/// The hand's unmodelled acceleration over `dt` s of extrapolation added to a base's covariance.
+fn inflate(b: &mut Base, dt: f64) {
+    let dp = 0.5 * HAND_ACCEL * dt * dt;
+    let dth = 0.5 * HAND_ANGULAR_ACCEL * dt * dt;
+    for i in 0..3 {
+        b.cov[(i, i)] += dth * dth;
+        b.cov[(i + 3, i + 3)] += dp * dp;
     }
 }
 

@@ -117,8 +117,10 @@ pub(crate) struct EmCorrection {
     coil: Coil,
     /// The EM sensor's tool with its point at the coil origin (a coil's position in Reference).
     em_origin: Geometry,
-    /// R_EM of a shaft coil (6-DoF, datasheet).
+    /// R_EM of a shaft coil (6-DoF, datasheet), and its orientation σ² (rad², with the allowance
+    /// for a distorted field's turn of the axis).
     r_coil: Matrix3<f64>,
+    coil_orientation_var: f64,
     /// σ² of the uncorrected distortion the EM covariance carries (replaced by the correction's).
     distortion_var: f64,
     latest: Option<PatentBias>,
@@ -241,6 +243,7 @@ impl EmCorrection {
             em_origin: geometries[em].at([0.0; 3]),
             // Shaft coils are 6-DoF sensors (the tip coil may be a 5-DoF one).
             r_coil: Matrix3::identity() * datasheet::noise_mm(SensorKind::Em, 6).powi(2),
+            coil_orientation_var: crate::deflection::axis_var(datasheet::orientation_noise_deg(SensorKind::Em, 6)),
             distortion_var: s.distortion_sd().powi(2),
             latest: None,
             frames: 0,
@@ -303,6 +306,11 @@ impl EmCorrection {
         }
         let (z, rotation) = self.em_origin.tip(matrix);
         let axis: Vector3<f64> = rotation.column(2).into();
+        if let Some(b) = self.bend.as_mut() {
+            // The shaft's pose from the coil, for when the optical tool is not seen.
+            let pred = self.map.predict(t_ns, &z, &axis);
+            b.state.on_shaft_coil(t_ns, &(z - pred.b), &rotation, &(self.r_coil + pred.cov), self.coil_orientation_var);
+        }
         self.coil.pending.push((EmSample { t: t_ns, z }, axis));
         if self.coil.pending.len() > MAX_PENDING {
             self.coil.pending.remove(0);
