@@ -710,6 +710,37 @@ mod tests {
     }
 
     #[test]
+    fn a_flexible_segment_is_checked_and_names_the_key() {
+        let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
+        let mut c = optical_em();
+        c.sensors[0].tip_offset_mm = [0.0, 0.0, 360.0];
+        let f = FlexibleSegment { base_mm: [0.0, 0.0, 330.0], length_mm: 30.0, tip_beyond_mm: 0.0, coil_arc_mm: None };
+        c.sensors[1].flexible = Some(f.clone());
+        assert!(err(&c).contains("sensors[1].flexible") && err(&c).contains("shaft_coils"), "{}", err(&c));
+        c.sensors[1].shaft_coils = vec![ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, 330.0] }];
+        c.validate().unwrap();
+        assert_eq!(c.sensors[1].flexible.as_ref().unwrap().coil_arc(), 30.0);
+        let with = |g: &dyn Fn(&mut FlexibleSegment)| {
+            let mut c = c.clone();
+            g(c.sensors[1].flexible.as_mut().unwrap());
+            c
+        };
+        assert!(err(&with(&|f| f.length_mm = -1.0)).contains("sensors[1].flexible.length_mm"));
+        assert!(err(&with(&|f| f.coil_arc_mm = Some(31.0))).contains("sensors[1].flexible.coil_arc_mm"));
+        assert!(err(&with(&|f| f.tip_beyond_mm = f64::NAN)).contains("sensors[1].flexible.tip_beyond_mm"));
+        assert!(err(&with(&|f| f.base_mm[0] = f64::INFINITY)).contains("sensors[1].flexible.base_mm"));
+        // 10 mm short of the optical tip: a wrong figure (or another tool), named.
+        let e = err(&with(&|f| f.length_mm = 20.0));
+        assert!(e.contains("sensors[1].flexible.length_mm") && e.contains("tip_offset_mm"), "{e}");
+        with(&|f| f.length_mm = 28.0).validate().unwrap(); // calibration error within 3 mm
+        let mut o = c.clone();
+        o.sensors[0].flexible = Some(f);
+        assert!(err(&o).contains("sensors[0].flexible"), "{}", err(&o));
+        // It round-trips through the configuration's JSON (tiptrack.toml's keys).
+        assert_eq!(EstimatorConfig::from_json(&c.to_json()).unwrap(), c);
+    }
+
+    #[test]
     fn clocks_default_to_online_against_the_first_optical_sensor() {
         let mut c = optical_em();
         let reference = SensorClock::Configured { offset_ns: 0, drift: 0.0, reference: true };

@@ -543,3 +543,185 @@ fn model(j: usize, dt: f64) -> (Matrix4<f64>, Matrix4<f64>) {
     }
     (f, q)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{SensorConfig, SensorKind};
+    use tiptrack_core::em_distortion::exp_so3;
+    use tiptrack_core::stats::average_chi2_band;
+
+    /// Deterministic N(0, 1) (xorshift64* and Box–Muller): the tests need no random crate.
+    struct Normal(u64);
+    impl Normal {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+        fn next(&mut self) -> f64 {
+            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
+        }
+        fn vec3(&mut self, sd: f64) -> Vector3<f64> {
+            Vector3::new(self.next(), self.next(), self.next()) * sd
+        }
+    }
+
+    const BASE: [f64; 3] = [0.0, -45.0, 310.0];
+    const L: f64 = 30.0;
+
+    fn optical() -> SensorConfig {
+        let mut s = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+        s.tip_offset_mm = [BASE[0], BASE[1], BASE[2] + L];
+        s
+    }
+
+    fn deflection(coil_arc: f64) -> (Deflection, Geometry) {
+        let o = optical();
+        let g = Geometry::of(&o);
+        let f = FlexibleSegment { base_mm: BASE, length_mm: L, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil_arc) };
+        (Deflection::new(&f, o.tip_offset_mm, &g, 0.2), g)
+    }
+
+    fn mat(p: &Pose) -> Mat4 {
+        let mut m = crate::config::IDENTITY;
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = p.r[(i, j)];
+            }
+            m[i][3] = p.t[i];
+        }
+        m
+    }
+
+    /// The shaft pose of the tool at time s: turning and moving, as a hand does.
+    fn tool_at(s: f64) -> Pose {
+        Pose::new(exp_so3(&Vector3::new(0.3 + 0.2 * s, -0.5, 0.9 + 0.1 * s)), Vector3::new(10.0 + 20.0 * s, -30.0, -1500.0 + 5.0 * s))
+    }
+
+    #[test]
+    fn straight_tip_and_its_covariance_are_the_rigid_ones() {
+        // u = 0: the tip through the segment is the optical sensor's tip, and J_pose Σ_pose J_pose'
+        // is exactly the rigid covariance (σ_n² I + σ_θ²(|l|² I − l l') over the whole lever).
+        let (d, g) = deflection(L);
+        let m = mat(&tool_at(0.0));
+        let base = d.optical_base(&m);
+        let k = tip_kinematics(&base.pose, &d.tip, &Vector2::zeros());
+        let (rigid, rotation) = g.tip(&m);
+        assert!((k.p - rigid).norm() < 1e-9, "{} vs {rigid}", k.p);
+        let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose();
+        assert!((cov - g.covariance(&rotation)).abs().max() < 1e-12, "{cov} vs {}", g.covariance(&rotation));
+        // Before any coil sample the prior holds (straight, σ_s): the tip is the rigid one.
+        let (p, c) = d.tip(0, &m);
+        assert!((p - rigid).norm() < 1e-9 && c.trace() > cov.trace());
+    }
+
+    #[test]
+    fn coil_jacobian_on_the_state_matches_central_differences() {
+        // The coil inside the arc (s_c < L) bends by (s_c / L) u: its Jacobian carries the ratio.
+        let (d, _) = deflection(22.0);
+        let base = d.optical_base(&mat(&tool_at(0.3)));
+        let r = Matrix6::identity();
+        for x in [Vector4::zeros(), Vector4::new(0.4, -0.9, 0.0, 0.0), Vector4::new(-1.2, 0.3, 0.0, 0.0)] {
+            let (_, j, _) = d.measure(&x, &base, &r, true);
+            for c in 0..2 {
+                let mut e = Vector4::zeros();
+                e[c] = 1e-6;
+                let fd = (d.measure(&(x + e), &base, &r, true).0 - d.measure(&(x - e), &base, &r, true).0) / 2e-6;
+                assert!((fd - j.column(c)).norm() < 1e-6, "x {x:?} column {c}: {fd:?} vs {:?}", j.column(c));
+            }
+            assert!(j.columns(2, 2).iter().all(|v| *v == 0.0), "the rate does not enter the measurement");
+        }
+    }
+
+    /// A steered bend in free space (no force: the mode rests on the coil alone): 0 → 70° over
+    /// 1 s, held 2 s, the shaft moving. Coil samples at 40 Hz with the noise the filter assumes.
+    /// Over M runs, the NEES of û at the end of the hold is in its χ²(2) band, the bending mode is
+    /// found, and the tip through the bend is within its covariance.
+    #[test]
+    fn a_steered_bend_is_tracked_with_nees_in_band() {
+        let m_runs = 200;
+        let (lo, hi) = average_chi2_band(m_runs, 2, 0.95);
+        let (mut nees_u, mut nees_tip, mut refused) = (0.0, 0.0, 0u64);
+        let (theta_end, phi) = (70f64.to_radians(), 2.0);
+        let u_at = |s: f64| {
+            let w = ((s - 0.5) / 1.0).clamp(0.0, 1.0);
+            crate::deflection::tests::bend(theta_end * (10.0 * w.powi(3) - 15.0 * w.powi(4) + 6.0 * w.powi(5)), phi)
+        };
+        for run in 0..m_runs {
+            let (mut d, g) = deflection(L);
+            let mut n = Normal(0x9e37_79b9_7f4a_7c15 ^ (run as u64 + 1) * 0x1000_0001);
+            let sd_n = g.noise_var().sqrt();
+            let sd_o = g.orientation_var().sqrt();
+            let t_end = 3.5;
+            let mut mu_bending_hold = 1.0f64;
+            for k in 0..=(t_end * 40.0) as u64 {
+                // An optical frame at each coil sample's time: the base's covariance is then exactly
+                // one frame's (between frames the interpolation averages two: conservative).
+                let s = k as f64 / 40.0;
+                let t_ns = (s * 1e9) as Nanos;
+                let truth = tool_at(s);
+                let noisy = Pose::new(exp_so3(&n.vec3(sd_o)) * truth.r, truth.t + n.vec3(sd_n));
+                d.on_optical(t_ns, &mat(&noisy));
+                let base_true = Pose::new(truth.r * d.base_in_tool.r, truth.apply(&d.base_in_tool.t));
+                let kc = tip_kinematics(&base_true, &d.coil, &(u_at(s) * d.coil_ratio));
+                let r_pos = Matrix3::identity() * 0.5f64.powi(2);
+                let z = kc.p + n.vec3(0.5);
+                let a = kc.a + n.vec3(d.axis_var.sqrt());
+                let base = d.base_at(t_ns);
+                refused += u64::from(!d.on_coil(t_ns, base, &z, &r_pos, Some(&a)));
+                if s > 2.0 {
+                    mu_bending_hold = mu_bending_hold.min(d.mu[1]);
+                }
+            }
+            assert!(mu_bending_hold > 0.9, "run {run}: bending mode {mu_bending_hold} while the bend is held");
+            let t_ns = (t_end * 1e9) as Nanos;
+            let (u, p, _) = d.bend_at(t_ns);
+            let e = u - u_at(t_end);
+            nees_u += e.dot(&(p.try_inverse().unwrap() * e));
+            // The tip through the bend at a (noise-free) optical frame, against the true tip.
+            let truth = tool_at(t_end);
+            let (tip, c) = d.tip(t_ns, &mat(&truth));
+            let base_true = Pose::new(truth.r * d.base_in_tool.r, truth.apply(&d.base_in_tool.t));
+            let et = tip - tip_kinematics(&base_true, &d.tip, &u_at(t_end)).p;
+            nees_tip += et.dot(&(c.try_inverse().unwrap() * et)) / 3.0 * 2.0;
+        }
+        let (anees_u, anees_tip) = (nees_u / m_runs as f64, nees_tip / m_runs as f64);
+        eprintln!("bend û ANEES {anees_u:.3}, tip (scaled to 2 dof) {anees_tip:.3}, band [{lo:.3}, {hi:.3}]; {refused} refused");
+        // The gate at χ²(6) 0.9999 refuses 1 consistent sample in 10⁴ (~3 of these 28 200).
+        assert!(refused <= 10, "{refused} consistent coil samples refused");
+        assert!(anees_u > lo && anees_u < hi, "û ANEES {anees_u} not in [{lo}, {hi}]");
+        // The frame's own error is absent (noise-free pose): the tip may only be conservative.
+        assert!(anees_tip < hi, "tip ANEES {anees_tip} above {hi}");
+    }
+
+    fn bend(theta: f64, phi: f64) -> Vector2<f64> {
+        Vector2::new(theta * phi.cos(), theta * phi.sin())
+    }
+
+    #[test]
+    fn a_bend_lost_in_a_gap_is_found_again_from_one_coil_sample() {
+        let (mut d, _) = deflection(L);
+        let truth = tool_at(0.0);
+        let u_true = bend(1.0, -0.7);
+        let base_true = Pose::new(truth.r * d.base_in_tool.r, truth.apply(&d.base_in_tool.t));
+        let kc = tip_kinematics(&base_true, &d.coil, &u_true);
+        let coil = |d: &mut Deflection, t: Nanos| {
+            d.on_optical(t, &mat(&truth));
+            let b = d.base_at(t);
+            d.on_coil(t, b, &kc.p, &(Matrix3::identity() * 0.25), Some(&kc.a))
+        };
+        assert!(coil(&mut d, 0));
+        assert!((d.bend_at(0).0 - u_true).norm() < 0.01, "found from the first sample: {:?}", d.bend_at(0).0);
+        // 3 s without the shaft seen: the bend is lost, its uncertainty that of an unknown bend.
+        assert!(!d.on_coil(1_000_000_000, None, &kc.p, &(Matrix3::identity() * 0.25), Some(&kc.a)));
+        let t = 3_000_000_000;
+        let (_, c) = d.tip(t, &mat(&truth));
+        let (_, c0) = d.tip(0, &mat(&truth));
+        assert!(c.trace() > 10.0 * c0.trace() && c.trace() < (L * UNKNOWN_SD_RAD).powi(2) * 3.0, "{c}");
+        assert_eq!(d.status().without_base, 1);
+        assert!(coil(&mut d, t));
+        assert!((d.bend_at(t).0 - u_true).norm() < 0.01, "found again: {:?}", d.bend_at(t).0);
+    }
+}
