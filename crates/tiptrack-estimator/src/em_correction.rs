@@ -10,7 +10,10 @@
 //!   the map's dynamic part) → NIS gate → `SpatioTemporalMap::observe` at the coil's position and
 //!   axis. At each EM2 sample the map predicts b and Cov at EM2 (forgetting included): EM2 ← EM2 − b,
 //!   R ← R_EM + Cov. EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
-//!   own corrected track), every rejection counted.
+//!   own corrected track), every rejection counted. With the tip coil's `flexible` segment
+//!   configured, the bend of the segment is state (deflection.rs): the optical tip is given through
+//!   it, and this method keeps its own local track of every sensor, with the tip's process noise
+//!   raised by the bend's (the center's model is the trackers').
 //!
 //! The uncorrected distortion figure the EM covariance carries (`distortion_sd_mm`) is replaced by
 //! the correction's covariance. Not exact: the bias learned from optical frames is correlated with

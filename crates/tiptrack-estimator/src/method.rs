@@ -16,7 +16,8 @@
 //!   shaft coil nearest the tip against the optical pose corrects the EM tip, then `fused`;
 //! - `tiptrack`: the distortion as a spatio-temporal map learned from the shaft coil, predicted at
 //!   the tip coil with its uncertainty, gated and watched for changes, then `fused`
-//!   (em_correction.rs).
+//!   (em_correction.rs); with a `flexible` segment configured, the segment's bend as state and the
+//!   optical tip through it (deflection.rs).
 
 use serde::{Deserialize, Serialize};
 
