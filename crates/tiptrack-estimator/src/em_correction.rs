@@ -10,7 +10,10 @@
 //!   the map's dynamic part) → NIS gate → `SpatioTemporalMap::observe` at the coil's position and
 //!   axis. At each EM2 sample the map predicts b and Cov at EM2 (forgetting included): EM2 ← EM2 − b,
 //!   R ← R_EM + Cov. EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
-//!   own corrected track), every rejection counted.
+//!   own corrected track), every rejection counted. With the tip coil's `flexible` segment
+//!   configured, the bend of the segment is state (deflection.rs): the optical tip is given through
+//!   it, and this method keeps its own local track of every sensor, with the tip's process noise
+//!   raised by the bend's (the center's model is the trackers').
 //!
 //! A rigid tool with one EM sensor and no shaft coils (most real recordings: a Polaris marker and
 //! one Aurora coil on the same tool) is its own shaft coil: the bias is learned at the EM tip
@@ -37,6 +40,7 @@ use tiptrack_core::{Matrix, Nanos, Vector};
 
 use crate::config::{EstimatorConfig, Mat4, SensorKind};
 use crate::datasheet;
+use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus};
 use crate::error::EstimatorError;
 use crate::geometry::{translation_of, Geometry};
 use crate::method::Method;
@@ -85,6 +89,9 @@ pub struct EmCorrectionStatus {
     pub tip_bias_cov: Option<[[f64; 3]; 3]>,
     /// Reference time of the latest change alarm (a distorter appeared or moved).
     pub last_change_ns: Option<Nanos>,
+    /// `tiptrack` with a `flexible` segment configured: the bend of the segment (deflection.rs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deflection: Option<DeflectionStatus>,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -130,8 +137,10 @@ pub(crate) struct EmCorrection {
     coil: Coil,
     /// The EM sensor's tool with its point at the coil origin (a coil's position in Reference).
     em_origin: Geometry,
-    /// R_EM of a shaft coil (6-DoF, datasheet).
+    /// R_EM of a shaft coil (6-DoF, datasheet), and its orientation σ² (rad², with the allowance
+    /// for a distorted field's turn of the axis).
     r_coil: Matrix3<f64>,
+    coil_orientation_var: f64,
     /// σ² of the uncorrected distortion the EM covariance carries (replaced by the correction's).
     distortion_var: f64,
     latest: Option<PatentBias>,
@@ -149,6 +158,40 @@ pub(crate) struct EmCorrection {
     in_center: bool,
     center: FusionCenter<6>,
     q: f64,
+    /// `tiptrack` with a `flexible` segment: the bend as state, and the optical tool's own track of
+    /// the tip through the bend (it replaces the rigid optical track in this method's center).
+    bend: Option<Bend>,
+}
+
+/// The bend, and this method's own local tracks of the other sensors: their process noise is the
+/// method's (the bend's added), which the center's model must share.
+struct Bend {
+    state: Deflection,
+    /// Per sensor (not the tip coil's, which has `tracker`): its tracker, and whether the center
+    /// holds its track.
+    tracks: Vec<Option<(LocalTracker<6>, bool)>>,
+    configs: Vec<LocalTrackerConfig>,
+    gate: tiptrack_core::local_tracker::GateConfig,
+}
+
+impl Bend {
+    /// A measurement of `sensor` to its own tracker, the track to the center; a refused first
+    /// track restarts the tracker (as the shared trackers are).
+    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, q: f64) {
+        let Some((tracker, in_center)) = self.tracks.get_mut(sensor).and_then(Option::as_mut) else { return };
+        let Ok(track) = tracker.update(t_ns, &Vector::<3>::from(*z), Some(r)) else { return };
+        match center.on_track(sensor, &track, arrival_ns) {
+            Ok(_) => *in_center = true,
+            Err(e) => {
+                let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
+                if first && !*in_center {
+                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gate, Box::new(ConstantVelocity::new(q))) {
+                        *tracker = t;
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
@@ -187,12 +230,34 @@ impl EmCorrection {
             Some((index, c)) => (index, c.device.clone(), geometries[optical].at(c.offset_mm), geometries[em].at([0.0; 3]), datasheet::noise_mm(SensorKind::Em, 6)),
             None => (SELF_COIL, s.device.clone(), geometries[optical].clone(), geometries[em].clone(), s.noise()),
         };
-        let q = config.process_noise;
+        // A flexible segment's bend needs a real shaft coil (the shaft's pose when the optical is
+        // not seen); a rigid tool's own coil has none to carry.
+        let flexible = s.flexible.as_ref().filter(|_| method == Method::Tiptrack && index != SELF_COIL);
+        // With the bend as state the tip also moves with the segment: its white-acceleration PSD
+        // adds the bend's through ∂p/∂u (deflection.rs).
+        let q = config.process_noise + flexible.map_or(0.0, tip_process_noise);
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
         let gate = || Gate::new(GateConfig::default());
+        let bend = match flexible {
+            Some(f) => {
+                let o = &config.sensors[optical];
+                let configs: Vec<LocalTrackerConfig> = config.sensors.iter().map(crate::estimator::tracker_config).collect();
+                let tracks = (0..n)
+                    .map(|i| {
+                        (i != em && config.sensors[i].kind != SensorKind::Force)
+                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
+                            .transpose()
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| err(e.to_string()))?;
+                Some(Bend { state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()), tracks, configs, gate: config.gate() })
+            }
+            None => None,
+        };
         Ok(Some(EmCorrection {
+            bend,
             method,
             sensor_name: s.name.clone(),
             last_tip_bias: None,
@@ -209,6 +274,7 @@ impl EmCorrection {
             },
             em_origin,
             r_coil: Matrix3::identity() * noise_sd.powi(2),
+            coil_orientation_var: crate::deflection::axis_var(datasheet::orientation_noise_deg(SensorKind::Em, 6)),
             distortion_var: s.distortion_sd().powi(2),
             latest: None,
             frames: 0,
@@ -276,6 +342,11 @@ impl EmCorrection {
         }
         let (z, rotation) = self.em_origin.tip(matrix);
         let axis: Vector3<f64> = rotation.column(2).into();
+        if let Some(b) = self.bend.as_mut() {
+            // The shaft's pose from the coil, for when the optical tool is not seen.
+            let pred = self.map.predict(t_ns, &z, &axis);
+            b.state.on_shaft_coil(t_ns, &(z - pred.b), &rotation, &(self.r_coil + pred.cov), self.coil_orientation_var);
+        }
         self.coil.pending.push((EmSample { t: t_ns, z }, axis));
         if self.coil.pending.len() > MAX_PENDING {
             self.coil.pending.remove(0);
@@ -337,13 +408,30 @@ impl EmCorrection {
             self.on_optical(t_ns, matrix);
         }
         if sensor != self.em {
-            let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
+            match self.bend.as_mut() {
+                None => {
+                    let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
+                }
+                Some(b) if sensor == self.optical => {
+                    // The tip through the bend, from this frame's pose and the bend known now.
+                    b.state.on_optical(t_ns, matrix);
+                    let (z, r) = b.state.tip(t_ns, matrix);
+                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, self.q);
+                }
+                Some(b) => b.feed(sensor, t_ns, arrival_ns, z, r, &mut self.center, self.q),
+            }
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
         self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
+        if let Some(bend) = self.bend.as_mut() {
+            // The coil itself (its origin, where the map's bias is), against the shaft at its time.
+            let (coil, rotation) = self.em_origin.tip(matrix);
+            let base = bend.state.base_at(t_ns);
+            bend.state.on_coil(t_ns, base, &(coil - b), &rc, Some(&rotation.column(2).into()));
+        }
         if self.method == Method::Tiptrack {
             if let Some((x, p)) = self.tracker.predict_to(t_ns) {
                 let nu: Vector3<f64> = zc - x.fixed_rows::<3>(0);
@@ -410,6 +498,7 @@ impl EmCorrection {
             tip_bias_mm: self.last_tip_bias.map(|(b, _)| b.into()),
             tip_bias_cov: self.last_tip_bias.map(|(_, c)| arr3(&c)),
             last_change_ns: self.last_change_ns,
+            deflection: self.bend.as_ref().map(|b| b.state.status()),
         }
     }
 }
