@@ -191,6 +191,7 @@ pub fn rigid(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
         s.device = EM1.into();
         s.tip_offset_mm = e1.inverse().compose(&tip).t.into();
         s.shaft_coils.clear();
+        s.flexible = None;
         s.clock_via = None;
         s.clock_via_offset_mm = None;
         s.dof = rec.samples.iter().find(|x| x.device == EM1).and_then(|x| match x.payload {
