@@ -207,6 +207,17 @@ pub fn hand_eye_axyb(
     Ok(r)
 }
 
+/// The inputs of a position-only hand-eye: as many poses as coil positions, at least 5 (15
+/// unknowns in the linear start, 3 equations per pose), all finite and rigid.
+fn check_position_inputs(what: &'static str, a: &[Matrix4<f64>], coil_in_em: &[Vector3<f64>]) -> Result<(), CalibError> {
+    check_len(what, "marker_to_optical", a.len(), "coil_in_em", coil_in_em.len())?;
+    if a.len() < 5 {
+        return Err(CalibError::TooFew { what, items: "poses", need: 5, got: a.len() });
+    }
+    check_poses(what, "marker_to_optical", a)?;
+    check_points(what, "coil_in_em", coil_in_em)
+}
+
 /// Hand-eye for a position-only (3-DoF, or 5-DoF used as 3-DoF) coil: X p_i = R_i y + t_i with
 /// p_i the coil in the EM frame, (R_i, t_i) = `MarkerToOptical`, X = `EMToOptical`, y the coil in
 /// the marker frame (fusion-math §7).
@@ -221,13 +232,7 @@ pub fn hand_eye_position_only(
 ) -> Result<PositionHandEyeResult, CalibError> {
     const WHAT: &str = "hand-eye (position-only)";
     let a = marker_to_optical;
-    check_len(WHAT, "marker_to_optical", a.len(), "coil_in_em", coil_in_em.len())?;
-    // 15 unknowns in the linear start, 3 equations per pose.
-    if a.len() < 5 {
-        return Err(CalibError::TooFew { what: WHAT, items: "poses", need: 5, got: a.len() });
-    }
-    check_poses(WHAT, "marker_to_optical", a)?;
-    check_points(WHAT, "coil_in_em", coil_in_em)?;
+    check_position_inputs(WHAT, a, coil_in_em)?;
     let spread = check_rotation(a, opts.min_rotation_deg)?;
 
     let n = a.len();
@@ -308,12 +313,7 @@ pub fn hand_eye_position_only_with_prior(
 ) -> Result<PositionHandEyeResult, CalibError> {
     const WHAT: &str = "hand-eye (position-only, coil prior)";
     let a = marker_to_optical;
-    check_len(WHAT, "marker_to_optical", a.len(), "coil_in_em", coil_in_em.len())?;
-    if a.len() < 5 {
-        return Err(CalibError::TooFew { what: WHAT, items: "poses", need: 5, got: a.len() });
-    }
-    check_poses(WHAT, "marker_to_optical", a)?;
-    check_points(WHAT, "coil_in_em", coil_in_em)?;
+    check_position_inputs(WHAT, a, coil_in_em)?;
     if !(prior_sd_mm.is_finite() && prior_sd_mm > 0.0) {
         return Err(CalibError::BadParameter { name: "prior_sd_mm", value: prior_sd_mm, why: "must be finite and > 0" });
     }
