@@ -207,6 +207,24 @@ pub fn hand_eye_axyb(
     Ok(r)
 }
 
+/// The linear relaxation R_X p_i + t_X − R_i y = t_i, unknowns [vec R_X, t_X, y] (15), three rows
+/// per pose and `extra` zero rows after them (for prior rows).
+fn linear_rows(a: &[Matrix4<f64>], coil_in_em: &[Vector3<f64>], extra: usize) -> (DMatrix<f64>, DVector<f64>) {
+    let n = a.len();
+    let mut lhs = DMatrix::<f64>::zeros(3 * n + extra, 15);
+    let mut rhs = DVector::<f64>::zeros(3 * n + extra);
+    for (i, (ai, p)) in a.iter().zip(coil_in_em).enumerate() {
+        for c in 0..3 {
+            // (p' ⊗ I₃) vec(R_X): column block c of vec R_X is multiplied by p_c.
+            lhs.view_mut((3 * i, 3 * c), (3, 3)).copy_from(&(Matrix3::identity() * p[c]));
+        }
+        lhs.view_mut((3 * i, 9), (3, 3)).copy_from(&Matrix3::identity());
+        lhs.view_mut((3 * i, 12), (3, 3)).copy_from(&-rotation_of(ai));
+        rhs.rows_mut(3 * i, 3).copy_from(&translation_of(ai));
+    }
+    (lhs, rhs)
+}
+
 /// The inputs of a position-only hand-eye: as many poses as coil positions, at least 5 (15
 /// unknowns in the linear start, 3 equations per pose), all finite and rigid.
 fn check_position_inputs(what: &'static str, a: &[Matrix4<f64>], coil_in_em: &[Vector3<f64>]) -> Result<(), CalibError> {
@@ -236,17 +254,7 @@ pub fn hand_eye_position_only(
     let spread = check_rotation(a, opts.min_rotation_deg)?;
 
     let n = a.len();
-    let mut lhs = DMatrix::<f64>::zeros(3 * n, 15);
-    let mut rhs = DVector::<f64>::zeros(3 * n);
-    for (i, (ai, p)) in a.iter().zip(coil_in_em).enumerate() {
-        for c in 0..3 {
-            // (p' ⊗ I₃) vec(R_X): column block c of vec R_X is multiplied by p_c.
-            lhs.view_mut((3 * i, 3 * c), (3, 3)).copy_from(&(Matrix3::identity() * p[c]));
-        }
-        lhs.view_mut((3 * i, 9), (3, 3)).copy_from(&Matrix3::identity());
-        lhs.view_mut((3 * i, 12), (3, 3)).copy_from(&-rotation_of(ai));
-        rhs.rows_mut(3 * i, 3).copy_from(&translation_of(ai));
-    }
+    let (lhs, rhs) = linear_rows(a, coil_in_em, 0);
     let sol = lhs.svd(true, true).solve(&rhs, 1e-12).map_err(|_| CalibError::NoConvergence {
         what: WHAT,
         iterations: 0,
@@ -329,16 +337,7 @@ pub fn hand_eye_position_only_with_prior(
     let n = a.len();
     // Start: the linear relaxation of hand_eye_position_only with three weak prior rows (1e-3 of
     // a pose's weight per mm), so that an unobserved y is taken from the prior, not made up.
-    let mut lhs = DMatrix::<f64>::zeros(3 * n + 3, 15);
-    let mut rhs = DVector::<f64>::zeros(3 * n + 3);
-    for (i, (ai, p)) in a.iter().zip(coil_in_em).enumerate() {
-        for c in 0..3 {
-            lhs.view_mut((3 * i, 3 * c), (3, 3)).copy_from(&(Matrix3::identity() * p[c]));
-        }
-        lhs.view_mut((3 * i, 9), (3, 3)).copy_from(&Matrix3::identity());
-        lhs.view_mut((3 * i, 12), (3, 3)).copy_from(&-rotation_of(ai));
-        rhs.rows_mut(3 * i, 3).copy_from(&translation_of(ai));
-    }
+    let (mut lhs, mut rhs) = linear_rows(a, coil_in_em, 3);
     lhs.view_mut((3 * n, 12), (3, 3)).copy_from(&(Matrix3::identity() * 1e-3));
     rhs.rows_mut(3 * n, 3).copy_from(&(prior_mm * 1e-3));
     let sol = lhs.svd(true, true).solve(&rhs, 1e-12).map_err(|_| CalibError::NoConvergence { what: WHAT, iterations: 0, last_step: f64::NAN })?;
