@@ -207,6 +207,23 @@ pub fn hand_eye_axyb(
     Ok(r)
 }
 
+/// J'J, J'r and Σ|r|² of the residuals r_i = X p_i − R_i y − t_i at (X, y), J on [δθ_X, δt_X, δy]
+/// (the rotation error on the right, R̂_X = R_X Exp(δθ)).
+fn prior_normal_equations(a: &[Matrix4<f64>], coil_in_em: &[Vector3<f64>], x: &Matrix4<f64>, y: &Vector3<f64>) -> (SMatrix<f64, 9, 9>, SVector<f64, 9>, f64) {
+    let (mut jtj, mut jtr, mut ssr) = (SMatrix::<f64, 9, 9>::zeros(), SVector::<f64, 9>::zeros(), 0.0);
+    for (ai, p) in a.iter().zip(coil_in_em) {
+        let r = (x * p.push(1.0)).xyz() - rotation_of(ai) * y - translation_of(ai);
+        let mut j = SMatrix::<f64, 3, 9>::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rotation_of(x) * p.cross_matrix()));
+        j.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+        j.fixed_view_mut::<3, 3>(0, 6).copy_from(&-rotation_of(ai));
+        jtj += j.transpose() * j;
+        jtr += j.transpose() * r;
+        ssr += r.norm_squared();
+    }
+    (jtj, jtr, ssr)
+}
+
 /// The linear relaxation R_X p_i + t_X − R_i y = t_i, unknowns [vec R_X, t_X, y] (15), three rows
 /// per pose and `extra` zero rows after them (for prior rows).
 fn linear_rows(a: &[Matrix4<f64>], coil_in_em: &[Vector3<f64>], extra: usize) -> (DMatrix<f64>, DVector<f64>) {
@@ -349,17 +366,7 @@ pub fn hand_eye_position_only_with_prior(
     let dof = (3 * n).saturating_sub(9).max(1) as f64;
     let mut last_step = f64::INFINITY;
     for it in 1..=max_iterations {
-        let (mut jtj, mut jtr, mut ssr) = (SMatrix::<f64, 9, 9>::zeros(), SVector::<f64, 9>::zeros(), 0.0);
-        for (ai, p) in a.iter().zip(coil_in_em) {
-            let r = (x * p.push(1.0)).xyz() - rotation_of(ai) * y - translation_of(ai);
-            let mut j = SMatrix::<f64, 3, 9>::zeros();
-            j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rotation_of(&x) * p.cross_matrix()));
-            j.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-            j.fixed_view_mut::<3, 3>(0, 6).copy_from(&-rotation_of(ai));
-            jtj += j.transpose() * j;
-            jtr += j.transpose() * r;
-            ssr += r.norm_squared();
-        }
+        let (jtj, jtr, ssr) = prior_normal_equations(a, coil_in_em, &x, &y);
         // σ² per axis, floored at (1 µm)², far below any tracker, so that exact data keep the prior's weight.
         let sigma2 = (ssr / dof).max(1e-6);
         let w = sigma2 / (prior_sd_mm * prior_sd_mm);
@@ -379,16 +386,7 @@ pub fn hand_eye_position_only_with_prior(
         last_step = dt.norm().max(dy.norm()).max(dw.norm() * 1e3);
         if last_step < 1e-9 {
             // Covariance at the solution, with the σ² of its residuals.
-            let (mut jtj, mut ssr) = (SMatrix::<f64, 9, 9>::zeros(), 0.0);
-            for (ai, p) in a.iter().zip(coil_in_em) {
-                let r = (x * p.push(1.0)).xyz() - rotation_of(ai) * y - translation_of(ai);
-                let mut j = SMatrix::<f64, 3, 9>::zeros();
-                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-rotation_of(&x) * p.cross_matrix()));
-                j.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-                j.fixed_view_mut::<3, 3>(0, 6).copy_from(&-rotation_of(ai));
-                jtj += j.transpose() * j;
-                ssr += r.norm_squared();
-            }
+            let (jtj, _, ssr) = prior_normal_equations(a, coil_in_em, &x, &y);
             let sigma2 = (ssr / dof).max(1e-6);
             let mut info = jtj / sigma2;
             for k in 6..9 {
