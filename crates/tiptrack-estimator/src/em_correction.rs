@@ -52,9 +52,6 @@ const MAX_OPTICAL_GAP_NS: Nanos = 100_000_000;
 const MAX_FIXES: usize = 16;
 /// EM samples kept while there is no optical interval to put them in.
 const MAX_PENDING: usize = 64;
-/// NIS rejections of the tip coil in a row after which it is taken anyway: the instrument
-/// really moved (a coil slip, a deflection), ~0.1 s at 40 Hz.
-const REACQUIRE_AFTER: u32 = 4;
 /// Frames whose biases set the map's prior σ_p (~2 s at 60 Hz).
 const PRIOR_FRAMES: u64 = 120;
 /// The coil index of a rigid tool's own EM sensor (no shaft coils): its samples are the coil's.
@@ -81,6 +78,10 @@ pub struct EmCorrectionStatus {
     pub inflations: u64,
     pub resets: u64,
     pub map_points: usize,
+    /// `tiptrack` with shaft coils: tip coil samples its own map learned from (against the optical
+    /// tip, the tip straight), and that map's size.
+    pub tip_learned: u64,
+    pub tip_map_points: usize,
     /// Tip coil samples corrected and given to its track.
     pub corrected: u64,
     /// The correction applied to the tip coil's latest sample (mm, Reference axes) and its
@@ -154,6 +155,7 @@ pub(crate) struct EmCorrection {
     tip_gate: Gate,
     corrected: u64,
     tracker_config: LocalTrackerConfig,
+    tracker_gate: tiptrack_core::local_tracker::GateConfig,
     tracker: LocalTracker<6>,
     in_center: bool,
     center: FusionCenter<6>,
@@ -161,6 +163,60 @@ pub(crate) struct EmCorrection {
     /// `tiptrack` with a `flexible` segment: the bend as state, and the optical tool's own track of
     /// the tip through the bend (it replaces the rigid optical track in this method's center).
     bend: Option<Bend>,
+    /// `tiptrack` with shaft coils: the tip coil's own map (TipMap).
+    tip_map: Option<TipMap>,
+}
+
+/// The tip coil's own distortion map, learned from its samples against the optical tip while the
+/// tip is straight (the optical then shows where the tip coil is). The shaft coil's map knows the
+/// field where the shaft has been; the tip goes deeper, where it may never have been: when the
+/// optical is lost there, only the tip coil's own past says what the field is. Its calibration
+/// error (EM2ToStylus, the tip offset) is learned with it. At a tip sample the map that is surer
+/// there (smaller trace) corrects it.
+struct TipMap {
+    map: SpatioTemporalMap,
+    /// The optical tip (straight) at the optical frames, for the tip coil's samples to meet.
+    fixes: VecDeque<OpticalFix>,
+    geometry: Geometry,
+    /// Straight tip coil samples waiting for the optical frame after them: (t, coil position,
+    /// axis, the sample's tip, its noise and timing covariance).
+    pending: VecDeque<(Nanos, Vector3<f64>, Vector3<f64>, Vector3<f64>, Matrix3<f64>)>,
+    gate: Gate,
+    learned: u64,
+}
+
+/// Optical tip fixes kept for the tip coil (~0.5 s at 60 Hz: EM arrives tens of ms later).
+const MAX_TIP_FIXES: usize = 32;
+/// The tip is taken as straight (the optical tip is the tip coil's) below this bend, with the
+/// bending mode at most `STRAIGHT_P_BENDING` likely.
+const STRAIGHT_THETA_RAD: f64 = 0.035;
+const STRAIGHT_P_BENDING: f64 = 0.05;
+
+impl TipMap {
+    /// The optical tip at `t` (between the two fixes around it, at most MAX_OPTICAL_GAP_NS apart).
+    fn optical_at(&self, t: Nanos) -> Option<OpticalFix> {
+        let k = self.fixes.partition_point(|f| f.t <= t);
+        let (a, b) = (self.fixes.get(k.checked_sub(1)?)?, self.fixes.get(k)?);
+        if b.t - a.t > MAX_OPTICAL_GAP_NS {
+            return None;
+        }
+        let w = (t - a.t) as f64 / (b.t - a.t) as f64;
+        Some(OpticalFix { t, p: a.p * (1.0 - w) + b.p * w, cov: a.cov * (1.0 - w) + b.cov * w })
+    }
+
+    /// The pending samples the optical frames now reach, into the map (gated against it).
+    fn learn(&mut self) {
+        let Some(newest) = self.fixes.back().map(|f| f.t) else { return };
+        while let Some(&(t, pos, axis, z, cov)) = self.pending.front().filter(|p| p.0 <= newest) {
+            self.pending.pop_front();
+            let Some(o) = self.optical_at(t) else { continue };
+            let (y, cov) = (z - o.p, cov + o.cov);
+            let pred = self.map.predict(t, &pos, &axis);
+            if self.gate.check_nis(&(y - pred.b), &(pred.cov + cov)).is_ok() && self.map.observe(t, &pos, &axis, &y, &cov) {
+                self.learned += 1;
+            }
+        }
+    }
 }
 
 /// The bend, and this method's own local tracks of the other sensors: their process noise is the
@@ -256,7 +312,18 @@ impl EmCorrection {
             }
             None => None,
         };
+        // `patent` fuses every corrected sample (Eq. 2–4); `tiptrack` gates them as the shared trackers do.
+        let tracker_gate = if method == Method::Tiptrack { config.gate() } else { tiptrack_core::local_tracker::GateConfig::off() };
+        let tip_map = (method == Method::Tiptrack && index != SELF_COIL).then(|| TipMap {
+            map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
+            fixes: VecDeque::new(),
+            pending: VecDeque::new(),
+            geometry: geometries[optical].clone(),
+            gate: gate(),
+            learned: 0,
+        });
         Ok(Some(EmCorrection {
+            tip_map,
             bend,
             method,
             sensor_name: s.name.clone(),
@@ -287,8 +354,9 @@ impl EmCorrection {
             resets: 0,
             tip_gate: gate(),
             corrected: 0,
-            tracker: LocalTracker::new(tracker_config.clone(), Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
+            tracker: LocalTracker::with_gate(tracker_config.clone(), tracker_gate, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
             tracker_config,
+            tracker_gate,
             in_center: false,
             center: FusionCenter::new(fc, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
             q,
@@ -310,6 +378,14 @@ impl EmCorrection {
         fixes.push_back(OpticalFix { t: t_ns, p, cov: self.coil.optical.covariance(&rotation) });
         if fixes.len() > MAX_FIXES {
             fixes.pop_front();
+        }
+        if let Some(tm) = self.tip_map.as_mut() {
+            let (p, rotation) = tm.geometry.tip(matrix);
+            tm.fixes.push_back(OpticalFix { t: t_ns, p, cov: tm.geometry.covariance(&rotation) });
+            if tm.fixes.len() > MAX_TIP_FIXES {
+                tm.fixes.pop_front();
+            }
+            tm.learn();
         }
     }
 
@@ -368,6 +444,9 @@ impl EmCorrection {
             if self.prior_frames == PRIOR_FRAMES {
                 let sigma = (self.prior_sum / (3.0 * PRIOR_FRAMES as f64)).max(self.distortion_var).sqrt();
                 self.map = SpatioTemporalMap::new(MapConfig { prior_sigma: sigma.max(1e-3), ..MapConfig::default() });
+                if let Some(tm) = self.tip_map.as_mut() {
+                    tm.map = SpatioTemporalMap::new(MapConfig { prior_sigma: sigma.max(1e-3), ..MapConfig::default() });
+                }
             }
         }
         let Some((nis, _)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
@@ -377,11 +456,17 @@ impl EmCorrection {
                 self.inflations += 1;
                 self.last_change_ns = Some(b.t);
                 self.map.inflate(factor);
+                if let Some(tm) = self.tip_map.as_mut() {
+                    tm.map.inflate(factor);
+                }
             }
             ChangeDecision::Reset { .. } => {
                 self.resets += 1;
                 self.last_change_ns = Some(b.t);
                 self.map.reset_dynamic();
+                if let Some(tm) = self.tip_map.as_mut() {
+                    tm.map.reset_dynamic();
+                }
             }
             _ => {}
         }
@@ -423,6 +508,7 @@ impl EmCorrection {
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
+        self.learn_tip(t_ns, matrix, z, r);
         self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
@@ -432,32 +518,40 @@ impl EmCorrection {
             let base = bend.state.base_at(t_ns);
             bend.state.on_coil(t_ns, base, &(coil - b), &rc, Some(&rotation.column(2).into()));
         }
-        if self.method == Method::Tiptrack {
-            if let Some((x, p)) = self.tracker.predict_to(t_ns) {
-                let nu: Vector3<f64> = zc - x.fixed_rows::<3>(0);
-                let s = p.fixed_view::<3, 3>(0, 0) + rc;
-                if self.tip_gate.consecutive_rejections() >= REACQUIRE_AFTER {
-                    self.tip_gate.accept();
-                } else if self.tip_gate.check_nis(&nu, &s).is_err() {
-                    return;
-                }
-            } else {
-                self.tip_gate.accept();
-            }
-        }
+        // `tiptrack`: the tracker's NIS gate, re-initialised from the sample after a run of gated
+        // ones (an outlier is refused, a fast move is followed at once, not coasted through).
         let Ok(track) = self.tracker.update(t_ns, &zc, Some(&rc)) else { return };
+        self.tip_gate.accept();
         self.corrected += 1;
         match self.center.on_track(sensor, &track, arrival_ns) {
             Ok(_) => self.in_center = true,
             Err(e) => {
                 let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
                 if first && !self.in_center {
-                    if let Ok(t) = LocalTracker::new(self.tracker_config.clone(), Box::new(ConstantVelocity::new(self.q))) {
+                    if let Ok(t) = LocalTracker::with_gate(self.tracker_config.clone(), self.tracker_gate, Box::new(ConstantVelocity::new(self.q))) {
                         self.tracker = t;
                     }
                 }
             }
         }
+    }
+
+    /// The tip coil's sample `z` (its tip, Reference, covariance `r`) against the optical tip at its
+    /// time, into the tip coil's map, while the tip is straight.
+    fn learn_tip(&mut self, t_ns: Nanos, matrix: &Mat4, z: &Vector3<f64>, r: &Matrix<3, 3>) {
+        let straight = self.bend.as_ref().is_none_or(|b| {
+            let (u, pu, p_bending) = b.state.bend_at(t_ns);
+            p_bending <= STRAIGHT_P_BENDING && u.norm() + pu.trace().sqrt() <= STRAIGHT_THETA_RAD
+        });
+        let Some(tm) = self.tip_map.as_mut().filter(|_| straight) else { return };
+        let (pos, rotation) = self.em_origin.tip(matrix);
+        // The sample's noise and timing (its distortion allowance is what is being learned).
+        let cov = r - Matrix3::identity() * self.distortion_var;
+        tm.pending.push_back((t_ns, pos, rotation.column(2).into(), *z, cov));
+        if tm.pending.len() > MAX_PENDING {
+            tm.pending.pop_front();
+        }
+        tm.learn();
     }
 
     /// The bias at the tip coil and its covariance (Reference), or `None` if the sample is rejected.
@@ -466,8 +560,13 @@ impl EmCorrection {
             Method::Tiptrack => {
                 self.tip_gate.check_sample(t_ns, &translation_of(matrix)).ok()?;
                 let (pos, rotation) = self.em_origin.tip(matrix);
-                let pred = self.map.predict(t_ns, &pos, &rotation.column(2).into());
-                Some((pred.b, pred.cov))
+                let axis: Vector3<f64> = rotation.column(2).into();
+                let pred = self.map.predict(t_ns, &pos, &axis);
+                let own = self.tip_map.as_mut().map(|tm| tm.map.predict(t_ns, &pos, &axis));
+                match own {
+                    Some(o) if o.cov.trace() < pred.cov.trace() => Some((o.b, o.cov)),
+                    _ => Some((pred.b, pred.cov)),
+                }
             }
             // The patent: the latest frame's bias as it is; before the first, uncorrected.
             _ => Some(self.latest.map_or((Vector3::zeros(), Matrix3::identity() * self.distortion_var), |b| (b.b, b.cov_corrected))),
@@ -490,10 +589,12 @@ impl EmCorrection {
             cov_eq26: self.latest.map(|b| arr3(&b.cov_eq26)),
             cov_corrected: self.latest.map(|b| arr3(&b.cov_corrected)),
             coil_gate: self.coil.gate.counts().into(),
-            tip_gate: self.tip_gate.counts().into(),
+            tip_gate: GateCounts { nis: self.tracker.rejections().gated, ..self.tip_gate.counts().into() },
             inflations: self.inflations,
             resets: self.resets,
             map_points: self.map.len(),
+            tip_learned: self.tip_map.as_ref().map_or(0, |t| t.learned),
+            tip_map_points: self.tip_map.as_ref().map_or(0, |t| t.map.len()),
             corrected: self.corrected,
             tip_bias_mm: self.last_tip_bias.map(|(b, _)| b.into()),
             tip_bias_cov: self.last_tip_bias.map(|(_, c)| arr3(&c)),

@@ -59,6 +59,8 @@ struct SensorState {
     tracker_rejected: u64,
     duplicates: u64,
     without_probe_pose: u64,
+    /// Ultrasound detections no live tracker puts the tip near (clutter, a bright reflector).
+    clutter: u64,
     nis_sum: f64,
     nis_count: u64,
     center_rejected: Rejections,
@@ -147,6 +149,7 @@ impl Estimator {
                     tracker_rejected: 0,
                     duplicates: 0,
                     without_probe_pose: 0,
+                    clutter: 0,
                     nis_sum: 0.0,
                     nis_count: 0,
                     center_rejected: Rejections::default(),
@@ -254,6 +257,11 @@ impl Estimator {
             Placement::Held => return, // counted by the clocks
             Placement::At { t_ns, timing } => (t_ns, timing.map_or(r, |c| r + c)),
         };
+        if s.kind == SensorKind::Us && !self.near_a_live_track(sensor, t_ns, t_arrival_ns, &zv, &r) {
+            self.sensors[sensor].clutter += 1;
+            return;
+        }
+        let s = &mut self.sensors[sensor];
         // From the future (a wrong clock offset, or one not found yet): refused before the local
         // tracker sees it, or every later sample would be older than it and refused too.
         if t_ns > t_arrival_ns + self.future_tolerance_ns {
@@ -348,6 +356,40 @@ impl Estimator {
         }
     }
 
+    /// Validation gate of a detection (ultrasound: clutter is reported in place of the tip now and
+    /// then, anywhere in the image): `z` is taken if some live optical or EM tracker, moved to `t`,
+    /// puts the tip within the χ²₃ gate of it (S = P + R). Any one suffices, so that a bent tip (the
+    /// optical wrong) or a distorted field (the EM off) does not refuse a true detection. With no
+    /// optical or EM sensor configured the detections are all there is and are taken; with some
+    /// configured but none live (a blackout, a clock not found yet) a lone detection cannot be told
+    /// from clutter — and a swept probe sees clutter more often than the tip — so it is refused.
+    fn near_a_live_track(&self, sensor: usize, t_ns: i64, arrival_ns: i64, z: &Vector<3>, r: &Matrix<3, 3>) -> bool {
+        let mut witnesses = false;
+        for (i, o) in self.sensors.iter().enumerate() {
+            if i == sensor || !matches!(o.kind, SensorKind::Optical | SensorKind::Em) {
+                continue;
+            }
+            witnesses = true;
+            if !self.is_live(i, arrival_ns) {
+                continue;
+            }
+            let (Some(f), Some(last)) = (o.tracker.filter(), o.tracker.last_time()) else { continue };
+            let Some(threshold) = o.gate.probability.map(|p| tiptrack_core::stats::chi2_quantile(p, 3.0)) else { return true };
+            // The detection is older than the track (video lags): back along the velocity, the
+            // covariance grown as over the same interval forward (a conservative spread).
+            let dt = t_ns - last;
+            let model = o.tracker.model();
+            let x = model.predict_state(&f.x, dt);
+            let p = model.predict_covariance(&f.p, dt.abs());
+            let nu: Vector<3> = z - x.fixed_rows::<3>(0);
+            let s = p.fixed_view::<3, 3>(0, 0) + r;
+            if s.try_inverse().is_some_and(|si| (nu.transpose() * si * nu)[(0, 0)] <= threshold) {
+                return true;
+            }
+        }
+        !witnesses
+    }
+
     fn is_live(&self, i: usize, t_ns: i64) -> bool {
         let s = &self.sensors[i];
         s.last_valid_arrival_ns.is_some_and(|a| t_ns - a <= s.stale_ns)
@@ -426,10 +468,11 @@ impl Estimator {
                 SensorStatus {
                     sensor: self.names[i].clone(),
                     updates: s.updates,
-                    rejected: s.tracker_rejected + r.total() + self.clocks.held(i),
+                    rejected: s.tracker_rejected + s.clutter + r.total() + self.clocks.held(i),
                     duplicates: s.duplicates,
                     last_update_ns: s.tracker.last_time(),
                     without_probe_pose: s.without_probe_pose,
+                    clutter: s.clutter,
                     nis_sum: s.nis_sum,
                     nis_count: s.nis_count,
                     center_rejected: self.center.as_ref().map(|_| CenterRejections {

@@ -51,6 +51,10 @@ pub struct SensorStatus {
     /// Ultrasound detections with no probe pose within 50 ms of the image (not measured).
     #[serde(skip_serializing_if = "is_zero")]
     pub without_probe_pose: u64,
+    /// Ultrasound detections that no live optical or EM track put the tip near (clutter, a
+    /// reflector): not measured; included in `rejected`.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub clutter: u64,
     /// Sum and count of the local tracker's NIS (3 dof each), for its mean.
     #[serde(skip)]
     pub nis_sum: f64,

@@ -96,3 +96,46 @@ fn a_non_positive_definite_or_contradictory_configuration_is_refused_naming_the_
     c.process_noise = -1.0;
     assert!(Estimator::new(&c).err().unwrap().to_string().contains("process_noise"));
 }
+
+#[test]
+fn ultrasound_clutter_far_from_every_live_track_is_counted_not_fused() {
+    // An optical stylus at x = 10 mm, and a tracked probe (identity pose, image = probe) whose
+    // detections are the tip's position in the image.
+    let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    let mut us = SensorConfig::new("us", "TipInImage", SensorKind::Us);
+    us.probe_device = Some("ProbeToTracker".into());
+    us.image_to_probe = Some(tiptrack_estimator::IDENTITY);
+    us.clock_offset_ms = Some(0.0);
+    let mut e = Estimator::new(&EstimatorConfig::with_sensors(vec![a, us])).unwrap();
+    let probe = Sample::Probe { matrix: tiptrack_estimator::IDENTITY };
+    let mut t = 1_000 * MS;
+    let mut step = |e: &mut Estimator, t: i64, us_x: Option<f64>| {
+        e.on_sample(0, t, t + 5 * MS, &at(10.0));
+        e.on_sample(1, t, t + 5 * MS, &probe);
+        if let Some(x) = us_x {
+            e.on_sample(1, t, t + 6 * MS, &Sample::ImagePoint { xy: [x, 0.0] });
+        }
+    };
+    for _ in 0..20 {
+        step(&mut e, t, None);
+        t += 20 * MS;
+    }
+    // Clutter 30 mm off (a reverberation): refused and counted; the tip is where the optical is.
+    for _ in 0..3 {
+        step(&mut e, t, Some(40.0));
+        t += 20 * MS;
+    }
+    let s = e.status();
+    assert_eq!(s[1].clutter, 3, "{:?}", s[1]);
+    assert_eq!(s[1].updates, 0, "no clutter reaches the fusion: {:?}", s[1]);
+    assert!(s[1].rejected >= 3);
+    // A detection at the tip (within the noise) is taken.
+    for _ in 0..3 {
+        step(&mut e, t, Some(10.5));
+        t += 20 * MS;
+    }
+    let s = e.status();
+    assert_eq!(s[1].clutter, 3, "{:?}", s[1]);
+    assert_eq!(s[1].updates, 3, "{:?}", s[1]);
+    assert!((tip_x(&mut e, t - 20 * MS) - 10.0).abs() < 0.5);
+}

@@ -103,3 +103,21 @@ fn outliers_and_changes_are_gated_and_counted() {
     // The patent method has no gates.
     assert_eq!(p.total("patent", |c| c.tip_gate.rejected() + c.coil_gate.rejected()), 0);
 }
+
+#[test]
+fn the_tip_coil_learns_its_own_field_and_bridges_the_blackout_better_than_the_raw_em() {
+    // or-hard: a 10 s optical blackout with a 60° bend inside it and moving metal. The shaft
+    // coil's map knows the field where the shaft has been; where the optical is lost the tip coil
+    // is corrected by what it learned itself while straight and seen.
+    let p = pooled("or-hard", 10, 101);
+    p.print("or-hard");
+    let (t, e) = (p.of(MethodName::Tiptrack), p.of(MethodName::EmRaw));
+    let (to, eo) = (t.rmse_occluded_mm.unwrap(), e.rmse_occluded_mm.unwrap());
+    println!("occluded: tiptrack {to:.3} mm, em_raw {eo:.3} mm");
+    assert!(to < 0.8 * eo, "while occluded: tiptrack {to:.3} mm vs em_raw {eo:.3} mm");
+    for c in p.corrections.iter().flatten().filter(|c| c.method == "tiptrack") {
+        assert!(c.tip_learned > 500 && c.tip_map_points > 3, "the tip coil's own map learned: {c:?}");
+    }
+    // The patent method has no such map.
+    assert_eq!(p.total("patent", |c| c.tip_learned), 0);
+}
