@@ -27,11 +27,11 @@ fn or_hard_fused_with_clocks_found_live_is_near_known_clocks() {
     }
     // Finding the clocks live costs at most 10 % against being given them …
     assert!(online.rmse_mm <= 1.10 * truth.rmse_mm, "online {} vs truth {}", online.rmse_mm, truth.rmse_mm);
-    // … and is far better than ignoring them. (With the datasheet noise figures of the one
-    // estimator, seeds 1–10: truth 1.493, online 1.546, ignored 2.550 mm; with the simulator's
-    // own figures it was 1.454 / 1.507 / 3.702: the more cautious EM covariance makes ignoring
-    // the clock cost less.)
-    assert!(online.rmse_mm <= 0.67 * none.rmse_mm, "online {} vs reference {}", online.rmse_mm, none.rmse_mm);
+    // … and is better than ignoring them. (Seeds 1–10: truth 2.012, online 2.025, ignored
+    // 2.489 mm. Before ultrasound clutter was gated, ignoring the clocks cost 4× (8.99 mm): a
+    // clutter detection then started the fused track while the misplaced EM was refused; the
+    // EM covariance's distortion allowance now absorbs most of an 80 ms misplacement.)
+    assert!(online.rmse_mm <= 0.9 * none.rmse_mm, "online {} vs reference {}", online.rmse_mm, none.rmse_mm);
     // Not less honest than with the true clocks (the model mismatch of deflection and
     // distortion dominates both: neither is modelled yet).
     assert!(online.anees <= 1.10 * truth.anees, "ANEES online {} vs truth {}", online.anees, truth.anees);
