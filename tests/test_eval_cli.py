@@ -52,7 +52,10 @@ def test_round_trip_gives_the_montecarlo_numbers(tmp_path: Path, capsys: pytest.
     assert main(["simulate", str(toml), "--seed", "9", "--out", str(rec)]) == 0
     assert main(["montecarlo", str(toml), "--runs", "1", "--seed", "9", "--workers", "1", "--json"]) == 0
     mc = json.loads(capsys.readouterr().out.splitlines()[-1])
-    for method in mc["methods"]:
+    # Every method replays to its Monte Carlo numbers; the oracle is a yardstick (tiptrack on the
+    # recording with the true distortion taken off: it reads the truth), not a method to replay.
+    assert "oracle" in mc["methods"] and "tiptrack" in mc["methods"]
+    for method in [m for m in mc["methods"] if m != "oracle"]:
         assert main(["replay", str(rec), "--method", method, "--out", str(fused)]) == 0
         capsys.readouterr()
         assert main(["evaluate", str(fused), "--truth", str(rec), "--json"]) == 0

@@ -25,7 +25,7 @@ fn main() {
         let s = &m.summary;
         println!(
             "{:<18} rmse {:7.3} (occluded {:>7})  p95 {:7.3}  max {:7.3}  anees {:8.3} [{:.3}, {:.3}] inside {:4.0}%  rejected {}",
-            m.method.name(),
+            m.name,
             s.rmse_mm,
             s.rmse_occluded_mm.map_or("–".into(), |r| format!("{r:.3}")),
             s.p95_mm,

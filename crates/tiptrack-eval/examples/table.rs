@@ -25,7 +25,7 @@ fn main() {
             });
             println!(
                 "| {name} | {} | {:.3} | {} | {:.3} | {:.2} | {:.2} | [{:.2}, {:.2}] | {batch} | {} |",
-                m.method.name(),
+                m.name,
                 s.rmse_mm,
                 s.rmse_occluded_mm.map_or("–".into(), |r| format!("{r:.3}")),
                 s.p95_mm,

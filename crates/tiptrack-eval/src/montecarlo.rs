@@ -27,18 +27,24 @@ pub struct Config {
     pub warmup_ns: Nanos,
     /// Keep the first run's recording and tracks (for plots).
     pub keep_first: bool,
+    /// With `tiptrack` among the methods, also the yardstick `oracle` (view::oracle: `tiptrack`
+    /// given the true EM distortion at every coil), reported after it.
+    pub oracle: bool,
 }
 
 impl Config {
     pub fn new(scenario: Scenario, runs: usize, seed: u64) -> Config {
-        Config { scenario, runs, seed, workers: 1, options: Options::default(), methods: None, warmup_ns: metrics::WARMUP_NS, keep_first: false }
+        Config { scenario, runs, seed, workers: 1, options: Options::default(), methods: None, warmup_ns: metrics::WARMUP_NS, keep_first: false, oracle: true }
     }
 }
 
 /// One method over all runs.
 #[derive(Debug, Clone)]
 pub struct MethodResult {
+    /// The estimator's method (`tiptrack` for the oracle).
     pub method: MethodName,
+    /// Its name in reports: the method's, or `oracle`.
+    pub name: &'static str,
     pub summary: Summary,
     /// Average position NEES over runs at each output time.
     pub anees_over_time: Vec<(Nanos, f64)>,
@@ -76,10 +82,21 @@ fn is_linear(rec: &Recording) -> bool {
         && rec.header.devices.iter().all(|d| d.kind == "position")
 }
 
+/// Whether the oracle row is run: asked for, with `tiptrack` among the methods.
+fn with_oracle(cfg: &Config, methods: &[MethodName]) -> bool {
+    cfg.oracle && methods.contains(&MethodName::Tiptrack)
+}
+
 fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, EvalError> {
     let rec = simulate(&cfg.scenario, cfg.seed.wrapping_add(k as u64));
     let tracks = methods::run(&rec, methods, &cfg.options)?;
-    let scored = tracks.iter().map(|t| Scored::new(t, &rec.truth, cfg.warmup_ns)).collect::<Vec<_>>();
+    let mut scored = tracks.iter().map(|t| Scored::new(t, &rec.truth, cfg.warmup_ns)).collect::<Vec<_>>();
+    let mut rejected: Vec<u64> = tracks.iter().map(|t| t.rejected).collect();
+    if with_oracle(cfg, methods) {
+        let o = methods::run(&crate::view::oracle(&rec), &[MethodName::Tiptrack], &cfg.options)?.remove(0);
+        scored.push(Scored::new(&o, &rec.truth, cfg.warmup_ns));
+        rejected.push(o.rejected);
+    }
     let pcrlb = if is_linear(&rec) {
         let sensors = methods::measurements(&rec, &cfg.options)?;
         let times: Vec<Nanos> = scored.first().map(|s| s.t_ns.clone()).unwrap_or_default();
@@ -89,7 +106,6 @@ fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, 
     } else {
         None
     };
-    let rejected = tracks.iter().map(|t| t.rejected).collect();
     // Every fusion method sees the same clocks: score the first that reports any.
     let clocks = tracks.iter().find(|t| !t.clocks_found.is_empty()).map_or_else(Vec::new, |t| clock_scores::score(&rec, &t.clocks_found));
     let first = (cfg.keep_first && k == 0).then_some((rec, tracks));
@@ -140,13 +156,18 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
             None => {} // not run because another run failed; that error is returned above
         }
     }
-    let out_methods = methods
+    let mut rows: Vec<(MethodName, &'static str)> = methods.iter().map(|m| (*m, m.name())).collect();
+    if with_oracle(cfg, &methods) {
+        rows.push((MethodName::Tiptrack, "oracle"));
+    }
+    let out_methods = rows
         .iter()
         .enumerate()
-        .map(|(m, &method)| {
+        .map(|(m, &(method, name))| {
             let scored: Vec<Scored> = results.iter().map(|r| r.scored[m].clone()).collect();
             MethodResult {
                 method,
+                name,
                 summary: metrics::summarize(&scored),
                 anees_over_time: metrics::nees_over_time(&scored),
                 errors_mm: scored.iter().flat_map(|s| s.err_mm.iter().copied()).collect(),

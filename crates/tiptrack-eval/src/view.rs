@@ -269,3 +269,35 @@ pub fn matched_config(mut config: EstimatorConfig, rec: &Recording) -> Estimator
     }
     config
 }
+
+/// Yardstick (reads the truth): `rec` with the true EM distortion taken off every coil's reported
+/// position — what the `oracle` row runs `tiptrack` on (issue 12: how much of the gap is the
+/// method's). The distortion's turn of the coil axis stays (the truth does not record it), and
+/// the noise, outliers and calibration errors stay: only the field's bias is known.
+pub fn oracle(rec: &Recording) -> Recording {
+    let em_to_ref = rec.header.events.true_frames.get("EmTrackerToReference").or_else(|| rec.header.frames.get("EmTrackerToReference"));
+    let Some(em_to_ref) = em_to_ref.map(Pose::from_mat4) else { return rec.clone() };
+    let ref_to_em = em_to_ref.r.transpose();
+    let truth = &rec.truth;
+    // The true distortion (Reference axes) of coil k at t, linear between truth instants.
+    let distortion = |k: usize, t: i64| -> Option<nalgebra::Vector3<f64>> {
+        let i = truth.partition_point(|s| s.t_ns < t);
+        let b = truth.get(i)?;
+        let db = nalgebra::Vector3::from(b.em_distortion_mm?[k]);
+        let Some(a) = i.checked_sub(1).and_then(|j| truth.get(j)) else { return Some(db) };
+        let da = nalgebra::Vector3::from(a.em_distortion_mm?[k]);
+        let w = if b.t_ns > a.t_ns { (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64 } else { 1.0 };
+        Some(da * (1.0 - w) + db * w)
+    };
+    let mut out = rec.clone();
+    for s in &mut out.samples {
+        let Some(k) = [EM0, EM1, EM2].iter().position(|d| *d == s.device) else { continue };
+        let Payload::Pose { matrix, .. } = &mut s.payload else { continue };
+        let Some(d) = distortion(k, s.t_true_ns) else { continue };
+        let d_em = ref_to_em * d;
+        for (i, row) in matrix.iter_mut().enumerate().take(3) {
+            row[3] -= d_em[i];
+        }
+    }
+    out
+}

@@ -17,10 +17,10 @@ fn results_do_not_depend_on_the_number_of_workers() {
     })
     .unwrap();
     assert_eq!(calls.into_inner(), 3);
-    let names: Vec<&str> = one.methods.iter().map(|m| m.method.name()).collect();
-    assert_eq!(names, ["em_raw", "optical_rigid", "fused", "fused_independent", "fused_ci", "centralized", "patent", "tiptrack"]);
+    let names: Vec<&str> = one.methods.iter().map(|m| m.name).collect();
+    assert_eq!(names, ["em_raw", "optical_rigid", "fused", "fused_independent", "fused_ci", "centralized", "patent", "tiptrack", "oracle"]);
     for (a, b) in one.methods.iter().zip(&three.methods) {
-        assert_eq!(a.summary, b.summary, "{}", a.method.name());
+        assert_eq!(a.summary, b.summary, "{}", a.name);
         assert_eq!(a.errors_mm, b.errors_mm);
     }
 }

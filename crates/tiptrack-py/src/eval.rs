@@ -298,7 +298,7 @@ fn montecarlo<'py>(
     for m in &mc.methods {
         let s = summary_to_dict(py, &m.summary)?;
         s.set_item("rejected", m.rejected)?;
-        ms.set_item(m.method.name(), s)?;
+        ms.set_item(m.name, s)?;
     }
     d.set_item("methods", ms)?;
     d.set_item("pcrlb_rmse_mm", mc.pcrlb_rmse_mm)?;
@@ -326,7 +326,7 @@ fn montecarlo<'py>(
             x.set_item("anees_t_ns", PyArray1::from_vec(py, m.anees_over_time.iter().map(|p| p.0).collect()))?;
             x.set_item("anees", PyArray1::from_vec(py, m.anees_over_time.iter().map(|p| p.1).collect()))?;
             x.set_item("errors_mm", PyArray1::from_slice(py, &m.errors_mm))?;
-            det.set_item(m.method.name(), x)?;
+            det.set_item(m.name, x)?;
         }
         d.set_item("details", det)?;
         if let Some((rec, tracks)) = &mc.first {
