@@ -18,10 +18,13 @@ def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path) -> None:
     config = load_config(cfg)
     assert [s["kind"] for s in config["sensors"]] == ["optical", "em"]
     assert "noise_mm" not in config["sensors"][0], "datasheet figures, not the simulator's"
-    assert main(["replay", str(rec), "--config", str(cfg), "--method", "fused", "--out", str(fused)]) == 0
+    # Neither names a method: both run the default, tiptrack (an em and an optical sensor).
+    assert config.get("method", "tiptrack") == "tiptrack"
+    assert main(["replay", str(rec), "--config", str(cfg), "--out", str(fused)]) == 0
     assert main(["serve", "--replay", str(rec), "--config", str(cfg), "--out", str(npz)]) == 0
     import json
 
+    assert json.loads(fused.read_text().splitlines()[0])["method"] == "tiptrack"
     lines = fused.read_text().splitlines()[1:]
     offline = [json.loads(x) for x in lines]
     live = np.load(npz)

@@ -1,5 +1,6 @@
 """`tiptrack serve` as a user runs it: Ctrl-C (SIGINT) ends a recording run cleanly (summary
-printed, end record written), the fused pipeline is the default, and `--replay` reproduces the
+printed, end record written), tiptrack is the default method (the scenario has an em and an optical
+sensor), and `--replay` reproduces the
 run's outputs bit for bit (`--pipeline interim` replays the same input through the other one)."""
 
 from __future__ import annotations
@@ -40,13 +41,13 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
     err = "".join(err_lines) + err
     assert p.returncode == 0, err
     assert "fused outputs" in out and "recorded" in out, out
-    assert "pipeline fused" in out, "the fusion center is the default pipeline"
+    assert "pipeline tiptrack" in out, "tiptrack is the default with an em and an optical sensor"
 
     r = subprocess.run([sys.executable, "-m", "tiptrack.cli", "serve", "--replay", str(rec), "--out", str(again),
                         "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert '"clean_end": true' in r.stdout
-    assert '"recorded_pipeline": "fused"' in r.stdout and '"pipeline": "fused"' in r.stdout
+    assert '"recorded_pipeline": "tiptrack"' in r.stdout and '"pipeline": "tiptrack"' in r.stdout
     a, b = np.load(live), np.load(again)
     assert len(a["t_ns"]) > 30
     for key in ("t_ns", "tip_to_reference", "position_cov"):

@@ -62,7 +62,7 @@ def test_simulate_serve_client_chain() -> None:
     assert len(msgs) >= 5, f"the client got {len(msgs)} TipToReference; serve said: {err[-500:]}"
     assert np.all(np.isfinite(np.asarray(msgs[-1].matrix)))
     summary = json.loads(out)
-    assert summary["pipeline"].startswith("fused")
+    assert summary["pipeline"] == "tiptrack", "the default with an em and an optical sensor"
     assert summary["outputs_sent"] > 50, summary
     # Found, not configured: nominal's EM clock runs 30 ms ahead with 20 ppm of drift (≤ 0.2 ms
     # in these seconds); the offset must be within 4σ of that once converged (σ ≤ 2 ms).

@@ -633,7 +633,8 @@ def format_table(rows: list[Row]) -> str:
 # --- service over loopback (issue 5): igtl_latency and igtl_throughput ------------------------
 # Whole rows measured by the engine (crates/tiptrack-service/src/bench.rs; what each number means
 # is in the row's note). igtl_latency: four streams at their real rates (optical 60 Hz, EM 40 Hz
-# x2, US 25 Hz) through the fused pipeline in on-arrival output mode, timed by a client in the same
+# x2, US 25 Hz) through the default method (tiptrack: an em and an optical sensor; the _fused rows:
+# method fused) in on-arrival output mode, timed by a client in the same
 # process from just before the write of a sample to the read that returns its TipToReference (two
 # loopback hops included; goal p99 <= 500 us); igtl_latency_online: the same with the EM and US
 # clocks found online (the default configuration), the clock estimation in the path.
@@ -652,5 +653,5 @@ def _service_row(name: str) -> Callable[[], Row]:
     return run
 
 
-for _name in ("igtl_latency", "igtl_latency_online", "igtl_throughput"):
+for _name in ("igtl_latency", "igtl_latency_online", "igtl_latency_fused", "igtl_throughput", "igtl_throughput_fused"):
     _ROWS[_name] = _service_row(_name)

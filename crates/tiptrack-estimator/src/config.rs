@@ -263,11 +263,11 @@ impl SensorConfig {
 
 /// The method and the sensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, from = "ConfigWithoutMethod")]
 pub struct EstimatorConfig {
-    /// The method (method.rs): `fused` (default), `fused_independent`, `fused_ci`,
-    /// `centralized`, `em_raw`, `optical_rigid`, `interim`.
-    #[serde(default)]
+    /// The method (method.rs): `tiptrack`, `patent`, `fused`, `fused_independent`, `fused_ci`,
+    /// `centralized`, `em_raw`, `optical_rigid`, `interim`. Absent: `tiptrack` with an em and an
+    /// optical sensor, else `fused` (Method::default_for), as `tiptrack serve` does.
     pub method: Method,
     /// Process noise of the constant-velocity model (white-acceleration PSD, mm²/s³), shared by
     /// the local trackers and the fusion center.
@@ -291,10 +291,44 @@ pub struct EstimatorConfig {
     pub sensors: Vec<SensorConfig>,
 }
 
+/// An EstimatorConfig as written, its method perhaps absent (resolved by its sensors).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConfigWithoutMethod {
+    #[serde(default)]
+    method: Option<Method>,
+    #[serde(default = "default_q")]
+    process_noise: f64,
+    #[serde(default = "default_future_tolerance")]
+    future_tolerance_ms: f64,
+    #[serde(default)]
+    clock_reference: Option<String>,
+    #[serde(default = "default_gate")]
+    gate_probability: f64,
+    #[serde(default = "default_reinit")]
+    gate_reinit_after: u32,
+    sensors: Vec<SensorConfig>,
+}
+
+impl From<ConfigWithoutMethod> for EstimatorConfig {
+    fn from(c: ConfigWithoutMethod) -> Self {
+        EstimatorConfig {
+            method: c.method.unwrap_or_else(|| Method::default_for(&c.sensors)),
+            process_noise: c.process_noise,
+            future_tolerance_ms: c.future_tolerance_ms,
+            clock_reference: c.clock_reference,
+            gate_probability: c.gate_probability,
+            gate_reinit_after: c.gate_reinit_after,
+            sensors: c.sensors,
+        }
+    }
+}
+
 impl EstimatorConfig {
+    /// Its method the default for these sensors (Method::default_for).
     pub fn with_sensors(sensors: Vec<SensorConfig>) -> Self {
         EstimatorConfig {
-            method: Method::default(),
+            method: Method::default_for(&sensors),
             process_noise: default_q(),
             future_tolerance_ms: default_future_tolerance(),
             clock_reference: None,

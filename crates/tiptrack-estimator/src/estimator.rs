@@ -222,7 +222,14 @@ impl Estimator {
     /// A sample of `sensor`: `t_sensor_ns` on the sensor's clock (the OpenIGTLink timestamp),
     /// `t_arrival_ns` on the reference clock. Anything wrong with it is counted, never an error.
     pub fn on_sample(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, sample: &Sample) {
-        let Some(s) = self.sensors.get_mut(sensor) else { return };
+        if sensor >= self.sensors.len() {
+            return;
+        }
+        // What the clocks learned from the samples before this one, learned now whether or not
+        // `idle` ran since: a shaft coil's or an image's time (`guess`) must not depend on when
+        // the service was idle, or a replay would not repeat the live run.
+        self.clocks.flush();
+        let s = &mut self.sensors[sensor];
         let (z, r, rotation, pose) = match (sample, s.kind) {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
             (Sample::ShaftCoil { index, matrix }, SensorKind::Em) => return self.on_shaft_coil(sensor, *index, t_sensor_ns, matrix),

@@ -40,6 +40,17 @@ pub enum Method {
 }
 
 impl Method {
+    /// The method a configuration that names none runs: `tiptrack` where it can (an em and an
+    /// optical sensor: it learns the EM's field against the optical), else `fused`.
+    pub fn default_for(sensors: &[crate::config::SensorConfig]) -> Method {
+        let has = |k: SensorKind| sensors.iter().any(|s| s.kind == k);
+        if has(SensorKind::Em) && has(SensorKind::Optical) {
+            Method::Tiptrack
+        } else {
+            Method::Fused
+        }
+    }
+
     pub const ALL: [Method; 9] = [
         Method::EmRaw,
         Method::OpticalRigid,

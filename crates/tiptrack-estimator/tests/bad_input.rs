@@ -6,7 +6,8 @@ use tiptrack_estimator::{Estimator, EstimatorConfig, Sample, SensorConfig, Senso
 const MS: i64 = 1_000_000;
 
 fn at(x: f64) -> Sample {
-    Sample::Pose { matrix: [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]] }
+    // z = −200 mm: inside an Aurora field generator's volume (method tiptrack gates the EM by it).
+    Sample::Pose { matrix: [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -200.0], [0.0, 0.0, 0.0, 1.0]] }
 }
 
 fn two_sensors() -> Estimator {
@@ -78,7 +79,7 @@ fn each_kind_of_bad_input_is_counted_and_the_rest_keeps_working() {
     assert_eq!(e.output(t).unwrap().sources, vec![0], "em2 stale after 200 ms");
     let t = feed(&mut e, t, 10, 10.0);
     let out = e.output(t).unwrap();
-    assert_eq!(out.sources, vec![0, 1], "em2 back: {:?}", e.status()[1]);
+    assert_eq!(out.sources, vec![0, 1], "em2 back: {:?} {:?}", e.status()[1], e.em_corrections());
     assert!((out.tip_to_reference[0][3] - 10.0).abs() < 0.1);
 }
 
@@ -99,7 +100,7 @@ fn a_non_positive_definite_or_contradictory_configuration_is_refused_naming_the_
 
 #[test]
 fn ultrasound_clutter_far_from_every_live_track_is_counted_not_fused() {
-    // An optical stylus at x = 10 mm, and a tracked probe (identity pose, image = probe) whose
+    // An optical stylus at x = 10 mm, and a tracked probe (image = probe, at the tip's depth) whose
     // detections are the tip's position in the image.
     let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
     let mut us = SensorConfig::new("us", "TipInImage", SensorKind::Us);
@@ -107,9 +108,11 @@ fn ultrasound_clutter_far_from_every_live_track_is_counted_not_fused() {
     us.image_to_probe = Some(tiptrack_estimator::IDENTITY);
     us.clock_offset_ms = Some(0.0);
     let mut e = Estimator::new(&EstimatorConfig::with_sensors(vec![a, us])).unwrap();
-    let probe = Sample::Probe { matrix: tiptrack_estimator::IDENTITY };
+    let mut probe = tiptrack_estimator::IDENTITY;
+    probe[2][3] = -200.0; // the image plane through the tip
+    let probe = Sample::Probe { matrix: probe };
     let mut t = 1_000 * MS;
-    let mut step = |e: &mut Estimator, t: i64, us_x: Option<f64>| {
+    let step = |e: &mut Estimator, t: i64, us_x: Option<f64>| {
         e.on_sample(0, t, t + 5 * MS, &at(10.0));
         e.on_sample(1, t, t + 5 * MS, &probe);
         if let Some(x) = us_x {

@@ -194,7 +194,11 @@ fn pass(rec: &Recording, methods: &[MethodName], opts: &Options, keep_measuremen
         }
     }
     let period = opts.period_ns()?;
-    let config = opts.config_for(rec);
+    let mut config = opts.config_for(rec);
+    // The configured method is run too: make it one of those asked for (no second correction).
+    if let Some(m) = methods.first() {
+        config.method = *m;
+    }
     let mut est = Estimator::for_methods(&config, methods)?;
     if keep_measurements {
         est.keep_measurements();

@@ -14,6 +14,7 @@ use tiptrack_service::{
     by_name, config_for_recording, replay_file, replay_recording, replay_with, simulate_scenario, spawn, spawn_standin,
     FusedTip, ServeOptions, ServiceConfig, ServiceError, StandInOptions,
 };
+use tiptrack_estimator::Method;
 use tiptrack_sim::Recording;
 
 use crate::errors::{ConfigError, InvalidInputError, TiptrackError};
@@ -212,13 +213,15 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 #[pyo3(signature = (case, seconds=8.0, messages=200_000))]
 fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyResult<(f64, f64, String)> {
     match case {
-        "igtl_latency" | "igtl_latency_online" => {
+        "igtl_latency" | "igtl_latency_online" | "igtl_latency_fused" => {
             let online = case == "igtl_latency_online";
-            let r = py.detach(|| tiptrack_service::bench::igtl_latency_with(seconds, 20, online)).map_err(service_err)?;
+            let method = (case == "igtl_latency_fused").then_some(Method::Fused);
+            let name = method.map_or("tiptrack (the default)", |_| "fused");
+            let r = py.detach(|| tiptrack_service::bench::igtl_latency_with(seconds, 20, online, method)).map_err(service_err)?;
             let mut l = r.latencies_us.clone();
             l.sort_by(f64::total_cmp);
             let note = format!(
-                "client-side send→receive on loopback, on-arrival output, fused pipeline, 4 streams 60/40/40/25 Hz, clocks {}; {} samples, {} outputs, {} dropped; max {:.0} µs",
+                "client-side send→receive on loopback, on-arrival output, method {name}, 4 streams 60/40/40/25 Hz, clocks {}; {} samples, {} outputs, {} dropped; max {:.0} µs",
                 if online { "found online" } else { "configured" },
                 r.sent,
                 r.outputs_received,
@@ -227,13 +230,15 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
             );
             Ok((percentile(&l, 0.5), percentile(&l, 0.99), note))
         }
-        "igtl_throughput" => {
-            let r = py.detach(|| tiptrack_service::bench::igtl_throughput(messages, 5)).map_err(service_err)?;
+        "igtl_throughput" | "igtl_throughput_fused" => {
+            let method = (case == "igtl_throughput_fused").then_some(Method::Fused);
+            let name = method.map_or("tiptrack (the default)", |_| "fused");
+            let r = py.detach(|| tiptrack_service::bench::igtl_throughput_with(messages, 5, method)).map_err(service_err)?;
             let mut per_msg: Vec<f64> = r.rates.iter().map(|v| 1e6 / v).collect();
             per_msg.sort_by(f64::total_cmp);
             let med = percentile(&per_msg, 0.5);
             let note = format!(
-                "µs per message (median / worst of 5 bursts of {messages}); {:.0} msgs/s; sent {}, valid at the service {}, refused {}",
+                "µs per message (median / worst of 5 bursts of {messages}), method {name}; {:.0} msgs/s; sent {}, valid at the service {}, refused {}",
                 1e6 / med,
                 r.sent,
                 r.received_valid,
@@ -242,7 +247,7 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
             Ok((med, per_msg.last().copied().unwrap_or(f64::NAN), note))
         }
         other => Err(crate::errors::InvalidInputError::new_err(format!(
-            "unknown service bench case {other:?} (igtl_latency, igtl_throughput)"
+            "unknown service bench case {other:?} (igtl_latency, igtl_latency_online, igtl_latency_fused, igtl_throughput, igtl_throughput_fused)"
         ))),
     }
 }

@@ -27,12 +27,13 @@ use crate::config::{OutputMode, SensorConfig, SensorKind, ServiceConfig};
 use crate::error::ServiceError;
 use crate::service::{spawn, ServeOptions, ServeSummary};
 
-/// (device, sensor name, kind, rate Hz).
+/// (device, sensor name, kind, rate Hz). The 25 Hz stream is a tip position sensor (an ultrasound
+/// sensor would need a probe stream beside it; the load on the estimator is the same).
 const STREAMS: [(&str, &str, SensorKind, f64); 4] = [
     ("StylusToTracker", "optical", SensorKind::Optical, 60.0),
     ("EM1ToEmTracker", "em1", SensorKind::Em, 40.0),
     ("EM2ToEmTracker", "em2", SensorKind::Em, 40.0),
-    ("TipToImage", "us", SensorKind::Us, 25.0),
+    ("TipToImage", "tip", SensorKind::Position, 25.0),
 ];
 const IN_FLIGHT: u64 = 512;
 
@@ -56,7 +57,8 @@ pub struct ThroughputReport {
     pub rejected: u64,
 }
 
-fn config(upstream: &str, mode: OutputMode, online_clocks: bool) -> ServiceConfig {
+/// The bench's service: the four streams, method `method` (`None`: the default, tiptrack).
+fn config(upstream: &str, mode: OutputMode, online_clocks: bool, method: Option<tiptrack_estimator::Method>) -> ServiceConfig {
     // Every tool is stamped with the reference clock when sent: offset 0 is the truth, so the
     // clocks can be configured (then what is measured is the transport and the fusion), or left
     // to the default, found online against the optical tool (the EM and US clocks' estimation
@@ -73,6 +75,7 @@ fn config(upstream: &str, mode: OutputMode, online_clocks: bool) -> ServiceConfi
         })
         .collect();
     let mut c = ServiceConfig::with_sensors(sensors);
+    c.method = method;
     c.connect = vec![upstream.into()];
     c.listen = "127.0.0.1:0".into();
     c.output_mode = mode;
@@ -111,16 +114,16 @@ fn stopped(h: crate::service::ServiceHandle) -> Result<ServeSummary, ServiceErro
 /// `seconds` of the four streams at their real rates, clocks configured; the first `warmup`
 /// samples are not counted.
 pub fn igtl_latency(seconds: f64, warmup: usize) -> Result<LatencyReport, ServiceError> {
-    igtl_latency_with(seconds, warmup, false)
+    igtl_latency_with(seconds, warmup, false, None)
 }
 
 /// As `igtl_latency`, with the EM and US clocks found online (`online_clocks`, the default of a
-/// configuration that names no offset) or configured.
-pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool) -> Result<LatencyReport, ServiceError> {
+/// configuration that names no offset) or configured, through `method` (`None`: the default).
+pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool, method: Option<tiptrack_estimator::Method>) -> Result<LatencyReport, ServiceError> {
     let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
     let up = listener.local_addr().map_err(io)?.to_string();
-    let service = spawn(config(&up, OutputMode::OnArrival, online_clocks), ServeOptions::default())?;
+    let service = spawn(config(&up, OutputMode::OnArrival, online_clocks, method), ServeOptions::default())?;
     let mut client = TcpStream::connect(service.listen_addr()).map_err(io)?;
     client.set_nodelay(true).map_err(io)?;
     client.set_read_timeout(Some(Duration::from_millis(100))).map_err(io)?;
@@ -188,12 +191,17 @@ pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool) -> Re
     Ok(LatencyReport { latencies_us, sent: total as u64, outputs_received: got.len() as u64, client_dropped: dropped })
 }
 
-/// `repeats` bursts of `messages` each, the four streams interleaved.
+/// `repeats` bursts of `messages` each, the four streams interleaved, the default method.
 pub fn igtl_throughput(messages: u64, repeats: usize) -> Result<ThroughputReport, ServiceError> {
+    igtl_throughput_with(messages, repeats, None)
+}
+
+/// As `igtl_throughput`, through `method` (`None`: the default).
+pub fn igtl_throughput_with(messages: u64, repeats: usize, method: Option<tiptrack_estimator::Method>) -> Result<ThroughputReport, ServiceError> {
     let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
     let up = listener.local_addr().map_err(io)?.to_string();
-    let service = spawn(config(&up, OutputMode::Tick, false), ServeOptions::default())?;
+    let service = spawn(config(&up, OutputMode::Tick, false, method), ServeOptions::default())?;
     let mut sender = accept_service(&listener)?;
     let clock = RefClock::start();
     let mut last = [i64::MIN; 4];

@@ -98,10 +98,11 @@ pub struct ServiceConfig {
     pub gate_probability: f64,
     #[serde(default = "tiptrack_estimator::config::default_reinit")]
     pub gate_reinit_after: u32,
-    /// The estimator's method (tiptrack_estimator::Method): `fused` (default), `fused_independent`,
-    /// `fused_ci`, `centralized`, `em_raw`, `optical_rigid`, `interim`.
-    #[serde(default)]
-    pub method: Method,
+    /// The estimator's method (tiptrack_estimator::Method): `tiptrack`, `patent`, `fused`,
+    /// `fused_independent`, `fused_ci`, `centralized`, `em_raw`, `optical_rigid`, `interim`.
+    /// Absent: `tiptrack` with an em and an optical sensor, else `fused` (Method::default_for).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<Method>,
     /// Process noise of the local trackers' (and the fusion center's) constant-velocity model (white-acceleration PSD,
     /// mm²/s³).
     #[serde(default = "tiptrack_estimator::config::default_q")]
@@ -237,7 +238,7 @@ impl ServiceConfig {
     /// The estimator's part of the configuration.
     pub fn estimator(&self) -> EstimatorConfig {
         EstimatorConfig {
-            method: self.method,
+            method: self.method(),
             process_noise: self.process_noise,
             future_tolerance_ms: self.future_tolerance_ms,
             clock_reference: self.clock_reference.clone(),
@@ -245,6 +246,11 @@ impl ServiceConfig {
             gate_reinit_after: self.gate_reinit_after,
             sensors: self.sensors.clone(),
         }
+    }
+
+    /// The method it runs: the configured one, or the default for its sensors.
+    pub fn method(&self) -> Method {
+        self.method.unwrap_or_else(|| Method::default_for(&self.sensors))
     }
 
     /// The sensor the online clocks are found against (EstimatorConfig::clock_reference_index).

@@ -31,7 +31,7 @@ pub mod standin;
 pub use config::{ClockMode, OutputMode, OverflowPolicy, SensorClock, SensorConfig, SensorKind, ServiceConfig};
 pub use engine::{Engine, SensorReport};
 pub use error::ServiceError;
-pub use pipeline::{by_name, configured, CenterRejections, ClockStatus, FusedTip, Mat4, Pipeline, Sample, SensorStatus, FUSED_NAME, INTERIM_NAME};
+pub use pipeline::{by_name, configured, CenterRejections, ClockStatus, FusedTip, Mat4, Pipeline, Sample, SensorStatus, FUSED_NAME, INTERIM_NAME, TIPTRACK_NAME};
 pub use tiptrack_estimator::{Estimator, EstimatorConfig, Method};
 pub use replay::{replay_file, replay_with, ReplayResult};
 pub use replay_recording::{replay_recording, REPLAY_EPOCH_NS};

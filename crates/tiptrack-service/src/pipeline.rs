@@ -68,6 +68,8 @@ pub fn configured(config: &ServiceConfig) -> Result<Box<dyn Pipeline>, ServiceEr
     Ok(Box::new(Estimator::new(&config.estimator())?))
 }
 
-/// The default method's name, as recordings carry it.
+/// Method names as recordings carry them: `tiptrack`, the default where there are an em and an
+/// optical sensor (Method::default_for), `fused` elsewhere.
+pub const TIPTRACK_NAME: &str = "tiptrack";
 pub const FUSED_NAME: &str = "fused";
 pub const INTERIM_NAME: &str = "interim";

@@ -358,7 +358,7 @@ pub fn config_for_recording(rec: &Recording, connect: &str) -> ServiceConfig {
 /// A service configuration around an estimator configuration, transport keys at their defaults.
 pub fn service_config(e: tiptrack_estimator::EstimatorConfig, connect: &str) -> ServiceConfig {
     let mut c = ServiceConfig::with_sensors(e.sensors);
-    c.method = e.method;
+    c.method = Some(e.method);
     c.process_noise = e.process_noise;
     c.future_tolerance_ms = e.future_tolerance_ms;
     c.clock_reference = e.clock_reference;

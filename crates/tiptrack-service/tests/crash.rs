@@ -85,6 +85,6 @@ fn sigkill_loses_at_most_the_flush_interval() {
     assert_eq!(torn.torn_tail.unwrap().bytes, 7);
     let re = replay_file(&record).unwrap();
     assert!(!re.clean_end && re.torn_tail.is_some() && !re.outputs.is_empty());
-    assert_eq!(re.recorded_pipeline, tiptrack_service::FUSED_NAME, "the binary serves the fused pipeline by default");
+    assert_eq!(re.recorded_pipeline, tiptrack_service::TIPTRACK_NAME, "the binary serves tiptrack by default (an em and an optical sensor)");
     std::fs::remove_dir_all(&dir).unwrap();
 }

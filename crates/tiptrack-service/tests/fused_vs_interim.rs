@@ -64,6 +64,7 @@ fn live_run() -> (f64, f64) {
     // The true clock offsets configured: this compares the pipelines, not the clocks (see
     // tests/online_clocks.rs).
     let mut config = with_true_clocks(config_for_recording(&rec, &standin.local_addr().to_string()), &rec);
+    config.method = Some(tiptrack_estimator::Method::Fused); // the patent's pipeline, against interim
     config.listen = "127.0.0.1:0".into();
     config.record = Some(record.display().to_string());
     config.log = false;

@@ -8,7 +8,7 @@ use std::time::Duration;
 use common::{named, short_recording, temp_dir, TestClient};
 use tiptrack_igtl::Content;
 use tiptrack_service::{
-    config_for_recording, replay_file, spawn, spawn_standin, ServeOptions, StandInOptions, FUSED_NAME,
+    config_for_recording, replay_file, spawn, spawn_standin, ServeOptions, StandInOptions, TIPTRACK_NAME,
 };
 
 #[test]
@@ -55,12 +55,13 @@ fn live_run_then_bit_exact_replay() {
     let Content::String(s) = &status.content else { panic!("status is a STRING") };
     let j: serde_json::Value = serde_json::from_str(s.as_str().unwrap()).unwrap();
     assert!(j["received"].as_u64().unwrap() > 0 && j["bad_crc"] == 0, "{j}");
-    // The default pipeline is the fusion center's, and its refusals are reported per sensor.
+    // The default method (tiptrack: an em and an optical sensor) fuses at a fusion center, whose
+    // refusals are reported per sensor.
     assert_eq!(j["estimator"]["center_rejected"]["too_late"], 0, "{j}");
     let service_status = named(&got2, "TipTrackStatus").last().expect("service status");
     let Content::String(s) = &service_status.content else { panic!("status is a STRING") };
-    assert!(s.as_str().unwrap().contains(&format!("\"pipeline\":\"{FUSED_NAME}\"")));
-    assert_eq!(live.pipeline, FUSED_NAME);
+    assert!(s.as_str().unwrap().contains(&format!("\"pipeline\":\"{TIPTRACK_NAME}\"")));
+    assert_eq!(live.pipeline, TIPTRACK_NAME);
     let src = tips2.last().unwrap().metadata.get_str("TipTrackSources").expect("sources metadata");
     assert_eq!(src, "optical,em2", "both sensors fused");
 
@@ -93,7 +94,7 @@ fn live_run_then_bit_exact_replay() {
     // Replay: same outputs, bit for bit, at the same tick times.
     let re = replay_file(&record).unwrap();
     assert!(re.clean_end && re.torn_tail.is_none());
-    assert_eq!((re.recorded_pipeline.as_str(), re.pipeline.as_str()), (FUSED_NAME, FUSED_NAME));
+    assert_eq!((re.recorded_pipeline.as_str(), re.pipeline.as_str()), (TIPTRACK_NAME, TIPTRACK_NAME));
     assert_eq!(re.ticks, live.ticks);
     assert_eq!(re.frames, live.frames);
     assert_eq!(re.outputs.len(), live.outputs.len());

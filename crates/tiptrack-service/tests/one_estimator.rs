@@ -12,7 +12,7 @@ fn same_through_both(name: &str, seed: u64, duration_s: f64, method: MethodName)
     sc.duration_s = duration_s;
     let rec = simulate(&sc, seed);
     let mut config = config_for_recording(&rec, "unused:0");
-    config.method = method;
+    config.method = Some(method);
     let live = replay_recording(&rec, config.clone(), None).unwrap();
     let opts = Options { rate_hz: config.rate_hz, q_mm2_s3: None, clocks: ClockSource::Online, config: Some(config.estimator()), rigid: false };
     let offline = &methods::run(&rec, &[method], &opts).unwrap()[0];

@@ -8,13 +8,14 @@ use common::short_recording;
 use tiptrack_service::{config_for_recording, replay_recording, REPLAY_EPOCH_NS};
 
 #[test]
-fn a_simulator_recording_replays_through_the_fused_pipeline() {
+fn a_simulator_recording_replays_through_the_default_method() {
     let rec = short_recording(5.0, 3);
     let config = config_for_recording(&rec, "unused:0");
     let a = replay_recording(&rec, config.clone(), None).unwrap();
     let b = replay_recording(&rec, config.clone(), None).unwrap();
     assert_eq!(a.outputs, b.outputs, "deterministic");
-    assert_eq!(a.pipeline, tiptrack_service::FUSED_NAME);
+    // An em and an optical sensor: tiptrack by default.
+    assert_eq!(a.pipeline, tiptrack_service::TIPTRACK_NAME);
     // Ticks at 60 Hz over the 5 s: every one after the first samples gives an output.
     assert!((295..=301).contains(&a.ticks), "{} ticks", a.ticks);
     assert!(a.outputs.len() as u64 + 5 >= a.ticks, "{} outputs of {} ticks", a.outputs.len(), a.ticks);

@@ -25,7 +25,10 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("replay", help="run a method over a recording and write the fused tip track")
     p.add_argument("recording", type=Path, metavar="REC.jsonl")
-    p.add_argument("--method", default="fused", help="em_raw, optical_rigid, fused, fused_independent, fused_ci, centralized (default fused)")
+    p.add_argument("--method", default=None,
+                   help="tiptrack, patent, fused, fused_independent, fused_ci, centralized, em_raw, optical_rigid "
+                        "(default: the config's method, else tiptrack where the recording has what it needs, "
+                        "else fused: as serve)")
     p.add_argument("--out", type=Path, required=True, metavar="FUSED.jsonl")
     p.add_argument("--config", type=Path, metavar="CFG.toml",
                    help="the sensors and method as in tiptrack.toml (e.g. from `tiptrack simulate --config-out`); "
@@ -55,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
 
         cfg = load_config(args.config)
         config_json = json.dumps(estimator_part(cfg))
+    if args.method is None:
+        args.method = (cfg or {}).get("method") or (
+            "tiptrack" if "tiptrack" in native.applicable_methods(str(args.recording)) else "fused")
     # With a configuration, its output rate (as `serve --replay --config` uses it).
     if args.rate_hz is None:
         args.rate_hz = float(cfg.get("rate_hz", 60.0)) if cfg is not None else 50.0

@@ -41,7 +41,8 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
     return json.loads(_tiptrack.service_scenario_config(scenario, seed))
 
 
-PIPELINES = ("fused", "fused_independent", "fused_ci", "centralized", "em_raw", "optical_rigid", "interim")
+PIPELINES = ("tiptrack", "patent", "fused", "fused_independent", "fused_ci", "centralized", "em_raw", "optical_rigid",
+             "interim")
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
 ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
@@ -59,8 +60,9 @@ def serve(config: dict[str, Any], duration_s: float | None = None, keep_outputs:
           pipeline: str | None = None) -> dict[str, Any]:
     """Run the service (blocking) until ``duration_s`` or Ctrl-C; return its summary.
 
-    ``pipeline``: a method name overriding the configuration's ``method`` (``"fused"``, the
-    default: local trackers + fusion center; ``"interim"``, ``"centralized"``, ...).
+    ``pipeline``: a method name overriding the configuration's ``method`` (without one:
+    ``"tiptrack"`` with an em and an optical sensor, EM distortion and deflection corrected;
+    else ``"fused"``, local trackers + fusion center; ``"interim"``, ``"centralized"``, ...).
 
     With ``scenario``, a simulated PlusServer serving that scenario in real time is started and
     ``connect`` points at it. With ``keep_outputs``, ``summary["outputs"]`` holds ``t_ns`` (n,),
@@ -116,8 +118,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--listen", metavar="HOST:PORT", help="where Slicer connects (default 127.0.0.1:18945)")
     p.add_argument("--allow", action="append", metavar="IP", help="accept clients only from this IP (repeatable)")
     p.add_argument("--rate", type=float, metavar="HZ", help="output rate (default 60)")
-    p.add_argument("--pipeline", choices=PIPELINES, help="estimator: fused (default: local trackers + fusion "
-                   "center) or interim (latest local track); with --replay, default the recorded one")
+    p.add_argument("--pipeline", choices=PIPELINES, help="estimator (default: the config's method, else tiptrack "
+                   "with an em and an optical sensor, else fused); with --replay, default the recorded one")
     p.add_argument("--record", metavar="FILE", help="record every received message (crash-safe) for replay")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--seed", type=int, default=1, help="seed of the simulated scenario (default 1)")

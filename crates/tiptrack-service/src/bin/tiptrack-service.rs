@@ -2,7 +2,7 @@
 //! recording) and for running without Python. Users normally type `tiptrack serve` instead.
 //!
 //! ```text
-//! tiptrack-service serve CONFIG.json [--duration S] [--pipeline fused|interim]
+//! tiptrack-service serve CONFIG.json [--duration S] [--pipeline METHOD]
 //! tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]
 //! ```
 //! Both print one line `listening HOST:PORT` on stdout once bound.
@@ -10,10 +10,10 @@
 use std::io::Write;
 use std::time::Duration;
 
-use tiptrack_service::{by_name, spawn, spawn_standin, ServeOptions, ServiceConfig, StandInOptions};
+use tiptrack_service::{by_name, configured, spawn, spawn_standin, ServeOptions, ServiceConfig, StandInOptions};
 
 fn usage() -> ! {
-    eprintln!("usage: tiptrack-service serve CONFIG.json [--duration S] [--pipeline fused|interim]\n       tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]");
+    eprintln!("usage: tiptrack-service serve CONFIG.json [--duration S] [--pipeline METHOD]\n       tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]");
     std::process::exit(2)
 }
 
@@ -43,7 +43,11 @@ fn serve(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
     let path = args.first().unwrap_or_else(|| usage());
     let config = ServiceConfig::from_json(&std::fs::read_to_string(path)?)?;
     let duration = flag(args, "--duration").map(|s| s.parse::<f64>().map(Duration::from_secs_f64)).transpose()?;
-    let pipeline = by_name(&flag(args, "--pipeline").unwrap_or_else(|| "fused".into()), &config)?;
+    // Without --pipeline, the configuration's method (or the default for its sensors).
+    let pipeline = match flag(args, "--pipeline") {
+        Some(name) => by_name(&name, &config)?,
+        None => configured(&config)?,
+    };
     let h = spawn(config, ServeOptions { duration, pipeline: Some(pipeline), ..Default::default() })?;
     announce(h.listen_addr());
     let summary = h.join()?;
