@@ -655,3 +655,20 @@ def _service_row(name: str) -> Callable[[], Row]:
 
 for _name in ("igtl_latency", "igtl_latency_online", "igtl_latency_fused", "igtl_throughput", "igtl_throughput_fused"):
     _ROWS[_name] = _service_row(_name)
+
+
+# replay_estimator (method tiptrack) / replay_estimator_fused: the one estimator over 30 s of
+# or-hard (optical, EM with two shaft coils, tracked ultrasound), every input in arrival order with
+# an output every 1/60 s, no transport; median_us = µs per input (goal: >= 250 000 inputs/s, 4 µs).
+def _estimator_row(name: str, method: str) -> Callable[[], Row]:
+    def run() -> Row:
+        from tiptrack._tiptrack import estimator_replay_bench
+
+        med, worst, note = estimator_replay_bench(method)
+        return Row(name, "tiptrack-native", med, worst, note)
+
+    return run
+
+
+_ROWS["replay_estimator"] = _estimator_row("replay_estimator", "tiptrack")
+_ROWS["replay_estimator_fused"] = _estimator_row("replay_estimator_fused", "fused")

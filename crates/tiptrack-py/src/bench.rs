@@ -170,5 +170,45 @@ fn fusion_pipeline(n_events: usize) -> (Pipeline<6>, Vec<SensorEvent>) {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(bench_native, m)?)?;
+    m.add_function(wrap_pyfunction!(estimator_replay_bench, m)?)?;
     Ok(())
+}
+
+/// The one estimator over a simulated session, as `serve --replay` runs it without the transport:
+/// every input of `scenario` (seed 1, `seconds` long) in arrival order through
+/// tiptrack_estimator::Estimator with method `method`, an output every 1/60 s on the way.
+/// Returns (median, worst) µs per input over `repeats` passes, and a note with inputs/s.
+#[pyfunction]
+#[pyo3(signature = (method, scenario="or-hard", seconds=30.0, repeats=5))]
+pub fn estimator_replay_bench(method: &str, scenario: &str, seconds: f64, repeats: usize) -> PyResult<(f64, f64, String)> {
+    let bad = |e: String| crate::errors::ConfigError::new_err(e);
+    let mut sc = tiptrack_sim::Scenario::builtin(scenario).map_err(|e| bad(e.to_string()))?;
+    sc.duration_s = seconds;
+    let rec = tiptrack_sim::simulate(&sc, 1);
+    let mut config = tiptrack_eval::view::config_for(&rec);
+    config.method = tiptrack_estimator::Method::parse(method).map_err(|e| bad(e.to_string()))?;
+    let inputs = tiptrack_eval::view::inputs(&rec, &config);
+    let period = 1_000_000_000 / 60;
+    let mut per_input = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let mut est = tiptrack_estimator::Estimator::new(&config).map_err(|e| bad(e.to_string()))?;
+        let mut next = inputs.first().map_or(0, |i| i.t_arrival_ns) + period;
+        let t0 = Instant::now();
+        for x in &inputs {
+            while next < x.t_arrival_ns {
+                black_box(est.output(next));
+                next += period;
+            }
+            est.on_sample(x.sensor, x.t_sensor_ns, x.t_arrival_ns, &x.sample);
+        }
+        per_input.push(t0.elapsed().as_nanos() as f64 * 1e-3 / inputs.len().max(1) as f64);
+    }
+    per_input.sort_by(f64::total_cmp);
+    let med = per_input[per_input.len() / 2];
+    let note = format!(
+        "the one estimator, method {method}, over {scenario} ({seconds:.0} s, {} inputs, outputs at 60 Hz), no transport; {:.0} inputs/s (median of {repeats})",
+        inputs.len(),
+        1e6 / med
+    );
+    Ok((med, *per_input.last().expect("at least one pass"), note))
 }
