@@ -97,6 +97,9 @@ pub struct EmCorrectionStatus {
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct GateCounts {
+    /// Samples are tested against the field generator's volume (false: the first ones were all
+    /// outside it, the sensor's frame is not the generator's, and the test was dropped).
+    pub volume_checked: bool,
     pub accepted: u64,
     pub non_finite: u64,
     pub outside_volume: u64,
@@ -112,7 +115,7 @@ impl GateCounts {
 
 impl From<RejectionCounts> for GateCounts {
     fn from(c: RejectionCounts) -> Self {
-        GateCounts { accepted: c.accepted, non_finite: c.non_finite, outside_volume: c.outside_volume, jump: c.jump, nis: c.nis }
+        GateCounts { volume_checked: true, accepted: c.accepted, non_finite: c.non_finite, outside_volume: c.outside_volume, jump: c.jump, nis: c.nis }
     }
 }
 
@@ -588,8 +591,8 @@ impl EmCorrection {
             bias_mm: self.latest.map(|b| b.b.into()),
             cov_eq26: self.latest.map(|b| arr3(&b.cov_eq26)),
             cov_corrected: self.latest.map(|b| arr3(&b.cov_corrected)),
-            coil_gate: self.coil.gate.counts().into(),
-            tip_gate: GateCounts { nis: self.tracker.rejections().gated, ..self.tip_gate.counts().into() },
+            coil_gate: GateCounts { volume_checked: self.coil.gate.volume_checked(), ..self.coil.gate.counts().into() },
+            tip_gate: GateCounts { volume_checked: self.tip_gate.volume_checked(), nis: self.tracker.rejections().gated, ..self.tip_gate.counts().into() },
             inflations: self.inflations,
             resets: self.resets,
             map_points: self.map.len(),

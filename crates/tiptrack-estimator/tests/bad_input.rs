@@ -142,3 +142,26 @@ fn ultrasound_clutter_far_from_every_live_track_is_counted_not_fused() {
     assert_eq!(s[1].updates, 3, "{:?}", s[1]);
     assert!((tip_x(&mut e, t - 20 * MS) - 10.0).abs() < 0.5);
 }
+
+#[test]
+fn an_em_tool_reported_in_another_frame_than_the_field_generators_is_still_used() {
+    // PLUS often sends a tool relative to a reference coil: coordinates round the origin, outside
+    // the generator's volume. tiptrack (the default with optical + em) drops the volume test after
+    // the first second of such samples and uses the EM.
+    let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    let mut b = SensorConfig::new("em2", "EM2ToEMReference", SensorKind::Em);
+    b.clock_offset_ms = Some(0.0);
+    let mut e = Estimator::new(&EstimatorConfig::with_sensors(vec![a, b])).unwrap();
+    assert_eq!(e.method(), tiptrack_estimator::Method::Tiptrack);
+    let near_origin = |x: f64| Sample::Pose { matrix: [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 5.0], [0.0, 0.0, 0.0, 1.0]] };
+    let mut t = 1_000 * MS;
+    for _ in 0..100 {
+        e.on_sample(0, t, t + 5 * MS, &near_origin(10.0));
+        e.on_sample(1, t, t + 5 * MS, &near_origin(10.0));
+        t += 20 * MS;
+    }
+    let c = &e.em_corrections()[0];
+    assert!(!c.tip_gate.volume_checked, "{c:?}");
+    assert!(c.tip_gate.outside_volume <= 40 && c.corrected > 50, "{c:?}");
+    assert_eq!(e.output(t).unwrap().sources, vec![0, 1]);
+}

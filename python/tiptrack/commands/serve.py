@@ -159,7 +159,10 @@ def _print_summary(s: dict[str, Any]) -> None:
             print(f"  {'':<14} EM correction ({e['method']}, learned at {e['coil']}): {e['frames']} optical frames, "
                   f"{e['map_points']} map points; at the tip {np.linalg.norm(tip) if tip else float('nan'):.2f} ± {sd:.2f} mm; "
                   f"change alarms {e['inflations']} inflate / {e['resets']} reset; "
-                  f"tip samples rejected {sum(v for k, v in e['tip_gate'].items() if k != 'accepted')}")
+                  f"tip samples rejected {sum(v for k, v in e['tip_gate'].items() if k not in ('accepted', 'volume_checked'))}"
+                  + ("" if e["tip_gate"].get("volume_checked", True) else
+                     "; volume test dropped (the first samples were all outside the field generator's volume: "
+                     "the EM frame is not the generator's)"))
     c = s.get("clients")
     if c:
         dropped = sum(x["dropped"] for x in c["connected"] + c["finished"])

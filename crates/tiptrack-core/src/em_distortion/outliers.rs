@@ -69,10 +69,20 @@ pub fn nis_threshold(dof: usize, prob: f64) -> f64 {
     chi2_quantile(prob, dof as f64)
 }
 
+/// Samples in a row, from a gate's first, outside the volume with none ever inside, after which
+/// the volume test is dropped: the sensor's frame is not the field generator's (PLUS reports a
+/// tool relative to a reference coil, `…ToEMReference`, or a registration was applied upstream).
+/// ~1 s at 40 Hz: no hand-held tool starts a session a second outside the volume and then enters.
+pub const FOREIGN_FRAME_AFTER: u32 = 40;
+
 /// Per-coil gate with counters.
 #[derive(Clone, Debug)]
 pub struct Gate {
     cfg: GateConfig,
+    /// Samples outside the volume since the first, while none has been inside.
+    outside_from_start: u32,
+    inside_seen: bool,
+    volume_checked: bool,
     threshold3: f64,
     last: Option<(Nanos, Vector3<f64>)>,
     counts: RejectionCounts,
@@ -82,12 +92,27 @@ pub struct Gate {
 impl Gate {
     /// A gate with no accepted sample yet.
     pub fn new(cfg: GateConfig) -> Self {
-        Gate { cfg, threshold3: nis_threshold(3, cfg.nis_prob), last: None, counts: RejectionCounts::default(), consecutive: 0 }
+        Gate {
+            cfg,
+            outside_from_start: 0,
+            inside_seen: false,
+            volume_checked: true,
+            threshold3: nis_threshold(3, cfg.nis_prob),
+            last: None,
+            counts: RejectionCounts::default(),
+            consecutive: 0,
+        }
     }
 
     /// The χ²₃ NIS threshold in use.
     pub fn nis_threshold3(&self) -> f64 {
         self.threshold3
+    }
+
+    /// Whether samples are still tested against the volume (false once the first
+    /// `FOREIGN_FRAME_AFTER` were all outside it: the frame is not the field generator's).
+    pub fn volume_checked(&self) -> bool {
+        self.volume_checked
     }
 
     /// Counters so far.
@@ -119,7 +144,12 @@ impl Gate {
             return self.reject(Rejection::NonFinite);
         }
         let inside = (0..3).all(|i| z[i] >= self.cfg.volume_min[i] && z[i] <= self.cfg.volume_max[i]);
-        if !inside {
+        self.inside_seen |= inside;
+        if !inside && self.volume_checked {
+            if !self.inside_seen {
+                self.outside_from_start += 1;
+                self.volume_checked = self.outside_from_start < FOREIGN_FRAME_AFTER;
+            }
             return self.reject(Rejection::OutsideVolume);
         }
         if let Some((t0, z0)) = self.last {
@@ -160,6 +190,28 @@ impl Gate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tool_in_another_frame_than_the_field_generators_is_not_refused_for_ever() {
+        // Reported relative to a reference coil: around the origin, "outside" the FG's volume.
+        let mut g = Gate::new(GateConfig::default());
+        let p = Vector3::new(10.0, -5.0, 3.0);
+        for k in 0..FOREIGN_FRAME_AFTER as i64 {
+            assert_eq!(g.check_sample(k * 25_000_000, &p), Err(Rejection::OutsideVolume));
+        }
+        assert!(!g.volume_checked());
+        assert_eq!(g.check_sample(FOREIGN_FRAME_AFTER as i64 * 25_000_000, &p), Ok(()));
+        assert_eq!(g.counts().outside_volume, FOREIGN_FRAME_AFTER as u64);
+        // The other tests stay: a jump is still one.
+        assert_eq!(g.check_sample(FOREIGN_FRAME_AFTER as i64 * 25_000_000 + 1, &(p + Vector3::new(30.0, 0.0, 0.0))), Err(Rejection::Jump));
+        // A tool that was once inside keeps its volume test however long it is outside after.
+        let mut g = Gate::new(GateConfig::default());
+        assert_eq!(g.check_sample(0, &Vector3::new(0.0, 0.0, -200.0)), Ok(()));
+        for k in 1..200 {
+            assert_eq!(g.check_sample(k * 25_000_000, &Vector3::new(0.0, 0.0, -600.0 - k as f64)), Err(Rejection::OutsideVolume));
+        }
+        assert!(g.volume_checked());
+    }
 
     #[test]
     fn every_reason_is_counted_and_nothing_else() {
