@@ -32,7 +32,7 @@ fn main() {
         if k == 0 && std::env::var("MEAS").is_ok() {
             measurements_report(&rec);
         }
-        let mut opts = Options { clocks, q_mm2_s3: std::env::var("Q").ok().and_then(|q| q.parse().ok()), ..Options::default() };
+        let mut opts = Options { clocks, rigid: std::env::var("RIGID").is_ok(), q_mm2_s3: std::env::var("Q").ok().and_then(|q| q.parse().ok()), ..Options::default() };
         if std::env::var("NOFLEX").is_ok() || std::env::var("NOUS").is_ok() {
             let mut c = opts.config_for(&rec);
             if std::env::var("NOFLEX").is_ok() {
@@ -76,9 +76,12 @@ fn main() {
             }
             let j = rec.truth.partition_point(|x| x.t_ns < *t_ns).min(rec.truth.len() - 1);
             let tr = &rec.truth[j];
+            let errs: Vec<f64> = (0..3).map(|m| scored[m].t_ns.iter().position(|t| t == t_ns).map_or(f64::NAN, |p| scored[m].err_mm[p])).collect();
+            if errs.iter().any(|e| e.is_nan()) {
+                continue; // compared where every method has an output
+            }
             let a = &mut acc[s];
-            for m in 0..3 {
-                let e = scored[m].t_ns.iter().position(|t| t == t_ns).map_or(f64::NAN, |p| scored[m].err_mm[p]);
+            for (m, e) in errs.iter().enumerate() {
                 a[m] += e * e;
             }
             if let Some(d) = tr.em_distortion_mm {
