@@ -35,9 +35,15 @@ def run(args: argparse.Namespace) -> int:
     print("  EM clock 80 ms ahead (20 ppm drift), tracked ultrasound; every clock found live from the data, no calibration")
     r = run_montecarlo("or-hard", args.runs, args.seed, args.workers, details=True)
     print(format_table(r))
-    print("  No method is consistent here yet: `patent` and `tiptrack` correct EM2 by the distortion the shaft coil EM1")
-    print("  meets against the optical pose, but nothing models the tip's bend, and the bias's cross-covariance with")
-    print("  the optical track is not carried yet; fusion already bridges the occlusion that optical_rigid cannot.")
+    m = r["methods"]
+    if {"tiptrack", "em_raw"} <= m.keys():
+        t, e = m["tiptrack"], m["em_raw"]
+        print(f"  tiptrack (what `serve` runs by default) learns the EM field against the optical (shaft and tip coil maps,"
+              f" the bend as state): {t['tip_rmse_mm']:.2f} mm, {e['tip_rmse_mm'] / t['tip_rmse_mm']:.1f}x below em_raw"
+              f" ({e['tip_rmse_occluded_mm'] / t['tip_rmse_occluded_mm']:.1f}x while occluded).")
+    if "oracle" in m:
+        print(f"  oracle (tiptrack given the true field, a yardstick): {m['oracle']['tip_rmse_mm']:.2f} mm; the gap is the field"
+              " the maps have not learned (the blackout's bend goes where no coil was seen).")
     index = write_report(r, args.report)
     print(f"  report: {index} (open it in a browser)")
     print(f"  time {time.perf_counter() - t0:.1f} s")
