@@ -82,6 +82,12 @@ pub struct SensorConfig {
     /// datasheet::EM_DISTORTION_SD_MM (an OR's 1–3 mm RMS); 0 in a clean, verified field.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub distortion_sd_mm: Option<f64>,
+    /// EM: the field generator's measurement volume in the sensor's own frame (its poses'
+    /// coordinates), `[[x, y, z] min, [x, y, z] max]`, mm; method `tiptrack` refuses samples outside
+    /// it. Default an NDI Aurora planar generator's ([−250, −250, −550] to [250, 250, −50]); a
+    /// tabletop or another vendor's generator has its own (its datasheet).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field_volume_mm: Option<[[f64; 3]; 2]>,
     /// EM coil degrees of freedom (5 or 6): picks the datasheet figures. Default 6.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dof: Option<u8>,
@@ -213,6 +219,7 @@ impl SensorConfig {
             noise_mm: None,
             orientation_noise_deg: None,
             distortion_sd_mm: None,
+            field_volume_mm: None,
             dof: None,
             stale_timeout_ms: default_stale(),
             clock: None,
@@ -433,6 +440,14 @@ impl EstimatorConfig {
                 }
                 if s.kind != SensorKind::Em {
                     return Err(EstimatorError::config(field("distortion_sd_mm"), "applies to an em sensor only"));
+                }
+            }
+            if let Some([lo, hi]) = s.field_volume_mm {
+                if !(lo.iter().chain(&hi).all(|v| v.is_finite()) && (0..3).all(|i| lo[i] < hi[i])) {
+                    return Err(EstimatorError::config(field("field_volume_mm"), format!("must be [min corner, max corner], finite, min < max on every axis; got {lo:?}, {hi:?}")));
+                }
+                if s.kind != SensorKind::Em {
+                    return Err(EstimatorError::config(field("field_volume_mm"), "applies to an em sensor only"));
                 }
             }
             if let Some(d) = s.dof {

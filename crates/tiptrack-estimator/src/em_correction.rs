@@ -298,7 +298,9 @@ impl EmCorrection {
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
-        let gate = || Gate::new(GateConfig::default());
+        // The generator's volume in the sensor's frame: configured, else an Aurora planar one's.
+        let volume = s.field_volume_mm.map_or(GateConfig::default(), |[lo, hi]| GateConfig { volume_min: lo.into(), volume_max: hi.into(), ..GateConfig::default() });
+        let gate = || Gate::new(volume);
         let bend = match flexible {
             Some(f) => {
                 let o = &config.sensors[optical];

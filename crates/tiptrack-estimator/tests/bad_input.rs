@@ -165,3 +165,29 @@ fn an_em_tool_reported_in_another_frame_than_the_field_generators_is_still_used(
     assert!(c.tip_gate.outside_volume <= 40 && c.corrected > 50, "{c:?}");
     assert_eq!(e.output(t).unwrap().sources, vec![0, 1]);
 }
+
+#[test]
+fn a_configured_field_volume_is_the_one_gated_by_and_a_bad_one_is_refused() {
+    // A tabletop generator, poses in a frame centred on it: the configured volume holds.
+    let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    let mut b = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
+    b.clock_offset_ms = Some(0.0);
+    b.field_volume_mm = Some([[-300.0, -300.0, 0.0], [300.0, 300.0, 600.0]]);
+    let mut e = Estimator::new(&EstimatorConfig::with_sensors(vec![a.clone(), b.clone()])).unwrap();
+    let at_z = |x: f64, z: f64| Sample::Pose { matrix: [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]] };
+    // Moving out through its far face (z = 600 mm) at 50 mm/s: inside, then refused.
+    let mut t = 1_000 * MS;
+    for k in 0..50 {
+        let z = 570.5 + k as f64;
+        e.on_sample(0, t, t + 5 * MS, &at_z(10.0, z));
+        e.on_sample(1, t, t + 5 * MS, &at_z(10.0, z));
+        t += 20 * MS;
+    }
+    let c = &e.em_corrections()[0];
+    assert!(c.tip_gate.volume_checked && c.tip_gate.outside_volume == 20 && c.tip_gate.accepted == 30, "{:?}", c.tip_gate);
+    for bad in [[[0.0, 0.0, 0.0], [0.0, 1.0, 1.0]], [[f64::NAN, 0.0, 0.0], [1.0, 1.0, 1.0]]] {
+        b.field_volume_mm = Some(bad);
+        let err = Estimator::new(&EstimatorConfig::with_sensors(vec![a.clone(), b.clone()])).err().expect("refused").to_string();
+        assert!(err.contains("field_volume_mm"), "{err}");
+    }
+}
