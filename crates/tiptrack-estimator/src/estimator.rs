@@ -381,7 +381,10 @@ impl Estimator {
                 continue;
             }
             let (Some(f), Some(last)) = (o.tracker.filter(), o.tracker.last_time()) else { continue };
-            let Some(threshold) = o.gate.probability.map(|p| tiptrack_core::stats::chi2_quantile(p, 3.0)) else { return true };
+            let threshold = o.tracker.gate_threshold();
+            if threshold.is_infinite() {
+                return true; // that tracker gates nothing: neither does this
+            }
             // The detection is older than the track (video lags): back along the velocity, the
             // covariance grown as over the same interval forward (a conservative spread).
             let dt = t_ns - last;
