@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Subcommands, in the order `tiptrack --help` lists them.
-COMMANDS = ["demo", "simulate", "replay", "evaluate", "montecarlo", "bench", "convert", "calibrate", "dropout", "serve"]
+COMMANDS = ["demo", "simulate", "replay", "evaluate", "montecarlo", "bench", "convert", "calibrate", "dropout", "serve", "config"]
 
 
 def build_parser() -> argparse.ArgumentParser:

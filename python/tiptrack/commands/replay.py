@@ -1,6 +1,23 @@
 """``tiptrack replay``: run one method over a recording and write the fused tip track.
 
     $ tiptrack replay or-hard-3.jsonl --method fused --out fused.jsonl
+    $ tiptrack replay session.jsonl --config tiptrack.toml --out fused.igs.mha   # a converted PLUS file, for Slicer
+
+The recording is a simulator's (``tiptrack simulate --out``) or a converted PLUS / NDI file
+(``tiptrack convert``; its device names are a user's, so give ``--config`` naming them). The
+suffix of ``--out`` chooses what is written:
+
+- ``.jsonl``: the fused-track file below (what ``tiptrack evaluate`` reads);
+- ``.npz``: ``t_ns`` (n,), ``tip_to_reference`` (n, 4, 4), ``position_cov`` (n, 3, 3) as ``serve
+  --out`` writes them, and ``status`` (n,) ``OK`` / ``INVALID``;
+- ``.igs.mha`` (or ``.mha``, ``.nrrd``): a PLUS sequence file Slicer's Sequences module opens:
+  per frame ``TipToReferenceTransform`` with ``TipToReferenceTransformStatus`` and the position
+  covariance as the field ``TipToReferencePositionCovariance`` (mm², 9 numbers row-major), read
+  back by ``tiptrack.formats.plus.read``.
+
+The methods fuse the tip's position only: the rotation of ``tip_to_reference`` is the identity
+(``serve`` streams the freshest valid pose's rotation). A time whose tip or covariance is not
+finite is ``INVALID``.
 
 Methods: ``em_raw``, ``optical_rigid``, ``fused``, ``fused_independent``, ``fused_ci``,
 ``centralized`` (crates/tiptrack-eval/src/methods.rs says what each one is). Output times are on
@@ -19,7 +36,13 @@ The fused-track file is JSON Lines. Line 1 is a header: ``{"format": "tiptrack-f
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_PLUS_SUFFIXES = (".mha", ".mhd", ".nrrd")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -29,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="tiptrack, patent, fused, fused_independent, fused_ci, centralized, em_raw, optical_rigid "
                         "(default: the config's method, else tiptrack where the recording has what it needs, "
                         "else fused: as serve)")
-    p.add_argument("--out", type=Path, required=True, metavar="FUSED.jsonl")
+    p.add_argument("--out", type=Path, required=True, metavar="OUT",
+                   help="FUSED.jsonl (the fused-track file), FUSED.npz, or FUSED.igs.mha (a PLUS sequence for Slicer)")
     p.add_argument("--config", type=Path, metavar="CFG.toml",
                    help="the sensors and method as in tiptrack.toml (e.g. from `tiptrack simulate --config-out`); "
                         "default: the configuration a user would have for the recording")
@@ -39,7 +63,51 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="process noise of the CV model (default: the true q of a point scenario, else the instrument default)")
     p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
                    help="sensor clocks: found live from the data (default), the scenario's true clocks, or none")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, parser=p)
+
+
+def out_kind(out: Path) -> str | None:
+    """``jsonl``, ``npz`` or ``plus`` by the suffix of ``out`` (None: not one we write)."""
+    name = out.name.lower()
+    if name.endswith(".jsonl"):
+        return "jsonl"
+    if name.endswith(".npz"):
+        return "npz"
+    if name.endswith(_PLUS_SUFFIXES):
+        return "plus"
+    return None
+
+
+def track_arrays(r: dict[str, Any]) -> dict[str, np.ndarray]:
+    """A replay's track as ``serve --out`` arrays, plus the status of each output time."""
+    t = np.asarray(r["t_ns"], dtype=np.int64)
+    tip = np.asarray(r["tip_mm"], dtype=np.float64).reshape(-1, 3)
+    cov = np.asarray(r["cov_mm2"], dtype=np.float64).reshape(-1, 3, 3)
+    m = np.broadcast_to(np.eye(4), (t.size, 4, 4)).copy()
+    m[:, :3, 3] = tip
+    ok = np.isfinite(tip).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
+    return {"t_ns": t, "tip_to_reference": m, "position_cov": cov, "status": np.where(ok, "OK", "INVALID")}
+
+
+def write_track(r: dict[str, Any], out: Path, kind: str, method: str, source: Path) -> None:
+    """Write the track of ``r`` (``native.replay``'s dict) as ``.npz`` or a PLUS sequence file."""
+    a = track_arrays(r)
+    if kind == "npz":
+        np.savez(out, **a)
+        return
+    from tiptrack.formats import plus
+
+    header = {"TiptrackMethod": method, "TiptrackSource": source.name, "TiptrackRotation": "identity (position fused only)"}
+    plus.write(plus.tip_track(a["t_ns"], a["tip_to_reference"], a["position_cov"], a["status"], header), out)
+
+
+def _is_converted(path: Path) -> bool:
+    """Whether a recording is a converted file (its header has ``source``) rather than a simulation."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return "source" in json.loads(f.readline())
+    except (OSError, ValueError):
+        return False
 
 
 def _norm(v: list[float]) -> float:
@@ -47,13 +115,15 @@ def _norm(v: list[float]) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tiptrack import TiptrackError
     from tiptrack import _tiptrack as native
 
+    kind = out_kind(args.out)
+    if kind is None:
+        args.parser.error(f"--out {args.out}: name it .jsonl, .npz or .igs.mha (the suffix chooses the format)")
     config_json = None
     cfg = None
     if args.config is not None:
-        import json
-
         from tiptrack.commands.serve import estimator_part, load_config
 
         cfg = load_config(args.config)
@@ -64,8 +134,17 @@ def run(args: argparse.Namespace) -> int:
     # With a configuration, its output rate (as `serve --replay --config` uses it).
     if args.rate_hz is None:
         args.rate_hz = float(cfg.get("rate_hz", 60.0)) if cfg is not None else 50.0
-    r = native.replay(str(args.recording), args.method, str(args.out), rate_hz=args.rate_hz, q_mm2_s3=args.q,
-                      clocks=args.clocks, config_json=config_json)
+    try:
+        r = native.replay(str(args.recording), args.method, str(args.out) if kind == "jsonl" else None,
+                          rate_hz=args.rate_hz, q_mm2_s3=args.q, clocks=args.clocks, config_json=config_json)
+    except TiptrackError as e:
+        if cfg is None and _is_converted(args.recording):
+            # The default configuration knows the simulator's device names only.
+            raise type(e)(f"{e}; {args.recording} is a converted file: give --config CFG.toml with a sensor per "
+                          "device (docs/serve.md)") from None
+        raise
+    if kind != "jsonl":
+        write_track(r, args.out, kind, args.method, args.recording)
     print(f"tiptrack replay: {args.method} over {args.recording}: {len(r['t_ns'])} outputs at {args.rate_hz:g} Hz, "
           f"{r['rejected']} inputs refused -> {args.out}")
     for c in r["clocks_found"]:

@@ -43,7 +43,8 @@ import numpy as np
 
 from tiptrack.formats import FormatError
 
-__all__ = ["SequenceFile", "read", "write", "read_metaimage", "read_nrrd", "write_metaimage", "write_nrrd", "OK"]
+__all__ = ["SequenceFile", "read", "write", "read_metaimage", "read_nrrd", "write_metaimage", "write_nrrd", "OK", "tip_track",
+           "TIP_TRANSFORM", "TIP_COVARIANCE"]
 
 OK = "OK"
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
@@ -684,3 +685,37 @@ def _frame_lines(seq: SequenceFile) -> Iterator[tuple[int, str, str]]:
         if seq.frame_numbers is not None:
             yield k, "FrameNumber", str(int(seq.frame_numbers[k]))
 
+
+
+# --------------------------------------------------------------------------------------------
+# A fused tip track as a sequence file Slicer's Sequences module opens
+
+TIP_TRANSFORM = "TipToReferenceTransform"
+# Slicer reads every frame field whose name contains "Transform" (and not "Status") as a 4x4, so
+# the covariance's name must not contain it.
+TIP_COVARIANCE = "TipToReferencePositionCovariance"
+# What Slicer itself writes for a tracking-only sequence (vtkMRMLLinearTransformSequenceStorageNode).
+_TRACKING_HEADER = {"AnatomicalOrientation": "RAI", "ElementSpacing": "1 1 1", "Offset": "0 0 0",
+                    "TransformMatrix": "1 0 0 0 1 0 0 0 1", "Kinds": "domain domain list"}
+
+
+def tip_track(t_ns: np.ndarray, tip_to_reference: np.ndarray, position_cov: np.ndarray, status: np.ndarray,
+              header: dict[str, str] | None = None) -> SequenceFile:
+    """A tip track as one PLUS sequence (no pixels): per frame ``TipToReferenceTransform`` (4×4),
+    ``TipToReferenceTransformStatus`` (``status``: OK or INVALID) and
+    ``TipToReferencePositionCovariance`` (the 3×3 in mm², 9 numbers row-major; absent where not
+    finite), at ``Timestamp`` = ``t_ns``. ``header`` adds text fields (e.g. the method).
+
+    >>> write(tip_track(t, m, c, st, {"TiptrackMethod": "fused"}), "fused.igs.mha")
+    """
+    n = int(t_ns.shape[0])
+    mats = np.array(tip_to_reference, dtype=np.float64).reshape(n, 4, 4)
+    st = np.asarray(status).astype(str)
+    mats[st != OK] = np.nan  # the reader's convention: a non-OK transform is NaN
+    cov = np.asarray(position_cov, dtype=np.float64).reshape(n, 3, 3)
+    cov_text: list[str | None] = [" ".join(_fmt(float(v)) for v in c.ravel()) if np.all(np.isfinite(c)) else None
+                                  for c in cov]
+    return SequenceFile(timestamps_ns=np.asarray(t_ns, dtype=np.int64), transforms={TIP_TRANSFORM: mats},
+                        statuses={TIP_TRANSFORM: st}, frame_numbers=np.arange(n, dtype=np.int64),
+                        frame_fields={TIP_COVARIANCE: cov_text}, pixel_type="MET_UCHAR",
+                        header={**_TRACKING_HEADER, **(header or {})})
