@@ -10,8 +10,22 @@ import sys
 COMMANDS = ["demo", "simulate", "replay", "evaluate", "montecarlo", "bench", "convert", "calibrate", "dropout", "serve", "config"]
 
 
+def package_version() -> str:
+    """The installed distribution's version; the extension's own if the package metadata is absent
+    (e.g. run from a source tree on PYTHONPATH)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("tiptrack")
+    except metadata.PackageNotFoundError:
+        import tiptrack
+
+        return str(getattr(tiptrack, "__version__", "unknown"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tiptrack", description="Surgical instrument tip tracking by asynchronous sensor fusion.")
+    p.add_argument("--version", action="version", version=f"tiptrack {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"tiptrack.commands.{name}").register(sub)

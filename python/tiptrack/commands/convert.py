@@ -46,7 +46,32 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="the clock of each input, in order (repeatable; default: from the file's header)")
     p.add_argument("--device", action="append", default=None, metavar="NAME",
                    help="with --out X.igs.mha: the recording's pose devices to write (repeatable; default all poses)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, parser=p)
+
+
+def check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse (exit 2, naming the option needed) every combination in which an option would do nothing."""
+    to_plus = args.out.name.lower().endswith(_PLUS_SUFFIXES)
+    if args.device is not None and not to_plus:
+        p.error("--device needs --out X.igs.mha (it picks the devices written to a PLUS file)")
+    if to_plus and args.clock is not None:
+        p.error("--clock names the clocks of inputs merged into a recording: it needs --out FILE.jsonl")
+    if args.frame_hz is not None and args.format != "ndi":
+        kinds = [_kind(i, args.format) for i in args.input]
+        if None not in kinds and "ndi" not in kinds:
+            p.error("--frame-hz applies to NDI Track exports only, and none of the inputs is one (--format ndi says it is)")
+
+
+def _kind(path: Path, fmt: str) -> str | None:
+    """What load() will read ``path`` as; None when it cannot tell (load() then says why)."""
+    if not path.is_file():
+        return None
+    if fmt == "auto" and path.name.lower().endswith(".jsonl"):
+        return "recording"
+    try:
+        return fmt if fmt != "auto" else detect(path)
+    except (OSError, ValueError):
+        return None
 
 
 def detect(path: Path) -> str:
@@ -108,6 +133,7 @@ def load_many(paths: list[Path], clocks: list[str] | None = None, fmt: str = "au
 def run(args: argparse.Namespace) -> int:
     from tiptrack.formats import plus, recording
 
+    check_options(args.parser, args)
     if args.out.name.lower().endswith(_PLUS_SUFFIXES):
         if len(args.input) != 1:
             raise ValueError("--out to a PLUS file takes one input recording (.jsonl)")

@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("fused", type=Path, metavar="FUSED.jsonl")
     p.add_argument("--truth", type=Path, required=True, metavar="REC.jsonl")
     p.add_argument("--json", action="store_true", help="print everything as JSON (error over time included)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, parser=p)
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
@@ -75,6 +75,8 @@ def format_text(r: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     from tiptrack import _tiptrack as native
 
+    if args.fused.name.lower().endswith((".npz", ".mha", ".mhd", ".nrrd")):
+        args.parser.error(f"{args.fused}: evaluate reads the fused-track .jsonl (`tiptrack replay ... --out FUSED.jsonl`)")
     r = native.evaluate(str(args.fused), str(args.truth))
     print(json.dumps(as_json(r)) if args.json else format_text(r))
     return 0

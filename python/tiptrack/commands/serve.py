@@ -117,16 +117,46 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="OpenIGTLink server to read from (repeatable; default from the config, else 127.0.0.1:18944)")
     p.add_argument("--listen", metavar="HOST:PORT", help="where Slicer connects (default 127.0.0.1:18945)")
     p.add_argument("--allow", action="append", metavar="IP", help="accept clients only from this IP (repeatable)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="output rate (default 60)")
-    p.add_argument("--pipeline", choices=PIPELINES, help="estimator (default: the config's method, else tiptrack "
-                   "with an em and an optical sensor, else fused); with --replay, default the recorded one")
+    p.add_argument("--rate-hz", type=float, metavar="HZ", help="output rate (default: the config's rate_hz, else 60)")
+    p.add_argument("--method", dest="pipeline", choices=PIPELINES, help="estimator (default: the config's method, else "
+                   "tiptrack with an em and an optical sensor, else fused); with --replay, default the recorded one")
+    # The former spelling, kept for scripts: `--method` is what replay, dropout-test and tiptrack.toml say.
+    p.add_argument("--pipeline", dest="pipeline", choices=PIPELINES, help=argparse.SUPPRESS)
     p.add_argument("--record", metavar="FILE", help="record every received message (crash-safe) for replay")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    p.add_argument("--seed", type=int, default=1, help="seed of the simulated scenario (default 1)")
-    p.add_argument("--truth", action="store_true", help="with --scenario: also serve TrueTipToReference")
+    p.add_argument("--seed", type=int, default=None, help="with --scenario: seed of the simulated scenario (default 1)")
+    p.add_argument("--truth", action="store_true", help="with --scenario (no --connect): the stand-in also sends "
+                   "TrueTipToReference")
     p.add_argument("--out", metavar="FILE.npz", help="with --replay (or --duration): save the fused outputs")
     p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, parser=p)
+
+
+# Options of a live run that an offline replay has no use for.
+_LIVE_ONLY = (("--connect", "connect"), ("--listen", "listen"), ("--allow", "allow"), ("--record", "record"),
+              ("--duration", "duration"))
+
+
+def check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse (exit 2, naming the option needed) every combination in which an option would do nothing."""
+    if args.replay:
+        if args.scenario:
+            p.error("--replay takes --config (for a recording), not --scenario")
+        given = [flag for flag, dest in _LIVE_ONLY if getattr(args, dest) is not None]
+        if given:
+            p.error(f"{', '.join(given)}: not with --replay (it runs offline, from the file)")
+        if args.rate_hz is not None and not args.config:
+            p.error("--rate-hz with --replay needs --config (a --record file replays at its recorded rate)")
+    elif not (args.config or args.scenario):
+        p.error("one of --config, --scenario or --replay is required")
+    if args.seed is not None and not args.scenario:
+        p.error("--seed needs --scenario NAME (it seeds the simulated room)")
+    if args.truth:
+        if not args.scenario or args.replay:
+            p.error("--truth needs --scenario NAME (the stand-in it starts sends TrueTipToReference)")
+        if args.connect:
+            p.error("--truth with --connect: the server connected to decides what it sends "
+                    "(`tiptrack simulate NAME --igtl-serve HOST:PORT --truth`); drop --connect or --truth")
 
 
 def _why(c: dict[str, Any]) -> str:
@@ -182,27 +212,28 @@ def _save(path: str, outputs: dict[str, np.ndarray]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_options(args.parser, args)
+    seed = 1 if args.seed is None else args.seed
     if args.replay:
-        if args.scenario:
-            raise SystemExit("tiptrack serve: --replay takes --config (for a recording), not --scenario")
-        return _report(replay(args.replay, args.pipeline, load_config(args.config) if args.config else None), args)
-    if not (args.config or args.scenario):
-        raise SystemExit("tiptrack serve: one of --config, --scenario or --replay is required")
-    cfg = load_config(args.config) if args.config else scenario_config(args.scenario, args.seed)
+        rcfg = load_config(args.config) if args.config else None
+        if rcfg is not None and args.rate_hz is not None:
+            rcfg["rate_hz"] = args.rate_hz
+        return _report(replay(args.replay, args.pipeline, rcfg), args)
+    cfg = load_config(args.config) if args.config else scenario_config(args.scenario, seed)
     if args.connect:
         cfg["connect"] = args.connect
     if args.listen:
         cfg["listen"] = args.listen
     if args.allow:
         cfg["allow"] = args.allow
-    if args.rate:
-        cfg["rate_hz"] = args.rate
+    if args.rate_hz:
+        cfg["rate_hz"] = args.rate_hz
     if args.record:
         cfg["record"] = args.record
     print(f"tiptrack serve: Slicer connects to {cfg.get('listen', '127.0.0.1:18945')}; Ctrl-C stops", file=sys.stderr)
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
-    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=args.seed,
+    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
               truth=args.truth, pipeline=args.pipeline)
     return _report(s, args)
 
