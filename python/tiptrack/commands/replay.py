@@ -93,7 +93,8 @@ def write_track(r: dict[str, Any], out: Path, kind: str, method: str, source: Pa
     """Write the track of ``r`` (``native.replay``'s dict) as ``.npz`` or a PLUS sequence file."""
     a = track_arrays(r)
     if kind == "npz":
-        np.savez(out, **a)
+        np.savez(out, t_ns=a["t_ns"], tip_to_reference=a["tip_to_reference"], position_cov=a["position_cov"],
+                 status=a["status"])
         return
     from tiptrack.formats import plus
 
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     kind = out_kind(args.out)
     if kind is None:
         args.parser.error(f"--out {args.out}: name it .jsonl, .npz or .igs.mha (the suffix chooses the format)")
+        return 2  # not reached: error() exits
     config_json = None
     cfg = None
     if args.config is not None:
