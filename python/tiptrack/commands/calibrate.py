@@ -17,9 +17,10 @@ pairs and prints. ``--json`` prints one JSON object with the fields listed in do
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -106,12 +107,11 @@ def relative(b: np.ndarray, a: np.ndarray) -> np.ndarray:
     """B⁻¹A for (n, 4, 4) stacks, B inverted as a rigid transform [R' −R't]. Tracker matrices are
     off SO(3) by ~5e-4 (PLUS files); their general inverse carries that error into every pose,
     which moves the tip of the PLUS landmark recording by 2 mm and its phantom faces from 133 to
-    136.5 mm apart, while the rigid inverse keeps the phantom's geometry."""
-    rt = np.transpose(b[:, :3, :3], (0, 2, 1))
-    inv = np.repeat(np.eye(4)[None], b.shape[0], axis=0)
-    inv[:, :3, :3] = rt
-    inv[:, :3, 3] = -np.einsum("nij,nj->ni", rt, b[:, :3, 3])
-    return inv @ a
+    136.5 mm apart, while the rigid inverse keeps the phantom's geometry. The tolerance is the
+    engine's for calibration poses (1e-2), which checks them next anyway."""
+    import tiptrack as tt
+
+    return tt.rigid_inverse(b, atol=1e-2) @ a
 
 
 def pair(a: Stream, b: Stream, max_dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -268,30 +268,355 @@ def _matrix_lines(m: Any) -> list[str]:
 # Subcommands
 
 
+# Is it one pivot, and is its stated σ honest?
+
+# The most a tip that rests in one divot strays: the tracker's own error at the tip (NDI
+# specifies 0.25 mm RMS for the Polaris Spectra, 0.48 / 0.70 mm RMS for 6- / 5-DoF Aurora coils
+# in the planar field) plus the tip's play in its divot, a fraction of a mm. 2 mm is about 3×
+# the worst of those: an RMS residual above it, or pivot points surely that far apart, are not
+# one pivot.
+DEFAULT_TOLERANCE_MM = 2.0
+# Repeated pivots (rocked dwells, time segments) are fitted down to this rocking. Each is judged
+# against its own covariance, which widens as its rotation shrinks, so less rocking costs the
+# tests power, not validity; 5° is the dwell detector's own floor for a rocked touch.
+PART_MIN_ROTATION_DEG = 5.0
+# One-sided level of the χ² tests: with an honest σ on independent pivots, one warning in 1000.
+CHI2_LEVEL = 0.999
+NOT_ONE_PIVOT_HINT = ("use `tiptrack calibrate dwell` for landmark touches (it finds each rocked touch), "
+                      "or --start-s/--end-s to keep the frames of one pivot")
+
+
+@dataclass
+class Check:
+    """One sanity check of a pivot: verdict "ok", "warn" (refused with --strict), "fail"
+    (refused) or "n/a"; one line of figures; the reason a refusal gives; the figures for JSON."""
+
+    name: str
+    verdict: str
+    text: str
+    reason: str = ""
+    figures: dict[str, float] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, Any]:
+        return {"name": self.name, "verdict": self.verdict, "text": self.text, **self.figures}
+
+
+def spread_chi2(values: list[np.ndarray], covs: list[np.ndarray]) -> tuple[float, int]:
+    """Σ (v_k − v̄)' C_k⁻¹ (v_k − v̄) about the weighted mean v̄ of K repeated 3-vector estimates,
+    and its dof 3(K − 1): χ²-distributed when the estimates are independent and their stated
+    covariances C_k honest."""
+    w = [np.linalg.inv(c) for c in covs]
+    mean = np.linalg.solve(sum(w), sum(wk @ v for wk, v in zip(w, values)))
+    return float(sum((v - mean) @ wk @ (v - mean) for v, wk in zip(values, w))), 3 * (len(values) - 1)
+
+
+def largest_move(points: list[np.ndarray], covs: list[np.ndarray]) -> tuple[float, float]:
+    """The largest distance between two of the points, and the largest lower 3σ bound on one
+    (|Δ| − 3σ along Δ, σ² = u'(C_j + C_k)u): how far apart two of them surely are."""
+    apart, surely = 0.0, 0.0
+    for j in range(len(points)):
+        for k in range(j + 1, len(points)):
+            d = points[k] - points[j]
+            dist = float(np.linalg.norm(d))
+            u = d / dist if dist > 0 else d
+            apart = max(apart, dist)
+            surely = max(surely, dist - 3.0 * float(np.sqrt(max(u @ (covs[j] + covs[k]) @ u, 0.0))))
+    return apart, surely
+
+
+def repeated_pivots(args: argparse.Namespace, s: Stream, t: np.ndarray, poses: np.ndarray) -> tuple[str, int, list[Any]]:
+    """Independent pivots of the same tool inside the input: one per rocked dwell when the
+    engine's dwell detector finds two or more (landmark touches, a divot visited twice), else one
+    per time segment (``--segments``, equal numbers of poses). Returns what they are, how many
+    parts there were, and the fits of those the engine accepts."""
+    import tiptrack as tt
+
+    parts: list[np.ndarray] = []
+    kind = "per-segment"
+    if s.clock == "file" and t.size:
+        try:
+            _, dwells = tt.detect_pivot_dwells(t, poses, min_rotation_deg=PART_MIN_ROTATION_DEG)
+        except tt.TiptrackError:
+            dwells = []
+        rocked = [np.arange(d.first, d.last + 1) for d in dwells if d.rotation_deg >= PART_MIN_ROTATION_DEG]
+        if len(rocked) >= 2:
+            parts, kind = rocked, "per-dwell"
+    if not parts:
+        parts = np.array_split(np.arange(t.size), args.segments)
+    fits = []
+    for idx in parts:
+        try:
+            fits.append(tt.pivot_calibration(poses[idx], args.method, min_rotation_deg=PART_MIN_ROTATION_DEG,
+                                             ransac_threshold_mm=args.ransac_threshold_mm))
+        except tt.TiptrackError:
+            pass  # too little rocking, or too few poses, in this part: it cannot take part
+    return kind, len(parts), fits
+
+
+def _chi2_text(chi2: float, limit: float, dof: int) -> str:
+    return f"χ² {chi2:.1f} {'>' if chi2 > limit else '≤'} {limit:.1f} (its {CHI2_LEVEL:.1%} point, dof {dof})"
+
+
+def pivot_checks(args: argparse.Namespace, r: Any, kind: str, n_parts: int, fits: list[Any]) -> list[Check]:
+    """RMS residual, rotation spread, one pivot point across the repeated pivots, and the stated
+    σ of the tip offset against their scatter."""
+    import tiptrack as tt
+
+    tol = args.tolerance_mm
+    rms_ok = r.rms_mm <= tol
+    checks = [Check("rms", "ok" if rms_ok else "fail", f"RMS residual {r.rms_mm:.3f} mm {'≤' if rms_ok else '>'} {tol:g} mm",
+                    "" if rms_ok else f"RMS residual {r.rms_mm:.1f} mm > {tol:g} mm", {"rms_mm": r.rms_mm, "limit_mm": tol}),
+                # The engine has refused less rocking than --min-rotation-deg about two axes already.
+                Check("rotation", "ok", f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}° "
+                                        f"≥ {args.min_rotation_deg:g}° about two axes")]
+    what = f"{len(fits)} {kind} pivots" + (f" (of {n_parts}; the rest rock too little)" if len(fits) < n_parts else "")
+    covs_ok = all(np.linalg.eigvalsh(c).min() > 0 for f in fits for c in (f.tip_offset_cov, f.pivot_point_cov))
+    if len(fits) < 2 or not covs_ok:
+        why = "fewer than two" if len(fits) < 2 else "a fit without residual (noise-free data)"
+        return checks + [Check(n, "n/a", f"{label}: {what}: {why}, not testable")
+                         for n, label in (("pivot_point", "pivot point"), ("sigma", "stated σ"))]
+
+    pts, pcov = [f.pivot_point for f in fits], [f.pivot_point_cov for f in fits]
+    chi2, dof = spread_chi2(pts, pcov)
+    limit = tt.chi2_quantile(CHI2_LEVEL, dof)
+    apart, surely = largest_move(pts, pcov)
+    stat = _chi2_text(chi2, limit, dof)
+    # Several places (or a drift) when the points differ beyond their σ *and* surely by more than
+    # one divot allows; beyond their σ only, the pivot point creeps or its σ is optimistic.
+    verdict = "fail" if chi2 > limit and surely > tol else "warn" if chi2 > limit else "ok"
+    reason = {"fail": f"the pivot point is not one point: {what} up to {apart:.1f} mm apart",
+              "warn": f"the pivot point moves beyond its stated σ across {what}, {stat}"}.get(verdict, "")
+    checks.append(Check("pivot_point", verdict, f"pivot point: {what} up to {apart:.2f} mm apart (≥ {surely:.2f} mm at 3σ), {stat}",
+                        reason, {"pivots": len(fits), "chi2": chi2, "dof": dof, "limit": limit, "apart_mm": apart,
+                                 "apart_3sigma_mm": surely}))
+
+    chi2, dof = spread_chi2([f.tip_offset for f in fits], [f.tip_offset_cov for f in fits])
+    ratio = float(np.sqrt(chi2 / dof))
+    stat = _chi2_text(chi2, limit, dof)
+    verdict = "warn" if chi2 > limit else "ok"
+    checks.append(Check("sigma", verdict, f"stated σ: the tip offsets of {what} scatter {ratio:.2f}× their stated σ, {stat}",
+                        f"the stated σ is {ratio:.1f}× too small for the scatter of {what}, {stat}" if verdict == "warn" else "",
+                        {"pivots": len(fits), "chi2": chi2, "dof": dof, "limit": limit, "ratio": ratio}))
+    return checks
+
+
+# Where a pivot's result goes: tiptrack.toml and a PLUS transform.
+
+
+def _toml_line(line: str) -> tuple[int, int]:
+    """Bracket depth change of one TOML line outside strings and comments, and where its comment starts."""
+    depth, quote, k = 0, "", 0
+    while k < len(line):
+        ch = line[k]
+        if quote:
+            if ch == "\\" and quote == '"':
+                k += 1
+            elif ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#":
+            return depth, k
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        k += 1
+    return depth, len(line.rstrip("\r\n"))
+
+
+def set_sensor_key(text: str, index: int, key: str, value: str) -> str | None:
+    """``text`` with ``key = value`` (``value`` may end in a comment) in its ``index``-th
+    ``[[sensors]]`` table: the key's lines replaced, comment and all (it spoke of the old value),
+    or the key added after the table's ``name``. None when the file is not laid out so (the
+    caller then says to edit it by hand)."""
+    import re
+
+    lines = text.splitlines(keepends=True)
+    depth, seen, inside = 0, -1, False
+    name_at = start = end = None
+    for i, line in enumerate(lines):
+        delta, cut = _toml_line(line)
+        code = line[:cut].strip()
+        if depth == 0 and code.startswith("["):
+            seen += re.fullmatch(r"\[\[\s*sensors\s*\]\]", code) is not None
+            inside = seen == index and re.fullmatch(r"\[\[\s*sensors\s*\]\]", code) is not None
+        elif depth == 0 and inside:
+            if re.match(rf"{key}\s*=", code):
+                start = i
+            elif name_at is None and re.match(r"name\s*=", code):
+                name_at = i
+        depth += delta
+        if start is not None and end is None and depth == 0:
+            end = i
+    eol = "\r\n" if "\r\n" in text else "\n"
+    if start is not None and end is not None:
+        indent = lines[start][: len(lines[start]) - len(lines[start].lstrip())]
+        lines[start:end + 1] = [f"{indent}{key} = {value}{eol}"]
+    elif name_at is not None and _toml_line(lines[name_at])[0] == 0:
+        indent = lines[name_at][: len(lines[name_at]) - len(lines[name_at].lstrip())]
+        if not lines[name_at].endswith(("\n", "\r")):
+            lines[name_at] += eol
+        lines.insert(name_at + 1, f"{indent}{key} = {value}{eol}")
+    else:
+        return None
+    return "".join(lines)
+
+
+def _toml_loads(text: str) -> dict[str, Any]:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10: the same parser as the tomli package
+        import tomli as tomllib  # type: ignore[no-redef,import-not-found]
+    return tomllib.loads(text)
+
+
+def _read_toml(path: Path) -> tuple[str, dict[str, Any]]:
+    import tiptrack as tt
+
+    try:
+        text = path.read_text()
+        return text, _toml_loads(text)
+    except OSError as e:
+        raise tt.ConfigError(f"--write-config {path}: cannot read it ({e.strerror})") from None
+    except ValueError as e:  # TOMLDecodeError
+        raise tt.ConfigError(f"--write-config {path}: not valid TOML ({e})") from None
+
+
+def sensor_index(path: Path, sensor: str) -> int:
+    """Which ``[[sensors]]`` entry of ``path`` is named ``sensor``; a ConfigError naming both if none is."""
+    import tiptrack as tt
+
+    _, tree = _read_toml(path)
+    names = [str(x.get("name")) for x in tree.get("sensors", []) if isinstance(x, dict)]
+    if sensor not in names:
+        raise tt.ConfigError(f"--write-config {path}: no sensor named {sensor!r} (its [[sensors]] are: {', '.join(names) or 'none'})")
+    return names.index(sensor)
+
+
+def write_tip_offset(path: Path, sensor: str, tip: Any, note: str) -> None:
+    """Set ``tip_offset_mm`` of the sensor named ``sensor`` in the tiptrack.toml ``path``, with
+    ``note`` as its comment, every other line as it was. The edited text must read back to the old
+    tree with only that key changed, or nothing is written."""
+    import copy
+    import os
+
+    import tiptrack as tt
+    from tiptrack.formats.toml_out import _scalar
+
+    k = sensor_index(path, sensor)
+    text, tree = _read_toml(path)
+    value = [float(v) for v in np.asarray(tip).ravel()]
+    new = set_sensor_key(text, k, "tip_offset_mm", f"{_scalar(value)}  # {note}")
+    want = copy.deepcopy(tree)
+    want["sensors"][k]["tip_offset_mm"] = value
+    if new is None or _toml_loads(new) != want:
+        raise tt.ConfigError(f"--write-config {path}: cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
+                             f"set it by hand: tip_offset_mm = {_scalar(value)}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new)
+    os.replace(tmp, path)  # whole or not at all
+
+
+def plus_tool_name(stream_name: str) -> str:
+    """``Stylus`` of ``StylusToReference``: the name before the first ``To`` that starts a word."""
+    import re
+
+    m = re.match(r"(.+?)To(?=[A-Z0-9_])", stream_name)
+    return m.group(1) if m else stream_name
+
+
+def write_plus_transform(path: Path, frm: str, to: str, matrix: Any, error_mm: float) -> None:
+    """A ``<Transform From To Matrix Error Date>`` in ``<PlusConfiguration><CoordinateDefinitions>``,
+    as PLUS's fCal records a pivot calibration (Error: the RMS residual, mm; Date: MMDDYY_HHMMSS).
+    An existing PLUS configuration (a device-set file) is updated in place: that From/To replaced
+    or added, everything else kept; a new file holds just this element."""
+    import os
+    import xml.etree.ElementTree as ET
+
+    import tiptrack as tt
+
+    if path.exists():
+        try:
+            root = ET.parse(path, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))).getroot()
+        except ET.ParseError as e:
+            raise tt.ConfigError(f"--plus-out {path}: exists but is not XML ({e})") from None
+        if root.tag != "PlusConfiguration":
+            raise tt.ConfigError(f"--plus-out {path}: exists but its root is <{root.tag}>, not <PlusConfiguration>")
+    else:
+        root = ET.Element("PlusConfiguration")
+    defs = root.find("CoordinateDefinitions")
+    if defs is None:
+        defs = ET.SubElement(root, "CoordinateDefinitions")
+    el = next((e for e in defs.findall("Transform") if e.get("From") == frm and e.get("To") == to), None)
+    if el is None:
+        el = ET.SubElement(defs, "Transform")
+    el.attrib.update({"From": frm, "To": to, "Matrix": " ".join(repr(float(v)) for v in np.asarray(matrix).ravel()),
+                      "Error": repr(float(error_mm)), "Date": datetime.datetime.now().strftime("%m%d%y_%H%M%S")})
+    ET.indent(root, space="  ")
+    tmp = path.with_name(path.name + ".tmp")
+    ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
+    os.replace(tmp, path)
+
+
 def _pivot(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
-    s, _, poses, dropped = _tracked(args, args.input, args.tool)
-    r = tt.pivot_calibration(poses, args.method, min_rotation_deg=args.min_rotation_deg,
-                             ransac_threshold_mm=args.ransac_threshold_mm)
+    if args.segments < 2 or not args.tolerance_mm > 0:
+        raise ValueError(f"--segments takes 2 or more (got {args.segments}), --tolerance-mm a length > 0 (got {args.tolerance_mm:g})")
+    if (args.write_config is None) != (args.sensor is None):
+        raise ValueError("--write-config FILE and --sensor NAME go together: the sensor of FILE whose tip_offset_mm to set")
+    if args.write_config is not None:
+        sensor_index(args.write_config, args.sensor)  # a wrong file or name is said before the work, not after
+    s, t, poses, dropped = _tracked(args, args.input, args.tool)
+    try:
+        r = tt.pivot_calibration(poses, args.method, min_rotation_deg=args.min_rotation_deg,
+                                 ransac_threshold_mm=args.ransac_threshold_mm)
+    except tt.CalibrationError as e:
+        if "rotation" not in str(e):
+            raise
+        raise tt.CalibrationError(f"{e}; a pivot rocks the tool about its resting tip: {NOT_ONE_PIVOT_HINT}") from None
+    checks = pivot_checks(args, r, *repeated_pivots(args, s, t, poses))
+    fails = [c.reason for c in checks if c.verdict == "fail"]
+    warns = [c.reason for c in checks if c.verdict == "warn"]
+    refused = (f"pivot: not one pivot ({'; '.join(fails)}): {NOT_ONE_PIVOT_HINT}" if fails else
+               f"pivot: --strict: {'; '.join(warns)}" if warns and args.strict else None)
+
     tip_sd, piv_sd = np.sqrt(np.diag(r.tip_offset_cov)), np.sqrt(np.diag(r.pivot_point_cov))
     frame = f"{s.name}" + (f" relative to {args.reference}" if args.reference else "")
-    out = {
-        "tip_offset_mm": _vec(r.tip_offset), "pivot_point_mm": _vec(r.pivot_point), "rms_mm": r.rms_mm,
-        "tip_offset_sd_mm": _vec(tip_sd), "pivot_point_sd_mm": _vec(piv_sd),
-        "tip_offset_cov_mm2": _mat(r.tip_offset_cov), "pivot_point_cov_mm2": _mat(r.pivot_point_cov),
-        "rms_component_mm": r.rms_component_mm, "method": args.method, "poses_used": len(r.inliers),
+    head = [f"tiptrack calibrate pivot: {args.input.name}, {frame}, method {args.method}",
+            f"  poses        {len(r.inliers)} used of {poses.shape[0]} valid ({dropped} not OK dropped), "
+            f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°"]
+    result = [f"  tip offset   {_xyz(r.tip_offset)}  ± {_xyz(tip_sd)} (1σ), |tip| = {np.linalg.norm(r.tip_offset):.3f} mm",
+              f"  pivot point  {_xyz(r.pivot_point)}  ± {_xyz(piv_sd)} (1σ)",
+              f"  RMS error    {r.rms_mm:.3f} mm (3-D tip scatter; {r.rms_component_mm:.3f} mm per coordinate)"]
+    report = [f"  checks       one pivot? (--tolerance-mm {args.tolerance_mm:g})",
+              *(f"    {c.verdict.upper() if c.verdict in ('warn', 'fail') else c.verdict:<5} {c.text}" for c in checks)]
+    out: dict[str, Any] = {
+        "rms_mm": r.rms_mm, "rms_component_mm": r.rms_component_mm, "method": args.method, "poses_used": len(r.inliers),
         "poses_valid": int(poses.shape[0]), "poses_dropped": dropped, "rotation_spread_deg": list(r.rotation_spread_deg),
+        "checks": [c.as_json() for c in checks], "refused": refused, "warnings": warns,
     }
-    lines = [
-        f"tiptrack calibrate pivot: {args.input.name}, {frame}, method {args.method}",
-        f"  poses        {len(r.inliers)} used of {poses.shape[0]} valid ({dropped} not OK dropped), "
-        f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°",
-        f"  tip offset   {_xyz(r.tip_offset)}  ± {_xyz(tip_sd)} (1σ), |tip| = {np.linalg.norm(r.tip_offset):.3f} mm",
-        f"  pivot point  {_xyz(r.pivot_point)}  ± {_xyz(piv_sd)} (1σ)",
-        f"  RMS error    {r.rms_mm:.3f} mm (3-D tip scatter; {r.rms_component_mm:.3f} mm per coordinate)",
-    ]
-    return _emit(args, out, lines)
+    if refused is not None:  # no tip offset to copy from a refused calibration, and nothing written
+        _emit(args, out, head + report)
+        raise tt.CalibrationError(refused)
+    out |= {"tip_offset_mm": _vec(r.tip_offset), "pivot_point_mm": _vec(r.pivot_point),
+            "tip_offset_sd_mm": _vec(tip_sd), "pivot_point_sd_mm": _vec(piv_sd),
+            "tip_offset_cov_mm2": _mat(r.tip_offset_cov), "pivot_point_cov_mm2": _mat(r.pivot_point_cov),
+            "tip_to_tool": _mat(r.tip_to_tool())}
+    written = []
+    if args.write_config is not None:
+        note = f"tiptrack calibrate pivot, {args.input.name}, RMS {r.rms_mm:.3f} mm, {datetime.date.today().isoformat()}"
+        write_tip_offset(args.write_config, args.sensor, r.tip_offset, note)
+        written.append(f"  written      tip_offset_mm of sensor {args.sensor!r} in {args.write_config}")
+    if args.plus_out is not None:
+        tool = plus_tool_name(s.name)
+        frm, to = args.plus_from or f"{tool}Tip", args.plus_to or tool
+        write_plus_transform(args.plus_out, frm, to, r.tip_to_tool(), r.rms_mm)
+        written.append(f"  written      {frm}To{to} (PLUS <Transform From={frm!r} To={to!r}>) in {args.plus_out}")
+    for w in warns:
+        print(f"tiptrack calibrate pivot: WARNING: {w} (--strict refuses)", file=sys.stderr)
+    return _emit(args, out, head + result + report + written)
 
 
 def _dwells(args: argparse.Namespace, path: Path, tool: str) -> tuple[Stream, np.ndarray | None, list[Any], int]:
@@ -598,6 +923,20 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--method", choices=["lsq", "sphere", "ransac"], default="lsq")
     q.add_argument("--min-rotation-deg", type=float, default=15.0, help="least rocking about each of two axes (default 15°)")
     q.add_argument("--ransac-threshold-mm", type=float, default=2.0)
+    q.add_argument("--tolerance-mm", type=float, default=DEFAULT_TOLERANCE_MM,
+                   help=f"most a tip resting in one divot strays (default {DEFAULT_TOLERANCE_MM:g}): a larger RMS residual, or "
+                        "pivot points surely farther apart, are refused as not one pivot")
+    q.add_argument("--segments", type=int, default=4,
+                   help="time segments whose pivots are compared when the input has fewer than two rocked dwells (default 4)")
+    q.add_argument("--strict", action="store_true",
+                   help="refuse (exit 2) on a warning too: a pivot point that moves or a stated σ its repeats contradict")
+    q.add_argument("--write-config", type=Path, default=None, metavar="TIPTRACK.TOML",
+                   help="set the tip_offset_mm of --sensor in this existing tiptrack.toml (the rest of the file kept)")
+    q.add_argument("--sensor", default=None, metavar="NAME", help="with --write-config: the [[sensors]] name to set")
+    q.add_argument("--plus-out", type=Path, default=None, metavar="FILE.xml",
+                   help="write the result as a PLUS <Transform> (as fCal does); an existing PLUS configuration is updated")
+    q.add_argument("--plus-from", default=None, metavar="NAME", help="its From frame (default: the tool's name + Tip, e.g. StylusTip)")
+    q.add_argument("--plus-to", default=None, metavar="NAME", help="its To frame (default: the tool's name, e.g. Stylus)")
     common(q)
     q.set_defaults(run=_pivot)
 
