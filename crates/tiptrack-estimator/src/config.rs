@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::datasheet;
 use crate::error::EstimatorError;
 use crate::method::Method;
+pub use crate::reference::ReferenceLost;
 
 /// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
 pub type Mat4 = [[f64; 4]; 4];
@@ -30,6 +31,10 @@ pub enum SensorKind {
     /// A position of the tip itself (any point sensor).
     Position,
     Force,
+    /// A tracked patient reference (`ReferenceToOpticalTracker`): the output is relative to it;
+    /// the sensors of its tracker (and any with `follows_reference`) are mapped through it
+    /// (reference.rs).
+    Reference,
 }
 
 /// How a sensor's clock is known (the `clock` key of a sensor).
@@ -141,6 +146,13 @@ pub struct SensorConfig {
     /// calibration gives it (method `tiptrack` then carries its bend as state, deflection.rs).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flexible: Option<FlexibleSegment>,
+    /// With a tracked reference (a `reference` sensor): whether this sensor's poses are mapped
+    /// through it. Default: yes for a tool of the reference's own tracker (the `To` side of the
+    /// devices alike), no for another tracker's (its `to_reference` then is a fixed registration
+    /// to the patient). `true` on another tracker's sensor makes its `to_reference` the map from
+    /// its tracker to the reference's tracker (e.g. EmTrackerToOpticalTracker, hand-eye).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub follows_reference: Option<bool>,
 }
 
 /// The flexible distal segment of an instrument (the `flexible` of an em sensor): a constant-
@@ -233,6 +245,7 @@ impl SensorConfig {
             latency_max_ms: default_latency_max(),
             shaft_coils: Vec::new(),
             flexible: None,
+            follows_reference: None,
         }
     }
 
@@ -295,6 +308,10 @@ pub struct EstimatorConfig {
     pub gate_probability: f64,
     #[serde(default = "default_reinit")]
     pub gate_reinit_after: u32,
+    /// With a tracked reference: `hold` (default: the tip still given from what is left, its
+    /// covariance growing) or `stop` (no output) while the reference is lost.
+    #[serde(default)]
+    pub on_reference_lost: ReferenceLost,
     pub sensors: Vec<SensorConfig>,
 }
 
@@ -314,6 +331,8 @@ struct ConfigWithoutMethod {
     gate_probability: f64,
     #[serde(default = "default_reinit")]
     gate_reinit_after: u32,
+    #[serde(default)]
+    on_reference_lost: ReferenceLost,
     sensors: Vec<SensorConfig>,
 }
 
@@ -326,6 +345,7 @@ impl From<ConfigWithoutMethod> for EstimatorConfig {
             clock_reference: c.clock_reference,
             gate_probability: c.gate_probability,
             gate_reinit_after: c.gate_reinit_after,
+            on_reference_lost: c.on_reference_lost,
             sensors: c.sensors,
         }
     }
@@ -341,6 +361,7 @@ impl EstimatorConfig {
             clock_reference: None,
             gate_probability: default_gate(),
             gate_reinit_after: default_reinit(),
+            on_reference_lost: ReferenceLost::default(),
             sensors,
         }
     }
@@ -372,7 +393,20 @@ impl EstimatorConfig {
         (self.future_tolerance_ms * 1e6).round() as i64
     }
 
+    /// Every check of the configuration; an error names the key and, for a sensor's, the sensor.
     pub fn validate(&self) -> Result<(), EstimatorError> {
+        self.validate_keys().map_err(|e| match e {
+            EstimatorError::Config { field, message } => {
+                let sensor = field.strip_prefix("sensors[").and_then(|r| r.split(']').next()).and_then(|i| i.parse::<usize>().ok());
+                match sensor.and_then(|i| self.sensors.get(i)) {
+                    Some(s) => EstimatorError::Config { message: format!("{message} (sensor {:?}, device {:?})", s.name, s.device), field },
+                    None => EstimatorError::Config { field, message },
+                }
+            }
+        })
+    }
+
+    fn validate_keys(&self) -> Result<(), EstimatorError> {
         let positive = |field: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
@@ -527,6 +561,7 @@ impl EstimatorConfig {
                 }
             }
         }
+        self.check_reference()?;
         let clocks = self.clocks()?;
         for (i, (s, c)) in self.sensors.iter().zip(&clocks).enumerate() {
             if s.clock_via.is_some() && !matches!(c, SensorClock::Online { .. }) {
@@ -582,6 +617,79 @@ impl EstimatorConfig {
         Ok(())
     }
 
+    /// The tracked reference sensor (kind `reference`), if one is configured.
+    pub fn reference_index(&self) -> Option<usize> {
+        self.sensors.iter().position(|s| s.kind == SensorKind::Reference)
+    }
+
+    /// Whether sensor `i`'s poses are mapped through the tracked reference (`follows_reference`,
+    /// default: a tool of the reference's own tracker).
+    pub fn follows_reference(&self, i: usize) -> bool {
+        let Some(r) = self.reference_index() else { return false };
+        let s = &self.sensors[i];
+        if i == r {
+            return false;
+        }
+        s.follows_reference.unwrap_or_else(|| {
+            let frame = tracker_frame(&self.sensors[r].device);
+            // An ultrasound sensor's poses are its probe's.
+            let own = s.probe_device.as_deref().unwrap_or(&s.device);
+            frame.is_some() && tracker_frame(own) == frame
+        })
+    }
+
+    fn check_reference(&self) -> Result<(), EstimatorError> {
+        let refs: Vec<usize> = (0..self.sensors.len()).filter(|&i| self.sensors[i].kind == SensorKind::Reference).collect();
+        if let Some(&second) = refs.get(1) {
+            return Err(EstimatorError::config(
+                format!("sensors[{second}].kind"),
+                format!("{:?} is a second tracked reference ({:?} is one): the output has one frame", self.sensors[second].name, self.sensors[refs[0]].name),
+            ));
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            let field = |f: &str| format!("sensors[{i}].{f}");
+            if s.kind == SensorKind::Reference {
+                let extra = [
+                    ("tip_offset_mm", s.tip_offset_mm != [0.0; 3]),
+                    ("to_reference", s.to_reference != IDENTITY),
+                    ("follows_reference", s.follows_reference.is_some()),
+                    ("clock_via", s.clock_via.is_some()),
+                    ("shaft_coils", !s.shaft_coils.is_empty()),
+                    ("flexible", s.flexible.is_some()),
+                    ("clock", s.clock == Some(ClockMode::Online)),
+                ];
+                if let Some((key, _)) = extra.iter().find(|(_, set)| *set) {
+                    return Err(EstimatorError::config(
+                        field(key),
+                        "does not apply to the tracked reference (it defines the output frame and shares its tracker's clock)",
+                    ));
+                }
+                if tracker_frame(&s.device).is_none() {
+                    return Err(EstimatorError::config(field("device"), format!("{:?} does not name its tracker (PLUS's ReferenceToTracker form)", s.device)));
+                }
+                continue;
+            }
+            if refs.is_empty() {
+                if s.follows_reference.is_some() {
+                    return Err(EstimatorError::config(field("follows_reference"), "there is no tracked reference (a sensor of kind \"reference\") to follow"));
+                }
+                continue;
+            }
+            let same_tracker = s.follows_reference.is_none() && self.follows_reference(i);
+            if same_tracker && s.to_reference != IDENTITY {
+                return Err(EstimatorError::config(
+                    field("to_reference"),
+                    format!(
+                        "{:?} is on the tracked reference's tracker, so its poses are mapped through {:?}; a fixed to_reference as well \
+                         contradicts that: remove it, or set follows_reference = false",
+                        s.device, self.sensors[refs[0]].device
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// The sensor the online clocks are found against: `clock_reference`, else the first
     /// optical sensor; `None` without either.
     pub fn clock_reference_index(&self) -> Result<Option<usize>, EstimatorError> {
@@ -592,7 +700,7 @@ impl EstimatorConfig {
                     .iter()
                     .position(|s| &s.name == name)
                     .ok_or_else(|| EstimatorError::config("clock_reference", format!("{name:?} is not the name of a configured sensor")))?;
-                if matches!(self.sensors[i].kind, SensorKind::Force | SensorKind::Us) {
+                if matches!(self.sensors[i].kind, SensorKind::Force | SensorKind::Us | SensorKind::Reference) {
                     return Err(EstimatorError::config(
                         "clock_reference",
                         format!("{name:?} is a {:?} sensor: clocks are found against a tracked tool", self.sensors[i].kind),
@@ -663,6 +771,15 @@ impl EstimatorConfig {
             })
             .collect()
     }
+}
+
+/// The tracker frame of a PLUS device name, the `To` side: `OpticalTracker` of
+/// `StylusToOpticalTracker` (the first `To` between a lower-case letter or digit and an upper-case one).
+pub fn tracker_frame(device: &str) -> Option<&str> {
+    let b = device.as_bytes();
+    (1..b.len().saturating_sub(2))
+        .find(|&k| &b[k..k + 2] == b"To" && (b[k - 1].is_ascii_lowercase() || b[k - 1].is_ascii_digit()) && b[k + 2].is_ascii_uppercase())
+        .map(|k| &device[k + 2..])
 }
 
 /// The DEVICE_NAME field as PlusServer sends it: the first 20 bytes (ASCII names only).

@@ -20,7 +20,8 @@ const SQRT3: f64 = 1.732_050_807_568_877_2;
 /// Position noise, mm, 1σ per axis.
 pub fn noise_mm(kind: SensorKind, dof: u8) -> f64 {
     match kind {
-        SensorKind::Optical => 0.25 / SQRT3,
+        // A reference marker is an optical tool (of an EM tracker's, the EM figure is configured).
+        SensorKind::Optical | SensorKind::Reference => 0.25 / SQRT3,
         SensorKind::Em if dof == 5 => 0.70 / SQRT3,
         SensorKind::Em => 0.48 / SQRT3,
         SensorKind::Us => 1.0,
@@ -32,7 +33,7 @@ pub fn noise_mm(kind: SensorKind, dof: u8) -> f64 {
 /// Orientation noise of the tool, degrees, 1σ per axis.
 pub fn orientation_noise_deg(kind: SensorKind, dof: u8) -> f64 {
     match kind {
-        SensorKind::Optical => 0.2,
+        SensorKind::Optical | SensorKind::Reference => 0.2,
         SensorKind::Em if dof == 5 => 0.20,
         SensorKind::Em => 0.30,
         SensorKind::Us => 0.2, // the probe's optical marker

@@ -307,7 +307,7 @@ impl EmCorrection {
                 let configs: Vec<LocalTrackerConfig> = config.sensors.iter().map(crate::estimator::tracker_config).collect();
                 let tracks = (0..n)
                     .map(|i| {
-                        (i != em && config.sensors[i].kind != SensorKind::Force)
+                        (i != em && !matches!(config.sensors[i].kind, SensorKind::Force | SensorKind::Reference))
                             .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
                             .transpose()
                     })
@@ -369,6 +369,16 @@ impl EmCorrection {
     }
 
     /// Whether the EM sensor is its own shaft coil (a rigid tool without shaft coils).
+    /// The shaft coil's bias of the latest optical frame if it is newer than frame `seen`: (its
+    /// time, EM − optical at the coil, its covariance with the EM's distortion allowance).
+    pub(crate) fn new_bias(&self, seen: &mut u64) -> Option<(Nanos, Vector3<f64>, Matrix3<f64>)> {
+        if self.frames <= *seen {
+            return None;
+        }
+        *seen = self.frames;
+        self.latest.map(|b| (b.t, b.b, b.cov_corrected + Matrix3::identity() * self.distortion_var))
+    }
+
     pub(crate) fn learns_from_itself(&self) -> bool {
         self.coil.index == SELF_COIL
     }

@@ -28,11 +28,13 @@ use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
 
 use crate::clocks::{ClockStatus, Placement, SensorClocks};
 use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
+use crate::disagreement::Disagreement;
 use crate::em_correction::{EmCorrection, EmCorrectionStatus, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
 use crate::probe::Probe;
+use crate::reference::{ReferenceLost, TrackedReference};
 use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};
 
 /// Prior variances of the velocity at a local track's start, (mm/s)²: σ = 300 mm/s covers a
@@ -61,6 +63,10 @@ struct SensorState {
     without_probe_pose: u64,
     /// Ultrasound detections no live tracker puts the tip near (clutter, a bright reflector).
     clutter: u64,
+    /// Follows the tracked reference: its tracker's map to the reference's tracker (identity for
+    /// the reference's own tracker); its poses are mapped to Reference before anything else.
+    follows: Option<Mat4>,
+    without_reference: u64,
     nis_sum: f64,
     nis_count: u64,
     center_rejected: Rejections,
@@ -84,6 +90,16 @@ pub struct Estimator {
     /// The EM-correcting methods asked for (`patent`, `tiptrack`), each with its corrected EM track
     /// and its own fusion center.
     corrections: Vec<EmCorrection>,
+    reference: Option<TrackedReference>,
+    on_reference_lost: ReferenceLost,
+    /// The sensors' tips compared pairwise (disagreement.rs); `direct[i]`: by sensor i's own
+    /// measurements (not a tip coil on a flexible segment: it is compared by its shaft coil's
+    /// bias against the optical instead), and the coil frames seen.
+    disagreement: Disagreement,
+    direct: Vec<bool>,
+    coil_frames_seen: u64,
+    /// The latest arrival seen (status messages say whether the reference is lost by it).
+    last_arrival_ns: Option<i64>,
 }
 
 /// The local tracker settings of one sensor. Its clock is the reference: samples reach it
@@ -127,6 +143,16 @@ impl Estimator {
         for m in methods {
             m.check(config)?;
         }
+        // A follower's poses reach everything below already in Reference (reference.rs).
+        let follows: Vec<Option<Mat4>> = (0..config.sensors.len()).map(|i| config.follows_reference(i).then_some(config.sensors[i].to_reference)).collect();
+        let reference = config.reference_index().map(|r| TrackedReference::new(r, &config.sensors[r]));
+        let mut mapped = config.clone();
+        for (s, f) in mapped.sensors.iter_mut().zip(&follows) {
+            if f.is_some() {
+                s.to_reference = crate::config::IDENTITY;
+            }
+        }
+        let config = &mapped;
         let q = config.process_noise;
         let model_error = |e: TrackerError| EstimatorError::config("sensors", e.to_string());
         let sensors = config
@@ -150,6 +176,8 @@ impl Estimator {
                     duplicates: 0,
                     without_probe_pose: 0,
                     clutter: 0,
+                    follows: None,
+                    without_reference: 0,
                     nis_sum: 0.0,
                     nis_count: 0,
                     center_rejected: Rejections::default(),
@@ -158,6 +186,10 @@ impl Estimator {
                 })
             })
             .collect::<Result<Vec<_>, EstimatorError>>()?;
+        let mut sensors = sensors;
+        for (s, f) in sensors.iter_mut().zip(follows) {
+            s.follows = f;
+        }
         let n = sensors.len();
         let (window_ns, future_tolerance_ns) = (config.reorder_window_ns(), config.future_tolerance_ns());
         let wants = |f: fn(&Method) -> bool| n > 0 && (methods.iter().any(f) || f(&config.method));
@@ -198,6 +230,14 @@ impl Estimator {
             q,
             future_tolerance_ns,
             log: None,
+            reference,
+            on_reference_lost: config.on_reference_lost,
+            disagreement: Disagreement::new(
+                &config.sensors.iter().map(|s| matches!(s.kind, SensorKind::Optical | SensorKind::Em | SensorKind::Position | SensorKind::Us)).collect::<Vec<_>>(),
+            ),
+            direct: config.sensors.iter().map(|s| s.flexible.is_none()).collect(),
+            coil_frames_seen: 0,
+            last_arrival_ns: None,
         })
     }
 
@@ -229,6 +269,24 @@ impl Estimator {
         // `idle` ran since: a shaft coil's or an image's time (`guess`) must not depend on when
         // the service was idle, or a replay would not repeat the live run.
         self.clocks.flush();
+        self.last_arrival_ns = Some(self.last_arrival_ns.map_or(t_arrival_ns, |a| a.max(t_arrival_ns)));
+        if self.reference.as_ref().is_some_and(|r| r.sensor == sensor) {
+            return self.on_reference(sensor, t_sensor_ns, t_arrival_ns, sample);
+        }
+        let mapped;
+        let sample = match self.sensors[sensor].follows {
+            None => sample,
+            Some(to_ref_tracker) => match self.through_reference(sensor, t_sensor_ns, &to_ref_tracker, sample) {
+                Some(m) => {
+                    mapped = m;
+                    &mapped
+                }
+                None => {
+                    self.sensors[sensor].without_reference += 1;
+                    return;
+                }
+            },
+        };
         let s = &mut self.sensors[sensor];
         let (z, r, rotation, pose) = match (sample, s.kind) {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
@@ -242,14 +300,18 @@ impl Estimator {
                 return;
             }
             // Line of sight lost: nothing to measure; the trackers predict on, staleness decides.
-            (Sample::Invalid { .. }, _) | (Sample::Probe { .. }, _) | (_, SensorKind::Force) => return,
+            (Sample::Invalid { .. }, _) | (Sample::Probe { .. }, _) | (_, SensorKind::Force | SensorKind::Reference) => return,
             // A POSITION of an ultrasound sensor's device is the detection in the image.
             (Sample::ImagePoint { xy }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, *xy),
             (Sample::Pose { matrix }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, [matrix[0][3], matrix[1][3]]),
             (Sample::ImagePoint { .. }, _) => return,
             (Sample::Pose { matrix }, _) => {
                 let (tip, rotation) = s.geometry.tip(matrix);
-                Some((tip, s.geometry.covariance(&rotation), rotation, *matrix))
+                let mut r = s.geometry.covariance(&rotation);
+                if let (Some(_), Some(reference)) = (s.follows, self.reference.as_ref()) {
+                    r += reference.covariance(&tip);
+                }
+                Some((tip, r, rotation, *matrix))
             }
         }
         .map_or((None, None, None, None), |(z, r, rot, pose)| (Some(z), Some(r), Some(rot), Some(pose)));
@@ -293,6 +355,10 @@ impl Estimator {
         s.latest = Some((z, r));
         s.rotation = rotation;
         s.last_valid_arrival_ns = Some(t_arrival_ns);
+        if self.direct[sensor] && self.disagreement.compares(sensor) {
+            self.compare(sensor, t_ns, t_arrival_ns, &zv, &r);
+        }
+        let s = &mut self.sensors[sensor];
         if let Some(log) = self.log.as_mut() {
             log.push(Measurement { sensor, t_ns, arrival_ns: t_arrival_ns, z: z.into(), r: block3(&r) });
         }
@@ -317,6 +383,31 @@ impl Estimator {
         }
     }
 
+    /// A pose (or an invalid mark) of the tracked reference.
+    fn on_reference(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, sample: &Sample) {
+        let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        let Some(r) = self.reference.as_mut() else { return };
+        match sample {
+            Sample::Pose { matrix } => r.on_pose(t_ns, t_arrival_ns, matrix),
+            Sample::Invalid { .. } => r.invalid += 1,
+            _ => {}
+        }
+    }
+
+    /// A follower's sample with its poses in Reference; `None` without a reference pose near its time.
+    fn through_reference(&self, sensor: usize, t_sensor_ns: i64, to_ref_tracker: &Mat4, sample: &Sample) -> Option<Sample> {
+        let reference = self.reference.as_ref()?;
+        let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        let map = |m: &Mat4| reference.map(t_ns, to_ref_tracker, m);
+        Some(match sample {
+            Sample::Pose { matrix } => Sample::Pose { matrix: map(matrix)? },
+            Sample::ClockVia { matrix } => Sample::ClockVia { matrix: map(matrix)? },
+            Sample::Probe { matrix } => Sample::Probe { matrix: map(matrix)? },
+            Sample::ShaftCoil { index, matrix } => Sample::ShaftCoil { index: *index, matrix: map(matrix)? },
+            other => other.clone(),
+        })
+    }
+
     /// A shaft coil's pose: to the online clock if it is the sensor's `clock_via`, and to the
     /// EM-correcting methods on the reference clock as the sensor's clock is known now.
     fn on_shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: i64, matrix: &Mat4) {
@@ -331,6 +422,12 @@ impl Estimator {
         let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
         for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
             c.on_coil(index, t_ns, timing_sd_s, matrix);
+        }
+        // A flexible tip coil is compared with the optical by its shaft coil (disagreement.rs).
+        if let Some(c) = self.corrections.first().filter(|c| c.em == sensor && !self.direct[sensor]) {
+            if let Some((t, b, cov)) = c.new_bias(&mut self.coil_frames_seen) {
+                self.disagreement.observe(c.em, c.optical, t, b, cov);
+            }
         }
     }
 
@@ -400,6 +497,23 @@ impl Estimator {
         !witnesses
     }
 
+    /// This measurement against every other compared, live sensor's track moved to its time.
+    fn compare(&mut self, sensor: usize, t_ns: i64, arrival_ns: i64, z: &Vector<3>, r: &Matrix<3, 3>) {
+        for j in 0..self.sensors.len() {
+            if j == sensor || !self.direct[j] || !self.disagreement.compares(j) || !self.is_live(j, arrival_ns) {
+                continue;
+            }
+            let o = &self.sensors[j];
+            let (Some(f), Some(last)) = (o.tracker.filter(), o.tracker.last_time()) else { continue };
+            let dt = t_ns - last;
+            let model = o.tracker.model();
+            let x = model.predict_state(&f.x, dt);
+            let p = model.predict_covariance(&f.p, dt.abs());
+            let d: Vector3<f64> = z - x.fixed_rows::<3>(0);
+            self.disagreement.observe(sensor, j, t_ns, d, r + p.fixed_view::<3, 3>(0, 0));
+        }
+    }
+
     fn is_live(&self, i: usize, t_ns: i64) -> bool {
         let s = &self.sensors[i];
         s.last_valid_arrival_ns.is_some_and(|a| t_ns - a <= s.stale_ns)
@@ -427,6 +541,9 @@ impl Estimator {
 
     /// The tip at `t_ns` by `method` (one of those the estimator was built for).
     pub fn output_as(&mut self, t_ns: i64, method: Method) -> Option<FusedTip> {
+        if self.on_reference_lost == ReferenceLost::Stop && self.reference.as_ref().is_some_and(|r| !r.is_live(t_ns)) {
+            return None;
+        }
         if let Some(kind) = method.raw_kind() {
             let i = self.sensors.iter().position(|s| s.kind == kind)?;
             let s = &self.sensors[i];
@@ -459,7 +576,16 @@ impl Estimator {
                 (f.x, f.p, sources)
             }
         };
-        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov: block3(&p), sources })
+        let mut position_cov = block3(&p);
+        let corrected = if method.corrects_em() { self.corrections.iter().find(|c| c.method == method).map(|c| c.em) } else { None };
+        if let Some(w) = self.disagreement.widening(&sources, corrected) {
+            for (i, row) in position_cov.iter_mut().enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v += w[(i, j)];
+                }
+            }
+        }
+        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov, sources })
     }
 
     /// Work that may wait until the outputs have gone out (the online clocks' learning from the
@@ -477,12 +603,15 @@ impl Estimator {
                 let r = &s.center_rejected;
                 SensorStatus {
                     sensor: self.names[i].clone(),
-                    updates: s.updates,
-                    rejected: s.tracker_rejected + s.clutter + r.total() + self.clocks.held(i),
+                    updates: if self.reference.as_ref().is_some_and(|r| r.sensor == i) { self.reference.as_ref().map_or(0, |r| r.updates) } else { s.updates },
+                    rejected: s.tracker_rejected + s.clutter + s.without_reference + r.total() + self.clocks.held(i),
                     duplicates: s.duplicates,
                     last_update_ns: s.tracker.last_time(),
                     without_probe_pose: s.without_probe_pose,
                     clutter: s.clutter,
+                    without_reference: s.without_reference,
+                    disagreement: self.disagreement.status(i, &self.names),
+                    reference: self.reference.as_ref().filter(|r| r.sensor == i).map(|r| r.status(self.last_arrival_ns, self.on_reference_lost)),
                     nis_sum: s.nis_sum,
                     nis_count: s.nis_count,
                     center_rejected: self.center.as_ref().map(|_| CenterRejections {

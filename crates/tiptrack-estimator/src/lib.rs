@@ -13,6 +13,8 @@
 //! - [`estimator`]: sample → measurement → clock → local tracker → fusion → output;
 //! - `geometry`, `probe`, `clocks`: the steps of that path;
 //! - `em_correction`: methods `patent` and `tiptrack` (the EM tip corrected by its shaft coils);
+//! - [`disagreement`]: the sensors' tips compared pairwise, an alarm when they part;
+//! - [`reference`]: a tracked patient reference, the output frame moving with it;
 //! - `deflection`: method `tiptrack`'s bend of the flexible segment as state (IMM straight / bending).
 //!
 //! A new method goes into [`method::Method`] (its name and what it needs) and into
@@ -21,6 +23,7 @@
 
 mod clocks;
 mod deflection;
+pub mod disagreement;
 pub mod config;
 pub mod datasheet;
 mod em_correction;
@@ -29,13 +32,16 @@ pub mod estimator;
 mod geometry;
 pub mod method;
 mod probe;
+pub mod reference;
 pub mod sample;
 
 pub use clocks::{ClockSamples, ClockStatus};
-pub use config::{wire_device_name, ClockMode, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
+pub use config::{tracker_frame, wire_device_name, ClockMode, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
 pub use deflection::DeflectionStatus;
+pub use disagreement::DisagreementStatus;
 pub use em_correction::{EmCorrectionStatus, GateCounts};
 pub use error::EstimatorError;
 pub use estimator::Estimator;
 pub use method::Method;
+pub use reference::{ReferenceLost, ReferenceStatus};
 pub use sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};

@@ -116,7 +116,7 @@ impl Method {
 
     /// Whether `config` has what this method needs; the error names the missing sensor.
     pub fn check(self, config: &EstimatorConfig) -> Result<(), EstimatorError> {
-        let tip_sensors = || config.sensors.iter().any(|s| s.kind != SensorKind::Force);
+        let tip_sensors = || config.sensors.iter().any(|s| !matches!(s.kind, SensorKind::Force | SensorKind::Reference));
         match self.raw_kind() {
             Some(kind) if !config.sensors.iter().any(|s| s.kind == kind) => Err(EstimatorError::config(
                 "method",

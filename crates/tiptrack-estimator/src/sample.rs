@@ -55,6 +55,16 @@ pub struct SensorStatus {
     /// reflector): not measured; included in `rejected`.
     #[serde(skip_serializing_if = "is_zero")]
     pub clutter: u64,
+    /// Poses of a sensor mapped through the tracked reference with no reference pose near their
+    /// time (the reference out of view): not measured; included in `rejected`.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub without_reference: u64,
+    /// Its worst disagreement with another sensor's tip (disagreement.rs): the offset, χ², alarm.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub disagreement: Option<crate::disagreement::DisagreementStatus>,
+    /// The tracked reference's own state (the `reference` sensor only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<crate::reference::ReferenceStatus>,
     /// Sum and count of the local tracker's NIS (3 dof each), for its mean.
     #[serde(skip)]
     pub nis_sum: f64,

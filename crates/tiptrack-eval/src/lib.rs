@@ -21,6 +21,7 @@
 //! assert!(s.rmse_mm < 1.0);
 //! ```
 
+pub mod alarms;
 pub mod clock_scores;
 pub mod error;
 pub mod methods;

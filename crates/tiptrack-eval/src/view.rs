@@ -207,7 +207,8 @@ pub fn rigid(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
 pub fn true_clock(rec: &Recording, kind: SensorKind, name: &str) -> tiptrack_core::Clock {
     let sc = &rec.header.scenario.sensors;
     match kind {
-        SensorKind::Optical => clock_of(&sc.optical.clock),
+        // The simulator has no patient reference marker; one would be on the optical tracker.
+        SensorKind::Optical | SensorKind::Reference => clock_of(&sc.optical.clock),
         SensorKind::Em => clock_of(&sc.em.clock),
         SensorKind::Us => clock_of(&sc.ultrasound.clock),
         SensorKind::Force => clock_of(&sc.force.clock),
