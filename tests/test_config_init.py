@@ -89,18 +89,19 @@ def test_the_engine_accepts_the_written_config_but_its_reference(tmp_path: Path)
 @needs_device_set
 def test_the_engine_accepts_the_written_config_with_its_reference(tmp_path: Path) -> None:
     """The whole file, `kind = "reference"` included (issue 19, item 2), read as `serve --config`
-    reads it. Fails until the engine has that kind: `unknown variant "reference"`."""
+    reads it. The simulator sends no ReferenceToOpticalTracker: the stylus, which follows it, then
+    gives nothing (its poses are refused for want of the reference), yet the file is accepted."""
     rc, out = init(tmp_path, DEVICE_SET)
     assert rc == 0
-    _engine_accepts(load_config(out), tmp_path)
+    _engine_accepts(load_config(out), tmp_path, outputs=False)
 
 
-def _engine_accepts(cfg: dict, tmp_path: Path) -> None:
+def _engine_accepts(cfg: dict, tmp_path: Path, outputs: bool = True) -> None:
     rec = tmp_path / "rec.jsonl"
     assert main(["simulate", "nominal", "--seed", "1", "--out", str(rec)]) == 0
     # `tiptrack replay --config`: the estimator's part, on a recording that has StylusToOpticalTracker.
     r = _tiptrack.replay(str(rec), "fused", config_json=json.dumps(estimator_part(cfg)))
-    assert len(r["t_ns"]) > 100
+    assert (len(r["t_ns"]) > 100) == outputs
     # `tiptrack serve --config`: the whole file (nothing listens on port 9; 0.2 s).
     s = serve({**cfg, "connect": ["127.0.0.1:9"], "listen": "127.0.0.1:0", "log": False}, duration_s=0.2)
     assert [x["sensor"] for x in s["sensors"]] == [x["name"] for x in cfg["sensors"]]

@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - one clear line for users, the type says which error
         from tiptrack import TiptrackError
 
-        if isinstance(e, (TiptrackError, FileNotFoundError, ValueError)):
+        # OSError: a port in use, a file that cannot be written: the user's to fix, not a bug.
+        if isinstance(e, (TiptrackError, OSError, ValueError)):
             print(f"tiptrack {args.command}: {type(e).__name__}: {e}", file=sys.stderr)
             return 2
         raise

@@ -428,15 +428,18 @@ impl FusionCenter {
         &mut self,
         py: Python<'py>,
         trackers: Vec<PyRefMut<'py, LocalTracker>>,
-        sensor: PyReadonlyArray1<'py, i64>,
-        t_sensor_ns: PyReadonlyArray1<'py, i64>,
-        z: PyReadonlyArray2<'py, f64>,
-        arrival_ns: PyReadonlyArray1<'py, i64>,
+        sensor: &Bound<'py, PyAny>,
+        t_sensor_ns: &Bound<'py, PyAny>,
+        z: &Bound<'py, PyAny>,
+        arrival_ns: &Bound<'py, PyAny>,
         R: Option<PyReadonlyArray3<'py, f64>>,
         fusion_period_ns: Nanos,
         method: &str,
         centralized: Option<PyRefMut<'py, CentralizedFilter>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        use crate::errors::{float64_array2, int64_array};
+        let (sensor, t_sensor_ns) = (int64_array(py, "sensor", sensor)?, int64_array(py, "t_sensor_ns", t_sensor_ns)?);
+        let (z, arrival_ns) = (float64_array2(py, "z", z)?, int64_array(py, "arrival_ns", arrival_ns)?);
         let m = self::method(method)?;
         if trackers.len() != self.names.len() {
             return Err(ConfigError::new_err(format!("need one tracker per sensor ({}), got {}", self.names.len(), trackers.len())));

@@ -251,9 +251,10 @@ impl KalmanFilter {
     fn batch<'py>(
         &mut self,
         py: Python<'py>,
-        t_ns: PyReadonlyArray1<'py, i64>,
-        z: PyReadonlyArray2<'py, f64>,
+        t_ns: &Bound<'py, PyAny>,
+        z: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray3<f64>>, Bound<'py, PyArray1<f64>>)> {
+        let (t_ns, z) = (crate::errors::int64_array(py, "t_ns", t_ns)?, crate::errors::float64_array2(py, "z", z)?);
         let t = t_ns.as_array();
         let zs = z.as_array();
         if zs.shape()[0] != t.len() {

@@ -21,7 +21,7 @@ use crate::errors::{ConfigError, InvalidInputError, TiptrackError};
 
 fn service_err(e: ServiceError) -> PyErr {
     match e {
-        ServiceError::Config { .. } | ServiceError::ConfigJson(_) | ServiceError::Scenario(_) => {
+        ServiceError::Config { .. } | ServiceError::ConfigJson(_) | ServiceError::ConfigToml(_) | ServiceError::Scenario(_) | ServiceError::Resolve { .. } => {
             ConfigError::new_err(e.to_string())
         }
         ServiceError::Bind { .. } | ServiceError::RecordIo { .. } | ServiceError::Runtime(_) => {
@@ -63,6 +63,13 @@ fn outputs_dict<'py>(py: Python<'py>, outputs: &[FusedTip]) -> PyResult<Bound<'p
     d.set_item("tip_to_reference", PyArray1::from_vec(py, m).reshape([n, 4, 4])?)?;
     d.set_item("position_cov", PyArray1::from_vec(py, c).reshape([n, 3, 3])?)?;
     Ok(d)
+}
+
+/// Check a `tiptrack.toml`'s text as the service will read it; `origin` (the file) is named in
+/// the error with the line, column and key (ConfigError).
+#[pyfunction]
+fn service_check_toml(text: &str, origin: &str) -> PyResult<()> {
+    ServiceConfig::from_toml(text, origin).map(|_| ()).map_err(service_err)
 }
 
 /// The service configuration (JSON) for serving built-in scenario `scenario`: its sensors, tip
@@ -117,7 +124,11 @@ fn service_serve<'py>(
         None => None,
     };
     let handle = py
-        .detach(|| spawn(config, ServeOptions { keep_outputs, duration, pipeline: Some(pipeline) }))
+        .detach(|| {
+            // The stand-in's truth goes on to the clients (docs/serve.md: `serve --scenario S --truth`).
+            let forward = if truth && scenario.is_some() { vec![tiptrack_service::standin::TRUTH_DEVICE.to_string()] } else { Vec::new() };
+            spawn(config, ServeOptions { keep_outputs, duration, pipeline: Some(pipeline), forward })
+        })
         .map_err(service_err)?;
     let interrupted = wait(py, || handle.is_finished(), || handle.stop());
     let summary = py.detach(|| {
@@ -253,6 +264,7 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(service_check_toml, m)?)?;
     m.add_function(wrap_pyfunction!(service_scenario_config, m)?)?;
     m.add_function(wrap_pyfunction!(service_serve, m)?)?;
     m.add_function(wrap_pyfunction!(service_simulate_serve, m)?)?;

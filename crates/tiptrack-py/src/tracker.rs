@@ -235,7 +235,8 @@ impl LocalTracker {
     /// counted and skipped, the rest go on. Returns a dict with arrays `t_ns` (reference time),
     /// `x` (k, dim), `P` (k, dim, dim), `nis` (k,; NaN for the initialising row), `row` (k,; the
     /// input row of each track) and `rejected`: a list of (row, reason).
-    fn run<'py>(&mut self, py: Python<'py>, t_ns: PyReadonlyArray1<'py, i64>, z: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyDict>> {
+    fn run<'py>(&mut self, py: Python<'py>, t_ns: &Bound<'py, PyAny>, z: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
+        let (t_ns, z) = (crate::errors::int64_array(py, "t_ns", t_ns)?, crate::errors::float64_array2(py, "z", z)?);
         let ts = t_ns.as_array();
         let zs = z.as_array();
         if zs.shape() != [ts.len(), 3] {

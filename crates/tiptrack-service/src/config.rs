@@ -117,6 +117,10 @@ pub struct ServiceConfig {
     /// machine's clock, 0 when PLUS runs here).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_reference: Option<String>,
+    /// With a tracked reference (a sensor of kind `reference`): `hold` (default) or `stop` the
+    /// output while it is lost (tiptrack_estimator::ReferenceLost).
+    #[serde(default)]
+    pub on_reference_lost: tiptrack_estimator::ReferenceLost,
     /// Log connections and rejections to stderr.
     #[serde(default = "yes")]
     pub log: bool,
@@ -183,6 +187,18 @@ impl ServiceConfig {
         Ok(c)
     }
 
+    /// The configuration from a `tiptrack.toml`'s text: a syntax error, an unknown key or a value
+    /// of the wrong shape names `origin` (the file), the line and column and the key; a value out
+    /// of range names the key and the sensor.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ServiceError> {
+        let c: ServiceConfig = toml::from_str(text).map_err(|e| ServiceError::ConfigToml(format!("{origin}: {}", e.to_string().trim_end())))?;
+        c.validate().map_err(|e| match e {
+            ServiceError::Config { field, message } => ServiceError::Config { field: format!("{origin}: {field}"), message },
+            other => other,
+        })?;
+        Ok(c)
+    }
+
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("configuration serialises")
     }
@@ -244,6 +260,7 @@ impl ServiceConfig {
             clock_reference: self.clock_reference.clone(),
             gate_probability: self.gate_probability,
             gate_reinit_after: self.gate_reinit_after,
+            on_reference_lost: self.on_reference_lost,
             sensors: self.sensors.clone(),
         }
     }

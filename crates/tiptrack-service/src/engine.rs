@@ -48,6 +48,9 @@ pub struct ConnectionCounters {
     pub malformed: u64,
     /// TRANSFORM/POSITION (or TDATA/QTDATA element) for a device no sensor is configured for.
     pub unknown_device: u64,
+    /// The same by device name (the first MAX_UNKNOWN_NAMES names; the rest only in the count):
+    /// a device named other than the configuration says is the usual first-hour mistake.
+    pub unknown_devices: BTreeMap<String, u64>,
     /// STATUS keep-alives and other types the engine does not use.
     pub ignored: u64,
 }
@@ -82,7 +85,13 @@ pub struct SensorReport {
     pub em_correction: Option<EmCorrectionStatus>,
 }
 
+/// Distinct unknown device names kept per connection (a sender of many tools is still listed).
+pub const MAX_UNKNOWN_NAMES: usize = 32;
+
 pub struct Engine {
+    /// Unknown device names not yet reported, and all reported (the service logs each once).
+    new_unknown: Vec<String>,
+    unknown_reported: std::collections::BTreeSet<String>,
     config: ServiceConfig,
     pipeline: Box<dyn Pipeline>,
     by_device: HashMap<Vec<u8>, usize>,
@@ -152,7 +161,7 @@ impl Engine {
         }
         let sensors = vec![SensorCounters::default(); config.sensors.len()];
         let crc = if config.verify_crc { CrcCheck::Verify } else { CrcCheck::Skip };
-        Engine { config, pipeline, by_device, via_device, sensors, connections: BTreeMap::new(), crc }
+        Engine { config, pipeline, by_device, via_device, sensors, connections: BTreeMap::new(), crc, new_unknown: Vec::new(), unknown_reported: Default::default() }
     }
 
     pub fn config(&self) -> &ServiceConfig {
@@ -165,6 +174,16 @@ impl Engine {
 
     pub fn connections(&self) -> &BTreeMap<u32, ConnectionCounters> {
         &self.connections
+    }
+
+    /// Device names no sensor is configured for, each once, as they first arrive.
+    pub fn take_new_unknown(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.new_unknown)
+    }
+
+    /// The configured devices, for a message about one that is not.
+    pub fn configured_devices(&self) -> Vec<&str> {
+        self.config.sensors.iter().map(|s| s.device.as_str()).collect()
     }
 
     pub fn sensor_counters(&self) -> &[SensorCounters] {
@@ -217,8 +236,9 @@ impl Engine {
                 .copied(),
         };
         let stamp = (!msg.timestamp.is_unset()).then(|| msg.timestamp.to_nanos());
-        let mut unknown = 0;
+        let mut unknown: Vec<String> = Vec::new();
         let mut ignored = 0;
+        let header_name = || full_name.map(str::to_string).unwrap_or_else(|| frame.header.device_name.to_string());
         let mut poses = 0;
         let transform_status = || {
             msg.metadata.get_str("TransformStatus").or_else(|| msg.metadata.get_str("TransformValid")).map(str::to_string)
@@ -228,7 +248,7 @@ impl Engine {
             Content::Transform(t) => match (sensor, via) {
                 (Some(i), _) => poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(t.matrix), transform_status())),
                 (None, Some((i, extra))) => self.on_clock_via(i, extra, stamp, arrival_ns, &t.matrix, transform_status()),
-                (None, None) => unknown += 1,
+                (None, None) => unknown.push(header_name()),
             },
             Content::Position(p) => match sensor {
                 Some(i) => {
@@ -238,12 +258,12 @@ impl Engine {
                         .filter(|_| has_orientation || self.config.sensors[i].tip_offset_mm == [0.0; 3]);
                     poses += usize::from(self.on_pose(i, stamp, arrival_ns, pose, transform_status()));
                 }
-                None => unknown += 1,
+                None => unknown.push(header_name()),
             },
             Content::TData(td) => {
                 for el in &td.elements {
                     let Some(&i) = self.by_device.get(el.name.as_bytes()) else {
-                        unknown += 1;
+                        unknown.push(el.name.to_string());
                         continue;
                     };
                     poses += usize::from(self.on_pose(i, stamp, arrival_ns, Some(el.matrix), tool_status(&el.name.to_string())));
@@ -252,7 +272,7 @@ impl Engine {
             Content::QtData(qt) => {
                 for el in &qt.elements {
                     let Some(&i) = self.by_device.get(el.name.as_bytes()) else {
-                        unknown += 1;
+                        unknown.push(el.name.to_string());
                         continue;
                     };
                     let pose = pose_from_quaternion(&el.position, &el.quaternion);
@@ -262,7 +282,17 @@ impl Engine {
             _ => ignored += 1,
         }
         let c = self.connections.entry(conn).or_default();
-        c.unknown_device += unknown;
+        c.unknown_device += unknown.len() as u64;
+        for name in unknown {
+            if let Some(n) = c.unknown_devices.get_mut(&name) {
+                *n += 1;
+            } else if c.unknown_devices.len() < MAX_UNKNOWN_NAMES {
+                c.unknown_devices.insert(name.clone(), 1);
+                if self.unknown_reported.insert(name.clone()) {
+                    self.new_unknown.push(name);
+                }
+            }
+        }
         c.ignored += ignored;
         poses
     }
@@ -487,6 +517,11 @@ mod tests {
         assert_eq!(counts(1), (3, 2, 0, 1), "probe: bare POSITION, bad quaternion, TDATA");
         assert_eq!(counts(2), (2, 0, 1, 1), "needle: OUT_OF_VIEW in QTDATA, NaN in TDATA");
         assert_eq!(e.connections()[&1].unknown_device, 1);
+        assert_eq!(e.connections()[&1].unknown_devices.get("Unknown"), Some(&1), "listed by name");
+        assert_eq!(e.take_new_unknown(), vec!["Unknown".to_string()], "reported once");
+        assert_eq!(e.on_frame(1, 70, &stamped("TrackerData", Content::QtData(QtData { elements: vec![el("Unknown", quarter_turn_z)] }), 65, &[])), 0);
+        assert!(e.take_new_unknown().is_empty(), "not again");
+        assert_eq!(e.connections()[&1].unknown_devices.get("Unknown"), Some(&2));
         let poses = seen.lock().unwrap().iter().filter(|(_, s)| matches!(s, Sample::Pose { .. })).count();
         assert_eq!(poses, 4, "the valid ones, each once");
     }

@@ -13,8 +13,15 @@ pub enum ServiceError {
     Config { field: String, message: String },
     #[error("configuration JSON: {0}")]
     ConfigJson(#[from] serde_json::Error),
+    /// A `tiptrack.toml` that does not parse or has an unknown key / a value of the wrong shape:
+    /// the file, line, column and key are in the message.
+    #[error("{0}")]
+    ConfigToml(String),
     #[error("cannot resolve or bind {addr}: {source}")]
     Bind { addr: String, source: io::Error },
+    /// A `connect` address that does not resolve (a typo in the host, or no port).
+    #[error("connect {addr}: cannot resolve it ({source}); give HOST:PORT, e.g. 127.0.0.1:18944")]
+    Resolve { addr: String, source: io::Error },
     #[error("cannot start the runtime: {0}")]
     Runtime(io::Error),
     #[error("recording {path}: {source}")]

@@ -40,6 +40,9 @@ pub struct ServeOptions {
     pub duration: Option<Duration>,
     /// Replace the default pipeline (the fused one); see [`crate::pipeline::by_name`].
     pub pipeline: Option<Box<dyn Pipeline>>,
+    /// Devices whose messages from upstream go to the clients unchanged, beside the outputs
+    /// (`serve --scenario S --truth`: the stand-in's `TrueTipToReference`).
+    pub forward: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -131,6 +134,14 @@ pub(crate) fn runtime() -> Result<tokio::runtime::Runtime, ServiceError> {
 /// Bind, start, return at once. Bind errors and configuration errors are returned here.
 pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHandle, ServiceError> {
     config.validate()?;
+    // A server that cannot be resolved is a typo, not a PlusServer that is starting: refused now
+    // rather than retried for ever.
+    for addr in &config.connect {
+        use std::net::ToSocketAddrs;
+        if let Err(source) = addr.to_socket_addrs() {
+            return Err(ServiceError::Resolve { addr: addr.clone(), source });
+        }
+    }
     let rt = runtime()?;
     let listener = rt
         .block_on(TcpListener::bind(&config.listen))
@@ -155,6 +166,7 @@ pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHand
         keep: options.keep_outputs,
         duration: options.duration,
         frames: frames.clone(),
+        forward: options.forward,
     };
     let thread = std::thread::Builder::new()
         .name("tiptrack-serve".into())
@@ -171,6 +183,7 @@ struct Run {
     keep: bool,
     duration: Option<Duration>,
     frames: Arc<AtomicU64>,
+    forward: Vec<String>,
 }
 
 /// Engine + recorder: every input goes through `feed`, so live and replay see the same calls
@@ -187,6 +200,20 @@ struct Core {
     sent: u64,
     keep: bool,
     outputs: Vec<FusedTip>,
+    /// Devices passed to the clients unchanged (ServeOptions::forward).
+    forward: Vec<String>,
+}
+
+/// An upstream frame of a forwarded device, as the clients get it (the sender's own bytes).
+fn forwarded(ev: &UpEvent, forward: &[String]) -> Option<Outgoing> {
+    let UpEvent::Frame { raw, .. } = ev else { return None };
+    if forward.is_empty() || raw.len() < tiptrack_igtl::header::HEADER_SIZE {
+        return None;
+    }
+    // DEVICE_NAME: bytes 14..34 of the header, NUL-padded.
+    let name = &raw[14..34];
+    let name = &name[..name.iter().position(|&b| b == 0).unwrap_or(name.len())];
+    forward.iter().any(|f| f.as_bytes() == name).then(|| Outgoing { v1: Arc::new(raw.clone()), v2: Arc::new(raw.clone()) })
 }
 
 impl Core {
@@ -214,6 +241,13 @@ impl Core {
                 self.frames_shared.store(self.frames, Ordering::Relaxed);
                 if self.engine.on_frame(conn, arrival_ns, &raw) > 0 {
                     measured = Some(arrival_ns);
+                }
+                for name in self.engine.take_new_unknown().into_iter().filter(|n| !self.forward.contains(n)) {
+                    self.log.warn(&format!(
+                        "device {name:?} is not configured: its samples are ignored (configured: {}); \
+                         rename a sensor's device to it in tiptrack.toml if it is one of them",
+                        self.engine.configured_devices().join(", ")
+                    ));
                 }
                 self.record(Record::Frame { conn, arrival_ns, raw });
             }
@@ -275,7 +309,7 @@ struct ServiceStatusJson<'a> {
 
 impl Run {
     async fn run(self, listener: TcpListener, mut stop: watch::Receiver<bool>) -> Result<ServeSummary, ServiceError> {
-        let Run { config, listen_addr, pipeline, writer, keep, duration, frames } = self;
+        let Run { config, listen_addr, pipeline, writer, keep, duration, frames, forward } = self;
         let log = Log { enabled: config.log };
         let clock = RefClock::start();
         let started_ns = clock.now_ns();
@@ -291,6 +325,7 @@ impl Run {
             sent: 0,
             keep,
             outputs: Vec::new(),
+            forward,
         };
         let session = session_json(&config, core.engine.pipeline_name(), started_ns);
         core.record(Record::Session { json: session });
@@ -298,7 +333,7 @@ impl Run {
             // The session record first, on disk before anything else can be lost.
             let _ = w.flush();
         }
-        log.info(&format!("listening on {listen_addr}; pipeline {}", core.engine.pipeline_name()));
+        log.info(&format!("listening on {listen_addr} (Slicer connects here); pipeline {}; Ctrl-C stops", core.engine.pipeline_name()));
 
         let clients = Clients::new();
         let acceptor = tokio::spawn(accept_loop(listener, clients.clone(), config.clone(), log));
@@ -339,6 +374,9 @@ impl Run {
                 _ = async { tokio::time::sleep_until(end_at.expect("guarded").into()).await }, if end_at.is_some() => break,
                 ev = rx.recv(), if rx_open => match ev {
                     Some(ev) => {
+                        if let Some(m) = forwarded(&ev, &core.forward) {
+                            clients.broadcast(&[m]);
+                        }
                         if let (Some(t), true) = (core.feed(ev), on_arrival) {
                             let mut out = Vec::new();
                             if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {
@@ -360,6 +398,9 @@ impl Run {
                     // On arrival, the outputs went out with their frames; the timer only paces status.
                     if !on_arrival {
                         while let Ok(ev) = rx.try_recv() {
+                            if let Some(m) = forwarded(&ev, &core.forward) {
+                                out.push(m);
+                            }
                             core.feed(ev);
                         }
                         if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {

@@ -116,3 +116,28 @@ fn live_run_then_bit_exact_replay() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `serve --scenario S --truth`: the stand-in's TrueTipToReference reaches the clients beside the
+/// fused tip, and is not reported as a device nobody configured.
+#[test]
+fn the_stand_ins_truth_is_forwarded_to_clients() {
+    let rec = short_recording(1.0, 4);
+    let standin = spawn_standin(
+        &rec,
+        StandInOptions { listen: "127.0.0.1:0".into(), realtime: true, truth: true, log: false, ..Default::default() },
+    )
+    .unwrap();
+    let mut config = config_for_recording(&rec, &standin.local_addr().to_string());
+    config.listen = "127.0.0.1:0".into();
+    config.log = false;
+    let forward = vec![tiptrack_service::standin::TRUTH_DEVICE.to_string()];
+    let service = spawn(config, ServeOptions { forward, ..Default::default() }).unwrap();
+    let mut client = TestClient::connect(service.listen_addr(), true);
+    let got = client.collect(Duration::from_secs(4), |m| named(m, "TrueTipToReference").count() >= 10 && named(m, "TipToReference").count() >= 10);
+    service.stop();
+    let _ = service.join().unwrap();
+    standin.stop();
+    let _ = standin.join();
+    assert!(named(&got, "TrueTipToReference").count() >= 10, "truth forwarded: {}", named(&got, "TrueTipToReference").count());
+    assert!(named(&got, "TipToReference").count() >= 10);
+}

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,15 +21,17 @@ from tiptrack import _tiptrack
 def load_config(path: str | Path) -> dict[str, Any]:
     """The service configuration from a TOML file (schema in docs/serve.md), as a dict.
 
-    Checked by the engine when the service starts: unknown keys and bad values are ``ConfigError``s
-    that name the field.
+    Checked by the engine as it will read it: a syntax error, an unknown key or a value of the
+    wrong shape is a ``ConfigError`` naming the file, line, column and key; a value out of range
+    names the key and the sensor.
     """
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10: the same parser as the tomli package
         import tomli as tomllib  # type: ignore[no-redef]
-    with open(path, "rb") as f:
-        return tomllib.load(f)
+    text = Path(path).read_text(encoding="utf-8")
+    _tiptrack.service_check_toml(text, str(path))
+    return tomllib.loads(text)
 
 
 def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
@@ -46,7 +47,7 @@ PIPELINES = ("tiptrack", "patent", "fused", "fused_independent", "fused_ci", "ce
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
 ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
-                  "gate_reinit_after", "sensors")
+                  "gate_reinit_after", "on_reference_lost", "sensors")
 
 
 def estimator_part(config: dict[str, Any]) -> dict[str, Any]:
@@ -193,6 +194,17 @@ def _print_summary(s: dict[str, Any]) -> None:
                   + ("" if e["tip_gate"].get("volume_checked", True) else
                      "; volume test dropped (the first samples were all outside the field generator's volume: "
                      "the EM frame is not the generator's)"))
+    unknown: dict[str, int] = {}
+    for conn in (s.get("connections") or {}).values():
+        for name, n in (conn.get("unknown_devices") or {}).items():
+            unknown[name] = unknown.get(name, 0) + n
+    if unknown:
+        print("  not configured, ignored: " + ", ".join(f"{k} ({v})" for k, v in sorted(unknown.items())))
+    for r in s.get("sensors", []):
+        if r["received"] == 0:
+            print(f"  warning: {r['sensor']} ({r['device']}) received nothing"
+                  + (f"; the server sent {', '.join(sorted(unknown))}: is one of them this sensor's device?" if unknown
+                     else ": is the tool connected, and named so in the server's config?"))
     c = s.get("clients")
     if c:
         dropped = sum(x["dropped"] for x in c["connected"] + c["finished"])
@@ -230,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
         cfg["rate_hz"] = args.rate_hz
     if args.record:
         cfg["record"] = args.record
-    print(f"tiptrack serve: Slicer connects to {cfg.get('listen', '127.0.0.1:18945')}; Ctrl-C stops", file=sys.stderr)
+    # Where Slicer connects is said by the engine once it is bound (a port in use is an error first).
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
     s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
