@@ -314,7 +314,9 @@ def test_cli_pivot_and_register_on_the_plus_landmarks(capsys: pytest.CaptureFixt
     p = json.loads(out)
     assert rc == 0 and p["poses_used"] > 80 and p["rms_mm"] < 1.0
     assert abs(np.linalg.norm(p["tip_offset_mm"]) - 111.4) < 2.0
-    assert max(p["tip_offset_sd_mm"]) < 0.5
+    # Its σ carries the residuals' pose-to-pose correlation (pivot.rs): ~0.5–0.8 mm, the scatter of
+    # the eight touches' tip offsets (tests/test_calibration_sanity.py checks that χ²).
+    assert 0.2 < max(p["tip_offset_sd_mm"]) < 1.5
 
     # The phantom stays put for the first four touches: registering the landmarks seen in the
     # reference frame onto the same touches in the tracker frame gives ReferenceToTracker, which

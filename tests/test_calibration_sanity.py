@@ -50,17 +50,19 @@ def test_landmark_file_is_refused_as_not_one_pivot(capsys: pytest.CaptureFixture
     rc, out, _ = run_cli(capsys, "pivot", "--input", LANDMARKS, "--tool", "StylusToReference", "--json")
     d = json.loads(out)
     assert rc == 2 and d["refused"].startswith("pivot: not one pivot") and "tip_offset_mm" not in d
-    assert _verdicts(d) == {"rms": "fail", "rotation": "ok", "pivot_point": "fail", "sigma": "warn"}
+    assert _verdicts(d) == {"rms": "fail", "rotation": "ok", "pivot_point": "fail", "sigma": "ok"}
 
 
 @needs_plus
 def test_stated_sigma_against_the_per_landmark_pivots(capsys: pytest.CaptureFixture[str]) -> None:
     # The eight touches are eight pivots of one stylus: one tip offset. Their tip offsets scatter
-    # 1.1 mm about their mean against stated σ of ~0.1 mm: χ²(21) far beyond its 99.9 % point.
+    # ~1 mm about their mean. With σ̂²(A'A)⁻¹ alone (independent residuals) the stated σ was
+    # ~0.1 mm, χ²(21) = 231.7, 3.3× too small; a real pivot's residuals are correlated from pose to
+    # pose and the engine now says so (the AR(1) factor): the scatter is what it states.
     rc, out, _ = run_cli(capsys, "pivot", "--input", LANDMARKS, "--tool", "StylusToReference", "--json")
     sigma = next(c for c in json.loads(out)["checks"] if c["name"] == "sigma")
     assert sigma["pivots"] == 8 and sigma["dof"] == 21 and sigma["limit"] == pytest.approx(tt.chi2_quantile(0.999, 21))
-    assert sigma["chi2"] > sigma["limit"] and 2.5 < sigma["ratio"] < 4.5, sigma
+    assert sigma["chi2"] <= sigma["limit"] and 0.5 < sigma["ratio"] < 1.5, sigma
     assert "8 per-dwell pivots" in sigma["text"] and "× their stated σ" in sigma["text"]
 
 
@@ -110,15 +112,18 @@ def test_creeping_pivot_point_warns_and_strict_refuses(tmp_path: Path, rng: np.r
 
 
 @needs_plus
-def test_one_landmark_touch_is_accepted_but_its_sigma_is_optimistic(capsys: pytest.CaptureFixture[str]) -> None:
-    # Touch 1 alone is one pivot (RMS 0.6 mm); its time segments disagree beyond their stated σ
-    # (as the eight touches do): a warning, and --strict refuses.
+def test_one_landmark_touch_is_accepted_with_an_honest_sigma(capsys: pytest.CaptureFixture[str]) -> None:
+    # Touch 1 alone is one pivot (RMS 0.6 mm); its time segments agree within their stated σ once
+    # that σ carries the residuals' correlation (without it: 2.8× too small, a warning): accepted,
+    # --strict too.
     argv = ("pivot", "--input", LANDMARKS, "--tool", "StylusToReference", "--start-s", "5.11", "--end-s", "10.69")
     rc, out, err = run_cli(capsys, *argv, "--json")
     d = json.loads(out)
-    assert rc == 0 and _verdicts(d)["rms"] == "ok" and _verdicts(d)["sigma"] == "warn" and "WARNING" in err
+    assert rc == 0 and _verdicts(d) == {"rms": "ok", "rotation": "ok", "pivot_point": "ok", "sigma": "ok"}, d["checks"]
+    assert "WARNING" not in err
+    assert d["correlation_inflation"] > 2.0, "its residuals are correlated: the σ says so"
     rc, _, err = run_cli(capsys, *argv, "--strict")
-    assert rc == 2 and "--strict" in err and "stated σ is" in err
+    assert rc == 0, err
 
 
 def test_too_little_rocking_points_to_dwell(capsys: pytest.CaptureFixture[str], tmp_path: Path, rng: np.random.Generator) -> None:

@@ -1,6 +1,6 @@
 //! Monte Carlo from the command line, natively (no Python), with its wall time:
 //! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]`
-//! (`METHODS=fused,tiptrack` runs only those).
+//! (`METHODS=fused,tiptrack` runs only those; `Q=3000` sets the process noise).
 
 use std::time::Instant;
 
@@ -17,6 +17,8 @@ fn main() {
     }
     // RIGID=1: the session as a rigid tool with one EM coil (view::rigid).
     cfg.options.rigid = std::env::var("RIGID").is_ok_and(|v| v == "1");
+    // Q=…: the process noise instead of the configuration's (mm²/s³).
+    cfg.options.q_mm2_s3 = std::env::var("Q").ok().and_then(|q| q.parse().ok());
     let t0 = Instant::now();
     let mc = run(&cfg, &|_, _| {}).expect("the Monte Carlo runs");
     let dt = t0.elapsed().as_secs_f64();

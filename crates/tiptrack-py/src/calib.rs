@@ -110,6 +110,15 @@ impl PivotResult {
     fn rotation_spread_deg(&self) -> (f64, f64) {
         self.0.rotation_spread_deg
     }
+    /// Lag-1 correlation of consecutive residuals, and the factor the covariances carry for it.
+    #[getter]
+    fn residual_lag1(&self) -> f64 {
+        self.0.residual_lag1
+    }
+    #[getter]
+    fn correlation_inflation(&self) -> f64 {
+        self.0.correlation_inflation
+    }
     /// `StylusTipToStylus` (4×4): identity rotation, the tip offset as translation.
     fn tip_to_tool<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
         to_py_mat(py, &self.0.tip_to_tool())

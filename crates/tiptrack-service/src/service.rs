@@ -202,6 +202,8 @@ struct Core {
     outputs: Vec<FusedTip>,
     /// Devices passed to the clients unchanged (ServeOptions::forward).
     forward: Vec<String>,
+    /// Disagreement alarms already logged: (pair of sensors, alarm count).
+    alarms_logged: std::collections::BTreeSet<(String, String, u64)>,
 }
 
 /// An upstream frame of a forwarded device, as the clients get it (the sender's own bytes).
@@ -217,6 +219,21 @@ fn forwarded(ev: &UpEvent, forward: &[String]) -> Option<Outgoing> {
 }
 
 impl Core {
+    /// A disagreement alarm newly raised is said once on the console (it is in the status too).
+    fn log_alarms(&mut self, reports: &[SensorReport]) {
+        for r in reports {
+            let Some(d) = r.estimator.as_ref().and_then(|e| e.disagreement.as_ref()) else { continue };
+            let pair = if r.sensor < d.with { (r.sensor.clone(), d.with.clone()) } else { (d.with.clone(), r.sensor.clone()) };
+            if d.alarms > 0 && self.alarms_logged.insert((pair.0, pair.1, d.alarms)) {
+                self.log.warn(&format!(
+                    "{} and {} disagree by {:.1} mm (χ² {:.0} > {:.1}): a wrong registration, calibration or tool? \
+                     the fused covariance carries it while it lasts",
+                    r.sensor, d.with, d.offset_norm_mm, d.chi2, d.threshold
+                ));
+            }
+        }
+    }
+
     fn record(&mut self, r: Record) {
         if let Some(w) = &mut self.writer {
             let res = w.append(&r).and_then(|_| w.maybe_flush(Instant::now()));
@@ -326,6 +343,7 @@ impl Run {
             keep,
             outputs: Vec::new(),
             forward,
+            alarms_logged: Default::default(),
         };
         let session = session_json(&config, core.engine.pipeline_name(), started_ns);
         core.record(Record::Session { json: session });
@@ -411,6 +429,7 @@ impl Run {
                     if timer_ticks % status_every == 1 || status_every == 1 {
                         core.engine.idle();
                         let reports = core.engine.sensor_reports(t);
+                        core.log_alarms(&reports);
                         if let Ok(m) = status_messages(&reports) {
                             out.extend(m);
                         }

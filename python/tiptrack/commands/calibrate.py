@@ -590,10 +590,14 @@ def _pivot(args: argparse.Namespace) -> int:
     result = [f"  tip offset   {_xyz(r.tip_offset)}  ± {_xyz(tip_sd)} (1σ), |tip| = {np.linalg.norm(r.tip_offset):.3f} mm",
               f"  pivot point  {_xyz(r.pivot_point)}  ± {_xyz(piv_sd)} (1σ)",
               f"  RMS error    {r.rms_mm:.3f} mm (3-D tip scatter; {r.rms_component_mm:.3f} mm per coordinate)"]
+    if r.correlation_inflation > 1.0:
+        result.append(f"  σ widened    ×{np.sqrt(r.correlation_inflation):.2f}: consecutive residuals correlate "
+                      f"(lag-1 ρ = {r.residual_lag1:.2f}), so the poses count for fewer")
     report = [f"  checks       one pivot? (--tolerance-mm {args.tolerance_mm:g})",
               *(f"    {c.verdict.upper() if c.verdict in ('warn', 'fail') else c.verdict:<5} {c.text}" for c in checks)]
     out: dict[str, Any] = {
         "rms_mm": r.rms_mm, "rms_component_mm": r.rms_component_mm, "method": args.method, "poses_used": len(r.inliers),
+        "residual_lag1": r.residual_lag1, "correlation_inflation": r.correlation_inflation,
         "poses_valid": int(poses.shape[0]), "poses_dropped": dropped, "rotation_spread_deg": list(r.rotation_spread_deg),
         "checks": [c.as_json() for c in checks], "refused": refused, "warnings": warns,
     }

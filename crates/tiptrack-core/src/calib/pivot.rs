@@ -61,7 +61,10 @@ pub struct PivotResult {
     /// Per-coordinate RMS √(Σ|r_i|² / 3n), mm: scikit-surgery's AOS `residual_error` (= rms_mm / √3).
     pub rms_component_mm: f64,
     /// Covariance of `tip_offset`, mm²: σ̂² (A'A)⁻¹ with σ̂² = Σ|r_i|² / (3n − 6) for least squares
-    /// and RANSAC; propagated through the fit for the sphere fit.
+    /// and RANSAC; propagated through the fit for the sphere fit. Both assume independent
+    /// residuals; consecutive poses of a real pivot are not (the tip settles in its divot, the
+    /// hand moves smoothly), so with a significant lag-1 correlation ρ of the residuals (above
+    /// 2/√n) it is inflated by (1 + ρ)/(1 − ρ), the variance factor of an AR(1) mean.
     pub tip_offset_cov: Matrix3<f64>,
     /// Covariance of `pivot_point`, mm², from the same.
     pub pivot_point_cov: Matrix3<f64>,
@@ -69,6 +72,9 @@ pub struct PivotResult {
     pub inliers: Vec<usize>,
     /// Peak-to-peak rotation spread about the first two principal axes, degrees.
     pub rotation_spread_deg: (f64, f64),
+    /// Lag-1 correlation of consecutive residual vectors, and the factor the covariances carry for it.
+    pub residual_lag1: f64,
+    pub correlation_inflation: f64,
 }
 
 impl PivotResult {
@@ -110,8 +116,8 @@ pub fn pivot_calibration(tool_to_tracker: &[Matrix4<f64>], opts: &PivotOptions) 
         PivotMethod::SphereFit => {
             let (tip, pivot, cov_tip, cov_pivot) = solve_sphere_fit(tool_to_tracker);
             let mut r = summarise(tool_to_tracker, tip, pivot, all, spread);
-            r.tip_offset_cov = cov_tip;
-            r.pivot_point_cov = cov_pivot;
+            r.tip_offset_cov = cov_tip * r.correlation_inflation;
+            r.pivot_point_cov = cov_pivot * r.correlation_inflation;
             return Ok(r);
         }
         PivotMethod::Ransac { iterations, threshold_mm, min_inlier_fraction, seed } => {
@@ -300,7 +306,12 @@ fn summarise(
     let (ata, _) = normal_equations(poses, &inliers);
     // 3n equations, 6 unknowns; with n = 2 there is no residual degree of freedom left (n ≥ 3 here).
     let sigma2 = ssr / (3 * n - 6).max(1) as f64;
-    let cov = ata.try_inverse().map(|inv| inv * sigma2).unwrap_or_else(|| Matrix6::from_element(f64::INFINITY));
+    let residual = |i: usize| rotation_of(&poses[i]) * tip + translation_of(&poses[i]) - pivot;
+    let lag1: f64 = inliers.windows(2).map(|w| residual(w[0]).dot(&residual(w[1]))).sum::<f64>() / ssr.max(f64::MIN_POSITIVE);
+    // Only a correlation the data show (white residuals give |ρ̂| ≲ 2/√n): no inflation by chance.
+    let rho = lag1.clamp(0.0, 0.95);
+    let inflation = if rho > 2.0 / (n as f64).sqrt() { (1.0 + rho) / (1.0 - rho) } else { 1.0 };
+    let cov = ata.try_inverse().map(|inv| inv * sigma2 * inflation).unwrap_or_else(|| Matrix6::from_element(f64::INFINITY));
     PivotResult {
         tip_offset: tip,
         pivot_point: pivot,
@@ -310,5 +321,7 @@ fn summarise(
         pivot_point_cov: cov.fixed_view::<3, 3>(3, 3).into_owned(),
         inliers,
         rotation_spread_deg: spread,
+        residual_lag1: lag1,
+        correlation_inflation: inflation,
     }
 }
