@@ -20,6 +20,8 @@ use serde::Serialize;
 const TAU_S: f64 = 0.5;
 /// χ²₃ quantile of 1 − 10⁻⁶.
 pub(crate) const ALARM_CHI2: f64 = 30.66;
+/// Comparisons with S beyond 30 mm per axis are not taken (a 20 mm offset would be χ² < 1).
+const MAX_S_TRACE_MM2: f64 = 3.0 * 30.0 * 30.0;
 
 #[derive(Debug, Clone)]
 struct Pair {
@@ -83,6 +85,11 @@ impl Disagreement {
 
     /// Sensor `a`'s measurement at `t_ns` against sensor `b`'s track there: d = z_a − x_b, S.
     pub(crate) fn observe(&mut self, a: usize, b: usize, t_ns: i64, d: Vector3<f64>, s: Matrix3<f64>) {
+        // A comparison this uncertain (an online clock's timing term before it has converged can be
+        // metres) tells nothing of a disagreement, and averaged in it would hide one for seconds.
+        if !(s.trace() <= MAX_S_TRACE_MM2 && d.iter().all(|v| v.is_finite())) {
+            return;
+        }
         let (lo, hi, d) = if a < b { (a, b, d) } else { (b, a, -d) };
         let Some(p) = self.pairs.iter_mut().find(|p| p.a == lo && p.b == hi) else { return };
         let w = match p.last_ns {
@@ -94,6 +101,7 @@ impl Disagreement {
         p.d += (d - p.d) * w;
         p.s += (s - p.s) * w;
         p.chi2 = p.s.try_inverse().map_or(0.0, |si| (p.d.transpose() * si * p.d)[(0, 0)]);
+
         if !p.alarm && p.chi2 > ALARM_CHI2 {
             p.alarm = true;
             p.alarms += 1;
@@ -148,6 +156,8 @@ mod tests {
         }
         let names = ["a".to_string(), "b".to_string()];
         assert!(!g.status(0, &names).unwrap().alarm);
+        // One comparison that says nothing (metres of timing uncertainty) is not averaged in.
+        g.observe(0, 1, 200 * 25_000_000 - 1, Vector3::zeros(), Matrix3::identity() * 1e11);
         // Then 20 mm apart (a wrong registration): raised within 1 s.
         for k in 200..240 {
             g.observe(1, 0, k * 25_000_000, Vector3::new(-20.0, 0.0, 0.0), s);

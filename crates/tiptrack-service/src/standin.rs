@@ -338,7 +338,19 @@ async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Rece
 
 /// Simulate built-in scenario `name` from `seed` (what the stand-in serves).
 pub fn simulate_scenario(name: &str, seed: u64) -> Result<Recording, ServiceError> {
-    let sc = tiptrack_sim::Scenario::builtin(name).map_err(|e| ServiceError::Scenario(e.to_string()))?;
+    let file = std::path::Path::new(name);
+    let read = |what: &str| std::fs::read_to_string(file).map_err(|e| ServiceError::Scenario(format!("{name}: cannot read the {what}: {e}")));
+    // A recording (`tiptrack simulate --out`, `tiptrack convert`) is served as it is: any device
+    // names, e.g. PLUS's, played as PlusServer would send them.
+    if name.ends_with(".jsonl") {
+        let text = read("recording")?;
+        return Recording::read_jsonl(std::io::Cursor::new(text)).map_err(|e| ServiceError::Scenario(format!("{name}: {e}")));
+    }
+    let sc = if name.ends_with(".toml") || file.is_file() {
+        tiptrack_sim::Scenario::from_toml_str(&read("scenario")?).map_err(|e| ServiceError::Scenario(format!("{name}: {e}")))?
+    } else {
+        tiptrack_sim::Scenario::builtin(name).map_err(|e| ServiceError::Scenario(format!("{e} (or give the path of a scenario .toml or a recording .jsonl)")))?
+    };
     Ok(tiptrack_sim::simulate(&sc, seed))
 }
 

@@ -232,17 +232,40 @@ def render(ds: DeviceSet, p: Plan, host: str = "127.0.0.1") -> str:
             out.append(f"tip_offset_mm = {_scalar(list(s.tip_offset_mm))}   # from CoordinateDefinitions {_c(s.tool)}TipTo{_c(s.tool)}")
         else:
             out.append(f"tip_offset_mm = [0.0, 0.0, 0.0]   # not in the device set: tiptrack calibrate pivot --input pivot.igs.mha --tool {s.device}")
+        registration = None
         if s.kind == "reference":
             pass
         elif d.id in refs:
             out.append(f"# to_reference: identity; this tool follows the tracked {refs[d.id].device}")
+        elif (found := _registration(ds, d, next(iter(refs.values()), None))) is not None:
+            # fCal and PLUS keep calibrations in CoordinateDefinitions: a measured registration is used.
+            registration, follows, name = found
+            out.append(f"# to_reference: from CoordinateDefinitions {name}")
+            if follows:
+                out.append("follows_reference = true   # mapped to the reference's tracker, then through the tracked reference")
         else:
             out += _registration_comment(s, next(iter(refs.values()), None), optical)
         if s.kind != "reference":
-            out += _matrix_lines("to_reference", np.eye(4))
+            out += _matrix_lines("to_reference", np.eye(4) if registration is None else registration)
         why = f"four samples at {_rate(d)}, at least 200" if d.acquisition_rate_hz is not None else "AcquisitionRate not given"
         out.append(f"stale_timeout_ms = {_scalar(_stale_ms(d))}   # {why}")
     return "\n".join(out) + "\n"
+
+
+def _registration(ds: DeviceSet, d: TrackerDevice, ref: Sensor | None) -> tuple[np.ndarray, bool, str] | None:
+    """A registration of tracker ``d``'s frame in the device set's CoordinateDefinitions: to the
+    reference tool (fixed to the patient: ``EmTrackerToReference``), or to the reference's tracker
+    (``EmTrackerToOpticalTracker``: the sensor then follows the tracked reference). Without a
+    reference, to any other tracker's frame (the output frame is then that tracker's)."""
+    frame = d.tool_reference_frame
+    if ref is not None:
+        candidates = [((frame, ref.tool), False), ((frame, ref.tracker.tool_reference_frame), True)]
+    else:
+        candidates = [((frame, t.tool_reference_frame), False) for t in ds.trackers if t.id != d.id]
+    for key, follows in candidates:
+        if key in ds.coordinates:
+            return ds.coordinates[key], follows, f"{key[0]}To{key[1]}"
+    return None
 
 
 def _registration_comment(s: Sensor, ref: Sensor | None, optical: Sensor | None) -> list[str]:
@@ -294,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
     has_ref = any(s.kind == "reference" for s in p.sensors)
     for s in p.sensors:
         todo = [] if s.kind == "reference" or s.tip_offset_mm is not None else ["tip offset: calibrate pivot"]
-        if s.kind == "em":
+        refs = {x.tracker.id: x for x in p.sensors if x.kind == "reference"}
+        if s.kind == "em" and s.tracker.id not in refs and _registration(ds, s.tracker, next(iter(refs.values()), None)) is None:
             todo.append("registration: calibrate register (or handeye)" if has_ref else "registration: calibrate handeye")
         print(f"  {s.name:<14} {s.device:<26} {s.kind:<10} {s.tracker.id} ({s.tracker.type}, {_rate(s.tracker)})"
               + (f"  to measure: {', '.join(todo)}" if todo else ""))

@@ -5,6 +5,7 @@
     $ tiptrack simulate --list                                   # the built-in scenarios
     $ tiptrack simulate or-hard --seed 3 --duration 5 --out first-5s.jsonl    # the first 5 s only
     $ tiptrack simulate or-hard --igtl-serve 127.0.0.1:18944 --realtime --truth   # a PlusServer stand-in
+    $ tiptrack simulate rec.jsonl --igtl-serve 127.0.0.1:18944 --realtime   # a recording played as PlusServer
 
 The recording holds every sensor message as it would arrive plus the ground truth; its format is
 crates/tiptrack-sim/SCHEMA.md (read it from Python with ``tiptrack.formats.recording.read``).
@@ -25,7 +26,8 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("simulate", help="simulate a built-in or TOML scenario and write the recording (JSONL)")
-    p.add_argument("scenario", nargs="?", metavar="SCENARIO", help="built-in name (see --list) or path of a scenario .toml")
+    p.add_argument("scenario", nargs="?", metavar="SCENARIO", help="built-in name (see --list), path of a scenario .toml, or (with --igtl-serve) a recording .jsonl "
+                   "to play as it is (a converted PLUS file, device names and all)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", type=Path, metavar="FILE.jsonl")
     p.add_argument("--config-out", type=Path, metavar="CFG.toml",
@@ -58,6 +60,8 @@ def check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.igtl_serve:
         if args.out is not None or args.config_out is not None:
             p.error("--igtl-serve serves instead of writing a file: drop --out / --config-out")
+    elif args.scenario is not None and str(args.scenario).endswith(".jsonl"):
+        p.error(f"{args.scenario} is a recording: it can only be served as it is (--igtl-serve HOST:PORT), not simulated")
     else:
         if args.realtime:
             p.error("--realtime needs --igtl-serve HOST:PORT (it paces what is served; a file has no pace)")
