@@ -309,7 +309,7 @@ impl Estimator {
                 let (tip, rotation) = s.geometry.tip(matrix);
                 let mut r = s.geometry.covariance(&rotation);
                 if let (Some(_), Some(reference)) = (s.follows, self.reference.as_ref()) {
-                    r += reference.covariance(&tip);
+                    r += reference.covariance(&tip, reference.hold_s(self.clocks.guess(sensor, t_sensor_ns)));
                 }
                 Some((tip, r, rotation, *matrix))
             }

@@ -11,7 +11,9 @@
 //!
 //! The reference marker's own error moves every point it maps: σ_ref² I plus its orientation
 //! error on the lever from the marker to the point, σ_θ²(|p|² I − p p') with p the point in
-//! Reference (geometry.rs's lever term). Samples of one frame share that error; it is added to
+//! Reference (geometry.rs's lever term). A pose held for h after the newest one is also off by
+//! how far the patient moved meanwhile: with the reference's last velocity v and turn rate ω
+//! (from its two newest poses), e = (v + ω × p) h of unknown direction, |e|²/3 per axis. Samples of one frame share that error; it is added to
 //! each measurement's covariance as independent (conservative for one sensor, and the fusion of
 //! two followers then slightly overweights their agreement).
 
@@ -140,9 +142,29 @@ impl TrackedReference {
         Some(out)
     }
 
-    /// The covariance the reference's own error adds to a point `p` in Reference.
-    pub(crate) fn covariance(&self, p: &Vector3<f64>) -> Matrix<3, 3> {
-        lever_covariance(p, self.orientation_var) + Matrix3::identity() * self.noise_var
+    /// How long the newest pose is held for a point at `t_ns` (0 when two poses bracket it), s.
+    pub(crate) fn hold_s(&self, t_ns: i64) -> f64 {
+        self.history.back().map_or(0.0, |n| (t_ns - n.0).max(0) as f64 * 1e-9)
+    }
+
+    /// The covariance the reference's own error adds to a point `p` in Reference, its newest pose
+    /// held `hold_s` for it.
+    pub(crate) fn covariance(&self, p: &Vector3<f64>, hold_s: f64) -> Matrix<3, 3> {
+        let mut c = lever_covariance(p, self.orientation_var) + Matrix3::identity() * self.noise_var;
+        let n = self.history.len();
+        if hold_s > 0.0 && n >= 2 {
+            let (a, b) = (&self.history[n - 2], &self.history[n - 1]);
+            let dt = (b.0 - a.0) as f64 * 1e-9;
+            if dt > 0.0 {
+                // In Reference axes (the newest pose's): the marker's velocity and turn rate.
+                let r_b = b.1.to_rotation_matrix();
+                let v = r_b.inverse() * (b.2 - a.2) / dt;
+                let w = (a.1.inverse() * b.1).scaled_axis() / dt;
+                let e = (v + w.cross(p)) * hold_s;
+                c += Matrix3::identity() * (e.norm_squared() / 3.0);
+            }
+        }
+        c
     }
 
     pub(crate) fn status(&self, now_ns: Option<i64>, on_lost: ReferenceLost) -> ReferenceStatus {
@@ -193,6 +215,14 @@ mod tests {
                 }
             }
         }
+        // A held pose carries how far the patient may have moved: the marker went 5 mm per 50 ms,
+        // so 50 ms after its newest pose a point is ~5 mm off (|e|²/3 per axis, plus the turn);
+        // bracketed, nothing is added.
+        let p = Vector3::new(10.0, -20.0, 50.0);
+        let base = r.covariance(&p, 0.0).trace();
+        assert!((r.covariance(&p, r.hold_s(150_000_000)).trace() - base).abs() < 1e-12, "bracketed: no hold");
+        let held = r.covariance(&p, r.hold_s(250_000_000)).trace() - base;
+        assert!(held > 25.0 && held < 60.0, "held 50 ms: {held} mm² (≥ the 5 mm move)");
         // Older than the stale timeout after the newest pose: refused, not extrapolated.
         assert!(r.map(200_000_000 + s.stale_timeout_ns() + 1, &IDENTITY, &IDENTITY).is_none());
     }
