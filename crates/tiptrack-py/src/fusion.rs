@@ -7,7 +7,7 @@ use crate::convert::{to_py_mat, to_py_vec, vector};
 use crate::errors::{dim_err, ConfigError, DimensionError, InvalidInputError, NumericalError, TimeOrderError};
 use crate::models::AnyModel;
 use crate::tracker::{AnyTracker, EngineTrack, LocalTrack, LocalTracker};
-use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::collections::VecDeque;

@@ -6,7 +6,7 @@ use crate::convert::{dyn_matrix, fixed_from_rowmajor, matrix, to_py_mat, to_py_v
 use crate::errors::{dim_err, EngineResult, NumericalError};
 use crate::models::AnyModel;
 use crate::update::UpdateInfo;
-use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyArray2, PyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use tiptrack_core::filters::{check_covariance, check_finite, check_finite_matrix, KalmanFilter as Kf};
 use tiptrack_core::models::MotionModel;

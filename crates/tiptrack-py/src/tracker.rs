@@ -4,7 +4,7 @@ use crate::convert::{matrix, to_py_mat, to_py_vec, vector};
 use crate::errors::{dim_err, ConfigError, PyEngineErr};
 use crate::models::AnyModel;
 use crate::update::UpdateInfo;
-use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyArray2, PyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use tiptrack_core::local_tracker::{GateConfig, LocalTrack as Track, LocalTracker as Engine, LocalTrackerConfig};
