@@ -309,3 +309,15 @@ fn bad_input_is_refused_and_changes_nothing() {
     c.update(0, 3_000, &Vector::<3>::zeros(), None).unwrap();
 }
 
+
+/// Before any sample a sensor's time is mapped with the prior's σ, whatever the stamps' epoch:
+/// PLUS stamps in UTC (~1.8e18 ns) must not become 57 years of 100 ppm drift (σ of days).
+#[test]
+fn before_any_sample_the_timing_sigma_is_the_priors_whatever_the_epoch() {
+    let cfg = ClockEstimatorConfig::new(&["em"], Matrix3::identity() * 0.1, Matrix3::identity() * 0.1);
+    let e = ClockEstimator::new(cfg).unwrap();
+    let near_zero = e.to_reference(0, 1_000_000_000).unwrap();
+    let utc = e.to_reference(0, 1_798_000_000_000_000_000).unwrap();
+    assert!(utc.sd_ns < 1e9, "σ {} s at a UTC stamp", utc.sd_ns * 1e-9);
+    assert!((utc.sd_ns - near_zero.sd_ns).abs() < 1e6, "{} vs {} ns: no epoch to drift from", utc.sd_ns, near_zero.sd_ns);
+}

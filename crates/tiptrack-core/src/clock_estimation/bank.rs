@@ -213,6 +213,11 @@ impl OffsetBank {
     }
 
     /// The mixture's clock, epoch at the most likely hypothesis' last reference time.
+    /// Whether any sample reached it.
+    pub fn has_samples(&self) -> bool {
+        self.best().has_samples()
+    }
+
     pub fn clock(&self) -> Clock {
         let (x, _) = self.clock_moments();
         Clock { offset_ns: (x[0] * 1e6).round() as Nanos, drift: x[1] * 1e-3, epoch_ns: self.best().clock().epoch_ns }

@@ -216,7 +216,9 @@ impl ClockEstimator {
         let t_ns = clock.to_reference(t_sensor_ns);
         // Offset (ms) at the epoch plus drift (ms/s) times the time since: var = j C j', j = [1, Δt].
         let c = f.clock_covariance();
-        let dt = seconds(t_ns - clock.epoch_ns);
+        // Before any sample the prior holds as it is: there is no epoch for the drift to run from
+        // (taking 0 would make a UTC stamp 57 years of drift: σ_t of days).
+        let dt = if f.has_samples() { seconds(t_ns - clock.epoch_ns) } else { 0.0 };
         let var_ms2 = c[(0, 0)] + 2.0 * dt * c[(0, 1)] + dt * dt * c[(1, 1)];
         Some(MappedTime { t_ns, sd_ns: var_ms2.max(0.0).sqrt() * 1e6, converged: f.converged() })
     }

@@ -446,6 +446,11 @@ impl OffsetFilter {
     pub fn clock(&self) -> Clock {
         Clock { offset_ns: (self.x[TH] * 1e6).round() as Nanos, drift: self.drift(), epoch_ns: self.last_t_ref }
     }
+
+    /// Whether any sample reached it (before that, `clock().epoch_ns` is no time at all).
+    pub fn has_samples(&self) -> bool {
+        self.last_t_sensor.is_some()
+    }
 }
 
 /// m ← F m for F = I + E (θ row += dt · d row; b_i rows += Σ_j dp_j · J_ij rows). The rows
