@@ -102,3 +102,21 @@ def test_times_of_any_integer_dtype_are_taken_and_floats_refused_naming_the_dtyp
         assert np.array_equal(got["t_ns"], want["t_ns"]) and np.allclose(got["x"], want["x"])
     with pytest.raises(tt.InvalidInputError, match="integer nanoseconds.*float64"):
         tt.LocalTracker("a", tt.ConstantVelocity(100.0), r).run(ts * 1e-9, z)
+
+
+def test_the_summary_says_why_a_live_sensor_gives_nothing(capsys: pytest.CaptureFixture[str]) -> None:
+    from tiptrack.commands.serve import _print_summary
+
+    sensor = {"received": 180, "valid": 180, "invalid_status": 0, "bad_crc": 0, "malformed": 0, "stale": False}
+    s = {"pipeline": "tiptrack", "ticks": 180, "outputs_sent": 0, "frames": 537, "sensors": [
+        {**sensor, "sensor": "reference", "device": "ReferenceToOpticalTracker", "received": 0, "valid": 0, "stale": True,
+         "estimator": {"reference": {"state": "never_seen"}}},
+        {**sensor, "sensor": "stylus", "device": "StylusToOpticalTracker",
+         "estimator": {"without_reference": 180, "disagreement": {"with": "pointer", "alarms": 2, "offset_norm_mm": 20.4,
+                                                                   "chi2": 260.0, "threshold": 30.7}}}],
+         "connections": {"1": {"unknown_devices": {"EM2ToEmTracker": 119}}}}
+    _print_summary(s)
+    out = capsys.readouterr().out
+    assert "stylus: 180 poses refused with no ReferenceToOpticalTracker pose near their time" in out, out
+    assert "stylus and pointer disagreed 2 time(s)" in out and "20.4 mm" in out, out
+    assert "not configured, ignored: EM2ToEmTracker (119)" in out and "reference (ReferenceToOpticalTracker) received nothing" in out, out

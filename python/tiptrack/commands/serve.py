@@ -201,6 +201,15 @@ def _print_summary(s: dict[str, Any]) -> None:
     if unknown:
         print("  not configured, ignored: " + ", ".join(f"{k} ({v})" for k, v in sorted(unknown.items())))
     for r in s.get("sensors", []):
+        est = r.get("estimator") or {}
+        if est.get("without_reference"):
+            ref = next((x["device"] for x in s.get("sensors", []) if (x.get("estimator") or {}).get("reference")), "the reference")
+            print(f"  warning: {r['sensor']}: {est['without_reference']} poses refused with no {ref} pose near their time "
+                  "(the tracked reference not seen: is it in view, and named so?)")
+        d = est.get("disagreement") or {}
+        if d.get("alarms"):
+            print(f"  warning: {r['sensor']} and {d['with']} disagreed {d['alarms']} time(s) beyond their stated errors "
+                  f"(now {d['offset_norm_mm']:.1f} mm, χ² {d['chi2']:.0f} against {d['threshold']:.1f}): a registration, calibration or tool?")
         if r["received"] == 0:
             print(f"  warning: {r['sensor']} ({r['device']}) received nothing"
                   + (f"; the server sent {', '.join(sorted(unknown))}: is one of them this sensor's device?" if unknown
