@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
@@ -120,3 +121,14 @@ def test_the_summary_says_why_a_live_sensor_gives_nothing(capsys: pytest.Capture
     assert "stylus: 180 poses refused with no ReferenceToOpticalTracker pose near their time" in out, out
     assert "stylus and pointer disagreed 2 time(s)" in out and "20.4 mm" in out, out
     assert "not configured, ignored: EM2ToEmTracker (119)" in out and "reference (ReferenceToOpticalTracker) received nothing" in out, out
+
+
+def test_a_scenario_file_is_served_like_a_built_in_one(tmp_path: Path) -> None:
+    # A room of one's own (crates/tiptrack-sim/SCHEMA.md) through `serve --scenario FILE.toml`, as
+    # `simulate FILE.toml` already took it; before, only built-in names were served.
+    room = tmp_path / "my-room.toml"
+    room.write_text('name = "my-room"\nduration_s = 3.0\n')
+    r = _cli("serve", "--scenario", str(room), "--duration", "1.5", "--listen", "127.0.0.1:0", "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout[r.stdout.index("{"):])
+    assert s["outputs_sent"] > 30 and all(x["valid"] > 0 for x in s["sensors"]), s["sensors"]
