@@ -115,15 +115,7 @@ pub(crate) fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
 
 /// TipToReference from an orientation and a position.
 fn tip_matrix(rotation: &Matrix3<f64>, x: &Vector<6>) -> Mat4 {
-    let mut m = [[0.0; 4]; 4];
-    for (i, row) in m.iter_mut().enumerate().take(3) {
-        for (j, v) in row.iter_mut().enumerate().take(3) {
-            *v = rotation[(i, j)];
-        }
-        row[3] = x[i];
-    }
-    m[3][3] = 1.0;
-    m
+    crate::geometry::mat4(rotation, &Vector3::new(x[0], x[1], x[2]))
 }
 
 fn block3<const N: usize>(p: &Matrix<N, N>) -> [[f64; 3]; 3] {
@@ -603,7 +595,7 @@ impl Estimator {
                 let r = &s.center_rejected;
                 SensorStatus {
                     sensor: self.names[i].clone(),
-                    updates: if self.reference.as_ref().is_some_and(|r| r.sensor == i) { self.reference.as_ref().map_or(0, |r| r.updates) } else { s.updates },
+                    updates: self.reference.as_ref().filter(|r| r.sensor == i).map_or(s.updates, |r| r.updates),
                     rejected: s.tracker_rejected + s.clutter + s.without_reference + r.total() + self.clocks.held(i),
                     duplicates: s.duplicates,
                     last_update_ns: s.tracker.last_time(),

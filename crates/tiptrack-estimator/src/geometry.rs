@@ -30,6 +30,18 @@ pub(crate) fn translation_of(m: &Mat4) -> Vector3<f64> {
     Vector3::new(m[0][3], m[1][3], m[2][3])
 }
 
+/// The 4×4 of rotation `r` and translation `t`.
+pub(crate) fn mat4(r: &Matrix3<f64>, t: &Vector3<f64>) -> Mat4 {
+    let mut m = crate::config::IDENTITY;
+    for (i, row) in m.iter_mut().enumerate().take(3) {
+        for (j, v) in row.iter_mut().enumerate().take(3) {
+            *v = r[(i, j)];
+        }
+        row[3] = t[i];
+    }
+    m
+}
+
 impl Geometry {
     pub(crate) fn of(s: &SensorConfig) -> Self {
         let m = &s.to_reference;

@@ -13,8 +13,9 @@
 //! error on the lever from the marker to the point, σ_θ²(|p|² I − p p') with p the point in
 //! Reference (geometry.rs's lever term). A pose held for h after the newest one is also off by
 //! how far the patient moved meanwhile: with the reference's last velocity v and turn rate ω
-//! (from its two newest poses), e = (v + ω × p) h of unknown direction, |e|²/3 per axis. Samples of one frame share that error; it is added to
-//! each measurement's covariance as independent (conservative for one sensor, and the fusion of
+//! (from its two newest poses), e = (v + ω × p) h of unknown direction, |e|²/3 per axis.
+//! Samples of one frame share that error; it is added to each measurement's covariance as
+//! independent (conservative for one sensor, and the fusion of
 //! two followers then slightly overweights their agreement).
 
 use std::collections::VecDeque;
@@ -24,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use tiptrack_core::Matrix;
 
 use crate::config::{Mat4, SensorConfig};
-use crate::geometry::{lever_covariance, rotation_of, translation_of};
+use crate::geometry::{lever_covariance, mat4, rotation_of, translation_of};
 
 /// What the output does while the tracked reference is lost (`on_reference_lost`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -129,17 +130,7 @@ impl TrackedReference {
         let (ri, ti) = (r.transpose(), -(r.transpose() * t));
         let (rt, tt) = (rotation_of(to_ref_tracker), translation_of(to_ref_tracker));
         let (rm, tm) = (rotation_of(m), translation_of(m));
-        let rot = ri * rt * rm;
-        let tr = ri * (rt * tm + tt) + ti;
-        let mut out = [[0.0; 4]; 4];
-        for i in 0..3 {
-            for j in 0..3 {
-                out[i][j] = rot[(i, j)];
-            }
-            out[i][3] = tr[i];
-        }
-        out[3][3] = 1.0;
-        Some(out)
+        Some(mat4(&(ri * rt * rm), &(ri * (rt * tm + tt) + ti)))
     }
 
     /// How long the newest pose is held for a point at `t_ns` (0 when two poses bracket it), s.

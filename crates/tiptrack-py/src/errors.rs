@@ -88,21 +88,32 @@ pub fn dim_err(what: &str, want: String, got: String) -> PyErr {
     DimensionError::new_err(format!("{what} must have shape {want}, got {got}"))
 }
 
+/// `a` as a numpy array of `dtype` if its dtype's kind is one of `kinds` (e.g. "iu"), converting
+/// it; otherwise `refused(dtype)` as the error.
+fn converted<'py>(py: Python<'py>, a: &Bound<'py, PyAny>, kinds: &str, dtype: &str, refused: impl Fn(&Bound<'py, PyAny>) -> String) -> PyResult<Bound<'py, PyAny>> {
+    let arr = py.import("numpy")?.call_method1("asarray", (a,))?;
+    let given = arr.getattr("dtype")?;
+    let kind: String = given.getattr("kind")?.extract()?;
+    if kind.len() != 1 || !kinds.contains(kind.as_str()) {
+        return Err(InvalidInputError::new_err(refused(&given)));
+    }
+    arr.call_method1("astype", (dtype,))
+}
+
+fn shape_err(what: &str, want: &str, arr: &Bound<'_, PyAny>) -> PyErr {
+    dim_err(what, want.into(), arr.getattr("shape").map(|s| s.to_string()).unwrap_or_default())
+}
+
 /// `a` as int64 nanoseconds: any integer array (int32, uint64, a list) is taken; floats are
 /// refused naming the dtype (seconds passed for nanoseconds is the usual mistake).
 pub fn int64_array<'py>(py: Python<'py>, what: &str, a: &Bound<'py, PyAny>) -> PyResult<numpy::PyReadonlyArray1<'py, i64>> {
     if let Ok(arr) = a.extract::<numpy::PyReadonlyArray1<'py, i64>>() {
         return Ok(arr);
     }
-    let arr = py.import("numpy")?.call_method1("asarray", (a,))?;
-    let dtype = arr.getattr("dtype")?;
-    let kind: String = dtype.getattr("kind")?.extract()?;
-    if kind != "i" && kind != "u" {
-        return Err(InvalidInputError::new_err(format!(
-            "{what} must be integer nanoseconds (any integer dtype), got dtype {dtype}: e.g. np.round(t_s * 1e9).astype(np.int64)"
-        )));
-    }
-    arr.call_method1("astype", ("int64",))?.extract().map_err(|_| dim_err(what, "(n,)".into(), arr.getattr("shape").map(|s| s.to_string()).unwrap_or_default()))
+    let arr = converted(py, a, "iu", "int64", |d| {
+        format!("{what} must be integer nanoseconds (any integer dtype), got dtype {d}: e.g. np.round(t_s * 1e9).astype(np.int64)")
+    })?;
+    arr.extract().map_err(|_| shape_err(what, "(n,)", &arr))
 }
 
 /// `a` as a float64 matrix: float32 or integer arrays (and nested lists) are converted.
@@ -110,11 +121,6 @@ pub fn float64_array2<'py>(py: Python<'py>, what: &str, a: &Bound<'py, PyAny>) -
     if let Ok(arr) = a.extract::<numpy::PyReadonlyArray2<'py, f64>>() {
         return Ok(arr);
     }
-    let arr = py.import("numpy")?.call_method1("asarray", (a,))?;
-    let dtype = arr.getattr("dtype")?;
-    let kind: String = dtype.getattr("kind")?.extract()?;
-    if !matches!(kind.as_str(), "f" | "i" | "u") {
-        return Err(InvalidInputError::new_err(format!("{what} must be numbers, got dtype {dtype}")));
-    }
-    arr.call_method1("astype", ("float64",))?.extract().map_err(|_| dim_err(what, "(n, m)".into(), arr.getattr("shape").map(|s| s.to_string()).unwrap_or_default()))
+    let arr = converted(py, a, "fiu", "float64", |d| format!("{what} must be numbers, got dtype {d}"))?;
+    arr.extract().map_err(|_| shape_err(what, "(n, m)", &arr))
 }

@@ -314,10 +314,10 @@ def run(args: argparse.Namespace) -> int:
     for n, why in p.ignored:
         _warn(f"{n} is sent but not configured: {why}")
     print(f"tiptrack config: {ds.path.name} -> {args.out} (connect {', '.join(f'{args.host}:{s.port}' for s in ds.servers)})")
-    has_ref = any(s.kind == "reference" for s in p.sensors)
+    refs = {x.tracker.id: x for x in p.sensors if x.kind == "reference"}
+    has_ref = bool(refs)
     for s in p.sensors:
         todo = [] if s.kind == "reference" or s.tip_offset_mm is not None else ["tip offset: calibrate pivot"]
-        refs = {x.tracker.id: x for x in p.sensors if x.kind == "reference"}
         if s.kind == "em" and s.tracker.id not in refs and _registration(ds, s.tracker, next(iter(refs.values()), None)) is None:
             todo.append("registration: calibrate register (or handeye)" if has_ref else "registration: calibrate handeye")
         print(f"  {s.name:<14} {s.device:<26} {s.kind:<10} {s.tracker.id} ({s.tracker.type}, {_rate(s.tracker)})"
