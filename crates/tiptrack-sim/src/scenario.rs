@@ -557,6 +557,24 @@ pub struct OpticalConfig {
     /// probability; the pose turns by `outlier_deg` about one of the markers. Rate nf.
     pub outlier_probability: f64,
     pub outlier_deg: [f64; 2],
+    /// Which frames without a valid pose are sent (`MISSING`): see [`InvalidFrames`].
+    pub invalid_frames: InvalidFrames,
+}
+
+/// Which optical frames without a valid pose reach the stream as `MISSING` (PLUS TransformStatus).
+/// PlusServer sends none with its default `SendValidTransformsOnly="true"` (an occluded tool is
+/// silence); with `"false"`, and in a PLUS sequence file, every frame is there, invalid or not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InvalidFrames {
+    /// Partial occlusion (`dropout_probability`) is `MISSING`, a fully occluded body is silence
+    /// (the default, kept from before this key: the recordings of the built-in scenarios are unchanged).
+    #[default]
+    Partial,
+    /// Every frame: a fully occluded body (and the probe's) is `MISSING` too (SendValidTransformsOnly="false").
+    All,
+    /// None: every invalid frame is silence (PlusServer's default).
+    None,
 }
 
 impl Default for OpticalConfig {
@@ -574,6 +592,7 @@ impl Default for OpticalConfig {
             dropout_probability: 0.0,
             outlier_probability: 0.0,
             outlier_deg: [5.0, 30.0],
+            invalid_frames: InvalidFrames::Partial,
         }
     }
 }

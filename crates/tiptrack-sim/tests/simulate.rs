@@ -181,6 +181,36 @@ fn occluded_marker_is_not_reported() {
     assert!((r.samples_of("EM0ToEmTracker").count() as f64 - 2400.0).abs() <= 1.0);
 }
 
+/// `sensors.optical.invalid_frames`: what reaches the stream of a frame without a valid pose.
+#[test]
+fn invalid_optical_frames_are_sent_as_plus_would_send_them() {
+    let from = |text: &str| Scenario::from_toml_str(text).unwrap();
+    let base = "name = \"x\"\nduration_s = 20.0\n[sensors.optical]\ndropout_probability = 0.05\nocclusions = [{ start_s = 5.0, duration_s = 4.0 }]\n";
+    let count = |r: &Recording, inside_blackout: bool| {
+        r.samples_of("StylusToOpticalTracker")
+            .filter(|x| matches!(&x.payload, Payload::Invalid { status } if status == "MISSING"))
+            .filter(|x| (5_000_000_000..9_000_000_000).contains(&x.t_true_ns) == inside_blackout)
+            .count()
+    };
+    let valid = |r: &Recording| r.samples_of("StylusToOpticalTracker").filter(|x| matches!(x.payload, Payload::Pose { .. })).count();
+    let partial = simulate(&from(base), 3);
+    let all = simulate(&from(&format!("{base}invalid_frames = \"all\"\n")), 3);
+    let none = simulate(&from(&format!("{base}invalid_frames = \"none\"\n")), 3);
+    // The default: partial occlusions are MISSING, the blackout is silence.
+    assert_eq!(count(&partial, true), 0);
+    let dropped = count(&partial, false);
+    assert!((25..=60).contains(&dropped), "{dropped} MISSING frames at 5 % of ~960");
+    // "all": the blackout's 4 s at 60 Hz are MISSING frames too; the same poses otherwise.
+    let blackout = count(&all, true);
+    assert!((238..=242).contains(&blackout), "{blackout}");
+    assert_eq!(count(&all, false), dropped);
+    assert_eq!(valid(&all), valid(&partial));
+    // "none": PlusServer's default, nothing invalid is sent; the valid poses are the same.
+    assert_eq!(count(&none, true) + count(&none, false), 0);
+    assert_eq!(valid(&none), valid(&partial));
+    assert!(Scenario::from_toml_str(&format!("{base}invalid_frames = \"some\"\n")).is_err());
+}
+
 #[test]
 fn distortion_near_the_metal_is_in_the_configured_range() {
     let s = builtin("distortion");

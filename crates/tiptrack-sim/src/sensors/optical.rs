@@ -16,6 +16,7 @@ use crate::clock::{schedule, Tick};
 use crate::frame::{rotation_vector, Pose};
 use crate::recording::{Device, OutlierEvent, Payload, Sample};
 use crate::rng::Rng;
+use crate::scenario::InvalidFrames;
 use crate::sensors::sample;
 use crate::world::World;
 
@@ -93,11 +94,18 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64, outliers: &mut Vec<Outl
     let mut out = Vec::with_capacity(2 * ticks.len());
     for tick in ticks {
         let t = tick.t_true_ns;
-        if !world.occluded(t) {
+        let missing = || Payload::Invalid { status: "MISSING".into() };
+        if world.occluded(t) {
+            if o.invalid_frames == InvalidFrames::All {
+                out.push(sample(STYLUS, SENSOR, tick, missing()));
+            }
+        } else {
             let truth = motion.stylus(t);
             let u = faults.uniform();
             if u < o.dropout_probability {
-                out.push(sample(STYLUS, SENSOR, tick, Payload::Invalid { status: "MISSING".into() }));
+                if o.invalid_frames != InvalidFrames::None {
+                    out.push(sample(STYLUS, SENSOR, tick, missing()));
+                }
             } else {
                 let m = if u < o.dropout_probability + o.outlier_probability {
                     outliers.push(OutlierEvent { device: STYLUS.into(), t_true_ns: t });
@@ -113,6 +121,8 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64, outliers: &mut Vec<Outl
                 let truth = probe.probe_to_reference(&probe.image_to_reference(world, t));
                 let m = measure_pose(world, &truth, &mut rng);
                 out.push(sample(PROBE, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
+            } else if o.invalid_frames == InvalidFrames::All {
+                out.push(sample(PROBE, SENSOR, tick, missing()));
             }
         }
     }
