@@ -15,7 +15,7 @@ use serde::Serialize;
 use tiptrack_core::clock_estimation::{LiveClocks, LiveRole, LiveSensor, OffsetFilterConfig};
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 
-use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorKind};
+use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 
@@ -142,7 +142,7 @@ impl SensorClocks {
     pub(crate) fn new(config: &EstimatorConfig) -> Result<Self, EstimatorError> {
         let clocks = config.clocks()?;
         let n = config.sensors.len();
-        let geometry: Vec<Geometry> = config.sensors.iter().map(Geometry::of).collect();
+        let geometry: Vec<Geometry> = config.sensors.iter().map(SensorConfig::geometry).collect();
         // A sensor's typical tip covariance, and a reference stream's at the point it is read at.
         let r = |i: usize| Matrix::<3, 3>::identity() * geometry[i].clock_var();
         let reference = clocks.iter().find_map(|c| match c {

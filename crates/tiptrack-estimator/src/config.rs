@@ -4,38 +4,37 @@
 //! --config-out` writes them for a simulated session. Unknown keys are errors.
 
 use serde::{Deserialize, Serialize};
+use tiptrack_core::local_tracker::LocalTrackerConfig;
+use tiptrack_core::{Clock, Matrix};
 
 use crate::datasheet;
+pub use crate::datasheet::SensorKind;
 use crate::error::EstimatorError;
+pub use crate::geometry::{Mat4, IDENTITY};
+use crate::geometry::Geometry;
 use crate::method::Method;
-pub use crate::reference::ReferenceLost;
 
-/// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
-pub type Mat4 = [[f64; 4]; 4];
+
+/// What the output does while the tracked reference is lost (`on_reference_lost`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ReferenceLost {
+    /// The tip is still given (the other sensors, the trackers coasting), its covariance growing.
+    #[default]
+    Hold,
+    /// No output until the reference is seen again.
+    Stop,
+}
+
+/// Prior variances of the velocity at a local track's start, (mm/s)²: σ = 300 mm/s covers a
+/// hand-held instrument.
+pub const INIT_VELOCITY_VAR: f64 = 9e4;
+pub(crate) const INIT_ACCELERATION_VAR: f64 = 1e6;
 
 /// Longest sensor name: its status STRING is named `<name>Status`, within the 20-byte DEVICE_NAME.
 pub const MAX_SENSOR_NAME: usize = 20 - "Status".len();
 
-pub const IDENTITY: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SensorKind {
-    /// A tool pose from an optical tracker (the tip through `tip_offset_mm`).
-    Optical,
-    /// A coil pose from an EM tracker.
-    Em,
-    /// Tip detections in a tracked ultrasound image: (x, y) in the `Image` frame, through the
-    /// probe pose (`probe_device`) and `image_to_probe`.
-    Us,
-    /// A position of the tip itself (any point sensor).
-    Position,
-    Force,
-    /// A tracked patient reference (`ReferenceToOpticalTracker`): the output is relative to it;
-    /// the sensors of its tracker (and any with `follows_reference`) are mapped through it
-    /// (reference.rs).
-    Reference,
-}
 
 /// How a sensor's clock is known (the `clock` key of a sensor).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -221,6 +220,22 @@ pub fn default_q() -> f64 {
 }
 
 impl SensorConfig {
+    /// The local tracker settings of this sensor. Its clock is the reference: samples reach it
+    /// already placed on the reference clock (clocks.rs).
+    pub(crate) fn tracker_config(&self) -> LocalTrackerConfig {
+        LocalTrackerConfig {
+            sensor: self.name.clone(),
+            clock: Clock::REFERENCE,
+            r: Matrix::<3, 3>::identity() * self.noise().powi(2),
+            init_derivative_var: [INIT_VELOCITY_VAR, INIT_ACCELERATION_VAR],
+        }
+    }
+
+    /// The sensor's sample → tip map with its noise (geometry.rs).
+    pub(crate) fn geometry(&self) -> Geometry {
+        Geometry::new(self.tip_offset_mm, &self.to_reference, self.noise(), self.distortion_sd(), self.orientation_noise())
+    }
+
     pub fn new(name: &str, device: &str, kind: SensorKind) -> Self {
         SensorConfig {
             name: name.into(),
@@ -339,7 +354,7 @@ struct ConfigWithoutMethod {
 impl From<ConfigWithoutMethod> for EstimatorConfig {
     fn from(c: ConfigWithoutMethod) -> Self {
         EstimatorConfig {
-            method: c.method.unwrap_or_else(|| Method::default_for(&c.sensors)),
+            method: c.method.unwrap_or_else(|| Method::default_for(c.sensors.iter().map(|s| s.kind))),
             process_noise: c.process_noise,
             future_tolerance_ms: c.future_tolerance_ms,
             clock_reference: c.clock_reference,
@@ -352,10 +367,33 @@ impl From<ConfigWithoutMethod> for EstimatorConfig {
 }
 
 impl EstimatorConfig {
+    /// Whether the configuration has what `method` needs; the error names the missing sensor.
+    pub(crate) fn check_method(&self, method: Method) -> Result<(), EstimatorError> {
+        let config = self;
+        let tip_sensors = || config.sensors.iter().any(|s| !matches!(s.kind, SensorKind::Force | SensorKind::Reference));
+        match method.raw_kind() {
+            Some(kind) if !config.sensors.iter().any(|s| s.kind == kind) => Err(EstimatorError::config(
+                "method",
+                format!("{} needs an {} sensor; configured: {}", method.name(), format!("{kind:?}").to_lowercase(), names(config)),
+            )),
+            None if !config.sensors.is_empty() && !tip_sensors() => {
+                Err(EstimatorError::config("method", format!("{} needs a sensor that sees the tip; configured: {}", method.name(), names(config))))
+            }
+            // A rigid tool's EM sensor without shaft_coils is its own coil (em_correction.rs).
+            _ if method.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Em) => {
+                Err(EstimatorError::config("method", format!("{} needs an em sensor; configured: {}", method.name(), names(config))))
+            }
+            _ if method.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Optical) => {
+                Err(EstimatorError::config("method", format!("{} needs an optical sensor (it learns the EM bias against it); configured: {}", method.name(), names(config))))
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// Its method the default for these sensors (Method::default_for).
     pub fn with_sensors(sensors: Vec<SensorConfig>) -> Self {
         EstimatorConfig {
-            method: Method::default_for(&sensors),
+            method: Method::default_for(sensors.iter().map(|s| s.kind)),
             process_noise: default_q(),
             future_tolerance_ms: default_future_tolerance(),
             clock_reference: None,
@@ -574,7 +612,7 @@ impl EstimatorConfig {
                 return Err(EstimatorError::config(format!("sensors[{i}].clock_drift_ppm"), "contradicts an online clock (its drift is found live)"));
             }
         }
-        self.method.check(self)
+        self.check_method(self.method)
     }
 
     /// A `flexible` segment: finite, positive, the coil on it, and the straight tip where the
@@ -800,6 +838,16 @@ fn rigid(m: &Mat4) -> Result<(), String> {
         return Err(format!("its rotation is not a rotation (|R'R − I| = {err:.2e}, det {:.6}): a scale or a reflection?", r.determinant()));
     }
     Ok(())
+}
+
+/// The configured sensors, for an error message.
+fn names(config: &EstimatorConfig) -> String {
+    let v: Vec<String> = config.sensors.iter().map(|s| format!("{} ({:?})", s.name, s.kind).to_lowercase()).collect();
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
 }
 
 #[cfg(test)]

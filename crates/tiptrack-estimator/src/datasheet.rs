@@ -13,7 +13,27 @@
 //!   ~1 mm (N-wire, Cogent Eng. 2019: 1.14 mm accuracy);
 //! - a generic position sensor: 0.5 mm.
 
-use crate::config::SensorKind;
+use serde::{Deserialize, Serialize};
+
+/// The kinds of sensor the estimator takes (`kind` in a `[[sensors]]` table).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorKind {
+    /// A tool pose from an optical tracker (the tip through `tip_offset_mm`).
+    Optical,
+    /// A coil pose from an EM tracker.
+    Em,
+    /// Tip detections in a tracked ultrasound image: (x, y) in the `Image` frame, through the
+    /// probe pose (`probe_device`) and `image_to_probe`.
+    Us,
+    /// A position of the tip itself (any point sensor).
+    Position,
+    Force,
+    /// A tracked patient reference (`ReferenceToOpticalTracker`): the output is relative to it;
+    /// the sensors of its tracker (and any with `follows_reference`) are mapped through it
+    /// (reference.rs).
+    Reference,
+}
 
 const SQRT3: f64 = 1.732_050_807_568_877_2;
 

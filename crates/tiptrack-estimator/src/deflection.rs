@@ -579,7 +579,7 @@ mod tests {
 
     fn deflection(coil_arc: f64) -> (Deflection, Geometry) {
         let o = optical();
-        let g = Geometry::of(&o);
+        let g = o.geometry();
         let f = FlexibleSegment { base_mm: BASE, length_mm: L, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil_arc) };
         (Deflection::new(&f, o.tip_offset_mm, &g, 0.2), g)
     }

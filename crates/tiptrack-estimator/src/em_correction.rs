@@ -38,7 +38,7 @@ use tiptrack_core::models::ConstantVelocity;
 use tiptrack_core::time::seconds;
 use tiptrack_core::{Matrix, Nanos, Vector};
 
-use crate::config::{EstimatorConfig, Mat4, SensorKind};
+use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
 use crate::datasheet;
 use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus};
 use crate::error::EstimatorError;
@@ -304,7 +304,7 @@ impl EmCorrection {
         let bend = match flexible {
             Some(f) => {
                 let o = &config.sensors[optical];
-                let configs: Vec<LocalTrackerConfig> = config.sensors.iter().map(crate::estimator::tracker_config).collect();
+                let configs: Vec<LocalTrackerConfig> = config.sensors.iter().map(SensorConfig::tracker_config).collect();
                 let tracks = (0..n)
                     .map(|i| {
                         (i != em && !matches!(config.sensors[i].kind, SensorKind::Force | SensorKind::Reference))

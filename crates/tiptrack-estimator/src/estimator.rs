@@ -24,23 +24,20 @@ use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
 use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig};
 use tiptrack_core::models::ConstantVelocity;
-use tiptrack_core::{Clock, Matrix, TrackerError, Vector};
+use tiptrack_core::{Matrix, TrackerError, Vector};
 
 use crate::clocks::{ClockStatus, Placement, SensorClocks};
-use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
+pub use crate::config::INIT_VELOCITY_VAR;
+use crate::config::{EstimatorConfig, Mat4, ReferenceLost, SensorKind, INIT_ACCELERATION_VAR};
 use crate::disagreement::Disagreement;
 use crate::em_correction::{EmCorrection, EmCorrectionStatus, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
 use crate::probe::Probe;
-use crate::reference::{ReferenceLost, TrackedReference};
+use crate::reference::TrackedReference;
 use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};
 
-/// Prior variances of the velocity at a local track's start, (mm/s)²: σ = 300 mm/s covers a
-/// hand-held instrument.
-pub const INIT_VELOCITY_VAR: f64 = 9e4;
-const INIT_ACCELERATION_VAR: f64 = 1e6;
 
 struct SensorState {
     kind: SensorKind,
@@ -102,17 +99,6 @@ pub struct Estimator {
     last_arrival_ns: Option<i64>,
 }
 
-/// The local tracker settings of one sensor. Its clock is the reference: samples reach it
-/// already placed on the reference clock (clocks.rs).
-pub(crate) fn tracker_config(s: &SensorConfig) -> LocalTrackerConfig {
-    LocalTrackerConfig {
-        sensor: s.name.clone(),
-        clock: Clock::REFERENCE,
-        r: Matrix::<3, 3>::identity() * s.noise().powi(2),
-        init_derivative_var: [INIT_VELOCITY_VAR, INIT_ACCELERATION_VAR],
-    }
-}
-
 /// TipToReference from an orientation and a position.
 fn tip_matrix(rotation: &Matrix3<f64>, x: &Vector<6>) -> Mat4 {
     crate::geometry::mat4(rotation, &Vector3::new(x[0], x[1], x[2]))
@@ -133,7 +119,7 @@ impl Estimator {
     pub fn for_methods(config: &EstimatorConfig, methods: &[Method]) -> Result<Self, EstimatorError> {
         config.validate()?;
         for m in methods {
-            m.check(config)?;
+            config.check_method(*m)?;
         }
         // A follower's poses reach everything below already in Reference (reference.rs).
         let follows: Vec<Option<Mat4>> = (0..config.sensors.len()).map(|i| config.follows_reference(i).then_some(config.sensors[i].to_reference)).collect();
@@ -151,13 +137,13 @@ impl Estimator {
             .sensors
             .iter()
             .map(|s| {
-                let tracker_config = tracker_config(s);
+                let tracker_config = s.tracker_config();
                 Ok(SensorState {
                     kind: s.kind,
                     gate: config.gate(),
                     tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
                     tracker_config,
-                    geometry: Geometry::of(s),
+                    geometry: s.geometry(),
                     stale_ns: s.stale_timeout_ns(),
                     rotation: Matrix3::identity(),
                     last_valid_arrival_ns: None,
@@ -206,7 +192,7 @@ impl Estimator {
         correcting.dedup();
         for m in correcting {
             let em = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()).or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em));
-            if let Some(c) = EmCorrection::new(m, config, tracker_config(&config.sensors[em.unwrap_or(0)]), &geometries)? {
+            if let Some(c) = EmCorrection::new(m, config, config.sensors[em.unwrap_or(0)].tracker_config(), &geometries)? {
                 corrections.push(c);
             }
         }

@@ -8,7 +8,10 @@
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::Matrix;
 
-use crate::config::{Mat4, SensorConfig};
+/// 4×4 homogeneous matrix, row-major (`m[row][col]`), mm.
+pub type Mat4 = [[f64; 4]; 4];
+
+pub const IDENTITY: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
 
 #[derive(Debug, Clone)]
 pub(crate) struct Geometry {
@@ -32,7 +35,7 @@ pub(crate) fn translation_of(m: &Mat4) -> Vector3<f64> {
 
 /// The 4×4 of rotation `r` and translation `t`.
 pub(crate) fn mat4(r: &Matrix3<f64>, t: &Vector3<f64>) -> Mat4 {
-    let mut m = crate::config::IDENTITY;
+    let mut m = IDENTITY;
     for (i, row) in m.iter_mut().enumerate().take(3) {
         for (j, v) in row.iter_mut().enumerate().take(3) {
             *v = r[(i, j)];
@@ -43,15 +46,16 @@ pub(crate) fn mat4(r: &Matrix3<f64>, t: &Vector3<f64>) -> Mat4 {
 }
 
 impl Geometry {
-    pub(crate) fn of(s: &SensorConfig) -> Self {
-        let m = &s.to_reference;
+    /// A tool with its tip at `tip_offset_mm` (tool frame), `ToolTrackerToReference`, position noise
+    /// σ_n per axis with the uncorrected-distortion allowance σ_d beside it, orientation noise σ_θ.
+    pub(crate) fn new(tip_offset_mm: [f64; 3], to_reference: &Mat4, noise_mm: f64, distortion_sd_mm: f64, orientation_noise_deg: f64) -> Self {
         Geometry {
-            tip_offset: Vector3::from(s.tip_offset_mm),
-            to_reference_r: rotation_of(m),
-            to_reference_t: translation_of(m),
-            noise_var: s.noise().powi(2) + s.distortion_sd().powi(2),
-            clean_var: s.noise().powi(2),
-            orientation_var: s.orientation_noise().to_radians().powi(2),
+            tip_offset: Vector3::from(tip_offset_mm),
+            to_reference_r: rotation_of(to_reference),
+            to_reference_t: translation_of(to_reference),
+            noise_var: noise_mm.powi(2) + distortion_sd_mm.powi(2),
+            clean_var: noise_mm.powi(2),
+            orientation_var: orientation_noise_deg.to_radians().powi(2),
         }
     }
 
@@ -108,18 +112,12 @@ pub(crate) fn lever_covariance(u: &Vector3<f64>, var: f64) -> Matrix3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::SensorKind;
 
     #[test]
     fn orientation_noise_acts_across_the_lever_arm() {
-        let mut s = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
-        s.tip_offset_mm = [0.0, 0.0, 100.0];
-        s.noise_mm = Some(0.2);
-        s.orientation_noise_deg = Some(0.0);
-        let c = Geometry::of(&s).covariance(&Matrix3::identity());
+        let c = Geometry::new([0.0, 0.0, 100.0], &IDENTITY, 0.2, 0.0, 0.0).covariance(&Matrix3::identity());
         assert!((c - Matrix3::identity() * 0.04).abs().max() < 1e-15, "σ_n² I alone without orientation noise");
-        s.orientation_noise_deg = Some(1.0);
-        let g = Geometry::of(&s);
+        let g = Geometry::new([0.0, 0.0, 100.0], &IDENTITY, 0.2, 0.0, 1.0);
         let across = 0.04 + (100.0 * 1f64.to_radians()).powi(2);
         let c = g.covariance(&Matrix3::identity());
         assert!((c[(0, 0)] - across).abs() < 1e-12 && (c[(1, 1)] - across).abs() < 1e-12);

@@ -36,12 +36,12 @@ pub mod reference;
 pub mod sample;
 
 pub use clocks::{ClockSamples, ClockStatus};
-pub use config::{tracker_frame, wire_device_name, ClockMode, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
+pub use config::{tracker_frame, wire_device_name, ClockMode, ReferenceLost, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
 pub use deflection::DeflectionStatus;
 pub use disagreement::DisagreementStatus;
 pub use em_correction::{EmCorrectionStatus, GateCounts};
 pub use error::EstimatorError;
 pub use estimator::Estimator;
 pub use method::Method;
-pub use reference::{ReferenceLost, ReferenceStatus};
+pub use reference::ReferenceStatus;
 pub use sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};

@@ -21,7 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{EstimatorConfig, SensorKind};
+use crate::datasheet::SensorKind;
 use crate::error::EstimatorError;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize)]
@@ -42,9 +42,9 @@ pub enum Method {
 impl Method {
     /// The method a configuration that names none runs: `tiptrack` where it can (an em and an
     /// optical sensor: it learns the EM's field against the optical), else `fused`.
-    pub fn default_for(sensors: &[crate::config::SensorConfig]) -> Method {
-        let has = |k: SensorKind| sensors.iter().any(|s| s.kind == k);
-        if has(SensorKind::Em) && has(SensorKind::Optical) {
+    pub fn default_for(kinds: impl IntoIterator<Item = SensorKind>) -> Method {
+        let kinds: Vec<SensorKind> = kinds.into_iter().collect();
+        if kinds.contains(&SensorKind::Em) && kinds.contains(&SensorKind::Optical) {
             Method::Tiptrack
         } else {
             Method::Fused
@@ -112,36 +112,5 @@ impl Method {
             Method::OpticalRigid => Some(SensorKind::Optical),
             _ => None,
         }
-    }
-
-    /// Whether `config` has what this method needs; the error names the missing sensor.
-    pub fn check(self, config: &EstimatorConfig) -> Result<(), EstimatorError> {
-        let tip_sensors = || config.sensors.iter().any(|s| !matches!(s.kind, SensorKind::Force | SensorKind::Reference));
-        match self.raw_kind() {
-            Some(kind) if !config.sensors.iter().any(|s| s.kind == kind) => Err(EstimatorError::config(
-                "method",
-                format!("{} needs an {} sensor; configured: {}", self.name(), format!("{kind:?}").to_lowercase(), names(config)),
-            )),
-            None if !config.sensors.is_empty() && !tip_sensors() => {
-                Err(EstimatorError::config("method", format!("{} needs a sensor that sees the tip; configured: {}", self.name(), names(config))))
-            }
-            // A rigid tool's EM sensor without shaft_coils is its own coil (em_correction.rs).
-            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Em) => {
-                Err(EstimatorError::config("method", format!("{} needs an em sensor; configured: {}", self.name(), names(config))))
-            }
-            _ if self.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Optical) => {
-                Err(EstimatorError::config("method", format!("{} needs an optical sensor (it learns the EM bias against it); configured: {}", self.name(), names(config))))
-            }
-            _ => Ok(()),
-        }
-    }
-}
-
-fn names(config: &EstimatorConfig) -> String {
-    let v: Vec<String> = config.sensors.iter().map(|s| format!("{} ({:?})", s.name, s.kind).to_lowercase()).collect();
-    if v.is_empty() {
-        "none".into()
-    } else {
-        v.join(", ")
     }
 }

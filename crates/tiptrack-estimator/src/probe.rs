@@ -43,7 +43,7 @@ impl Probe {
         let elevation = s.elevation_sd_mm.unwrap_or(datasheet::US_ELEVATION_SD_MM).powi(2);
         Some(Probe {
             poses: Default::default(),
-            geometry: Geometry::of(s),
+            geometry: s.geometry(),
             image_r: rotation_of(&m),
             image_t: translation_of(&m),
             image_var: Vector3::new(in_plane, in_plane, elevation),

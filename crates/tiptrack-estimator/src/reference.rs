@@ -21,22 +21,13 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use tiptrack_core::Matrix;
 
-use crate::config::{Mat4, SensorConfig};
+use crate::config::{ReferenceLost, SensorConfig};
+use crate::geometry::Mat4;
 use crate::geometry::{lever_covariance, mat4, rotation_of, translation_of};
 
-/// What the output does while the tracked reference is lost (`on_reference_lost`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ReferenceLost {
-    /// The tip is still given (the other sensors, the trackers coasting), its covariance growing.
-    #[default]
-    Hold,
-    /// No output until the reference is seen again.
-    Stop,
-}
 
 /// Reference poses kept: two frames bracket any sample within the reorder window at 60 Hz+.
 const HISTORY: usize = 64;

@@ -267,7 +267,7 @@ impl ServiceConfig {
 
     /// The method it runs: the configured one, or the default for its sensors.
     pub fn method(&self) -> Method {
-        self.method.unwrap_or_else(|| Method::default_for(&self.sensors))
+        self.method.unwrap_or_else(|| Method::default_for(self.sensors.iter().map(|s| s.kind)))
     }
 
     /// The sensor the online clocks are found against (EstimatorConfig::clock_reference_index).

@@ -172,3 +172,9 @@ mod tests {
         assert!((f.em2.t - f.tip.t).norm() < 1e-12);
     }
 }
+
+/// Four coplanar markers of a body of radius r, in the body frame (an irregular layout, as
+/// marker bodies must be for the tracker to tell them apart).
+pub fn marker_layout(r: f64) -> [Vector3<f64>; 4] {
+    [Vector3::new(r, 0.0, 0.0), Vector3::new(-0.3 * r, 0.95 * r, 0.0), Vector3::new(-0.8 * r, -0.6 * r, 0.0), Vector3::new(0.25 * r, -0.97 * r, 0.0)]
+}

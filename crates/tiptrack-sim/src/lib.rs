@@ -22,6 +22,7 @@ pub mod field;
 pub mod frame;
 pub mod instrument;
 pub mod motion;
+pub mod probe;
 pub mod recording;
 pub mod rng;
 pub mod scenario;

@@ -14,7 +14,7 @@ use crate::instrument::InstrumentFrames;
 use crate::motion::{min_jerk, InstrumentMotion, InstrumentState, PointTrack};
 use crate::rng::Rng;
 use crate::scenario::{CoilSlip, DistortionKind, Interval, MotionModel, RandomOcclusions, Scenario, SourceKind};
-use crate::sensors::ultrasound::Probe;
+use crate::probe::Probe;
 
 /// What moves: the instrument, or the linear-Gaussian point.
 #[derive(Debug, Clone)]
@@ -99,7 +99,7 @@ impl World {
             Target::Instrument(m) => (0..60)
                 .flat_map(|k| {
                     let stylus = m.stylus(s_to_ns((k as f64 + 0.5) / 60.0 * scenario.duration_s));
-                    crate::sensors::optical::marker_layout(scenario.instrument.marker_radius_mm).map(|q| stylus.apply(&q))
+                    crate::instrument::marker_layout(scenario.instrument.marker_radius_mm).map(|q| stylus.apply(&q))
                 })
                 .collect(),
             Target::Point(_) => vec![centre],
@@ -240,7 +240,7 @@ impl World {
             truth.em_mm = Some(coils.map(|c| arr3(&c.t)));
             truth.em_distortion_mm = Some(coils.map(|c| arr3(&self.em_displacement(&c, t_ns))));
             if let Some(probe) = &self.probe {
-                let image = probe.image_to_reference(self, t_ns);
+                let image = probe.image_to_reference(self.instrument(), t_ns);
                 truth.probe_to_reference = Some(probe.probe_to_reference(&image).to_mat4());
                 truth.tip_elevation_mm = Some(image.inverse().apply(&f.tip.t).z);
             }

@@ -318,7 +318,7 @@ fn ultrasound_sees_the_tip_only_inside_the_slab() {
     assert!(detections.len() > frames / 50 && detections.len() < frames, "{} detections of {frames} frames", detections.len());
     let mut in_plane = Vec::new();
     for x in &detections {
-        let q = probe.image_to_reference(&world, x.t_true_ns).inverse().apply(&motion.state(x.t_true_ns).frames.tip.t);
+        let q = probe.image_to_reference(world.instrument(), x.t_true_ns).inverse().apply(&motion.state(x.t_true_ns).frames.tip.t);
         assert!(q.z.abs() <= 0.5 * cfg.slab_thickness_mm, "elevation {}", q.z);
         let Payload::UsTip { position_mm } = x.payload else { panic!() };
         in_plane.push(position_mm[0] - q.x);
@@ -337,7 +337,7 @@ fn ultrasound_sees_the_tip_only_inside_the_slab() {
     // Located through the true calibration, a detection lies within noise + slab of the tip.
     let x = detections[0];
     let Payload::UsTip { position_mm } = x.payload else { panic!() };
-    let image = probe.image_to_reference(&world, x.t_true_ns);
+    let image = probe.image_to_reference(world.instrument(), x.t_true_ns);
     let probe_pose = probe.probe_to_reference(&image);
     let located = probe_pose.compose(&real).apply(&Vector3::new(position_mm[0], position_mm[1], 0.0));
     assert!((located - motion.tip_position(x.t_true_ns)).norm() < 0.5 * cfg.slab_thickness_mm + 5.0 * cfg.in_plane_noise_mm);

@@ -14,6 +14,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::clock::{schedule, Tick};
 use crate::frame::{rotation_vector, Pose};
+use crate::instrument::marker_layout;
 use crate::recording::{Device, OutlierEvent, Payload, Sample};
 use crate::rng::Rng;
 use crate::scenario::InvalidFrames;
@@ -36,12 +37,6 @@ pub fn devices(world: &World) -> Vec<Device> {
 pub fn ticks(world: &World, seed: u64) -> Vec<Tick> {
     let o = &world.scenario.sensors.optical;
     schedule(o.rate_hz, &o.clock, &o.latency, world.duration_ns, &mut Rng::stream(seed, "sensors.optical.clock"))
-}
-
-/// Four coplanar markers of a body of radius r, in the body frame (an irregular layout, as
-/// marker bodies must be for the tracker to tell them apart).
-pub fn marker_layout(r: f64) -> [Vector3<f64>; 4] {
-    [Vector3::new(r, 0.0, 0.0), Vector3::new(-0.3 * r, 0.95 * r, 0.0), Vector3::new(-0.8 * r, -0.6 * r, 0.0), Vector3::new(0.25 * r, -0.97 * r, 0.0)]
 }
 
 /// The body pose fitted to its markers as the tracker sees them. To first order the fit is the
@@ -118,7 +113,7 @@ pub fn measure(world: &World, ticks: &[Tick], seed: u64, outliers: &mut Vec<Outl
         }
         if let Some(probe) = &world.probe {
             if !crate::world::inside(&world.probe_occlusions, t) {
-                let truth = probe.probe_to_reference(&probe.image_to_reference(world, t));
+                let truth = probe.probe_to_reference(&probe.image_to_reference(world.instrument(), t));
                 let m = measure_pose(world, &truth, &mut rng);
                 out.push(sample(PROBE, SENSOR, tick, Payload::Pose { matrix: m.to_mat4(), dof: 6 }));
             } else if o.invalid_frames == InvalidFrames::All {
