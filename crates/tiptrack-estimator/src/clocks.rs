@@ -15,13 +15,19 @@ use serde::Serialize;
 use tiptrack_core::clock_estimation::{LiveClocks, LiveRole, LiveSensor, OffsetFilterConfig};
 use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 
+use nalgebra::{Matrix3, Vector3};
+
 use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind};
+use crate::datasheet;
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 
 /// The group of the live clocks where online sensors' tips are read against the reference tip
 /// (a sensor with `clock_via` has a group of its own).
 const TIP_GROUP: usize = 0;
+/// A typical distance from an ultrasound probe's marker to the imaged tip (mm): the lever of the
+/// probe's orientation noise on the reference tip mapped into it.
+const PROBE_LEVER_MM: f64 = 100.0;
 
 /// Where a sample goes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -117,6 +123,20 @@ struct Via {
     r: Matrix<3, 3>,
 }
 
+/// An ultrasound sensor's clock read in its probe's frame: the reference tip mapped into the
+/// probe at each optical frame, against the detection through the fixed `ImageToProbe`. Read in
+/// Reference instead, every offset hypothesis would see the detection through the probe pose of
+/// the current guess's time, not its own: with a sweeping probe the wrong guess confirms itself.
+struct ProbeClock {
+    group: usize,
+    /// The latest ProbeToReference (reference time, R, t) and the latest time streamed.
+    last_pose: Option<(Nanos, Matrix3<f64>, Vector3<f64>)>,
+    streamed: Option<Nanos>,
+}
+
+/// A probe pose and a reference tip belong to one optical frame when their times are this close.
+const SAME_FRAME_NS: Nanos = 1_000_000;
+
 /// Estimator input kept until `flush`: what each sample teaches the live clocks.
 #[derive(Debug, Clone, Copy)]
 enum Lesson {
@@ -134,6 +154,9 @@ pub(crate) struct SensorClocks {
     /// `None` when no sensor is online (then nothing but fixed offsets is applied).
     live: Option<LiveClocks>,
     via: Vec<Option<Via>>,
+    probe: Vec<Option<ProbeClock>>,
+    /// The clock reference's latest tip (reference time, Reference), for the probe streams.
+    last_reference_tip: Option<(Nanos, Vector<3>)>,
     last_t_sensor: Vec<Option<Nanos>>,
     fixed: Vec<Clock>,
 }
@@ -152,6 +175,7 @@ impl SensorClocks {
         // Group 0: tips against the reference tip; one more group per clock_via, its stream the
         // reference tool's pose applied to the via tool's offset, with the σ at that point.
         let mut via: Vec<Option<Via>> = (0..n).map(|_| None).collect();
+        let mut probe: Vec<Option<ProbeClock>> = (0..n).map(|_| None).collect();
         let mut reference_r = Vec::new();
         if let Some(k) = reference {
             reference_r.push(r(k));
@@ -168,6 +192,15 @@ impl SensorClocks {
                     reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
                 }
             }
+            // One more group per online ultrasound sensor with a probe: the reference tip in the
+            // probe, with the probe pose's noise (position, and orientation over a ~100 mm lever).
+            for (i, s) in config.sensors.iter().enumerate() {
+                if s.kind == SensorKind::Us && s.image_to_probe.is_some() && via[i].is_none() && matches!(clocks[i], SensorClock::Online { .. }) {
+                    probe[i] = Some(ProbeClock { group: reference_r.len(), last_pose: None, streamed: None });
+                    let lever_var = geometry[k].orientation_var() * PROBE_LEVER_MM.powi(2);
+                    reference_r.push(Matrix::<3, 3>::identity() * (r(k)[(0, 0)] + datasheet::noise_mm(SensorKind::Optical, 6).powi(2) + lever_var));
+                }
+            }
         }
         let live = match reference {
             None => None,
@@ -180,6 +213,9 @@ impl SensorClocks {
                         name: s.name.clone(),
                         role: match (clocks[i], &via[i]) {
                             (SensorClock::Online { .. }, Some(v)) => LiveRole::Online { group: v.group, feeds: false },
+                            (SensorClock::Online { .. }, None) if probe[i].is_some() => {
+                                LiveRole::Online { group: probe[i].as_ref().map_or(TIP_GROUP, |p| p.group), feeds: false }
+                            }
                             (SensorClock::Online { .. }, None) => LiveRole::Online { group: TIP_GROUP, feeds: true },
                             // Configured sensors other than the reference never reach the live
                             // clocks; their role is only a placeholder.
@@ -206,6 +242,8 @@ impl SensorClocks {
             clocks,
             live,
             via,
+            probe,
+            last_reference_tip: None,
             fixed,
         })
     }
@@ -240,10 +278,36 @@ impl SensorClocks {
                         let (p, _) = v.on_reference.tip(pose);
                         self.lessons.push(Lesson::Reference { group: v.group, sensor, t_ns, z: Vector::<3>::from(p) });
                     }
+                    self.last_reference_tip = Some((t_ns, *z));
+                    for p in self.probe.iter_mut().flatten() {
+                        if let Some(l) = p.stream(sensor, t_ns, z) {
+                            self.lessons.push(l);
+                        }
+                    }
                 }
                 Placement::At { t_ns, timing: None }
             }
             (SensorClock::Online { .. }, None) => unreachable!("live clocks exist when a sensor is online"),
+        }
+    }
+
+    /// ProbeToReference of ultrasound sensor `sensor`'s probe at reference time `t_ns`.
+    pub(crate) fn probe_pose(&mut self, sensor: usize, t_ns: Nanos, r: &Matrix3<f64>, t: &Vector3<f64>) {
+        let Some(p) = self.probe[sensor].as_mut() else { return };
+        p.last_pose = Some((t_ns, *r, *t));
+        if let Some((t_ref, z)) = self.last_reference_tip {
+            let reference = self.clocks.iter().position(|c| matches!(c, SensorClock::Configured { reference: true, .. })).unwrap_or(0);
+            if let Some(l) = p.stream(reference, t_ref, &z) {
+                self.lessons.push(l);
+            }
+        }
+    }
+
+    /// An ultrasound detection of `sensor` (its own clock) in its probe's frame, covariance `r`:
+    /// what its clock learns from (the probe group's stream is the reference tip in the probe).
+    pub(crate) fn detection_in_probe(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector3<f64>, r: &Matrix3<f64>) {
+        if self.probe[sensor].is_some() && self.live.is_some() {
+            self.lessons.push(Lesson::Via { sensor, t_ns: t_sensor_ns, z: Vector::<3>::from(*z), r: Matrix::<3, 3>::from(*r) });
         }
     }
 
@@ -330,5 +394,19 @@ impl SensorClocks {
                 }
             }
         }
+    }
+}
+
+impl ProbeClock {
+    /// The reference tip `z` at `t_ns` in the probe, if the latest probe pose is of the same
+    /// frame and that frame has not been streamed yet.
+    fn stream(&mut self, sensor: usize, t_ns: Nanos, z: &Vector<3>) -> Option<Lesson> {
+        let (t_p, r, t) = self.last_pose?;
+        if (t_p - t_ns).abs() > SAME_FRAME_NS || self.streamed.is_some_and(|s| s >= t_ns) {
+            return None;
+        }
+        self.streamed = Some(t_ns);
+        let in_probe = r.transpose() * (Vector3::new(z[0], z[1], z[2]) - t);
+        Some(Lesson::Reference { group: self.group, sensor, t_ns, z: Vector::<3>::from(in_probe) })
     }
 }

@@ -274,6 +274,9 @@ impl Estimator {
                 // The probe is on the clock reference's tracker.
                 if let Some(p) = self.probes[sensor].as_mut() {
                     p.pose(t_sensor_ns, matrix);
+                    if let Some((t, r, tr)) = p.latest().filter(|l| l.0 == t_sensor_ns) {
+                        self.clocks.probe_pose(sensor, t, &r, &tr);
+                    }
                 }
                 return;
             }
@@ -410,6 +413,10 @@ impl Estimator {
     }
 
     fn us_measurement(&mut self, sensor: usize, t_sensor_ns: i64, xy: [f64; 2]) -> Option<(Vector3<f64>, Matrix<3, 3>, Matrix3<f64>, Mat4)> {
+        if let Some(p) = self.probes[sensor].as_ref() {
+            let (z, r) = p.in_probe(xy);
+            self.clocks.detection_in_probe(sensor, t_sensor_ns, &z, &r);
+        }
         let t = self.clocks.guess(sensor, t_sensor_ns);
         match self.probes[sensor].as_ref().and_then(|p| p.tip(t, xy)) {
             Some((z, r)) => Some((z, r, Matrix3::identity(), crate::config::IDENTITY)),

@@ -83,6 +83,19 @@ impl Probe {
         }
     }
 
+    /// A detection at image (x, y) in the probe frame, through the fixed `ImageToProbe`, with its
+    /// covariance (image noise and the calibration's; the probe pose's is not in it).
+    pub(crate) fn in_probe(&self, xy: [f64; 2]) -> (Vector3<f64>, Matrix3<f64>) {
+        let z = self.image_r * Vector3::new(xy[0], xy[1], 0.0) + self.image_t;
+        let r = self.image_r * Matrix3::from_diagonal(&self.image_var) * self.image_r.transpose() + Matrix3::identity() * self.calibration_var;
+        (z, 0.5 * (r + r.transpose()))
+    }
+
+    /// The latest ProbeToReference (R, t), if any.
+    pub(crate) fn latest(&self) -> Option<(Nanos, Matrix3<f64>, Vector3<f64>)> {
+        self.poses.back().map(|(t, p)| (*t, p.r, p.t))
+    }
+
     /// The tip a detection at image (x, y) taken at reference time `t` implies, with its
     /// covariance; `None` without a probe pose near `t`.
     pub(crate) fn tip(&self, t: Nanos, xy: [f64; 2]) -> Option<(Vector3<f64>, Matrix3<f64>)> {

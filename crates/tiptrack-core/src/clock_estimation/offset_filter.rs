@@ -39,6 +39,8 @@ use crate::time::seconds;
 use crate::{Clock, Matrix, Nanos, Vector};
 
 pub(crate) const NX: usize = 14;
+/// Residuals in a row that must agree before the bias starts at their mean.
+const ANCHOR_RUN: usize = 3;
 const TH: usize = 0;
 const DR: usize = 1;
 const B: usize = 2;
@@ -193,8 +195,10 @@ pub struct OffsetFilter {
     last_t_ref: Nanos,
     last_p_ref: Option<Vector<3>>,
     gated_run: u32,
-    /// b has been started at a sample's residual (false at start and after a reset).
+    /// b has been started at the residuals of `ANCHOR_RUN` samples that agree (false at start and
+    /// after a reset); until then the run of agreeing residuals (z − p_ref, covariance).
     anchored: bool,
+    anchor_run: Vec<(Vector<3>, Matrix<3, 3>)>,
     /// Running mean of the NIS (3 dof, capped), expected 3 when the model fits.
     nis_mean: f64,
     motion_s: f64,
@@ -212,7 +216,7 @@ impl OffsetFilter {
         let mut p = Matrix::<NX, NX>::zeros();
         p[(TH, TH)] = c.prior_offset_sd_ms.powi(2);
         p[(DR, DR)] = (c.prior_drift_sd_ppm * 1e-3).powi(2);
-        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, anchored: false, nis_mean: 3.0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
+        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, anchored: false, anchor_run: Vec::new(), nis_mean: 3.0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
         f.reset_nuisance();
         Ok(f)
     }
@@ -302,10 +306,20 @@ impl OffsetFilter {
         // The bias starts at the first residual it sees, not at 0: the distortion can be far
         // larger than its prior sd (tens of mm away from the field's sweet spot), and a b stuck
         // at 0 would gate every sample, reset, and gate again.
+        // It starts where ANCHOR_RUN residuals in a row agree: one outlier (an ultrasound clutter
+        // detection 40–80 mm off) must not become the bias, after which every true sample gates.
         if !self.anchored {
-            let b0 = z - rs.p;
-            self.x.fixed_rows_mut::<3>(B).copy_from(&b0);
-            self.anchored = true;
+            let c = r + rs.p_cov + rs.v * rs.v.transpose() * (self.p[(TH, TH)] * 1e-6);
+            match self.anchor(z - rs.p, c) {
+                Some(b0) => {
+                    self.x.fixed_rows_mut::<3>(B).copy_from(&b0);
+                    self.anchored = true;
+                }
+                None => {
+                    self.counts.gated += 1;
+                    return Ok(Outcome::Gated { nis: f64::NAN });
+                }
+            }
         }
 
         // Still: slower than `still_speed`, or a velocity not significantly non-zero (χ²₃ at 1 − 1e-6)
@@ -345,6 +359,7 @@ impl OffsetFilter {
             if self.gated_run >= self.config.reset_after_gated {
                 self.reset_nuisance();
                 self.anchored = false;
+                self.anchor_run.clear();
                 self.gated_run = 0;
                 self.counts.resets += 1;
                 return Ok(Outcome::Reset { nis });
@@ -373,6 +388,29 @@ impl OffsetFilter {
             self.counts.updated += 1;
             Ok(Outcome::Updated { nis })
         }
+    }
+
+    /// The residual `d` (covariance `c`) into the run of agreeing residuals; their mean once the
+    /// run is `ANCHOR_RUN` long. A residual that disagrees with the run's mean (χ²₃ at the gate)
+    /// starts a new run: clutter rarely agrees with anything, a true bias with itself.
+    fn anchor(&mut self, d: Vector<3>, c: Matrix<3, 3>) -> Option<Vector<3>> {
+        let n = self.anchor_run.len() as f64;
+        if n > 0.0 {
+            let mean = self.anchor_run.iter().map(|(d, _)| d).sum::<Vector<3>>() / n;
+            let c_mean = self.anchor_run.iter().map(|(_, c)| c).sum::<Matrix<3, 3>>() / (n * n);
+            let e = d - mean;
+            let agrees = (c + c_mean).cholesky().is_some_and(|l| e.dot(&l.solve(&e)) <= self.config.gate_nis);
+            if !agrees {
+                self.anchor_run.clear();
+            }
+        }
+        self.anchor_run.push((d, c));
+        if self.anchor_run.len() < ANCHOR_RUN {
+            return None;
+        }
+        let b0 = self.anchor_run.iter().map(|(d, _)| d).sum::<Vector<3>>() / self.anchor_run.len() as f64;
+        self.anchor_run.clear();
+        Some(b0)
     }
 
     pub fn sensor(&self) -> &str {
@@ -498,5 +536,25 @@ mod tests {
             f.step(t_true + 50_000_000, &z, &r, reference).unwrap();
         }
         assert!((f.offset_ms() - 50.0).abs() < 0.1, "{} ± {}", f.offset_ms(), f.offset_sd_ms());
+    }
+
+    /// A wild first sample (an ultrasound clutter detection 60 mm off) is not taken as the bias:
+    /// the bias starts where three samples agree, and the true samples after it are used, not
+    /// gated as outliers of a bias anchored at the clutter.
+    #[test]
+    fn one_wild_first_sample_does_not_become_the_bias() {
+        let mut f = OffsetFilter::new("us", OffsetFilterConfig { jitter_ms: 0.0, ..Default::default() }).unwrap();
+        let r = Matrix::<3, 3>::identity() * 0.25;
+        let bias = Vector::<3>::new(1.0, -0.5, 0.3);
+        for k in 0..80 {
+            let t = 1_000_000_000 + k * 40_000_000;
+            let clutter = if k == 0 { Vector::<3>::new(60.0, 0.0, -20.0) } else { Vector::<3>::zeros() };
+            f.step(t, &(back_and_forth(seconds(t)).0 + bias + clutter), &r, reference).unwrap();
+        }
+        let c = f.counts();
+        assert_eq!(c.resets, 0, "{c:?}");
+        assert!(c.gated <= 3, "only the wild sample and the run before the bias starts: {c:?}");
+        assert!((f.bias_mm() - bias).norm() < 0.5, "bias {:?}", f.bias_mm());
+        assert!(f.offset_ms().abs() < 3.0 * f.offset_sd_ms().max(1.0), "{} ± {}", f.offset_ms(), f.offset_sd_ms());
     }
 }
