@@ -39,8 +39,6 @@ use crate::time::seconds;
 use crate::{Clock, Matrix, Nanos, Vector};
 
 pub(crate) const NX: usize = 14;
-/// Residuals in a row that must agree before the bias starts at their mean.
-const ANCHOR_RUN: usize = 3;
 const TH: usize = 0;
 const DR: usize = 1;
 const B: usize = 2;
@@ -80,6 +78,9 @@ pub struct OffsetFilterConfig {
     pub gate_nis: f64,
     /// Consecutive outliers after which b and J restart from their prior (b at the residual).
     pub reset_after_gated: u32,
+    /// Residuals in a row that must agree (χ²₃ at `gate_nis`) before the bias starts at their
+    /// mean; 1: at the first residual.
+    pub anchor_run: usize,
     /// `converged` once the offset sd is at most this (ms).
     pub converged_sd_ms: f64,
     /// The prior is split into hypotheses this far apart (ms) over ± `bank_range_sd` prior sd
@@ -112,6 +113,7 @@ impl Default for OffsetFilterConfig {
             motion_nis: chi2_quantile(1.0 - 1e-6, 3.0),
             gate_nis: chi2_quantile(0.999, 3.0),
             reset_after_gated: 20,
+            anchor_run: 3,
             converged_sd_ms: 2.0,
             bank_spacing_ms: 20.0,
             bank_range_sd: 3.0,
@@ -195,7 +197,7 @@ pub struct OffsetFilter {
     last_t_ref: Nanos,
     last_p_ref: Option<Vector<3>>,
     gated_run: u32,
-    /// b has been started at the residuals of `ANCHOR_RUN` samples that agree (false at start and
+    /// b has been started at the residuals of `anchor_run` samples that agree (false at start and
     /// after a reset); until then the run of agreeing residuals (z − p_ref, covariance).
     anchored: bool,
     anchor_run: Vec<(Vector<3>, Matrix<3, 3>)>,
@@ -306,7 +308,7 @@ impl OffsetFilter {
         // The bias starts at the first residual it sees, not at 0: the distortion can be far
         // larger than its prior sd (tens of mm away from the field's sweet spot), and a b stuck
         // at 0 would gate every sample, reset, and gate again.
-        // It starts where ANCHOR_RUN residuals in a row agree: one outlier (an ultrasound clutter
+        // It starts where `anchor_run` residuals in a row agree: one outlier (an ultrasound clutter
         // detection 40–80 mm off) must not become the bias, after which every true sample gates.
         if !self.anchored {
             let c = r + rs.p_cov + rs.v * rs.v.transpose() * (self.p[(TH, TH)] * 1e-6);
@@ -391,7 +393,7 @@ impl OffsetFilter {
     }
 
     /// The residual `d` (covariance `c`) into the run of agreeing residuals; their mean once the
-    /// run is `ANCHOR_RUN` long. A residual that disagrees with the run's mean (χ²₃ at the gate)
+    /// run is `anchor_run` long. A residual that disagrees with the run's mean (χ²₃ at the gate)
     /// starts a new run: clutter rarely agrees with anything, a true bias with itself.
     fn anchor(&mut self, d: Vector<3>, c: Matrix<3, 3>) -> Option<Vector<3>> {
         let n = self.anchor_run.len() as f64;
@@ -405,7 +407,7 @@ impl OffsetFilter {
             }
         }
         self.anchor_run.push((d, c));
-        if self.anchor_run.len() < ANCHOR_RUN {
+        if self.anchor_run.len() < self.config.anchor_run.max(1) {
             return None;
         }
         let b0 = self.anchor_run.iter().map(|(d, _)| d).sum::<Vector<3>>() / self.anchor_run.len() as f64;
