@@ -19,7 +19,7 @@ use tiptrack_sim::Recording;
 use crate::errors::{ConfigError, InvalidInputError};
 use crate::sim::{io_err, load_scenario, read_recording, sim_err};
 
-fn eval_err(e: EvalError) -> PyErr {
+pub(crate) fn eval_err(e: EvalError) -> PyErr {
     let msg = e.to_string();
     match e {
         EvalError::UnknownMethod { .. } | EvalError::BadOption { .. } | EvalError::Estimator(_) => ConfigError::new_err(msg),
@@ -40,7 +40,7 @@ fn clocks(name: &str) -> PyResult<ClockSource> {
     }
 }
 
-fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
+pub(crate) fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
     Ok(Options { rate_hz, q_mm2_s3, clocks: clocks(clock_name)?, config: None, rigid: false })
 }
 
@@ -140,6 +140,17 @@ fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyD
     d.set_item("nees_consistent", b.map(|b| b.consistent))?;
     d.set_item("n", s.n)?;
     Ok(d)
+}
+
+/// Per method (row name) of a Monte Carlo: its summary and its count of refused inputs.
+pub(crate) fn methods_to_dict<'py>(py: Python<'py>, mc: &engine::MonteCarlo) -> PyResult<Bound<'py, PyDict>> {
+    let ms = PyDict::new(py);
+    for m in &mc.methods {
+        let s = summary_to_dict(py, &m.summary)?;
+        s.set_item("rejected", m.rejected)?;
+        ms.set_item(m.name, s)?;
+    }
+    Ok(ms)
 }
 
 /// Runs `method` over the recording file; with `out`, writes the fused track (JSON Lines, see
@@ -294,13 +305,7 @@ fn montecarlo<'py>(
     d.set_item("runs", mc.runs)?;
     d.set_item("seed", mc.seed)?;
     d.set_item("clocks", clocks)?;
-    let ms = PyDict::new(py);
-    for m in &mc.methods {
-        let s = summary_to_dict(py, &m.summary)?;
-        s.set_item("rejected", m.rejected)?;
-        ms.set_item(m.name, s)?;
-    }
-    d.set_item("methods", ms)?;
+    d.set_item("methods", methods_to_dict(py, &mc)?)?;
     d.set_item("pcrlb_rmse_mm", mc.pcrlb_rmse_mm)?;
     let clocks_list = PyList::empty(py);
     for c in &mc.clocks {

@@ -15,6 +15,7 @@ mod models;
 mod service;
 mod sim;
 mod stats;
+mod study;
 mod tracker;
 mod ukf;
 mod update;
@@ -34,6 +35,7 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     clock::register(m)?;
     sim::register(m)?;
     eval::register(m)?;
+    study::register(m)?;
     m.add_class::<kf::KalmanFilter>()?;
     m.add_class::<ukf::UnscentedKalmanFilter>()?;
     m.add_class::<imm::Imm>()?;

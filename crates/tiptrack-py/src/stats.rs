@@ -24,6 +24,15 @@ fn chi2_quantile(p: f64, dof: f64) -> PyResult<f64> {
     Ok(stats::chi2_quantile(p, dof))
 }
 
+/// Student-t(nu) quantile (the confidence bands of a study's means over seeds).
+#[pyfunction]
+fn student_t_quantile(p: f64, nu: f64) -> PyResult<f64> {
+    if !(p > 0.0 && p < 1.0 && nu > 0.0) {
+        return Err(crate::errors::ConfigError::new_err("need 0 < p < 1 and nu > 0"));
+    }
+    Ok(stats::student_t_quantile(p, nu))
+}
+
 /// NEES e' P⁻¹ e (unnormalised; mean n for a consistent estimator).
 #[pyfunction]
 #[allow(non_snake_case)]
@@ -66,6 +75,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(batch_nees_test, m)?)?;
     m.add_function(wrap_pyfunction!(average_chi2_band, m)?)?;
     m.add_function(wrap_pyfunction!(chi2_quantile, m)?)?;
+    m.add_function(wrap_pyfunction!(student_t_quantile, m)?)?;
     m.add_function(wrap_pyfunction!(nees, m)?)?;
     Ok(())
 }
