@@ -211,3 +211,18 @@ def test_the_command_writes_table_and_report(tmp_path: Path, capsys: pytest.Capt
     # Again: everything comes from the cache, the same table.
     assert main(args) == 0
     assert json.loads(capsys.readouterr().out) == r
+
+
+def test_the_progress_bar_counts_the_cache_apart_and_gives_an_eta() -> None:
+    import io
+
+    from tiptrack.study.run import progress_bar
+
+    out = io.StringIO()
+    show = progress_bar(10, out)
+    show(4)  # what the cache held
+    assert "4/10 runs (4 cached)" in out.getvalue() and "ETA" not in out.getvalue()
+    show(6)
+    assert out.getvalue().rsplit("\r", 1)[-1].count("ETA") == 1
+    show(10)
+    assert out.getvalue().endswith("\n") and "ETA" not in out.getvalue().rsplit("\r", 1)[-1]

@@ -92,12 +92,13 @@ def run(args: argparse.Namespace) -> int:
         runs = sweep(points, seeds, methods, cache, runner, settings, progress=show, chunk=args.chunk)
     finally:
         runner.close()
+    t_runs = time.perf_counter() - t0
     rows = table.rows(points, seeds, methods, runs)
     parquet, csv = table.write(rows, args.out)
     keys = [a.key for a in axes]
     summary = table.summary(rows, keys)
+    index = report.write_report(summary, axes, args.out, args.scenario, seeds, t_runs)
     elapsed = time.perf_counter() - t0
-    index = report.write_report(summary, axes, args.out, args.scenario, seeds, elapsed)
     where = f"{runner.workers} {'Dask worker thread(s)' if args.scheduler else 'thread(s)'}"
     if args.json:
         print(json.dumps({"scenario": args.scenario, "seeds": len(seeds), "keys": keys, "rows": summary}))
@@ -108,6 +109,6 @@ def run(args: argparse.Namespace) -> int:
             lo, hi = s["tip_rmse_mm_lo"], s["tip_rmse_mm_hi"]
             band = f" [{lo:.3f}, {hi:.3f}]" if lo is not None else ""
             print(f"  {at:<40} {s['method']:<18} {s['tip_rmse_mm']:8.3f}{band}")
-        print(f"  {elapsed:.1f} s on {where}")
+        print(f"  {elapsed:.1f} s on {where} (checks and runs {t_runs:.1f} s, table and report {elapsed - t_runs:.1f} s)")
     print(f"results: {parquet}, {csv}\nreport: {index}", file=sys.stderr if args.json else sys.stdout)
     return 0

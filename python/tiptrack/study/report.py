@@ -47,9 +47,11 @@ def plot_metric(summary: Sequence[dict[str, Any]], axes: Sequence[Axis], key: st
             ax.set_xticks(xs, [str(v) for v in axis.values])
         ax.set_xlabel(key)
         ax.set_title(", ".join(f"{k} = {v}" for k, v in fixed.items()) or title, fontsize=9)
-        ax.grid(True, alpha=0.3)
-        if metric != "anees":
-            ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        # Errors and NEES span decades across methods; a consistent ANEES is the 3 of 3 DoF.
+        ax.set_yscale("log")
+        if metric == "anees":
+            ax.axhline(3.0, color="k", ls="--", lw=0.8)
     axs[0][0].set_ylabel(PLOTTED.get(metric, metric))
     axs[0][-1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))
     if others:
@@ -89,7 +91,7 @@ def write_report(summary: Sequence[dict[str, Any]], axes: Sequence[Axis], out: P
 <style>body{{font-family:sans-serif;margin:2em}} table{{border-collapse:collapse;font-size:13px}}
 td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}} img{{max-width:100%}}</style></head><body>
 <h1>tiptrack sweep: {html.escape(scenario)}</h1>
-<p>{len(summary)} (point, method) cells, seeds {seeds[0]}&ndash;{seeds[-1]} ({len(seeds)} per point), {elapsed_s:.1f} s.
+<p>{len(summary)} (point, method) cells, seeds {seeds[0]}&ndash;{seeds[-1]} ({len(seeds)} per point); checks and runs took {elapsed_s:.1f} s.
 Each figure: the mean over seeds, its 95 % confidence band (Student t) shaded. Rows of every run:
 <a href="results.csv">results.csv</a>, <a href="results.parquet">results.parquet</a>.</p>
 {imgs}

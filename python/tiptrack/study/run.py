@@ -157,14 +157,19 @@ class DaskRunner:
             self.cluster.close()
 
 
-def progress_bar(total: int, cached: int = 0, stream: Any = None) -> Callable[[int], None]:
-    """``[#####.....]  370/600 runs (120 cached)  41 s, ETA 52 s`` on `stream` (default stderr)."""
+def progress_bar(total: int, stream: Any = None) -> Callable[[int], None]:
+    """``[#####.....]  370/600 runs (120 cached)  41 s, ETA 52 s`` on `stream` (default stderr); the
+    first count it is shown is what the cache held, and the ETA is from the runs made since."""
     t0 = time.perf_counter()
     stream = sys.stderr if stream is None else stream
     width = len(str(total))
+    first: list[int] = []
 
     def show(done: int) -> None:
         elapsed = time.perf_counter() - t0
+        if not first:
+            first.append(done)
+        cached = first[0]
         new = done - cached
         eta = f", ETA {elapsed / new * (total - done):.0f} s" if 0 < new and done < total else ""
         filled = round(30 * done / max(1, total))
@@ -192,15 +197,16 @@ def sweep(points: Sequence[Point], seeds: Sequence[int], methods: Sequence[str] 
         progress(done)
     for task, runs in runner.results(tasks, settings):
         for r in runs:
-            cache.put(task.point.hash, {**r, "all": task.methods is None} if task.methods is None else r)
+            # "all": run with every method the point has, so a later sweep asking for all is served.
+            cache.put(task.point.hash, {**r, "all": True} if task.methods is None else r)
         done += len(runs)
         if progress:
             progress(done)
     out: dict[tuple[int, int], dict[str, Any]] = {}
     for p in points:
         for s in seeds:
-            r = cache.get(p.hash, s)
-            if r is None:
+            got = cache.get(p.hash, s)
+            if got is None:
                 raise RuntimeError(f"run of point {p.index} seed {s} missing after the sweep (cache at {cache.root} not writable?)")
-            out[(p.index, s)] = r
+            out[(p.index, s)] = got
     return out
