@@ -155,6 +155,14 @@ def test_a_local_dask_cluster_gives_the_same_bits(reference: list[dict[str, Any]
     try:
         assert runner.workers == 2
         assert same(run_sweep(runner, tmp_path / "c", chunk=1, shuffle=3), reference)
+        # The same cluster reached by its address, as `--scheduler tcp://HOST:PORT` does.
+        address = runner.cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        remote = DaskRunner(address, connect_timeout_s=5)
+        try:
+            assert same(run_sweep(remote, tmp_path / "d", chunk=2, shuffle=4), reference)
+        finally:
+            remote.close()
     finally:
         runner.close()
 
