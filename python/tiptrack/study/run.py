@@ -124,8 +124,8 @@ class DaskRunner:
             import dask
 
             # The nanny's default MALLOC_TRIM_THRESHOLD_ (64 KiB) switches off glibc's dynamic mmap
-            # threshold: the engine's buffers are then mapped and unmapped on every run (3× the
-            # page faults, ~15 % more CPU per run, measured in docs/studies.md). Leave glibc be.
+            # threshold: the engine's buffers are then mapped and unmapped on every run (1.6× the
+            # page faults, 5–20 % more CPU per run, measured in docs/studies.md). Leave glibc be.
             with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                             dashboard_address=None)
