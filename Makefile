@@ -3,6 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+NIIVUE := python/tiptrack/display/static/vendor/niivue.js
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 
 .PHONY: demo test bench build venv test-rust test-python clean
@@ -15,9 +16,16 @@ $(STAMP): requirements.txt requirements-dev.txt
 
 venv: $(STAMP)
 
-## build: compile the Rust engine (release) and install the package into .venv
-build: $(STAMP)
+## build: compile the Rust engine (release), install the package into .venv, and the display's viewer
+build: $(STAMP) $(NIIVUE)
 	$(BIN)/maturin develop --release -q
+
+# The display's viewer (docs/display.md): NiiVue from the npm registry, exactly as web/package-lock.json
+# pins it, its self-contained bundle copied beside the page (not committed).
+$(NIIVUE): web/package.json web/package-lock.json
+	cd web && npm ci --ignore-scripts --no-audit --no-fund --loglevel=error
+	mkdir -p $(dir $(NIIVUE))
+	cp web/node_modules/@niivue/niivue/dist/index.js $(NIIVUE)
 
 ## demo: simulate an operating room, run every method, print the comparison, write the report
 demo: build
@@ -37,4 +45,4 @@ bench: build
 	$(BIN)/tiptrack bench
 
 clean:
-	rm -rf $(VENV) target
+	rm -rf $(VENV) target web/node_modules $(dir $(NIIVUE))

@@ -9,6 +9,7 @@ mod convert;
 mod errors;
 mod eval;
 mod fusion;
+mod igtl;
 mod imm;
 mod kf;
 mod models;
@@ -40,5 +41,6 @@ fn _tiptrack(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<tracker::LocalTracker>()?;
     m.add_class::<tracker::LocalTrack>()?;
     m.add_class::<update::UpdateInfo>()?;
+    m.add_class::<igtl::IgtlStream>()?;
     Ok(())
 }

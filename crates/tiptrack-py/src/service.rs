@@ -125,8 +125,9 @@ fn service_serve<'py>(
     };
     let handle = py
         .detach(|| {
-            // The stand-in's truth goes on to the clients (docs/serve.md: `serve --scenario S --truth`).
-            let forward = if truth && scenario.is_some() { vec![tiptrack_service::standin::TRUTH_DEVICE.to_string()] } else { Vec::new() };
+            // The truth goes on to the clients: the stand-in's (docs/serve.md: `serve --scenario S
+            // --truth`), or that of the server connected to (`tiptrack simulate S --igtl-serve --truth`).
+            let forward = if truth { vec![tiptrack_service::standin::TRUTH_DEVICE.to_string()] } else { Vec::new() };
             spawn(config, ServeOptions { keep_outputs, duration, pipeline: Some(pipeline), forward })
         })
         .map_err(service_err)?;

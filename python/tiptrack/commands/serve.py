@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from tiptrack import _tiptrack
+from tiptrack.display.session import add_scene_arguments
 
 
 def load_config(path: str | Path) -> dict[str, Any]:
@@ -126,10 +127,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--record", metavar="FILE", help="record every received message (crash-safe) for replay")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--seed", type=int, default=None, help="with --scenario: seed of the simulated scenario (default 1)")
-    p.add_argument("--truth", action="store_true", help="with --scenario (no --connect): the stand-in also sends "
-                   "TrueTipToReference")
+    p.add_argument("--truth", action="store_true", help="with --scenario: pass TrueTipToReference on to the clients "
+                   "(the stand-in's; with --connect, what `tiptrack simulate NAME --igtl-serve --truth` sends)")
     p.add_argument("--out", metavar="FILE.npz", help="with --replay (or --duration): save the fused outputs")
     p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
+    p.add_argument("--web", metavar="HOST:PORT", help="also show the tip on the pre-operative image in a browser page "
+                   "served here (e.g. 127.0.0.1:8080; docs/display.md); a non-loopback host only with --allow")
+    add_scene_arguments(p)
     p.set_defaults(run=run, parser=p)
 
 
@@ -150,14 +154,17 @@ def check_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             p.error("--rate-hz with --replay needs --config (a --record file replays at its recorded rate)")
     elif not (args.config or args.scenario):
         p.error("one of --config, --scenario or --replay is required")
+    if args.web and args.replay:
+        p.error("--web with --replay: show a recording with `tiptrack view FILE` (play, pause, seek)")
+    shown = [f for f, v in (("--volume", args.volume), ("--registration", args.registration), ("--target", args.target),
+                            ("--image-lps", args.image_lps)) if v]
+    if shown and not args.web:
+        p.error(f"{', '.join(shown)}: only with --web (they say what the page shows)")
     if args.seed is not None and not args.scenario:
         p.error("--seed needs --scenario NAME (it seeds the simulated room)")
     if args.truth:
         if not args.scenario or args.replay:
             p.error("--truth needs --scenario NAME (the stand-in it starts sends TrueTipToReference)")
-        if args.connect:
-            p.error("--truth with --connect: the server connected to decides what it sends "
-                    "(`tiptrack simulate NAME --igtl-serve HOST:PORT --truth`); drop --connect or --truth")
 
 
 def _why(c: dict[str, Any]) -> str:
@@ -254,9 +261,26 @@ def run(args: argparse.Namespace) -> int:
     # Where Slicer connects is said by the engine once it is bound (a port in use is an error first).
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
-    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
-              truth=args.truth, pipeline=args.pipeline)
+    display = start_display(args, cfg, seed) if args.web else None
+    try:
+        s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
+                  truth=args.truth, pipeline=args.pipeline)
+    finally:
+        if display is not None:
+            display.close()
     return _report(s, args)
+
+
+def start_display(args: argparse.Namespace, cfg: dict[str, Any], seed: int) -> Any:
+    """The page for this run (docs/display.md): one more loopback client of the service, so it is
+    let through an allow-list; the page itself takes the same allow-list as Slicer's port."""
+    from tiptrack.display.session import LiveDisplay, build_scene, scene_options
+
+    allow = list(cfg.get("allow") or [])
+    if allow and "127.0.0.1" not in allow:
+        cfg["allow"] = allow + ["127.0.0.1"]
+    o = scene_options(args, args.scenario, seed, f"tiptrack serve {args.scenario or args.config}")
+    return LiveDisplay(args.web, cfg.get("listen", "127.0.0.1:18945"), build_scene(o), allow=allow, tmp=o.tmp).start()
 
 
 def _report(s: dict[str, Any], args: argparse.Namespace) -> int:
