@@ -3,7 +3,7 @@ on loopback, headless Debian Chromium driven by Playwright (its own browser down
 
 The page is opened first; only once it has loaded and drawn the volume does `tiptrack simulate S
 --igtl-serve --realtime --truth` start playing PlusServer (tests/data/display-occlusion.toml:
-nominal, a 10 s optical blackout at 45 s), so the scenario's clock and the page's start do not
+nominal, a 10 s optical blackout at 90 s), so the scenario's clock and the page's start do not
 race on a slow machine. The tests follow the run in order: the page loads with nothing fetched from off the
 machine and the volume renders; the tip marker (NiiVue's crosshair, found in the pixels) sits
 where the page's own projection puts the true tip and moves with it; the warning appears and
@@ -36,7 +36,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SCENARIO = Path(__file__).parent / "data" / "display-occlusion.toml"
-OCCLUSION_S = (45.0, 55.0)
+OCCLUSION_S = (90.0, 100.0)
 WAIT_MS = 90_000  # a limit for a state to be reached on a loaded machine, not a speed claim
 
 if not Path(CHROMIUM).exists():
@@ -49,7 +49,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_serve(*extra: str, duration: float = 150.0) -> tuple[subprocess.Popen[str], str]:
+def start_serve(*extra: str, duration: float = 300.0) -> tuple[subprocess.Popen[str], str]:
     """`tiptrack serve --web` in a subprocess; returns it and the page's URL once printed."""
     web, listen = free_port(), free_port()
     cmd = [sys.executable, "-m", "tiptrack.cli", "serve", "--listen", f"127.0.0.1:{listen}",
@@ -180,10 +180,10 @@ def test_tip_marker_follows_the_projected_truth(live: Live, shots: Path) -> None
         if k:
             # Let the tip move on (in the slice's plane) before looking again.
             first = json.dumps(positions[0][1])
-            live.js("tiptrack.frozen = false")
+            live.js("tiptrack.resume()")
             live.wait(f"Math.hypot(tiptrack.shown.tip_mm[0] - {first}[0], tiptrack.shown.tip_mm[1] - {first}[1]) > {6 * k}")
         # Freeze: the page keeps the frame it shows; its state says which tip that frame is.
-        live.js("tiptrack.frozen = true")
+        live.js("tiptrack.freeze()")
         live.wait("tiptrack.painting === null")
         shown = live.js("tiptrack.shown")
         assert shown["truth_mm"] is not None, "the page got no TrueTipToReference (serve --truth)"
@@ -197,7 +197,7 @@ def test_tip_marker_follows_the_projected_truth(live: Live, shots: Path) -> None
         assert np.hypot(marker[0] - at_tip["x"], marker[1] - at_tip["y"]) <= 1.5
         assert np.hypot(marker[0] - at_truth["x"], marker[1] - at_truth["y"]) <= 4.0
         positions.append((marker, shown["tip_mm"]))
-    live.js("tiptrack.frozen = false")
+    live.js("tiptrack.resume()")
     moved = [np.hypot(*np.subtract(p[0], positions[0][0])) for p in positions]
     assert moved[1] > 3 and moved[2] > 3, f"the marker did not move with the tip: {positions}"
     live.page.screenshot(path=str(shots / "display-tracking.png"))
@@ -206,16 +206,17 @@ def test_tip_marker_follows_the_projected_truth(live: Live, shots: Path) -> None
 def test_warning_and_stale_optical_during_the_blackout_and_clear_after(live: Live, shots: Path) -> None:
     live.wait("document.querySelector('#sensors tr[data-sensor=optical]')?.dataset.state === 'stale'")
     live.wait("!document.getElementById('warning').hidden")
-    assert OCCLUSION_S[0] <= live.scenario_s() <= OCCLUSION_S[1] + 1, live.scenario_s()
+    # (Scenario time counted from the first fused output, which comes a little after the start.)
+    assert OCCLUSION_S[0] - 3 <= live.scenario_s() <= OCCLUSION_S[1] + 1, live.scenario_s()
     text = live.js("document.getElementById('warning').textContent")
     assert "only em2 is left" in text, text  # the one sensor left is named
     assert live.js("document.querySelector('#sensors tr[data-sensor=em2]')?.dataset.state") == "live"
     live.wait(f"(tiptrack.shown.t_ns - tiptrack.firstTipNs) / 1e9 > {OCCLUSION_S[0] + 4}")  # EM alone for a while
     r95_em_only = live.js("tiptrack.shown.r95_mm")
-    live.js("tiptrack.frozen = true")
+    live.js("tiptrack.freeze()")
     live.wait("tiptrack.painting === null")
     live.page.screenshot(path=str(shots / "display-occluded.png"))
-    live.js("tiptrack.frozen = false")
+    live.js("tiptrack.resume()")
     # The optical back: live again, the warning gone, the ellipsoid shrunk.
     live.wait("document.querySelector('#sensors tr[data-sensor=optical]')?.dataset.state === 'live'")
     live.wait("document.getElementById('warning').hidden")
@@ -254,7 +255,7 @@ def test_summary_counts_the_page_as_a_client(live: Live) -> None:
 
 def _messages(browser: Any, *extra: str) -> tuple[list[str], str]:
     """The page's messages for a run with a problem; the service fuses on (the page gets tips)."""
-    proc, url = start_serve("--scenario", str(SCENARIO), *extra, duration=150)
+    proc, url = start_serve("--scenario", str(SCENARIO), *extra)
     page = browser.new_page(viewport={"width": 1200, "height": 700})
     try:
         page.goto(url)

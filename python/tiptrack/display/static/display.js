@@ -112,12 +112,13 @@ const COMMON = {
 };
 const nv = new Niivue({ ...COMMON, multiplanarShowRender: SHOW_RENDER.NEVER, multiplanarLayout: MULTIPLANAR_TYPE.GRID,
                         meshThicknessOn2D: 6 });
-const nv3d = new Niivue({ ...COMMON, meshXRay: 0.6 });
+const nv3d = new Niivue({ ...COMMON, meshXRay: 0.6, isResizeCanvas: false }); // sized by place3d
 st.nv = nv;
 st.nv3d = nv3d;
 const meshes = { [0]: {}, [1]: {} };
 const RENDER3D_SLOW_MS = 1000;
-let last3d = -Infinity;
+let next3d = 0; // when the 3-D view may be drawn again (slow renderer: it takes at most ~10 % of the time)
+let drew3d = false;
 let gapEma = 16.7;
 
 function setMesh(name, geo, rgba, opacity) {
@@ -144,9 +145,12 @@ function place3d() {
   if (!sag || !ax) { c.hidden = true; return; }
   const view = $("view").getBoundingClientRect();
   const left = sag.ltwh[0], top = ax.ltwh[1];
-  Object.assign(c.style, { left: `${left}px`, top: `${top}px`, width: `${Math.max(50, view.width - left)}px`,
-                           height: `${Math.max(50, view.height - top)}px` });
+  const w = Math.max(50, view.width - left), h = Math.max(50, view.height - top), dpr = window.devicePixelRatio || 1;
+  Object.assign(c.style, { left: `${left}px`, top: `${top}px`, width: `${w}px`, height: `${h}px` });
+  c.width = Math.round(w * dpr);
+  c.height = Math.round(h * dpr);
   c.hidden = false;
+  if (nv3d.gl) nv3d.drawScene();
 }
 
 function setWindowLevel() {
@@ -200,6 +204,10 @@ function applyTip(e) {
   st.shown = e;
   showWarnings();
 }
+
+// Freeze / resume the live display (the button; tests call these too).
+st.freeze = () => { st.frozen = true; $("play").textContent = "resume"; };
+st.resume = () => { st.frozen = false; $("play").textContent = "freeze"; showSensors(st.sensors); };
 
 function showWarnings() {
   const w = [...((st.shown && st.shown.warnings) || [])];
@@ -272,7 +280,9 @@ function showSensors(rows) {
 // --- the frame loop: at most one NiiVue draw per display frame, always the newest tip ----------
 function frame(now) {
   requestAnimationFrame(frame);
-  if (st.frames.length) gapEma = 0.9 * gapEma + 0.1 * (now - st.frames[st.frames.length - 1]);
+  const gap = st.frames.length ? now - st.frames[st.frames.length - 1] : 16.7;
+  gapEma = 0.9 * gapEma + 0.1 * gap;
+  if (drew3d) { next3d = now + Math.max(RENDER3D_SLOW_MS, 9 * gap); drew3d = false; }
   st.frames.push(now);
   while (st.frames.length && now - st.frames[0] > 1000) st.frames.shift();
   if (st.painting) {
@@ -289,9 +299,9 @@ function frame(now) {
     st.pending = null;
     applyTip(e);
     nv.drawScene();
-    if (gapEma < 25 || now - last3d > RENDER3D_SLOW_MS) {
+    if (gapEma < 25 || now >= next3d) {
       nv3d.drawScene();
-      last3d = now;
+      drew3d = true;
     }
     st.painting = e;
     st.updates.push(now);
@@ -324,7 +334,7 @@ function live() {
     } else if (e.kind === "sensors") {
       st.sensors = e.sensors;
       st.sensorWarnings = e.warnings || [];
-      showSensors(e.sensors);
+      if (!st.frozen) showSensors(e.sensors); // frozen: the panel stays with the frame shown
     }
   };
   // EventSource reconnects by itself; say so only if it has not within a few seconds.
@@ -334,10 +344,7 @@ function live() {
     if (lost === null) lost = setTimeout(() => addMessage("the stream from the service was interrupted"), 3000);
   };
   $("play").textContent = "freeze";
-  $("play").onclick = () => {
-    st.frozen = !st.frozen;
-    $("play").textContent = st.frozen ? "resume" : "freeze";
-  };
+  $("play").onclick = () => (st.frozen ? st.resume() : st.freeze());
 }
 
 // --- replay: play / pause / seek over the whole track -------------------------------------------
