@@ -1,5 +1,5 @@
-"""`tiptrack serve` as a user runs it: Ctrl-C (SIGINT) ends a recording run cleanly (summary
-printed, end record written), tiptrack is the default method (the scenario has an em and an optical
+"""`tiptrack serve` as a user runs it: Ctrl-C (SIGINT) and SIGTERM (`kill`, systemd, docker stop)
+end a recording run cleanly (summary printed, end record written), tiptrack is the default method (the scenario has an em and an optical
 sensor), and `--replay` reproduces the
 run's outputs bit for bit (`--pipeline interim` replays the same input through the other one)."""
 
@@ -11,9 +11,11 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 
-def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path, sig) -> None:  # type: ignore[no-untyped-def]
     rec, live, again = tmp_path / "run.ttrec", tmp_path / "live.npz", tmp_path / "replay.npz"
     cmd = [sys.executable, "-m", "tiptrack.cli", "serve", "--scenario", "nominal", "--listen", "127.0.0.1:0",
            "--record", str(rec), "--out", str(live)]
@@ -32,7 +34,7 @@ def test_ctrl_c_ends_cleanly_and_replay_matches(tmp_path) -> None:  # type: igno
                 break
         assert any("listening on" in x for x in err_lines), "".join(err_lines)
         time.sleep(1.5)
-        p.send_signal(signal.SIGINT)
+        p.send_signal(sig)
         out, err = p.communicate(timeout=30)
     finally:
         if p.poll() is None:

@@ -1,6 +1,6 @@
 """Type stubs of the compiled engine module (kept honest by mypy.stubtest in the tests)."""
 
-from typing import Sequence, final
+from typing import Callable, Sequence, final
 
 import numpy as np
 import numpy.typing as npt
@@ -541,3 +541,15 @@ def service_replay(
     path: str, pipeline: str | None = None, config_json: str | None = None
 ) -> tuple[str, dict[str, npt.NDArray[np.generic]]]: ...
 def service_bench(case: str, seconds: float = 8.0, messages: int = 200_000) -> tuple[float, float, str]: ...
+def service_soak(
+    minutes: float,
+    record: str,
+    progress: Callable[[str], bool],
+    rate_hz: float | None = ...,
+    clients: int = 2,
+    seed: int = 1,
+    segment_s: float = 60.0,
+    row_s: float = 60.0,
+    rss_every_s: float = 10.0,
+    warmup_s: float = 300.0,
+) -> tuple[str, bool]: ...

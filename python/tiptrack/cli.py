@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Subcommands, in the order `tiptrack --help` lists them.
-COMMANDS = ["demo", "simulate", "replay", "evaluate", "montecarlo", "bench", "convert", "calibrate", "dropout", "serve", "config"]
+COMMANDS = ["demo", "simulate", "replay", "evaluate", "montecarlo", "bench", "convert", "calibrate", "dropout", "serve", "soak", "config"]
 
 
 def package_version() -> str:

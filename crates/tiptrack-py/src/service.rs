@@ -263,7 +263,83 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
     }
 }
 
+/// `tiptrack soak` (tiptrack_service::soak): `minutes` of the simulated PlusServer (4 tools at
+/// `rate_hz` each, None: their real rates) through the service, recording to `record`, read by
+/// `clients` clients. `progress(row_json) -> bool` is called after each row (`row_s`, a minute);
+/// False ends the run early, and so does Ctrl-C (noticed at the next row); an exception in it
+/// ends the run and is raised. Returns (report JSON, interrupted by Ctrl-C).
+#[pyfunction]
+#[pyo3(signature = (minutes, record, progress, rate_hz=Some(1000.0), clients=2, seed=1, segment_s=60.0, row_s=60.0, rss_every_s=10.0, warmup_s=300.0))]
+#[allow(clippy::too_many_arguments)]
+fn service_soak(
+    py: Python<'_>,
+    minutes: f64,
+    record: &str,
+    progress: Py<PyAny>,
+    rate_hz: Option<f64>,
+    clients: usize,
+    seed: u64,
+    segment_s: f64,
+    row_s: f64,
+    rss_every_s: f64,
+    warmup_s: f64,
+) -> PyResult<(String, bool)> {
+    let positive = |name: &str, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(ConfigError::new_err(format!("{name} must be a positive number, got {v}")))
+        }
+    };
+    positive("minutes", minutes)?;
+    positive("segment_s", segment_s)?;
+    positive("row_s", row_s)?;
+    positive("rss_every_s", rss_every_s)?;
+    if let Some(r) = rate_hz {
+        positive("rate_hz", r)?;
+    }
+    if clients == 0 {
+        return Err(ConfigError::new_err("clients must be at least 1"));
+    }
+    let o = tiptrack_service::soak::SoakOptions {
+        minutes,
+        rate_hz,
+        clients,
+        record: record.into(),
+        seed,
+        segment_s,
+        row_s,
+        rss_every_s,
+        warmup_s: warmup_s.max(0.0),
+    };
+    let mut failure: Option<PyErr> = None;
+    let mut interrupted = false;
+    let report = py.detach(|| {
+        tiptrack_service::soak::soak(&o, &mut |row| {
+            Python::attach(|py| {
+                if py.check_signals().is_err() {
+                    interrupted = true;
+                    return false;
+                }
+                match progress.call1(py, (row.to_json(),)).and_then(|r| r.is_truthy(py)) {
+                    Ok(v) => v,
+                    Err(e) => {
+                        failure = Some(e);
+                        false
+                    }
+                }
+            })
+        })
+    });
+    let report = report.map_err(service_err)?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    Ok((report.to_json(), interrupted))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(service_soak, m)?)?;
     m.add_function(wrap_pyfunction!(service_check_toml, m)?)?;
     m.add_function(wrap_pyfunction!(service_scenario_config, m)?)?;
     m.add_function(wrap_pyfunction!(service_serve, m)?)?;

@@ -111,6 +111,12 @@ async fn run_connection(
     let mut framer = RawFramer::new(Limits { max_body_size: config.max_message_bytes });
     let mut buf = vec![0u8; 64 * 1024];
     let mut got = false;
+    // A peer that vanished without a FIN (cable pulled, host powered off) or that dribbles bytes
+    // never completing a message looks like silence: after `upstream_timeout_ms` without a
+    // complete message the connection is taken for dead and the loop reconnects (as PLUS's own
+    // OpenIGTLink client does on a receive timeout).
+    let silence = Duration::from_millis(config.upstream_timeout_ms);
+    let mut last_message = tokio::time::Instant::now();
     loop {
         let n = tokio::select! {
             r = stream.read(&mut buf) => match r {
@@ -118,6 +124,9 @@ async fn run_connection(
                 Ok(n) => n,
                 Err(e) => return (format!("read error: {e}"), got),
             },
+            _ = tokio::time::sleep_until(last_message + silence) => {
+                return (format!("no complete message for {} ms (peer silent, gone without closing, or too slow)", config.upstream_timeout_ms), got);
+            }
             _ = stop.changed() => return ("shutdown".into(), got),
         };
         let arrival_ns = clock.now_ns();
@@ -126,6 +135,7 @@ async fn run_connection(
             match framer.next_raw() {
                 Ok(Some(raw)) => {
                     got = true;
+                    last_message = tokio::time::Instant::now();
                     if tx.send(UpEvent::Frame { conn, arrival_ns, raw }).await.is_err() {
                         return ("engine stopped".into(), got);
                     }

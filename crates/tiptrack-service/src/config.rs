@@ -82,6 +82,10 @@ pub struct ServiceConfig {
     pub reconnect_max_ms: u64,
     #[serde(default = "default_connect_timeout")]
     pub connect_timeout_ms: u64,
+    /// An upstream connection that delivers no complete message for this long is closed and
+    /// reconnected (a peer gone without closing, a stalled or byte-dribbling sender).
+    #[serde(default = "default_upstream_timeout")]
+    pub upstream_timeout_ms: u64,
     /// Verify the CRC-64 of every incoming message (PLUS computes it even with its own check off).
     #[serde(default = "yes")]
     pub verify_crc: bool,
@@ -161,6 +165,9 @@ fn default_backoff_max() -> u64 {
 }
 fn default_connect_timeout() -> u64 {
     2000
+}
+fn default_upstream_timeout() -> u64 {
+    5000
 }
 fn default_flush() -> u64 {
     50
@@ -243,6 +250,9 @@ impl ServiceConfig {
         }
         if self.max_message_bytes < 64 {
             return Err(ServiceError::config("max_message_bytes", "must be at least 64"));
+        }
+        if self.upstream_timeout_ms == 0 {
+            return Err(ServiceError::config("upstream_timeout_ms", "must be at least 1"));
         }
         if self.reconnect_initial_ms == 0 || self.reconnect_max_ms < self.reconnect_initial_ms {
             return Err(ServiceError::config("reconnect_initial_ms", "must be > 0 and ≤ reconnect_max_ms"));

@@ -21,7 +21,8 @@ pub struct SensorCounters {
     pub invalid_status: u64,
     pub bad_crc: u64,
     /// Frames (or TDATA/QTDATA elements) for this device that did not decode or give no pose:
-    /// wrong size, bad metadata, non-finite matrix, a quaternion that is not unit, a 12-byte
+    /// wrong size, bad metadata, a matrix that is not finite or not rigid (scaled, sheared,
+    /// reflected: `matrix_is_rigid`), a quaternion that is not unit, a 12-byte
     /// POSITION (no orientation) for a sensor with a tip offset.
     pub malformed: u64,
     pub last_arrival_ns: Option<i64>,
@@ -118,6 +119,26 @@ fn is_ok_status(s: &str) -> bool {
 
 fn matrix_is_finite(m: &Mat4) -> bool {
     m.iter().flatten().all(|v| v.is_finite())
+}
+
+/// How far a received rotation may be from orthonormal (entries of RᵀR − I) and the bottom row
+/// from (0, 0, 0, 1): float32 on the wire rounds at ~1e-7, so this only refuses what is not a
+/// rigid motion at all (a scale, a shear, a reflection, a projective row).
+const RIGID_TOLERANCE: f64 = 1e-3;
+
+/// Finite, rotation orthonormal with determinant +1, bottom row (0, 0, 0, 1): a pose. A scaled
+/// or sheared "pose" would move the tip offset by the scale and is refused (counted malformed).
+fn matrix_is_rigid(m: &Mat4) -> bool {
+    if !matrix_is_finite(m) {
+        return false;
+    }
+    let bottom = [0.0, 0.0, 0.0, 1.0];
+    if m[3].iter().zip(bottom).any(|(a, b)| (a - b).abs() > RIGID_TOLERANCE) {
+        return false;
+    }
+    let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+    let off = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
+    off <= RIGID_TOLERANCE && r.determinant() > 0.0
 }
 
 /// A quaternion (x, y, z, w) is taken as a rotation if its norm is within this of 1 (float32
@@ -319,7 +340,7 @@ impl Engine {
             self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
             return false;
         }
-        let Some(matrix) = pose.filter(matrix_is_finite) else {
+        let Some(matrix) = pose.filter(matrix_is_rigid) else {
             s.malformed += 1;
             return false;
         };
@@ -334,7 +355,7 @@ impl Engine {
     fn on_clock_via(&mut self, i: usize, extra: Extra, stamp: Option<i64>, arrival_ns: i64, m: &Mat4, status: Option<String>) {
         let ok = status.as_deref().is_none_or(is_ok_status);
         // An unstamped pose carries no timing information.
-        if let (true, true, Some(t)) = (ok, matrix_is_finite(m), stamp) {
+        if let (true, true, Some(t)) = (ok, matrix_is_rigid(m), stamp) {
             self.sensors[i].clock_via_samples += 1;
             let sample = match extra {
                 Extra::ClockVia => Sample::ClockVia { matrix: *m },

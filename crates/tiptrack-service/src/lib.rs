@@ -26,6 +26,7 @@ pub mod replay;
 pub mod replay_recording;
 pub mod server;
 pub mod service;
+pub mod soak;
 pub mod standin;
 
 pub use config::{ClockMode, OutputMode, OverflowPolicy, SensorClock, SensorConfig, SensorKind, ServiceConfig};

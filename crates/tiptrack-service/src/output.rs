@@ -87,3 +87,30 @@ pub fn status_messages(reports: &[SensorReport]) -> Result<Vec<Outgoing>, Servic
 pub fn service_status(t_ns: i64, json: &str) -> Result<Outgoing, ServiceError> {
     string(SERVICE_STATUS_DEVICE, t_ns, json)
 }
+
+/// A running digest of fused outputs (time, pose and covariance, bit for bit), kept by the live
+/// service and by replay: equal digests over equal counts is the bit-exact replay check, without
+/// keeping hours of outputs in memory. (std's SipHash with fixed keys: the same in both, which
+/// run in the same build.)
+#[derive(Debug, Clone, Default)]
+pub struct OutputDigest {
+    h: std::hash::DefaultHasher,
+}
+
+impl OutputDigest {
+    pub fn add(&mut self, tip: &FusedTip) {
+        use std::hash::Hasher;
+        self.h.write_i64(tip.t_ns);
+        for v in tip.tip_to_reference.iter().flatten().chain(tip.position_cov.iter().flatten()) {
+            self.h.write_u64(v.to_bits());
+        }
+        for &s in &tip.sources {
+            self.h.write_usize(s);
+        }
+    }
+
+    pub fn hex(&self) -> String {
+        use std::hash::Hasher;
+        format!("{:016x}", self.h.finish())
+    }
+}

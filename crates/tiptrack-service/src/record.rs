@@ -209,15 +209,50 @@ pub struct ReadRecording {
 /// Read a whole recording. A partial last record is reported in `torn_tail`; anything else that
 /// does not parse is an error naming the byte offset.
 pub fn read_recording(path: &Path) -> Result<ReadRecording, ServiceError> {
-    let p = path.display().to_string();
-    let mut data = Vec::new();
-    File::open(path)
-        .and_then(|mut f| f.read_to_end(&mut data))
-        .map_err(|source| ServiceError::RecordIo { path: p.clone(), source })?;
-    parse_recording(&data).map_err(|(offset, message)| ServiceError::RecordFormat { path: p, offset, message })
+    let mut records = Vec::new();
+    let torn_tail = for_each_record(path, |r| records.push(r))?;
+    Ok(ReadRecording { records, torn_tail })
 }
 
-pub fn parse_recording(data: &[u8]) -> Result<ReadRecording, (u64, String)> {
+/// Stream a recording record by record (memory: one record, whatever the file's size); returns
+/// the torn tail if the file ends in one. Errors as `read_recording`.
+pub fn for_each_record(path: &Path, mut each: impl FnMut(Record)) -> Result<Option<TornTail>, ServiceError> {
+    let p = path.display().to_string();
+    let io = |source| ServiceError::RecordIo { path: p.clone(), source };
+    let file = File::open(path).map_err(io)?;
+    let mut r = std::io::BufReader::with_capacity(1 << 16, file);
+    let mut head = Vec::with_capacity(16);
+    (&mut r).take(16).read_to_end(&mut head).map_err(io)?;
+    let format = |(offset, message)| ServiceError::RecordFormat { path: p.clone(), offset, message };
+    check_file_header(&head).map_err(format)?;
+    let mut at = 16u64;
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        // Length first: a length that cannot be is corruption, not a reason to read 4 GiB.
+        (&mut r).take(4).read_to_end(&mut buf).map_err(io)?;
+        if buf.is_empty() {
+            return Ok(None);
+        }
+        let want = match record_len(&buf) {
+            Some(len) => {
+                check_len(len).map_err(|m| format((at, m)))?;
+                4 + len as usize + 8
+            }
+            None => 4,
+        };
+        (&mut r).take((want - buf.len()) as u64).read_to_end(&mut buf).map_err(io)?;
+        match parse_one(&buf).map_err(|m| format((at, m)))? {
+            Some((rec, n)) => {
+                each(rec);
+                at += n as u64;
+            }
+            None => return Ok(Some(TornTail { offset: at, bytes: buf.len() as u64 })),
+        }
+    }
+}
+
+fn check_file_header(data: &[u8]) -> Result<(), (u64, String)> {
     if data.len() < 16 {
         return Err((0, format!("{} bytes: too short for the 16-byte file header", data.len())));
     }
@@ -228,28 +263,50 @@ pub fn parse_recording(data: &[u8]) -> Result<ReadRecording, (u64, String)> {
     if version != FORMAT_VERSION {
         return Err((12, format!("format version {version}, this reader knows {FORMAT_VERSION}")));
     }
+    Ok(())
+}
+
+fn record_len(rest: &[u8]) -> Option<u32> {
+    rest.first_chunk::<4>().map(|b| u32::from_le_bytes(*b))
+}
+
+fn check_len(len: u32) -> Result<(), String> {
+    if len == 0 || len > MAX_RECORD {
+        return Err(format!("record length {len} is impossible"));
+    }
+    Ok(())
+}
+
+/// The record at the start of `rest` and its size on disk; `None` if `rest` ends inside it
+/// (a torn tail).
+fn parse_one(rest: &[u8]) -> Result<Option<(Record, usize)>, String> {
+    let Some(len) = record_len(rest) else { return Ok(None) };
+    check_len(len)?;
+    let total = 4 + len as usize + 8;
+    if rest.len() < total {
+        return Ok(None);
+    }
+    let body = &rest[4..4 + len as usize];
+    let crc = u64::from_le_bytes(rest[4 + len as usize..total].try_into().expect("8 bytes"));
+    if crc64(body) != crc {
+        return Err("record CRC mismatch (corrupted, not a torn tail)".into());
+    }
+    Ok(Some((Record::decode(body)?, total)))
+}
+
+/// A recording held in memory (`read_recording` streams the file through the same parser).
+pub fn parse_recording(data: &[u8]) -> Result<ReadRecording, (u64, String)> {
+    check_file_header(data)?;
     let mut at = 16usize;
     let mut records = Vec::new();
     while at < data.len() {
-        let rest = &data[at..];
-        let torn = Some(TornTail { offset: at as u64, bytes: rest.len() as u64 });
-        let Some(len) = rest.first_chunk::<4>().map(|b| u32::from_le_bytes(*b)) else {
-            return Ok(ReadRecording { records, torn_tail: torn });
-        };
-        if len == 0 || len > MAX_RECORD {
-            return Err((at as u64, format!("record length {len} is impossible")));
+        match parse_one(&data[at..]).map_err(|m| (at as u64, m))? {
+            Some((r, n)) => {
+                records.push(r);
+                at += n;
+            }
+            None => return Ok(ReadRecording { records, torn_tail: Some(TornTail { offset: at as u64, bytes: (data.len() - at) as u64 }) }),
         }
-        let total = 4 + len as usize + 8;
-        if rest.len() < total {
-            return Ok(ReadRecording { records, torn_tail: torn });
-        }
-        let body = &rest[4..4 + len as usize];
-        let crc = u64::from_le_bytes(rest[4 + len as usize..total].try_into().expect("8 bytes"));
-        if crc64(body) != crc {
-            return Err((at as u64, "record CRC mismatch (corrupted, not a torn tail)".into()));
-        }
-        records.push(Record::decode(body).map_err(|m| (at as u64, m))?);
-        at += total;
     }
     Ok(ReadRecording { records, torn_tail: None })
 }

@@ -63,6 +63,12 @@ pub fn replay_recording(rec: &Recording, config: ServiceConfig, pipeline: Option
         recorded_pipeline: String::new(),
         config,
         started_ns: epoch,
+        outputs_count: outputs.len() as u64,
+        outputs_digest: {
+            let mut d = crate::output::OutputDigest::default();
+            outputs.iter().for_each(|o| d.add(o));
+            d.hex()
+        },
         outputs,
         ticks,
         frames,

@@ -27,7 +27,7 @@ use crate::config::{OutputMode, ServiceConfig};
 use crate::engine::{ConnectionCounters, Engine, SensorReport};
 use crate::error::ServiceError;
 use crate::log::Log;
-use crate::output::{fused_messages, service_status, status_messages, Outgoing};
+use crate::output::{fused_messages, service_status, status_messages, OutputDigest, Outgoing};
 use crate::pipeline::{FusedTip, Pipeline};
 use crate::record::{Record, RecordWriter};
 use crate::server::{accept_loop, Clients, ClientsSummary};
@@ -65,6 +65,8 @@ pub struct ServeSummary {
     /// Ticks skipped because the loop fell more than one period behind.
     pub ticks_skipped: u64,
     pub outputs_sent: u64,
+    /// OutputDigest of every output (replay of the recording gives the same if bit-exact).
+    pub outputs_digest: String,
     pub frames: u64,
     #[serde(skip)]
     pub outputs: Vec<FusedTip>,
@@ -83,6 +85,7 @@ impl ServeSummary {
 /// A running service.
 pub struct ServiceHandle {
     listen_addr: SocketAddr,
+    clock: RefClock,
     frames: Arc<AtomicU64>,
     stop: watch::Sender<bool>,
     thread: Option<JoinHandle<Result<ServeSummary, ServiceError>>>,
@@ -96,6 +99,11 @@ impl ServiceHandle {
 
     pub fn stop(&self) {
         let _ = self.stop.send(true);
+    }
+
+    /// The reference clock the service stamps arrivals and outputs with (latency measurements).
+    pub fn clock(&self) -> RefClock {
+        self.clock
     }
 
     /// Frames the engine has processed so far (for throughput measurements).
@@ -158,7 +166,9 @@ pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHand
     };
     let (stop_tx, stop_rx) = watch::channel(false);
     let frames = Arc::new(AtomicU64::new(0));
+    let clock = RefClock::start();
     let run = Run {
+        clock,
         config,
         listen_addr,
         pipeline,
@@ -172,10 +182,11 @@ pub fn spawn(config: ServiceConfig, options: ServeOptions) -> Result<ServiceHand
         .name("tiptrack-serve".into())
         .spawn(move || rt.block_on(run.run(listener, stop_rx)))
         .map_err(ServiceError::Runtime)?;
-    Ok(ServiceHandle { listen_addr, frames, stop: stop_tx, thread: Some(thread) })
+    Ok(ServiceHandle { listen_addr, clock, frames, stop: stop_tx, thread: Some(thread) })
 }
 
 struct Run {
+    clock: RefClock,
     config: ServiceConfig,
     listen_addr: SocketAddr,
     pipeline: Box<dyn Pipeline>,
@@ -192,6 +203,8 @@ struct Core {
     engine: Engine,
     writer: Option<RecordWriter>,
     record_error: Option<String>,
+    /// Records and bytes appended before the recording stopped.
+    record_written: (u64, u64),
     frames: u64,
     frames_shared: Arc<AtomicU64>,
     log: Log,
@@ -200,6 +213,7 @@ struct Core {
     sent: u64,
     keep: bool,
     outputs: Vec<FusedTip>,
+    digest: OutputDigest,
     /// Devices passed to the clients unchanged (ServeOptions::forward).
     forward: Vec<String>,
     /// Disagreement alarms already logged: (pair of sensors, alarm count).
@@ -234,13 +248,21 @@ impl Core {
         }
     }
 
+    /// A write failed (disk full, …): stop recording, keep serving. What was handed to the OS
+    /// before stays readable (the file ends in a torn tail at worst).
+    fn stop_recording(&mut self, e: ServiceError) {
+        self.log.warn(&format!("recording stopped: {e}; serving goes on"));
+        self.record_error = Some(e.to_string());
+        if let Some(w) = self.writer.take() {
+            self.record_written = (w.records, w.bytes);
+        }
+    }
+
     fn record(&mut self, r: Record) {
         if let Some(w) = &mut self.writer {
             let res = w.append(&r).and_then(|_| w.maybe_flush(Instant::now()));
             if let Err(e) = res {
-                self.log.warn(&format!("recording stopped: {e}"));
-                self.record_error = Some(e.to_string());
-                self.writer = None;
+                self.stop_recording(e);
             }
         }
     }
@@ -283,6 +305,7 @@ impl Core {
         if let Some(tip) = self.engine.on_tick(t_ns) {
             out.extend(fused_messages(device, &tip, names)?);
             self.sent += 1;
+            self.digest.add(&tip);
             if self.keep {
                 self.outputs.push(tip);
             }
@@ -293,9 +316,7 @@ impl Core {
     fn flush_due(&mut self) {
         if let Some(w) = &mut self.writer {
             if let Err(e) = w.maybe_flush(Instant::now()) {
-                self.log.warn(&format!("recording stopped: {e}"));
-                self.record_error = Some(e.to_string());
-                self.writer = None;
+                self.stop_recording(e);
             }
         }
     }
@@ -322,19 +343,23 @@ struct ServiceStatusJson<'a> {
     client_drops: u64,
     rejected_peers: u64,
     connections: &'a BTreeMap<u32, ConnectionCounters>,
+    /// `recording` (none configured: absent): "on", or why it stopped (the disk filled up, …);
+    /// the service fuses on either way.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    recording: Option<String>,
 }
 
 impl Run {
     async fn run(self, listener: TcpListener, mut stop: watch::Receiver<bool>) -> Result<ServeSummary, ServiceError> {
-        let Run { config, listen_addr, pipeline, writer, keep, duration, frames, forward } = self;
+        let Run { clock, config, listen_addr, pipeline, writer, keep, duration, frames, forward } = self;
         let log = Log { enabled: config.log };
-        let clock = RefClock::start();
         let started_ns = clock.now_ns();
         let config = Arc::new(config);
         let mut core = Core {
             engine: Engine::new((*config).clone(), pipeline),
             writer,
             record_error: None,
+            record_written: (0, 0),
             frames: 0,
             frames_shared: frames,
             log,
@@ -342,6 +367,7 @@ impl Run {
             sent: 0,
             keep,
             outputs: Vec::new(),
+            digest: OutputDigest::default(),
             forward,
             alarms_logged: Default::default(),
         };
@@ -441,6 +467,10 @@ impl Run {
                             client_drops: cs.connected.iter().chain(&cs.finished).map(|c| c.dropped).sum(),
                             rejected_peers: cs.rejected_not_allowed + cs.rejected_full,
                             connections: core.engine.connections(),
+                            recording: config.record.as_ref().map(|_| match &core.record_error {
+                                None => "on".to_string(),
+                                Some(e) => format!("stopped: {e}"),
+                            }),
                         }).expect("status serialises");
                         if let Ok(m) = service_status(t, &json) {
                             out.push(m);
@@ -488,8 +518,8 @@ impl Run {
         }
         let record = config.record.as_ref().map(|p| RecordSummary {
             path: p.clone(),
-            records: core.writer.as_ref().map_or(0, |w| w.records),
-            bytes: core.writer.as_ref().map_or(0, |w| w.bytes),
+            records: core.writer.as_ref().map_or(core.record_written.0, |w| w.records),
+            bytes: core.writer.as_ref().map_or(core.record_written.1, |w| w.bytes),
             error: core.record_error.clone(),
         });
         Ok(ServeSummary {
@@ -500,6 +530,7 @@ impl Run {
             ticks: core.ticks,
             ticks_skipped: skipped,
             outputs_sent: core.sent,
+            outputs_digest: core.digest.hex(),
             frames: core.frames,
             outputs: std::mem::take(&mut core.outputs),
             sensors: core.engine.sensor_reports(stopped_ns),

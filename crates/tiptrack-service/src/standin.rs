@@ -46,6 +46,11 @@ pub struct StandInOptions {
     /// Close each client after its last message (default: keep it open, as PlusServer does).
     pub close_at_end: bool,
     pub log: bool,
+    /// Play the recording again and again, lap k shifted by k × this (arrival times and
+    /// timestamps alike): a stream of any length from a short simulation (`tiptrack soak`). The
+    /// tools jump back to their first pose at each lap; clocks must not drift for the stamps to
+    /// stay continuous.
+    pub repeat_every_ns: Option<i64>,
 }
 
 impl Default for StandInOptions {
@@ -57,6 +62,7 @@ impl Default for StandInOptions {
             epoch_ns: None,
             close_at_end: false,
             log: true,
+            repeat_every_ns: None,
         }
     }
 }
@@ -72,6 +78,7 @@ pub struct StandInSummary {
 
 pub struct StandInHandle {
     addr: SocketAddr,
+    sent: Arc<AtomicU64>,
     stop: watch::Sender<bool>,
     thread: Option<JoinHandle<Result<StandInSummary, ServiceError>>>,
 }
@@ -83,6 +90,11 @@ impl StandInHandle {
 
     pub fn stop(&self) {
         let _ = self.stop.send(true);
+    }
+
+    /// Messages written to clients so far.
+    pub fn messages_sent(&self) -> u64 {
+        self.sent.load(Ordering::Relaxed)
     }
 
     pub fn is_finished(&self) -> bool {
@@ -186,7 +198,7 @@ struct Shared {
     options: StandInOptions,
     playback: Mutex<Option<Playback>>,
     clients: AtomicU64,
-    sent: AtomicU64,
+    sent: Arc<AtomicU64>,
     clock: RefClock,
 }
 
@@ -212,7 +224,7 @@ pub fn spawn_standin(recording: &Recording, options: StandInOptions) -> Result<S
         items,
         playback: Mutex::new(None),
         clients: AtomicU64::new(0),
-        sent: AtomicU64::new(0),
+        sent: Arc::new(AtomicU64::new(0)),
         clock,
         options: options.clone(),
     });
@@ -221,6 +233,7 @@ pub fn spawn_standin(recording: &Recording, options: StandInOptions) -> Result<S
         shared.playback();
     }
     let (stop_tx, stop_rx) = watch::channel(false);
+    let sent = shared.sent.clone();
     let thread = std::thread::Builder::new()
         .name("tiptrack-standin".into())
         .spawn(move || {
@@ -236,7 +249,7 @@ pub fn spawn_standin(recording: &Recording, options: StandInOptions) -> Result<S
             })
         })
         .map_err(ServiceError::Runtime)?;
-    Ok(StandInHandle { addr, stop: stop_tx, thread: Some(thread) })
+    Ok(StandInHandle { addr, sent, stop: stop_tx, thread: Some(thread) })
 }
 
 async fn run(listener: TcpListener, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
@@ -285,14 +298,26 @@ async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Rece
         }
     }
     let pb = shared.playback();
+    let repeat = shared.options.repeat_every_ns.filter(|&p| p > 0 && !shared.items.is_empty());
+    // Lap of the repeated timeline, and its shift (ns).
+    let mut lap = 0i64;
     let mut next = if shared.options.realtime {
-        let elapsed = pb.start.elapsed().as_nanos() as i64;
+        let mut elapsed = pb.start.elapsed().as_nanos() as i64;
+        if let Some(p) = repeat {
+            lap = elapsed / p;
+            elapsed -= lap * p;
+        }
         shared.items.partition_point(|i| i.at_ns < elapsed)
     } else {
         0
     };
     let mut peer_open = true;
     loop {
+        if let (true, Some(_)) = (next >= shared.items.len(), repeat) {
+            lap += 1;
+            next = 0;
+        }
+        let shift = repeat.map_or(0, |p| lap * p);
         if next >= shared.items.len() {
             if shared.options.close_at_end {
                 let _ = wr.shutdown().await;
@@ -308,7 +333,7 @@ async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Rece
             }
         }
         let item = &shared.items[next];
-        let due = pb.start + Duration::from_nanos(item.at_ns.max(0) as u64);
+        let due = pb.start + Duration::from_nanos((item.at_ns + shift).max(0) as u64);
         if shared.options.realtime && Instant::now() < due {
             tokio::select! {
                 _ = stop.changed() => return "stopped".into(),
@@ -324,7 +349,7 @@ async fn serve_one(mut stream: TcpStream, shared: &Shared, mut stop: watch::Rece
         if *stop.borrow() {
             return "stopped".into();
         }
-        let Some(bytes) = encode(item, pb.epoch_ns, v2) else {
+        let Some(bytes) = encode(item, pb.epoch_ns + shift, v2) else {
             next += 1;
             continue;
         };

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -254,9 +255,19 @@ def run(args: argparse.Namespace) -> int:
     # Where Slicer connects is said by the engine once it is bound (a port in use is an error first).
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
-    s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
-              truth=args.truth, pipeline=args.pipeline)
+    # SIGTERM (`kill`, systemd, docker stop) ends the run as Ctrl-C does: the engine notices it
+    # between waits, the recording gets its end record, the summary is printed.
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
+                  truth=args.truth, pipeline=args.pipeline)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return _report(s, args)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt("SIGTERM")
 
 
 def _report(s: dict[str, Any], args: argparse.Namespace) -> int:

@@ -4,7 +4,9 @@
 //! ```text
 //! tiptrack-service serve CONFIG.json [--duration S] [--pipeline METHOD]
 //! tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]
+//! tiptrack-service soak [--minutes M] [--rate HZ|real] [--record PATH] [--json OUT]
 //! ```
+//! `soak` is `tiptrack soak`'s engine without Python (rows on stderr, the report as JSON).
 //! Both print one line `listening HOST:PORT` on stdout once bound.
 
 use std::io::Write;
@@ -26,6 +28,7 @@ fn main() {
     let result = match args.first().map(String::as_str) {
         Some("serve") => serve(&args[1..]),
         Some("standin") => standin(&args[1..]),
+        Some("soak") => soak(&args[1..]),
         _ => usage(),
     };
     if let Err(e) = result {
@@ -50,9 +53,31 @@ fn serve(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
     };
     let h = spawn(config, ServeOptions { duration, pipeline: Some(pipeline), ..Default::default() })?;
     announce(h.listen_addr());
+    until_signal(&h)?;
     let summary = h.join()?;
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
+}
+
+/// SIGTERM (`kill`, systemd, `docker stop`) and SIGINT end the run as its duration would: the
+/// recording gets its end record, the summary is printed. (SIGKILL cannot be caught: the file then
+/// holds what was flushed, see record.rs.)
+fn until_signal(h: &tiptrack_service::ServiceHandle) -> std::io::Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    rt.block_on(async {
+        let mut term = signal(SignalKind::terminate())?;
+        let mut int = signal(SignalKind::interrupt())?;
+        while !h.is_finished() {
+            tokio::select! {
+                _ = term.recv() => break,
+                _ = int.recv() => break,
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        h.stop();
+        Ok(())
+    })
 }
 
 fn standin(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
@@ -70,5 +95,29 @@ fn standin(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
     let h = spawn_standin(&rec, o)?;
     announce(h.local_addr());
     h.join()?;
+    Ok(())
+}
+
+fn soak(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
+    let mut o = tiptrack_service::soak::SoakOptions::default();
+    if let Some(m) = flag(args, "--minutes") {
+        o.minutes = m.parse()?;
+        o.warmup_s = o.warmup_s.min(o.minutes * 60.0 / 4.0);
+    }
+    if let Some(r) = flag(args, "--rate") {
+        o.rate_hz = if r == "real" { None } else { Some(r.parse()?) };
+    }
+    if let Some(p) = flag(args, "--record") {
+        o.record = p.into();
+    }
+    let report = tiptrack_service::soak::soak(&o, &mut |row| {
+        eprintln!("{}", row.to_json());
+        true
+    })?;
+    let json = report.to_json();
+    match flag(args, "--json") {
+        Some(p) => std::fs::write(p, &json)?,
+        None => println!("{json}"),
+    }
     Ok(())
 }
