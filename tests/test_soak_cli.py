@@ -19,7 +19,7 @@ def test_short_soak_reports_and_checks(tmp_path) -> None:  # type: ignore[no-unt
     r = json.loads((out / "soak.json").read_text())
     for key in ("rss_growth_mb", "lost", "refused", "replay_bit_exact", "p99_latency_us_max"):
         assert key in r, key
-    assert r["lost"] == 0 and r["sent"] == r["frames_recorded"] > 1000
+    assert r["lost"] == 0 and r["in_flight_at_stop"] == 0 and r["sent"] == r["frames_recorded"] > 1000
     assert r["replay_bit_exact"] and r["replay_outputs"] == r["outputs_sent"] > 0
     assert len(r["tools"]) == 4 and len(r["outputs_received"]) == 2
     assert len(r["rows"]) >= 3

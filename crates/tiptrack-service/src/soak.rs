@@ -110,8 +110,10 @@ pub struct SoakReport {
     pub sent: u64,
     pub frames_in: u64,
     pub frames_recorded: u64,
-    /// Sent but not in the recording.
+    /// Processed by the service (its input) but not in the recording: the goal is 0.
     pub lost: u64,
+    /// Sent by the stand-in but not read by the service when it stopped (still in the socket).
+    pub in_flight_at_stop: u64,
     /// Refused by the transport (malformed, bad CRC, unknown device, not OK) and by the
     /// estimator (gated, duplicates, from the future, …).
     pub refused: u64,
@@ -352,9 +354,16 @@ pub fn soak(o: &SoakOptions, progress: &mut dyn FnMut(&SoakRow) -> bool) -> Resu
     standin.stop();
     let standin_summary = standin.join()?;
     let sent = standin_summary.messages_sent;
-    let settle = Instant::now() + Duration::from_secs(5);
-    while service.frames_processed() < sent && Instant::now() < settle {
-        std::thread::sleep(Duration::from_millis(10));
+    // A starved service (a loaded machine) may hold a backlog in its socket: wait while it
+    // makes progress (bounded), so that `in_flight_at_stop` is what it really could not read.
+    let (mut seen, mut progress_at) = (service.frames_processed(), Instant::now());
+    let give_up = Instant::now() + Duration::from_secs(300);
+    while seen < sent && progress_at.elapsed() < Duration::from_secs(5) && Instant::now() < give_up {
+        std::thread::sleep(Duration::from_millis(20));
+        let now = service.frames_processed();
+        if now > seen {
+            (seen, progress_at) = (now, Instant::now());
+        }
     }
     service.stop();
     let summary: ServeSummary = service.join()?;
@@ -395,7 +404,8 @@ pub fn soak(o: &SoakOptions, progress: &mut dyn FnMut(&SoakRow) -> bool) -> Resu
         sent,
         frames_in: summary.frames,
         frames_recorded: replay.frames,
-        lost: sent.saturating_sub(replay.frames),
+        lost: summary.frames.saturating_sub(replay.frames),
+        in_flight_at_stop: sent.saturating_sub(summary.frames),
         refused: refused_transport + refused_estimator,
         refused_transport,
         refused_estimator,

@@ -29,7 +29,7 @@ fn short_soak_loses_nothing_and_replays_bit_exact() {
     assert_eq!(r.tools.len(), 4, "{:?}", r.tools);
     assert!(r.rows.len() >= 4, "{} rows", r.rows.len());
     assert!(r.sent > 4000, "sent {}", r.sent);
-    assert_eq!((r.lost, r.frames_in, r.frames_recorded), (0, r.sent, r.sent));
+    assert_eq!((r.lost, r.in_flight_at_stop, r.frames_in, r.frames_recorded), (0, 0, r.sent, r.sent));
     assert!(r.replay_bit_exact, "replay {} outputs vs {} live", r.replay_outputs, r.outputs_sent);
     assert!(r.outputs_sent > 1000);
     assert!(r.outputs_received.iter().all(|&n| n > 1000), "{:?}", r.outputs_received);

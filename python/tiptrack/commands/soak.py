@@ -91,6 +91,7 @@ def _row_line(r: dict[str, Any]) -> str:
 
 def print_report(r: dict[str, Any]) -> None:
     print(f"sent {r['sent']}  processed {r['frames_in']}  recorded {r['frames_recorded']}  lost {r['lost']}  "
+          f"in flight at stop {r['in_flight_at_stop']}  "
           f"refused {r['refused']} (transport {r['refused_transport']}, estimator {r['refused_estimator']})")
     print(f"outputs {r['outputs_sent']}  received per client {r['outputs_received']}  client drops {r['client_dropped']}")
     print(f"RSS {r['rss_warm_mb']:.1f} MB after warm-up, {r['rss_end_mb']:.1f} MB at the end: growth "

@@ -410,6 +410,17 @@ def _int_field(e: _Entry | None, p: Path, *, default: int | None) -> int | None:
         raise FormatError(f"expected an integer, got {e.value!r}", path=p, field=e.key, line=e.line) from None
 
 
+def _int64(e: _Entry, p: Path) -> int:
+    """A field's value as a 64-bit integer (a frame number)."""
+    try:
+        v = int(e.value)
+    except ValueError:
+        raise FormatError(f"not an integer: {e.value!r}", path=p, field=e.key, line=e.line) from None
+    if not -(2**63) <= v < 2**63:
+        raise FormatError(f"integer out of the 64-bit range: {e.value!r}", path=p, field=e.key, line=e.line)
+    return v
+
+
 def _seconds_to_ns(text: str, p: Path, e: _Entry) -> int:
     """Decimal seconds text to int ns, exactly (rounded half-even below 1 ns), without float error."""
     try:
@@ -418,6 +429,9 @@ def _seconds_to_ns(text: str, p: Path, e: _Entry) -> int:
         raise FormatError(f"not a number of seconds: {text!r}", path=p, field=e.key, line=e.line) from None
     if not d.is_finite():
         raise FormatError(f"timestamp is not finite: {text!r}", path=p, field=e.key, line=e.line)
+    # Integer ns must fit 64 bits (±292 years); a larger value is a corrupted field.
+    if abs(d) >= Decimal(9_223_372_036):
+        raise FormatError(f"timestamp out of range (|t| ≥ 9.2e9 s): {text!r}", path=p, field=e.key, line=e.line)
     return int((d * 1_000_000_000).quantize(Decimal(1), rounding=ROUND_HALF_EVEN))
 
 
@@ -461,11 +475,7 @@ def _assemble(p: Path, layout: _Layout, header: dict[str, str], frame_entries: l
         if len(got) != n:
             k = min(set(range(n)) - set(got))
             raise FormatError("frame lacks it (other frames have it)", path=p, field=f"Seq_Frame{k:04d}_FrameNumber")
-        try:
-            frame_numbers = np.array([int(got[k].value) for k in range(n)], dtype=np.int64)
-        except ValueError:
-            bad = next(got[k] for k in range(n) if not got[k].value.lstrip("-").isdigit())
-            raise FormatError(f"not an integer: {bad.value!r}", path=p, field=bad.key, line=bad.line) from None
+        frame_numbers = np.array([_int64(got[k], p) for k in range(n)], dtype=np.int64)
 
     transform_names = [f for f in order if f.endswith("Transform")]
     status_names = {f"{t}Status" for t in transform_names}
