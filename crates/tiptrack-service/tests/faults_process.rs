@@ -82,6 +82,7 @@ fn disk_full_while_recording_keeps_fusing_and_says_so() {
     let s = summary(&mut out);
     assert!(child.wait().unwrap().success());
     let rec = &s["record"];
+    eprintln!("record: {rec}");
     assert!(rec["error"].as_str().unwrap().contains("too large") || rec["error"].as_str().unwrap().contains("space"), "{rec}");
     assert_eq!(s["frames"].as_u64().unwrap(), (sent + more) as u64, "every frame was processed");
     // What reached the file reads back: a prefix of the session, a torn tail at worst.
