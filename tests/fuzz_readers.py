@@ -82,7 +82,9 @@ def run(kind: str, inputs: int, seed: int = 1) -> dict[str, Any]:
     """`inputs` mangled files of `kind` through the reader; raises AssertionError (with the input
     saved next to it) on anything but a value or a FormatError."""
     rng = random.Random(seed)
-    with tempfile.TemporaryDirectory(prefix="tiptrack-fuzz-") as tmp:
+    # Each input is a file: in memory (tmpfs) where there is one, opening is half the cost.
+    shm = Path("/dev/shm")
+    with tempfile.TemporaryDirectory(prefix="tiptrack-fuzz-", dir=shm if shm.is_dir() else None) as tmp:
         work = Path(tmp)
         seeds, suffix, reader = corpus(kind, work)
         for s in seeds:

@@ -11,7 +11,7 @@ import sys
 
 def test_short_soak_reports_and_checks(tmp_path) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "soak"
-    cmd = [sys.executable, "-m", "tiptrack.cli", "soak", "--minutes", "0.1", "--row-seconds", "2", "--rate", "200",
+    cmd = [sys.executable, "-m", "tiptrack.cli", "soak", "--minutes", "0.1", "--row-seconds", "2", "--tool-hz", "200",
            "--out", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
@@ -28,6 +28,6 @@ def test_short_soak_reports_and_checks(tmp_path) -> None:  # type: ignore[no-unt
 
 
 def test_bad_rate_is_refused() -> None:
-    p = subprocess.run([sys.executable, "-m", "tiptrack.cli", "soak", "--rate", "fast"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "tiptrack.cli", "soak", "--tool-hz", "fast"], capture_output=True,
                        text=True, timeout=60)
-    assert p.returncode == 2 and "--rate" in p.stderr
+    assert p.returncode == 2 and "--tool-hz" in p.stderr

@@ -1,6 +1,6 @@
 """``tiptrack soak``: the whole chain for ``--minutes``, measured (docs/reliability.md).
 
-The simulator plays PlusServer (an optical tool and three EM coils at ``--rate`` each, or their real
+The simulator plays PlusServer (an optical tool and three EM coils at ``--tool-hz`` each, or their real
 rates), the service fuses them on arrival and records them, ``--clients`` clients read the output.
 A row a minute: RSS, in→out latency percentiles, messages in and out; at the end, messages sent /
 recorded / refused / lost, the recording's size and a bit-exact replay check. Writes
@@ -105,7 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("soak", help="run simulated PlusServer → serve → clients for a long time; measure memory, "
                        "latency, losses and replay", description=__doc__)
     p.add_argument("--minutes", type=float, default=60.0, help="length of the run (default 60)")
-    p.add_argument("--rate", default="1000", metavar="HZ|real",
+    p.add_argument("--tool-hz", default="1000", metavar="HZ|real",
                    help="every tool's rate in Hz (default 1000), or `real` (optical 60 Hz, EM 40 Hz)")
     p.add_argument("--clients", type=int, default=2, help="clients reading the output (default 2)")
     p.add_argument("--row-seconds", type=float, default=60.0, metavar="S", help="length of a row (default 60)")
@@ -120,18 +120,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.rate == "real":
+    if args.tool_hz == "real":
         rate: float | None = None
     else:
         try:
-            rate = float(args.rate)
+            rate = float(args.tool_hz)
         except ValueError:
-            args.parser.error(f"--rate: a number of Hz or `real`, got {args.rate!r}")
+            args.parser.error(f"--tool-hz: a number of Hz or `real`, got {args.tool_hz!r}")
     if not (args.minutes > 0 and args.row_seconds > 0 and args.clients >= 1):
         args.parser.error("--minutes and --row-seconds must be > 0, --clients ≥ 1")
     out = Path(args.out)
     if not args.json:
-        print(f"soak: {args.minutes:g} min, 4 tools at {args.rate} Hz, {args.clients} clients, pid {os.getpid()}",
+        print(f"soak: {args.minutes:g} min, 4 tools at {args.tool_hz} Hz, {args.clients} clients, pid {os.getpid()}",
               flush=True)
     load = busy_core() if args.load else None
     try:

@@ -4,7 +4,7 @@
 //! ```text
 //! tiptrack-service serve CONFIG.json [--duration S] [--pipeline METHOD]
 //! tiptrack-service standin SCENARIO [--listen HOST:PORT] [--seed N] [--fast] [--truth]
-//! tiptrack-service soak [--minutes M] [--rate HZ|real] [--record PATH] [--json OUT]
+//! tiptrack-service soak [--minutes M] [--tool-hz HZ|real] [--record PATH] [--json OUT]
 //! ```
 //! `soak` is `tiptrack soak`'s engine without Python (rows on stderr, the report as JSON).
 //! Both print one line `listening HOST:PORT` on stdout once bound.
@@ -104,7 +104,7 @@ fn soak(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
         o.minutes = m.parse()?;
         o.warmup_s = o.warmup_s.min(o.minutes * 60.0 / 4.0);
     }
-    if let Some(r) = flag(args, "--rate") {
+    if let Some(r) = flag(args, "--tool-hz") {
         o.rate_hz = if r == "real" { None } else { Some(r.parse()?) };
     }
     if let Some(p) = flag(args, "--record") {
