@@ -92,7 +92,7 @@ def run(kind: str, inputs: int, seed: int = 1) -> dict[str, Any]:
             path.write_bytes(s)
             reader(path)  # the corpus itself reads
         ok = errors = 0
-        slowest = 0.0
+        slowest, slowest_input = 0.0, b""
         t0 = time.perf_counter()
         path = work / f"input{suffix}"
         for _ in range(inputs):
@@ -109,14 +109,21 @@ def run(kind: str, inputs: int, seed: int = 1) -> dict[str, Any]:
                 kept = Path.cwd() / f"fuzz-failure-{kind}{suffix}"
                 kept.write_bytes(data)
                 raise AssertionError(f"{kind}: {type(e).__name__}: {e} (input saved as {kept})") from e
-            slowest = max(slowest, time.perf_counter() - t)
+            took = time.perf_counter() - t
+            if took > slowest:
+                slowest, slowest_input = took, data
         return {"kind": kind, "inputs": inputs, "seed": seed, "read": ok, "format_errors": errors,
-                "seconds": time.perf_counter() - t0, "slowest_ms": slowest * 1e3}
+                "seconds": time.perf_counter() - t0, "slowest_ms": slowest * 1e3, "slowest_input": slowest_input,
+                "suffix": suffix}
 
 
 if __name__ == "__main__":
     kind = sys.argv[1] if len(sys.argv) > 1 else "ndi"
     n = int(sys.argv[2]) if len(sys.argv) > 2 else 100_000
     s = run(kind, n, int(sys.argv[3]) if len(sys.argv) > 3 else 1)
+    # The slowest input is kept, to time it again on a quiet machine (a slow one is a hang's sign).
+    slow = Path.cwd() / f"fuzz-slowest-{kind}{s['suffix']}"
+    slow.write_bytes(s["slowest_input"])
     print(f"fuzz {s['kind']}: {s['inputs']} inputs (seed {s['seed']}) in {s['seconds']:.1f} s: {s['read']} read, "
-          f"{s['format_errors']} FormatError, slowest input {s['slowest_ms']:.1f} ms, 0 other exceptions")
+          f"{s['format_errors']} FormatError, slowest input {s['slowest_ms']:.1f} ms (kept as {slow.name}), "
+          "0 other exceptions")

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
+import resource
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -289,6 +292,36 @@ def test_bad_timestamp_and_frame_beyond_dimsize(tmp_path: Path) -> None:
     assert e.value.field == "Seq_Frame0001_Timestamp" and e.value.line == 13
     with pytest.raises(FormatError, match="frame 2 but the header claims 2 frames"):
         plus.read(tiny(tmp_path, GOOD.replace("Seq_Frame0001_Timestamp", "Seq_Frame0002_Timestamp"), b"\x00\x00"))
+
+
+@contextlib.contextmanager
+def _memory_cap(extra: int) -> Iterator[None]:
+    """This process may allocate at most `extra` more bytes meanwhile (a MemoryError, not the
+    machine's OOM killer, if a reader allocates what a header claims)."""
+    vm = next(int(ln.split()[1]) * 1024 for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmSize:"))
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    resource.setrlimit(resource.RLIMIT_AS, (vm + extra, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+def test_corrupted_sizes_are_refused_without_allocating_them(tmp_path: Path) -> None:
+    # Found by tests/fuzz_readers.py: a frame count or timestamp no file could back (the reader
+    # used to build a set of 10¹⁵ frame numbers, or raise a bare decimal / overflow error).
+    tracking = GOOD.replace("DimSize = 1 1 2", "DimSize = 0 0 1000000000000000").replace("ElementType = MET_UCHAR\n", "")
+    with _memory_cap(512 << 20), pytest.raises(FormatError, match="claims 1000000000000000 frames but 999999999999998 have no fields"):
+        plus.read(tiny(tmp_path, tracking))
+    with pytest.raises(FormatError, match="timestamp out of range"):
+        plus.read(tiny(tmp_path, GOOD.replace("Timestamp = 1.5", "Timestamp = 1e309"), b"\x00\x00"))
+    numbered = GOOD.replace("Seq_Frame0000_Timestamp = 1.0", "Seq_Frame0000_Timestamp = 1.0\nSeq_Frame0000_FrameNumber = 99999999999999999999")
+    numbered = numbered.replace("Seq_Frame0001_Timestamp = 1.5", "Seq_Frame0001_Timestamp = 1.5\nSeq_Frame0001_FrameNumber = 2")
+    with pytest.raises(FormatError, match="out of the 64-bit range"):
+        plus.read(tiny(tmp_path, numbered, b"\x00\x00"))
+    huge = GOOD.replace("CompressedData = False", "CompressedData = True").replace("DimSize = 1 1 2", "DimSize = 100000 100000 2")
+    with pytest.raises(FormatError, match="more than 2 compressed bytes can hold"):
+        plus.read(tiny(tmp_path, huge, b"\x78\x9c"))
 
 
 def test_not_a_header_line(tmp_path: Path) -> None:

@@ -451,8 +451,9 @@ def _assemble(p: Path, layout: _Layout, header: dict[str, str], frame_entries: l
         per_frame[name][k] = e
     seen = set().union(*[set(v) for v in per_frame.values()]) if per_frame else set()
     if len(seen) != n:
-        missing = sorted(set(range(n)) - seen)
-        raise FormatError(f"the header claims {n} frames but {len(missing)} have no fields (first: frame {missing[0]})",
+        # Lazily: a corrupted frame count can be 10¹⁹; the answer is within the first len(seen) + 1.
+        first = next(k for k in range(n) if k not in seen)
+        raise FormatError(f"the header claims {n} frames but {n - len(seen)} have no fields (first: frame {first})",
                           path=p, field=layout.size_field, line=layout.size_line)
 
     def typed_times(name: str, required: bool) -> np.ndarray | None:
@@ -546,6 +547,11 @@ def _pixels(p: Path, lay: _Layout) -> np.ndarray | None:
                 raise FormatError(f"CompressedDataSize = {lay.compressed_size} but only {len(data)} bytes follow the header",
                                   path=p, field="CompressedDataSize")
             data = data[: lay.compressed_size]
+        # Deflate expands at most ~1032:1: a claim beyond that is a corrupted size, refused before
+        # asking zlib for that much.
+        if expected > 1100 * len(data) + 1024:
+            raise FormatError(f"the header claims {expected} bytes of pixels, more than {len(data)} compressed bytes can hold",
+                              path=p, field=lay.size_field, line=lay.size_line)
         try:
             # wbits 47 = 32 + 15: accept a zlib (MetaIO) or a gzip (NRRD) stream.
             d = zlib.decompressobj(47)
