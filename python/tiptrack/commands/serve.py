@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -262,10 +263,14 @@ def run(args: argparse.Namespace) -> int:
     # --scenario with --connect: the scenario describes the room, the stream comes from that server.
     standin = args.scenario if not args.connect else None
     display = start_display(args, cfg, seed) if args.web else None
+    # SIGTERM (`kill`, systemd, docker stop) ends the run as Ctrl-C does: the engine notices it
+    # between waits, the recording gets its end record, the summary is printed.
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         s = serve(cfg, duration_s=args.duration, keep_outputs=bool(args.out), scenario=standin, seed=seed,
                   truth=args.truth, pipeline=args.pipeline)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if display is not None:
             display.close()
     return _report(s, args)
@@ -281,6 +286,10 @@ def start_display(args: argparse.Namespace, cfg: dict[str, Any], seed: int) -> A
         cfg["allow"] = allow + ["127.0.0.1"]
     o = scene_options(args, args.scenario, seed, f"tiptrack serve {args.scenario or args.config}")
     return LiveDisplay(args.web, cfg.get("listen", "127.0.0.1:18945"), build_scene(o), allow=allow, tmp=o.tmp).start()
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt("SIGTERM")
 
 
 def _report(s: dict[str, Any], args: argparse.Namespace) -> int:
