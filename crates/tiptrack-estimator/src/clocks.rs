@@ -39,6 +39,10 @@ pub(crate) enum Placement {
     Duplicate,
     /// The online estimate placed it at or before its predecessor: not measured.
     Held,
+    /// It would be placed after `latest_ns` (a stamp from the future: a clock that jumped, a wrong
+    /// offset): refused before anything learns from it, so that the samples after it still come
+    /// after their predecessor.
+    FromTheFuture,
 }
 
 /// What the service knows about one sensor's clock (the `clock` object of its status).
@@ -138,6 +142,10 @@ struct ProbeClock {
     last_pose: Option<(Nanos, Matrix3<f64>, Vector3<f64>)>,
     streamed: Option<Nanos>,
 }
+
+/// How far past its arrival (and the future tolerance) an online sensor's sample may be placed
+/// and still be learned from: beyond the offset prior's range (3 × 100 ms), no offset explains it.
+const ONLINE_FUTURE_SLACK_NS: Nanos = 500_000_000;
 
 /// A probe pose and a reference tip belong to one optical frame when their times are this close.
 const SAME_FRAME_NS: Nanos = 1_000_000;
@@ -255,9 +263,23 @@ impl SensorClocks {
 
     /// Sample of `sensor` at its own time `t_sensor_ns`: tool pose `pose` (ToolToTracker), tip
     /// `z` in Reference with covariance `r` (as measured), in arrival order.
-    pub(crate) fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4, z: &Vector<3>, r: &Matrix<3, 3>) -> Placement {
+    /// A sample that would be placed after `latest_ns` changes nothing (`FromTheFuture`).
+    pub(crate) fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4, z: &Vector<3>, r: &Matrix<3, 3>, latest_ns: Nanos) -> Placement {
         if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
             return Placement::Duplicate;
+        }
+        // An online clock still learns from a sample its current guess puts a little ahead (its
+        // offset not found yet): only what no offset within its prior range explains is refused.
+        let (guess, slack) = match self.clocks[sensor] {
+            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), ONLINE_FUTURE_SLACK_NS),
+            // A configured drift runs from the first sample (set below): before it, none.
+            SensorClock::Configured { .. } if self.fixed[sensor].drift != 0.0 && self.fixed[sensor].epoch_ns == 0 => {
+                (t_sensor_ns - self.fixed[sensor].offset_ns, 0)
+            }
+            SensorClock::Configured { .. } => (self.fixed[sensor].to_reference(t_sensor_ns), 0),
+        };
+        if guess > latest_ns + slack {
+            return Placement::FromTheFuture;
         }
         self.last_t_sensor[sensor] = Some(t_sensor_ns);
         self.flush();

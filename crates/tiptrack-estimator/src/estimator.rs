@@ -299,9 +299,13 @@ impl Estimator {
         let (Some(z), Some(r), Some(rotation), Some(pose)) = (z, r, rotation, pose) else { return };
         let s = &mut self.sensors[sensor];
         let zv = Vector::<3>::from(z);
-        let (t_ns, r) = match self.clocks.place(sensor, t_sensor_ns, &pose, &zv, &r) {
+        let (t_ns, r) = match self.clocks.place(sensor, t_sensor_ns, &pose, &zv, &r, t_arrival_ns + self.future_tolerance_ns) {
             Placement::Duplicate => {
                 s.duplicates += 1;
+                return;
+            }
+            Placement::FromTheFuture => {
+                s.center_rejected.from_the_future += 1;
                 return;
             }
             Placement::Held => return, // counted by the clocks

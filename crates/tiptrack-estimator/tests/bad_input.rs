@@ -191,3 +191,32 @@ fn a_configured_field_volume_is_the_one_gated_by_and_a_bad_one_is_refused() {
         assert!(err.contains("field_volume_mm"), "{err}");
     }
 }
+
+/// A sensor whose stamps jump by +1 h and back, its clock found online: the jumped sample is
+/// refused as from the future before its clock learns from it, and the samples after it are
+/// placed and used as before (it used to leave the clock's last time an hour ahead: every later
+/// sample held back or refused for the hour).
+#[test]
+fn an_hour_jump_in_an_online_clocks_stamps_costs_one_sample() {
+    let a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    let b = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em); // no clock_offset_ms: online
+    let mut e = Estimator::new(&EstimatorConfig::with_sensors(vec![a, b])).unwrap();
+    let hour = 3_600_000 * MS;
+    let mut t = 1_000 * MS;
+    let mut used_before = 0;
+    for k in 0..600 {
+        let x = 10.0 + 40.0 * (k as f64 * 0.02).sin();
+        e.on_sample(0, t, t + 5 * MS, &at(x));
+        let stamp = if k == 300 { t + 30 * MS + hour } else { t + 30 * MS };
+        e.on_sample(1, stamp, t + 25 * MS, &at(x));
+        if k == 299 {
+            used_before = e.status()[1].updates;
+        }
+        t += 20 * MS;
+    }
+    let s = &e.status()[1];
+    let future = s.center_rejected.as_ref().map_or(0, |c| c.from_the_future);
+    assert!(future >= 1, "{s:?}");
+    assert!(s.updates >= used_before + 290, "the samples after the jump are used: {} then {}", used_before, s.updates);
+    assert!(e.clocks()[1].held.unwrap_or(0) < 5, "{:?}", e.clocks()[1]);
+}
