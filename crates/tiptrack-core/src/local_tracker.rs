@@ -41,18 +41,24 @@ pub struct GateConfig {
     pub probability: Option<f64>,
     /// Re-initialise after this many consecutive gated measurements (`None`: never).
     pub reinit_after: Option<u32>,
+    /// A measurement more than this after the last update restarts the track instead of being
+    /// gated (`None`: never): a track coasted past its sensor's stale timeout is no test of a
+    /// measurement — its velocity, held over the gap, puts the prediction anywhere (a coil back
+    /// from out of the volume after 1.6 s at 300 mm/s was gated twice against a prediction
+    /// 0.5 m off, and that prediction was the output meanwhile).
+    pub restart_after_ns: Option<Nanos>,
 }
 
 impl Default for GateConfig {
     fn default() -> Self {
-        Self { probability: Some(0.9999), reinit_after: Some(3) }
+        Self { probability: Some(0.9999), reinit_after: Some(3), restart_after_ns: None }
     }
 }
 
 impl GateConfig {
     /// No gating at all (every finite measurement is used).
     pub fn off() -> Self {
-        Self { probability: None, reinit_after: None }
+        Self { probability: None, reinit_after: None, restart_after_ns: None }
     }
 }
 
@@ -201,8 +207,12 @@ impl<const N: usize> LocalTracker<N> {
             }
         }
         let seq = self.next_seq;
+        let stale = self.last_t.is_some_and(|last| self.gate.restart_after_ns.is_some_and(|g| t - last > g));
+        if stale {
+            self.rejections.reinitialised += 1;
+        }
         let track = match (&mut self.filter, self.last_t) {
-            (Some(f), Some(last)) => {
+            (Some(f), Some(last)) if !stale => {
                 let (dt, model) = (t - last, self.model.as_ref());
                 let mut p = model.predict_covariance(&f.p, dt);
                 symmetrize(&mut p);
@@ -391,6 +401,34 @@ mod tests {
     }
 
     #[test]
+    fn a_measurement_after_a_stale_gap_restarts_the_track_instead_of_being_gated() {
+        // A sensor back after 1.6 s (a coil out of the volume) while the tool moved: the coasted
+        // prediction is no test of it. With `restart_after_ns` its first measurement starts the
+        // track afresh; without, it is gated against a prediction far from anything.
+        let cfg = |restart| GateConfig { probability: Some(0.9999), reinit_after: Some(3), restart_after_ns: restart };
+        for (restart, expect_restart) in [(Some(100_000_000), true), (None, false)] {
+            let c = LocalTrackerConfig { sensor: "em".into(), clock: Clock::with_offset(0), r: Matrix::<3, 3>::identity() * 0.04, init_derivative_var: [1e4, 1e6] };
+            let mut t = LocalTracker::with_gate(c, cfg(restart), Box::new(ConstantVelocity::new(1000.0))).unwrap();
+            // Moving at 300 mm/s along x for 1 s, then nothing for 1.6 s; back 300 mm short of
+            // where the held velocity puts it (the tool stopped during the gap).
+            for k in 0..=40 {
+                let s = k as f64 * 0.025;
+                t.update(k * 25_000_000, &Vector::<3>::new(300.0 * s, 0.0, 0.0), None).unwrap();
+            }
+            let back = t.update(2_600_000_000, &Vector::<3>::new(310.0, 0.0, 0.0), None);
+            match back {
+                Ok(track) if expect_restart => {
+                    assert!(track.update.is_none(), "a restart, not an update");
+                    assert!((track.x[0] - 310.0).abs() < 1e-9);
+                    assert_eq!(t.rejections().reinitialised, 1);
+                }
+                Err(TrackerError::Gated { .. }) if !expect_restart => assert_eq!(t.rejections().gated, 1),
+                other => panic!("restart_after_ns {restart:?}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
     fn an_outlier_between_good_measurements_is_gated_alone() {
         let (mut t, mut ts) = settled(GateConfig::default());
         ts += 16_666_667;
@@ -409,21 +447,21 @@ mod tests {
         let tr = off.update(ts, &Vector::<3>::new(20.0, 0.0, 0.0), None).unwrap();
         assert!(tr.update.unwrap().nis > 1000.0);
         // A wider gate (1 − 1e-12) takes a 2 mm step that the default refuses.
-        let (mut wide, ts) = settled(GateConfig { probability: Some(1.0 - 1e-12), reinit_after: None });
+        let (mut wide, ts) = settled(GateConfig { probability: Some(1.0 - 1e-12), reinit_after: None, restart_after_ns: None });
         let (mut default, _) = settled(GateConfig::default());
         let step = Vector::<3>::new(1.4, 0.0, 0.0);
         let nis = wide.update(ts + 16_666_667, &step, None).unwrap().update.unwrap().nis;
         assert!(nis > default.gate_threshold() && nis < wide.gate_threshold(), "NIS {nis}");
         assert!(matches!(default.update(ts + 16_666_667, &step, None), Err(TrackerError::Gated { .. })));
         // Never re-initialised without reinit_after.
-        let (mut never, mut ts) = settled(GateConfig { probability: Some(0.9999), reinit_after: None });
+        let (mut never, mut ts) = settled(GateConfig { probability: Some(0.9999), reinit_after: None, restart_after_ns: None });
         for _ in 0..10 {
             ts += 16_666_667;
             assert!(never.update(ts, &Vector::<3>::new(20.0, 0.0, 0.0), None).is_err());
         }
         assert_eq!(never.rejections().gated, 10);
         let cfg = tracker().config.clone();
-        for bad in [GateConfig { probability: Some(1.0), reinit_after: None }, GateConfig { probability: Some(0.99), reinit_after: Some(0) }] {
+        for bad in [GateConfig { probability: Some(1.0), reinit_after: None, restart_after_ns: None }, GateConfig { probability: Some(0.99), reinit_after: Some(0), restart_after_ns: None }] {
             assert!(LocalTracker::<6>::with_gate(cfg.clone(), bad, Box::new(ConstantVelocity::new(1.0))).is_err());
         }
     }

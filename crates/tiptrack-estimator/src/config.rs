@@ -417,9 +417,15 @@ impl EstimatorConfig {
     /// The local trackers' gate.
     pub fn gate(&self) -> tiptrack_core::local_tracker::GateConfig {
         match self.gate_probability {
-            p if p > 0.0 => tiptrack_core::local_tracker::GateConfig { probability: Some(p), reinit_after: Some(self.gate_reinit_after) },
+            p if p > 0.0 => tiptrack_core::local_tracker::GateConfig { probability: Some(p), reinit_after: Some(self.gate_reinit_after), restart_after_ns: None },
             _ => tiptrack_core::local_tracker::GateConfig::off(),
         }
+    }
+
+    /// The gate of sensor `s`'s local trackers: [`Self::gate`], and a measurement after more than
+    /// the sensor's stale timeout without an update restarts its track (local_tracker.rs).
+    pub fn gate_for(&self, s: &SensorConfig) -> tiptrack_core::local_tracker::GateConfig {
+        tiptrack_core::local_tracker::GateConfig { restart_after_ns: Some(s.stale_timeout_ns()), ..self.gate() }
     }
 
     /// The reorder window: the largest `latency_max_ms` of any sensor.

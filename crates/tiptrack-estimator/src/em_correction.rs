@@ -168,6 +168,10 @@ pub(crate) struct EmCorrection {
     bend: Option<Bend>,
     /// `tiptrack` with shaft coils: the tip coil's own map (TipMap).
     tip_map: Option<TipMap>,
+    /// Per sensor: arrival time of the latest track this method's center took. A sensor whose
+    /// samples reach the shared tracker but not this method's (its gates refused them) is live for
+    /// the others, not here: its track in this center is coasting.
+    fed_arrival: Vec<Option<Nanos>>,
 }
 
 /// The tip coil's own distortion map, learned from its samples against the optical tip while the
@@ -230,24 +234,29 @@ struct Bend {
     /// holds its track.
     tracks: Vec<Option<(LocalTracker<6>, bool)>>,
     configs: Vec<LocalTrackerConfig>,
-    gate: tiptrack_core::local_tracker::GateConfig,
+    gates: Vec<tiptrack_core::local_tracker::GateConfig>,
 }
 
 impl Bend {
     /// A measurement of `sensor` to its own tracker, the track to the center; a refused first
     /// track restarts the tracker (as the shared trackers are).
-    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, q: f64) {
-        let Some((tracker, in_center)) = self.tracks.get_mut(sensor).and_then(Option::as_mut) else { return };
-        let Ok(track) = tracker.update(t_ns, &Vector::<3>::from(*z), Some(r)) else { return };
+    /// Whether the center took the track.
+    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, q: f64) -> bool {
+        let Some((tracker, in_center)) = self.tracks.get_mut(sensor).and_then(Option::as_mut) else { return false };
+        let Ok(track) = tracker.update(t_ns, &Vector::<3>::from(*z), Some(r)) else { return false };
         match center.on_track(sensor, &track, arrival_ns) {
-            Ok(_) => *in_center = true,
+            Ok(_) => {
+                *in_center = true;
+                true
+            }
             Err(e) => {
                 let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
                 if first && !*in_center {
-                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gate, Box::new(ConstantVelocity::new(q))) {
+                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gates[sensor], Box::new(ConstantVelocity::new(q))) {
                         *tracker = t;
                     }
                 }
+                false
             }
         }
     }
@@ -308,17 +317,18 @@ impl EmCorrection {
                 let tracks = (0..n)
                     .map(|i| {
                         (i != em && !matches!(config.sensors[i].kind, SensorKind::Force | SensorKind::Reference))
-                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
+                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate_for(&config.sensors[i]), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
                             .transpose()
                     })
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|e| err(e.to_string()))?;
-                Some(Bend { state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()), tracks, configs, gate: config.gate() })
+                let gates = config.sensors.iter().map(|s| config.gate_for(s)).collect();
+                Some(Bend { state: Deflection::new(f, o.tip_offset_mm, &geometries[optical], s.orientation_noise()), tracks, configs, gates })
             }
             None => None,
         };
         // `patent` fuses every corrected sample (Eq. 2–4); `tiptrack` gates them as the shared trackers do.
-        let tracker_gate = if method == Method::Tiptrack { config.gate() } else { tiptrack_core::local_tracker::GateConfig::off() };
+        let tracker_gate = if method == Method::Tiptrack { config.gate_for(s) } else { tiptrack_core::local_tracker::GateConfig::off() };
         let tip_map = (method == Method::Tiptrack && index != SELF_COIL).then(|| TipMap {
             map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
             fixes: VecDeque::new(),
@@ -328,6 +338,7 @@ impl EmCorrection {
             learned: 0,
         });
         Ok(Some(EmCorrection {
+            fed_arrival: vec![None; n],
             tip_map,
             bend,
             method,
@@ -508,17 +519,19 @@ impl EmCorrection {
             self.on_optical(t_ns, matrix);
         }
         if sensor != self.em {
-            match self.bend.as_mut() {
-                None => {
-                    let _ = self.center.on_track(sensor, track, arrival_ns); // its restarts are the shared center's
-                }
+            let fed = match self.bend.as_mut() {
+                // Its restarts are the shared center's.
+                None => self.center.on_track(sensor, track, arrival_ns).is_ok(),
                 Some(b) if sensor == self.optical => {
                     // The tip through the bend, from this frame's pose and the bend known now.
                     b.state.on_optical(t_ns, matrix);
                     let (z, r) = b.state.tip(t_ns, matrix);
-                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, self.q);
+                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, self.q)
                 }
                 Some(b) => b.feed(sensor, t_ns, arrival_ns, z, r, &mut self.center, self.q),
+            };
+            if fed {
+                self.fed_arrival[sensor] = Some(arrival_ns);
             }
             return;
         }
@@ -539,7 +552,10 @@ impl EmCorrection {
         self.tip_gate.accept();
         self.corrected += 1;
         match self.center.on_track(sensor, &track, arrival_ns) {
-            Ok(_) => self.in_center = true,
+            Ok(_) => {
+                self.in_center = true;
+                self.fed_arrival[sensor] = Some(arrival_ns);
+            }
             Err(e) => {
                 let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
                 if first && !self.in_center {
@@ -588,10 +604,14 @@ impl EmCorrection {
         }
     }
 
-    /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others).
-    pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
+    /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others), with
+    /// the sensors used whose latest track reached this center within `stale_ns[i]` of `t_ns`;
+    /// `None` when there is none (every track here coasting: nothing current is known).
+    pub(crate) fn fuse(&mut self, t_ns: Nanos, stale_ns: &[Nanos]) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
         let f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
-        Some((f.x, f.p, self.center.used_sensors().to_vec()))
+        let fed = &self.fed_arrival;
+        let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| fed[i].is_some_and(|a| t_ns - a <= stale_ns[i])).collect();
+        (!fresh.is_empty()).then_some((f.x, f.p, fresh))
     }
 
     pub(crate) fn status(&self) -> EmCorrectionStatus {

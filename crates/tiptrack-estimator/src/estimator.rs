@@ -140,8 +140,8 @@ impl Estimator {
                 let tracker_config = s.tracker_config();
                 Ok(SensorState {
                     kind: s.kind,
-                    gate: config.gate(),
-                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate(), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
+                    gate: config.gate_for(s),
+                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate_for(s), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
                     tracker_config,
                     geometry: s.geometry(),
                     stale_ns: s.stale_timeout_ns(),
@@ -555,7 +555,8 @@ impl Estimator {
                 (g.x, g.p, (0..live.len()).filter(|&i| live[i]).collect())
             }
             m if m.corrects_em() => {
-                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns)?;
+                let stale: Vec<i64> = self.sensors.iter().map(|s| s.stale_ns).collect();
+                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns, &stale)?;
                 (x, p, used.into_iter().filter(|&i| live[i]).collect())
             }
             m => {

@@ -1,6 +1,6 @@
 //! Monte Carlo table of every method on the named scenarios, through the one estimator, as the
 //! markdown rows of docs/results.md:
-//! `cargo run --release -p tiptrack-eval --example table -- RUNS SEED SCENARIO...`
+//! `cargo run --release -p tiptrack-eval --example table -- RUNS SEED SCENARIO...` (names or .toml paths)
 //! (what `tiptrack montecarlo` computes, without Python). Columns: tip RMSE, RMSE while the
 //! stylus is occluded, p95, max (mm),
 //! position ANEES with its band, and the batch-means test (mean, band; `ok` when consistent).
@@ -15,8 +15,19 @@ fn main() {
     println!("| scenario | method | RMSE | occluded | p95 | max | ANEES | band | batch-means NEES | refused |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for name in &args[2.min(args.len())..] {
-        let mut cfg = Config::new(Scenario::builtin(name).expect("a built-in scenario"), runs, seed);
+        // A built-in name or the path of a scenario file (a room none of the built-ins is).
+        let scenario = match Scenario::builtin(name) {
+            Ok(s) => s,
+            Err(_) => Scenario::from_toml_str(&std::fs::read_to_string(name).expect("a built-in name or a readable scenario file"))
+                .expect("a valid scenario file"),
+        };
+        let mut cfg = Config::new(scenario, runs, seed);
         cfg.workers = 2;
+        // Q=…: the process noise instead of the configuration's (mm²/s³); METHODS=a,b: only those.
+        cfg.options.q_mm2_s3 = std::env::var("Q").ok().and_then(|q| q.parse().ok());
+        if let Ok(list) = std::env::var("METHODS") {
+            cfg.methods = Some(list.split(',').map(|m| tiptrack_eval::MethodName::parse(m).expect("a method")).collect());
+        }
         let mc = montecarlo::run(&cfg, &|_, _| {}).expect("runs");
         for m in &mc.methods {
             let s = &m.summary;

@@ -121,3 +121,61 @@ fn the_tip_coil_learns_its_own_field_and_bridges_the_blackout_better_than_the_ra
     // The patent method has no such map.
     assert_eq!(p.total("patent", |c| c.tip_learned), 0);
 }
+
+/// A room none of the built-ins is: a longer instrument (420 mm shaft, 40 mm flexible tip, the
+/// handle coil EM0 at 90 mm) with the field generator turned away, so that EM0 is out of the
+/// volume about half the time and the tip coil now and then; a small marker; a deeper, wider
+/// workspace. Found by running rooms of our own making (seeds 501–510); checked on 601–603.
+const COILS_LEAVE_THE_VOLUME: &str = r#"
+name = "coils-leave-the-volume"
+duration_s = 60.0
+[frames]
+em_tracker_to_reference = { translation_mm = [-60, 300, -1400], rotation_deg = [-80, 10, -20] }
+[instrument]
+rigid_length_mm = 420.0
+flexible_length_mm = 40.0
+em0_mm = 90.0
+em1_mm = 410.0
+em2_from_tip_mm = 3.0
+marker_offset_mm = [10.0, 60.0, 15.0]
+marker_radius_mm = 30.0
+[motion]
+fulcrum_mm = [40.0, 20.0, -1450.0]
+depth_mm = [60.0, 200.0]
+pivot_deg = 30.0
+[motion.random_deflections]
+per_minute = 2.0
+angle_deg = [20.0, 70.0]
+[distortion]
+static_rms_mm = 2.0
+[sensors.optical]
+random_occlusions = { per_minute = 3.0, min_s = 0.5, max_s = 5.0 }
+[sensors.em]
+clock = { offset_ms = 60.0, drift_ppm = 20.0, jitter_ms = 0.5 }
+"#;
+
+#[test]
+fn coils_that_leave_the_volume_neither_poison_the_map_nor_leave_a_coasting_track_as_the_tip() {
+    // Two failures this room showed (issue 12): the distortion map's change alarms grew its state
+    // past the prior (P ← f·P) until it predicted a confident 15–90 mm bias at a coil whose field
+    // was 1 mm off, and a tip coil back from outside the volume after 1.6 s was gated against its
+    // coasted track, which meanwhile was the output, 0.5 m off. `tiptrack` must stay no worse than
+    // `fused` (no correction) here: its RMSE pooled, and its worst error per run within twice
+    // `fused`'s (before: 163 mm against 23 mm on seed 602).
+    let sc = Scenario::from_toml_str(COILS_LEAVE_THE_VOLUME).unwrap();
+    let methods = [MethodName::Fused, MethodName::Tiptrack];
+    let mut scored: Vec<Vec<Scored>> = vec![Vec::new(); 2];
+    for seed in 601..=603 {
+        let rec = simulate(&sc, seed);
+        let (tracks, _) = run_with_corrections(&rec, &methods, &Options::default()).unwrap();
+        let s: Vec<Scored> = tracks.iter().map(|t| Scored::new(t, &rec.truth, WARMUP_NS)).collect();
+        let (fused, tiptrack) = (summarize(&s[0..1]), summarize(&s[1..2]));
+        println!("seed {seed}: fused RMSE {:.3} max {:.2}; tiptrack RMSE {:.3} max {:.2}", fused.rmse_mm, fused.max_mm, tiptrack.rmse_mm, tiptrack.max_mm);
+        assert!(tiptrack.max_mm <= 2.0 * fused.max_mm, "seed {seed}: tiptrack's worst {:.1} mm against fused's {:.1}", tiptrack.max_mm, fused.max_mm);
+        for (k, x) in s.into_iter().enumerate() {
+            scored[k].push(x);
+        }
+    }
+    let (fused, tiptrack) = (summarize(&scored[0]), summarize(&scored[1]));
+    assert!(tiptrack.rmse_mm <= fused.rmse_mm, "tiptrack RMSE {:.3} against fused {:.3}", tiptrack.rmse_mm, fused.rmse_mm);
+}

@@ -150,7 +150,7 @@ impl LocalTracker {
         if reinit_after == Some(0) {
             return Err(ConfigError::new_err(format!("sensor '{sensor}': reinit_after = 0: must be at least 1 or None")));
         }
-        let gate = GateConfig { probability: gate_probability, reinit_after };
+        let gate = GateConfig { probability: gate_probability, reinit_after, restart_after_ns: None };
         let model = AnyModel::extract(model)?;
         for (k, v) in [("init_velocity_var", init_velocity_var), ("init_acceleration_var", init_acceleration_var)] {
             if !(v > 0.0 && v.is_finite()) {

@@ -240,9 +240,25 @@ impl SpatioTemporalMap {
         }
     }
 
-    /// A change detector's "inflate": P ← factor · P (factor ≥ 1; predictions stay ≤ the prior).
+    /// A change detector's "inflate": keep 1/factor of what was learned, μ ← μ/f and
+    /// P ← P₀ − (P₀ − P)/f with P₀ = blkdiag(σ_s² K, σ_d² K) the prior (factor ≥ 1). A convex
+    /// combination of the posterior and the prior, so P stays between them: repeated alarms walk
+    /// the map back to the prior, never past it (P ← f·P did, and the mean's weights far from the
+    /// inducing points then multiplied a state that was no longer the field's).
     pub fn inflate(&mut self, factor: f64) {
-        self.p *= factor.max(1.0);
+        let f = factor.max(1.0);
+        let m = self.c.len();
+        let (ss2, sd2) = self.split();
+        for mu in &mut self.mu {
+            *mu /= f;
+        }
+        self.p /= f;
+        for i in 0..m {
+            for j in 0..m {
+                self.p[(i, j)] += (1.0 - 1.0 / f) * ss2 * self.k[(i, j)];
+                self.p[(m + i, m + j)] += (1.0 - 1.0 / f) * sd2 * self.k[(i, j)];
+            }
+        }
     }
 
     /// Predicted bias and covariance at `pos`, `axis`, time `t` ≥ the last observation (the map is
@@ -298,6 +314,45 @@ mod tests {
         // Known sum, unknown split (equal priors): b_s | data ≈ N(0.5, 1); plus the fresh σ_d² = 2.
         assert!(before.cov[(0, 0)] < 0.01, "{before:?}");
         assert!((after.b.x - 0.5).abs() < 0.01 && (after.cov[(0, 0)] - 3.0).abs() < 0.01, "{after:?}");
+    }
+
+    #[test]
+    fn repeated_change_alarms_walk_the_map_back_to_the_prior_and_never_past_it() {
+        // A change detector may inflate many times in a row (a distorter moving through). Each
+        // keeps 1/f of what was learned: the map tends to the prior — mean 0, variance σ_p² — at
+        // the data and away from it. (P ← f·P left the mean where it was, grew the variance past
+        // the prior, and far from the inducing points the mean's weights then multiplied that:
+        // a confident 15–90 mm "bias" at a coil whose field was 1 mm off.)
+        let cfg = MapConfig { prior_sigma: 1.0, ..MapConfig::default() };
+        let mut m = SpatioTemporalMap::new(cfg);
+        for k in 0..200 {
+            let x = Vector3::new((k % 40) as f64 * 2.0, (k % 7) as f64 * 3.0, 0.0);
+            m.observe(k * 10_000_000, &x, &Z, &Vector3::new(0.8, -0.5, 0.3), &(Matrix3::identity() * 0.01));
+        }
+        let t = 2_000_000_000;
+        let learned = m.predict(t, &Vector3::new(40.0, 9.0, 0.0), &Z);
+        assert!((learned.b.x - 0.8).abs() < 0.1 && learned.cov[(0, 0)] < 0.1, "{learned:?}");
+        let mut last = learned.cov[(0, 0)];
+        for _ in 0..60 {
+            m.inflate(4.0);
+            for x in [Vector3::new(40.0, 9.0, 0.0), Vector3::new(150.0, 40.0, 0.0)] {
+                let p = m.predict(t, &x, &Z);
+                assert!(p.b.norm() <= learned.b.norm() + 1e-9, "the mean grew: {p:?}");
+            }
+            let p = m.predict(t, &Vector3::new(40.0, 9.0, 0.0), &Z);
+            assert!(p.cov[(0, 0)] >= last - 1e-12 && p.cov[(0, 0)] <= 1.0, "{p:?}");
+            last = p.cov[(0, 0)];
+        }
+        let back = m.predict(t, &Vector3::new(40.0, 9.0, 0.0), &Z);
+        assert!(back.b.norm() < 1e-6 && (back.cov[(0, 0)] - 1.0).abs() < 1e-6, "{back:?}");
+        // The state itself is the prior again, blkdiag(σ_s² K, σ_d² K), not a variance clamped to it.
+        let (n, (ss2, sd2)) = (m.len(), m.split());
+        let prior = DMatrix::from_fn(2 * n, 2 * n, |i, j| match (i < n, j < n) {
+            (true, true) => ss2 * m.k[(i, j)],
+            (false, false) => sd2 * m.k[(i - n, j - n)],
+            _ => 0.0,
+        });
+        assert!((&m.p - prior).amax() < 1e-6);
     }
 
     #[test]
