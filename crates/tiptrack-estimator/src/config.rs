@@ -215,8 +215,8 @@ pub fn default_reinit() -> u32 {
     3
 }
 pub fn default_q() -> f64 {
-    // σ_a ≈ 100 mm/s² over a 1 s correlation: a hand-held instrument.
-    1e4
+    // A hand-held instrument (tiptrack_eval::view::INSTRUMENT_Q_MM2_S3 says where the figure comes from).
+    3e3
 }
 
 impl SensorConfig {

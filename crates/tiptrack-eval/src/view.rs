@@ -21,8 +21,13 @@ pub const EM1: &str = "EM1ToEmTracker";
 pub const US_TIP: &str = "TipInImage";
 
 /// Process noise for a hand-guided instrument, mm²/s³ per axis (minimum-jerk moves, not white
-/// acceleration; on `nominal` q = 1e3 gave the lowest fused RMSE of {1e3, 3e3, 1e4, 3e4, 2e5}).
-pub const INSTRUMENT_Q_MM2_S3: f64 = 1.0e3;
+/// acceleration), and the user's default (`tiptrack_estimator::config::default_q`): one figure.
+/// Chosen from {1e3, 3e3, 1e4} over the eight built-in rooms and five of our own (faster moves, a
+/// longer tool, a 25 s blackout, two metal objects, a 30/60 Hz pair; 20 runs, seeds 201–220):
+/// `tiptrack`'s RMSE was lowest at 3e3 in 10 of 13; 1e3 left the fast room 17.7× overconfident
+/// (ANEES; 11.9 at 3e3, 5.6 at 1e4) and 1e4 made the others underconfident (ANEES 0.9–1.7 of 3).
+/// A fixed q is a compromise between slow and fast hands; an online q is the way past it.
+pub const INSTRUMENT_Q_MM2_S3: f64 = 3.0e3;
 
 /// Reorder windows: PLUS on the same machine delivers optical and EM within tens of ms; tracked
 /// ultrasound needs ~150 (sensor-parameters.md: 82 ms temporal offset measured, plus processing).
