@@ -364,3 +364,26 @@ def test_real_plus_files_without_em(capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["dropout-test", str(path), "--optical", "ProbeToTracker", "--em", "ReferenceToTracker", "--json"])
     err = capsys.readouterr().err
     assert rc in (0, 2) and "Traceback" not in err
+
+
+def test_the_nees_against_the_hidden_optical_counts_the_optical_s_own_noise(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    """The hidden optical is a reference with its own error: the marker's noise and its orientation
+    noise over the lever to the scored point (~300 mm here). The NEES against it uses P + R_ref,
+    R_ref as the estimator gives an optical sample (the binding, checked here against the lever
+    formula σ_n² I + σ_θ²(|u|² I − u u') with the datasheet figures)."""
+    import tiptrack._tiptrack as native
+
+    r, _ = run_sim
+    for m in r["methods"].values():
+        assert m["hidden_nees"] < m["hidden_nees_estimate_only"], m
+    config = r["config"]
+    optical = next(s for s in config["sensors"] if s["name"] == "optical")
+    pose = np.eye(4)
+    pose[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    cov = native.sensor_measurement_covariance(json.dumps(config), "optical", pose[None])[0]
+    u = pose[:3, :3] @ np.asarray(optical["tip_offset_mm"])
+    sn2 = optical.get("noise_mm", 0.25 / math.sqrt(3)) ** 2
+    st2 = math.radians(optical.get("orientation_noise_deg", 0.2)) ** 2
+    assert cov == pytest.approx(sn2 * np.eye(3) + st2 * (u @ u * np.eye(3) - np.outer(u, u)), rel=1e-9, abs=1e-12)
+    with pytest.raises(Exception, match="no sensor named"):
+        native.sensor_measurement_covariance(json.dumps(config), "nope", pose[None])

@@ -551,6 +551,9 @@ def service_replay(
     path: str, pipeline: str | None = None, config_json: str | None = None
 ) -> tuple[str, dict[str, npt.NDArray[np.generic]]]: ...
 def service_bench(case: str, seconds: float = 8.0, messages: int = 200_000) -> tuple[float, float, str]: ...
+def sensor_measurement_covariance(
+    config_json: str, sensor: str, poses: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]: ...
 
 # --- OpenIGTLink codec (the display's loopback client, issue 15) ------------------------------
 @final

@@ -231,6 +231,17 @@ impl SensorConfig {
         }
     }
 
+    /// The covariance (Reference, mm²) the estimator gives a pose sample `matrix` of this sensor:
+    /// its noise figures (configured, else the datasheet's, with the uncorrected-distortion
+    /// allowance of an EM sensor) and the orientation noise over the lever to the tip. What a
+    /// score against this sensor's hidden samples must add to the estimate's own covariance.
+    pub fn measurement_covariance(&self, matrix: &Mat4) -> [[f64; 3]; 3] {
+        let g = self.geometry();
+        let (_, rotation) = g.tip(matrix);
+        let c = g.covariance(&rotation);
+        std::array::from_fn(|i| std::array::from_fn(|j| c[(i, j)]))
+    }
+
     /// The sensor's sample → tip map with its noise (geometry.rs).
     pub(crate) fn geometry(&self) -> Geometry {
         Geometry::new(self.tip_offset_mm, &self.to_reference, self.noise(), self.distortion_sd(), self.orientation_noise())

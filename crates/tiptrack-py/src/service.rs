@@ -339,7 +339,34 @@ fn service_soak(
     Ok((report.to_json(), interrupted))
 }
 
+/// The covariance (N×3×3, mm²) the estimator gives each pose (N×4×4, as received) of sensor
+/// `sensor` of a configuration (JSON): `tiptrack dropout-test` adds it to the NEES against hidden
+/// samples of that sensor (the reference has its own noise).
+#[pyfunction]
+fn sensor_measurement_covariance<'py>(
+    py: Python<'py>,
+    config_json: &str,
+    sensor: &str,
+    poses: numpy::PyReadonlyArray3<'py, f64>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let config = ServiceConfig::from_json(config_json).map_err(service_err)?.estimator();
+    let Some(s) = config.sensors.iter().find(|s| s.name == sensor) else {
+        let names: Vec<&str> = config.sensors.iter().map(|s| s.name.as_str()).collect();
+        return Err(ConfigError::new_err(format!("no sensor named {sensor:?} in the configuration (sensors: {names:?})")));
+    };
+    let poses = poses.as_array();
+    if poses.shape()[1..] != [4, 4] {
+        return Err(InvalidInputError::new_err(format!("poses must be N×4×4, got {:?}", poses.shape())));
+    }
+    let out = numpy::ndarray::Array3::from_shape_fn((poses.shape()[0], 3, 3), |(k, i, j)| {
+        let m: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| poses[(k, r, c)]));
+        s.measurement_covariance(&m)[i][j]
+    });
+    Ok(numpy::PyArray3::from_owned_array(py, out))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(sensor_measurement_covariance, m)?)?;
     m.add_function(wrap_pyfunction!(service_soak, m)?)?;
     m.add_function(wrap_pyfunction!(service_check_toml, m)?)?;
     m.add_function(wrap_pyfunction!(service_scenario_config, m)?)?;

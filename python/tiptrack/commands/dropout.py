@@ -461,6 +461,13 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     series: dict[str, Any] = {"t0_ns": t0, "windows": windows, "ref_t": ref_t[hid], "raw_err": raw_err,
                               "since": since_start(ref_t[hid]), "methods": {}}
 
+    # The hidden optical is a reference with its own noise (the marker's, and its orientation noise
+    # over the lever to the scored point): the estimator's error against it has covariance
+    # P + R_ref, R_ref as the estimator gives the optical's samples (datasheet figures).
+    from tiptrack import _tiptrack
+
+    ref_cov = np.asarray(_tiptrack.sensor_measurement_covariance(json.dumps(config), "optical",
+                                                                 np.ascontiguousarray(opt.poses[hid], dtype=np.float64)))
     try:
         for m in methods:
             cfg = dict(config, method=m)
@@ -480,10 +487,12 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
             good = np.isfinite(err).all(axis=1) & np.isfinite(raw_at).all(axis=1)
             e = np.linalg.norm(err, axis=1)
             nees = np.full(e.size, np.nan)
+            nees_own = np.full(e.size, np.nan)
             if t_out.size:
                 for i in np.flatnonzero(good):
                     try:
-                        nees[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
+                        nees[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]] + ref_cov[i], err[i]))
+                        nees_own[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
                     except np.linalg.LinAlgError:
                         pass
             em_rep = next((r for r in s.get("sensors", []) if r["sensor"] == "em"), {})
@@ -492,6 +501,8 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
                 "raw_em_hidden_rmse_mm": _rms(raw_err[good]), "raw_em_hidden_p95_mm": _pct(raw_err[good], 95),
                 "ratio_to_raw_em": _rms(e[good]) / _rms(raw_err[good]) if good.any() and _rms(raw_err[good]) > 0 else float("nan"),
                 "hidden_nees": float(np.nanmean(nees[good])) if np.isfinite(nees[good]).any() else float("nan"),
+                # Without the reference's own covariance (as if the hidden optical were the truth).
+                "hidden_nees_estimate_only": float(np.nanmean(nees_own[good])) if np.isfinite(nees_own[good]).any() else float("nan"),
                 "nees_expected": 3.0, "scored_samples": int(good.sum()),
                 "clock": em_rep.get("clock", {}), "bias_norm_mm": em_rep.get("bias_norm_mm"),
                 "pipeline": s.get("pipeline"), "outputs": int(t_out.size),
@@ -627,7 +638,7 @@ def table(r: dict[str, Any]) -> list[str]:
             line += f"   | {m['truth']['hidden_rmse_mm']:6.3f} {m['truth']['raw_em_hidden_rmse_mm']:7.3f} {m['truth']['hidden_nees']:6.2f}"
         lines.append(line)
     lines.append("  mm in the hidden windows against the hidden optical (the coil's origin through the marker); raw EM = the "
-                 "calibrated coil at the same times; ratio = RMSE / raw EM; NEES of the stated covariance (3 if honest)")
+                 "calibrated coil at the same times; ratio = RMSE / raw EM; NEES of the stated covariance plus the hidden optical's own (3 if honest)")
     if r.get("html"):
         lines.append(f"  report: {r['html']}")
     return lines
