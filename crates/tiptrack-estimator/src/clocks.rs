@@ -109,11 +109,11 @@ pub struct ClockSamples {
 fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
     let mut f = OffsetFilterConfig::default();
     if kind == SensorKind::Em {
-        // The EM bias starts at its first residual: with 3 (the default, against ultrasound
-        // clutter) the EM clock is honest on or-ndi-rates (offset NEES 2.68 → 1.01) but `tiptrack`
-        // loses the tip in some runs (seed 234, 51–59 s: 27–70 mm off in a 22° bend, the marker
-        // seen); not understood yet, so not taken.
-        f.anchor_run = 1;
+        // The bias starts where 3 residuals agree (the default anchor_run) for EM too: on
+        // or-ndi-rates the EM clock's offset NEES 2.68 → 1.01 and drift NEES 9.06 → 1.20 (50 runs).
+        // It once cost `tiptrack` the tip on seed 234 (a 22° bend, the marker seen): that was the
+        // distortion map's change alarm growing the map past its prior (map_kf.rs `inflate`), since
+        // fixed; now tiptrack 1.713 → 1.690 mm there, and no worse on 9 other rooms.
         f.bias_rw_mm = 0.1;
         f.prior_gradient_sd = 0.3;
         f.gradient_rw_per_sqrt_mm = 0.005;

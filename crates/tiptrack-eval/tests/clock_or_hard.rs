@@ -24,7 +24,7 @@ fn clock(c: &tiptrack_sim::scenario::ClockConfig) -> Clock {
 }
 
 #[test]
-#[ignore = "known failure on the realistic room (issue 11's simulator): seed 4 at 40.4 s the EM offset is -8.51 ms off at a stated 2.05 ms (4.1 sigma); open, see the closing note"]
+#[ignore = "known failure on the realistic room (issue 11's simulator): the EM offset NEES after 1 s of motion over 10 seeds is 2.87, above [0.32, 2.05] (2026-12-23 night; before: seed 4 at 40.4 s -8.51 ms off at a stated 2.05 ms); open, see the closing note"]
 fn or_hard_em_offset_found_live() {
     let scenario = Scenario::builtin("or-hard").unwrap();
     // The errors at 5 s of motion, in units of the σ stated then.

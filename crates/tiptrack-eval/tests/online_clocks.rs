@@ -48,7 +48,7 @@ fn linear_case_with_clocks_found_live_stays_optimal_and_consistent() {
 }
 
 #[test]
-#[ignore = "known failure on the realistic room (issue 11's simulator): the EM clock found live is overconfident on or-hard — pooled offset NEES 2.03 outside [0.61, 1.48], 2 of 10 runs converged; open, see the closing note"]
+#[ignore = "known failure: since the EM bias waits for 3 agreeing residuals (2026-12-23 night) the clocks found live are underconfident — pooled offset NEES 0.35, drift 0.40 below [0.61, 1.48] over 40 clocks (before: 2.03, overconfident); open, see the closing note"]
 fn the_clocks_found_are_within_their_stated_uncertainty() {
     // EM on or-hard and nominal, SensorB and SensorC on async-linear, seeds 1–10 each: at the
     // end of 60 s the offset and drift errors, normalised by the σ reported, average inside
