@@ -63,7 +63,11 @@ pub struct Stats {
 
 /// A valid recording of every record kind (what `serve --record` writes), as bytes.
 pub fn recording_corpus() -> Vec<u8> {
-    let path = std::env::temp_dir().join(format!("tiptrack-fuzz-corpus-{}.ttrec", std::process::id()));
+    // One file per call: the tests of a binary run on threads of one process, and one's
+    // remove_file must not pull the corpus from under another's read (a CI run lost that race).
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let path = std::env::temp_dir().join(format!("tiptrack-fuzz-corpus-{}-{call}.ttrec", std::process::id()));
     {
         let mut w = RecordWriter::create(&path, Duration::from_millis(50)).unwrap();
         let frame = tiptrack_igtl::Message::new("StylusToTracker", tiptrack_igtl::Content::Transform(tiptrack_igtl::Transform::IDENTITY))
@@ -233,7 +237,8 @@ pub fn run_one(kind: Kind, rng: &mut Rng, corpus: &Corpus, stats: &mut Stats) {
             let r = catch_unwind(AssertUnwindSafe(|| parse_recording(&input)));
             // Every 64th input also through the streaming reader (replay, soak): the same answer.
             if stats.inputs % 64 == 0 {
-                let path = std::env::temp_dir().join(format!("tiptrack-fuzz-{}.ttrec", std::process::id()));
+                let thread = format!("{:?}", std::thread::current().id()).replace(|c: char| !c.is_ascii_digit(), "");
+                let path = std::env::temp_dir().join(format!("tiptrack-fuzz-{}-{thread}.ttrec", std::process::id()));
                 std::fs::write(&path, &input).unwrap();
                 let streamed = catch_unwind(AssertUnwindSafe(|| read_recording(&path)));
                 let _ = std::fs::remove_file(&path);
