@@ -503,6 +503,13 @@ def montecarlo_seeds(
     q_mm2_s3: float | None = None,
     clocks: str = "online",
 ) -> list[dict[str, Any]]: ...
+def montecarlo_run(
+    scenario: str, runs: int, seed: int, index: int, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online"
+) -> dict[str, Any]: ...
+def montecarlo_combine(
+    scenario: str, runs: int, seed: int, parts: list[dict[str, Any]], rate_hz: float = 50.0, q_mm2_s3: float | None = None,
+    clocks: str = "online",
+) -> dict[str, Any]: ...
 
 # --- clock estimation ---------------------------------------------------------------------------
 @final

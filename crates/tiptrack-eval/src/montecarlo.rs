@@ -68,13 +68,17 @@ pub struct MonteCarlo {
     pub clocks: Vec<ClockSummary>,
 }
 
-struct RunResult {
-    clocks: Vec<ClockScore>,
-    scored: Vec<Scored>,
-    rejected: Vec<u64>,
+/// What one run gives the Monte Carlo (`run_one`), to be pooled by `combine` with the others —
+/// on this machine's threads (`run`) or wherever the runs were made (a Dask cluster).
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub clocks: Vec<ClockScore>,
+    /// Per row of `rows` (the methods, then the oracle if run), in that order.
+    pub scored: Vec<Scored>,
+    pub rejected: Vec<u64>,
     /// Σ tr(P_pcrlb position) and the count of times, when linear.
-    pcrlb: Option<(f64, usize)>,
-    first: Option<(Recording, Vec<TipTrack>)>,
+    pub pcrlb: Option<(f64, usize)>,
+    pub first: Option<(Recording, Vec<TipTrack>)>,
 }
 
 fn is_linear(rec: &Recording) -> bool {
@@ -87,7 +91,8 @@ fn with_oracle(cfg: &Config, methods: &[MethodName]) -> bool {
     cfg.oracle && methods.contains(&MethodName::Tiptrack)
 }
 
-fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, EvalError> {
+/// Run `k` (seed `cfg.seed + k`) of the Monte Carlo with `methods` (from [`methods_for`]).
+pub fn run_one(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, EvalError> {
     let rec = simulate(&cfg.scenario, cfg.seed.wrapping_add(k as u64));
     let tracks = methods::run(&rec, methods, &cfg.options)?;
     let mut scored = tracks.iter().map(|t| Scored::new(t, &rec.truth, cfg.warmup_ns)).collect::<Vec<_>>();
@@ -112,16 +117,14 @@ fn one_run(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResult, 
     Ok(RunResult { clocks, scored, rejected, pcrlb, first })
 }
 
-/// Runs the Monte Carlo. `progress(done, total)` is called from the workers after each run.
-pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<MonteCarlo, EvalError> {
+/// The methods a Monte Carlo of `cfg` runs (the configured ones, else every one the scenario has
+/// the sensors for), after checking the configuration.
+pub fn methods_for(cfg: &Config) -> Result<Vec<MethodName>, EvalError> {
     if cfg.runs == 0 {
         return Err(EvalError::BadOption { name: "runs", value: "0".into(), why: "needs at least one run" });
     }
-    if cfg.workers == 0 {
-        return Err(EvalError::BadOption { name: "workers", value: "0".into(), why: "needs at least one worker" });
-    }
     cfg.scenario.validate()?;
-    let methods = match &cfg.methods {
+    Ok(match &cfg.methods {
         Some(m) => m.clone(),
         // Which devices a recording has depends only on the scenario: a short run tells.
         None => {
@@ -129,7 +132,24 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
             probe.duration_s = probe.duration_s.min(0.5);
             methods::applicable(&simulate(&probe, cfg.seed))
         }
-    };
+    })
+}
+
+/// The rows of the table for `methods`: each method, then the oracle if it is run.
+pub fn rows(cfg: &Config, methods: &[MethodName]) -> Vec<(MethodName, &'static str)> {
+    let mut rows: Vec<(MethodName, &'static str)> = methods.iter().map(|m| (*m, m.name())).collect();
+    if with_oracle(cfg, methods) {
+        rows.push((MethodName::Tiptrack, "oracle"));
+    }
+    rows
+}
+
+/// Runs the Monte Carlo. `progress(done, total)` is called from the workers after each run.
+pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<MonteCarlo, EvalError> {
+    if cfg.workers == 0 {
+        return Err(EvalError::BadOption { name: "workers", value: "0".into(), why: "needs at least one worker" });
+    }
+    let methods = methods_for(cfg)?;
     let slots: Vec<Mutex<Option<Result<RunResult, EvalError>>>> = (0..cfg.runs).map(|_| Mutex::new(None)).collect();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -141,7 +161,7 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
                 if k >= cfg.runs || failed.load(Ordering::Relaxed) {
                     break;
                 }
-                let r = one_run(cfg, &methods, k);
+                let r = run_one(cfg, &methods, k);
                 failed.fetch_or(r.is_err(), Ordering::Relaxed);
                 *slots[k].lock().expect("no worker panics holding a slot") = Some(r);
                 progress(done.fetch_add(1, Ordering::Relaxed) + 1, cfg.runs);
@@ -156,9 +176,19 @@ pub fn run(cfg: &Config, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Mon
             None => {} // not run because another run failed; that error is returned above
         }
     }
-    let mut rows: Vec<(MethodName, &'static str)> = methods.iter().map(|m| (*m, m.name())).collect();
-    if with_oracle(cfg, &methods) {
-        rows.push((MethodName::Tiptrack, "oracle"));
+    combine(cfg, &methods, results)
+}
+
+/// Pools the runs `results` (run k at index k, k = 0 … cfg.runs − 1) into the Monte Carlo's
+/// summary: the same numbers whichever machine made each run, and in whatever order they came.
+pub fn combine(cfg: &Config, methods: &[MethodName], mut results: Vec<RunResult>) -> Result<MonteCarlo, EvalError> {
+    let rows = rows(cfg, methods);
+    if results.len() != cfg.runs || results.iter().any(|r| r.scored.len() != rows.len() || r.rejected.len() != rows.len()) {
+        return Err(EvalError::BadOption {
+            name: "runs",
+            value: results.len().to_string(),
+            why: "the runs to combine must be the configured number, each with a track per row",
+        });
     }
     let out_methods = rows
         .iter()

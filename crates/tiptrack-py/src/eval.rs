@@ -243,18 +243,7 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
     d.set_item("rejected", track.rejected)?;
     d.set_item("clocks", &track.clocks)?;
     d.set_item("clocks_found", clocks_found_list(py, &track)?)?;
-    let errs = PyList::empty(py);
-    for c in &clocks {
-        let x = PyDict::new(py);
-        x.set_item("sensor", &c.sensor)?;
-        x.set_item("offset_err_ms", c.offset_err_ms)?;
-        x.set_item("offset_sd_ms", c.offset_sd_ms)?;
-        x.set_item("drift_err_ppm", c.drift_err_ppm)?;
-        x.set_item("drift_sd_ppm", c.drift_sd_ppm)?;
-        x.set_item("converged", c.converged)?;
-        errs.append(x)?;
-    }
-    d.set_item("clock_errors", errs)?;
+    d.set_item("clock_errors", clock_scores_list(py, &clocks)?)?;
     let limit = PyDict::new(py);
     limit.set_item("centralized", central.map(|s| summary_to_dict(py, &s)).transpose()?)?;
     limit.set_item("pcrlb_rmse_mm", pcrlb)?;
@@ -300,6 +289,145 @@ fn montecarlo<'py>(
     if let Some(e) = callback_error.into_inner().expect("not poisoned") {
         return Err(e);
     }
+    summary_dict(py, &mc, clocks, details)
+}
+
+/// One run of a Monte Carlo (index `index`: seed `seed + index`), as a dict that pickles (for a
+/// Dask worker): per row (method, then the oracle) the scored series, the refusals, the clocks'
+/// scores, the PCRLB sums. `montecarlo_combine` pools such runs into `montecarlo`'s summary.
+#[pyfunction]
+#[pyo3(signature = (scenario, runs, seed, index, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+fn montecarlo_run<'py>(
+    py: Python<'py>,
+    scenario: &str,
+    runs: usize,
+    seed: u64,
+    index: usize,
+    rate_hz: f64,
+    q_mm2_s3: Option<f64>,
+    clocks: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
+    cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    if index >= runs {
+        return Err(ConfigError::new_err(format!("run index {index} is not one of the {runs} runs")));
+    }
+    let r = py
+        .detach(|| {
+            let methods = engine::methods_for(&cfg)?;
+            engine::run_one(&cfg, &methods, index)
+        })
+        .map_err(eval_err)?;
+    let d = PyDict::new(py);
+    d.set_item("index", index)?;
+    let scored = PyList::empty(py);
+    for s in &r.scored {
+        let x = PyDict::new(py);
+        x.set_item("t_ns", PyArray1::from_slice(py, &s.t_ns))?;
+        x.set_item("err_mm", PyArray1::from_slice(py, &s.err_mm))?;
+        x.set_item("nees", PyArray1::from_slice(py, &s.nees))?;
+        x.set_item("occluded", PyArray1::from_slice(py, &s.occluded))?;
+        scored.append(x)?;
+    }
+    d.set_item("scored", scored)?;
+    d.set_item("rejected", r.rejected.clone())?;
+    d.set_item("pcrlb", r.pcrlb)?;
+    d.set_item("clocks", clock_scores_list(py, &r.clocks)?)?;
+    Ok(d)
+}
+
+/// Found clocks against the truth, as dicts (`evaluate`'s "clock_errors", a run's "clocks").
+fn clock_scores_list<'py>(py: Python<'py>, clocks: &[clock_scores::ClockScore]) -> PyResult<Bound<'py, PyList>> {
+    let list = PyList::empty(py);
+    for c in clocks {
+        let x = PyDict::new(py);
+        x.set_item("sensor", &c.sensor)?;
+        x.set_item("offset_err_ms", c.offset_err_ms)?;
+        x.set_item("offset_sd_ms", c.offset_sd_ms)?;
+        x.set_item("drift_err_ppm", c.drift_err_ppm)?;
+        x.set_item("drift_sd_ppm", c.drift_sd_ppm)?;
+        x.set_item("converged", c.converged)?;
+        x.set_item("converged_after_motion_s", c.converged_after_motion_s)?;
+        list.append(x)?;
+    }
+    Ok(list)
+}
+
+/// `montecarlo`'s summary (without details) from the runs `montecarlo_run` made, one per index
+/// 0 … runs − 1 in any order: bit-identical to `montecarlo` over the same runs.
+#[pyfunction]
+#[pyo3(signature = (scenario, runs, seed, parts, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+fn montecarlo_combine<'py>(
+    py: Python<'py>,
+    scenario: &str,
+    runs: usize,
+    seed: u64,
+    parts: Vec<Bound<'py, PyDict>>,
+    rate_hz: f64,
+    q_mm2_s3: Option<f64>,
+    clocks: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
+    cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    let bad = |what: String| InvalidInputError::new_err(format!("montecarlo_combine: {what}"));
+    let mut slots: Vec<Option<engine::RunResult>> = (0..runs).map(|_| None).collect();
+    for p in &parts {
+        let get = |k: &str| p.get_item(k)?.ok_or_else(|| bad(format!("a run without {k:?}")));
+        let index: usize = get("index")?.extract()?;
+        if index >= runs || slots[index].is_some() {
+            return Err(bad(format!("run index {index} is out of range or given twice")));
+        }
+        let mut scored = Vec::new();
+        for x in get("scored")?.cast::<PyList>()?.iter() {
+            let x = x.cast::<PyDict>()?.clone();
+            let field = |k: &str| x.get_item(k)?.ok_or_else(|| bad(format!("a scored series without {k:?}")));
+            scored.push(Scored {
+                t_ns: field("t_ns")?.extract::<numpy::PyReadonlyArray1<i64>>()?.as_slice()?.to_vec(),
+                err_mm: field("err_mm")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
+                nees: field("nees")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
+                occluded: field("occluded")?.extract::<numpy::PyReadonlyArray1<bool>>()?.as_slice()?.to_vec(),
+            });
+        }
+        let mut clock_list = Vec::new();
+        for c in get("clocks")?.cast::<PyList>()?.iter() {
+            let c = c.cast::<PyDict>()?.clone();
+            let f = |k: &str| c.get_item(k)?.ok_or_else(|| bad(format!("a clock without {k:?}")));
+            clock_list.push(clock_scores::ClockScore {
+                sensor: f("sensor")?.extract()?,
+                offset_err_ms: f("offset_err_ms")?.extract()?,
+                offset_sd_ms: f("offset_sd_ms")?.extract()?,
+                drift_err_ppm: f("drift_err_ppm")?.extract()?,
+                drift_sd_ppm: f("drift_sd_ppm")?.extract()?,
+                converged: f("converged")?.extract()?,
+                converged_after_motion_s: f("converged_after_motion_s")?.extract()?,
+            });
+        }
+        slots[index] = Some(engine::RunResult { clocks: clock_list, scored, rejected: get("rejected")?.extract()?, pcrlb: get("pcrlb")?.extract()?, first: None });
+    }
+    let Some(results) = slots.into_iter().collect::<Option<Vec<_>>>() else {
+        return Err(bad(format!("{} runs given, {runs} expected", parts.len())));
+    };
+    let mc = py
+        .detach(|| {
+            let methods = engine::methods_for(&cfg)?;
+            engine::combine(&cfg, &methods, results)
+        })
+        .map_err(eval_err)?;
+    summary_dict(py, &mc, clocks, false)
+}
+
+/// A built-in name, a scenario file's path, or a scenario's TOML text (what a remote worker gets:
+/// it may not have the file).
+fn scenario_from(spec: &str) -> PyResult<tiptrack_sim::Scenario> {
+    if spec.contains('\n') {
+        tiptrack_sim::Scenario::from_toml_str(spec).map_err(sim_err)
+    } else {
+        load_scenario(spec)
+    }
+}
+
+/// The summary dict `montecarlo` returns.
+fn summary_dict<'py>(py: Python<'py>, mc: &engine::MonteCarlo, clocks: &str, details: bool) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("scenario", &mc.scenario)?;
     d.set_item("runs", mc.runs)?;
@@ -373,5 +501,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(config_for_recording, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(montecarlo, m)?)?;
+    m.add_function(wrap_pyfunction!(montecarlo_run, m)?)?;
+    m.add_function(wrap_pyfunction!(montecarlo_combine, m)?)?;
     Ok(())
 }

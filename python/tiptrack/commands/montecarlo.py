@@ -5,7 +5,9 @@
     $ tiptrack montecarlo occlusion --runs 20 --report out/    # index.html with plots
 
 Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has the sensors for) on K
-worker threads; the numbers do not depend on K. The sensor clocks are found live in every run
+worker threads, or on Dask with ``--scheduler local`` (a LocalCluster of K worker processes) or
+``--scheduler tcp://HOST:8786`` (a cluster you have), one task per run, pooled by the engine; the
+numbers do not depend on K or on where the runs were made. The sensor clocks are found live in every run
 (``--clocks online``, the default), or taken from the scenario (``truth``), or ignored. Per method: tip RMSE, p95 and max over every run
 and scored output time (after 1 s), and the position ANEES (the time average of the per-time
 average over runs) with its 95 % band for N runs, [χ²(3N)_{0.025}, χ²(3N)_{0.975}]/N, and beside
@@ -36,7 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name (tiptrack simulate --list) or path of a scenario .toml")
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--seed", type=int, default=1, help="first seed (runs use SEED, SEED+1, ...)")
-    p.add_argument("--workers", type=int, default=2, help="worker threads (results do not depend on it)")
+    p.add_argument("--workers", type=int, default=2, help="worker threads, or worker processes with --scheduler local "
+                   "(results do not depend on it)")
+    p.add_argument("--scheduler", metavar="local|tcp://HOST:PORT",
+                   help="run the seeds on Dask: a LocalCluster here, or a cluster's scheduler (one task per run)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S", help="give up on an unreachable scheduler after S seconds")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write DIR/index.html with plots")
     p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
@@ -65,6 +71,40 @@ def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: b
 
     return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs),
                              details=details, clocks=clocks)
+
+
+def _run_one(spec: str, runs: int, seed: int, index: int, clocks: str) -> dict[str, Any]:
+    """One run on a Dask worker (module level: the workers import it)."""
+    from tiptrack import _tiptrack as native
+
+    return native.montecarlo_run(spec, runs, seed, index, clocks=clocks)
+
+
+def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers: int, quiet: bool = False,
+                    clocks: str = "online", connect_timeout_s: float = 10.0) -> dict[str, Any]:
+    """`run_montecarlo` on Dask (``--scheduler``): one task per run, pooled here by the engine —
+    the same numbers as on threads. A worker lost mid-way costs time only: Dask reruns its tasks."""
+    from distributed import as_completed
+
+    from tiptrack import _tiptrack as native
+    from tiptrack.study.run import DaskRunner
+
+    # A remote worker may not have the file: it gets the scenario's text.
+    path = Path(scenario)
+    spec = path.read_text() if path.is_file() else scenario
+    runner = DaskRunner(scheduler, workers, connect_timeout_s)
+    try:
+        futures = [runner.client.submit(_run_one, spec, runs, seed, k, clocks, key=f"tiptrack-mc-{abs(hash(spec))}-{seed}-{runs}-{k}-{clocks}",
+                                        pure=False) for k in range(runs)]
+        show = None if quiet else progress_bar(runs)
+        parts = []
+        for f in as_completed(futures):
+            parts.append(f.result())
+            if show is not None:
+                show(len(parts), runs)
+    finally:
+        runner.close()
+    return native.montecarlo_combine(spec, runs, seed, parts, clocks=clocks)
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
@@ -106,13 +146,21 @@ def format_table(r: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks)
+    if args.scheduler is not None:
+        if args.report is not None:
+            raise SystemExit("tiptrack montecarlo: --report needs the first run's tracks, which --scheduler does not bring back; "
+                             "run the report without --scheduler")
+        r = run_distributed(args.scenario, args.runs, args.seed, args.scheduler, args.workers, clocks=args.clocks,
+                            connect_timeout_s=args.connect_timeout)
+    else:
+        r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks)
     elapsed = time.perf_counter() - t0
     if args.json:
         print(json.dumps(as_json(r)))
     else:
         print(format_table(r))
-        print(f"  {elapsed:.1f} s on {args.workers} worker(s)")
+        on = f" on Dask ({args.scheduler})" if args.scheduler is not None else ""
+        print(f"  {elapsed:.1f} s on {args.workers} worker(s){on}")
     if args.report is not None:
         from tiptrack.report import write_report
 
