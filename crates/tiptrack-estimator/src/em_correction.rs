@@ -172,6 +172,8 @@ pub(crate) struct EmCorrection {
     /// samples reach the shared tracker but not this method's (its gates refused them) is live for
     /// the others, not here: its track in this center is coasting.
     fed_arrival: Vec<Option<Nanos>>,
+    /// Per sensor: its stale timeout (ns).
+    stale_ns: Vec<Nanos>,
 }
 
 /// The tip coil's own distortion map, learned from its samples against the optical tip while the
@@ -339,6 +341,7 @@ impl EmCorrection {
         });
         Ok(Some(EmCorrection {
             fed_arrival: vec![None; n],
+            stale_ns: config.sensors.iter().map(SensorConfig::stale_timeout_ns).collect(),
             tip_map,
             bend,
             method,
@@ -605,12 +608,12 @@ impl EmCorrection {
     }
 
     /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others), with
-    /// the sensors used whose latest track reached this center within `stale_ns[i]` of `t_ns`;
+    /// the sensors used whose latest track reached this center within their stale timeout of `t_ns`;
     /// `None` when there is none (every track here coasting: nothing current is known).
-    pub(crate) fn fuse(&mut self, t_ns: Nanos, stale_ns: &[Nanos]) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
+    pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
         let f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
-        let fed = &self.fed_arrival;
-        let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| fed[i].is_some_and(|a| t_ns - a <= stale_ns[i])).collect();
+        let (fed, stale) = (&self.fed_arrival, &self.stale_ns);
+        let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| fed[i].is_some_and(|a| t_ns - a <= stale[i])).collect();
         (!fresh.is_empty()).then_some((f.x, f.p, fresh))
     }
 

@@ -555,8 +555,7 @@ impl Estimator {
                 (g.x, g.p, (0..live.len()).filter(|&i| live[i]).collect())
             }
             m if m.corrects_em() => {
-                let stale: Vec<i64> = self.sensors.iter().map(|s| s.stale_ns).collect();
-                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns, &stale)?;
+                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns)?;
                 (x, p, used.into_iter().filter(|&i| live[i]).collect())
             }
             m => {
