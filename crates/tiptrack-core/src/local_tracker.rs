@@ -214,7 +214,7 @@ impl<const N: usize> LocalTracker<N> {
         let track = match (&mut self.filter, self.last_t) {
             (Some(f), Some(last)) if !stale => {
                 let (dt, model) = (t - last, self.model.as_ref());
-                let mut p = model.predict_covariance(&f.p, dt);
+                let mut p = model.predict_covariance_over(&f.p, last, t);
                 symmetrize(&mut p);
                 let (x, p, up) = match joseph_update_position(&model.predict_state(&f.x, dt), &p, z, &r) {
                     Ok(u) => u,

@@ -6,7 +6,9 @@ mod fusion_common;
 
 use fusion_common::{issue3, ungated, Run, Scenario};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, CiCriterion, FusionCenter, FusionCenterConfig, Method};
-use tiptrack_core::models::ConstantVelocity;
+use std::sync::Arc;
+
+use tiptrack_core::models::{ConstantVelocity, MotionModel, QSchedule, ScheduledVelocity};
 use tiptrack_core::stats::{average_chi2_band, nees};
 use tiptrack_core::time::NS_PER_MS;
 use tiptrack_core::{Nanos, Vector};
@@ -23,12 +25,16 @@ struct Tally {
 }
 
 fn one_run(sc: &Scenario, run: &Run, tally: &mut Tally) {
-    let mut trackers = sc.trackers();
+    one_run_with(sc, run, tally, &|| Box::new(ConstantVelocity::new(sc.q)));
+}
+
+fn one_run_with(sc: &Scenario, run: &Run, tally: &mut Tally, model: &dyn Fn() -> Box<dyn MotionModel<6>>) {
+    let mut trackers = sc.trackers_with(model);
     let window = 150 * NS_PER_MS;
     let cfg = FusionCenterConfig { sensors: 3, window_ns: window, future_tolerance_ns: NS_PER_MS };
-    let mut center = FusionCenter::new(cfg, Box::new(ConstantVelocity::new(sc.q))).unwrap();
+    let mut center = FusionCenter::new(cfg, model()).unwrap();
     let ccfg = CentralizedConfig { sensors: 3, window_ns: window, future_tolerance_ns: NS_PER_MS, init_derivative_var: [sc.v0_var; 2] };
-    let mut central = CentralizedFilter::new(ccfg, Box::new(ConstantVelocity::new(sc.q))).unwrap();
+    let mut central = CentralizedFilter::new(ccfg, model()).unwrap();
     let methods = [Method::Optimal, Method::Independent, Method::CovarianceIntersection(CiCriterion::Trace)];
     let mut ev = run.events.iter().peekable();
     let mut k_scored = 0;
@@ -98,4 +104,33 @@ fn fused_is_near_centralized_consistent_and_naive_is_overconfident() {
     assert!(anees[1] > hi, "naive independent fusion should be overconfident: ANEES {} ≤ {hi}", anees[1]);
     // CI is conservative: never above the band.
     assert!(anees[2] <= hi, "CI ANEES {} above {hi}", anees[2]);
+}
+
+/// The same with q changing ×40 every 0.3 s (a hand that pauses and moves), the truth moved by
+/// the same schedule: the trackers, the joint covariance, the fused prediction and the
+/// centralized filter must all add each block's own Q (the `_over` path), or the fused ANEES
+/// leaves its band: measured 6.06 in [5.34, 6.70]; with the filters' `_over` covariance calls
+/// replaced by the dt ones (the latest q, 2000, throughout) 3.75.
+#[test]
+fn a_q_that_changes_in_time_keeps_the_fusion_exact_and_consistent() {
+    let sc = issue3();
+    let schedule = Arc::new(QSchedule::new(50.0, 50 * NS_PER_MS));
+    for b in 0..(sc.duration_ns / (50 * NS_PER_MS) + 2) {
+        let q = if (b / 6) % 2 == 0 { 50.0 } else { 2000.0 };
+        schedule.decide(b * 50 * NS_PER_MS, q);
+    }
+    let model = ScheduledVelocity::new(schedule.clone(), 0.0);
+    let k = sc.fusion_times_after(WARMUP_NS);
+    let mut tally = Tally { nees: std::array::from_fn(|_| vec![0.0; k]), sq_pos: [0.0; 4], count: 0 };
+    for r in 0..RUNS {
+        let run = sc.run_with(5000 + r as u64, true, &model);
+        one_run_with(&sc, &run, &mut tally, &|| Box::new(model.clone()));
+    }
+    let (lo, hi) = average_chi2_band(RUNS, 6, 0.95);
+    let anees: Vec<f64> = (0..4).map(|m| tally.nees[m].iter().sum::<f64>() / (RUNS * k) as f64).collect();
+    let rmse: Vec<f64> = tally.sq_pos.iter().map(|s| (s / tally.count as f64).sqrt()).collect();
+    eprintln!("scheduled q: ANEES fused {:.3} centralized {:.3} (band [{lo:.3}, {hi:.3}]); RMSE fused {:.4} centralized {:.4}", anees[0], anees[3], rmse[0], rmse[3]);
+    assert!(anees[0] >= lo && anees[0] <= hi, "fused ANEES {} outside [{lo}, {hi}]", anees[0]);
+    assert!(anees[3] >= lo && anees[3] <= hi, "centralized ANEES {} outside [{lo}, {hi}]", anees[3]);
+    assert!(rmse[0] / rmse[3] <= 1.05, "fused RMSE {:.4} > 1.05 × centralized {:.4}", rmse[0], rmse[3]);
 }

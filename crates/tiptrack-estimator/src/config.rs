@@ -214,6 +214,9 @@ pub fn default_gate() -> f64 {
 pub fn default_reinit() -> u32 {
     3
 }
+pub fn default_true() -> bool {
+    true
+}
 pub fn default_q() -> f64 {
     // A hand-held instrument (tiptrack_eval::view::INSTRUMENT_Q_MM2_S3 says where the figure comes from).
     3e3
@@ -316,9 +319,13 @@ pub struct EstimatorConfig {
     /// optical sensor, else `fused` (Method::default_for), as `tiptrack serve` does.
     pub method: Method,
     /// Process noise of the constant-velocity model (white-acceleration PSD, mm²/s³), shared by
-    /// the local trackers and the fusion center.
+    /// the local trackers and the fusion center: with `adaptive_process_noise` the value before
+    /// any evidence and the centre of the grid the online q is found on (motion_noise.rs).
     #[serde(default = "default_q")]
     pub process_noise: f64,
+    /// Find q online from the samples (default), or keep `process_noise` throughout.
+    #[serde(default = "default_true")]
+    pub adaptive_process_noise: bool,
     /// How far a sample's time (on the reference clock) may be after its arrival before it is
     /// refused as coming from the future: clock mapping error allowed, ms.
     #[serde(default = "default_future_tolerance")]
@@ -349,6 +356,8 @@ struct ConfigWithoutMethod {
     method: Option<Method>,
     #[serde(default = "default_q")]
     process_noise: f64,
+    #[serde(default = "default_true")]
+    adaptive_process_noise: bool,
     #[serde(default = "default_future_tolerance")]
     future_tolerance_ms: f64,
     #[serde(default)]
@@ -367,6 +376,7 @@ impl From<ConfigWithoutMethod> for EstimatorConfig {
         EstimatorConfig {
             method: c.method.unwrap_or_else(|| Method::default_for(c.sensors.iter().map(|s| s.kind))),
             process_noise: c.process_noise,
+            adaptive_process_noise: c.adaptive_process_noise,
             future_tolerance_ms: c.future_tolerance_ms,
             clock_reference: c.clock_reference,
             gate_probability: c.gate_probability,
@@ -406,6 +416,7 @@ impl EstimatorConfig {
         EstimatorConfig {
             method: Method::default_for(sensors.iter().map(|s| s.kind)),
             process_noise: default_q(),
+            adaptive_process_noise: true,
             future_tolerance_ms: default_future_tolerance(),
             clock_reference: None,
             gate_probability: default_gate(),

@@ -34,7 +34,9 @@ use tiptrack_core::em_distortion::{
 };
 use tiptrack_core::fusion::{FusionCenter, FusionCenterConfig, Method as Fusion, Rejection};
 use tiptrack_core::local_tracker::{LocalTrack, LocalTracker, LocalTrackerConfig};
-use tiptrack_core::models::ConstantVelocity;
+use std::sync::Arc;
+
+use tiptrack_core::models::{QSchedule, ScheduledVelocity};
 use tiptrack_core::time::seconds;
 use tiptrack_core::{Matrix, Nanos, Vector};
 
@@ -162,7 +164,8 @@ pub(crate) struct EmCorrection {
     tracker: LocalTracker<6>,
     in_center: bool,
     center: FusionCenter<6>,
-    q: f64,
+    /// The estimator's shared q schedule, with the bend's process noise added (deflection.rs).
+    model: ScheduledVelocity,
     /// `tiptrack` with a `flexible` segment: the bend as state, and the optical tool's own track of
     /// the tip through the bend (it replaces the rigid optical track in this method's center).
     bend: Option<Bend>,
@@ -243,7 +246,7 @@ impl Bend {
     /// A measurement of `sensor` to its own tracker, the track to the center; a refused first
     /// track restarts the tracker (as the shared trackers are).
     /// Whether the center took the track.
-    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, q: f64) -> bool {
+    fn feed(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, z: &Vector3<f64>, r: &Matrix<3, 3>, center: &mut FusionCenter<6>, model: &ScheduledVelocity) -> bool {
         let Some((tracker, in_center)) = self.tracks.get_mut(sensor).and_then(Option::as_mut) else { return false };
         let Ok(track) = tracker.update(t_ns, &Vector::<3>::from(*z), Some(r)) else { return false };
         match center.on_track(sensor, &track, arrival_ns) {
@@ -254,7 +257,7 @@ impl Bend {
             Err(e) => {
                 let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
                 if first && !*in_center {
-                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gates[sensor], Box::new(ConstantVelocity::new(q))) {
+                    if let Ok(t) = LocalTracker::with_gate(self.configs[sensor].clone(), self.gates[sensor], Box::new(model.clone())) {
                         *tracker = t;
                     }
                 }
@@ -277,6 +280,7 @@ impl EmCorrection {
         config: &EstimatorConfig,
         tracker_config: LocalTrackerConfig,
         geometries: &[Geometry],
+        schedule: &Arc<QSchedule>,
     ) -> Result<Option<Self>, EstimatorError> {
         let with_coils = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty());
         let Some(em) = with_coils.or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em)) else { return Ok(None) };
@@ -305,7 +309,7 @@ impl EmCorrection {
         let flexible = s.flexible.as_ref().filter(|_| method == Method::Tiptrack && index != SELF_COIL);
         // With the bend as state the tip also moves with the segment: its white-acceleration PSD
         // adds the bend's through ∂p/∂u (deflection.rs).
-        let q = config.process_noise + flexible.map_or(0.0, tip_process_noise);
+        let model = ScheduledVelocity::new(schedule.clone(), flexible.map_or(0.0, tip_process_noise));
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
@@ -319,7 +323,7 @@ impl EmCorrection {
                 let tracks = (0..n)
                     .map(|i| {
                         (i != em && !matches!(config.sensors[i].kind, SensorKind::Force | SensorKind::Reference))
-                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate_for(&config.sensors[i]), Box::new(ConstantVelocity::new(q))).map(|t| (t, false)))
+                            .then(|| LocalTracker::with_gate(configs[i].clone(), config.gate_for(&config.sensors[i]), Box::new(model.clone())).map(|t| (t, false)))
                             .transpose()
                     })
                     .collect::<Result<Vec<_>, _>>()
@@ -373,12 +377,12 @@ impl EmCorrection {
             resets: 0,
             tip_gate: gate(),
             corrected: 0,
-            tracker: LocalTracker::with_gate(tracker_config.clone(), tracker_gate, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
+            tracker: LocalTracker::with_gate(tracker_config.clone(), tracker_gate, Box::new(model.clone())).map_err(|e| err(e.to_string()))?,
             tracker_config,
             tracker_gate,
             in_center: false,
-            center: FusionCenter::new(fc, Box::new(ConstantVelocity::new(q))).map_err(|e| err(e.to_string()))?,
-            q,
+            center: FusionCenter::new(fc, Box::new(model.clone())).map_err(|e| err(e.to_string()))?,
+            model,
         }))
     }
 
@@ -529,9 +533,9 @@ impl EmCorrection {
                     // The tip through the bend, from this frame's pose and the bend known now.
                     b.state.on_optical(t_ns, matrix);
                     let (z, r) = b.state.tip(t_ns, matrix);
-                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, self.q)
+                    b.feed(sensor, t_ns, arrival_ns, &z, &r, &mut self.center, &self.model)
                 }
-                Some(b) => b.feed(sensor, t_ns, arrival_ns, z, r, &mut self.center, self.q),
+                Some(b) => b.feed(sensor, t_ns, arrival_ns, z, r, &mut self.center, &self.model),
             };
             if fed {
                 self.fed_arrival[sensor] = Some(arrival_ns);
@@ -562,7 +566,7 @@ impl EmCorrection {
             Err(e) => {
                 let first = track.update.is_none() || matches!(e, Rejection::NotInitialised { .. });
                 if first && !self.in_center {
-                    if let Ok(t) = LocalTracker::with_gate(self.tracker_config.clone(), self.tracker_gate, Box::new(ConstantVelocity::new(self.q))) {
+                    if let Ok(t) = LocalTracker::with_gate(self.tracker_config.clone(), self.tracker_gate, Box::new(self.model.clone())) {
                         self.tracker = t;
                     }
                 }

@@ -23,7 +23,9 @@
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
 use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig};
-use tiptrack_core::models::ConstantVelocity;
+use std::sync::Arc;
+
+use tiptrack_core::models::{QSchedule, ScheduledVelocity};
 use tiptrack_core::{Matrix, TrackerError, Vector};
 
 use crate::clocks::{ClockStatus, Placement, SensorClocks};
@@ -34,6 +36,7 @@ use crate::em_correction::{EmCorrection, EmCorrectionStatus, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
+use crate::motion_noise::MotionNoise;
 use crate::probe::Probe;
 use crate::reference::TrackedReference;
 use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};
@@ -81,7 +84,8 @@ pub struct Estimator {
     center: Option<FusionCenter<6>>,
     central: Option<CentralizedFilter<6>>,
     clocks: SensorClocks,
-    q: f64,
+    /// The online q and the schedule every filter here shares (motion_noise.rs).
+    motion: MotionNoise,
     future_tolerance_ns: i64,
     log: Option<Vec<Measurement>>,
     /// The EM-correcting methods asked for (`patent`, `tiptrack`), each with its corrected EM track
@@ -131,7 +135,14 @@ impl Estimator {
             }
         }
         let config = &mapped;
-        let q = config.process_noise;
+        // Scored: the sensors that see the tip (their banks restart after the trackers' stale gap).
+        let motion = MotionNoise::new(
+            config.process_noise,
+            config.adaptive_process_noise,
+            &config.sensors.iter().map(|s| (!matches!(s.kind, SensorKind::Force | SensorKind::Reference)).then(|| s.stale_timeout_ns())).collect::<Vec<_>>(),
+        );
+        let schedule = motion.schedule().clone();
+        let model = || Box::new(ScheduledVelocity::new(schedule.clone(), 0.0));
         let model_error = |e: TrackerError| EstimatorError::config("sensors", e.to_string());
         let sensors = config
             .sensors
@@ -141,7 +152,7 @@ impl Estimator {
                 Ok(SensorState {
                     kind: s.kind,
                     gate: config.gate_for(s),
-                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate_for(s), Box::new(ConstantVelocity::new(q))).map_err(model_error)?,
+                    tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate_for(s), model()).map_err(model_error)?,
                     tracker_config,
                     geometry: s.geometry(),
                     stale_ns: s.stale_timeout_ns(),
@@ -175,13 +186,13 @@ impl Estimator {
         let center = if wants(|m| m.fusion().is_some() || m.corrects_em()) {
             // The center's model must be the trackers' (their errors share its process noise).
             let c = FusionCenterConfig { sensors: n, window_ns, future_tolerance_ns };
-            Some(FusionCenter::new(c, Box::new(ConstantVelocity::new(q))).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
+            Some(FusionCenter::new(c, model()).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
         } else {
             None
         };
         let central = if wants(|m| *m == Method::Centralized) {
             let c = CentralizedConfig { sensors: n, window_ns, future_tolerance_ns, init_derivative_var: [INIT_VELOCITY_VAR, INIT_ACCELERATION_VAR] };
-            Some(CentralizedFilter::new(c, Box::new(ConstantVelocity::new(q))).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
+            Some(CentralizedFilter::new(c, model()).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
         } else {
             None
         };
@@ -192,7 +203,7 @@ impl Estimator {
         correcting.dedup();
         for m in correcting {
             let em = config.sensors.iter().position(|s| s.kind == SensorKind::Em && !s.shaft_coils.is_empty()).or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em));
-            if let Some(c) = EmCorrection::new(m, config, config.sensors[em.unwrap_or(0)].tracker_config(), &geometries)? {
+            if let Some(c) = EmCorrection::new(m, config, config.sensors[em.unwrap_or(0)].tracker_config(), &geometries, &schedule)? {
                 corrections.push(c);
             }
         }
@@ -205,7 +216,7 @@ impl Estimator {
             center,
             central,
             clocks: SensorClocks::new(config)?,
-            q,
+            motion,
             future_tolerance_ns,
             log: None,
             reference,
@@ -322,6 +333,10 @@ impl Estimator {
             s.center_rejected.from_the_future += 1;
             return;
         }
+        // Scored by the q bank, then its block's q fixed before any filter predicts into it.
+        self.motion.observe(sensor, t_ns, &zv, &r);
+        self.motion.decide(t_ns);
+        let s = &mut self.sensors[sensor];
         let track = match s.tracker.update(t_ns, &zv, Some(&r)) {
             Ok(track) => track,
             Err(TrackerError::DuplicateTimestamp { .. }) => {
@@ -364,7 +379,7 @@ impl Estimator {
         }
         match self.center.as_mut() {
             None => s.updates += 1,
-            Some(center) => Self::to_center(center, s, sensor, &track, t_arrival_ns, self.q),
+            Some(center) => Self::to_center(center, s, sensor, &track, t_arrival_ns, self.motion.schedule()),
         }
     }
 
@@ -404,6 +419,7 @@ impl Estimator {
         }
         // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
         let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        self.motion.decide(t_ns);
         let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
         for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
             c.on_coil(index, t_ns, timing_sd_s, matrix);
@@ -431,7 +447,7 @@ impl Estimator {
         }
     }
 
-    fn to_center(center: &mut FusionCenter<6>, s: &mut SensorState, sensor: usize, track: &LocalTrack<6>, arrival_ns: i64, q: f64) {
+    fn to_center(center: &mut FusionCenter<6>, s: &mut SensorState, sensor: usize, track: &LocalTrack<6>, arrival_ns: i64, schedule: &Arc<QSchedule>) {
         match center.on_track(sensor, track, arrival_ns) {
             Ok(_) => {
                 s.updates += 1;
@@ -441,7 +457,7 @@ impl Estimator {
                 s.center_rejected.count(&r);
                 let first = track.update.is_none() || matches!(r, Rejection::NotInitialised { .. });
                 if first && !s.in_center {
-                    if let Ok(t) = LocalTracker::with_gate(s.tracker_config.clone(), s.gate, Box::new(ConstantVelocity::new(q))) {
+                    if let Ok(t) = LocalTracker::with_gate(s.tracker_config.clone(), s.gate, Box::new(ScheduledVelocity::new(schedule.clone(), 0.0))) {
                         s.tracker = t;
                     }
                 }

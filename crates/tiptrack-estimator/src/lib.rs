@@ -31,6 +31,7 @@ pub mod error;
 pub mod estimator;
 mod geometry;
 pub mod method;
+pub mod motion_noise;
 mod probe;
 pub mod reference;
 pub mod sample;

@@ -71,6 +71,8 @@ pub struct Options {
     pub rate_hz: f64,
     /// Process noise of the CV model; `None`: the configuration's.
     pub q_mm2_s3: Option<f64>,
+    /// Hold q at that value instead of finding it online (motion_noise.rs): what a fixed q costs.
+    pub fixed_q: bool,
     pub clocks: ClockSource,
     /// The estimator's configuration; `None`: the one a user would have for the recording
     /// (view::config_for; for a point-target scenario its exact model, view::matched_config).
@@ -81,7 +83,7 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { rate_hz: 50.0, q_mm2_s3: None, clocks: ClockSource::Online, config: None, rigid: false }
+        Options { rate_hz: 50.0, q_mm2_s3: None, fixed_q: false, clocks: ClockSource::Online, config: None, rigid: false }
     }
 }
 
@@ -119,6 +121,9 @@ impl Options {
         };
         if let Some(q) = self.q_mm2_s3 {
             c.process_noise = q;
+        }
+        if self.fixed_q {
+            c.adaptive_process_noise = false;
         }
         c
     }

@@ -264,6 +264,8 @@ pub fn matched_config(mut config: EstimatorConfig, rec: &Recording) -> Estimator
         return config;
     }
     config.process_noise = sc.point.q_mm2_s3;
+    // Its exact q is known: nothing to find online.
+    config.adaptive_process_noise = false;
     // The check counts every refusal: no gate (a consistent sensor loses 1 in 10⁴ to it).
     config.gate_probability = 0.0;
     for s in config.sensors.iter_mut().filter(|s| s.kind == SensorKind::Position) {

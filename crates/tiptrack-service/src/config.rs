@@ -108,9 +108,13 @@ pub struct ServiceConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<Method>,
     /// Process noise of the local trackers' (and the fusion center's) constant-velocity model (white-acceleration PSD,
-    /// mm²/s³).
+    /// mm²/s³): the value before any evidence and the centre of the online q's grid.
     #[serde(default = "tiptrack_estimator::config::default_q")]
     pub process_noise: f64,
+    /// Find q online from the samples (default), or keep `process_noise` throughout
+    /// (tiptrack_estimator::motion_noise).
+    #[serde(default = "tiptrack_estimator::config::default_true")]
+    pub adaptive_process_noise: bool,
     /// How far a sample's time (mapped to the reference clock) may be after its arrival before the
     /// fused pipeline refuses it as coming from the future (`from_the_future`): clock mapping
     /// error allowed, ms.
@@ -266,6 +270,7 @@ impl ServiceConfig {
         EstimatorConfig {
             method: self.method(),
             process_noise: self.process_noise,
+            adaptive_process_noise: self.adaptive_process_noise,
             future_tolerance_ms: self.future_tolerance_ms,
             clock_reference: self.clock_reference.clone(),
             gate_probability: self.gate_probability,

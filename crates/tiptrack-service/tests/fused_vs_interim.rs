@@ -85,7 +85,7 @@ fn live_run() -> (f64, f64) {
     // Refusals would mean the configured clock offsets or latencies are wrong.
     for s in &fused.sensors {
         let est = s.estimator.as_ref().unwrap();
-        assert_eq!(est.rejected, 0, "{}: {:?}", s.sensor, est.center_rejected);
+        assert_eq!(est.rejected, 0, "{}: {:?}", s.sensor, est);
     }
 
     let (ef, ei) = (errors(&rec, epoch, &fused.outputs), errors(&rec, epoch, &interim.outputs));

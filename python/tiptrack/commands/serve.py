@@ -48,7 +48,7 @@ PIPELINES = ("tiptrack", "patent", "fused", "fused_independent", "fused_ci", "ce
              "interim")
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
-ESTIMATOR_KEYS = ("method", "process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
+ESTIMATOR_KEYS = ("method", "process_noise", "adaptive_process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
                   "gate_reinit_after", "on_reference_lost", "sensors")
 
 

@@ -31,6 +31,14 @@ impl<const N: usize> KalmanFilter<N> {
         symmetrize(&mut self.p);
     }
 
+    /// Predict over [t0, t1] of absolute time (a model with a q schedule reads it there).
+    #[inline]
+    pub fn predict_model_over(&mut self, model: &dyn MotionModel<N>, t0_ns: Nanos, t1_ns: Nanos) {
+        self.x = model.predict_state(&self.x, t1_ns - t0_ns);
+        self.p = model.predict_covariance_over(&self.p, t0_ns, t1_ns);
+        symmetrize(&mut self.p);
+    }
+
     /// z = [I₃ 0] x + v: the first three states (the tip position) measured directly.
     /// On error the filter is unchanged.
     #[inline]

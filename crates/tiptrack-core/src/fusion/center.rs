@@ -650,7 +650,7 @@ impl<const N: usize> FusionCenter<N> {
                     ci.fused
                 };
                 (*gains_dt, *gains) = (t_ns - tj, OnceLock::new());
-                let mut p = model.predict_covariance(&g.p, t_ns - tj);
+                let mut p = model.predict_covariance_over(&g.p, tj, t_ns);
                 symmetrize(&mut p);
                 Gaussian { x: model.predict_state(&g.x, t_ns - tj), p }
             }
@@ -696,7 +696,7 @@ impl<const N: usize> FusionCenter<N> {
         if sensors.is_empty() {
             return Err(FusionError::NoTracks { t_ns });
         }
-        let dt = t_ns - state.joint.time().expect("a state with tracks has a time");
+        let tj = state.joint.time().expect("a state with tracks has a time");
         let xs = sensors
             .iter()
             .map(|&i| {
@@ -704,7 +704,7 @@ impl<const N: usize> FusionCenter<N> {
                 m.predict_state(&xi, t_ns - ti)
             })
             .collect();
-        let cov = BlockCov::from_fn(sensors.len(), |a, b| m.predict_covariance(&state.joint.block(sensors[a], sensors[b]), dt));
+        let cov = BlockCov::from_fn(sensors.len(), |a, b| m.predict_covariance_over(&state.joint.block(sensors[a], sensors[b]), tj, t_ns));
         Ok((sensors, xs, cov))
     }
 

@@ -88,7 +88,7 @@ impl<const N: usize> CentralizedFilter<N> {
         let replayed = self.buffer.insert(t_ns, sensor, Meas { z: *z, r: *r }, |s, t, m| match s {
             None => *s = Some((t, initial(&m.z, &m.r, v))),
             Some((t0, f)) => {
-                f.predict_model(model, t - *t0);
+                f.predict_model_over(model, *t0, t);
                 *t0 = t;
                 if f.update(&m.z, &h, &m.r).is_err() {
                     *failures += 1;
@@ -104,7 +104,7 @@ impl<const N: usize> CentralizedFilter<N> {
         let s = self.buffer.state_at(t_ns).map_err(|oldest_ns| FusionError::TooOld { t_ns, oldest_ns })?;
         let (t0, f) = s.as_ref().ok_or(FusionError::NoTracks { t_ns })?;
         let mut f = f.clone();
-        f.predict_model(self.model.as_ref(), t_ns - t0);
+        f.predict_model_over(self.model.as_ref(), *t0, t_ns);
         Ok(Gaussian { x: f.x, p: f.p })
     }
 }

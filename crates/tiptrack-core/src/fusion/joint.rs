@@ -107,10 +107,8 @@ impl<const N: usize> JointCovariance<N> {
 
     /// P_ij ← Φ P_ij Φ' + Q over [time, t_ns] for every pair of active indices.
     pub fn predict(&mut self, model: &dyn MotionModel<N>, t_ns: Nanos) {
-        let dt = match self.t_ns {
-            Some(t0) => t_ns - t0,
-            None => 0,
-        };
+        let t0 = self.t_ns.unwrap_or(t_ns);
+        let dt = t_ns - t0;
         debug_assert!(dt >= 0, "joint covariance predicted backwards by {dt} ns");
         self.t_ns = Some(t_ns);
         if dt == 0 {
@@ -124,7 +122,7 @@ impl<const N: usize> JointCovariance<N> {
             for j in i..k {
                 if self.active[j] {
                     let idx = self.index(i, j);
-                    self.blocks[idx] = model.predict_covariance(&self.blocks[idx], dt);
+                    self.blocks[idx] = model.predict_covariance_over(&self.blocks[idx], t0, t_ns);
                 }
             }
         }
@@ -134,7 +132,8 @@ impl<const N: usize> JointCovariance<N> {
     /// buffer): the live blocks are written once, with one batched model call, and not copied
     /// first. Same numbers as `clone_from(prev)` and `predict`.
     pub fn predict_from(&mut self, prev: &Self, model: &dyn MotionModel<N>, t_ns: Nanos) {
-        let dt = prev.t_ns.map_or(0, |t0| t_ns - t0);
+        let t0 = prev.t_ns.unwrap_or(t_ns);
+        let dt = t_ns - t0;
         debug_assert!(dt >= 0, "joint covariance predicted backwards by {dt} ns");
         self.sensors = prev.sensors;
         self.t_ns = Some(t_ns);
@@ -146,7 +145,7 @@ impl<const N: usize> JointCovariance<N> {
         if dt == 0 {
             self.blocks[..live].copy_from_slice(&prev.blocks[..live]);
         } else {
-            model.predict_covariances(&prev.blocks[..live], &mut self.blocks[..live], dt);
+            model.predict_covariances_over(&prev.blocks[..live], &mut self.blocks[..live], t0, t_ns);
         }
     }
 

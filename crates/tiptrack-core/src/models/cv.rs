@@ -71,7 +71,7 @@ impl ConstantVelocity {
 /// so it is added on the diagonals only.
 // Inlined into the batched loop: a call per block costs about as much as the Q additions.
 #[inline(always)]
-fn predict_block(&[t, q11, q12, q22]: &[f64; 4], p: &Matrix<6, 6>, out: &mut Matrix<6, 6>) {
+pub(super) fn predict_block(&[t, q11, q12, q22]: &[f64; 4], p: &Matrix<6, 6>, out: &mut Matrix<6, 6>) {
     let p: &[f64; 36] = p.as_slice().try_into().expect("6×6");
     let o: &mut [f64; 36] = out.as_mut_slice().try_into().expect("6×6");
     for k in 0..18 {

@@ -6,11 +6,13 @@
 mod ca;
 mod cv;
 mod measurement;
+mod scheduled_cv;
 mod singer;
 
 pub use ca::ConstantAcceleration;
 pub use cv::ConstantVelocity;
 pub use measurement::{wrap_angle, MeasurementModel, Pinhole, Position, RangeBearing};
+pub use scheduled_cv::{QSchedule, ScheduledVelocity};
 pub use singer::Singer;
 
 use crate::{Matrix, Nanos, Vector};
@@ -41,6 +43,22 @@ pub trait MotionModel<const N: usize>: Send + Sync {
         for (p, out) in from.iter().zip(to) {
             *out = f * p * f.transpose() + q;
         }
+    }
+
+    /// Q over [t0, t1] of absolute time: a model whose noise intensity changes in time (a shared
+    /// schedule, `ScheduledVelocity`) overrides the three `_over` methods; for the others it is
+    /// Q(t1 − t0). Filters that share cross-covariances call these, so that every one of them
+    /// adds the same Q over the same interval.
+    fn process_noise_over(&self, t0_ns: Nanos, t1_ns: Nanos) -> Matrix<N, N> {
+        self.process_noise(t1_ns - t0_ns)
+    }
+
+    fn predict_covariance_over(&self, p: &Matrix<N, N>, t0_ns: Nanos, t1_ns: Nanos) -> Matrix<N, N> {
+        self.predict_covariance(p, t1_ns - t0_ns)
+    }
+
+    fn predict_covariances_over(&self, from: &[Matrix<N, N>], to: &mut [Matrix<N, N>], t0_ns: Nanos, t1_ns: Nanos) {
+        self.predict_covariances(from, to, t1_ns - t0_ns)
     }
 }
 

@@ -119,19 +119,29 @@ impl Run {
 
 impl Scenario {
     pub fn trackers(&self) -> Vec<LocalTracker<6>> {
+        self.trackers_with(|| Box::new(ConstantVelocity::new(self.q)))
+    }
+
+    /// The trackers with a model of the caller's (each its own instance).
+    pub fn trackers_with(&self, model: impl Fn() -> Box<dyn MotionModel<6>>) -> Vec<LocalTracker<6>> {
         self.sensors
             .iter()
             .map(|s| {
                 let cfg = LocalTrackerConfig { sensor: s.name.into(), clock: s.clock, r: s.r, init_derivative_var: [self.v0_var, self.v0_var] };
-                LocalTracker::new(cfg, Box::new(ConstantVelocity::new(self.q))).unwrap()
+                LocalTracker::new(cfg, model()).unwrap()
             })
             .collect()
     }
 
     /// One Monte Carlo run. `delays = false` gives arrival = measurement time.
     pub fn run(&self, seed: u64, delays: bool) -> Run {
+        self.run_with(seed, delays, &ConstantVelocity::new(self.q))
+    }
+
+    /// One run whose truth moves as `model` says over each interval (its `_over` noise: a model
+    /// with a q schedule moves the truth by the schedule).
+    pub fn run_with(&self, seed: u64, delays: bool, model: &dyn MotionModel<6>) -> Run {
         let mut rng = Rng::new(seed);
-        let model = ConstantVelocity::new(self.q);
         let mut evs = Vec::new();
         for (s, spec) in self.sensors.iter().enumerate() {
             let period = (1e9 / spec.rate_hz).round() as Nanos;
@@ -161,7 +171,7 @@ impl Scenario {
         let mut last = 0;
         for &t in &times {
             if t > last {
-                x = model.transition(t - last) * x + rng.gaussian(&model.process_noise(t - last));
+                x = model.transition(t - last) * x + rng.gaussian(&model.process_noise_over(last, t));
                 last = t;
             }
             states.push(x);
