@@ -86,9 +86,34 @@ impl Cv {
     }
 }
 
+/// R-scale hypotheses of each sensor's bank: the stated R, and noise 10× and 100× it (cautery,
+/// a coil at the volume's edge). Without them a burst of noise the stated R does not explain
+/// reads as motion, q rises, and every filter follows the noise.
+const SCALES: [f64; 3] = [1.0, 10.0, 100.0];
+const NS: usize = SCALES.len();
+
+/// ln Σ exp.
+fn log_sum_exp(v: impl Iterator<Item = f64> + Clone) -> f64 {
+    let top = v.clone().fold(f64::NEG_INFINITY, f64::max);
+    top + v.map(|x| (x - top).exp()).sum::<f64>().ln()
+}
+
+/// ln w ← ln w + ll, normalised, then every hypothesis kept at SWITCH / n at least.
+fn bayes_with_floor(log_w: &mut [f64], ll: &[f64]) {
+    let n = log_w.len() as f64;
+    let post: Vec<f64> = log_w.iter().zip(ll).map(|(w, l)| w + l).collect();
+    let norm = log_sum_exp(post.iter().copied());
+    for (w, p) in log_w.iter_mut().zip(post) {
+        *w = ((1.0 - SWITCH) * (p - norm).exp() + SWITCH / n).ln();
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Bank {
-    filters: [Cv; GRID],
+    /// filters[s][k]: R × SCALES[s], q = grid[k].
+    filters: [[Cv; GRID]; NS],
+    /// ln of this sensor's R-scale posterior.
+    log_ws: [f64; NS],
     last_t: Option<Nanos>,
     updates: u32,
     restart_after_ns: Nanos,
@@ -111,7 +136,10 @@ impl MotionNoise {
     pub fn new(q0: f64, adaptive: bool, restart_after_ns: &[Option<Nanos>]) -> Self {
         let grid = std::array::from_fn(|k| q0 * 10f64.powf((k as f64 - 1.0) / 2.0));
         let empty = Cv::at(&Vector3::zeros(), &Matrix3::identity());
-        let banks = restart_after_ns.iter().map(|r| r.map(|restart_after_ns| Bank { filters: [empty; GRID], last_t: None, updates: 0, restart_after_ns })).collect();
+        let banks = restart_after_ns
+            .iter()
+            .map(|r| r.map(|restart_after_ns| Bank { filters: [[empty; GRID]; NS], log_ws: [-(NS as f64).ln(); NS], last_t: None, updates: 0, restart_after_ns }))
+            .collect();
         MotionNoise { grid, banks, log_w: [-(GRID as f64).ln(); GRID], schedule: Arc::new(QSchedule::new(q0, BLOCK_NS)), adaptive }
     }
 
@@ -150,7 +178,8 @@ impl MotionNoise {
             Some(last) => t_ns - last > b.restart_after_ns,
         };
         if restart {
-            b.filters = [Cv::at(&z, &r); GRID];
+            b.filters = std::array::from_fn(|s| [Cv::at(&z, &(r * SCALES[s])); GRID]);
+            b.log_ws = [-(NS as f64).ln(); NS];
             b.updates = 0;
             b.last_t = Some(t_ns);
             return;
@@ -158,28 +187,29 @@ impl MotionNoise {
         let dt = seconds(t_ns - b.last_t.expect("not a restart"));
         b.last_t = Some(t_ns);
         b.updates += 1;
-        let mut ll = [0.0; GRID];
-        for (k, f) in b.filters.iter_mut().enumerate() {
-            match f.step(dt, self.grid[k], &z, &r) {
-                Some(l) => ll[k] = l,
-                None => {
-                    // R not positive definite: this sample says nothing (and restarts the bank).
-                    b.last_t = None;
-                    return;
+        let mut ll = [[0.0; GRID]; NS];
+        for (s, filters) in b.filters.iter_mut().enumerate() {
+            let rs = r * SCALES[s];
+            for (k, f) in filters.iter_mut().enumerate() {
+                match f.step(dt, self.grid[k], &z, &rs) {
+                    Some(l) => ll[s][k] = l,
+                    None => {
+                        // R not positive definite: this sample says nothing (and restarts the bank).
+                        b.last_t = None;
+                        return;
+                    }
                 }
             }
         }
         if b.updates <= BURN_IN {
             return;
         }
-        // Bayes, normalised in logs, then the switching floor.
-        let post: [f64; GRID] = std::array::from_fn(|k| self.log_w[k] + ll[k]);
-        let top = post.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let sum: f64 = post.iter().map(|p| (p - top).exp()).sum();
-        for (lw, p) in self.log_w.iter_mut().zip(post) {
-            let w = (p - top).exp() / sum;
-            *lw = ((1.0 - SWITCH) * w + SWITCH / GRID as f64).ln();
-        }
+        // Each posterior updated by the other's marginal likelihood: q (shared) over this
+        // sensor's R scales, the R scale over q.
+        let lq: Vec<f64> = (0..GRID).map(|k| log_sum_exp((0..NS).map(|s| b.log_ws[s] + ll[s][k]))).collect();
+        let ls: Vec<f64> = (0..NS).map(|s| log_sum_exp((0..GRID).map(|k| self.log_w[k] + ll[s][k]))).collect();
+        bayes_with_floor(&mut self.log_w, &lq);
+        bayes_with_floor(&mut b.log_ws, &ls);
     }
 }
 
