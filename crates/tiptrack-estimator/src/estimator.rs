@@ -414,12 +414,14 @@ impl Estimator {
         if self.sensors[sensor].via_coil == Some(index) {
             self.clocks.via(sensor, t_sensor_ns, matrix);
         }
+        // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
+        let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        // Decided here whatever the methods asked for: a method's numbers must not depend on
+        // which others ran beside it (montecarlo runs them all in one pass, replay one).
+        self.motion.decide(t_ns);
         if self.corrections.is_empty() {
             return;
         }
-        // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
-        let t_ns = self.clocks.guess(sensor, t_sensor_ns);
-        self.motion.decide(t_ns);
         let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
         for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
             c.on_coil(index, t_ns, timing_sd_s, matrix);

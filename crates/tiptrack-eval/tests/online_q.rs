@@ -47,3 +47,18 @@ fn quick_hands_are_followed_and_the_covariance_says_so() {
     assert!(fixed.anees > online.anees_band.1, "fixed q ANEES {:.2} is expected above the band", fixed.anees);
     assert!(online.anees < 0.5 * fixed.anees, "online q ANEES {:.2} not < half the fixed q's {:.2}", online.anees, fixed.anees);
 }
+
+/// q is decided from the samples alone, never from which methods run: `fused` alone (a replay)
+/// and `fused` beside every other method (montecarlo's one pass) give the same numbers. Failed
+/// when shaft coils decided blocks only for the EM-correcting methods.
+#[test]
+fn a_methods_numbers_do_not_depend_on_the_methods_beside_it() {
+    let mut sc = Scenario::builtin("or-hard").unwrap();
+    sc.duration_s = 12.0;
+    let rec = simulate(&sc, 305);
+    let alone = run(&rec, &[MethodName::Fused], &Options::default()).unwrap();
+    let all = [MethodName::EmRaw, MethodName::Fused, MethodName::Centralized, MethodName::Patent, MethodName::Tiptrack];
+    let beside = run(&rec, &all, &Options::default()).unwrap();
+    assert_eq!(alone[0].tip_mm, beside[1].tip_mm);
+    assert_eq!(alone[0].cov_mm2, beside[1].cov_mm2);
+}
