@@ -99,9 +99,9 @@ fn log_sum_exp(v: impl Iterator<Item = f64> + Clone) -> f64 {
 }
 
 /// ln w ← ln w + ll, normalised, then every hypothesis kept at SWITCH / n at least.
-fn bayes_with_floor(log_w: &mut [f64], ll: &[f64]) {
-    let n = log_w.len() as f64;
-    let post: Vec<f64> = log_w.iter().zip(ll).map(|(w, l)| w + l).collect();
+fn bayes_with_floor<const N: usize>(log_w: &mut [f64; N], ll: &[f64; N]) {
+    let n = N as f64;
+    let post: [f64; N] = std::array::from_fn(|k| log_w[k] + ll[k]);
     let norm = log_sum_exp(post.iter().copied());
     for (w, p) in log_w.iter_mut().zip(post) {
         *w = ((1.0 - SWITCH) * (p - norm).exp() + SWITCH / n).ln();
@@ -206,8 +206,9 @@ impl MotionNoise {
         }
         // Each posterior updated by the other's marginal likelihood: q (shared) over this
         // sensor's R scales, the R scale over q.
-        let lq: Vec<f64> = (0..GRID).map(|k| log_sum_exp((0..NS).map(|s| b.log_ws[s] + ll[s][k]))).collect();
-        let ls: Vec<f64> = (0..NS).map(|s| log_sum_exp((0..GRID).map(|k| self.log_w[k] + ll[s][k]))).collect();
+        // Arrays, not Vecs: this runs at every sample.
+        let lq: [f64; GRID] = std::array::from_fn(|k| log_sum_exp((0..NS).map(|s| b.log_ws[s] + ll[s][k])));
+        let ls: [f64; NS] = std::array::from_fn(|s| log_sum_exp((0..GRID).map(|k| self.log_w[k] + ll[s][k])));
         bayes_with_floor(&mut self.log_w, &lq);
         bayes_with_floor(&mut b.log_ws, &ls);
     }

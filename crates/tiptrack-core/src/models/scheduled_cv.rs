@@ -52,10 +52,6 @@ impl QSchedule {
         }
     }
 
-    pub fn block_ns(&self) -> Nanos {
-        self.block_ns
-    }
-
     fn block(&self, t_ns: Nanos) -> i64 {
         t_ns.div_euclid(self.block_ns)
     }
@@ -150,10 +146,6 @@ pub struct ScheduledVelocity {
 impl ScheduledVelocity {
     pub fn new(schedule: Arc<QSchedule>, extra_q: f64) -> Self {
         Self { schedule, extra_q }
-    }
-
-    pub fn schedule(&self) -> &Arc<QSchedule> {
-        &self.schedule
     }
 
     fn now(&self) -> ConstantVelocity {
