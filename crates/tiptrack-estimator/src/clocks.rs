@@ -103,9 +103,9 @@ pub struct ClockSamples {
     pub resets: u64,
 }
 
-/// The clock settings of an online EM sensor's filter: moving metal walks the bias in time and
-/// the field bends over the instrument's reach (as tuned on or-hard,
-/// crates/tiptrack-eval/tests/clock_or_hard.rs).
+/// The clock settings of an online sensor's filter: an EM one's bias walks in time (moving metal)
+/// and the field bends over the instrument's reach (as tuned on or-hard,
+/// crates/tiptrack-eval/tests/clock_or_hard.rs); an ultrasound one's is a calibration error.
 fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
     let mut f = OffsetFilterConfig::default();
     if kind == SensorKind::Em {
@@ -117,6 +117,22 @@ fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
         f.bias_rw_mm = 0.1;
         f.prior_gradient_sd = 0.3;
         f.gradient_rw_per_sqrt_mm = 0.005;
+    }
+    if kind == SensorKind::Us {
+        // In the probe's frame the bias is the image-to-probe calibration error (datasheet 1 mm
+        // per axis; twice that for the reference tool's own calibration), not a field of unknown
+        // size: it starts at 0 with that prior instead of at the first agreeing residuals. Anchored,
+        // the bias of a wrong offset hypothesis (or of clutter: ~3 % of frames, 20–40 mm off)
+        // absorbed its error, and the clock ended 100–250 ms off with a σ of 10–40 ms (offset
+        // NEES 25 on `ultrasound`, 20 runs).
+        f.anchor_run = 0;
+        f.prior_bias_sd_mm = 2.0 * datasheet::US_CALIBRATION_SD_MM;
+        // Constant, and its gradient the image's scale error (speed of sound, 1–2 %): no walks,
+        // and no widening of them on large NIS, which here is clutter, not a field that moves.
+        f.bias_rw_mm = 0.0;
+        f.prior_gradient_sd = 0.02;
+        f.gradient_rw_per_sqrt_mm = 0.0;
+        f.adaptive_nis_s = 0.0;
     }
     f
 }

@@ -79,7 +79,8 @@ pub struct OffsetFilterConfig {
     /// Consecutive outliers after which b and J restart from their prior (b at the residual).
     pub reset_after_gated: u32,
     /// Residuals in a row that must agree (χ²₃ at `gate_nis`) before the bias starts at their
-    /// mean; 1: at the first residual.
+    /// mean; 1: at the first residual; 0: never, the bias starts at its prior N(0, sd²) (a
+    /// sensor whose bias is a calibration error of known size, not a field of unknown size).
     pub anchor_run: usize,
     /// `converged` once the offset sd is at most this (ms).
     pub converged_sd_ms: f64,
@@ -218,7 +219,8 @@ impl OffsetFilter {
         let mut p = Matrix::<NX, NX>::zeros();
         p[(TH, TH)] = c.prior_offset_sd_ms.powi(2);
         p[(DR, DR)] = (c.prior_drift_sd_ppm * 1e-3).powi(2);
-        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, anchored: false, anchor_run: Vec::new(), nis_mean: 3.0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
+        let anchored = c.anchor_run == 0;
+        let mut f = Self { sensor: sensor.into(), config, x, p, last_t_sensor: None, last_t_ref: 0, last_p_ref: None, gated_run: 0, anchored, anchor_run: Vec::new(), nis_mean: 3.0, motion_s: 0.0, counts: Counts::default(), last_log_likelihood: None };
         f.reset_nuisance();
         Ok(f)
     }
@@ -360,7 +362,7 @@ impl OffsetFilter {
             self.gated_run += 1;
             if self.gated_run >= self.config.reset_after_gated {
                 self.reset_nuisance();
-                self.anchored = false;
+                self.anchored = self.config.anchor_run == 0;
                 self.anchor_run.clear();
                 self.gated_run = 0;
                 self.counts.resets += 1;
@@ -558,5 +560,23 @@ mod tests {
         assert!(c.gated <= 3, "only the wild sample and the run before the bias starts: {c:?}");
         assert!((f.bias_mm() - bias).norm() < 0.5, "bias {:?}", f.bias_mm());
         assert!(f.offset_ms().abs() < 3.0 * f.offset_sd_ms().max(1.0), "{} ± {}", f.offset_ms(), f.offset_sd_ms());
+    }
+
+    /// `anchor_run = 0`: the bias starts at its prior N(0, sd²) (a calibration error of known
+    /// size), so wild samples, first or later, are gated against it and never become it.
+    #[test]
+    fn a_bias_with_a_calibration_prior_starts_at_zero_and_gates_clutter() {
+        let cfg = OffsetFilterConfig { jitter_ms: 0.0, anchor_run: 0, prior_bias_sd_mm: 2.0, adaptive_nis_s: 0.0, ..Default::default() };
+        let mut f = OffsetFilter::new("us", cfg).unwrap();
+        let r = Matrix::<3, 3>::identity() * 0.25;
+        let bias = Vector::<3>::new(1.0, -0.5, 0.3);
+        for k in 0..80 {
+            let t = 1_000_000_000 + k * 40_000_000;
+            let clutter = if k % 10 == 0 { Vector::<3>::new(30.0, 0.0, -20.0) } else { Vector::<3>::zeros() };
+            f.step(t, &(back_and_forth(seconds(t)).0 + bias + clutter), &r, reference).unwrap();
+        }
+        let c = f.counts();
+        assert_eq!((c.gated, c.resets), (8, 0), "every clutter sample gated, nothing else: {c:?}");
+        assert!((f.bias_mm() - bias).norm() < 0.5, "bias {:?}", f.bias_mm());
     }
 }
