@@ -82,11 +82,13 @@ struct Setup {
     distortion_mm: f64,
     /// Optical samples dropped in [start, end) s.
     occlusion: Option<(f64, f64)>,
+    /// The EM noise is this many times the σ the estimator is told (EM_SD).
+    em_noise_factor: f64,
 }
 
 impl Default for Setup {
     fn default() -> Self {
-        Setup { offset_ms: 80.0, drift_ppm: 20.0, duration_s: 20.0, motion_from_s: 0.0, distortion_mm: 5.0, occlusion: None }
+        Setup { offset_ms: 80.0, drift_ppm: 20.0, duration_s: 20.0, motion_from_s: 0.0, distortion_mm: 5.0, occlusion: None, em_noise_factor: 1.0 }
     }
 }
 
@@ -145,7 +147,7 @@ fn run_with(seed: u64, s: Setup, tune: impl Fn(&mut tiptrack_core::clock_estimat
             break;
         }
         let p = truth(seconds(t_true));
-        let z = p + field.at(&p) + Vector3::from_fn(|_, _| EM_SD * gauss(&mut rng));
+        let z = p + field.at(&p) + Vector3::from_fn(|_, _| s.em_noise_factor * EM_SD * gauss(&mut rng));
         let stamp = nominal + from_seconds(JITTER_MS * 1e-3 * gauss(&mut rng));
         msgs.push((t_true + 30_000_000, Msg::Em(stamp, z)));
         nominal += period;
@@ -236,6 +238,21 @@ fn finds_80_ms_with_an_honest_sigma() {
     let anees2 = runs.iter().map(|r| r.last().unwrap().nees2).sum::<f64>() / SEEDS as f64;
     eprintln!("(offset, drift) ANEES at 20 s: {anees2:.3} (band [{lo2:.3}, {hi2:.3}])");
     assert!((lo2..=hi2).contains(&anees2), "(offset, drift) ANEES {anees2} outside [{lo2}, {hi2}]");
+}
+
+/// EM noise 4× what the datasheet says (a coil at the edge of the volume, cautery): the samples
+/// say less than the stated R claims, and the bank of offset hypotheses weighs them at the
+/// dispersion it sees (NIS̄/3, quasi-likelihood), so its σ stays honest through the first moves.
+/// Weighed at face value, 50 seeds at 2 s: offset ANEES 15.4, a run 197 ms (13 σ) off.
+#[test]
+fn noise_beyond_the_datasheet_does_not_make_the_offset_overconfident() {
+    let setup = Setup { em_noise_factor: 4.0, ..Setup::default() };
+    let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, setup)).collect();
+    let (_, hi) = average_chi2_band(SEEDS as usize, 1, 0.95);
+    for t in [2.0, 5.0, 10.0] {
+        let (anees, _) = report(&runs, t);
+        assert!(anees <= hi, "offset ANEES {anees} at {t} s above {hi}");
+    }
 }
 
 /// A 50 ppm drift over 120 s (over 30 s its σ is still ~50 ppm: 1.5 ms against a σ of 1 ms): the drift is found with an honest σ (drift ANEES in band, every

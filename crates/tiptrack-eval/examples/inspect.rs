@@ -34,7 +34,23 @@ fn main() {
         let arrival = epoch + x.t_arrival_ns;
         while next < arrival {
             let ts = (next - epoch) as f64 * 1e-9;
-            if ts >= from && ts <= to {
+            // CLOCKS=MS: every MS ms (a multiple of 100) the online clocks instead (offset, σ,
+            // drift, what the samples did).
+            if let Some(ms) = std::env::var("CLOCKS").ok().and_then(|v| v.parse::<i64>().ok()) {
+                if ts >= from && ts <= to && (next - epoch) % (ms.max(100) * 1_000_000) == 0 {
+                    for (n, c) in names.iter().zip(est.clocks()).filter(|(_, c)| c.source == "online") {
+                        println!(
+                            "{ts:6.1} clock {n}: {:+.2} ± {:.2} ms, drift {:+.0} ± {:.0} ppm, motion {:.1} s, {:?}",
+                            c.offset_ms,
+                            c.offset_sd_ms.unwrap_or(f64::NAN),
+                            c.drift_ppm.unwrap_or(f64::NAN),
+                            c.drift_sd_ppm.unwrap_or(f64::NAN),
+                            c.motion_s.unwrap_or(0.0),
+                            c.samples
+                        );
+                    }
+                }
+            } else if ts >= from && ts <= to {
                 let j = rec.truth.partition_point(|t| t.t_ns < next - epoch).min(rec.truth.len() - 1);
                 let tr = &rec.truth[j];
                 let err = |f: &tiptrack_estimator::FusedTip| {

@@ -70,8 +70,14 @@ impl OffsetBank {
         let moving = outcomes.iter().all(|o| !matches!(o, Outcome::Still { .. } | Outcome::NoReference));
         let ll: Option<Vec<f64>> = self.components.iter().map(|(_, f)| f.last_log_likelihood()).collect();
         if let (true, Some(ll), true) = (moving, ll, self.components.len() > 1) {
+            // Evidence at its dispersion: residuals φ× larger than stated (NIS̄/3, the mixture's
+            // running mean: a field that outruns the model, noise beyond the datasheet's) weigh
+            // 1/φ (quasi-likelihood), or 11 samples in 0.3 s of motion at the edge of the EM volume
+            // picked a hypothesis 200 ms off and kept it (docs/rooms/r4-geometry seed 217).
+            let w = self.weights();
+            let phi = (self.components.iter().zip(&w).map(|((_, f), w)| w * f.nis_mean()).sum::<f64>() / 3.0).max(1.0);
             for ((w, _), l) in self.components.iter_mut().zip(ll) {
-                *w += l;
+                *w += l / phi;
             }
         }
         let best = self.best_index();
