@@ -645,6 +645,12 @@ impl Estimator {
     }
 
     /// Every sensor's clock (configured, or as found online).
+    /// The motion's white-acceleration intensity q in force now (mm²/s³): found online
+    /// (`adaptive_process_noise`, motion_noise.rs), else the configured `process_noise`.
+    pub fn motion_q_mm2_s3(&self) -> f64 {
+        self.motion.q()
+    }
+
     pub fn clocks(&self) -> Vec<ClockStatus> {
         (0..self.sensors.len()).map(|i| self.clocks.status(i)).collect()
     }

@@ -193,6 +193,11 @@ impl Engine {
         self.pipeline.name()
     }
 
+    /// The motion's q in force now (mm²/s³; see Pipeline::motion_q_mm2_s3).
+    pub fn motion_q_mm2_s3(&self) -> Option<f64> {
+        self.pipeline.motion_q_mm2_s3()
+    }
+
     pub fn connections(&self) -> &BTreeMap<u32, ConnectionCounters> {
         &self.connections
     }

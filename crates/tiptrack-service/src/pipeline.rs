@@ -28,6 +28,10 @@ pub trait Pipeline: Send {
     fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
         Vec::new()
     }
+    /// The motion's q in force now (mm²/s³), if the pipeline has one.
+    fn motion_q_mm2_s3(&self) -> Option<f64> {
+        None
+    }
 }
 
 impl Pipeline for Estimator {
@@ -52,6 +56,9 @@ impl Pipeline for Estimator {
     fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
         // Only the configured method's: the others run for evaluation, not for the stream.
         Estimator::em_corrections(self).into_iter().filter(|c| c.method == self.method().name()).collect()
+    }
+    fn motion_q_mm2_s3(&self) -> Option<f64> {
+        Some(Estimator::motion_q_mm2_s3(self))
     }
 }
 

@@ -32,6 +32,8 @@ pub struct ReplayResult {
     pub clean_end: bool,
     pub torn_tail: Option<TornTail>,
     pub sensors: Vec<SensorReport>,
+    /// The motion's q in force at the end (mm²/s³).
+    pub motion_q_mm2_s3: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -47,6 +49,8 @@ struct ReplaySummary<'a> {
     torn_tail_offset: Option<u64>,
     torn_tail_bytes: Option<u64>,
     sensors: &'a [SensorReport],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    motion_q_mm2_s3: Option<f64>,
     config: &'a ServiceConfig,
 }
 
@@ -65,6 +69,7 @@ impl ReplayResult {
             torn_tail_offset: self.torn_tail.map(|t| t.offset),
             torn_tail_bytes: self.torn_tail.map(|t| t.bytes),
             sensors: &self.sensors,
+            motion_q_mm2_s3: self.motion_q_mm2_s3,
             config: &self.config,
         })
         .expect("summary serialises")
@@ -175,6 +180,7 @@ pub fn replay_each(
     engine.idle();
     Ok(ReplayResult {
         sensors: engine.sensor_reports(last_t),
+        motion_q_mm2_s3: engine.motion_q_mm2_s3(),
         pipeline: engine.pipeline_name().to_string(),
         config: session.config,
         recorded_pipeline: session.pipeline,

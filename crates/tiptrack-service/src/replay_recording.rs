@@ -59,6 +59,7 @@ pub fn replay_recording(rec: &Recording, config: ServiceConfig, pipeline: Option
     engine.idle();
     Ok(ReplayResult {
         sensors: engine.sensor_reports(last),
+        motion_q_mm2_s3: engine.motion_q_mm2_s3(),
         pipeline: engine.pipeline_name().to_string(),
         recorded_pipeline: String::new(),
         config,

@@ -347,6 +347,10 @@ struct ServiceStatusJson<'a> {
     /// the service fuses on either way.
     #[serde(skip_serializing_if = "Option::is_none")]
     recording: Option<String>,
+    /// The motion's q in force (mm²/s³): how hard the estimator now expects the hand to
+    /// accelerate (found online by default; docs/serve.md "The motion's q, found online").
+    #[serde(skip_serializing_if = "Option::is_none")]
+    motion_q_mm2_s3: Option<f64>,
 }
 
 impl Run {
@@ -471,6 +475,7 @@ impl Run {
                                 None => "on".to_string(),
                                 Some(e) => format!("stopped: {e}"),
                             }),
+                            motion_q_mm2_s3: core.engine.motion_q_mm2_s3(),
                         }).expect("status serialises");
                         if let Ok(m) = service_status(t, &json) {
                             out.push(m);

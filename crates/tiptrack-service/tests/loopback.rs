@@ -61,6 +61,9 @@ fn live_run_then_bit_exact_replay() {
     let service_status = named(&got2, "TipTrackStatus").last().expect("service status");
     let Content::String(s) = &service_status.content else { panic!("status is a STRING") };
     assert!(s.as_str().unwrap().contains(&format!("\"pipeline\":\"{TIPTRACK_NAME}\"")));
+    // The motion's q in force, a positive figure (found online by default).
+    let sj: serde_json::Value = serde_json::from_str(s.as_str().unwrap()).unwrap();
+    assert!(sj["motion_q_mm2_s3"].as_f64().is_some_and(|q| q > 0.0), "{sj}");
     assert_eq!(live.pipeline, TIPTRACK_NAME);
     let src = tips2.last().unwrap().metadata.get_str("TipTrackSources").expect("sources metadata");
     assert_eq!(src, "optical,em2", "both sensors fused");

@@ -43,6 +43,11 @@ fn a_simulator_recording_replays_through_the_default_method() {
     // noise figures (0.54–0.57 mm on the old room with the simulator's own figures).
     assert!(median < 2.0, "median {median} mm");
     assert!(a.sensors.iter().all(|s| s.counters.valid > 0), "{:?}", a.sensors.iter().map(|s| (&s.sensor, s.counters.valid)).collect::<Vec<_>>());
+    // The motion's q in force is reported (in the summary JSON too), within the online grid
+    // around the configured process_noise: q₀/√10 … q₀·10^2.5.
+    let (q, q0) = (a.motion_q_mm2_s3.expect("the estimator reports its q"), config.process_noise);
+    assert!(q >= q0 / 10f64.sqrt() * 0.999 && q <= q0 * 10f64.powf(2.5) * 1.001, "q {q} for q0 {q0}");
+    assert!(a.summary_json().contains("\"motion_q_mm2_s3\""), "{}", a.summary_json());
 }
 
 #[test]

@@ -181,6 +181,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     n_out = len(s["outputs"]["t_ns"]) if "outputs" in s else s.get("outputs_sent", 0)
     print(f"pipeline {s.get('pipeline', '?')}: ticks {s.get('ticks', 0)}, fused outputs {n_out}, "
           f"frames received {s.get('frames', 0)}")
+    if s.get("motion_q_mm2_s3") is not None:
+        print(f"  motion q in force at the end: {s['motion_q_mm2_s3']:.3g} mm²/s³")
     for r in s.get("sensors", []):
         print(f"  {r['sensor']:<14} {r['device']:<22} received {r['received']:>6}  valid {r['valid']:>6}  "
               f"invalid-status {r['invalid_status']}  bad-crc {r['bad_crc']}  malformed {r['malformed']}  "
