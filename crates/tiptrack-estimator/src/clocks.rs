@@ -183,6 +183,10 @@ pub(crate) struct SensorClocks {
     /// `None` when no sensor is online (then nothing but fixed offsets is applied).
     live: Option<LiveClocks>,
     via: Vec<Option<Via>>,
+    /// Per sensor with a `clock_via`: its other shaft coils, each read against its own reference
+    /// stream too (shaft coil index, entry in the live clocks, the stream), linked to the sensor
+    /// (LiveClocks::link): one coil near the edge of the field's volume does not decide the clock.
+    twins: Vec<Vec<(usize, usize, Via)>>,
     probe: Vec<Option<ProbeClock>>,
     /// The clock reference's latest tip (reference time, Reference), for the probe streams.
     last_reference_tip: Option<(Nanos, Vector<3>)>,
@@ -204,6 +208,7 @@ impl SensorClocks {
         // Group 0: tips against the reference tip; one more group per clock_via, its stream the
         // reference tool's pose applied to the via tool's offset, with the σ at that point.
         let mut via: Vec<Option<Via>> = (0..n).map(|_| None).collect();
+        let mut twins: Vec<Vec<(usize, usize, Via)>> = (0..n).map(|_| Vec::new()).collect();
         let mut probe: Vec<Option<ProbeClock>> = (0..n).map(|_| None).collect();
         let mut reference_r = Vec::new();
         if let Some(k) = reference {
@@ -221,6 +226,21 @@ impl SensorClocks {
                     reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
                 }
             }
+            // The other shaft coils of a sensor with a clock_via (same tracker, rigid with the
+            // reference tool): one group each.
+            for (i, s) in config.sensors.iter().enumerate() {
+                if via[i].is_none() {
+                    continue;
+                }
+                for (j, c) in s.shaft_coils.iter().enumerate().filter(|(_, c)| Some(&c.device) != s.clock_via.as_ref()) {
+                    let on_reference = geometry[k].at(c.offset_mm);
+                    let origin = geometry[i].at([0.0; 3]);
+                    let stream = Via { group: reference_r.len(), r: Matrix::<3, 3>::identity() * origin.clock_var(), on_reference: on_reference.clone(), origin };
+                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
+                    let entry = n + twins.iter().map(Vec::len).sum::<usize>();
+                    twins[i].push((j, entry, stream));
+                }
+            }
             // One more group per online ultrasound sensor with a probe: the reference tip in the
             // probe, with the probe pose's noise (position, and orientation over a ~100 mm lever).
             for (i, s) in config.sensors.iter().enumerate() {
@@ -234,7 +254,7 @@ impl SensorClocks {
         let live = match reference {
             None => None,
             Some(_) => {
-                let specs: Vec<LiveSensor> = config
+                let mut specs: Vec<LiveSensor> = config
                     .sensors
                     .iter()
                     .enumerate()
@@ -254,7 +274,24 @@ impl SensorClocks {
                         filter: filter_for(s.kind),
                     })
                     .collect();
-                Some(LiveClocks::new(&specs, &reference_r).map_err(|e| EstimatorError::config("sensors", e.to_string()))?)
+                for (i, list) in twins.iter().enumerate() {
+                    for (j, _, t) in list {
+                        let s = &config.sensors[i];
+                        specs.push(LiveSensor {
+                            name: format!("{} via {}", s.name, s.shaft_coils[*j].device),
+                            role: LiveRole::Online { group: t.group, feeds: false },
+                            r: t.r,
+                            filter: filter_for(s.kind),
+                        });
+                    }
+                }
+                let mut live = LiveClocks::new(&specs, &reference_r).map_err(|e| EstimatorError::config("sensors", e.to_string()))?;
+                for (i, list) in twins.iter().enumerate() {
+                    for (_, entry, _) in list {
+                        live.link(i, *entry);
+                    }
+                }
+                Some(live)
             }
         };
         let fixed = clocks
@@ -271,6 +308,7 @@ impl SensorClocks {
             clocks,
             live,
             via,
+            twins,
             probe,
             last_reference_tip: None,
             fixed,
@@ -317,7 +355,7 @@ impl SensorClocks {
                 if let (true, Some(_)) = (reference, live) {
                     // The reference streams; a time not after the last one is refused (counted).
                     self.lessons.push(Lesson::Reference { group: TIP_GROUP, sensor, t_ns, z: *z });
-                    for v in self.via.iter().flatten() {
+                    for v in self.via.iter().flatten().chain(self.twins.iter().flatten().map(|(_, _, v)| v)) {
                         let (p, _) = v.on_reference.tip(pose);
                         self.lessons.push(Lesson::Reference { group: v.group, sensor, t_ns, z: Vector::<3>::from(p) });
                     }
@@ -351,6 +389,18 @@ impl SensorClocks {
     pub(crate) fn detection_in_probe(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector3<f64>, r: &Matrix3<f64>) {
         if self.probe[sensor].is_some() && self.live.is_some() {
             self.lessons.push(Lesson::Via { sensor, t_ns: t_sensor_ns, z: Vector::<3>::from(*z), r: Matrix::<3, 3>::from(*r) });
+        }
+    }
+
+    /// A pose of shaft coil `index` of `sensor` (its own clock): informs the clock through that
+    /// coil's stream, if it has one.
+    pub(crate) fn shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: Nanos, pose: &Mat4) {
+        if self.live.is_none() {
+            return;
+        }
+        if let Some((_, entry, t)) = self.twins[sensor].iter().find(|(j, _, _)| *j == index) {
+            let (p, _) = t.origin.tip(pose);
+            self.lessons.push(Lesson::Via { sensor: *entry, t_ns: t_sensor_ns, z: Vector::<3>::from(p), r: t.r });
         }
     }
 

@@ -413,6 +413,8 @@ impl Estimator {
     fn on_shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: i64, matrix: &Mat4) {
         if self.sensors[sensor].via_coil == Some(index) {
             self.clocks.via(sensor, t_sensor_ns, matrix);
+        } else {
+            self.clocks.shaft_coil(sensor, index, t_sensor_ns, matrix);
         }
         // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
         let t_ns = self.clocks.guess(sensor, t_sensor_ns);

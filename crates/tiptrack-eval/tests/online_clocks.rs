@@ -118,19 +118,36 @@ fn the_ultrasound_clock_is_honest_despite_clutter() {
     // with its calibration prior (it started at the first agreeing residuals, and widened its
     // walks on the clutter's NIS), seeds 201–220 ended 138 ms RMS off at a stated 60 ms (NEES
     // 25); now 8.8 ms at 12 ms (NEES 0.43).
-    let mut cfg = Config::new(Scenario::builtin("ultrasound").unwrap(), 20, 401);
-    cfg.workers = 2;
-    cfg.methods = Some(vec![MethodName::Fused]);
-    let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
-    let c = mc.clocks.iter().find(|c| c.sensor == "us").expect("the ultrasound clock found online");
-    eprintln!(
-        "ultrasound us: offset error RMS {:.2} ms (σ {:.2}), NEES {:.2} in [{:.2}, {:.2}]",
-        c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band.0, c.band.1
-    );
-    assert_eq!(c.runs, 20);
+    let c = clock_found(Scenario::builtin("ultrasound").unwrap(), 401, "us");
     // Found (the prior is ± 100 ms; the old filter: 126.7 ms on these seeds) …
     assert!(c.offset_rmse_ms < 30.0, "{c:?}");
     // … and not overconfident: the pooled offset NEES at most the top of the 95 % band of 20
     // runs (0.43 here, a little below the band's bottom: the clutter prior is generous).
     assert!(c.offset_nees <= c.band.1, "offset NEES {} above {}", c.offset_nees, c.band.1);
+}
+
+#[test]
+fn a_clock_read_at_the_edge_of_the_field_is_checked_by_the_other_coil() {
+    // docs/rooms/r4-geometry: a longer tool; EM0, the coil the EM clock is read through, is near
+    // the edge of the field generator's volume half the time. 20 runs, seeds 501–520. Read
+    // through EM0 alone, one run (513) settled 140 ms off at ± 8 ms (pooled offset NEES 11.2);
+    // with EM1 read too, a disagreement widens the σ to cover both (NEES 1.08).
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/rooms/r4-geometry.toml");
+    let c = clock_found(Scenario::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap(), 501, "em2");
+    assert!(c.offset_nees <= c.band.1, "offset NEES {} above {}", c.offset_nees, c.band.1);
+}
+
+/// `sensor`'s clock found online over 20 runs of `fused` on `scenario` from `seed`, printed.
+fn clock_found(scenario: Scenario, seed: u64, sensor: &str) -> tiptrack_eval::clock_scores::ClockSummary {
+    let mut cfg = Config::new(scenario, 20, seed);
+    cfg.workers = 2;
+    cfg.methods = Some(vec![MethodName::Fused]);
+    let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+    let c = mc.clocks.iter().find(|c| c.sensor == sensor).expect("the clock found online").clone();
+    eprintln!(
+        "{} {sensor}: offset error RMS {:.2} ms (σ {:.2}), NEES {:.2} in [{:.2}, {:.2}]",
+        mc.scenario, c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band.0, c.band.1
+    );
+    assert_eq!(c.runs, 20);
+    c
 }

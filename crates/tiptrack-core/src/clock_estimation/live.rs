@@ -57,6 +57,8 @@ pub struct LiveClocks {
     pub held: Vec<u64>,
     /// Samples an estimator refused (times not increasing, non-finite), per sensor.
     pub refused: Vec<u64>,
+    /// Per sensor: other entries that estimate the same clock through another stream (`link`).
+    twins: Vec<Vec<usize>>,
 }
 
 impl LiveClocks {
@@ -106,7 +108,17 @@ impl LiveClocks {
             last_t: vec![None; n],
             held: vec![0; n],
             refused: vec![0; n],
+            twins: vec![Vec::new(); n],
         })
+    }
+
+    /// `twin` (an online entry, e.g. a second coil of the same tracker read against its own
+    /// reference stream) estimates the same clock as `sensor`: `sensor`'s samples are placed, and
+    /// its estimate reported, by the streams together (`combine`).
+    pub fn link(&mut self, sensor: usize, twin: usize) {
+        if sensor < self.twins.len() && twin < self.roles.len() && twin != sensor {
+            self.twins[sensor].push(twin);
+        }
     }
 
     /// Whether group `group` estimates any clock (and so wants its reference stream).
@@ -157,9 +169,12 @@ impl LiveClocks {
     pub fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>) -> Option<(Nanos, Matrix<3, 3>)> {
         let mapped = match self.roles[sensor] {
             LiveRole::Reference { .. } => MappedTime { t_ns: t_sensor_ns, sd_ns: 0.0, converged: true },
-            LiveRole::Online { group, .. } => {
-                let e = self.groups[group].as_ref().expect("built for its members");
-                e.to_reference(self.index[sensor], t_sensor_ns).expect("its own index")
+            LiveRole::Online { .. } if self.twins[sensor].is_empty() => self.own_time(sensor, t_sensor_ns).expect("its own index"),
+            LiveRole::Online { .. } => {
+                let streams: Vec<(MappedTime, bool)> = self.streams(sensor).filter_map(|s| Some((self.own_time(s, t_sensor_ns)?, self.own(s)?.motion_s > 0.0))).collect();
+                // Relative to the sensor's stamp: f64 keeps the nanoseconds.
+                let (dt, sd_ns) = combine(&streams.iter().map(|(m, informed)| ((m.t_ns - t_sensor_ns) as f64, m.sd_ns, *informed)).collect::<Vec<_>>());
+                MappedTime { t_ns: t_sensor_ns + dt.round() as Nanos, sd_ns, converged: false }
             }
         };
         if self.last_t[sensor].is_some_and(|last| mapped.t_ns <= last) {
@@ -177,12 +192,43 @@ impl LiveClocks {
         self.estimate(sensor).map_or(t_sensor_ns, |c| c.clock.to_reference(t_sensor_ns))
     }
 
-    /// The clock estimate of an online sensor; `None` for a reference sensor.
+    /// The clock estimate of an online sensor (its streams together, `combine`); `None` for a
+    /// reference sensor.
     pub fn estimate(&self, sensor: usize) -> Option<ClockEstimate> {
+        let own = self.own(sensor)?;
+        if self.twins[sensor].is_empty() {
+            return Some(own);
+        }
+        let all: Vec<ClockEstimate> = self.streams(sensor).filter_map(|s| self.own(s)).collect();
+        let (offset_ns, sd_ns) = combine(&all.iter().map(|e| (e.clock.offset_ns as f64, e.offset_sd_ns, e.motion_s > 0.0)).collect::<Vec<_>>());
+        // The primary stream (as `combine` picks it) reports the rest (drift, counts, motion);
+        // not converged while the streams disagree.
+        let own = all.iter().find(|e| e.motion_s > 0.0).unwrap_or(&own).clone();
+        let mut e = own.clone();
+        e.clock.offset_ns = offset_ns.round() as Nanos;
+        e.offset_sd_ns = sd_ns;
+        e.converged = own.converged && sd_ns <= own.offset_sd_ns * (1.0 + 1e-9);
+        Some(e)
+    }
+
+    /// The entry's own estimate (its own stream only).
+    fn own(&self, sensor: usize) -> Option<ClockEstimate> {
         match self.roles.get(sensor)? {
             LiveRole::Reference { .. } => None,
             LiveRole::Online { group, .. } => self.groups[*group].as_ref()?.estimate(self.index[sensor]),
         }
+    }
+
+    fn own_time(&self, sensor: usize, t_sensor_ns: Nanos) -> Option<MappedTime> {
+        match self.roles.get(sensor)? {
+            LiveRole::Reference { .. } => None,
+            LiveRole::Online { group, .. } => self.groups[*group].as_ref()?.to_reference(self.index[sensor], t_sensor_ns),
+        }
+    }
+
+    /// The sensor's own stream, then its twins'.
+    fn streams(&self, sensor: usize) -> impl Iterator<Item = usize> + '_ {
+        std::iter::once(sensor).chain(self.twins[sensor].iter().copied())
     }
 
     /// Every online sensor's estimate, by name, in sensor order.
@@ -202,6 +248,36 @@ impl LiveClocks {
         }
         self.velocity[sensor]
     }
+}
+
+/// One clock seen through several streams, each `(value, σ, informed)` (informed: it has seen
+/// motion), the sensor's own first: its own (or, if it has seen no motion, the first that has)
+/// if every other informed stream agrees with it (χ²₁
+/// at 99.9 %); else the equal-weight mixture of it and those that disagree, so that the σ covers
+/// the disagreement. Neither fused as independent (the streams share the reference tool's noise
+/// and the sensor's timing) nor the least σ taken: that picks whichever stream is most
+/// overconfident (measured: r3-blackout's drift NEES 7.2 → 15.7, r4-geometry's offset NEES
+/// 0.72 → 2.99). The other streams are a check that makes a lost clock say so.
+fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64) {
+    const AGREE_CHI2: f64 = 10.83;
+    // The primary: the sensor's own, unless it has seen no motion and another has.
+    let first = streams.iter().position(|s| s.2).unwrap_or(0);
+    let (m, sd, _) = streams[first];
+    let apart: Vec<(f64, f64)> = streams
+        .iter()
+        .enumerate()
+        .filter(|&(k, s)| k != first && s.2 && (s.0 - m).powi(2) > AGREE_CHI2 * (s.1 * s.1 + sd * sd))
+        .map(|(_, s)| s)
+        .map(|s| (s.0, s.1))
+        .chain(std::iter::once((m, sd)))
+        .collect();
+    if apart.len() == 1 {
+        return (m, sd);
+    }
+    let n = apart.len() as f64;
+    let mean = apart.iter().map(|s| s.0).sum::<f64>() / n;
+    let var = apart.iter().map(|s| s.1 * s.1 + (s.0 - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
 }
 
 #[cfg(test)]
@@ -259,5 +335,20 @@ mod tests {
         let mut s = sensors();
         s[1].role = LiveRole::Online { group: 1, feeds: true };
         assert!(matches!(LiveClocks::new(&s, &r), Err(ClockError::BadParameter { .. })));
+    }
+
+    /// Streams of one clock: the sensor's own when the others agree; the mixture of those that
+    /// disagree (its σ covering them) when not; an informed stream before an uninformed own.
+    #[test]
+    fn streams_of_one_clock_combine_to_the_own_or_to_a_mixture_that_covers_them() {
+        // Agreeing (2 ms apart at σ 1 and 3 ms): the own stream as it is.
+        assert_eq!(combine(&[(10.0, 1.0, true), (12.0, 3.0, true)]), (10.0, 1.0));
+        // An uninformed stream never disagrees.
+        assert_eq!(combine(&[(10.0, 1.0, true), (90.0, 1.0, false)]), (10.0, 1.0));
+        // 100 ms apart at σ 2 and 3: the mixture, mean between, σ ≥ half the gap.
+        let (m, sd) = combine(&[(-80.0, 2.0, true), (20.0, 3.0, true)]);
+        assert!((m + 30.0).abs() < 1e-9 && sd >= 50.0 && sd < 51.0, "{m} ± {sd}");
+        // The own stream has seen no motion (its prior), the other has: the other.
+        assert_eq!(combine(&[(0.0, 99.0, false), (60.0, 2.0, true)]), (60.0, 2.0));
     }
 }
