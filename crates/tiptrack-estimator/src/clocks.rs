@@ -148,6 +148,17 @@ struct Via {
     r: Matrix<3, 3>,
 }
 
+impl Via {
+    /// The stream of a tool at `offset` (mm) in the clock reference's tool frame, read through
+    /// `tool`'s tracker: a new group, its reference stream's σ appended to `reference_r`.
+    fn new(reference: &Geometry, tool: &Geometry, offset: [f64; 3], reference_r: &mut Vec<Matrix<3, 3>>) -> Self {
+        let on_reference = reference.at(offset);
+        let origin = tool.at([0.0; 3]);
+        reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
+        Via { group: reference_r.len() - 1, r: Matrix::<3, 3>::identity() * origin.clock_var(), on_reference, origin }
+    }
+}
+
 /// An ultrasound sensor's clock read in its probe's frame: the reference tip mapped into the
 /// probe at each optical frame, against the detection through the fixed `ImageToProbe`. Read in
 /// Reference instead, every offset hypothesis would see the detection through the probe pose of
@@ -215,15 +226,7 @@ impl SensorClocks {
             reference_r.push(r(k));
             for (i, s) in config.sensors.iter().enumerate() {
                 if let (Some(offset), SensorClock::Online { .. }) = (s.clock_via_offset_mm, clocks[i]) {
-                    let on_reference = geometry[k].at(offset);
-                    let origin = geometry[i].at([0.0; 3]);
-                    via[i] = Some(Via {
-                        group: reference_r.len(),
-                        r: Matrix::<3, 3>::identity() * origin.clock_var(),
-                        on_reference: on_reference.clone(),
-                        origin,
-                    });
-                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
+                    via[i] = Some(Via::new(&geometry[k], &geometry[i], offset, &mut reference_r));
                 }
             }
             // The other shaft coils of a sensor with a clock_via (same tracker, rigid with the
@@ -233,10 +236,7 @@ impl SensorClocks {
                     continue;
                 }
                 for (j, c) in s.shaft_coils.iter().enumerate().filter(|(_, c)| Some(&c.device) != s.clock_via.as_ref()) {
-                    let on_reference = geometry[k].at(c.offset_mm);
-                    let origin = geometry[i].at([0.0; 3]);
-                    let stream = Via { group: reference_r.len(), r: Matrix::<3, 3>::identity() * origin.clock_var(), on_reference: on_reference.clone(), origin };
-                    reference_r.push(Matrix::<3, 3>::identity() * on_reference.clock_var());
+                    let stream = Via::new(&geometry[k], &geometry[i], c.offset_mm, &mut reference_r);
                     let entry = n + twins.iter().map(Vec::len).sum::<usize>();
                     twins[i].push((j, entry, stream));
                 }

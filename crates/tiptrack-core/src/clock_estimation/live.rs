@@ -173,7 +173,7 @@ impl LiveClocks {
             LiveRole::Online { .. } => {
                 let streams: Vec<(MappedTime, bool)> = self.streams(sensor).filter_map(|s| Some((self.own_time(s, t_sensor_ns)?, self.own(s)?.motion_s > 0.0))).collect();
                 // Relative to the sensor's stamp: f64 keeps the nanoseconds.
-                let (dt, sd_ns) = combine(&streams.iter().map(|(m, informed)| ((m.t_ns - t_sensor_ns) as f64, m.sd_ns, *informed)).collect::<Vec<_>>());
+                let (dt, sd_ns, _) = combine(&streams.iter().map(|(m, informed)| ((m.t_ns - t_sensor_ns) as f64, m.sd_ns, *informed)).collect::<Vec<_>>());
                 MappedTime { t_ns: t_sensor_ns + dt.round() as Nanos, sd_ns, converged: false }
             }
         };
@@ -200,14 +200,13 @@ impl LiveClocks {
             return Some(own);
         }
         let all: Vec<ClockEstimate> = self.streams(sensor).filter_map(|s| self.own(s)).collect();
-        let (offset_ns, sd_ns) = combine(&all.iter().map(|e| (e.clock.offset_ns as f64, e.offset_sd_ns, e.motion_s > 0.0)).collect::<Vec<_>>());
-        // The primary stream (as `combine` picks it) reports the rest (drift, counts, motion);
-        // not converged while the streams disagree.
-        let own = all.iter().find(|e| e.motion_s > 0.0).unwrap_or(&own).clone();
-        let mut e = own.clone();
+        let (offset_ns, sd_ns, primary) = combine(&all.iter().map(|e| (e.clock.offset_ns as f64, e.offset_sd_ns, e.motion_s > 0.0)).collect::<Vec<_>>());
+        // The primary stream reports the rest (drift, counts, motion); not converged while the
+        // streams disagree.
+        let mut e = all[primary].clone();
         e.clock.offset_ns = offset_ns.round() as Nanos;
         e.offset_sd_ns = sd_ns;
-        e.converged = own.converged && sd_ns <= own.offset_sd_ns * (1.0 + 1e-9);
+        e.converged = all[primary].converged && sd_ns <= all[primary].offset_sd_ns * (1.0 + 1e-9);
         Some(e)
     }
 
@@ -251,14 +250,14 @@ impl LiveClocks {
 }
 
 /// One clock seen through several streams, each `(value, σ, informed)` (informed: it has seen
-/// motion), the sensor's own first: its own (or, if it has seen no motion, the first that has)
-/// if every other informed stream agrees with it (χ²₁
-/// at 99.9 %); else the equal-weight mixture of it and those that disagree, so that the σ covers
-/// the disagreement. Neither fused as independent (the streams share the reference tool's noise
+/// motion), the sensor's own first; returns (value, σ, the primary stream). The primary is the
+/// sensor's own (or, if it has seen no motion, the first that has); its value if every other
+/// informed stream agrees with it (χ²₁ at 99.9 %), else the equal-weight mixture of it and those
+/// that disagree, so that the σ covers the disagreement. Neither fused as independent (the streams share the reference tool's noise
 /// and the sensor's timing) nor the least σ taken: that picks whichever stream is most
 /// overconfident (measured: r3-blackout's drift NEES 7.2 → 15.7, r4-geometry's offset NEES
 /// 0.72 → 2.99). The other streams are a check that makes a lost clock say so.
-fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64) {
+fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64, usize) {
     const AGREE_CHI2: f64 = 10.83;
     // The primary: the sensor's own, unless it has seen no motion and another has.
     let first = streams.iter().position(|s| s.2).unwrap_or(0);
@@ -267,17 +266,16 @@ fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64) {
         .iter()
         .enumerate()
         .filter(|&(k, s)| k != first && s.2 && (s.0 - m).powi(2) > AGREE_CHI2 * (s.1 * s.1 + sd * sd))
-        .map(|(_, s)| s)
-        .map(|s| (s.0, s.1))
+        .map(|(_, s)| (s.0, s.1))
         .chain(std::iter::once((m, sd)))
         .collect();
     if apart.len() == 1 {
-        return (m, sd);
+        return (m, sd, first);
     }
     let n = apart.len() as f64;
     let mean = apart.iter().map(|s| s.0).sum::<f64>() / n;
     let var = apart.iter().map(|s| s.1 * s.1 + (s.0 - mean).powi(2)).sum::<f64>() / n;
-    (mean, var.sqrt())
+    (mean, var.sqrt(), first)
 }
 
 #[cfg(test)]
@@ -342,13 +340,13 @@ mod tests {
     #[test]
     fn streams_of_one_clock_combine_to_the_own_or_to_a_mixture_that_covers_them() {
         // Agreeing (2 ms apart at σ 1 and 3 ms): the own stream as it is.
-        assert_eq!(combine(&[(10.0, 1.0, true), (12.0, 3.0, true)]), (10.0, 1.0));
+        assert_eq!(combine(&[(10.0, 1.0, true), (12.0, 3.0, true)]), (10.0, 1.0, 0));
         // An uninformed stream never disagrees.
-        assert_eq!(combine(&[(10.0, 1.0, true), (90.0, 1.0, false)]), (10.0, 1.0));
+        assert_eq!(combine(&[(10.0, 1.0, true), (90.0, 1.0, false)]), (10.0, 1.0, 0));
         // 100 ms apart at σ 2 and 3: the mixture, mean between, σ ≥ half the gap.
-        let (m, sd) = combine(&[(-80.0, 2.0, true), (20.0, 3.0, true)]);
+        let (m, sd, _) = combine(&[(-80.0, 2.0, true), (20.0, 3.0, true)]);
         assert!((m + 30.0).abs() < 1e-9 && sd >= 50.0 && sd < 51.0, "{m} ± {sd}");
         // The own stream has seen no motion (its prior), the other has: the other.
-        assert_eq!(combine(&[(0.0, 99.0, false), (60.0, 2.0, true)]), (60.0, 2.0));
+        assert_eq!(combine(&[(0.0, 99.0, false), (60.0, 2.0, true)]), (60.0, 2.0, 1));
     }
 }

@@ -421,13 +421,13 @@ impl OffsetFilter {
         &self.sensor
     }
 
-    /// ln N(ν; 0, S) of the last sample, NIS capped at `gate_nis` (also when gated); `None`
-    /// without a reference state.
     /// Running mean NIS (3 dof, capped; 3 when the model fits; stays 3 with `adaptive_nis_s` 0).
     pub fn nis_mean(&self) -> f64 {
         self.nis_mean
     }
 
+    /// ln N(ν; 0, S) of the last sample, NIS capped at `gate_nis` (also when gated); `None`
+    /// without a reference state.
     pub fn last_log_likelihood(&self) -> Option<f64> {
         self.last_log_likelihood
     }
