@@ -167,18 +167,23 @@ def test_write_config_round_trip(tmp_path: Path, rng: np.random.Generator, capsy
     cfg.write_text(CONFIG)
     rc, out, _ = run_cli(capsys, "pivot", "--input", f, "--tool", "Stylus", "--write-config", cfg, "--sensor", sensor, "--json")
     assert rc == 0
-    tip = json.loads(out)["tip_offset_mm"]
+    res = json.loads(out)
+    tip = res["tip_offset_mm"]
     before, after = tomllib.loads(CONFIG), tomllib.loads(cfg.read_text())
     k = [s["name"] for s in before["sensors"]].index(sensor)
     assert after["sensors"][k]["tip_offset_mm"] == tip  # exactly: floats written round-trip
+    # The calibration's σ goes with it (RMS of its per-axis σ): the outputs anchored here carry it.
+    sd = after["sensors"][k]["tip_offset_sd_mm"]
+    assert sd == pytest.approx(float(np.sqrt(np.mean(np.square(res["tip_offset_sd_mm"])))), rel=1e-12) and sd > 0
     before["sensors"][k]["tip_offset_mm"] = tip
+    before["sensors"][k]["tip_offset_sd_mm"] = sd
     assert after == before  # every other key unchanged
     text = cfg.read_text()
     assert "# my operating room" in text and "# TrackerToReference" in text and "# the stylus marker" in text
     # The key's own comment spoke of the old value: it now says where the new one comes from.
     assert ("# tip in the tool's frame" in text) == (sensor == "em2")
     assert text.count("  # tiptrack calibrate pivot, pivot.igs.mha, RMS ") == 1
-    assert len(text.splitlines()) == len(CONFIG.splitlines()) + (sensor == "em2")
+    assert len(text.splitlines()) == len(CONFIG.splitlines()) + 1 + (sensor == "em2")
 
 
 def test_write_config_refusals_name_the_file_and_sensor(tmp_path: Path, rng: np.random.Generator,

@@ -82,6 +82,17 @@ pub struct SensorConfig {
     /// adds σ²(|u|² I − u u') to the tip's covariance. Default: the datasheet figure.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub orientation_noise_deg: Option<f64>,
+    /// Optical (and a reference or ultrasound probe's marker): the RMS distance of the tool's
+    /// markers from their centroid, mm (its tool definition file). Without `orientation_noise_deg`
+    /// the orientation noise is the datasheet figure scaled to it (datasheet.rs; default 40 mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub marker_radius_mm: Option<f64>,
+    /// σ per axis of the tool calibration that put the tip at `tip_offset_mm` (a pivot
+    /// calibration's stated uncertainty), mm. A bias no data of the session removes: the outputs
+    /// anchored to this sensor carry it (methods `optical_rigid` / `em_raw` for their own sensor,
+    /// `patent` and `tiptrack` the optical's). Default 0 (the calibration taken as exact).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tip_offset_sd_mm: Option<f64>,
     /// EM: the field distortion not yet corrected, 1σ per axis, mm, added to the noise. Default
     /// datasheet::EM_DISTORTION_SD_MM (an OR's 1–3 mm RMS); 0 in a clean, verified field.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -259,6 +270,8 @@ impl SensorConfig {
             to_reference: identity(),
             noise_mm: None,
             orientation_noise_deg: None,
+            marker_radius_mm: None,
+            tip_offset_sd_mm: None,
             distortion_sd_mm: None,
             field_volume_mm: None,
             dof: None,
@@ -291,9 +304,18 @@ impl SensorConfig {
         }
     }
 
-    /// Orientation noise σ per axis, degrees: configured, else the datasheet figure.
+    /// Orientation noise σ per axis, degrees: configured, else the datasheet figure (an optical
+    /// marker's scaled to the configured marker radius).
     pub fn orientation_noise(&self) -> f64 {
-        self.orientation_noise_deg.unwrap_or_else(|| datasheet::orientation_noise_deg(self.kind, self.dof.unwrap_or(6)))
+        self.orientation_noise_deg.unwrap_or_else(|| match self.marker_radius_mm {
+            Some(r) => datasheet::optical_orientation_noise_deg(r),
+            None => datasheet::orientation_noise_deg(self.kind, self.dof.unwrap_or(6)),
+        })
+    }
+
+    /// The tip calibration's σ per axis, mm (0 unless configured).
+    pub fn tip_offset_sd(&self) -> f64 {
+        self.tip_offset_sd_mm.unwrap_or(0.0)
     }
 
     pub fn stale_timeout_ns(&self) -> i64 {
@@ -532,6 +554,19 @@ impl EstimatorConfig {
             if let Some(o) = s.orientation_noise_deg {
                 if !(o.is_finite() && (0.0..=45.0).contains(&o)) {
                     return Err(EstimatorError::config(field("orientation_noise_deg"), format!("must be between 0 and 45 degrees, got {o}")));
+                }
+            }
+            if let Some(r) = s.marker_radius_mm {
+                if !(r.is_finite() && (5.0..=500.0).contains(&r)) {
+                    return Err(EstimatorError::config(field("marker_radius_mm"), format!("must be between 5 and 500 mm (the markers' RMS distance from their centroid), got {r}")));
+                }
+                if !matches!(s.kind, SensorKind::Optical | SensorKind::Reference | SensorKind::Us) {
+                    return Err(EstimatorError::config(field("marker_radius_mm"), "applies to an optical tool (optical, reference, or an ultrasound probe's marker) only"));
+                }
+            }
+            if let Some(d) = s.tip_offset_sd_mm {
+                if !(d.is_finite() && (0.0..=50.0).contains(&d)) {
+                    return Err(EstimatorError::config(field("tip_offset_sd_mm"), format!("must be between 0 and 50 mm, got {d}")));
                 }
             }
             if let Some(d) = s.distortion_sd_mm {
@@ -901,6 +936,32 @@ mod tests {
         assert_eq!(c.sensors[1].noise(), 0.9);
         c.sensors[0].dof = Some(5);
         assert!(c.validate().unwrap_err().to_string().contains("sensors[0].dof"));
+    }
+
+    #[test]
+    fn a_smaller_marker_body_turns_more_and_a_calibration_states_its_sigma() {
+        let mut c = optical_em();
+        assert!((c.sensors[0].orientation_noise() - 0.2).abs() < 1e-12, "the datasheet's 40 mm body");
+        c.sensors[0].marker_radius_mm = Some(30.0);
+        assert!((c.sensors[0].orientation_noise() - 0.2 * 40.0 / 30.0).abs() < 1e-12);
+        c.sensors[0].orientation_noise_deg = Some(0.05);
+        assert_eq!(c.sensors[0].orientation_noise(), 0.05, "a configured figure wins");
+        assert_eq!(c.sensors[0].tip_offset_sd(), 0.0, "a calibration is exact unless its σ is given");
+        c.sensors[0].tip_offset_sd_mm = Some(0.2);
+        assert_eq!(c.sensors[0].tip_offset_sd(), 0.2);
+        c.validate().unwrap();
+        let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
+        for bad in [0.0, -40.0, f64::NAN, 4000.0] {
+            let mut c = optical_em();
+            c.sensors[0].marker_radius_mm = Some(bad);
+            assert!(err(&c).contains("sensors[0].marker_radius_mm"), "{}", err(&c));
+        }
+        let mut c = optical_em();
+        c.sensors[1].marker_radius_mm = Some(40.0);
+        assert!(err(&c).contains("sensors[1].marker_radius_mm") && err(&c).contains("optical tool"), "{}", err(&c));
+        let mut c = optical_em();
+        c.sensors[0].tip_offset_sd_mm = Some(-0.1);
+        assert!(err(&c).contains("sensors[0].tip_offset_sd_mm"), "{}", err(&c));
     }
 
     #[test]

@@ -50,6 +50,17 @@ pub fn noise_mm(kind: SensorKind, dof: u8) -> f64 {
     }
 }
 
+/// The marker-body radius the optical orientation figure is for (RMS distance of the markers from
+/// their centroid, mm): a tool of radius r turns by that figure × MARKER_RADIUS_MM / r
+/// ([`optical_orientation_noise_deg`]).
+pub const MARKER_RADIUS_MM: f64 = 40.0;
+
+/// Orientation noise of an optical tool whose markers sit `marker_radius_mm` (RMS) from their
+/// centroid, degrees, 1σ per axis: the same marker noise turns a smaller body more.
+pub fn optical_orientation_noise_deg(marker_radius_mm: f64) -> f64 {
+    orientation_noise_deg(SensorKind::Optical, 6) * MARKER_RADIUS_MM / marker_radius_mm
+}
+
 /// Orientation noise of the tool, degrees, 1σ per axis.
 pub fn orientation_noise_deg(kind: SensorKind, dof: u8) -> f64 {
     match kind {

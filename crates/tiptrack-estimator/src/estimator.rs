@@ -48,6 +48,8 @@ struct SensorState {
     tracker: LocalTracker<6>,
     tracker_config: LocalTrackerConfig,
     geometry: Geometry,
+    /// σ² per axis of its tip calibration (a bias of the session: added at the output it anchors).
+    calibration_var: f64,
     stale_ns: i64,
     /// Tool orientation in Reference from the last valid pose (the output borrows it).
     rotation: Matrix3<f64>,
@@ -155,6 +157,7 @@ impl Estimator {
                     tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate_for(s), model()).map_err(model_error)?,
                     tracker_config,
                     geometry: s.geometry(),
+                    calibration_var: s.tip_offset_sd().powi(2),
                     stale_ns: s.stale_timeout_ns(),
                     rotation: Matrix3::identity(),
                     last_valid_arrival_ns: None,
@@ -558,6 +561,7 @@ impl Estimator {
             let s = &self.sensors[i];
             let (z, r) = s.latest?;
             let x = Vector::<6>::new(z[0], z[1], z[2], 0.0, 0.0, 0.0);
+            let r = r + Matrix::<3, 3>::identity() * s.calibration_var;
             return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), sources: vec![i] });
         }
         let live: Vec<bool> = (0..self.sensors.len()).map(|i| self.is_live(i, t_ns)).collect();
@@ -586,6 +590,15 @@ impl Estimator {
             }
         };
         let mut position_cov = block3(&p);
+        if method.corrects_em() {
+            // The EM is corrected against the optical: the fused tip carries the optical tool's
+            // calibration error whole, whatever the weights (the other fusion methods' tips carry
+            // a weighted part of each sensor's: not modelled).
+            let var = self.sensors.iter().find(|s| s.kind == SensorKind::Optical).map_or(0.0, |s| s.calibration_var);
+            for (i, row) in position_cov.iter_mut().enumerate() {
+                row[i] += var;
+            }
+        }
         let corrected = if method.corrects_em() { self.corrections.iter().find(|c| c.method == method).map(|c| c.em) } else { None };
         if let Some(w) = self.disagreement.widening(&sources, corrected) {
             for (i, row) in position_cov.iter_mut().enumerate() {

@@ -77,6 +77,9 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
     if let (true, Some(tip)) = (has(STYLUS), tip_to_stylus) {
         let mut s = SensorConfig::new("optical", STYLUS, SensorKind::Optical);
         s.tip_offset_mm = tip.t.into();
+        // The tool file's marker radius, and the pivot calibration's stated σ.
+        s.marker_radius_mm = h.tools.get(STYLUS).map(|t| t.marker_radius_mm);
+        s.tip_offset_sd_mm = h.frame_sd.get("TipToStylus").map(|c| c.translation_mm);
         s.to_reference = optical_to_ref.to_mat4();
         s.stale_timeout_ms = stale(STYLUS);
         s.latency_max_ms = TRACKER_LATENCY_MAX_MS;

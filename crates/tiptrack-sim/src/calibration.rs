@@ -7,6 +7,7 @@
 //! 0.5–1 mm, hand-eye 0.5 mm / 0.3° (Thompson 2016), pivot 0.2–0.5 mm (Yaniv 2015).
 
 use crate::frame::{rotation_vector, Pose};
+use crate::recording::FrameSd;
 use crate::rng::Rng;
 use crate::scenario::CalibrationConfig;
 
@@ -19,6 +20,14 @@ pub fn error_size(cfg: &CalibrationConfig, name: &str) -> (f64, f64) {
         "TipToStylus" | "ShaftToStylus" | "RigidEndToStylus" => (cfg.pivot_mm, 0.0),
         _ => (0.0, 0.0),
     }
+}
+
+/// What the calibration of the frame `name` states of itself: σ per axis (the 3-D RMS over √3),
+/// as a calibration procedure reports its uncertainty. `None` for a frame taken as exact.
+pub fn stated_sd(cfg: &CalibrationConfig, name: &str) -> Option<FrameSd> {
+    let (mm, deg) = error_size(cfg, name);
+    let per_axis = 1.0 / 3f64.sqrt();
+    (mm > 0.0 || deg > 0.0).then(|| FrameSd { translation_mm: mm * per_axis, rotation_deg: deg * per_axis })
 }
 
 /// The measured value of the frame `name` whose true value is `truth`: translation + N(0, σ²/3)

@@ -173,6 +173,14 @@ mod tests {
     }
 }
 
+/// RMS distance of the markers of `marker_layout(r)` from their centroid (the tool definition's
+/// figure for the orientation noise).
+pub fn marker_rms_radius(r: f64) -> f64 {
+    let m = marker_layout(r);
+    let c: Vector3<f64> = m.iter().sum::<Vector3<f64>>() / 4.0;
+    (m.iter().map(|q| (q - c).norm_squared()).sum::<f64>() / 4.0).sqrt()
+}
+
 /// Four coplanar markers of a body of radius r, in the body frame (an irregular layout, as
 /// marker bodies must be for the tracker to tell them apart).
 pub fn marker_layout(r: f64) -> [Vector3<f64>; 4] {

@@ -113,12 +113,25 @@ fn header(world: &World, seed: u64) -> Header {
     }
     // Point scenarios have nothing to calibrate: their frames stay exact (async-linear unchanged).
     let calibrated = world.instrument().is_some();
+    let mut frame_sd = BTreeMap::new();
     for (name, truth) in &true_frames {
         let given = if calibrated { calibration::measured(&sc.calibration, name, truth, seed) } else { *truth };
         frames.insert(name.clone(), given.to_mat4());
         if calibrated {
             events.true_frames.insert(name.clone(), truth.to_mat4());
+            if let Some(sd) = calibration::stated_sd(&sc.calibration, name) {
+                frame_sd.insert(name.clone(), sd);
+            }
         }
+    }
+    if world.probe.is_some() {
+        // Its error is N(0, calibration_error_mm²) per axis (probe.rs).
+        let sd = sc.sensors.ultrasound.calibration_error_mm;
+        frame_sd.insert("ImageToProbe".to_string(), recording::FrameSd { translation_mm: sd, rotation_deg: 0.0 });
+    }
+    let mut tools = BTreeMap::new();
+    if world.instrument().is_some() && sc.sensors.optical.enabled {
+        tools.insert(optical::STYLUS.to_string(), recording::ToolDefinition { marker_radius_mm: instrument::marker_rms_radius(sc.instrument.marker_radius_mm) });
     }
     if let Some(m) = world.instrument() {
         events.deflections = m
@@ -177,6 +190,8 @@ fn header(world: &World, seed: u64) -> Header {
         scenario: sc.clone(),
         seed,
         frames,
+        frame_sd,
+        tools,
         devices,
         events,
     }

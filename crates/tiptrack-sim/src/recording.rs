@@ -32,10 +32,31 @@ pub struct Header {
     /// calibrations `EM0ToStylus`, `EM1ToStylus`, `TipToStylus`, … (4×4 row-major). The true
     /// ones are in `events.true_frames`.
     pub frames: BTreeMap<String, Mat4>,
+    /// What each calibration of `frames` reports of itself: its σ per axis (what a user has from
+    /// `tiptrack calibrate …`), not the error this session drew (that is in `events.true_frames`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub frame_sd: BTreeMap<String, FrameSd>,
+    /// The tool definitions of the optical tools, by device (what the tracker's tool file says).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub tools: BTreeMap<String, ToolDefinition>,
     /// Every device in the recording, with the sensor (and so the clock) it belongs to.
     pub devices: Vec<Device>,
     /// The episodes that were realised from the seed (ground truth, for evaluation and plots).
     pub events: Events,
+}
+
+/// A calibration's stated uncertainty, 1σ per axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FrameSd {
+    pub translation_mm: f64,
+    pub rotation_deg: f64,
+}
+
+/// An optical tool's marker body.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ToolDefinition {
+    /// RMS distance of the markers from their centroid, mm.
+    pub marker_radius_mm: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -160,6 +160,43 @@ fn calibration_errors_have_the_published_size() {
     }
 }
 
+/// What the header says each calibration states of itself (`frame_sd`) is the size of the errors
+/// drawn: per axis, (error / σ)² averages 1 inside its χ² band over 400 sessions; and the tool
+/// definition's marker radius is the markers' RMS distance from their centroid.
+#[test]
+fn the_stated_calibration_sigmas_are_the_errors_drawn() {
+    let s = Scenario { duration_s: 0.5, ..builtin("or-realistic") };
+    let mut sum: std::collections::BTreeMap<String, (f64, usize)> = Default::default();
+    for seed in 0..400 {
+        let r = simulate(&s, seed);
+        for (name, sd) in &r.header.frame_sd {
+            if name == "ImageToProbe" {
+                continue; // the probe keeps its own convention (its truth is events.image_to_probe)
+            }
+            let (given, real) = (Pose::from_mat4(&r.header.frames[name]), Pose::from_mat4(&r.header.events.true_frames[name]));
+            let e = sum.entry(name.clone()).or_default();
+            for i in 0..3 {
+                e.0 += ((given.t[i] - real.t[i]) / sd.translation_mm).powi(2);
+            }
+            e.1 += 3;
+        }
+        if seed == 0 {
+            let radius = r.header.tools["StylusToOpticalTracker"].marker_radius_mm;
+            assert!((radius - tiptrack_sim::instrument::marker_rms_radius(s.instrument.marker_radius_mm)).abs() < 1e-12);
+            assert!((35.0..45.0).contains(&radius), "{radius}");
+            assert!((r.header.frame_sd["TipToStylus"].translation_mm - s.calibration.pivot_mm / 3f64.sqrt()).abs() < 1e-12);
+        }
+    }
+    for name in ["TipToStylus", "EM0ToStylus", "EM1ToStylus", "EM2ToStylus", "EmTrackerToReference"] {
+        let (ss, n) = sum[name];
+        let m = ss / n as f64;
+        // χ²(n)/n: mean 1, σ √(2/n) (n = 1200); 4σ either side.
+        let band = 4.0 * (2.0 / n as f64).sqrt();
+        eprintln!("{name}: mean (error/σ)² {m:.3} over {n}");
+        assert!((m - 1.0).abs() < band, "{name}: {m} outside 1 ± {band}");
+    }
+}
+
 /// Optical residuals (measured − true stylus position) split into noise (frame-to-frame
 /// differences) and systematic error (what is left after averaging 30 frames).
 fn optical_residuals(s: &Scenario, seed: u64) -> (Vec<[f64; 2]>, Vec<f64>) {

@@ -494,10 +494,11 @@ def sensor_index(path: Path, sensor: str) -> int:
     return names.index(sensor)
 
 
-def write_tip_offset(path: Path, sensor: str, tip: Any, note: str) -> None:
+def write_tip_offset(path: Path, sensor: str, tip: Any, note: str, sd_mm: float | None = None) -> None:
     """Set ``tip_offset_mm`` of the sensor named ``sensor`` in the tiptrack.toml ``path``, with
-    ``note`` as its comment, every other line as it was. The edited text must read back to the old
-    tree with only that key changed, or nothing is written."""
+    ``note`` as its comment, every other line as it was (and ``tip_offset_sd_mm``, the calibration's
+    σ per axis, when ``sd_mm`` is given: the estimator's outputs carry it). The edited text must read
+    back to the old tree with only those keys changed, or nothing is written."""
     import copy
     import os
 
@@ -510,9 +511,14 @@ def write_tip_offset(path: Path, sensor: str, tip: Any, note: str) -> None:
     new = set_sensor_key(text, k, "tip_offset_mm", f"{_scalar(value)}  # {note}")
     want = copy.deepcopy(tree)
     want["sensors"][k]["tip_offset_mm"] = value
+    by_hand = f"tip_offset_mm = {_scalar(value)}"
+    if sd_mm is not None and new is not None:
+        new = set_sensor_key(new, k, "tip_offset_sd_mm", f"{_scalar(float(sd_mm))}  # its σ per axis (RMS of the three)")
+        want["sensors"][k]["tip_offset_sd_mm"] = float(sd_mm)
+        by_hand += f", tip_offset_sd_mm = {_scalar(float(sd_mm))}"
     if new is None or _toml_loads(new) != want:
         raise tt.ConfigError(f"--write-config {path}: cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
-                             f"set it by hand: tip_offset_mm = {_scalar(value)}")
+                             f"set it by hand: {by_hand}")
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(new)
     os.replace(tmp, path)  # whole or not at all
@@ -611,8 +617,9 @@ def _pivot(args: argparse.Namespace) -> int:
     written = []
     if args.write_config is not None:
         note = f"tiptrack calibrate pivot, {args.input.name}, RMS {r.rms_mm:.3f} mm, {datetime.date.today().isoformat()}"
-        write_tip_offset(args.write_config, args.sensor, r.tip_offset, note)
-        written.append(f"  written      tip_offset_mm of sensor {args.sensor!r} in {args.write_config}")
+        sd = float(np.sqrt(np.mean(np.square(tip_sd))))
+        write_tip_offset(args.write_config, args.sensor, r.tip_offset, note, sd)
+        written.append(f"  written      tip_offset_mm and tip_offset_sd_mm ({sd:.3f}) of sensor {args.sensor!r} in {args.write_config}")
     if args.plus_out is not None:
         tool = plus_tool_name(s.name)
         frm, to = args.plus_from or f"{tool}Tip", args.plus_to or tool
