@@ -61,7 +61,8 @@ def test_round_trip_gives_the_montecarlo_numbers(tmp_path: Path, capsys: pytest.
         assert main(["evaluate", str(fused), "--truth", str(rec), "--json"]) == 0
         ev = json.loads(capsys.readouterr().out)
         assert ev["method"] == method
-        for key in ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"):
+        for key in ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent",
+                    "heading_rmse_deg", "heading_rmse_occluded_deg", "orientation_anees", "orientation_anees_band"):
             assert ev[key] == mc["methods"][method][key], (method, key)
     # The limit is the centralized filter on the same recording.
     assert ev["limit"]["centralized"]["tip_rmse_mm"] == mc["methods"]["centralized"]["tip_rmse_mm"]
@@ -80,7 +81,10 @@ def test_montecarlo_json_is_exact_and_deterministic(tmp_path: Path, capsys: pyte
     # No EM or optical tracker in async-linear: those baselines are not applicable.
     assert list(r["methods"]) == ["fused", "fused_independent", "fused_ci", "centralized"]
     for m in r["methods"].values():
-        assert set(m) == {"tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent"}
+        assert set(m) == {"tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent",
+                          "heading_rmse_deg", "heading_rmse_occluded_deg", "orientation_anees", "orientation_anees_band"}
+        # A point has no axis: nothing to score there.
+        assert m["heading_rmse_deg"] is None and m["orientation_anees"] is None
         assert m["anees_band"] == pytest.approx(list(tt.average_chi2_band(3, 3)))
         # The batch-means band is around the 3 degrees of freedom, and its verdict matches it.
         lo, hi = m["nees_batch_band"]

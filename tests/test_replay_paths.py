@@ -35,8 +35,11 @@ def check_same_track(outs: dict[str, Path]) -> int:
     cov = np.array([r["cov_mm2"] for r in rows])
 
     a = np.load(outs["npz"])
-    assert sorted(a.files) == ["position_cov", "status", "t_ns", "tip_to_reference"]
+    assert sorted(a.files) == ["axis_cov", "position_cov", "status", "t_ns", "tip_axis", "tip_to_reference"]
     np.testing.assert_array_equal(a["t_ns"], t)
+    # The tip's axis as the jsonl has it (a unit vector); fused states no covariance for it.
+    np.testing.assert_array_equal(a["tip_axis"], np.array([r["heading"] for r in rows]))
+    assert np.allclose(np.linalg.norm(a["tip_axis"], axis=1), 1.0) and np.isnan(a["axis_cov"]).all()
     np.testing.assert_array_equal(a["tip_to_reference"][:, :3, 3], tip)
     np.testing.assert_array_equal(a["position_cov"], cov)
     assert set(a["status"]) <= {"OK", "INVALID"} and (a["status"] == "OK").any()

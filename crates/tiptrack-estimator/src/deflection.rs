@@ -148,6 +148,16 @@ fn frame_with_z(z: &Vector3<f64>) -> nalgebra::Matrix3<f64> {
     nalgebra::Matrix3::from_columns(&[x, z.cross(&x), z])
 }
 
+/// The tip's axis through the bend ([`Deflection::tip_axis`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct TipAxis {
+    pub axis: Vector3<f64>,
+    pub cov: Matrix3<f64>,
+    /// The straight tip's axis (the base's z) and the optical tool's rotation, both in Reference.
+    pub straight: Vector3<f64>,
+    pub tool_rotation: Matrix3<f64>,
+}
+
 fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
     Rotation3::from_matrix_unchecked(*r).scaled_axis()
 }
@@ -333,9 +343,36 @@ impl Deflection {
     /// (UNKNOWN_SD_RAD). Before the first coil sample the prior holds: the tool is taken up straight.
     pub(crate) fn tip(&self, t_ns: Nanos, matrix: &Mat4) -> (Vector3<f64>, Matrix3<f64>) {
         let base = self.optical_base(matrix);
+        // The bend last seen is still the best guess while lost; its uncertainty at most an unknown bend's.
+        let (u, pu) = self.known_bend(t_ns);
+        let k = tip_kinematics(&base.pose, &self.tip, &u);
+        let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose() + k.dp_du * pu * k.dp_du.transpose();
+        (k.p, 0.5 * (cov + cov.transpose()))
+    }
+
+    /// The tip's axis (unit, Reference) at `t_ns` through the bend, with its covariance
+    /// Cov(a) = A_pose Σ_pose A_pose' + A_u P_u A_u' (rad², in the plane across a), and the
+    /// straight tip's axis and the optical tool's rotation (ToolToReference) of the same base:
+    /// from the optical tool's poses around `t_ns`, else the shaft coil's; `None` without either.
+    /// A bend not known (lost) is the last one seen with at most an unknown bend's uncertainty.
+    pub(crate) fn tip_axis(&self, t_ns: Nanos) -> Option<TipAxis> {
+        let base = self.base_at(t_ns)?;
+        let (u, pu) = self.known_bend(t_ns);
+        let k = tip_kinematics(&base.pose, &self.tip, &u);
+        let cov = k.da_dpose * base.cov * k.da_dpose.transpose() + k.da_du * pu * k.da_du.transpose();
+        Some(TipAxis {
+            axis: k.a,
+            cov: 0.5 * (cov + cov.transpose()),
+            straight: base.pose.r * Vector3::z(),
+            tool_rotation: base.pose.r * self.base_in_tool.r.transpose(),
+        })
+    }
+
+    /// û and its covariance for giving the tip: the estimate, or, while the bend is lost, the bend
+    /// last seen (0 past half a turn) with at most an unknown bend's uncertainty.
+    fn known_bend(&self, t_ns: Nanos) -> (Vector2<f64>, Matrix2<f64>) {
         let (mut u, mut pu, _) = self.bend_at(t_ns);
         if lost(&pu) {
-            // The bend last seen is still the best guess; its uncertainty is at most an unknown bend's.
             if !(u.norm() < MAX_THETA_RAD) {
                 u = Vector2::zeros();
             }
@@ -344,9 +381,7 @@ impl Deflection {
                 pu *= UNKNOWN_SD_RAD.powi(2) / largest;
             }
         }
-        let k = tip_kinematics(&base.pose, &self.tip, &u);
-        let cov = k.dp_dpose * base.cov * k.dp_dpose.transpose() + k.dp_du * pu * k.dp_du.transpose();
-        (k.p, 0.5 * (cov + cov.transpose()))
+        (u, pu)
     }
 
     /// A tip-coil sample at `t_ns`: its position `z` (corrected for the distortion, covariance

@@ -42,7 +42,7 @@ use tiptrack_core::{Matrix, Nanos, Vector};
 
 use crate::config::{EstimatorConfig, Mat4, SensorConfig, SensorKind};
 use crate::datasheet;
-use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus};
+use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus, TipAxis};
 use crate::error::EstimatorError;
 use crate::geometry::{translation_of, Geometry};
 use crate::method::Method;
@@ -609,6 +609,12 @@ impl EmCorrection {
             // The patent: the latest frame's bias as it is; before the first, uncorrected.
             _ => Some(self.latest.map_or((Vector3::zeros(), Matrix3::identity() * self.distortion_var), |b| (b.b, b.cov_corrected))),
         }
+    }
+
+    /// The tip's axis at `t_ns` through the bend state (`tiptrack` with a flexible segment), with
+    /// its covariance (deflection.rs `tip_axis`); `None` without a bend state or a base.
+    pub(crate) fn tip_axis(&self, t_ns: Nanos) -> Option<TipAxis> {
+        self.bend.as_ref()?.state.tip_axis(t_ns)
     }
 
     /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others), with

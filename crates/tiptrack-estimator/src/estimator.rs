@@ -110,6 +110,12 @@ fn tip_matrix(rotation: &Matrix3<f64>, x: &Vector<6>) -> Mat4 {
     crate::geometry::mat4(rotation, &Vector3::new(x[0], x[1], x[2]))
 }
 
+/// The smallest rotation taking the direction `from` onto `to` (identity when they are opposite,
+/// which a bend of under half a turn never makes them).
+fn turn_onto(from: &Vector3<f64>, to: &Vector3<f64>) -> Matrix3<f64> {
+    nalgebra::Rotation3::rotation_between(from, to).map_or_else(Matrix3::identity, |r| r.into_inner())
+}
+
 fn block3<const N: usize>(p: &Matrix<N, N>) -> [[f64; 3]; 3] {
     std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)]))
 }
@@ -562,11 +568,12 @@ impl Estimator {
             let (z, r) = s.latest?;
             let x = Vector::<6>::new(z[0], z[1], z[2], 0.0, 0.0, 0.0);
             let r = r + Matrix::<3, 3>::identity() * s.calibration_var;
-            return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), sources: vec![i] });
+            return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), heading_cov: None, sources: vec![i] });
         }
         let live: Vec<bool> = (0..self.sensors.len()).map(|i| self.is_live(i, t_ns)).collect();
         let freshest = self.freshest(&live)?;
-        let rotation = self.sensors[freshest].rotation;
+        let mut rotation = self.sensors[freshest].rotation;
+        let mut heading_cov = None;
         let (x, p, sources) = match method {
             Method::Interim => {
                 let s = &self.sensors[freshest];
@@ -579,7 +586,14 @@ impl Estimator {
                 (g.x, g.p, (0..live.len()).filter(|&i| live[i]).collect())
             }
             m if m.corrects_em() => {
-                let (x, p, used) = self.corrections.iter_mut().find(|c| c.method == m)?.fuse(t_ns)?;
+                let c = self.corrections.iter_mut().find(|c| c.method == m)?;
+                // The tip's axis through the bend: the optical tool's rotation turned from the
+                // straight tip's axis to it (the tool's own roll kept), with its covariance.
+                if let Some(a) = c.tip_axis(t_ns) {
+                    rotation = turn_onto(&a.straight, &a.axis) * a.tool_rotation;
+                    heading_cov = Some(block3(&a.cov));
+                }
+                let (x, p, used) = c.fuse(t_ns)?;
                 (x, p, used.into_iter().filter(|&i| live[i]).collect())
             }
             m => {
@@ -607,7 +621,7 @@ impl Estimator {
                 }
             }
         }
-        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov, sources })
+        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov, heading_cov, sources })
     }
 
     /// Work that may wait until the outputs have gone out (the online clocks' learning from the

@@ -31,6 +31,10 @@ pub struct FusedTip {
     pub tip_to_reference: Mat4,
     /// Covariance of the tip position in Reference, mm².
     pub position_cov: [[f64; 3]; 3],
+    /// Covariance (rad², Reference) of the tip's axis, the z column of `tip_to_reference`, in the
+    /// plane across it, when the method estimates the axis (`tiptrack` with a flexible segment:
+    /// the shaft's pose through the bend state); `None` where the rotation is a sensor's as it came.
+    pub heading_cov: Option<[[f64; 3]; 3]>,
     /// Sensors the estimate rests on (indices into the configuration).
     pub sources: Vec<usize>,
 }

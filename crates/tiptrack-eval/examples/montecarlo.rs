@@ -1,5 +1,5 @@
 //! Monte Carlo from the command line, natively (no Python), with its wall time:
-//! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]`
+//! `cargo run --release -p tiptrack-eval --example montecarlo -- SCENARIO [RUNS] [SEED] [WORKERS]` (a name or a .toml path)
 //! (`METHODS=fused,tiptrack` runs only those; `Q=3000` sets the process noise).
 
 use std::time::Instant;
@@ -9,7 +9,11 @@ use tiptrack_sim::Scenario;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
-    let scenario = Scenario::builtin(a.get(1).map_or("nominal", String::as_str)).expect("a built-in scenario");
+    let name = a.get(1).map_or("nominal", String::as_str);
+    // A built-in name or the path of a scenario file.
+    let scenario = Scenario::builtin(name).unwrap_or_else(|_| {
+        Scenario::from_toml_str(&std::fs::read_to_string(name).expect("a built-in name or a readable scenario file")).expect("a valid scenario file")
+    });
     let mut cfg = Config::new(scenario, a.get(2).and_then(|s| s.parse().ok()).unwrap_or(10), a.get(3).and_then(|s| s.parse().ok()).unwrap_or(1));
     cfg.workers = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(2);
     if let Ok(list) = std::env::var("METHODS") {

@@ -4,6 +4,7 @@
 //! (what `tiptrack montecarlo` computes, without Python). Columns: tip RMSE, RMSE while the
 //! stylus is occluded, p95, max (mm),
 //! position ANEES with its band, and the batch-means test (mean, band; `ok` when consistent).
+//! HEADING=1: also each method's tip-axis error (deg, overall and occluded) and axis NEES, on stderr.
 
 use tiptrack_eval::montecarlo::{self, Config};
 use tiptrack_sim::Scenario;
@@ -33,6 +34,10 @@ fn main() {
         let mc = montecarlo::run(&cfg, &|_, _| {}).expect("runs");
         for m in &mc.methods {
             let s = &m.summary;
+            if std::env::var("HEADING").is_ok() {
+                let f = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.2}"));
+                eprintln!("{name} {} heading {} occluded {} NEES {} {:?}", m.name, f(s.heading_rmse_deg), f(s.heading_rmse_occluded_deg), f(s.orientation_anees), s.orientation_anees_band);
+            }
             let batch = s.nees_batch.as_ref().map_or("–".to_string(), |b| {
                 format!("{:.2} [{:.2}, {:.2}] {}", b.mean, b.band.0, b.band.1, if b.consistent { "ok" } else { "out" })
             });

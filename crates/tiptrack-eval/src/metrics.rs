@@ -24,6 +24,8 @@ use crate::track::{SensorNis, TipTrack};
 pub const WARMUP_NS: Nanos = 1_000_000_000;
 pub const CONFIDENCE: f64 = 0.95;
 pub const NEES_DOF: usize = 3;
+/// Degrees of freedom of the tip axis' error (the plane across the axis).
+pub const HEADING_DOF: usize = 2;
 
 /// The true tip at `t_ns`: linear between the truth samples around it (10 ms apart by default);
 /// `None` outside the truth's span.
@@ -36,6 +38,37 @@ pub fn truth_at(truth: &[Truth], t_ns: Nanos) -> Option<Vector3<f64>> {
     let a = truth.get(k.checked_sub(1)?)?;
     let w = (t_ns - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
     Some(Vector3::from(a.tip_mm) * (1.0 - w) + Vector3::from(b.tip_mm) * w)
+}
+
+/// The true tip axis (z of TipToReference) at `t_ns`, between the truth instants around it.
+pub fn axis_at(truth: &[Truth], t_ns: Nanos) -> Option<Vector3<f64>> {
+    let k = truth.partition_point(|s| s.t_ns < t_ns);
+    let z = |s: &Truth| s.tip_to_reference.map(|m| Vector3::new(m[0][2], m[1][2], m[2][2]));
+    let b = z(truth.get(k)?)?;
+    let Some(a) = k.checked_sub(1).and_then(|j| truth.get(j)).and_then(z) else { return Some(b) };
+    let (ta, tb) = (truth[k - 1].t_ns, truth[k].t_ns);
+    let w = if tb > ta { (t_ns - ta) as f64 / (tb - ta) as f64 } else { 1.0 };
+    Some((a * (1.0 - w) + b * w).normalize())
+}
+
+/// The angle (degrees) between an estimated tip axis and the true one, and, with the estimate's
+/// covariance (rad², across the axis), the NEES of the error in the plane across the estimate
+/// (2 dof; NaN without a covariance or where it is not positive definite there).
+pub fn heading_error(estimate: &Vector3<f64>, truth: &Vector3<f64>, cov: Option<[[f64; 3]; 3]>) -> (f64, f64) {
+    let a = estimate.normalize();
+    let angle = a.dot(truth).clamp(-1.0, 1.0).acos().to_degrees();
+    let nees = cov.map_or(f64::NAN, |c| {
+        let c = Matrix3::from_fn(|i, j| c[i][j]);
+        // A basis of the plane across a.
+        let helper = if a.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let b1 = (helper - a * a.dot(&helper)).normalize();
+        let b2 = a.cross(&b1);
+        let e = truth - a;
+        let e2 = nalgebra::Vector2::new(b1.dot(&e), b2.dot(&e));
+        let c2 = nalgebra::Matrix2::new(b1.dot(&(c * b1)), b1.dot(&(c * b2)), b2.dot(&(c * b1)), b2.dot(&(c * b2)));
+        c2.try_inverse().filter(|_| c2.determinant() > 0.0).map_or(f64::NAN, |inv| (e2.transpose() * inv * e2)[0])
+    });
+    (angle, nees)
 }
 
 /// Whether the marker was occluded at `t_ns` (the truth sample at or after it).
@@ -64,6 +97,12 @@ pub struct Scored {
     pub nees: Vec<f64>,
     /// The instrument's optical marker was occluded then (truth).
     pub occluded: Vec<bool>,
+    /// Angle between the output's tip axis (z of TipToReference) and the true tip's, degrees
+    /// (NaN where the track or the truth has no axis).
+    pub heading_err_deg: Vec<f64>,
+    /// NEES of the axis error across the axis (2 dof) where the method states the axis'
+    /// covariance; NaN elsewhere.
+    pub heading_nees: Vec<f64>,
 }
 
 /// The summary of one run (or of pooled runs).
@@ -83,6 +122,14 @@ pub struct Summary {
     /// Batch-means test of the per-time (run-averaged) NEES series at `CONFIDENCE`: its mean,
     /// band, p-value, correlation time and verdict. `None` for fewer than 20 scored times.
     pub nees_batch: Option<BatchNees>,
+    /// RMS of the tip axis' angular error (degrees), overall and while occluded (`None`: no axis
+    /// scored, or never occluded).
+    pub heading_rmse_deg: Option<f64>,
+    pub heading_rmse_occluded_deg: Option<f64>,
+    /// The axis NEES (2 dof) averaged as the position ANEES is, with its band (`None` where the
+    /// method states no axis covariance).
+    pub orientation_anees: Option<f64>,
+    pub orientation_anees_band: Option<(f64, f64)>,
 }
 
 impl Summary {
@@ -95,7 +142,7 @@ impl Summary {
 impl Scored {
     /// Scores `track` at its output times from `warmup_ns` on that lie within the truth.
     pub fn new(track: &TipTrack, truth: &[Truth], warmup_ns: Nanos) -> Scored {
-        let mut s = Scored { t_ns: Vec::new(), err_mm: Vec::new(), nees: Vec::new(), occluded: Vec::new() };
+        let mut s = Scored { t_ns: Vec::new(), err_mm: Vec::new(), nees: Vec::new(), occluded: Vec::new(), heading_err_deg: Vec::new(), heading_nees: Vec::new() };
         for k in 0..track.len() {
             let t = track.t_ns[k];
             if t < warmup_ns {
@@ -108,6 +155,12 @@ impl Scored {
             s.err_mm.push(e.norm());
             s.nees.push(nees(&e, &p).unwrap_or(f64::NAN));
             s.occluded.push(occluded_at(truth, t));
+            let (err, nees) = match (track.heading.get(k).copied().flatten(), axis_at(truth, t)) {
+                (Some(a), Some(truth_axis)) => heading_error(&Vector3::from(a), &truth_axis, track.heading_cov.get(k).copied().flatten()),
+                _ => (f64::NAN, f64::NAN),
+            };
+            s.heading_err_deg.push(err);
+            s.heading_nees.push(nees);
         }
         s
     }
@@ -134,7 +187,38 @@ pub fn summarize(runs: &[Scored]) -> Summary {
     let anees = valid.iter().sum::<f64>() / valid.len() as f64;
     let inside = valid.iter().filter(|&&v| v >= anees_band.0 && v <= anees_band.1).count() as f64 / valid.len() as f64;
     let nees_batch = batch_nees_test(&valid, NEES_DOF, CONFIDENCE);
-    Summary { n, rmse_mm, rmse_occluded_mm, p95_mm: quantile_sorted(&all, 0.95), max_mm: all.last().copied().unwrap_or(f64::NAN), anees, anees_band, inside, nees_batch }
+    let rms_of = |keep: &dyn Fn(bool) -> bool| {
+        let v: Vec<f64> = runs.iter().flat_map(|r| r.heading_err_deg.iter().zip(&r.occluded).filter(|(e, &o)| e.is_finite() && keep(o)).map(|(e, _)| e * e)).collect();
+        (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt())
+    };
+    let (heading_rmse_deg, heading_rmse_occluded_deg) = (rms_of(&|_| true), rms_of(&|o| o));
+    // As the position ANEES: per time over runs, then over time; only times with a stated axis.
+    let mut acc: std::collections::BTreeMap<Nanos, (f64, usize)> = std::collections::BTreeMap::new();
+    for r in runs {
+        for (&t, &v) in r.t_ns.iter().zip(&r.heading_nees).filter(|(_, v)| v.is_finite()) {
+            let e = acc.entry(t).or_insert((0.0, 0));
+            e.0 += v;
+            e.1 += 1;
+        }
+    }
+    let per_time: Vec<f64> = acc.values().map(|(s, c)| s / *c as f64).collect();
+    let orientation_anees = (!per_time.is_empty()).then(|| per_time.iter().sum::<f64>() / per_time.len() as f64);
+    let orientation_anees_band = orientation_anees.map(|_| average_chi2_band(m, HEADING_DOF, CONFIDENCE));
+    Summary {
+        n,
+        rmse_mm,
+        rmse_occluded_mm,
+        p95_mm: quantile_sorted(&all, 0.95),
+        max_mm: all.last().copied().unwrap_or(f64::NAN),
+        anees,
+        anees_band,
+        inside,
+        nees_batch,
+        heading_rmse_deg,
+        heading_rmse_occluded_deg,
+        orientation_anees,
+        orientation_anees_band,
+    }
 }
 
 /// Average NEES over runs at each output time any run was scored at, in time order.

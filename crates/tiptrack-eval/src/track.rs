@@ -87,6 +87,10 @@ pub struct TipTrack {
     pub t_ns: Vec<Nanos>,
     pub tip_mm: Vec<[f64; 3]>,
     pub cov_mm2: Vec<[[f64; 3]; 3]>,
+    /// The tip's axis (z of TipToReference, unit), and its covariance (rad²) where the method
+    /// estimates it (FusedTip::heading_cov); `None` in tracks written before either was kept.
+    pub heading: Vec<Option<[f64; 3]>>,
+    pub heading_cov: Vec<Option<[[f64; 3]; 3]>>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -117,6 +121,10 @@ struct Row {
     t_ns: Nanos,
     tip_mm: [f64; 3],
     cov_mm2: [[f64; 3]; 3],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    heading: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    heading_cov: Option<[[f64; 3]; 3]>,
 }
 
 impl TipTrack {
@@ -136,6 +144,8 @@ impl TipTrack {
             t_ns: Vec::new(),
             tip_mm: Vec::new(),
             cov_mm2: Vec::new(),
+            heading: Vec::new(),
+            heading_cov: Vec::new(),
         }
     }
 
@@ -151,6 +161,16 @@ impl TipTrack {
         self.t_ns.push(t_ns);
         self.tip_mm.push([x[0], x[1], x[2]]);
         self.cov_mm2.push(std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])));
+        self.heading.push(None);
+        self.heading_cov.push(None);
+    }
+
+    /// The last output's tip axis and, where the method estimates it, its covariance.
+    pub fn set_heading(&mut self, axis: [f64; 3], cov: Option<[[f64; 3]; 3]>) {
+        if let (Some(h), Some(c)) = (self.heading.last_mut(), self.heading_cov.last_mut()) {
+            *h = Some(axis);
+            *c = cov;
+        }
     }
 
     pub fn write_jsonl(&self, out: &mut impl Write) -> Result<(), EvalError> {
@@ -173,7 +193,8 @@ impl TipTrack {
         serde_json::to_writer(&mut *out, &h).map_err(json)?;
         out.write_all(b"\n")?;
         for k in 0..self.len() {
-            serde_json::to_writer(&mut *out, &Row { t_ns: self.t_ns[k], tip_mm: self.tip_mm[k], cov_mm2: self.cov_mm2[k] }).map_err(json)?;
+            let row = Row { t_ns: self.t_ns[k], tip_mm: self.tip_mm[k], cov_mm2: self.cov_mm2[k], heading: self.heading[k], heading_cov: self.heading_cov[k] };
+            serde_json::to_writer(&mut *out, &row).map_err(json)?;
             out.write_all(b"\n")?;
         }
         Ok(())
@@ -208,6 +229,8 @@ impl TipTrack {
             t.t_ns.push(r.t_ns);
             t.tip_mm.push(r.tip_mm);
             t.cov_mm2.push(r.cov_mm2);
+            t.heading.push(r.heading);
+            t.heading_cov.push(r.heading_cov);
         }
         Ok(t)
     }

@@ -78,6 +78,11 @@ fn track_to_dict<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyDi
     let cov: Vec<Vec<Vec<f64>>> = t.cov_mm2.iter().map(|c| c.iter().map(|r| r.to_vec()).collect()).collect();
     d.set_item("tip_mm", if tip.is_empty() { PyArray2::zeros(py, [0, 3], false) } else { PyArray2::from_vec2(py, &tip)? })?;
     d.set_item("cov_mm2", if cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &cov)? })?;
+    // The tip's axis (z of TipToReference) and its covariance across it (rad²; NaN where none).
+    let axis: Vec<Vec<f64>> = t.heading.iter().map(|a| a.unwrap_or([f64::NAN; 3]).to_vec()).collect();
+    let axis_cov: Vec<Vec<Vec<f64>>> = t.heading_cov.iter().map(|c| c.unwrap_or([[f64::NAN; 3]; 3]).iter().map(|r| r.to_vec()).collect()).collect();
+    d.set_item("tip_axis", if axis.is_empty() { PyArray2::zeros(py, [0, 3], false) } else { PyArray2::from_vec2(py, &axis)? })?;
+    d.set_item("axis_cov", if axis_cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &axis_cov)? })?;
     d.set_item("nis", nis_list(py, t)?)?;
     d.set_item("rejected", t.rejected)?;
     d.set_item("clocks", &t.clocks)?;
@@ -138,6 +143,11 @@ fn summary_to_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyD
     d.set_item("nees_batch_p", b.map(|b| b.p_value))?;
     d.set_item("nees_corr_time", b.map(|b| b.corr_time))?;
     d.set_item("nees_consistent", b.map(|b| b.consistent))?;
+    // The tip's axis (issue 14): angular error, and its NEES where the method states a covariance.
+    d.set_item("heading_rmse_deg", s.heading_rmse_deg)?;
+    d.set_item("heading_rmse_occluded_deg", s.heading_rmse_occluded_deg)?;
+    d.set_item("orientation_anees", s.orientation_anees)?;
+    d.set_item("orientation_anees_band", s.orientation_anees_band.map(|b| vec![b.0, b.1]))?;
     d.set_item("n", s.n)?;
     Ok(d)
 }
@@ -327,6 +337,8 @@ fn montecarlo_run<'py>(
         x.set_item("err_mm", PyArray1::from_slice(py, &s.err_mm))?;
         x.set_item("nees", PyArray1::from_slice(py, &s.nees))?;
         x.set_item("occluded", PyArray1::from_slice(py, &s.occluded))?;
+        x.set_item("heading_err_deg", PyArray1::from_slice(py, &s.heading_err_deg))?;
+        x.set_item("heading_nees", PyArray1::from_slice(py, &s.heading_nees))?;
         scored.append(x)?;
     }
     d.set_item("scored", scored)?;
@@ -386,6 +398,8 @@ fn montecarlo_combine<'py>(
                 err_mm: field("err_mm")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
                 nees: field("nees")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
                 occluded: field("occluded")?.extract::<numpy::PyReadonlyArray1<bool>>()?.as_slice()?.to_vec(),
+                heading_err_deg: field("heading_err_deg")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
+                heading_nees: field("heading_nees")?.extract::<numpy::PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
             });
         }
         let mut clock_list = Vec::new();

@@ -17,6 +17,9 @@ pub const COVARIANCE_DEVICE: &str = "TipCovariance";
 pub const SERVICE_STATUS_DEVICE: &str = "TipTrackStatus";
 /// v2 metadata key: the 9 entries of the 3×3 position covariance, row-major, mm², space-separated.
 pub const COVARIANCE_KEY: &str = "PositionCovariance";
+/// v2 metadata key, where the method estimates the tip's axis (z of the TRANSFORM's rotation):
+/// its 3×3 covariance across the axis, row-major, rad², space-separated.
+pub const AXIS_COVARIANCE_KEY: &str = "TipAxisCovariance";
 
 /// One message in both header versions.
 #[derive(Debug, Clone)]
@@ -54,22 +57,34 @@ fn string(device: &str, t_ns: i64, json: &str) -> Result<Outgoing, ServiceError>
 struct CovarianceJson<'a> {
     t_ns: i64,
     position_covariance_mm2: &'a [[f64; 3]; 3],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    axis_covariance_rad2: Option<&'a [[f64; 3]; 3]>,
     sources: Vec<&'a str>,
+}
+
+fn flat(m: &[[f64; 3]; 3]) -> String {
+    m.iter().flatten().map(|v| v.to_string()).collect::<Vec<_>>().join(" ")
 }
 
 /// TRANSFORM `device` + STRING `TipCovariance` for one fused tip.
 pub fn fused_messages(device: &str, tip: &FusedTip, sensor_names: &[String]) -> Result<Vec<Outgoing>, ServiceError> {
-    let cov: Vec<String> = tip.position_cov.iter().flatten().map(|v| v.to_string()).collect();
     let sources: Vec<&str> = tip.sources.iter().filter_map(|&i| sensor_names.get(i).map(String::as_str)).collect();
-    let meta = [
+    let mut meta = vec![
         ("TransformStatus", "OK".to_string()),
-        (COVARIANCE_KEY, cov.join(" ")),
+        (COVARIANCE_KEY, flat(&tip.position_cov)),
         ("TipTrackSources", sources.join(",")),
     ];
+    if let Some(c) = &tip.heading_cov {
+        meta.push((AXIS_COVARIANCE_KEY, flat(c)));
+    }
     let transform = both(device, tip.t_ns, Content::Transform(Transform::new(tip.tip_to_reference)), &meta)?;
-    let json =
-        serde_json::to_string(&CovarianceJson { t_ns: tip.t_ns, position_covariance_mm2: &tip.position_cov, sources })
-            .expect("covariance serialises");
+    let json = serde_json::to_string(&CovarianceJson {
+        t_ns: tip.t_ns,
+        position_covariance_mm2: &tip.position_cov,
+        axis_covariance_rad2: tip.heading_cov.as_ref(),
+        sources,
+    })
+    .expect("covariance serialises");
     Ok(vec![transform, string(COVARIANCE_DEVICE, tip.t_ns, &json)?])
 }
 
@@ -101,7 +116,7 @@ impl OutputDigest {
     pub fn add(&mut self, tip: &FusedTip) {
         use std::hash::Hasher;
         self.h.write_i64(tip.t_ns);
-        for v in tip.tip_to_reference.iter().flatten().chain(tip.position_cov.iter().flatten()) {
+        for v in tip.tip_to_reference.iter().flatten().chain(tip.position_cov.iter().flatten()).chain(tip.heading_cov.iter().flatten().flatten()) {
             self.h.write_u64(v.to_bits());
         }
         for &s in &tip.sources {

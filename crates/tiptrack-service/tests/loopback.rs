@@ -67,6 +67,12 @@ fn live_run_then_bit_exact_replay() {
     assert_eq!(live.pipeline, TIPTRACK_NAME);
     let src = tips2.last().unwrap().metadata.get_str("TipTrackSources").expect("sources metadata");
     assert_eq!(src, "optical,em2", "both sensors fused");
+    // The tip's axis through the bend state (a flexible segment is configured): its covariance
+    // across the axis, rad², as metadata beside the rotation.
+    let axis = tips2.last().unwrap().metadata.get_str("TipAxisCovariance").expect("axis covariance metadata");
+    let axis: Vec<f64> = axis.split(' ').map(|v| v.parse().unwrap()).collect();
+    assert!(axis.len() == 9 && axis.iter().all(|v| v.is_finite()), "{axis:?}");
+    assert!(axis[0] + axis[4] + axis[8] > 0.0 && axis[0] + axis[4] + axis[8] < 0.1, "axis variance {axis:?} rad²");
 
     // The service saw the stand-in's messages with their status metadata.
     let optical = &live.sensors[0];

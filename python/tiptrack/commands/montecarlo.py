@@ -16,9 +16,12 @@ Student-t band for their mean), which respects the errors' correlation in time w
 band is lenient; "consistent" is its verdict.
 ``--json`` prints exactly ``{"scenario", "runs", "methods": {NAME: {"tip_rmse_mm",
 "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch",
-"nees_batch_band", "nees_consistent"}}}`` (``tip_rmse_occluded_mm``: the RMSE over the output times
-while the stylus is occluded, null if it never is; the last three null where the series is too
-short to test).
+"nees_batch_band", "nees_consistent", "heading_rmse_deg", "heading_rmse_occluded_deg",
+"orientation_anees", "orientation_anees_band"}}}`` (``tip_rmse_occluded_mm``: the RMSE over the
+output times while the stylus is occluded, null if it never is; the ``nees_batch*`` three null
+where the series is too short to test; ``heading_*``: the RMS angle between the output's tip axis,
+z of ``TipToReference``, and the true tip's; ``orientation_*``: that axis' NEES across it, 2 dof,
+null where the method states no axis covariance).
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-JSON_KEYS = ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent")
+JSON_KEYS = ("tip_rmse_mm", "tip_rmse_occluded_mm", "tip_p95_mm", "tip_max_mm", "anees", "anees_band", "nees_batch", "nees_batch_band", "nees_consistent",
+             "heading_rmse_deg", "heading_rmse_occluded_deg", "orientation_anees", "orientation_anees_band")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -130,6 +134,15 @@ def format_table(r: dict[str, Any]) -> str:
         occ = m.get("tip_rmse_occluded_mm")
         occ_s = f"{occ:7.3f}" if occ is not None else f"{'-':>7}"
         lines.append(f"  {name:<18} {m['tip_rmse_mm']:7.3f} {occ_s} {m['tip_p95_mm']:7.3f} {m['tip_max_mm']:8.3f} {m['anees']:9.2f}  {inside:<7}   {batch}")
+    heads = [(n, m) for n, m in r["methods"].items() if m.get("heading_rmse_deg") is not None]
+    if heads:
+        def occl(m: dict[str, Any]) -> str:
+            return f" ({m['heading_rmse_occluded_deg']:.2f})" if m.get("heading_rmse_occluded_deg") is not None else ""
+        lines.append("  tip axis, RMS error in deg (occluded): " + ", ".join(f"{n} {m['heading_rmse_deg']:.2f}{occl(m)}" for n, m in heads))
+        for n, m in heads:
+            if m.get("orientation_anees") is not None:
+                a, b = m["orientation_anees_band"]
+                lines.append(f"  tip axis NEES of {n}: {m['orientation_anees']:.2f} in [{a:.2f}, {b:.2f}] (2 dof: the plane across the axis)")
     if r.get("pcrlb_rmse_mm") is not None:
         lines.append(f"  {'PCRLB':<18} {r['pcrlb_rmse_mm']:7.3f}   (sqrt of the mean trace of the position bound)")
     for c in r.get("clocks_found", []):

@@ -9,14 +9,17 @@ suffix of ``--out`` chooses what is written:
 
 - ``.jsonl``: the fused-track file below (what ``tiptrack evaluate`` reads);
 - ``.npz``: ``t_ns`` (n,), ``tip_to_reference`` (n, 4, 4), ``position_cov`` (n, 3, 3) as ``serve
-  --out`` writes them, and ``status`` (n,) ``OK`` / ``INVALID``;
+  --out`` writes them, ``status`` (n,) ``OK`` / ``INVALID``, ``tip_axis`` (n, 3: the tip's axis,
+  z of the rotation ``serve`` streams) and ``axis_cov`` (n, 3, 3: its covariance across the axis,
+  rad², where the method estimates it — ``tiptrack`` with a flexible segment — NaN elsewhere);
 - ``.igs.mha`` (or ``.mha``, ``.nrrd``): a PLUS sequence file Slicer's Sequences module opens:
   per frame ``TipToReferenceTransform`` with ``TipToReferenceTransformStatus`` and the position
   covariance as the field ``TipToReferencePositionCovariance`` (mm², 9 numbers row-major), read
   back by ``tiptrack.formats.plus.read``.
 
-The methods fuse the tip's position only: the rotation of ``tip_to_reference`` is the identity
-(``serve`` streams the freshest valid pose's rotation). A time whose tip or covariance is not
+The rotation of ``tip_to_reference`` here is the identity; ``serve`` streams the estimated one
+(``tiptrack``: the optical tool's turned through the bend state onto the tip's axis; the other
+methods: the freshest valid pose's, as it came), whose axis is ``tip_axis``. A time whose tip or covariance is not
 finite is ``INVALID``.
 
 Methods: ``em_raw``, ``optical_rigid``, ``fused``, ``fused_independent``, ``fused_ci``,
@@ -86,15 +89,18 @@ def track_arrays(r: dict[str, Any]) -> dict[str, np.ndarray]:
     m = np.broadcast_to(np.eye(4), (t.size, 4, 4)).copy()
     m[:, :3, 3] = tip
     ok = np.isfinite(tip).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
-    return {"t_ns": t, "tip_to_reference": m, "position_cov": cov, "status": np.where(ok, "OK", "INVALID")}
+    out = {"t_ns": t, "tip_to_reference": m, "position_cov": cov, "status": np.where(ok, "OK", "INVALID")}
+    if "tip_axis" in r:  # the tip's axis, and its covariance where the method estimates it (NaN: not)
+        out["tip_axis"] = np.asarray(r["tip_axis"], dtype=np.float64).reshape(-1, 3)
+        out["axis_cov"] = np.asarray(r["axis_cov"], dtype=np.float64).reshape(-1, 3, 3)
+    return out
 
 
 def write_track(r: dict[str, Any], out: Path, kind: str, method: str, source: Path) -> None:
     """Write the track of ``r`` (``native.replay``'s dict) as ``.npz`` or a PLUS sequence file."""
     a = track_arrays(r)
     if kind == "npz":
-        np.savez(out, t_ns=a["t_ns"], tip_to_reference=a["tip_to_reference"], position_cov=a["position_cov"],
-                 status=a["status"])
+        np.savez(out, **a)
         return
     from tiptrack.formats import plus
 
