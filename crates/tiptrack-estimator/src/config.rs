@@ -182,6 +182,13 @@ pub struct FlexibleSegment {
     /// Arc length from the base to the tip coil, mm (default `length_mm`: the coil at the segment's end).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub coil_arc_mm: Option<f64>,
+    /// A second point of the rigid shaft's axis in the optical tool's frame, far from the base
+    /// (e.g. the shaft's handle end, pivot-calibrated), mm: the straight segment continues the
+    /// line from it through the base. Without it the segment leaves the base towards the optical
+    /// sensor's tip: two calibrated points a segment's length (~30 mm) apart, whose 0.2–0.3 mm
+    /// errors turn that axis by ~1°.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis_from_mm: Option<[f64; 3]>,
 }
 
 impl FlexibleSegment {
@@ -1021,7 +1028,7 @@ mod tests {
         let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
         let mut c = optical_em();
         c.sensors[0].tip_offset_mm = [0.0, 0.0, 360.0];
-        let f = FlexibleSegment { base_mm: [0.0, 0.0, 330.0], length_mm: 30.0, tip_beyond_mm: 0.0, coil_arc_mm: None };
+        let f = FlexibleSegment { base_mm: [0.0, 0.0, 330.0], length_mm: 30.0, tip_beyond_mm: 0.0, coil_arc_mm: None, axis_from_mm: None };
         c.sensors[1].flexible = Some(f.clone());
         assert!(err(&c).contains("sensors[1].flexible") && err(&c).contains("shaft_coils"), "{}", err(&c));
         c.sensors[1].shaft_coils = vec![ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, 330.0] }];

@@ -168,7 +168,10 @@ impl Deflection {
     /// (its to_reference and noise figures); `coil_orientation_deg`: the coil's datasheet σ.
     pub(crate) fn new(f: &FlexibleSegment, tip_in_tool: [f64; 3], optical: &Geometry, coil_orientation_deg: f64) -> Self {
         let base = Vector3::from(f.base_mm);
-        let r_b = frame_with_z(&(Vector3::from(tip_in_tool) - base));
+        let r_b = frame_with_z(&match f.axis_from_mm {
+            Some(a) => base - Vector3::from(a),
+            None => Vector3::from(tip_in_tool) - base,
+        });
         let straight = Mode { x: Vector4::zeros(), p: Matrix4::from_diagonal(&Vector4::new(1.0, 1.0, 0.0, 0.0)) * STRAIGHT_SD_RAD.powi(2) };
         let bending = Mode { x: Vector4::zeros(), p: Matrix4::from_diagonal(&Vector4::new(1.0, 1.0, 1.0, 1.0)) * STRAIGHT_SD_RAD.powi(2) };
         Deflection {
@@ -615,7 +618,7 @@ mod tests {
     fn deflection(coil_arc: f64) -> (Deflection, Geometry) {
         let o = optical();
         let g = o.geometry();
-        let f = FlexibleSegment { base_mm: BASE, length_mm: L, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil_arc) };
+        let f = FlexibleSegment { base_mm: BASE, length_mm: L, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil_arc), axis_from_mm: None };
         (Deflection::new(&f, o.tip_offset_mm, &g, 0.2), g)
     }
 

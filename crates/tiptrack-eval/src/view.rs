@@ -121,7 +121,9 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         if let (true, Some(end), Some(tip), Some(em2)) = (optical, frame("RigidEndToStylus"), tip_to_stylus, frame("EM2ToStylus")) {
             let length = (tip.t - end.t).norm();
             let coil = (em2.t - end.t).norm().min(length);
-            s.flexible = Some(FlexibleSegment { base_mm: end.t.into(), length_mm: length, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil) });
+            // The shaft's axis from its two ends (pivot-calibrated, a shaft's length apart).
+            let axis_from_mm = frame("ShaftToStylus").map(|a| a.t.into());
+            s.flexible = Some(FlexibleSegment { base_mm: end.t.into(), length_mm: length, tip_beyond_mm: 0.0, coil_arc_mm: Some(coil), axis_from_mm });
         }
         sensors.push(s);
     }

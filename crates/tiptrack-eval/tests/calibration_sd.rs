@@ -1,7 +1,9 @@
 //! Calibrations 2–3× worse than the defaults (a room like docs/rooms/r13-calib): what the
 //! calibrations state of themselves (the recording header's `frame_sd`, what `tiptrack calibrate`
 //! reports; config_for puts the pivot's into `tip_offset_sd_mm`) keeps `tiptrack` honest. Stated
-//! exact, its ANEES is ~2× the top of its band; with them, inside it. Seeds 601+, not used for tuning.
+//! exact, its NEES is above its band (batch means: 4.6 against [2.8, 3.2]); with them, inside the
+//! 10-run band and nearer 3 (2.3; the rest of the gap is the map's prior, docs/results.md). Seeds
+//! 601+, not used for tuning.
 
 use tiptrack_eval::metrics::{summarize, Scored, WARMUP_NS};
 use tiptrack_eval::methods::{run, Options};
@@ -38,9 +40,13 @@ fn the_calibrations_stated_sigma_makes_the_tip_covariance_honest() {
         exact.push(Scored::new(&t, &rec.truth, WARMUP_NS));
     }
     let (s, e) = (summarize(&stated), summarize(&exact));
-    println!("stated: RMSE {:.3} ANEES {:.2} {:?}; exact: RMSE {:.3} ANEES {:.2}", s.rmse_mm, s.anees, s.anees_band, e.rmse_mm, e.anees);
-    assert!(e.anees > e.anees_band.1, "taken as exact the pivot's error is unaccounted for: ANEES {:.2}", e.anees);
+    println!("stated: RMSE {:.3} ANEES {:.2} {:?} {:?}; exact: RMSE {:.3} ANEES {:.2} {:?}", s.rmse_mm, s.anees, s.anees_band, s.nees_batch, e.rmse_mm, e.anees, e.nees_batch);
+    // Taken as exact, the pivot's error is unaccounted for: the batch-means test (which respects
+    // the errors' correlation in time) finds the NEES above its band.
+    let b = e.nees_batch.expect("long enough to test");
+    assert!(!b.consistent && b.mean > b.band.1, "taken as exact: batch NEES {:.2} in {:?}", b.mean, b.band);
     assert!(s.anees >= s.anees_band.0 && s.anees <= s.anees_band.1, "ANEES {:.2} outside {:?}", s.anees, s.anees_band);
+    assert!((s.anees - 3.0).abs() < (e.anees - 3.0).abs(), "stated {:.2} is no nearer 3 than exact {:.2}", s.anees, e.anees);
     // The σ only widens the covariance: the tip is the same.
     assert!((s.rmse_mm - e.rmse_mm).abs() < 1e-9);
 }
