@@ -593,7 +593,14 @@ impl Estimator {
                     rotation = turn_onto(&a.straight, &a.axis) * a.tool_rotation;
                     heading_cov = Some(block3(&a.cov));
                 }
-                let (x, p, used) = c.fuse(t_ns)?;
+                let (x, mut p, used) = c.fuse(t_ns)?;
+                // The EM is corrected against the optical: the fused tip carries the optical
+                // tool's calibration error whole, whatever the weights (the other fusion methods'
+                // tips carry a weighted part of each sensor's: not modelled).
+                let var = self.sensors.iter().find(|s| s.kind == SensorKind::Optical).map_or(0.0, |s| s.calibration_var);
+                for i in 0..3 {
+                    p[(i, i)] += var;
+                }
                 (x, p, used.into_iter().filter(|&i| live[i]).collect())
             }
             m => {
@@ -604,15 +611,6 @@ impl Estimator {
             }
         };
         let mut position_cov = block3(&p);
-        if method.corrects_em() {
-            // The EM is corrected against the optical: the fused tip carries the optical tool's
-            // calibration error whole, whatever the weights (the other fusion methods' tips carry
-            // a weighted part of each sensor's: not modelled).
-            let var = self.sensors.iter().find(|s| s.kind == SensorKind::Optical).map_or(0.0, |s| s.calibration_var);
-            for (i, row) in position_cov.iter_mut().enumerate() {
-                row[i] += var;
-            }
-        }
         let corrected = if method.corrects_em() { self.corrections.iter().find(|c| c.method == method).map(|c| c.em) } else { None };
         if let Some(w) = self.disagreement.widening(&sources, corrected) {
             for (i, row) in position_cov.iter_mut().enumerate() {

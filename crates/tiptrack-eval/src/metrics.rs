@@ -193,15 +193,7 @@ pub fn summarize(runs: &[Scored]) -> Summary {
     };
     let (heading_rmse_deg, heading_rmse_occluded_deg) = (rms_of(&|_| true), rms_of(&|o| o));
     // As the position ANEES: per time over runs, then over time; only times with a stated axis.
-    let mut acc: std::collections::BTreeMap<Nanos, (f64, usize)> = std::collections::BTreeMap::new();
-    for r in runs {
-        for (&t, &v) in r.t_ns.iter().zip(&r.heading_nees).filter(|(_, v)| v.is_finite()) {
-            let e = acc.entry(t).or_insert((0.0, 0));
-            e.0 += v;
-            e.1 += 1;
-        }
-    }
-    let per_time: Vec<f64> = acc.values().map(|(s, c)| s / *c as f64).collect();
+    let per_time: Vec<f64> = mean_over_runs(runs, |r| &r.heading_nees, true).into_iter().map(|(_, v)| v).collect();
     let orientation_anees = (!per_time.is_empty()).then(|| per_time.iter().sum::<f64>() / per_time.len() as f64);
     let orientation_anees_band = orientation_anees.map(|_| average_chi2_band(m, HEADING_DOF, CONFIDENCE));
     Summary {
@@ -223,9 +215,16 @@ pub fn summarize(runs: &[Scored]) -> Summary {
 
 /// Average NEES over runs at each output time any run was scored at, in time order.
 pub fn nees_over_time(runs: &[Scored]) -> Vec<(Nanos, f64)> {
+    mean_over_runs(runs, |r| &r.nees, false)
+}
+
+/// The mean over runs of one per-output series at each time any run has it, in time order;
+/// `finite_only`: values that are not finite are left out (a NaN is kept otherwise, and makes
+/// that time's mean NaN).
+fn mean_over_runs(runs: &[Scored], series: impl Fn(&Scored) -> &[f64], finite_only: bool) -> Vec<(Nanos, f64)> {
     let mut acc: std::collections::BTreeMap<Nanos, (f64, usize)> = std::collections::BTreeMap::new();
     for r in runs {
-        for (&t, &v) in r.t_ns.iter().zip(&r.nees) {
+        for (&t, &v) in r.t_ns.iter().zip(series(r)).filter(|(_, v)| !finite_only || v.is_finite()) {
             let e = acc.entry(t).or_insert((0.0, 0));
             e.0 += v;
             e.1 += 1;
