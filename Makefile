@@ -5,6 +5,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NIIVUE := python/tiptrack/display/static/vendor/niivue.js
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
+# A clean CI build gains nothing from incremental caches; they doubled the target's size on disk.
+ifeq ($(CI),true)
+export CARGO_INCREMENTAL ?= 0
+endif
 
 .PHONY: demo test bench build venv test-rust test-python clean
 
