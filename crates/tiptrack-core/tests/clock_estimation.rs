@@ -84,11 +84,13 @@ struct Setup {
     occlusion: Option<(f64, f64)>,
     /// The EM noise is this many times the σ the estimator is told (EM_SD).
     em_noise_factor: f64,
+    /// Probability of a wrong optical pose (a marker swap, a reflection): 10–20 mm off.
+    optical_outliers: f64,
 }
 
 impl Default for Setup {
     fn default() -> Self {
-        Setup { offset_ms: 80.0, drift_ppm: 20.0, duration_s: 20.0, motion_from_s: 0.0, distortion_mm: 5.0, occlusion: None, em_noise_factor: 1.0 }
+        Setup { offset_ms: 80.0, drift_ppm: 20.0, duration_s: 20.0, motion_from_s: 0.0, distortion_mm: 5.0, occlusion: None, em_noise_factor: 1.0, optical_outliers: 0.0 }
     }
 }
 
@@ -133,7 +135,11 @@ fn run_with(seed: u64, s: Setup, tune: impl Fn(&mut tiptrack_core::clock_estimat
         let ts = seconds(t);
         let occluded = s.occlusion.is_some_and(|(a, b)| ts >= a && ts < b);
         if !occluded {
-            let z = truth(ts) + Vector3::from_fn(|_, _| OPTICAL_SD * gauss(&mut rng));
+            let mut z = truth(ts) + Vector3::from_fn(|_, _| OPTICAL_SD * gauss(&mut rng));
+            // Drawn only when asked: the other tests keep their random streams.
+            if s.optical_outliers > 0.0 && rng.random_range(0.0..1.0) < s.optical_outliers {
+                z += Vector3::from_fn(|_, _| gauss(&mut rng)).normalize() * rng.random_range(10.0..20.0);
+            }
             let stamp = t + from_seconds(JITTER_MS * 1e-3 * gauss(&mut rng));
             msgs.push((t + 15_000_000, Msg::Optical(stamp, z)));
         }
@@ -220,20 +226,26 @@ fn report(runs: &[Vec<Snap>], t_s: f64) -> (f64, f64) {
     (anees, zmax)
 }
 
+/// Offset ANEES in the two-sided 95 % band and every error within 4σ at 5, 10 and 20 s, and
+/// every run converged (σ ≤ 2 ms) at 20 s.
+fn assert_honest_and_converged(runs: &[Vec<Snap>]) {
+    let (lo, hi) = average_chi2_band(runs.len(), 1, 0.95);
+    for t in [5.0, 10.0, 20.0] {
+        let (anees, zmax) = report(runs, t);
+        assert!((lo..=hi).contains(&anees), "offset ANEES {anees} at {t} s outside [{lo}, {hi}]");
+        assert!(zmax < 4.0, "an error of {zmax} σ at {t} s");
+    }
+    let converged = runs.iter().filter(|r| r.last().unwrap().converged).count();
+    assert_eq!(converged, runs.len(), "{converged} of {} converged after 20 s", runs.len());
+}
+
 /// 80 ms offset, 20 ppm drift, 5 mm distortion, 50 seeds, started at 0 ± 100 ms: the stated 1σ
 /// is honest (offset ANEES in the two-sided 95 % band) from 5 s on, and every run has
 /// converged (σ ≤ 2 ms) at 20 s with (offset, drift) honest too.
 #[test]
 fn finds_80_ms_with_an_honest_sigma() {
     let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, Setup::default())).collect();
-    let (lo, hi) = average_chi2_band(SEEDS as usize, 1, 0.95);
-    for t in [5.0, 10.0, 20.0] {
-        let (anees, zmax) = report(&runs, t);
-        assert!((lo..=hi).contains(&anees), "offset ANEES {anees} at {t} s outside [{lo}, {hi}]");
-        assert!(zmax < 4.0, "an error of {zmax} σ at {t} s");
-    }
-    let converged = runs.iter().filter(|r| r.last().unwrap().converged).count();
-    assert_eq!(converged, SEEDS as usize, "{converged} of {SEEDS} converged after 20 s");
+    assert_honest_and_converged(&runs);
     let (lo2, hi2) = average_chi2_band(SEEDS as usize, 2, 0.95);
     let anees2 = runs.iter().map(|r| r.last().unwrap().nees2).sum::<f64>() / SEEDS as f64;
     eprintln!("(offset, drift) ANEES at 20 s: {anees2:.3} (band [{lo2:.3}, {hi2:.3}])");
@@ -253,6 +265,16 @@ fn noise_beyond_the_datasheet_does_not_make_the_offset_overconfident() {
         let (anees, _) = report(&runs, t);
         assert!(anees <= hi, "offset ANEES {anees} at {t} s above {hi}");
     }
+}
+
+/// One optical frame in 100 a wrong pose 10–20 mm off (a marker swap, a reflection; the
+/// simulated OR has 1 in 500): the reference fit leaves each out, and the offset stays honest.
+/// Fitted, each became a ±60–80 mm/s velocity that every offset hypothesis read at once.
+#[test]
+fn wrong_optical_poses_do_not_move_the_clock() {
+    let setup = Setup { optical_outliers: 0.01, ..Setup::default() };
+    let runs: Vec<Vec<Snap>> = (0..SEEDS).map(|seed| run(seed, setup)).collect();
+    assert_honest_and_converged(&runs);
 }
 
 /// A 50 ppm drift over 120 s (over 30 s its σ is still ~50 ppm: 1.5 ms against a σ of 1 ms): the drift is found with an honest σ (drift ANEES in band, every

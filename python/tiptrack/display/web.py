@@ -90,8 +90,9 @@ class DisplayServer:
 
             def _allowed(self) -> bool:
                 if server.allow and ipaddress.ip_address(self.client_address[0]) not in server.allow:
-                    self.send_error(403, "not on the allow-list")
+                    # Logged before the answer: whoever reads the log after the 403 finds the line.
                     server.log(f"refused page request from {self.client_address[0]}: not on the allow-list")
+                    self.send_error(403, "not on the allow-list")
                     return False
                 return True
 

@@ -12,8 +12,16 @@
 //! a fixed ±50 ms window (right at 60 Hz) held no state at all at 20 Hz (a Polaris Vicra or a
 //! PLUS recording at its default rate) — the clock then saw "0 s of motion" forever (issue 13).
 //! The window and the gap are at least `SPACINGS` times the median sample spacing.
+//!
+//! Why the fit drops a sample its neighbours disagree with: a tracker's occasional wrong pose
+//! (a marker swap, a reflection: ~0.2 % of Polaris frames in the simulated OR) is 10–20 mm off.
+//! Fitted, it became a velocity of ±60–80 mm/s for every offset hypothesis at once, the gradient
+//! J of every one of them learned it (|J| 0.6 → 1.1), and the EM clock locked 160 ms off
+//! (or-realistic seed 305). A sample whose deleted residual (its distance from the fit of the
+//! others, e / (1 − h), h its leverage) is beyond χ²₃ at 1 − 1e-6 is left out, and the fit redone.
 
 use super::ClockError;
+use crate::stats::chi2_quantile;
 use crate::time::seconds;
 use crate::{Matrix, Nanos, Vector};
 use std::collections::VecDeque;
@@ -28,6 +36,8 @@ const SPACINGS: f64 = 2.5;
 const VELOCITY_WINDOWS: Nanos = 2;
 /// Recent spacings the median is taken over.
 const SPACING_MEMORY: usize = 15;
+/// At most this many samples of one window are left out as outliers.
+const MAX_OUTLIERS: usize = 2;
 
 /// The reference tip at one instant: position, velocity (mm, mm/s) and their covariances.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,6 +72,9 @@ pub struct ReferenceHistory {
     spacings: VecDeque<Nanos>,
     half_window_ns: Nanos,
     max_gap_ns: Nanos,
+    /// R⁻¹ and the deleted-residual gate (χ²₃ at 1 − 1e-6).
+    r_inv: Matrix<3, 3>,
+    outlier_nis: f64,
 }
 
 impl ReferenceHistory {
@@ -74,7 +87,16 @@ impl ReferenceHistory {
         if !super::is_covariance(&c.r) {
             return Err(ClockError::BadCovariance { sensor: "reference".into() });
         }
-        Ok(Self { half_window_ns: c.half_window_ns, max_gap_ns: c.max_gap_ns, config, samples: VecDeque::new(), spacings: VecDeque::new() })
+        let r_inv = c.r.try_inverse().ok_or_else(|| ClockError::BadCovariance { sensor: "reference".into() })?;
+        Ok(Self {
+            half_window_ns: c.half_window_ns,
+            max_gap_ns: c.max_gap_ns,
+            config,
+            samples: VecDeque::new(),
+            spacings: VecDeque::new(),
+            r_inv,
+            outlier_nis: chi2_quantile(1.0 - 1e-6, 3.0),
+        })
     }
 
     /// The half window the fit uses now: the configured one, or more at a slow reference.
@@ -152,15 +174,12 @@ impl ReferenceHistory {
         })
     }
 
-    /// The quadratic fit over |τ| ≤ `w`: coefficients (rows c₀', c₁', c₂') and (Σ φφ')⁻¹.
+    /// The quadratic fit over |τ| ≤ `w`: coefficients (rows c₀', c₁', c₂') and (Σ φφ')⁻¹, without
+    /// the samples the others disagree with (at most `MAX_OUTLIERS`, two left on each side).
     fn fit(&self, t_ns: Nanos, w: Nanos) -> Option<(Matrix<3, 3>, Matrix<3, 3>)> {
         let lo = self.samples.partition_point(|&(t, _)| t < t_ns - w);
         let hi = self.samples.partition_point(|&(t, _)| t <= t_ns + w);
         let window = self.samples.range(lo..hi);
-        let (before, after) = window.clone().fold((0, 0), |(b, a), &(t, _)| if t <= t_ns { (b + 1, a) } else { (b, a + 1) });
-        if before < 2 || after < 2 {
-            return None;
-        }
         // Largest spacing inside the window (no allocation: every hypothesis of a bank asks).
         let mut prev: Option<Nanos> = None;
         for &(t, _) in window.clone() {
@@ -169,16 +188,47 @@ impl ReferenceHistory {
             }
             prev = Some(t);
         }
-        // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
-        let mut a = Matrix::<3, 3>::zeros();
-        let mut bz = Matrix::<3, 3>::zeros();
-        for &(t, z) in window {
-            let tau = seconds(t - t_ns);
-            let phi = Vector::<3>::new(1.0, tau, tau * tau);
-            a += phi * phi.transpose();
-            bz += phi * z.transpose();
+        let mut out = [usize::MAX; MAX_OUTLIERS];
+        for n_out in 0..=MAX_OUTLIERS {
+            let kept = || window.clone().enumerate().filter(|(i, _)| !out.contains(i)).map(|(_, s)| s);
+            let (before, after) = kept().fold((0, 0), |(b, a), &(t, _)| if t <= t_ns { (b + 1, a) } else { (b, a + 1) });
+            if before < 2 || after < 2 {
+                return None;
+            }
+            // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
+            let phi = |t: Nanos| {
+                let tau = seconds(t - t_ns);
+                Vector::<3>::new(1.0, tau, tau * tau)
+            };
+            let mut a = Matrix::<3, 3>::zeros();
+            let mut bz = Matrix::<3, 3>::zeros();
+            for &(t, z) in kept() {
+                let f = phi(t);
+                a += f * f.transpose();
+                bz += f * z.transpose();
+            }
+            let ainv = a.try_inverse()?;
+            let c = ainv * bz;
+            if n_out == MAX_OUTLIERS {
+                return Some((c, ainv));
+            }
+            // The sample farthest from the fit of the others: e'R⁻¹e / (1 − h).
+            let worst = window
+                .clone()
+                .enumerate()
+                .filter(|(i, _)| !out.contains(i))
+                .filter_map(|(i, &(t, z))| {
+                    let f = phi(t);
+                    let free = 1.0 - f.dot(&(ainv * f));
+                    let e = z - c.transpose() * f;
+                    (free > 1e-9).then(|| (i, e.dot(&(self.r_inv * e)) / free))
+                })
+                .max_by(|x, y| x.1.total_cmp(&y.1));
+            match worst {
+                Some((i, d)) if d > self.outlier_nis => out[n_out] = i,
+                _ => return Some((c, ainv)),
+            }
         }
-        let ainv = a.try_inverse()?;
-        Some((ainv * bz, ainv))
+        None
     }
 }
