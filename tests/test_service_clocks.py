@@ -30,8 +30,12 @@ def quick(sensors: list[dict], **top: object) -> dict:
 
 
 def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
-    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_ms"):
-        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_ms": 80.0}])
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_drift_ppm"):
+        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_ms": 80.0, "clock_drift_ppm": 20.0}])
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_sd_ms"):
+        quick([OPTICAL, {**EM, "clock_offset_ms": 80.0, "clock_offset_sd_ms": 10.0}])  # configured
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_sd_ms.*calibrate temporal"):
+        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_sd_ms": 500.0}])
     with pytest.raises(ConfigError, match=r"sensors\[0\]\.clock\b"):
         quick([{**OPTICAL, "clock": "online"}, EM])
     with pytest.raises(ConfigError, match="clock_reference"):
@@ -46,6 +50,10 @@ def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
     assert s["sensors"][1]["clock"]["reference"] == "optical"
     s = quick([OPTICAL, {**EM, "clock_offset_ms": 80.0}])
     assert s["sensors"][1]["clock"] == {"source": "configured", "offset_ms": 80.0}
+    # Online with an offset: the search starts there (no motion yet: the offset is the start's).
+    s = quick([OPTICAL, {**EM, "clock": "online", "clock_offset_ms": 700.0, "clock_offset_sd_ms": 15.0}])
+    c = s["sensors"][1]["clock"]
+    assert c["source"] == "online" and c["offset_ms"] == pytest.approx(700.0) and c["offset_sd_ms"] == pytest.approx(15.0, rel=1e-3)
 
 
 def test_pyigtl_position_message_is_counted_malformed_and_transforms_go_on() -> None:

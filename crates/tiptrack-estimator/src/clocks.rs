@@ -17,7 +17,7 @@ use tiptrack_core::{Clock, Matrix, Nanos, Vector};
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind};
+use crate::config::{EstimatorConfig, Mat4, SensorClock, SensorConfig, SensorKind, DEFAULT_CLOCK_OFFSET_SD_MS};
 use crate::datasheet;
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
@@ -103,11 +103,17 @@ pub struct ClockSamples {
     pub resets: u64,
 }
 
-/// The clock settings of an online sensor's filter: an EM one's bias walks in time (moving metal)
+/// The clock settings of an online sensor's filter: its offset prior (`clock_offset_ms` ±
+/// `clock_offset_sd_ms`, default 0 ± 100 ms); an EM one's bias walks in time (moving metal)
 /// and the field bends over the instrument's reach (as tuned on or-hard,
 /// crates/tiptrack-eval/tests/clock_or_hard.rs); an ultrasound one's is a calibration error.
-fn filter_for(kind: SensorKind) -> OffsetFilterConfig {
-    let mut f = OffsetFilterConfig::default();
+fn filter_for(s: &SensorConfig) -> OffsetFilterConfig {
+    let kind = s.kind;
+    let mut f = OffsetFilterConfig {
+        prior_offset_ms: s.clock_offset_ms.unwrap_or(0.0),
+        prior_offset_sd_ms: s.clock_offset_sd_ms.unwrap_or(DEFAULT_CLOCK_OFFSET_SD_MS),
+        ..OffsetFilterConfig::default()
+    };
     if kind == SensorKind::Em {
         // The bias starts where 3 residuals agree (the default anchor_run) for EM too: on
         // or-ndi-rates the EM clock's offset NEES 2.68 → 1.01 and drift NEES 9.06 → 1.20 (50 runs).
@@ -171,8 +177,9 @@ struct ProbeClock {
 }
 
 /// How far past its arrival (and the future tolerance) an online sensor's sample may be placed
-/// and still be learned from: beyond the offset prior's range (3 × 100 ms), no offset explains it.
-const ONLINE_FUTURE_SLACK_NS: Nanos = 500_000_000;
+/// and still be learned from: beyond the offset prior's range (±3σ about its start, 3 × 100 ms by
+/// default) and this margin, no offset explains it.
+const ONLINE_FUTURE_MARGIN_NS: Nanos = 200_000_000;
 
 /// A probe pose and a reference tip belong to one optical frame when their times are this close.
 const SAME_FRAME_NS: Nanos = 1_000_000;
@@ -203,6 +210,9 @@ pub(crate) struct SensorClocks {
     last_reference_tip: Option<(Nanos, Vector<3>)>,
     last_t_sensor: Vec<Option<Nanos>>,
     fixed: Vec<Clock>,
+    /// Per online sensor: how far ahead of its arrival its guess may place a sample
+    /// (ONLINE_FUTURE_MARGIN_NS and 3σ of its prior).
+    slack_ns: Vec<Nanos>,
 }
 
 impl SensorClocks {
@@ -271,7 +281,7 @@ impl SensorClocks {
                             (SensorClock::Configured { .. }, _) => LiveRole::Reference { group: TIP_GROUP },
                         },
                         r: r(i),
-                        filter: filter_for(s.kind),
+                        filter: filter_for(s),
                     })
                     .collect();
                 for (i, list) in twins.iter().enumerate() {
@@ -281,7 +291,7 @@ impl SensorClocks {
                             name: format!("{} via {}", s.name, s.shaft_coils[*j].device),
                             role: LiveRole::Online { group: t.group, feeds: false },
                             r: t.r,
-                            filter: filter_for(s.kind),
+                            filter: filter_for(s),
                         });
                     }
                 }
@@ -312,6 +322,11 @@ impl SensorClocks {
             probe,
             last_reference_tip: None,
             fixed,
+            slack_ns: config
+                .sensors
+                .iter()
+                .map(|s| ONLINE_FUTURE_MARGIN_NS + (3e6 * s.clock_offset_sd_ms.unwrap_or(DEFAULT_CLOCK_OFFSET_SD_MS)).round() as Nanos)
+                .collect(),
         })
     }
 
@@ -325,7 +340,7 @@ impl SensorClocks {
         // An online clock still learns from a sample its current guess puts a little ahead (its
         // offset not found yet): only what no offset within its prior range explains is refused.
         let (guess, slack) = match self.clocks[sensor] {
-            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), ONLINE_FUTURE_SLACK_NS),
+            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), self.slack_ns[sensor]),
             // A configured drift runs from the first sample (set below): before it, none.
             SensorClock::Configured { .. } if self.fixed[sensor].drift != 0.0 && self.fixed[sensor].epoch_ns == 0 => {
                 (t_sensor_ns - self.fixed[sensor].offset_ns, 0)

@@ -116,8 +116,16 @@ pub struct SensorConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock: Option<ClockMode>,
     /// Sensor clock minus reference clock, ms (known offset; 0 when PLUS runs on this machine).
+    /// With `clock = "online"`: where the online search starts (e.g. `calibrate temporal`'s
+    /// offset), within `clock_offset_sd_ms`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_offset_ms: Option<f64>,
+    /// Online clock only: the 1σ of what is known of the offset before any motion (ms; default
+    /// and largest 100, around `clock_offset_ms` or 0): the search covers ±3σ. Two trackers
+    /// recorded on separate machines or exported separately can be seconds apart: start the
+    /// search at the offset `calibrate temporal` finds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_offset_sd_ms: Option<f64>,
     /// Configured clock only: the sensor clock's rate error, ppm (from a temporal calibration),
     /// running from the sensor's first sample (where the offset is `clock_offset_ms`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -202,6 +210,13 @@ impl FlexibleSegment {
 /// wrong figure (or the wrong tool).
 pub const FLEXIBLE_TIP_TOLERANCE_MM: f64 = 3.0;
 
+/// The widest online clock prior (1σ, ms): ±3σ is searched in 20 ms steps. Wider searches did not
+/// lock (0 ± 300 ms on a 700 ms offset ended 600 ms off, crates/tiptrack-eval/tests/clock_prior.rs):
+/// beyond ±300 ms, start the search at a `calibrate temporal` offset instead.
+pub const MAX_CLOCK_OFFSET_SD_MS: f64 = 100.0;
+/// The online clock prior's 1σ when none is given (ms).
+pub const DEFAULT_CLOCK_OFFSET_SD_MS: f64 = 100.0;
+
 /// A coil on the rigid shaft (the `shaft_coils` of an em sensor).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -285,6 +300,7 @@ impl SensorConfig {
             stale_timeout_ms: default_stale(),
             clock: None,
             clock_offset_ms: None,
+            clock_offset_sd_ms: None,
             clock_drift_ppm: None,
             clock_via: None,
             clock_via_offset_mm: None,
@@ -610,6 +626,14 @@ impl EstimatorConfig {
             if s.clock_offset_ms.is_some_and(|v| !v.is_finite()) {
                 return Err(EstimatorError::config(field("clock_offset_ms"), "must be finite"));
             }
+            if let Some(sd) = s.clock_offset_sd_ms {
+                if !(sd.is_finite() && sd > 0.0 && sd <= MAX_CLOCK_OFFSET_SD_MS) {
+                    return Err(EstimatorError::config(
+                        field("clock_offset_sd_ms"),
+                        format!("must be within (0, {MAX_CLOCK_OFFSET_SD_MS}] ms, got {sd} (an offset known less well: find it first with `tiptrack calibrate temporal` and give it as clock_offset_ms)"),
+                    ));
+                }
+            }
             if let Some(d) = s.clock_drift_ppm {
                 if !(d.is_finite() && d.abs() <= 1000.0) {
                     return Err(EstimatorError::config(field("clock_drift_ppm"), format!("must be within ±1000 ppm, got {d}")));
@@ -841,15 +865,18 @@ impl EstimatorConfig {
                     && s.clock_drift_ppm.is_none()
                     && reference.is_some()
                     && !is_reference;
+                if s.clock_offset_sd_ms.is_some() && (s.clock == Some(ClockMode::Configured) || (s.clock.is_none() && !default_online)) {
+                    return Err(EstimatorError::config(field("clock_offset_sd_ms"), "is the online clock's prior: it needs clock = \"online\""));
+                }
                 match s.clock {
                     Some(ClockMode::Configured) => Ok(configured),
                     None if !default_online => Ok(configured),
                     None => Ok(SensorClock::Online { reference: reference.expect("checked above") }),
                     Some(ClockMode::Online) => {
-                        if s.clock_offset_ms.is_some() {
+                        if s.clock_drift_ppm.is_some() {
                             return Err(EstimatorError::config(
-                                field("clock_offset_ms"),
-                                "contradicts clock = \"online\": give a fixed offset or let it be found live, not both",
+                                field("clock_drift_ppm"),
+                                "contradicts clock = \"online\": the drift is found live (clock_offset_ms and clock_offset_sd_ms start the search)",
                             ));
                         }
                         if s.kind == SensorKind::Force {
@@ -1052,6 +1079,26 @@ mod tests {
         assert!(err(&o).contains("sensors[0].flexible"), "{}", err(&o));
         // It round-trips through the configuration's JSON (tiptrack.toml's keys).
         assert_eq!(EstimatorConfig::from_json(&c.to_json()).unwrap(), c);
+    }
+
+    #[test]
+    fn an_online_clock_may_start_at_a_given_offset() {
+        let mut c = optical_em();
+        c.sensors[1].clock = Some(ClockMode::Online);
+        c.sensors[1].clock_offset_ms = Some(700.0);
+        c.sensors[1].clock_offset_sd_ms = Some(15.0);
+        c.validate().unwrap();
+        assert_eq!(c.clocks().unwrap()[1], SensorClock::Online { reference: 0 });
+        let err = |c: &EstimatorConfig| c.validate().and_then(|_| c.clocks().map(|_| ())).unwrap_err().to_string();
+        let mut wide = c.clone();
+        wide.sensors[1].clock_offset_sd_ms = Some(300.0);
+        assert!(err(&wide).contains("sensors[1].clock_offset_sd_ms") && err(&wide).contains("calibrate temporal"), "{}", err(&wide));
+        let mut fixed = c.clone();
+        fixed.sensors[1].clock = Some(ClockMode::Configured);
+        assert!(err(&fixed).contains("online clock's prior"), "{}", err(&fixed));
+        let mut drift = c.clone();
+        drift.sensors[1].clock_drift_ppm = Some(20.0);
+        assert!(err(&drift).contains("sensors[1].clock_drift_ppm"), "{}", err(&drift));
     }
 
     #[test]

@@ -75,8 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--method", action="append", metavar="NAME",
                    help="method of the estimator to score (repeatable; default fused and tiptrack)")
     p.add_argument("--clock", choices=["calibrated", "online"], default="online",
-                   help="the EM clock in the estimator: found online by the estimator from the data (default; as "
-                        "`serve` does without clock_offset_ms), or the offset found by the temporal calibration")
+                   help="the EM clock in the estimator: found online from the data, the search started at the temporal "
+                        "calibration's offset (default; clock = \"online\" with clock_offset_ms and clock_offset_sd_ms), "
+                        "or fixed at that offset (calibrated)")
     p.add_argument("--max-lag-s", type=float, default=1.0,
                    help="temporal calibration: largest clock offset searched, s (default 1; two NDI Track exports each "
                         "start their clock at their first frame: raise it)")
@@ -414,7 +415,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     kept.sort(key=lambda s: (s.t_arrival_ns, s.device, s.t_sensor_ns))
     hidden = recording.Recording(rec.header, kept, rec.truth)
 
-    config = build_config(opt, tip, he, shaft, via, off_ns, args)
+    config = build_config(opt, tip, he, shaft, via, off_ns, args, off_sd_ms=temporal1.uncertainty_s * 1e3)
     work = Path(tempfile.mkdtemp(prefix="tiptrack-dropout-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     hidden_path = recording.write(hidden, work / "hidden.jsonl")
@@ -522,7 +523,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
 
 
 def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], via: str | None, off_ns: int,
-                 args: argparse.Namespace) -> dict[str, Any]:
+                 args: argparse.Namespace, off_sd_ms: float = 0.0) -> dict[str, Any]:
     """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
     tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
     eye = np.eye(4).tolist()
@@ -531,7 +532,9 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
     if args.clock == "calibrated":
         em.update(clock="configured", clock_offset_ms=off_ns / 1e6)
     else:
-        em["clock"] = "online"
+        # The online search starts at the temporal calibration's offset (two NDI Track exports can
+        # be seconds apart, beyond the default 0 ± 100 ms), within 3σ of it (5–100 ms).
+        em.update(clock="online", clock_offset_ms=off_ns / 1e6, clock_offset_sd_ms=min(100.0, max(5.0, 3.0 * off_sd_ms)))
         if via is not None:
             em.update(clock_via=via, clock_via_offset_mm=[float(v) for v in he[via].y])
     if shaft:

@@ -22,6 +22,9 @@ use crate::{Matrix, Nanos, Vector};
 
 /// The tip speed for the timing covariance comes from two samples at least this far apart.
 const VELOCITY_BASELINE_NS: Nanos = 100_000_000;
+/// Beyond the offset hypotheses' reach: the reference fit's own window (the default prior,
+/// 0 ± 100 ms searched over ±300, gives the estimator's 500 ms wait and 2 s history unchanged).
+const REFERENCE_MARGIN_NS: Nanos = 200_000_000;
 
 /// What a sensor is to the live clocks.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -94,6 +97,17 @@ impl LiveClocks {
                     cfg.r[k] = s.r;
                     cfg.sensors[k].1 = s.filter;
                 }
+                // Every offset hypothesis must find the reference at its time, or none learns
+                // (bank.rs): a sample waits for the reference as far ahead as the earliest
+                // hypothesis looks, and the history reaches back as far as the latest does.
+                let (ahead_ms, behind_ms) = m.iter().fold((0.0f64, 0.0f64), |(a, b), s| {
+                    let f = &s.filter;
+                    let range = f.bank_range_sd * f.prior_offset_sd_ms;
+                    (a.max(range - f.prior_offset_ms), b.max(range + f.prior_offset_ms))
+                });
+                let ms = |v: f64| (v * 1e6).round() as Nanos;
+                cfg.max_wait_ns = cfg.max_wait_ns.max(ms(ahead_ms) + REFERENCE_MARGIN_NS);
+                cfg.reference.history_ns = cfg.reference.history_ns.max(ms(behind_ms) + cfg.max_wait_ns + REFERENCE_MARGIN_NS);
                 ClockEstimator::new(cfg).map(Some)
             })
             .collect::<Result<Vec<_>, _>>()?;
