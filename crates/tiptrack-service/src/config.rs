@@ -380,7 +380,9 @@ mod tests {
         let mut c = optical_em();
         c.sensors[1].clock = Some(ClockMode::Online);
         c.sensors[1].clock_offset_ms = Some(80.0);
-        assert!(err(&c).contains("sensors[1].clock_offset_ms"), "{}", err(&c));
+        c.validate().unwrap(); // where the online search starts
+        c.sensors[1].clock_drift_ppm = Some(20.0);
+        assert!(err(&c).contains("sensors[1].clock_drift_ppm"), "{}", err(&c));
         let mut c = optical_em();
         c.sensors[0].clock = Some(ClockMode::Online);
         assert!(err(&c).contains("sensors[0].clock") && err(&c).contains("clock reference"), "{}", err(&c));
