@@ -35,7 +35,7 @@ def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
     with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_sd_ms"):
         quick([OPTICAL, {**EM, "clock_offset_ms": 80.0, "clock_offset_sd_ms": 10.0}])  # configured
     with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_offset_sd_ms.*calibrate temporal"):
-        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_sd_ms": 500.0}])
+        quick([OPTICAL, {**EM, "clock": "online", "clock_offset_sd_ms": 5000.0}])
     with pytest.raises(ConfigError, match=r"sensors\[0\]\.clock\b"):
         quick([{**OPTICAL, "clock": "online"}, EM])
     with pytest.raises(ConfigError, match="clock_reference"):

@@ -121,9 +121,9 @@ pub struct SensorConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_offset_ms: Option<f64>,
     /// Online clock only: the 1σ of what is known of the offset before any motion (ms; default
-    /// and largest 100, around `clock_offset_ms` or 0): the search covers ±3σ. Two trackers
-    /// recorded on separate machines or exported separately can be seconds apart: start the
-    /// search at the offset `calibrate temporal` finds.
+    /// 100, at most 1000, around `clock_offset_ms` or 0): the search covers ±3σ. Two trackers
+    /// recorded on separate machines or exported separately can be seconds apart: widen it, or
+    /// start it at the offset `calibrate temporal` finds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_offset_sd_ms: Option<f64>,
     /// Configured clock only: the sensor clock's rate error, ppm (from a temporal calibration),
@@ -210,10 +210,9 @@ impl FlexibleSegment {
 /// wrong figure (or the wrong tool).
 pub const FLEXIBLE_TIP_TOLERANCE_MM: f64 = 3.0;
 
-/// The widest online clock prior (1σ, ms): ±3σ is searched in 20 ms steps. Wider searches did not
-/// lock (0 ± 300 ms on a 700 ms offset ended 600 ms off, crates/tiptrack-eval/tests/clock_prior.rs):
-/// beyond ±300 ms, start the search at a `calibrate temporal` offset instead.
-pub const MAX_CLOCK_OFFSET_SD_MS: f64 = 100.0;
+/// The widest online clock prior (1σ, ms): ±3σ is searched in 20 ms steps (301 hypotheses, each
+/// sample waiting up to 6 s for the reference, until they collapse to one).
+pub const MAX_CLOCK_OFFSET_SD_MS: f64 = 1000.0;
 /// The online clock prior's 1σ when none is given (ms).
 pub const DEFAULT_CLOCK_OFFSET_SD_MS: f64 = 100.0;
 
@@ -1091,7 +1090,7 @@ mod tests {
         assert_eq!(c.clocks().unwrap()[1], SensorClock::Online { reference: 0 });
         let err = |c: &EstimatorConfig| c.validate().and_then(|_| c.clocks().map(|_| ())).unwrap_err().to_string();
         let mut wide = c.clone();
-        wide.sensors[1].clock_offset_sd_ms = Some(300.0);
+        wide.sensors[1].clock_offset_sd_ms = Some(5000.0);
         assert!(err(&wide).contains("sensors[1].clock_offset_sd_ms") && err(&wide).contains("calibrate temporal"), "{}", err(&wide));
         let mut fixed = c.clone();
         fixed.sensors[1].clock = Some(ClockMode::Configured);

@@ -1,7 +1,8 @@
 //! An online clock started where a temporal calibration put it (`clock_offset_ms` ±
 //! `clock_offset_sd_ms` with `clock = "online"`): two trackers exported separately can be
-//! 700 ms apart, beyond the default search (0 ± 100 ms, ±3σ). Started there, the clock is found
-//! with an honest σ and the tip is fused; left at the default it never finds the offset.
+//! 700 ms apart, beyond the default search (0 ± 100 ms, ±3σ). Started there, or searched wider
+//! (0 ± 300 ms), the clock is found with an honest σ and the tip is fused; left at the default it
+//! never finds the offset.
 
 use tiptrack_core::stats::average_chi2_band;
 use tiptrack_eval::methods::{Options, REPLAY_EPOCH_NS};
@@ -66,6 +67,14 @@ fn an_online_clock_started_at_a_calibrated_offset_finds_it_honestly() {
         let (er, sdr, converged_r, _) = run(&rec, &rough);
         eprintln!("seed {seed}: rough {er:+.2} ± {sdr:.2} ms (converged {converged_r})");
         assert!(converged_r && (er / sdr).abs() < 4.0, "seed {seed}: started 100 ms off, {er} ± {sdr} ms");
+        // Not known at all, searched wider: 0 ± 300 ms (±900 ms).
+        let mut wide = default.clone();
+        let em = wide.sensors.iter_mut().find(|s| s.name == "em2").unwrap();
+        em.clock = Some(ClockMode::Online);
+        em.clock_offset_sd_ms = Some(300.0);
+        let (ew, sdw, converged_w, _) = run(&rec, &wide);
+        eprintln!("seed {seed}: wide {ew:+.2} ± {sdw:.2} ms (converged {converged_w})");
+        assert!(converged_w && (ew / sdw).abs() < 4.0, "seed {seed}: searched over ±900 ms, {ew} ± {sdw} ms");
         eprintln!("seed {seed}: started {e:+.2} ± {sd:.2} ms (converged {converged}), tip {rmse:.3} mm; default {e0:+.1} ± {sd0:.1} ms, tip {rmse0:.3} mm");
         assert!(converged && (e / sd).abs() < 4.0, "seed {seed}: {e} ± {sd} ms");
         assert!(e0.abs() > 100.0, "seed {seed}: the default search found {e0} ms off a 700 ms offset");

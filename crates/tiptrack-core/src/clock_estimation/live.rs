@@ -99,14 +99,16 @@ impl LiveClocks {
                 }
                 // Every offset hypothesis must find the reference at its time, or none learns
                 // (bank.rs): a sample waits for the reference as far ahead as the earliest
-                // hypothesis looks, and the history reaches back as far as the latest does.
+                // hypothesis looks, from wherever in the prior the true offset is (the whole span
+                // of hypotheses: a 700 ms offset under a 0 ± 300 ms search never learned with the
+                // 500 ms wait), and the history reaches back as far as the latest does.
                 let (ahead_ms, behind_ms) = m.iter().fold((0.0f64, 0.0f64), |(a, b), s| {
                     let f = &s.filter;
                     let range = f.bank_range_sd * f.prior_offset_sd_ms;
                     (a.max(range - f.prior_offset_ms), b.max(range + f.prior_offset_ms))
                 });
                 let ms = |v: f64| (v * 1e6).round() as Nanos;
-                cfg.max_wait_ns = cfg.max_wait_ns.max(ms(ahead_ms) + REFERENCE_MARGIN_NS);
+                cfg.max_wait_ns = cfg.max_wait_ns.max(ms(ahead_ms + behind_ms) + REFERENCE_MARGIN_NS);
                 cfg.reference.history_ns = cfg.reference.history_ns.max(ms(behind_ms) + cfg.max_wait_ns + REFERENCE_MARGIN_NS);
                 ClockEstimator::new(cfg).map(Some)
             })
