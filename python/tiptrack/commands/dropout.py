@@ -541,6 +541,8 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
         em["shaft_coils"] = [{"device": d, "offset_mm": [float(v) for v in he[d].y]} for d in shaft]
     return {"rate_hz": args.rate_hz, "method": "fused", "clock_reference": "optical", "sensors": [
         {"name": "optical", "device": opt.device, "kind": "optical", "tip_offset_mm": [float(v) for v in he[tip.device].y],
+         # The hand-eye's σ of the coil in the marker: a bias of every optical tip (as `calibrate pivot` writes it).
+         "tip_offset_sd_mm": float(np.sqrt(np.mean(np.square(he[tip.device].out["coil_in_marker_sd_mm"])))),
          "to_reference": eye},
         em]}
 
