@@ -418,6 +418,37 @@ def test_cli_temporal_across_a_plus_file_and_a_recording(tmp_path: Path, capsys:
     rc, out, _ = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM")
     assert " ms ± " in out
 
+    # Chained into tiptrack.toml: the EM sensor's online clock starts at the offset, within 3σ.
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib  # type: ignore[no-redef]
+    cfg = tmp_path / "tiptrack.toml"
+    text = ('listen = "127.0.0.1:0"  # mine\n\n[[sensors]]\nname = "optical"\ndevice = "ToolToTracker"\nkind = "optical"\n\n'
+            '[[sensors]]\nname = "em"\ndevice = "SensorToEM"\nkind = "em"\nclock_offset_ms = 0.0  # a guess\n')
+    cfg.write_text(text)
+    rc, out, _ = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM", "--json",
+                         "--write-config", cfg, "--sensor", "em")
+    d = json.loads(out)
+    em = tomllib.loads(cfg.read_text())["sensors"][1]
+    sd = max(5.0, 3e3 * d["uncertainty_s"])
+    assert rc == 0 and em["clock"] == "online" and em["clock_offset_ms"] == d["offset_s"] * 1e3
+    assert em["clock_offset_sd_ms"] == pytest.approx(sd) and d["written"]["clock_offset_sd_ms"] == pytest.approx(sd)
+    assert "# mine" in cfg.read_text() and "# a guess" not in cfg.read_text()  # the old value's comment went with it
+    from tiptrack.commands.serve import serve  # the service takes it: the search starts there
+
+    status = serve({**tomllib.loads(cfg.read_text()), "connect": ["127.0.0.1:9"], "log": False}, duration_s=0.2)
+    clock = status["sensors"][1]["clock"]
+    assert clock["source"] == "online" and clock["offset_ms"] == pytest.approx(d["offset_s"] * 1e3, abs=1e-3)
+    rc, _, err = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM",
+                         "--write-config", cfg, "--sensor", "us")
+    assert rc == 2 and "no sensor named 'us'" in err
+    cfg.write_text(text.replace("clock_offset_ms = 0.0  # a guess", "clock_drift_ppm = 20.0"))
+    rc, _, err = run_cli(capsys, "temporal", "--fixed", f"{fa}:ToolToTracker", "--moving", f"{fb}:SensorToEM",
+                         "--write-config", cfg, "--sensor", "em")
+    assert rc == 2 and "clock_drift_ppm" in err and "set it by hand" in err
+    assert "clock_drift_ppm = 20.0" in cfg.read_text() and "online" not in cfg.read_text()  # refused: nothing written
+
 
 # --------------------------------------------------------------------------------------------
 # Bad input

@@ -524,6 +524,38 @@ def write_tip_offset(path: Path, sensor: str, tip: Any, note: str, sd_mm: float 
     os.replace(tmp, path)  # whole or not at all
 
 
+def write_clock_start(path: Path, sensor: str, offset_ms: float, sd_ms: float, note: str) -> None:
+    """Start the online clock of the sensor named ``sensor`` in the tiptrack.toml ``path`` at a
+    temporal calibration: ``clock = "online"``, ``clock_offset_ms`` and ``clock_offset_sd_ms``
+    (docs/serve.md **Clocks**), every other line as it was; the edited text must read back to the
+    old tree with only those keys changed, or nothing is written."""
+    import copy
+    import os
+
+    import tiptrack as tt
+    from tiptrack.formats.toml_out import _scalar
+
+    k = sensor_index(path, sensor)
+    text, tree = _read_toml(path)
+    want = copy.deepcopy(tree)
+    keys = {"clock": ("online", "found live"), "clock_offset_ms": (float(offset_ms), note),
+            "clock_offset_sd_ms": (float(sd_ms), "where the online search starts, and its 1σ")}
+    new: str | None = text
+    for key, (value, comment) in keys.items():
+        new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {comment}")
+        want["sensors"][k][key] = value
+    want["sensors"][k].pop("clock_drift_ppm", None)  # the drift is found live too
+    if new is not None and "clock_drift_ppm" in tree["sensors"][k]:
+        new = None  # not removed here: said below
+    if new is None or _toml_loads(new) != want:
+        by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, (v, _) in keys.items())
+        raise tt.ConfigError(f"--write-config {path}: cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line, "
+                             f"or a clock_drift_ppm to remove); set it by hand: {by_hand}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new)
+    os.replace(tmp, path)  # whole or not at all
+
+
 def plus_tool_name(stream_name: str) -> str:
     """``Stylus`` of ``StylusToReference``: the name before the first ``To`` that starts a word."""
     import re
@@ -898,6 +930,10 @@ def _temporal(args: argparse.Namespace) -> int:
     lo, hi = _start_end(args, f)
     kf, km = (tf >= lo) & (tf <= hi), (tm >= lo) & (tm <= hi)
     tf, pf, tm, pm = tf[kf], pf[kf], tm[km], pm[km]
+    if (args.write_config is None) != (args.sensor is None):
+        raise ValueError("--write-config FILE and --sensor NAME go together: the sensor of FILE whose online clock to start")
+    if args.write_config is not None:
+        sensor_index(args.write_config, args.sensor)  # a wrong file or name is said before the work, not after
     r = tt.temporal_calibration(tf, pf, tm, pm, signal=args.signal, max_lag_ns=int(round(args.max_lag_s * 1e9)))
     out = {"offset_s": r.offset_s, "uncertainty_s": r.uncertainty_s, "offset_ns": r.offset_ns,
            "peak_correlation": r.peak_correlation, "signal": args.signal}
@@ -905,6 +941,16 @@ def _temporal(args: argparse.Namespace) -> int:
              f"  offset {r.offset_s * 1e3:+.3f} ms ± {r.uncertainty_s * 1e3:.3f} ms (1σ, block jackknife); "
              f"peak correlation {r.peak_correlation:.3f}",
              "  moving(t) ≈ fixed(t − offset): subtract the offset from the moving stream's time stamps"]
+    if args.write_config is not None:
+        # The online search starts there, within 3σ (5–1000 ms): the estimator refines it and
+        # follows the drift; a configured offset would be taken as exact.
+        sd_ms = min(1000.0, max(5.0, 3e3 * r.uncertainty_s))
+        write_clock_start(args.write_config, args.sensor, r.offset_s * 1e3, sd_ms,
+                          f"tiptrack calibrate temporal, {mpath.name}:{m.name} against {fpath.name}:{f.name}")
+        out["written"] = {"config": str(args.write_config), "sensor": args.sensor, "clock_offset_ms": r.offset_s * 1e3,
+                          "clock_offset_sd_ms": sd_ms}
+        lines.append(f"  written      clock = \"online\", clock_offset_ms ({r.offset_s * 1e3:+.3f}) and clock_offset_sd_ms "
+                     f"({sd_ms:.1f}) of sensor {args.sensor!r} in {args.write_config}")
     return _emit(args, out, lines)
 
 
@@ -999,5 +1045,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--moving", required=True, metavar="FILE:NAME")
     q.add_argument("--signal", choices=["speed", "angular"], default="speed")
     q.add_argument("--max-lag-s", type=float, default=1.0)
+    q.add_argument("--write-config", type=Path, default=None, metavar="TIPTRACK.TOML",
+                   help="start the online clock of --sensor there: clock = \"online\", clock_offset_ms = the offset, "
+                        "clock_offset_sd_ms = 3σ (5–1000 ms); every other line kept")
+    q.add_argument("--sensor", default=None, metavar="NAME", help="with --write-config: the [[sensors]] name (the moving stream's)")
     common(q)
     q.set_defaults(run=_temporal)
