@@ -211,7 +211,7 @@ pub(crate) struct SensorClocks {
     last_t_sensor: Vec<Option<Nanos>>,
     fixed: Vec<Clock>,
     /// Per online sensor: how far ahead of its arrival its guess may place a sample
-    /// (ONLINE_FUTURE_MARGIN_NS and 3σ of its prior).
+    /// (ONLINE_FUTURE_MARGIN_NS and the range its offset hypotheses cover).
     slack_ns: Vec<Nanos>,
 }
 
@@ -325,7 +325,10 @@ impl SensorClocks {
             slack_ns: config
                 .sensors
                 .iter()
-                .map(|s| ONLINE_FUTURE_MARGIN_NS + (3e6 * s.clock_offset_sd_ms.unwrap_or(DEFAULT_CLOCK_OFFSET_SD_MS)).round() as Nanos)
+                .map(|s| {
+                    let f = filter_for(s);
+                    ONLINE_FUTURE_MARGIN_NS + (f.bank_range_sd * f.prior_offset_sd_ms * 1e6).round() as Nanos
+                })
                 .collect(),
         })
     }

@@ -500,9 +500,7 @@ def write_tip_offset(path: Path, sensor: str, tip: Any, note: str, sd_mm: float 
     σ per axis, when ``sd_mm`` is given: the estimator's outputs carry it). The edited text must read
     back to the old tree with only those keys changed, or nothing is written."""
     import copy
-    import os
 
-    import tiptrack as tt
     from tiptrack.formats.toml_out import _scalar
 
     k = sensor_index(path, sensor)
@@ -516,23 +514,38 @@ def write_tip_offset(path: Path, sensor: str, tip: Any, note: str, sd_mm: float 
         new = set_sensor_key(new, k, "tip_offset_sd_mm", f"{_scalar(float(sd_mm))}  # its σ per axis (RMS of the three)")
         want["sensors"][k]["tip_offset_sd_mm"] = float(sd_mm)
         by_hand += f", tip_offset_sd_mm = {_scalar(float(sd_mm))}"
+    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
+                                      f"set it by hand: {by_hand}")
+
+
+def _replace_checked(path: Path, new: str | None, want: dict[str, Any], why: str) -> None:
+    """Write ``new`` over ``path`` if it reads back to ``want``; otherwise a ConfigError with ``why``
+    and nothing written."""
+    import os
+
+    import tiptrack as tt
+
     if new is None or _toml_loads(new) != want:
-        raise tt.ConfigError(f"--write-config {path}: cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
-                             f"set it by hand: {by_hand}")
+        raise tt.ConfigError(f"--write-config {path}: {why}")
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(new)
     os.replace(tmp, path)  # whole or not at all
+
+
+def clock_search_sd_ms(uncertainty_s: float, most_ms: float = 1000.0) -> float:
+    """The online clock search's 1σ around a temporal calibration's offset: 3 times its σ, at
+    least 5 ms, at most ``most_ms``."""
+    return min(most_ms, max(5.0, 3e3 * uncertainty_s))
 
 
 def write_clock_start(path: Path, sensor: str, offset_ms: float, sd_ms: float, note: str) -> None:
     """Start the online clock of the sensor named ``sensor`` in the tiptrack.toml ``path`` at a
     temporal calibration: ``clock = "online"``, ``clock_offset_ms`` and ``clock_offset_sd_ms``
     (docs/serve.md **Clocks**), every other line as it was; the edited text must read back to the
-    old tree with only those keys changed, or nothing is written."""
+    old tree with only those keys changed, or nothing is written. A ``clock_drift_ppm`` there is
+    refused (the drift is found live)."""
     import copy
-    import os
 
-    import tiptrack as tt
     from tiptrack.formats.toml_out import _scalar
 
     k = sensor_index(path, sensor)
@@ -540,20 +553,13 @@ def write_clock_start(path: Path, sensor: str, offset_ms: float, sd_ms: float, n
     want = copy.deepcopy(tree)
     keys = {"clock": ("online", "found live"), "clock_offset_ms": (float(offset_ms), note),
             "clock_offset_sd_ms": (float(sd_ms), "where the online search starts, and its 1σ")}
-    new: str | None = text
+    new: str | None = None if "clock_drift_ppm" in tree["sensors"][k] else text
     for key, (value, comment) in keys.items():
         new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {comment}")
         want["sensors"][k][key] = value
-    want["sensors"][k].pop("clock_drift_ppm", None)  # the drift is found live too
-    if new is not None and "clock_drift_ppm" in tree["sensors"][k]:
-        new = None  # not removed here: said below
-    if new is None or _toml_loads(new) != want:
-        by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, (v, _) in keys.items())
-        raise tt.ConfigError(f"--write-config {path}: cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line, "
-                             f"or a clock_drift_ppm to remove); set it by hand: {by_hand}")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(new)
-    os.replace(tmp, path)  # whole or not at all
+    by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, (v, _) in keys.items())
+    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line, "
+                                      f"or a clock_drift_ppm to remove); set it by hand: {by_hand}")
 
 
 def plus_tool_name(stream_name: str) -> str:
@@ -944,7 +950,7 @@ def _temporal(args: argparse.Namespace) -> int:
     if args.write_config is not None:
         # The online search starts there, within 3σ (5–1000 ms): the estimator refines it and
         # follows the drift; a configured offset would be taken as exact.
-        sd_ms = min(1000.0, max(5.0, 3e3 * r.uncertainty_s))
+        sd_ms = clock_search_sd_ms(r.uncertainty_s)
         write_clock_start(args.write_config, args.sensor, r.offset_s * 1e3, sd_ms,
                           f"tiptrack calibrate temporal, {mpath.name}:{m.name} against {fpath.name}:{f.name}")
         out["written"] = {"config": str(args.write_config), "sensor": args.sensor, "clock_offset_ms": r.offset_s * 1e3,

@@ -526,6 +526,8 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
                  args: argparse.Namespace, off_sd_ms: float = 0.0) -> dict[str, Any]:
     """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
     tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
+    from tiptrack.commands.calibrate import clock_search_sd_ms
+
     eye = np.eye(4).tolist()
     em: dict[str, Any] = {"name": "em", "device": tip.device, "kind": "em", "tip_offset_mm": [0.0, 0.0, 0.0],
                           "to_reference": he[tip.device].x.tolist(), "dof": 6 if tip.dof == 6 and not args.position_only else 5}
@@ -534,7 +536,7 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
     else:
         # The online search starts at the temporal calibration's offset (two NDI Track exports can
         # be seconds apart, beyond the default 0 ± 100 ms), within 3σ of it (5–100 ms).
-        em.update(clock="online", clock_offset_ms=off_ns / 1e6, clock_offset_sd_ms=min(100.0, max(5.0, 3.0 * off_sd_ms)))
+        em.update(clock="online", clock_offset_ms=off_ns / 1e6, clock_offset_sd_ms=clock_search_sd_ms(off_sd_ms * 1e-3, most_ms=100.0))
         if via is not None:
             em.update(clock_via=via, clock_via_offset_mm=[float(v) for v in he[via].y])
     if shaft:

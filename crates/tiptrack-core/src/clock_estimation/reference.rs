@@ -188,21 +188,21 @@ impl ReferenceHistory {
             }
             prev = Some(t);
         }
+        // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
+        let phi = |t: Nanos| {
+            let tau = seconds(t - t_ns);
+            Vector::<3>::new(1.0, tau, tau * tau)
+        };
         let mut out = [usize::MAX; MAX_OUTLIERS];
         for n_out in 0..=MAX_OUTLIERS {
-            let kept = || window.clone().enumerate().filter(|(i, _)| !out.contains(i)).map(|(_, s)| s);
-            let (before, after) = kept().fold((0, 0), |(b, a), &(t, _)| if t <= t_ns { (b + 1, a) } else { (b, a + 1) });
+            let kept = || window.clone().enumerate().filter(|(i, _)| !out.contains(i));
+            let (before, after) = kept().fold((0, 0), |(b, a), (_, &(t, _))| if t <= t_ns { (b + 1, a) } else { (b, a + 1) });
             if before < 2 || after < 2 {
                 return None;
             }
-            // Normal equations A c = Σ φ z' with φ = [1, τ, τ²] (τ in s), one A for the three axes.
-            let phi = |t: Nanos| {
-                let tau = seconds(t - t_ns);
-                Vector::<3>::new(1.0, tau, tau * tau)
-            };
             let mut a = Matrix::<3, 3>::zeros();
             let mut bz = Matrix::<3, 3>::zeros();
-            for &(t, z) in kept() {
+            for (_, &(t, z)) in kept() {
                 let f = phi(t);
                 a += f * f.transpose();
                 bz += f * z.transpose();
@@ -213,10 +213,7 @@ impl ReferenceHistory {
                 return Some((c, ainv));
             }
             // The sample farthest from the fit of the others: e'R⁻¹e / (1 − h).
-            let worst = window
-                .clone()
-                .enumerate()
-                .filter(|(i, _)| !out.contains(i))
+            let worst = kept()
                 .filter_map(|(i, &(t, z))| {
                     let f = phi(t);
                     let free = 1.0 - f.dot(&(ainv * f));
