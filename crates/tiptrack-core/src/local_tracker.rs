@@ -31,6 +31,18 @@ pub struct LocalTrack<const N: usize> {
     pub r: Matrix<3, 3>,
     /// The tracker's sequence number of this track: 0 for its first, then +1 per emitted track.
     pub seq: u64,
+    /// A nonlinear tracker's update as the fusion center needs it (range_tracker.rs); `None` for
+    /// a position update, which the center makes from `update`'s gain.
+    pub linearised: Option<Box<Linearised<N>>>,
+}
+
+/// An update of the motion state given by its effect on the error: e⁺ = A e⁻ + w with
+/// Cov(w) = `noise` (K R K' for a linear update; a nonlinear tracker's also carries what its own
+/// extra states add).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linearised<const N: usize> {
+    pub a: Matrix<N, N>,
+    pub noise: Matrix<N, N>,
 }
 
 /// NIS gating of a local tracker (see the module doc).
@@ -224,7 +236,7 @@ impl<const N: usize> LocalTracker<N> {
                 if up.nis <= self.gate_threshold {
                     (f.x, f.p) = (x, p);
                     self.gated_run = 0;
-                    LocalTrack { t_ns: t, x, p, update: Some(up), r, seq }
+                    LocalTrack { t_ns: t, x, p, update: Some(up), r, seq, linearised: None }
                 } else {
                     self.gated_run += 1;
                     if self.gate.reinit_after.is_none_or(|k| self.gated_run < k) {
@@ -248,7 +260,7 @@ impl<const N: usize> LocalTracker<N> {
     fn restart(&mut self, t: Nanos, z: &Vector<3>, r: &Matrix<3, 3>, seq: u64) -> LocalTrack<N> {
         let (x, p) = self.initial_state(z, r);
         self.filter = Some(KalmanFilter::new(x, p));
-        LocalTrack { t_ns: t, x, p, update: None, r: *r, seq }
+        LocalTrack { t_ns: t, x, p, update: None, r: *r, seq, linearised: None }
     }
 
     /// Counts a refusal by reason (the tracker is otherwise untouched).

@@ -150,6 +150,24 @@ pub struct SensorConfig {
     /// Ultrasound: σ across the beam (elevation), mm. Default datasheet.rs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub elevation_sd_mm: Option<f64>,
+    /// Acoustic: the beacons (receivers) in the sensor's frame (mapped by `to_reference`), mm, in
+    /// the order of the values of its SENSOR message. At least 4 (a start needs 4 ranges).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub beacons_mm: Vec<[f64; 3]>,
+    /// Acoustic: σ per axis of each beacon's registered position, mm (a bias of the session: the
+    /// output of `acoustic_only` carries it). Default datasheet.rs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beacon_sd_mm: Option<f64>,
+    /// Acoustic: σ of the speed of sound relative to the nominal one the ranges were computed with
+    /// (0.02: ±2 %), the prior of the scale the tracker estimates. Default datasheet.rs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_of_sound_sd: Option<f64>,
+    /// Acoustic: a longer range is refused as absurd, mm. Default datasheet.rs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_range_mm: Option<f64>,
+    /// Acoustic: `ukf` (default) or `ekf`, the range update of its local tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_update: Option<RangeUpdateKind>,
     /// Largest expected delay from a sample's time to its arrival here, ms. The reorder window
     /// is the largest of these; a sample older than that on arrival is refused (`too_late`).
     #[serde(default = "default_latency_max")]
@@ -215,6 +233,14 @@ pub const FLEXIBLE_TIP_TOLERANCE_MM: f64 = 3.0;
 pub const MAX_CLOCK_OFFSET_SD_MS: f64 = 1000.0;
 /// The online clock prior's 1σ when none is given (ms).
 pub const DEFAULT_CLOCK_OFFSET_SD_MS: f64 = 100.0;
+
+/// The range update of an acoustic sensor's tracker (`range_update`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RangeUpdateKind {
+    Ukf,
+    Ekf,
+}
 
 /// A coil on the rigid shaft (the `shaft_coils` of an em sensor).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -306,6 +332,11 @@ impl SensorConfig {
             probe_device: None,
             image_to_probe: None,
             elevation_sd_mm: None,
+            beacons_mm: Vec::new(),
+            beacon_sd_mm: None,
+            speed_of_sound_sd: None,
+            max_range_mm: None,
+            range_update: None,
             latency_max_ms: default_latency_max(),
             shaft_coils: Vec::new(),
             flexible: None,
@@ -450,6 +481,9 @@ impl EstimatorConfig {
             }
             _ if method.corrects_em() && !config.sensors.iter().any(|s| s.kind == SensorKind::Optical) => {
                 Err(EstimatorError::config("method", format!("{} needs an optical sensor (it learns the EM bias against it); configured: {}", method.name(), names(config))))
+            }
+            _ if method == Method::AcousticOnly && !config.sensors.iter().any(|s| s.kind == SensorKind::Acoustic) => {
+                Err(EstimatorError::config("method", format!("acoustic_only needs an acoustic sensor; configured: {}", names(config))))
             }
             _ => Ok(()),
         }
@@ -656,6 +690,7 @@ impl EstimatorConfig {
             if let Some(e) = s.elevation_sd_mm {
                 positive(&field("elevation_sd_mm"), e)?;
             }
+            self.check_acoustic(s, &field)?;
             if !s.shaft_coils.is_empty() && s.kind != SensorKind::Em {
                 return Err(EstimatorError::config(field("shaft_coils"), "applies to an em sensor only"));
             }
@@ -706,6 +741,62 @@ impl EstimatorConfig {
             }
         }
         self.check_method(self.method)
+    }
+
+    /// An acoustic sensor's keys (and none of them on another kind).
+    fn check_acoustic(&self, s: &SensorConfig, field: &dyn Fn(&str) -> String) -> Result<(), EstimatorError> {
+        let acoustic = s.kind == SensorKind::Acoustic;
+        let keys = [
+            ("beacons_mm", !s.beacons_mm.is_empty()),
+            ("beacon_sd_mm", s.beacon_sd_mm.is_some()),
+            ("speed_of_sound_sd", s.speed_of_sound_sd.is_some()),
+            ("max_range_mm", s.max_range_mm.is_some()),
+            ("range_update", s.range_update.is_some()),
+        ];
+        if !acoustic {
+            return match keys.iter().find(|(_, set)| *set) {
+                Some((key, _)) => Err(EstimatorError::config(field(key), "applies to an acoustic sensor only")),
+                None => Ok(()),
+            };
+        }
+        if s.beacons_mm.len() < 4 {
+            return Err(EstimatorError::config(field("beacons_mm"), format!("an acoustic sensor needs at least 4 beacons (its track starts from 4 ranges), got {}", s.beacons_mm.len())));
+        }
+        if s.beacons_mm.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(EstimatorError::config(field("beacons_mm"), "must be finite"));
+        }
+        let b: Vec<nalgebra::Vector3<f64>> = s.beacons_mm.iter().map(|b| nalgebra::Vector3::from(*b)).collect();
+        // Coplanar beacons leave the side of their plane unknown (two mirror solutions).
+        let mut spread = nalgebra::Matrix3::<f64>::zeros();
+        for x in &b[1..] {
+            let d = x - b[0];
+            spread += d * d.transpose();
+        }
+        let e = spread.symmetric_eigenvalues();
+        if e.min() < 1e-6 * e.max().max(1e-12) || e.min().sqrt() < 1.0 {
+            return Err(EstimatorError::config(field("beacons_mm"), "the beacons lie in one plane (or on one line): the tip's side of it cannot be told; put one out of the plane"));
+        }
+        if let Some(v) = s.beacon_sd_mm {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(EstimatorError::config(field("beacon_sd_mm"), format!("must be ≥ 0 mm, got {v}")));
+            }
+        }
+        if let Some(v) = s.max_range_mm {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(EstimatorError::config(field("max_range_mm"), format!("must be a positive number, got {v}")));
+            }
+        }
+        if let Some(k) = s.speed_of_sound_sd {
+            if !(k.is_finite() && k > 0.0 && k <= 0.2) {
+                return Err(EstimatorError::config(field("speed_of_sound_sd"), format!("must be in (0, 0.2] (a fraction of the nominal speed), got {k}")));
+            }
+        }
+        for (key, set) in [("tip_offset_mm", s.tip_offset_mm != [0.0; 3]), ("orientation_noise_deg", s.orientation_noise_deg.is_some()), ("clock_via", s.clock_via.is_some())] {
+            if set {
+                return Err(EstimatorError::config(field(key), "does not apply to an acoustic sensor (its transducer is at the tip)"));
+            }
+        }
+        Ok(())
     }
 
     /// A `flexible` segment: finite, positive, the coil on it, and the straight tip where the
@@ -831,7 +922,7 @@ impl EstimatorConfig {
                     .iter()
                     .position(|s| &s.name == name)
                     .ok_or_else(|| EstimatorError::config("clock_reference", format!("{name:?} is not the name of a configured sensor")))?;
-                if matches!(self.sensors[i].kind, SensorKind::Force | SensorKind::Us | SensorKind::Reference) {
+                if matches!(self.sensors[i].kind, SensorKind::Force | SensorKind::Us | SensorKind::Reference | SensorKind::Acoustic) {
                     return Err(EstimatorError::config(
                         "clock_reference",
                         format!("{name:?} is a {:?} sensor: clocks are found against a tracked tool", self.sensors[i].kind),
@@ -876,6 +967,12 @@ impl EstimatorConfig {
                             return Err(EstimatorError::config(
                                 field("clock_drift_ppm"),
                                 "contradicts clock = \"online\": the drift is found live (clock_offset_ms and clock_offset_sd_ms start the search)",
+                            ));
+                        }
+                        if s.kind == SensorKind::Acoustic {
+                            return Err(EstimatorError::config(
+                                field("clock"),
+                                "an acoustic sensor's clock cannot be found online (ranges are not a tip position to match against the reference): give clock_offset_ms",
                             ));
                         }
                         if s.kind == SensorKind::Force {

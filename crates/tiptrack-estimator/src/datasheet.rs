@@ -11,7 +11,12 @@
 //! - tracked ultrasound tip detection: 0.5–2 mm in-plane (2024 needle-detection review), taken as
 //!   1.0 mm; across the beam, a ~3.5 mm slab (σ = 3.5/√12 ≈ 1.0 mm); image-to-probe calibration
 //!   ~1 mm (N-wire, Cogent Eng. 2019: 1.14 mm accuracy);
-//! - a generic position sensor: 0.5 mm.
+//! - a generic position sensor: 0.5 mm;
+//! - acoustic time of flight, per range: 0.5 mm (hydrophone tip tracking reaches 0.11–0.20 mm,
+//!   Liang 2025; 1.3 mm at an array's edge: 0.5 covers a transducer not at its best); the speed of
+//!   sound in tissue within ±2 % of 1540 m/s for soft tissue (liver 1540, muscle 1562–1599; fat
+//!   1462 is −5 %: MDPI Bioeng 2025), taken as σ_k = 0.02; a beacon's registration 0.3 mm per axis
+//!   (paired-point FRE 0.15–0.25 mm, Yaniv 2015).
 
 use serde::{Deserialize, Serialize};
 
@@ -33,7 +38,16 @@ pub enum SensorKind {
     /// the sensors of its tracker (and any with `follows_reference`) are mapped through it
     /// (reference.rs).
     Reference,
+    /// Ranges from the tip's transducer to fixed beacons (times of flight at a nominal speed of
+    /// sound): one SENSOR message per epoch, a value per beacon (range_tracker.rs).
+    Acoustic,
 }
+
+/// Acoustic: σ of the speed-of-sound scale k before any data, and of a beacon's position, mm.
+pub const SPEED_OF_SOUND_SD: f64 = 0.02;
+pub const BEACON_SD_MM: f64 = 0.3;
+/// Acoustic: a range beyond this is absurd (an operating room's receivers are within a metre).
+pub const MAX_RANGE_MM: f64 = 2000.0;
 
 const SQRT3: f64 = 1.732_050_807_568_877_2;
 
@@ -46,6 +60,7 @@ pub fn noise_mm(kind: SensorKind, dof: u8) -> f64 {
         SensorKind::Em => 0.48 / SQRT3,
         SensorKind::Us => 1.0,
         SensorKind::Position => 0.5,
+        SensorKind::Acoustic => 0.5,
         SensorKind::Force => 0.0,
     }
 }
@@ -68,7 +83,7 @@ pub fn orientation_noise_deg(kind: SensorKind, dof: u8) -> f64 {
         SensorKind::Em if dof == 5 => 0.20,
         SensorKind::Em => 0.30,
         SensorKind::Us => 0.2, // the probe's optical marker
-        SensorKind::Position | SensorKind::Force => 0.0,
+        SensorKind::Position | SensorKind::Force | SensorKind::Acoustic => 0.0,
     }
 }
 

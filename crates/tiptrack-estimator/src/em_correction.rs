@@ -527,8 +527,10 @@ impl EmCorrection {
         }
         if sensor != self.em {
             let fed = match self.bend.as_mut() {
-                // Its restarts are the shared center's.
+                // Its restarts are the shared center's. A range-only track (acoustic) is the
+                // shared tracker's whatever the bend: it sees the tip itself.
                 None => self.center.on_track(sensor, track, arrival_ns).is_ok(),
+                Some(_) if track.linearised.is_some() => self.center.on_track(sensor, track, arrival_ns).is_ok(),
                 Some(b) if sensor == self.optical => {
                     // The tip through the bend, from this frame's pose and the bend known now.
                     b.state.on_optical(t_ns, matrix);

@@ -23,6 +23,7 @@
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
 use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::range_tracker::RangeTracker;
 use std::sync::Arc;
 
 use tiptrack_core::models::{QSchedule, ScheduledVelocity};
@@ -75,6 +76,27 @@ struct SensorState {
     central_rejected: u64,
     /// The shaft coil (index into `shaft_coils`) that is also this sensor's `clock_via`.
     via_coil: Option<usize>,
+    /// An acoustic sensor's range-only tracker (its `tracker` is then unused).
+    ranges: Option<RangeTracker>,
+    /// σ per axis of an acoustic sensor's beacon registration (a bias of the session).
+    beacon_sd: f64,
+}
+
+impl SensorState {
+    /// A local tracker's track, or its refusal counted (a duplicate apart).
+    fn counted(&mut self, update: Result<LocalTrack<6>, TrackerError>) -> Option<LocalTrack<6>> {
+        match update {
+            Ok(track) => Some(track),
+            Err(TrackerError::DuplicateTimestamp { .. }) => {
+                self.duplicates += 1;
+                None
+            }
+            Err(_) => {
+                self.tracker_rejected += 1;
+                None
+            }
+        }
+    }
 }
 
 pub struct Estimator {
@@ -147,7 +169,7 @@ impl Estimator {
         let motion = MotionNoise::new(
             config.process_noise,
             config.adaptive_process_noise,
-            &config.sensors.iter().map(|s| (!matches!(s.kind, SensorKind::Force | SensorKind::Reference)).then(|| s.stale_timeout_ns())).collect::<Vec<_>>(),
+            &config.sensors.iter().map(|s| (!matches!(s.kind, SensorKind::Force | SensorKind::Reference | SensorKind::Acoustic)).then(|| s.stale_timeout_ns())).collect::<Vec<_>>(),
         );
         let schedule = motion.schedule().clone();
         let model = || Box::new(ScheduledVelocity::new(schedule.clone(), 0.0));
@@ -181,6 +203,11 @@ impl Estimator {
                     center_rejected: Rejections::default(),
                     central_rejected: 0,
                     via_coil: s.shaft_coils.iter().position(|c| Some(&c.device) == s.clock_via.as_ref()),
+                    ranges: match s.kind {
+                        SensorKind::Acoustic => Some(crate::acoustic::tracker(s, config.gate().probability, config.gate_reinit_after, model()).map_err(model_error)?),
+                        _ => None,
+                    },
+                    beacon_sd: s.beacon_sd_mm.unwrap_or(crate::datasheet::BEACON_SD_MM),
                 })
             })
             .collect::<Result<Vec<_>, EstimatorError>>()?;
@@ -290,6 +317,8 @@ impl Estimator {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
             (Sample::ShaftCoil { index, matrix }, SensorKind::Em) => return self.on_shaft_coil(sensor, *index, t_sensor_ns, matrix),
             (Sample::ShaftCoil { .. }, _) => return,
+            (Sample::Ranges { mm }, SensorKind::Acoustic) => return self.on_ranges(sensor, t_sensor_ns, t_arrival_ns, mm),
+            (Sample::Ranges { .. }, _) | (_, SensorKind::Acoustic) => return,
             (Sample::Probe { matrix }, SensorKind::Us) => {
                 // The probe is on the clock reference's tracker.
                 if let Some(p) = self.probes[sensor].as_mut() {
@@ -346,17 +375,8 @@ impl Estimator {
         self.motion.observe(sensor, t_ns, &zv, &r);
         self.motion.decide(t_ns);
         let s = &mut self.sensors[sensor];
-        let track = match s.tracker.update(t_ns, &zv, Some(&r)) {
-            Ok(track) => track,
-            Err(TrackerError::DuplicateTimestamp { .. }) => {
-                s.duplicates += 1;
-                return;
-            }
-            Err(_) => {
-                s.tracker_rejected += 1;
-                return;
-            }
-        };
+        let update = s.tracker.update(t_ns, &zv, Some(&r));
+        let Some(track) = s.counted(update) else { return };
         if let Some(u) = &track.update {
             s.nis_sum += u.nis;
             s.nis_count += 1;
@@ -389,6 +409,70 @@ impl Estimator {
         match self.center.as_mut() {
             None => s.updates += 1,
             Some(center) => Self::to_center(center, s, sensor, &track, t_arrival_ns, self.motion.schedule()),
+        }
+    }
+
+    /// One epoch of an acoustic sensor's ranges: placed on its (configured) clock, through its
+    /// range-only tracker, its track to the fusion center(s) like any other.
+    fn on_ranges(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, ranges: &[f64]) {
+        let latest = t_arrival_ns + self.future_tolerance_ns;
+        let t_ns = match self.clocks.place(sensor, t_sensor_ns, &crate::config::IDENTITY, &Vector::<3>::zeros(), &Matrix::<3, 3>::identity(), latest) {
+            Placement::Duplicate => {
+                self.sensors[sensor].duplicates += 1;
+                return;
+            }
+            Placement::FromTheFuture => {
+                self.sensors[sensor].center_rejected.from_the_future += 1;
+                return;
+            }
+            Placement::Held => return,
+            Placement::At { t_ns, .. } => t_ns,
+        };
+        self.motion.decide(t_ns);
+        let s = &mut self.sensors[sensor];
+        let Some(update) = s.ranges.as_mut().map(|t| t.update(t_ns, ranges)) else { return };
+        let Some(track) = s.counted(update) else { return };
+        let Some(tracker) = s.ranges.as_ref() else { return };
+        // Its NIS (one degree of freedom per range) is the tracker's own (`status`).
+        let (nis, dof) = tracker.nis();
+        (s.nis_sum, s.nis_count) = (3.0 * nis, dof);
+        let z = Vector3::new(track.x[0], track.x[1], track.x[2]);
+        let r = track.p.fixed_view::<3, 3>(0, 0).into_owned();
+        s.latest = Some((z, r));
+        s.last_valid_arrival_ns = Some(t_arrival_ns);
+        for c in &mut self.corrections {
+            c.on_measurement(sensor, t_ns, t_arrival_ns, &crate::config::IDENTITY, &z, &r, &track);
+        }
+        if let Some(c) = self.central.as_mut() {
+            let (used, (k, k_var)) = tracker.last_update();
+            let epoch = tiptrack_core::fusion::RangeEpoch {
+                beacons: used.iter().map(|&i| tracker.config.beacons[i]).collect(),
+                ranges: used.iter().map(|&i| ranges[i]).collect(),
+                range_sd_mm: tracker.config.range_sd_mm,
+                scale: k,
+                scale_var: k_var,
+                start: (Vector::<3>::from(z), r),
+            };
+            // A start (no ranges used: the multilateration) starts the filter if it has nothing
+            // yet, as any sensor's first position does; else the ranges update it.
+            let refused = if epoch.ranges.is_empty() {
+                c.estimate(t_ns).is_err() && c.on_measurement(sensor, t_ns, &Vector::<3>::from(z), &r, t_arrival_ns).is_err()
+            } else {
+                c.on_ranges(sensor, t_ns, epoch, t_arrival_ns).is_err()
+            };
+            if refused {
+                s.central_rejected += 1;
+            }
+        }
+        match self.center.as_mut() {
+            None => s.updates += 1,
+            Some(center) => match center.on_track(sensor, &track, t_arrival_ns) {
+                Ok(_) => {
+                    s.updates += 1;
+                    s.in_center = true;
+                }
+                Err(e) => s.center_rejected.count(&e),
+            },
         }
     }
 
@@ -543,7 +627,7 @@ impl Estimator {
             .iter()
             .enumerate()
             .filter(|(i, _)| live[*i])
-            .filter_map(|(i, s)| s.tracker.last_time().map(|t| (t, i)))
+            .filter_map(|(i, s)| s.ranges.as_ref().map_or_else(|| s.tracker.last_time(), RangeTracker::last_time).map(|t| (t, i)))
             .fold(None::<(i64, usize)>, |best, c| match best {
                 Some(b) if b.0 >= c.0 => Some(b),
                 _ => Some(c),
@@ -572,14 +656,34 @@ impl Estimator {
         }
         let live: Vec<bool> = (0..self.sensors.len()).map(|i| self.is_live(i, t_ns)).collect();
         let freshest = self.freshest(&live)?;
-        let mut rotation = self.sensors[freshest].rotation;
+        // Ranges say nothing of the orientation: it is borrowed from a live posed sensor.
+        let posed: Vec<bool> = live.iter().zip(&self.sensors).map(|(l, s)| *l && s.kind != SensorKind::Acoustic).collect();
+        let mut rotation = self.sensors[self.freshest(&posed).unwrap_or(freshest)].rotation;
         let mut heading_cov = None;
         let (x, p, sources) = match method {
             Method::Interim => {
                 let s = &self.sensors[freshest];
                 // A track stamped after t (sensor clock ahead) is used as it is, never predicted backwards.
-                let (x, p) = s.tracker.predict_to(t_ns).or_else(|| s.tracker.filter().map(|f| (f.x, f.p)))?;
+                let (x, p) = match s.ranges.as_ref() {
+                    Some(r) => r.predict_to(t_ns).or_else(|| r.state())?,
+                    None => s.tracker.predict_to(t_ns).or_else(|| s.tracker.filter().map(|f| (f.x, f.p)))?,
+                };
                 (x, p, vec![freshest])
+            }
+            Method::AcousticOnly => {
+                let i = self.sensors.iter().position(|s| s.kind == SensorKind::Acoustic)?;
+                if !live[i] {
+                    return None;
+                }
+                let s = &self.sensors[i];
+                let r = s.ranges.as_ref()?;
+                let (x, mut p) = r.predict_to(t_ns).or_else(|| r.state())?;
+                // The beacons' registration error: a bias of the session, carried whole.
+                if let Some(b) = r.beacon_bias_cov(s.beacon_sd) {
+                    let mut pos = p.fixed_view_mut::<3, 3>(0, 0);
+                    pos += b;
+                }
+                (x, p, vec![i])
             }
             Method::Centralized => {
                 let g = self.central.as_ref()?.estimate(t_ns).ok()?;
@@ -648,6 +752,7 @@ impl Estimator {
                     reference: self.reference.as_ref().filter(|r| r.sensor == i).map(|r| r.status(self.last_arrival_ns, self.on_reference_lost)),
                     nis_sum: s.nis_sum,
                     nis_count: s.nis_count,
+                    acoustic: s.ranges.as_ref().map(crate::acoustic::status),
                     center_rejected: self.center.as_ref().map(|_| CenterRejections {
                         too_late: r.too_late,
                         from_the_future: r.from_the_future,

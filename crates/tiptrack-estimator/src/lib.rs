@@ -21,6 +21,7 @@
 //! `Estimator::output_as` (what its output is made of); state it needs is built in
 //! `Estimator::for_methods` and fed in `Estimator::on_sample`.
 
+pub mod acoustic;
 mod clocks;
 mod deflection;
 pub mod disagreement;
@@ -36,8 +37,9 @@ mod probe;
 pub mod reference;
 pub mod sample;
 
+pub use acoustic::AcousticStatus;
 pub use clocks::{ClockSamples, ClockStatus};
-pub use config::{tracker_frame, wire_device_name, ClockMode, ReferenceLost, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
+pub use config::{tracker_frame, wire_device_name, ClockMode, RangeUpdateKind, ReferenceLost, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
 pub use deflection::DeflectionStatus;
 pub use disagreement::DisagreementStatus;
 pub use em_correction::{EmCorrectionStatus, GateCounts};

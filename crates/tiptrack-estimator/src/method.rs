@@ -17,7 +17,9 @@
 //! - `tiptrack`: the distortion as a spatio-temporal map learned from the shaft coil, predicted at
 //!   the tip coil with its uncertainty, gated and watched for changes, then `fused`
 //!   (em_correction.rs); with a `flexible` segment configured, the segment's bend as state and the
-//!   optical tip through it (deflection.rs).
+//!   optical tip through it (deflection.rs);
+//! - `acoustic_only`: the acoustic sensor's own range-only local track (range_tracker.rs),
+//!   predicted, with its beacons' registration error added.
 
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +39,7 @@ pub enum Method {
     Interim,
     Patent,
     Tiptrack,
+    AcousticOnly,
 }
 
 impl Method {
@@ -51,7 +54,7 @@ impl Method {
         }
     }
 
-    pub const ALL: [Method; 9] = [
+    pub const ALL: [Method; 10] = [
         Method::EmRaw,
         Method::OpticalRigid,
         Method::Fused,
@@ -61,6 +64,7 @@ impl Method {
         Method::Interim,
         Method::Patent,
         Method::Tiptrack,
+        Method::AcousticOnly,
     ];
 
     pub fn name(self) -> &'static str {
@@ -74,6 +78,7 @@ impl Method {
             Method::Interim => "interim",
             Method::Patent => "patent",
             Method::Tiptrack => "tiptrack",
+            Method::AcousticOnly => "acoustic_only",
         }
     }
 

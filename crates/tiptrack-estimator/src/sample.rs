@@ -21,6 +21,9 @@ pub enum Sample {
     ImagePoint { xy: [f64; 2] },
     /// EM: a pose (CoilToTracker) of the sensor's shaft coil `index` (its `shaft_coils[index]`).
     ShaftCoil { index: usize, matrix: Mat4 },
+    /// Acoustic: one epoch's ranges to the sensor's beacons, mm, in their configured order
+    /// (NaN: that beacon did not answer).
+    Ranges { mm: Vec<f64> },
 }
 
 /// The tip at one output time.
@@ -78,6 +81,9 @@ pub struct SensorStatus {
     /// `rejected`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub center_rejected: Option<CenterRejections>,
+    /// An acoustic sensor's scale found and its ranges refused, by reason.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub acoustic: Option<crate::acoustic::AcousticStatus>,
 }
 
 fn is_zero(n: &u64) -> bool {

@@ -18,7 +18,7 @@ use crate::track::{FoundClock, SensorNis, TipTrack};
 use crate::view;
 
 /// The methods an evaluation compares (`interim` is the service's comparison, not the report's).
-pub const EVALUATED: [MethodName; 8] = [
+pub const EVALUATED: [MethodName; 9] = [
     MethodName::EmRaw,
     MethodName::OpticalRigid,
     MethodName::Fused,
@@ -27,6 +27,7 @@ pub const EVALUATED: [MethodName; 8] = [
     MethodName::Centralized,
     MethodName::Patent,
     MethodName::Tiptrack,
+    MethodName::AcousticOnly,
 ];
 
 /// 2023-11-14T22:13:20Z: recording time 0 as a wall-clock stamp (OpenIGTLink reads a zero
@@ -158,6 +159,9 @@ pub fn check(method: MethodName, rec: &Recording) -> Result<(), EvalError> {
             .and(device(view::EM2))
             .and(frame("EmTrackerToReference"))
             .and(device(view::EM1).and(frame("EM1ToStylus")).or_else(|_| device(view::EM0).and(frame("EM0ToStylus")))),
+        MethodName::AcousticOnly if !h.devices.iter().any(|d| d.kind == "acoustic") => {
+            Err(EvalError::MissingDevice { method: name(), device: "an acoustic range device (<Name>Ranges)".into(), have: have_devices() })
+        }
         _ if view::config_for(rec).sensors.is_empty() => Err(EvalError::NoTipSensor { method: name(), have: have_devices() }),
         _ => Ok(()),
     }

@@ -238,61 +238,130 @@ pub fn nis_band(n: &SensorNis) -> (f64, f64) {
     average_chi2_band(n.count.max(1) as usize, 3, CONFIDENCE)
 }
 
-/// Latency-aware PCRLB of the CV model with position measurements (H = [I 0]) at each of `times`,
-/// over the measurements that have arrived by then (fusion-math.md §5), in information form:
-///
-/// J ← (Q + F J⁻¹ F')⁻¹ + Σ H' R⁻¹ H  at each measurement time, in time order (ties by sensor),
-///
-/// starting, like the filters, from J = diag(R⁻¹, V⁻¹) at the first measurement. Returns J⁻¹
-/// predicted to each output time (`None` before any measurement has arrived). For this
-/// linear-Gaussian model it is the centralized filter's covariance, computed another way.
-pub fn pcrlb(sensors: &TipSensors, times: &[Nanos], q: f64, init_velocity_var: f64) -> Vec<Option<Matrix<6, 6>>> {
-    let model = ConstantVelocity::new(q);
-    let mut order: Vec<usize> = (0..sensors.measurements.len()).collect();
-    let ms = &sensors.measurements;
-    order.sort_by_key(|&i| (ms[i].t_ns, ms[i].sensor));
-    let info = |j: Option<(Nanos, Matrix<6, 6>)>, i: usize| -> (Nanos, Matrix<6, 6>) {
-        let x = &ms[i];
-        let r_inv = x.r.try_inverse().expect("measurement covariances are positive definite");
-        let mut h_r_h = Matrix::<6, 6>::zeros();
-        h_r_h.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_inv);
-        match j {
-            None => {
-                let mut j0 = h_r_h;
-                for k in 3..6 {
-                    j0[(k, k)] = 1.0 / init_velocity_var;
+/// The information one epoch of an acoustic sensor's ranges carries about (p, v, k), at the true
+/// tip, beacons and scale: Σ h h'/σ² with h = [k u', 0, d] (the scale k in the 7th place). Truth
+/// side: the evaluation's, for the PCRLB.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RangeInformation {
+    pub t_ns: Nanos,
+    pub arrival_ns: Nanos,
+    pub sensor: usize,
+    pub info: Matrix<7, 7>,
+}
+
+/// Every epoch of ranges of `rec`'s acoustic devices as [`RangeInformation`]: at the true time,
+/// tip, beacons and scale, σ the device's stated one; `sensor` by the order of `sensors` (the
+/// configuration's names). Ranges that did not arrive add nothing.
+pub fn range_information(rec: &tiptrack_sim::Recording, sensors: &[String]) -> Vec<RangeInformation> {
+    let mut out = Vec::new();
+    for (device, truth) in &rec.header.events.acoustic {
+        let Some(setup) = rec.header.acoustic.get(device) else { continue };
+        let Some(name) = rec.header.devices.iter().find(|d| &d.device == device).map(|d| d.sensor.clone()) else { continue };
+        let Some(sensor) = sensors.iter().position(|s| *s == name) else { continue };
+        let var = setup.range_sd_mm.powi(2);
+        for x in rec.samples.iter().filter(|x| x.device == device.as_str()) {
+            let tiptrack_sim::Payload::Ranges { ranges_mm } = &x.payload else { continue };
+            let Some(p) = truth_at(&rec.truth, x.t_true_ns) else { continue };
+            let mut info = Matrix::<7, 7>::zeros();
+            for (b, r) in truth.beacons_mm.iter().zip(ranges_mm) {
+                if r.is_none() {
+                    continue;
                 }
-                (x.t_ns, j0)
+                let d = p - Vector3::from(*b);
+                let n = d.norm();
+                let u = d / n;
+                let mut h = tiptrack_core::Vector::<7>::zeros();
+                for j in 0..3 {
+                    h[j] = truth.range_scale * u[j];
+                }
+                h[6] = n;
+                info += h * h.transpose() / var;
             }
-            Some((t0, j)) => {
-                let dt = x.t_ns - t0;
-                let prior = model.predict_covariance(&inverse(&j), dt);
-                (x.t_ns, inverse(&prior) + h_r_h)
-            }
+            out.push(RangeInformation { t_ns: x.t_true_ns, arrival_ns: x.t_arrival_ns, sensor, info });
         }
-    };
-    // `committed`: J after the longest time-ordered prefix of measurements that have all arrived.
-    let mut committed: Option<(Nanos, Matrix<6, 6>)> = None;
-    let mut prefix = 0;
-    let mut out = Vec::with_capacity(times.len());
-    for &t in times {
-        while prefix < order.len() && ms[order[prefix]].arrival_ns <= t && ms[order[prefix]].t_ns <= t {
-            committed = Some(info(committed, order[prefix]));
-            prefix += 1;
-        }
-        let mut j = committed;
-        for &i in order[prefix..].iter().take_while(|&&i| ms[i].t_ns <= t) {
-            if ms[i].arrival_ns <= t {
-                j = Some(info(j, i));
-            }
-        }
-        out.push(j.map(|(t0, j)| model.predict_covariance(&inverse(&j), t - t0)));
     }
     out
 }
 
-fn inverse(m: &Matrix<6, 6>) -> Matrix<6, 6> {
+/// Latency-aware PCRLB of the CV model with position measurements (H = [I 0]) and epochs of
+/// ranges (with the speed-of-sound scale k, prior variance `scale_var`, as a constant 7th state)
+/// at each of `times`, over the measurements that have arrived by then (fusion-math.md §5), in
+/// information form:
+///
+/// J ← (Q + F J⁻¹ F')⁻¹ + Σ H' R⁻¹ H  at each measurement time, in time order (ties by sensor),
+///
+/// starting, like the filters, from J = diag(R⁻¹, V⁻¹, 1/σ_k²) at the first measurement (a first
+/// epoch of ranges: its information + diag(0, V⁻¹, 1/σ_k²)). Returns the motion block of J⁻¹
+/// predicted to each output time (`None` before any measurement has arrived). For position
+/// measurements only it is the centralized filter's covariance, computed another way (k then
+/// stays at its prior, apart).
+pub fn pcrlb(sensors: &TipSensors, ranges: &[RangeInformation], times: &[Nanos], q: f64, init_velocity_var: f64, scale_var: f64) -> Vec<Option<Matrix<6, 6>>> {
+    let model = ConstantVelocity::new(q);
+    let ms = &sensors.measurements;
+    // Events: positions (index < ms.len()), then range epochs.
+    let n = ms.len();
+    let time = |i: usize| if i < n { (ms[i].t_ns, ms[i].sensor) } else { (ranges[i - n].t_ns, ranges[i - n].sensor) };
+    let arrival = |i: usize| if i < n { ms[i].arrival_ns } else { ranges[i - n].arrival_ns };
+    let mut order: Vec<usize> = (0..n + ranges.len()).collect();
+    order.sort_by_key(|&i| time(i));
+    let added = |i: usize| -> Matrix<7, 7> {
+        if i < n {
+            let r_inv = ms[i].r.try_inverse().expect("measurement covariances are positive definite");
+            let mut h_r_h = Matrix::<7, 7>::zeros();
+            h_r_h.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_inv);
+            h_r_h
+        } else {
+            ranges[i - n].info
+        }
+    };
+    let predict = |j: &Matrix<7, 7>, dt: Nanos| -> Matrix<7, 7> {
+        let c = inverse7(j);
+        let mut p = c;
+        let motion: Matrix<6, 6> = c.fixed_view::<6, 6>(0, 0).into_owned();
+        p.fixed_view_mut::<6, 6>(0, 0).copy_from(&model.predict_covariance(&motion, dt));
+        let f = model.transition(dt);
+        let cross: Matrix<6, 1> = f * c.fixed_view::<6, 1>(0, 6);
+        p.fixed_view_mut::<6, 1>(0, 6).copy_from(&cross);
+        p.fixed_view_mut::<1, 6>(6, 0).copy_from(&cross.transpose());
+        p
+    };
+    let info = |j: Option<(Nanos, Matrix<7, 7>)>, i: usize| -> (Nanos, Matrix<7, 7>) {
+        let t = time(i).0;
+        match j {
+            None => {
+                let mut j0 = added(i);
+                for k in 3..6 {
+                    j0[(k, k)] += 1.0 / init_velocity_var;
+                }
+                j0[(6, 6)] += 1.0 / scale_var;
+                (t, j0)
+            }
+            Some((t0, j)) => (t, inverse7(&predict(&j, t - t0)) + added(i)),
+        }
+    };
+    // `committed`: J after the longest time-ordered prefix of measurements that have all arrived.
+    let mut committed: Option<(Nanos, Matrix<7, 7>)> = None;
+    let mut prefix = 0;
+    let mut out = Vec::with_capacity(times.len());
+    for &t in times {
+        while prefix < order.len() && arrival(order[prefix]) <= t && time(order[prefix]).0 <= t {
+            committed = Some(info(committed, order[prefix]));
+            prefix += 1;
+        }
+        let mut j = committed;
+        for &i in order[prefix..].iter().take_while(|&&i| time(i).0 <= t) {
+            if arrival(i) <= t {
+                j = Some(info(j, i));
+            }
+        }
+        out.push(j.map(|(t0, j)| predict(&j, t - t0).fixed_view::<6, 6>(0, 0).into_owned()));
+    }
+    out
+}
+
+fn inverse7(m: &Matrix<7, 7>) -> Matrix<7, 7> {
     let c = nalgebra::Cholesky::new(*m).expect("an information matrix of this recursion is positive definite");
     let i = c.inverse();
     0.5 * (i + i.transpose())
 }
+

@@ -81,9 +81,16 @@ pub struct RunResult {
     pub first: Option<(Recording, Vec<TipTrack>)>,
 }
 
-fn is_linear(rec: &Recording) -> bool {
+/// Whether `rec` is the linear-Gaussian case whose PCRLB is computed: a CV point seen by position
+/// (and acoustic) sensors.
+pub fn is_linear(rec: &Recording) -> bool {
     rec.header.scenario.motion.model == tiptrack_sim::scenario::MotionModel::Point
-        && rec.header.devices.iter().all(|d| d.kind == "position")
+        && rec.header.devices.iter().all(|d| d.kind == "position" || d.kind == "acoustic")
+}
+
+/// Truth: the prior variance of the speed-of-sound scale the session drew from (its σ², about 1).
+pub fn scale_var(rec: &Recording) -> f64 {
+    rec.header.scenario.sensors.acoustic.first().map_or(1.0, |a| a.speed_of_sound_error.powi(2)).max(1e-12)
 }
 
 /// Whether the oracle row is run: asked for, with `tiptrack` among the methods.
@@ -105,7 +112,8 @@ pub fn run_one(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResu
     let pcrlb = if is_linear(&rec) {
         let sensors = methods::measurements(&rec, &cfg.options)?;
         let times: Vec<Nanos> = scored.first().map(|s| s.t_ns.clone()).unwrap_or_default();
-        let b = metrics::pcrlb(&sensors, &times, cfg.options.config_for(&rec).process_noise, INIT_VELOCITY_VAR);
+        let ranges = metrics::range_information(&rec, &sensors.sensors);
+        let b = metrics::pcrlb(&sensors, &ranges, &times, cfg.options.config_for(&rec).process_noise, INIT_VELOCITY_VAR, scale_var(&rec));
         let traces: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
         Some((traces.iter().sum(), traces.len()))
     } else {

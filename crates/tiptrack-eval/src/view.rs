@@ -137,6 +137,18 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         s.latency_max_ms = US_LATENCY_MAX_MS;
         sensors.push(s);
     }
+    for d in h.devices.iter().filter(|d| d.kind == "acoustic") {
+        let Some(setup) = h.acoustic.get(&d.device) else { continue };
+        let mut s = SensorConfig::new(&d.sensor, &d.device, SensorKind::Acoustic);
+        // The beacons as registered (in Reference), the stated σs of the setup.
+        s.beacons_mm = setup.beacons_mm.clone();
+        s.beacon_sd_mm = Some(setup.beacon_sd_mm);
+        s.noise_mm = Some(setup.range_sd_mm);
+        s.speed_of_sound_sd = Some(setup.speed_of_sound_rel_sd);
+        s.stale_timeout_ms = (3000.0 / d.rate_hz).max(100.0);
+        s.latency_max_ms = TRACKER_LATENCY_MAX_MS;
+        sensors.push(s);
+    }
     for d in h.devices.iter().filter(|d| d.kind == "position") {
         let mut s = SensorConfig::new(&d.sensor, &d.device, SensorKind::Position);
         s.stale_timeout_ms = (3000.0 / d.rate_hz).max(100.0);
@@ -169,6 +181,8 @@ pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
         let (sensor, sample) = match (&s.payload, find(&s.device)) {
             (Payload::Pose { matrix, .. }, Some(i)) => (i, Sample::Pose { matrix: f32_matrix(matrix) }),
             (Payload::Position { position_mm }, Some(i)) => (i, Sample::Pose { matrix: f32_matrix(&translation(*position_mm)) }),
+            // A SENSOR message's values (float64), NaN for a beacon that did not answer.
+            (Payload::Ranges { ranges_mm }, Some(i)) => (i, Sample::Ranges { mm: ranges_mm.iter().map(|r| r.unwrap_or(f64::NAN)).collect() }),
             (Payload::UsTip { position_mm }, Some(i)) => {
                 (i, Sample::Pose { matrix: f32_matrix(&translation([position_mm[0], position_mm[1], 0.0])) })
             }
@@ -223,6 +237,7 @@ pub fn true_clock(rec: &Recording, kind: SensorKind, name: &str) -> tiptrack_cor
         SensorKind::Us => clock_of(&sc.ultrasound.clock),
         SensorKind::Force => clock_of(&sc.force.clock),
         SensorKind::Position => sc.position.iter().find(|p| p.name == name).map_or(tiptrack_core::Clock::REFERENCE, |p| clock_of(&p.clock)),
+        SensorKind::Acoustic => sc.acoustic.iter().find(|p| p.name == name).map_or(tiptrack_core::Clock::REFERENCE, |p| clock_of(&p.clock)),
     }
 }
 

@@ -42,7 +42,7 @@ fn centralized_covariance_is_the_pcrlb() {
     let opts = Options { clocks: ClockSource::Truth, ..Options::default() };
     let track = &methods::run(&rec, &[MethodName::Centralized], &opts).unwrap()[0];
     let sensors = methods::measurements(&rec, &opts).unwrap();
-    let bound = pcrlb(&sensors, &track.t_ns, opts.config_for(&rec).process_noise, tiptrack_estimator::estimator::INIT_VELOCITY_VAR);
+    let bound = pcrlb(&sensors, &[], &track.t_ns, opts.config_for(&rec).process_noise, tiptrack_estimator::estimator::INIT_VELOCITY_VAR, 1.0);
     let mut worst: f64 = 0.0;
     for (k, b) in bound.iter().enumerate() {
         let b = b.expect("every output time follows a measurement");

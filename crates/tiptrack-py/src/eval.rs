@@ -195,10 +195,6 @@ fn replay<'py>(
     track_to_dict(py, &track)
 }
 
-fn is_linear(rec: &Recording) -> bool {
-    rec.header.scenario.motion.model == tiptrack_sim::scenario::MotionModel::Point && rec.header.devices.iter().all(|d| d.kind == "position")
-}
-
 /// Evaluates the fused-track file against the recording's truth: tip error (RMSE, p95, max, and
 /// over time), position NEES against its single-run band, the local trackers' NIS, and the limit:
 /// the centralized filter on the same recording (same rate, q and clocks) and, where the case is
@@ -231,9 +227,11 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
             Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
             Err(_) => None,
         };
-        let pcrlb = is_linear(&rec).then(|| -> Option<f64> {
+        let pcrlb = tiptrack_eval::montecarlo::is_linear(&rec).then(|| -> Option<f64> {
             let sensors = methods::measurements(&rec, &opts).ok()?;
-            let b = metrics::pcrlb(&sensors, &scored.t_ns, track.q_mm2_s3, tiptrack_estimator::estimator::INIT_VELOCITY_VAR);
+            let ranges = metrics::range_information(&rec, &sensors.sensors);
+            let scale_var = tiptrack_eval::montecarlo::scale_var(&rec);
+            let b = metrics::pcrlb(&sensors, &ranges, &scored.t_ns, track.q_mm2_s3, tiptrack_estimator::estimator::INIT_VELOCITY_VAR, scale_var);
             let tr: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
             Some((tr.iter().sum::<f64>() / tr.len() as f64).sqrt())
         }).flatten();

@@ -88,6 +88,8 @@ fn samples_to_dict<'py>(py: Python<'py>, rec: &Recording) -> PyResult<Bound<'py,
                 Payload::Position { position_mm } => rows.push(position_mm.to_vec()),
                 Payload::Force { force_n } => rows.push(force_n.to_vec()),
                 Payload::UsTip { position_mm } => rows.push(position_mm.to_vec()),
+                // One column per beacon, NaN where it did not answer.
+                Payload::Ranges { ranges_mm } => rows.push(ranges_mm.iter().map(|r| r.unwrap_or(f64::NAN)).collect()),
                 Payload::Invalid { .. } => {}
             }
         }
@@ -95,7 +97,11 @@ fn samples_to_dict<'py>(py: Python<'py>, rec: &Recording) -> PyResult<Bound<'py,
             let a = if mats.is_empty() { PyArray3::zeros(py, [0, 4, 4], false) } else { PyArray3::from_vec3(py, &mats)? };
             dd.set_item("matrix", a)?;
         } else {
-            let w = if d.kind == "us_tip" { 2 } else { 3 };
+            let w = match d.kind.as_str() {
+                "us_tip" => 2,
+                "acoustic" => rec.header.acoustic.get(&d.device).map_or(0, |a| a.beacons_mm.len()),
+                _ => 3,
+            };
             let a = if rows.is_empty() { PyArray2::zeros(py, [0, w], false) } else { PyArray2::from_vec2(py, &rows)? };
             dd.set_item("value", a)?;
         }

@@ -25,6 +25,10 @@ pub struct SensorCounters {
     /// reflected: `matrix_is_rigid`), a quaternion that is not unit, a 12-byte
     /// POSITION (no orientation) for a sensor with a tip offset.
     pub malformed: u64,
+    /// SENSOR messages of an acoustic sensor in a unit that is not a length (or an unexpected
+    /// prefix): refused, not guessed.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub wrong_unit: u64,
     pub last_arrival_ns: Option<i64>,
     /// Valid stamped poses of its `clock_via` tool, given to its online clock.
     pub clock_via_samples: u64,
@@ -35,6 +39,10 @@ pub struct SensorCounters {
     /// latency (the interim service does not separate the two).
     pub arrival_minus_stamp_last_ns: Option<i64>,
     pub arrival_minus_stamp_min_ns: Option<i64>,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// Counts of one upstream connection.
@@ -305,6 +313,14 @@ impl Engine {
                     poses += usize::from(self.on_pose(i, stamp, arrival_ns, pose, tool_status(&el.name.to_string())));
                 }
             }
+            Content::Sensor(sn) => match sensor {
+                Some(i) if self.config.sensors[i].kind == crate::config::SensorKind::Acoustic => {
+                    poses += usize::from(self.on_ranges(i, stamp, arrival_ns, sn, transform_status()));
+                }
+                // A SENSOR for a posed sensor says nothing it can use.
+                Some(i) => self.sensors[i].malformed += 1,
+                None => unknown.push(header_name()),
+            },
             _ => ignored += 1,
         }
         let c = self.connections.entry(conn).or_default();
@@ -345,13 +361,48 @@ impl Engine {
             self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
             return false;
         }
-        let Some(matrix) = pose.filter(matrix_is_rigid) else {
+        // An acoustic sensor sends ranges (SENSOR), never a pose.
+        let acoustic = cfg.kind == crate::config::SensorKind::Acoustic;
+        let Some(matrix) = pose.filter(|m| !acoustic && matrix_is_rigid(m)) else {
             s.malformed += 1;
             return false;
         };
         s.valid += 1;
         s.last_valid_arrival_ns = Some(arrival_ns);
         self.pipeline.on_sample(i, t_sensor, arrival_ns, &Sample::Pose { matrix });
+        true
+    }
+
+    /// An acoustic sensor's SENSOR message: one range per beacon (NaN: no answer), in mm or
+    /// another length unit. Whether it was measured (given to the pipeline).
+    fn on_ranges(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, sn: &tiptrack_igtl::Sensor, status: Option<String>) -> bool {
+        let cfg = &self.config.sensors[i];
+        let (t_sensor, beacons) = (stamp.unwrap_or(arrival_ns + cfg.clock_offset_ns()), cfg.beacons_mm.len());
+        let s = &mut self.sensors[i];
+        s.received += 1;
+        s.last_arrival_ns = Some(arrival_ns);
+        if let Some(stamp) = stamp {
+            let d = arrival_ns - stamp;
+            s.arrival_minus_stamp_last_ns = Some(d);
+            s.arrival_minus_stamp_min_ns = Some(s.arrival_minus_stamp_min_ns.map_or(d, |m| m.min(d)));
+        }
+        s.last_status = Some(status.clone().unwrap_or_else(|| "OK".into()));
+        if !status.as_deref().is_none_or(is_ok_status) {
+            s.invalid_status += 1;
+            return false;
+        }
+        let Some(to_mm) = sn.length_to_mm() else {
+            s.wrong_unit += 1;
+            return false;
+        };
+        if sn.data.len() != beacons {
+            s.malformed += 1;
+            return false;
+        }
+        s.valid += 1;
+        s.last_valid_arrival_ns = Some(arrival_ns);
+        let sample = Sample::Ranges { mm: sn.data.iter().map(|r| r * to_mm).collect() };
+        self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
         true
     }
 

@@ -124,7 +124,15 @@ pub(crate) struct Item {
     /// Timestamp, simulated ns on the sensor's (or reference) clock.
     pub(crate) stamp_ns: i64,
     device: String,
-    matrix: [[f64; 4]; 4],
+    what: Sent,
+}
+
+/// What one message carries: a pose (TRANSFORM), or an acoustic epoch's ranges (SENSOR, mm, NaN
+/// for a beacon that did not answer).
+#[derive(Debug, Clone)]
+enum Sent {
+    Pose([[f64; 4]; 4]),
+    Ranges(Vec<f64>),
 }
 
 /// The recording's poses (and with `truth` the true tip) in send order, and how many samples
@@ -134,6 +142,11 @@ pub(crate) fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
     let mut skipped = 0;
     for s in &rec.samples {
         let matrix = match &s.payload {
+            Payload::Ranges { ranges_mm } => {
+                let ranges = ranges_mm.iter().map(|r| r.unwrap_or(f64::NAN)).collect();
+                items.push(Item { at_ns: s.t_arrival_ns, stamp_ns: s.t_sensor_ns, device: s.device.to_string(), what: Sent::Ranges(ranges) });
+                continue;
+            }
             Payload::Pose { matrix, .. } => *matrix,
             Payload::Position { position_mm } => {
                 let mut m = Transform::IDENTITY.matrix;
@@ -154,12 +167,12 @@ pub(crate) fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
                 continue;
             }
         };
-        items.push(Item { at_ns: s.t_arrival_ns, stamp_ns: s.t_sensor_ns, device: s.device.to_string(), matrix });
+        items.push(Item { at_ns: s.t_arrival_ns, stamp_ns: s.t_sensor_ns, device: s.device.to_string(), what: Sent::Pose(matrix) });
     }
     if truth {
         for t in &rec.truth {
             if let Some(m) = t.tip_to_reference {
-                items.push(Item { at_ns: t.t_ns, stamp_ns: t.t_ns, device: TRUTH_DEVICE.into(), matrix: m });
+                items.push(Item { at_ns: t.t_ns, stamp_ns: t.t_ns, device: TRUTH_DEVICE.into(), what: Sent::Pose(m) });
             }
         }
         // Stable: samples keep their recorded order among equal times.
@@ -172,13 +185,20 @@ pub(crate) fn timeline(rec: &Recording, truth: bool) -> (Vec<Item>, u64) {
 pub(crate) fn encode(item: &Item, epoch_ns: i64, v2: bool) -> Option<Vec<u8>> {
     // PlusServer truncates names to the 20-byte field and sends the full one as metadata.
     let wire = wire_device_name(&item.device);
-    let mut m = Message::new(wire, Content::Transform(Transform::new(item.matrix))).ok()?;
+    let content = match &item.what {
+        Sent::Pose(matrix) => Content::Transform(Transform::new(*matrix)),
+        Sent::Ranges(r) => Content::Sensor(tiptrack_igtl::Sensor { status: 0, unit: tiptrack_igtl::messages::sensor::UNIT_MM, data: r.clone() }),
+    };
+    let pose = matches!(item.what, Sent::Pose(_));
+    let mut m = Message::new(wire, content).ok()?;
     m.timestamp = Timestamp::from_nanos(epoch_ns + item.stamp_ns).unwrap_or(Timestamp::UNSET);
     if v2 {
         m.version = 2;
         // As vtkPlusIgtlMessageCommon::PackTransformMessage writes them.
-        m.metadata.push_str("TransformStatus", "OK");
-        m.metadata.push_str("TransformValid", "true");
+        if pose {
+            m.metadata.push_str("TransformStatus", "OK");
+            m.metadata.push_str("TransformValid", "true");
+        }
         if wire.len() < item.device.len() {
             m.metadata.push_str("IGTL_DEVICE_NAME", &item.device);
         }

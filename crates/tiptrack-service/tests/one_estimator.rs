@@ -37,11 +37,16 @@ fn replay_and_serve_replay_give_the_same_tip_bit_for_bit() {
     // The shaft coils routed by the engine as by the evaluation (EM1 and EM0, which is also the clock_via).
     same_through_both("or-hard", 2, 8.0, MethodName::Tiptrack);
     same_through_both("nominal", 5, 4.0, MethodName::Patent);
+    // Acoustic ranges as SENSOR messages (mm, NaN for a beacon that did not answer).
+    same_through_both("acoustic", 3, 6.0, MethodName::AcousticOnly);
+    same_through_both("acoustic", 3, 6.0, MethodName::Centralized);
+    same_through_both("acoustic", 3, 6.0, MethodName::Tiptrack);
 }
 
 #[test]
 fn every_method_is_a_configuration_of_the_service() {
-    let mut sc = Scenario::builtin("nominal").unwrap();
+    // A room with every kind a method needs (optical, EM with shaft coils, acoustic ranges).
+    let mut sc = Scenario::builtin("acoustic").unwrap();
     sc.duration_s = 2.0;
     let rec = simulate(&sc, 1);
     let config = config_for_recording(&rec, "unused:0");

@@ -2,9 +2,10 @@
 //!
 //! An instrument (rigid shaft, flexible tip, marker body on the handle, EM coils EM0/EM1/EM2,
 //! tip force sensor; the instrument of US 2013/0030286 FIG. 2) moves through a trocar. An
-//! optical tracker, an EM tracker with a distorted field, a tracked ultrasound probe and the
-//! force sensor observe it, each at its own rate, with its own clock and latency. The result is
-//! a [`Recording`]: every message as it would arrive, sorted by arrival, plus the ground truth.
+//! optical tracker, an EM tracker with a distorted field, a tracked ultrasound probe, the
+//! force sensor and acoustic range sensors (a transducer at the tip, beacons around) observe it,
+//! each at its own rate, with its own clock and latency. The result is a [`Recording`]: every
+//! message as it would arrive, sorted by arrival, plus the ground truth.
 //!
 //! Everything is a deterministic function of the scenario and the seed:
 //! ```
@@ -40,7 +41,7 @@ pub use world::World;
 
 use clock::Tick;
 use recording::{ContactEvent, DeflectionEvent, Events};
-use sensors::{em, force, optical, position, ultrasound};
+use sensors::{acoustic, em, force, optical, position, ultrasound};
 
 /// Simulate one run of `scenario` from `seed`. The scenario is assumed valid (as returned by
 /// `Scenario::builtin` / `from_toml_str`); call `Scenario::validate` on one built by hand.
@@ -54,17 +55,20 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     let us_ticks = if world.probe.is_some() { ultrasound::ticks(&world, seed) } else { Vec::new() };
     let force_ticks = if s.force.enabled { force::ticks(&world, seed) } else { Vec::new() };
     let position_ticks: Vec<Vec<Tick>> = s.position.iter().map(|p| position::ticks(&world, p, seed)).collect();
+    let acoustic_ticks: Vec<Vec<Tick>> = s.acoustic.iter().map(|a| acoustic::ticks(&world, a, seed)).collect();
     let truth_times = world.truth_times();
 
     // 2. The point target is drawn exactly at every instant anyone looks at it.
     if scenario.motion.model == scenario::MotionModel::Point {
         let mut times = truth_times.clone();
         times.extend(position_ticks.iter().flatten().map(|t| t.t_true_ns));
+        times.extend(acoustic_ticks.iter().flatten().map(|t| t.t_true_ns));
         world.attach_point(times, seed);
     }
 
     // 3. What each sensor reports.
-    let capacity = 2 * optical_ticks.len() + 3 * em_ticks.len() + us_ticks.len() + force_ticks.len() + position_ticks.iter().map(Vec::len).sum::<usize>();
+    let capacity = 2 * optical_ticks.len() + 3 * em_ticks.len() + us_ticks.len() + force_ticks.len() + position_ticks.iter().map(Vec::len).sum::<usize>()
+        + acoustic_ticks.iter().map(Vec::len).sum::<usize>();
     let mut samples = Vec::with_capacity(capacity);
     let mut outliers = Vec::new();
     samples.extend(optical::measure(&world, &optical_ticks, seed, &mut outliers));
@@ -75,6 +79,15 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     for (cfg, ticks) in s.position.iter().zip(&position_ticks) {
         samples.extend(position::measure(&world, cfg, ticks, seed));
     }
+    let mut acoustic_setups = BTreeMap::new();
+    let mut acoustic_truths = BTreeMap::new();
+    for (cfg, ticks) in s.acoustic.iter().zip(&acoustic_ticks) {
+        let session = acoustic::session(&world, cfg, seed);
+        let mut multipath = Vec::new();
+        samples.extend(acoustic::measure(&world, cfg, &session, ticks, seed, &mut multipath));
+        acoustic_setups.insert(acoustic::device_name(cfg), acoustic::setup(cfg, &session));
+        acoustic_truths.insert(acoustic::device_name(cfg), acoustic::truth(cfg, &session, multipath));
+    }
     let samples = sort_by_arrival(samples);
 
     let truth = truth_times.iter().map(|&t| world.truth(t)).collect();
@@ -82,6 +95,8 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
     outliers.sort_by(|a, b| (a.t_true_ns, &a.device).cmp(&(b.t_true_ns, &b.device)));
     header.events.outliers = outliers;
     header.events.us_false_detections_ns = false_detections;
+    header.acoustic = acoustic_setups;
+    header.events.acoustic = acoustic_truths;
     Recording { header, samples, truth }
 }
 
@@ -184,6 +199,7 @@ fn header(world: &World, seed: u64) -> Header {
         devices.extend(force::devices(world));
     }
     devices.extend(position::devices(world));
+    devices.extend(acoustic::devices(world));
     Header {
         format: recording::FORMAT.into(),
         version: recording::VERSION,
@@ -193,6 +209,7 @@ fn header(world: &World, seed: u64) -> Header {
         frame_sd,
         tools,
         devices,
+        acoustic: BTreeMap::new(),
         events,
     }
 }

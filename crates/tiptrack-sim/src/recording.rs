@@ -41,6 +41,11 @@ pub struct Header {
     pub tools: BTreeMap<String, ToolDefinition>,
     /// Every device in the recording, with the sensor (and so the clock) it belongs to.
     pub devices: Vec<Device>,
+    /// What the system knows of each acoustic range device (by device, e.g. `AcousticRanges`):
+    /// the beacons as registered and the stated σs. The truth is in `events.acoustic`. Absent when
+    /// there are none (older recordings, and the scenarios without acoustic sensors, unchanged).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub acoustic: BTreeMap<String, AcousticSetup>,
     /// The episodes that were realised from the seed (ground truth, for evaluation and plots).
     pub events: Events,
 }
@@ -59,10 +64,26 @@ pub struct ToolDefinition {
     pub marker_radius_mm: f64,
 }
 
+/// An acoustic range device as the system knows it (its setup and registration).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AcousticSetup {
+    /// The receivers (beacons) in Reference as registered, mm: true + this session's
+    /// registration error, in the order of the `ranges_mm` of the device's samples.
+    pub beacons_mm: Vec<[f64; 3]>,
+    /// The registration's stated σ per axis, mm (not the error drawn).
+    pub beacon_sd_mm: f64,
+    /// The stated σ of one range, mm.
+    pub range_sd_mm: f64,
+    /// The speed of sound the system assumes: each range is this × the time of flight.
+    pub speed_of_sound_m_s: f64,
+    /// The stated relative σ of the true speed about the assumed one (the tissue is not known).
+    pub speed_of_sound_rel_sd: f64,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Device {
     pub device: String,
-    /// Sensor id: `optical`, `em`, `ultrasound`, `force`, or a position sensor's name.
+    /// Sensor id: `optical`, `em`, `ultrasound`, `force`, or a position or acoustic sensor's name.
     pub sensor: String,
     #[serde(rename = "type")]
     pub kind: String,
@@ -101,6 +122,33 @@ pub struct Events {
     /// Patient shifts (fulcrum steps): start, end, displacement mm (Reference).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub patient_shifts: Vec<ShiftEvent>,
+    /// The truth of each acoustic range device (by device), beside the header's `acoustic`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub acoustic: BTreeMap<String, AcousticTruth>,
+}
+
+/// What an acoustic range device's session really was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AcousticTruth {
+    /// The true receiver positions in Reference, mm (same order as the header's).
+    pub beacons_mm: Vec<[f64; 3]>,
+    /// Assumed / true speed of sound: a range is `range_scale` × the true distance, + noise.
+    pub range_scale: f64,
+    /// The session's true (path-averaged) speed of sound, m/s.
+    pub speed_of_sound_m_s: f64,
+    /// Per beacon, the intervals [start, end) ns during which its path was blocked (no range).
+    pub blocked_ns: Vec<Vec<[Nanos; 2]>>,
+    /// The ranges that were a late arrival (multipath), in sample order.
+    pub multipath: Vec<MultipathEvent>,
+}
+
+/// One range that was heard by a reflection: `extra_mm` longer than the direct path's range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MultipathEvent {
+    pub t_true_ns: Nanos,
+    /// Index into the device's beacons (and into the sample's `ranges_mm`).
+    pub beacon: usize,
+    pub extra_mm: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,6 +228,10 @@ pub enum Payload {
     /// Tip detected in the ultrasound image plane: (lateral x, depth y) in mm of the `Image` frame
     /// (elevation is not measured: the tip is somewhere inside the beam slab).
     UsTip { position_mm: [f64; 2] },
+    /// Ranges from the tip's transducer to each beacon of an acoustic device (`<Name>Ranges`), mm,
+    /// in the order of the header's `acoustic.<device>.beacons_mm`: the time of flight × the
+    /// assumed speed of sound. `None` (`null`): that beacon heard nothing (its path was blocked).
+    Ranges { ranges_mm: Vec<Option<f64>> },
     /// The device sent no valid value: `status` is PLUS's TransformStatus word (`MISSING`: too
     /// few markers / signal too small; `OUT_OF_VIEW`; `OUT_OF_VOLUME`: the coil left the EM volume).
     Invalid { status: String },

@@ -499,6 +499,10 @@ pub struct Sensors {
     pub force: ForceConfig,
     /// Generic position sensors measuring the tip in Reference (the async-linear case).
     pub position: Vec<PositionConfig>,
+    /// Acoustic range sensors: a transducer at the tip, receivers fixed in Reference. Not written
+    /// when there are none, so that the recordings of scenarios without them are unchanged.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub acoustic: Vec<AcousticConfig>,
 }
 
 /// An interval of the run, e.g. an occlusion.
@@ -854,6 +858,85 @@ impl Default for PositionConfig {
     }
 }
 
+/// An acoustic range sensor (the patent's "sonar/acoustic" tracker): a small ultrasound
+/// transducer at the tip and receivers ("beacons") fixed in Reference. Each tick gives one time of
+/// flight per beacon, reported as a range at the nominal speed of sound (`sensors/acoustic.rs`).
+/// Sources: `shared/notes/sensor-parameters.md`, Table C (tracked US, acoustic time of flight);
+/// "nf" marks a figure not found there (a documented choice).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AcousticConfig {
+    /// Sensor id (its clock); the device is `<Name>Ranges` (`acoustic` → `AcousticRanges`).
+    pub name: String,
+    /// nf for tissue: a choice below the ≲ 57 Hz of 3 emitters at 2 m in air (Ibarz 2008 [D]);
+    /// a 300 mm flight in tissue takes 0.2 ms, so the flight does not limit it.
+    pub rate_hz: f64,
+    pub clock: ClockConfig,
+    /// nf: a documented choice (a small acquisition box on its own serial / USB link).
+    pub latency: LatencyConfig,
+    /// True receiver positions in Reference, mm. Default: two on the skin beside the trocar, two
+    /// under the patient on the table, 220–270 mm from the centre of the tip's workspace.
+    pub beacons_mm: Vec<[f64; 3]>,
+    /// Each beacon as registered = true + N(0, σ²) per axis, drawn once per session. nf for
+    /// acoustic receivers: pointer-registered points, like a pivot (Table C: 0.25 mm, 0.35 mm
+    /// sphere fit; Yaniv 2015).
+    pub beacon_registration_sd_mm: f64,
+    /// Range noise, 1σ per range. Table C: hydrophone tip tracking 0.11–0.20 mm (Liang 2025),
+    /// acoustic pointer SD < 1 mm in air (Zebris 2007): 0.5 mm is a conservative choice.
+    pub range_noise_mm: f64,
+    /// The speed of sound the system assumes (Table C: liver 1540 m/s, the scanners' standard).
+    pub speed_of_sound_m_s: f64,
+    /// Relative σ of the session's true mean speed along the paths: true = nominal·(1 + e), e
+    /// drawn once per session from N(0, σ²) truncated to ±3σ. Table C: fat 1462, muscle 1562–1599,
+    /// skin 1655 m/s, i.e. −5 % to +7.5 % for a path in one tissue [D]; a mixed path averages:
+    /// 1.5 % is a choice.
+    pub speed_of_sound_error: f64,
+    /// Per range, a late arrival (a reflection is heard instead of the direct path). Rate nf
+    /// (Table C: OR reflections, size nf; Ibarz 2008): a documented choice.
+    pub multipath_probability: f64,
+    /// How much longer a multipath range is: log-uniform in [lo, hi] mm. Size nf (Table C): a choice.
+    pub multipath_extra_mm: [f64; 2],
+    /// A beacon's path is blocked (a hand, an instrument, air between probe and skin): a Poisson
+    /// process per beacon with durations log-uniform in [blocked_min_s, blocked_max_s]; no range
+    /// from that beacon meanwhile. Rate and durations nf: the optical occlusion bursts of Table A
+    /// (0.1–2 s) as a guide.
+    pub blocked_per_minute: f64,
+    pub blocked_min_s: f64,
+    pub blocked_max_s: f64,
+}
+
+/// The default receivers: the tip moves in x ∈ [−70, 70], y ∈ [60, 180] (into the patient),
+/// z ∈ [−1565, −1425] mm around the centre [0, 112, −1504] (the built-in scenarios, seeds 1–3).
+/// Two beacons lie on the skin (y = 10) beside the trocar, two under the patient (y = 300) on the
+/// table, crossed so that the four span a tetrahedron around the workspace (not coplanar, 6.9e6
+/// mm³); 220–270 mm from the centre, 175–325 mm from the tip over a run (`tests/acoustic.rs`).
+pub fn default_beacons() -> Vec<[f64; 3]> {
+    vec![[-170.0, 300.0, -1600.0], [170.0, 300.0, -1420.0], [150.0, 10.0, -1640.0], [-150.0, 10.0, -1380.0]]
+}
+
+impl Default for AcousticConfig {
+    fn default() -> Self {
+        AcousticConfig {
+            name: "acoustic".into(),
+            rate_hz: 20.0,
+            // Stamped by the machine that fuses (its acquisition box has no clock of its own):
+            // the estimator takes an acoustic clock as configured, not found online.
+            clock: ClockConfig { offset_ms: 0.0, drift_ppm: 0.0, jitter_ms: 0.5 },
+            latency: LatencyConfig::new(25.0, 3.0, 15.0, 50.0),
+            beacons_mm: default_beacons(),
+            beacon_registration_sd_mm: 0.3,
+            range_noise_mm: 0.5,
+            speed_of_sound_m_s: 1540.0,
+            speed_of_sound_error: 0.015,
+            multipath_probability: 0.02,
+            multipath_extra_mm: [2.0, 30.0],
+            blocked_per_minute: 2.0,
+            blocked_min_s: 0.2,
+            blocked_max_s: 2.0,
+        }
+    }
+}
+
 const BUILTIN: &[(&str, &str)] = &[
     ("nominal", include_str!("../scenarios/nominal.toml")),
     ("async-linear", include_str!("../scenarios/async-linear.toml")),
@@ -864,9 +947,10 @@ const BUILTIN: &[(&str, &str)] = &[
     ("or-hard", include_str!("../scenarios/or-hard.toml")),
     ("or-realistic", include_str!("../scenarios/or-realistic.toml")),
     ("or-ndi-rates", include_str!("../scenarios/or-ndi-rates.toml")),
+    ("acoustic", include_str!("../scenarios/acoustic.toml")),
 ];
 
-const NAMES: &[&str] = &["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates"];
+const NAMES: &[&str] = &["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates", "acoustic"];
 
 impl Scenario {
     /// Names of the built-in scenarios.
@@ -1236,6 +1320,47 @@ impl Scenario {
             c.clock(&format!("{key}.clock"), &p.clock);
             c.latency(&format!("{key}.latency"), &p.latency, run);
             c.non_negative(&format!("{key}.noise_mm"), p.noise_mm);
+        }
+        for (k, a) in s.acoustic.iter().enumerate() {
+            self.check_acoustic(c, k, a);
+        }
+    }
+
+    fn check_acoustic(&self, c: &mut Checker, k: usize, a: &AcousticConfig) {
+        let s = &self.sensors;
+        let key = format!("sensors.acoustic[{k}]");
+        c.require(!a.name.is_empty(), &format!("{key}.name"), "\"\"", "must not be empty");
+        let device = crate::sensors::acoustic::device_name(a);
+        if s.acoustic[..k].iter().any(|b| b.name == a.name || crate::sensors::acoustic::device_name(b) == device) {
+            c.push(&format!("{key}.name"), format!("{:?}", a.name), format!("duplicate sensor or device name ({device})"));
+        }
+        // The name is the sensor id, i.e. its clock: it must not be another sensor's.
+        let taken = ["optical", "em", "ultrasound", "force"].contains(&a.name.as_str()) || s.position.iter().any(|p| p.name == a.name);
+        if taken {
+            c.push(&format!("{key}.name"), format!("{:?}", a.name), "is another sensor's id (its clock): choose another name".into());
+        }
+        c.positive(&format!("{key}.rate_hz"), a.rate_hz);
+        c.clock(&format!("{key}.clock"), &a.clock);
+        c.latency(&format!("{key}.latency"), &a.latency, self.duration_s);
+        if a.beacons_mm.is_empty() {
+            c.push(&format!("{key}.beacons_mm"), "[]", "needs at least one beacon [x, y, z] (mm, Reference)".into());
+        }
+        for (b, p) in a.beacons_mm.iter().enumerate() {
+            c.finite3(&format!("{key}.beacons_mm[{b}]"), p);
+        }
+        c.non_negative(&format!("{key}.beacon_registration_sd_mm"), a.beacon_registration_sd_mm);
+        c.positive(&format!("{key}.range_noise_mm"), a.range_noise_mm);
+        c.positive(&format!("{key}.speed_of_sound_m_s"), a.speed_of_sound_m_s);
+        // Drawn within ±3σ: 1 + e stays ≥ 0.4.
+        c.in_range(&format!("{key}.speed_of_sound_error"), a.speed_of_sound_error, 0.0, 0.2);
+        c.in_range(&format!("{key}.multipath_probability"), a.multipath_probability, 0.0, 1.0);
+        let m = a.multipath_extra_mm;
+        let ok = m[0].is_finite() && m[1].is_finite() && m[0] > 0.0 && m[1] >= m[0];
+        c.require(ok, &format!("{key}.multipath_extra_mm"), fmt2(&m), "must be [lo, hi] with 0 < lo ≤ hi (a late arrival is longer)");
+        c.non_negative(&format!("{key}.blocked_per_minute"), a.blocked_per_minute);
+        c.positive(&format!("{key}.blocked_min_s"), a.blocked_min_s);
+        if !(a.blocked_max_s.is_finite() && a.blocked_max_s >= a.blocked_min_s) {
+            c.push(&format!("{key}.blocked_max_s"), a.blocked_max_s, format!("must be ≥ blocked_min_s = {}", a.blocked_min_s));
         }
     }
 }

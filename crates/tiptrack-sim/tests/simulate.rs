@@ -23,7 +23,7 @@ fn jsonl(r: &Recording) -> Vec<u8> {
 
 #[test]
 fn every_builtin_parses_and_runs() {
-    assert_eq!(Scenario::names(), ["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates"]);
+    assert_eq!(Scenario::names(), ["nominal", "async-linear", "distortion", "occlusion", "deflection", "ultrasound", "or-hard", "or-realistic", "or-ndi-rates", "acoustic"]);
     for name in Scenario::names() {
         let s = builtin(name);
         assert_eq!(s.name, *name);
@@ -65,6 +65,17 @@ fn jsonl_round_trip_is_exact() {
     // Point-target recordings too (instrument fields absent).
     let r = simulate(&short("async-linear", 5.0), 9);
     assert_eq!(Recording::read_jsonl(&jsonl(&r)[..]).unwrap(), r);
+    // Acoustic ranges, with blocked beacons (`null`) and multipath, and their header and events.
+    let mut s = short("acoustic", 10.0);
+    s.sensors.acoustic[0].blocked_per_minute = 30.0;
+    let r = simulate(&s, 5);
+    let bytes = jsonl(&r);
+    let back = Recording::read_jsonl(&bytes[..]).unwrap();
+    assert_eq!(back, r);
+    assert_eq!(jsonl(&back), bytes);
+    let text = String::from_utf8(bytes).unwrap();
+    assert!(text.lines().any(|l| l.contains(r#""type":"ranges","ranges_mm":["#) && l.contains("null")));
+    assert!(!r.header.acoustic.is_empty() && !r.header.events.acoustic["AcousticRanges"].multipath.is_empty());
 }
 
 #[test]

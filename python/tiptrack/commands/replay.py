@@ -23,7 +23,8 @@ methods: the freshest valid pose's, as it came), whose axis is ``tip_axis``. A t
 finite is ``INVALID``.
 
 Methods: ``em_raw``, ``optical_rigid``, ``fused``, ``fused_independent``, ``fused_ci``,
-``centralized`` (crates/tiptrack-eval/src/methods.rs says what each one is). Output times are on
+``centralized``, ``patent``, ``tiptrack``, ``acoustic_only`` (crates/tiptrack-estimator/src/method.rs says
+what each one is). Output times are on
 the reference clock at ``--rate-hz`` and each uses only the messages that had arrived by then.
 Sensor clocks are found live from the data (``--clocks online``, the default: the optical tracker
 is the reference clock) or taken from the scenario (``truth``) or ignored (``reference``).
@@ -52,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("replay", help="run a method over a recording and write the fused tip track")
     p.add_argument("recording", type=Path, metavar="REC.jsonl")
     p.add_argument("--method", default=None,
-                   help="tiptrack, patent, fused, fused_independent, fused_ci, centralized, em_raw, optical_rigid "
+                   help="tiptrack, patent, fused, fused_independent, fused_ci, centralized, em_raw, optical_rigid, acoustic_only "
                         "(default: the config's method, else tiptrack where the recording has what it needs, "
                         "else fused: as serve)")
     p.add_argument("--out", type=Path, required=True, metavar="OUT",

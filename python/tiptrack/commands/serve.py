@@ -44,8 +44,8 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
     return json.loads(_tiptrack.service_scenario_config(scenario, seed))
 
 
-PIPELINES = ("tiptrack", "patent", "fused", "fused_independent", "fused_ci", "centralized", "em_raw", "optical_rigid",
-             "interim")
+#: Every method of the one estimator (tiptrack_estimator::Method), and ``interim``.
+PIPELINES = (*_tiptrack.method_names(), "interim")
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
 ESTIMATOR_KEYS = ("method", "process_noise", "adaptive_process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",

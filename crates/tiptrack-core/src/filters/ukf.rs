@@ -22,12 +22,12 @@ impl Default for SigmaPoints {
 }
 
 impl SigmaPoints {
-    fn lambda(&self, n: usize) -> f64 {
+    pub(crate) fn lambda(&self, n: usize) -> f64 {
         self.alpha * self.alpha * (n as f64 + self.kappa) - n as f64
     }
 
     /// (Wm, Wc) for the centre point and the common weight of the other 2n points.
-    fn weights(&self, n: usize) -> (f64, f64, f64) {
+    pub(crate) fn weights(&self, n: usize) -> (f64, f64, f64) {
         let l = self.lambda(n);
         let c = n as f64 + l;
         (l / c, l / c + 1.0 - self.alpha * self.alpha + self.beta, 0.5 / c)

@@ -497,6 +497,12 @@ impl<const N: usize> FusionCenter<N> {
         self.buffer.check_age(sensor, t)?;
         Ok(match &track.update {
             None => Kind::Init(Box::new((track.p, track.r))),
+            Some(_) if track.linearised.is_some() => {
+                let l = track.linearised.as_deref().expect("checked");
+                check_finite("track update A", l.a.as_slice()).map_err(bad)?;
+                check_finite("track update noise", l.noise.as_slice()).map_err(bad)?;
+                Kind::Update(Box::new((l.a, l.noise)))
+            }
             Some(u) => {
                 check_finite("track gain K", u.gain.as_slice()).map_err(bad)?;
                 check_finite("track measurement matrix H", u.h.as_slice()).map_err(bad)?;

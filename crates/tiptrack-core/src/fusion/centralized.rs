@@ -2,6 +2,11 @@
 //! order, late ones placed exactly at their time by buffer-and-replay (reorder.rs). With the same
 //! arrival delays it is the latency-aware optimum the distributed fusion is measured against
 //! (for a linear-Gaussian model its covariance is the PCRLB, fusion-math.md §5).
+//!
+//! Ranges (an acoustic sensor's epoch) update it by the EKF at its own prediction, r_i = k‖p − b_i‖:
+//! the scale k is the range tracker's as known before the epoch (range_tracker.rs), its variance
+//! taken into R as σ_k² d d' (one k for every range of the epoch; a consider term, as the filter's
+//! state has no k).
 
 use super::error::{FusionError, Rejection, Rejections};
 use super::reorder::{ReorderBuffer, ReorderStats};
@@ -19,10 +24,25 @@ pub struct CentralizedConfig {
     pub init_derivative_var: [f64; 2],
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Meas {
-    z: Vector<3>,
-    r: Matrix<3, 3>,
+#[derive(Debug, Clone)]
+enum Meas {
+    Position { z: Vector<3>, r: Matrix<3, 3> },
+    Ranges(std::sync::Arc<RangeEpoch>),
+}
+
+/// One epoch of ranges for the centralized filter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RangeEpoch {
+    /// The beacons of the ranges used (Reference, mm) and the ranges, mm.
+    pub beacons: Vec<nalgebra::Vector3<f64>>,
+    pub ranges: Vec<f64>,
+    pub range_sd_mm: f64,
+    /// The scale k and its variance.
+    pub scale: f64,
+    pub scale_var: f64,
+    /// Where the filter starts if this is its first measurement: the range tracker's position and
+    /// its covariance.
+    pub start: (Vector<3>, Matrix<3, 3>),
 }
 
 /// Filter state after an event: (time, x, P), `None` before the first measurement.
@@ -60,22 +80,44 @@ impl<const N: usize> CentralizedFilter<N> {
 
     /// Measurement `z` (covariance `r`) of `sensor`, taken at reference time `t_ns`, arrives at `arrival_ns`.
     pub fn on_measurement(&mut self, sensor: usize, t_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>, arrival_ns: Nanos) -> Result<usize, Rejection> {
-        let res = self.admit(sensor, t_ns, z, r, arrival_ns);
+        let checked = || -> Result<Meas, crate::FilterError> {
+            check_finite("measurement z", z.as_slice())?;
+            check_covariance("measurement covariance R", r)?;
+            Ok(Meas::Position { z: *z, r: *r })
+        };
+        self.counted(sensor, t_ns, arrival_ns, checked)
+    }
+
+    /// An epoch of ranges of `sensor` at reference time `t_ns`, arriving at `arrival_ns`.
+    pub fn on_ranges(&mut self, sensor: usize, t_ns: Nanos, epoch: RangeEpoch, arrival_ns: Nanos) -> Result<usize, Rejection> {
+        let checked = move || -> Result<Meas, crate::FilterError> {
+            let numbers = epoch.ranges.iter().chain([&epoch.scale, &epoch.scale_var, &epoch.range_sd_mm]).copied().chain(epoch.beacons.iter().flat_map(|b| b.iter().copied()));
+            check_finite("ranges", &numbers.collect::<Vec<_>>())?;
+            check_finite("range start", epoch.start.0.as_slice())?;
+            check_covariance("range start covariance", &epoch.start.1)?;
+            if epoch.ranges.is_empty() || epoch.ranges.len() != epoch.beacons.len() {
+                return Err(crate::FilterError::BadParameter { name: "ranges", value: epoch.ranges.len() as f64, why: "one range per beacon, at least one" });
+            }
+            Ok(Meas::Ranges(std::sync::Arc::new(epoch)))
+        };
+        self.counted(sensor, t_ns, arrival_ns, checked)
+    }
+
+    fn counted(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, checked: impl FnOnce() -> Result<Meas, crate::FilterError>) -> Result<usize, Rejection> {
+        let res = self.admit(sensor, t_ns, arrival_ns, checked);
         if let Err(e) = &res {
             self.rejections.count(e);
         }
         res
     }
 
-    fn admit(&mut self, sensor: usize, t_ns: Nanos, z: &Vector<3>, r: &Matrix<3, 3>, arrival_ns: Nanos) -> Result<usize, Rejection> {
+    fn admit(&mut self, sensor: usize, t_ns: Nanos, arrival_ns: Nanos, checked: impl FnOnce() -> Result<Meas, crate::FilterError>) -> Result<usize, Rejection> {
         let sensors = self.config.sensors;
         if sensor >= sensors {
             return Err(Rejection::UnknownSensor { sensor, sensors });
         }
         self.buffer.advance(arrival_ns);
-        let bad = |source| Rejection::BadInput { sensor, source };
-        check_finite("measurement z", z.as_slice()).map_err(bad)?;
-        check_covariance("measurement covariance R", r).map_err(bad)?;
+        let meas = checked().map_err(|source| Rejection::BadInput { sensor, source })?;
         if t_ns - arrival_ns > self.config.future_tolerance_ns {
             return Err(Rejection::FromTheFuture { sensor, t_ns, arrival_ns, tolerance_ns: self.config.future_tolerance_ns });
         }
@@ -84,17 +126,7 @@ impl<const N: usize> CentralizedFilter<N> {
             return Err(Rejection::Duplicate { sensor, t_ns });
         }
         let (model, v, failures) = (self.model.as_ref(), self.config.init_derivative_var, &mut self.filter_failures);
-        let h = Position::matrix::<N>();
-        let replayed = self.buffer.insert(t_ns, sensor, Meas { z: *z, r: *r }, |s, t, m| match s {
-            None => *s = Some((t, initial(&m.z, &m.r, v))),
-            Some((t0, f)) => {
-                f.predict_model_over(model, *t0, t);
-                *t0 = t;
-                if f.update(&m.z, &h, &m.r).is_err() {
-                    *failures += 1;
-                }
-            }
-        });
+        let replayed = self.buffer.insert(t_ns, sensor, meas, |s, t, m| step(s, t, m, model, v, failures));
         self.buffer.commit();
         Ok(replayed)
     }
@@ -107,6 +139,58 @@ impl<const N: usize> CentralizedFilter<N> {
         f.predict_model_over(self.model.as_ref(), *t0, t_ns);
         Ok(Gaussian { x: f.x, p: f.p })
     }
+}
+
+/// The filter after measurement `m` at `t`.
+fn step<const N: usize>(s: &mut State<N>, t: Nanos, m: &Meas, model: &dyn MotionModel<N>, v: [f64; 2], failures: &mut u64) {
+    let Some((t0, f)) = s else {
+        let (z, r) = match m {
+            Meas::Position { z, r } => (*z, *r),
+            Meas::Ranges(e) => e.start,
+        };
+        *s = Some((t, initial(&z, &r, v)));
+        return;
+    };
+    f.predict_model_over(model, *t0, t);
+    *t0 = t;
+    let ok = match m {
+        Meas::Position { z, r } => f.update(z, &Position::matrix::<N>(), r).is_ok(),
+        Meas::Ranges(e) => range_update(f, e),
+    };
+    if !ok {
+        *failures += 1;
+    }
+}
+
+/// EKF update by an epoch of ranges at the filter's prediction (Joseph form); false and the filter
+/// unchanged if S is not positive definite.
+fn range_update<const N: usize>(f: &mut KalmanFilter<N>, e: &RangeEpoch) -> bool {
+    use nalgebra::{DMatrix, DVector};
+    let m = e.ranges.len();
+    let p3 = nalgebra::Vector3::new(f.x[0], f.x[1], f.x[2]);
+    let mut h = DMatrix::<f64>::zeros(m, N);
+    let mut nu = DVector::<f64>::zeros(m);
+    let mut d = DVector::<f64>::zeros(m);
+    for (i, b) in e.beacons.iter().enumerate() {
+        let diff = p3 - b;
+        let n = diff.norm().max(1e-9);
+        for j in 0..3 {
+            h[(i, j)] = e.scale * diff[j] / n;
+        }
+        nu[i] = e.ranges[i] - e.scale * n;
+        d[i] = n;
+    }
+    let r = DMatrix::<f64>::identity(m, m) * e.range_sd_mm.powi(2) + &d * d.transpose() * e.scale_var;
+    let p = DMatrix::from_column_slice(N, N, f.p.as_slice());
+    let s = &h * &p * h.transpose() + &r;
+    let Some(chol) = nalgebra::Cholesky::new(s) else { return false };
+    let k = chol.solve(&(&h * &p)).transpose();
+    let a = DMatrix::<f64>::identity(N, N) - &k * &h;
+    let pn = &a * &p * a.transpose() + &k * &r * k.transpose();
+    let dx = &k * nu;
+    f.x += Vector::<N>::from_column_slice(dx.as_slice());
+    f.p = Matrix::<N, N>::from_column_slice(((&pn + pn.transpose()) * 0.5).as_slice());
+    true
 }
 
 /// x = [z; 0], P = diag(R, V), as the local trackers start.

@@ -23,7 +23,7 @@ pub mod replay;
 pub mod weights;
 
 pub use center::{Accepted, FusedTrack, FusionCenter, FusionCenterConfig, Method, SensorStatus, RESYNC_TOLERANCE};
-pub use centralized::{CentralizedConfig, CentralizedFilter};
+pub use centralized::{CentralizedConfig, CentralizedFilter, RangeEpoch};
 pub use ci::{covariance_intersection, independent, CiCriterion, CiFused};
 pub use error::{FusionError, Rejection, Rejections};
 pub use joint::JointCovariance;

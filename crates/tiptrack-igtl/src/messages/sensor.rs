@@ -13,7 +13,34 @@ pub struct Sensor {
     pub data: Vec<f64>,
 }
 
+/// The packed unit of millimetres: prefix milli (0xB, bits 60–63), metre (0x01) to the power 1 in
+/// the first of the six unit slots (unit at bits 54–59, exponent at 50–53), as OpenIGTLink's
+/// igtl_unit_pack writes it.
+pub const UNIT_MM: u64 = (0xB << 60) | (0x01 << 54) | (0x1 << 50);
+
 impl Sensor {
+    /// The factor to millimetres of values in this message's unit, if it is a length: metre to
+    /// the power 1 (in the first slot, the others empty) with no prefix, milli, centi or micro; 1
+    /// for an unset unit (0: the sender says nothing, mm as configured). `None` for anything else.
+    pub fn length_to_mm(&self) -> Option<f64> {
+        if self.unit == 0 {
+            return Some(1.0);
+        }
+        let prefix = self.unit >> 60;
+        let slot0 = (self.unit >> 50) & 0x3FF;
+        let rest = self.unit & ((1 << 50) - 1);
+        if slot0 != (0x01 << 4 | 0x1) || rest != 0 {
+            return None;
+        }
+        match prefix {
+            0x0 => Some(1000.0),
+            0xA => Some(10.0),
+            0xB => Some(1.0),
+            0xC => Some(1e-3),
+            _ => None,
+        }
+    }
+
     pub(crate) fn encode(&self, out: &mut Vec<u8>) -> Result<(), EncodeError> {
         let n = self.data.len();
         if n > u8::MAX as usize {
@@ -54,5 +81,18 @@ mod tests {
         assert_eq!(Sensor::decode(&out).unwrap(), s);
         assert_eq!(Sensor::decode(&out[..33]), Err(DecodeError::SensorLength { larray: 3, expected: 34, actual: 33 }));
         assert!(Sensor::decode(&out[..5]).is_err());
+    }
+
+    #[test]
+    fn lengths_in_millimetres_metres_or_unset_and_nothing_else() {
+        let with = |unit| Sensor { status: 0, unit, data: vec![] }.length_to_mm();
+        assert_eq!(with(UNIT_MM), Some(1.0));
+        assert_eq!(with(0), Some(1.0));
+        assert_eq!(with(UNIT_MM & !(0xF << 60)), Some(1000.0));
+        // Seconds (0x03), and metre squared: not a length.
+        assert_eq!(with((0xB << 60) | (0x03 << 54) | (0x1 << 50)), None);
+        assert_eq!(with((0xB << 60) | (0x01 << 54) | (0x2 << 50)), None);
+        // Kilo: not a range we expect; refused rather than guessed.
+        assert_eq!(with((0x3 << 60) | (0x01 << 54) | (0x1 << 50)), None);
     }
 }

@@ -2,6 +2,7 @@
 //! send. Every sensor has its own schedule (rate, clock, latency; see `clock.rs`) and its own
 //! random streams.
 
+pub mod acoustic;
 pub mod em;
 pub mod force;
 pub mod optical;

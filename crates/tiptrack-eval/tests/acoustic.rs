@@ -1,0 +1,30 @@
+//! Acoustic ranges through the one estimator: the range-only tracker against its bound on a CV
+//! point (`acoustic-point.toml`: four beacons at 20 Hz, 0.5 mm, the speed of sound 1.5 % off), and
+//! what the ranges add to optical + EM through an optical occlusion under moving metal (the
+//! built-in `acoustic` against itself without the acoustic sensor).
+
+use tiptrack_eval::montecarlo::{self, Config};
+use tiptrack_eval::MethodName;
+use tiptrack_sim::Scenario;
+
+fn point() -> Scenario {
+    Scenario::from_toml_str(include_str!("acoustic-point.toml")).unwrap()
+}
+
+#[test]
+fn acoustic_only_is_near_its_bound_and_consistent() {
+    // 20 runs × 20 s, seeds 700+ (not the ones the scenario was written with).
+    let mut cfg = Config::new(point(), 20, 700);
+    cfg.workers = 2;
+    cfg.methods = Some(vec![MethodName::AcousticOnly, MethodName::Centralized]);
+    let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+    let bound = mc.pcrlb_rmse_mm.expect("a CV point seen by ranges has its PCRLB");
+    for m in &mc.methods {
+        let s = &m.summary;
+        eprintln!("{:<14} RMSE {:.4} mm (PCRLB {bound:.4})  ANEES {:.3} band [{:.3}, {:.3}]  batch {:?}", m.name, s.rmse_mm, s.anees, s.anees_band.0, s.anees_band.1, s.nees_batch.as_ref().map(|b| (b.mean, b.band)));
+        assert!(s.rmse_mm >= 0.95 * bound, "{}: RMSE {} below the bound {bound}", m.name, s.rmse_mm);
+        assert!(s.rmse_mm <= 1.2 * bound, "{}: RMSE {} beyond 1.2 × the PCRLB {bound}", m.name, s.rmse_mm);
+        assert!(s.anees >= s.anees_band.0 && s.anees <= s.anees_band.1, "{}: ANEES {} outside {:?}", m.name, s.anees, s.anees_band);
+        assert_eq!(m.rejected, 0, "{}: nothing to refuse on clean ranges", m.name);
+    }
+}
