@@ -207,6 +207,13 @@ impl RangeTracker {
 
     /// One epoch: `ranges[i]` to beacon i (NaN: no answer), mm, taken at reference time `t_ns`.
     pub fn update(&mut self, t_ns: Nanos, ranges: &[f64]) -> Result<LocalTrack<6>, TrackerError> {
+        self.update_with_hint(t_ns, ranges, None)
+    }
+
+    /// `update`, with where another sensor puts the tip now (`hint`): a start from only 3 ranges
+    /// then takes the one of its two mirror solutions (about the beacons' plane) nearer to it. Only
+    /// that choice depends on the hint, never the numbers.
+    pub fn update_with_hint(&mut self, t_ns: Nanos, ranges: &[f64], hint: Option<Vector3<f64>>) -> Result<LocalTrack<6>, TrackerError> {
         let sensor = || self.config.sensor.clone();
         if ranges.len() != self.config.beacons.len() {
             return Err(TrackerError::Invalid { sensor: sensor(), what: format!("{} ranges for {} beacons", ranges.len(), self.config.beacons.len()) });
@@ -236,21 +243,13 @@ impl RangeTracker {
             if stale {
                 self.rejections.reinitialised += 1;
             }
-            return self.start(t_ns, &valid, ranges);
+            return self.start(t_ns, &valid, ranges, hint);
         }
         let last = self.last_t.unwrap_or(t_ns);
         let (x, p) = self.predicted(last, t_ns);
         let thr = self.gate_threshold;
-        let used: Vec<usize> = valid
-            .iter()
-            .copied()
-            .filter(|&i| {
-                let (h, zhat) = self.jacobian_row(&x, i);
-                let s = (h.transpose() * p * h)[(0, 0)] + self.config.range_sd_mm.powi(2);
-                let ok = (ranges[i] - zhat).powi(2) / s <= thr;
-                ok
-            })
-            .collect();
+        let predicted = self.predicted_ranges(&x, &p, &valid);
+        let used: Vec<usize> = valid.iter().zip(&predicted).filter(|(&i, (zhat, s))| (ranges[i] - zhat).powi(2) / s <= thr).map(|(&i, _)| i).collect();
         self.rejections.outliers += (valid.len() - used.len()) as u64;
         if used.is_empty() {
             if valid.is_empty() {
@@ -259,7 +258,7 @@ impl RangeTracker {
             self.gated_run += 1;
             if self.gated_run >= self.config.reinit_after && valid.len() >= 4 {
                 self.rejections.reinitialised += 1;
-                return self.start(t_ns, &valid, ranges);
+                return self.start(t_ns, &valid, ranges, hint);
             }
             return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: thr });
         }
@@ -268,9 +267,12 @@ impl RangeTracker {
             self.rejections.underdetermined += 1;
         }
         let z = DVector::from_iterator(used.len(), used.iter().map(|&i| ranges[i]));
+        // Fewer than 3 ranges leave a direction to the motion's spread: the UKF's mean of a
+        // Gaussian wrapped round the range spheres sinks inside them (80 mm in 2 s of two ranges
+        // and a hand's q); the EKF keeps the estimate on them.
         let (xn, pn, a, nis, ll) = match self.config.update {
-            RangeUpdate::Extended => self.ekf_update(&x, &p, &used, &z),
-            RangeUpdate::Unscented => self.ukf_update(&x, &p, &used, &z),
+            RangeUpdate::Unscented if used.len() >= 3 => self.ukf_update(&x, &p, &used, &z),
+            _ => self.ekf_update(&x, &p, &used, &z),
         }
         .ok_or_else(|| {
             self.rejections.numerical += 1;
@@ -314,6 +316,33 @@ impl RangeTracker {
         p.fixed_view_mut::<1, 6>(K, 0).copy_from(&cross.transpose());
         p[(K, K)] += self.config.scale_walk.powi(2) * dt as f64 * 1e-9;
         (x, p)
+    }
+
+    /// Each range's predicted mean and variance (noise included) for the gate: through the
+    /// sigma points for the UKF (a position known to tens of mm curves the range: the Jacobian's
+    /// variance is then too small and true ranges would be gated), the Jacobian for the EKF.
+    fn predicted_ranges(&self, x: &Vector<7>, p: &Matrix<7, 7>, idx: &[usize]) -> Vec<(f64, f64)> {
+        let var = self.config.range_sd_mm.powi(2);
+        let linear = || idx.iter().map(|&i| {
+            let (h, zhat) = self.jacobian_row(x, i);
+            (zhat, (h.transpose() * p * h)[(0, 0)] + var)
+        }).collect();
+        if self.config.update == RangeUpdate::Extended {
+            return linear();
+        }
+        let points = SigmaPoints::default();
+        let Some(chol) = nalgebra::Cholesky::new(p * (7.0 + points.lambda(7))) else { return linear() };
+        let l = chol.l();
+        let (wm0, wc0, w) = points.weights(7);
+        idx.iter()
+            .map(|&i| {
+                let r0 = self.range(x, i);
+                let rs: Vec<f64> = (0..7).flat_map(|c| [self.range(&(x + l.column(c)), i), self.range(&(x - l.column(c)), i)]).collect();
+                let mean = r0 * wm0 + rs.iter().sum::<f64>() * w;
+                let spread = wc0 * (r0 - mean).powi(2) + rs.iter().map(|r| w * (r - mean).powi(2)).sum::<f64>();
+                (mean, spread + var)
+            })
+            .collect()
     }
 
     /// ∂r_i/∂x at x (as a column) and the predicted range k‖p − b_i‖.
@@ -405,10 +434,17 @@ impl RangeTracker {
     }
 
     /// Starts the track from the epoch's usable ranges (at least 4), or refuses the epoch.
-    fn start(&mut self, t_ns: Nanos, valid: &[usize], ranges: &[f64]) -> Result<LocalTrack<6>, TrackerError> {
-        let Some((theta, cov)) = self.multilaterate(valid, ranges) else {
+    fn start(&mut self, t_ns: Nanos, valid: &[usize], ranges: &[f64], hint: Option<Vector3<f64>>) -> Result<LocalTrack<6>, TrackerError> {
+        let found = match (valid.len(), hint) {
+            (3, Some(h)) => self.fit_from(valid, ranges, Vector4::new(h[0], h[1], h[2], 1.0)).map(|(theta, cov, _)| (theta, cov)),
+            _ => self.multilaterate(valid, ranges),
+        };
+        let Some((theta, cov)) = found else {
             self.rejections.not_started += 1;
-            return Err(TrackerError::Invalid { sensor: self.config.sensor.clone(), what: format!("cannot start from {} usable ranges (needs 4 that fit)", valid.len()) });
+            return Err(TrackerError::Invalid {
+                sensor: self.config.sensor.clone(),
+                what: format!("cannot start from {} usable ranges (needs 4 that fit, or 3 and another sensor's tip)", valid.len()),
+            });
         };
         let v = self.config.init_velocity_var;
         let mut x = Vector::<7>::zeros();
@@ -470,7 +506,12 @@ impl RangeTracker {
             atb += a * rhs;
         }
         let p0 = ata.try_inverse()? * atb;
-        let mut theta = Vector4::new(p0[0], p0[1], p0[2], 1.0);
+        self.fit_from(idx, ranges, Vector4::new(p0[0], p0[1], p0[2], 1.0))
+    }
+
+    /// Gauss–Newton on θ = (p, k) from `theta` with k's prior; as [`Self::fit`].
+    fn fit_from(&self, idx: &[usize], ranges: &[f64], mut theta: Vector4<f64>) -> Option<(Vector4<f64>, Matrix4<f64>, Vec<f64>)> {
+        let b = &self.config.beacons;
         let (sd, ksd) = (self.config.range_sd_mm, self.config.scale_sd);
         let mut info = Matrix4::<f64>::zeros();
         for _ in 0..30 {

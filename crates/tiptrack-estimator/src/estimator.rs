@@ -166,11 +166,11 @@ impl Estimator {
         }
         let config = &mapped;
         // Scored: the sensors that see the tip (their banks restart after the trackers' stale gap).
-        let motion = MotionNoise::new(
-            config.process_noise,
-            config.adaptive_process_noise,
-            &config.sensors.iter().map(|s| (!matches!(s.kind, SensorKind::Force | SensorKind::Reference | SensorKind::Acoustic)).then(|| s.stale_timeout_ns())).collect::<Vec<_>>(),
-        );
+        // The acoustic's ranges are not scored (not a position): without a scored sensor, q is the
+        // configured one (an unscored bank would sit at its grid's middle, 10× it).
+        let scored: Vec<Option<i64>> = config.sensors.iter().map(|s| (!matches!(s.kind, SensorKind::Force | SensorKind::Reference | SensorKind::Acoustic)).then(|| s.stale_timeout_ns())).collect();
+        let adaptive = config.adaptive_process_noise && scored.iter().any(Option::is_some);
+        let motion = MotionNoise::new(config.process_noise, adaptive, &scored);
         let schedule = motion.schedule().clone();
         let model = || Box::new(ScheduledVelocity::new(schedule.clone(), 0.0));
         let model_error = |e: TrackerError| EstimatorError::config("sensors", e.to_string());
@@ -429,8 +429,9 @@ impl Estimator {
             Placement::At { t_ns, .. } => t_ns,
         };
         self.motion.decide(t_ns);
+        let hint = self.tip_hint(t_ns, t_arrival_ns);
         let s = &mut self.sensors[sensor];
-        let Some(update) = s.ranges.as_mut().map(|t| t.update(t_ns, ranges)) else { return };
+        let Some(update) = s.ranges.as_mut().map(|t| t.update_with_hint(t_ns, ranges, hint)) else { return };
         let Some(track) = s.counted(update) else { return };
         let Some(tracker) = s.ranges.as_ref() else { return };
         // Its NIS (one degree of freedom per range) is the tracker's own (`status`).
@@ -474,6 +475,15 @@ impl Estimator {
                 Err(e) => s.center_rejected.count(&e),
             },
         }
+    }
+
+    /// Where a live posed sensor's local track puts the tip at `t_ns` (an acoustic start from 3
+    /// ranges picks its mirror solution by it).
+    fn tip_hint(&self, t_ns: i64, arrival_ns: i64) -> Option<Vector3<f64>> {
+        (0..self.sensors.len()).filter(|&i| self.sensors[i].ranges.is_none() && self.is_live(i, arrival_ns)).find_map(|i| {
+            let (x, _) = self.sensors[i].tracker.predict_to(t_ns)?;
+            Some(Vector3::new(x[0], x[1], x[2]))
+        })
     }
 
     /// A pose (or an invalid mark) of the tracked reference.

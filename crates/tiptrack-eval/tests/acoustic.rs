@@ -28,3 +28,26 @@ fn acoustic_only_is_near_its_bound_and_consistent() {
         assert_eq!(m.rejected, 0, "{}: nothing to refuse on clean ranges", m.name);
     }
 }
+
+#[test]
+fn acoustic_ranges_lower_the_error_through_an_optical_occlusion_under_moving_metal() {
+    // The built-in room with and without its acoustic sensor, same seeds (910+: not the ones it
+    // was tuned or shown on), 40 s: the 10 s blackout at 20 s with the metal passing.
+    let mut with = Scenario::builtin("acoustic").unwrap();
+    with.duration_s = 40.0;
+    let mut without = with.clone();
+    without.sensors.acoustic.clear();
+    let run = |sc: &Scenario| {
+        let mut cfg = Config::new(sc.clone(), 4, 910);
+        cfg.workers = 2;
+        cfg.methods = Some(vec![MethodName::Fused, MethodName::Tiptrack, MethodName::Centralized]);
+        cfg.oracle = false;
+        montecarlo::run(&cfg, &|_, _| {}).unwrap()
+    };
+    let (a, b) = (run(&with), run(&without));
+    for (m, n) in a.methods.iter().zip(&b.methods) {
+        let (x, y) = (m.summary.rmse_occluded_mm.unwrap(), n.summary.rmse_occluded_mm.unwrap());
+        eprintln!("{:<12} occluded RMSE {x:.3} mm with ranges, {y:.3} without; ANEES {:.2} vs {:.2}", m.name, m.summary.anees, n.summary.anees);
+        assert!(x < 0.9 * y, "{}: {x} with ranges, {y} without", m.name);
+    }
+}
