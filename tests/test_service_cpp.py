@@ -98,3 +98,32 @@ def test_cpp_server_feeds_serve(peer: Path) -> None:
     assert np.allclose(o["tip_to_reference"][:, 1:3, 3], [20.0, 130.0], atol=0.5)
     # Timestamps from the library's igtl::TimeStamp (UTC) against our reference clock (UTC).
     assert abs(optical["clock_offset_plus_latency_min_ms"]) < 1000
+
+
+def test_cpp_sensor_ranges_feed_an_acoustic_sensor(peer: Path) -> None:
+    """The library's SENSOR (its packed milli·metre unit, igtl::Unit) read as ranges: every message
+    taken, and the acoustic track at the point the C++ peer measured from."""
+    up = free_port()
+    proc = subprocess.Popen([str(peer), "ranges", str(up), "40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().startswith("LISTENING")
+        cfg = {
+            "connect": [f"127.0.0.1:{up}"],
+            "listen": "127.0.0.1:0",
+            "log": False,
+            "method": "acoustic_only",
+            "sensors": [{"name": "acoustic", "device": "AcousticRanges", "kind": "acoustic",
+                         "beacons_mm": [[-150, -150, -100], [150, -150, -120], [0, 170, -90], [20, 10, 150]]}],
+        }
+        s = serve(cfg, duration_s=2.8, keep_outputs=True)
+    finally:
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "SENT 40" in out
+    acoustic = s["sensors"][0]
+    assert acoustic["received"] == 40 and acoustic["valid"] == 40, acoustic
+    assert acoustic["malformed"] == 0 and acoustic.get("wrong_unit", 0) == 0, acoustic
+    o = s["outputs"]
+    assert len(o["t_ns"]) > 20
+    assert np.allclose(o["tip_to_reference"][-1, :3, 3], [10.0, 20.0, 30.0], atol=0.05)

@@ -5,6 +5,9 @@
 //   peer server PORT N        act as PlusServer: accept one client (tiptrack serve), send N
 //                             TRANSFORMs "StylusToTracker" at 100 Hz, then wait for the client
 //                             to hang up (at most 5 s).
+//   peer ranges PORT N        the same with N SENSOR messages "AcousticRanges" at 20 Hz: the
+//                             ranges from (10, 20, 30) mm to the 4 beacons below, in the
+//                             library's packed milli·metre unit (igtl::Unit).
 //
 // Printed lines, one per message:  RECV <device> <sec> <frac> <12 numbers R11 R21 R31 .. TZ>
 // Exit code 0 on success; every failure names what failed on stderr and exits non-zero.
@@ -17,8 +20,15 @@
 #include "igtlClientSocket.h"
 #include "igtlMessageHeader.h"
 #include "igtlOSUtil.h"
+#include "igtlSensorMessage.h"
 #include "igtlServerSocket.h"
+#include "igtlUnit.h"
+#include "igtl_unit.h"
 #include "igtlTransformMessage.h"
+
+#include <cmath>
+
+static const double BEACONS[4][3] = {{-150, -150, -100}, {150, -150, -120}, {0, 170, -90}, {20, 10, 150}};
 
 static int fail(const char* what) {
   std::fprintf(stderr, "peer: %s\n", what);
@@ -72,13 +82,58 @@ static int run_client(const char* host, int port, int n) {
   return 0;
 }
 
-static int run_server(int port, int n) {
-  igtl::ServerSocket::Pointer server = igtl::ServerSocket::New();
-  if (server->CreateServer(port) < 0) return fail("cannot listen");
+static igtl::ClientSocket::Pointer accept_one(int port, igtl::ServerSocket::Pointer server) {
+  igtl::ClientSocket::Pointer socket;
+  if (server->CreateServer(port) < 0) return socket;
   std::printf("LISTENING %d\n", port);
   std::fflush(stdout);
-  igtl::ClientSocket::Pointer socket;
   for (int tries = 0; tries < 100 && !socket.IsNotNull(); ++tries) socket = server->WaitForConnection(100);
+  return socket;
+}
+
+static int drain(igtl::ClientSocket::Pointer socket, int n) {
+  std::printf("SENT %d\n", n);
+  std::fflush(stdout);
+  socket->SetReceiveTimeout(5000);
+  char buf[4096];
+  while (socket->Receive(buf, sizeof buf, 0) > 0) {
+  }
+  socket->CloseSocket();
+  return 0;
+}
+
+static int run_ranges(int port, int n) {
+  igtl::ServerSocket::Pointer server = igtl::ServerSocket::New();
+  igtl::ClientSocket::Pointer socket = accept_one(port, server);
+  if (!socket.IsNotNull()) return fail("no client within 10 s");
+  igtl::TimeStamp::Pointer ts = igtl::TimeStamp::New();
+  igtl::Unit::Pointer unit = igtl::Unit::New();
+  unit->Init();
+  unit->SetPrefix(IGTL_UNIT_PREFIX_MILLI);
+  unit->Append(IGTL_UNIT_SI_BASE_METER, 1);
+  const double tip[3] = {10.0, 20.0, 30.0};
+  for (int k = 0; k < n; ++k) {
+    igtl::SensorMessage::Pointer msg = igtl::SensorMessage::New();
+    msg->SetDeviceName("AcousticRanges");
+    msg->SetLength(4);
+    msg->SetUnit(unit);
+    for (int b = 0; b < 4; ++b) {
+      double d = 0;
+      for (int i = 0; i < 3; ++i) d += (tip[i] - BEACONS[b][i]) * (tip[i] - BEACONS[b][i]);
+      msg->SetValue(b, std::sqrt(d));
+    }
+    ts->GetTime();
+    msg->SetTimeStamp(ts);
+    msg->Pack();
+    if (socket->Send(msg->GetPackPointer(), msg->GetPackSize()) == 0) return fail("send failed");
+    igtl::Sleep(50);
+  }
+  return drain(socket, n);
+}
+
+static int run_server(int port, int n) {
+  igtl::ServerSocket::Pointer server = igtl::ServerSocket::New();
+  igtl::ClientSocket::Pointer socket = accept_one(port, server);
   if (!socket.IsNotNull()) return fail("no client within 10 s");
   igtl::TimeStamp::Pointer ts = igtl::TimeStamp::New();
   for (int k = 0; k < n; ++k) {
@@ -96,20 +151,14 @@ static int run_server(int port, int n) {
     if (socket->Send(msg->GetPackPointer(), msg->GetPackSize()) == 0) return fail("send failed");
     igtl::Sleep(10);
   }
-  std::printf("SENT %d\n", n);
-  std::fflush(stdout);
   // Drain until the client hangs up (or 5 s), so the last messages are not cut off by a reset.
-  socket->SetReceiveTimeout(5000);
-  char buf[4096];
-  while (socket->Receive(buf, sizeof buf, 0) > 0) {
-  }
-  socket->CloseSocket();
-  return 0;
+  return drain(socket, n);
 }
 
 int main(int argc, char** argv) {
   if (argc == 5 && std::strcmp(argv[1], "client") == 0) return run_client(argv[2], std::atoi(argv[3]), std::atoi(argv[4]));
   if (argc == 4 && std::strcmp(argv[1], "server") == 0) return run_server(std::atoi(argv[2]), std::atoi(argv[3]));
-  std::fprintf(stderr, "usage: peer client HOST PORT N | peer server PORT N\n");
+  if (argc == 4 && std::strcmp(argv[1], "ranges") == 0) return run_ranges(std::atoi(argv[2]), std::atoi(argv[3]));
+  std::fprintf(stderr, "usage: peer client HOST PORT N | peer server PORT N | peer ranges PORT N\n");
   return 2;
 }

@@ -247,20 +247,21 @@ impl RangeTracker {
         }
         let last = self.last_t.unwrap_or(t_ns);
         let (x, p) = self.predicted(last, t_ns);
-        let thr = self.gate_threshold;
-        let predicted = self.predicted_ranges(&x, &p, &valid);
-        let used: Vec<usize> = valid.iter().zip(&predicted).filter(|(&i, (zhat, s))| (ranges[i] - zhat).powi(2) / s <= thr).map(|(&i, _)| i).collect();
+        if valid.is_empty() {
+            return Err(TrackerError::Invalid { sensor: sensor(), what: "no usable range in the epoch".into() });
+        }
+        let used = self.gated(&x, &p, &valid, ranges);
         self.rejections.outliers += (valid.len() - used.len()) as u64;
         if used.is_empty() {
-            if valid.is_empty() {
-                return Err(TrackerError::Invalid { sensor: sensor(), what: "no usable range in the epoch".into() });
-            }
             self.gated_run += 1;
-            if self.gated_run >= self.config.reinit_after && valid.len() >= 4 {
+            // Four ranges that agree among themselves but not with the prediction: the tip moved
+            // faster than the motion model allows. They say where it is now: start again there,
+            // k kept. Else (fewer, or no agreement) after `reinit_after` such epochs.
+            if valid.len() >= 4 && (self.gated_run >= self.config.reinit_after || self.multilaterate(&valid, ranges).is_some()) {
                 self.rejections.reinitialised += 1;
                 return self.start(t_ns, &valid, ranges, hint);
             }
-            return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: thr });
+            return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: self.gate_threshold });
         }
         self.gated_run = 0;
         if used.len() < 3 {
@@ -318,15 +319,57 @@ impl RangeTracker {
         (x, p)
     }
 
-    /// Each range's predicted mean and variance (noise included) for the gate: through the
-    /// sigma points for the UKF (a position known to tens of mm curves the range: the Jacobian's
-    /// variance is then too small and true ranges would be gated), the Jacobian for the EKF.
-    fn predicted_ranges(&self, x: &Vector<7>, p: &Matrix<7, 7>, idx: &[usize]) -> Vec<(f64, f64)> {
-        let var = self.config.range_sd_mm.powi(2);
-        let linear = || idx.iter().map(|&i| {
-            let (h, zhat) = self.jacobian_row(x, i);
-            (zhat, (h.transpose() * p * h)[(0, 0)] + var)
-        }).collect();
+    /// The ranges of `valid` the gate keeps: all if their joint NIS is within χ²_m of the gate
+    /// probability; else all but the one whose removal leaves the rest within χ²_{m−1} (multipath
+    /// lengthens one range; the smallest such NIS if several); else none (the prediction itself
+    /// is off). The predicted ranges and their covariance come through the sigma points for the
+    /// UKF (a position known to tens of mm curves the ranges: the Jacobian's S is then too small
+    /// and true ranges would be gated), from the Jacobian for the EKF.
+    fn gated(&self, x: &Vector<7>, p: &Matrix<7, 7>, valid: &[usize], ranges: &[f64]) -> Vec<usize> {
+        let Some(prob) = self.config.gate_probability else { return valid.to_vec() };
+        let (zhat, s) = self.predicted_ranges(x, p, valid);
+        let nu = DVector::from_iterator(valid.len(), valid.iter().enumerate().map(|(j, &i)| ranges[i] - zhat[j]));
+        let nis = |keep: &[usize]| -> f64 {
+            let sub = DMatrix::from_fn(keep.len(), keep.len(), |a, b| s[(keep[a], keep[b])]);
+            let v = DVector::from_iterator(keep.len(), keep.iter().map(|&a| nu[a]));
+            nalgebra::Cholesky::new(sub).map_or(f64::INFINITY, |c| v.dot(&c.solve(&v)))
+        };
+        let m = valid.len();
+        let all: Vec<usize> = (0..m).collect();
+        if nis(&all) <= chi2_quantile(prob, m as f64) {
+            return valid.to_vec();
+        }
+        if m >= 2 {
+            let best = (0..m)
+                .map(|out| {
+                    let rest: Vec<usize> = all.iter().copied().filter(|&a| a != out).collect();
+                    (nis(&rest), rest)
+                })
+                .filter(|(n, _)| *n <= chi2_quantile(prob, (m - 1) as f64))
+                .min_by(|a, b| a.0.total_cmp(&b.0));
+            if let Some((_, rest)) = best {
+                return rest.into_iter().map(|a| valid[a]).collect();
+            }
+        }
+        Vec::new()
+    }
+
+    /// The ranges `idx` as predicted from (x, P): their mean and covariance, noise included.
+    fn predicted_ranges(&self, x: &Vector<7>, p: &Matrix<7, 7>, idx: &[usize]) -> (DVector<f64>, DMatrix<f64>) {
+        let m = idx.len();
+        let noise = DMatrix::<f64>::identity(m, m) * self.config.range_sd_mm.powi(2);
+        let linear = || {
+            let mut h = DMatrix::<f64>::zeros(m, 7);
+            let mut zhat = DVector::<f64>::zeros(m);
+            for (row, &i) in idx.iter().enumerate() {
+                let (hi, r) = self.jacobian_row(x, i);
+                h.row_mut(row).copy_from(&hi.transpose());
+                zhat[row] = r;
+            }
+            let pd = DMatrix::from_column_slice(7, 7, p.as_slice());
+            let s = &h * pd * h.transpose() + &noise;
+            (zhat, s)
+        };
         if self.config.update == RangeUpdate::Extended {
             return linear();
         }
@@ -334,15 +377,18 @@ impl RangeTracker {
         let Some(chol) = nalgebra::Cholesky::new(p * (7.0 + points.lambda(7))) else { return linear() };
         let l = chol.l();
         let (wm0, wc0, w) = points.weights(7);
-        idx.iter()
-            .map(|&i| {
-                let r0 = self.range(x, i);
-                let rs: Vec<f64> = (0..7).flat_map(|c| [self.range(&(x + l.column(c)), i), self.range(&(x - l.column(c)), i)]).collect();
-                let mean = r0 * wm0 + rs.iter().sum::<f64>() * w;
-                let spread = wc0 * (r0 - mean).powi(2) + rs.iter().map(|r| w * (r - mean).powi(2)).sum::<f64>();
-                (mean, spread + var)
-            })
-            .collect()
+        let sigmas: Vec<Vector<7>> = std::iter::once(*x).chain((0..7).map(|c| x + l.column(c))).chain((0..7).map(|c| x - l.column(c))).collect();
+        let zs: Vec<DVector<f64>> = sigmas.iter().map(|sg| DVector::from_iterator(m, idx.iter().map(|&i| self.range(sg, i)))).collect();
+        let mut zhat = &zs[0] * wm0;
+        for z in &zs[1..] {
+            zhat += z * w;
+        }
+        let mut s = noise;
+        for (j, z) in zs.iter().enumerate() {
+            let d = z - &zhat;
+            s += &d * d.transpose() * if j == 0 { wc0 } else { w };
+        }
+        (zhat, s)
     }
 
     /// ∂r_i/∂x at x (as a column) and the predicted range k‖p − b_i‖.
@@ -512,7 +558,11 @@ impl RangeTracker {
     /// Gauss–Newton on θ = (p, k) from `theta` with k's prior; as [`Self::fit`].
     fn fit_from(&self, idx: &[usize], ranges: &[f64], mut theta: Vector4<f64>) -> Option<(Vector4<f64>, Matrix4<f64>, Vec<f64>)> {
         let b = &self.config.beacons;
-        let (sd, ksd) = (self.config.range_sd_mm, self.config.scale_sd);
+        // k's prior: what the track had learned when it restarts (k does not change with the
+        // tip's speed), else the configured one.
+        let (k0, ksd) = if self.started { (self.x[K], self.p[(K, K)].sqrt().max(1e-4)) } else { (1.0, self.config.scale_sd) };
+        let sd = self.config.range_sd_mm;
+        theta[3] = k0;
         let mut info = Matrix4::<f64>::zeros();
         for _ in 0..30 {
             info = Matrix4::zeros();
@@ -526,14 +576,14 @@ impl RangeTracker {
                 g += j * e;
             }
             info[(3, 3)] += 1.0 / (ksd * ksd);
-            g[3] += (1.0 - theta[3]) / (ksd * ksd);
+            g[3] += (k0 - theta[3]) / (ksd * ksd);
             let step = info.try_inverse()? * g;
             theta += step;
             if step.norm() < 1e-10 {
                 break;
             }
         }
-        let residuals: Vec<f64> = idx.iter().map(|&i| (ranges[i] - theta[3] * (theta.fixed_rows::<3>(0) - b[i]).norm()) / sd).chain(std::iter::once((theta[3] - 1.0) / ksd)).collect();
+        let residuals: Vec<f64> = idx.iter().map(|&i| (ranges[i] - theta[3] * (theta.fixed_rows::<3>(0) - b[i]).norm()) / sd).chain(std::iter::once((theta[3] - k0) / ksd)).collect();
         let cov = info.try_inverse()?;
         theta.iter().all(|v| v.is_finite()).then_some((theta, (cov + cov.transpose()) * 0.5, residuals))
     }
@@ -617,6 +667,23 @@ mod tests {
         let ((xu, pu), (xe, pe)) = (finals[0], finals[1]);
         assert!((xu - xe).fixed_rows::<3>(0).norm() < 0.5 / 50.0, "{xu} vs {xe}");
         assert!((pu - pe).fixed_view::<3, 3>(0, 0).abs().max() < 1e-2 * pu[(0, 0)]);
+    }
+
+    #[test]
+    fn ranges_that_agree_among_themselves_but_not_with_the_prediction_restart_the_track_keeping_k() {
+        let mut t = RangeTracker::new(config(RangeUpdate::Unscented), Box::new(ConstantVelocity::new(100.0))).unwrap();
+        let p = Vector3::new(12.0, -30.0, 20.0);
+        for k in 0..40 {
+            t.update(k * 50_000_000, &ranges(&p, 1.012)).unwrap();
+        }
+        let (k_before, _) = t.scale().unwrap();
+        // 60 mm in 50 ms: far outside what q = 100 lets the prediction reach.
+        let q = p + Vector3::new(60.0, 0.0, 0.0);
+        let track = t.update(40 * 50_000_000, &ranges(&q, 1.012)).unwrap();
+        assert!(track.update.is_none(), "a start");
+        assert_eq!((t.rejections().reinitialised, t.rejections().outliers), (1, 4));
+        assert!((track.x.fixed_rows::<3>(0) - q).norm() < 0.05);
+        assert!((t.scale().unwrap().0 - k_before).abs() < 1e-3, "k kept: {} vs {k_before}", t.scale().unwrap().0);
     }
 
     #[test]
