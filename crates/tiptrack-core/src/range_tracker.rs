@@ -26,7 +26,7 @@ use crate::error::TrackerError;
 use crate::filters::{symmetrize, SigmaPoints, Update};
 use crate::local_tracker::{LocalTrack, Linearised};
 use crate::models::MotionModel;
-use crate::stats::chi2_quantile;
+use crate::stats::{chi2_cdf, chi2_quantile};
 use crate::{Matrix, Nanos, Vector};
 
 /// How the ranges update the state.
@@ -82,6 +82,16 @@ pub struct RangeRejections {
     pub numerical: u64,
 }
 
+/// The gate's verdict on an epoch (`RangeTracker::gated`).
+enum Gate {
+    /// Update with these ranges.
+    Use(Vec<usize>),
+    /// The ranges agree among themselves, not with the prediction: start again from them.
+    Restart,
+    /// Nothing usable against the prediction.
+    Refused,
+}
+
 /// State index of the scale.
 const K: usize = 6;
 
@@ -101,6 +111,8 @@ pub struct RangeTracker {
     /// The beacons whose ranges the last update used, and the scale (k, var) it started from.
     last_used: Vec<usize>,
     prior_scale: (f64, f64),
+    /// The times of the last 3 restarts (oldest first).
+    restarts: [Option<Nanos>; 3],
 }
 
 impl RangeTracker {
@@ -140,6 +152,7 @@ impl RangeTracker {
             nis_dof: 0,
             last_used: Vec::new(),
             prior_scale: (1.0, 0.0),
+            restarts: [None; 3],
         })
     }
 
@@ -250,19 +263,25 @@ impl RangeTracker {
         if valid.is_empty() {
             return Err(TrackerError::Invalid { sensor: sensor(), what: "no usable range in the epoch".into() });
         }
-        let used = self.gated(&x, &p, &valid, ranges);
-        self.rejections.outliers += (valid.len() - used.len()) as u64;
-        if used.is_empty() {
-            self.gated_run += 1;
-            // Four ranges that agree among themselves but not with the prediction: the tip moved
-            // faster than the motion model allows. They say where it is now: start again there,
-            // k kept. Else (fewer, or no agreement) after `reinit_after` such epochs.
-            if valid.len() >= 4 && (self.gated_run >= self.config.reinit_after || self.multilaterate(&valid, ranges).is_some()) {
+        let used = match self.gated(&x, &p, &valid, ranges) {
+            Gate::Use(used) => used,
+            // The epoch's ranges agree among themselves but not with the prediction: the tip moved
+            // faster than the motion model allows. They say where it is now: start again there, k kept.
+            Gate::Restart => {
                 self.rejections.reinitialised += 1;
                 return self.start(t_ns, &valid, ranges, hint);
             }
-            return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: self.gate_threshold });
-        }
+            Gate::Refused => {
+                self.rejections.outliers += valid.len() as u64;
+                self.gated_run += 1;
+                if valid.len() >= 4 && self.gated_run >= self.config.reinit_after {
+                    self.rejections.reinitialised += 1;
+                    return self.start(t_ns, &valid, ranges, hint);
+                }
+                return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: self.gate_threshold });
+            }
+        };
+        self.rejections.outliers += (valid.len() - used.len()) as u64;
         self.gated_run = 0;
         if used.len() < 3 {
             self.rejections.underdetermined += 1;
@@ -319,14 +338,17 @@ impl RangeTracker {
         (x, p)
     }
 
-    /// The ranges of `valid` the gate keeps: all if their joint NIS is within χ²_m of the gate
-    /// probability; else all but the one whose removal leaves the rest within χ²_{m−1} (multipath
-    /// lengthens one range; the smallest such NIS if several); else none (the prediction itself
-    /// is off). The predicted ranges and their covariance come through the sigma points for the
-    /// UKF (a position known to tens of mm curves the ranges: the Jacobian's S is then too small
-    /// and true ranges would be gated), from the Jacobian for the EKF.
-    fn gated(&self, x: &Vector<7>, p: &Matrix<7, 7>, valid: &[usize], ranges: &[f64]) -> Vec<usize> {
-        let Some(prob) = self.config.gate_probability else { return valid.to_vec() };
+    /// What the gate makes of the ranges of `valid`: all of them if their joint NIS is within χ²_m
+    /// of the gate probability. Else, if the epoch alone fits (a multilateration of its ≥ 4 ranges
+    /// within its own χ²): the prediction is off, not a range — a restart (dropping a true range
+    /// there instead locks the track onto the branch the other three allow: 240 mm off in a fast
+    /// bend, its σ 2 mm). Else all but one longer than predicted (multipath arrives late) whose
+    /// removal leaves the rest within χ²_{m−1} (the smallest such NIS); else none. The predicted
+    /// ranges and their covariance come through the sigma points for the UKF (a position known to
+    /// tens of mm curves the ranges: the Jacobian's S is then too small and true ranges would be
+    /// gated), from the Jacobian for the EKF.
+    fn gated(&self, x: &Vector<7>, p: &Matrix<7, 7>, valid: &[usize], ranges: &[f64]) -> Gate {
+        let Some(prob) = self.config.gate_probability else { return Gate::Use(valid.to_vec()) };
         let (zhat, s) = self.predicted_ranges(x, p, valid);
         let nu = DVector::from_iterator(valid.len(), valid.iter().enumerate().map(|(j, &i)| ranges[i] - zhat[j]));
         let nis = |keep: &[usize]| -> f64 {
@@ -337,21 +359,32 @@ impl RangeTracker {
         let m = valid.len();
         let all: Vec<usize> = (0..m).collect();
         if nis(&all) <= chi2_quantile(prob, m as f64) {
-            return valid.to_vec();
+            return Gate::Use(valid.to_vec());
         }
-        if m >= 2 {
-            let best = (0..m)
-                .map(|out| {
-                    let rest: Vec<usize> = all.iter().copied().filter(|&a| a != out).collect();
-                    (nis(&rest), rest)
-                })
-                .filter(|(n, _)| *n <= chi2_quantile(prob, (m - 1) as f64))
-                .min_by(|a, b| a.0.total_cmp(&b.0));
-            if let Some((_, rest)) = best {
-                return rest.into_iter().map(|a| valid[a]).collect();
-            }
+        // Two explanations, each weighed by how well its own test passes (its χ² tail
+        // probability): one range late (multipath), the others as predicted; or the prediction
+        // off and the epoch consistent by itself (a move faster than the model).
+        let tail = |x: f64, k: usize| 1.0 - chi2_cdf(x, k as f64);
+        let late = (0..m)
+            .filter(|&out| m >= 2 && nu[out] > 0.0)
+            .map(|out| {
+                let rest: Vec<usize> = all.iter().copied().filter(|&a| a != out).collect();
+                (nis(&rest), rest)
+            })
+            .filter(|(n, _)| *n <= chi2_quantile(prob, (m - 1) as f64))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(n, rest)| (tail(n, m - 1), rest));
+        let own = (m >= 4)
+            .then(|| self.fit(valid, ranges))
+            .flatten()
+            .map(|(_, _, e)| e.iter().map(|v| v * v).sum::<f64>())
+            .filter(|&c| c <= chi2_quantile(prob, (m - 3) as f64))
+            .map(|c| tail(c, m - 3));
+        match (late, own) {
+            (Some((pl, rest)), own) if own.is_none_or(|po| pl >= po) => Gate::Use(rest.into_iter().map(|a| valid[a]).collect()),
+            (_, Some(_)) => Gate::Restart,
+            _ => Gate::Refused,
         }
-        Vec::new()
     }
 
     /// The ranges `idx` as predicted from (x, P): their mean and covariance, noise included.
@@ -481,6 +514,10 @@ impl RangeTracker {
 
     /// Starts the track from the epoch's usable ranges (at least 4), or refuses the epoch.
     fn start(&mut self, t_ns: Nanos, valid: &[usize], ranges: &[f64], hint: Option<Vector3<f64>>) -> Result<LocalTrack<6>, TrackerError> {
+        if self.started {
+            self.restarts.rotate_left(1);
+            self.restarts[2] = Some(t_ns);
+        }
         let found = match (valid.len(), hint) {
             (3, Some(h)) => self.fit_from(valid, ranges, Vector4::new(h[0], h[1], h[2], 1.0)).map(|(theta, cov, _)| (theta, cov)),
             _ => self.multilaterate(valid, ranges),
@@ -559,8 +596,12 @@ impl RangeTracker {
     fn fit_from(&self, idx: &[usize], ranges: &[f64], mut theta: Vector4<f64>) -> Option<(Vector4<f64>, Matrix4<f64>, Vec<f64>)> {
         let b = &self.config.beacons;
         // k's prior: what the track had learned when it restarts (k does not change with the
-        // tip's speed), else the configured one.
-        let (k0, ksd) = if self.started { (self.x[K], self.p[(K, K)].sqrt().max(1e-4)) } else { (1.0, self.config.scale_sd) };
+        // tip's speed) — unless restarts keep coming (3 within a second): then k itself is
+        // suspect (a multipath range in the first fit, absorbed by k, made every later epoch
+        // disagree: a restart per epoch for 20 s, k 1 % off at 7σ) and it is learned again from
+        // the configured prior.
+        let suspect = self.restarts.iter().flatten().count() == self.restarts.len() && self.restarts[0].is_some_and(|t0| self.restarts[self.restarts.len() - 1].is_some_and(|t1| t1 - t0 <= 1_000_000_000));
+        let (k0, ksd) = if self.started && !suspect { (self.x[K], self.p[(K, K)].sqrt().max(1e-4)) } else { (1.0, self.config.scale_sd) };
         let sd = self.config.range_sd_mm;
         theta[3] = k0;
         let mut info = Matrix4::<f64>::zeros();
@@ -681,7 +722,8 @@ mod tests {
         let q = p + Vector3::new(60.0, 0.0, 0.0);
         let track = t.update(40 * 50_000_000, &ranges(&q, 1.012)).unwrap();
         assert!(track.update.is_none(), "a start");
-        assert_eq!((t.rejections().reinitialised, t.rejections().outliers), (1, 4));
+        // The ranges were right and are used (the start): none is counted an outlier.
+        assert_eq!((t.rejections().reinitialised, t.rejections().outliers), (1, 0));
         assert!((track.x.fixed_rows::<3>(0) - q).norm() < 0.05);
         assert!((t.scale().unwrap().0 - k_before).abs() < 1e-3, "k kept: {} vs {k_before}", t.scale().unwrap().0);
     }
