@@ -518,9 +518,13 @@ impl RangeTracker {
             self.restarts.rotate_left(1);
             self.restarts[2] = Some(t_ns);
         }
+        // Three ranges, or beacons in one plane (the linear solution then fails): two mirror
+        // solutions, and another sensor's tip says which.
+        let from_hint = |h: Vector3<f64>| self.fit_from(valid, ranges, Vector4::new(h[0], h[1], h[2], 1.0)).map(|(theta, cov, _)| (theta, cov));
         let found = match (valid.len(), hint) {
-            (3, Some(h)) => self.fit_from(valid, ranges, Vector4::new(h[0], h[1], h[2], 1.0)).map(|(theta, cov, _)| (theta, cov)),
-            _ => self.multilaterate(valid, ranges),
+            (3, Some(h)) => from_hint(h),
+            (n, h) if n >= 4 => self.multilaterate(valid, ranges).or_else(|| h.and_then(from_hint)),
+            _ => None,
         };
         let Some((theta, cov)) = found else {
             self.rejections.not_started += 1;

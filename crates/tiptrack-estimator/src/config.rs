@@ -234,6 +234,20 @@ pub const MAX_CLOCK_OFFSET_SD_MS: f64 = 1000.0;
 /// The online clock prior's 1σ when none is given (ms).
 pub const DEFAULT_CLOCK_OFFSET_SD_MS: f64 = 100.0;
 
+/// Whether beacons span space (not all in one plane, at least 1 mm off it): what an acoustic
+/// sensor needs to fix the tip and the speed of sound.
+pub fn beacons_span_space(beacons: &[[f64; 3]]) -> bool {
+    let Some(first) = beacons.first() else { return false };
+    let b0 = nalgebra::Vector3::from(*first);
+    let mut spread = nalgebra::Matrix3::<f64>::zeros();
+    for x in &beacons[1..] {
+        let d = nalgebra::Vector3::from(*x) - b0;
+        spread += d * d.transpose();
+    }
+    let e = spread.symmetric_eigenvalues();
+    e.min() >= 1e-6 * e.max().max(1e-12) && e.min().sqrt() >= 1.0
+}
+
 /// The range update of an acoustic sensor's tracker (`range_update`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -760,21 +774,19 @@ impl EstimatorConfig {
             };
         }
         if s.beacons_mm.len() < 4 {
-            return Err(EstimatorError::config(field("beacons_mm"), format!("an acoustic sensor needs at least 4 beacons (its track starts from 4 ranges), got {}", s.beacons_mm.len())));
+            return Err(EstimatorError::config(
+                field("beacons_mm"),
+                format!("an acoustic sensor needs at least 4 beacons, not all in one plane (with the speed of sound unknown, fewer leave the tip's distance to them free), got {}", s.beacons_mm.len()),
+            ));
         }
         if s.beacons_mm.iter().flatten().any(|v| !v.is_finite()) {
             return Err(EstimatorError::config(field("beacons_mm"), "must be finite"));
         }
-        let b: Vec<nalgebra::Vector3<f64>> = s.beacons_mm.iter().map(|b| nalgebra::Vector3::from(*b)).collect();
-        // Coplanar beacons leave the side of their plane unknown (two mirror solutions).
-        let mut spread = nalgebra::Matrix3::<f64>::zeros();
-        for x in &b[1..] {
-            let d = x - b[0];
-            spread += d * d.transpose();
-        }
-        let e = spread.symmetric_eigenvalues();
-        if e.min() < 1e-6 * e.max().max(1e-12) || e.min().sqrt() < 1.0 {
-            return Err(EstimatorError::config(field("beacons_mm"), "the beacons lie in one plane (or on one line): the tip's side of it cannot be told; put one out of the plane"));
+        if !beacons_span_space(&s.beacons_mm) {
+            // Measured: four beacons on the table's plane, 120-240 mm from the tip, let the scale
+            // and the distance to the plane trade off (acoustic_only 238 mm off, 5 runs; the fused
+            // tip 27 mm off with it).
+            return Err(EstimatorError::config(field("beacons_mm"), "the beacons lie in one plane (or on one line): the tip's distance to it and the speed of sound cannot be told apart; put one out of the plane"));
         }
         if let Some(v) = s.beacon_sd_mm {
             if !(v.is_finite() && v >= 0.0) {

@@ -133,6 +133,7 @@ fn an_acoustic_configuration_that_cannot_work_is_refused_naming_the_key() {
     };
     refused(acoustic(&BEACONS[..3]), "beacons_mm");
     refused(acoustic(&[[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [100.0, 100.0, 0.0]]), "beacons_mm");
+    refused(acoustic(&[[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [200.0, 0.0, 0.0], [300.0, 0.0, 0.0]]), "beacons_mm");
     refused(acoustic(&[[0.0, 0.0, f64::NAN], [100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 100.0]]), "beacons_mm");
     let mut s = acoustic(&BEACONS);
     s.speed_of_sound_sd = Some(0.5);

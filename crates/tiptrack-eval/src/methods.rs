@@ -159,9 +159,12 @@ pub fn check(method: MethodName, rec: &Recording) -> Result<(), EvalError> {
             .and(device(view::EM2))
             .and(frame("EmTrackerToReference"))
             .and(device(view::EM1).and(frame("EM1ToStylus")).or_else(|_| device(view::EM0).and(frame("EM0ToStylus")))),
-        MethodName::AcousticOnly if !h.devices.iter().any(|d| d.kind == "acoustic") => {
-            Err(EvalError::MissingDevice { method: name(), device: "an acoustic range device (<Name>Ranges)".into(), have: have_devices() })
-        }
+        // A device whose beacons cannot fix the tip is left out of the configuration (view.rs).
+        MethodName::AcousticOnly if !view::config_for(rec).sensors.iter().any(|s| s.kind == tiptrack_estimator::SensorKind::Acoustic) => Err(EvalError::MissingDevice {
+            method: name(),
+            device: "an acoustic range device (<Name>Ranges) with 4 beacons not in one plane".into(),
+            have: have_devices(),
+        }),
         _ if view::config_for(rec).sensors.is_empty() => Err(EvalError::NoTipSensor { method: name(), have: have_devices() }),
         _ => Ok(()),
     }

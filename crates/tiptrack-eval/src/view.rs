@@ -138,7 +138,10 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         sensors.push(s);
     }
     for d in h.devices.iter().filter(|d| d.kind == "acoustic") {
-        let Some(setup) = h.acoustic.get(&d.device) else { continue };
+        // Fewer than 4 beacons, or all in one plane, cannot fix the tip and the speed of sound:
+        // the estimator refuses them (config.rs), and a user would leave the device out.
+        let usable = |a: &&tiptrack_sim::recording::AcousticSetup| a.beacons_mm.len() >= 4 && tiptrack_estimator::config::beacons_span_space(&a.beacons_mm);
+        let Some(setup) = h.acoustic.get(&d.device).filter(usable) else { continue };
         let mut s = SensorConfig::new(&d.sensor, &d.device, SensorKind::Acoustic);
         // The beacons as registered (in Reference), the stated σs of the setup.
         s.beacons_mm = setup.beacons_mm.clone();
