@@ -113,6 +113,8 @@ pub struct RangeTracker {
     prior_scale: (f64, f64),
     /// The times of the last 3 restarts (oldest first).
     restarts: [Option<Nanos>; 3],
+    /// The current epoch's timing covariance in position (update_timed).
+    timing: Option<Matrix<3, 3>>,
 }
 
 impl RangeTracker {
@@ -153,6 +155,7 @@ impl RangeTracker {
             last_used: Vec::new(),
             prior_scale: (1.0, 0.0),
             restarts: [None; 3],
+            timing: None,
         })
     }
 
@@ -227,6 +230,25 @@ impl RangeTracker {
     /// then takes the one of its two mirror solutions (about the beacons' plane) nearer to it. Only
     /// that choice depends on the hint, never the numbers.
     pub fn update_with_hint(&mut self, t_ns: Nanos, ranges: &[f64], hint: Option<Vector3<f64>>) -> Result<LocalTrack<6>, TrackerError> {
+        self.update_timed(t_ns, ranges, hint, None)
+    }
+
+    /// The tip from this epoch alone (a multilateration of its ≥ 4 usable ranges, k as known
+    /// now) and its covariance: what an online clock reads the epoch's time from.
+    pub fn fix(&self, ranges: &[f64]) -> Option<(Vector3<f64>, Matrix<3, 3>)> {
+        if ranges.len() != self.config.beacons.len() {
+            return None;
+        }
+        let valid: Vec<usize> = (0..ranges.len()).filter(|&i| ranges[i].is_finite() && ranges[i] > 0.0 && ranges[i] <= self.config.max_range_mm).collect();
+        let (theta, cov) = (valid.len() >= 4).then(|| self.multilaterate(&valid, ranges)).flatten()?;
+        Some((Vector3::new(theta[0], theta[1], theta[2]), cov.fixed_view::<3, 3>(0, 0).into_owned()))
+    }
+
+    /// `update_with_hint` for an epoch whose time is uncertain: `timing` is the covariance that
+    /// uncertainty gives the tip (v v' σ_t², from its online clock), added to the ranges through
+    /// their directions (k²U C U').
+    pub fn update_timed(&mut self, t_ns: Nanos, ranges: &[f64], hint: Option<Vector3<f64>>, timing: Option<Matrix<3, 3>>) -> Result<LocalTrack<6>, TrackerError> {
+        self.timing = timing;
         let sensor = || self.config.sensor.clone();
         if ranges.len() != self.config.beacons.len() {
             return Err(TrackerError::Invalid { sensor: sensor(), what: format!("{} ranges for {} beacons", ranges.len(), self.config.beacons.len()) });
@@ -390,7 +412,7 @@ impl RangeTracker {
     /// The ranges `idx` as predicted from (x, P): their mean and covariance, noise included.
     fn predicted_ranges(&self, x: &Vector<7>, p: &Matrix<7, 7>, idx: &[usize]) -> (DVector<f64>, DMatrix<f64>) {
         let m = idx.len();
-        let noise = DMatrix::<f64>::identity(m, m) * self.config.range_sd_mm.powi(2);
+        let noise = self.range_noise(x, idx);
         let linear = || {
             let mut h = DMatrix::<f64>::zeros(m, 7);
             let mut zhat = DVector::<f64>::zeros(m);
@@ -424,6 +446,19 @@ impl RangeTracker {
         (zhat, s)
     }
 
+    /// The covariance of ranges `idx`: σ² each, and the epoch's timing uncertainty through their
+    /// directions at x (one time for all of them: fully correlated).
+    fn range_noise(&self, x: &Vector<7>, idx: &[usize]) -> DMatrix<f64> {
+        let m = idx.len();
+        let mut r = DMatrix::<f64>::identity(m, m) * self.config.range_sd_mm.powi(2);
+        if let Some(c) = &self.timing {
+            let u = DMatrix::from_fn(m, 3, |row, j| self.jacobian_row(x, idx[row]).0[j]);
+            let cd = DMatrix::from_column_slice(3, 3, c.as_slice());
+            r += &u * cd * u.transpose();
+        }
+        r
+    }
+
     /// ∂r_i/∂x at x (as a column) and the predicted range k‖p − b_i‖.
     fn jacobian_row(&self, x: &Vector<7>, i: usize) -> (Vector<7>, f64) {
         let d: Vector3<f64> = x.fixed_rows::<3>(0) - self.config.beacons[i];
@@ -449,10 +484,10 @@ impl RangeTracker {
             zhat[row] = r;
         }
         let pd = DMatrix::from_column_slice(7, 7, p.as_slice());
-        let var = self.config.range_sd_mm.powi(2);
-        let s = &h * &pd * h.transpose() + DMatrix::<f64>::identity(m, m) * var;
+        let r = self.range_noise(x, used);
+        let s = &h * &pd * h.transpose() + &r;
         let pxz = &pd * h.transpose();
-        self.finish(x, p, &pxz, &s, &(z - zhat), Some(&h), var)
+        self.finish(x, p, &pxz, &s, &(z - zhat), Some(&h), &r)
     }
 
     /// UKF: sigma points of the prediction through the ranges; H = Pxz'P⁻¹.
@@ -468,8 +503,8 @@ impl RangeTracker {
         for zi in &zs[1..] {
             zhat += zi * w;
         }
-        let var = self.config.range_sd_mm.powi(2);
-        let mut s = DMatrix::<f64>::identity(m, m) * var;
+        let r = self.range_noise(x, used);
+        let mut s = r.clone();
         let mut pxz = DMatrix::<f64>::zeros(7, m);
         for (j, (zi, xi)) in zs.iter().zip(&sigmas).enumerate() {
             let wc = if j == 0 { wc0 } else { w };
@@ -478,13 +513,13 @@ impl RangeTracker {
             s += &dz * dz.transpose() * wc;
             pxz += dx * dz.transpose() * wc;
         }
-        self.finish(x, p, &pxz, &s, &(z - zhat), None, var)
+        self.finish(x, p, &pxz, &s, &(z - zhat), None, &r)
     }
 
     /// K = Pxz S⁻¹, x⁺ = x + Kν; P⁺ in Joseph form with the EKF's H, else P − K S K'; A = I − K H
     /// (H = Pxz'P⁻¹ when not given). Returns x⁺, P⁺, A, NIS, ln N(ν; 0, S).
     #[allow(clippy::too_many_arguments)]
-    fn finish(&self, x: &Vector<7>, p: &Matrix<7, 7>, pxz: &DMatrix<f64>, s: &DMatrix<f64>, nu: &DVector<f64>, h: Option<&DMatrix<f64>>, var: f64) -> Option<(Vector<7>, Matrix<7, 7>, Matrix<7, 7>, f64, f64)> {
+    fn finish(&self, x: &Vector<7>, p: &Matrix<7, 7>, pxz: &DMatrix<f64>, s: &DMatrix<f64>, nu: &DVector<f64>, h: Option<&DMatrix<f64>>, r: &DMatrix<f64>) -> Option<(Vector<7>, Matrix<7, 7>, Matrix<7, 7>, f64, f64)> {
         let m = nu.len();
         let chol = nalgebra::Cholesky::new(s.clone())?;
         let k = chol.solve(&pxz.transpose()).transpose(); // 7 × m
@@ -504,7 +539,7 @@ impl RangeTracker {
         let dx = &k * nu;
         let xn = x + Vector::<7>::from_column_slice(dx.as_slice());
         let mut pn = match h {
-            Some(_) => a * p * a.transpose() + Matrix::<7, 7>::from_column_slice((&k * k.transpose() * var).as_slice()),
+            Some(_) => a * p * a.transpose() + Matrix::<7, 7>::from_column_slice((&k * r * k.transpose()).as_slice()),
             None => p - Matrix::<7, 7>::from_column_slice((&k * s * k.transpose()).as_slice()),
         };
         symmetrize(&mut pn);

@@ -124,6 +124,17 @@ fn filter_for(s: &SensorConfig) -> OffsetFilterConfig {
         f.prior_gradient_sd = 0.3;
         f.gradient_rw_per_sqrt_mm = 0.005;
     }
+    if kind == SensorKind::Acoustic {
+        // Read from the epoch's own multilateration (the transducer is at the tip): its bias is
+        // the beacons' registration and the scale's residual, constant; its gradient the scale
+        // (the speed of sound, 1-2 %). As for ultrasound: no anchor, no walks.
+        f.anchor_run = 0;
+        f.prior_bias_sd_mm = 1.0;
+        f.bias_rw_mm = 0.0;
+        f.prior_gradient_sd = 0.02;
+        f.gradient_rw_per_sqrt_mm = 0.0;
+        f.adaptive_nis_s = 0.0;
+    }
     if kind == SensorKind::Us {
         // In the probe's frame the bias is the image-to-probe calibration error (datasheet 1 mm
         // per axis; twice that for the reference tool's own calibration), not a field of unknown
@@ -387,6 +398,31 @@ impl SensorClocks {
                 Placement::At { t_ns, timing: None }
             }
             (SensorClock::Online { .. }, None) => unreachable!("live clocks exist when a sensor is online"),
+        }
+    }
+
+    /// A sample of `sensor` that has no position to learn from (an acoustic epoch of fewer than
+    /// 4 ranges): placed where the clock puts it now, with its timing covariance at the velocity
+    /// of `z` (where the sensor's track is), learning nothing; refused as `place` refuses.
+    pub(crate) fn place_unmeasured(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, latest_ns: Nanos) -> Placement {
+        if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
+            return Placement::Duplicate;
+        }
+        let (guess, slack) = match self.clocks[sensor] {
+            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), self.slack_ns[sensor]),
+            SensorClock::Configured { .. } => (self.fixed[sensor].to_reference(t_sensor_ns), 0),
+        };
+        if guess > latest_ns + slack {
+            return Placement::FromTheFuture;
+        }
+        self.last_t_sensor[sensor] = Some(t_sensor_ns);
+        self.flush();
+        match (self.clocks[sensor], self.live.as_mut()) {
+            (SensorClock::Online { .. }, Some(live)) => match live.place(sensor, t_sensor_ns, z) {
+                Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },
+                None => Placement::Held,
+            },
+            _ => Placement::At { t_ns: self.fixed[sensor].to_reference(t_sensor_ns), timing: None },
         }
     }
 

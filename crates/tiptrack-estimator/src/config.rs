@@ -111,7 +111,7 @@ pub struct SensorConfig {
     pub stale_timeout_ms: f64,
     /// `online`: the clock offset and drift against the reference sensor are found live
     /// (`clock_reference`); `configured`: `clock_offset_ms` (0 if absent). Default: online for
-    /// an `em` or `us` sensor when there is a reference sensor and `clock_offset_ms` is absent,
+    /// an `em`, `us` or `acoustic` sensor when there is a reference sensor and `clock_offset_ms` is absent,
     /// otherwise configured (see [`EstimatorConfig::clocks`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock: Option<ClockMode>,
@@ -962,7 +962,7 @@ impl EstimatorConfig {
                     drift: s.clock_drift_ppm.unwrap_or(0.0) * 1e-6,
                     reference: is_reference,
                 };
-                let default_online = matches!(s.kind, SensorKind::Em | SensorKind::Us)
+                let default_online = matches!(s.kind, SensorKind::Em | SensorKind::Us | SensorKind::Acoustic)
                     && s.clock_offset_ms.is_none()
                     && s.clock_drift_ppm.is_none()
                     && reference.is_some()
@@ -979,12 +979,6 @@ impl EstimatorConfig {
                             return Err(EstimatorError::config(
                                 field("clock_drift_ppm"),
                                 "contradicts clock = \"online\": the drift is found live (clock_offset_ms and clock_offset_sd_ms start the search)",
-                            ));
-                        }
-                        if s.kind == SensorKind::Acoustic {
-                            return Err(EstimatorError::config(
-                                field("clock"),
-                                "an acoustic sensor's clock cannot be found online (ranges are not a tip position to match against the reference): give clock_offset_ms",
                             ));
                         }
                         if s.kind == SensorKind::Force {

@@ -416,7 +416,17 @@ impl Estimator {
     /// range-only tracker, its track to the fusion center(s) like any other.
     fn on_ranges(&mut self, sensor: usize, t_sensor_ns: i64, t_arrival_ns: i64, ranges: &[f64]) {
         let latest = t_arrival_ns + self.future_tolerance_ns;
-        let t_ns = match self.clocks.place(sensor, t_sensor_ns, &crate::config::IDENTITY, &Vector::<3>::zeros(), &Matrix::<3, 3>::identity(), latest) {
+        // An online clock reads the epoch's time from its own multilateration (the tip, with k as
+        // known now); an epoch with fewer than 4 ranges is placed where the clock puts it.
+        let fix = self.sensors[sensor].ranges.as_ref().and_then(|t| t.fix(ranges));
+        let placed = match &fix {
+            Some((z, r)) => self.clocks.place(sensor, t_sensor_ns, &crate::config::IDENTITY, &Vector::<3>::from(*z), r, latest),
+            None => {
+                let z = self.sensors[sensor].ranges.as_ref().and_then(RangeTracker::state).map_or_else(Vector::<3>::zeros, |(x, _)| Vector::<3>::new(x[0], x[1], x[2]));
+                self.clocks.place_unmeasured(sensor, t_sensor_ns, &z, latest)
+            }
+        };
+        let (t_ns, timing) = match placed {
             Placement::Duplicate => {
                 self.sensors[sensor].duplicates += 1;
                 return;
@@ -426,12 +436,12 @@ impl Estimator {
                 return;
             }
             Placement::Held => return,
-            Placement::At { t_ns, .. } => t_ns,
+            Placement::At { t_ns, timing } => (t_ns, timing),
         };
         self.motion.decide(t_ns);
         let hint = self.tip_hint(t_ns, t_arrival_ns);
         let s = &mut self.sensors[sensor];
-        let Some(update) = s.ranges.as_mut().map(|t| t.update_with_hint(t_ns, ranges, hint)) else { return };
+        let Some(update) = s.ranges.as_mut().map(|t| t.update_timed(t_ns, ranges, hint, timing)) else { return };
         let Some(track) = s.counted(update) else { return };
         let Some(tracker) = s.ranges.as_ref() else { return };
         // Its NIS (one degree of freedom per range) is the tracker's own (`status`).

@@ -141,11 +141,13 @@ fn an_acoustic_configuration_that_cannot_work_is_refused_naming_the_key() {
     let mut s = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
     s.beacons_mm = BEACONS.to_vec();
     refused(s, "beacons_mm");
+    // Online is its default beside an optical tracker; a drift contradicts it.
     let optical = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
     let mut s = acoustic(&BEACONS);
     s.clock = Some(tiptrack_estimator::ClockMode::Online);
+    s.clock_drift_ppm = Some(5.0);
     let e = Estimator::new(&EstimatorConfig::with_sensors(vec![optical, s])).err().unwrap().to_string();
-    assert!(e.contains("clock") && e.contains("acoustic"), "{e}");
+    assert!(e.contains("clock_drift_ppm"), "{e}");
     let e = Estimator::new(&{
         let mut c = EstimatorConfig::with_sensors(vec![SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical)]);
         c.method = Method::AcousticOnly;

@@ -51,3 +51,25 @@ fn acoustic_ranges_lower_the_error_through_an_optical_occlusion_under_moving_met
         assert!(x < 0.9 * y, "{}: {x} with ranges, {y} without", m.name);
     }
 }
+
+#[test]
+fn an_acoustic_clock_of_its_own_is_found_online_from_its_multilaterations() {
+    // The acoustic box on a clock of its own, 30 ms ahead drifting 10 ppm (the built-in room's is
+    // the fusing machine's): found against the optical from each epoch's multilateration.
+    let mut sc = Scenario::builtin("acoustic").unwrap();
+    sc.duration_s = 30.0;
+    sc.sensors.acoustic[0].clock = tiptrack_sim::scenario::ClockConfig { offset_ms: 30.0, drift_ppm: 10.0, jitter_ms: 0.5 };
+    let mut cfg = Config::new(sc, 6, 930);
+    cfg.workers = 2;
+    cfg.oracle = false;
+    cfg.methods = Some(vec![MethodName::AcousticOnly, MethodName::Tiptrack]);
+    let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+    let c = mc.clocks.iter().find(|c| c.sensor == "acoustic").expect("the acoustic clock is scored");
+    eprintln!("acoustic clock: offset error RMS {:.2} ms (σ {:.2}), NEES {:.2} in {:?}, converged {}/{}", c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band, c.converged_runs, c.runs);
+    // Within a few ms, and not claimed surer than it is (its σ stays above the 2 ms that counts as
+    // converged in most runs: 2.3 ms stated for 1.2 ms RMS, seeds 930+ — on the safe side).
+    assert!(c.offset_rmse_ms < 3.0 && c.offset_sd_ms < 5.0, "offset error RMS {} ms, σ {}", c.offset_rmse_ms, c.offset_sd_ms);
+    assert!(c.offset_nees <= c.band.1, "offset NEES {} above {:?}", c.offset_nees, c.band);
+    let a = &mc.methods[0].summary;
+    assert!(a.anees <= a.anees_band.1, "acoustic_only ANEES {} above {:?}", a.anees, a.anees_band);
+}

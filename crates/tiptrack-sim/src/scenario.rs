@@ -919,8 +919,8 @@ impl Default for AcousticConfig {
         AcousticConfig {
             name: "acoustic".into(),
             rate_hz: 20.0,
-            // Stamped by the machine that fuses (its acquisition box has no clock of its own):
-            // the estimator takes an acoustic clock as configured, not found online.
+            // Stamped by the machine that fuses (its acquisition box has no clock of its own); a
+            // clock of its own is found online by the estimator.
             clock: ClockConfig { offset_ms: 0.0, drift_ppm: 0.0, jitter_ms: 0.5 },
             latency: LatencyConfig::new(25.0, 3.0, 15.0, 50.0),
             beacons_mm: default_beacons(),
