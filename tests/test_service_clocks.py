@@ -88,3 +88,25 @@ def test_pyigtl_position_message_is_counted_malformed_and_transforms_go_on() -> 
     optical = out["s"]["sensors"][0]
     assert (optical["valid"], optical["malformed"]) == (n, n), optical
     assert len(out["s"]["outputs"]["t_ns"]) > 10
+
+
+def test_serve_fuses_the_simulated_acoustic_box_and_reports_its_scale_and_clock() -> None:
+    """``serve --scenario acoustic``: the stand-in plays the ranges as SENSOR messages (mm, NaN for a
+    blocked path); every one is taken, the speed-of-sound scale is found within 3 % of 1 (the
+    session's is within ±4.5 %, 3σ) and the box's clock is found online against the optical."""
+    from tiptrack.commands.serve import scenario_config
+
+    cfg = scenario_config("acoustic", seed=3)
+    cfg.update(listen="127.0.0.1:0", log=False, method="acoustic_only")
+    s = serve(cfg, duration_s=4.0, scenario="acoustic", seed=3, keep_outputs=True)
+    a = next(r for r in s["sensors"] if r["sensor"] == "acoustic")
+    assert a["valid"] == a["received"] > 60 and a["malformed"] == 0, a
+    ranges = a["estimator"]["acoustic"]
+    assert abs(ranges["scale"] - 1.0) < 0.045 and ranges["scale_sd"] < 0.01, ranges
+    assert a["clock"]["source"] == "online" and a["clock"]["reference"] == "optical", a["clock"]
+    assert len(s["outputs"]["t_ns"]) > 100
+    # With a config error it is the key that is named: three beacons cannot fix the tip.
+    three = {"name": "acoustic", "device": "AcousticRanges", "kind": "acoustic",
+             "beacons_mm": [[-150, -150, -100], [150, -150, -120], [0, 170, -90]]}
+    with pytest.raises(ConfigError, match="beacons_mm"):
+        quick([OPTICAL, three])

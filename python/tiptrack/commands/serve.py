@@ -193,6 +193,12 @@ def _print_summary(s: dict[str, Any]) -> None:
                   f"{c['offset_sd_ms']:.1f} ms, drift {c['drift_ppm']:.0f} ± {c['drift_sd_ppm']:.0f} ppm "
                   f"({'converged' if c['converged'] else 'NOT converged'}, {c['motion_s']:.1f} s of motion{_why(c)}); "
                   f"bias against it {r['bias_norm_mm']:.2f} mm")
+        a = (r.get("estimator") or {}).get("acoustic")
+        if a:
+            k = f"{a['scale']:.4f} ± {a['scale_sd']:.4f}" if a.get("scale") is not None else "not started"
+            print(f"  {'':<14} ranges: speed-of-sound scale {k}; missing {a['missing']}, absurd {a['absurd']}, "
+                  f"outliers {a['outliers']}; epochs with < 3 ranges {a['underdetermined']}, not started "
+                  f"{a['not_started']}, restarts {a['restarts']}")
         e = r.get("em_correction")
         if e:
             tip = e.get("tip_bias_mm")
