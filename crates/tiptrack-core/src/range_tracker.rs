@@ -92,6 +92,9 @@ enum Gate {
     Refused,
 }
 
+/// Consecutive epochs of fewer than 3 ranges the tracker updates from (0.25 s at 20 Hz).
+const UNDERDETERMINED_EPOCHS: u32 = 5;
+
 /// State index of the scale.
 const K: usize = 6;
 
@@ -115,6 +118,11 @@ pub struct RangeTracker {
     restarts: [Option<Nanos>; 3],
     /// The current epoch's timing covariance in position (update_timed).
     timing: Option<Matrix<3, 3>>,
+    /// An epoch consistent by itself but not with the prediction, waiting for the next to confirm
+    /// a restart: its time, position and covariance.
+    pending: Option<(Nanos, Vector3<f64>, Matrix<3, 3>)>,
+    /// Consecutive epochs used with fewer than 3 ranges.
+    underdetermined_run: u32,
 }
 
 impl RangeTracker {
@@ -156,6 +164,8 @@ impl RangeTracker {
             prior_scale: (1.0, 0.0),
             restarts: [None; 3],
             timing: None,
+            pending: None,
+            underdetermined_run: 0,
         })
     }
 
@@ -289,9 +299,18 @@ impl RangeTracker {
             Gate::Use(used) => used,
             // The epoch's ranges agree among themselves but not with the prediction: the tip moved
             // faster than the motion model allows. They say where it is now: start again there, k kept.
-            Gate::Restart => {
+            // Confirmed by the next epoch: a multipath range that four ranges absorb (one degree of
+            // freedom) makes one epoch look consistent by itself, rarely two in a row that agree
+            // (10 % multipath: acoustic_only 8 mm off, NEES 17, with restarts on one epoch).
+            Gate::Restart if self.confirms_pending(t_ns, &valid, ranges) => {
+                self.pending = None;
                 self.rejections.reinitialised += 1;
                 return self.start(t_ns, &valid, ranges, hint);
+            }
+            Gate::Restart => {
+                self.pending = self.fit(&valid, ranges).map(|(theta, cov, _)| (t_ns, Vector3::new(theta[0], theta[1], theta[2]), cov.fixed_view::<3, 3>(0, 0).into_owned()));
+                self.rejections.outliers += valid.len() as u64;
+                return Err(TrackerError::Gated { sensor: sensor(), t_ns, nis: f64::INFINITY, threshold: self.gate_threshold });
             }
             Gate::Refused => {
                 self.rejections.outliers += valid.len() as u64;
@@ -307,6 +326,16 @@ impl RangeTracker {
         self.gated_run = 0;
         if used.len() < 3 {
             self.rejections.underdetermined += 1;
+            self.underdetermined_run += 1;
+            // A few such epochs keep what they see; longer, the motion model alone holds the
+            // direction they do not see, and a hand that changes course there (a bend in a
+            // blackout) leaves the track 77 mm off at a stated 12: the track coasts instead, its
+            // covariance growing in every direction, until 3 ranges return.
+            if self.underdetermined_run > UNDERDETERMINED_EPOCHS {
+                return Err(TrackerError::Invalid { sensor: sensor(), what: format!("{} ranges for {} epochs in a row", used.len(), self.underdetermined_run) });
+            }
+        } else {
+            self.underdetermined_run = 0;
         }
         let z = DVector::from_iterator(used.len(), used.iter().map(|&i| ranges[i]));
         // Fewer than 3 ranges leave a direction to the motion's spread: the UKF's mean of a
@@ -457,6 +486,21 @@ impl RangeTracker {
             r += &u * cd * u.transpose();
         }
         r
+    }
+
+    /// Whether this epoch's own fit agrees with the one held from the epoch before (`pending`):
+    /// within their covariances and what a hand moves in between (1 m/s).
+    fn confirms_pending(&self, t_ns: Nanos, valid: &[usize], ranges: &[f64]) -> bool {
+        let Some((t0, p0, c0)) = self.pending else { return false };
+        let Some((theta, cov, _)) = self.fit(valid, ranges) else { return false };
+        let dt = (t_ns - t0) as f64 * 1e-9;
+        if !(0.0..=0.2).contains(&dt) {
+            return false;
+        }
+        let d = Vector3::new(theta[0], theta[1], theta[2]) - p0;
+        let reach = 1000.0 * dt;
+        let spread = (c0 + cov.fixed_view::<3, 3>(0, 0)).trace().sqrt();
+        d.norm() <= reach + 3.0 * spread
     }
 
     /// ∂r_i/∂x at x (as a column) and the predicted range k‖p − b_i‖.
@@ -757,12 +801,14 @@ mod tests {
             t.update(k * 50_000_000, &ranges(&p, 1.012)).unwrap();
         }
         let (k_before, _) = t.scale().unwrap();
-        // 60 mm in 50 ms: far outside what q = 100 lets the prediction reach.
+        // 60 mm in 50 ms: far outside what q = 100 lets the prediction reach. One such epoch waits
+        // for the next to confirm it (a multipath range absorbed by four looks the same once).
         let q = p + Vector3::new(60.0, 0.0, 0.0);
-        let track = t.update(40 * 50_000_000, &ranges(&q, 1.012)).unwrap();
+        assert!(t.update(40 * 50_000_000, &ranges(&q, 1.012)).is_err());
+        let track = t.update(41 * 50_000_000, &ranges(&q, 1.012)).unwrap();
         assert!(track.update.is_none(), "a start");
-        // The ranges were right and are used (the start): none is counted an outlier.
-        assert_eq!((t.rejections().reinitialised, t.rejections().outliers), (1, 0));
+        // The confirming epoch's ranges are used (the start); the held one's were counted.
+        assert_eq!((t.rejections().reinitialised, t.rejections().outliers), (1, 4));
         assert!((track.x.fixed_rows::<3>(0) - q).norm() < 0.05);
         assert!((t.scale().unwrap().0 - k_before).abs() < 1e-3, "k kept: {} vs {k_before}", t.scale().unwrap().0);
     }
@@ -773,12 +819,18 @@ mod tests {
         let p = Vector3::new(0.0, 0.0, 0.0);
         t.update(0, &ranges(&p, 1.0)).unwrap();
         let full = t.state().unwrap().1;
-        let mut r = ranges(&p, 1.0);
         for k in 1..40 {
-            r[2] = f64::NAN;
-            r[3] = f64::NAN;
+            t.update(k * 50_000_000, &ranges(&p, 1.0)).unwrap();
+        }
+        let mut r = ranges(&p, 1.0);
+        r[2] = f64::NAN;
+        r[3] = f64::NAN;
+        for k in 40..40 + UNDERDETERMINED_EPOCHS as i64 {
             t.update(k * 50_000_000, &r).unwrap();
         }
+        // Longer, the track coasts (the motion model alone would hold the unseen direction).
+        assert!(t.update((40 + UNDERDETERMINED_EPOCHS as i64) * 50_000_000, &r).is_err());
+        assert_eq!(t.rejections().underdetermined, UNDERDETERMINED_EPOCHS as u64 + 1);
         let p1 = t.state().unwrap().1.fixed_view::<3, 3>(0, 0).into_owned();
         // The direction the two beacons do not see is the one across both their lines of sight.
         let u0 = (p - beacons()[0]).normalize();
@@ -786,6 +838,6 @@ mod tests {
         let across = u0.cross(&u1).normalize();
         let along = (across.transpose() * p1 * across)[(0, 0)];
         let seen = (u0.transpose() * p1 * u0)[(0, 0)];
-        assert!(along > 20.0 * seen, "across {along} vs seen {seen}, start {}", full[(0, 0)]);
+        assert!(along > 5.0 * seen, "across {along} vs seen {seen}, start {}", full[(0, 0)]);
     }
 }
