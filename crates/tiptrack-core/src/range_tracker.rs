@@ -443,13 +443,7 @@ impl RangeTracker {
         let m = idx.len();
         let noise = self.range_noise(x, idx);
         let linear = || {
-            let mut h = DMatrix::<f64>::zeros(m, 7);
-            let mut zhat = DVector::<f64>::zeros(m);
-            for (row, &i) in idx.iter().enumerate() {
-                let (hi, r) = self.jacobian_row(x, i);
-                h.row_mut(row).copy_from(&hi.transpose());
-                zhat[row] = r;
-            }
+            let (h, zhat) = self.jacobian(x, idx);
             let pd = DMatrix::from_column_slice(7, 7, p.as_slice());
             let s = &h * pd * h.transpose() + &noise;
             (zhat, s)
@@ -457,11 +451,7 @@ impl RangeTracker {
         if self.config.update == RangeUpdate::Extended {
             return linear();
         }
-        let points = SigmaPoints::default();
-        let Some(chol) = nalgebra::Cholesky::new(p * (7.0 + points.lambda(7))) else { return linear() };
-        let l = chol.l();
-        let (wm0, wc0, w) = points.weights(7);
-        let sigmas: Vec<Vector<7>> = std::iter::once(*x).chain((0..7).map(|c| x + l.column(c))).chain((0..7).map(|c| x - l.column(c))).collect();
+        let Some((sigmas, (wm0, wc0, w))) = sigma_points(x, p) else { return linear() };
         let zs: Vec<DVector<f64>> = sigmas.iter().map(|sg| DVector::from_iterator(m, idx.iter().map(|&i| self.range(sg, i)))).collect();
         let mut zhat = &zs[0] * wm0;
         for z in &zs[1..] {
@@ -503,6 +493,18 @@ impl RangeTracker {
         d.norm() <= reach + 3.0 * spread
     }
 
+    /// H (a row per range of `idx`) and the predicted ranges at x.
+    fn jacobian(&self, x: &Vector<7>, idx: &[usize]) -> (DMatrix<f64>, DVector<f64>) {
+        let mut h = DMatrix::<f64>::zeros(idx.len(), 7);
+        let mut zhat = DVector::<f64>::zeros(idx.len());
+        for (row, &i) in idx.iter().enumerate() {
+            let (hi, r) = self.jacobian_row(x, i);
+            h.row_mut(row).copy_from(&hi.transpose());
+            zhat[row] = r;
+        }
+        (h, zhat)
+    }
+
     /// ∂r_i/∂x at x (as a column) and the predicted range k‖p − b_i‖.
     fn jacobian_row(&self, x: &Vector<7>, i: usize) -> (Vector<7>, f64) {
         let d: Vector3<f64> = x.fixed_rows::<3>(0) - self.config.beacons[i];
@@ -519,14 +521,7 @@ impl RangeTracker {
 
     /// EKF: H the Jacobian at the prediction, Joseph form.
     fn ekf_update(&self, x: &Vector<7>, p: &Matrix<7, 7>, used: &[usize], z: &DVector<f64>) -> Option<(Vector<7>, Matrix<7, 7>, Matrix<7, 7>, f64, f64)> {
-        let m = used.len();
-        let mut h = DMatrix::<f64>::zeros(m, 7);
-        let mut zhat = DVector::<f64>::zeros(m);
-        for (row, &i) in used.iter().enumerate() {
-            let (hi, r) = self.jacobian_row(x, i);
-            h.row_mut(row).copy_from(&hi.transpose());
-            zhat[row] = r;
-        }
+        let (h, zhat) = self.jacobian(x, used);
         let pd = DMatrix::from_column_slice(7, 7, p.as_slice());
         let r = self.range_noise(x, used);
         let s = &h * &pd * h.transpose() + &r;
@@ -536,11 +531,7 @@ impl RangeTracker {
 
     /// UKF: sigma points of the prediction through the ranges; H = Pxz'P⁻¹.
     fn ukf_update(&self, x: &Vector<7>, p: &Matrix<7, 7>, used: &[usize], z: &DVector<f64>) -> Option<(Vector<7>, Matrix<7, 7>, Matrix<7, 7>, f64, f64)> {
-        let points = SigmaPoints::default();
-        let n = 7;
-        let l = nalgebra::Cholesky::new(p * (n as f64 + points.lambda(n)))?.l();
-        let (wm0, wc0, w) = points.weights(n);
-        let sigmas: Vec<Vector<7>> = std::iter::once(*x).chain((0..n).map(|i| x + l.column(i))).chain((0..n).map(|i| x - l.column(i))).collect();
+        let (sigmas, (wm0, wc0, w)) = sigma_points(x, p)?;
         let m = used.len();
         let zs: Vec<DVector<f64>> = sigmas.iter().map(|s| DVector::from_iterator(m, used.iter().map(|&i| self.range(s, i)))).collect();
         let mut zhat = &zs[0] * wm0;
@@ -711,6 +702,15 @@ impl RangeTracker {
         let cov = info.try_inverse()?;
         theta.iter().all(|v| v.is_finite()).then_some((theta, (cov + cov.transpose()) * 0.5, residuals))
     }
+}
+
+/// The 15 scaled sigma points of (x, P) (filters/ukf.rs's defaults) and their weights
+/// (Wm₀, Wc₀, the others'); `None` if P is not positive definite.
+fn sigma_points(x: &Vector<7>, p: &Matrix<7, 7>) -> Option<(Vec<Vector<7>>, (f64, f64, f64))> {
+    let points = SigmaPoints::default();
+    let l = nalgebra::Cholesky::new(p * (7.0 + points.lambda(7)))?.l();
+    let sigmas = std::iter::once(*x).chain((0..7).map(|c| x + l.column(c))).chain((0..7).map(|c| x - l.column(c))).collect();
+    Some((sigmas, points.weights(7)))
 }
 
 #[cfg(test)]

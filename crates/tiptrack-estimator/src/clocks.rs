@@ -348,24 +348,9 @@ impl SensorClocks {
     /// `z` in Reference with covariance `r` (as measured), in arrival order.
     /// A sample that would be placed after `latest_ns` changes nothing (`FromTheFuture`).
     pub(crate) fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, pose: &Mat4, z: &Vector<3>, r: &Matrix<3, 3>, latest_ns: Nanos) -> Placement {
-        if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
-            return Placement::Duplicate;
+        if let Some(refused) = self.admit(sensor, t_sensor_ns, latest_ns) {
+            return refused;
         }
-        // An online clock still learns from a sample its current guess puts a little ahead (its
-        // offset not found yet): only what no offset within its prior range explains is refused.
-        let (guess, slack) = match self.clocks[sensor] {
-            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), self.slack_ns[sensor]),
-            // A configured drift runs from the first sample (set below): before it, none.
-            SensorClock::Configured { .. } if self.fixed[sensor].drift != 0.0 && self.fixed[sensor].epoch_ns == 0 => {
-                (t_sensor_ns - self.fixed[sensor].offset_ns, 0)
-            }
-            SensorClock::Configured { .. } => (self.fixed[sensor].to_reference(t_sensor_ns), 0),
-        };
-        if guess > latest_ns + slack {
-            return Placement::FromTheFuture;
-        }
-        self.last_t_sensor[sensor] = Some(t_sensor_ns);
-        self.flush();
         match (self.clocks[sensor], self.live.as_mut()) {
             (SensorClock::Online { .. }, Some(live)) => {
                 self.lessons.push(Lesson::Sample { sensor, t_ns: t_sensor_ns, z: *z, r: *r });
@@ -401,22 +386,37 @@ impl SensorClocks {
         }
     }
 
+    /// What `place` and `place_unmeasured` refuse before anything learns (`Some`): the same stamp
+    /// again, or a time after `latest_ns`; else the stamp is taken and the lessons so far learned.
+    fn admit(&mut self, sensor: usize, t_sensor_ns: Nanos, latest_ns: Nanos) -> Option<Placement> {
+        if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
+            return Some(Placement::Duplicate);
+        }
+        // An online clock still learns from a sample its current guess puts a little ahead (its
+        // offset not found yet): only what no offset within its prior range explains is refused.
+        let (guess, slack) = match self.clocks[sensor] {
+            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), self.slack_ns[sensor]),
+            // A configured drift runs from the first sample (set in `place`): before it, none.
+            SensorClock::Configured { .. } if self.fixed[sensor].drift != 0.0 && self.fixed[sensor].epoch_ns == 0 => {
+                (t_sensor_ns - self.fixed[sensor].offset_ns, 0)
+            }
+            SensorClock::Configured { .. } => (self.fixed[sensor].to_reference(t_sensor_ns), 0),
+        };
+        if guess > latest_ns + slack {
+            return Some(Placement::FromTheFuture);
+        }
+        self.last_t_sensor[sensor] = Some(t_sensor_ns);
+        self.flush();
+        None
+    }
+
     /// A sample of `sensor` that has no position to learn from (an acoustic epoch of fewer than
     /// 4 ranges): placed where the clock puts it now, with its timing covariance at the velocity
     /// of `z` (where the sensor's track is), learning nothing; refused as `place` refuses.
     pub(crate) fn place_unmeasured(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>, latest_ns: Nanos) -> Placement {
-        if self.last_t_sensor[sensor] == Some(t_sensor_ns) {
-            return Placement::Duplicate;
+        if let Some(refused) = self.admit(sensor, t_sensor_ns, latest_ns) {
+            return refused;
         }
-        let (guess, slack) = match self.clocks[sensor] {
-            SensorClock::Online { .. } => (self.guess(sensor, t_sensor_ns), self.slack_ns[sensor]),
-            SensorClock::Configured { .. } => (self.fixed[sensor].to_reference(t_sensor_ns), 0),
-        };
-        if guess > latest_ns + slack {
-            return Placement::FromTheFuture;
-        }
-        self.last_t_sensor[sensor] = Some(t_sensor_ns);
-        self.flush();
         match (self.clocks[sensor], self.live.as_mut()) {
             (SensorClock::Online { .. }, Some(live)) => match live.place(sensor, t_sensor_ns, z) {
                 Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },

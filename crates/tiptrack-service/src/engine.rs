@@ -339,12 +339,11 @@ impl Engine {
         poses
     }
 
-    /// Whether it was a valid pose (given to the pipeline as a measurement). `pose`: `None` if
-    /// the message could not give one (a bad quaternion; counted malformed).
-    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, pose: Option<Mat4>, status: Option<String>) -> bool {
-        let cfg = &self.config.sensors[i];
-        // Unstamped messages are taken as stamped on arrival, expressed on the sensor clock.
-        let t_sensor = stamp.unwrap_or(arrival_ns + cfg.clock_offset_ns());
+    /// A message of sensor `i` counted (arrival, stamp, status word): its time on the sensor's
+    /// clock (unstamped: taken as stamped on arrival, expressed on that clock) and whether its
+    /// status is OK.
+    fn received(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, status: Option<&str>) -> (i64, bool) {
+        let t_sensor = stamp.unwrap_or(arrival_ns + self.config.sensors[i].clock_offset_ns());
         let s = &mut self.sensors[i];
         s.received += 1;
         s.last_arrival_ns = Some(arrival_ns);
@@ -353,8 +352,15 @@ impl Engine {
             s.arrival_minus_stamp_last_ns = Some(d);
             s.arrival_minus_stamp_min_ns = Some(s.arrival_minus_stamp_min_ns.map_or(d, |m| m.min(d)));
         }
-        let ok = status.as_deref().is_none_or(is_ok_status);
-        s.last_status = Some(status.clone().unwrap_or_else(|| "OK".into()));
+        s.last_status = Some(status.unwrap_or("OK").to_string());
+        (t_sensor, status.is_none_or(is_ok_status))
+    }
+
+    /// Whether it was a valid pose (given to the pipeline as a measurement). `pose`: `None` if
+    /// the message could not give one (a bad quaternion; counted malformed).
+    fn on_pose(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, pose: Option<Mat4>, status: Option<String>) -> bool {
+        let (t_sensor, ok) = self.received(i, stamp, arrival_ns, status.as_deref());
+        let (cfg, s) = (&self.config.sensors[i], &mut self.sensors[i]);
         if !ok {
             s.invalid_status += 1;
             let sample = Sample::Invalid { status: status.unwrap_or_default() };
@@ -376,18 +382,9 @@ impl Engine {
     /// An acoustic sensor's SENSOR message: one range per beacon (NaN: no answer), in mm or
     /// another length unit. Whether it was measured (given to the pipeline).
     fn on_ranges(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, sn: &tiptrack_igtl::Sensor, status: Option<String>) -> bool {
-        let cfg = &self.config.sensors[i];
-        let (t_sensor, beacons) = (stamp.unwrap_or(arrival_ns + cfg.clock_offset_ns()), cfg.beacons_mm.len());
-        let s = &mut self.sensors[i];
-        s.received += 1;
-        s.last_arrival_ns = Some(arrival_ns);
-        if let Some(stamp) = stamp {
-            let d = arrival_ns - stamp;
-            s.arrival_minus_stamp_last_ns = Some(d);
-            s.arrival_minus_stamp_min_ns = Some(s.arrival_minus_stamp_min_ns.map_or(d, |m| m.min(d)));
-        }
-        s.last_status = Some(status.clone().unwrap_or_else(|| "OK".into()));
-        if !status.as_deref().is_none_or(is_ok_status) {
+        let (t_sensor, ok) = self.received(i, stamp, arrival_ns, status.as_deref());
+        let (beacons, s) = (self.config.sensors[i].beacons_mm.len(), &mut self.sensors[i]);
+        if !ok {
             s.invalid_status += 1;
             return false;
         }
