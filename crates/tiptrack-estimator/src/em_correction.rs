@@ -549,6 +549,14 @@ impl EmCorrection {
         self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
+        // While the optical is seen, the map's covariance enters each sample's R: it weighs the
+        // corrected EM against the optical. Bridging alone it must not: the map's error at a place
+        // is one bias shared by every sample there, which no filter averages away; taken as white
+        // it made the track smooth (late by 2–4 mm in a fast move) and overconfident. The samples
+        // are then filtered with their own noise and the map's covariance is added once, to the
+        // output (`fuse`).
+        let bridging = !self.fresh(self.optical, arrival_ns);
+        let r_track = if bridging { r - Matrix3::identity() * self.distortion_var } else { rc };
         if let Some(bend) = self.bend.as_mut() {
             // The coil itself (its origin, where the map's bias is), against the shaft at its time.
             let (coil, rotation) = self.em_origin.tip(matrix);
@@ -557,7 +565,7 @@ impl EmCorrection {
         }
         // `tiptrack`: the tracker's NIS gate, re-initialised from the sample after a run of gated
         // ones (an outlier is refused, a fast move is followed at once, not coasted through).
-        let Ok(track) = self.tracker.update(t_ns, &zc, Some(&rc)) else { return };
+        let Ok(track) = self.tracker.update(t_ns, &zc, Some(&r_track)) else { return };
         self.tip_gate.accept();
         self.corrected += 1;
         match self.center.on_track(sensor, &track, arrival_ns) {
@@ -623,10 +631,20 @@ impl EmCorrection {
     /// the sensors used whose latest track reached this center within their stale timeout of `t_ns`;
     /// `None` when there is none (every track here coasting: nothing current is known).
     pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
-        let f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
-        let (fed, stale) = (&self.fed_arrival, &self.stale_ns);
-        let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| fed[i].is_some_and(|a| t_ns - a <= stale[i])).collect();
+        let mut f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
+        let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| self.fresh(i, t_ns)).collect();
+        // Bridging: the EM track was filtered without the map's error (`on_measurement`); it is
+        // the tip's bias whole (conservative when another sensor shares the output).
+        if let Some((_, cov)) = self.last_tip_bias.filter(|_| fresh.contains(&self.em) && !fresh.contains(&self.optical)) {
+            let mut block = f.p.fixed_view_mut::<3, 3>(0, 0);
+            block += cov;
+        }
         (!fresh.is_empty()).then_some((f.x, f.p, fresh))
+    }
+
+    /// Whether `sensor`'s latest track reached this center within its stale timeout of `t_ns`.
+    fn fresh(&self, sensor: usize, t_ns: Nanos) -> bool {
+        self.fed_arrival[sensor].is_some_and(|a| t_ns - a <= self.stale_ns[sensor])
     }
 
     pub(crate) fn status(&self) -> EmCorrectionStatus {
