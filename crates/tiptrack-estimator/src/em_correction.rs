@@ -267,6 +267,15 @@ impl Bend {
     }
 }
 
+/// The distortion map of prior σ_p `sigma` (mm). Its kernel is three length scales at once,
+/// 16 / 40 / 120 mm: a physics field near a table or a C-arm varies over ~15 mm, a room's smooth
+/// polynomial over ~100 mm, and which one a recording has is not known ahead (one of 40 mm left
+/// the steep fields unlearned and stated too sure; measured in docs/results.md, session 14). 128
+/// inducing points (32 forgot the first part of a workspace a sweep had left; O(M²) a sample).
+fn map_config(sigma: f64) -> MapConfig {
+    MapConfig { prior_sigma: sigma.max(1e-3), capacity: 128, scales: [0.4, 1.0, 3.0], ..MapConfig::default() }
+}
+
 fn arr3(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
     std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
 }
@@ -336,7 +345,7 @@ impl EmCorrection {
         // `patent` fuses every corrected sample (Eq. 2–4); `tiptrack` gates them as the shared trackers do.
         let tracker_gate = if method == Method::Tiptrack { config.gate_for(s) } else { tiptrack_core::local_tracker::GateConfig::off() };
         let tip_map = (method == Method::Tiptrack && index != SELF_COIL).then(|| TipMap {
-            map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
+            map: SpatioTemporalMap::new(map_config(s.distortion_sd())),
             fixes: VecDeque::new(),
             pending: VecDeque::new(),
             geometry: geometries[optical].clone(),
@@ -369,7 +378,7 @@ impl EmCorrection {
             latest: None,
             frames: 0,
             // The map's prior σ_p is the configured uncorrected distortion (datasheet: OR 1–3 mm RMS).
-            map: SpatioTemporalMap::new(MapConfig { prior_sigma: s.distortion_sd().max(1e-3), ..MapConfig::default() }),
+            map: SpatioTemporalMap::new(map_config(s.distortion_sd())),
             prior_frames: 0,
             prior_sum: 0.0,
             change: ChangeDetector::new(ChangeConfig::default()),
@@ -476,9 +485,9 @@ impl EmCorrection {
             self.prior_sum += b.b.norm_squared() - b.cov_corrected.trace();
             if self.prior_frames == PRIOR_FRAMES {
                 let sigma = (self.prior_sum / (3.0 * PRIOR_FRAMES as f64)).max(self.distortion_var).sqrt();
-                self.map = SpatioTemporalMap::new(MapConfig { prior_sigma: sigma.max(1e-3), ..MapConfig::default() });
+                self.map = SpatioTemporalMap::new(map_config(sigma));
                 if let Some(tm) = self.tip_map.as_mut() {
-                    tm.map = SpatioTemporalMap::new(MapConfig { prior_sigma: sigma.max(1e-3), ..MapConfig::default() });
+                    tm.map = SpatioTemporalMap::new(map_config(sigma));
                 }
             }
         }

@@ -67,6 +67,11 @@ pub struct MapConfig {
     pub merge_radius: f64,
     /// A query rebuilds the factorisation if it is older than this (sensor time, ns) and stale.
     pub refresh_ns: Nanos,
+    /// [`super::map_kf::SpatioTemporalMap`] only: the spatial kernel is the mean of three squared
+    /// exponentials of lengths `length` × these (`[1, 1, 1]`: the one of length `length`). A
+    /// sum of kernels is a kernel (Rasmussen & Williams 2006 §4.2.4); it spares choosing one
+    /// roughness for a field whose roughness is not known ahead. This anchor map uses `length`.
+    pub scales: [f64; 3],
 }
 
 impl Default for MapConfig {
@@ -80,6 +85,7 @@ impl Default for MapConfig {
             static_fraction: 0.5,
             merge_radius: 8.0,
             refresh_ns: 100_000_000,
+            scales: [1.0; 3],
         }
     }
 }
