@@ -56,6 +56,8 @@ const MAX_FIXES: usize = 16;
 const MAX_PENDING: usize = 64;
 /// Frames whose biases set the map's prior σ_p (~2 s at 60 Hz).
 const PRIOR_FRAMES: u64 = 120;
+/// Weight of a sample in the EM's running noise scale (~10 samples, a quarter second at 40 Hz).
+const NOISE_WEIGHT: f64 = 0.1;
 /// The coil index of a rigid tool's own EM sensor (no shaft coils): its samples are the coil's.
 pub(crate) const SELF_COIL: usize = usize::MAX;
 
@@ -163,6 +165,8 @@ pub(crate) struct EmCorrection {
     tracker_gate: tiptrack_core::local_tracker::GateConfig,
     tracker: LocalTracker<6>,
     in_center: bool,
+    /// The EM's noise over the datasheet's as its samples show it (`observe_noise`).
+    noise_scale: f64,
     center: FusionCenter<6>,
     /// The estimator's shared q schedule, with the bend's process noise added (deflection.rs).
     model: ScheduledVelocity,
@@ -390,6 +394,7 @@ impl EmCorrection {
             tracker_config,
             tracker_gate,
             in_center: false,
+            noise_scale: 1.0,
             center: FusionCenter::new(fc, Box::new(model.clone())).map_err(|e| err(e.to_string()))?,
             model,
         }))
@@ -558,14 +563,19 @@ impl EmCorrection {
         self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
         let rc = r - Matrix3::identity() * self.distortion_var + cov;
-        // While the optical is seen, the map's covariance enters each sample's R: it weighs the
-        // corrected EM against the optical. Bridging alone it must not: the map's error at a place
-        // is one bias shared by every sample there, which no filter averages away; taken as white
-        // it made the track smooth (late by 2–4 mm in a fast move) and overconfident. The samples
-        // are then filtered with their own noise and the map's covariance is added once, to the
-        // output (`fuse`).
-        let bridging = !self.fresh(self.optical, arrival_ns);
-        let r_track = if bridging { r - Matrix3::identity() * self.distortion_var } else { rc };
+        // While another sensor is seen, the map's covariance enters each sample's R: it weighs
+        // the corrected EM against that sensor. Bridging alone it must not: the map's error at a
+        // place is one bias shared by every sample there, which no filter averages away; taken as
+        // white it made the track smooth (late by 2–4 mm in a fast move) and overconfident. The
+        // samples are then filtered with their own noise and the map's covariance is added once,
+        // to the output (`fuse`). Their own noise as they show it: the datasheet's, scaled by the
+        // recent mean NIS against the track over its expectation (covariance matching, Mehra
+        // 1972): with the datasheet's alone, a cautery burst (10× the noise) was taken as motion
+        // (docs/results.md session 14: r12-us, 3 bursts a minute, 1.360 → 1.760 mm; scaled, 1.253).
+        let noise = r - Matrix3::identity() * self.distortion_var;
+        self.observe_noise(t_ns, &zc, &noise);
+        let bridging = self.alone(arrival_ns);
+        let r_track = if bridging { noise * self.noise_scale.max(1.0) } else { rc };
         if let Some(bend) = self.bend.as_mut() {
             // The coil itself (its origin, where the map's bias is), against the shaft at its time.
             let (coil, rotation) = self.em_origin.tip(matrix);
@@ -642,9 +652,9 @@ impl EmCorrection {
     pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
         let mut f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
         let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| self.fresh(i, t_ns)).collect();
-        // Bridging: the EM track was filtered without the map's error (`on_measurement`); it is
-        // the tip's bias whole (conservative when another sensor shares the output).
-        if let Some((_, cov)) = self.last_tip_bias.filter(|_| fresh.contains(&self.em) && !fresh.contains(&self.optical)) {
+        // Bridging: the EM track, alone, was filtered without the map's error (`on_measurement`);
+        // it is the tip's bias whole.
+        if let Some((_, cov)) = self.last_tip_bias.filter(|_| fresh == [self.em]) {
             let mut block = f.p.fixed_view_mut::<3, 3>(0, 0);
             block += cov;
         }
@@ -654,6 +664,25 @@ impl EmCorrection {
     /// Whether `sensor`'s latest track reached this center within its stale timeout of `t_ns`.
     fn fresh(&self, sensor: usize, t_ns: Nanos) -> bool {
         self.fed_arrival[sensor].is_some_and(|a| t_ns - a <= self.stale_ns[sensor])
+    }
+
+    /// The EM's noise against its own track: the mean NIS of its samples (an exponential average
+    /// over ~10) against the track's prediction, over its expectation 3.
+    fn observe_noise(&mut self, t_ns: Nanos, z: &Vector<3>, noise: &Matrix3<f64>) {
+        let t = self.tracker.config.clock.to_reference(t_ns);
+        let Some((x, p)) = self.tracker.predict_to(t) else { return };
+        let nu = z - x.fixed_rows::<3>(0);
+        if let Some(c) = nalgebra::Cholesky::new(p.fixed_view::<3, 3>(0, 0) + noise) {
+            let nis = nu.dot(&c.solve(&nu));
+            if nis.is_finite() {
+                self.noise_scale += NOISE_WEIGHT * (nis / 3.0 - self.noise_scale);
+            }
+        }
+    }
+
+    /// Whether the corrected EM is the only sensor this center has had within its stale timeout.
+    fn alone(&self, t_ns: Nanos) -> bool {
+        (0..self.fed_arrival.len()).all(|i| i == self.em || !self.fresh(i, t_ns))
     }
 
     pub(crate) fn status(&self) -> EmCorrectionStatus {

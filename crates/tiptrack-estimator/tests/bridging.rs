@@ -54,9 +54,10 @@ fn the_em_alone_follows_a_fast_move_and_states_the_maps_error_whole() {
     let rmse = (sq / n as f64).sqrt();
     eprintln!("bridging: RMSE {rmse:.3} mm, mean NEES {:.2}, output var − map var ≥ {map_var:.4} mm²", nees / n as f64);
     // The bias is learned (the raw coil is 1.03 mm off) and a 1400 mm/s² move is followed
-    // (deterministic: 0.164 mm; with the map's covariance taken as white noise in R, 0.238).
+    // (deterministic: 0.160 mm; with the map's covariance taken as white noise in R, 0.251).
     assert!(rmse < 0.2, "bridging RMSE {rmse:.3} mm");
     // The map's covariance is on the output whole (not averaged down by the filter).
     assert!(map_var >= 0.0, "the output's variance is below the map's by {:.3} mm²", -map_var);
     assert!(nees / (n as f64) < 3.0, "mean NEES {:.2} while bridging", nees / n as f64);
 }
+
