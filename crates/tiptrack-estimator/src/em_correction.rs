@@ -568,10 +568,10 @@ impl EmCorrection {
         // place is one bias shared by every sample there, which no filter averages away; taken as
         // white it made the track smooth (late by 2–4 mm in a fast move) and overconfident. The
         // samples are then filtered with their own noise and the map's covariance is added once,
-        // to the output (`fuse`). Their own noise as they show it: the datasheet's, scaled by the
-        // recent mean NIS against the track over its expectation (covariance matching, Mehra
-        // 1972): with the datasheet's alone, a cautery burst (10× the noise) was taken as motion
-        // (docs/results.md session 14: r12-us, 3 bursts a minute, 1.360 → 1.760 mm; scaled, 1.253).
+        // to the output (`fuse`). Their own noise as they show it: the datasheet's, scaled to the
+        // recent innovations against the track (covariance matching, `observe_noise`): with the
+        // datasheet's alone, a cautery burst (10× the noise) was taken as motion (docs/results.md
+        // session 14: r12-us, 3 bursts a minute, 1.360 → 1.760 mm; scaled, 1.196).
         let noise = r - Matrix3::identity() * self.distortion_var;
         self.observe_noise(t_ns, &zc, &noise);
         let bridging = self.alone(arrival_ns);
@@ -666,17 +666,16 @@ impl EmCorrection {
         self.fed_arrival[sensor].is_some_and(|a| t_ns - a <= self.stale_ns[sensor])
     }
 
-    /// The EM's noise against its own track: the mean NIS of its samples (an exponential average
-    /// over ~10) against the track's prediction, over its expectation 3.
+    /// The EM's noise against its own track, as a multiple of the datasheet's: the innovations'
+    /// second moment less the track's own variance (an exponential average over ~10 samples).
     fn observe_noise(&mut self, t_ns: Nanos, z: &Vector<3>, noise: &Matrix3<f64>) {
         let t = self.tracker.config.clock.to_reference(t_ns);
         let Some((x, p)) = self.tracker.predict_to(t) else { return };
         let nu = z - x.fixed_rows::<3>(0);
-        if let Some(c) = nalgebra::Cholesky::new(p.fixed_view::<3, 3>(0, 0) + noise) {
-            let nis = nu.dot(&c.solve(&nu));
-            if nis.is_finite() {
-                self.noise_scale += NOISE_WEIGHT * (nis / 3.0 - self.noise_scale);
-            }
+        // R̂ = E[νν'] − HPH' (Mehra 1972), as a multiple of the datasheet's.
+        let scale = (nu.norm_squared() - p.fixed_view::<3, 3>(0, 0).trace()) / noise.trace();
+        if scale.is_finite() {
+            self.noise_scale += NOISE_WEIGHT * (scale - self.noise_scale);
         }
     }
 

@@ -13,6 +13,15 @@ fn pose(p: [f64; 3]) -> Sample {
     Sample::Pose { matrix: [[1.0, 0.0, 0.0, p[0]], [0.0, 1.0, 0.0, p[1]], [0.0, 0.0, 1.0, p[2]], [0.0, 0.0, 0.0, 1.0]] }
 }
 
+/// `tiptrack` over a rigid tool: an optical marker 150 mm above the tip, an EM coil at it.
+fn estimator() -> Estimator {
+    let mut a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
+    a.tip_offset_mm = [0.0, 0.0, -150.0];
+    let mut b = SensorConfig::new("em", "EM1ToEmTracker", SensorKind::Em);
+    b.clock_offset_ms = Some(0.0);
+    Estimator::for_methods(&EstimatorConfig::with_sensors(vec![a, b]), &[Method::Tiptrack]).unwrap()
+}
+
 /// The tip: slow sweeps over ±20 mm for 6 s, then (the optical gone) fast ones over the same
 /// ground: 170 mm/s, 1400 mm/s² at the peaks.
 fn tip(t: f64) -> [f64; 3] {
@@ -22,12 +31,7 @@ fn tip(t: f64) -> [f64; 3] {
 
 #[test]
 fn the_em_alone_follows_a_fast_move_and_states_the_maps_error_whole() {
-    let mut a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
-    a.tip_offset_mm = [0.0, 0.0, -150.0];
-    let mut b = SensorConfig::new("em", "EM1ToEmTracker", SensorKind::Em);
-    b.clock_offset_ms = Some(0.0);
-    let config = EstimatorConfig::with_sensors(vec![a, b]);
-    let mut e = Estimator::for_methods(&config, &[Method::Tiptrack]).unwrap();
+    let mut e = estimator();
     let (mut sq, mut n, mut nees, mut map_var) = (0.0, 0, 0.0, f64::INFINITY);
     for k in 0..320 {
         let t = k * 25 * MS;
@@ -61,3 +65,44 @@ fn the_em_alone_follows_a_fast_move_and_states_the_maps_error_whole() {
     assert!(nees / (n as f64) < 3.0, "mean NEES {:.2} while bridging", nees / n as f64);
 }
 
+
+/// Uniform in [-1, 1), deterministic (a burst's noise without a random-number crate).
+fn jitter(k: u64, axis: u64) -> f64 {
+    let mut x = (k * 3 + axis + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x ^= x >> 31;
+    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x ^= x >> 27;
+    (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+}
+
+#[test]
+fn a_burst_of_em_noise_while_bridging_is_not_followed() {
+    let mut e = estimator();
+    // Slow sweeps throughout; the optical gone at 6 s; from 7 to 9 s the coil's noise is ~10× the
+    // datasheet's (cautery): ±5 mm uniform, 2.9 mm σ an axis.
+    let slow = |t: f64| [20.0 * (std::f64::consts::TAU * t / 3.0).sin(), 5.0 * (t / 2.0).sin(), -200.0];
+    let (mut sq, mut raw, mut n) = (0.0, 0.0, 0);
+    for k in 0..360u64 {
+        let t = k as i64 * 25 * MS;
+        let s = t as f64 * 1e-9;
+        let p = slow(s);
+        if s < 6.0 && k % 2 == 0 {
+            e.on_sample(0, t, t + 5 * MS, &pose([p[0], p[1], p[2] + 150.0]));
+        }
+        let burst = (7.0..9.0).contains(&s);
+        let w: [f64; 3] = std::array::from_fn(|i| if burst { 5.0 * jitter(k, i as u64) } else { 0.0 });
+        e.on_sample(1, t, t + 5 * MS, &pose([p[0] + BIAS[0] + w[0], p[1] + BIAS[1] + w[1], p[2] + BIAS[2] + w[2]]));
+        if (7.5..9.0).contains(&s) {
+            let o = e.output_as(t + 5 * MS, Method::Tiptrack).expect("an output while bridging");
+            let v = slow(s + 0.005);
+            sq += (0..3).map(|i| (o.tip_to_reference[i][3] - v[i]).powi(2)).sum::<f64>();
+            raw += w.iter().map(|x| x * x).sum::<f64>();
+            n += 1;
+        }
+    }
+    let (rmse, raw) = ((sq / n as f64).sqrt(), (raw / n as f64).sqrt());
+    eprintln!("burst while bridging: RMSE {rmse:.3} mm against the coil's noise {raw:.3} mm");
+    // The noise as the samples show it (R̂ = E[νν'] − HPH'): 3.78 mm (deterministic); with the
+    // map's covariance in R instead (no bridging) 6.53, with the noise scaled by the NIS ratio 5.40.
+    assert!(rmse < 0.85 * raw, "RMSE {rmse:.3} mm in a burst of {raw:.3} mm");
+}
