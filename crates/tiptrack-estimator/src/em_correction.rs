@@ -9,7 +9,8 @@
 //! - `tiptrack`: b̂_k with Cov_corrected → NIS against the map → change detector (inflate / reset
 //!   the map's dynamic part) → NIS gate → `SpatioTemporalMap::observe` at the coil's position and
 //!   axis. At each EM2 sample the map predicts b and Cov at EM2 (forgetting included): EM2 ← EM2 − b,
-//!   R ← R_EM + Cov. EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
+//!   R ← R_EM + Cov; bridging alone (no other sensor seen), R ← R_EM scaled to the samples' own
+//!   scatter and Cov added once to the output instead (`on_measurement`). EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
 //!   own corrected track), every rejection counted. With the tip coil's `flexible` segment
 //!   configured, the bend of the segment is state (deflection.rs): the optical tip is given through
 //!   it, and this method keeps its own local track of every sensor, with the tip's process noise
