@@ -10,8 +10,9 @@
 //!   the map's dynamic part) → NIS gate → `SpatioTemporalMap::observe` at the coil's position and
 //!   axis. At each EM2 sample the map predicts b and Cov at EM2 (forgetting included): EM2 ← EM2 − b,
 //!   R ← R_EM + Cov; bridging alone (no other sensor seen), R ← R_EM scaled to the samples' own
-//!   scatter and Cov added once to the output instead (`on_measurement`). EM2 is gated too (non-finite / outside the volume / jump, then NIS against its
-//!   own corrected track), every rejection counted. With the tip coil's `flexible` segment
+//!   scatter and Cov added once to the output instead (`on_measurement`). EM2 is gated too
+//!   (non-finite / outside the volume / jump, then NIS against its own corrected track), every
+//!   rejection counted. With the tip coil's `flexible` segment
 //!   configured, the bend of the segment is state (deflection.rs): the optical tip is given through
 //!   it, and this method keeps its own local track of every sensor, with the tip's process noise
 //!   raised by the bend's (the center's model is the trackers').
@@ -560,10 +561,12 @@ impl EmCorrection {
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
-        self.learn_tip(t_ns, matrix, z, r);
+        // The sample's noise and timing (its distortion allowance is what the maps replace).
+        let noise = r - Matrix3::identity() * self.distortion_var;
+        self.learn_tip(t_ns, matrix, z, &noise);
         self.last_tip_bias = Some((b, cov));
         let zc = Vector::<3>::from(z - b);
-        let rc = r - Matrix3::identity() * self.distortion_var + cov;
+        let rc = noise + cov;
         // While another sensor is seen, the map's covariance enters each sample's R: it weighs
         // the corrected EM against that sensor. Bridging alone it must not: the map's error at a
         // place is one bias shared by every sample there, which no filter averages away; taken as
@@ -573,7 +576,6 @@ impl EmCorrection {
         // recent innovations against the track (covariance matching, `observe_noise`): with the
         // datasheet's alone, a cautery burst (10× the noise) was taken as motion (docs/results.md
         // session 14: r12-us, 3 bursts a minute, 1.360 → 1.760 mm; scaled, 1.196).
-        let noise = r - Matrix3::identity() * self.distortion_var;
         self.observe_noise(t_ns, &zc, &noise);
         let bridging = self.alone(arrival_ns);
         let r_track = if bridging { noise * self.noise_scale.max(1.0) } else { rc };
@@ -604,18 +606,17 @@ impl EmCorrection {
         }
     }
 
-    /// The tip coil's sample `z` (its tip, Reference, covariance `r`) against the optical tip at its
-    /// time, into the tip coil's map, while the tip is straight.
-    fn learn_tip(&mut self, t_ns: Nanos, matrix: &Mat4, z: &Vector3<f64>, r: &Matrix<3, 3>) {
+    /// The tip coil's sample `z` (its tip, Reference; `noise`: its noise and timing covariance,
+    /// without the distortion allowance, which is what is being learned) against the optical tip
+    /// at its time, into the tip coil's map, while the tip is straight.
+    fn learn_tip(&mut self, t_ns: Nanos, matrix: &Mat4, z: &Vector3<f64>, noise: &Matrix3<f64>) {
         let straight = self.bend.as_ref().is_none_or(|b| {
             let (u, pu, p_bending) = b.state.bend_at(t_ns);
             p_bending <= STRAIGHT_P_BENDING && u.norm() + pu.trace().sqrt() <= STRAIGHT_THETA_RAD
         });
         let Some(tm) = self.tip_map.as_mut().filter(|_| straight) else { return };
         let (pos, rotation) = self.em_origin.tip(matrix);
-        // The sample's noise and timing (its distortion allowance is what is being learned).
-        let cov = r - Matrix3::identity() * self.distortion_var;
-        tm.pending.push_back((t_ns, pos, rotation.column(2).into(), *z, cov));
+        tm.pending.push_back((t_ns, pos, rotation.column(2).into(), *z, *noise));
         if tm.pending.len() > MAX_PENDING {
             tm.pending.pop_front();
         }

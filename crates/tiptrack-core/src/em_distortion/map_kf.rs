@@ -3,8 +3,9 @@
 //! DTC/FITC projection, Quiñonero-Candela & Rasmussen, JMLR 6 2005).
 //!
 //! Same prior as [`super::map`]: per axis b = b_s + b_d, Cov = σ_p² κ(x, x') (f_s + (1 − f_s) e^{−|Δt|/τ}),
-//! κ the unit spatial kernel (here the mean of three squared exponentials, `MapConfig::scales`). State at the inducing points C: f = [b_s(C); b_d(C)] (2M), prior
-//! blkdiag(σ_s² K, σ_d² K), K = κ(C, C). Between times (ρ = e^{−Δt/τ}):
+//! κ the unit spatial kernel (the mean of three squared exponentials, `MapConfig::scales`). State
+//! at the inducing points C: f = [b_s(C); b_d(C)] (2M), prior blkdiag(σ_s² K, σ_d² K),
+//! K = κ(C, C). Between times (ρ = e^{−Δt/τ}):
 //!
 //! ```text
 //! μ_d ← ρ μ_d,   P_sd ← ρ P_sd,   P_dd ← ρ² P_dd + (1 − ρ²) σ_d² K
@@ -62,7 +63,7 @@ impl SpatioTemporalMap {
         let l2 = self.cfg.length * self.cfg.length;
         let ka = if self.cfg.axis_length.is_finite() { (-(1.0 - a.dot(b)) / (self.cfg.axis_length * self.cfg.axis_length)).exp() } else { 1.0 };
         let d2 = (x - y).norm_squared();
-        self.cfg.scales.iter().map(|s| (-d2 / (2.0 * l2 * s * s)).exp()).sum::<f64>() / 3.0 * ka
+        self.cfg.scales.iter().map(|s| (-d2 / (2.0 * l2 * s * s)).exp()).sum::<f64>() / self.cfg.scales.len() as f64 * ka
     }
 
     fn split(&self) -> (f64, f64) {
