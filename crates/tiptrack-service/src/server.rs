@@ -26,7 +26,7 @@ use tokio::sync::Notify;
 use crate::config::{OverflowPolicy, ServiceConfig};
 use crate::framing::RawFramer;
 use crate::log::Log;
-use crate::output::Outgoing;
+use crate::output::{Outgoing, Versions};
 
 /// One connected client as seen by the engine.
 pub struct ClientSlot {
@@ -67,7 +67,7 @@ impl ClientSlot {
         if self.closed.load(Ordering::Relaxed) {
             return;
         }
-        let bytes = if self.v2.load(Ordering::Relaxed) { m.v2.clone() } else { m.v1.clone() };
+        let Some(bytes) = m.for_client(self.v2.load(Ordering::Relaxed)).cloned() else { return };
         let mut q = self.queue.lock().expect("client queue lock");
         if q.len() >= self.capacity {
             match self.policy {
@@ -163,6 +163,21 @@ impl Clients {
             rejected_full: AtomicU64::new(0),
             closed_malformed: AtomicU64::new(0),
         })
+    }
+
+    /// The header versions the open clients read (neither when none is connected).
+    pub fn versions(&self) -> Versions {
+        let slots = self.slots.lock().expect("clients lock");
+        let open = slots.iter().filter(|s| !s.closed.load(Ordering::Relaxed));
+        let (mut v1, mut v2) = (false, false);
+        for s in open {
+            if s.v2.load(Ordering::Relaxed) {
+                v2 = true;
+            } else {
+                v1 = true;
+            }
+        }
+        Versions { v1, v2 }
     }
 
     /// Never blocks on a socket.
@@ -305,7 +320,7 @@ mod tests {
     use super::*;
 
     fn msg(k: u8) -> Outgoing {
-        Outgoing { v1: Arc::new(vec![k]), v2: Arc::new(vec![k, 2]) }
+        Outgoing { v1: Some(Arc::new(vec![k])), v2: Some(Arc::new(vec![k, 2])) }
     }
 
     #[test]

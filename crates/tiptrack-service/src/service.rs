@@ -27,7 +27,7 @@ use crate::config::{OutputMode, ServiceConfig};
 use crate::engine::{ConnectionCounters, Engine, SensorReport};
 use crate::error::ServiceError;
 use crate::log::Log;
-use crate::output::{fused_messages, service_status, status_messages, OutputDigest, Outgoing};
+use crate::output::{fused_messages, service_status, status_messages, OutputDigest, Outgoing, Versions};
 use crate::pipeline::{FusedTip, Pipeline};
 use crate::record::{Record, RecordWriter};
 use crate::server::{accept_loop, Clients, ClientsSummary};
@@ -229,7 +229,7 @@ fn forwarded(ev: &UpEvent, forward: &[String]) -> Option<Outgoing> {
     // DEVICE_NAME: bytes 14..34 of the header, NUL-padded.
     let name = &raw[14..34];
     let name = &name[..name.iter().position(|&b| b == 0).unwrap_or(name.len())];
-    forward.iter().any(|f| f.as_bytes() == name).then(|| Outgoing { v1: Arc::new(raw.clone()), v2: Arc::new(raw.clone()) })
+    forward.iter().any(|f| f.as_bytes() == name).then(|| Outgoing::same(raw.clone()))
 }
 
 impl Core {
@@ -299,11 +299,11 @@ impl Core {
     }
 
     /// The output at `t_ns` (recorded as a tick, so replay asks for it too), appended to `out`.
-    fn output(&mut self, t_ns: i64, device: &str, names: &[String], out: &mut Vec<Outgoing>) -> Result<(), ServiceError> {
+    fn output(&mut self, t_ns: i64, device: &str, names: &[String], want: Versions, out: &mut Vec<Outgoing>) -> Result<(), ServiceError> {
         self.record(Record::Tick { t_ns });
         self.ticks += 1;
         if let Some(tip) = self.engine.on_tick(t_ns) {
-            out.extend(fused_messages(device, &tip, names)?);
+            out.extend(fused_messages(device, &tip, names, want)?);
             self.sent += 1;
             self.digest.add(&tip);
             if self.keep {
@@ -427,7 +427,7 @@ impl Run {
                         }
                         if let (Some(t), true) = (core.feed(ev), on_arrival) {
                             let mut out = Vec::new();
-                            if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {
+                            if let Err(e) = core.output(t, &config.output_device, &names, clients.versions(), &mut out) {
                                 fatal = Some(e);
                                 break;
                             }
@@ -451,7 +451,7 @@ impl Run {
                             }
                             core.feed(ev);
                         }
-                        if let Err(e) = core.output(t, &config.output_device, &names, &mut out) {
+                        if let Err(e) = core.output(t, &config.output_device, &names, clients.versions(), &mut out) {
                             fatal = Some(e);
                             break;
                         }
@@ -460,7 +460,7 @@ impl Run {
                         core.engine.idle();
                         let reports = core.engine.sensor_reports(t);
                         core.log_alarms(&reports);
-                        if let Ok(m) = status_messages(&reports) {
+                        if let Ok(m) = status_messages(&reports, clients.versions()) {
                             out.extend(m);
                         }
                         let cs = clients.summary();
@@ -477,7 +477,7 @@ impl Run {
                             }),
                             motion_q_mm2_s3: core.engine.motion_q_mm2_s3(),
                         }).expect("status serialises");
-                        if let Ok(m) = service_status(t, &json) {
+                        if let Ok(m) = service_status(t, &json, clients.versions()) {
                             out.push(m);
                         }
                     }

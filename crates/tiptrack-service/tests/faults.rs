@@ -161,7 +161,9 @@ fn a_client_that_stops_reading_costs_only_itself() {
         up.write_all(&chunk).unwrap();
     }
     let got = good.collect(Duration::from_secs(20), |m| named(m, "TipToReference").count() >= 19_990);
-    let got = [got, good.collect(Duration::from_millis(300), |_| false)].concat();
+    // Longer than the write timeout after the last output: the silent client's write has been
+    // blocked that long by then, however fast the service got through the samples.
+    let got = [got, good.collect(Duration::from_millis(1200), |_| false)].concat();
     let s = stop(service);
     let all: Vec<_> = s.clients.connected.iter().chain(&s.clients.finished).collect();
     let silent = all.iter().find(|c| c.close_reason.as_deref().is_some_and(|r| r.contains("write timeout"))).unwrap_or_else(|| panic!("silent client closed: {all:?} {:?} {:?}", s.connections, s.sensors));

@@ -33,6 +33,9 @@ pub struct OffsetBank {
     config: OffsetFilterConfig,
     /// Seconds of motion it took the offset σ to first reach `converged_sd_ms`.
     converged_after_motion_s: Option<f64>,
+    /// The mixture's moments of (θ, d), kept from the last change of the components: placing
+    /// one sample reads them a dozen times (offset, σ, drift, clock, convergence).
+    head: (Vector<2>, Matrix<2, 2>),
 }
 
 impl OffsetBank {
@@ -43,7 +46,7 @@ impl OffsetBank {
         let spacing = c.bank_spacing_ms;
         let sd_c = 0.5 * spacing;
         if spacing == 0.0 || c.prior_offset_sd_ms <= spacing {
-            return Ok(Self { components: vec![(0.0, OffsetFilter::new(sensor, config)?)], config, converged_after_motion_s: None });
+            return Ok(Self::with(vec![(0.0, OffsetFilter::new(sensor, config)?)], config));
         }
         // Weights from the prior less the hypotheses' own spread, so the sum has the prior's variance.
         let var_w = c.prior_offset_sd_ms.powi(2) - sd_c * sd_c;
@@ -55,7 +58,13 @@ impl OffsetBank {
                 OffsetFilter::new(sensor.clone(), cfg).map(|f| (-0.5 * (k as f64 * spacing).powi(2) / var_w, f))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { components, config, converged_after_motion_s: None })
+        Ok(Self::with(components, config))
+    }
+
+    fn with(components: Vec<(f64, OffsetFilter)>, config: OffsetFilterConfig) -> Self {
+        let mut b = Self { components, config, converged_after_motion_s: None, head: (Vector::<2>::zeros(), Matrix::<2, 2>::zeros()) };
+        b.head = b.mixture_head();
+        b
     }
 
     /// One sample through every hypothesis (see `OffsetFilter::step`); the outcome is the most
@@ -84,6 +93,7 @@ impl OffsetBank {
         let outcome = outcomes[best];
         self.normalise_and_prune();
         self.collapse_if_unimodal();
+        self.head = self.mixture_head();
         if self.converged_after_motion_s.is_none() && self.converged() {
             self.converged_after_motion_s = Some(self.motion_s());
         }
@@ -120,9 +130,14 @@ impl OffsetBank {
         (mean, cov)
     }
 
-    /// The mixture's moments of (θ, d) only: what the clock readers need, without the 14×14
-    /// covariance of every hypothesis (placing a sample reads them several times).
+    /// The mixture's moments of (θ, d) as of the last step.
     fn clock_moments(&self) -> (Vector<2>, Matrix<2, 2>) {
+        self.head
+    }
+
+    /// The mixture's moments of (θ, d) only: what the clock readers need, without the 14×14
+    /// covariance of every hypothesis.
+    fn mixture_head(&self) -> (Vector<2>, Matrix<2, 2>) {
         let w = self.weights();
         let head = |f: &OffsetFilter| {
             let (x, p) = f.state();
@@ -142,7 +157,7 @@ impl OffsetBank {
             return;
         }
         let w = self.weights();
-        let (mean, _) = self.clock_moments();
+        let (mean, _) = self.mixture_head();
         let between: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * (f.state().0[0] - mean[0]).powi(2)).sum();
         let within: f64 = self.components.iter().zip(&w).map(|((_, f), w)| w * f.state().1[(0, 0)]).sum();
         if between <= COLLAPSE_RATIO * within {

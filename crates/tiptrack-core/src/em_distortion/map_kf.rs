@@ -276,7 +276,8 @@ impl SpatioTemporalMap {
         let (_, sd2) = self.split();
         let (w, q) = self.weights(pos, axis);
         let quad = |r0: usize, c0: usize| w.dot(&(self.p.view((r0, c0), (m, m)) * &w));
-        let wkw = w.dot(&(&self.k * &w));
+        // w'Kw = w'κ(C, x) = q, since K w = κ(C, x) (an m² product saved per query).
+        let wkw = q;
         let hph = quad(0, 0) + 2.0 * rho * quad(0, m) + rho * rho * quad(m, m) + (1.0 - rho * rho) * sd2 * wkw;
         let var = (hph + sigma2 * (1.0 - q)).clamp(1e-12 * sigma2, sigma2);
         let mean = |mu: &DVector<f64>| w.dot(&mu.rows(0, m)) + rho * w.dot(&mu.rows(m, m));

@@ -76,10 +76,27 @@ impl ModeTransition {
                 if a.iter().any(|v| !v.is_finite()) {
                     return a; // refused by `Imm::predict` (expm of it would not terminate usefully)
                 }
+                if a.nrows() == 2 {
+                    return stochastic(two_state(a[(0, 1)], a[(1, 0)]));
+                }
                 stochastic(a.exp())
             }
         }
     }
+}
+
+/// expm of the two-state generator [[−α, α], [β, −β]] (α, β: rates × Δt) in closed form:
+/// p = (1/(α+β)) [[β + α e, α(1 − e)], [β(1 − e), α + β e]], e = e^{−(α+β)}, 1 − e by expm1 (a
+/// Padé expm per call was a tenth of the tiptrack method's work: every coil sample predicts the
+/// bend's two modes several times).
+fn two_state(alpha: f64, beta: f64) -> DMatrix<f64> {
+    let s = alpha + beta;
+    if s <= 0.0 {
+        return DMatrix::identity(2, 2);
+    }
+    let one_minus_e = -(-s).exp_m1();
+    let e = 1.0 - one_minus_e;
+    DMatrix::from_row_slice(2, 2, &[(beta + alpha * e) / s, alpha * one_minus_e / s, beta * one_minus_e / s, (alpha + beta * e) / s])
 }
 
 /// Clamps entries to ≥ 0 and renormalises each row to sum 1 (a row whose sum is not positive
@@ -272,6 +289,18 @@ mod tests {
         // Two modes leaving at rates a = 1/2, b = 2 per s: p00(t) = b/(a+b) + a/(a+b) e^{−(a+b)t}.
         let two = ModeTransition::from_sojourn_times(&[2.0, 0.5]).unwrap();
         assert!((two.probabilities(1_000_000_000)[(0, 0)] - (0.8 + 0.2 * (-2.5f64).exp())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn two_modes_in_closed_form_match_the_matrix_exponential() {
+        for (a, b) in [(0.05, 0.2), (0.5, 2.0), (1e-6, 3.0), (40.0, 1e-3), (0.0, 0.7), (0.0, 0.0)] {
+            let t = ModeTransition::Rates(DMatrix::from_row_slice(2, 2, &[-a, a, b, -b]));
+            for dt_ns in [0, 1, 1_000, 16_666_667, 25_000_000, 1_000_000_000, 100_000_000_000] {
+                let l = DMatrix::from_row_slice(2, 2, &[-a, a, b, -b]) * crate::time::seconds(dt_ns);
+                let err = (t.probabilities(dt_ns) - stochastic(l.exp())).abs().max();
+                assert!(err < 1e-14, "rates {a}, {b}, dt {dt_ns} ns: {err:e}");
+            }
+        }
     }
 
     #[test]
