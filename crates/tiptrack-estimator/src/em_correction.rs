@@ -498,7 +498,7 @@ impl EmCorrection {
                 }
             }
         }
-        let Some((nis, _)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
+        let Some((nis, before)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
         // Before the NIS gate: persistent rejections are a change of the field, not outliers.
         match self.change.push(nis) {
             ChangeDecision::Inflate { factor } => {
@@ -519,7 +519,8 @@ impl EmCorrection {
             }
             _ => {}
         }
-        let pred = self.map.predict(b.t, pos, axis);
+        // The map changed only on an alarm; otherwise the NIS's prediction is this one.
+        let pred = if self.last_change_ns == Some(b.t) { self.map.predict(b.t, pos, axis) } else { before };
         if self.coil.gate.check_nis(&(b.b - pred.b), &(pred.cov + b.cov_corrected)).is_ok() {
             self.map.observe(b.t, pos, axis, &b.b, &b.cov_corrected);
         }

@@ -29,10 +29,14 @@ use super::map::{MapConfig, MapPrediction};
 use crate::time::seconds;
 use crate::Nanos;
 
+/// Added to K's diagonal (numerical only: K of close points is near singular).
+const JITTER: f64 = 1e-8;
+
 /// Spatio-temporal map (see module docs). Configured by [`MapConfig`] (`capacity` = M,
 /// `merge_radius` = inducing-point spacing, `refresh_ns` unused).
 pub struct SpatioTemporalMap {
     cfg: MapConfig,
+    kernel: Kernel,
     t: Option<Nanos>,
     c: Vec<Vector3<f64>>,
     axes: Vec<Vector3<f64>>,
@@ -46,7 +50,7 @@ pub struct SpatioTemporalMap {
 impl SpatioTemporalMap {
     /// An empty map (the prior everywhere).
     pub fn new(cfg: MapConfig) -> Self {
-        SpatioTemporalMap { cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0) }
+        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0) }
     }
 
     /// Number of inducing points.
@@ -60,10 +64,8 @@ impl SpatioTemporalMap {
     }
 
     fn kappa(&self, x: &Vector3<f64>, a: &Vector3<f64>, y: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
-        let l2 = self.cfg.length * self.cfg.length;
         let ka = if self.cfg.axis_length.is_finite() { (-(1.0 - a.dot(b)) / (self.cfg.axis_length * self.cfg.axis_length)).exp() } else { 1.0 };
-        let d2 = (x - y).norm_squared();
-        self.cfg.scales.iter().map(|s| (-d2 / (2.0 * l2 * s * s)).exp()).sum::<f64>() / self.cfg.scales.len() as f64 * ka
+        self.kernel.at((x - y).norm_squared()) * ka
     }
 
     fn split(&self) -> (f64, f64) {
@@ -72,9 +74,10 @@ impl SpatioTemporalMap {
         (fs * s2, (1.0 - fs) * s2)
     }
 
+    #[cfg(test)]
     fn kmat(&self) -> DMatrix<f64> {
         let m = self.c.len();
-        DMatrix::from_fn(m, m, |i, j| self.kappa(&self.c[i], &self.axes[i], &self.c[j], &self.axes[j]) + if i == j { 1e-8 } else { 0.0 })
+        DMatrix::from_fn(m, m, |i, j| self.kappa(&self.c[i], &self.axes[i], &self.c[j], &self.axes[j]) + if i == j { JITTER } else { 0.0 })
     }
 
     /// Time update to `t` (module docs).
@@ -95,21 +98,13 @@ impl SpatioTemporalMap {
                 mu[i] *= rho;
             }
         }
-        let k = &self.k;
-        for i in 0..2 * m {
-            for j in 0..2 * m {
-                let (di, dj) = (i >= m, j >= m);
-                let f = match (di, dj) {
-                    (false, false) => 1.0,
-                    (true, true) => rho * rho,
-                    _ => rho,
-                };
-                self.p[(i, j)] *= f;
-                if di && dj {
-                    self.p[(i, j)] += (1.0 - rho * rho) * sd2 * k[(i - m, j - m)];
-                }
-            }
-        }
+        // By blocks (vectorised; element by element with a branch each, this was most of an
+        // observation's cost at 128 points).
+        self.p.view_mut((0, m), (m, m)).scale_mut(rho);
+        self.p.view_mut((m, 0), (m, m)).scale_mut(rho);
+        let mut dd = self.p.view_mut((m, m), (m, m));
+        dd.scale_mut(rho * rho);
+        dd.zip_apply(&self.k, |p, k| *p += (1.0 - rho * rho) * sd2 * k);
         self.t = Some(t);
     }
 
@@ -126,63 +121,63 @@ impl SpatioTemporalMap {
             // Marginalise the point farthest from x.
             let (j, _) = self.c.iter().enumerate().map(|(j, c)| (j, (c - x).norm())).fold((0, -1.0), |b, v| if v.1 > b.1 { v } else { b });
             let m = self.c.len();
-            let keep: Vec<usize> = (0..2 * m).filter(|&i| i != j && i != j + m).collect();
-            self.p = DMatrix::from_fn(keep.len(), keep.len(), |r, c| self.p[(keep[r], keep[c])]);
+            let gone = [j, j + m];
+            self.p = std::mem::replace(&mut self.p, DMatrix::zeros(0, 0)).remove_rows_at(&gone).remove_columns_at(&gone);
             for mu in &mut self.mu {
-                *mu = DVector::from_fn(keep.len(), |r, _| mu[keep[r]]);
+                *mu = std::mem::replace(mu, DVector::zeros(0)).remove_rows_at(&gone);
             }
             self.c.remove(j);
             self.axes.remove(j);
-            self.k = self.kmat();
-            self.kchol = if self.c.is_empty() { None } else { Cholesky::new(self.k.clone()) };
+            // K and its Cholesky factor without point j: O(m²) (a rank-one update of the trailing
+            // block), not the O(m³) refactorisation that cost ~1.3 ms per new point at capacity.
+            self.k = std::mem::replace(&mut self.k, DMatrix::zeros(0, 0)).remove_row(j).remove_column(j);
+            self.kchol = match self.kchol.take() {
+                Some(ch) if !self.c.is_empty() => Some(ch.remove_column(j)),
+                _ => None,
+            };
         }
         let (ss2, sd2) = self.split();
         let m = self.c.len();
         // New value given the old ones under the prior: f_new = A f_C + ξ, A = κ(x, C) K⁻¹.
         let (a_row, q) = if m > 0 { self.weights(x, a) } else { (DVector::zeros(0), 0.0) };
-        let n = 2 * (m + 1);
         // Old index i (0..2m) → new index: s block 0..m, new s at m, d block m+1..2m+1, new d at 2m+1.
         let map_old = |i: usize| if i < m { i } else { i + 1 };
-        let mut p = DMatrix::zeros(n, n);
-        for i in 0..2 * m {
-            for j in 0..2 * m {
-                p[(map_old(i), map_old(j))] = self.p[(i, j)];
-            }
-        }
-        // Rows of A acting on the s block (for the new s) and on the d block (for the new d).
-        let mut h_s = DVector::zeros(2 * m);
-        let mut h_d = DVector::zeros(2 * m);
-        for j in 0..m {
-            h_s[j] = a_row[j];
-            h_d[m + j] = a_row[j];
-        }
-        let p_hs = &self.p * &h_s;
-        let p_hd = &self.p * &h_d;
+        // P·h for the rows of A acting on the s block (the new s) and on the d block (the new d).
+        let p_hs = self.p.columns(0, m) * &a_row;
+        let p_hd = self.p.columns(m, m) * &a_row;
         let (ns, nd) = (m, 2 * m + 1);
+        let old = std::mem::replace(&mut self.p, DMatrix::zeros(0, 0));
+        let mut p = old.insert_row(ns, 0.0).insert_column(ns, 0.0).insert_row(nd, 0.0).insert_column(nd, 0.0);
         for i in 0..2 * m {
             p[(map_old(i), ns)] = p_hs[i];
             p[(ns, map_old(i))] = p_hs[i];
             p[(map_old(i), nd)] = p_hd[i];
             p[(nd, map_old(i))] = p_hd[i];
         }
-        p[(ns, ns)] = h_s.dot(&p_hs) + ss2 * (1.0 - q);
-        p[(nd, nd)] = h_d.dot(&p_hd) + sd2 * (1.0 - q);
-        p[(ns, nd)] = h_s.dot(&p_hd);
+        p[(ns, ns)] = a_row.dot(&p_hs.rows(0, m)) + ss2 * (1.0 - q);
+        p[(nd, nd)] = a_row.dot(&p_hd.rows(m, m)) + sd2 * (1.0 - q);
+        p[(ns, nd)] = a_row.dot(&p_hd.rows(0, m));
         p[(nd, ns)] = p[(ns, nd)];
         for mu in &mut self.mu {
-            let mut nm = DVector::zeros(n);
-            for i in 0..2 * m {
-                nm[map_old(i)] = mu[i];
-            }
-            nm[ns] = h_s.dot(mu);
-            nm[nd] = h_d.dot(mu);
-            *mu = nm;
+            let (s_new, d_new) = (a_row.dot(&mu.rows(0, m)), a_row.dot(&mu.rows(m, m)));
+            *mu = std::mem::replace(mu, DVector::zeros(0)).insert_row(ns, s_new).insert_row(nd, d_new);
         }
         self.p = p;
+        // K bordered by the new point's kernel column, and its factor by one more row (O(m²)).
+        let col = DVector::from_fn(m + 1, |i, _| if i < m { self.kappa(x, a, &self.c[i], &self.axes[i]) } else { self.kappa(x, a, x, a) + JITTER });
         self.c.push(*x);
         self.axes.push(*a);
-        self.k = self.kmat();
-        self.kchol = Cholesky::new(self.k.clone());
+        let mut k = std::mem::replace(&mut self.k, DMatrix::zeros(0, 0)).insert_row(m, 0.0).insert_column(m, 0.0);
+        k.set_row(m, &col.transpose());
+        k.set_column(m, &col);
+        self.k = k;
+        let bordered = self.kchol.take().filter(|_| m > 0).map(|ch| ch.insert_column(m, col));
+        // The new pivot is the part of κ(x, x) the others do not explain; rounding can leave it
+        // ≤ 0 for a point that duplicates others: then refactor from K.
+        self.kchol = match bordered {
+            Some(ch) if ch.l_dirty()[(m, m)].is_finite() && ch.l_dirty()[(m, m)] > 0.0 => Some(ch),
+            _ => Cholesky::new(self.k.clone()),
+        };
     }
 
     /// Add one bias observation `y` (covariance `cov`; its largest diagonal element is used) at
@@ -285,9 +280,57 @@ impl SpatioTemporalMap {
     }
 }
 
+/// The spatial kernel, the mean of e^{−d²/(2ℓ²s²)} over the scales s. When every exponent is a
+/// quarter-integer multiple of the smallest (scales [0.4, 1, 3]: 225/4, 9, 1), one exp gives
+/// them all: e^{−cᵢd²} = (e^{−c₀d²/4})^{nᵢ} by repeated squaring (~1e-13 relative; the kernel's
+/// three exps per inducing point were a sixth of the tiptrack method's work).
+#[derive(Debug, Clone)]
+struct Kernel {
+    /// cᵢ = 1/(2ℓ²sᵢ²), 1/mm².
+    c: [f64; 3],
+    /// (c₀ = min cᵢ, nᵢ = 4cᵢ/c₀) when they are integers.
+    quarters: Option<(f64, [i32; 3])>,
+}
+
+
+impl Kernel {
+    fn new(cfg: &MapConfig) -> Self {
+        let c = cfg.scales.map(|s| 1.0 / (2.0 * cfg.length * cfg.length * s * s));
+        let c0 = c.iter().copied().fold(f64::INFINITY, f64::min);
+        let n = c.map(|ci| 4.0 * ci / c0);
+        let integral = c0 > 0.0 && c0.is_finite() && n.iter().all(|v| (v - v.round()).abs() < 1e-9 && *v <= 4096.0);
+        Kernel { c, quarters: integral.then(|| (c0, n.map(|v| v.round() as i32))) }
+    }
+
+    fn at(&self, d2: f64) -> f64 {
+        match self.quarters {
+            Some((c0, n)) => {
+                let q = (-0.25 * c0 * d2).exp();
+                (q.powi(n[0]) + q.powi(n[1]) + q.powi(n[2])) / 3.0
+            }
+            None => self.c.iter().map(|ci| (-ci * d2).exp()).sum::<f64>() / 3.0,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_kernel_by_powers_is_the_kernel_by_exps() {
+        for scales in [[0.4, 1.0, 3.0], [1.0, 1.0, 1.0], [0.5, 1.0, 2.0], [0.37, 1.0, 2.9]] {
+            let cfg = MapConfig { scales, ..MapConfig::default() };
+            let k = Kernel::new(&cfg);
+            assert_eq!(k.quarters.is_some(), scales != [0.37, 1.0, 2.9], "{scales:?}");
+            for d in [0.0, 1.0, 5.0, 16.0, 40.0, 77.0, 120.0, 300.0, 900.0, 5000.0] {
+                let d2: f64 = d * d;
+                let exact = scales.iter().map(|s| (-d2 / (2.0 * cfg.length * cfg.length * s * s)).exp()).sum::<f64>() / 3.0;
+                let got = k.at(d2);
+                assert!((got - exact).abs() <= 1e-13 * exact.max(1e-300) || (got - exact).abs() < 1e-300, "{scales:?} d {d}: {got:e} vs {exact:e}");
+            }
+        }
+    }
 
     const Z: Vector3<f64> = Vector3::new(0.0, 0.0, 1.0);
 
@@ -368,5 +411,26 @@ mod tests {
         assert!(m.len() <= 6);
         let later = m.predict(300 * 16_666_667 + 30_000_000_000, &Vector3::new(297.0, 0.0, 0.0), &Z);
         assert!(later.cov[(0, 0)] > 0.999 * 4.0 && later.b.norm() < 1e-3, "{later:?}");
+    }
+
+    #[test]
+    fn the_factor_kept_point_by_point_is_the_factor_of_k() {
+        // A wandering tip over a 32-point map: hundreds of points added and marginalised.
+        let cfg = MapConfig { capacity: 32, merge_radius: 8.0, scales: [0.4, 1.0, 3.0], ..MapConfig::default() };
+        let mut m = SpatioTemporalMap::new(cfg);
+        let mut worst: f64 = 0.0;
+        for k in 0..2000i64 {
+            let s = k as f64 * 0.05;
+            let pos = Vector3::new(120.0 * (0.7 * s).sin(), 90.0 * (0.31 * s).cos(), 40.0 * (1.3 * s).sin() + 0.02 * k as f64);
+            m.observe(k * 16_666_667, &pos, &Z, &Vector3::new(1.0, -0.5, 0.2), &(Matrix3::identity() * 0.04));
+            if k % 50 == 49 {
+                let k_now = m.kmat();
+                assert_eq!(m.k, k_now, "K kept entry by entry");
+                let l = m.kchol.as_ref().unwrap().l();
+                worst = worst.max((&l * l.transpose() - &k_now).abs().max());
+            }
+        }
+        assert_eq!(m.len(), 32);
+        assert!(worst < 1e-12, "L L' − K up to {worst:e}");
     }
 }
