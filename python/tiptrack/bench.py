@@ -657,15 +657,16 @@ for _name in ("igtl_latency", "igtl_latency_online", "igtl_latency_fused", "igtl
     _ROWS[_name] = _service_row(_name)
 
 
-# replay_estimator (method tiptrack) / replay_estimator_fused: the one estimator over 30 s of
+# replay_estimator (method tiptrack) / replay_estimator_fused: the one estimator over 120 s of
 # or-hard (optical, EM with two shaft coils, tracked ultrasound), every input in arrival order with
-# an output every 1/60 s, no transport; median_us = µs per input (goal: >= 250 000 inputs/s, 4 µs).
+# an output every 1/60 s, no transport; median_us = µs per input (goal: >= 250 000 inputs/s, 4 µs),
+# p99_us = one input's own time (the tail a live service's latency carries).
 def _estimator_row(name: str, method: str) -> Callable[[], Row]:
     def run() -> Row:
         from tiptrack._tiptrack import estimator_replay_bench
 
-        med, worst, note = estimator_replay_bench(method)
-        return Row(name, "tiptrack-native", med, worst, note)
+        med, p99, note = estimator_replay_bench(method)
+        return Row(name, "tiptrack-native", med, p99, note)
 
     return run
 

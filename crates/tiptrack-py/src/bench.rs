@@ -177,9 +177,12 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 /// The one estimator over a simulated session, as `serve --replay` runs it without the transport:
 /// every input of `scenario` (seed 1, `seconds` long) in arrival order through
 /// tiptrack_estimator::Estimator with method `method`, an output every 1/60 s on the way.
-/// Returns (median, worst) µs per input over `repeats` passes, and a note with inputs/s.
+/// Returns (µs per input, the median over `repeats` passes; the p99 of one input's own time,
+/// the outputs due before it included, in one more pass) and a note with inputs/s. Two minutes
+/// by default: the distortion map reaches its capacity after about one, and what a point costs
+/// then is what a live session pays (30 s showed a quarter of it).
 #[pyfunction]
-#[pyo3(signature = (method, scenario="or-hard", seconds=30.0, repeats=5))]
+#[pyo3(signature = (method, scenario="or-hard", seconds=120.0, repeats=5))]
 pub fn estimator_replay_bench(method: &str, scenario: &str, seconds: f64, repeats: usize) -> PyResult<(f64, f64, String)> {
     let bad = |e: String| crate::errors::ConfigError::new_err(e);
     let mut sc = tiptrack_sim::Scenario::builtin(scenario).map_err(|e| bad(e.to_string()))?;
@@ -190,25 +193,36 @@ pub fn estimator_replay_bench(method: &str, scenario: &str, seconds: f64, repeat
     let inputs = tiptrack_eval::view::inputs(&rec, &config);
     let period = 1_000_000_000 / 60;
     let mut per_input = Vec::new();
-    for _ in 0..repeats.max(1) {
+    let mut each = Vec::with_capacity(inputs.len());
+    for pass in 0..=repeats.max(1) {
+        // The last pass times every input on its own (for the tail), the others the whole run.
+        let timed_each = pass == repeats.max(1);
         let mut est = tiptrack_estimator::Estimator::new(&config).map_err(|e| bad(e.to_string()))?;
         let mut next = inputs.first().map_or(0, |i| i.t_arrival_ns) + period;
         let t0 = Instant::now();
         for x in &inputs {
+            let t1 = Instant::now();
             while next < x.t_arrival_ns {
                 black_box(est.output(next));
                 next += period;
             }
             est.on_sample(x.sensor, x.t_sensor_ns, x.t_arrival_ns, &x.sample);
+            if timed_each {
+                each.push(t1.elapsed().as_nanos() as f64 * 1e-3);
+            }
         }
-        per_input.push(t0.elapsed().as_nanos() as f64 * 1e-3 / inputs.len().max(1) as f64);
+        if !timed_each {
+            per_input.push(t0.elapsed().as_nanos() as f64 * 1e-3 / inputs.len().max(1) as f64);
+        }
     }
     per_input.sort_by(f64::total_cmp);
+    each.sort_by(f64::total_cmp);
     let med = per_input[per_input.len() / 2];
+    let p99 = each.get((each.len().max(1) - 1) * 99 / 100).copied().unwrap_or(f64::NAN);
     let note = format!(
-        "the one estimator, method {method}, over {scenario} ({seconds:.0} s, {} inputs, outputs at 60 Hz), no transport; {:.0} inputs/s (median of {repeats})",
+        "the one estimator, method {method}, over {scenario} ({seconds:.0} s, {} inputs, outputs at 60 Hz), no transport; {:.0} inputs/s (median of {repeats}); p99 = one input's own time",
         inputs.len(),
         1e6 / med
     );
-    Ok((med, *per_input.last().expect("at least one pass"), note))
+    Ok((med, p99, note))
 }
