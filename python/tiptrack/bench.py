@@ -637,7 +637,9 @@ def format_table(rows: list[Row]) -> str:
 # method fused) in on-arrival output mode, timed by a client in the same
 # process from just before the write of a sample to the read that returns its TipToReference (two
 # loopback hops included; goal p99 <= 500 us); igtl_latency_online: the same with the EM and US
-# clocks found online (the default configuration), the clock estimation in the path.
+# clocks found online (the default configuration), the clock estimation in the path; igtl_relay:
+# the floor under them, the same streams, threads and hops through a bare relay (the machine's
+# share of the latency: compare the rows of one run, not runs of different loads).
 # igtl_throughput: the four streams sent as fast as the service takes them; median_us = us per message (median of 5 bursts), p99_us = the slowest
 # burst; the note gives messages/s and the counts on both ends (goal >= 50 000 msgs/s, none lost).
 _ROWS: dict[str, Callable[[], Row]] = {}
@@ -653,7 +655,7 @@ def _service_row(name: str) -> Callable[[], Row]:
     return run
 
 
-for _name in ("igtl_latency", "igtl_latency_online", "igtl_latency_fused", "igtl_throughput", "igtl_throughput_fused"):
+for _name in ("igtl_latency", "igtl_latency_online", "igtl_latency_fused", "igtl_relay", "igtl_throughput", "igtl_throughput_fused"):
     _ROWS[_name] = _service_row(_name)
 
 

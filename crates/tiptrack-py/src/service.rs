@@ -245,6 +245,18 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
             );
             Ok((percentile(&l, 0.5), percentile(&l, 0.99), note))
         }
+        "igtl_relay" => {
+            let r = py.detach(|| tiptrack_service::bench::relay_floor(seconds, 20)).map_err(service_err)?;
+            let mut l = r.latencies_us.clone();
+            l.sort_by(f64::total_cmp);
+            let note = format!(
+                "the floor under igtl_latency: its streams, threads and loopback hops through a bare relay instead of the service; {} samples, {} relayed; max {:.0} µs",
+                r.sent,
+                r.outputs_received,
+                l.last().copied().unwrap_or(f64::NAN)
+            );
+            Ok((percentile(&l, 0.5), percentile(&l, 0.99), note))
+        }
         "igtl_throughput" | "igtl_throughput_fused" => {
             let method = (case == "igtl_throughput_fused").then_some(Method::Fused);
             let name = method.map_or("tiptrack (the default)", |_| "fused");
@@ -262,7 +274,7 @@ fn service_bench(py: Python<'_>, case: &str, seconds: f64, messages: u64) -> PyR
             Ok((med, per_msg.last().copied().unwrap_or(f64::NAN), note))
         }
         other => Err(crate::errors::InvalidInputError::new_err(format!(
-            "unknown service bench case {other:?} (igtl_latency, igtl_latency_online, igtl_latency_fused, igtl_throughput, igtl_throughput_fused)"
+            "unknown service bench case {other:?} (igtl_latency, igtl_latency_online, igtl_latency_fused, igtl_relay, igtl_throughput, igtl_throughput_fused)"
         ))),
     }
 }

@@ -124,61 +124,16 @@ pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool, metho
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
     let up = listener.local_addr().map_err(io)?.to_string();
     let service = spawn(config(&up, OutputMode::OnArrival, online_clocks, method), ServeOptions::default())?;
-    let mut client = TcpStream::connect(service.listen_addr()).map_err(io)?;
+    let client = TcpStream::connect(service.listen_addr()).map_err(io)?;
     client.set_nodelay(true).map_err(io)?;
     client.set_read_timeout(Some(Duration::from_millis(100))).map_err(io)?;
     let mut sender = accept_service(&listener)?;
     std::thread::sleep(Duration::from_millis(100)); // the client is registered by now
 
-    // The schedule: every stream at its rate from a phase of its own, merged in time order.
-    let n_of = |hz: f64| (seconds * hz) as usize;
-    let mut due: Vec<(Duration, usize)> = STREAMS
-        .iter()
-        .enumerate()
-        .flat_map(|(k, s)| {
-            (0..n_of(s.3)).map(move |i| (Duration::from_secs_f64((i as f64 + 0.1 * k as f64 + 0.05) / s.3), k))
-        })
-        .collect();
-    due.sort();
+    let due = schedule(seconds);
     let total = due.len();
-
-    let reader = std::thread::spawn(move || {
-        let mut dec = FrameDecoder::default();
-        let mut buf = [0u8; 16384];
-        let mut got = Vec::with_capacity(total);
-        let end = Instant::now() + Duration::from_secs_f64(seconds + 2.0);
-        while got.len() < total && Instant::now() < end {
-            match client.read(&mut buf) {
-                Ok(0) => break,
-                Ok(n) => {
-                    let at = Instant::now();
-                    dec.push(&buf[..n]);
-                    while let Ok(Some(f)) = dec.next_frame() {
-                        if f.header.device_name.as_bytes() == b"TipToReference" {
-                            got.push(at);
-                        }
-                    }
-                }
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
-                Err(_) => break,
-            }
-        }
-        got
-    });
-
-    let clock = RefClock::start();
-    let start = Instant::now();
-    let mut sent_at = Vec::with_capacity(total);
-    for (at, k) in &due {
-        let when = start + *at;
-        let now = Instant::now();
-        if when > now {
-            std::thread::sleep(when - now);
-        }
-        let bytes = encode(STREAMS[*k].0, clock.now_ns());
-        sent_at.push(Instant::now());
-        sender.write_all(&bytes).map_err(io)?;
-    }
+    let reader = std::thread::spawn(move || read_frames(client, total, seconds, b"TipToReference"));
+    let sent_at = send_on_schedule(&mut sender, &due)?;
     let got = reader.join().map_err(|p| ServiceError::Thread(crate::service::panic_text(&p)))?;
     let summary = stopped(service)?;
     let latencies_us = sent_at
@@ -189,6 +144,108 @@ pub fn igtl_latency_with(seconds: f64, warmup: usize, online_clocks: bool, metho
         .collect();
     let dropped = summary.clients.connected.iter().chain(&summary.clients.finished).map(|c| c.dropped).sum();
     Ok(LatencyReport { latencies_us, sent: total as u64, outputs_received: got.len() as u64, client_dropped: dropped })
+}
+
+/// The schedule: every stream at its rate from a phase of its own, merged in time order.
+fn schedule(seconds: f64) -> Vec<(Duration, usize)> {
+    let n_of = |hz: f64| (seconds * hz) as usize;
+    let mut due: Vec<(Duration, usize)> = STREAMS
+        .iter()
+        .enumerate()
+        .flat_map(|(k, s)| (0..n_of(s.3)).map(move |i| (Duration::from_secs_f64((i as f64 + 0.1 * k as f64 + 0.05) / s.3), k)))
+        .collect();
+    due.sort();
+    due
+}
+
+/// Each sample of `due` written at its time, stamped with the reference clock; when each write began.
+fn send_on_schedule(sender: &mut TcpStream, due: &[(Duration, usize)]) -> Result<Vec<Instant>, ServiceError> {
+    let io = |source| ServiceError::Bind { addr: "bench upstream".into(), source };
+    let clock = RefClock::start();
+    let start = Instant::now();
+    let mut sent_at = Vec::with_capacity(due.len());
+    for (at, k) in due {
+        let when = start + *at;
+        let now = Instant::now();
+        if when > now {
+            std::thread::sleep(when - now);
+        }
+        let bytes = encode(STREAMS[*k].0, clock.now_ns());
+        sent_at.push(Instant::now());
+        sender.write_all(&bytes).map_err(io)?;
+    }
+    Ok(sent_at)
+}
+
+/// When each frame named `device` (any device if empty) was completed by a read, up to `total`.
+fn read_frames(mut client: TcpStream, total: usize, seconds: f64, device: &'static [u8]) -> Vec<Instant> {
+    let mut dec = FrameDecoder::default();
+    let mut buf = [0u8; 16384];
+    let mut got = Vec::with_capacity(total);
+    let end = Instant::now() + Duration::from_secs_f64(seconds + 2.0);
+    while got.len() < total && Instant::now() < end {
+        match client.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => {
+                let at = Instant::now();
+                dec.push(&buf[..n]);
+                while let Ok(Some(f)) = dec.next_frame() {
+                    if device.is_empty() || f.header.device_name.as_bytes() == device {
+                        got.push(at);
+                    }
+                }
+            }
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+            Err(_) => break,
+        }
+    }
+    got
+}
+
+/// The floor under `igtl_latency`: the same streams, schedule, threads and loopback sockets, with a
+/// relay in place of the service (a current-thread tokio task, as the service's, that writes each
+/// read on to the client as it is). What `igtl_latency` measures above this is the service's own
+/// work; this part is the machine's (thread wake-ups and two loopback hops), and moves with its load.
+pub fn relay_floor(seconds: f64, warmup: usize) -> Result<LatencyReport, ServiceError> {
+    let io = |source| ServiceError::Bind { addr: "127.0.0.1:0".into(), source };
+    let up = TcpListener::bind("127.0.0.1:0").map_err(io)?;
+    let up_addr = up.local_addr().map_err(io)?;
+    let down = TcpListener::bind("127.0.0.1:0").map_err(io)?;
+    let down_addr = down.local_addr().map_err(io)?;
+    down.set_nonblocking(true).map_err(io)?;
+    let relay = std::thread::spawn(move || -> std::io::Result<()> {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let rt = crate::service::runtime().map_err(|e| std::io::Error::other(e.to_string()))?;
+        rt.block_on(async move {
+            let mut from = tokio::net::TcpStream::connect(up_addr).await?;
+            from.set_nodelay(true)?;
+            let (mut to, _) = tokio::net::TcpListener::from_std(down)?.accept().await?;
+            to.set_nodelay(true)?;
+            let mut buf = vec![0u8; 16384];
+            loop {
+                let n = from.read(&mut buf).await?;
+                if n == 0 {
+                    return Ok(());
+                }
+                to.write_all(&buf[..n]).await?;
+            }
+        })
+    });
+    let (mut sender, _) = up.accept().map_err(io)?;
+    sender.set_nodelay(true).map_err(io)?;
+    let client = TcpStream::connect(down_addr).map_err(io)?;
+    client.set_nodelay(true).map_err(io)?;
+    client.set_read_timeout(Some(Duration::from_millis(100))).map_err(io)?;
+    std::thread::sleep(Duration::from_millis(100));
+    let due = schedule(seconds);
+    let total = due.len();
+    let reader = std::thread::spawn(move || read_frames(client, total, seconds, b""));
+    let sent_at = send_on_schedule(&mut sender, &due)?;
+    let got = reader.join().map_err(|p| ServiceError::Thread(crate::service::panic_text(&p)))?;
+    drop(sender);
+    let _ = relay.join();
+    let latencies_us = sent_at.iter().zip(&got).skip(warmup).map(|(s, r)| r.saturating_duration_since(*s).as_secs_f64() * 1e6).collect();
+    Ok(LatencyReport { latencies_us, sent: total as u64, outputs_received: got.len() as u64, client_dropped: 0 })
 }
 
 /// `repeats` bursts of `messages` each, the four streams interleaved, the default method.
