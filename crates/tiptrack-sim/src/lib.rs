@@ -85,8 +85,8 @@ pub fn simulate(scenario: &Scenario, seed: u64) -> Recording {
         let session = acoustic::session(&world, cfg, seed);
         let mut multipath = Vec::new();
         samples.extend(acoustic::measure(&world, cfg, &session, ticks, seed, &mut multipath));
-        acoustic_setups.insert(acoustic::device_name(cfg), acoustic::setup(cfg, &session));
-        acoustic_truths.insert(acoustic::device_name(cfg), acoustic::truth(cfg, &session, multipath));
+        acoustic_setups.insert(cfg.device_name(), acoustic::setup(cfg, &session));
+        acoustic_truths.insert(cfg.device_name(), acoustic::truth(cfg, &session, multipath));
     }
     let samples = sort_by_arrival(samples);
 

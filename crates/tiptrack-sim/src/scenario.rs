@@ -905,6 +905,16 @@ pub struct AcousticConfig {
     pub blocked_max_s: f64,
 }
 
+impl AcousticConfig {
+    /// Device name of the sensor: `<Name>Ranges`, its name with a capital first letter
+    /// (`acoustic` → `AcousticRanges`), the way PLUS names a tool's stream.
+    pub fn device_name(&self) -> String {
+        let mut chars = self.name.chars();
+        let first: String = chars.next().map(|c| c.to_uppercase().collect()).unwrap_or_default();
+        format!("{first}{}Ranges", chars.as_str())
+    }
+}
+
 /// The default receivers: the tip moves in x ∈ [−70, 70], y ∈ [60, 180] (into the patient),
 /// z ∈ [−1565, −1425] mm around the centre [0, 112, −1504] (the built-in scenarios, seeds 1–3).
 /// Two beacons lie on the skin (y = 10) beside the trocar, two under the patient (y = 300) on the
@@ -1330,8 +1340,8 @@ impl Scenario {
         let s = &self.sensors;
         let key = format!("sensors.acoustic[{k}]");
         c.require(!a.name.is_empty(), &format!("{key}.name"), "\"\"", "must not be empty");
-        let device = crate::sensors::acoustic::device_name(a);
-        if s.acoustic[..k].iter().any(|b| b.name == a.name || crate::sensors::acoustic::device_name(b) == device) {
+        let device = a.device_name();
+        if s.acoustic[..k].iter().any(|b| b.name == a.name || b.device_name() == device) {
             c.push(&format!("{key}.name"), format!("{:?}", a.name), format!("duplicate sensor or device name ({device})"));
         }
         // The name is the sensor id, i.e. its clock: it must not be another sensor's.

@@ -25,21 +25,13 @@ use crate::world::{inside, intervals, World};
 
 pub const KIND: &str = "acoustic";
 
-/// Device name of an acoustic sensor: `<Name>Ranges`, its name with a capital first letter
-/// (`acoustic` → `AcousticRanges`), the way PLUS names a tool's stream.
-pub fn device_name(cfg: &AcousticConfig) -> String {
-    let mut chars = cfg.name.chars();
-    let first: String = chars.next().map(|c| c.to_uppercase().collect()).unwrap_or_default();
-    format!("{first}{}Ranges", chars.as_str())
-}
-
 pub fn devices(world: &World) -> Vec<Device> {
     world
         .scenario
         .sensors
         .acoustic
         .iter()
-        .map(|a| Device { device: device_name(a), sensor: a.name.clone(), kind: KIND.into(), rate_hz: a.rate_hz })
+        .map(|a| Device { device: a.device_name(), sensor: a.name.clone(), kind: KIND.into(), rate_hz: a.rate_hz })
         .collect()
 }
 
@@ -92,7 +84,7 @@ pub fn ticks(world: &World, cfg: &AcousticConfig, seed: u64) -> Vec<Tick> {
 pub fn measure(world: &World, cfg: &AcousticConfig, session: &Session, ticks: &[Tick], seed: u64, multipath: &mut Vec<MultipathEvent>) -> Vec<Sample> {
     let mut noise = stream(seed, cfg, "noise");
     let mut late = stream(seed, cfg, "multipath");
-    let device = device_name(cfg);
+    let device = cfg.device_name();
     let beacons: Vec<Vector3<f64>> = cfg.beacons_mm.iter().map(|b| Vector3::new(b[0], b[1], b[2])).collect();
     ticks
         .iter()
