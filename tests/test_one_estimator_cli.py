@@ -5,12 +5,15 @@ recording directly and through the OpenIGTLink engine)."""
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tiptrack.cli import main
 from tiptrack.commands.serve import load_config
 
 
-def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path) -> None:
+@pytest.mark.parametrize("method", [None, "fused"])
+def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path, method: str | None) -> None:
+    """Issue 10's commands: the default method (tiptrack), and `--method fused` on both."""
     toml = tmp_path / "nominal.toml"
     toml.write_text('name = "nominal"\nduration_s = 10.0\n[motion.random_deflections]\nper_minute = 2.0\n')
     rec, cfg, fused, npz = (tmp_path / n for n in ("rec.jsonl", "cfg.toml", "f.jsonl", "f.npz"))
@@ -20,11 +23,12 @@ def test_replay_and_serve_replay_agree_bit_for_bit(tmp_path: Path) -> None:
     assert "noise_mm" not in config["sensors"][0], "datasheet figures, not the simulator's"
     # Neither names a method: both run the default, tiptrack (an em and an optical sensor).
     assert config.get("method", "tiptrack") == "tiptrack"
-    assert main(["replay", str(rec), "--config", str(cfg), "--out", str(fused)]) == 0
-    assert main(["serve", "--replay", str(rec), "--config", str(cfg), "--out", str(npz)]) == 0
+    pick = ["--method", method] if method else []
+    assert main(["replay", str(rec), "--config", str(cfg), "--out", str(fused), *pick]) == 0
+    assert main(["serve", "--replay", str(rec), "--config", str(cfg), "--out", str(npz), *pick]) == 0
     import json
 
-    assert json.loads(fused.read_text().splitlines()[0])["method"] == "tiptrack"
+    assert json.loads(fused.read_text().splitlines()[0])["method"] == (method or "tiptrack")
     lines = fused.read_text().splitlines()[1:]
     offline = [json.loads(x) for x in lines]
     live = np.load(npz)
