@@ -93,6 +93,17 @@ pub struct TrackerRejections {
 }
 
 impl TrackerRejections {
+    /// Adds `o`'s counts to these (a restarted tracker's, handed on).
+    pub fn add(&mut self, o: &TrackerRejections) {
+        self.gated += o.gated;
+        self.reinitialised += o.reinitialised;
+        self.non_finite += o.non_finite;
+        self.bad_covariance += o.bad_covariance;
+        self.duplicate += o.duplicate;
+        self.time_went_backwards += o.time_went_backwards;
+        self.numerical += o.numerical;
+    }
+
     /// Every refused measurement (re-initialisations are not refusals).
     pub fn total(&self) -> u64 {
         self.gated + self.non_finite + self.bad_covariance + self.duplicate + self.time_went_backwards + self.numerical

@@ -22,7 +22,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 use tiptrack_core::fusion::{CentralizedConfig, CentralizedFilter, FusionCenter, FusionCenterConfig, Rejection, Rejections};
-use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig};
+use tiptrack_core::local_tracker::{GateConfig, LocalTrack, LocalTracker, LocalTrackerConfig, TrackerRejections};
 use tiptrack_core::range_tracker::RangeTracker;
 use std::sync::Arc;
 
@@ -40,7 +40,7 @@ use crate::method::Method;
 use crate::motion_noise::MotionNoise;
 use crate::probe::Probe;
 use crate::reference::TrackedReference;
-use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus};
+use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};
 
 
 struct SensorState {
@@ -62,6 +62,8 @@ struct SensorState {
     updates: u64,
     /// Refused by the local tracker (time going backwards, non-finite).
     tracker_rejected: u64,
+    /// The by-reason counts of trackers this sensor had before its current one.
+    retired: TrackerRejections,
     duplicates: u64,
     without_probe_pose: u64,
     /// Ultrasound detections no live tracker puts the tip near (clutter, a bright reflector).
@@ -193,6 +195,7 @@ impl Estimator {
                     in_center: false,
                     updates: 0,
                     tracker_rejected: 0,
+                    retired: TrackerRejections::default(),
                     duplicates: 0,
                     without_probe_pose: 0,
                     clutter: 0,
@@ -575,6 +578,7 @@ impl Estimator {
                 let first = track.update.is_none() || matches!(r, Rejection::NotInitialised { .. });
                 if first && !s.in_center {
                     if let Ok(t) = LocalTracker::with_gate(s.tracker_config.clone(), s.gate, Box::new(ScheduledVelocity::new(schedule.clone(), 0.0))) {
+                        s.retired.add(&s.tracker.rejections());
                         s.tracker = t;
                     }
                 }
@@ -772,6 +776,11 @@ impl Estimator {
                     reference: self.reference.as_ref().filter(|r| r.sensor == i).map(|r| r.status(self.last_arrival_ns, self.on_reference_lost)),
                     nis_sum: s.nis_sum,
                     nis_count: s.nis_count,
+                    tracker: {
+                        let mut t = s.retired;
+                        t.add(&s.tracker.rejections());
+                        TrackerCounts { gated: t.gated, reinitialised: t.reinitialised, non_finite: t.non_finite, bad_covariance: t.bad_covariance, time_went_backwards: t.time_went_backwards, numerical: t.numerical }
+                    },
                     acoustic: s.ranges.as_ref().map(crate::acoustic::status),
                     center_rejected: self.center.as_ref().map(|_| CenterRejections {
                         too_late: r.too_late,

@@ -77,6 +77,9 @@ pub struct SensorStatus {
     pub nis_sum: f64,
     #[serde(skip)]
     pub nis_count: u64,
+    /// What the sensor's local tracker refused, by reason, and its re-initialisations after a
+    /// run of gated samples (a sensor that jumped); the refusals are included in `rejected`.
+    pub tracker: TrackerCounts,
     /// Tracks the fusion center refused, by reason (methods that fuse tracks); included in
     /// `rejected`.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -88,6 +91,21 @@ pub struct SensorStatus {
 
 fn is_zero(n: &u64) -> bool {
     *n == 0
+}
+
+/// A sensor's local tracker's refusals by reason (tiptrack_core::local_tracker::TrackerRejections),
+/// over the session (a tracker restarted by the estimator hands its counts on).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct TrackerCounts {
+    /// NIS above the gate (`gate_probability`).
+    pub gated: u64,
+    /// Re-initialised from the sample that completed a run of `gate_reinit_after` gated ones.
+    pub reinitialised: u64,
+    pub non_finite: u64,
+    pub bad_covariance: u64,
+    pub time_went_backwards: u64,
+    /// The update itself failed numerically.
+    pub numerical: u64,
 }
 
 /// The fusion center's refusals of one sensor's tracks (tiptrack_core::fusion::Rejection).

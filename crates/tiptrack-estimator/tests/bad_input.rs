@@ -84,6 +84,36 @@ fn each_kind_of_bad_input_is_counted_and_the_rest_keeps_working() {
 }
 
 #[test]
+fn a_sensor_that_jumped_for_good_is_gated_then_reinitialised_and_the_reasons_are_counted() {
+    let mut e = two_sensors();
+    let mut t = feed(&mut e, 1_000 * MS, 20, 10.0);
+    let before = e.status()[1].clone();
+    assert_eq!(before.tracker.gated + before.tracker.reinitialised, 0, "{:?}", before.tracker);
+    // em2 re-seated 20 mm away and staying there: the first samples of the run are gated, the
+    // one that completes `gate_reinit_after` (3) restarts its tracker there, the rest are used.
+    for _ in 0..8 {
+        e.on_sample(0, t, t + 5 * MS, &at(10.0));
+        e.on_sample(1, t, t + 5 * MS, &at(30.0));
+        t += 20 * MS;
+    }
+    let s = e.status()[1].clone();
+    assert_eq!(s.tracker.gated, 2, "{:?}", s.tracker);
+    assert_eq!(s.tracker.reinitialised, 1, "{:?}", s.tracker);
+    assert_eq!(s.rejected, before.rejected + 2, "the gated ones are refusals, the restart is not: {s:?}");
+    assert!(s.updates > before.updates, "em2 is used again after its restart: {s:?}");
+    // NaN and time going backwards are told apart.
+    let mut m = at(30.0);
+    if let Sample::Pose { matrix } = &mut m {
+        matrix[0][3] = f64::NAN;
+    }
+    e.on_sample(1, t, t + 5 * MS, &m);
+    e.on_sample(1, t - 200 * MS, t + 6 * MS, &at(30.0));
+    let s = e.status()[1].clone();
+    assert_eq!((s.tracker.non_finite, s.tracker.time_went_backwards), (1, 1), "{:?}", s.tracker);
+    assert_eq!(e.status()[0].tracker, Default::default(), "the optical refused nothing");
+}
+
+#[test]
 fn a_non_positive_definite_or_contradictory_configuration_is_refused_naming_the_key() {
     let mut a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
     a.noise_mm = Some(0.0);
