@@ -66,3 +66,20 @@ def test_an_unreachable_scheduler_is_one_clear_error(short: Path, capsys: pytest
     capsys.readouterr()
     assert main(["montecarlo", str(short), "--runs", "2", "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "1"]) == 2
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+
+
+def test_montecarlo_runs_the_methods_asked_for_and_refuses_one_the_room_cannot_run(short: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 10: methods selectable in montecarlo; the rows asked for are the rows of the full run."""
+    capsys.readouterr()
+    assert main(["montecarlo", str(short), "--runs", "2", "--seed", "11", "--json", "--method", "fused", "--method", "tiptrack"]) == 0
+    picked = json.loads(capsys.readouterr().out)
+    assert list(picked["methods"]) == ["fused", "tiptrack", "oracle"], "tiptrack brings its yardstick"
+    assert main(["montecarlo", str(short), "--runs", "2", "--seed", "11", "--json"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert {m: full["methods"][m] for m in picked["methods"]} == picked["methods"], "the same numbers as in the full run"
+    parts = [native.montecarlo_run(short.read_text(), 2, 11, k, methods=["fused"]) for k in range(2)]
+    assert list(native.montecarlo_combine(str(short), 2, 11, parts, methods=["fused"])["methods"]) == ["fused"]
+    with pytest.raises(Exception, match="acoustic_only.*has not the sensors"):
+        native.montecarlo(str(short), 2, 11, methods=["acoustic_only"])
+    with pytest.raises(Exception, match="no_such"):
+        native.montecarlo(str(short), 2, 11, methods=["no_such"])

@@ -493,6 +493,7 @@ def montecarlo(
     rate_hz: float = 50.0,
     q_mm2_s3: float | None = None,
     clocks: str = "online",
+    methods: Sequence[str] | None = None,
 ) -> dict[str, Any]: ...
 def scenario_point(scenario: str, overrides: Sequence[tuple[str, bool | int | float | str]]) -> str: ...
 def montecarlo_seeds(
@@ -504,11 +505,12 @@ def montecarlo_seeds(
     clocks: str = "online",
 ) -> list[dict[str, Any]]: ...
 def montecarlo_run(
-    scenario: str, runs: int, seed: int, index: int, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online"
+    scenario: str, runs: int, seed: int, index: int, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online",
+    methods: list[str] | None = None,
 ) -> dict[str, Any]: ...
 def montecarlo_combine(
     scenario: str, runs: int, seed: int, parts: list[dict[str, Any]], rate_hz: float = 50.0, q_mm2_s3: float | None = None,
-    clocks: str = "online",
+    clocks: str = "online", methods: list[str] | None = None,
 ) -> dict[str, Any]: ...
 
 # --- clock estimation ---------------------------------------------------------------------------

@@ -132,15 +132,22 @@ pub fn methods_for(cfg: &Config) -> Result<Vec<MethodName>, EvalError> {
         return Err(EvalError::BadOption { name: "runs", value: "0".into(), why: "needs at least one run" });
     }
     cfg.scenario.validate()?;
-    Ok(match &cfg.methods {
-        Some(m) => m.clone(),
-        // Which devices a recording has depends only on the scenario: a short run tells.
-        None => {
-            let mut probe = cfg.scenario.clone();
-            probe.duration_s = probe.duration_s.min(0.5);
-            methods::applicable(&simulate(&probe, cfg.seed))
-        }
-    })
+    // Which devices a recording has depends only on the scenario: a short run tells.
+    let mut probe = cfg.scenario.clone();
+    probe.duration_s = probe.duration_s.min(0.5);
+    let applicable = methods::applicable(&simulate(&probe, cfg.seed));
+    match &cfg.methods {
+        None => Ok(applicable),
+        Some(m) if m.is_empty() => Err(EvalError::BadOption { name: "methods", value: "[]".into(), why: "name at least one method" }),
+        Some(m) => match m.iter().find(|x| !applicable.contains(x)) {
+            Some(x) => Err(EvalError::BadOption {
+                name: "methods",
+                value: format!("{} (scenario {:?} can run {})", x.name(), cfg.scenario.name, applicable.iter().map(|a| a.name()).collect::<Vec<_>>().join(", ")),
+                why: "the scenario has not the sensors this method needs",
+            }),
+            None => Ok(m.clone()),
+        },
+    }
 }
 
 /// The rows of the table for `methods`: each method, then the oracle if it is run.

@@ -259,13 +259,18 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
     Ok(d)
 }
 
+/// The methods asked for by name (`None`: every method the scenario has the sensors for).
+fn methods_asked(methods: Option<Vec<String>>) -> PyResult<Option<Vec<MethodName>>> {
+    methods.map(|m| m.iter().map(|n| MethodName::parse(n).map_err(|e| ConfigError::new_err(e.to_string()))).collect()).transpose()
+}
+
 /// Monte Carlo: `runs` seeds from `seed` on `workers` threads (results independent of it);
 /// `progress(done, total)` is called after each run. Returns {"scenario", "runs", "seed", "clocks",
 /// "clocks_found" (per online clock: error against the truth over runs),
 /// "methods": {name: summary}, "pcrlb_rmse_mm"}; with `details`, also "details" (per method:
 /// ANEES over time, every error) and "first" (run 0: truth, events and every track).
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
 fn montecarlo<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -277,11 +282,13 @@ fn montecarlo<'py>(
     rate_hz: f64,
     q_mm2_s3: Option<f64>,
     clocks: &str,
+    methods: Option<Vec<String>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let sc = load_scenario(scenario)?;
     let mut cfg = Config::new(sc, runs, seed);
     cfg.workers = workers;
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    cfg.methods = methods_asked(methods)?;
     cfg.keep_first = details;
     let callback_error: Mutex<Option<PyErr>> = Mutex::new(None);
     let report = |done: usize, total: usize| {
@@ -304,7 +311,7 @@ fn montecarlo<'py>(
 /// Dask worker): per row (method, then the oracle) the scored series, the refusals, the clocks'
 /// scores, the PCRLB sums. `montecarlo_combine` pools such runs into `montecarlo`'s summary.
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, index, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+#[pyo3(signature = (scenario, runs, seed, index, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
 fn montecarlo_run<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -314,9 +321,11 @@ fn montecarlo_run<'py>(
     rate_hz: f64,
     q_mm2_s3: Option<f64>,
     clocks: &str,
+    methods: Option<Vec<String>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    cfg.methods = methods_asked(methods)?;
     if index >= runs {
         return Err(ConfigError::new_err(format!("run index {index} is not one of the {runs} runs")));
     }
@@ -366,7 +375,7 @@ fn clock_scores_list<'py>(py: Python<'py>, clocks: &[clock_scores::ClockScore]) 
 /// `montecarlo`'s summary (without details) from the runs `montecarlo_run` made, one per index
 /// 0 … runs − 1 in any order: bit-identical to `montecarlo` over the same runs.
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, parts, rate_hz=50.0, q_mm2_s3=None, clocks="online"))]
+#[pyo3(signature = (scenario, runs, seed, parts, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
 fn montecarlo_combine<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -376,9 +385,11 @@ fn montecarlo_combine<'py>(
     rate_hz: f64,
     q_mm2_s3: Option<f64>,
     clocks: &str,
+    methods: Option<Vec<String>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
+    cfg.methods = methods_asked(methods)?;
     let bad = |what: String| InvalidInputError::new_err(format!("montecarlo_combine: {what}"));
     let mut slots: Vec<Option<engine::RunResult>> = (0..runs).map(|_| None).collect();
     for p in &parts {

@@ -3,8 +3,10 @@
     $ tiptrack montecarlo nominal --runs 100 --seed 1 --workers 2
     $ tiptrack montecarlo or-hard --runs 20 --json
     $ tiptrack montecarlo occlusion --runs 20 --report out/    # index.html with plots
+    $ tiptrack montecarlo or-hard --runs 20 --method fused --method tiptrack   # only these
 
-Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has the sensors for) on K
+Runs seeds SEED … SEED+N−1 (simulation, then every method the scenario has the sensors for, or
+the ``--method`` ones; ``tiptrack`` brings its yardstick ``oracle``) on K
 worker threads, or on Dask with ``--scheduler local`` (a LocalCluster of K worker processes) or
 ``--scheduler tcp://HOST:8786`` (a cluster you have), one task per run, pooled by the engine; the
 numbers do not depend on K or on where the runs were made. The sensor clocks are found live in every run
@@ -51,6 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--report", type=Path, metavar="DIR", help="write DIR/index.html with plots")
     p.add_argument("--clocks", choices=["online", "truth", "reference"], default="online",
                    help="sensor clocks: found live from the data (default), the scenario's true clocks, or none")
+    p.add_argument("--method", action="append", metavar="NAME", dest="methods",
+                   help="only this method (repeatable; default: every method the scenario has the sensors for)")
     p.set_defaults(run=run)
 
 
@@ -70,22 +74,22 @@ def progress_bar(total: int, stream: Any = None) -> Callable[[int, int], None]:
 
 
 def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: bool, quiet: bool = False,
-                   clocks: str = "online") -> dict[str, Any]:
+                   clocks: str = "online", methods: list[str] | None = None) -> dict[str, Any]:
     from tiptrack import _tiptrack as native
 
     return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs),
-                             details=details, clocks=clocks)
+                             details=details, clocks=clocks, methods=methods)
 
 
-def _run_one(spec: str, runs: int, seed: int, index: int, clocks: str) -> dict[str, Any]:
+def _run_one(spec: str, runs: int, seed: int, index: int, clocks: str, methods: list[str] | None = None) -> dict[str, Any]:
     """One run on a Dask worker (module level: the workers import it)."""
     from tiptrack import _tiptrack as native
 
-    return native.montecarlo_run(spec, runs, seed, index, clocks=clocks)
+    return native.montecarlo_run(spec, runs, seed, index, clocks=clocks, methods=methods)
 
 
 def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers: int, quiet: bool = False,
-                    clocks: str = "online", connect_timeout_s: float = 10.0) -> dict[str, Any]:
+                    clocks: str = "online", connect_timeout_s: float = 10.0, methods: list[str] | None = None) -> dict[str, Any]:
     """`run_montecarlo` on Dask (``--scheduler``): one task per run, pooled here by the engine —
     the same numbers as on threads. A worker lost mid-way costs time only: Dask reruns its tasks."""
     from distributed import as_completed
@@ -98,7 +102,9 @@ def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers
     spec = path.read_text() if path.is_file() else scenario
     runner = DaskRunner(scheduler, workers, connect_timeout_s)
     try:
-        futures = [runner.client.submit(_run_one, spec, runs, seed, k, clocks, key=f"tiptrack-mc-{abs(hash(spec))}-{seed}-{runs}-{k}-{clocks}",
+        picked = ",".join(methods) if methods else "all"
+        futures = [runner.client.submit(_run_one, spec, runs, seed, k, clocks, methods,
+                                        key=f"tiptrack-mc-{abs(hash(spec))}-{seed}-{runs}-{k}-{clocks}-{picked}",
                                         pure=False) for k in range(runs)]
         show = None if quiet else progress_bar(runs)
         parts = []
@@ -108,7 +114,7 @@ def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers
                 show(len(parts), runs)
     finally:
         runner.close()
-    return native.montecarlo_combine(spec, runs, seed, parts, clocks=clocks)
+    return native.montecarlo_combine(spec, runs, seed, parts, clocks=clocks, methods=methods)
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
@@ -164,9 +170,10 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("tiptrack montecarlo: --report needs the first run's tracks, which --scheduler does not bring back; "
                              "run the report without --scheduler")
         r = run_distributed(args.scenario, args.runs, args.seed, args.scheduler, args.workers, clocks=args.clocks,
-                            connect_timeout_s=args.connect_timeout)
+                            connect_timeout_s=args.connect_timeout, methods=args.methods)
     else:
-        r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks)
+        r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks,
+                           methods=args.methods)
     elapsed = time.perf_counter() - t0
     if args.json:
         print(json.dumps(as_json(r)))
