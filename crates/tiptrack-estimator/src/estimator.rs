@@ -40,7 +40,7 @@ use crate::method::Method;
 use crate::motion_noise::MotionNoise;
 use crate::probe::Probe;
 use crate::reference::TrackedReference;
-use crate::sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};
+use crate::sample::{CenterRejections, CenterSequence, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};
 
 
 struct SensorState {
@@ -758,6 +758,7 @@ impl Estimator {
     }
 
     pub fn status(&self) -> Vec<SensorStatus> {
+        let sequences = self.center.as_ref().map(|c| c.sensor_status());
         self.sensors
             .iter()
             .enumerate()
@@ -790,6 +791,7 @@ impl Estimator {
                         bad_input: r.bad_input,
                         not_initialised: r.not_initialised + r.unknown_sensor,
                     }),
+                    center_sequence: sequences.as_ref().and_then(|q| q.get(i)).map(|q| CenterSequence { exact: q.exact, reordered: q.reordered, gaps: q.gaps, fallbacks: q.fallbacks }),
                 }
             })
             .collect()

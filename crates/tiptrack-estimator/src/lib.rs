@@ -47,4 +47,4 @@ pub use error::EstimatorError;
 pub use estimator::Estimator;
 pub use method::Method;
 pub use reference::ReferenceStatus;
-pub use sample::{CenterRejections, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};
+pub use sample::{CenterRejections, CenterSequence, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};

@@ -84,6 +84,9 @@ pub struct SensorStatus {
     /// `rejected`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub center_rejected: Option<CenterRejections>,
+    /// The fusion center's bookkeeping of this sensor's track sequence (methods that fuse tracks).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub center_sequence: Option<CenterSequence>,
     /// An acoustic sensor's scale found and its ranges refused, by reason.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub acoustic: Option<crate::acoustic::AcousticStatus>,
@@ -106,6 +109,20 @@ pub struct TrackerCounts {
     pub time_went_backwards: u64,
     /// The update itself failed numerically.
     pub numerical: u64,
+}
+
+/// How exactly the fusion center holds one sensor's tracks (tiptrack_core::fusion::SensorStatus).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct CenterSequence {
+    /// The joint covariance describes its latest track exactly (no fallback in progress).
+    pub exact: bool,
+    /// Tracks that arrived ahead of an earlier one and were placed exactly once it came.
+    pub reordered: u64,
+    /// Tracks given up (never arrived in time, or refused): each a real gap in its chain.
+    pub gaps: u64,
+    /// Explicit fallbacks after a gap (re-initialised, fused by covariance intersection until
+    /// exact again).
+    pub fallbacks: u64,
 }
 
 /// The fusion center's refusals of one sensor's tracks (tiptrack_core::fusion::Rejection).

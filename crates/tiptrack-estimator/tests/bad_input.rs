@@ -114,6 +114,29 @@ fn a_sensor_that_jumped_for_good_is_gated_then_reinitialised_and_the_reasons_are
 }
 
 #[test]
+fn a_track_too_late_for_the_center_is_a_counted_gap_with_an_explicit_fallback() {
+    let mut e = two_sensors();
+    let mut t = feed(&mut e, 1_000 * MS, 20, 10.0);
+    let s0 = e.status()[1].center_sequence.expect("tiptrack fuses tracks");
+    assert!(s0.exact && s0.gaps == 0 && s0.fallbacks == 0, "{s0:?}");
+    // em2's sample of time t arrives 1.5 s late (a stalled cable), after optical samples to then.
+    let late = t;
+    for _ in 0..75 {
+        e.on_sample(0, t, t + 5 * MS, &at(10.0));
+        t += 20 * MS;
+    }
+    e.on_sample(1, late, late + 1_500 * MS, &at(10.0));
+    let t = feed(&mut e, t, 20, 10.0);
+    let s = e.status()[1].clone();
+    let q = s.center_sequence.unwrap();
+    assert_eq!(s.center_rejected.unwrap().too_late, 1, "{s:?}");
+    assert_eq!(q.gaps, 1, "the refused track is a gap in em2's chain: {q:?}");
+    // After 1.5 s without em2 its next track starts afresh: exact again (no fallback needed).
+    assert!(q.exact, "{q:?}");
+    assert!((tip_x(&mut e, t) - 10.0).abs() < 0.1);
+}
+
+#[test]
 fn a_non_positive_definite_or_contradictory_configuration_is_refused_naming_the_key() {
     let mut a = SensorConfig::new("optical", "StylusToTracker", SensorKind::Optical);
     a.noise_mm = Some(0.0);
