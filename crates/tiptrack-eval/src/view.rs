@@ -143,11 +143,11 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         let usable = |a: &&tiptrack_sim::recording::AcousticSetup| a.beacons_mm.len() >= 4 && tiptrack_estimator::config::beacons_span_space(&a.beacons_mm);
         let Some(setup) = h.acoustic.get(&d.device).filter(usable) else { continue };
         let mut s = SensorConfig::new(&d.sensor, &d.device, SensorKind::Acoustic);
-        // The beacons as registered (in Reference), the stated σs of the setup.
+        // The beacons as registered (in Reference) with the registration's stated σ: what the
+        // user measured. The range noise and the speed of sound's spread are the datasheet's
+        // (datasheet.rs), not the simulator's.
         s.beacons_mm = setup.beacons_mm.clone();
         s.beacon_sd_mm = Some(setup.beacon_sd_mm);
-        s.noise_mm = Some(setup.range_sd_mm);
-        s.speed_of_sound_sd = Some(setup.speed_of_sound_rel_sd);
         s.stale_timeout_ms = (3000.0 / d.rate_hz).max(100.0);
         s.latency_max_ms = TRACKER_LATENCY_MAX_MS;
         sensors.push(s);
