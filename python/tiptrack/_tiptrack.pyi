@@ -494,6 +494,7 @@ def montecarlo(
     q_mm2_s3: float | None = None,
     clocks: str = "online",
     methods: Sequence[str] | None = None,
+    matched: bool = False,
 ) -> dict[str, Any]: ...
 def scenario_point(scenario: str, overrides: Sequence[tuple[str, bool | int | float | str]]) -> str: ...
 def montecarlo_seeds(
@@ -506,11 +507,11 @@ def montecarlo_seeds(
 ) -> list[dict[str, Any]]: ...
 def montecarlo_run(
     scenario: str, runs: int, seed: int, index: int, rate_hz: float = 50.0, q_mm2_s3: float | None = None, clocks: str = "online",
-    methods: list[str] | None = None,
+    methods: list[str] | None = None, matched: bool = False,
 ) -> dict[str, Any]: ...
 def montecarlo_combine(
     scenario: str, runs: int, seed: int, parts: list[dict[str, Any]], rate_hz: float = 50.0, q_mm2_s3: float | None = None,
-    clocks: str = "online", methods: list[str] | None = None,
+    clocks: str = "online", methods: list[str] | None = None, matched: bool = False,
 ) -> dict[str, Any]: ...
 
 # --- clock estimation ---------------------------------------------------------------------------

@@ -21,7 +21,7 @@ pub struct AlarmTrial {
 /// Runs the estimator (its configuration as `view::config_for` gives it) over `rec` with every
 /// EM pose moved by `offset_mm` along x from `bump_s` seconds after the first arrival on.
 pub fn bump_trial(rec: &Recording, offset_mm: f64, bump_s: f64) -> AlarmTrial {
-    let c = view::matched_config(view::config_for(rec), rec);
+    let c = view::config_for(rec);
     let em: Vec<usize> = (0..c.sensors.len()).filter(|&i| c.sensors[i].kind == SensorKind::Em).collect();
     let mut inputs = view::inputs(rec, &c);
     let t_bump = inputs.first().map_or(0, |i| i.t_arrival_ns) + (bump_s * 1e9) as i64;

@@ -76,15 +76,18 @@ pub struct Options {
     pub fixed_q: bool,
     pub clocks: ClockSource,
     /// The estimator's configuration; `None`: the one a user would have for the recording
-    /// (view::config_for; for a point-target scenario its exact model, view::matched_config).
+    /// (view::config_for: datasheet figures, clocks found online).
     pub config: Option<EstimatorConfig>,
+    /// A point-target scenario's exact model instead (view::matched_config: its q, its sensors'
+    /// noise, no gate): the yardstick for the filter's own consistency, named, never the default.
+    pub matched: bool,
     /// The session as a rigid tool with one EM coil (view::rigid): what most real recordings are.
     pub rigid: bool,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { rate_hz: 50.0, q_mm2_s3: None, fixed_q: false, clocks: ClockSource::Online, config: None, rigid: false }
+        Options { rate_hz: 50.0, q_mm2_s3: None, fixed_q: false, clocks: ClockSource::Online, config: None, matched: false, rigid: false }
     }
 }
 
@@ -110,7 +113,8 @@ impl Options {
     pub fn config_for(&self, rec: &Recording) -> EstimatorConfig {
         let mut c = match &self.config {
             Some(c) => c.clone(),
-            None => view::matched_config(view::config_for(rec), rec),
+            None if self.matched => view::matched_config(view::config_for(rec), rec),
+            None => view::config_for(rec),
         };
         if self.rigid {
             c = view::rigid(c, rec);

@@ -110,10 +110,12 @@ pub fn run_one(cfg: &Config, methods: &[MethodName], k: usize) -> Result<RunResu
         rejected.push(o.rejected);
     }
     let pcrlb = if is_linear(&rec) {
-        let sensors = methods::measurements(&rec, &cfg.options)?;
+        // The bound is the true model's (its q and noise), whatever the estimators were told.
+        let truth = Options { matched: true, ..cfg.options.clone() };
+        let sensors = methods::measurements(&rec, &truth)?;
         let times: Vec<Nanos> = scored.first().map(|s| s.t_ns.clone()).unwrap_or_default();
         let ranges = metrics::range_information(&rec, &sensors.sensors);
-        let b = metrics::pcrlb(&sensors, &ranges, &times, cfg.options.config_for(&rec).process_noise, INIT_VELOCITY_VAR, scale_var(&rec));
+        let b = metrics::pcrlb(&sensors, &ranges, &times, truth.config_for(&rec).process_noise, INIT_VELOCITY_VAR, scale_var(&rec));
         let traces: Vec<f64> = b.iter().flatten().map(|p| p.fixed_view::<3, 3>(0, 0).trace()).collect();
         Some((traces.iter().sum(), traces.len()))
     } else {

@@ -280,7 +280,8 @@ pub fn with_reference_clocks(mut config: EstimatorConfig) -> EstimatorConfig {
 
 /// The linear-Gaussian check (reads the truth): a point-target scenario's exact model — its
 /// process noise and each position sensor's noise — so that consistency of the filter itself is
-/// what is tested. Used only for the `point` motion model (`async-linear`).
+/// what is tested. Only for the `point` motion model (`async-linear`), and only when asked for
+/// (`Options::matched`, `tiptrack montecarlo --matched`): a yardstick, not the default.
 pub fn matched_config(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
     let sc = &rec.header.scenario;
     if sc.motion.model != tiptrack_sim::scenario::MotionModel::Point {

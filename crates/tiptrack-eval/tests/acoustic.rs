@@ -16,6 +16,8 @@ fn acoustic_only_is_near_its_bound_and_consistent() {
     // 20 runs × 20 s, seeds 700+ (not the ones the scenario was written with).
     let mut cfg = Config::new(point(), 20, 700);
     cfg.workers = 2;
+    // Against the bound: the point's own q and no gate (the named yardstick, view::matched_config).
+    cfg.options.matched = true;
     cfg.methods = Some(vec![MethodName::AcousticOnly, MethodName::Centralized]);
     let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
     let bound = mc.pcrlb_rmse_mm.expect("a CV point seen by ranges has its PCRLB");

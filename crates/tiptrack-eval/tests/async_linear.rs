@@ -19,6 +19,8 @@ fn fused_is_near_centralized_consistent_and_independent_is_overconfident() {
     let mut cfg = Config::new(scenario(15.0), 40, 100);
     cfg.workers = 2;
     cfg.options.clocks = ClockSource::Truth;
+    // The filter's own consistency: against the scenario's exact model (the named yardstick).
+    cfg.options.matched = true;
     cfg.methods = Some(vec![MethodName::Fused, MethodName::FusedIndependent, MethodName::Centralized]);
     let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
     let [fused, independent, central] = [0, 1, 2].map(|k| &mc.methods[k].summary);
@@ -39,7 +41,7 @@ fn fused_is_near_centralized_consistent_and_independent_is_overconfident() {
 #[test]
 fn centralized_covariance_is_the_pcrlb() {
     let rec = simulate(&scenario(10.0), 7);
-    let opts = Options { clocks: ClockSource::Truth, ..Options::default() };
+    let opts = Options { clocks: ClockSource::Truth, matched: true, ..Options::default() };
     let track = &methods::run(&rec, &[MethodName::Centralized], &opts).unwrap()[0];
     let sensors = methods::measurements(&rec, &opts).unwrap();
     let bound = pcrlb(&sensors, &[], &track.t_ns, opts.config_for(&rec).process_noise, tiptrack_estimator::estimator::INIT_VELOCITY_VAR, 1.0);

@@ -14,7 +14,8 @@ fn fused(name: &str, clocks: ClockSource) -> Summary {
     let mut cfg = Config::new(Scenario::builtin(name).unwrap(), RUNS, 1);
     cfg.workers = 2;
     cfg.methods = Some(vec![MethodName::Fused]);
-    cfg.options = Options { clocks, ..Options::default() };
+    // async-linear against its exact model (its consistency is what is checked; no effect on rooms).
+    cfg.options = Options { clocks, matched: true, ..Options::default() };
     montecarlo::run(&cfg, &|_, _| {}).unwrap().methods[0].summary.clone()
 }
 

@@ -41,7 +41,7 @@ fn clocks(name: &str) -> PyResult<ClockSource> {
 }
 
 pub(crate) fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
-    Ok(Options { rate_hz, q_mm2_s3, fixed_q: false, clocks: clocks(clock_name)?, config: None, rigid: false })
+    Ok(Options { rate_hz, q_mm2_s3, fixed_q: false, clocks: clocks(clock_name)?, config: None, matched: false, rigid: false })
 }
 
 /// An estimator configuration from its JSON form (the `tiptrack.toml` tree); errors name the key.
@@ -222,7 +222,7 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
             "online" => ClockSource::Online,
             _ => ClockSource::Truth,
         };
-        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), fixed_q: false, clocks, config: None, rigid: false };
+        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), fixed_q: false, clocks, config: None, matched: false, rigid: false };
         let central = match methods::run(&rec, &[MethodName::Centralized], &opts) {
             Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
             Err(_) => None,
@@ -270,7 +270,7 @@ fn methods_asked(methods: Option<Vec<String>>) -> PyResult<Option<Vec<MethodName
 /// "methods": {name: summary}, "pcrlb_rmse_mm"}; with `details`, also "details" (per method:
 /// ANEES over time, every error) and "first" (run 0: truth, events and every track).
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
+#[pyo3(signature = (scenario, runs, seed, workers=1, progress=None, details=false, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None, matched=false))]
 fn montecarlo<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -283,12 +283,14 @@ fn montecarlo<'py>(
     q_mm2_s3: Option<f64>,
     clocks: &str,
     methods: Option<Vec<String>>,
+    matched: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let sc = load_scenario(scenario)?;
     let mut cfg = Config::new(sc, runs, seed);
     cfg.workers = workers;
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
     cfg.methods = methods_asked(methods)?;
+    cfg.options.matched = matched;
     cfg.keep_first = details;
     let callback_error: Mutex<Option<PyErr>> = Mutex::new(None);
     let report = |done: usize, total: usize| {
@@ -311,7 +313,7 @@ fn montecarlo<'py>(
 /// Dask worker): per row (method, then the oracle) the scored series, the refusals, the clocks'
 /// scores, the PCRLB sums. `montecarlo_combine` pools such runs into `montecarlo`'s summary.
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, index, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
+#[pyo3(signature = (scenario, runs, seed, index, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None, matched=false))]
 fn montecarlo_run<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -322,10 +324,12 @@ fn montecarlo_run<'py>(
     q_mm2_s3: Option<f64>,
     clocks: &str,
     methods: Option<Vec<String>>,
+    matched: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
     cfg.methods = methods_asked(methods)?;
+    cfg.options.matched = matched;
     if index >= runs {
         return Err(ConfigError::new_err(format!("run index {index} is not one of the {runs} runs")));
     }
@@ -375,7 +379,7 @@ fn clock_scores_list<'py>(py: Python<'py>, clocks: &[clock_scores::ClockScore]) 
 /// `montecarlo`'s summary (without details) from the runs `montecarlo_run` made, one per index
 /// 0 … runs − 1 in any order: bit-identical to `montecarlo` over the same runs.
 #[pyfunction]
-#[pyo3(signature = (scenario, runs, seed, parts, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None))]
+#[pyo3(signature = (scenario, runs, seed, parts, rate_hz=50.0, q_mm2_s3=None, clocks="online", methods=None, matched=false))]
 fn montecarlo_combine<'py>(
     py: Python<'py>,
     scenario: &str,
@@ -386,10 +390,12 @@ fn montecarlo_combine<'py>(
     q_mm2_s3: Option<f64>,
     clocks: &str,
     methods: Option<Vec<String>>,
+    matched: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut cfg = Config::new(scenario_from(scenario)?, runs, seed);
     cfg.options = options(rate_hz, q_mm2_s3, clocks)?;
     cfg.methods = methods_asked(methods)?;
+    cfg.options.matched = matched;
     let bad = |what: String| InvalidInputError::new_err(format!("montecarlo_combine: {what}"));
     let mut slots: Vec<Option<engine::RunResult>> = (0..runs).map(|_| None).collect();
     for p in &parts {

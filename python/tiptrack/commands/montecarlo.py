@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="sensor clocks: found live from the data (default), the scenario's true clocks, or none")
     p.add_argument("--method", action="append", metavar="NAME", dest="methods",
                    help="only this method (repeatable; default: every method the scenario has the sensors for)")
+    p.add_argument("--matched", action="store_true",
+                   help="a point-target scenario (async-linear) with its own exact q and sensor noise instead of the datasheet's: "
+                        "the yardstick for the filters' consistency")
     p.set_defaults(run=run)
 
 
@@ -74,22 +77,24 @@ def progress_bar(total: int, stream: Any = None) -> Callable[[int, int], None]:
 
 
 def run_montecarlo(scenario: str, runs: int, seed: int, workers: int, details: bool, quiet: bool = False,
-                   clocks: str = "online", methods: list[str] | None = None) -> dict[str, Any]:
+                   clocks: str = "online", methods: list[str] | None = None, matched: bool = False) -> dict[str, Any]:
     from tiptrack import _tiptrack as native
 
     return native.montecarlo(scenario, runs, seed, workers=workers, progress=None if quiet else progress_bar(runs),
-                             details=details, clocks=clocks, methods=methods)
+                             details=details, clocks=clocks, methods=methods, matched=matched)
 
 
-def _run_one(spec: str, runs: int, seed: int, index: int, clocks: str, methods: list[str] | None = None) -> dict[str, Any]:
+def _run_one(spec: str, runs: int, seed: int, index: int, clocks: str, methods: list[str] | None = None,
+             matched: bool = False) -> dict[str, Any]:
     """One run on a Dask worker (module level: the workers import it)."""
     from tiptrack import _tiptrack as native
 
-    return native.montecarlo_run(spec, runs, seed, index, clocks=clocks, methods=methods)
+    return native.montecarlo_run(spec, runs, seed, index, clocks=clocks, methods=methods, matched=matched)
 
 
 def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers: int, quiet: bool = False,
-                    clocks: str = "online", connect_timeout_s: float = 10.0, methods: list[str] | None = None) -> dict[str, Any]:
+                    clocks: str = "online", connect_timeout_s: float = 10.0, methods: list[str] | None = None,
+                    matched: bool = False) -> dict[str, Any]:
     """`run_montecarlo` on Dask (``--scheduler``): one task per run, pooled here by the engine —
     the same numbers as on threads. A worker lost mid-way costs time only: Dask reruns its tasks."""
     from distributed import as_completed
@@ -103,8 +108,8 @@ def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers
     runner = DaskRunner(scheduler, workers, connect_timeout_s)
     try:
         picked = ",".join(methods) if methods else "all"
-        futures = [runner.client.submit(_run_one, spec, runs, seed, k, clocks, methods,
-                                        key=f"tiptrack-mc-{abs(hash(spec))}-{seed}-{runs}-{k}-{clocks}-{picked}",
+        futures = [runner.client.submit(_run_one, spec, runs, seed, k, clocks, methods, matched,
+                                        key=f"tiptrack-mc-{abs(hash(spec))}-{seed}-{runs}-{k}-{clocks}-{picked}-{matched}",
                                         pure=False) for k in range(runs)]
         show = None if quiet else progress_bar(runs)
         parts = []
@@ -114,7 +119,7 @@ def run_distributed(scenario: str, runs: int, seed: int, scheduler: str, workers
                 show(len(parts), runs)
     finally:
         runner.close()
-    return native.montecarlo_combine(spec, runs, seed, parts, clocks=clocks, methods=methods)
+    return native.montecarlo_combine(spec, runs, seed, parts, clocks=clocks, methods=methods, matched=matched)
 
 
 def as_json(r: dict[str, Any]) -> dict[str, Any]:
@@ -170,10 +175,10 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("tiptrack montecarlo: --report needs the first run's tracks, which --scheduler does not bring back; "
                              "run the report without --scheduler")
         r = run_distributed(args.scenario, args.runs, args.seed, args.scheduler, args.workers, clocks=args.clocks,
-                            connect_timeout_s=args.connect_timeout, methods=args.methods)
+                            connect_timeout_s=args.connect_timeout, methods=args.methods, matched=args.matched)
     else:
         r = run_montecarlo(args.scenario, args.runs, args.seed, args.workers, details=args.report is not None, clocks=args.clocks,
-                           methods=args.methods)
+                           methods=args.methods, matched=args.matched)
     elapsed = time.perf_counter() - t0
     if args.json:
         print(json.dumps(as_json(r)))
