@@ -425,6 +425,7 @@ impl Run {
                         if let Some(m) = forwarded(&ev, &core.forward) {
                             clients.broadcast(&[m]);
                         }
+                        let mut sent = false;
                         if let (Some(t), true) = (core.feed(ev), on_arrival) {
                             let mut out = Vec::new();
                             if let Err(e) = core.output(t, &config.output_device, &names, clients.versions(), &mut out) {
@@ -432,6 +433,14 @@ impl Run {
                                 break;
                             }
                             clients.broadcast(&out);
+                            sent = !out.is_empty();
+                        }
+                        if sent {
+                            // Let the clients' writers put the output on the wire first (this
+                            // thread runs them): the clock learning below is no one's wait.
+                            // Nothing reaches the estimator in between, so the order of its
+                            // work, and replay's equality, are unchanged.
+                            tokio::task::yield_now().await;
                         }
                         // The clocks learn from the sample once its output is out.
                         core.engine.idle();
