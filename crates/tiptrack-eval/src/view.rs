@@ -9,7 +9,7 @@
 //! `tiptrack serve --replay --config` see the same numbers. The functions that read the truth
 //! ([`with_true_clocks`], [`matched_config`]) are named yardsticks, never defaults.
 
-use tiptrack_estimator::{EstimatorConfig, FlexibleSegment, Mat4, Sample, SensorConfig, SensorKind, IDENTITY};
+use tiptrack_estimator::{Estimator, EstimatorConfig, FlexibleSegment, Mat4, Sample, SensorConfig, SensorKind, IDENTITY};
 use tiptrack_sim::clock::clock_of;
 use tiptrack_sim::{Payload, Pose, Recording};
 
@@ -201,6 +201,25 @@ pub fn inputs(rec: &Recording, config: &EstimatorConfig) -> Vec<Input> {
         out.push(Input { sensor, t_sensor_ns: s.t_sensor_ns, t_arrival_ns: s.t_arrival_ns, sample });
     }
     out
+}
+
+/// `inputs` through `est` as `serve --replay` runs them without the transport, an output every
+/// `period_ns` of arrival time on the way (the loop `tiptrack bench`'s replay_estimator row and
+/// the `replay_cost` example time). With `each`, every input's own time in µs (its sample and
+/// the outputs due before it): the tail a live service's latency carries.
+pub fn drive(est: &mut Estimator, inputs: &[Input], period_ns: i64, mut each: Option<&mut Vec<f64>>) {
+    let mut next = inputs.first().map_or(0, |i| i.t_arrival_ns) + period_ns;
+    for x in inputs {
+        let t0 = each.is_some().then(std::time::Instant::now);
+        while next < x.t_arrival_ns {
+            std::hint::black_box(est.output(next));
+            next += period_ns;
+        }
+        est.on_sample(x.sensor, x.t_sensor_ns, x.t_arrival_ns, &x.sample);
+        if let (Some(e), Some(t0)) = (each.as_deref_mut(), t0) {
+            e.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+    }
 }
 
 /// The session as a rigid tool carrying one EM coil — a Polaris marker and one Aurora sensor on

@@ -193,28 +193,16 @@ pub fn estimator_replay_bench(method: &str, scenario: &str, seconds: f64, repeat
     let inputs = tiptrack_eval::view::inputs(&rec, &config);
     let period = 1_000_000_000 / 60;
     let mut per_input = Vec::new();
-    let mut each = Vec::with_capacity(inputs.len());
-    for pass in 0..=repeats.max(1) {
-        // The last pass times every input on its own (for the tail), the others the whole run.
-        let timed_each = pass == repeats.max(1);
+    for _ in 0..repeats.max(1) {
         let mut est = tiptrack_estimator::Estimator::new(&config).map_err(|e| bad(e.to_string()))?;
-        let mut next = inputs.first().map_or(0, |i| i.t_arrival_ns) + period;
         let t0 = Instant::now();
-        for x in &inputs {
-            let t1 = Instant::now();
-            while next < x.t_arrival_ns {
-                black_box(est.output(next));
-                next += period;
-            }
-            est.on_sample(x.sensor, x.t_sensor_ns, x.t_arrival_ns, &x.sample);
-            if timed_each {
-                each.push(t1.elapsed().as_nanos() as f64 * 1e-3);
-            }
-        }
-        if !timed_each {
-            per_input.push(t0.elapsed().as_nanos() as f64 * 1e-3 / inputs.len().max(1) as f64);
-        }
+        tiptrack_eval::view::drive(&mut est, &inputs, period, None);
+        per_input.push(t0.elapsed().as_nanos() as f64 * 1e-3 / inputs.len().max(1) as f64);
     }
+    // One more pass times every input on its own (for the tail).
+    let mut each = Vec::with_capacity(inputs.len());
+    let mut est = tiptrack_estimator::Estimator::new(&config).map_err(|e| bad(e.to_string()))?;
+    tiptrack_eval::view::drive(&mut est, &inputs, period, Some(&mut each));
     per_input.sort_by(f64::total_cmp);
     each.sort_by(f64::total_cmp);
     let med = per_input[per_input.len() / 2];
