@@ -44,6 +44,10 @@ def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
         quick([OPTICAL, EM], clock_reference="polaris")
     with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_via_offset_mm"):
         quick([OPTICAL, {**EM, "clock_via": "EM0ToEmTracker"}])
+    with pytest.raises(ConfigError, match=r"sensors\[1\]\.clock_axis.*unit vector.*length 2"):
+        quick([OPTICAL, {**EM, "clock_axis": [0.0, 0.0, 2.0]}])
+    with pytest.raises(ConfigError, match=r"sensors\[0\]\.clock_axis.*em sensor"):
+        quick([{**OPTICAL, "clock_axis": [0.0, 0.0, 1.0]}, EM])
     # The defaults: EM online against the optical sensor; a given offset is configured.
     s = quick([OPTICAL, EM])
     assert [r["clock"]["source"] for r in s["sensors"]] == ["configured", "online"]

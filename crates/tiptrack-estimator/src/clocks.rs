@@ -176,6 +176,33 @@ impl Via {
     }
 }
 
+/// The lever the coil's axis is read at (mm): its unit vector times this is the stream, so that
+/// the offset filter's millimetre settings (still speed, bias walk) keep their meaning (a turn
+/// of 1°/s moves it 1.7 mm/s).
+const AXIS_LEVER_MM: f64 = 100.0;
+
+/// An online EM sensor's clock read from its coil's axis (`clock_axis`): the coil's z axis in
+/// Reference against the reference tool's prediction of it, both times `AXIS_LEVER_MM`. Its
+/// errors are the two trackers' orientation noise, not the positions': largely its own, so the
+/// two offsets are fused (LiveClocks::link_independent; a distorted field bends the axis where it
+/// shifts the position, so not as independent). A hand-eye rotation error δR is exact for the filter's bias
+/// model (b = 0, J = δR − I).
+struct Axis {
+    group: usize,
+    /// Its entry in the live clocks.
+    entry: usize,
+    /// The axis tip and origin in the reference tool's frame, and in the coil's.
+    on_reference: (Geometry, Geometry),
+    coil: (Geometry, Geometry),
+    r: Matrix<3, 3>,
+}
+
+impl Axis {
+    fn stream(ends: &(Geometry, Geometry), pose: &Mat4) -> Vector<3> {
+        Vector::<3>::from(ends.0.tip(pose).0 - ends.1.tip(pose).0)
+    }
+}
+
 /// An ultrasound sensor's clock read in its probe's frame: the reference tip mapped into the
 /// probe at each optical frame, against the detection through the fixed `ImageToProbe`. Read in
 /// Reference instead, every offset hypothesis would see the detection through the probe pose of
@@ -216,6 +243,8 @@ pub(crate) struct SensorClocks {
     /// stream too (shaft coil index, entry in the live clocks, the stream), linked to the sensor
     /// (LiveClocks::link): one coil near the edge of the field's volume does not decide the clock.
     twins: Vec<Vec<(usize, usize, Via)>>,
+    /// Per online EM sensor with a `clock_axis`: its axis stream.
+    axis: Vec<Option<Axis>>,
     probe: Vec<Option<ProbeClock>>,
     /// The clock reference's latest tip (reference time, Reference), for the probe streams.
     last_reference_tip: Option<(Nanos, Vector<3>)>,
@@ -242,6 +271,7 @@ impl SensorClocks {
         let mut via: Vec<Option<Via>> = (0..n).map(|_| None).collect();
         let mut twins: Vec<Vec<(usize, usize, Via)>> = (0..n).map(|_| Vec::new()).collect();
         let mut probe: Vec<Option<ProbeClock>> = (0..n).map(|_| None).collect();
+        let mut axis: Vec<Option<Axis>> = (0..n).map(|_| None).collect();
         let mut reference_r = Vec::new();
         if let Some(k) = reference {
             reference_r.push(r(k));
@@ -261,6 +291,23 @@ impl SensorClocks {
                     let entry = n + twins.iter().map(Vec::len).sum::<usize>();
                     twins[i].push((j, entry, stream));
                 }
+            }
+            // One more group per online EM sensor with a `clock_axis`: its coil's axis against
+            // the reference tool's (entries after the twins').
+            let mut entry = n + twins.iter().map(Vec::len).sum::<usize>();
+            for (i, s) in config.sensors.iter().enumerate() {
+                let (Some(a), SensorClock::Online { .. }) = (s.clock_axis, clocks[i]) else { continue };
+                let tip = [a[0] * AXIS_LEVER_MM, a[1] * AXIS_LEVER_MM, a[2] * AXIS_LEVER_MM];
+                let var = AXIS_LEVER_MM.powi(2) * (geometry[i].orientation_var() + geometry[k].orientation_var());
+                reference_r.push(Matrix::<3, 3>::identity() * var);
+                axis[i] = Some(Axis {
+                    group: reference_r.len() - 1,
+                    entry,
+                    on_reference: (geometry[k].at(tip), geometry[k].at([0.0; 3])),
+                    coil: (geometry[i].at([0.0, 0.0, AXIS_LEVER_MM]), geometry[i].at([0.0; 3])),
+                    r: Matrix::<3, 3>::identity() * var,
+                });
+                entry += 1;
             }
             // One more group per online ultrasound sensor with a probe: the reference tip in the
             // probe, with the probe pose's noise (position, and orientation over a ~100 mm lever).
@@ -306,10 +353,21 @@ impl SensorClocks {
                         });
                     }
                 }
+                for (i, a) in axis.iter().enumerate() {
+                    if let Some(a) = a {
+                        let s = &config.sensors[i];
+                        specs.push(LiveSensor { name: format!("{} axis", s.name), role: LiveRole::Online { group: a.group, feeds: false }, r: a.r, filter: filter_for(s) });
+                    }
+                }
                 let mut live = LiveClocks::new(&specs, &reference_r).map_err(|e| EstimatorError::config("sensors", e.to_string()))?;
                 for (i, list) in twins.iter().enumerate() {
                     for (_, entry, _) in list {
                         live.link(i, *entry);
+                    }
+                }
+                for (i, a) in axis.iter().enumerate() {
+                    if let Some(a) = a {
+                        live.link_independent(i, a.entry);
                     }
                 }
                 Some(live)
@@ -330,6 +388,7 @@ impl SensorClocks {
             live,
             via,
             twins,
+            axis,
             probe,
             last_reference_tip: None,
             fixed,
@@ -354,6 +413,10 @@ impl SensorClocks {
         match (self.clocks[sensor], self.live.as_mut()) {
             (SensorClock::Online { .. }, Some(live)) => {
                 self.lessons.push(Lesson::Sample { sensor, t_ns: t_sensor_ns, z: *z, r: *r });
+                // The coil's own axis, unless its clock is read from another coil (`via`).
+                if let (Some(a), None) = (&self.axis[sensor], &self.via[sensor]) {
+                    self.lessons.push(Lesson::Via { sensor: a.entry, t_ns: t_sensor_ns, z: Axis::stream(&a.coil, pose), r: a.r });
+                }
                 match live.place(sensor, t_sensor_ns, z) {
                     Some((t_ns, timing)) => Placement::At { t_ns, timing: Some(timing) },
                     None => Placement::Held,
@@ -372,6 +435,9 @@ impl SensorClocks {
                     for v in self.via.iter().flatten().chain(self.twins.iter().flatten().map(|(_, _, v)| v)) {
                         let (p, _) = v.on_reference.tip(pose);
                         self.lessons.push(Lesson::Reference { group: v.group, sensor, t_ns, z: Vector::<3>::from(p) });
+                    }
+                    for a in self.axis.iter().flatten() {
+                        self.lessons.push(Lesson::Reference { group: a.group, sensor, t_ns, z: Axis::stream(&a.on_reference, pose) });
                     }
                     self.last_reference_tip = Some((t_ns, *z));
                     for p in self.probe.iter_mut().flatten() {
@@ -463,6 +529,9 @@ impl SensorClocks {
         if let (Some(v), Some(_)) = (&self.via[sensor], self.live.as_ref()) {
             let (p, _) = v.origin.tip(pose);
             self.lessons.push(Lesson::Via { sensor, t_ns: t_sensor_ns, z: Vector::<3>::from(p), r: v.r });
+            if let Some(a) = &self.axis[sensor] {
+                self.lessons.push(Lesson::Via { sensor: a.entry, t_ns: t_sensor_ns, z: Axis::stream(&a.coil, pose), r: a.r });
+            }
         }
     }
 

@@ -140,6 +140,13 @@ pub struct SensorConfig {
     /// position in Stylus coordinates).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clock_via_offset_mm: Option<[f64; 3]>,
+    /// Online clock: the z axis of the coil the clock is read from (`clock_via`'s, else this
+    /// sensor's own) in the clock reference's tool frame (a unit vector, from the hand-eye or the
+    /// tool's design). With it the clock also reads how the coil turns against the reference
+    /// tool: a second timing signal, independent of the first and hardly touched by the field's
+    /// position distortion (a 5-DoF coil measures its axis too).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_axis: Option<[f64; 3]>,
     /// Ultrasound: the probe's pose device (`ProbeToTracker`, on the clock reference's tracker,
     /// mapped by this sensor's `to_reference`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -343,6 +350,7 @@ impl SensorConfig {
             clock_drift_ppm: None,
             clock_via: None,
             clock_via_offset_mm: None,
+            clock_axis: None,
             probe_device: None,
             image_to_probe: None,
             elevation_sd_mm: None,
@@ -608,6 +616,15 @@ impl EstimatorConfig {
             }
             if s.clock_via_offset_mm.is_some_and(|o| o.iter().any(|v| !v.is_finite())) {
                 return Err(EstimatorError::config(field("clock_via_offset_mm"), "must be finite"));
+            }
+            if let Some(a) = s.clock_axis {
+                let norm = a.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if !(norm.is_finite() && (norm - 1.0).abs() <= 1e-3) {
+                    return Err(EstimatorError::config(field("clock_axis"), format!("must be a unit vector (the coil's z axis in the reference tool's frame), not one of length {norm}")));
+                }
+                if s.kind != SensorKind::Em {
+                    return Err(EstimatorError::config(field("clock_axis"), "is the axis of an EM coil: only an em sensor has one"));
+                }
             }
             if !devices.insert(wire_device_name(&s.device).to_string()) {
                 return Err(EstimatorError::config(

@@ -104,6 +104,8 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         if let (true, true, Some(em0)) = (has(EM0), optical, frame("EM0ToStylus")) {
             s.clock_via = Some(EM0.into());
             s.clock_via_offset_mm = Some(em0.t.into());
+            // And from its axis as the hand-eye calibration puts it on the optical tool.
+            s.clock_axis = Some(em0.r.column(2).normalize().into());
         }
         // The shaft coils where the calibrations put them on the optical tool (methods patent,
         // tiptrack learn the field from them).
@@ -240,6 +242,7 @@ pub fn rigid(mut config: EstimatorConfig, rec: &Recording) -> EstimatorConfig {
         s.flexible = None;
         s.clock_via = None;
         s.clock_via_offset_mm = None;
+        s.clock_axis = Some(e1.r.column(2).normalize().into());
         s.dof = rec.samples.iter().find(|x| x.device == EM1).and_then(|x| match x.payload {
             Payload::Pose { dof, .. } => Some(dof),
             _ => None,

@@ -49,7 +49,7 @@ fn linear_case_with_clocks_found_live_stays_optimal_and_consistent() {
 }
 
 #[test]
-#[ignore = "known failure: since the EM bias waits for 3 agreeing residuals (2026-12-23 night) the clocks found live are underconfident — pooled offset NEES 0.35, drift 0.40 below [0.61, 1.48] over 40 clocks (before: 2.03, overconfident); open, see the closing note"]
+#[ignore = "known failure: since the EM bias waits for 3 agreeing residuals (2026-12-23 night) the clocks found live are underconfident — pooled offset NEES 0.48 (0.35 before the coil axis was read too), drift 0.48 below [0.61, 1.48] over 40 clocks (before: 2.03, overconfident); open, see the closing note"]
 fn the_clocks_found_are_within_their_stated_uncertainty() {
     // EM on or-hard and nominal, SensorB and SensorC on async-linear, seeds 1–10 each: at the
     // end of 60 s the offset and drift errors, normalised by the σ reported, average inside
@@ -102,12 +102,29 @@ fn twenty_hz_optical_clock_found_at_the_tip_of_a_rigid_tool_is_honest() {
         "or-ndi-rates rigid em1: offset error RMS {:.2} ms (σ {:.2}), NEES {:.2} in [{:.2}, {:.2}], converged {}/{}",
         c.offset_rmse_ms, c.offset_sd_ms, c.offset_nees, c.band.0, c.band.1, c.converged_runs, c.runs
     );
-    // Found within a few ms (seeds 1–10: 2.64 ms RMS at a stated σ of 2.47, NEES 1.09; seeds
-    // 201–250: 2.72 at 2.48, NEES 1.15), and its σ honest: the pooled offset NEES inside the
-    // 95 % band of 10 runs. Not yet within the 2 ms of `converged` (1 of 10): the reference
-    // point is the tip, 300 mm from the marker, where its orientation noise is ~1 mm.
+    // Found within a few ms and its σ honest: the pooled offset NEES inside the 95 % band of
+    // 10 runs. Read from the tip alone (300 mm from the marker, where its orientation noise is
+    // ~1 mm) it did not reach the 2 ms of `converged` (seeds 1–10: 1 of 10, 2.64 ms RMS at
+    // σ 2.47; 201–250: 0 of 50); with the coil's axis read too (`clock_axis`) 7 of 10 (2.15 ms
+    // at σ 1.99, NEES 1.16), 25 of 50 on 201–250 (1.90 at 1.97, NEES 0.99).
     assert_eq!(c.runs, RUNS);
     assert!(c.offset_rmse_ms < 5.0 && c.offset_sd_ms < 5.0, "{c:?}");
+    assert!(c.converged_runs >= 5, "converged in {} of {RUNS}", c.converged_runs);
+    assert!(c.offset_nees >= c.band.0 && c.offset_nees <= c.band.1, "offset NEES {} outside [{}, {}]", c.offset_nees, c.band.0, c.band.1);
+}
+
+#[test]
+fn the_coil_axis_finds_the_em_clock_within_seconds_of_motion() {
+    // Issue 13's goal: the EM clock within 2 ms (σ) after 10 s of motion. or-ndi-rates (optical
+    // 20 Hz, EM 40 Hz, EM +80 ms, 20 ppm), the clock read through EM0 against the marker mapped
+    // to it, and through EM0's axis against the marker's (`clock_axis`, view::config_for). 20
+    // runs, seeds 1–20: within 10 s of motion in 11 (8 from EM0's position alone; seeds
+    // 201–250: 32 of 50 against 29, 1001–1050: 32 against 22), every run by 60 s (19 alone).
+    // Not yet the goal (19 of 20).
+    let c = clock_found(Scenario::builtin("or-ndi-rates").unwrap(), 1, "em2");
+    eprintln!("within 10 s of motion: {} of {}, converged {}", c.converged_quickly_runs, c.runs, c.converged_runs);
+    assert!(c.converged_quickly_runs >= 10, "{c:?}");
+    assert!(c.converged_runs >= 19, "{c:?}");
     assert!(c.offset_nees >= c.band.0 && c.offset_nees <= c.band.1, "offset NEES {} outside [{}, {}]", c.offset_nees, c.band.0, c.band.1);
 }
 

@@ -82,27 +82,27 @@ fn or_hard_em_clock_found_live_and_fused_about_as_well_as_with_the_true_offset()
         let (a, b) = (run(&rec, &online), run(&rec, &truth));
 
         // The offset against the truth at the time it is given for (80 ms + 20 ppm of drift):
-        // within 4σ at every report once 5 s of motion have informed it (σ then ≤ 5 ms), and
-        // converged at the end.
+        // within 4σ at every report once 5 s of motion have informed it, and converged at the
+        // end. Its σ is then ≤ 5 ms, except while the clock's streams disagree (the coil's axis
+        // against its position, `clock_axis`): then the σ covers both (seed 1, 8–10 s: 72.1 ±
+        // 8.4 ms against 80.2, agreeing again at 11 s at ± 1.6); from 10 s of motion, always.
         let sensors = &rec.header.scenario.sensors;
         let (em, optical) = (clock(&sensors.em.clock), clock(&sensors.optical.clock));
         let truth_ms = |c: &ClockStatus| {
             let at = c.at_ns.unwrap();
             (em.to_sensor(at) - optical.to_sensor(at)) as f64 * 1e-6
         };
-        let mut checked = 0;
+        let (mut checked, mut wide) = (0, 0);
         for (t, c) in a.em_clock.iter().filter(|(_, c)| c.motion_s.unwrap() >= 5.0) {
             assert_eq!(c.source, "online");
             let (err, sd) = (c.offset_ms - truth_ms(c), c.offset_sd_ms.unwrap());
-            assert!(
-                err.abs() <= 4.0 * sd && sd <= 5.0,
-                "seed {seed} at {:.0} s: offset {:.2} ± {sd:.2} ms, truth {:.2}",
-                *t as f64 * 1e-9,
-                c.offset_ms,
-                truth_ms(c)
-            );
+            let what = format!("seed {seed} at {:.0} s: offset {:.2} ± {sd:.2} ms, truth {:.2}", *t as f64 * 1e-9, c.offset_ms, truth_ms(c));
+            assert!(err.abs() <= 4.0 * sd, "{what}");
+            assert!(sd <= 5.0 || c.motion_s.unwrap() < 10.0, "{what}");
+            wide += usize::from(sd > 5.0);
             checked += 1;
         }
+        assert!(wide <= checked / 10, "seed {seed}: σ over 5 ms in {wide} of {checked} reports");
         let (_, end) = a.em_clock.last().unwrap();
         eprintln!(
             "seed {seed}: EM clock at 60 s {:.2} ± {:.2} ms (truth {:.2}), drift {:.0} ± {:.0} ppm (truth {}), motion {:.1} s, held {}, {checked} reports checked",

@@ -539,6 +539,12 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
         em.update(clock="online", clock_offset_ms=off_ns / 1e6, clock_offset_sd_ms=clock_search_sd_ms(off_sd_ms * 1e-3, most_ms=100.0))
         if via is not None:
             em.update(clock_via=via, clock_via_offset_mm=[float(v) for v in he[via].y])
+        # The clock coil's axis in the marker frame, where the hand-eye gives its rotation: a
+        # second timing signal (the coil turning with the marker).
+        coil = he[via if via is not None else tip.device]
+        if coil.method == "axyb":
+            z = np.asarray(coil.out["sensor_to_marker"], dtype=float)[:3, 2]
+            em["clock_axis"] = [float(v) for v in z / np.linalg.norm(z)]
     if shaft:
         em["shaft_coils"] = [{"device": d, "offset_mm": [float(v) for v in he[d].y]} for d in shaft]
     return {"rate_hz": args.rate_hz, "method": "fused", "clock_reference": "optical", "sensors": [

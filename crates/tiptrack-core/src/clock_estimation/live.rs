@@ -62,6 +62,14 @@ pub struct LiveClocks {
     pub refused: Vec<u64>,
     /// Per sensor: other entries that estimate the same clock through another stream (`link`).
     twins: Vec<Vec<usize>>,
+    /// Per sensor: entries that estimate the same clock from errors largely their own
+    /// (`link_independent`), fused with it.
+    independent: Vec<Vec<usize>>,
+    /// Per sensor: its `converged_sd_ms`, for the fused estimate.
+    converged_sd_ms: Vec<f64>,
+    /// Per sensor with independent twins: seconds of (its own) motion after which the fused
+    /// offset σ first came within `converged_sd_ms`.
+    fused_converged_after: Vec<Option<f64>>,
 }
 
 impl LiveClocks {
@@ -125,6 +133,9 @@ impl LiveClocks {
             held: vec![0; n],
             refused: vec![0; n],
             twins: vec![Vec::new(); n],
+            independent: vec![Vec::new(); n],
+            converged_sd_ms: sensors.iter().map(|s| s.filter.converged_sd_ms).collect(),
+            fused_converged_after: vec![None; n],
         })
     }
 
@@ -134,6 +145,15 @@ impl LiveClocks {
     pub fn link(&mut self, sensor: usize, twin: usize) {
         if sensor < self.twins.len() && twin < self.roles.len() && twin != sensor {
             self.twins[sensor].push(twin);
+        }
+    }
+
+    /// `twin` (an online entry) estimates the same clock as `sensor` from errors largely of its
+    /// own (e.g. the coil's axis against the reference tool's, where `link`'s streams are all
+    /// positions sharing the reference tip's noise): the two offsets are fused (`fuse`).
+    pub fn link_independent(&mut self, sensor: usize, twin: usize) {
+        if sensor < self.independent.len() && twin < self.roles.len() && twin != sensor {
+            self.independent[sensor].push(twin);
         }
     }
 
@@ -185,11 +205,22 @@ impl LiveClocks {
     pub fn place(&mut self, sensor: usize, t_sensor_ns: Nanos, z: &Vector<3>) -> Option<(Nanos, Matrix<3, 3>)> {
         let mapped = match self.roles[sensor] {
             LiveRole::Reference { .. } => MappedTime { t_ns: t_sensor_ns, sd_ns: 0.0, converged: true },
-            LiveRole::Online { .. } if self.twins[sensor].is_empty() => self.own_time(sensor, t_sensor_ns).expect("its own index"),
+            LiveRole::Online { .. } if self.twins[sensor].is_empty() && self.independent[sensor].is_empty() => self.own_time(sensor, t_sensor_ns).expect("its own index"),
             LiveRole::Online { .. } => {
-                let streams: Vec<(MappedTime, bool)> = self.streams(sensor).filter_map(|s| Some((self.own_time(s, t_sensor_ns)?, self.own(s)?.motion_s > 0.0))).collect();
-                // Relative to the sensor's stamp: f64 keeps the nanoseconds.
-                let (dt, sd_ns, _) = combine(&streams.iter().map(|(m, informed)| ((m.t_ns - t_sensor_ns) as f64, m.sd_ns, *informed)).collect::<Vec<_>>());
+                // Relative to the sensor's stamp (f64 keeps the nanoseconds): t_ref − t_sensor
+                // is minus the offset.
+                let relative = |s: usize| Some(((self.own_time(s, t_sensor_ns)?.t_ns - t_sensor_ns) as f64, self.own_time(s, t_sensor_ns)?.sd_ns, self.own(s)?.motion_s > 0.0));
+                let streams: Vec<(f64, f64, bool)> = self.streams(sensor).filter_map(relative).collect();
+                let (dt, sd_ns, _) = combine(&streams);
+                let others: Vec<(f64, f64, bool)> = self.independent[sensor].iter().filter_map(|&s| relative(s)).collect();
+                let converged_sd_ms = self.converged_sd_ms[sensor];
+                let (dt, sd_ns, agree) = fuse((dt, sd_ns), &others);
+                if !others.is_empty() && agree && sd_ns <= converged_sd_ms * 1e6 && self.fused_converged_after[sensor].is_none() {
+                    let motion_s = self.own(sensor).map_or(0.0, |e| e.motion_s);
+                    if motion_s > 0.0 {
+                        self.fused_converged_after[sensor] = Some(motion_s);
+                    }
+                }
                 MappedTime { t_ns: t_sensor_ns + dt.round() as Nanos, sd_ns, converged: false }
             }
         };
@@ -212,7 +243,7 @@ impl LiveClocks {
     /// reference sensor.
     pub fn estimate(&self, sensor: usize) -> Option<ClockEstimate> {
         let own = self.own(sensor)?;
-        if self.twins[sensor].is_empty() {
+        if self.twins[sensor].is_empty() && self.independent[sensor].is_empty() {
             return Some(own);
         }
         let all: Vec<ClockEstimate> = self.streams(sensor).filter_map(|s| self.own(s)).collect();
@@ -223,6 +254,18 @@ impl LiveClocks {
         e.clock.offset_ns = offset_ns.round() as Nanos;
         e.offset_sd_ns = sd_ns;
         e.converged = all[primary].converged && sd_ns <= all[primary].offset_sd_ns * (1.0 + 1e-9);
+        let others: Vec<(f64, f64, bool)> = self.independent[sensor].iter().filter_map(|&s| self.own(s)).map(|o| (o.clock.offset_ns as f64, o.offset_sd_ns, o.motion_s > 0.0)).collect();
+        if !others.is_empty() {
+            let converged_sd_ms = self.converged_sd_ms[sensor];
+            let (offset_ns, sd_ns, agree) = fuse((offset_ns, sd_ns), &others);
+            e.clock.offset_ns = offset_ns.round() as Nanos;
+            e.offset_sd_ns = sd_ns;
+            e.converged = agree && sd_ns <= converged_sd_ms * 1e6;
+            e.converged_after_motion_s = match (e.converged_after_motion_s, self.fused_converged_after[sensor]) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+        }
         Some(e)
     }
 
@@ -292,6 +335,51 @@ fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64, usize) {
     let mean = apart.iter().map(|s| s.0).sum::<f64>() / n;
     let var = apart.iter().map(|s| s.1 * s.1 + (s.0 - mean).powi(2)).sum::<f64>() / n;
     (mean, var.sqrt(), first)
+}
+
+/// How much of the smaller of two streams' error variances the axis and position streams of one
+/// coil share (their cross-covariance, `fuse`). Both are read against one marker at one time, and
+/// a distorted field bends the coil's axis where it shifts its position: fused as independent,
+/// the EM clock's offset NEES was 1.73–2.06 in the rooms with distortion (`distortion`,
+/// `docs/rooms/r2-metal`, `r14-edge`; 30 runs, seeds 201+, band [0.56, 1.57]); at one half,
+/// 1.21–1.42, and 0.80–1.32 in or-ndi-rates, or-hard, or-realistic, nominal.
+const SHARED_ERROR: f64 = 0.5;
+
+/// One clock's estimate `(value, σ)` fused with others of it from streams of their own
+/// `(value, σ, informed)` (an uninformed one, no motion seen, is its prior and is left out):
+/// pairwise as two correlated estimates (Bar-Shalom & Campo 1986), their cross-covariance
+/// `SHARED_ERROR` × the smaller variance, so that the weights stay in [0, 1] and a stream never
+/// makes the clock surer than an independent one could. Returns (value, σ, whether they agree);
+/// where a stream disagrees (χ²₁ at 99.9 %) nothing is fused and the σ
+/// widens to the mixture's, as in `combine`, so that a lost stream makes the clock say so.
+fn fuse(first: (f64, f64), others: &[(f64, f64, bool)]) -> (f64, f64, bool) {
+    const AGREE_CHI2: f64 = 10.83;
+    let informed: Vec<(f64, f64)> = others.iter().filter(|s| s.2 && s.1 > 0.0 && s.1.is_finite()).map(|s| (s.0, s.1)).collect();
+    if informed.is_empty() || !(first.1 > 0.0 && first.1.is_finite()) {
+        return (first.0, first.1, true);
+    }
+    let cross = |v1: f64, v2: f64| SHARED_ERROR * v1.min(v2);
+    let v = first.1 * first.1;
+    // The check as `combine`'s, on the sum of the variances (their shared part is a guess: the
+    // difference's own variance, smaller by 2c, flagged agreeing streams as apart, and the
+    // mixture then made the clock underconfident: or-ndi-rates seeds 1001+, offset NEES 0.57).
+    if informed.iter().any(|s| (s.0 - first.0).powi(2) > AGREE_CHI2 * (v + s.1 * s.1)) {
+        let all: Vec<(f64, f64)> = std::iter::once(first).chain(informed).collect();
+        let n = all.len() as f64;
+        let mean = all.iter().map(|s| s.0).sum::<f64>() / n;
+        let var = all.iter().map(|s| s.1 * s.1 + (s.0 - mean).powi(2)).sum::<f64>() / n;
+        return (mean, var.sqrt(), false);
+    }
+    let (mut m, mut v) = (first.0, v);
+    for (m2, sd2) in informed {
+        let (v2, c) = (sd2 * sd2, cross(v, sd2 * sd2));
+        // x = w x₁ + (1 − w) x₂, w = (v₂ − c)/(v₁ + v₂ − 2c); var = (v₁v₂ − c²)/(v₁ + v₂ − 2c).
+        let den = v + v2 - 2.0 * c;
+        let w = (v2 - c) / den;
+        m = w * m + (1.0 - w) * m2;
+        v = (v * v2 - c * c) / den;
+    }
+    (m, v.sqrt(), true)
 }
 
 #[cfg(test)]
@@ -364,5 +452,62 @@ mod tests {
         assert!((m + 30.0).abs() < 1e-9 && sd >= 50.0 && sd < 51.0, "{m} ± {sd}");
         // The own stream has seen no motion (its prior), the other has: the other.
         assert_eq!(combine(&[(0.0, 99.0, false), (60.0, 2.0, true)]), (60.0, 2.0, 1));
+    }
+
+    /// Streams of one clock from errors largely their own: fused as correlated estimates; the
+    /// first alone while the other is uninformed; a mixture that covers them, not fused, when
+    /// they disagree.
+    #[test]
+    fn streams_with_errors_of_their_own_fuse_and_a_disagreement_is_not_fused() {
+        // Two of σ 3 ms sharing half their variance: σ² = 9 (1 + ½)/2, the mean between.
+        let (m, sd, agree) = fuse((10.0, 3.0), &[(12.0, 3.0, true)]);
+        assert!(agree && (sd * sd - 6.75).abs() < 1e-12 && (m - 11.0).abs() < 1e-12, "{m} ± {sd}");
+        // A wide stream (σ 100, e.g. not yet past its prior) adds next to nothing, never takes a
+        // negative weight, never makes the other surer.
+        let (m, sd, _) = fuse((10.0, 3.0), &[(0.0, 100.0, true)]);
+        assert!((m - 10.0).abs() < 0.01 && sd <= 3.0 && sd > 2.99, "{m} ± {sd}");
+        let (m, sd, _) = fuse((0.0, 100.0), &[(10.0, 3.0, true)]);
+        assert!((m - 10.0).abs() < 0.01 && sd <= 3.0 && sd > 2.99, "{m} ± {sd}");
+        assert_eq!(fuse((10.0, 3.0), &[(50.0, 1.0, false)]), (10.0, 3.0, true));
+        // 40 ms apart at σ 3: not fused, the σ covers both.
+        let (m, sd, agree) = fuse((10.0, 3.0), &[(50.0, 3.0, true)]);
+        assert!(!agree && (m - 30.0).abs() < 1e-9 && sd > 20.0, "{m} ± {sd}");
+    }
+
+    /// A clock with an independent twin: its estimate is the fusion, converged (and when, in
+    /// motion) by the fused σ.
+    #[test]
+    fn an_independent_twin_makes_the_clock_surer_than_either_stream() {
+        let r = Matrix::<3, 3>::identity() * 0.25;
+        let mut s = sensors();
+        s[1].r = r;
+        s.push(LiveSensor { name: "em axis".into(), role: LiveRole::Online { group: 1, feeds: false }, r, filter: OffsetFilterConfig::default() });
+        let mut live = LiveClocks::new(&s, &[r, r]).unwrap();
+        live.link_independent(1, 2);
+        let path = |t: f64| Vector::<3>::new(40.0 * (1.3 * t).sin(), 30.0 * (0.7 * t).cos(), 10.0 * t.sin());
+        let axis = |t: f64| Vector::<3>::new(100.0 * (0.9 * t).sin(), 100.0 * (0.9 * t).cos(), 0.0);
+        let offset_ns = 40_000_000;
+        let mut rng = 1u64;
+        let mut noise = || {
+            // A small LCG: uniform ±0.5 mm, σ 0.29 (within r's 0.5).
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for k in 0..800 {
+            let t = k as i64 * 25_000_000;
+            let ts = t as f64 * 1e-9;
+            live.sample(0, t, &path(ts), &r);
+            live.reference(1, 0, t, &axis(ts));
+            let n = Vector::<3>::new(noise(), noise(), noise());
+            live.sample(1, t + offset_ns, &(path(ts) + n), &r);
+            let n = Vector::<3>::new(noise(), noise(), noise());
+            live.observe(2, t + offset_ns, &(axis(ts) + n), &r);
+        }
+        let fused = live.estimate(1).unwrap();
+        let (own, twin) = (live.own(1).unwrap(), live.own(2).unwrap());
+        assert!(fused.offset_sd_ns < own.offset_sd_ns.min(twin.offset_sd_ns), "{} vs {} and {}", fused.offset_sd_ns, own.offset_sd_ns, twin.offset_sd_ns);
+        let err_ms = (fused.clock.offset_ns - offset_ns) as f64 * 1e-6;
+        assert!(err_ms.abs() < 3.0 * fused.offset_sd_ns * 1e-6 + 0.05, "{err_ms} ms at σ {}", fused.offset_sd_ns * 1e-6);
+        assert!(fused.converged && fused.converged_after_motion_s.is_some());
     }
 }
