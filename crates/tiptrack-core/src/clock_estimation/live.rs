@@ -209,7 +209,10 @@ impl LiveClocks {
             LiveRole::Online { .. } => {
                 // Relative to the sensor's stamp (f64 keeps the nanoseconds): t_ref − t_sensor
                 // is minus the offset.
-                let relative = |s: usize| Some(((self.own_time(s, t_sensor_ns)?.t_ns - t_sensor_ns) as f64, self.own_time(s, t_sensor_ns)?.sd_ns, self.own(s)?.motion_s > 0.0));
+                let relative = |s: usize| {
+                    let m = self.own_time(s, t_sensor_ns)?;
+                    Some(((m.t_ns - t_sensor_ns) as f64, m.sd_ns, self.own(s)?.motion_s > 0.0))
+                };
                 let streams: Vec<(f64, f64, bool)> = self.streams(sensor).filter_map(relative).collect();
                 let (dt, sd_ns, _) = combine(&streams);
                 let others: Vec<(f64, f64, bool)> = self.independent[sensor].iter().filter_map(|&s| relative(s)).collect();
