@@ -51,6 +51,12 @@ def test_contradictory_clocks_are_config_errors_naming_the_key() -> None:
     # The defaults: EM online against the optical sensor; a given offset is configured.
     s = quick([OPTICAL, EM])
     assert [r["clock"]["source"] for r in s["sensors"]] == ["configured", "online"]
+    assert "streams" not in s["sensors"][1]["clock"]  # one stream: nothing to list
+    # Read from the coil's axis too: each stream's own estimate is reported (here still the prior).
+    c = quick([OPTICAL, {**EM, "clock_axis": [0.0, 0.0, 1.0]}])["sensors"][1]["clock"]
+    assert [x["name"] for x in c["streams"]] == ["em2", "em2 axis"]
+    # (the prior 0 ± 100 ms as the bank of hypotheses holds it: ± 99.0)
+    assert all(x["offset_sd_ms"] == pytest.approx(100.0, rel=0.02) and not x["converged"] for x in c["streams"])
     assert s["sensors"][1]["clock"]["reference"] == "optical"
     s = quick([OPTICAL, {**EM, "clock_offset_ms": 80.0}])
     assert s["sensors"][1]["clock"] == {"source": "configured", "offset_ms": 80.0}

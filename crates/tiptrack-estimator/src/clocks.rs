@@ -83,10 +83,25 @@ pub struct ClockStatus {
     /// without a reference, or gated). Online sensors only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub samples: Option<ClockSamples>,
+    /// Online, read from more than one stream (`clock_via` with other shaft coils, `clock_axis`):
+    /// what each says on its own (the offset above is theirs together).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub streams: Option<Vec<ClockStream>>,
     /// The sensor's bias against the reference at the current tip position (mm): the local EM
     /// field distortion plus the registration error. Online sensors only.
     #[serde(skip)]
     pub bias_mm: Option<[f64; 3]>,
+}
+
+/// One stream of an online clock: its name (the sensor's, "… via COIL", "… axis") and its own
+/// estimate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClockStream {
+    pub name: String,
+    pub offset_ms: f64,
+    pub offset_sd_ms: f64,
+    pub converged: bool,
+    pub motion_s: f64,
 }
 
 /// How an online clock's samples went (tiptrack_core::clock_estimation::Counts).
@@ -577,6 +592,7 @@ impl SensorClocks {
             refused: self.live.as_ref().map(|l| l.refused[sensor]).filter(|&n| n > 0),
             bias_mm: None,
             samples: None,
+            streams: None,
         };
         match self.clocks[sensor] {
             SensorClock::Configured { offset_ns, drift, .. } => ClockStatus {
@@ -600,6 +616,9 @@ impl SensorClocks {
                     held: Some(live.held[sensor]),
                     refused: Some(live.refused[sensor]),
                     bias_mm: Some([e.bias_mm[0], e.bias_mm[1], e.bias_mm[2]]),
+                    streams: Some(live.streams_of(sensor))
+                        .filter(|v| v.len() > 1)
+                        .map(|v| v.into_iter().map(|(name, c)| ClockStream { name, offset_ms: c.clock.offset_ns as f64 * 1e-6, offset_sd_ms: c.offset_sd_ns * 1e-6, converged: c.converged, motion_s: c.motion_s }).collect()),
                     samples: Some(ClockSamples {
                         moving: e.counts.updated,
                         still: e.counts.still,

@@ -38,7 +38,7 @@ pub mod reference;
 pub mod sample;
 
 pub use acoustic::AcousticStatus;
-pub use clocks::{ClockSamples, ClockStatus};
+pub use clocks::{ClockSamples, ClockStatus, ClockStream};
 pub use config::{tracker_frame, wire_device_name, ClockMode, RangeUpdateKind, ReferenceLost, EstimatorConfig, FlexibleSegment, Mat4, SensorClock, SensorConfig, SensorKind, ShaftCoil, IDENTITY, MAX_SENSOR_NAME};
 pub use deflection::DeflectionStatus;
 pub use disagreement::DisagreementStatus;

@@ -193,6 +193,10 @@ def _print_summary(s: dict[str, Any]) -> None:
                   f"{c['offset_sd_ms']:.1f} ms, drift {c['drift_ppm']:.0f} ± {c['drift_sd_ppm']:.0f} ppm "
                   f"({'converged' if c['converged'] else 'NOT converged'}, {c['motion_s']:.1f} s of motion{_why(c)}); "
                   f"bias against it {r['bias_norm_mm']:.2f} mm")
+            if c.get("streams"):
+                # What each stream says alone: a clock not converged because they disagree shows it.
+                print(f"  {'':<14} read from: " + "; ".join(
+                    f"{x['name']} {x['offset_ms']:.1f} ± {x['offset_sd_ms']:.1f} ms" for x in c["streams"]))
         a = (r.get("estimator") or {}).get("acoustic")
         if a:
             k = f"{a['scale']:.4f} ± {a['scale_sd']:.4f}" if a.get("scale") is not None else "not started"

@@ -272,6 +272,16 @@ impl LiveClocks {
         Some(e)
     }
 
+    /// Each stream `sensor`'s clock is read from, by name, with its own estimate: the sensor's
+    /// own first, then those linked to it (`link`, `link_independent`). Empty for a reference
+    /// sensor; one entry for a clock read from one stream.
+    pub fn streams_of(&self, sensor: usize) -> Vec<(String, ClockEstimate)> {
+        if sensor >= self.roles.len() {
+            return Vec::new();
+        }
+        self.streams(sensor).chain(self.independent[sensor].iter().copied()).filter_map(|s| Some((self.names[s].clone(), self.own(s)?))).collect()
+    }
+
     /// The entry's own estimate (its own stream only).
     fn own(&self, sensor: usize) -> Option<ClockEstimate> {
         match self.roles.get(sensor)? {
@@ -512,5 +522,9 @@ mod tests {
         let err_ms = (fused.clock.offset_ns - offset_ns) as f64 * 1e-6;
         assert!(err_ms.abs() < 3.0 * fused.offset_sd_ns * 1e-6 + 0.05, "{err_ms} ms at σ {}", fused.offset_sd_ns * 1e-6);
         assert!(fused.converged && fused.converged_after_motion_s.is_some());
+        let streams = live.streams_of(1);
+        assert_eq!(streams.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), ["em", "em axis"]);
+        assert_eq!(streams[1].1.offset_sd_ns, twin.offset_sd_ns);
+        assert!(live.streams_of(0).is_empty());
     }
 }
