@@ -82,27 +82,28 @@ fn or_hard_em_clock_found_live_and_fused_about_as_well_as_with_the_true_offset()
         let (a, b) = (run(&rec, &online), run(&rec, &truth));
 
         // The offset against the truth at the time it is given for (80 ms + 20 ppm of drift):
-        // within 4σ at every report once 5 s of motion have informed it, and converged at the
-        // end. Its σ is then ≤ 5 ms, except while the clock's streams disagree (the coil's axis
-        // against its position, `clock_axis`): then the σ covers both (seed 1, 8–10 s: 72.1 ±
-        // 8.4 ms against 80.2, agreeing again at 11 s at ± 1.6); from 10 s of motion, always.
+        // within 4σ at every report once 5 s of motion have informed it (σ then ≤ 5 ms), and
+        // converged at the end. (Seed 1, 8–10 s: the coil's axis disagrees with its position,
+        // 56 against 78 ms, and is left out; as a mixture the σ was 8.4 ms there.)
         let sensors = &rec.header.scenario.sensors;
         let (em, optical) = (clock(&sensors.em.clock), clock(&sensors.optical.clock));
         let truth_ms = |c: &ClockStatus| {
             let at = c.at_ns.unwrap();
             (em.to_sensor(at) - optical.to_sensor(at)) as f64 * 1e-6
         };
-        let (mut checked, mut wide) = (0, 0);
+        let mut checked = 0;
         for (t, c) in a.em_clock.iter().filter(|(_, c)| c.motion_s.unwrap() >= 5.0) {
             assert_eq!(c.source, "online");
             let (err, sd) = (c.offset_ms - truth_ms(c), c.offset_sd_ms.unwrap());
-            let what = format!("seed {seed} at {:.0} s: offset {:.2} ± {sd:.2} ms, truth {:.2}", *t as f64 * 1e-9, c.offset_ms, truth_ms(c));
-            assert!(err.abs() <= 4.0 * sd, "{what}");
-            assert!(sd <= 5.0 || c.motion_s.unwrap() < 10.0, "{what}");
-            wide += usize::from(sd > 5.0);
+            assert!(
+                err.abs() <= 4.0 * sd && sd <= 5.0,
+                "seed {seed} at {:.0} s: offset {:.2} ± {sd:.2} ms, truth {:.2}",
+                *t as f64 * 1e-9,
+                c.offset_ms,
+                truth_ms(c)
+            );
             checked += 1;
         }
-        assert!(wide <= checked / 10, "seed {seed}: σ over 5 ms in {wide} of {checked} reports");
         let (_, end) = a.em_clock.last().unwrap();
         eprintln!(
             "seed {seed}: EM clock at 60 s {:.2} ± {:.2} ms (truth {:.2}), drift {:.0} ± {:.0} ppm (truth {}), motion {:.1} s, held {}, {checked} reports checked",
@@ -143,5 +144,33 @@ fn or_hard_em_clock_found_live_and_fused_about_as_well_as_with_the_true_offset()
         // a few samples of the deflection or the moving metal: counted, and not timing).
         let c = b.status[1].center_rejected.unwrap();
         assert_eq!((c.too_late, c.from_the_future, c.out_of_order), (0, 0, 0), "the true offset: nothing refused for timing: {c:?}");
+    }
+}
+
+#[test]
+fn a_wrong_clock_axis_does_not_lose_the_clock() {
+    // A user's `clock_axis` off by 90° (the coil's x axis given for its z): the axis stream
+    // settles on offsets of its own, disagrees with the position stream, and is left out, so the
+    // clock is the one the position stream finds. (With the two taken as a mixture on
+    // disagreement, or-ndi-rates ended 68 ms off in 27 of 30 runs.)
+    let scenario = Scenario::builtin("or-hard").unwrap();
+    for seed in [1, 2, 3] {
+        let rec = tiptrack_sim::simulate(&scenario, seed);
+        let mut config = config_for_recording(&rec, "127.0.0.1:18944");
+        let em = config.sensors.iter().position(|s| s.name == "em2").unwrap();
+        let z = config.sensors[em].clock_axis.expect("config_for_recording reads the clock from EM0's axis too");
+        // A unit vector at right angles to the true axis.
+        let x = if z[0].abs() < 0.9 { [0.0, z[2], -z[1]] } else { [-z[2], 0.0, z[0]] };
+        let n = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+        config.sensors[em].clock_axis = Some([x[0] / n, x[1] / n, x[2] / n]);
+        let a = run(&rec, &config);
+        let (_, end) = a.em_clock.last().unwrap();
+        let sensors = &rec.header.scenario.sensors;
+        let (emc, optical) = (clock(&sensors.em.clock), clock(&sensors.optical.clock));
+        let at = end.at_ns.unwrap();
+        let truth = (emc.to_sensor(at) - optical.to_sensor(at)) as f64 * 1e-6;
+        let sd = end.offset_sd_ms.unwrap();
+        eprintln!("seed {seed}: wrong axis, EM clock at the end {:.2} ± {sd:.2} ms (truth {truth:.2}), streams {:?}", end.offset_ms, end.streams);
+        assert!(end.converged == Some(true) && (end.offset_ms - truth).abs() <= 4.0 * sd, "seed {seed}: {end:?}");
     }
 }

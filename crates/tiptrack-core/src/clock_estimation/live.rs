@@ -263,7 +263,7 @@ impl LiveClocks {
             let (offset_ns, sd_ns, agree) = fuse((offset_ns, sd_ns), &others);
             e.clock.offset_ns = offset_ns.round() as Nanos;
             e.offset_sd_ns = sd_ns;
-            e.converged = agree && sd_ns <= converged_sd_ms * 1e6;
+            e.converged = if agree { sd_ns <= converged_sd_ms * 1e6 } else { e.converged };
             e.converged_after_motion_s = match (e.converged_after_motion_s, self.fused_converged_after[sensor]) {
                 (Some(a), Some(b)) => Some(a.min(b)),
                 (a, b) => a.or(b),
@@ -352,19 +352,21 @@ fn combine(streams: &[(f64, f64, bool)]) -> (f64, f64, usize) {
 
 /// How much of the smaller of two streams' error variances the axis and position streams of one
 /// coil share (their cross-covariance, `fuse`). Both are read against one marker at one time, and
-/// a distorted field bends the coil's axis where it shifts its position: fused as independent,
-/// the EM clock's offset NEES was 1.73–2.06 in the rooms with distortion (`distortion`,
-/// `docs/rooms/r2-metal`, `r14-edge`; 30 runs, seeds 201+, band [0.56, 1.57]); at one half,
-/// 1.21–1.42, and 0.80–1.32 in or-ndi-rates, or-hard, or-realistic, nominal.
-const SHARED_ERROR: f64 = 0.5;
+/// a distorted field bends the coil's axis where it shifts its position. EM clock offset NEES over
+/// 50 runs, seeds 201+ (band [0.65, 1.43]), fused as independent → sharing 0.5 → 0.7:
+/// `docs/rooms/r2-metal` (moving metal) – → 1.53 → 1.38, or-hard 1.99 → 1.39 → 1.24, or-ndi-rates
+/// 1.12 → 0.82 → 0.77 (30 runs: `distortion` 1.73, r14-edge 1.75 as independent).
+const SHARED_ERROR: f64 = 0.7;
 
 /// One clock's estimate `(value, σ)` fused with others of it from streams of their own
 /// `(value, σ, informed)` (an uninformed one, no motion seen, is its prior and is left out):
 /// pairwise as two correlated estimates (Bar-Shalom & Campo 1986), their cross-covariance
 /// `SHARED_ERROR` × the smaller variance, so that the weights stay in [0, 1] and a stream never
 /// makes the clock surer than an independent one could. Returns (value, σ, whether they agree);
-/// where a stream disagrees (χ²₁ at 99.9 %) nothing is fused and the σ
-/// widens to the mixture's, as in `combine`, so that a lost stream makes the clock say so.
+/// where a stream disagrees (χ²₁ at 99.9 %) the first is returned as it is: the others are aids
+/// to it, not judges of it (`combine`'s streams are). With the mixture instead, a wrong
+/// `clock_axis` (the coil's x for its z) lost the clock: or-ndi-rates, 30 runs, 3 converged, 68 ms
+/// off; the first alone, 28 converged, 1.9 ms off.
 fn fuse(first: (f64, f64), others: &[(f64, f64, bool)]) -> (f64, f64, bool) {
     const AGREE_CHI2: f64 = 10.83;
     let informed: Vec<(f64, f64)> = others.iter().filter(|s| s.2 && s.1 > 0.0 && s.1.is_finite()).map(|s| (s.0, s.1)).collect();
@@ -377,11 +379,7 @@ fn fuse(first: (f64, f64), others: &[(f64, f64, bool)]) -> (f64, f64, bool) {
     // difference's own variance, smaller by 2c, flagged agreeing streams as apart, and the
     // mixture then made the clock underconfident: or-ndi-rates seeds 1001+, offset NEES 0.57).
     if informed.iter().any(|s| (s.0 - first.0).powi(2) > AGREE_CHI2 * (v + s.1 * s.1)) {
-        let all: Vec<(f64, f64)> = std::iter::once(first).chain(informed).collect();
-        let n = all.len() as f64;
-        let mean = all.iter().map(|s| s.0).sum::<f64>() / n;
-        let var = all.iter().map(|s| s.1 * s.1 + (s.0 - mean).powi(2)).sum::<f64>() / n;
-        return (mean, var.sqrt(), false);
+        return (first.0, first.1, false);
     }
     let (mut m, mut v) = (first.0, v);
     for (m2, sd2) in informed {
@@ -468,13 +466,12 @@ mod tests {
     }
 
     /// Streams of one clock from errors largely their own: fused as correlated estimates; the
-    /// first alone while the other is uninformed; a mixture that covers them, not fused, when
-    /// they disagree.
+    /// first alone while the other is uninformed, and when they disagree.
     #[test]
-    fn streams_with_errors_of_their_own_fuse_and_a_disagreement_is_not_fused() {
-        // Two of σ 3 ms sharing half their variance: σ² = 9 (1 + ½)/2, the mean between.
+    fn streams_with_errors_of_their_own_fuse_and_a_disagreeing_one_is_left_out() {
+        // Two of σ 3 ms sharing 0.7 of their variance: σ² = 9 (1 + 0.7)/2, the mean between.
         let (m, sd, agree) = fuse((10.0, 3.0), &[(12.0, 3.0, true)]);
-        assert!(agree && (sd * sd - 6.75).abs() < 1e-12 && (m - 11.0).abs() < 1e-12, "{m} ± {sd}");
+        assert!(agree && (sd * sd - 7.65).abs() < 1e-12 && (m - 11.0).abs() < 1e-12, "{m} ± {sd}");
         // A wide stream (σ 100, e.g. not yet past its prior) adds next to nothing, never takes a
         // negative weight, never makes the other surer.
         let (m, sd, _) = fuse((10.0, 3.0), &[(0.0, 100.0, true)]);
@@ -482,9 +479,8 @@ mod tests {
         let (m, sd, _) = fuse((0.0, 100.0), &[(10.0, 3.0, true)]);
         assert!((m - 10.0).abs() < 0.01 && sd <= 3.0 && sd > 2.99, "{m} ± {sd}");
         assert_eq!(fuse((10.0, 3.0), &[(50.0, 1.0, false)]), (10.0, 3.0, true));
-        // 40 ms apart at σ 3: not fused, the σ covers both.
-        let (m, sd, agree) = fuse((10.0, 3.0), &[(50.0, 3.0, true)]);
-        assert!(!agree && (m - 30.0).abs() < 1e-9 && sd > 20.0, "{m} ± {sd}");
+        // 40 ms apart at σ 3: not fused, the first as it is.
+        assert_eq!(fuse((10.0, 3.0), &[(50.0, 3.0, true)]), (10.0, 3.0, false));
     }
 
     /// A clock with an independent twin: its estimate is the fusion, converged (and when, in
