@@ -206,15 +206,17 @@ struct Axis {
     group: usize,
     /// Its entry in the live clocks.
     entry: usize,
-    /// The axis tip and origin in the reference tool's frame, and in the coil's.
-    on_reference: (Geometry, Geometry),
-    coil: (Geometry, Geometry),
+    /// The axis × `AXIS_LEVER_MM` in the reference tool's frame and in the coil's, each with the
+    /// tool's geometry (its TrackerToReference).
+    on_reference: (Geometry, Vector3<f64>),
+    coil: (Geometry, Vector3<f64>),
     r: Matrix<3, 3>,
 }
 
 impl Axis {
-    fn stream(ends: &(Geometry, Geometry), pose: &Mat4) -> Vector<3> {
-        Vector::<3>::from(ends.0.tip(pose).0 - ends.1.tip(pose).0)
+    /// The axis in Reference from a ToolToTracker pose.
+    fn stream((tool, axis): &(Geometry, Vector3<f64>), pose: &Mat4) -> Vector<3> {
+        Vector::<3>::from(tool.tip(pose).1 * axis)
     }
 }
 
@@ -312,14 +314,13 @@ impl SensorClocks {
             let mut entry = n + twins.iter().map(Vec::len).sum::<usize>();
             for (i, s) in config.sensors.iter().enumerate() {
                 let (Some(a), SensorClock::Online { .. }) = (s.clock_axis, clocks[i]) else { continue };
-                let tip = [a[0] * AXIS_LEVER_MM, a[1] * AXIS_LEVER_MM, a[2] * AXIS_LEVER_MM];
                 let var = AXIS_LEVER_MM.powi(2) * (geometry[i].orientation_var() + geometry[k].orientation_var());
                 reference_r.push(Matrix::<3, 3>::identity() * var);
                 axis[i] = Some(Axis {
                     group: reference_r.len() - 1,
                     entry,
-                    on_reference: (geometry[k].at(tip), geometry[k].at([0.0; 3])),
-                    coil: (geometry[i].at([0.0, 0.0, AXIS_LEVER_MM]), geometry[i].at([0.0; 3])),
+                    on_reference: (geometry[k].clone(), Vector3::from(a) * AXIS_LEVER_MM),
+                    coil: (geometry[i].clone(), Vector3::z() * AXIS_LEVER_MM),
                     r: Matrix::<3, 3>::identity() * var,
                 });
                 entry += 1;
