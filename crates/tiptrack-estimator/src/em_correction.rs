@@ -189,8 +189,8 @@ pub(crate) struct EmCorrection {
 /// tip is straight (the optical then shows where the tip coil is). The shaft coil's map knows the
 /// field where the shaft has been; the tip goes deeper, where it may never have been: when the
 /// optical is lost there, only the tip coil's own past says what the field is. Its calibration
-/// error (EM2ToStylus, the tip offset) is learned with it. At a tip sample the map that is surer
-/// there (smaller trace) corrects it.
+/// error (EM2ToStylus, the tip offset) is learned with it. At a tip sample the two maps' say is
+/// combined (`combine`).
 struct TipMap {
     map: SpatioTemporalMap,
     /// The optical tip (straight) at the optical frames, for the tip coil's samples to meet.
@@ -201,6 +201,33 @@ struct TipMap {
     pending: VecDeque<(Nanos, Vector3<f64>, Vector3<f64>, Vector3<f64>, Matrix3<f64>)>,
     gate: Gate,
     learned: u64,
+}
+
+/// The tip coil's bias from its own map (b_t, P_t) and the shaft coil's map at the tip coil
+/// (b_s, P_s), both over the same prior N(0, σ_p² I). The shaft map's data alone, information
+/// I_s = P_s⁻¹ − σ_p⁻² I with information mean i_s = P_s⁻¹ b_s, says b_s with (I_s⁻¹ + σ_δ² I) of
+/// the tip coil's bias: σ_δ² is what the shaft coil's bias misses of the tip coil's at the same
+/// place (their calibrations differ; the field turns two coils of different axes differently),
+/// taken as the field's own σ_p². Added to the tip map's posterior (Woodbury: (I + σ_δ² I_s)⁻¹ I_s,
+/// no inverse of a small I_s): the prior is counted once, the shaft map speaks where the tip coil
+/// has not been, and the correction never jumps between the two maps (it took the surer one whole,
+/// and the tip's track followed every switch). Measured (docs/results.md, session 17): σ_δ² = 0
+/// (the two as independent estimates of one bias), σ_p², 2, 4, 8 σ_p², ∞ (the tip map alone), and
+/// a moment estimate from the tip coil's own observations (low: it subtracts the optical's stated
+/// covariance, larger than its error); σ_p² was within 1 % of the best on two sets of seeds.
+fn combine(tip: (&Vector3<f64>, &Matrix3<f64>), shaft: (&Vector3<f64>, &Matrix3<f64>), prior_var: f64) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    let discrepancy_var = prior_var;
+    let pt_inv = tip.1.try_inverse()?;
+    let ps_inv = shaft.1.try_inverse()?;
+    // The data's information, its rounding below zero clipped (a map inflated past its prior).
+    let raw = (ps_inv - Matrix3::identity() / prior_var).symmetric_part();
+    let eig = raw.symmetric_eigen();
+    let i_s = eig.eigenvectors * Matrix3::from_diagonal(&eig.eigenvalues.map(|l| l.max(0.0))) * eig.eigenvectors.transpose();
+    let w = (Matrix3::identity() + i_s * discrepancy_var).try_inverse()?;
+    let a = (w * i_s).symmetric_part();
+    let p = (pt_inv + a).try_inverse()?.symmetric_part();
+    let b = p * (pt_inv * tip.0 + w * ps_inv * shaft.0);
+    (b.iter().all(|v| v.is_finite())).then_some((b, p))
 }
 
 /// Optical tip fixes kept for the tip coil (~0.5 s at 60 Hz: EM arrives tens of ms later).
@@ -632,11 +659,10 @@ impl EmCorrection {
                 let (pos, rotation) = self.em_origin.tip(matrix);
                 let axis: Vector3<f64> = rotation.column(2).into();
                 let pred = self.map.predict(t_ns, &pos, &axis);
-                let own = self.tip_map.as_mut().map(|tm| tm.map.predict(t_ns, &pos, &axis));
-                match own {
-                    Some(o) if o.cov.trace() < pred.cov.trace() => Some((o.b, o.cov)),
-                    _ => Some((pred.b, pred.cov)),
-                }
+                let Some(tm) = self.tip_map.as_ref() else { return Some((pred.b, pred.cov)) };
+                let own = tm.map.predict(t_ns, &pos, &axis);
+                let prior_var = self.map.prior_sigma().powi(2);
+                Some(combine((&own.b, &own.cov), (&pred.b, &pred.cov), prior_var).unwrap_or((own.b, own.cov)))
             }
             // The patent: the latest frame's bias as it is; before the first, uncorrected.
             _ => Some(self.latest.map_or((Vector3::zeros(), Matrix3::identity() * self.distortion_var), |b| (b.b, b.cov_corrected))),
@@ -708,6 +734,58 @@ impl EmCorrection {
             tip_bias_cov: self.last_tip_bias.map(|(_, c)| arr3(&c)),
             last_change_ns: self.last_change_ns,
             deflection: self.bend.as_ref().map(|b| b.state.status()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
+        (a - b).abs().max() < tol
+    }
+
+    #[test]
+    fn a_shaft_map_that_has_learned_nothing_leaves_the_tip_map_as_it_is() {
+        let (bt, pt) = (Vector3::new(0.4, -0.2, 1.1), Matrix3::from_diagonal(&Vector3::new(0.3, 0.5, 0.2)));
+        let prior = 2.0;
+        let (b, p) = combine((&bt, &pt), (&Vector3::zeros(), &(Matrix3::identity() * prior)), prior).unwrap();
+        assert!((b - bt).norm() < 1e-12 && close(&p, &pt, 1e-12), "{b} {p}");
+    }
+
+    #[test]
+    fn where_the_tip_has_not_been_the_shaft_map_speaks_with_the_discrepancy_added() {
+        // The tip map at its prior; the shaft map's data alone says d with covariance C.
+        let prior = 1.5;
+        let (d, c) = (Vector3::new(1.0, -2.0, 0.5), Matrix3::from_diagonal(&Vector3::new(0.2, 0.4, 0.1)));
+        // Its posterior over the prior: P_s = (σ_p⁻² I + C⁻¹)⁻¹, b_s = P_s C⁻¹ d.
+        let ps = (Matrix3::identity() / prior + c.try_inverse().unwrap()).try_inverse().unwrap();
+        let bs = ps * c.try_inverse().unwrap() * d;
+        let (b, p) = combine((&Vector3::zeros(), &(Matrix3::identity() * prior)), (&bs, &ps), prior).unwrap();
+        // Expected: the prior with d as a measurement of covariance C + σ_δ² I (σ_δ² = σ_p²).
+        let m = c + Matrix3::identity() * prior;
+        let pe = (Matrix3::identity() / prior + m.try_inverse().unwrap()).try_inverse().unwrap();
+        let be = pe * m.try_inverse().unwrap() * d;
+        assert!((b - be).norm() < 1e-9 && close(&p, &pe, 1e-9), "{b} vs {be}; {p} vs {pe}");
+        // Surer than the prior, less sure than the shaft map itself.
+        assert!(p.trace() < 3.0 * prior && p.trace() > ps.trace());
+    }
+
+    #[test]
+    fn the_correction_moves_continuously_as_the_shaft_map_grows_surer() {
+        // The old rule took the surer map whole: a jump of |b_s − b_t| when the traces crossed.
+        let prior = 1.0;
+        let (bt, pt) = (Vector3::new(1.5, -0.6, 0.5), Matrix3::identity() * 0.5);
+        let bs = Vector3::new(0.2, -0.3, -0.1);
+        let mut last: Option<Vector3<f64>> = None;
+        for k in 1..=200 {
+            let ps = Matrix3::identity() * (prior * (1.0 - k as f64 / 201.0));
+            let (b, _) = combine((&bt, &pt), (&bs, &ps), prior).unwrap();
+            if let Some(l) = last {
+                assert!((b - l).norm() < 0.05, "step {k}: {l} → {b}");
+            }
+            last = Some(b);
         }
     }
 }

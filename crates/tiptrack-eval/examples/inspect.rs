@@ -18,6 +18,8 @@ fn main() {
     let clocks = if a.get(4).map(String::as_str) == Some("truth") { ClockSource::Truth } else { ClockSource::Online };
     let sc = if name.ends_with(".toml") { Scenario::from_toml_str(&std::fs::read_to_string(name).unwrap()).unwrap() } else { Scenario::builtin(name).unwrap() };
     let rec = simulate(&sc, seed);
+    // ORACLE=1: the recording with the true distortion taken out of the EM (view::oracle).
+    let rec = if std::env::var("ORACLE").is_ok() { view::oracle(&rec) } else { rec };
     let opts = Options { clocks, ..Options::default() };
     let mut config = opts.config_for(&rec);
     if std::env::var("NOFLEX").is_ok() {
@@ -61,13 +63,14 @@ fn main() {
                 let f = est.output_as(next, Method::Fused);
                 let n = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let c = est.em_corrections().into_iter().find(|c| c.method == "tiptrack");
-                let (tb, defl) = c.map_or((None, None), |c| (c.tip_bias_mm, c.deflection));
+                let (tb, defl, tbc) = c.map_or((None, None, None), |c| (c.tip_bias_mm, c.deflection, c.tip_bias_cov));
                 let d2 = tr.em_distortion_mm.map(|d| d[2]);
                 let src: Vec<&str> = t.as_ref().map_or(vec![], |t| t.sources.iter().map(|&i| names[i].as_str()).collect());
                 println!(
-                    "{ts:6.1} tt {:6.2} sd {:5.2} fused {:6.2} src {:?} tipbias {:?} trueEM2 {:?} bend {:.1}/{:.1}±{:.1} pb {:.2} (true {:.1}) occl {}",
+                    "{ts:6.1} tt {:6.2} sd {:5.2} mapsd {:5.2} fused {:6.2} src {:?} tipbias {:?} trueEM2 {:?} bend {:.1}/{:.1}±{:.1} pb {:.2} (true {:.1}) occl {}",
                     t.as_ref().map_or(f64::NAN, |t| n(err(t))),
                     t.as_ref().map_or(f64::NAN, |t| (t.position_cov[0][0] + t.position_cov[1][1] + t.position_cov[2][2]).sqrt()),
+                    tbc.map_or(f64::NAN, |c| (c[0][0] + c[1][1] + c[2][2]).sqrt()),
                     f.as_ref().map_or(f64::NAN, |f| n(err(f))),
                     src,
                     tb.map(|b| b.map(|v| (v * 10.0).round() / 10.0)),
@@ -90,3 +93,4 @@ fn main() {
     let truth_clocks = &rec.header.events;
     let _ = truth_clocks;
 }
+

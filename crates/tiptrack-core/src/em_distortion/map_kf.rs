@@ -58,6 +58,11 @@ impl SpatioTemporalMap {
         self.c.len()
     }
 
+    /// The prior σ_p per axis (mm): what the map says where it has learned nothing.
+    pub fn prior_sigma(&self) -> f64 {
+        self.cfg.prior_sigma
+    }
+
     /// True if there are no inducing points.
     pub fn is_empty(&self) -> bool {
         self.c.is_empty()
