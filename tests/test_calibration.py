@@ -281,6 +281,36 @@ def test_temporal_offset_within_stated_uncertainty() -> None:
     assert lo <= np.mean(z2) <= hi, (np.mean(z2), lo, hi)
 
 
+def test_pose_jitter_finds_a_tracker_s_white_noise() -> None:
+    # A hand's sweeps (±40 mm at 0.4 Hz) and turns at 20 Hz with white noise of 0.12 mm and 0.15°
+    # per axis: each σ within 12 % (the robust σ of ~1190 windows: 3.4 % each; 3.5σ), on seeds
+    # the Rust unit test does not use.
+    for seed, sp, sr_deg in ((21, 0.12, 0.15), (22, 0.3, 0.05)):
+        rng = np.random.default_rng(seed)
+        t = (np.arange(1200) * 50_000_000 + rng.integers(0, 2_000_000, 1200)).astype(np.int64)
+        s = t * 1e-9
+        poses = np.tile(np.eye(4), (len(t), 1, 1))
+        for i, x in enumerate(s):
+            smooth = rot(np.array([0.3 * np.sin(0.4 * x), 0.2 * np.cos(0.3 * x), 0.25 * x]))
+            poses[i, :3, :3] = smooth @ rot(np.radians(sr_deg) * rng.standard_normal(3))
+            poses[i, :3, 3] = [40 * np.sin(0.8 * np.pi * x), 15 * np.cos(0.5 * x), -900.0]
+            poses[i, :3, 3] += sp * rng.standard_normal(3)
+        j = tt.pose_jitter(t, poses)
+        assert j.windows > 1100
+        assert np.all(np.abs(np.asarray(j.position_sd_mm) / sp - 1) < 0.12), (j.position_sd_mm, sp)
+        assert np.all(np.abs(np.asarray(j.orientation_sd_deg) / sr_deg - 1) < 0.12), (j.orientation_sd_deg, sr_deg)
+        assert j.position_rms_sd_mm == pytest.approx(np.sqrt(np.mean(np.square(j.position_sd_mm))))
+    # Bad input is named: seconds as floats, too few poses, time going back.
+    with pytest.raises(tt.TiptrackError, match="int64 nanoseconds"):
+        tt.pose_jitter(s, poses)
+    with pytest.raises(tt.CalibrationError, match="need at least"):
+        tt.pose_jitter(t[:10], poses[:10])
+    back = t.copy()
+    back[5] = back[4]
+    with pytest.raises(tt.ConfigError, match="time stamps must increase"):
+        tt.pose_jitter(back, poses)
+
+
 # --------------------------------------------------------------------------------------------
 # The PLUS landmark recording, through the CLI
 

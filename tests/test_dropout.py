@@ -387,3 +387,20 @@ def test_the_nees_against_the_hidden_optical_counts_the_optical_s_own_noise(run_
     assert cov == pytest.approx(sn2 * np.eye(3) + st2 * (u @ u * np.eye(3) - np.outer(u, u)), rel=1e-9, abs=1e-12)
     with pytest.raises(Exception, match="no sensor named"):
         native.sensor_measurement_covariance(json.dumps(config), "nope", pose[None])
+
+
+def test_the_optical_noise_is_its_jitter_measured_in_the_calibration_part(run_sim: tuple[dict, Path]) -> None:  # type: ignore[type-arg]
+    r, _ = run_sim
+    j = r["calibration"]["jitter"]
+    opt, em = j["StylusToOpticalTracker"], j["EM1ToEmTracker"]
+    assert opt["windows"] > 100 and em["windows"] > 100
+    # The simulator's trackers are built to their datasheets: the jitter found is near them.
+    assert 0.75 < opt["noise_mm"] / opt["datasheet_noise_mm"] < 1.25, opt
+    assert 0.75 < opt["orientation_noise_deg"] / opt["datasheet_orientation_noise_deg"] < 1.25, opt
+    assert 0.6 < em["noise_mm"] / em["datasheet_noise_mm"] < 1.25, em
+    # The optical's are its noise in the estimator (and the hidden reference's own covariance);
+    # the EM keeps its datasheet figure.
+    sensors = {s["name"]: s for s in r["config"]["sensors"]}
+    assert sensors["optical"]["noise_mm"] == pytest.approx(opt["noise_mm"])
+    assert sensors["optical"]["orientation_noise_deg"] == pytest.approx(opt["orientation_noise_deg"])
+    assert "noise_mm" not in sensors["em"] and "orientation_noise_deg" not in sensors["em"]

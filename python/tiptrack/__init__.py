@@ -40,6 +40,7 @@ from tiptrack._tiptrack import (  # calibration
     CalibrationError,
     Dwell,
     HandEyeResult,
+    Jitter,
     PivotResult,
     PositionHandEyeResult,
     Registration,
@@ -49,6 +50,7 @@ from tiptrack._tiptrack import (  # calibration
     hand_eye,
     hand_eye_position_only,
     pivot_calibration,
+    pose_jitter,
     register_points,
     temporal_calibration,
 )
@@ -122,6 +124,7 @@ __all__ = [
     "PositionHandEyeResult",
     "Registration",
     "TemporalResult",
+    "Jitter",
     "detect_dwells",
     "detect_pivot_dwells",
     "hand_eye",
@@ -129,5 +132,6 @@ __all__ = [
     "pivot_calibration",
     "register_points",
     "temporal_calibration",
+    "pose_jitter",
     "rigid_inverse",
 ]

@@ -489,6 +489,53 @@ fn temporal_calibration(
 }
 
 // ---------------------------------------------------------------------------------------------
+// Jitter
+
+/// Result of [`pose_jitter`]: a tracker's white noise, σ per axis.
+#[pyclass(module = "tiptrack._tiptrack", frozen)]
+pub struct Jitter(calib::Jitter);
+
+#[pymethods]
+impl Jitter {
+    /// σ of the position per tracker axis, mm.
+    #[getter]
+    fn position_sd_mm<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.0.position_sd_mm)
+    }
+    /// σ of the orientation per tool axis, degrees.
+    #[getter]
+    fn orientation_sd_deg<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.0.orientation_sd_deg)
+    }
+    /// RMS over the axes of the σ's (a `noise_mm` / `orientation_noise_deg` for tiptrack.toml).
+    #[getter]
+    fn position_rms_sd_mm(&self) -> f64 {
+        self.0.position_rms_sd_mm
+    }
+    #[getter]
+    fn orientation_rms_sd_deg(&self) -> f64 {
+        self.0.orientation_rms_sd_deg
+    }
+    /// Windows (poses with their neighbours, no gap) the σ's are from.
+    #[getter]
+    fn windows(&self) -> usize {
+        self.0.windows
+    }
+    fn __repr__(&self) -> String {
+        format!("Jitter(position_rms_sd_mm={:.4}, orientation_rms_sd_deg={:.4}, windows={})", self.0.position_rms_sd_mm, self.0.orientation_rms_sd_deg, self.0.windows)
+    }
+}
+
+/// A tracker's jitter from a recording of a moving tool: each pose against a cubic through its
+/// neighbours in time, a robust σ per axis (tiptrack-core calib/jitter.rs).
+#[pyfunction]
+fn pose_jitter(t_ns: &Bound<'_, PyAny>, tool_to_tracker: &Bound<'_, PyAny>) -> PyResult<Jitter> {
+    let ts = times("t_ns", t_ns)?;
+    let ps = poses("tool_to_tracker", tool_to_tracker)?;
+    calib::pose_jitter(&ts, &ps).map(Jitter).map_err(engine)
+}
+
+// ---------------------------------------------------------------------------------------------
 // Dwells
 
 /// One stationary period of a tracked point.
@@ -602,6 +649,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PositionHandEyeResult>()?;
     m.add_class::<TemporalResult>()?;
     m.add_class::<Dwell>()?;
+    m.add_class::<Jitter>()?;
+    m.add_function(wrap_pyfunction!(pose_jitter, m)?)?;
     m.add_function(wrap_pyfunction!(pivot_calibration, m)?)?;
     m.add_function(wrap_pyfunction!(register_points, m)?)?;
     m.add_function(wrap_pyfunction!(hand_eye, m)?)?;

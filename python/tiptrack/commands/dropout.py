@@ -415,7 +415,12 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     kept.sort(key=lambda s: (s.t_arrival_ns, s.device, s.t_sensor_ns))
     hidden = recording.Recording(rec.header, kept, rec.truth)
 
-    config = build_config(opt, tip, he, shaft, via, off_ns, args, off_sd_ms=temporal1.uncertainty_s * 1e3)
+    # 3. Each tracker's jitter over the calibration part: the optical's are its noise figures in
+    # the estimator and the hidden reference's own covariance (the datasheet's are a volume's
+    # accuracy, a bias the reference shares with what is scored against it, not this tracker's
+    # sample-to-sample noise here).
+    jitter = {t.device: _jitter(t, t_cal if t is opt else t_cal + off_ns, args.position_only) for t in (opt, tip)}
+    config = build_config(opt, tip, he, shaft, via, off_ns, args, off_sd_ms=temporal1.uncertainty_s * 1e3, jitter=jitter)
     work = Path(tempfile.mkdtemp(prefix="tiptrack-dropout-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     hidden_path = recording.write(hidden, work / "hidden.jsonl")
@@ -449,6 +454,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
                          "em_coil": best[2].device},
             "handeye": {d: h.out for d, h in he.items()},
             "handeye_refused": refused,
+            "jitter": jitter,
         },
         "clock_mode": args.clock,
         "config": config,
@@ -522,11 +528,54 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     return result, series
 
 
+#: Datasheet figures (tiptrack-estimator datasheet.rs), 1σ per axis: a measured jitter below a
+#: quarter of them is not taken (a tracker that smooths its output shows less jitter than its
+#: noise, correlated in time).
+_DATASHEET = {"optical": (0.25 / np.sqrt(3), 0.2), "em": (0.48 / np.sqrt(3), 0.30), "em5": (0.70 / np.sqrt(3), 0.20)}
+_JITTER_FLOOR = 0.25
+
+
+def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
+    """The tool's jitter over its samples before t_end (tiptrack.pose_jitter), as the noise
+    figures the estimator is configured with; a 5-DoF coil's roll is arbitrary, left out."""
+    import tiptrack as tt
+
+    keep = tool.t_ns < t_end
+    kind = _kind(tool) or "em"
+    key = "em5" if kind == "em" and (tool.dof != 6 or position_only) else kind
+    pos_ds, rot_ds = _DATASHEET[key]
+    try:
+        j = tt.pose_jitter(tool.t_ns[keep], tool.poses[keep])
+    except tt.TiptrackError as err:
+        return {"error": f"{type(err).__name__}: {err}", "noise_mm": None, "orientation_noise_deg": None}
+    rot = np.asarray(j.orientation_sd_deg)
+    rot_rms = float(np.sqrt(np.mean(rot[:2] ** 2))) if key == "em5" else float(j.orientation_rms_sd_deg)
+    out: dict[str, Any] = {"position_sd_mm": [float(v) for v in j.position_sd_mm], "orientation_sd_deg": [float(v) for v in rot],
+                           "windows": int(j.windows), "datasheet_noise_mm": pos_ds, "datasheet_orientation_noise_deg": rot_ds}
+    out["noise_mm"] = max(float(j.position_rms_sd_mm), _JITTER_FLOOR * pos_ds)
+    # 3-DoF tools carry no orientation (identity rotations): nothing measured, nothing configured.
+    out["orientation_noise_deg"] = max(rot_rms, _JITTER_FLOOR * rot_ds) if tool.dof >= 5 and not (kind == "em" and position_only) else None
+    out["floored"] = [k for k, v, m in (("noise_mm", j.position_rms_sd_mm, pos_ds), ("orientation_noise_deg", rot_rms, rot_ds))
+                      if v < _JITTER_FLOOR * m]
+    return out
+
+
 def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], via: str | None, off_ns: int,
-                 args: argparse.Namespace, off_sd_ms: float = 0.0) -> dict[str, Any]:
+                 args: argparse.Namespace, off_sd_ms: float = 0.0, jitter: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
-    tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye)."""
+    tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye), the
+    optical's noise as its jitter measured in the calibration part (the datasheet's where it could
+    not be). The EM keeps the datasheet's: with the coil's own jitter (r15-lab: 0.21 mm against
+    0.28) the bridged tip was worse (seed 3: 0.83 → 0.88 × the raw coil): between optical frames
+    the corrected coil errs by more than its jitter (the map's correction varies along the path),
+    which the larger figure covers."""
     from tiptrack.commands.calibrate import clock_search_sd_ms
+
+    jitter = jitter or {}
+
+    def noise(device: str) -> dict[str, float]:
+        j = jitter.get(device, {})
+        return {k: float(j[k]) for k in ("noise_mm", "orientation_noise_deg") if j.get(k) is not None}
 
     eye = np.eye(4).tolist()
     em: dict[str, Any] = {"name": "em", "device": tip.device, "kind": "em", "tip_offset_mm": [0.0, 0.0, 0.0],
@@ -551,7 +600,7 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
         {"name": "optical", "device": opt.device, "kind": "optical", "tip_offset_mm": [float(v) for v in he[tip.device].y],
          # The hand-eye's σ of the coil in the marker: a bias of every optical tip (as `calibrate pivot` writes it).
          "tip_offset_sd_mm": float(np.sqrt(np.mean(np.square(he[tip.device].out["coil_in_marker_sd_mm"])))),
-         "to_reference": eye},
+         "to_reference": eye, **noise(opt.device)},
         em]}
 
 
@@ -627,6 +676,12 @@ def table(r: dict[str, Any]) -> list[str]:
         f"(offset applied, EM interpolated): coil in marker ({', '.join(f'{v:.1f}' for v in h['coil_in_marker_mm'])}) "
         f"± ({', '.join(f'{v:.2f}' for v in sd)}) mm, EMToOptical ± rotation "
         f"({', '.join(f'{v:.3f}' for v in h['rotation_sd_deg'])})°, translation ({', '.join(f'{v:.2f}' for v in h['translation_sd_mm'])}) mm",
+        "  jitter over it (datasheet in brackets; the optical's are its noise in the estimator): " + "; ".join(
+            f"{d} " + (f"{j['noise_mm']:.3f} mm ({j['datasheet_noise_mm']:.3f})"
+                       + (f", {j['orientation_noise_deg']:.3f}° ({j['datasheet_orientation_noise_deg']:.2f})" if j.get("orientation_noise_deg") is not None else "")
+                       + (f" [floored: {', '.join(j['floored'])}]" if j.get("floored") else "")
+                       if "error" not in j else f"not measured, datasheet figures ({j['error']})")
+            for d, j in c.get("jitter", {}).items()),
         f"  {r['n_windows']} optical dropouts of {r['window_s']:g} s every {r['every_s']:g} s after it "
         f"({r['hidden_optical_samples']} optical samples hidden and scored, {r['hidden_optical_jumps_excluded']} more that jump "
         f"off their neighbours not used as reference); EM clock in the estimator: {r['clock_mode']}",

@@ -1,4 +1,5 @@
-//! Calibration maths: pivot, paired-point registration, hand-eye, temporal, dwell detection.
+//! Calibration maths: pivot, paired-point registration, hand-eye, temporal, dwell detection, a
+//! tracker's jitter.
 //!
 //! Conventions (as PLUS, Slicer and scikit-surgery): lengths in mm, time stamps in integer
 //! nanoseconds, poses are 4×4 homogeneous matrices named `AToB`, which map points from frame A to
@@ -8,6 +9,7 @@
 pub mod dwell;
 pub mod error;
 pub mod handeye;
+pub mod jitter;
 mod handeye_cov;
 mod handeye_sums;
 pub mod pivot;
@@ -20,6 +22,7 @@ pub use handeye::{
     hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, hand_eye_position_only_with_prior, HandEyeResult, PositionHandEyeOptions,
     PositionHandEyeResult, MIN_HAND_EYE_ROTATION_DEG,
 };
+pub use jitter::{pose_jitter, Jitter};
 pub use pivot::{pivot_calibration, PivotMethod, PivotOptions, PivotResult};
 pub use register::{
     expected_fre_squared, expected_tre_squared, register_points, Registration,
