@@ -311,6 +311,38 @@ def test_pose_jitter_finds_a_tracker_s_white_noise() -> None:
         tt.pose_jitter(back, poses)
 
 
+def test_cli_jitter_measures_a_plus_file_and_writes_the_noise_into_tiptrack_toml(tmp_path: Path,
+                                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib  # type: ignore[no-redef]
+    rng = np.random.default_rng(23)
+    t = (np.arange(900) * 50_000_000).astype(np.int64)
+    poses = np.tile(np.eye(4), (len(t), 1, 1))
+    for i, x in enumerate(t * 1e-9):
+        poses[i, :3, :3] = rot(np.array([0.2 * np.sin(0.5 * x), 0.1 * x, 0.0])) @ rot(np.radians(0.1) * rng.standard_normal(3))
+        poses[i, :3, 3] = [30 * np.sin(0.6 * x), 10.0, -800.0 + 0.08 * rng.standard_normal()] + 0.08 * rng.standard_normal(3) * [1, 1, 0]
+    f = _write_plus(tmp_path / "optical.igs.mha", t, {"ToolToTracker": poses})
+    cfg = tmp_path / "tiptrack.toml"
+    text = 'listen = "127.0.0.1:0"  # mine\n\n[[sensors]]\nname = "optical"\ndevice = "ToolToTracker"\nkind = "optical"\n'
+    cfg.write_text(text)
+    rc, out, _ = run_cli(capsys, "jitter", "--input", f, "--tool", "ToolToTracker", "--json", "--write-config", cfg, "--sensor", "optical")
+    d = json.loads(out)
+    assert rc == 0 and d["windows"] > 800
+    assert all(abs(v / 0.08 - 1) < 0.15 for v in d["position_sd_mm"]), d
+    assert all(abs(v / 0.1 - 1) < 0.15 for v in d["orientation_sd_deg"]), d
+    opt = tomllib.loads(cfg.read_text())["sensors"][0]
+    assert opt["noise_mm"] == pytest.approx(d["noise_mm"]) and opt["orientation_noise_deg"] == pytest.approx(d["orientation_noise_deg"])
+    assert "# mine" in cfg.read_text()
+    rc, out, _ = run_cli(capsys, "jitter", "--input", f, "--tool", "ToolToTracker")
+    assert rc == 0 and "noise_mm" in out and "not the tracker's accuracy" in out
+    rc, _, err = run_cli(capsys, "jitter", "--input", f, "--tool", "ToolToTracker", "--write-config", cfg, "--sensor", "em")
+    assert rc == 2 and "no sensor named 'em'" in err
+    rc, _, err = run_cli(capsys, "jitter", "--input", f, "--tool", "ToolToTracker", "--end-s", "0.5")
+    assert rc == 2 and "need at least" in err
+
+
 # --------------------------------------------------------------------------------------------
 # The PLUS landmark recording, through the CLI
 

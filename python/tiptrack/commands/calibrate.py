@@ -960,8 +960,64 @@ def _temporal(args: argparse.Namespace) -> int:
     return _emit(args, out, lines)
 
 
+def write_noise(path: Path, sensor: str, noise_mm: float, orientation_deg: float | None, note: str) -> None:
+    """Set ``noise_mm`` (and ``orientation_noise_deg``) of the sensor named ``sensor`` in the
+    tiptrack.toml ``path``, every other line as it was; the edited text must read back to the old
+    tree with only those keys changed, or nothing is written."""
+    import copy
+
+    from tiptrack.formats.toml_out import _scalar
+
+    k = sensor_index(path, sensor)
+    text, tree = _read_toml(path)
+    want = copy.deepcopy(tree)
+    keys: dict[str, float] = {"noise_mm": float(noise_mm)}
+    if orientation_deg is not None:
+        keys["orientation_noise_deg"] = float(orientation_deg)
+    new: str | None = text
+    for key, value in keys.items():
+        new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {note}")
+        want["sensors"][k][key] = value
+    by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, v in keys.items())
+    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
+                                      f"set it by hand: {by_hand}")
+
+
+def _jitter(args: argparse.Namespace) -> int:
+    import tiptrack as tt
+
+    s = stream(args.input, args.tool, args.frame_hz)
+    _need_time(s, "jitter")
+    t, poses, _ = s.valid()
+    lo, hi = _start_end(args, s)
+    keep = (t >= lo) & (t <= hi)
+    if (args.write_config is None) != (args.sensor is None):
+        raise ValueError("--write-config FILE and --sensor NAME go together: the sensor of FILE whose noise to set")
+    if args.write_config is not None:
+        sensor_index(args.write_config, args.sensor)  # a wrong file or name is said before the work, not after
+    j = tt.pose_jitter(t[keep], poses[keep])
+    # A 5-DoF coil's roll is arbitrary and a 3-DoF tool has no orientation: left out.
+    rot = np.asarray(j.orientation_sd_deg)
+    rot_rms = None if s.dof < 5 else float(np.sqrt(np.mean(rot[:2] ** 2))) if s.dof == 5 else float(j.orientation_rms_sd_deg)
+    out = {"tool": s.name, "position_sd_mm": _vec(j.position_sd_mm), "orientation_sd_deg": _vec(rot) if s.dof >= 5 else None,
+           "noise_mm": j.position_rms_sd_mm, "orientation_noise_deg": rot_rms, "windows": j.windows}
+    lines = [f"tiptrack calibrate jitter: {args.input.name}:{s.name}, {j.windows} windows of 7 samples",
+             f"  position σ per axis {_xyz(j.position_sd_mm)} (RMS {j.position_rms_sd_mm:.3f} mm: noise_mm)"]
+    if rot_rms is not None:
+        lines.append(f"  orientation σ per axis {_xyz(rot, '°')}"
+                     + (" (the roll of a 5-DoF coil left out)" if s.dof == 5 else "")
+                     + f" (RMS {rot_rms:.3f}°: orientation_noise_deg)")
+    lines.append("  sample-to-sample noise (each pose against a cubic through its neighbours), not the tracker's accuracy")
+    if args.write_config is not None:
+        write_noise(args.write_config, args.sensor, j.position_rms_sd_mm, rot_rms, f"tiptrack calibrate jitter, {args.input.name}:{s.name}")
+        out["written"] = {"config": str(args.write_config), "sensor": args.sensor}
+        lines.append(f"  written      noise_mm{' and orientation_noise_deg' if rot_rms is not None else ''} of sensor "
+                     f"{args.sensor!r} in {args.write_config}")
+    return _emit(args, out, lines)
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("calibrate", help="pivot, point registration, hand-eye, temporal calibration and dwell detection on files")
+    p = sub.add_parser("calibrate", help="pivot, point registration, hand-eye, temporal calibration, dwell detection and jitter on files")
     cs = p.add_subparsers(dest="calibration", required=True, metavar="CALIBRATION")
 
     def common(q: argparse.ArgumentParser) -> None:
@@ -1057,3 +1113,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     q.add_argument("--sensor", default=None, metavar="NAME", help="with --write-config: the [[sensors]] name (the moving stream's)")
     common(q)
     q.set_defaults(run=_temporal)
+
+    q = cs.add_parser("jitter", help="a tracker's sample-to-sample noise from a recording of a moving tool")
+    q.add_argument("--input", type=Path, required=True)
+    q.add_argument("--tool", required=True, help="the tool's transform, e.g. StylusToTracker")
+    q.add_argument("--write-config", type=Path, default=None, metavar="TIPTRACK.TOML",
+                   help="set noise_mm and orientation_noise_deg of --sensor there; every other line kept")
+    q.add_argument("--sensor", default=None, metavar="NAME", help="with --write-config: the [[sensors]] name to set")
+    common(q)
+    q.set_defaults(run=_jitter)
