@@ -550,6 +550,8 @@ def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
         return {"error": f"{type(err).__name__}: {err}", "noise_mm": None, "orientation_noise_deg": None}
     rot = np.asarray(j.orientation_sd_deg)
     rot_rms = float(np.sqrt(np.mean(rot[:2] ** 2))) if key == "em5" else float(j.orientation_rms_sd_deg)
+    if not (np.isfinite(j.position_rms_sd_mm) and np.isfinite(rot_rms)):
+        return {"error": "jitter not finite", "noise_mm": None, "orientation_noise_deg": None}
     out: dict[str, Any] = {"position_sd_mm": [float(v) for v in j.position_sd_mm], "orientation_sd_deg": [float(v) for v in rot],
                            "windows": int(j.windows), "datasheet_noise_mm": pos_ds, "datasheet_orientation_noise_deg": rot_ds}
     out["noise_mm"] = max(float(j.position_rms_sd_mm), _JITTER_FLOOR * pos_ds)

@@ -11,7 +11,7 @@
 //! That is what a filter's measurement covariance R is for; what the datasheet's RMS adds is a
 //! bias, which the estimator learns (the EM against the optical) or is told (a calibration's σ).
 
-use nalgebra::{Matrix4, Rotation3, Vector3, Vector4};
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 
 use super::error::CalibError;
 use crate::Nanos;
@@ -82,13 +82,12 @@ pub fn pose_jitter(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Result<Jitter, Cal
             continue;
         }
         let scale = 1.0 / (1.0 - h).sqrt();
-        let r_c = Rotation3::from_matrix_unchecked(poses[c].fixed_view::<3, 3>(0, 0).into_owned());
+        let r_c = poses[c].fixed_view::<3, 3>(0, 0).into_owned();
         let mut fp = Vector3::zeros();
         let mut fr = Vector3::zeros();
         for (j, i) in w.enumerate() {
             fp += weights[j] * poses[i].fixed_view::<3, 1>(0, 3).into_owned();
-            let r_i = Rotation3::from_matrix_unchecked(poses[i].fixed_view::<3, 3>(0, 0).into_owned());
-            fr += weights[j] * (r_c.inverse() * r_i).scaled_axis();
+            fr += weights[j] * log_so3(&(r_c.transpose() * poses[i].fixed_view::<3, 3>(0, 0)));
         }
         let rp = (poses[c].fixed_view::<3, 1>(0, 3).into_owned() - fp) * scale;
         // The centre's own relative rotation is the identity: its residual is −(fitted value).
@@ -110,10 +109,24 @@ pub fn pose_jitter(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Result<Jitter, Cal
     Ok(Jitter { position_rms_sd_mm: rms(position_sd_mm), orientation_rms_sd_deg: rms(orientation_sd_deg), position_sd_mm, orientation_sd_deg, windows: pos.len() })
 }
 
+/// The rotation vector of a rotation matrix, for the small turns between neighbouring poses: a
+/// file's matrices are orthonormal to its float precision only, where acos of the trace's
+/// (tr − 1)/2 just above 1 is NaN; the skew part, scaled by θ/sin θ, is not.
+fn log_so3(m: &Matrix3<f64>) -> Vector3<f64> {
+    let v = Vector3::new(m[(2, 1)] - m[(1, 2)], m[(0, 2)] - m[(2, 0)], m[(1, 0)] - m[(0, 1)]) * 0.5;
+    let theta = ((m.trace() - 1.0) * 0.5).clamp(-1.0, 1.0).acos();
+    if theta < 1e-6 {
+        v
+    } else {
+        v * (theta / theta.sin())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::calib::rigid;
+    use nalgebra::Rotation3;
 
     /// A smooth hand-held motion (sweeps and turns) with white noise of σ_p mm
     /// and σ_r rad per axis, 20 Hz, seeded.
@@ -171,6 +184,17 @@ mod tests {
         p.drain(400..440);
         let j = pose_jitter(&t, &p).unwrap();
         assert!((j.position_sd_mm[0] / 0.15 - 1.0).abs() < 0.15, "{:?}", j.position_sd_mm);
+    }
+
+    #[test]
+    fn a_still_tool_of_float32_matrices_has_a_finite_jitter() {
+        // A PLUS file's matrices are float32: orthonormal to ~1e-7 only (a still reference marker
+        // once gave NaN through acos of a trace just above 3).
+        let r = Rotation3::from_scaled_axis(Vector3::new(0.3, -1.1, 0.7));
+        let m: Matrix4<f64> = rigid(r.matrix(), &Vector3::new(12.0, -40.0, -1500.0)).map(|v| v as f32 as f64);
+        let t: Vec<Nanos> = (0..100).map(|i| i * 20_000_000).collect();
+        let j = pose_jitter(&t, &vec![m; 100]).unwrap();
+        assert!(j.orientation_sd_deg.iter().chain(&j.position_sd_mm).all(|v| v.is_finite() && *v < 1e-4), "{j:?}");
     }
 
     #[test]
