@@ -380,7 +380,20 @@ fn sensor_measurement_covariance<'py>(
     Ok(numpy::PyArray3::from_owned_array(py, out))
 }
 
+/// A sensor kind's datasheet figures (tiptrack-estimator datasheet.rs), 1σ per axis: (position,
+/// mm; orientation, degrees), what a `[[sensors]]` table without `noise_mm` /
+/// `orientation_noise_deg` is given.
+#[pyfunction]
+#[pyo3(signature = (kind, dof = 6))]
+fn datasheet_noise(kind: &str, dof: u8) -> PyResult<(f64, f64)> {
+    use tiptrack_estimator::datasheet;
+    let k: datasheet::SensorKind = serde_json::from_value(serde_json::Value::String(kind.into()))
+        .map_err(|_| ConfigError::new_err(format!("{kind:?} is not a sensor kind (optical, em, us, position, force, reference, acoustic)")))?;
+    Ok((datasheet::noise_mm(k, dof), datasheet::orientation_noise_deg(k, dof)))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(datasheet_noise, m)?)?;
     m.add_function(wrap_pyfunction!(sensor_measurement_covariance, m)?)?;
     m.add_function(wrap_pyfunction!(service_soak, m)?)?;
     m.add_function(wrap_pyfunction!(service_check_toml, m)?)?;

@@ -544,22 +544,10 @@ def write_clock_start(path: Path, sensor: str, offset_ms: float, sd_ms: float, n
     (docs/serve.md **Clocks**), every other line as it was; the edited text must read back to the
     old tree with only those keys changed, or nothing is written. A ``clock_drift_ppm`` there is
     refused (the drift is found live)."""
-    import copy
-
-    from tiptrack.formats.toml_out import _scalar
-
-    k = sensor_index(path, sensor)
-    text, tree = _read_toml(path)
-    want = copy.deepcopy(tree)
     keys = {"clock": ("online", "found live"), "clock_offset_ms": (float(offset_ms), note),
             "clock_offset_sd_ms": (float(sd_ms), "where the online search starts, and its 1σ")}
-    new: str | None = None if "clock_drift_ppm" in tree["sensors"][k] else text
-    for key, (value, comment) in keys.items():
-        new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {comment}")
-        want["sensors"][k][key] = value
-    by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, (v, _) in keys.items())
-    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line, "
-                                      f"or a clock_drift_ppm to remove); set it by hand: {by_hand}")
+    drift = "clock_drift_ppm" in _read_toml(path)[1]["sensors"][sensor_index(path, sensor)]
+    write_sensor_keys(path, sensor, keys, refuse=drift, why=", or a clock_drift_ppm to remove")
 
 
 def plus_tool_name(stream_name: str) -> str:
@@ -960,10 +948,11 @@ def _temporal(args: argparse.Namespace) -> int:
     return _emit(args, out, lines)
 
 
-def write_noise(path: Path, sensor: str, noise_mm: float, orientation_deg: float | None, note: str) -> None:
-    """Set ``noise_mm`` (and ``orientation_noise_deg``) of the sensor named ``sensor`` in the
+def write_sensor_keys(path: Path, sensor: str, keys: dict[str, tuple[Any, str]], refuse: bool = False, why: str = "") -> None:
+    """Set each key of ``keys`` (value, its comment) in the sensor named ``sensor`` of the
     tiptrack.toml ``path``, every other line as it was; the edited text must read back to the old
-    tree with only those keys changed, or nothing is written."""
+    tree with only those keys changed, or nothing is written (nor when ``refuse``: ``why`` says
+    what to remove first)."""
     import copy
 
     from tiptrack.formats.toml_out import _scalar
@@ -971,16 +960,22 @@ def write_noise(path: Path, sensor: str, noise_mm: float, orientation_deg: float
     k = sensor_index(path, sensor)
     text, tree = _read_toml(path)
     want = copy.deepcopy(tree)
-    keys: dict[str, float] = {"noise_mm": float(noise_mm)}
-    if orientation_deg is not None:
-        keys["orientation_noise_deg"] = float(orientation_deg)
-    new: str | None = text
-    for key, value in keys.items():
-        new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {note}")
+    new: str | None = None if refuse else text
+    for key, (value, comment) in keys.items():
+        new = None if new is None else set_sensor_key(new, k, key, f"{_scalar(value)}  # {comment}")
         want["sensors"][k][key] = value
-    by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, v in keys.items())
-    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line); "
+    by_hand = ", ".join(f"{key} = {_scalar(v)}" for key, (v, _) in keys.items())
+    _replace_checked(path, new, want, f"cannot edit sensor {sensor!r} here (not a [[sensors]] table with a name line{why}); "
                                       f"set it by hand: {by_hand}")
+
+
+def jitter_noise(j: Any, dof: int) -> tuple[float, float | None]:
+    """A measured jitter (tiptrack.pose_jitter) as a sensor's ``noise_mm`` and
+    ``orientation_noise_deg``: the RMS over the axes, a 5-DoF coil's arbitrary roll left out, no
+    orientation for a 3-DoF tool."""
+    rot = np.asarray(j.orientation_sd_deg)
+    rot_rms = None if dof < 5 else float(np.sqrt(np.mean(rot[:2] ** 2))) if dof == 5 else float(j.orientation_rms_sd_deg)
+    return float(j.position_rms_sd_mm), rot_rms
 
 
 def _jitter(args: argparse.Namespace) -> int:
@@ -996,9 +991,8 @@ def _jitter(args: argparse.Namespace) -> int:
     if args.write_config is not None:
         sensor_index(args.write_config, args.sensor)  # a wrong file or name is said before the work, not after
     j = tt.pose_jitter(t[keep], poses[keep])
-    # A 5-DoF coil's roll is arbitrary and a 3-DoF tool has no orientation: left out.
+    _, rot_rms = jitter_noise(j, s.dof)
     rot = np.asarray(j.orientation_sd_deg)
-    rot_rms = None if s.dof < 5 else float(np.sqrt(np.mean(rot[:2] ** 2))) if s.dof == 5 else float(j.orientation_rms_sd_deg)
     out = {"tool": s.name, "position_sd_mm": _vec(j.position_sd_mm), "orientation_sd_deg": _vec(rot) if s.dof >= 5 else None,
            "noise_mm": j.position_rms_sd_mm, "orientation_noise_deg": rot_rms, "windows": j.windows}
     lines = [f"tiptrack calibrate jitter: {args.input.name}:{s.name}, {j.windows} windows of 7 samples",
@@ -1009,7 +1003,11 @@ def _jitter(args: argparse.Namespace) -> int:
                      + f" (RMS {rot_rms:.3f}°: orientation_noise_deg)")
     lines.append("  sample-to-sample noise (each pose against a cubic through its neighbours), not the tracker's accuracy")
     if args.write_config is not None:
-        write_noise(args.write_config, args.sensor, j.position_rms_sd_mm, rot_rms, f"tiptrack calibrate jitter, {args.input.name}:{s.name}")
+        note = f"tiptrack calibrate jitter, {args.input.name}:{s.name}"
+        keys = {"noise_mm": (float(j.position_rms_sd_mm), note)}
+        if rot_rms is not None:
+            keys["orientation_noise_deg"] = (rot_rms, note)
+        write_sensor_keys(args.write_config, args.sensor, keys)
         out["written"] = {"config": str(args.write_config), "sensor": args.sensor}
         lines.append(f"  written      noise_mm{' and orientation_noise_deg' if rot_rms is not None else ''} of sensor "
                      f"{args.sensor!r} in {args.write_config}")

@@ -528,10 +528,8 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     return result, series
 
 
-#: Datasheet figures (tiptrack-estimator datasheet.rs), 1σ per axis: a measured jitter below a
-#: quarter of them is not taken (a tracker that smooths its output shows less jitter than its
-#: noise, correlated in time).
-_DATASHEET = {"optical": (0.25 / np.sqrt(3), 0.2), "em": (0.48 / np.sqrt(3), 0.30), "em5": (0.70 / np.sqrt(3), 0.20)}
+#: A measured jitter below this share of the datasheet's figure is not taken (a tracker that
+#: smooths its output shows less jitter than its noise, correlated in time).
 _JITTER_FLOOR = 0.25
 
 
@@ -539,26 +537,28 @@ def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
     """The tool's jitter over its samples before t_end (tiptrack.pose_jitter), as the noise
     figures the estimator is configured with; a 5-DoF coil's roll is arbitrary, left out."""
     import tiptrack as tt
+    from tiptrack import _tiptrack
+    from tiptrack.commands.calibrate import jitter_noise
 
     keep = tool.t_ns < t_end
     kind = _kind(tool) or "em"
-    key = "em5" if kind == "em" and (tool.dof != 6 or position_only) else kind
-    pos_ds, rot_ds = _DATASHEET[key]
+    # A 5-DoF coil (or a 6-DoF one taken position-only) has the 5-DoF datasheet figures.
+    ds_dof = 5 if kind == "em" and (tool.dof != 6 or position_only) else 6
+    pos_ds, rot_ds = _tiptrack.datasheet_noise(kind, ds_dof)
     try:
         j = tt.pose_jitter(tool.t_ns[keep], tool.poses[keep])
     except tt.TiptrackError as err:
         return {"error": f"{type(err).__name__}: {err}", "noise_mm": None, "orientation_noise_deg": None}
-    rot = np.asarray(j.orientation_sd_deg)
-    rot_rms = float(np.sqrt(np.mean(rot[:2] ** 2))) if key == "em5" else float(j.orientation_rms_sd_deg)
-    if not (np.isfinite(j.position_rms_sd_mm) and np.isfinite(rot_rms)):
+    pos, rot = jitter_noise(j, ds_dof)
+    assert rot is not None  # ds_dof ≥ 5
+    if not (np.isfinite(pos) and np.isfinite(rot)):
         return {"error": "jitter not finite", "noise_mm": None, "orientation_noise_deg": None}
-    out: dict[str, Any] = {"position_sd_mm": [float(v) for v in j.position_sd_mm], "orientation_sd_deg": [float(v) for v in rot],
+    out: dict[str, Any] = {"position_sd_mm": [float(v) for v in j.position_sd_mm], "orientation_sd_deg": [float(v) for v in j.orientation_sd_deg],
                            "windows": int(j.windows), "datasheet_noise_mm": pos_ds, "datasheet_orientation_noise_deg": rot_ds}
-    out["noise_mm"] = max(float(j.position_rms_sd_mm), _JITTER_FLOOR * pos_ds)
+    out["noise_mm"] = max(pos, _JITTER_FLOOR * pos_ds)
     # 3-DoF tools carry no orientation (identity rotations): nothing measured, nothing configured.
-    out["orientation_noise_deg"] = max(rot_rms, _JITTER_FLOOR * rot_ds) if tool.dof >= 5 and not (kind == "em" and position_only) else None
-    out["floored"] = [k for k, v, m in (("noise_mm", j.position_rms_sd_mm, pos_ds), ("orientation_noise_deg", rot_rms, rot_ds))
-                      if v < _JITTER_FLOOR * m]
+    out["orientation_noise_deg"] = max(rot, _JITTER_FLOOR * rot_ds) if tool.dof >= 5 and not (kind == "em" and position_only) else None
+    out["floored"] = [k for k, v, m in (("noise_mm", pos, pos_ds), ("orientation_noise_deg", rot, rot_ds)) if v < _JITTER_FLOOR * m]
     return out
 
 
