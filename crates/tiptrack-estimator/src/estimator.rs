@@ -316,6 +316,8 @@ impl Estimator {
             },
         };
         let s = &mut self.sensors[sensor];
+        // The sample's white covariance (geometry.rs), where it differs from r.
+        let mut white = None;
         let (z, r, rotation, pose) = match (sample, s.kind) {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
             (Sample::ShaftCoil { index, matrix }, SensorKind::Em) => return self.on_shaft_coil(sensor, *index, t_sensor_ns, matrix),
@@ -344,6 +346,7 @@ impl Estimator {
                 if let (Some(_), Some(reference)) = (s.follows, self.reference.as_ref()) {
                     r += reference.covariance(&tip, reference.hold_s(self.clocks.guess(sensor, t_sensor_ns)));
                 }
+                white = Some(s.geometry.white_covariance(&rotation));
                 Some((tip, r, rotation, *matrix))
             }
         }
@@ -375,7 +378,9 @@ impl Estimator {
             return;
         }
         // Scored by the q bank, then its block's q fixed before any filter predicts into it.
-        self.motion.observe(sensor, t_ns, &zv, &r);
+        // (With the sample's white covariance: a bias, the field's or the clock's, is no noise
+        // between two samples.)
+        self.motion.observe(sensor, t_ns, &zv, white.as_ref().unwrap_or(&r));
         self.motion.decide(t_ns);
         let s = &mut self.sensors[sensor];
         let update = s.tracker.update(t_ns, &zv, Some(&r));

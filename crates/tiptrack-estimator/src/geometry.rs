@@ -77,6 +77,15 @@ impl Geometry {
         lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.noise_var
     }
 
+    /// The same without the distortion allowance: the sample-to-sample (white) part, what the q
+    /// bank scores a sample with (an uncorrected field is a bias that moves with the tip, not
+    /// noise between two samples 25 ms apart; counted as noise there it makes every motion
+    /// look slower than it is).
+    pub(crate) fn white_covariance(&self, rotation: &Matrix3<f64>) -> Matrix<3, 3> {
+        let u = rotation * self.tip_offset;
+        lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.clean_var
+    }
+
     /// An isotropic σ² that covers the tip's covariance in every orientation:
     /// σ_n² + σ_θ² |o|².
     #[cfg(test)]

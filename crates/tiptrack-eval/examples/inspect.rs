@@ -29,7 +29,8 @@ fn main() {
     let mut est = Estimator::for_methods(&config, &[Method::Tiptrack, Method::Fused]).unwrap();
     let names: Vec<String> = config.sensors.iter().map(|s| s.name.clone()).collect();
     let inputs = view::inputs(&rec, &config);
-    let period = 100_000_000;
+    // PERIOD_MS=…: every that many ms instead of 100.
+    let period = std::env::var("PERIOD_MS").ok().and_then(|v| v.parse::<i64>().ok()).map_or(100_000_000, |ms| ms * 1_000_000);
     let epoch = REPLAY_EPOCH_NS;
     let mut next = (epoch + inputs[0].t_arrival_ns).div_euclid(period) * period + period;
     for x in &inputs {
@@ -39,7 +40,7 @@ fn main() {
             // CLOCKS=MS: every MS ms (a multiple of 100) the online clocks instead (offset, σ,
             // drift, what the samples did).
             if let Some(ms) = std::env::var("CLOCKS").ok().and_then(|v| v.parse::<i64>().ok()) {
-                if ts >= from && ts <= to && (next - epoch) % (ms.max(100) * 1_000_000) == 0 {
+                if ts >= from && ts <= to && (next - epoch) % (ms.max(100) * 1_000_000) < period {
                     for (n, c) in names.iter().zip(est.clocks()).filter(|(_, c)| c.source == "online") {
                         println!(
                             "{ts:6.1} clock {n}: {:+.2} ± {:.2} ms, drift {:+.0} ± {:.0} ppm, motion {:.1} s, {:?}",
@@ -63,11 +64,12 @@ fn main() {
                 let f = est.output_as(next, Method::Fused);
                 let n = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let c = est.em_corrections().into_iter().find(|c| c.method == "tiptrack");
+                let gates = c.as_ref().map(|c| (c.tip_gate.jump, c.tip_gate.nis, c.coil_gate.jump, c.coil_gate.nis));
                 let (tb, defl, tbc) = c.map_or((None, None, None), |c| (c.tip_bias_mm, c.deflection, c.tip_bias_cov));
                 let d2 = tr.em_distortion_mm.map(|d| d[2]);
                 let src: Vec<&str> = t.as_ref().map_or(vec![], |t| t.sources.iter().map(|&i| names[i].as_str()).collect());
                 println!(
-                    "{ts:6.1} tt {:6.2} sd {:5.2} mapsd {:5.2} fused {:6.2} src {:?} tipbias {:?} trueEM2 {:?} bend {:.1}/{:.1}±{:.1} pb {:.2} (true {:.1}) occl {}",
+                    "{ts:6.1} tt {:6.2} sd {:5.2} mapsd {:5.2} fused {:6.2} src {:?} tipbias {:?} trueEM2 {:?} bend {:.1}/{:.1}±{:.1} pb {:.2} (true {:.1}) occl {} gates(tip jump,nis; coil jump,nis) {:?} q {:.0}",
                     t.as_ref().map_or(f64::NAN, |t| n(err(t))),
                     t.as_ref().map_or(f64::NAN, |t| (t.position_cov[0][0] + t.position_cov[1][1] + t.position_cov[2][2]).sqrt()),
                     tbc.map_or(f64::NAN, |c| (c[0][0] + c[1][1] + c[2][2]).sqrt()),
@@ -81,6 +83,8 @@ fn main() {
                     defl.as_ref().map_or(f64::NAN, |d| d.p_bending),
                     tr.deflection_deg.unwrap_or(0.0),
                     tr.optical_occluded.unwrap_or(false),
+                    gates,
+                    est.motion_q_mm2_s3(),
                 );
             }
             next += period;

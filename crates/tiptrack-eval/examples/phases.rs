@@ -10,7 +10,7 @@ use tiptrack_eval::metrics::{Scored, WARMUP_NS};
 use tiptrack_eval::MethodName;
 use tiptrack_sim::{simulate, Scenario};
 
-const METHODS: [MethodName; 4] = [MethodName::EmRaw, MethodName::Fused, MethodName::Patent, MethodName::Tiptrack];
+const METHODS: [MethodName; 6] = [MethodName::EmRaw, MethodName::OpticalRigid, MethodName::Centralized, MethodName::Fused, MethodName::Patent, MethodName::Tiptrack];
 const PHASES: [&str; 3] = ["straight", "bent", "occluded"];
 
 fn main() {
