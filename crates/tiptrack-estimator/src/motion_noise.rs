@@ -1,7 +1,11 @@
 //! The tip's motion noise q identified online: per sensor, a bank of constant-velocity filters
 //! over a grid of q, each scored by its one-step predictive likelihood; the grid's posterior
-//! weights, shared by the sensors, give q = their weighted geometric mean, decided per block of
+//! weights, shared by the sensors, give q = their weighted mean, decided per block of
 //! reference time into the schedule every filter of the estimator shares (scheduled_cv.rs).
+//! The arithmetic mean is the mixture's: the predicted covariance of a mixture of CV models is
+//! F P F' + Σ w_k Q(q_k), and Q is linear in q (moment matching, as an IMM merges its modes).
+//! The geometric mean it replaced gave a move's onset, where the weights spread over the grid,
+//! less noise than the evidence says (docs/results.md, session 18: r5-fast 2.22 → 2.08 mm).
 //! Li & Bar-Shalom 1994, "A recursive multiple model approach to noise identification",
 //! IEEE TAES 30(3).
 //!
@@ -158,7 +162,7 @@ impl MotionNoise {
         if !self.adaptive || self.schedule.decided_until_ns().is_some_and(|end| t_ns < end) {
             return;
         }
-        let q = self.log_w.iter().zip(self.grid).map(|(lw, q)| lw.exp() * q.ln()).sum::<f64>().exp();
+        let q = self.log_w.iter().zip(self.grid).map(|(lw, q)| lw.exp() * q).sum::<f64>();
         self.schedule.decide(t_ns, q);
     }
 
@@ -266,9 +270,12 @@ mod tests {
             let found = run(q, 20.0, seed);
             assert!(found > q / 2.0 && found < q * 2.0, "q {q}: found {found}");
         }
-        // Slower than the grid's floor (3e3/√10): the floor.
+        // Slower than the grid's floor (3e3/√10): the floor, with what the switching keeps on
+        // every other q (SWITCH/GRID each) in the mixture's mean.
         let found = run(30.0, 20.0, 15);
-        assert!(found > 3e3 / 10f64.sqrt() / 1.2 && found < 3e3 / 10f64.sqrt() * 1.2, "q 30: found {found}");
+        let grid: Vec<f64> = (0..GRID).map(|k| 3e3 * 10f64.powf((k as f64 - 1.0) / 2.0)).collect();
+        let floor = grid[0] * (1.0 - SWITCH) + grid.iter().sum::<f64>() * SWITCH / GRID as f64;
+        assert!(found > floor / 1.1 && found < floor * 1.1, "q 30: found {found}, floor {floor}");
     }
 
     #[test]
