@@ -3,15 +3,14 @@
 //! their own noise (the track follows a fast move) and the map's covariance is stated once, on
 //! the output.
 
-use tiptrack_estimator::{Estimator, EstimatorConfig, Method, Sample, SensorConfig, SensorKind};
+mod common;
+
+use common::{pose, uniform as jitter};
+use tiptrack_estimator::{Estimator, EstimatorConfig, Method, SensorConfig, SensorKind};
 
 const MS: i64 = 1_000_000;
 /// The EM coil's error against the optical: what the map learns while both are seen.
 const BIAS: [f64; 3] = [0.8, -0.5, 0.4];
-
-fn pose(p: [f64; 3]) -> Sample {
-    Sample::Pose { matrix: [[1.0, 0.0, 0.0, p[0]], [0.0, 1.0, 0.0, p[1]], [0.0, 0.0, 1.0, p[2]], [0.0, 0.0, 0.0, 1.0]] }
-}
 
 /// `tiptrack` over a rigid tool: an optical marker 150 mm above the tip, an EM coil at it.
 fn estimator() -> Estimator {
@@ -65,15 +64,6 @@ fn the_em_alone_follows_a_fast_move_and_states_the_maps_error_whole() {
     assert!(nees / (n as f64) < 3.0, "mean NEES {:.2} while bridging", nees / n as f64);
 }
 
-
-/// Uniform in [-1, 1), deterministic (a burst's noise without a random-number crate).
-fn jitter(k: u64, axis: u64) -> f64 {
-    let mut x = (k * 3 + axis + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x ^= x >> 31;
-    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x ^= x >> 27;
-    (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-}
 
 #[test]
 fn a_burst_of_em_noise_while_bridging_is_not_followed() {

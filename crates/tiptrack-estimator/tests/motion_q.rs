@@ -2,22 +2,12 @@
 //! bias they share: an EM coil's uncorrected-distortion allowance (a field that moves with the
 //! tip) must not make a fast move look slow.
 
-use tiptrack_estimator::{Estimator, EstimatorConfig, Sample, SensorConfig, SensorKind};
+mod common;
+
+use common::{pose, uniform};
+use tiptrack_estimator::{Estimator, EstimatorConfig, SensorConfig, SensorKind};
 
 const MS: i64 = 1_000_000;
-
-fn pose(p: [f64; 3]) -> Sample {
-    Sample::Pose { matrix: [[1.0, 0.0, 0.0, p[0]], [0.0, 1.0, 0.0, p[1]], [0.0, 0.0, 1.0, p[2]], [0.0, 0.0, 0.0, 1.0]] }
-}
-
-/// Uniform in [-1, 1), deterministic.
-fn uniform(k: u64, axis: u64) -> f64 {
-    let mut x = (k * 3 + axis + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x ^= x >> 31;
-    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x ^= x >> 27;
-    (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-}
 
 /// One EM coil at 40 Hz (0.1 mm of jitter) with the distortion allowance `distortion_sd_mm`: the
 /// tip still for 3 s, then sweeps of ±20 mm at 1.3 Hz (170 mm/s); the q in force at the end of
