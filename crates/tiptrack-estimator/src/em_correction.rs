@@ -256,8 +256,9 @@ impl TipMap {
             self.pending.pop_front();
             let Some(o) = self.optical_at(t) else { continue };
             let (y, cov) = (z - o.p, cov + o.cov);
-            let pred = self.map.predict(t, &pos, &axis);
-            if self.gate.check_nis(&(y - pred.b), &(pred.cov + cov)).is_ok() && self.map.observe(t, &pos, &axis, &y, &cov) {
+            let at = self.map.prepare(t, &pos, &axis);
+            let pred = self.map.predicted(&at);
+            if self.gate.check_nis(&(y - pred.b), &(pred.cov + cov)).is_ok() && self.map.update(at, &y, &cov) {
                 self.learned += 1;
             }
         }
@@ -525,7 +526,8 @@ impl EmCorrection {
                 }
             }
         }
-        let Some((nis, before)) = self.map.nis(b.t, pos, axis, &b.b, &b.cov_corrected) else { return };
+        let at = self.map.prepare(b.t, pos, axis);
+        let Some((nis, _)) = self.map.nis_at(&at, &b.b, &b.cov_corrected) else { return };
         // Before the NIS gate: persistent rejections are a change of the field, not outliers.
         match self.change.push(nis) {
             ChangeDecision::Inflate { factor } => {
@@ -546,10 +548,11 @@ impl EmCorrection {
             }
             _ => {}
         }
-        // The map changed only on an alarm; otherwise the NIS's prediction is this one.
-        let pred = if self.last_change_ns == Some(b.t) { self.map.predict(b.t, pos, axis) } else { before };
+        // The map changed only on an alarm (then `predicted` recomputes); otherwise the NIS's
+        // prediction is this one, and the update reuses what it was made of.
+        let pred = self.map.predicted(&at);
         if self.coil.gate.check_nis(&(b.b - pred.b), &(pred.cov + b.cov_corrected)).is_ok() {
-            self.map.observe(b.t, pos, axis, &b.b, &b.cov_corrected);
+            self.map.update(at, &b.b, &b.cov_corrected);
         }
     }
 

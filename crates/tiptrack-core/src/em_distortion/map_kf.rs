@@ -45,12 +45,28 @@ pub struct SpatioTemporalMap {
     k: DMatrix<f64>,
     mu: [DVector<f64>; 3],
     p: DMatrix<f64>,
+    /// Bumped by every change of the state: a [`Prepared`] of another generation is recomputed.
+    generation: u64,
+}
+
+/// What an observation at one place and time needs, computed once ([`SpatioTemporalMap::prepare`])
+/// for the prediction a gate or a change detector weighs and for the update that may follow:
+/// w, q and P h (h = [w; w]) at the map advanced to `t`. A prediction and an update at the same
+/// place otherwise each solved with K's factor and formed the quadratic forms (half of the
+/// `tiptrack` method's work).
+pub struct Prepared {
+    t: Nanos,
+    pos: Vector3<f64>,
+    axis: Vector3<f64>,
+    generation: u64,
+    /// `None`: no inducing point near `pos` (an update adds one) or an empty map.
+    near: Option<(DVector<f64>, f64, DVector<f64>, f64)>,
 }
 
 impl SpatioTemporalMap {
     /// An empty map (the prior everywhere).
     pub fn new(cfg: MapConfig) -> Self {
-        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0) }
+        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0), generation: 0 }
     }
 
     /// Number of inducing points.
@@ -95,6 +111,7 @@ impl SpatioTemporalMap {
             self.t = Some(t.max(t0));
             return;
         }
+        self.generation += 1;
         let m = self.c.len();
         let rho = (-seconds(t - t0) / self.cfg.tau_s).exp();
         let (_, sd2) = self.split();
@@ -122,6 +139,7 @@ impl SpatioTemporalMap {
     }
 
     fn add_point(&mut self, x: &Vector3<f64>, a: &Vector3<f64>) {
+        self.generation += 1;
         if self.c.len() >= self.cfg.capacity {
             // Marginalise the point farthest from x.
             let (j, _) = self.c.iter().enumerate().map(|(j, c)| (j, (c - x).norm())).fold((0, -1.0), |b, v| if v.1 > b.1 { v } else { b });
@@ -193,27 +211,92 @@ impl SpatioTemporalMap {
             return false;
         }
         self.advance(t);
-        let near = self.c.iter().zip(&self.axes).any(|(c, a)| (c - pos).norm() < self.cfg.merge_radius && self.kappa(pos, axis, c, a) > 0.5);
-        if !near {
+        if !self.near(pos, axis) {
             self.add_point(pos, axis);
         }
-        let m = self.c.len();
         let (w, q) = self.weights(pos, axis);
-        let mut h = DVector::zeros(2 * m);
-        for j in 0..m {
-            h[j] = w[j];
-            h[m + j] = w[j];
-        }
-        let ph = &self.p * &h;
-        let s = h.dot(&ph) + r + self.cfg.prior_sigma.powi(2) * (1.0 - q);
-        let k = &ph / s;
+        let ph = self.p_h(&w);
+        let hph = Self::h_dot(&w, &ph);
+        self.kalman_update(&w, q, &ph, hph, y, r);
+        true
+    }
+
+    fn near(&self, pos: &Vector3<f64>, axis: &Vector3<f64>) -> bool {
+        self.c.iter().zip(&self.axes).any(|(c, a)| (c - pos).norm() < self.cfg.merge_radius && self.kappa(pos, axis, c, a) > 0.5)
+    }
+
+    /// P h for h = [w; w]: (P[:, s] + P[:, d]) w, as two products.
+    fn p_h(&self, w: &DVector<f64>) -> DVector<f64> {
+        let m = w.len();
+        let mut ph = self.p.columns(0, m) * w;
+        ph.gemv(1.0, &self.p.columns(m, m), w, 1.0);
+        ph
+    }
+
+    /// h'v for h = [w; w].
+    fn h_dot(w: &DVector<f64>, v: &DVector<f64>) -> f64 {
+        let m = w.len();
+        w.dot(&v.rows(0, m)) + w.dot(&v.rows(m, m))
+    }
+
+    /// The scalar update of the three axes' means and the shared P by y (variance r) at a place of
+    /// weights w, projected fraction q, with P h and h'P h.
+    fn kalman_update(&mut self, w: &DVector<f64>, q: f64, ph: &DVector<f64>, hph: f64, y: &Vector3<f64>, r: f64) {
+        self.generation += 1;
+        let s = hph + r + self.cfg.prior_sigma.powi(2) * (1.0 - q);
+        let k = ph / s;
         for (ax, mu) in self.mu.iter_mut().enumerate() {
-            let nu = y[ax] - h.dot(mu);
+            let nu = y[ax] - Self::h_dot(w, mu);
             *mu += &k * nu;
         }
         // P ← P − k (Ph)' (rank one, in place; P stays symmetric since k ∝ Ph).
-        self.p.ger(-1.0, &k, &ph, 1.0);
-        true
+        self.p.ger(-1.0, &k, ph, 1.0);
+    }
+
+    /// The map advanced to `t` (as an observation there would) and what a prediction and an
+    /// update at `pos`, `axis` need: [`Self::predicted`], then [`Self::update`] if it is taken.
+    /// Non-finite input gives a `Prepared` whose update is refused.
+    pub fn prepare(&mut self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>) -> Prepared {
+        let finite = pos.iter().chain(axis.iter()).all(|v| v.is_finite());
+        if finite {
+            self.advance(t);
+        }
+        let near = (finite && !self.c.is_empty() && self.near(pos, axis)).then(|| {
+            let (w, q) = self.weights(pos, axis);
+            let ph = self.p_h(&w);
+            let hph = Self::h_dot(&w, &ph);
+            (w, q, ph, hph)
+        });
+        Prepared { t, pos: *pos, axis: *axis, generation: self.generation, near }
+    }
+
+    /// The prediction at the prepared place and time (what [`Self::predict`] gives there).
+    pub fn predicted(&self, p: &Prepared) -> MapPrediction {
+        match &p.near {
+            Some((w, q, _, hph)) if p.generation == self.generation => {
+                let sigma2 = self.cfg.prior_sigma.powi(2);
+                let var = (hph + sigma2 * (1.0 - q)).clamp(1e-12 * sigma2, sigma2);
+                let mean = |mu: &DVector<f64>| Self::h_dot(w, mu);
+                MapPrediction { b: Vector3::new(mean(&self.mu[0]), mean(&self.mu[1]), mean(&self.mu[2])), cov: Matrix3::identity() * var, support: self.c.len() }
+            }
+            _ => self.predict(p.t, &p.pos, &p.axis),
+        }
+    }
+
+    /// [`Self::observe`] at the prepared place and time, reusing what was prepared unless the map
+    /// changed since.
+    pub fn update(&mut self, p: Prepared, y: &Vector3<f64>, cov: &Matrix3<f64>) -> bool {
+        match p.near {
+            Some((w, q, ph, hph)) if p.generation == self.generation => {
+                let r = cov.diagonal().max();
+                if !(y.iter().all(|v| v.is_finite()) && r > 0.0 && r.is_finite()) {
+                    return false;
+                }
+                self.kalman_update(&w, q, &ph, hph, y, r);
+                true
+            }
+            _ => self.observe(p.t, &p.pos, &p.axis, y, cov),
+        }
     }
 
     /// NIS of a new observation against the map, (y − μ)' (Σ_map + C)⁻¹ (y − μ) ~ χ²(3), with the
@@ -223,9 +306,16 @@ impl SpatioTemporalMap {
         super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
     }
 
+    /// [`Self::nis`] at a prepared place and time.
+    pub fn nis_at(&self, at: &Prepared, y: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(f64, MapPrediction)> {
+        let pred = self.predicted(at);
+        super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
+    }
+
     /// A change detector's "reset": the dynamic part has changed completely (a distorter appeared or
     /// moved): μ_d = 0, P_dd = σ_d² K, P_sd = 0; the static part is kept.
     pub fn reset_dynamic(&mut self) {
+        self.generation += 1;
         let m = self.c.len();
         let (_, sd2) = self.split();
         for mu in &mut self.mu {
@@ -248,6 +338,7 @@ impl SpatioTemporalMap {
     /// the map back to the prior, never past it (P ← f·P did, and the mean's weights far from the
     /// inducing points then multiplied a state that was no longer the field's).
     pub fn inflate(&mut self, factor: f64) {
+        self.generation += 1;
         let f = factor.max(1.0);
         let m = self.c.len();
         let (ss2, sd2) = self.split();
@@ -350,6 +441,37 @@ mod tests {
         assert!((near.b - Vector3::new(1.0, 2.0, 3.0)).norm() < 0.05 && near.cov[(0, 0)] < 0.01, "{near:?}");
         let far = m.predict(500_000_000, &Vector3::new(500.0, 0.0, 0.0), &Z);
         assert!(far.b.norm() < 1e-6 && (far.cov[(0, 0)] - 4.0).abs() < 1e-6, "{far:?}");
+    }
+
+    #[test]
+    fn a_prepared_prediction_and_update_are_predict_and_observe() {
+        // Two maps fed the same wandering coil, one by predict + observe, one by prepare +
+        // predicted + update (an alarm's inflate between, every fifth a refused update): the same
+        // predictions and the same state, to rounding.
+        let cfg = MapConfig { capacity: 24, scales: [0.4, 1.0, 3.0], ..MapConfig::default() };
+        let (mut a, mut b) = (SpatioTemporalMap::new(cfg), SpatioTemporalMap::new(cfg));
+        for k in 0..400i64 {
+            let s = k as f64 * 0.07;
+            let (t, pos) = (k * 16_666_667, Vector3::new(90.0 * (0.5 * s).sin(), 60.0 * (0.23 * s).cos(), 20.0 * s.sin()));
+            let (y, cov) = (Vector3::new(1.0 + 0.1 * s.cos(), -0.4, 0.2 * s.sin()), Matrix3::identity() * 0.05);
+            let want = a.predict(t, &pos, &Z);
+            let at = b.prepare(t, &pos, &Z);
+            let got = b.predicted(&at);
+            assert!((want.b - got.b).amax() < 1e-9 && (want.cov - got.cov).amax() < 1e-9, "{k}: {want:?} vs {got:?}");
+            if k % 37 == 0 {
+                a.inflate(2.0);
+                b.inflate(2.0);
+            }
+            if k % 5 != 0 {
+                assert!(a.observe(t, &pos, &Z, &y, &cov));
+                assert!(b.update(at, &y, &cov));
+            }
+        }
+        assert_eq!(a.len(), b.len());
+        assert!((&a.p - &b.p).amax() < 1e-9 && (0..3).all(|i| (&a.mu[i] - &b.mu[i]).amax() < 1e-9));
+        // A prepared update of non-finite data is refused, as observe refuses it.
+        let at = b.prepare(400 * 16_666_667, &Vector3::zeros(), &Z);
+        assert!(!b.update(at, &Vector3::new(f64::NAN, 0.0, 0.0), &Matrix3::identity()));
     }
 
     #[test]

@@ -67,7 +67,7 @@ pub use bend::{estimate_bend, tip_kinematics, AxisMeasurement, BendEstimate, Ben
 pub use bias_state::{BiasState, BiasUpdate, SmoothBiasState, SmoothBiasUpdate};
 pub use change::{ChangeConfig, ChangeDecision, ChangeDetector};
 pub use map::{DistortionMap, MapConfig, MapPrediction};
-pub use map_kf::SpatioTemporalMap;
+pub use map_kf::{Prepared, SpatioTemporalMap};
 pub use outliers::{Gate, GateConfig, Rejection, RejectionCounts};
 pub use patent::{patent_bias, EmSample, OpticalFix, PatentBias, PatentError};
 
