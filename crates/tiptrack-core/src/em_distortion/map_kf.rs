@@ -23,6 +23,9 @@
 //! 2M-vector product), O(M³) when the inducing set changes. One covariance P serves the three
 //! axes (the observation variance used is the largest diagonal element: conservative on the others).
 
+use std::cell::RefCell;
+use std::collections::VecDeque;
+
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 
 use super::map::{MapConfig, MapPrediction};
@@ -47,7 +50,16 @@ pub struct SpatioTemporalMap {
     p: DMatrix<f64>,
     /// Bumped by every change of the state: a [`Prepared`] of another generation is recomputed.
     generation: u64,
+    /// Bumped by every change of the inducing set (what w depends on).
+    set_generation: u64,
+    /// The latest places' (position, axis, set generation) → (w, q): a coil's place is queried
+    /// when its sample arrives and again when the optical frame after it is learned from.
+    recent: RefCell<VecDeque<(Vector3<f64>, Vector3<f64>, u64, DVector<f64>, f64)>>,
 }
+
+/// Places whose weights are kept (a few samples' worth: the optical frame after a sample arrives
+/// within ~2 EM samples).
+const RECENT: usize = 8;
 
 /// What an observation at one place and time needs, computed once ([`SpatioTemporalMap::prepare`])
 /// for the prediction a gate or a change detector weighs and for the update that may follow:
@@ -66,7 +78,7 @@ pub struct Prepared {
 impl SpatioTemporalMap {
     /// An empty map (the prior everywhere).
     pub fn new(cfg: MapConfig) -> Self {
-        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0), generation: 0 }
+        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0), generation: 0, set_generation: 0, recent: RefCell::new(VecDeque::with_capacity(RECENT)) }
     }
 
     /// Number of inducing points.
@@ -124,22 +136,30 @@ impl SpatioTemporalMap {
         // observation's cost at 128 points).
         self.p.view_mut((0, m), (m, m)).scale_mut(rho);
         self.p.view_mut((m, 0), (m, m)).scale_mut(rho);
-        let mut dd = self.p.view_mut((m, m), (m, m));
-        dd.scale_mut(rho * rho);
-        dd.zip_apply(&self.k, |p, k| *p += (1.0 - rho * rho) * sd2 * k);
+        let (r2, c) = (rho * rho, (1.0 - rho * rho) * sd2);
+        self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p = r2 * *p + c * k);
         self.t = Some(t);
     }
 
     /// w = K⁻¹ κ(C, x) and the projected fraction q = κ(x, C) w.
     fn weights(&self, x: &Vector3<f64>, a: &Vector3<f64>) -> (DVector<f64>, f64) {
+        let mut recent = self.recent.borrow_mut();
+        if let Some((.., w, q)) = recent.iter().find(|(p, ax, g, ..)| p == x && ax == a && *g == self.set_generation) {
+            return (w.clone(), *q);
+        }
         let kx = DVector::from_fn(self.c.len(), |j, _| self.kappa(x, a, &self.c[j], &self.axes[j]));
         let w = self.kchol.as_ref().expect("inducing set non-empty").solve(&kx);
-        let q = kx.dot(&w);
-        (w, q.clamp(0.0, 1.0))
+        let q = kx.dot(&w).clamp(0.0, 1.0);
+        if recent.len() == RECENT {
+            recent.pop_front();
+        }
+        recent.push_back((*x, *a, self.set_generation, w.clone(), q));
+        (w, q)
     }
 
     fn add_point(&mut self, x: &Vector3<f64>, a: &Vector3<f64>) {
         self.generation += 1;
+        self.set_generation += 1;
         if self.c.len() >= self.cfg.capacity {
             // Marginalise the point farthest from x.
             let (j, _) = self.c.iter().enumerate().map(|(j, c)| (j, (c - x).norm())).fold((0, -1.0), |b, v| if v.1 > b.1 { v } else { b });
@@ -201,6 +221,8 @@ impl SpatioTemporalMap {
             Some(ch) if ch.l_dirty()[(m, m)].is_finite() && ch.l_dirty()[(m, m)] > 0.0 => Some(ch),
             _ => Cholesky::new(self.k.clone()),
         };
+        // Weights cached while the set was changing are not the new set's.
+        self.set_generation += 1;
     }
 
     /// Add one bias observation `y` (covariance `cov`; its largest diagonal element is used) at
@@ -549,7 +571,13 @@ mod tests {
         for k in 0..2000i64 {
             let s = k as f64 * 0.05;
             let pos = Vector3::new(120.0 * (0.7 * s).sin(), 90.0 * (0.31 * s).cos(), 40.0 * (1.3 * s).sin() + 0.02 * k as f64);
+            // Queried before its observation (weights cached), then after (the set may have changed).
+            let _ = m.predict(k * 16_666_667, &pos, &Z);
             m.observe(k * 16_666_667, &pos, &Z, &Vector3::new(1.0, -0.5, 0.2), &(Matrix3::identity() * 0.04));
+            let (w, q) = m.weights(&pos, &Z);
+            let kx = DVector::from_fn(m.len(), |j, _| m.kappa(&pos, &Z, &m.c[j], &m.axes[j]));
+            let fresh = m.kmat().cholesky().unwrap().solve(&kx);
+            assert!((&w - &fresh).amax() < 1e-6 * fresh.amax().max(1.0) && (q - kx.dot(&fresh).clamp(0.0, 1.0)).abs() < 1e-9, "{k}: cached weights of another set");
             if k % 50 == 49 {
                 let k_now = m.kmat();
                 assert_eq!(m.k, k_now, "K kept entry by entry");
