@@ -545,8 +545,11 @@ fn inflate(b: &mut Base, dt: f64) {
 
 /// The bend's share of the tip's white-acceleration PSD (mm²/s³ per axis): the tip moves with the
 /// segment by ∂p/∂u u̇, |∂p/∂u| = L/2 + d at u = 0 (bend.rs: A = L f + d g, f(0) = ½, g(0) = 1),
-/// and the bending mode's u has PSD q_b. The fusion center has one motion model, so this is
-/// carried at all times (the patent's "maneuvering model" once deflected, \[0039\], always on).
+/// and the bending mode's u has PSD q_b. The fusion center has one motion model: this enters it
+/// weighted by the bending mode's probability, decided per block of time as the q is
+/// (em_correction.rs `decide_bend`; the patent's "maneuvering model" once deflected, \[0039\]).
+/// Carried at all times instead, it made the stated covariance about twice the error's
+/// (ANEES 1.1–1.8 in every room; docs/results.md, session 19).
 pub(crate) fn tip_process_noise(f: &FlexibleSegment) -> f64 {
     (0.5 * f.length_mm + f.tip_beyond_mm).powi(2) * BENDING_Q
 }

@@ -170,8 +170,12 @@ pub(crate) struct EmCorrection {
     /// The EM's noise over the datasheet's as its samples show it (`observe_noise`).
     noise_scale: f64,
     center: FusionCenter<6>,
-    /// The estimator's shared q schedule, with the bend's process noise added (deflection.rs).
+    /// The estimator's shared q schedule, with the bend's process noise added (deflection.rs)
+    /// weighted by `bend_weight`.
     model: ScheduledVelocity,
+    /// With a bend state: the bending mode's probability per block of reference time, decided
+    /// (`decide_bend`) before any filter here predicts into the block, as the q schedule is.
+    bend_weight: Option<Arc<QSchedule>>,
     /// `tiptrack` with a `flexible` segment: the bend as state, and the optical tool's own track of
     /// the tip through the bend (it replaces the rigid optical track in this method's center).
     bend: Option<Bend>,
@@ -351,8 +355,14 @@ impl EmCorrection {
         // not seen); a rigid tool's own coil has none to carry.
         let flexible = s.flexible.as_ref().filter(|_| method == Method::Tiptrack && index != SELF_COIL);
         // With the bend as state the tip also moves with the segment: its white-acceleration PSD
-        // adds the bend's through ∂p/∂u (deflection.rs).
-        let model = ScheduledVelocity::new(schedule.clone(), flexible.map_or(0.0, tip_process_noise));
+        // adds the bend's through ∂p/∂u (deflection.rs) …
+        // … weighted by the bending mode's probability (the mixture's noise; before the first
+        // decision, the whole of it).
+        let bend_weight = flexible.map(|_| Arc::new(QSchedule::new(1.0, crate::motion_noise::BLOCK_NS)));
+        let model = match &bend_weight {
+            Some(w) => ScheduledVelocity::with_weight(schedule.clone(), flexible.map_or(0.0, tip_process_noise), w.clone()),
+            None => ScheduledVelocity::new(schedule.clone(), flexible.map_or(0.0, tip_process_noise)),
+        };
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();
         let fc = FusionCenterConfig { sensors: n, window_ns: config.reorder_window_ns(), future_tolerance_ns: config.future_tolerance_ns() };
@@ -391,6 +401,7 @@ impl EmCorrection {
             stale_ns: config.sensors.iter().map(SensorConfig::stale_timeout_ns).collect(),
             tip_map,
             bend,
+            bend_weight,
             method,
             sensor_name: s.name.clone(),
             last_tip_bias: None,
@@ -469,6 +480,7 @@ impl EmCorrection {
     /// A pose of shaft coil `index` (CoilToEmTracker), `t_ns` on the reference clock with σ
     /// `timing_sd_s` (an online clock's).
     pub(crate) fn on_coil(&mut self, index: usize, t_ns: Nanos, timing_sd_s: f64, matrix: &Mat4) {
+        self.decide_bend(t_ns);
         if index != self.coil.index {
             return;
         }
@@ -569,6 +581,7 @@ impl EmCorrection {
         r: &Matrix<3, 3>,
         track: &LocalTrack<6>,
     ) {
+        self.decide_bend(t_ns);
         if sensor == self.optical {
             self.on_optical(t_ns, matrix);
         }
@@ -672,6 +685,16 @@ impl EmCorrection {
         }
     }
 
+    /// Fixes the bend's weight in the tip's process noise for every block up to `t_ns` not
+    /// decided yet: the bending mode's probability predicted to `t_ns` from what is known now.
+    fn decide_bend(&self, t_ns: Nanos) {
+        let (Some(w), Some(b)) = (&self.bend_weight, &self.bend) else { return };
+        if w.decided_until_ns().is_some_and(|end| t_ns < end) {
+            return;
+        }
+        w.decide(t_ns, b.state.bend_at(t_ns).2.clamp(0.0, 1.0));
+    }
+
     /// The tip's axis at `t_ns` through the bend state (`tiptrack` with a flexible segment), with
     /// its covariance (deflection.rs `tip_axis`); `None` without a bend state or a base.
     pub(crate) fn tip_axis(&self, t_ns: Nanos) -> Option<TipAxis> {
@@ -682,6 +705,7 @@ impl EmCorrection {
     /// the sensors used whose latest track reached this center within their stale timeout of `t_ns`;
     /// `None` when there is none (every track here coasting: nothing current is known).
     pub(crate) fn fuse(&mut self, t_ns: Nanos) -> Option<(Vector<6>, Matrix<6, 6>, Vec<usize>)> {
+        self.decide_bend(t_ns);
         let mut f = self.center.fuse_with(t_ns, Fusion::Optimal).ok()?;
         let fresh: Vec<usize> = self.center.used_sensors().iter().copied().filter(|&i| self.fresh(i, t_ns)).collect();
         // Bridging: the EM track, alone, was filtered without the map's error (`on_measurement`);

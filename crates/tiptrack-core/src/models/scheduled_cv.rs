@@ -132,7 +132,9 @@ impl QSchedule {
     }
 }
 
-/// CV with q(t) from a shared `QSchedule` plus a constant `extra_q` (mm²/s³ per axis).
+/// CV with q(t) from a shared `QSchedule` plus `extra_q` (mm²/s³ per axis), constant or weighted
+/// by a second shared schedule w(t) ∈ [0, 1] (a mode's probability: the mixture's noise, Q linear
+/// in q, so E[Q] = Q(q) + Q(w extra_q)).
 ///
 /// `process_noise(dt)` / `predict_covariance(p, dt)` know no absolute time and use the latest
 /// decision; the `_over` methods, which the trackers, the fusion center and the centralized filter
@@ -141,23 +143,41 @@ impl QSchedule {
 pub struct ScheduledVelocity {
     schedule: Arc<QSchedule>,
     extra_q: f64,
+    weight: Option<Arc<QSchedule>>,
 }
 
 impl ScheduledVelocity {
     pub fn new(schedule: Arc<QSchedule>, extra_q: f64) -> Self {
-        Self { schedule, extra_q }
+        Self { schedule, extra_q, weight: None }
+    }
+
+    /// `extra_q` weighted by the schedule `weight` (its values in [0, 1]).
+    pub fn with_weight(schedule: Arc<QSchedule>, extra_q: f64, weight: Arc<QSchedule>) -> Self {
+        Self { schedule, extra_q, weight: Some(weight) }
     }
 
     fn now(&self) -> ConstantVelocity {
-        ConstantVelocity::new(self.schedule.current() + self.extra_q)
+        let w = self.weight.as_ref().map_or(1.0, |w| w.current());
+        ConstantVelocity::new(self.schedule.current() + w * self.extra_q)
+    }
+
+    fn forwards(&self, t0_ns: Nanos, t1_ns: Nanos) -> [f64; 4] {
+        match &self.weight {
+            None => self.schedule.terms(t0_ns, t1_ns, self.extra_q),
+            Some(w) => {
+                let [t, a, b, c] = self.schedule.terms(t0_ns, t1_ns, 0.0);
+                let [_, wa, wb, wc] = w.terms(t0_ns, t1_ns, 0.0);
+                [t, a + self.extra_q * wa, b + self.extra_q * wb, c + self.extra_q * wc]
+            }
+        }
     }
 
     fn terms_over(&self, t0_ns: Nanos, t1_ns: Nanos) -> [f64; 4] {
         if t1_ns >= t0_ns {
-            self.schedule.terms(t0_ns, t1_ns, self.extra_q)
+            self.forwards(t0_ns, t1_ns)
         } else {
             // Backwards (an inspection moving a track back): the noise of the same interval forwards.
-            let [t, a, b, c] = self.schedule.terms(t1_ns, t0_ns, self.extra_q);
+            let [t, a, b, c] = self.forwards(t1_ns, t0_ns);
             [-t, a, b, c]
         }
     }
@@ -253,6 +273,32 @@ mod tests {
         // Before the first decision: the initial q; after the last: the latest.
         assert!((m.process_noise_over(-100 * MS, -50 * MS)[(3, 3)] - 100.0 * 0.05).abs() < 1e-12);
         assert!((m.process_noise_over(1_000 * MS, 1_100 * MS)[(3, 3)] - 5e4 * 0.1).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_weighted_extra_adds_its_weight_of_the_extra_per_block() {
+        // q 3e3 then 5e4 (changing()); the extra 1e4 weighted 0 on blocks 0..=2, 0.5 on 3..=5.
+        let w = Arc::new(QSchedule::new(1.0, 50 * MS));
+        assert!(w.decide(120 * MS, 0.0));
+        assert!(w.decide(260 * MS, 0.5));
+        let m = ScheduledVelocity::with_weight(changing(), 1e4, w);
+        let q = m.process_noise_over(100 * MS, 200 * MS);
+        assert!((q[(3, 3)] - (3e3 * 0.05 + (5e4 + 0.5e4) * 0.05)).abs() < 1e-9);
+        // Weighted 1 throughout it is the unweighted model.
+        let full = ScheduledVelocity::with_weight(changing(), 1e4, Arc::new(QSchedule::new(1.0, 50 * MS)));
+        let plain = ScheduledVelocity::new(changing(), 1e4);
+        let p = Matrix::<6, 6>::from_fn(|i, j| if i == j { 2.0 + i as f64 } else { 0.1 });
+        for (t0, t1) in [(0, 16_666_667), (-5 * MS, 123 * MS), (140 * MS, 290 * MS)] {
+            let (a, b) = (full.predict_covariance_over(&p, t0, t1), plain.predict_covariance_over(&p, t0, t1));
+            assert!((a - b).abs().max() <= 1e-12 * b.abs().max(), "{t0} {t1}");
+        }
+        // And composes over split intervals.
+        let m2 = ScheduledVelocity::with_weight(changing(), 1e4, Arc::new(QSchedule::new(0.25, 50 * MS)));
+        let (a, b, c) = (10 * MS, 149 * MS, 301 * MS);
+        let f = m2.transition(c - b);
+        let whole = m2.process_noise_over(a, c);
+        let split = f * m2.process_noise_over(a, b) * f.transpose() + m2.process_noise_over(b, c);
+        assert!((whole - split).abs().max() <= 1e-12 * whole.abs().max());
     }
 
     #[test]
