@@ -100,11 +100,13 @@ def test_cpp_server_feeds_serve(peer: Path) -> None:
     assert abs(optical["clock_offset_plus_latency_min_ms"]) < 1000
 
 
-def test_cpp_sensor_ranges_feed_an_acoustic_sensor(peer: Path) -> None:
-    """The library's SENSOR (its packed milli·metre unit, igtl::Unit) read as ranges: every message
-    taken, and the acoustic track at the point the C++ peer measured from."""
+@pytest.mark.parametrize("mode", ["ranges", "ndranges"])
+def test_cpp_sensor_ranges_feed_an_acoustic_sensor(peer: Path, mode: str) -> None:
+    """The library's SENSOR (its packed milli·metre unit, igtl::Unit), or its NDARRAY (float32, one
+    value per beacon, mm), read as ranges: every message taken, and the acoustic track at the point
+    the C++ peer measured from."""
     up = free_port()
-    proc = subprocess.Popen([str(peer), "ranges", str(up), "40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    proc = subprocess.Popen([str(peer), mode, str(up), "40"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
         assert proc.stdout is not None and proc.stdout.readline().startswith("LISTENING")

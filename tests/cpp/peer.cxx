@@ -8,6 +8,7 @@
 //   peer ranges PORT N        the same with N SENSOR messages "AcousticRanges" at 20 Hz: the
 //                             ranges from (10, 20, 30) mm to the 4 beacons below, in the
 //                             library's packed milli·metre unit (igtl::Unit).
+//   peer ndranges PORT N      the same ranges as N NDARRAY messages (float32, SIZE {4}).
 //
 // Printed lines, one per message:  RECV <device> <sec> <frac> <12 numbers R11 R21 R31 .. TZ>
 // Exit code 0 on success; every failure names what failed on stderr and exits non-zero.
@@ -19,6 +20,7 @@
 
 #include "igtlClientSocket.h"
 #include "igtlMessageHeader.h"
+#include "igtlNDArrayMessage.h"
 #include "igtlOSUtil.h"
 #include "igtlSensorMessage.h"
 #include "igtlServerSocket.h"
@@ -102,7 +104,16 @@ static int drain(igtl::ClientSocket::Pointer socket, int n) {
   return 0;
 }
 
-static int run_ranges(int port, int n) {
+// The range from the peer's tip (10, 20, 30) mm to beacon b.
+static double range_to(int b) {
+  const double tip[3] = {10.0, 20.0, 30.0};
+  double d = 0;
+  for (int i = 0; i < 3; ++i) d += (tip[i] - BEACONS[b][i]) * (tip[i] - BEACONS[b][i]);
+  return std::sqrt(d);
+}
+
+// N range messages at 20 Hz: SENSOR in packed mm, or NDARRAY float32 of SIZE {4}.
+static int run_ranges(int port, int n, bool ndarray) {
   igtl::ServerSocket::Pointer server = igtl::ServerSocket::New();
   igtl::ClientSocket::Pointer socket = accept_one(port, server);
   if (!socket.IsNotNull()) return fail("no client within 10 s");
@@ -111,17 +122,25 @@ static int run_ranges(int port, int n) {
   unit->Init();
   unit->SetPrefix(IGTL_UNIT_PREFIX_MILLI);
   unit->Append(IGTL_UNIT_SI_BASE_METER, 1);
-  const double tip[3] = {10.0, 20.0, 30.0};
   for (int k = 0; k < n; ++k) {
-    igtl::SensorMessage::Pointer msg = igtl::SensorMessage::New();
-    msg->SetDeviceName("AcousticRanges");
-    msg->SetLength(4);
-    msg->SetUnit(unit);
-    for (int b = 0; b < 4; ++b) {
-      double d = 0;
-      for (int i = 0; i < 3; ++i) d += (tip[i] - BEACONS[b][i]) * (tip[i] - BEACONS[b][i]);
-      msg->SetValue(b, std::sqrt(d));
+    igtl::MessageBase::Pointer msg;
+    igtl::Array<igtlFloat32> array;
+    if (ndarray) {
+      array.SetSize(igtl::ArrayBase::IndexType(1, 4));
+      // The raw array, not Array::SetValue (which scales its index by the element size).
+      igtlFloat32* values = static_cast<igtlFloat32*>(array.GetRawArray());
+      for (int b = 0; b < 4; ++b) values[b] = static_cast<igtlFloat32>(range_to(b));
+      igtl::NDArrayMessage::Pointer nd = igtl::NDArrayMessage::New();
+      nd->SetArray(igtl::NDArrayMessage::TYPE_FLOAT32, &array);
+      msg = nd;
+    } else {
+      igtl::SensorMessage::Pointer sn = igtl::SensorMessage::New();
+      sn->SetLength(4);
+      sn->SetUnit(unit);
+      for (int b = 0; b < 4; ++b) sn->SetValue(b, range_to(b));
+      msg = sn;
     }
+    msg->SetDeviceName("AcousticRanges");
     ts->GetTime();
     msg->SetTimeStamp(ts);
     msg->Pack();
@@ -158,7 +177,8 @@ static int run_server(int port, int n) {
 int main(int argc, char** argv) {
   if (argc == 5 && std::strcmp(argv[1], "client") == 0) return run_client(argv[2], std::atoi(argv[3]), std::atoi(argv[4]));
   if (argc == 4 && std::strcmp(argv[1], "server") == 0) return run_server(std::atoi(argv[2]), std::atoi(argv[3]));
-  if (argc == 4 && std::strcmp(argv[1], "ranges") == 0) return run_ranges(std::atoi(argv[2]), std::atoi(argv[3]));
-  std::fprintf(stderr, "usage: peer client HOST PORT N | peer server PORT N | peer ranges PORT N\n");
+  if (argc == 4 && std::strcmp(argv[1], "ranges") == 0) return run_ranges(std::atoi(argv[2]), std::atoi(argv[3]), false);
+  if (argc == 4 && std::strcmp(argv[1], "ndranges") == 0) return run_ranges(std::atoi(argv[2]), std::atoi(argv[3]), true);
+  std::fprintf(stderr, "usage: peer client HOST PORT N | peer server PORT N | peer ranges PORT N | peer ndranges PORT N\n");
   return 2;
 }

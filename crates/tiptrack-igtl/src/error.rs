@@ -58,6 +58,10 @@ pub enum DecodeError {
     StringLength { declared: u16, actual: usize },
     #[error("SENSOR declares LARRAY {larray} ({expected} bytes) but content is {actual} bytes")]
     SensorLength { larray: u8, expected: usize, actual: usize },
+    #[error("NDARRAY scalar type {code} is none of OpenIGTLink's (2-7 integers, 10 float32, 11 float64, 13 complex)")]
+    NdArrayType { code: u8 },
+    #[error("NDARRAY of {dim} dimensions, {elements} elements, needs {expected} bytes of content but has {actual}")]
+    NdArrayLength { dim: u8, elements: usize, expected: usize, actual: usize },
 }
 
 /// A value cannot be represented on the wire. Nothing is ever truncated silently.
@@ -79,4 +83,8 @@ pub enum EncodeError {
     NeedsVersion2 { what: &'static str },
     #[error("timestamp {nanos} ns is outside 0 ..= 2^32 s - 1 ns, the OpenIGTLink range")]
     TimestampOutOfRange { nanos: i64 },
+    #[error("{field}: {value} is not a value of {as_type}")]
+    NotRepresentable { field: &'static str, value: String, as_type: &'static str },
+    #[error("NDARRAY of SIZE {size:?} needs {expected} values, got {got}")]
+    NdArrayShape { size: Vec<u16>, expected: usize, got: usize },
 }

@@ -31,8 +31,8 @@ pub use frame::{Frame, FrameDecoder, Limits, DEFAULT_MAX_BODY_SIZE};
 pub use header::{ExtHeader, Header, EXT_HEADER_SIZE, HEADER_SIZE};
 pub use message::{CrcCheck, Message};
 pub use messages::{
-    Content, Position, PositionForm, QtData, QtDataElement, Query, Sensor, StartTracking, Status, StringMessage, TData,
-    TDataElement, Transform,
+    Content, NdArray, Position, PositionForm, QtData, QtDataElement, Query, ScalarType, Sensor, StartTracking, Status,
+    StringMessage, TData, TDataElement, Transform,
 };
 pub use metadata::{MetaEntry, Metadata};
 pub use timestamp::Timestamp;

@@ -45,6 +45,8 @@ fn samples() -> Vec<Content> {
         Content::String(StringMessage::text("hello Slicer µ")),
         Content::Sensor(Sensor { status: 0, unit: 0x0001_0000_0000_0000, data: vec![0.1, -3.0, 1e300] }),
         Content::Sensor(Sensor::default()),
+        Content::NdArray(NdArray { scalar_type: ScalarType::Float32, size: vec![2, 3], data: vec![0.5, -1.0, 2.0, 0.0, 4.0, 8.0] }),
+        Content::NdArray(NdArray::vector(&[250.0, 1e-300, -7.0]).unwrap()),
         Content::Query(Query::GetTransform),
         Content::Query(Query::StartTransform),
         Content::Query(Query::StopTransform),

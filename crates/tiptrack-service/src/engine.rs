@@ -315,9 +315,18 @@ impl Engine {
             }
             Content::Sensor(sn) => match sensor {
                 Some(i) if self.config.sensors[i].kind == crate::config::SensorKind::Acoustic => {
-                    poses += usize::from(self.on_ranges(i, stamp, arrival_ns, sn, transform_status()));
+                    poses += usize::from(self.on_ranges(i, stamp, arrival_ns, Some((&sn.data[..], sn.length_to_mm())), transform_status()));
                 }
                 // A SENSOR for a posed sensor says nothing it can use.
+                Some(i) => self.sensors[i].malformed += 1,
+                None => unknown.push(header_name()),
+            },
+            // NDARRAY carries no unit: ranges in mm, as configured. A matrix or complex values
+            // are not one range per beacon (counted malformed).
+            Content::NdArray(nd) => match sensor {
+                Some(i) if self.config.sensors[i].kind == crate::config::SensorKind::Acoustic => {
+                    poses += usize::from(self.on_ranges(i, stamp, arrival_ns, nd.as_vector().map(|v| (v, Some(1.0))), transform_status()));
+                }
                 Some(i) => self.sensors[i].malformed += 1,
                 None => unknown.push(header_name()),
             },
@@ -381,24 +390,30 @@ impl Engine {
 
     /// An acoustic sensor's SENSOR message: one range per beacon (NaN: no answer), in mm or
     /// another length unit. Whether it was measured (given to the pipeline).
-    fn on_ranges(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, sn: &tiptrack_igtl::Sensor, status: Option<String>) -> bool {
+    /// `values`: the message's values and their factor to mm (`None`: a unit that is not a
+    /// length); `None` if the message holds no vector of values (an NDARRAY matrix).
+    fn on_ranges(&mut self, i: usize, stamp: Option<i64>, arrival_ns: i64, values: Option<(&[f64], Option<f64>)>, status: Option<String>) -> bool {
         let (t_sensor, ok) = self.received(i, stamp, arrival_ns, status.as_deref());
         let (beacons, s) = (self.config.sensors[i].beacons_mm.len(), &mut self.sensors[i]);
         if !ok {
             s.invalid_status += 1;
             return false;
         }
-        let Some(to_mm) = sn.length_to_mm() else {
+        let Some((data, to_mm)) = values else {
+            s.malformed += 1;
+            return false;
+        };
+        let Some(to_mm) = to_mm else {
             s.wrong_unit += 1;
             return false;
         };
-        if sn.data.len() != beacons {
+        if data.len() != beacons {
             s.malformed += 1;
             return false;
         }
         s.valid += 1;
         s.last_valid_arrival_ns = Some(arrival_ns);
-        let sample = Sample::Ranges { mm: sn.data.iter().map(|r| r * to_mm).collect() };
+        let sample = Sample::Ranges { mm: data.iter().map(|r| r * to_mm).collect() };
         self.pipeline.on_sample(i, t_sensor, arrival_ns, &sample);
         true
     }
@@ -598,6 +613,37 @@ mod tests {
         assert_eq!(e.connections()[&1].unknown_devices.get("Unknown"), Some(&2));
         let poses = seen.lock().unwrap().iter().filter(|(_, s)| matches!(s, Sample::Pose { .. })).count();
         assert_eq!(poses, 4, "the valid ones, each once");
+    }
+
+    #[test]
+    fn ndarray_ranges_reach_an_acoustic_sensor_and_anything_else_is_counted() {
+        use tiptrack_igtl::{NdArray, ScalarType};
+        let mut acoustic = SensorConfig::new("acoustic", "AcousticRanges", SensorKind::Acoustic);
+        acoustic.beacons_mm = vec![[-150.0, -150.0, -100.0], [150.0, -150.0, -120.0], [0.0, 170.0, -90.0], [20.0, 10.0, 150.0]];
+        let stylus = SensorConfig::new("stylus", "StylusToTracker", SensorKind::Optical);
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let mut e = Engine::new(ServiceConfig::with_sensors(vec![acoustic, stylus]), Box::new(Spy(seen.clone())));
+        let nd = |t: ScalarType, size: Vec<u16>, data: Vec<f64>| Content::NdArray(NdArray { scalar_type: t, size, data });
+        // float64 and int16 vectors of four ranges (mm), a 4 × 1 column: taken.
+        let r = vec![250.0, 260.0, 270.0, 280.0];
+        assert_eq!(e.on_frame(1, 10, &stamped("AcousticRanges", nd(ScalarType::Float64, vec![4], r.clone()), 5, &[])), 1);
+        assert_eq!(e.on_frame(1, 20, &stamped("AcousticRanges", nd(ScalarType::Int16, vec![4], r.clone()), 15, &[])), 1);
+        assert_eq!(e.on_frame(1, 30, &stamped("AcousticRanges", nd(ScalarType::Float32, vec![4, 1], r.clone()), 25, &[])), 1);
+        // A 2 × 2 matrix, three ranges, complex values: malformed.
+        assert_eq!(e.on_frame(1, 40, &stamped("AcousticRanges", nd(ScalarType::Float64, vec![2, 2], r.clone()), 35, &[])), 0);
+        assert_eq!(e.on_frame(1, 50, &stamped("AcousticRanges", nd(ScalarType::Float64, vec![3], r[..3].to_vec()), 45, &[])), 0);
+        assert_eq!(e.on_frame(1, 60, &stamped("AcousticRanges", nd(ScalarType::Complex, vec![2], r.clone()), 55, &[])), 0);
+        // For a posed sensor an NDARRAY says nothing it can use.
+        assert_eq!(e.on_frame(1, 70, &stamped("StylusToTracker", nd(ScalarType::Float64, vec![4], r.clone()), 65, &[])), 0);
+        let reports = e.sensor_reports(80);
+        let c = |k: usize| (reports[k].counters.received, reports[k].counters.valid, reports[k].counters.malformed);
+        assert_eq!(c(0), (6, 3, 3));
+        assert_eq!(c(1).2, 1);
+        let ranges: Vec<Vec<f64>> = seen.lock().unwrap().iter().filter_map(|(_, s)| match s {
+            Sample::Ranges { mm } => Some(mm.clone()),
+            _ => None,
+        }).collect();
+        assert_eq!(ranges, vec![r.clone(), r.clone(), r]);
     }
 
     #[test]

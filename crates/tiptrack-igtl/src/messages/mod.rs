@@ -1,6 +1,7 @@
 //! Type-specific content, dispatched on the header's TYPE. Unknown types stay raw bytes: a peer
 //! sending IMAGE or a vendor type must never break the stream.
 
+pub mod ndarray;
 pub mod position;
 pub mod query;
 pub mod sensor;
@@ -9,6 +10,7 @@ pub mod string;
 pub mod tdata;
 pub mod transform;
 
+pub use ndarray::{NdArray, ScalarType};
 pub use position::{Position, PositionForm};
 pub use query::{Query, StartTracking};
 pub use sensor::Sensor;
@@ -29,6 +31,7 @@ pub enum Content {
     Status(Status),
     String(StringMessage),
     Sensor(Sensor),
+    NdArray(NdArray),
     Query(Query),
     /// Any other TYPE, content bytes untouched (for version 2, without extended header and
     /// metadata, which are decoded as usual).
@@ -48,6 +51,7 @@ impl Content {
             Content::Status(_) => "STATUS",
             Content::String(_) => "STRING",
             Content::Sensor(_) => "SENSOR",
+            Content::NdArray(_) => "NDARRAY",
             Content::Query(q) => q.type_name(),
             Content::Raw { type_name, .. } => return *type_name,
         };
@@ -64,6 +68,7 @@ impl Content {
             Content::Status(s) => s.encode(out)?,
             Content::String(s) => s.encode(out)?,
             Content::Sensor(s) => s.encode(out)?,
+            Content::NdArray(a) => a.encode(out)?,
             Content::Query(q) => q.encode(out),
             Content::Raw { content, .. } => out.extend_from_slice(content),
         }
@@ -79,6 +84,7 @@ impl Content {
             b"STATUS" => Content::Status(Status::decode(content)?),
             b"STRING" => Content::String(StringMessage::decode(content)?),
             b"SENSOR" => Content::Sensor(Sensor::decode(content)?),
+            b"NDARRAY" => Content::NdArray(NdArray::decode(content)?),
             other => match Query::decode(other, content) {
                 Some(q) => Content::Query(q?),
                 None => Content::Raw { type_name: *type_name, content: content.to_vec() },
