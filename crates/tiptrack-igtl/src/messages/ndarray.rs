@@ -99,7 +99,7 @@ impl NdArray {
 
     /// Number of elements, Π size.
     pub fn elements(&self) -> usize {
-        self.size.iter().map(|&s| s as usize).product()
+        self.size.iter().fold(1usize, |n, &s| n.saturating_mul(s as usize))
     }
 
     /// The values if the array is a vector (every dimension but one of size 1, or a single
@@ -145,8 +145,10 @@ impl NdArray {
         let scalar_type = ScalarType::from_code(code).ok_or(DecodeError::NdArrayType { code })?;
         let dim = r.u8("DIM")?;
         let size = (0..dim).map(|_| r.u16("SIZE")).collect::<Result<Vec<_>, _>>()?;
-        let elements: usize = size.iter().map(|&s| s as usize).product();
-        let expected = 2 + 2 * dim as usize + elements * scalar_type.element_size();
+        // Saturating: 255 dimensions of 65 535 overflow any integer; such a declared size can
+        // only fail the length check.
+        let elements = size.iter().fold(1usize, |n, &s| n.saturating_mul(s as usize));
+        let expected = (2 + 2 * dim as usize).saturating_add(elements.saturating_mul(scalar_type.element_size()));
         if content.len() != expected {
             return Err(DecodeError::NdArrayLength { dim, elements, expected, actual: content.len() });
         }
@@ -211,6 +213,10 @@ mod tests {
     fn unknown_types_values_that_do_not_fit_and_vectors() {
         assert_eq!(NdArray::decode(&[12, 1, 0, 1, 0]), Err(DecodeError::NdArrayType { code: 12 }));
         assert!(NdArray::decode(&[11, 2, 0]).is_err(), "SIZE cut short");
+        // 255 dimensions of 65 535 elements: no overflow, a length error.
+        let mut huge = vec![11, 255];
+        huge.extend(std::iter::repeat_n(0xFF, 510));
+        assert!(matches!(NdArray::decode(&huge), Err(DecodeError::NdArrayLength { elements: usize::MAX, .. })));
         let bad = NdArray { scalar_type: ScalarType::Uint8, size: vec![2], data: vec![1.0, 256.0] };
         assert!(matches!(bad.encode(&mut Vec::new()), Err(EncodeError::NotRepresentable { .. })));
         let frac = NdArray { scalar_type: ScalarType::Int32, size: vec![1], data: vec![0.5] };

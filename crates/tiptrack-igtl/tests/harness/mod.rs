@@ -33,6 +33,8 @@ pub fn corpus() -> Vec<Vec<u8>> {
     let m = Transform::IDENTITY.matrix;
     let contents = vec![
         Content::Transform(Transform::IDENTITY),
+        Content::NdArray(NdArray { scalar_type: ScalarType::Int16, size: vec![2, 2], data: vec![1.0, -2.0, 3.0, 4.0] }),
+        Content::NdArray(NdArray::vector(&[250.0, 260.0, 270.0, 280.0]).unwrap()),
         Content::Position(Position::new([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0])),
         Content::Position(Position {
             form: PositionForm::Quaternion3,
