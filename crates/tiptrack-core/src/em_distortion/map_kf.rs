@@ -19,6 +19,11 @@
 //! every inducing point adds one (its prior given the others, exactly); when full, the point
 //! farthest from the new one is marginalised out (its row and column dropped).
 //!
+//! Time update by scalars: the time update only scales μ_d and P_sd by ρ and P_dd − σ_d² K by ρ²,
+//! so the state is stored as μ_d = γ m_d, P_sd = α S_sd, P_dd = σ_d² K + β S_dd and a time step
+//! multiplies α, β, γ; the few operations on P as a whole (a point in or out, inflate, reset)
+//! make it whole first.
+//!
 //! Cost: O(M²) per observation and per query (one solve with the cached Cholesky of K and one
 //! 2M-vector product), O(M³) when the inducing set changes. One covariance P serves the three
 //! axes (the observation variance used is the largest diagonal element: conservative on the others).
@@ -46,15 +51,20 @@ pub struct SpatioTemporalMap {
     kchol: Option<Cholesky<f64, Dyn>>,
     /// K = κ(C, C) (cached; rebuilt when the inducing set changes).
     k: DMatrix<f64>,
+    /// Stored lazily (module docs, "Time update by scalars"): μ_d = γ · mu[.][d],
+    /// P_sd = α · p_sd, P_dd = σ_d² K + β · p_dd.
     mu: [DVector<f64>; 3],
     p: DMatrix<f64>,
+    alpha: f64,
+    beta: f64,
+    gamma: f64,
     /// Bumped by every change of the state: a [`Prepared`] of another generation is recomputed.
     generation: u64,
     /// Bumped by every change of the inducing set (what w depends on).
     set_generation: u64,
     /// The latest places' (position, axis, set generation) → (w, q): a coil's place is queried
     /// when its sample arrives and again when the optical frame after it is learned from.
-    recent: RefCell<VecDeque<(Vector3<f64>, Vector3<f64>, u64, DVector<f64>, f64)>>,
+    recent: RefCell<VecDeque<(Vector3<f64>, Vector3<f64>, u64, DVector<f64>, f64, DVector<f64>)>>,
 }
 
 /// Places whose weights are kept (a few samples' worth: the optical frame after a sample arrives
@@ -78,7 +88,7 @@ pub struct Prepared {
 impl SpatioTemporalMap {
     /// An empty map (the prior everywhere).
     pub fn new(cfg: MapConfig) -> Self {
-        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0), generation: 0, set_generation: 0, recent: RefCell::new(VecDeque::with_capacity(RECENT)) }
+        SpatioTemporalMap { kernel: Kernel::new(&cfg), cfg, t: None, c: Vec::new(), axes: Vec::new(), kchol: None, k: DMatrix::zeros(0, 0), mu: [DVector::zeros(0), DVector::zeros(0), DVector::zeros(0)], p: DMatrix::zeros(0, 0), alpha: 1.0, beta: 1.0, gamma: 1.0, generation: 0, set_generation: 0, recent: RefCell::new(VecDeque::with_capacity(RECENT)) }
     }
 
     /// Number of inducing points.
@@ -124,28 +134,73 @@ impl SpatioTemporalMap {
             return;
         }
         self.generation += 1;
-        let m = self.c.len();
         let rho = (-seconds(t - t0) / self.cfg.tau_s).exp();
-        let (_, sd2) = self.split();
-        for mu in &mut self.mu {
-            for i in m..2 * m {
-                mu[i] *= rho;
-            }
+        // μ_d ← ρ μ_d, P_sd ← ρ P_sd, P_dd − σ_d²K ← ρ² (P_dd − σ_d²K): three scalars, not three
+        // passes over P (they were a sixth of an observation's cost at 128 points).
+        self.alpha *= rho;
+        self.beta *= rho * rho;
+        self.gamma *= rho;
+        if self.beta < 1e-200 {
+            self.materialize();
+            self.delazify();
         }
-        // By blocks (vectorised; element by element with a branch each, this was most of an
-        // observation's cost at 128 points).
-        self.p.view_mut((0, m), (m, m)).scale_mut(rho);
-        self.p.view_mut((m, 0), (m, m)).scale_mut(rho);
-        let (r2, c) = (rho * rho, (1.0 - rho * rho) * sd2);
-        self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p = r2 * *p + c * k);
         self.t = Some(t);
+    }
+
+    /// The stored state made the true one (α = β = γ = 1 and P_dd whole), for the operations that
+    /// read or write P as a whole (a point in or out, inflate, reset); [`Self::delazify`] after.
+    fn materialize(&mut self) {
+        let m = self.c.len();
+        let (_, sd2) = self.split();
+        let (a, b, g) = (self.alpha, self.beta, self.gamma);
+        for mu in &mut self.mu {
+            mu.rows_mut(m, m).scale_mut(g);
+        }
+        self.p.view_mut((0, m), (m, m)).scale_mut(a);
+        self.p.view_mut((m, 0), (m, m)).scale_mut(a);
+        self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p = b * *p + sd2 * k);
+        (self.alpha, self.beta, self.gamma) = (1.0, 1.0, 1.0);
+    }
+
+    /// The true state stored lazily again: p_dd = P_dd − σ_d² K.
+    fn delazify(&mut self) {
+        let m = self.c.len();
+        let (_, sd2) = self.split();
+        self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p -= sd2 * k);
+    }
+
+    /// The true covariance (tests).
+    #[cfg(test)]
+    fn p_true(&self) -> DMatrix<f64> {
+        let m = self.c.len();
+        let (_, sd2) = self.split();
+        let mut p = self.p.clone();
+        p.view_mut((0, m), (m, m)).scale_mut(self.alpha);
+        p.view_mut((m, 0), (m, m)).scale_mut(self.alpha);
+        p.view_mut((m, m), (m, m)).zip_apply(&self.k, |v, k| *v = self.beta * *v + sd2 * k);
+        p
+    }
+
+    /// The true means (tests).
+    #[cfg(test)]
+    fn mu_true(&self, ax: usize) -> DVector<f64> {
+        let m = self.c.len();
+        let mut mu = self.mu[ax].clone();
+        mu.rows_mut(m, m).scale_mut(self.gamma);
+        mu
     }
 
     /// w = K⁻¹ κ(C, x) and the projected fraction q = κ(x, C) w.
     fn weights(&self, x: &Vector3<f64>, a: &Vector3<f64>) -> (DVector<f64>, f64) {
+        let (w, q, _) = self.weights_kx(x, a);
+        (w, q)
+    }
+
+    /// `weights` and κ(C, x) (= K w).
+    fn weights_kx(&self, x: &Vector3<f64>, a: &Vector3<f64>) -> (DVector<f64>, f64, DVector<f64>) {
         let mut recent = self.recent.borrow_mut();
-        if let Some((.., w, q)) = recent.iter().find(|(p, ax, g, ..)| p == x && ax == a && *g == self.set_generation) {
-            return (w.clone(), *q);
+        if let Some((.., w, q, kx)) = recent.iter().find(|(p, ax, g, ..)| p == x && ax == a && *g == self.set_generation) {
+            return (w.clone(), *q, kx.clone());
         }
         let kx = DVector::from_fn(self.c.len(), |j, _| self.kappa(x, a, &self.c[j], &self.axes[j]));
         let w = self.kchol.as_ref().expect("inducing set non-empty").solve(&kx);
@@ -153,13 +208,14 @@ impl SpatioTemporalMap {
         if recent.len() == RECENT {
             recent.pop_front();
         }
-        recent.push_back((*x, *a, self.set_generation, w.clone(), q));
-        (w, q)
+        recent.push_back((*x, *a, self.set_generation, w.clone(), q, kx.clone()));
+        (w, q, kx)
     }
 
     fn add_point(&mut self, x: &Vector3<f64>, a: &Vector3<f64>) {
         self.generation += 1;
         self.set_generation += 1;
+        self.materialize();
         if self.c.len() >= self.cfg.capacity {
             // Marginalise the point farthest from x.
             let (j, _) = self.c.iter().enumerate().map(|(j, c)| (j, (c - x).norm())).fold((0, -1.0), |b, v| if v.1 > b.1 { v } else { b });
@@ -223,6 +279,7 @@ impl SpatioTemporalMap {
         };
         // Weights cached while the set was changing are not the new set's.
         self.set_generation += 1;
+        self.delazify();
     }
 
     /// Add one bias observation `y` (covariance `cov`; its largest diagonal element is used) at
@@ -236,8 +293,8 @@ impl SpatioTemporalMap {
         if !self.near(pos, axis) {
             self.add_point(pos, axis);
         }
-        let (w, q) = self.weights(pos, axis);
-        let ph = self.p_h(&w);
+        let (w, q, kx) = self.weights_kx(pos, axis);
+        let ph = self.p_h(&w, &kx);
         let hph = Self::h_dot(&w, &ph);
         self.kalman_update(&w, q, &ph, hph, y, r);
         true
@@ -247,18 +304,32 @@ impl SpatioTemporalMap {
         self.c.iter().zip(&self.axes).any(|(c, a)| (c - pos).norm() < self.cfg.merge_radius && self.kappa(pos, axis, c, a) > 0.5)
     }
 
-    /// P h for h = [w; w]: (P[:, s] + P[:, d]) w, as two products.
-    fn p_h(&self, w: &DVector<f64>) -> DVector<f64> {
+    /// P h for h = [w; w] (kx = K w): [P_ss w + α p_sd w; α p_ds w + β p_dd w + σ_d² kx].
+    fn p_h(&self, w: &DVector<f64>, kx: &DVector<f64>) -> DVector<f64> {
         let m = w.len();
-        let mut ph = self.p.columns(0, m) * w;
-        ph.gemv(1.0, &self.p.columns(m, m), w, 1.0);
+        let (_, sd2) = self.split();
+        let mut ph = DVector::zeros(2 * m);
+        let (p, a, b) = (&self.p, self.alpha, self.beta);
+        let mut top = ph.rows_mut(0, m);
+        top.gemv(1.0, &p.view((0, 0), (m, m)), w, 0.0);
+        top.gemv(a, &p.view((0, m), (m, m)), w, 1.0);
+        let mut bottom = ph.rows_mut(m, m);
+        bottom.gemv(a, &p.view((m, 0), (m, m)), w, 0.0);
+        bottom.gemv(b, &p.view((m, m), (m, m)), w, 1.0);
+        bottom.axpy(sd2, kx, 1.0);
         ph
     }
 
-    /// h'v for h = [w; w].
+    /// h'v for h = [w; w] (v a true vector, not a stored mean).
     fn h_dot(w: &DVector<f64>, v: &DVector<f64>) -> f64 {
         let m = w.len();
         w.dot(&v.rows(0, m)) + w.dot(&v.rows(m, m))
+    }
+
+    /// h'μ of a stored mean at time t's ρ (ρ = 1: the map's own time).
+    fn h_mu(&self, w: &DVector<f64>, mu: &DVector<f64>, rho: f64) -> f64 {
+        let m = w.len();
+        w.dot(&mu.rows(0, m)) + rho * self.gamma * w.dot(&mu.rows(m, m))
     }
 
     /// The scalar update of the three axes' means and the shared P by y (variance r) at a place of
@@ -267,12 +338,21 @@ impl SpatioTemporalMap {
         self.generation += 1;
         let s = hph + r + self.cfg.prior_sigma.powi(2) * (1.0 - q);
         let k = ph / s;
-        for (ax, mu) in self.mu.iter_mut().enumerate() {
-            let nu = y[ax] - Self::h_dot(w, mu);
-            *mu += &k * nu;
+        let m = w.len();
+        let nu: [f64; 3] = std::array::from_fn(|ax| y[ax] - self.h_mu(w, &self.mu[ax], 1.0));
+        let g = self.gamma;
+        for (mu, nu) in self.mu.iter_mut().zip(nu) {
+            mu.rows_mut(0, m).axpy(nu, &k.rows(0, m), 1.0);
+            mu.rows_mut(m, m).axpy(nu / g, &k.rows(m, m), 1.0);
         }
-        // P ← P − k (Ph)' (rank one, in place; P stays symmetric since k ∝ Ph).
-        self.p.ger(-1.0, &k, ph, 1.0);
+        // P ← P − k (Ph)' (rank one, in place; P stays symmetric since k ∝ Ph), block by block
+        // in the stored scales.
+        let (ks, kd, hs, hd) = (k.rows(0, m), k.rows(m, m), ph.rows(0, m), ph.rows(m, m));
+        let (a, b) = (self.alpha, self.beta);
+        self.p.view_mut((0, 0), (m, m)).ger(-1.0, &ks, &hs, 1.0);
+        self.p.view_mut((0, m), (m, m)).ger(-1.0 / a, &ks, &hd, 1.0);
+        self.p.view_mut((m, 0), (m, m)).ger(-1.0 / a, &kd, &hs, 1.0);
+        self.p.view_mut((m, m), (m, m)).ger(-1.0 / b, &kd, &hd, 1.0);
     }
 
     /// The map advanced to `t` (as an observation there would) and what a prediction and an
@@ -284,8 +364,8 @@ impl SpatioTemporalMap {
             self.advance(t);
         }
         let near = (finite && !self.c.is_empty() && self.near(pos, axis)).then(|| {
-            let (w, q) = self.weights(pos, axis);
-            let ph = self.p_h(&w);
+            let (w, q, kx) = self.weights_kx(pos, axis);
+            let ph = self.p_h(&w, &kx);
             let hph = Self::h_dot(&w, &ph);
             (w, q, ph, hph)
         });
@@ -298,7 +378,7 @@ impl SpatioTemporalMap {
             Some((w, q, _, hph)) if p.generation == self.generation => {
                 let sigma2 = self.cfg.prior_sigma.powi(2);
                 let var = (hph + sigma2 * (1.0 - q)).clamp(1e-12 * sigma2, sigma2);
-                let mean = |mu: &DVector<f64>| Self::h_dot(w, mu);
+                let mean = |mu: &DVector<f64>| self.h_mu(w, mu, 1.0);
                 MapPrediction { b: Vector3::new(mean(&self.mu[0]), mean(&self.mu[1]), mean(&self.mu[2])), cov: Matrix3::identity() * var, support: self.c.len() }
             }
             _ => self.predict(p.t, &p.pos, &p.axis),
@@ -338,6 +418,7 @@ impl SpatioTemporalMap {
     /// moved): μ_d = 0, P_dd = σ_d² K, P_sd = 0; the static part is kept.
     pub fn reset_dynamic(&mut self) {
         self.generation += 1;
+        self.materialize();
         let m = self.c.len();
         let (_, sd2) = self.split();
         for mu in &mut self.mu {
@@ -352,6 +433,7 @@ impl SpatioTemporalMap {
                 }
             }
         }
+        self.delazify();
     }
 
     /// A change detector's "inflate": keep 1/factor of what was learned, μ ← μ/f and
@@ -361,6 +443,7 @@ impl SpatioTemporalMap {
     /// inducing points then multiplied a state that was no longer the field's).
     pub fn inflate(&mut self, factor: f64) {
         self.generation += 1;
+        self.materialize();
         let f = factor.max(1.0);
         let m = self.c.len();
         let (ss2, sd2) = self.split();
@@ -374,6 +457,7 @@ impl SpatioTemporalMap {
                 self.p[(m + i, m + j)] += (1.0 - 1.0 / f) * sd2 * self.k[(i, j)];
             }
         }
+        self.delazify();
     }
 
     /// Predicted bias and covariance at `pos`, `axis`, time `t` ≥ the last observation (the map is
@@ -389,11 +473,13 @@ impl SpatioTemporalMap {
         let (_, sd2) = self.split();
         let (w, q) = self.weights(pos, axis);
         let quad = |r0: usize, c0: usize| w.dot(&(self.p.view((r0, c0), (m, m)) * &w));
-        // w'Kw = w'κ(C, x) = q, since K w = κ(C, x) (an m² product saved per query).
+        // w'Kw = w'κ(C, x) = q, since K w = κ(C, x) (an m² product saved per query); in the
+        // stored scales w'P_sd w = α w'p_sd w, w'P_dd w = σ_d² q + β w'p_dd w.
         let wkw = q;
-        let hph = quad(0, 0) + 2.0 * rho * quad(0, m) + rho * rho * quad(m, m) + (1.0 - rho * rho) * sd2 * wkw;
+        let dd = sd2 * wkw + self.beta * quad(m, m);
+        let hph = quad(0, 0) + 2.0 * rho * self.alpha * quad(0, m) + rho * rho * dd + (1.0 - rho * rho) * sd2 * wkw;
         let var = (hph + sigma2 * (1.0 - q)).clamp(1e-12 * sigma2, sigma2);
-        let mean = |mu: &DVector<f64>| w.dot(&mu.rows(0, m)) + rho * w.dot(&mu.rows(m, m));
+        let mean = |mu: &DVector<f64>| self.h_mu(&w, mu, rho);
         MapPrediction { b: Vector3::new(mean(&self.mu[0]), mean(&self.mu[1]), mean(&self.mu[2])), cov: Matrix3::identity() * var, support: m }
     }
 }
@@ -490,7 +576,7 @@ mod tests {
             }
         }
         assert_eq!(a.len(), b.len());
-        assert!((&a.p - &b.p).amax() < 1e-9 && (0..3).all(|i| (&a.mu[i] - &b.mu[i]).amax() < 1e-9));
+        assert!((a.p_true() - b.p_true()).amax() < 1e-9 && (0..3).all(|i| (a.mu_true(i) - b.mu_true(i)).amax() < 1e-9));
         // A prepared update of non-finite data is refused, as observe refuses it.
         let at = b.prepare(400 * 16_666_667, &Vector3::zeros(), &Z);
         assert!(!b.update(at, &Vector3::new(f64::NAN, 0.0, 0.0), &Matrix3::identity()));
@@ -547,7 +633,7 @@ mod tests {
             (false, false) => sd2 * m.k[(i - n, j - n)],
             _ => 0.0,
         });
-        assert!((&m.p - prior).amax() < 1e-6);
+        assert!((m.p_true() - prior).amax() < 1e-6);
     }
 
     #[test]
