@@ -355,13 +355,12 @@ impl EmCorrection {
         // not seen); a rigid tool's own coil has none to carry.
         let flexible = s.flexible.as_ref().filter(|_| method == Method::Tiptrack && index != SELF_COIL);
         // With the bend as state the tip also moves with the segment: its white-acceleration PSD
-        // adds the bend's through ∂p/∂u (deflection.rs) …
-        // … weighted by the bending mode's probability (the mixture's noise; before the first
-        // decision, the whole of it).
+        // adds the bend's through ∂p/∂u (deflection.rs), weighted by the bending mode's
+        // probability (the mixture's noise; before the first decision, the whole of it).
         let bend_weight = flexible.map(|_| Arc::new(QSchedule::new(1.0, crate::motion_noise::BLOCK_NS)));
-        let model = match &bend_weight {
-            Some(w) => ScheduledVelocity::with_weight(schedule.clone(), flexible.map_or(0.0, tip_process_noise), w.clone()),
-            None => ScheduledVelocity::new(schedule.clone(), flexible.map_or(0.0, tip_process_noise)),
+        let model = match (flexible, &bend_weight) {
+            (Some(f), Some(w)) => ScheduledVelocity::with_weight(schedule.clone(), tip_process_noise(f), w.clone()),
+            _ => ScheduledVelocity::new(schedule.clone(), 0.0),
         };
         let err = |e: String| EstimatorError::config("sensors", e);
         let n = config.sensors.len();

@@ -150,15 +150,8 @@ impl SpatioTemporalMap {
     /// The stored state made the true one (α = β = γ = 1 and P_dd whole), for the operations that
     /// read or write P as a whole (a point in or out, inflate, reset); [`Self::delazify`] after.
     fn materialize(&mut self) {
-        let m = self.c.len();
         let (_, sd2) = self.split();
-        let (a, b, g) = (self.alpha, self.beta, self.gamma);
-        for mu in &mut self.mu {
-            mu.rows_mut(m, m).scale_mut(g);
-        }
-        self.p.view_mut((0, m), (m, m)).scale_mut(a);
-        self.p.view_mut((m, 0), (m, m)).scale_mut(a);
-        self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p = b * *p + sd2 * k);
+        make_whole(&mut self.p, &mut self.mu, &self.k, sd2, (self.alpha, self.beta, self.gamma));
         (self.alpha, self.beta, self.gamma) = (1.0, 1.0, 1.0);
     }
 
@@ -169,25 +162,12 @@ impl SpatioTemporalMap {
         self.p.view_mut((m, m), (m, m)).zip_apply(&self.k, |p, k| *p -= sd2 * k);
     }
 
-    /// The true covariance (tests).
+    /// The true covariance and means (tests).
     #[cfg(test)]
-    fn p_true(&self) -> DMatrix<f64> {
-        let m = self.c.len();
-        let (_, sd2) = self.split();
-        let mut p = self.p.clone();
-        p.view_mut((0, m), (m, m)).scale_mut(self.alpha);
-        p.view_mut((m, 0), (m, m)).scale_mut(self.alpha);
-        p.view_mut((m, m), (m, m)).zip_apply(&self.k, |v, k| *v = self.beta * *v + sd2 * k);
-        p
-    }
-
-    /// The true means (tests).
-    #[cfg(test)]
-    fn mu_true(&self, ax: usize) -> DVector<f64> {
-        let m = self.c.len();
-        let mut mu = self.mu[ax].clone();
-        mu.rows_mut(m, m).scale_mut(self.gamma);
-        mu
+    fn whole(&self) -> (DMatrix<f64>, [DVector<f64>; 3]) {
+        let (mut p, mut mu) = (self.p.clone(), self.mu.clone());
+        make_whole(&mut p, &mut mu, &self.k, self.split().1, (self.alpha, self.beta, self.gamma));
+        (p, mu)
     }
 
     /// w = K⁻¹ κ(C, x) and the projected fraction q = κ(x, C) w.
@@ -401,14 +381,8 @@ impl SpatioTemporalMap {
         }
     }
 
-    /// NIS of a new observation against the map, (y − μ)' (Σ_map + C)⁻¹ (y − μ) ~ χ²(3), with the
-    /// prediction (for change detection on the map).
-    pub fn nis(&self, t: Nanos, pos: &Vector3<f64>, axis: &Vector3<f64>, y: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(f64, MapPrediction)> {
-        let pred = self.predict(t, pos, axis);
-        super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
-    }
-
-    /// [`Self::nis`] at a prepared place and time.
+    /// NIS of a new observation against the map at a prepared place and time,
+    /// (y − μ)' (Σ_map + C)⁻¹ (y − μ) ~ χ²(3), with the prediction (for change detection on the map).
     pub fn nis_at(&self, at: &Prepared, y: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(f64, MapPrediction)> {
         let pred = self.predicted(at);
         super::mahalanobis3(&(y - pred.b), &(pred.cov + cov)).map(|e| (e, pred))
@@ -482,6 +456,18 @@ impl SpatioTemporalMap {
         let mean = |mu: &DVector<f64>| self.h_mu(&w, mu, rho);
         MapPrediction { b: Vector3::new(mean(&self.mu[0]), mean(&self.mu[1]), mean(&self.mu[2])), cov: Matrix3::identity() * var, support: m }
     }
+}
+
+/// The stored state (module docs) made whole in place: μ_d ← γ μ_d, P_sd ← α P_sd,
+/// P_dd ← σ_d² K + β P_dd; `k` is K (m × m).
+fn make_whole(p: &mut DMatrix<f64>, mu: &mut [DVector<f64>; 3], k: &DMatrix<f64>, sd2: f64, (a, b, g): (f64, f64, f64)) {
+    let m = k.nrows();
+    for mu in mu.iter_mut() {
+        mu.rows_mut(m, m).scale_mut(g);
+    }
+    p.view_mut((0, m), (m, m)).scale_mut(a);
+    p.view_mut((m, 0), (m, m)).scale_mut(a);
+    p.view_mut((m, m), (m, m)).zip_apply(k, |v, k| *v = b * *v + sd2 * k);
 }
 
 /// The spatial kernel, the mean of e^{−d²/(2ℓ²s²)} over the scales s. When every exponent is a
@@ -576,7 +562,8 @@ mod tests {
             }
         }
         assert_eq!(a.len(), b.len());
-        assert!((a.p_true() - b.p_true()).amax() < 1e-9 && (0..3).all(|i| (a.mu_true(i) - b.mu_true(i)).amax() < 1e-9));
+        let ((pa, mua), (pb, mub)) = (a.whole(), b.whole());
+        assert!((pa - pb).amax() < 1e-9 && (0..3).all(|i| (&mua[i] - &mub[i]).amax() < 1e-9));
         // A prepared update of non-finite data is refused, as observe refuses it.
         let at = b.prepare(400 * 16_666_667, &Vector3::zeros(), &Z);
         assert!(!b.update(at, &Vector3::new(f64::NAN, 0.0, 0.0), &Matrix3::identity()));
@@ -633,7 +620,7 @@ mod tests {
             (false, false) => sd2 * m.k[(i - n, j - n)],
             _ => 0.0,
         });
-        assert!((m.p_true() - prior).amax() < 1e-6);
+        assert!((m.whole().0 - prior).amax() < 1e-6);
     }
 
     #[test]
