@@ -592,22 +592,7 @@ mod tests {
     use tiptrack_core::em_distortion::exp_so3;
     use tiptrack_core::stats::average_chi2_band;
 
-    /// Deterministic N(0, 1) (xorshift64* and Box–Muller): the tests need no random crate.
-    struct Normal(u64);
-    impl Normal {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            ((self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn next(&mut self) -> f64 {
-            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-        }
-        fn vec3(&mut self, sd: f64) -> Vector3<f64> {
-            Vector3::new(self.next(), self.next(), self.next()) * sd
-        }
-    }
+    use crate::test_normal::Normal;
 
     const BASE: [f64; 3] = [0.0, -45.0, 310.0];
     const L: f64 = 30.0;

@@ -158,6 +158,10 @@ pub(crate) struct EmCorrection {
     map: SpatioTemporalMap,
     prior_frames: u64,
     prior_sum: f64,
+    /// The first frames' biases, learned again by the map built when they set its prior.
+    prior_biases: Vec<(PatentBias, Vector3<f64>, Vector3<f64>)>,
+    /// The map's predicted covariance against its innovations (`VarScale`).
+    map_scale: VarScale,
     change: ChangeDetector,
     inflations: u64,
     resets: u64,
@@ -169,6 +173,8 @@ pub(crate) struct EmCorrection {
     in_center: bool,
     /// The EM's noise over the datasheet's as its samples show it (`observe_noise`).
     noise_scale: f64,
+    /// σ² (s²) of the EM clock's offset at its latest sample (0 for a configured clock).
+    timing_var: f64,
     center: FusionCenter<6>,
     /// The estimator's shared q schedule, with the bend's process noise added (deflection.rs)
     /// weighted by `bend_weight`.
@@ -305,6 +311,62 @@ impl Bend {
     }
 }
 
+/// Weight of a frame in the map's covariance scale (~400 frames: 7–20 s at 60–20 Hz).
+const SCALE_WEIGHT: f64 = 1.0 / 400.0;
+/// The scale's bounds: the map's covariance is never taken below a tenth of what it states, nor
+/// above four times.
+const SCALE_BOUNDS: (f64, f64) = (0.1, 4.0);
+
+/// The map's stated covariance P against what it misses: E[ν'ν] = a tr P + c tr C at each frame
+/// (ν the frame's bias minus the map's prediction there before learning it, C the frame's own
+/// stated covariance), a and c by least squares weighted by 1/(tr P + tr C)² (ν'ν's variance
+/// goes as its expectation squared), exponentially forgotten: frames near where the map has
+/// learned (small P) say c, those it predicts from afar say a. The map's prior σ_p is a
+/// datasheet's or the first frames' figure: a field smoother than the kernel's shortest scale is
+/// known better than P says, and where the tool bridges a dropout on the map alone P is its
+/// covariance.
+#[derive(Debug, Clone, Copy, Default)]
+struct VarScale {
+    /// Σ w [P², PC, C², P y, C y] with y = ν'ν.
+    s: [f64; 5],
+    weight: f64,
+}
+
+impl VarScale {
+    fn push(&mut self, nu: &Vector3<f64>, p: &Matrix3<f64>, c: &Matrix3<f64>) {
+        let (tp, tc, y) = (p.trace(), c.trace(), nu.norm_squared());
+        let w = (tp + tc).powi(-2);
+        if !(w.is_finite() && y.is_finite()) {
+            return;
+        }
+        let keep = 1.0 - SCALE_WEIGHT;
+        for (acc, v) in self.s.iter_mut().zip([tp * tp, tp * tc, tc * tc, tp * y, tc * y]) {
+            *acc = keep * *acc + w * v;
+        }
+        self.weight = keep * self.weight + 1.0;
+    }
+
+    /// a, or 1 before a hundred frames (or while P and C cannot be told apart).
+    fn factor(&self) -> f64 {
+        let [pp, pc, cc, py, cy] = self.s;
+        let det = pp * cc - pc * pc;
+        if self.weight < 100.0 || det <= 1e-9 * pp * cc {
+            return 1.0;
+        }
+        let a = (cc * py - pc * cy) / det;
+        if a.is_finite() { a.clamp(SCALE_BOUNDS.0, SCALE_BOUNDS.1) } else { 1.0 }
+    }
+}
+
+/// A measurement's covariances as the estimator placed it: `r` (noise, distortion allowance,
+/// and the clock's timing term v v' σ_t² of an online clock), `white` (the sample-to-sample
+/// part: geometry.rs `white_covariance`), and the clock's σ_t (s).
+pub(crate) struct Noise<'a> {
+    pub r: &'a Matrix<3, 3>,
+    pub white: &'a Matrix<3, 3>,
+    pub timing_sd_s: f64,
+}
+
 /// The distortion map of prior σ_p `sigma` (mm). Its kernel is three length scales at once,
 /// 16 / 40 / 120 mm: a physics field near a table or a C-arm varies over ~15 mm, a room's smooth
 /// polynomial over ~100 mm, and which one a recording has is not known ahead (one of 40 mm left
@@ -425,6 +487,8 @@ impl EmCorrection {
             map: SpatioTemporalMap::new(map_config(s.distortion_sd())),
             prior_frames: 0,
             prior_sum: 0.0,
+            prior_biases: Vec::new(),
+            map_scale: VarScale::default(),
             change: ChangeDetector::new(ChangeConfig::default()),
             inflations: 0,
             resets: 0,
@@ -435,6 +499,7 @@ impl EmCorrection {
             tracker_gate,
             in_center: false,
             noise_scale: 1.0,
+            timing_var: 0.0,
             center: FusionCenter::new(fc, Box::new(model.clone())).map_err(|e| err(e.to_string()))?,
             model,
         }))
@@ -535,10 +600,27 @@ impl EmCorrection {
                 if let Some(tm) = self.tip_map.as_mut() {
                     tm.map = SpatioTemporalMap::new(map_config(sigma));
                 }
+                // What the first frames showed (those the gate let through) is learned again
+                // under the prior they set.
+                self.map_scale = VarScale::default();
+                for (fb, fpos, faxis) in std::mem::take(&mut self.prior_biases) {
+                    let at = self.map.prepare(fb.t, &fpos, &faxis);
+                    let pred = self.map.predicted(&at);
+                    self.map_scale.push(&(fb.b - pred.b), &pred.cov, &fb.cov_corrected);
+                    self.map.update(at, &fb.b, &fb.cov_corrected);
+                }
             }
         }
+        if self.learn(&b, pos, axis) && self.prior_frames < PRIOR_FRAMES {
+            self.prior_biases.push((b, *pos, *axis));
+        }
+    }
+
+    /// The map learns frame bias `b` at `pos`, `axis`: NIS → change detector → gate → update
+    /// (whether it did); the innovation scores the map's stated covariance (`map_scale`).
+    fn learn(&mut self, b: &PatentBias, pos: &Vector3<f64>, axis: &Vector3<f64>) -> bool {
         let at = self.map.prepare(b.t, pos, axis);
-        let Some((nis, _)) = self.map.nis_at(&at, &b.b, &b.cov_corrected) else { return };
+        let Some((nis, _)) = self.map.nis_at(&at, &b.b, &b.cov_corrected) else { return false };
         // Before the NIS gate: persistent rejections are a change of the field, not outliers.
         match self.change.push(nis) {
             ChangeDecision::Inflate { factor } => {
@@ -562,13 +644,16 @@ impl EmCorrection {
         // The map changed only on an alarm (then `predicted` recomputes); otherwise the NIS's
         // prediction is this one, and the update reuses what it was made of.
         let pred = self.map.predicted(&at);
-        if self.coil.gate.check_nis(&(b.b - pred.b), &(pred.cov + b.cov_corrected)).is_ok() {
+        let accepted = self.coil.gate.check_nis(&(b.b - pred.b), &(pred.cov + b.cov_corrected)).is_ok();
+        if accepted {
+            self.map_scale.push(&(b.b - pred.b), &pred.cov, &b.cov_corrected);
             self.map.update(at, &b.b, &b.cov_corrected);
         }
+        accepted
     }
 
-    /// A measurement the estimator made of `sensor` (placed at `t_ns`, covariance `r` with any
-    /// timing term), with the shared local track it gave; `matrix` the pose as received.
+    /// A measurement the estimator made of `sensor` (placed at `t_ns`, its covariances `noise`),
+    /// with the shared local track it gave; `matrix` the pose as received.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn on_measurement(
         &mut self,
@@ -577,9 +662,10 @@ impl EmCorrection {
         arrival_ns: Nanos,
         matrix: &Mat4,
         z: &Vector3<f64>,
-        r: &Matrix<3, 3>,
+        noise: &Noise<'_>,
         track: &LocalTrack<6>,
     ) {
+        let r = noise.r;
         self.decide_bend(t_ns);
         if sensor == self.optical {
             self.on_optical(t_ns, matrix);
@@ -604,6 +690,8 @@ impl EmCorrection {
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
+        let white = noise.white;
+        self.timing_var = noise.timing_sd_s.powi(2);
         // The sample's noise and timing (its distortion allowance is what the maps replace).
         let noise = r - Matrix3::identity() * self.distortion_var;
         self.learn_tip(t_ns, matrix, z, &noise);
@@ -619,9 +707,13 @@ impl EmCorrection {
         // recent innovations against the track (covariance matching, `observe_noise`): with the
         // datasheet's alone, a cautery burst (10× the noise) was taken as motion (docs/results.md
         // session 14: r12-us, 3 bursts a minute, 1.360 → 1.760 mm; scaled, 1.196).
-        self.observe_noise(t_ns, &zc, &noise);
+        // The clock's error is one too: a time error δ moves every sample by v δ, a bias that
+        // follows the speed. As white noise on R (v v' σ_t²: 0.3 mm² at 200 mm/s and σ_t = 2.7
+        // ms, ten times the coil's jitter) it made the track lag each change of speed by 1–2 mm;
+        // it is added to the output with the map's (`fuse`), at the output's velocity.
+        self.observe_noise(t_ns, &zc, white);
         let bridging = self.alone(arrival_ns);
-        let r_track = if bridging { noise * self.noise_scale.max(1.0) } else { rc };
+        let r_track = if bridging { white * self.noise_scale.max(1.0) } else { rc };
         if let Some(bend) = self.bend.as_mut() {
             // The coil itself (its origin, where the map's bias is), against the shaft at its time.
             let (coil, rotation) = self.em_origin.tip(matrix);
@@ -673,7 +765,8 @@ impl EmCorrection {
                 self.tip_gate.check_sample(t_ns, &translation_of(matrix)).ok()?;
                 let (pos, rotation) = self.em_origin.tip(matrix);
                 let axis: Vector3<f64> = rotation.column(2).into();
-                let pred = self.map.predict(t_ns, &pos, &axis);
+                let mut pred = self.map.predict(t_ns, &pos, &axis);
+                pred.cov *= self.map_scale.factor();
                 let Some(tm) = self.tip_map.as_ref() else { return Some((pred.b, pred.cov)) };
                 let own = tm.map.predict(t_ns, &pos, &axis);
                 let prior_var = self.map.prior_sigma().powi(2);
@@ -710,8 +803,9 @@ impl EmCorrection {
         // Bridging: the EM track, alone, was filtered without the map's error (`on_measurement`);
         // it is the tip's bias whole.
         if let Some((_, cov)) = self.last_tip_bias.filter(|_| fresh == [self.em]) {
+            let v = f.x.fixed_rows::<3>(3).into_owned();
             let mut block = f.p.fixed_view_mut::<3, 3>(0, 0);
-            block += cov;
+            block += cov + v * v.transpose() * self.timing_var;
         }
         (!fresh.is_empty()).then_some((f.x, f.p, fresh))
     }
@@ -770,6 +864,49 @@ mod tests {
 
     fn close(a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
         (a - b).abs().max() < tol
+    }
+
+    /// Innovations of a map whose covariance is `a` times the stated P, frames of covariance C
+    /// stated `c` times too large, P spread as a map's is (small where it has learned, up to its
+    /// prior farther off).
+    fn scaled(a: f64, c: f64, frames: usize, seed: u64) -> VarScale {
+        let mut n = crate::test_normal::Normal(seed);
+        let mut s = VarScale::default();
+        for _ in 0..frames {
+            let p = Matrix3::identity() * (0.01 + 0.5 * n.uniform().powi(3));
+            let cv = Matrix3::identity() * (0.05 + 0.1 * n.uniform());
+            let nu = n.vec3(1.0) * (a * p[(0, 0)] + cv[(0, 0)] / c).sqrt();
+            s.push(&nu, &p, &cv);
+        }
+        s
+    }
+
+    #[test]
+    fn the_map_covariance_scale_is_what_its_innovations_show() {
+        // Seeds not chosen; the factor's σ over 40 other seeds of this set-up (~400 frames'
+        // memory): 0.04, 0.07, 0.12 at a = 0.3, 1, 2, unbiased; each within 4σ or more.
+        for (a, c) in [(0.3, 1.0), (0.3, 1.5), (1.0, 1.0), (2.0, 0.8)] {
+            let got: Vec<f64> = (0..10).map(|k| scaled(a, c, 3000, 0x51ed_2701 + k).factor()).collect();
+            let mean = got.iter().sum::<f64>() / got.len() as f64;
+            assert!((mean - a).abs() < 0.1 * a.max(0.5), "a {a} c {c}: {got:?}");
+            assert!(got.iter().all(|g| (g - a).abs() < 0.35 * a.max(0.5)), "a {a} c {c}: {got:?}");
+        }
+        // Told apart from C's scale: with C's stated twice its truth, a C-only fit would take the
+        // map for worse than it is.
+        let f = scaled(0.3, 2.0, 3000, 7).factor();
+        assert!((f - 0.3).abs() < 0.12, "{f}");
+    }
+
+    #[test]
+    fn the_map_covariance_scale_waits_for_a_hundred_frames_and_stays_bounded() {
+        assert_eq!(scaled(0.3, 1.0, 60, 3).factor(), 1.0);
+        assert_eq!(scaled(0.001, 1.0, 3000, 3).factor(), SCALE_BOUNDS.0);
+        assert_eq!(scaled(50.0, 1.0, 3000, 3).factor(), SCALE_BOUNDS.1);
+        // Non-finite innovations are not counted.
+        let mut s = scaled(0.3, 1.0, 3000, 3);
+        let before = s.factor();
+        s.push(&Vector3::new(f64::NAN, 0.0, 0.0), &Matrix3::identity(), &Matrix3::identity());
+        assert_eq!(s.factor(), before);
     }
 
     #[test]

@@ -33,7 +33,7 @@ use crate::clocks::{ClockStatus, Placement, SensorClocks};
 pub use crate::config::INIT_VELOCITY_VAR;
 use crate::config::{EstimatorConfig, Mat4, ReferenceLost, SensorKind, INIT_ACCELERATION_VAR};
 use crate::disagreement::Disagreement;
-use crate::em_correction::{EmCorrection, EmCorrectionStatus, SELF_COIL};
+use crate::em_correction::{EmCorrection, EmCorrectionStatus, Noise, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
 use crate::method::Method;
@@ -399,15 +399,22 @@ impl Estimator {
         if let Some(log) = self.log.as_mut() {
             log.push(Measurement { sensor, t_ns, arrival_ns: t_arrival_ns, z: z.into(), r: block3(&r) });
         }
+        // The clock's σ where a correction takes this sensor's samples (its timing error is one
+        // for all of them: em_correction.rs carries it as such).
+        let timing_sd_s = if self.corrections.iter().any(|c| c.em == sensor) {
+            self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3
+        } else {
+            0.0
+        };
         if self.corrections.iter().any(|c| c.em == sensor && c.learns_from_itself()) {
             // A rigid tool's one EM sensor is its own shaft coil (em_correction.rs).
-            let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
             for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
                 c.on_coil(SELF_COIL, t_ns, timing_sd_s, &pose);
             }
         }
+        let noise = Noise { r: &r, white: white.as_ref().unwrap_or(&r), timing_sd_s };
         for c in &mut self.corrections {
-            c.on_measurement(sensor, t_ns, t_arrival_ns, &pose, &z, &r, &track);
+            c.on_measurement(sensor, t_ns, t_arrival_ns, &pose, &z, &noise, &track);
         }
         if let Some(c) = self.central.as_mut() {
             if c.on_measurement(sensor, t_ns, &zv, &r, t_arrival_ns).is_err() {
@@ -459,8 +466,9 @@ impl Estimator {
         let r = track.p.fixed_view::<3, 3>(0, 0).into_owned();
         s.latest = Some((z, r));
         s.last_valid_arrival_ns = Some(t_arrival_ns);
+        let noise = Noise { r: &r, white: &r, timing_sd_s: 0.0 };
         for c in &mut self.corrections {
-            c.on_measurement(sensor, t_ns, t_arrival_ns, &crate::config::IDENTITY, &z, &r, &track);
+            c.on_measurement(sensor, t_ns, t_arrival_ns, &crate::config::IDENTITY, &z, &noise, &track);
         }
         if let Some(c) = self.central.as_mut() {
             let (used, (k, k_var)) = tracker.last_update();

@@ -36,6 +36,8 @@ pub mod motion_noise;
 mod probe;
 pub mod reference;
 pub mod sample;
+#[cfg(test)]
+mod test_normal;
 
 pub use acoustic::AcousticStatus;
 pub use clocks::{ClockSamples, ClockStatus, ClockStream};
