@@ -70,14 +70,19 @@ def test_end_to_end_fields_present_and_sane(run_sim: tuple[dict, Path]) -> None:
         assert m["hidden_rmse_mm"] < 10 and m["raw_em_hidden_rmse_mm"] < 10, m
         assert m["scored_samples"] > 0.8 * r["hidden_optical_samples"]
         assert m["clock"]["source"] == "configured"
-        assert m["clock"]["offset_ms"] == pytest.approx(r["calibration"]["temporal"]["offset_ms"])
+        assert m["clock"]["offset_ms"] == pytest.approx(r["calibration"]["temporal"]["offset_used_ms"])
         # A simulator recording is also scored against the truth (the coil's true position).
         assert math.isfinite(m["truth"]["hidden_rmse_mm"]) and m["truth"]["samples"] > 0
-    # The calibration found: the EM clock is 80 ms ahead; the temporal σ covers the error.
+    # The calibration found: the EM clock is 80 ms ahead; the temporal σ covers the error, and
+    # the offset refined on the calibrated coils' positions is nearer, with a σ that covers it.
     tmp = r["calibration"]["temporal"]
-    assert abs(tmp["offset_ms"] - r["true_em_clock_offset_ms"]) < 3 * tmp["sd_ms"] + 2, tmp
+    true_ms = r["true_em_clock_offset_ms"]
+    assert abs(tmp["offset_ms"] - true_ms) < 3 * tmp["sd_ms"] + 2, tmp
+    ref = tmp["refined"]
+    assert abs(ref["offset_ms"] - true_ms) < 3 * ref["sd_ms"] + 0.5 and ref["sd_ms"] < tmp["sd_ms"] / 3, tmp
+    assert tmp["offset_used_ms"] == pytest.approx(ref["offset_ms"], abs=1e-6) and set(ref["coils"]) >= {"EM0ToEmTracker", "EM1ToEmTracker"}
     he = r["calibration"]["handeye"]["EM1ToEmTracker"]
-    assert he["method"] == "axyb" and he["offset_applied_ms"] == pytest.approx(tmp["offset_ms"])
+    assert he["method"] == "axyb" and he["offset_applied_ms"] == pytest.approx(tmp["offset_used_ms"])
     assert all(math.isfinite(v) and v > 0 for v in he["coil_in_marker_sd_mm"])
 
 
@@ -209,10 +214,10 @@ def _pose(r: np.ndarray, t: np.ndarray) -> np.ndarray:
     return m
 
 
-def _handeye_files(d: Path, offset_ms: float) -> tuple[Path, Path, np.ndarray]:
+def _handeye_files(d: Path, offset_ms: float, coil_mm: tuple[float, float, float] = (5.0, -40.0, 120.0)) -> tuple[Path, Path, np.ndarray]:
     """An optical file (20 Hz) and an EM file (40 Hz) of one rigid tool; the EM clock offset_ms ahead."""
     x = _pose(_rot(np.array([0.2, -0.1, 1.4])), np.array([100.0, -200.0, -1400.0]))  # EMToOptical
-    y = _pose(_rot(np.array([0.3, 0.2, -0.1])), np.array([5.0, -40.0, 120.0]))  # SensorToMarker
+    y = _pose(_rot(np.array([0.3, 0.2, -0.1])), np.array(coil_mm))  # SensorToMarker
 
     def marker(t: float) -> np.ndarray:  # smooth motion with rotation about every axis, ~100 mm/s
         w = np.array([0.5 * np.sin(1.3 * t), 0.4 * np.sin(0.9 * t + 1), 0.6 * np.sin(0.7 * t + 2)])
@@ -286,6 +291,40 @@ def test_handeye_single_axis_falls_back_to_a_stated_prior(tmp_path: Path, capsys
     assert main(base) == 0
     out = capsys.readouterr().out
     assert "DEGENERATE" in out and "instead of axyb" in out and "± 1000 mm" in out, out
+
+
+def test_a_coil_whose_roll_does_not_turn_with_the_tool_is_calibrated_by_its_positions(tmp_path: Path,
+                                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    # A 5-DoF Aurora coil exported by PLUS as a 4x4 pose: its axis turns with the tool, its roll
+    # about that axis is the tracker's own choice (here: anything, sample by sample).
+    # (The coil at the marker's origin: the protocol's temporal calibration matches the two
+    # origins' speeds, which this motion's turns make differ at a lever.)
+    po, pe, x = _handeye_files(tmp_path, offset_ms=20.0, coil_mm=(0.0, 0.0, 0.0))
+    em = plus.read(pe)
+    b = em.transforms["SensorToEMTransform"].copy()
+    rng = np.random.default_rng(5)
+    for i in range(len(b)):
+        b[i, :3, :3] = b[i, :3, :3] @ _rot(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
+    b[:, :3, 3] += rng.normal(0, 0.05, (len(b), 3))
+    plus.write(plus.SequenceFile(em.timestamps_ns, {"SensorToEMTransform": b}, {"SensorToEMTransform": np.full(len(b), "OK")}), pe)
+    # calibrate handeye --method axyb does as asked, and says the coil's orientation is not the tool's.
+    base = ["calibrate", "handeye", "--input", str(po), "--tool", "MarkerToOptical", "--em-input", str(pe),
+            "--reference", "SensorToEM", "--offset-ms", "20", "--interpolate-ms", "60"]
+    r = _json(capsys, [*base, "--method", "axyb", "--json"])
+    assert "use --position-only" in r["warning"] and r["rms_translation_mm"] > 5, r
+    po_only = _json(capsys, [*base, "--position-only", "--json"])
+    assert "warning" not in po_only and po_only["rms_mm"] < 0.2
+    # dropout-test takes the position-only calibration for it by itself and says why.
+    r = _json(capsys, ["dropout-test", str(po), str(pe), "--file-clock", "optical", "--file-clock", "em", "--method", "fused", "--json"])
+    he = r["calibration"]["handeye"]["SensorToEM"]
+    assert he["method"] == "position-only" and "arbitrary roll" in he["axyb_rejected"], he
+    assert np.allclose(he["em_to_optical"], x, atol=0.05)
+    assert r["methods"]["fused"]["raw_em_hidden_rmse_mm"] < 0.3, r["methods"]["fused"]
+    # A coil that turns with the tool keeps AX = YB.
+    (tmp_path / "rigid").mkdir()
+    po2, pe2, _ = _handeye_files(tmp_path / "rigid", offset_ms=20.0, coil_mm=(0.0, 0.0, 0.0))
+    r2 = _json(capsys, ["dropout-test", str(po2), str(pe2), "--file-clock", "optical", "--file-clock", "em", "--method", "fused", "--json"])
+    assert r2["calibration"]["handeye"]["SensorToEM"]["method"] == "axyb"
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,9 +437,9 @@ def test_the_optical_noise_is_its_jitter_measured_in_the_calibration_part(run_si
     assert 0.75 < opt["noise_mm"] / opt["datasheet_noise_mm"] < 1.25, opt
     assert 0.75 < opt["orientation_noise_deg"] / opt["datasheet_orientation_noise_deg"] < 1.25, opt
     assert 0.6 < em["noise_mm"] / em["datasheet_noise_mm"] < 1.25, em
-    # The optical's are its noise in the estimator (and the hidden reference's own covariance);
-    # the EM keeps its datasheet figure.
+    # They are the trackers' noise in the estimator (the optical's also the hidden reference's own
+    # covariance); the coil's orientation noise stays its datasheet figure.
     sensors = {s["name"]: s for s in r["config"]["sensors"]}
     assert sensors["optical"]["noise_mm"] == pytest.approx(opt["noise_mm"])
     assert sensors["optical"]["orientation_noise_deg"] == pytest.approx(opt["orientation_noise_deg"])
-    assert "noise_mm" not in sensors["em"] and "orientation_noise_deg" not in sensors["em"]
+    assert sensors["em"]["noise_mm"] == pytest.approx(em["noise_mm"]) and "orientation_noise_deg" not in sensors["em"]

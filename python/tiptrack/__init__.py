@@ -43,6 +43,7 @@ from tiptrack._tiptrack import (  # calibration
     Jitter,
     PivotResult,
     PositionHandEyeResult,
+    RefinedOffset,
     Registration,
     TemporalResult,
     detect_dwells,
@@ -53,6 +54,7 @@ from tiptrack._tiptrack import (  # calibration
     pose_jitter,
     register_points,
     temporal_calibration,
+    temporal_refine,
 )
 
 
@@ -123,6 +125,7 @@ __all__ = [
     "PivotResult",
     "PositionHandEyeResult",
     "Registration",
+    "RefinedOffset",
     "TemporalResult",
     "Jitter",
     "detect_dwells",
@@ -132,6 +135,7 @@ __all__ = [
     "pivot_calibration",
     "register_points",
     "temporal_calibration",
+    "temporal_refine",
     "pose_jitter",
     "rigid_inverse",
 ]

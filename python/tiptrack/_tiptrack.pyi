@@ -295,6 +295,21 @@ class PositionHandEyeResult:
     def translation_sd_mm(self) -> _FloatArray: ...
 
 @final
+class RefinedOffset:
+    @property
+    def offset_s(self) -> float: ...
+    @property
+    def offset_ns(self) -> int: ...
+    @property
+    def uncertainty_s(self) -> float: ...
+    @property
+    def points(self) -> int: ...
+    @property
+    def rms_mm(self) -> float: ...
+    @property
+    def iterations(self) -> int: ...
+
+@final
 class TemporalResult:
     @property
     def offset_s(self) -> float: ...
@@ -383,6 +398,16 @@ def temporal_calibration(
     min_correlation: float = 0.5,
     jackknife_blocks: int = 10,
 ) -> TemporalResult: ...
+def temporal_refine(
+    pairs: Sequence[tuple[npt.NDArray[np.int64] | Sequence[int], _ArrayLike, npt.NDArray[np.int64] | Sequence[int], _ArrayLike]],
+    offset_ns: int,
+    *,
+    window_ns: int = 1_000_000_000,
+    max_gap_ns: int = 100_000_000,
+    iterations: int = 8,
+    jackknife_blocks: int = 10,
+    min_speed_mm_s: float = 5.0,
+) -> RefinedOffset: ...
 def detect_dwells(
     t_ns: npt.NDArray[np.int64] | Sequence[int],
     tool_to_frame: _ArrayLike,

@@ -15,6 +15,8 @@ pub mod models;
 pub mod range_tracker;
 pub mod stats;
 pub mod time;
+#[cfg(test)]
+mod test_gauss;
 
 pub use error::{FilterError, TrackerError};
 pub use time::{Clock, Nanos};

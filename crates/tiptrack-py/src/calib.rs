@@ -488,6 +488,81 @@ fn temporal_calibration(
     calib::temporal_offset(&f, &m, &opts).map(TemporalResult).map_err(engine)
 }
 
+/// Result of [`temporal_refine`]: moving(t) ≈ fixed(t − offset), from registered positions.
+#[pyclass(module = "tiptrack._tiptrack", frozen)]
+pub struct RefinedOffset(calib::RefinedOffset);
+
+#[pymethods]
+impl RefinedOffset {
+    /// d, s, as TemporalResult.offset_s.
+    #[getter]
+    fn offset_s(&self) -> f64 {
+        self.0.offset_s
+    }
+    #[getter]
+    fn offset_ns(&self) -> Nanos {
+        self.0.offset_ns
+    }
+    /// Standard uncertainty of offset_s (block jackknife), s.
+    #[getter]
+    fn uncertainty_s(&self) -> f64 {
+        self.0.uncertainty_s
+    }
+    /// Fixed points used.
+    #[getter]
+    fn points(&self) -> usize {
+        self.0.points
+    }
+    /// RMS of the high-passed residual at the offset, mm.
+    #[getter]
+    fn rms_mm(&self) -> f64 {
+        self.0.rms_mm
+    }
+    #[getter]
+    fn iterations(&self) -> usize {
+        self.0.iterations
+    }
+    fn __repr__(&self) -> String {
+        format!("RefinedOffset(offset_s={:+.6}, uncertainty_s={:.6}, points={})", self.0.offset_s, self.0.uncertainty_s, self.0.points)
+    }
+}
+
+/// A temporal offset refined on registered positions (the same point seen by both streams in one
+/// frame, after a hand-eye): Gauss–Newton on the high-passed residual against the velocity.
+/// `pairs`: (fixed_t_ns, fixed_pos, moving_t_ns, moving_pos) per point, e.g. per coil.
+#[pyfunction]
+#[pyo3(signature = (pairs, offset_ns, *, window_ns=1_000_000_000, max_gap_ns=100_000_000, iterations=8, jackknife_blocks=10,
+                    min_speed_mm_s=5.0))]
+fn temporal_refine(
+    pairs: &Bound<'_, PyAny>,
+    offset_ns: Nanos,
+    window_ns: Nanos,
+    max_gap_ns: Nanos,
+    iterations: usize,
+    jackknife_blocks: usize,
+    min_speed_mm_s: f64,
+) -> PyResult<RefinedOffset> {
+    let mut data = Vec::new();
+    for (k, item) in pairs.try_iter()?.enumerate() {
+        let item = item?;
+        if item.len()? != 4 {
+            return Err(dim_err(&format!("pairs[{k}]"), "(fixed_t_ns, fixed_pos, moving_t_ns, moving_pos)".into(), format!("{} items", item.len()?)));
+        }
+        let stream = |i: usize, what: &str| -> PyResult<Vec<(Nanos, Vector3<f64>)>> {
+            let t = times(&format!("pairs[{k}].{what}_t_ns"), &item.get_item(i)?)?;
+            let x = points(&format!("pairs[{k}].{what}_pos"), &item.get_item(i + 1)?)?;
+            if t.len() != x.len() {
+                return Err(dim_err(&format!("pairs[{k}].{what}_pos"), format!("({}, 3) like its times", t.len()), format!("({}, 3)", x.len())));
+            }
+            Ok(t.into_iter().zip(x).collect())
+        };
+        data.push((stream(0, "fixed")?, stream(2, "moving")?));
+    }
+    let refs: Vec<calib::RegisteredPair<'_>> = data.iter().map(|(f, m)| calib::RegisteredPair { fixed: f, moving: m }).collect();
+    let opts = calib::RefineOptions { window_ns, max_gap_ns, iterations, jackknife_blocks, min_speed_mm_s, ..calib::RefineOptions::default() };
+    calib::refine_offset(&refs, offset_ns, &opts).map(RefinedOffset).map_err(engine)
+}
+
 // ---------------------------------------------------------------------------------------------
 // Jitter
 
@@ -648,6 +723,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<HandEyeResult>()?;
     m.add_class::<PositionHandEyeResult>()?;
     m.add_class::<TemporalResult>()?;
+    m.add_class::<RefinedOffset>()?;
     m.add_class::<Dwell>()?;
     m.add_class::<Jitter>()?;
     m.add_function(wrap_pyfunction!(pose_jitter, m)?)?;
@@ -656,6 +732,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(hand_eye, m)?)?;
     m.add_function(wrap_pyfunction!(hand_eye_position_only, m)?)?;
     m.add_function(wrap_pyfunction!(temporal_calibration, m)?)?;
+    m.add_function(wrap_pyfunction!(temporal_refine, m)?)?;
     m.add_function(wrap_pyfunction!(detect_dwells, m)?)?;
     m.add_function(wrap_pyfunction!(detect_pivot_dwells, m)?)?;
     Ok(())

@@ -845,6 +845,31 @@ def _handeye_prior(args: argparse.Namespace, a_s: Stream, b_s: Stream, t: np.nda
     return _emit(args, out, lines)
 
 
+#: AX = YB's translation residual above this many times the position-only fit's (and by more
+#: than `_AXYB_SLACK_MM`): the coil's orientation does not turn with the tool. A 5-DoF Aurora coil
+#: exported as a 4×4 pose has an arbitrary roll (14 mm against 0.7 mm on a simulator export); a
+#: real 6-DoF coil's AX = YB is within a few % of the position-only fit (1.91 against 1.81 mm,
+#: or-ndi-rates seed 201).
+_AXYB_FACTOR = 1.5
+_AXYB_SLACK_MM = 0.5
+
+
+def axyb_misfit(r: Any, a: np.ndarray, b: np.ndarray, min_rotation_deg: float) -> str | None:
+    """Why AX = YB's solution `r` misses the coil's origin, or None: its translation residual
+    against the position-only fit's over the same pairs."""
+    import tiptrack as tt
+
+    try:
+        p = tt.hand_eye_position_only(a, b[:, :3, 3], min_rotation_deg=min_rotation_deg, max_iterations=5000, tolerance_mm=1e-6)
+    except tt.CalibrationError:
+        return None
+    if r.rms_translation_mm > _AXYB_FACTOR * p.rms_mm + _AXYB_SLACK_MM:
+        return (f"AX = YB leaves {r.rms_translation_mm:.2f} mm RMS (rotation {r.rms_rotation_deg:.1f}°) where the coil's "
+                f"positions alone fit to {p.rms_mm:.2f} mm: its orientation does not turn with the tool (a 5-DoF coil "
+                f"exported as a 4x4 pose has an arbitrary roll)")
+    return None
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
@@ -908,6 +933,10 @@ def _handeye(args: argparse.Namespace) -> int:
              _sd_line("Y", y_rot_sd, y_t_sd, "sensor"),
              f"  RMS residual of A·Y = X·B: {r.rms_translation_mm:.3f} mm, {r.rms_rotation_deg:.3f}°; "
              f"rotation spread {r.rotation_spread_deg[0]:.1f}° / {r.rotation_spread_deg[1]:.1f}°"]
+    misfit = axyb_misfit(r, a, b, args.min_rotation_deg) if args.method == "axyb" else None
+    if misfit:
+        out["warning"] = misfit + ": use --position-only"
+        lines.append(f"  WARNING: {out['warning']}")
     return _emit(args, out, lines)
 
 

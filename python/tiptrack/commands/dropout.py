@@ -175,6 +175,7 @@ class HandEye:
 
 def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Namespace) -> HandEye:
     import tiptrack as tt
+    from tiptrack.commands.calibrate import axyb_misfit
 
     t, a, b = _pair(opt, em, offset_ns, t_end, int(round(args.max_gap_ms * 1e6)))
     if t.size < 10:
@@ -188,6 +189,10 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
             base["axyb_refused"] = str(e)
         else:
             y_sd = np.sqrt(np.diag(r.sensor_to_marker_cov))
+            rejected = axyb_misfit(r, a, b, args.min_rotation_deg)
+            if rejected:
+                base["axyb_rejected"] = rejected + ": the position-only calibration is used"
+        if "axyb_refused" not in base and "axyb_rejected" not in base:
             return HandEye("axyb", np.asarray(r.em_to_optical), np.asarray(r.sensor_to_marker)[:3, 3], {
                 **base, "method": "axyb", "em_to_optical": r.em_to_optical.tolist(), "sensor_to_marker": r.sensor_to_marker.tolist(),
                 "rotation_sd_deg": list(map(float, r.rotation_sd_deg)), "translation_sd_mm": list(map(float, r.translation_sd_mm)),
@@ -218,6 +223,17 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
         "coil_in_marker_mm": list(map(float, p.coil_in_marker)),
         "coil_in_marker_sd_mm": list(map(float, np.sqrt(np.diag(p.coil_in_marker_cov)))),
         "rms_mm": p.rms_mm, "rotation_spread_deg": list(p.rotation_spread_deg)})
+
+
+def _refine(opt: Tool, coils: list[Tool], he: dict[str, HandEye], off_ns: int, t_end: int) -> Any:
+    """The EM clock offset refined from `off_ns` on the calibration part: each calibrated coil's
+    EM position mapped by its hand-eye against its origin through the marker."""
+    import tiptrack as tt
+
+    keep = opt.t_ns < t_end
+    pairs = [(opt.t_ns[keep], _through_marker(opt.poses[keep], he[e.device].y), e.t_ns, _apply(he[e.device].x, e.poses[:, :3, 3]))
+             for e in coils]
+    return tt.temporal_refine(pairs, off_ns)
 
 
 def _optical_jumps(t: np.ndarray, p: np.ndarray, floor_mm: float = 3.0, k_mad: float = 8.0) -> np.ndarray:
@@ -359,6 +375,8 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     for e in coils:
         try:
             he[e.device] = _hand_eye(opt, e, off_ns, t_cal, args)
+            if "axyb_rejected" in he[e.device].out:
+                e.dof = 5  # its roll is not the tool's: its axis alone is measured, as a 5-DoF coil's
         except (tt.TiptrackError, DropoutError) as err:
             refused[e.device] = f"{type(err).__name__}: {err}"
             if e is em_named:
@@ -370,9 +388,31 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
         raise DropoutError(f"{where}: {tip.device} could not be calibrated against {opt.device}")
 
     temporal = temporal1
-    # (The offset is not re-estimated from the coil's origin seen through the marker: on a tool
-    # pivoting about a trocar a coil near the fulcrum barely moves, and its speed is mostly the
-    # marker's orientation noise on the lever arm; the tool's own origins correlate better.)
+    # 2b. The offset refined on the calibrated coils' positions against the same points through
+    # the marker (calib/temporal_refine.rs: the speeds compare two points of a turning tool,
+    # the positions one), then the hand-eye again with it; twice (each improves the other).
+    refined: dict[str, Any] = {}
+    off_sd_ns = int(round(temporal1.uncertainty_s * 1e9))
+    for _ in range(2):
+        try:
+            rr = _refine(opt, [e for e in coils if e.device in he], he, off_ns, t_cal)
+        except tt.TiptrackError as err:
+            refined = {"refused": f"{type(err).__name__}: {err}"}
+            break
+        off_ns, off_sd_ns = rr.offset_ns, int(round(rr.uncertainty_s * 1e9))
+        refined = {"offset_ms": rr.offset_s * 1e3, "sd_ms": rr.uncertainty_s * 1e3, "points": rr.points, "rms_mm": rr.rms_mm,
+                   "coils": [d for d in he]}
+        for e in coils:
+            if e.device in he:
+                why = he[e.device].out.get("axyb_rejected")
+                try:
+                    he[e.device] = _hand_eye(opt, e, off_ns, t_cal, args)
+                except (tt.TiptrackError, DropoutError):
+                    continue  # its first calibration stands
+                if why is not None:
+                    he[e.device].out.setdefault("axyb_rejected", why)  # (now a 5-DoF coil: position-only at once)
+                if "axyb_rejected" in he[e.device].out:
+                    e.dof = 5
     # On one rigid tool the tip coil learns its own bias against the optical (the estimator's
     # rigid-tool mode); shaft coils (a flexible tip's, the patent's layout) only when named.
     shaft = [t.device for t in shaft_named if t is not None and t.device in he and t.device != tip.device]
@@ -420,7 +460,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     # accuracy, a bias the reference shares with what is scored against it, not this tracker's
     # sample-to-sample noise here).
     jitter = {t.device: _jitter(t, t_cal if t is opt else t_cal + off_ns, args.position_only) for t in (opt, tip)}
-    config = build_config(opt, tip, he, shaft, via, off_ns, args, off_sd_ms=temporal1.uncertainty_s * 1e3, jitter=jitter)
+    config = build_config(opt, tip, he, shaft, via, off_ns, args, off_sd_ms=off_sd_ns / 1e6, jitter=jitter)
     work = Path(tempfile.mkdtemp(prefix="tiptrack-dropout-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     hidden_path = recording.write(hidden, work / "hidden.jsonl")
@@ -451,7 +491,8 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
             "temporal": {"offset_ms": temporal.offset_s * 1e3, "sd_ms": temporal.uncertainty_s * 1e3,
                          "peak_correlation": temporal.peak_correlation,
                          "signal": f"speed of {opt.device} and {best[2].device}",
-                         "em_coil": best[2].device},
+                         "em_coil": best[2].device, "refined": refined, "offset_used_ms": off_ns / 1e6,
+                         "offset_used_sd_ms": off_sd_ns / 1e6},
             "handeye": {d: h.out for d, h in he.items()},
             "handeye_refused": refused,
             "jitter": jitter,
@@ -565,12 +606,13 @@ def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
 def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str], via: str | None, off_ns: int,
                  args: argparse.Namespace, off_sd_ms: float = 0.0, jitter: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """The configuration `tiptrack serve --replay REC --config CFG` runs: Reference = the optical
-    tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye), the
-    optical's noise as its jitter measured in the calibration part (the datasheet's where it could
-    not be). The EM keeps the datasheet's: with the coil's own jitter (r15-lab: 0.21 mm against
-    0.28) the bridged tip was worse (seed 3: 0.83 → 0.88 × the raw coil): between optical frames
-    the corrected coil errs by more than its jitter (the map's correction varies along the path),
-    which the larger figure covers."""
+    tracker's frame, the tip = the EM coil's origin (in the marker frame from the hand-eye), each
+    tracker's noise as its jitter measured in the calibration part (the datasheet's where it could
+    not be; the coil's orientation noise stays the datasheet's). The EM's jitter is what its
+    samples scatter by between two of them; the datasheet's figure is a volume's accuracy, the
+    field's error with it, which the map carries. (Once the tracker bridging a dropout took the
+    coil's own noise without its clock's error, docs/results.md session 20, the coil's jitter
+    made the bridged NEES honest: 1.8 → 2.9 on ten lab rooms, the ratio to the raw coil the same.)"""
     from tiptrack.commands.calibrate import clock_search_sd_ms
 
     jitter = jitter or {}
@@ -596,6 +638,7 @@ def build_config(opt: Tool, tip: Tool, he: dict[str, HandEye], shaft: list[str],
         if coil.method == "axyb":
             z = np.asarray(coil.out["sensor_to_marker"], dtype=float)[:3, 2]
             em["clock_axis"] = [float(v) for v in z / np.linalg.norm(z)]
+    em.update({k: v for k, v in noise(tip.device).items() if k == "noise_mm"})
     if shaft:
         em["shaft_coils"] = [{"device": d, "offset_mm": [float(v) for v in he[d].y]} for d in shaft]
     return {"rate_hz": args.rate_hz, "method": "fused", "clock_reference": "optical", "sensors": [
@@ -674,11 +717,14 @@ def table(r: dict[str, Any]) -> list[str]:
         f"tiptrack dropout-test: {' + '.join(Path(p).name for p in r['inputs'])}: optical {r['optical']}, tip = origin of {r['em']}"
         + (f", shaft coils {', '.join(r['shaft_coils'])}" if r["shaft_coils"] else ""),
         f"  calibration on the first {r['calibrate_s']:.1f} s: EM clock offset {tmp['offset_ms']:+.2f} ± {tmp['sd_ms']:.2f} ms "
-        f"(peak correlation {tmp['peak_correlation']:.3f}); hand-eye {h['method']} over {h['pairs']} pairs "
+        f"(peak correlation {tmp['peak_correlation']:.3f})"
+        + (f", refined on the coils' positions to {tmp['refined']['offset_ms']:+.2f} ± {tmp['refined']['sd_ms']:.2f} ms"
+           if "offset_ms" in tmp.get("refined", {}) else f", not refined ({tmp['refined']['refused']})" if tmp.get("refined") else "")
+        + f"; hand-eye {h['method']} over {h['pairs']} pairs "
         f"(offset applied, EM interpolated): coil in marker ({', '.join(f'{v:.1f}' for v in h['coil_in_marker_mm'])}) "
         f"± ({', '.join(f'{v:.2f}' for v in sd)}) mm, EMToOptical ± rotation "
         f"({', '.join(f'{v:.3f}' for v in h['rotation_sd_deg'])})°, translation ({', '.join(f'{v:.2f}' for v in h['translation_sd_mm'])}) mm",
-        "  jitter over it (datasheet in brackets; the optical's are its noise in the estimator): " + "; ".join(
+        "  jitter over it (datasheet in brackets; the estimator's noise figures, bar the coil's orientation): " + "; ".join(
             f"{d} " + (f"{j['noise_mm']:.3f} mm ({j['datasheet_noise_mm']:.3f})"
                        + (f", {j['orientation_noise_deg']:.3f}° ({j['datasheet_orientation_noise_deg']:.2f})" if j.get("orientation_noise_deg") is not None else "")
                        + (f" [floored: {', '.join(j['floored'])}]" if j.get("floored") else "")
@@ -688,6 +734,9 @@ def table(r: dict[str, Any]) -> list[str]:
         f"({r['hidden_optical_samples']} optical samples hidden and scored, {r['hidden_optical_jumps_excluded']} more that jump "
         f"off their neighbours not used as reference); EM clock in the estimator: {r['clock_mode']}",
     ]
+    for d, x in c["handeye"].items():
+        if "axyb_rejected" in x:
+            lines.append(f"  {d}: {x['axyb_rejected']}")
     if r.get("true_em_clock_offset_ms") is not None:
         lines.append(f"  (simulator: the EM clock's true offset is {r['true_em_clock_offset_ms']:+.2f} ms)")
     lines.append(f"  {'method':<12} {'RMSE':>7} {'p95':>7} {'raw EM':>7} {'ratio':>6} {'NEES':>7}   clock in the estimator"

@@ -131,16 +131,7 @@ mod tests {
     /// A smooth hand-held motion (sweeps and turns) with white noise of σ_p mm
     /// and σ_r rad per axis, 20 Hz, seeded.
     fn recording(sigma_p: f64, sigma_r: f64, seed: u64) -> (Vec<Nanos>, Vec<Matrix4<f64>>) {
-        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        let mut gauss = move || {
-            // Box–Muller on a 64-bit LCG (a test's own stream: no dependency).
-            let mut u = || {
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-            };
-            let (a, b) = (u(), u());
-            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-        };
+        let mut gauss = crate::test_gauss::gauss(seed);
         let (mut t, mut p) = (Vec::new(), Vec::new());
         for i in 0..1200 {
             // 20 Hz with 0–2 ms of irregularity in the sampling (exact times).

@@ -15,6 +15,7 @@ mod handeye_sums;
 pub mod pivot;
 pub mod register;
 pub mod temporal;
+pub mod temporal_refine;
 
 pub use dwell::{detect_dwells, detect_pivot_dwells, Dwell, DwellOptions};
 pub use error::CalibError;
@@ -31,6 +32,7 @@ pub use temporal::{
     angular_speed_signal, speed_signal, temporal_calibration, temporal_offset, TemporalOptions,
     TemporalResult,
 };
+pub use temporal_refine::{refine_offset, RefineOptions, RefinedOffset, RegisteredPair};
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 
