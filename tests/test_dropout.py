@@ -254,6 +254,19 @@ def test_handeye_offset_ms_recovers_the_calibration(tmp_path: Path, capsys: pyte
     assert err(interp) < err(with_) and err(interp) < 0.05, err(interp)
 
 
+def test_handeye_refines_a_wrong_offset_on_the_positions(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    po, pe, x = _handeye_files(tmp_path, offset_ms=40.0)
+    base = ["calibrate", "handeye", "--input", str(po), "--tool", "MarkerToOptical", "--em-input", str(pe),
+            "--reference", "SensorToEM", "--method", "axyb", "--interpolate-ms", "60", "--offset-ms", "25", "--json"]
+    off = _json(capsys, base)
+    on = _json(capsys, [*base, "--refine-offset"])
+    r = on["offset_refined"]
+    assert r["from_ms"] == 25.0 and abs(r["offset_ms"] - 40.0) < 3 * r["sd_ms"] + 0.2, r
+    assert on["offset_ms"] == pytest.approx(r["offset_ms"], abs=1e-6) and "offset_refined" not in off
+    err = lambda res: float(np.linalg.norm(np.asarray(res["matrix"])[:3, 3] - x[:3, 3]))  # noqa: E731
+    assert err(on) < 0.2 * err(off), (err(on), err(off))
+
+
 def test_handeye_single_axis_falls_back_to_a_stated_prior(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # A tool rolled about its own z only (and moved): A·Y = X·B cannot see the coil along z.
     x = _pose(_rot(np.array([0.2, -0.1, 1.4])), np.array([100.0, -200.0, -1400.0]))

@@ -842,7 +842,7 @@ def _handeye_prior(args: argparse.Namespace, a_s: Stream, b_s: Stream, t: np.nda
                      f"there it is the prior's, ± {d['sd_mm']:.1f} mm, and X's translation moves with it")
     if not degenerate:
         lines.append("  every direction of the coil is seen by the motion (the prior barely matters)")
-    return _emit(args, out, lines)
+    return _emit_handeye(args, out, lines)
 
 
 #: AX = YB's translation residual above this many times the position-only fit's (and by more
@@ -870,6 +870,45 @@ def axyb_misfit(r: Any, a: np.ndarray, b: np.ndarray, min_rotation_deg: float) -
     return None
 
 
+def _refine_handeye_offset(a_s: Stream, b_s: Stream, offset_ns: int, start: tuple[int, int],
+                           args: argparse.Namespace) -> tuple[int, dict[str, Any]]:
+    """B's offset refined on the positions (tiptrack.temporal_refine): the coil through a
+    position-only hand-eye at the offset against the same point through the marker, twice
+    (each calibration at the other's offset). Returns the offset used and what was found."""
+    import tiptrack as tt
+
+    gap_ns = int(round((args.interpolate_ms if args.interpolate_ms is not None else 100.0) * 1e6))
+    (ta, pa, _), (tb, pb, _) = a_s.valid(), b_s.valid()
+    keep = (ta >= start[0]) & (ta <= start[1])
+    found: dict[str, Any] = {"from_ms": offset_ns / 1e6}
+    for _ in range(2):
+        t, a, b = pair_interpolated(a_s, b_s, offset_ns, gap_ns)
+        k = (t >= start[0]) & (t <= start[1])
+        try:
+            p = tt.hand_eye_position_only(a[k], b[k][:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+            x, y = np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker)
+            fixed = np.einsum("nij,j->ni", pa[keep][:, :3, :3], y) + pa[keep][:, :3, 3]
+            moving = np.einsum("ij,nj->ni", x[:3, :3], pb[:, :3, 3]) + x[:3, 3]
+            r = tt.temporal_refine([(ta[keep], fixed, tb, moving)], offset_ns)
+        except tt.TiptrackError as e:
+            found["refused"] = f"{type(e).__name__}: {e}"
+            break
+        offset_ns = r.offset_ns
+        found.update(offset_ms=r.offset_s * 1e3, sd_ms=r.uncertainty_s * 1e3, points=r.points, rms_mm=r.rms_mm)
+    return offset_ns, found
+
+
+def _emit_handeye(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> int:
+    """`_emit`, with the offset refined on the positions (`--refine-offset`) said."""
+    r = getattr(args, "refined_offset", None)
+    if r is not None:
+        out["offset_refined"] = r
+        lines.insert(1, f"  B's offset refined on the positions: {r['from_ms']:+.3f} → {r['offset_ms']:+.3f} ± {r['sd_ms']:.3f} ms "
+                        f"({r['points']} points, residual {r['rms_mm']:.3f} mm); the calibration below is at it"
+                     if "offset_ms" in r else f"  B's offset not refined ({r['refused']})")
+    return _emit(args, out, lines)
+
+
 def _handeye(args: argparse.Namespace) -> int:
     import tiptrack as tt
 
@@ -877,6 +916,10 @@ def _handeye(args: argparse.Namespace) -> int:
     b_s = stream(args.em_input or args.input, args.reference, args.frame_hz)
     offset_ns = _offset_ns(args)
     start = _start_end(args, a_s)
+    refined: dict[str, Any] | None = None
+    if args.refine_offset:
+        offset_ns, refined = _refine_handeye_offset(a_s, b_s, offset_ns, start, args)
+    args.refined_offset = refined
     if args.interpolate_ms is not None:
         t, a, b = pair_interpolated(a_s, b_s, offset_ns, int(round(args.interpolate_ms * 1e6)))
     else:
@@ -911,7 +954,7 @@ def _handeye(args: argparse.Namespace) -> int:
                  f"  coil in marker {_xyz(p.coil_in_marker)}  ± {_xyz(coil_sd)} (1σ)",
                  f"  RMS residual {p.rms_mm:.3f} mm ({p.iterations} iterations); "
                  f"rotation spread {p.rotation_spread_deg[0]:.1f}° / {p.rotation_spread_deg[1]:.1f}°"]
-        return _emit(args, out, lines)
+        return _emit_handeye(args, out, lines)
     try:
         r = tt.hand_eye(a, b, args.method, min_rotation_deg=args.min_rotation_deg)
     except tt.CalibrationError as e:
@@ -937,7 +980,7 @@ def _handeye(args: argparse.Namespace) -> int:
     if misfit:
         out["warning"] = misfit + ": use --position-only"
         lines.append(f"  WARNING: {out['warning']}")
-    return _emit(args, out, lines)
+    return _emit_handeye(args, out, lines)
 
 
 def _temporal(args: argparse.Namespace) -> int:
@@ -1116,6 +1159,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "B's time stamps before pairing")
     q.add_argument("--temporal", type=Path, default=None, metavar="FILE.json",
                    help="read that offset from a `calibrate temporal --json` result")
+    q.add_argument("--refine-offset", action="store_true",
+                   help="refine that offset on the positions first (the coil through a position-only hand-eye against "
+                        "the same point through the marker: tiptrack.temporal_refine), then calibrate at it")
     q.add_argument("--interpolate-ms", type=float, default=None, metavar="GAP_MS",
                    help="instead of pairing nearest samples, interpolate B at each time of A between B's neighbours at most "
                         "GAP_MS apart (position linear, rotation geodesic)")
