@@ -508,10 +508,25 @@ impl RefinedOffset {
     fn uncertainty_s(&self) -> f64 {
         self.0.uncertainty_s
     }
+    /// The jackknife's σ alone, s (uncertainty_s is at least the pairs' spread too).
+    #[getter]
+    fn jackknife_s(&self) -> f64 {
+        self.0.jackknife_s
+    }
+    /// Each pair's own offset, s.
+    #[getter]
+    fn pair_offsets_s<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.0.pair_offsets_s)
+    }
     /// Fixed points used.
     #[getter]
     fn points(&self) -> usize {
         self.0.points
+    }
+    /// Fixed points left out as outliers.
+    #[getter]
+    fn outliers(&self) -> usize {
+        self.0.outliers
     }
     /// RMS of the high-passed residual at the offset, mm.
     #[getter]

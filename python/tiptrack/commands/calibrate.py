@@ -866,22 +866,25 @@ def axyb_misfit(r: Any, a: np.ndarray, b: np.ndarray, min_rotation_deg: float) -
     if r.rms_translation_mm > _AXYB_FACTOR * p.rms_mm + _AXYB_SLACK_MM:
         return (f"AX = YB leaves {r.rms_translation_mm:.2f} mm RMS (rotation {r.rms_rotation_deg:.1f}°) where the coil's "
                 f"positions alone fit to {p.rms_mm:.2f} mm: its orientation does not turn with the tool (a 5-DoF coil "
-                f"exported as a 4x4 pose has an arbitrary roll)")
+                f"exported as a 4x4 pose has an arbitrary roll; a coil on a segment that bends turns on its own)")
     return None
 
 
 def _refine_handeye_offset(a_s: Stream, b_s: Stream, offset_ns: int, start: tuple[int, int],
                            args: argparse.Namespace) -> tuple[int, dict[str, Any]]:
     """B's offset refined on the positions (tiptrack.temporal_refine): the coil through a
-    position-only hand-eye at the offset against the same point through the marker, twice
-    (each calibration at the other's offset). Returns the offset used and what was found."""
+    position-only hand-eye at the offset against the same point through the marker, then the
+    hand-eye again at the new offset, until the offset stays (as dropout-test does). Returns the
+    offset used and what was found."""
     import tiptrack as tt
 
     gap_ns = int(round((args.interpolate_ms if args.interpolate_ms is not None else 100.0) * 1e6))
     (ta, pa, _), (tb, pb, _) = a_s.valid(), b_s.valid()
     keep = (ta >= start[0]) & (ta <= start[1])
+    from tiptrack.commands.dropout import REFINE_ROUNDS, REFINE_STILL_NS
+
     found: dict[str, Any] = {"from_ms": offset_ns / 1e6}
-    for _ in range(2):
+    for rounds in range(1, REFINE_ROUNDS + 1):
         t, a, b = pair_interpolated(a_s, b_s, offset_ns, gap_ns)
         k = (t >= start[0]) & (t <= start[1])
         try:
@@ -893,8 +896,11 @@ def _refine_handeye_offset(a_s: Stream, b_s: Stream, offset_ns: int, start: tupl
         except tt.TiptrackError as e:
             found["refused"] = f"{type(e).__name__}: {e}"
             break
-        offset_ns = r.offset_ns
-        found.update(offset_ms=r.offset_s * 1e3, sd_ms=r.uncertainty_s * 1e3, points=r.points, rms_mm=r.rms_mm)
+        moved_ns, offset_ns = abs(r.offset_ns - offset_ns), r.offset_ns
+        found.update(offset_ms=r.offset_s * 1e3, sd_ms=r.uncertainty_s * 1e3, points=r.points, outliers=r.outliers, rms_mm=r.rms_mm,
+                     rounds=rounds)
+        if moved_ns < max(REFINE_STILL_NS, r.uncertainty_s * 1e9 / 4):
+            break
     return offset_ns, found
 
 
@@ -904,7 +910,7 @@ def _emit_handeye(args: argparse.Namespace, out: dict[str, Any], lines: list[str
     if r is not None:
         out["offset_refined"] = r
         lines.insert(1, f"  B's offset refined on the positions: {r['from_ms']:+.3f} → {r['offset_ms']:+.3f} ± {r['sd_ms']:.3f} ms "
-                        f"({r['points']} points, residual {r['rms_mm']:.3f} mm); the calibration below is at it"
+                        f"({r['points']} points, {r['outliers']} outliers left out, residual {r['rms_mm']:.3f} mm); the calibration below is at it"
                      if "offset_ms" in r else f"  B's offset not refined ({r['refused']})")
     return _emit(args, out, lines)
 

@@ -25,7 +25,7 @@ pub struct RefineOptions {
     pub window_ns: Nanos,
     /// Moving samples further apart than this are a gap, not interpolated across, ns.
     pub max_gap_ns: Nanos,
-    /// Gauss–Newton steps at most (each re-interpolates at the new offset).
+    /// Gauss–Newton steps at most (each re-interpolates at the new offset and judges the outliers again).
     pub iterations: usize,
     /// Stop when a step is below this, ns.
     pub tolerance_ns: f64,
@@ -37,7 +37,7 @@ pub struct RefineOptions {
 
 impl Default for RefineOptions {
     fn default() -> Self {
-        Self { window_ns: 1_000_000_000, max_gap_ns: 100_000_000, iterations: 8, tolerance_ns: 1e3, jackknife_blocks: 10, min_speed_mm_s: 5.0 }
+        Self { window_ns: 1_000_000_000, max_gap_ns: 100_000_000, iterations: 12, tolerance_ns: 1e3, jackknife_blocks: 10, min_speed_mm_s: 5.0 }
     }
 }
 
@@ -55,10 +55,17 @@ pub struct RefinedOffset {
     /// d: moving(t) ≈ fixed(t − d), as `TemporalResult::offset_s`.
     pub offset_s: f64,
     pub offset_ns: Nanos,
-    /// Delete-one-block jackknife σ of `offset_s`, s.
+    /// σ of `offset_s`, s: the delete-one-block jackknife's, or the pairs' spread about the
+    /// offset where that is larger.
     pub uncertainty_s: f64,
-    /// Fixed points used (inside the moving stream's span at the final offset, no gap).
+    /// The jackknife's σ alone, s.
+    pub jackknife_s: f64,
+    /// Each pair's own offset (one Gauss–Newton step on its points alone from `offset_s`), s.
+    pub pair_offsets_s: Vec<f64>,
+    /// Fixed points used (inside the moving stream's span at the final offset, no gap, not outliers).
     pub points: usize,
+    /// Fixed points left out as outliers (`OUTLIER_FACTOR`).
+    pub outliers: usize,
     /// RMS of the high-passed residual at the final offset, mm.
     pub rms_mm: f64,
     /// Gauss–Newton steps taken.
@@ -79,50 +86,62 @@ fn at(m: &[(Nanos, Vector3<f64>)], t: Nanos, max_gap_ns: Nanos) -> Option<Vector
     Some(p0 + (p1 - p0) * ((t - t0) as f64 / (t1 - t0) as f64))
 }
 
-/// Per fixed point i of a pair: (its time, HP(v), HP(r)) at offset `d_ns`, points without a
-/// moving value left out.
-fn high_passed(pair: &RegisteredPair<'_>, d_ns: f64, opts: &RefineOptions) -> Vec<(Nanos, Vector3<f64>, Vector3<f64>)> {
+/// A fixed point of a pair against the moving stream: its index in the pair's fixed stream, its
+/// time, HP(v), HP(r), and whether it is taken (not an outlier).
+type Point = (usize, Nanos, Vector3<f64>, Vector3<f64>, bool);
+
+/// Per fixed point of a pair at offset `d_ns`: HP(v), HP(r), the moving means over the points
+/// not in `outlier` (indexed by the fixed stream); points without a moving value left out.
+fn high_passed(pair: &RegisteredPair<'_>, d_ns: f64, outlier: &[bool], opts: &RefineOptions) -> Vec<Point> {
     // The velocity from the fixed stream's central differences, whose noise is not the moving
     // value's: the moving stream's own slope between the two samples it interpolates shares
     // their noise, in a measure that goes with where t falls between them, and the step had
     // fixed points a sample period apart (3 and 24 ms on a 40 Hz coil whose clock was 20 ms).
     let f = pair.fixed;
-    let raw: Vec<(Nanos, Vector3<f64>, Vector3<f64>)> = (1..f.len().saturating_sub(1))
+    let raw: Vec<(usize, Nanos, Vector3<f64>, Vector3<f64>)> = (1..f.len().saturating_sub(1))
         .filter(|&i| f[i + 1].0 - f[i - 1].0 <= 2 * opts.max_gap_ns)
         .filter_map(|i| {
             let (t, p) = f[i];
             let v = (f[i + 1].1 - f[i - 1].1) / ((f[i + 1].0 - f[i - 1].0) as f64 * 1e-9);
-            at(pair.moving, t + d_ns.round() as Nanos, opts.max_gap_ns).map(|m| (t, v, m - p))
+            at(pair.moving, t + d_ns.round() as Nanos, opts.max_gap_ns).map(|m| (i, t, v, m - p))
         })
         .collect();
-    // Centred moving means by two pointers over the (time-ordered) points.
+    // Centred moving means over the points taken, by two pointers over the (time-ordered) points.
     let half = opts.window_ns / 2;
-    let (mut lo, mut hi) = (0usize, 0usize);
+    let (mut lo, mut hi, mut n) = (0usize, 0usize, 0usize);
     let (mut sv, mut sr) = (Vector3::zeros(), Vector3::zeros());
     let mut out = Vec::with_capacity(raw.len());
-    for i in 0..raw.len() {
-        let t = raw[i].0;
-        while hi < raw.len() && raw[hi].0 <= t + half {
-            sv += raw[hi].1;
-            sr += raw[hi].2;
+    for j in 0..raw.len() {
+        let t = raw[j].1;
+        while hi < raw.len() && raw[hi].1 <= t + half {
+            if !outlier[raw[hi].0] {
+                sv += raw[hi].2;
+                sr += raw[hi].3;
+                n += 1;
+            }
             hi += 1;
         }
-        while raw[lo].0 < t - half {
-            sv -= raw[lo].1;
-            sr -= raw[lo].2;
+        while raw[lo].1 < t - half {
+            if !outlier[raw[lo].0] {
+                sv -= raw[lo].2;
+                sr -= raw[lo].3;
+                n -= 1;
+            }
             lo += 1;
         }
-        let n = (hi - lo) as f64;
-        out.push((t, raw[i].1 - sv / n, raw[i].2 - sr / n));
+        let (i, _, v, r) = raw[j];
+        if n > 0 {
+            out.push((i, t, v - sv / n as f64, r - sr / n as f64, !outlier[i]));
+        }
     }
     out
 }
 
-/// Σ HP(v)·HP(r) and Σ |HP(v)|² of the points whose time is not in block `skip` of `edges`.
-fn sums(points: &[Vec<(Nanos, Vector3<f64>, Vector3<f64>)>], skip: Option<(Nanos, Nanos)>) -> (f64, f64) {
+/// Σ HP(v)·HP(r) and Σ |HP(v)|² of the points taken whose time is not in `skip`.
+fn sums(points: &[Vec<Point>], skip: Option<(Nanos, Nanos)>) -> (f64, f64) {
     let (mut vr, mut vv) = (0.0, 0.0);
-    for (t, v, r) in points.iter().flatten() {
-        if skip.is_some_and(|(a, b)| *t >= a && *t < b) {
+    for (_, t, v, r, taken) in points.iter().flatten() {
+        if !taken || skip.is_some_and(|(a, b)| *t >= a && *t < b) {
             continue;
         }
         vr += v.dot(r);
@@ -130,6 +149,11 @@ fn sums(points: &[Vec<(Nanos, Vector3<f64>, Vector3<f64>)>], skip: Option<(Nanos
     }
     (vr, vv)
 }
+
+/// A residual beyond this many times the median residual's norm is an outlier (a 3-D Gaussian's
+/// norm has median 1.54 σ; 2.6 × that is 4 σ, χ²₃'s 99.9 %): an EM sample in a cautery burst or
+/// a jump, a coil on a tip segment that bends, which least squares would follow.
+const OUTLIER_FACTOR: f64 = 2.6;
 
 /// The offset d refined from `offset_ns` on registered pairs (module docs).
 pub fn refine_offset(pairs: &[RegisteredPair<'_>], offset_ns: Nanos, opts: &RefineOptions) -> Result<RefinedOffset, CalibError> {
@@ -150,12 +174,13 @@ pub fn refine_offset(pairs: &[RegisteredPair<'_>], offset_ns: Nanos, opts: &Refi
             }
         }
     }
+    let mut outlier: Vec<Vec<bool>> = pairs.iter().map(|p| vec![false; p.fixed.len()]).collect();
     let mut d = offset_ns as f64;
     let mut iterations = 0;
-    let mut points: Vec<Vec<(Nanos, Vector3<f64>, Vector3<f64>)>>;
+    let mut points: Vec<Vec<Point>>;
     loop {
-        points = pairs.iter().map(|p| high_passed(p, d, opts)).collect();
-        let n: usize = points.iter().map(Vec::len).sum();
+        points = pairs.iter().zip(&outlier).map(|(p, o)| high_passed(p, d, o, opts)).collect();
+        let n = points.iter().flatten().filter(|p| p.4).count();
         if n < 20 {
             return Err(CalibError::TooFew { what: WHAT, items: "fixed points with a moving value around them", need: 20, got: n });
         }
@@ -165,19 +190,31 @@ pub fn refine_offset(pairs: &[RegisteredPair<'_>], offset_ns: Nanos, opts: &Refi
             return Err(CalibError::TemporalNoMotion { stream: "fixed", std: speed, need: opts.min_speed_mm_s, unit: "mm/s" });
         }
         // r(d + ε) ≈ r(d) + v ε (the moving point later by ε).
-        let step_ns = -vr / vv * 1e9;
-        d += step_ns;
+        let step_s = -vr / vv;
+        d += step_s * 1e9;
         iterations += 1;
-        if step_ns.abs() < opts.tolerance_ns || iterations >= opts.iterations {
+        // The outliers against the residual after the step, every point judged again.
+        let mut norms: Vec<f64> = points.iter().flatten().filter(|p| p.4).map(|(_, _, v, r, _)| (r + v * step_s).norm()).collect();
+        let mid = norms.len() / 2;
+        let median = *norms.select_nth_unstable_by(mid, f64::total_cmp).1;
+        let mut changed = false;
+        for (pts, o) in points.iter().zip(outlier.iter_mut()) {
+            for (i, _, v, r, _) in pts {
+                let out = (r + v * step_s).norm() > OUTLIER_FACTOR * median;
+                changed |= o[*i] != out;
+                o[*i] = out;
+            }
+        }
+        if (step_s * 1e9).abs() < opts.tolerance_ns && !changed || iterations >= opts.iterations {
             break;
         }
     }
-    points = pairs.iter().map(|p| high_passed(p, d, opts)).collect();
+    points = pairs.iter().zip(&outlier).map(|(p, o)| high_passed(p, d, o, opts)).collect();
     let (vr, vv) = sums(&points, None);
-    let n: usize = points.iter().map(Vec::len).sum();
-    let rms = (points.iter().flatten().map(|(_, v, r)| (r + v * (-vr / vv)).norm_squared()).sum::<f64>() / n as f64).sqrt();
+    let n = points.iter().flatten().filter(|p| p.4).count();
+    let rms = (points.iter().flatten().filter(|p| p.4).map(|(_, _, v, r, _)| (r + v * (-vr / vv)).norm_squared()).sum::<f64>() / n as f64).sqrt();
     // Jackknife over equal spans of the fixed points' times.
-    let (t0, t1) = points.iter().flatten().fold((Nanos::MAX, Nanos::MIN), |(a, b), (t, _, _)| (a.min(*t), b.max(*t)));
+    let (t0, t1) = points.iter().flatten().fold((Nanos::MAX, Nanos::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
     let k = opts.jackknife_blocks;
     let span = (t1 - t0 + 1) as f64 / k as f64;
     let est: Vec<f64> = (0..k)
@@ -190,7 +227,34 @@ pub fn refine_offset(pairs: &[RegisteredPair<'_>], offset_ns: Nanos, opts: &Refi
         .collect();
     let mean = est.iter().sum::<f64>() / est.len() as f64;
     let jk = ((est.len() as f64 - 1.0) / est.len() as f64 * est.iter().map(|e| (e - mean).powi(2)).sum::<f64>()).sqrt();
-    Ok(RefinedOffset { offset_s: d * 1e-9, offset_ns: d.round() as Nanos, uncertainty_s: jk, points: n, rms_mm: rms, iterations })
+    // Each pair's own offset from here (one step on its sums alone): the pairs see one clock, so
+    // their spread is an error the jackknife does not see (a coil on a tip that bends, a field
+    // that moves with the tool); σ is at least it.
+    let pair_offsets_s: Vec<f64> = points
+        .iter()
+        .map(|p| {
+            let (vr, vv) = sums(std::slice::from_ref(p), None);
+            d * 1e-9 - vr / vv
+        })
+        .collect();
+    let spread = if pair_offsets_s.len() >= 2 {
+        let rms = (pair_offsets_s.iter().filter(|x| x.is_finite()).map(|x| (x - d * 1e-9).powi(2)).sum::<f64>() / (pair_offsets_s.len() - 1) as f64).sqrt();
+        if rms.is_finite() { rms } else { 0.0 }
+    } else {
+        0.0
+    };
+    let outliers = outlier.iter().flatten().filter(|&&o| o).count();
+    Ok(RefinedOffset {
+        offset_s: d * 1e-9,
+        offset_ns: d.round() as Nanos,
+        uncertainty_s: jk.max(spread),
+        jackknife_s: jk,
+        pair_offsets_s,
+        points: n,
+        outliers,
+        rms_mm: rms,
+        iterations,
+    })
 }
 
 #[cfg(test)]
@@ -247,6 +311,36 @@ mod tests {
             let err = r.offset_s - 0.020;
             assert!(err.abs() < 1.5e-3 && err.abs() < 4.0 * r.uncertainty_s, "from {start}: {r:?}");
         }
+    }
+
+    #[test]
+    fn a_burst_of_wild_samples_is_left_out() {
+        // 0.2 mm of noise, and 2 s of a cautery burst on the moving stream (errors of 5–20 mm,
+        // sample by sample): least squares over it was 10 ms off on or-ndi-rates.
+        let mut gauss = crate::test_gauss::gauss(77);
+        let (mut f, mut m) = streams(20_000_000, 0.0);
+        for (_, p) in f.iter_mut().chain(m.iter_mut()) {
+            *p += Vector3::new(gauss(), gauss(), gauss()) * 0.2;
+        }
+        for (_, p) in &mut m[200..280] {
+            *p += Vector3::new(gauss(), gauss(), gauss()) * 8.0;
+        }
+        let r = refine_offset(&[RegisteredPair { fixed: &f, moving: &m }], 5_000_000, &RefineOptions::default()).unwrap();
+        let err = r.offset_s - 0.020;
+        assert!(err.abs() < 1.5e-3 && err.abs() < 4.0 * r.uncertainty_s && r.outliers >= 30, "{r:?}");
+    }
+
+    #[test]
+    fn two_pairs_that_disagree_widen_the_sigma_to_their_spread() {
+        // The same motion seen by two coils, one of them 6 ms late on its own (as a coil on a
+        // segment that lags the tool would seem): the offset between them, σ covering both.
+        let (f, m) = streams(20_000_000, 0.0);
+        let late: Vec<(Nanos, Vector3<f64>)> = m.iter().map(|&(t, p)| (t + 6_000_000, p)).collect();
+        let one = refine_offset(&[RegisteredPair { fixed: &f, moving: &m }], 0, &RefineOptions::default()).unwrap();
+        let two = refine_offset(&[RegisteredPair { fixed: &f, moving: &m }, RegisteredPair { fixed: &f, moving: &late }], 0, &RefineOptions::default()).unwrap();
+        assert!(one.uncertainty_s < 2e-4 && one.pair_offsets_s.len() == 1, "{one:?}");
+        assert!((two.offset_s - 0.023).abs() < 1e-3 && two.uncertainty_s > 3e-3 && two.jackknife_s < two.uncertainty_s, "{two:?}");
+        assert!((two.pair_offsets_s[0] - 0.020).abs() < 5e-4 && (two.pair_offsets_s[1] - 0.026).abs() < 5e-4, "{two:?}");
     }
 
     #[test]
