@@ -652,7 +652,7 @@ impl EmCorrection {
         accepted
     }
 
-    /// A measurement the estimator made of `sensor` (placed at `t_ns`, its covariances `noise`),
+    /// A measurement the estimator made of `sensor` (placed at `t_ns`, its covariances `covs`),
     /// with the shared local track it gave; `matrix` the pose as received.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn on_measurement(
@@ -662,10 +662,10 @@ impl EmCorrection {
         arrival_ns: Nanos,
         matrix: &Mat4,
         z: &Vector3<f64>,
-        noise: &Noise<'_>,
+        covs: &Noise<'_>,
         track: &LocalTrack<6>,
     ) {
-        let r = noise.r;
+        let r = covs.r;
         self.decide_bend(t_ns);
         if sensor == self.optical {
             self.on_optical(t_ns, matrix);
@@ -690,8 +690,8 @@ impl EmCorrection {
             return;
         }
         let Some((b, cov)) = self.bias_at(t_ns, matrix) else { return };
-        let white = noise.white;
-        self.timing_var = noise.timing_sd_s.powi(2);
+        let white = covs.white;
+        self.timing_var = covs.timing_sd_s.powi(2);
         // The sample's noise and timing (its distortion allowance is what the maps replace).
         let noise = r - Matrix3::identity() * self.distortion_var;
         self.learn_tip(t_ns, matrix, z, &noise);
