@@ -577,6 +577,15 @@ impl SensorClocks {
         self.live.as_ref().map_or(0, |l| l.held[sensor])
     }
 
+    /// σ of `sensor`'s clock offset now, s (0 for a configured clock): `status().offset_sd_ms`
+    /// without building the status (it is read at every sample of a corrected EM sensor).
+    pub(crate) fn offset_sd_s(&self, sensor: usize) -> f64 {
+        match self.clocks[sensor] {
+            SensorClock::Configured { .. } => 0.0,
+            SensorClock::Online { .. } => self.live.as_ref().and_then(|l| l.estimate(sensor)).map_or(0.0, |e| e.offset_sd_ns * 1e-6 * 1e-3),
+        }
+    }
+
     pub(crate) fn status(&self, sensor: usize) -> ClockStatus {
         let configured = |offset_ns: i64| ClockStatus {
             source: "configured",

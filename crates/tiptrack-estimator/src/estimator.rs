@@ -402,7 +402,7 @@ impl Estimator {
         // The clock's σ where a correction takes this sensor's samples (its timing error is one
         // for all of them: em_correction.rs carries it as such).
         let timing_sd_s = if self.corrections.iter().any(|c| c.em == sensor) {
-            self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3
+            self.clocks.offset_sd_s(sensor)
         } else {
             0.0
         };
@@ -553,7 +553,7 @@ impl Estimator {
         if self.corrections.is_empty() {
             return;
         }
-        let timing_sd_s = self.clocks.status(sensor).offset_sd_ms.unwrap_or(0.0) * 1e-3;
+        let timing_sd_s = self.clocks.offset_sd_s(sensor);
         for c in self.corrections.iter_mut().filter(|c| c.em == sensor) {
             c.on_coil(index, t_ns, timing_sd_s, matrix);
         }

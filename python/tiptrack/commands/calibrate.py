@@ -870,38 +870,61 @@ def axyb_misfit(r: Any, a: np.ndarray, b: np.ndarray, min_rotation_deg: float) -
     return None
 
 
+#: Rounds of offset refinement and hand-eye at most, and the move of the offset below which
+#: (or below a quarter of its σ) they stop.
+REFINE_ROUNDS = 8
+REFINE_STILL_NS = 200_000
+
+
+def refine_until_still(offset_ns: int, refine: Any, recalibrate: Any = None) -> tuple[int, dict[str, Any], Any]:
+    """The offset refined by ``refine(offset_ns)`` (a ``tiptrack.temporal_refine`` on the
+    calibration at that offset), the calibration made again at each new offset
+    (``recalibrate(offset_ns)``), until the offset stays: a hand-eye made at a wrong offset takes
+    up part of the error, so each round goes part of the way. Returns the offset, what was found
+    (or why not: ``refused``; a refusal after a round is ``stopped``) and the last result."""
+    import tiptrack as tt
+
+    found: dict[str, Any] = {}
+    last = None
+    for rounds in range(1, REFINE_ROUNDS + 1):
+        try:
+            r = refine(offset_ns)
+        except tt.TiptrackError as e:
+            found["refused" if last is None else "stopped"] = f"{type(e).__name__}: {e}"
+            break
+        moved_ns, offset_ns, last = abs(r.offset_ns - offset_ns), r.offset_ns, r
+        found = {"offset_ms": r.offset_s * 1e3, "sd_ms": r.uncertainty_s * 1e3, "jackknife_sd_ms": r.jackknife_s * 1e3,
+                 "points": r.points, "outliers": r.outliers, "rms_mm": r.rms_mm, "rounds": rounds}
+        if recalibrate is not None:
+            recalibrate(offset_ns)
+        if moved_ns < max(REFINE_STILL_NS, r.uncertainty_s * 1e9 / 4):
+            break
+    return offset_ns, found, last
+
+
 def _refine_handeye_offset(a_s: Stream, b_s: Stream, offset_ns: int, start: tuple[int, int],
                            args: argparse.Namespace) -> tuple[int, dict[str, Any]]:
-    """B's offset refined on the positions (tiptrack.temporal_refine): the coil through a
-    position-only hand-eye at the offset against the same point through the marker, then the
-    hand-eye again at the new offset, until the offset stays (as dropout-test does). Returns the
+    """B's offset refined on the positions (`refine_until_still`): the coil through a
+    position-only hand-eye at the offset against the same point through the marker. Returns the
     offset used and what was found."""
     import tiptrack as tt
 
     gap_ns = int(round((args.interpolate_ms if args.interpolate_ms is not None else 100.0) * 1e6))
     (ta, pa, _), (tb, pb, _) = a_s.valid(), b_s.valid()
     keep = (ta >= start[0]) & (ta <= start[1])
-    from tiptrack.commands.dropout import REFINE_ROUNDS, REFINE_STILL_NS
 
-    found: dict[str, Any] = {"from_ms": offset_ns / 1e6}
-    for rounds in range(1, REFINE_ROUNDS + 1):
-        t, a, b = pair_interpolated(a_s, b_s, offset_ns, gap_ns)
+    def refine(off_ns: int) -> Any:
+        t, a, b = pair_interpolated(a_s, b_s, off_ns, gap_ns)
         k = (t >= start[0]) & (t <= start[1])
-        try:
-            p = tt.hand_eye_position_only(a[k], b[k][:, :3, 3], min_rotation_deg=args.min_rotation_deg)
-            x, y = np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker)
-            fixed = np.einsum("nij,j->ni", pa[keep][:, :3, :3], y) + pa[keep][:, :3, 3]
-            moving = np.einsum("ij,nj->ni", x[:3, :3], pb[:, :3, 3]) + x[:3, 3]
-            r = tt.temporal_refine([(ta[keep], fixed, tb, moving)], offset_ns)
-        except tt.TiptrackError as e:
-            found["refused"] = f"{type(e).__name__}: {e}"
-            break
-        moved_ns, offset_ns = abs(r.offset_ns - offset_ns), r.offset_ns
-        found.update(offset_ms=r.offset_s * 1e3, sd_ms=r.uncertainty_s * 1e3, points=r.points, outliers=r.outliers, rms_mm=r.rms_mm,
-                     rounds=rounds)
-        if moved_ns < max(REFINE_STILL_NS, r.uncertainty_s * 1e9 / 4):
-            break
-    return offset_ns, found
+        p = tt.hand_eye_position_only(a[k], b[k][:, :3, 3], min_rotation_deg=args.min_rotation_deg)
+        x, y = np.asarray(p.em_to_optical), np.asarray(p.coil_in_marker)
+        fixed = np.einsum("nij,j->ni", pa[keep][:, :3, :3], y) + pa[keep][:, :3, 3]
+        moving = np.einsum("ij,nj->ni", x[:3, :3], pb[:, :3, 3]) + x[:3, 3]
+        return tt.temporal_refine([(ta[keep], fixed, tb, moving)], off_ns)
+
+    first = offset_ns
+    offset_ns, found, _ = refine_until_still(offset_ns, refine)
+    return offset_ns, {"from_ms": first / 1e6, **found}
 
 
 def _emit_handeye(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> int:

@@ -225,12 +225,6 @@ def _hand_eye(opt: Tool, em: Tool, offset_ns: int, t_end: int, args: argparse.Na
         "rms_mm": p.rms_mm, "rotation_spread_deg": list(p.rotation_spread_deg)})
 
 
-#: Rounds of offset refinement and hand-eye at most, and the move of the offset below which
-#: (or below a quarter of its σ) they stop.
-REFINE_ROUNDS = 8
-REFINE_STILL_NS = 200_000
-
-
 def _refine(opt: Tool, coils: list[Tool], he: dict[str, HandEye], off_ns: int, t_end: int) -> Any:
     """The EM clock offset refined from `off_ns` on the calibration part: each calibrated coil's
     EM position mapped by its hand-eye against its origin through the marker."""
@@ -398,32 +392,27 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     # the marker (calib/temporal_refine.rs: the speeds compare two points of a turning tool,
     # the positions one), then the hand-eye again with it, until the offset stays (a hand-eye
     # made at a wrong offset takes up part of the error: each round goes part of the way).
-    refined: dict[str, Any] = {}
-    off_sd_ns = int(round(temporal1.uncertainty_s * 1e9))
-    for rounds in range(1, REFINE_ROUNDS + 1):
-        try:
-            rr = _refine(opt, [e for e in coils if e.device in he], he, off_ns, t_cal)
-        except tt.TiptrackError as err:
-            refined = {"refused": f"{type(err).__name__}: {err}"}
-            break
-        moved_ns = abs(rr.offset_ns - off_ns)
-        off_ns, off_sd_ns = rr.offset_ns, int(round(rr.uncertainty_s * 1e9))
-        refined = {"offset_ms": rr.offset_s * 1e3, "sd_ms": rr.uncertainty_s * 1e3, "points": rr.points, "outliers": rr.outliers, "rms_mm": rr.rms_mm,
-                   "coils": [d for d in he], "rounds": rounds, "jackknife_sd_ms": rr.jackknife_s * 1e3,
-                   "per_coil_ms": {d: float(x) * 1e3 for d, x in zip([e.device for e in coils if e.device in he], rr.pair_offsets_s)}}
-        for e in coils:
-            if e.device in he:
-                why = he[e.device].out.get("axyb_rejected")
-                try:
-                    he[e.device] = _hand_eye(opt, e, off_ns, t_cal, args)
-                except (tt.TiptrackError, DropoutError):
-                    continue  # its first calibration stands
-                if why is not None:
-                    he[e.device].out.setdefault("axyb_rejected", why)  # (now a 5-DoF coil: position-only at once)
-                if "axyb_rejected" in he[e.device].out:
-                    e.dof = 5
-        if moved_ns < max(REFINE_STILL_NS, off_sd_ns / 4):
-            break
+    from tiptrack.commands.calibrate import refine_until_still
+
+    calibrated = [e for e in coils if e.device in he]
+
+    def recalibrate(at_ns: int) -> None:
+        for e in calibrated:
+            why = he[e.device].out.get("axyb_rejected")
+            try:
+                he[e.device] = _hand_eye(opt, e, at_ns, t_cal, args)
+            except (tt.TiptrackError, DropoutError):
+                continue  # its calibration at the last offset stands
+            if why is not None:
+                he[e.device].out.setdefault("axyb_rejected", why)  # (now a 5-DoF coil: position-only at once)
+            if "axyb_rejected" in he[e.device].out:
+                e.dof = 5
+
+    off_ns, refined, rr = refine_until_still(off_ns, lambda at_ns: _refine(opt, calibrated, he, at_ns, t_cal), recalibrate)
+    off_sd_ns = int(round((rr.uncertainty_s if rr is not None else temporal1.uncertainty_s) * 1e9))
+    if rr is not None:
+        refined.update(coils=[e.device for e in calibrated],
+                       per_coil_ms={e.device: float(x) * 1e3 for e, x in zip(calibrated, rr.pair_offsets_s)})
     # On one rigid tool the tip coil learns its own bias against the optical (the estimator's
     # rigid-tool mode); shaft coils (a flexible tip's, the patent's layout) only when named.
     shaft = [t.device for t in shaft_named if t is not None and t.device in he and t.device != tip.device]
