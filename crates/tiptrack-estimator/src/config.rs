@@ -423,6 +423,10 @@ pub struct EstimatorConfig {
     /// Find q online from the samples (default), or keep `process_noise` throughout.
     #[serde(default = "default_true")]
     pub adaptive_process_noise: bool,
+    /// Each pose sensor's white noise found online from its own samples (default) for the
+    /// figures not configured (noise_jitter.rs), or the datasheet's throughout.
+    #[serde(default = "default_true")]
+    pub online_noise: bool,
     /// How far a sample's time (on the reference clock) may be after its arrival before it is
     /// refused as coming from the future: clock mapping error allowed, ms.
     #[serde(default = "default_future_tolerance")]
@@ -455,6 +459,8 @@ struct ConfigWithoutMethod {
     process_noise: f64,
     #[serde(default = "default_true")]
     adaptive_process_noise: bool,
+    #[serde(default = "default_true")]
+    online_noise: bool,
     #[serde(default = "default_future_tolerance")]
     future_tolerance_ms: f64,
     #[serde(default)]
@@ -474,6 +480,7 @@ impl From<ConfigWithoutMethod> for EstimatorConfig {
             method: c.method.unwrap_or_else(|| Method::default_for(c.sensors.iter().map(|s| s.kind))),
             process_noise: c.process_noise,
             adaptive_process_noise: c.adaptive_process_noise,
+            online_noise: c.online_noise,
             future_tolerance_ms: c.future_tolerance_ms,
             clock_reference: c.clock_reference,
             gate_probability: c.gate_probability,
@@ -517,6 +524,7 @@ impl EstimatorConfig {
             method: Method::default_for(sensors.iter().map(|s| s.kind)),
             process_noise: default_q(),
             adaptive_process_noise: true,
+            online_noise: true,
             future_tolerance_ms: default_future_tolerance(),
             clock_reference: None,
             gate_probability: default_gate(),

@@ -353,6 +353,11 @@ impl Deflection {
         (k.p, 0.5 * (cov + cov.transpose()))
     }
 
+    /// The optical tool's white noise as now measured (estimator.rs: its jitter found online).
+    pub(crate) fn set_optical_noise(&mut self, g: &Geometry) {
+        self.optical.set_white_from(g);
+    }
+
     /// The tip's axis (unit, Reference) at `t_ns` through the bend, with its covariance
     /// Cov(a) = A_pose Σ_pose A_pose' + A_u P_u A_u' (rad², in the plane across a), and the
     /// straight tip's axis and the optical tool's rotation (ToolToReference) of the same base:

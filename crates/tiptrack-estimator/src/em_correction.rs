@@ -521,6 +521,23 @@ impl EmCorrection {
     }
 
     /// A pose of the optical tool on the reference clock: where it puts the coil (Eq. 6).
+    /// Sensor `sensor`'s white noise as now measured (`g`: its geometry; estimator.rs finds its
+    /// jitter online): the optical's for its fixes, a rigid tool's own coil's for its biases.
+    pub(crate) fn set_noise(&mut self, sensor: usize, g: &Geometry) {
+        if sensor == self.optical {
+            self.coil.optical.set_white_from(g);
+            if let Some(tm) = self.tip_map.as_mut() {
+                tm.geometry.set_white_from(g);
+            }
+            if let Some(b) = self.bend.as_mut() {
+                b.state.set_optical_noise(g);
+            }
+        }
+        if sensor == self.em && self.coil.index == SELF_COIL {
+            self.r_coil = Matrix3::identity() * g.clean_var();
+        }
+    }
+
     fn on_optical(&mut self, t_ns: Nanos, matrix: &Mat4) {
         let (p, rotation) = self.coil.optical.tip(matrix);
         let fixes = &mut self.coil.fixes;

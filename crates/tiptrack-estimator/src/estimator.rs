@@ -36,6 +36,7 @@ use crate::disagreement::Disagreement;
 use crate::em_correction::{EmCorrection, EmCorrectionStatus, Noise, SELF_COIL};
 use crate::error::EstimatorError;
 use crate::geometry::Geometry;
+use crate::noise_jitter::SensorJitter;
 use crate::method::Method;
 use crate::motion_noise::MotionNoise;
 use crate::probe::Probe;
@@ -49,6 +50,8 @@ struct SensorState {
     tracker: LocalTracker<6>,
     tracker_config: LocalTrackerConfig,
     geometry: Geometry,
+    /// Its white noise measured from its own poses (the figures not configured), noise_jitter.rs.
+    jitter: Option<SensorJitter>,
     /// σ² per axis of its tip calibration (a bias of the session: added at the output it anchors).
     calibration_var: f64,
     stale_ns: i64,
@@ -187,6 +190,7 @@ impl Estimator {
                     tracker: LocalTracker::with_gate(tracker_config.clone(), config.gate_for(s), model()).map_err(model_error)?,
                     tracker_config,
                     geometry: s.geometry(),
+                    jitter: (config.online_noise).then(|| SensorJitter::new(s)).flatten(),
                     calibration_var: s.tip_offset_sd().powi(2),
                     stale_ns: s.stale_timeout_ns(),
                     rotation: Matrix3::identity(),
@@ -316,8 +320,9 @@ impl Estimator {
             },
         };
         let s = &mut self.sensors[sensor];
-        // The sample's white covariance (geometry.rs), where it differs from r.
+        // The sample's white covariance (geometry.rs), where it differs from r, and the q bank's.
         let mut white = None;
+        let mut bank = None;
         let (z, r, rotation, pose) = match (sample, s.kind) {
             (Sample::ClockVia { matrix }, _) => return self.clocks.via(sensor, t_sensor_ns, matrix),
             (Sample::ShaftCoil { index, matrix }, SensorKind::Em) => return self.on_shaft_coil(sensor, *index, t_sensor_ns, matrix),
@@ -341,12 +346,19 @@ impl Estimator {
             (Sample::Pose { matrix }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, [matrix[0][3], matrix[1][3]]),
             (Sample::ImagePoint { .. }, _) => return,
             (Sample::Pose { matrix }, _) => {
+                if let Some(noise) = s.jitter.as_mut().and_then(|j| j.push(t_sensor_ns, matrix)) {
+                    s.geometry.set_white(noise.noise_mm, noise.orientation_noise_deg);
+                    for c in &mut self.corrections {
+                        c.set_noise(sensor, &s.geometry);
+                    }
+                }
                 let (tip, rotation) = s.geometry.tip(matrix);
                 let mut r = s.geometry.covariance(&rotation);
                 if let (Some(_), Some(reference)) = (s.follows, self.reference.as_ref()) {
                     r += reference.covariance(&tip, reference.hold_s(self.clocks.guess(sensor, t_sensor_ns)));
                 }
                 white = Some(s.geometry.white_covariance(&rotation));
+                bank = Some(s.geometry.bank_covariance(&rotation));
                 Some((tip, r, rotation, *matrix))
             }
         }
@@ -380,7 +392,7 @@ impl Estimator {
         // Scored by the q bank, then its block's q fixed before any filter predicts into it.
         // (With the sample's white covariance: a bias, the field's or the clock's, is no noise
         // between two samples.)
-        self.motion.observe(sensor, t_ns, &zv, white.as_ref().unwrap_or(&r));
+        self.motion.observe(sensor, t_ns, &zv, bank.as_ref().or(white.as_ref()).unwrap_or(&r));
         self.motion.decide(t_ns);
         let s = &mut self.sensors[sensor];
         let update = s.tracker.update(t_ns, &zv, Some(&r));
@@ -796,6 +808,7 @@ impl Estimator {
                         TrackerCounts { gated: t.gated, reinitialised: t.reinitialised, non_finite: t.non_finite, bad_covariance: t.bad_covariance, time_went_backwards: t.time_went_backwards, numerical: t.numerical }
                     },
                     acoustic: s.ranges.as_ref().map(crate::acoustic::status),
+                    noise: s.jitter.as_ref().map(SensorJitter::status),
                     center_rejected: self.center.as_ref().map(|_| CenterRejections {
                         too_late: r.too_late,
                         from_the_future: r.from_the_future,

@@ -22,7 +22,11 @@ pub(crate) struct Geometry {
     /// The noise without the uncorrected-distortion allowance (the online clocks carry the
     /// sensor's bias against the reference as states of their own).
     clean_var: f64,
+    distortion_var: f64,
     orientation_var: f64,
+    /// The white noise as first configured (the datasheet's unless set): the q bank's floor.
+    first_clean_var: f64,
+    first_orientation_var: f64,
 }
 
 pub(crate) fn rotation_of(m: &Mat4) -> Matrix3<f64> {
@@ -55,8 +59,31 @@ impl Geometry {
             to_reference_t: translation_of(to_reference),
             noise_var: noise_mm.powi(2) + distortion_sd_mm.powi(2),
             clean_var: noise_mm.powi(2),
+            distortion_var: distortion_sd_mm.powi(2),
             orientation_var: orientation_noise_deg.to_radians().powi(2),
+            first_clean_var: noise_mm.powi(2),
+            first_orientation_var: orientation_noise_deg.to_radians().powi(2),
         }
+    }
+
+    /// The white noise (position σ per axis, mm; orientation σ per axis, degrees) replaced, e.g.
+    /// by the sensor's jitter measured online; the distortion allowance stays.
+    pub(crate) fn set_white(&mut self, noise_mm: f64, orientation_noise_deg: f64) {
+        self.clean_var = noise_mm.powi(2);
+        self.noise_var = self.clean_var + self.distortion_var;
+        self.orientation_var = orientation_noise_deg.to_radians().powi(2);
+    }
+
+    /// The white noise of `other` (the same sensor's geometry at another point) taken.
+    pub(crate) fn set_white_from(&mut self, other: &Geometry) {
+        self.clean_var = other.clean_var;
+        self.noise_var = self.clean_var + self.distortion_var;
+        self.orientation_var = other.orientation_var;
+    }
+
+    /// σ² per axis of the position's white noise.
+    pub(crate) fn clean_var(&self) -> f64 {
+        self.clean_var
     }
 
     /// The same tool with the point of interest at `offset` (tool frame) instead of the tip.
@@ -84,6 +111,15 @@ impl Geometry {
     pub(crate) fn white_covariance(&self, rotation: &Matrix3<f64>) -> Matrix<3, 3> {
         let u = rotation * self.tip_offset;
         lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.clean_var
+    }
+
+    /// The white covariance the q bank scores a sample with: never below the configured figures'
+    /// (motion_noise.rs weighs noise 10× and 100× R against motion; at a quiet tracker's measured
+    /// jitter, 10× R is a fast hand's innovation, and motion read as a burst of noise made q
+    /// lag it: r5-fast's occluded RMSE +15 %, docs/results.md session 21).
+    pub(crate) fn bank_covariance(&self, rotation: &Matrix3<f64>) -> Matrix<3, 3> {
+        let u = rotation * self.tip_offset;
+        lever_covariance(&u, self.orientation_var.max(self.first_orientation_var)) + Matrix3::identity() * self.clean_var.max(self.first_clean_var)
     }
 
     /// An isotropic σ² that covers the tip's covariance in every orientation:

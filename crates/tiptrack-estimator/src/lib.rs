@@ -31,6 +31,7 @@ mod em_correction;
 pub mod error;
 pub mod estimator;
 mod geometry;
+pub mod noise_jitter;
 pub mod method;
 pub mod motion_noise;
 mod probe;

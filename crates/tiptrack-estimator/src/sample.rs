@@ -90,6 +90,10 @@ pub struct SensorStatus {
     /// An acoustic sensor's scale found and its ranges refused, by reason.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub acoustic: Option<crate::acoustic::AcousticStatus>,
+    /// A pose sensor's white noise found online from its samples (noise_jitter.rs), where a
+    /// figure was left to the datasheet.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise: Option<crate::noise_jitter::NoiseStatus>,
 }
 
 fn is_zero(n: &u64) -> bool {

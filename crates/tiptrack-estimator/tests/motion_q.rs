@@ -37,6 +37,9 @@ fn a_distortion_allowance_does_not_hide_the_motion_from_the_q_bank() {
     let (still3, moving3) = q_found(3.0);
     eprintln!("q still / moving: allowance 0 mm {still0:.0} / {moving0:.0}, 3 mm {still3:.0} / {moving3:.0}");
     // The sweep (1400 mm/s² at its turns) is seen as motion: q well above the still hand's.
+    // (The coil's jitter found online, 0.13 mm here, is below the datasheet's 0.28: scored at
+    // it, the bank took part of the sweep for a 10× burst of noise, q 9780; geometry.rs
+    // `bank_covariance` keeps the bank's R at the configured figure.)
     assert!(moving0 > 10.0 * still0, "allowance 0: q still {still0:.0}, moving {moving0:.0}");
     // And the same q whatever the allowance: it is no noise between two samples (with it in the
     // bank's R: 1202 / 30543 here; on r15-lab seed 5006 q stayed at the grid's floor for 0.15 s

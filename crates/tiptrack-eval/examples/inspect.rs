@@ -39,7 +39,15 @@ fn main() {
             let ts = (next - epoch) as f64 * 1e-9;
             // CLOCKS=MS: every MS ms (a multiple of 100) the online clocks instead (offset, σ,
             // drift, what the samples did).
-            if let Some(ms) = std::env::var("CLOCKS").ok().and_then(|v| v.parse::<i64>().ok()) {
+            // NOISE=MS: every MS ms the sensors' white noise found online.
+            if let Some(ms) = std::env::var("NOISE").ok().and_then(|v| v.parse::<i64>().ok()) {
+                if ts >= from && ts <= to && (next - epoch) % (ms.max(100) * 1_000_000) < period {
+                    for s in est.status().iter().filter(|s| s.noise.is_some()) {
+                        let n = s.noise.unwrap();
+                        println!("{ts:6.1} noise {}: {:.3} mm, {:.3}°, measured {}", s.sensor, n.noise_mm, n.orientation_noise_deg, n.measured);
+                    }
+                }
+            } else if let Some(ms) = std::env::var("CLOCKS").ok().and_then(|v| v.parse::<i64>().ok()) {
                 if ts >= from && ts <= to && (next - epoch) % (ms.max(100) * 1_000_000) < period {
                     for (n, c) in names.iter().zip(est.clocks()).filter(|(_, c)| c.source == "online") {
                         println!(

@@ -28,6 +28,8 @@ fn main() {
         cfg.options.q_mm2_s3 = std::env::var("Q").ok().and_then(|q| q.parse().ok());
         // FIXED_Q=1: q held at its configured value (what the online q gains).
         cfg.options.fixed_q = std::env::var("FIXED_Q").is_ok();
+        // DATASHEET_NOISE=1: the datasheet's noise figures throughout (what the online jitter gains).
+        cfg.options.datasheet_noise = std::env::var("DATASHEET_NOISE").is_ok();
         if let Ok(list) = std::env::var("METHODS") {
             cfg.methods = Some(list.split(',').map(|m| tiptrack_eval::MethodName::parse(m).expect("a method")).collect());
         }

@@ -74,6 +74,9 @@ pub struct Options {
     pub q_mm2_s3: Option<f64>,
     /// Hold q at that value instead of finding it online (motion_noise.rs): what a fixed q costs.
     pub fixed_q: bool,
+    /// Keep the datasheet's noise figures instead of each sensor's jitter found online
+    /// (noise_jitter.rs): what the online noise gains.
+    pub datasheet_noise: bool,
     pub clocks: ClockSource,
     /// The estimator's configuration; `None`: the one a user would have for the recording
     /// (view::config_for: datasheet figures, clocks found online).
@@ -87,7 +90,7 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { rate_hz: 50.0, q_mm2_s3: None, fixed_q: false, clocks: ClockSource::Online, config: None, matched: false, rigid: false }
+        Options { rate_hz: 50.0, q_mm2_s3: None, fixed_q: false, datasheet_noise: false, clocks: ClockSource::Online, config: None, matched: false, rigid: false }
     }
 }
 
@@ -129,6 +132,9 @@ impl Options {
         }
         if self.fixed_q {
             c.adaptive_process_noise = false;
+        }
+        if self.datasheet_noise {
+            c.online_noise = false;
         }
         c
     }

@@ -41,7 +41,7 @@ fn clocks(name: &str) -> PyResult<ClockSource> {
 }
 
 pub(crate) fn options(rate_hz: f64, q_mm2_s3: Option<f64>, clock_name: &str) -> PyResult<Options> {
-    Ok(Options { rate_hz, q_mm2_s3, fixed_q: false, clocks: clocks(clock_name)?, config: None, matched: false, rigid: false })
+    Ok(Options { rate_hz, q_mm2_s3, fixed_q: false, datasheet_noise: false, clocks: clocks(clock_name)?, config: None, matched: false, rigid: false })
 }
 
 /// An estimator configuration from its JSON form (the `tiptrack.toml` tree); errors name the key.
@@ -222,7 +222,7 @@ fn evaluate<'py>(py: Python<'py>, fused: &str, truth: &str, warmup_s: f64) -> Py
             "online" => ClockSource::Online,
             _ => ClockSource::Truth,
         };
-        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), fixed_q: false, clocks, config: None, matched: false, rigid: false };
+        let opts = Options { rate_hz: track.rate_hz, q_mm2_s3: Some(track.q_mm2_s3), fixed_q: false, datasheet_noise: false, clocks, config: None, matched: false, rigid: false };
         let central = match methods::run(&rec, &[MethodName::Centralized], &opts) {
             Ok(mut t) => Some(Scored::new(&t.remove(0), &rec.truth, warmup_ns).summary()),
             Err(_) => None,

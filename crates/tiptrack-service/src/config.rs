@@ -115,6 +115,10 @@ pub struct ServiceConfig {
     /// (tiptrack_estimator::motion_noise).
     #[serde(default = "tiptrack_estimator::config::default_true")]
     pub adaptive_process_noise: bool,
+    /// Each pose sensor's white noise (jitter) found online for the noise figures not configured
+    /// (default), or the datasheet's throughout (tiptrack_estimator::noise_jitter).
+    #[serde(default = "tiptrack_estimator::config::default_true")]
+    pub online_noise: bool,
     /// How far a sample's time (mapped to the reference clock) may be after its arrival before the
     /// fused pipeline refuses it as coming from the future (`from_the_future`): clock mapping
     /// error allowed, ms.
@@ -271,6 +275,7 @@ impl ServiceConfig {
             method: self.method(),
             process_noise: self.process_noise,
             adaptive_process_noise: self.adaptive_process_noise,
+            online_noise: self.online_noise,
             future_tolerance_ms: self.future_tolerance_ms,
             clock_reference: self.clock_reference.clone(),
             gate_probability: self.gate_probability,

@@ -14,7 +14,7 @@ fn same_through_both(name: &str, seed: u64, duration_s: f64, method: MethodName)
     let mut config = config_for_recording(&rec, "unused:0");
     config.method = Some(method);
     let live = replay_recording(&rec, config.clone(), None).unwrap();
-    let opts = Options { rate_hz: config.rate_hz, q_mm2_s3: None, fixed_q: false, clocks: ClockSource::Online, config: Some(config.estimator()), matched: false, rigid: false };
+    let opts = Options { rate_hz: config.rate_hz, q_mm2_s3: None, fixed_q: false, datasheet_noise: false, clocks: ClockSource::Online, config: Some(config.estimator()), matched: false, rigid: false };
     let offline = &methods::run(&rec, &[method], &opts).unwrap()[0];
     assert!(live.outputs.len() > 100, "{name}: {} outputs", live.outputs.len());
     assert_eq!(live.outputs.len(), offline.len(), "{name} {}: as many outputs", method.name());

@@ -48,7 +48,7 @@ def scenario_config(scenario: str, seed: int = 1) -> dict[str, Any]:
 PIPELINES = (*_tiptrack.method_names(), "interim")
 
 #: The keys of a service configuration that belong to the estimator (tiptrack_estimator::EstimatorConfig).
-ESTIMATOR_KEYS = ("method", "process_noise", "adaptive_process_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
+ESTIMATOR_KEYS = ("method", "process_noise", "adaptive_process_noise", "online_noise", "future_tolerance_ms", "clock_reference", "gate_probability",
                   "gate_reinit_after", "on_reference_lost", "sensors")
 
 

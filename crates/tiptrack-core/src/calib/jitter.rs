@@ -62,51 +62,139 @@ pub fn pose_jitter(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Result<Jitter, Cal
     let k = HALF_WINDOW;
     let (mut pos, mut rot): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (Vec::new(), Vec::new());
     for c in k..n - k {
-        let w = c - k..=c + k;
         if t_ns[c - k..=c + k].windows(2).any(|p| (p[1] - p[0]) as f64 > max_step) {
             continue;
         }
-        // The cubic's design in time relative to the centre (seconds), and the centre's row of
-        // the hat matrix H = A (A'A)⁻¹ A': the weights that give the fitted value at the centre.
-        let s: Vec<f64> = w.clone().map(|i| (t_ns[i] - t_ns[c]) as f64 * 1e-9).collect();
-        let mut ata = Matrix4::<f64>::zeros();
-        for &x in &s {
-            let a = Vector4::new(1.0, x, x * x, x * x * x);
-            ata += a * a.transpose();
+        if let Some((rp, rr)) = window_residual(&t_ns[c - k..=c + k], &poses[c - k..=c + k]) {
+            pos.push(rp);
+            rot.push(rr);
         }
-        let Some(inv) = ata.try_inverse() else { continue };
-        // The centre is at x = 0: its design row is e₁, so its fitted value is e₁'(A'A)⁻¹A'y.
-        let weights: Vec<f64> = s.iter().map(|&x| (inv.row(0) * Vector4::new(1.0, x, x * x, x * x * x))[0]).collect();
-        let h = weights[k];
-        if !(h < 1.0) {
-            continue;
-        }
-        let scale = 1.0 / (1.0 - h).sqrt();
-        let r_c = poses[c].fixed_view::<3, 3>(0, 0).into_owned();
-        let mut fp = Vector3::zeros();
-        let mut fr = Vector3::zeros();
-        for (j, i) in w.enumerate() {
-            fp += weights[j] * poses[i].fixed_view::<3, 1>(0, 3).into_owned();
-            fr += weights[j] * log_so3(&(r_c.transpose() * poses[i].fixed_view::<3, 3>(0, 0)));
-        }
-        let rp = (poses[c].fixed_view::<3, 1>(0, 3).into_owned() - fp) * scale;
-        // The centre's own relative rotation is the identity: its residual is −(fitted value).
-        let rr = -fr * scale;
-        pos.push(rp.into());
-        rot.push(rr.into());
     }
     if pos.len() < 2 * (2 * HALF_WINDOW + 1) {
         return Err(CalibError::TooFew { what: "jitter (windows without a gap)", items: "windows", need: 2 * (2 * HALF_WINDOW + 1), got: pos.len() });
     }
+    Ok(robust_jitter(&pos, &rot))
+}
+
+/// The residual of the centre of one window of 2·HALF_WINDOW + 1 poses from the cubic through
+/// all of them, scaled by 1/√(1 − h): position (mm, tracker axes) and rotation (rad, the centre's
+/// tool axes). `None` when the cubic is not determined (times too close).
+fn window_residual(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Option<([f64; 3], [f64; 3])> {
+    let c = t_ns.len() / 2;
+    // The cubic's design in time relative to the centre (seconds), and the centre's row of
+    // the hat matrix H = A (A'A)⁻¹ A': the weights that give the fitted value at the centre.
+    let s: Vec<f64> = t_ns.iter().map(|&t| (t - t_ns[c]) as f64 * 1e-9).collect();
+    let mut ata = Matrix4::<f64>::zeros();
+    for &x in &s {
+        let a = Vector4::new(1.0, x, x * x, x * x * x);
+        ata += a * a.transpose();
+    }
+    let inv = ata.try_inverse()?;
+    // The centre is at x = 0: its design row is e₁, so its fitted value is e₁'(A'A)⁻¹A'y.
+    let weights: Vec<f64> = s.iter().map(|&x| (inv.row(0) * Vector4::new(1.0, x, x * x, x * x * x))[0]).collect();
+    let h = weights[c];
+    if !(h < 1.0) {
+        return None;
+    }
+    let scale = 1.0 / (1.0 - h).sqrt();
+    let r_c = poses[c].fixed_view::<3, 3>(0, 0).into_owned();
+    let mut fp = Vector3::zeros();
+    let mut fr = Vector3::zeros();
+    for (w, pose) in weights.iter().zip(poses) {
+        fp += *w * pose.fixed_view::<3, 1>(0, 3).into_owned();
+        fr += *w * log_so3(&(r_c.transpose() * pose.fixed_view::<3, 3>(0, 0)));
+    }
+    let rp = (poses[c].fixed_view::<3, 1>(0, 3).into_owned() - fp) * scale;
+    // The centre's own relative rotation is the identity: its residual is −(fitted value).
+    let rr = -fr * scale;
+    Some((rp.into(), rr.into()))
+}
+
+/// The robust σ per axis (1.4826 × median |r|) of window residuals, and their RMS over the axes.
+fn robust_jitter(pos: &[[f64; 3]], rot: &[[f64; 3]]) -> Jitter {
     let robust = |v: &[[f64; 3]], axis: usize| {
         let mut a: Vec<f64> = v.iter().map(|r| r[axis].abs()).collect();
-        a.sort_by(f64::total_cmp);
-        MAD_TO_SD * a[a.len() / 2]
+        let m = a.len() / 2;
+        MAD_TO_SD * *a.select_nth_unstable_by(m, f64::total_cmp).1
     };
-    let position_sd_mm = [0, 1, 2].map(|a| robust(&pos, a));
-    let orientation_sd_deg = [0, 1, 2].map(|a| robust(&rot, a).to_degrees());
+    let position_sd_mm = [0, 1, 2].map(|a| robust(pos, a));
+    let orientation_sd_deg = [0, 1, 2].map(|a| robust(rot, a).to_degrees());
     let rms = |v: [f64; 3]| (v.iter().map(|x| x * x).sum::<f64>() / 3.0).sqrt();
-    Ok(Jitter { position_rms_sd_mm: rms(position_sd_mm), orientation_rms_sd_deg: rms(orientation_sd_deg), position_sd_mm, orientation_sd_deg, windows: pos.len() })
+    Jitter { position_rms_sd_mm: rms(position_sd_mm), orientation_rms_sd_deg: rms(orientation_sd_deg), position_sd_mm, orientation_sd_deg, windows: pos.len() }
+}
+
+/// Windows an [`OnlineJitter`] keeps the residuals of.
+pub const ONLINE_MEMORY: usize = 400;
+/// Windows before an [`OnlineJitter`] states a figure (its MAD's relative σ ~1.17/√n: 15 %).
+pub const ONLINE_MIN_WINDOWS: usize = 60;
+/// An [`OnlineJitter`] re-estimates after this many new windows.
+const ONLINE_EVERY: usize = 20;
+
+/// [`pose_jitter`] as the samples arrive: the residual of each window of the last
+/// 2·HALF_WINDOW + 1 poses (a window with a gap, an interval beyond GAP_FACTOR × the window's
+/// median one, is skipped) and the robust σ over the last ONLINE_MEMORY of them, re-estimated
+/// every ONLINE_EVERY windows once there are ONLINE_MIN_WINDOWS.
+#[derive(Debug, Clone, Default)]
+pub struct OnlineJitter {
+    window: std::collections::VecDeque<(Nanos, Matrix4<f64>)>,
+    pos: std::collections::VecDeque<[f64; 3]>,
+    rot: std::collections::VecDeque<[f64; 3]>,
+    fresh: usize,
+    estimate: Option<Jitter>,
+}
+
+impl OnlineJitter {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// One pose (ToolToTracker) at `t_ns`; a pose not after the last one, or not finite, is
+    /// ignored. Returns whether the estimate changed.
+    pub fn push(&mut self, t_ns: Nanos, pose: &Matrix4<f64>) -> bool {
+        if self.window.back().is_some_and(|(t, _)| t_ns <= *t) || !pose.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        self.window.push_back((t_ns, *pose));
+        if self.window.len() > 2 * HALF_WINDOW + 1 {
+            self.window.pop_front();
+        }
+        if self.window.len() < 2 * HALF_WINDOW + 1 {
+            return false;
+        }
+        let t: Vec<Nanos> = self.window.iter().map(|(t, _)| *t).collect();
+        let mut dt: Vec<Nanos> = t.windows(2).map(|w| w[1] - w[0]).collect();
+        dt.sort_unstable();
+        let median = (dt[dt.len() / 2 - 1] + dt[dt.len() / 2]) as f64 / 2.0;
+        if *dt.last().unwrap_or(&0) as f64 > GAP_FACTOR * median {
+            return false;
+        }
+        let poses: Vec<Matrix4<f64>> = self.window.iter().map(|(_, p)| *p).collect();
+        let Some((rp, rr)) = window_residual(&t, &poses) else { return false };
+        self.pos.push_back(rp);
+        self.rot.push_back(rr);
+        if self.pos.len() > ONLINE_MEMORY {
+            self.pos.pop_front();
+            self.rot.pop_front();
+        }
+        self.fresh += 1;
+        if self.pos.len() < ONLINE_MIN_WINDOWS || (self.estimate.is_some() && self.fresh < ONLINE_EVERY) {
+            return false;
+        }
+        self.fresh = 0;
+        let (pos, rot): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (self.pos.iter().copied().collect(), self.rot.iter().copied().collect());
+        self.estimate = Some(robust_jitter(&pos, &rot));
+        true
+    }
+
+    /// The jitter of the recent windows, once there are enough.
+    pub fn estimate(&self) -> Option<&Jitter> {
+        self.estimate.as_ref()
+    }
+
+    /// Window residuals held now.
+    pub fn windows(&self) -> usize {
+        self.pos.len()
+    }
 }
 
 /// The rotation vector of a rotation matrix, for the small turns between neighbouring poses: a
@@ -186,6 +274,67 @@ mod tests {
         let t: Vec<Nanos> = (0..100).map(|i| i * 20_000_000).collect();
         let j = pose_jitter(&t, &vec![m; 100]).unwrap();
         assert!(j.orientation_sd_deg.iter().chain(&j.position_sd_mm).all(|v| v.is_finite() && *v < 1e-4), "{j:?}");
+    }
+
+    #[test]
+    fn online_jitter_is_the_offline_one_over_its_memory() {
+        // The same windows, the same figure: at each re-estimate the online σ is pose_jitter's
+        // over the samples whose windows it holds (no gaps here, so the gap rules agree).
+        let (t, p) = recording(0.15, 0.003, 6);
+        let mut online = OnlineJitter::new();
+        let (mut checked, w) = (0, 2 * HALF_WINDOW + 1);
+        for i in 0..t.len() {
+            if online.push(t[i], &p[i]) {
+                let windows = (i + 2 - w).min(ONLINE_MEMORY);
+                let from = i + 1 - (windows + w - 1);
+                let offline = pose_jitter(&t[from..=i], &p[from..=i]).unwrap();
+                assert_eq!(online.estimate(), Some(&offline), "at sample {i}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 40, "{checked} estimates");
+        assert_eq!(online.estimate().unwrap().windows, ONLINE_MEMORY);
+        // Before ONLINE_MIN_WINDOWS windows there is no figure.
+        let mut early = OnlineJitter::new();
+        assert!(t[..ONLINE_MIN_WINDOWS + w - 2].iter().zip(&p).all(|(t, p)| !early.push(*t, p)) && early.estimate().is_none());
+    }
+
+    #[test]
+    fn online_jitter_follows_a_change_skips_gaps_and_ignores_bad_samples() {
+        let (t, mut p) = recording(0.1, 0.002, 7);
+        // From sample 600 on the tracker is three times noisier (x only: the other axes stay).
+        let mut gauss = crate::test_gauss::gauss(70);
+        for m in p.iter_mut().skip(600) {
+            m[(0, 3)] += 0.2828 * gauss(); // √(0.3² − 0.1²)
+        }
+        let mut online = OnlineJitter::new();
+        for i in 0..600 {
+            online.push(t[i], &p[i]);
+        }
+        let before = online.estimate().unwrap().position_sd_mm;
+        assert!((before[0] / 0.1 - 1.0).abs() < 0.15, "{before:?}");
+        // A repeated time, a time going back and a NaN pose are ignored.
+        assert!(!online.push(t[599], &p[599]) && !online.push(t[10], &p[600]));
+        let mut nan = p[600];
+        nan[(1, 3)] = f64::NAN;
+        assert!(!online.push(t[600], &nan));
+        for i in 600..t.len() {
+            online.push(t[i], &p[i]);
+        }
+        let after = online.estimate().unwrap().position_sd_mm;
+        assert!((after[0] / 0.3 - 1.0).abs() < 0.15 && (after[1] / 0.1 - 1.0).abs() < 0.15, "{after:?}");
+        // A 2 s hole: the windows across it are not fitted (a cubic over an unseen move of
+        // 50 mm would read as centimetres of noise).
+        let mut online = OnlineJitter::new();
+        for i in (0..100).chain(140..240) {
+            let mut m = p[i];
+            if i >= 140 {
+                m[(0, 3)] += 50.0;
+            }
+            online.push(t[i], &m);
+        }
+        assert_eq!(online.windows(), 2 * (100 - 2 * HALF_WINDOW));
+        assert!(online.estimate().unwrap().position_sd_mm[0] < 0.15, "{:?}", online.estimate());
     }
 
     #[test]

@@ -23,7 +23,7 @@ pub use handeye::{
     hand_eye_axxb, hand_eye_axyb, hand_eye_position_only, hand_eye_position_only_with_prior, HandEyeResult, PositionHandEyeOptions,
     PositionHandEyeResult, MIN_HAND_EYE_ROTATION_DEG,
 };
-pub use jitter::{pose_jitter, Jitter};
+pub use jitter::{pose_jitter, Jitter, OnlineJitter};
 pub use pivot::{pivot_calibration, PivotMethod, PivotOptions, PivotResult};
 pub use register::{
     expected_fre_squared, expected_tre_squared, register_points, Registration,
