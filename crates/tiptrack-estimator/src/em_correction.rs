@@ -48,6 +48,7 @@ use crate::deflection::{tip_process_noise, Deflection, DeflectionStatus, TipAxis
 use crate::error::EstimatorError;
 use crate::geometry::{translation_of, Geometry};
 use crate::method::Method;
+use crate::noise_jitter::SensorJitter;
 
 /// Longest optical interval the patent's velocity compensation (Eq. 9–10) is used over: beyond
 /// ~0.1 s a hand-held instrument's motion is no longer linear (and a gap is an occlusion).
@@ -99,6 +100,9 @@ pub struct EmCorrectionStatus {
     /// `tiptrack` with a `flexible` segment configured: the bend of the segment (deflection.rs).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub deflection: Option<DeflectionStatus>,
+    /// The shaft coil's white noise found from its poses (noise_jitter.rs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coil_noise: Option<crate::noise_jitter::NoiseStatus>,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -151,6 +155,9 @@ pub(crate) struct EmCorrection {
     /// for a distorted field's turn of the axis).
     r_coil: Matrix3<f64>,
     coil_orientation_var: f64,
+    /// A shaft coil's white noise found from its poses (noise_jitter.rs; `None`: a rigid tool's
+    /// own coil, whose figures the estimator finds as its sensor's).
+    coil_jitter: Option<SensorJitter>,
     /// σ² of the uncorrected distortion the EM covariance carries (replaced by the correction's).
     distortion_var: f64,
     latest: Option<PatentBias>,
@@ -480,6 +487,7 @@ impl EmCorrection {
             em_origin,
             r_coil: Matrix3::identity() * noise_sd.powi(2),
             coil_orientation_var: crate::deflection::axis_var(datasheet::orientation_noise_deg(SensorKind::Em, 6)),
+            coil_jitter: (index != SELF_COIL && config.online_noise).then(|| SensorJitter::for_coil(6)),
             distortion_var: s.distortion_sd().powi(2),
             latest: None,
             frames: 0,
@@ -567,6 +575,10 @@ impl EmCorrection {
         }
         if self.method == Method::Tiptrack && self.coil.gate.check_sample(t_ns, &translation_of(matrix)).is_err() {
             return; // counted; reaches nothing else
+        }
+        if let Some(n) = self.coil_jitter.as_mut().and_then(|j| j.push(t_ns, matrix)) {
+            self.r_coil = Matrix3::identity() * n.noise_mm.powi(2);
+            self.coil_orientation_var = crate::deflection::axis_var(n.orientation_noise_deg);
         }
         // Every optical interval that ended before this sample is complete (EM arrives in order).
         while self.coil.fixes.len() >= 2 && self.coil.fixes[1].t < t_ns {
@@ -871,6 +883,7 @@ impl EmCorrection {
             tip_bias_cov: self.last_tip_bias.map(|(_, c)| arr3(&c)),
             last_change_ns: self.last_change_ns,
             deflection: self.bend.as_ref().map(|b| b.state.status()),
+            coil_noise: self.coil_jitter.as_ref().map(SensorJitter::status),
         }
     }
 }

@@ -76,6 +76,19 @@ impl SensorJitter {
         })
     }
 
+    /// For a shaft coil (an EM coil of `dof` degrees of freedom with no configuration of its own).
+    pub(crate) fn for_coil(dof: u8) -> Self {
+        let (noise_mm, orientation_noise_deg) = (datasheet::noise_mm(SensorKind::Em, dof), datasheet::orientation_noise_deg(SensorKind::Em, dof));
+        SensorJitter {
+            online: OnlineJitter::new(),
+            noise_mm: Some(noise_mm),
+            orientation_noise_deg: Some(orientation_noise_deg),
+            current: WhiteNoise { noise_mm, orientation_noise_deg },
+            five_dof: dof == 5,
+            measured: false,
+        }
+    }
+
     /// One pose (ToolToTracker, on the sensor's clock); the new figures when they changed.
     pub(crate) fn push(&mut self, t_sensor_ns: Nanos, matrix: &Mat4) -> Option<WhiteNoise> {
         let m = Matrix4::from_fn(|i, j| matrix[i][j]);

@@ -99,3 +99,29 @@ fn a_configured_figure_is_kept_and_a_five_dof_coils_roll_is_left_out() {
     let floor = 0.25 * datasheet::noise_mm(SensorKind::Em, 5);
     assert!((e.status()[1].noise.unwrap().noise_mm - floor).abs() < 1e-12, "{:?}", e.status()[1].noise);
 }
+
+#[test]
+fn a_shaft_coils_noise_is_found_from_its_own_poses() {
+    // tiptrack learns the field at a shaft coil (EM1, 6-DoF): its R and axis σ from its jitter
+    // (0.12 mm, 0.1°) rather than the datasheet's 0.28 mm, 0.3°.
+    let mut em = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
+    em.clock_offset_ms = Some(0.0);
+    em.shaft_coils = vec![tiptrack_estimator::ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, -100.0] }];
+    let mut config = EstimatorConfig::with_sensors(vec![optical(), em]);
+    config.method = Method::Tiptrack;
+    let (sp, sr) = (0.12, 0.1f64.to_radians());
+    let coil_noise = |config: &EstimatorConfig| {
+        let mut e = Estimator::for_methods(config, &[Method::Tiptrack]).unwrap();
+        for k in 0..800u64 {
+            let t = k as i64 * 25 * MS;
+            let Sample::Pose { matrix } = pose(k, t as f64 * 1e-9, sp, sr, sr) else { unreachable!() };
+            e.on_sample(1, t, t + 10 * MS, &Sample::ShaftCoil { index: 0, matrix });
+        }
+        e.em_corrections().into_iter().find(|c| c.method == "tiptrack").and_then(|c| c.coil_noise)
+    };
+    let n = coil_noise(&config).expect("the shaft coil's noise is found online");
+    assert!(n.measured && (n.noise_mm / sp - 1.0).abs() < 0.15, "{n:?} for {sp} mm");
+    assert!((n.orientation_noise_deg / sr.to_degrees() - 1.0).abs() < 0.15, "{n:?} for {}°", sr.to_degrees());
+    config.online_noise = false;
+    assert!(coil_noise(&config).is_none(), "the datasheet's throughout");
+}
