@@ -248,6 +248,8 @@ enum Lesson {
 }
 
 pub(crate) struct SensorClocks {
+    /// The clock reference sensor (the online sensors' clocks are read against it).
+    reference: Option<usize>,
     /// Learned at the next `flush` (before the next sample is placed, or when the service is
     /// idle after sending the outputs): the clock estimation stays off the sample-to-output path.
     lessons: Vec<Lesson>,
@@ -397,6 +399,7 @@ impl SensorClocks {
             })
             .collect();
         Ok(SensorClocks {
+            reference,
             lessons: Vec::new(),
             names: config.sensors.iter().map(|s| s.name.clone()).collect(),
             last_t_sensor: vec![None; n],
@@ -417,6 +420,46 @@ impl SensorClocks {
                 })
                 .collect(),
         })
+    }
+
+    /// `sensor`'s white noise as now measured (`g`, its geometry: estimator.rs finds its jitter
+    /// online): the reference streams read from the clock reference's poses, and an online
+    /// sensor's axis stream, take it (their covariances are the same formulas as at
+    /// construction, over the new figures).
+    pub(crate) fn set_noise(&mut self, sensor: usize, g: &Geometry) {
+        let Some(live) = self.live.as_mut() else { return };
+        let set = |live: &mut LiveClocks, group: usize, var: f64| {
+            // A figure that is no covariance cannot come from a measured σ; kept as it was.
+            let _ = live.set_reference_r(group, Matrix::<3, 3>::identity() * var);
+        };
+        if self.reference == Some(sensor) {
+            set(live, TIP_GROUP, g.clock_var());
+            for v in self.via.iter_mut().flatten().chain(self.twins.iter_mut().flatten().map(|(_, _, v)| v)) {
+                v.on_reference.set_white_from(g);
+                set(live, v.group, v.on_reference.clock_var());
+            }
+            for a in self.axis.iter_mut().flatten() {
+                a.on_reference.0.set_white_from(g);
+                let var = AXIS_LEVER_MM.powi(2) * (a.coil.0.orientation_var() + g.orientation_var());
+                a.r = Matrix::<3, 3>::identity() * var;
+                set(live, a.group, var);
+            }
+            for p in self.probe.iter().flatten() {
+                let lever_var = g.orientation_var() * PROBE_LEVER_MM.powi(2);
+                set(live, p.group, g.clock_var() + datasheet::noise_mm(SensorKind::Optical, 6).powi(2) + lever_var);
+            }
+            return;
+        }
+        if !matches!(self.clocks.get(sensor), Some(SensorClock::Online { .. })) {
+            return;
+        }
+        // (Its via and twin streams are other coils, whose figures stay the configured ones.)
+        if let Some(a) = self.axis[sensor].as_mut() {
+            a.coil.0.set_white_from(g);
+            let var = AXIS_LEVER_MM.powi(2) * (g.orientation_var() + a.on_reference.0.orientation_var());
+            a.r = Matrix::<3, 3>::identity() * var;
+            set(live, a.group, var);
+        }
     }
 
     /// Sample of `sensor` at its own time `t_sensor_ns`: tool pose `pose` (ToolToTracker), tip

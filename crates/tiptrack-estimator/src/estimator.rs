@@ -351,6 +351,7 @@ impl Estimator {
                     for c in &mut self.corrections {
                         c.set_noise(sensor, &s.geometry);
                     }
+                    self.clocks.set_noise(sensor, &s.geometry);
                 }
                 let (tip, rotation) = s.geometry.tip(matrix);
                 let mut r = s.geometry.covariance(&rotation);

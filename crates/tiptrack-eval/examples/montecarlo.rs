@@ -23,6 +23,8 @@ fn main() {
     cfg.options.rigid = std::env::var("RIGID").is_ok_and(|v| v == "1");
     // Q=…: the process noise instead of the configuration's (mm²/s³).
     cfg.options.q_mm2_s3 = std::env::var("Q").ok().and_then(|q| q.parse().ok());
+    // DATASHEET_NOISE=1: the datasheet's noise figures throughout (what the online jitter gains).
+    cfg.options.datasheet_noise = std::env::var("DATASHEET_NOISE").is_ok();
     let t0 = Instant::now();
     let mc = run(&cfg, &|_, _| {}).expect("the Monte Carlo runs");
     let dt = t0.elapsed().as_secs_f64();

@@ -169,3 +169,30 @@ fn clock_found(scenario: Scenario, seed: u64, sensor: &str) -> tiptrack_eval::cl
     assert_eq!(c.runs, 20);
     c
 }
+
+#[test]
+fn trackers_noisier_than_their_datasheets_keep_the_em_clock() {
+    // docs/rooms/r18-worn: optical 0.25 mm across (0.75 in depth) and EM 0.35 mm, against the
+    // datasheet's 0.14 and 0.28. On the datasheet's figures the clock's reference stream was
+    // taken three times too precise and the EM clock locked on wrong offsets (seeds 201–230:
+    // 22.3 ms RMS at a stated 3.1, NEES 63); with each tracker's jitter found online, for the
+    // trackers and the clock's streams, 4.3 ms at 2.5 (NEES 2.9, still over: the depth noise
+    // is 3× the rest, the clock's R isotropic). Seeds 601–610 here: 29.2 ms at 5.1 → 4.8 at
+    // 2.5, `tiptrack` 3.69 → 1.74 mm.
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/rooms/r18-worn.toml");
+    let scenario = Scenario::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let run = |datasheet_noise: bool| {
+        let mut cfg = Config::new(scenario.clone(), RUNS, 601);
+        cfg.workers = 2;
+        cfg.methods = Some(vec![MethodName::Tiptrack]);
+        cfg.options = Options { datasheet_noise, ..Options::default() };
+        let mc = montecarlo::run(&cfg, &|_, _| {}).unwrap();
+        let c = mc.clocks.iter().find(|c| c.sensor == "em2").expect("the EM clock found online").clone();
+        (mc.methods[0].summary.rmse_mm, c)
+    };
+    let ((tip, c), (tip_ds, c_ds)) = (run(false), run(true));
+    eprintln!("r18-worn: tip {tip:.3} mm (datasheet {tip_ds:.3}); EM clock {:.2} ms at σ {:.2} (datasheet {:.2} at {:.2})", c.offset_rmse_ms, c.offset_sd_ms, c_ds.offset_rmse_ms, c_ds.offset_sd_ms);
+    assert!(c.offset_rmse_ms < 8.0 && c.offset_rmse_ms < 0.5 * c_ds.offset_rmse_ms, "{c:?} against {c_ds:?}");
+    assert!(c.offset_nees < 0.25 * c_ds.offset_nees, "offset NEES {} against {}", c.offset_nees, c_ds.offset_nees);
+    assert!(tip < 0.8 * tip_ds, "tip {tip} against {tip_ds}");
+}

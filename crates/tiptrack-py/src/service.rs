@@ -394,6 +394,8 @@ fn datasheet_noise(kind: &str, dof: u8) -> PyResult<(f64, f64)> {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(datasheet_noise, m)?)?;
+    // A measured jitter below this share of the datasheet's figure is not taken (noise_jitter.rs).
+    m.add("JITTER_FLOOR", tiptrack_estimator::noise_jitter::FLOOR)?;
     m.add_function(wrap_pyfunction!(sensor_measurement_covariance, m)?)?;
     m.add_function(wrap_pyfunction!(service_soak, m)?)?;
     m.add_function(wrap_pyfunction!(service_check_toml, m)?)?;

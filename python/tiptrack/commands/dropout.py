@@ -569,11 +569,6 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
     return result, series
 
 
-#: A measured jitter below this share of the datasheet's figure is not taken (a tracker that
-#: smooths its output shows less jitter than its noise, correlated in time).
-_JITTER_FLOOR = 0.25
-
-
 def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
     """The tool's jitter over its samples before t_end (tiptrack.pose_jitter), as the noise
     figures the estimator is configured with; a 5-DoF coil's roll is arbitrary, left out."""
@@ -586,6 +581,10 @@ def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
     # A 5-DoF coil (or a 6-DoF one taken position-only) has the 5-DoF datasheet figures.
     ds_dof = 5 if kind == "em" and (tool.dof != 6 or position_only) else 6
     pos_ds, rot_ds = _tiptrack.datasheet_noise(kind, ds_dof)
+    # A measured jitter below this share of the datasheet's figure is not taken (a tracker that
+    # smooths its output shows less jitter than its noise, correlated in time): the estimator's
+    # own floor for the noise it finds online (noise_jitter.rs).
+    floor = _tiptrack.JITTER_FLOOR
     try:
         j = tt.pose_jitter(tool.t_ns[keep], tool.poses[keep])
     except tt.TiptrackError as err:
@@ -596,10 +595,10 @@ def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
         return {"error": "jitter not finite", "noise_mm": None, "orientation_noise_deg": None}
     out: dict[str, Any] = {"position_sd_mm": [float(v) for v in j.position_sd_mm], "orientation_sd_deg": [float(v) for v in j.orientation_sd_deg],
                            "windows": int(j.windows), "datasheet_noise_mm": pos_ds, "datasheet_orientation_noise_deg": rot_ds}
-    out["noise_mm"] = max(pos, _JITTER_FLOOR * pos_ds)
+    out["noise_mm"] = max(pos, floor * pos_ds)
     # 3-DoF tools carry no orientation (identity rotations): nothing measured, nothing configured.
-    out["orientation_noise_deg"] = max(rot, _JITTER_FLOOR * rot_ds) if tool.dof >= 5 and not (kind == "em" and position_only) else None
-    out["floored"] = [k for k, v, m in (("noise_mm", pos, pos_ds), ("orientation_noise_deg", rot, rot_ds)) if v < _JITTER_FLOOR * m]
+    out["orientation_noise_deg"] = max(rot, floor * rot_ds) if tool.dof >= 5 and not (kind == "em" and position_only) else None
+    out["floored"] = [k for k, v, m in (("noise_mm", pos, pos_ds), ("orientation_noise_deg", rot, rot_ds)) if v < floor * m]
     return out
 
 

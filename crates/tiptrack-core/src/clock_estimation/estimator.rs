@@ -93,6 +93,11 @@ pub struct ClockEstimator {
 }
 
 impl ClockEstimator {
+    /// The covariance of one reference sample from now on (ReferenceHistory::set_r).
+    pub fn set_reference_r(&mut self, r: Matrix<3, 3>) -> Result<(), ClockError> {
+        self.reference.set_r(r)
+    }
+
     pub fn new(config: ClockEstimatorConfig) -> Result<Self, ClockError> {
         if config.r.len() != config.sensors.len() {
             return Err(ClockError::BadParameter { name: "r (one per sensor)", value: config.r.len() as f64, why: "must match the number of sensors" });

@@ -139,6 +139,15 @@ impl LiveClocks {
         })
     }
 
+    /// Group `group`'s reference-sample covariance from now on (a group without online sensors
+    /// has no estimator: nothing to set).
+    pub fn set_reference_r(&mut self, group: usize, r: Matrix<3, 3>) -> Result<(), ClockError> {
+        match self.groups.get_mut(group) {
+            Some(Some(g)) => g.set_reference_r(r),
+            _ => Ok(()),
+        }
+    }
+
     /// `twin` (an online entry, e.g. a second coil of the same tracker read against its own
     /// reference stream) estimates the same clock as `sensor`: `sensor`'s samples are placed, and
     /// its estimate reported, by the streams together (`combine`).

@@ -124,6 +124,15 @@ impl ReferenceHistory {
         &self.config
     }
 
+    /// The covariance of one reference sample from now on (e.g. the reference tracker's jitter as
+    /// measured); a matrix that is not a covariance is refused and the old one kept.
+    pub fn set_r(&mut self, r: Matrix<3, 3>) -> Result<(), ClockError> {
+        let r_inv = super::is_covariance(&r).then(|| r.try_inverse()).flatten().ok_or_else(|| ClockError::BadCovariance { sensor: "reference".into() })?;
+        self.config.r = r;
+        self.r_inv = r_inv;
+        Ok(())
+    }
+
     /// A reference sample at reference time `t_ns`; times must increase.
     pub fn push(&mut self, t_ns: Nanos, z: &Vector<3>) -> Result<(), ClockError> {
         if let Some(&(last, _)) = self.samples.back() {
@@ -227,5 +236,31 @@ impl ReferenceHistory {
             }
         }
         None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_new_sample_covariance_scales_the_fit_and_a_bad_one_is_refused() {
+        let config = ReferenceConfig { r: Matrix::<3, 3>::identity() * 0.04, half_window_ns: 50_000_000, history_ns: 2_000_000_000, max_gap_ns: 50_000_000 };
+        let mut h = ReferenceHistory::new(config).unwrap();
+        for k in 0..60i64 {
+            let s = k as f64 / 60.0;
+            h.push(k * 16_666_667, &Vector::<3>::new(30.0 * s, 5.0 * s * s, -200.0)).unwrap();
+        }
+        let t = 30 * 16_666_667;
+        let before = h.at(t).unwrap();
+        // The jitter found online a quarter of the configured σ: the fit's covariances 1/16.
+        h.set_r(Matrix::<3, 3>::identity() * 0.0025).unwrap();
+        let after = h.at(t).unwrap();
+        assert_eq!(after.p, before.p, "the estimate does not move");
+        assert!((after.p_cov - before.p_cov / 16.0).abs().max() < 1e-12 && (after.v_cov - before.v_cov / 16.0).abs().max() < 1e-9);
+        for bad in [Matrix::<3, 3>::zeros(), Matrix::<3, 3>::identity() * f64::NAN, Matrix::<3, 3>::identity() * -1.0] {
+            assert!(matches!(h.set_r(bad), Err(ClockError::BadCovariance { .. })));
+        }
+        assert_eq!(h.config().r, Matrix::<3, 3>::identity() * 0.0025, "a refused matrix changes nothing");
     }
 }
