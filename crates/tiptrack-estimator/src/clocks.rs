@@ -29,6 +29,13 @@ const TIP_GROUP: usize = 0;
 /// probe's orientation noise on the reference tip mapped into it.
 const PROBE_LEVER_MM: f64 = 100.0;
 
+/// σ² per axis of a probe stream (the reference tip mapped into the probe): the reference's own
+/// noise there, and the probe pose's, its orientation over PROBE_LEVER_MM.
+fn probe_stream_var(reference: &Geometry) -> f64 {
+    let lever_var = reference.orientation_var() * PROBE_LEVER_MM.powi(2);
+    reference.clock_var() + datasheet::noise_mm(SensorKind::Optical, 6).powi(2) + lever_var
+}
+
 /// Where a sample goes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Placement {
@@ -196,6 +203,11 @@ impl Via {
 /// of 1°/s moves it 1.7 mm/s).
 const AXIS_LEVER_MM: f64 = 100.0;
 
+/// σ² per axis of an axis stream: both tools' orientation noise over AXIS_LEVER_MM.
+fn axis_stream_var(coil: &Geometry, reference: &Geometry) -> f64 {
+    AXIS_LEVER_MM.powi(2) * (coil.orientation_var() + reference.orientation_var())
+}
+
 /// An online EM sensor's clock read from its coil's axis (`clock_axis`): the coil's z axis in
 /// Reference against the reference tool's prediction of it, both times `AXIS_LEVER_MM`. Its
 /// errors are the two trackers' orientation noise, not the positions': largely its own, so the
@@ -316,7 +328,7 @@ impl SensorClocks {
             let mut entry = n + twins.iter().map(Vec::len).sum::<usize>();
             for (i, s) in config.sensors.iter().enumerate() {
                 let (Some(a), SensorClock::Online { .. }) = (s.clock_axis, clocks[i]) else { continue };
-                let var = AXIS_LEVER_MM.powi(2) * (geometry[i].orientation_var() + geometry[k].orientation_var());
+                let var = axis_stream_var(&geometry[i], &geometry[k]);
                 reference_r.push(Matrix::<3, 3>::identity() * var);
                 axis[i] = Some(Axis {
                     group: reference_r.len() - 1,
@@ -332,8 +344,7 @@ impl SensorClocks {
             for (i, s) in config.sensors.iter().enumerate() {
                 if s.kind == SensorKind::Us && s.image_to_probe.is_some() && via[i].is_none() && matches!(clocks[i], SensorClock::Online { .. }) {
                     probe[i] = Some(ProbeClock { group: reference_r.len(), last_pose: None, streamed: None });
-                    let lever_var = geometry[k].orientation_var() * PROBE_LEVER_MM.powi(2);
-                    reference_r.push(Matrix::<3, 3>::identity() * (r(k)[(0, 0)] + datasheet::noise_mm(SensorKind::Optical, 6).powi(2) + lever_var));
+                    reference_r.push(Matrix::<3, 3>::identity() * probe_stream_var(&geometry[k]));
                 }
             }
         }
@@ -440,13 +451,12 @@ impl SensorClocks {
             }
             for a in self.axis.iter_mut().flatten() {
                 a.on_reference.0.set_white_from(g);
-                let var = AXIS_LEVER_MM.powi(2) * (a.coil.0.orientation_var() + g.orientation_var());
+                let var = axis_stream_var(&a.coil.0, g);
                 a.r = Matrix::<3, 3>::identity() * var;
                 set(live, a.group, var);
             }
             for p in self.probe.iter().flatten() {
-                let lever_var = g.orientation_var() * PROBE_LEVER_MM.powi(2);
-                set(live, p.group, g.clock_var() + datasheet::noise_mm(SensorKind::Optical, 6).powi(2) + lever_var);
+                set(live, p.group, probe_stream_var(g));
             }
             return;
         }
@@ -456,7 +466,7 @@ impl SensorClocks {
         // (Its via and twin streams are other coils, whose figures stay the configured ones.)
         if let Some(a) = self.axis[sensor].as_mut() {
             a.coil.0.set_white_from(g);
-            let var = AXIS_LEVER_MM.powi(2) * (g.orientation_var() + a.on_reference.0.orientation_var());
+            let var = axis_stream_var(g, &a.on_reference.0);
             a.r = Matrix::<3, 3>::identity() * var;
             set(live, a.group, var);
         }

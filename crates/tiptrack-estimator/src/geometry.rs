@@ -18,7 +18,6 @@ pub(crate) struct Geometry {
     tip_offset: Vector3<f64>,
     to_reference_r: Matrix3<f64>,
     to_reference_t: Vector3<f64>,
-    noise_var: f64,
     /// The noise without the uncorrected-distortion allowance (the online clocks carry the
     /// sensor's bias against the reference as states of their own).
     clean_var: f64,
@@ -57,7 +56,6 @@ impl Geometry {
             tip_offset: Vector3::from(tip_offset_mm),
             to_reference_r: rotation_of(to_reference),
             to_reference_t: translation_of(to_reference),
-            noise_var: noise_mm.powi(2) + distortion_sd_mm.powi(2),
             clean_var: noise_mm.powi(2),
             distortion_var: distortion_sd_mm.powi(2),
             orientation_var: orientation_noise_deg.to_radians().powi(2),
@@ -70,14 +68,12 @@ impl Geometry {
     /// by the sensor's jitter measured online; the distortion allowance stays.
     pub(crate) fn set_white(&mut self, noise_mm: f64, orientation_noise_deg: f64) {
         self.clean_var = noise_mm.powi(2);
-        self.noise_var = self.clean_var + self.distortion_var;
         self.orientation_var = orientation_noise_deg.to_radians().powi(2);
     }
 
     /// The white noise of `other` (the same sensor's geometry at another point) taken.
     pub(crate) fn set_white_from(&mut self, other: &Geometry) {
         self.clean_var = other.clean_var;
-        self.noise_var = self.clean_var + self.distortion_var;
         self.orientation_var = other.orientation_var;
     }
 
@@ -101,7 +97,7 @@ impl Geometry {
     /// The tip's covariance for a tool at orientation `rotation` (in Reference).
     pub(crate) fn covariance(&self, rotation: &Matrix3<f64>) -> Matrix<3, 3> {
         let u = rotation * self.tip_offset;
-        lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.noise_var
+        lever_covariance(&u, self.orientation_var) + Matrix3::identity() * self.noise_var()
     }
 
     /// The same without the distortion allowance: the sample-to-sample (white) part, what the q
@@ -126,7 +122,7 @@ impl Geometry {
     /// σ_n² + σ_θ² |o|².
     #[cfg(test)]
     pub(crate) fn isotropic_var(&self) -> f64 {
-        self.noise_var + self.orientation_var * self.tip_offset.norm_squared()
+        self.noise_var() + self.orientation_var * self.tip_offset.norm_squared()
     }
 
     /// The same without the distortion allowance: what the online clocks take for a stream (they
@@ -137,7 +133,7 @@ impl Geometry {
 
     /// σ² of the position per axis (the distortion allowance included).
     pub(crate) fn noise_var(&self) -> f64 {
-        self.noise_var
+        self.clean_var + self.distortion_var
     }
 
     pub(crate) fn orientation_var(&self) -> f64 {

@@ -76,14 +76,16 @@ pub fn pose_jitter(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Result<Jitter, Cal
     Ok(robust_jitter(&pos, &rot))
 }
 
-/// The residual of the centre of one window of 2·HALF_WINDOW + 1 poses from the cubic through
+/// The residual of the centre of one window of exactly 2·HALF_WINDOW + 1 poses from the cubic through
 /// all of them, scaled by 1/√(1 − h): position (mm, tracker axes) and rotation (rad, the centre's
 /// tool axes). `None` when the cubic is not determined (times too close).
 fn window_residual(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Option<([f64; 3], [f64; 3])> {
-    let c = t_ns.len() / 2;
+    const W: usize = 2 * HALF_WINDOW + 1;
+    let c = HALF_WINDOW;
     // The cubic's design in time relative to the centre (seconds), and the centre's row of
     // the hat matrix H = A (A'A)⁻¹ A': the weights that give the fitted value at the centre.
-    let s: Vec<f64> = t_ns.iter().map(|&t| (t - t_ns[c]) as f64 * 1e-9).collect();
+    // (Arrays: the online estimate runs this at every pose.)
+    let s: [f64; W] = std::array::from_fn(|i| (t_ns[i] - t_ns[c]) as f64 * 1e-9);
     let mut ata = Matrix4::<f64>::zeros();
     for &x in &s {
         let a = Vector4::new(1.0, x, x * x, x * x * x);
@@ -91,7 +93,7 @@ fn window_residual(t_ns: &[Nanos], poses: &[Matrix4<f64>]) -> Option<([f64; 3], 
     }
     let inv = ata.try_inverse()?;
     // The centre is at x = 0: its design row is e₁, so its fitted value is e₁'(A'A)⁻¹A'y.
-    let weights: Vec<f64> = s.iter().map(|&x| (inv.row(0) * Vector4::new(1.0, x, x * x, x * x * x))[0]).collect();
+    let weights: [f64; W] = s.map(|x| (inv.row(0) * Vector4::new(1.0, x, x * x, x * x * x))[0]);
     let h = weights[c];
     if !(h < 1.0) {
         return None;
@@ -136,7 +138,8 @@ const ONLINE_EVERY: usize = 20;
 /// every ONLINE_EVERY windows once there are ONLINE_MIN_WINDOWS.
 #[derive(Debug, Clone, Default)]
 pub struct OnlineJitter {
-    window: std::collections::VecDeque<(Nanos, Matrix4<f64>)>,
+    times: std::collections::VecDeque<Nanos>,
+    poses: std::collections::VecDeque<Matrix4<f64>>,
     pos: std::collections::VecDeque<[f64; 3]>,
     rot: std::collections::VecDeque<[f64; 3]>,
     fresh: usize,
@@ -151,25 +154,27 @@ impl OnlineJitter {
     /// One pose (ToolToTracker) at `t_ns`; a pose not after the last one, or not finite, is
     /// ignored. Returns whether the estimate changed.
     pub fn push(&mut self, t_ns: Nanos, pose: &Matrix4<f64>) -> bool {
-        if self.window.back().is_some_and(|(t, _)| t_ns <= *t) || !pose.iter().all(|v| v.is_finite()) {
+        if self.times.back().is_some_and(|t| t_ns <= *t) || !pose.iter().all(|v| v.is_finite()) {
             return false;
         }
-        self.window.push_back((t_ns, *pose));
-        if self.window.len() > 2 * HALF_WINDOW + 1 {
-            self.window.pop_front();
+        const W: usize = 2 * HALF_WINDOW + 1;
+        self.times.push_back(t_ns);
+        self.poses.push_back(*pose);
+        if self.times.len() > W {
+            self.times.pop_front();
+            self.poses.pop_front();
         }
-        if self.window.len() < 2 * HALF_WINDOW + 1 {
+        if self.times.len() < W {
             return false;
         }
-        let t: Vec<Nanos> = self.window.iter().map(|(t, _)| *t).collect();
-        let mut dt: Vec<Nanos> = t.windows(2).map(|w| w[1] - w[0]).collect();
+        let t = self.times.make_contiguous();
+        let mut dt: [Nanos; W - 1] = std::array::from_fn(|i| t[i + 1] - t[i]);
         dt.sort_unstable();
-        let median = (dt[dt.len() / 2 - 1] + dt[dt.len() / 2]) as f64 / 2.0;
-        if *dt.last().unwrap_or(&0) as f64 > GAP_FACTOR * median {
+        let median = (dt[(W - 1) / 2 - 1] + dt[(W - 1) / 2]) as f64 / 2.0;
+        if dt[W - 2] as f64 > GAP_FACTOR * median {
             return false;
         }
-        let poses: Vec<Matrix4<f64>> = self.window.iter().map(|(_, p)| *p).collect();
-        let Some((rp, rr)) = window_residual(&t, &poses) else { return false };
+        let Some((rp, rr)) = window_residual(t, self.poses.make_contiguous()) else { return false };
         self.pos.push_back(rp);
         self.rot.push_back(rr);
         if self.pos.len() > ONLINE_MEMORY {
@@ -181,8 +186,7 @@ impl OnlineJitter {
             return false;
         }
         self.fresh = 0;
-        let (pos, rot): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (self.pos.iter().copied().collect(), self.rot.iter().copied().collect());
-        self.estimate = Some(robust_jitter(&pos, &rot));
+        self.estimate = Some(robust_jitter(self.pos.make_contiguous(), self.rot.make_contiguous()));
         true
     }
 
