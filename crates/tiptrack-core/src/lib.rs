@@ -12,6 +12,7 @@ pub mod filters;
 pub mod fusion;
 pub mod local_tracker;
 pub mod models;
+pub mod orientation_tracker;
 pub mod range_tracker;
 pub mod stats;
 pub mod time;

@@ -114,6 +114,11 @@ pub fn exp_so3(w: &Vector3<f64>) -> Matrix3<f64> {
     nalgebra::Rotation3::new(*w).into_inner()
 }
 
+/// Rotation vector of a rotation matrix (the inverse of [`exp_so3`]; angle in [0, π]).
+pub fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
+    nalgebra::Rotation3::from_matrix_unchecked(*r).scaled_axis()
+}
+
 /// Inverse of a symmetric positive-definite 3×3 by Cholesky; `None` if not SPD.
 pub(crate) fn spd_inverse3(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     nalgebra::Cholesky::new(*m).map(|c| c.inverse())
