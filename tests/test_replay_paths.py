@@ -35,11 +35,17 @@ def check_same_track(outs: dict[str, Path]) -> int:
     cov = np.array([r["cov_mm2"] for r in rows])
 
     a = np.load(outs["npz"])
-    assert sorted(a.files) == ["axis_cov", "position_cov", "status", "t_ns", "tip_axis", "tip_to_reference"]
+    assert sorted(a.files) == ["axis_cov", "position_cov", "rotation_cov", "status", "t_ns", "tip_axis", "tip_to_reference"]
     np.testing.assert_array_equal(a["t_ns"], t)
-    # The tip's axis as the jsonl has it (a unit vector); fused states no covariance for it.
+    # The tip's axis as the jsonl has it (a unit vector), its covariance and the rotation's where the
+    # orientation is tracked (issue 14: fused gives the tracked tool's), as the jsonl has them.
     np.testing.assert_array_equal(a["tip_axis"], np.array([r["heading"] for r in rows]))
-    assert np.allclose(np.linalg.norm(a["tip_axis"], axis=1), 1.0) and np.isnan(a["axis_cov"]).all()
+    assert np.allclose(np.linalg.norm(a["tip_axis"], axis=1), 1.0)
+    tracked = np.isfinite(a["rotation_cov"]).all(axis=(1, 2))
+    assert tracked.mean() > 0.5 and (np.isfinite(a["axis_cov"]).all(axis=(1, 2)) == tracked).all()
+    for k in np.flatnonzero(tracked)[:50]:
+        np.testing.assert_array_equal(a["rotation_cov"][k], rows[k]["rotation_cov"])
+        assert np.all(np.linalg.eigvalsh(a["rotation_cov"][k]) > 0)
     np.testing.assert_array_equal(a["tip_to_reference"][:, :3, 3], tip)
     np.testing.assert_array_equal(a["position_cov"], cov)
     assert set(a["status"]) <= {"OK", "INVALID"} and (a["status"] == "OK").any()

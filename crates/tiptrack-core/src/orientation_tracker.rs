@@ -5,7 +5,8 @@
 //! δx = [δθ; δω] with R_true = Exp(δθ) R and ω_true = ω + δω, covariance P (6×6). Motion: the
 //! angular velocity is constant with white angular acceleration (PSD q, rad²/s³):
 //! R⁺ = Exp(ω Δt) R, δθ⁺ = Exp(ω Δt) δθ + J_l(ω Δt) Δt δω, δω⁺ = δω,
-//! Q = q [Δt³/3 I, Δt²/2 I; Δt²/2 I, Δt I].
+//! Q = q [Δt³/3 I, Δt²/2 I; Δt²/2 I, Δt I]; or, with a time constant τ, an Ornstein–Uhlenbeck
+//! rate: Δt → g = τ(1 − e^{−Δt/τ}) in the angle, ω⁺ = e^{−Δt/τ} ω, Q of the integrated process.
 //!
 //! Measurements:
 //! - a rotation (6-DoF: an optical marker, a 6-DoF coil) R_m = Exp(v) R_true, v ~ N(0, Σ):
@@ -18,7 +19,7 @@
 //!
 //! After an update, δx̂ is put into the nominal state (R ← Exp(δθ̂) R, ω ← ω + δω̂) and reset
 //! (the reset's Jacobian I − ½[δθ̂]× is applied to P's rotation rows; Solà §7.2).
-//! A rotation that is not one (|R'R − I| > ORTHONORMAL_TOLERANCE or det R < 0) is refused and
+//! A rotation that is not one (|R'R − I| > ORTHONORMAL_TOLERANCE, 1e-3, or det R < 0) is refused and
 //! counted, never re-orthonormalised; so are non-finite inputs, time going backwards, an
 //! innovation beyond the gate (a run of `reinit_after` gated ones restarts the track at the last).
 
@@ -29,9 +30,11 @@ use crate::error::TrackerError;
 use crate::stats::chi2_quantile;
 use crate::Nanos;
 
-/// Largest |R'R − I| entry of a rotation taken as one (float32 matrices from OpenIGTLink
-/// round at ~1e-7).
-pub const ORTHONORMAL_TOLERANCE: f64 = 1e-6;
+/// Largest |R'R − I| entry of a rotation taken as one. Not 1e-6: NDI trackers report quaternions
+/// to 4 decimals, and PLUS's matrices of them are off by 2–5e-4 (../shared/data/plus: every pose
+/// of EightLandmarkPointsTrackedForPhantomRegistration and Prostate10_tracker, median 2–3e-4, max
+/// 5.1e-4); a scale, a reflection or a matrix that is no rotation at all is far beyond it.
+pub const ORTHONORMAL_TOLERANCE: f64 = 1e-3;
 /// An unknown roll: σ of the angle about an axis no measurement sees, rad (its rate's σ is at
 /// most the start's, `init_rate_sd`: a hand does not spin a tool faster).
 pub const UNKNOWN_ROLL_RAD: f64 = std::f64::consts::PI;
@@ -44,6 +47,9 @@ pub struct OrientationTrackerConfig {
     pub sensor: String,
     /// White angular acceleration PSD, rad²/s³.
     pub angular_q: f64,
+    /// The angular velocity's time constant, s (an Ornstein–Uhlenbeck rate: a hand's turn does
+    /// not go on for ever; over a gap the track turns by at most ω τ); `None`: constant.
+    pub rate_tau_s: Option<f64>,
     /// σ of the angular velocity at a start, rad/s (and the most a 5-DoF track's unseen roll
     /// rate may have).
     pub init_rate_sd: f64,
@@ -57,7 +63,7 @@ pub struct OrientationTrackerConfig {
 
 impl OrientationTrackerConfig {
     pub fn new(sensor: &str, angular_q: f64) -> Self {
-        OrientationTrackerConfig { sensor: sensor.into(), angular_q, init_rate_sd: 1.0, gate_probability: Some(0.9999), reinit_after: 5, restart_after_ns: Some(500_000_000) }
+        OrientationTrackerConfig { sensor: sensor.into(), angular_q, rate_tau_s: None, init_rate_sd: 1.0, gate_probability: Some(0.9999), reinit_after: 5, restart_after_ns: Some(500_000_000) }
     }
 }
 
@@ -72,6 +78,23 @@ pub struct OrientationRejections {
     pub bad_covariance: u64,
     pub time_went_backwards: u64,
     pub numerical: u64,
+}
+
+/// What an update saw: the innovation's NIS, ln det S and its degrees of freedom (a start: NIS 0,
+/// dof 0); the predictive log-likelihood is −½(NIS + ln det S + dof ln 2π).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Innovation {
+    pub nis: f64,
+    pub ln_det_s: f64,
+    pub dof: usize,
+}
+
+impl Innovation {
+    const START: Innovation = Innovation { nis: 0.0, ln_det_s: 0.0, dof: 0 };
+
+    pub fn log_likelihood(&self) -> f64 {
+        -0.5 * (self.nis + self.ln_det_s + self.dof as f64 * (std::f64::consts::TAU).ln())
+    }
 }
 
 /// The orientation at a time: rotation, angular velocity and the error state's covariance
@@ -174,6 +197,11 @@ impl OrientationTracker {
         self.updates
     }
 
+    /// Its white angular acceleration PSD, rad²/s³.
+    pub fn angular_q(&self) -> f64 {
+        self.cfg.angular_q
+    }
+
     pub fn last_time(&self) -> Option<Nanos> {
         self.t
     }
@@ -204,36 +232,47 @@ impl OrientationTracker {
         if t_ns <= t0 {
             return self.estimate();
         }
-        let (rotation, p) = self.predicted(t_ns - t0);
-        Some(OrientationEstimate { t_ns, rotation, rate: self.rate, cov: self.with_roll(&rotation, p) })
+        let (rotation, rate, p) = self.predicted(t_ns - t0);
+        Some(OrientationEstimate { t_ns, rotation, rate, cov: self.with_roll(&rotation, p) })
     }
 
-    fn predicted(&self, dt_ns: Nanos) -> (Matrix3<f64>, Matrix6<f64>) {
+    fn predicted(&self, dt_ns: Nanos) -> (Matrix3<f64>, Vector3<f64>, Matrix6<f64>) {
         let dt = dt_ns as f64 * 1e-9;
-        let phi = self.rate * dt;
+        let q = self.cfg.angular_q;
+        // The angle's gain on the rate (g), the rate's decay (a) and the discrete Q's blocks:
+        // constant velocity, or the integrated Ornstein–Uhlenbeck rate of time constant τ.
+        let (g, a, q_tt, q_tw, q_ww) = match self.cfg.rate_tau_s {
+            None => (dt, 1.0, q * dt.powi(3) / 3.0, q * dt.powi(2) / 2.0, q * dt),
+            Some(tau) => {
+                let (e1, e2) = ((-dt / tau).exp(), (-2.0 * dt / tau).exp());
+                let g = tau * (1.0 - e1);
+                (g, e1, q * tau * tau * (dt - 2.0 * g + 0.5 * tau * (1.0 - e2)), 0.5 * q * g * g, 0.5 * q * tau * (1.0 - e2))
+            }
+        };
+        let phi = self.rate * g;
         let turn = exp_so3(&phi);
         let mut f = Matrix6::identity();
         f.fixed_view_mut::<3, 3>(0, 0).copy_from(&turn);
-        f.fixed_view_mut::<3, 3>(0, 3).copy_from(&(left_jacobian(&phi) * dt));
-        let q = self.cfg.angular_q;
+        f.fixed_view_mut::<3, 3>(0, 3).copy_from(&(left_jacobian(&phi) * g));
+        f.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * a));
         let mut qd = Matrix6::zeros();
         for i in 0..3 {
-            qd[(i, i)] = q * dt.powi(3) / 3.0;
-            qd[(i, i + 3)] = q * dt.powi(2) / 2.0;
-            qd[(i + 3, i)] = q * dt.powi(2) / 2.0;
-            qd[(i + 3, i + 3)] = q * dt;
+            qd[(i, i)] = q_tt;
+            qd[(i, i + 3)] = q_tw;
+            qd[(i + 3, i)] = q_tw;
+            qd[(i + 3, i + 3)] = q_ww;
         }
         let mut p = f * self.p * f.transpose() + qd;
         let rotation = turn * self.rotation;
         if let Some(e) = self.roll_unknown {
             forget_roll(&mut p, &(rotation * e), self.cfg.init_rate_sd);
         }
-        (rotation, 0.5 * (p + p.transpose()))
+        (rotation, self.rate * a, 0.5 * (p + p.transpose()))
     }
 
     /// A rotation measurement (ToolToReference's rotation) at `t_ns` with covariance `cov` (rad²,
     /// Reference axes). Returns the NIS (3 dof), or why it was refused (the track untouched).
-    pub fn update_rotation(&mut self, t_ns: Nanos, rotation: &Matrix3<f64>, cov: &Matrix3<f64>) -> Result<f64, TrackerError> {
+    pub fn update_rotation(&mut self, t_ns: Nanos, rotation: &Matrix3<f64>, cov: &Matrix3<f64>) -> Result<Innovation, TrackerError> {
         if let Err(what) = check_rotation(rotation) {
             if rotation.iter().all(|v| v.is_finite()) {
                 self.rejections.not_a_rotation += 1;
@@ -248,7 +287,7 @@ impl OrientationTracker {
 
     /// An axis measurement at `t_ns`: body axis `body` (the coil's z in the tool frame) seen along
     /// `measured` (Reference), σ² `var` per component across it (rad²). Returns the NIS (2 dof).
-    pub fn update_axis(&mut self, t_ns: Nanos, body: &Vector3<f64>, measured: &Vector3<f64>, var: f64) -> Result<f64, TrackerError> {
+    pub fn update_axis(&mut self, t_ns: Nanos, body: &Vector3<f64>, measured: &Vector3<f64>, var: f64) -> Result<Innovation, TrackerError> {
         let finite = body.iter().chain(measured.iter()).all(|v| v.is_finite()) && var.is_finite();
         if !finite {
             self.rejections.non_finite += 1;
@@ -308,10 +347,10 @@ impl OrientationTracker {
         self.updates += 1;
     }
 
-    fn update(&mut self, t_ns: Nanos, seen: Seen) -> Result<f64, TrackerError> {
+    fn update(&mut self, t_ns: Nanos, seen: Seen) -> Result<Innovation, TrackerError> {
         let Some(t0) = self.t else {
             self.start(t_ns, &seen);
-            return Ok(0.0);
+            return Ok(Innovation::START);
         };
         if t_ns < t0 {
             self.rejections.time_went_backwards += 1;
@@ -320,9 +359,9 @@ impl OrientationTracker {
         if self.cfg.restart_after_ns.is_some_and(|gap| t_ns - t0 > gap) {
             self.rejections.restarted += 1;
             self.start(t_ns, &seen);
-            return Ok(0.0);
+            return Ok(Innovation::START);
         }
-        let (mut rotation, mut p) = if t_ns > t0 { self.predicted(t_ns - t0) } else { (self.rotation, self.p) };
+        let (mut rotation, rate, mut p) = if t_ns > t0 { self.predicted(t_ns - t0) } else { (self.rotation, self.rate, self.p) };
         if let (Seen::Rotation(r, _), Some(e)) = (&seen, self.roll_unknown) {
             // A full rotation after axes only: the roll is taken from it (the nominal turned about
             // its axis onto the measurement's roll), then the update weighs the rest.
@@ -334,7 +373,7 @@ impl OrientationTracker {
             let theta = p.fixed_view::<3, 3>(0, 0) + a * a.transpose() * ALIGNED_ROLL_RAD.powi(2);
             p.fixed_view_mut::<3, 3>(0, 0).copy_from(&theta);
         }
-        let (dx, p_new, nis, dof) = match &seen {
+        let (dx, p_new, (nis, ln_det_s), dof) = match &seen {
             Seen::Rotation(r, cov) => {
                 let y = log_so3(&(**r * rotation.transpose()));
                 let mut h = SMatrix::<f64, 3, 6>::zeros();
@@ -361,7 +400,7 @@ impl OrientationTracker {
                 if self.gated_in_a_row >= self.cfg.reinit_after {
                     self.rejections.restarted += 1;
                     self.start(t_ns, &seen);
-                    return Ok(nis);
+                    return Ok(Innovation::START);
                 }
                 self.rejections.gated += 1;
                 return Err(TrackerError::Gated { sensor: self.cfg.sensor.clone(), t_ns, nis, threshold });
@@ -370,7 +409,7 @@ impl OrientationTracker {
         self.gated_in_a_row = 0;
         let dth = dx.fixed_rows::<3>(0).into_owned();
         self.rotation = exp_so3(&dth) * rotation;
-        self.rate = self.rate + dx.fixed_rows::<3>(3);
+        self.rate = rate + dx.fixed_rows::<3>(3);
         // The reset: δθ measured about the corrected nominal (Solà §7.2, G = I − ½[δθ̂]×).
         let mut g = Matrix6::identity();
         g.fixed_view_mut::<3, 3>(0, 0).copy_from(&(Matrix3::identity() - skew(&dth) * 0.5));
@@ -383,24 +422,25 @@ impl OrientationTracker {
         self.p = 0.5 * (p + p.transpose());
         self.t = Some(t_ns);
         self.updates += 1;
-        Ok(nis)
+        Ok(Innovation { nis, ln_det_s, dof })
     }
 
     fn numerical(&self) -> TrackerError {
         TrackerError::Filter { sensor: self.cfg.sensor.clone(), source: crate::error::FilterError::InnovationNotPositiveDefinite { min_diag: f64::NAN } }
     }
 
-    /// One Kalman step on the error state (Joseph form): δx̂, P⁺ and the NIS; `None` if S is not
-    /// positive definite.
-    fn kalman<const M: usize>(&self, p: &Matrix6<f64>, h: &SMatrix<f64, M, 6>, y: &SMatrix<f64, M, 1>, r: &SMatrix<f64, M, M>) -> Option<(Vector6<f64>, Matrix6<f64>, f64)> {
+    /// One Kalman step on the error state (Joseph form): δx̂, P⁺ and (NIS, ln det S); `None` if S
+    /// is not positive definite.
+    fn kalman<const M: usize>(&self, p: &Matrix6<f64>, h: &SMatrix<f64, M, 6>, y: &SMatrix<f64, M, 1>, r: &SMatrix<f64, M, M>) -> Option<(Vector6<f64>, Matrix6<f64>, (f64, f64))> {
         let s = h * p * h.transpose() + r;
         let chol = nalgebra::Cholesky::new(0.5 * (s + s.transpose()))?;
         let s_inv = chol.inverse();
         let k = p * h.transpose() * s_inv;
         let nis = (y.transpose() * s_inv * y)[0];
+        let ln_det_s = 2.0 * chol.l_dirty().diagonal().iter().map(|d| d.ln()).sum::<f64>();
         let a = Matrix6::identity() - k * h;
         let p_new = a * p * a.transpose() + k * r * k.transpose();
-        Some((k * y, p_new, nis))
+        Some((k * y, p_new, (nis, ln_det_s)))
     }
 }
 
@@ -564,11 +604,20 @@ mod tests {
     }
 
     #[test]
+    fn log_inverts_exp_and_stays_finite_a_little_off_orthonormal() {
+        for w in [Vector3::new(1e-9, 0.0, 0.0), Vector3::new(0.3, -0.2, 0.5), Vector3::new(0.0, 0.0, 3.1), Vector3::new(2.0, 1.0, -1.5), Vector3::new(-1.0, 2.0, 1.2)] {
+            assert!((log_so3(&exp_so3(&w)) - w).norm() < 1e-9, "{w}");
+            let rounded = log_so3(&(exp_so3(&w) * (1.0 + 5e-4)));
+            assert!(rounded.iter().all(|v| v.is_finite()) && (rounded - w).norm() < 2e-3, "{w}: {rounded}");
+        }
+    }
+
+    #[test]
     fn what_is_not_a_rotation_is_refused_and_counted() {
         let mut f = OrientationTracker::new(OrientationTrackerConfig::new("optical", 0.5));
         let cov = Matrix3::identity() * 1e-5;
         f.update_rotation(0, &Matrix3::identity(), &cov).unwrap();
-        let scaled = Matrix3::identity() * (1.0 + 1e-5);
+        let scaled = Matrix3::identity() * 1.01;
         let err = f.update_rotation(10 * MS, &scaled, &cov).unwrap_err().to_string();
         assert!(err.contains("optical") && err.contains("not orthonormal"), "{err}");
         let reflection = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
@@ -577,13 +626,16 @@ mod tests {
         nan[(0, 1)] = f64::NAN;
         assert!(f.update_rotation(30 * MS, &nan, &cov).is_err());
         assert!(f.update_rotation(40 * MS, &Matrix3::identity(), &(Matrix3::identity() * -1.0)).is_err());
-        // float32 rounding of a rotation is still one.
+        // float32 rounding of a rotation is still one, and so is an NDI pose's (quaternion to 4
+        // decimals: 5e-4 off).
+        let ndi = exp_so3(&Vector3::new(1e-3, 0.0, 0.0)) * (1.0 + 2.5e-4);
+        f.update_rotation(48 * MS, &ndi, &cov).unwrap();
         let r32 = exp_so3(&Vector3::new(1e-3, -2e-3, 1e-3)).map(|v| v as f32 as f64);
         f.update_rotation(50 * MS, &r32, &cov).unwrap();
         assert!(f.update_rotation(45 * MS, &r32, &cov).is_err());
         let r = f.rejections();
         assert_eq!((r.not_a_rotation, r.non_finite, r.bad_covariance, r.time_went_backwards), (2, 1, 1, 1));
-        assert_eq!(f.updates(), 2, "the refused ones left the track as it was");
+        assert_eq!(f.updates(), 3, "the refused ones left the track as it was");
     }
 
     #[test]

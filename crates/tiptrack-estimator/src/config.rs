@@ -271,6 +271,9 @@ pub struct ShaftCoil {
     pub device: String,
     /// The coil's origin in the optical tool's frame, mm (e.g. EM1's position in Stylus coordinates).
     pub offset_mm: [f64; 3],
+    /// Its degrees of freedom (5: its z only, the roll of its pose arbitrary). Default 6.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dof: Option<u8>,
 }
 
 fn identity() -> Mat4 {
@@ -1153,7 +1156,7 @@ mod tests {
     #[test]
     fn shaft_coils_are_checked_and_name_the_key() {
         let err = |c: &EstimatorConfig| c.validate().unwrap_err().to_string();
-        let coil = |d: &str| ShaftCoil { device: d.into(), offset_mm: [0.0, 0.0, 330.0] };
+        let coil = |d: &str| ShaftCoil { device: d.into(), offset_mm: [0.0, 0.0, 330.0], dof: None };
         let mut c = optical_em();
         c.sensors[1].clock_via = Some("EM0ToEmTracker".into());
         c.sensors[1].clock_via_offset_mm = Some([0.0, 0.0, 120.0]);
@@ -1185,7 +1188,7 @@ mod tests {
         let f = FlexibleSegment { base_mm: [0.0, 0.0, 330.0], length_mm: 30.0, tip_beyond_mm: 0.0, coil_arc_mm: None, axis_from_mm: None };
         c.sensors[1].flexible = Some(f.clone());
         assert!(err(&c).contains("sensors[1].flexible") && err(&c).contains("shaft_coils"), "{}", err(&c));
-        c.sensors[1].shaft_coils = vec![ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, 330.0] }];
+        c.sensors[1].shaft_coils = vec![ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, 330.0], dof: None }];
         c.validate().unwrap();
         assert_eq!(c.sensors[1].flexible.as_ref().unwrap().coil_arc(), 30.0);
         let with = |g: &dyn Fn(&mut FlexibleSegment)| {

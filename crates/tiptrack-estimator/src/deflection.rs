@@ -363,8 +363,26 @@ impl Deflection {
     /// straight tip's axis and the optical tool's rotation (ToolToReference) of the same base:
     /// from the optical tool's poses around `t_ns`, else the shaft coil's; `None` without either.
     /// A bend not known (lost) is the last one seen with at most an unknown bend's uncertainty.
-    pub(crate) fn tip_axis(&self, t_ns: Nanos) -> Option<TipAxis> {
-        let base = self.base_at(t_ns)?;
+    /// `tool`: the optical tool's rotation (ToolToReference) and its covariance (rad², Reference)
+    /// as the orientation track has it at `t_ns` (orientation.rs), which then turns the base in
+    /// place of the poses' own.
+    pub(crate) fn tip_axis(&self, t_ns: Nanos, tool: Option<(&Matrix3<f64>, &Matrix3<f64>)>) -> Option<TipAxis> {
+        // Without a base pose the orientation track's rotation alone turns it (the axis does
+        // not depend on the base's position).
+        let mut base = match (self.base_at(t_ns), tool) {
+            (Some(b), _) => b,
+            (None, Some(_)) => Base { pose: Pose::new(Matrix3::identity(), Vector3::zeros()), cov: Matrix6::identity() },
+            (None, None) => return None,
+        };
+        if let Some((r_tool, cov)) = tool {
+            base.pose = Pose::new(r_tool * self.base_in_tool.r, base.pose.t);
+            // The base's rotation error is body-frame (δ = R_base' δθ); the axis does not depend
+            // on the base's position, whose cross terms are left out.
+            let body = base.pose.r.transpose() * cov * base.pose.r;
+            base.cov.fixed_view_mut::<3, 3>(0, 0).copy_from(&body);
+            base.cov.fixed_view_mut::<3, 3>(0, 3).fill(0.0);
+            base.cov.fixed_view_mut::<3, 3>(3, 0).fill(0.0);
+        }
         let (u, pu) = self.known_bend(t_ns);
         let k = tip_kinematics(&base.pose, &self.tip, &u);
         let cov = k.da_dpose * base.cov * k.da_dpose.transpose() + k.da_du * pu * k.da_du.transpose();

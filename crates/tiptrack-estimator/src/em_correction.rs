@@ -818,8 +818,13 @@ impl EmCorrection {
 
     /// The tip's axis at `t_ns` through the bend state (`tiptrack` with a flexible segment), with
     /// its covariance (deflection.rs `tip_axis`); `None` without a bend state or a base.
-    pub(crate) fn tip_axis(&self, t_ns: Nanos) -> Option<TipAxis> {
-        self.bend.as_ref()?.state.tip_axis(t_ns)
+    /// Whether the tip is modelled through a bend (a flexible segment).
+    pub(crate) fn bends(&self) -> bool {
+        self.bend.is_some()
+    }
+
+    pub(crate) fn tip_axis(&self, t_ns: Nanos, tool: Option<(&Matrix3<f64>, &Matrix3<f64>)>) -> Option<TipAxis> {
+        self.bend.as_ref()?.state.tip_axis(t_ns, tool)
     }
 
     /// The fused tip at `t_ns` (the `fused` rule over the corrected EM track and the others), with

@@ -39,6 +39,7 @@ use crate::geometry::Geometry;
 use crate::noise_jitter::SensorJitter;
 use crate::method::Method;
 use crate::motion_noise::MotionNoise;
+use crate::orientation::{OrientationStatus, SourceId, ToolOrientation};
 use crate::probe::Probe;
 use crate::reference::TrackedReference;
 use crate::sample::{CenterRejections, CenterSequence, FusedTip, Measurement, Sample, SensorStatus, TrackerCounts};
@@ -55,8 +56,13 @@ struct SensorState {
     /// σ² per axis of its tip calibration (a bias of the session: added at the output it anchors).
     calibration_var: f64,
     stale_ns: i64,
-    /// Tool orientation in Reference from the last valid pose (the output borrows it).
+    /// Tool orientation in Reference from the last valid pose (the raw methods give it).
     rotation: Matrix3<f64>,
+    /// EM coil degrees of freedom (5: its z only), and its shaft coils'.
+    dof: u8,
+    shaft_dofs: Vec<u8>,
+    /// Poses whose rotation is none (|R'R − I| beyond tolerance, a reflection, non-finite).
+    not_a_rotation: u64,
     last_valid_arrival_ns: Option<i64>,
     /// The latest measurement as made (the raw methods hold it).
     latest: Option<(Vector3<f64>, Matrix<3, 3>)>,
@@ -130,6 +136,9 @@ pub struct Estimator {
     coil_frames_seen: u64,
     /// The latest arrival seen (status messages say whether the reference is lost by it).
     last_arrival_ns: Option<i64>,
+    /// The instrument's orientation, filtered (orientation.rs): the optical tool's frame, else the
+    /// first EM sensor's.
+    orientation: Option<ToolOrientation>,
 }
 
 /// TipToReference from an orientation and a position.
@@ -194,6 +203,9 @@ impl Estimator {
                     calibration_var: s.tip_offset_sd().powi(2),
                     stale_ns: s.stale_timeout_ns(),
                     rotation: Matrix3::identity(),
+                    dof: s.dof.unwrap_or(6),
+                    shaft_dofs: s.shaft_coils.iter().map(|c| c.dof.unwrap_or(6)).collect(),
+                    not_a_rotation: 0,
                     last_valid_arrival_ns: None,
                     latest: None,
                     in_center: false,
@@ -270,6 +282,12 @@ impl Estimator {
             direct: config.sensors.iter().map(|s| s.flexible.is_none()).collect(),
             coil_frames_seen: 0,
             last_arrival_ns: None,
+            orientation: config
+                .sensors
+                .iter()
+                .position(|s| s.kind == SensorKind::Optical)
+                .or_else(|| config.sensors.iter().position(|s| s.kind == SensorKind::Em))
+                .map(|a| ToolOrientation::new(a, &config.sensors[a].name)),
         })
     }
 
@@ -346,6 +364,10 @@ impl Estimator {
             (Sample::Pose { matrix }, SensorKind::Us) => self.us_measurement(sensor, t_sensor_ns, [matrix[0][3], matrix[1][3]]),
             (Sample::ImagePoint { .. }, _) => return,
             (Sample::Pose { matrix }, _) => {
+                if tiptrack_core::orientation_tracker::check_rotation(&crate::geometry::rotation_of(matrix)).is_err() {
+                    s.not_a_rotation += 1;
+                    return;
+                }
                 if let Some(noise) = s.jitter.as_mut().and_then(|j| j.push(t_sensor_ns, matrix)) {
                     s.geometry.set_white(noise.noise_mm, noise.orientation_noise_deg);
                     for c in &mut self.corrections {
@@ -389,6 +411,14 @@ impl Estimator {
         if t_ns > t_arrival_ns + self.future_tolerance_ns {
             s.center_rejected.from_the_future += 1;
             return;
+        }
+        if let Some(o) = self.orientation.as_mut() {
+            let var = s.geometry.orientation_var();
+            if o.anchor == sensor {
+                o.on_anchor(t_ns, &rotation, var, if s.kind == SensorKind::Em { s.dof } else { 6 });
+            } else if s.kind == SensorKind::Em && self.direct[sensor] {
+                o.on_source(SourceId { sensor, coil: None }, s.dof, t_ns, &rotation, var);
+            }
         }
         // Scored by the q bank, then its block's q fixed before any filter predicts into it.
         // (With the sample's white covariance: a bias, the field's or the clock's, is no noise
@@ -553,6 +583,11 @@ impl Estimator {
     /// A shaft coil's pose: to the online clock if it is the sensor's `clock_via`, and to the
     /// EM-correcting methods on the reference clock as the sensor's clock is known now.
     fn on_shaft_coil(&mut self, sensor: usize, index: usize, t_sensor_ns: i64, matrix: &Mat4) {
+        let rotation = self.sensors[sensor].geometry.to_reference().0 * crate::geometry::rotation_of(matrix);
+        if tiptrack_core::orientation_tracker::check_rotation(&rotation).is_err() {
+            self.sensors[sensor].not_a_rotation += 1;
+            return;
+        }
         if self.sensors[sensor].via_coil == Some(index) {
             self.clocks.via(sensor, t_sensor_ns, matrix);
         } else {
@@ -560,6 +595,12 @@ impl Estimator {
         }
         // Placed as the sensor's own samples are, its timing uncertainty carried (em_correction.rs).
         let t_ns = self.clocks.guess(sensor, t_sensor_ns);
+        if let Some(o) = self.orientation.as_mut() {
+            // The datasheet's figure (a shaft coil's own jitter is not tracked here).
+            let dof = self.sensors[sensor].shaft_dofs.get(index).copied().unwrap_or(6);
+            let var = crate::datasheet::orientation_noise_deg(SensorKind::Em, dof).to_radians().powi(2);
+            o.on_source(SourceId { sensor, coil: Some(index) }, dof, t_ns, &rotation, var);
+        }
         // Decided here whatever the methods asked for: a method's numbers must not depend on
         // which others ran beside it (montecarlo runs them all in one pass, replay one).
         self.motion.decide(t_ns);
@@ -702,14 +743,25 @@ impl Estimator {
             let (z, r) = s.latest?;
             let x = Vector::<6>::new(z[0], z[1], z[2], 0.0, 0.0, 0.0);
             let r = r + Matrix::<3, 3>::identity() * s.calibration_var;
-            return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), heading_cov: None, sources: vec![i] });
+            return Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&s.rotation, &x), position_cov: block3(&r), heading_cov: None, rotation_cov: None, sources: vec![i] });
         }
         let live: Vec<bool> = (0..self.sensors.len()).map(|i| self.is_live(i, t_ns)).collect();
         let freshest = self.freshest(&live)?;
         // Ranges say nothing of the orientation: it is borrowed from a live posed sensor.
         let posed: Vec<bool> = live.iter().zip(&self.sensors).map(|(l, s)| *l && s.kind != SensorKind::Acoustic).collect();
-        let mut rotation = self.sensors[self.freshest(&posed).unwrap_or(freshest)].rotation;
-        let mut heading_cov = None;
+        // The instrument's orientation as tracked (orientation.rs), its tool z's covariance;
+        // without a current track, the freshest posed sensor's rotation as it came.
+        // A track not updated lately (every source out of sight) is not given: the freshest
+        // pose's rotation as it came is then the better guess.
+        let oriented = self.orientation.as_ref().and_then(|o| o.at(t_ns)).filter(|o| o.current);
+        let borrowed = self.sensors[self.freshest(&posed).unwrap_or(freshest)].rotation;
+        let mut rotation = oriented.map_or(borrowed, |e| e.rotation);
+        let mut heading_cov = oriented.map(|e| block3(&e.axis(&Vector3::z()).1));
+        let mut rotation_cov = oriented.map(|e| block3(&e.rotation_cov()));
+        // The bend is found against the shaft's pose (deflection.rs: the optical's, else a shaft
+        // coil's): the tip's axis is turned from the tracked rotation only while the optical
+        // carries it, or the bend's plane would be read in another frame than it was found in.
+        let tool = oriented.filter(|e| e.anchored).map(|e| (e.rotation, e.rotation_cov()));
         let (x, p, sources) = match method {
             Method::Interim => {
                 let s = &self.sensors[freshest];
@@ -743,9 +795,18 @@ impl Estimator {
                 let c = self.corrections.iter_mut().find(|c| c.method == m)?;
                 // The tip's axis through the bend: the optical tool's rotation turned from the
                 // straight tip's axis to it (the tool's own roll kept), with its covariance.
-                if let Some(a) = c.tip_axis(t_ns) {
+                if let Some(a) = c.tip_axis(t_ns, tool.as_ref().map(|(r, p)| (r, p))) {
                     rotation = turn_onto(&a.straight, &a.axis) * a.tool_rotation;
                     heading_cov = Some(block3(&a.cov));
+                    // The bent tip's rotation: across its axis the axis' covariance, about it
+                    // the tool's roll as tracked (else the optical's noise).
+                    let roll_var = tool.as_ref().map_or_else(|| self.sensors[c.optical].geometry.orientation_var(), |(_, p)| (a.axis.transpose() * p * a.axis)[0]);
+                    rotation_cov = Some(block3(&(a.cov + a.axis * a.axis.transpose() * roll_var)));
+                } else if c.bends() {
+                    // No shaft pose to turn the bend from: the freshest pose's rotation as it came
+                    // (the tip coil's, along the bent tip), no covariance claimed.
+                    rotation = borrowed;
+                    (heading_cov, rotation_cov) = (None, None);
                 }
                 let (x, mut p, used) = c.fuse(t_ns)?;
                 // The EM is corrected against the optical: the fused tip carries the optical
@@ -773,7 +834,7 @@ impl Estimator {
                 }
             }
         }
-        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov, heading_cov, sources })
+        Some(FusedTip { t_ns, tip_to_reference: tip_matrix(&rotation, &x), position_cov, heading_cov, rotation_cov, sources })
     }
 
     /// Work that may wait until the outputs have gone out (the online clocks' learning from the
@@ -793,12 +854,13 @@ impl Estimator {
                 SensorStatus {
                     sensor: self.names[i].clone(),
                     updates: self.reference.as_ref().filter(|r| r.sensor == i).map_or(s.updates, |r| r.updates),
-                    rejected: s.tracker_rejected + s.clutter + s.without_reference + r.total() + self.clocks.held(i),
+                    rejected: s.tracker_rejected + s.clutter + s.without_reference + s.not_a_rotation + r.total() + self.clocks.held(i),
                     duplicates: s.duplicates,
                     last_update_ns: s.tracker.last_time(),
                     without_probe_pose: s.without_probe_pose,
                     clutter: s.clutter,
                     without_reference: s.without_reference,
+                    not_a_rotation: s.not_a_rotation,
                     disagreement: self.disagreement.status(i, &self.names),
                     reference: self.reference.as_ref().filter(|r| r.sensor == i).map(|r| r.status(self.last_arrival_ns, self.on_reference_lost)),
                     nis_sum: s.nis_sum,
@@ -827,6 +889,11 @@ impl Estimator {
     /// What each EM-correcting method asked for knows (bias, its covariances, gates, changes).
     pub fn em_corrections(&self) -> Vec<EmCorrectionStatus> {
         self.corrections.iter().map(EmCorrection::status).collect()
+    }
+
+    /// What the instrument's orientation track knows (orientation.rs); `None` without a posed sensor.
+    pub fn orientation(&self) -> Option<OrientationStatus> {
+        self.orientation.as_ref().map(ToolOrientation::status)
     }
 
     /// Measurements the centralized filter refused or failed on (all sensors).

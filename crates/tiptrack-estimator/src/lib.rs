@@ -34,6 +34,7 @@ mod geometry;
 pub mod noise_jitter;
 pub mod method;
 pub mod motion_noise;
+pub mod orientation;
 mod probe;
 pub mod reference;
 pub mod sample;

@@ -38,6 +38,11 @@ pub struct FusedTip {
     /// plane across it, when the method estimates the axis (`tiptrack` with a flexible segment:
     /// the shaft's pose through the bend state); `None` where the rotation is a sensor's as it came.
     pub heading_cov: Option<[[f64; 3]; 3]>,
+    /// Covariance (rad², Reference) of the rotation of `tip_to_reference` as a rotation vector
+    /// (R_true = Exp(δθ) R), when the orientation is tracked (orientation.rs); with
+    /// `position_cov` the 6×6 pose covariance, block-diagonal (their cross-covariance is not
+    /// modelled). A 5-DoF-only track's roll about the tool's z is unknown: σ = π along it.
+    pub rotation_cov: Option<[[f64; 3]; 3]>,
     /// Sensors the estimate rests on (indices into the configuration).
     pub sources: Vec<usize>,
 }
@@ -66,6 +71,10 @@ pub struct SensorStatus {
     /// time (the reference out of view): not measured; included in `rejected`.
     #[serde(skip_serializing_if = "is_zero")]
     pub without_reference: u64,
+    /// Poses whose rotation is none (|R'R − I| > 1e-3, a reflection, non-finite): refused whole
+    /// (the tip through it would be wrong too), never re-orthonormalised; included in `rejected`.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub not_a_rotation: u64,
     /// Its worst disagreement with another sensor's tip (disagreement.rs): the offset, χ², alarm.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub disagreement: Option<crate::disagreement::DisagreementStatus>,

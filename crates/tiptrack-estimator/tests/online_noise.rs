@@ -106,7 +106,7 @@ fn a_shaft_coils_noise_is_found_from_its_own_poses() {
     // (0.12 mm, 0.1°) rather than the datasheet's 0.28 mm, 0.3°.
     let mut em = SensorConfig::new("em2", "EM2ToEmTracker", SensorKind::Em);
     em.clock_offset_ms = Some(0.0);
-    em.shaft_coils = vec![tiptrack_estimator::ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, -100.0] }];
+    em.shaft_coils = vec![tiptrack_estimator::ShaftCoil { device: "EM1ToEmTracker".into(), offset_mm: [0.0, 0.0, -100.0], dof: None }];
     let mut config = EstimatorConfig::with_sensors(vec![optical(), em]);
     config.method = Method::Tiptrack;
     let (sp, sr) = (0.12, 0.1f64.to_radians());

@@ -241,7 +241,7 @@ fn pass(rec: &Recording, methods: &[MethodName], opts: &Options, keep_measuremen
                 if let Some(f) = est.output_as(next_tick, *m) {
                     let p = &f.tip_to_reference;
                     out.push(next_tick - epoch, &Vector::<3>::new(p[0][3], p[1][3], p[2][3]), &Matrix::<3, 3>::from_fn(|i, j| f.position_cov[i][j]));
-                    out.set_heading([p[0][2], p[1][2], p[2][2]], f.heading_cov);
+                    out.set_heading([p[0][2], p[1][2], p[2][2]], f.heading_cov, f.rotation_cov);
                 }
             }
             next_tick += period;

@@ -91,6 +91,9 @@ pub struct TipTrack {
     /// estimates it (FusedTip::heading_cov); `None` in tracks written before either was kept.
     pub heading: Vec<Option<[f64; 3]>>,
     pub heading_cov: Vec<Option<[[f64; 3]; 3]>>,
+    /// The covariance of TipToReference's rotation vector (rad², FusedTip::rotation_cov) where
+    /// the orientation is tracked.
+    pub rotation_cov: Vec<Option<[[f64; 3]; 3]>>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -125,6 +128,8 @@ struct Row {
     heading: Option<[f64; 3]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     heading_cov: Option<[[f64; 3]; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rotation_cov: Option<[[f64; 3]; 3]>,
 }
 
 impl TipTrack {
@@ -146,6 +151,7 @@ impl TipTrack {
             cov_mm2: Vec::new(),
             heading: Vec::new(),
             heading_cov: Vec::new(),
+            rotation_cov: Vec::new(),
         }
     }
 
@@ -163,13 +169,16 @@ impl TipTrack {
         self.cov_mm2.push(std::array::from_fn(|i| std::array::from_fn(|j| p[(i, j)])));
         self.heading.push(None);
         self.heading_cov.push(None);
+        self.rotation_cov.push(None);
     }
 
-    /// The last output's tip axis and, where the method estimates it, its covariance.
-    pub fn set_heading(&mut self, axis: [f64; 3], cov: Option<[[f64; 3]; 3]>) {
-        if let (Some(h), Some(c)) = (self.heading.last_mut(), self.heading_cov.last_mut()) {
+    /// The last output's tip axis and, where the method estimates them, its covariance and the
+    /// rotation's.
+    pub fn set_heading(&mut self, axis: [f64; 3], cov: Option<[[f64; 3]; 3]>, rotation_cov: Option<[[f64; 3]; 3]>) {
+        if let (Some(h), Some(c), Some(r)) = (self.heading.last_mut(), self.heading_cov.last_mut(), self.rotation_cov.last_mut()) {
             *h = Some(axis);
             *c = cov;
+            *r = rotation_cov;
         }
     }
 
@@ -193,7 +202,7 @@ impl TipTrack {
         serde_json::to_writer(&mut *out, &h).map_err(json)?;
         out.write_all(b"\n")?;
         for k in 0..self.len() {
-            let row = Row { t_ns: self.t_ns[k], tip_mm: self.tip_mm[k], cov_mm2: self.cov_mm2[k], heading: self.heading[k], heading_cov: self.heading_cov[k] };
+            let row = Row { t_ns: self.t_ns[k], tip_mm: self.tip_mm[k], cov_mm2: self.cov_mm2[k], heading: self.heading[k], heading_cov: self.heading_cov[k], rotation_cov: self.rotation_cov[k] };
             serde_json::to_writer(&mut *out, &row).map_err(json)?;
             out.write_all(b"\n")?;
         }
@@ -231,6 +240,7 @@ impl TipTrack {
             t.cov_mm2.push(r.cov_mm2);
             t.heading.push(r.heading);
             t.heading_cov.push(r.heading_cov);
+            t.rotation_cov.push(r.rotation_cov);
         }
         Ok(t)
     }

@@ -112,7 +112,11 @@ pub fn config_for(rec: &Recording) -> EstimatorConfig {
         if optical {
             for (device, calibration) in [(EM0, "EM0ToStylus"), (EM1, "EM1ToStylus")] {
                 if let (true, Some(c)) = (has(device), frame(calibration)) {
-                    s.shaft_coils.push(tiptrack_estimator::ShaftCoil { device: device.into(), offset_mm: c.t.into() });
+                    let dof = rec.samples.iter().find(|x| x.device == device).and_then(|x| match x.payload {
+                        Payload::Pose { dof, .. } => Some(dof),
+                        _ => None,
+                    });
+                    s.shaft_coils.push(tiptrack_estimator::ShaftCoil { device: device.into(), offset_mm: c.t.into(), dof });
                 }
             }
         }

@@ -83,6 +83,9 @@ fn track_to_dict<'py>(py: Python<'py>, t: &TipTrack) -> PyResult<Bound<'py, PyDi
     let axis_cov: Vec<Vec<Vec<f64>>> = t.heading_cov.iter().map(|c| c.unwrap_or([[f64::NAN; 3]; 3]).iter().map(|r| r.to_vec()).collect()).collect();
     d.set_item("tip_axis", if axis.is_empty() { PyArray2::zeros(py, [0, 3], false) } else { PyArray2::from_vec2(py, &axis)? })?;
     d.set_item("axis_cov", if axis_cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &axis_cov)? })?;
+    // The rotation vector's covariance (rad², Reference; NaN where the orientation is not tracked).
+    let rot_cov: Vec<Vec<Vec<f64>>> = t.rotation_cov.iter().map(|c| c.unwrap_or([[f64::NAN; 3]; 3]).iter().map(|r| r.to_vec()).collect()).collect();
+    d.set_item("rotation_cov", if rot_cov.is_empty() { PyArray3::zeros(py, [0, 3, 3], false) } else { PyArray3::from_vec3(py, &rot_cov)? })?;
     d.set_item("nis", nis_list(py, t)?)?;
     d.set_item("rejected", t.rejected)?;
     d.set_item("clocks", &t.clocks)?;

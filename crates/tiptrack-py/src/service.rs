@@ -53,18 +53,21 @@ fn wait(py: Python<'_>, finished: impl Fn() -> bool + Sync, stop: impl Fn()) -> 
 }
 
 /// Fused outputs as numpy: t_ns (n,), TipToReference (n, 4, 4), position covariance (n, 3, 3),
-/// and the covariance of the tip's axis (n, 3, 3; NaN where the method does not estimate it).
+/// the covariance of the tip's axis and of its rotation vector (n, 3, 3 each, rad²; NaN where the
+/// method does not estimate them).
 fn outputs_dict<'py>(py: Python<'py>, outputs: &[FusedTip]) -> PyResult<Bound<'py, PyDict>> {
     let n = outputs.len();
     let t: Vec<i64> = outputs.iter().map(|o| o.t_ns).collect();
     let m: Vec<f64> = outputs.iter().flat_map(|o| o.tip_to_reference.iter().flatten().copied()).collect();
     let c: Vec<f64> = outputs.iter().flat_map(|o| o.position_cov.iter().flatten().copied()).collect();
     let a: Vec<f64> = outputs.iter().flat_map(|o| o.heading_cov.unwrap_or([[f64::NAN; 3]; 3]).into_iter().flatten()).collect();
+    let r: Vec<f64> = outputs.iter().flat_map(|o| o.rotation_cov.unwrap_or([[f64::NAN; 3]; 3]).into_iter().flatten()).collect();
     let d = PyDict::new(py);
     d.set_item("t_ns", PyArray1::from_vec(py, t))?;
     d.set_item("tip_to_reference", PyArray1::from_vec(py, m).reshape([n, 4, 4])?)?;
     d.set_item("position_cov", PyArray1::from_vec(py, c).reshape([n, 3, 3])?)?;
     d.set_item("axis_cov", PyArray1::from_vec(py, a).reshape([n, 3, 3])?)?;
+    d.set_item("rotation_cov", PyArray1::from_vec(py, r).reshape([n, 3, 3])?)?;
     Ok(d)
 }
 

@@ -22,6 +22,9 @@ pub const COVARIANCE_KEY: &str = "PositionCovariance";
 /// v2 metadata key, where the method estimates the tip's axis (z of the TRANSFORM's rotation):
 /// its 3×3 covariance across the axis, row-major, rad², space-separated.
 pub const AXIS_COVARIANCE_KEY: &str = "TipAxisCovariance";
+/// The tip's 6×6 pose covariance: [position (mm); rotation vector (rad)], 36 numbers row-major,
+/// mm², mm·rad, rad² (the cross blocks 0: not modelled), when the orientation is tracked.
+pub const POSE_COVARIANCE_KEY: &str = "TipPoseCovariance";
 
 /// One message in the header versions asked for (`None`: not encoded, no client reads it).
 #[derive(Debug, Clone)]
@@ -95,11 +98,22 @@ struct CovarianceJson<'a> {
     position_covariance_mm2: &'a [[f64; 3]; 3],
     #[serde(skip_serializing_if = "Option::is_none")]
     axis_covariance_rad2: Option<&'a [[f64; 3]; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rotation_covariance_rad2: Option<&'a [[f64; 3]; 3]>,
     sources: Vec<&'a str>,
 }
 
 fn flat(m: &[[f64; 3]; 3]) -> String {
     m.iter().flatten().map(|v| v.to_string()).collect::<Vec<_>>().join(" ")
+}
+
+/// The 6×6 block-diagonal pose covariance of `position` and `rotation`, row-major.
+fn pose_flat(position: &[[f64; 3]; 3], rotation: &[[f64; 3]; 3]) -> String {
+    (0..6)
+        .flat_map(|i| (0..6).map(move |j| if i < 3 && j < 3 { position[i][j] } else if i >= 3 && j >= 3 { rotation[i - 3][j - 3] } else { 0.0 }))
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// TRANSFORM `device` + STRING `TipCovariance` for one fused tip, in the versions of `want`
@@ -118,6 +132,9 @@ pub fn fused_messages(device: &str, tip: &FusedTip, sensor_names: &[String], wan
         if let Some(c) = &tip.heading_cov {
             meta.push((AXIS_COVARIANCE_KEY, flat(c)));
         }
+        if let Some(r) = &tip.rotation_cov {
+            meta.push((POSE_COVARIANCE_KEY, pose_flat(&tip.position_cov, r)));
+        }
         meta
     };
     let transform = both(device, tip.t_ns, Content::Transform(Transform::new(tip.tip_to_reference)), meta, want)?;
@@ -125,6 +142,7 @@ pub fn fused_messages(device: &str, tip: &FusedTip, sensor_names: &[String], wan
         t_ns: tip.t_ns,
         position_covariance_mm2: &tip.position_cov,
         axis_covariance_rad2: tip.heading_cov.as_ref(),
+        rotation_covariance_rad2: tip.rotation_cov.as_ref(),
         sources,
     })
     .expect("covariance serialises");
@@ -159,7 +177,7 @@ impl OutputDigest {
     pub fn add(&mut self, tip: &FusedTip) {
         use std::hash::Hasher;
         self.h.write_i64(tip.t_ns);
-        for v in tip.tip_to_reference.iter().flatten().chain(tip.position_cov.iter().flatten()).chain(tip.heading_cov.iter().flatten().flatten()) {
+        for v in tip.tip_to_reference.iter().flatten().chain(tip.position_cov.iter().flatten()).chain(tip.heading_cov.iter().flatten().flatten()).chain(tip.rotation_cov.iter().flatten().flatten()) {
             self.h.write_u64(v.to_bits());
         }
         for &s in &tip.sources {
@@ -180,7 +198,7 @@ mod tests {
     fn tip() -> FusedTip {
         let mut m = [[0.0; 4]; 4];
         (0..4).for_each(|i| m[i][i] = 1.0);
-        FusedTip { t_ns: 1_700_000_000_000_000_000, tip_to_reference: m, position_cov: [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [0.0, 0.0, 0.5]], heading_cov: None, sources: vec![0] }
+        FusedTip { t_ns: 1_700_000_000_000_000_000, tip_to_reference: m, position_cov: [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [0.0, 0.0, 0.5]], heading_cov: None, rotation_cov: None, sources: vec![0] }
     }
 
     #[test]

@@ -73,6 +73,12 @@ fn live_run_then_bit_exact_replay() {
     let axis: Vec<f64> = axis.split(' ').map(|v| v.parse().unwrap()).collect();
     assert!(axis.len() == 9 && axis.iter().all(|v| v.is_finite()), "{axis:?}");
     assert!(axis[0] + axis[4] + axis[8] > 0.0 && axis[0] + axis[4] + axis[8] < 0.1, "axis variance {axis:?} rad²");
+    // And the whole pose's 6×6 covariance (position mm², rotation vector rad²; issue 14).
+    let pose = tips2.last().unwrap().metadata.get_str("TipPoseCovariance").expect("pose covariance metadata");
+    let pose: Vec<f64> = pose.split(' ').map(|v| v.parse().unwrap()).collect();
+    assert!(pose.len() == 36 && pose.iter().all(|v| v.is_finite()), "{pose:?}");
+    assert!((0..6).all(|i| pose[7 * i] > 0.0), "a positive variance on every axis: {pose:?}");
+    assert!((0..3).all(|i| pose[7 * (i + 3)] < 0.01), "rotation variance {pose:?} rad²");
 
     // The service saw the stand-in's messages with their status metadata.
     let optical = &live.sensors[0];

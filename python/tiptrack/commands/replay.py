@@ -11,7 +11,9 @@ suffix of ``--out`` chooses what is written:
 - ``.npz``: ``t_ns`` (n,), ``tip_to_reference`` (n, 4, 4), ``position_cov`` (n, 3, 3) as ``serve
   --out`` writes them, ``status`` (n,) ``OK`` / ``INVALID``, ``tip_axis`` (n, 3: the tip's axis,
   z of the rotation ``serve`` streams) and ``axis_cov`` (n, 3, 3: its covariance across the axis,
-  rad², where the method estimates it — ``tiptrack`` with a flexible segment — NaN elsewhere);
+  rad², where the method estimates it — the tracked orientation's, or ``tiptrack``'s through the
+  bend — NaN elsewhere) and ``rotation_cov`` (n, 3, 3: the covariance of TipToReference's rotation
+  vector, rad², Reference axes; NaN where the orientation is not tracked);
 - ``.igs.mha`` (or ``.mha``, ``.nrrd``): a PLUS sequence file Slicer's Sequences module opens:
   per frame ``TipToReferenceTransform`` with ``TipToReferenceTransformStatus`` and the position
   covariance as the field ``TipToReferencePositionCovariance`` (mm², 9 numbers row-major), read
@@ -94,6 +96,8 @@ def track_arrays(r: dict[str, Any]) -> dict[str, np.ndarray]:
     if "tip_axis" in r:  # the tip's axis, and its covariance where the method estimates it (NaN: not)
         out["tip_axis"] = np.asarray(r["tip_axis"], dtype=np.float64).reshape(-1, 3)
         out["axis_cov"] = np.asarray(r["axis_cov"], dtype=np.float64).reshape(-1, 3, 3)
+    if "rotation_cov" in r:  # the rotation vector's covariance where the orientation is tracked
+        out["rotation_cov"] = np.asarray(r["rotation_cov"], dtype=np.float64).reshape(-1, 3, 3)
     return out
 
 

@@ -114,9 +114,20 @@ pub fn exp_so3(w: &Vector3<f64>) -> Matrix3<f64> {
     nalgebra::Rotation3::new(*w).into_inner()
 }
 
-/// Rotation vector of a rotation matrix (the inverse of [`exp_so3`]; angle in [0, π]).
+/// Rotation vector of a rotation matrix (the inverse of [`exp_so3`]; angle in [0, π]). Finite for
+/// a matrix a little off orthonormal (a tracker's rounding): the angle is atan2(|v|, (tr R − 1)/2)
+/// with v the vee of (R − R')/2, not an acos that leaves [−1, 1].
 pub fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
-    nalgebra::Rotation3::from_matrix_unchecked(*r).scaled_axis()
+    let v = Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]) * 0.5;
+    let (s, c) = (v.norm(), 0.5 * (r.trace() - 1.0));
+    if s < 1e-12 && c > 0.0 {
+        return v;
+    }
+    if c < -0.99 {
+        // Near half a turn the antisymmetric part says little: the nearest rotation's own.
+        return nalgebra::Rotation3::from_matrix(r).scaled_axis();
+    }
+    v * (s.atan2(c) / s)
 }
 
 /// Inverse of a symmetric positive-definite 3×3 by Cholesky; `None` if not SPD.
