@@ -177,6 +177,8 @@ pub struct OrientationTracker {
     gated_in_a_row: u32,
     rejections: OrientationRejections,
     updates: u64,
+    /// The gate's χ² thresholds for an axis (2 dof) and a rotation (3 dof), found once.
+    gates: Option<[f64; 2]>,
 }
 
 enum Seen<'a> {
@@ -186,7 +188,8 @@ enum Seen<'a> {
 
 impl OrientationTracker {
     pub fn new(cfg: OrientationTrackerConfig) -> Self {
-        OrientationTracker { cfg, rotation: Matrix3::identity(), rate: Vector3::zeros(), p: Matrix6::zeros(), t: None, roll_unknown: None, gated_in_a_row: 0, rejections: OrientationRejections::default(), updates: 0 }
+        let gates = cfg.gate_probability.map(|p| [chi2_quantile(p, 2.0), chi2_quantile(p, 3.0)]);
+        OrientationTracker { cfg, rotation: Matrix3::identity(), rate: Vector3::zeros(), p: Matrix6::zeros(), t: None, roll_unknown: None, gated_in_a_row: 0, rejections: OrientationRejections::default(), updates: 0, gates }
     }
 
     pub fn rejections(&self) -> OrientationRejections {
@@ -393,8 +396,8 @@ impl OrientationTracker {
                 (dx, p_new, nis, 2)
             }
         };
-        if let Some(prob) = self.cfg.gate_probability {
-            let threshold = chi2_quantile(prob, dof as f64);
+        if let Some(gates) = self.gates {
+            let threshold = gates[dof - 2];
             if nis > threshold {
                 self.gated_in_a_row += 1;
                 if self.gated_in_a_row >= self.cfg.reinit_after {
