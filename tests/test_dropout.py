@@ -73,6 +73,11 @@ def test_end_to_end_fields_present_and_sane(run_sim: tuple[dict, Path]) -> None:
         assert m["clock"]["offset_ms"] == pytest.approx(r["calibration"]["temporal"]["offset_used_ms"])
         # A simulator recording is also scored against the truth (the coil's true position).
         assert math.isfinite(m["truth"]["hidden_rmse_mm"]) and m["truth"]["samples"] > 0
+        # The tool's orientation bridged by the coil (issue 14), against the hidden optical's: the
+        # coil's own rotation is 4–9° off the optical's at 12–14 s here (the field turns it), and
+        # the bridged tool's 7.9° RMS over the windows; scored, not a lost track.
+        assert 0 < m["hidden_heading_rmse_deg"] < 10.0 and 0 < m["hidden_rotation_rmse_deg"] < 12.0, m
+        assert m["hidden_heading_nees"] > 0 and m["heading_nees_expected"] == 2.0, m
     # The calibration found: the EM clock is 80 ms ahead; the temporal σ covers the error, and
     # the offset refined on the calibrated coils' positions is nearer, with a σ that covers it.
     tmp = r["calibration"]["temporal"]

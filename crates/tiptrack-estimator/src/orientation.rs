@@ -7,7 +7,8 @@
 //! updates it through its rotation to the anchor's frame, learned while both are seen: the mean
 //! of C = R_srcᵀ R̂(t) over its first LEARN_FRAMES samples (R̂ the track at the sample's time),
 //! then R_src C as a rotation (6-DoF; σ² its noise plus AXIS_ALLOWANCE for the field's turn of a
-//! coil, which no map corrects), or its z in the tool frame, Cᵀ... seen as R_src z (5-DoF: an
+//! coil, which no map corrects; at least the spread of its samples about that mean while
+//! learning, where the field turns it more), or its z in the tool frame, Cᵀ... seen as R_src z (5-DoF: an
 //! axis, the roll unobserved). A sample older than the track's last update is not used (counted
 //! `late`): with the optical seen its poses, sooner and at a higher rate, carry the track, and
 //! the EM's keep it through an occlusion.
@@ -33,6 +34,7 @@ const LEARN_FRAMES: u32 = 60;
 /// from the mean so far.
 const LEARN_WITHIN_NS: Nanos = 100_000_000;
 const LEARN_OUTLIER_RAD: f64 = 0.05;
+const OUTLIERS_RESTART: u32 = 10;
 /// The anchor carries the track while its last pose is at most this old (ns).
 const ANCHOR_GAP_NS: Nanos = 100_000_000;
 /// A coil's orientation beyond its noise: the distorted field turns it (~0.1° per mm of
@@ -82,6 +84,13 @@ struct Source {
     to_tool: Option<(Matrix3<f64>, u32)>,
     /// Running mean of the source's z in the tool frame (5-DoF: its roll is arbitrary).
     axis: Option<(Vector3<f64>, u32)>,
+    /// Samples in a row left out of the mean as outliers: past OUTLIERS_RESTART the mean is
+    /// what was wrong (learned from a track not yet settled), and starts again.
+    outliers: u32,
+    /// σ² per axis (rad²) of its samples about the mean while learning: its noise and the field's
+    /// turn of it as they are here (a distorted field turns a coil by degrees, the datasheet
+    /// says 0.3°).
+    spread: f64,
 }
 
 /// What the orientation track knows (in the status).
@@ -164,12 +173,12 @@ impl ToolOrientation {
         let k = match self.sources.iter().position(|s| s.id == id) {
             Some(k) => k,
             None => {
-                self.sources.push(Source { id, to_tool: None, axis: None });
+                self.sources.push(Source { id, to_tool: None, axis: None, outliers: 0, spread: 0.0 });
                 self.sources.len() - 1
             }
         };
-        let var = var + AXIS_ALLOWANCE_DEG.to_radians().powi(2);
         let src = &self.sources[k];
+        let var = (var + AXIS_ALLOWANCE_DEG.to_radians().powi(2)).max(src.spread);
         let (to_tool, axis) = (src.to_tool.filter(|(_, n)| *n >= LEARN_FRAMES), src.axis.filter(|(_, n)| *n >= LEARN_FRAMES));
         // While the anchor is seen it carries the track alone (a coil's turn by the field is a
         // bias its rotation to the tool only partly holds); the sources keep it when it is not.
@@ -196,20 +205,33 @@ impl ToolOrientation {
         let at_t = exp_so3(&(est.rate * ((t_ns - est.t_ns) as f64 * 1e-9))) * est.rotation;
         let c = rotation.transpose() * at_t;
         let s = &mut self.sources[k];
+        // How far this sample is from the mean so far (a wrong pose: an EM outlier turns it ~10°).
+        let off = if dof == 5 { s.axis.map(|(m, n)| (m.angle(&(c.transpose() * Vector3::z())), n)) } else { s.to_tool.map(|(m, n)| (log_so3(&(m.transpose() * c)).norm(), n)) };
+        if let Some((off, n)) = off {
+            if n >= 5 && off > LEARN_OUTLIER_RAD {
+                s.outliers += 1;
+                if s.outliers < OUTLIERS_RESTART {
+                    return;
+                }
+                (s.to_tool, s.axis, s.spread) = (None, None, 0.0);
+            } else if n >= 5 {
+                // The mean's spread, per axis (2 across a 5-DoF coil's axis, 3 otherwise).
+                let w = 1.0 / (n.min(LEARN_FRAMES) + 1) as f64;
+                s.spread += (off * off / if dof == 5 { 2.0 } else { 3.0 } - s.spread) * w;
+            }
+        }
+        s.outliers = 0;
         if dof == 5 {
             // Its z in the tool frame, R̂' R_src z (= C' z).
             let b = c.transpose() * Vector3::z();
             s.axis = Some(match s.axis {
                 None => (b, 1),
-                Some((m, n)) if n >= 5 && m.angle(&b) > LEARN_OUTLIER_RAD => (m, n),
                 Some((m, n)) => ((m * n.min(LEARN_FRAMES) as f64 + b).normalize(), n + 1),
             });
             return;
         }
         s.to_tool = Some(match s.to_tool {
             None => (c, 1),
-            // A wrong pose (an EM outlier turns it by ~10°) is left out of the mean.
-            Some((m, n)) if n >= 5 && log_so3(&(m.transpose() * c)).norm() > LEARN_OUTLIER_RAD => (m, n),
             Some((m, n)) => {
                 let w = 1.0 / (n.min(LEARN_FRAMES) + 1) as f64;
                 let d = log_so3(&(m.transpose() * c)) * w;

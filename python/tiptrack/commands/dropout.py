@@ -543,6 +543,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
                         nees_own[i] = float(err[i] @ np.linalg.solve(cov_out[kcov[i]], err[i]))
                     except np.linalg.LinAlgError:
                         pass
+            heading = _heading_scores(o, kcov, opt.poses[hid][:, :3, :3], good, config["sensors"][0].get("orientation_noise_deg"))
             em_rep = next((r for r in s.get("sensors", []) if r["sensor"] == "em"), {})
             mres: dict[str, Any] = {
                 "hidden_rmse_mm": _rms(e[good]), "hidden_p95_mm": _pct(e[good], 95), "hidden_max_mm": _pct(e[good], 100),
@@ -554,6 +555,7 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
                 "nees_expected": 3.0, "scored_samples": int(good.sum()),
                 "clock": em_rep.get("clock", {}), "bias_norm_mm": em_rep.get("bias_norm_mm"),
                 "pipeline": s.get("pipeline"), "outputs": int(t_out.size),
+                **heading,
             }
             if truth is not None:
                 mres["truth"] = _truth_scores(truth, windows, t_out, tip_out, cov_out, em_t, em_p, ref_t, ref_p, gap, em_gap)
@@ -567,6 +569,38 @@ def dropout_test(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, An
                                 "(truth line EM_mm), at the truth times inside the windows")
         result["true_em_clock_offset_ms"] = _true_offset_ms(rec, tip.device)
     return result, series
+
+
+def _heading_scores(o: dict[str, Any], k: np.ndarray, r_ref: np.ndarray, good: np.ndarray, ref_sd_deg: float | None) -> dict[str, Any]:
+    """The output's rotation at the hidden optical frames (the output at or after each, index k)
+    against the optical tool's own (its frame is the one the estimator tracks): the rotation's
+    and the tool z's RMS error (degrees), and the z's NEES (2 dof, across it) with the output's
+    axis covariance plus the reference's orientation noise σ²(I − aa')."""
+    if not good.any() or len(o["t_ns"]) == 0:
+        return {}
+    r_out = np.asarray(o["tip_to_reference"])[k, :3, :3]
+    rel = np.einsum("nji,njk->nik", r_out, r_ref)
+    angle = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
+    a, z = r_out[:, :, 2], r_ref[:, :, 2]
+    heading = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", a, z), -1.0, 1.0)))
+    out: dict[str, Any] = {"hidden_rotation_rmse_deg": _rms(angle[good]), "hidden_heading_rmse_deg": _rms(heading[good])}
+    cov = np.asarray(o.get("axis_cov", np.full((len(o["t_ns"]), 3, 3), np.nan)))[k]
+    ref_var = np.radians(ref_sd_deg) ** 2 if ref_sd_deg else 0.0
+    nees = []
+    for i in np.flatnonzero(good & np.isfinite(cov).all(axis=(1, 2))):
+        h = np.array([1.0, 0.0, 0.0]) if abs(a[i, 0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        b1 = h - a[i] * (a[i] @ h)
+        b1 /= np.linalg.norm(b1)
+        b = np.stack([b1, np.cross(a[i], b1)])
+        c = b @ (cov[i] + ref_var * (np.eye(3) - np.outer(a[i], a[i]))) @ b.T
+        e = b @ (z[i] - a[i])
+        try:
+            nees.append(float(e @ np.linalg.solve(c, e)))
+        except np.linalg.LinAlgError:
+            pass
+    if nees:
+        out.update({"hidden_heading_nees": float(np.mean(nees)), "heading_nees_expected": 2.0})
+    return out
 
 
 def _jitter(tool: Tool, t_end: int, position_only: bool) -> dict[str, Any]:
