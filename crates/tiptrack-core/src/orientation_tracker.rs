@@ -483,6 +483,11 @@ mod tests {
     /// A tool turning with a wandering angular velocity (white angular acceleration of PSD q,
     /// simulated finely), seen every 20 ms.
     fn truth(seed: u64, q: f64, steps: usize) -> Vec<(Nanos, Matrix3<f64>)> {
+        truth_tau(seed, q, None, steps)
+    }
+
+    /// The same with the angular velocity an Ornstein–Uhlenbeck process of time constant τ.
+    fn truth_tau(seed: u64, q: f64, tau: Option<f64>, steps: usize) -> Vec<(Nanos, Matrix3<f64>)> {
         let mut g = gauss(seed);
         let (mut r, mut w) = (exp_so3(&Vector3::new(0.3, -0.2, 0.5)), Vector3::new(0.2, 0.1, -0.3));
         let fine = 10;
@@ -491,7 +496,7 @@ mod tests {
         for k in 0..steps {
             for _ in 0..fine {
                 r = exp_so3(&(w * dt)) * r;
-                w += Vector3::new(g(), g(), g()) * (q * dt).sqrt();
+                w += Vector3::new(g(), g(), g()) * (q * dt).sqrt() - tau.map_or(Vector3::zeros(), |t| w * (dt / t));
             }
             out.push((k as Nanos * 20 * MS, r));
         }
@@ -540,6 +545,38 @@ mod tests {
         assert!(pm[(0, 0)] < sd * sd);
         let ratio = err2 / n as f64 / (3.0 * pm[(0, 0)]);
         assert!(ratio > lo / 3.0 && ratio < hi / 3.0, "error² over the steady state's {ratio:.2} outside [{:.2}, {:.2}]", lo / 3.0, hi / 3.0);
+    }
+
+    #[test]
+    fn a_decaying_rate_is_tracked_with_nees_in_band_and_stops_turning_over_a_gap() {
+        let (q, sd, tau) = (2.0, 0.3f64.to_radians(), 0.5);
+        let (mut nees, mut n) = (0.0, 0);
+        for run in 0..40 {
+            let tr = truth_tau(300 + run, q, Some(tau), 300);
+            let mut g = gauss(700 + run);
+            let mut f = OrientationTracker::new(OrientationTrackerConfig { rate_tau_s: Some(tau), ..OrientationTrackerConfig::new("t", q) });
+            for (t, r) in &tr {
+                let _ = f.update_rotation(*t, &noisy(r, sd, &mut g), &(Matrix3::identity() * sd * sd));
+            }
+            let e = f.estimate().unwrap();
+            let d = log_so3(&(tr.last().unwrap().1 * e.rotation.transpose()));
+            nees += (d.transpose() * e.rotation_cov().try_inverse().unwrap() * d)[0];
+            n += 1;
+        }
+        let (lo, hi) = average_chi2_band(n, 3, 0.99);
+        let anees = nees / n as f64;
+        assert!(anees > lo && anees < hi, "ANEES {anees:.2} outside [{lo:.2}, {hi:.2}]");
+        // Turning at 1 rad/s, then nothing seen for 5 s: the track turns by ω τ = 0.5 rad at most,
+        // and its rate has decayed.
+        let mut f = OrientationTracker::new(OrientationTrackerConfig { rate_tau_s: Some(tau), gate_probability: None, ..OrientationTrackerConfig::new("t", q) });
+        for k in 0..50 {
+            let t = k as Nanos * 20 * MS;
+            f.update_rotation(t, &exp_so3(&Vector3::new(0.0, 0.0, t as f64 * 1e-9)), &(Matrix3::identity() * sd * sd)).unwrap();
+        }
+        let last = f.estimate().unwrap();
+        let later = f.predict_to(last.t_ns + 5_000 * MS).unwrap();
+        let turned = log_so3(&(later.rotation * last.rotation.transpose())).norm();
+        assert!(turned < 1.05 * last.rate.norm() * tau && later.rate.norm() < 0.01, "turned {turned:.3} rad, rate {}", later.rate.norm());
     }
 
     #[test]
