@@ -62,7 +62,7 @@ const SOJOURN_S: [f64; 2] = [20.0, 5.0];
 const PRIOR_BENDING: f64 = 0.05;
 /// The coil's axis beyond its datasheet noise: a distorted field turns the measured axis too
 /// (~0.1° per mm of displacement), and the EM registration's rotation (~0.2°).
-const AXIS_ALLOWANCE_DEG: f64 = 0.3;
+pub(crate) const AXIS_ALLOWANCE_DEG: f64 = 0.3;
 /// Gate on the bending mode's innovation (χ²(6) at this probability), and the rejections in a
 /// row after which the coil is taken anyway (the segment really moved).
 const GATE_PROBABILITY: f64 = 0.9999;

@@ -749,19 +749,18 @@ impl Estimator {
         let freshest = self.freshest(&live)?;
         // Ranges say nothing of the orientation: it is borrowed from a live posed sensor.
         let posed: Vec<bool> = live.iter().zip(&self.sensors).map(|(l, s)| *l && s.kind != SensorKind::Acoustic).collect();
-        // The instrument's orientation as tracked (orientation.rs), its tool z's covariance;
-        // without a current track, the freshest posed sensor's rotation as it came.
-        // A track not updated lately (every source out of sight) is not given: the freshest
-        // pose's rotation as it came is then the better guess.
+        // The instrument's orientation as tracked (orientation.rs), with its tool z's covariance;
+        // without a track updated lately (every source out of sight), the freshest posed
+        // sensor's rotation as it came, the better guess then.
         let oriented = self.orientation.as_ref().and_then(|o| o.at(t_ns)).filter(|o| o.current);
         let borrowed = self.sensors[self.freshest(&posed).unwrap_or(freshest)].rotation;
-        let mut rotation = oriented.map_or(borrowed, |e| e.rotation);
-        let mut heading_cov = oriented.map(|e| block3(&e.axis(&Vector3::z()).1));
-        let mut rotation_cov = oriented.map(|e| block3(&e.rotation_cov()));
+        let mut rotation = oriented.map_or(borrowed, |o| o.estimate.rotation);
+        let mut heading_cov = oriented.map(|o| block3(&o.estimate.axis(&Vector3::z()).1));
+        let mut rotation_cov = oriented.map(|o| block3(&o.estimate.rotation_cov()));
         // The bend is found against the shaft's pose (deflection.rs: the optical's, else a shaft
         // coil's): the tip's axis is turned from the tracked rotation only while the optical
         // carries it, or the bend's plane would be read in another frame than it was found in.
-        let tool = oriented.filter(|e| e.anchored).map(|e| (e.rotation, e.rotation_cov()));
+        let tool = oriented.filter(|o| o.anchored).map(|o| (o.estimate.rotation, o.estimate.rotation_cov()));
         let (x, p, sources) = match method {
             Method::Interim => {
                 let s = &self.sensors[freshest];

@@ -4,19 +4,20 @@
 //!
 //! The anchor's poses update it as rotations (σ_θ² I, its orientation noise as now known). Every
 //! other sensor rigid with the instrument (an EM coil not on a flexible segment, a shaft coil)
-//! updates it through its rotation to the anchor's frame, learned while both are seen: the mean
-//! of C = R_srcᵀ R̂(t) over its first LEARN_FRAMES samples (R̂ the track at the sample's time),
-//! then R_src C as a rotation (6-DoF; σ² its noise plus AXIS_ALLOWANCE for the field's turn of a
-//! coil, which no map corrects; at least the spread of its samples about that mean while
-//! learning, where the field turns it more), or its z in the tool frame, Cᵀ... seen as R_src z (5-DoF: an
-//! axis, the roll unobserved). A sample older than the track's last update is not used (counted
-//! `late`): with the optical seen its poses, sooner and at a higher rate, carry the track, and
-//! the EM's keep it through an occlusion.
+//! learns its rotation to the anchor's frame while the anchor carries the track: the running mean
+//! of C = R_srcᵀ R̂(t) over its last LEARN_FRAMES samples (R̂ the track at the sample's time),
+//! or, for a 5-DoF coil, of its z in the tool frame b = R̂ᵀ R_src z. While the anchor is not seen
+//! it updates the track as R_src C, a rotation (σ² its noise plus the field's turn of a coil,
+//! deflection.rs's AXIS_ALLOWANCE_DEG, and at least the spread it showed while learning), or as
+//! the axis b seen along R_src z (5-DoF: the roll unobserved). A sample older than the track's
+//! last update is not used (counted `late`).
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 use tiptrack_core::em_distortion::{exp_so3, log_so3};
-use tiptrack_core::orientation_tracker::{Innovation, OrientationTracker, OrientationTrackerConfig};
+use tiptrack_core::orientation_tracker::{Innovation, OrientationEstimate, OrientationTracker, OrientationTrackerConfig};
+
+use crate::deflection::AXIS_ALLOWANCE_DEG;
 use tiptrack_core::TrackerError;
 use tiptrack_core::Nanos;
 
@@ -37,9 +38,6 @@ const LEARN_OUTLIER_RAD: f64 = 0.05;
 const OUTLIERS_RESTART: u32 = 10;
 /// The anchor carries the track while its last pose is at most this old (ns).
 const ANCHOR_GAP_NS: Nanos = 100_000_000;
-/// A coil's orientation beyond its noise: the distorted field turns it (~0.1° per mm of
-/// displacement) — as deflection.rs's axis allowance.
-const AXIS_ALLOWANCE_DEG: f64 = 0.3;
 
 /// Predicted along the angular velocity this long past the last update (ns), then held, its σ
 /// growing at HELD_RATE_SD (rad/s); current while updated within CURRENT_NS.
@@ -47,28 +45,13 @@ const HOLD_NS: Nanos = 200_000_000;
 const HELD_RATE_SD: f64 = 0.5;
 const CURRENT_NS: Nanos = 100_000_000;
 
-/// The orientation at an output time (ToolToReference's rotation, its covariance, rad²,
-/// Reference), and whether the track was updated lately.
+/// The orientation at an output time (its covariance grown while held), whether the track was
+/// updated within CURRENT_NS, and whether by the anchor itself.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Oriented {
-    pub rotation: Matrix3<f64>,
-    pub cov: Matrix3<f64>,
-    /// Updated within CURRENT_NS, and by the anchor itself.
+    pub estimate: OrientationEstimate,
     pub current: bool,
     pub anchored: bool,
-}
-
-impl Oriented {
-    pub(crate) fn rotation_cov(&self) -> Matrix3<f64> {
-        self.cov
-    }
-
-    /// Body axis `e` in Reference and its covariance (rad², across it).
-    pub(crate) fn axis(&self, e: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
-        let a = self.rotation * e.normalize();
-        let s = tiptrack_core::em_distortion::skew(&a);
-        (a, s * self.cov * s.transpose())
-    }
 }
 
 /// Which of a sensor's poses: its own, or one of its shaft coils'.
@@ -102,7 +85,8 @@ pub struct OrientationStatus {
     pub updates: u64,
     pub gated: u64,
     pub restarted: u64,
-    /// Refused: not a rotation (det ≠ 1, |R'R − I| > 1e-6), non-finite, a bad covariance.
+    /// Refused: not a rotation (det ≤ 0, |R'R − I| > ORTHONORMAL_TOLERANCE), non-finite, a bad
+    /// covariance.
     pub not_a_rotation: u64,
     pub non_finite: u64,
     /// Older than the track's last update.
@@ -246,12 +230,13 @@ impl ToolOrientation {
     pub(crate) fn at(&self, t_ns: Nanos) -> Option<Oriented> {
         let best = self.best();
         let last = best.last_time()?;
-        let e = best.predict_to(t_ns.min(last + HOLD_NS))?;
-        let mut cov = e.rotation_cov();
+        let mut estimate = best.predict_to(t_ns.min(last + HOLD_NS))?;
         let held = (t_ns - last - HOLD_NS).max(0) as f64 * 1e-9;
-        cov += Matrix3::identity() * (HELD_RATE_SD * held).powi(2);
+        for i in 0..3 {
+            estimate.cov[(i, i)] += (HELD_RATE_SD * held).powi(2);
+        }
         let anchored = self.anchor_t.is_some_and(|t| t_ns - t <= CURRENT_NS);
-        Some(Oriented { rotation: e.rotation, cov, current: t_ns - last <= CURRENT_NS, anchored })
+        Some(Oriented { estimate, current: t_ns - last <= CURRENT_NS, anchored })
     }
 
     pub(crate) fn status(&self) -> OrientationStatus {
